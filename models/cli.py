@@ -1,0 +1,209 @@
+"""`irc`: the command line of IRC Lab Service.
+
+  irc train --config default|quick --out DIR     train an ensemble, run its quality checks, write a bundle
+  irc simulate --ensemble default --theta JSON   write a simulated dataset (tidy CSV)
+  irc demo                                       load the shipped ensemble and summarise its behaviour
+
+Errors are one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from models.bundle import BundleError, load_bundle, save_bundle
+from models.quality import quality_checks
+from models.simulate import parse_world, simulate_dataset
+from models.task import default_spec
+from models.td3 import PRESETS, TrainProgress, config_to_dict, preset, train
+
+
+class CliError(Exception):
+    pass
+
+
+def _json_arg(text: str | None, what: str) -> dict:
+    if text is None:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise CliError(f"--{what} is not valid JSON ({e.msg} at position {e.pos})") from None
+    if not isinstance(value, dict):
+        raise CliError(f"--{what} must be a JSON object, e.g. '{{\"gain_v\": 1.6}}'")
+    return value
+
+
+def _progress_printer(stream=sys.stderr):
+    from tqdm import tqdm
+    bar: dict[str, tqdm] = {}
+
+    def callback(p: TrainProgress) -> None:
+        if "bar" not in bar:
+            bar["bar"] = tqdm(total=p.total_updates, unit="upd", file=stream, dynamic_ncols=True,
+                              initial=p.updates)
+        b = bar["bar"]
+        b.update(p.updates - b.n)
+        b.set_postfix_str(f"episodes={p.episodes} return={p.mean_return:.2f} success={p.success_rate:.0%} "
+                          f"eval={p.eval_return if p.eval_return is None else round(p.eval_return, 2)}",
+                          refresh=False)
+
+    def close() -> None:
+        if "bar" in bar:
+            bar["bar"].close()
+    return callback, close
+
+
+def cmd_train(args) -> int:
+    overrides = {"seed": args.seed, "device": args.device}
+    if args.threads is not None:
+        overrides["threads"] = args.threads
+    if args.max_minutes is not None:
+        overrides["max_minutes"] = args.max_minutes
+    cfg = preset(args.config, **overrides)
+    spec = default_spec()
+    out = Path(args.out)
+    checkpoint = out.with_name(out.name + ".checkpoint")
+    callback, close = _progress_printer()
+    t0 = time.monotonic()
+    try:
+        result = train(spec, cfg, checkpoint_dir=checkpoint, callback=callback)
+    finally:
+        close()
+    print(f"trained {result.updates} updates, {result.env_steps} env steps in {result.wall_s:.0f} s; "
+          f"running quality checks…", file=sys.stderr)
+    metrics = quality_checks(spec, result.actor.cpu(), seed=cfg.seed, quick=args.config == "quick")
+    metrics["training"] = {"wall_s": result.wall_s, "updates": result.updates, "env_steps": result.env_steps,
+                           "episodes": result.episodes, "history": result.history,
+                           "device": str(cfg.resolved_device()), "threads": torch.get_num_threads()}
+    manifest = save_bundle(out, spec, result.actor, name=args.name, training=config_to_dict(cfg),
+                           seed=cfg.seed, metrics=metrics)
+    print(_quality_summary(metrics), file=sys.stderr)
+    print(f"bundle written to {out} (sha256 {manifest['weights_sha256'][:12]}…) "
+          f"in {time.monotonic() - t0:.0f} s", file=sys.stderr)
+    return 0
+
+
+def _quality_summary(metrics: dict) -> str:
+    lines = []
+    for where in ("centre", "prior"):
+        e, r = metrics["performance"][where]["ensemble"], metrics["performance"][where]["reference"]
+        lines.append(f"{where:>6}: success {e['success_rate']:.1%}, stop error {e['stop_error_m']:.3f} m, "
+                     f"return {e['mean_return']:.3f} (best reference {r['mean_return']:.3f})")
+    visible = [k for k, v in metrics["sensitivity"].items() if v["visible"]]
+    lines.append(f"components with a visible effect: {len(visible)}/{len(metrics['sensitivity'])}")
+    lines.append("checks: " + ", ".join(f"{k}={'pass' if v else 'FAIL'}" for k, v in metrics["checks"].items()))
+    return "\n".join(lines)
+
+
+def cmd_simulate(args) -> int:
+    ensemble = load_bundle(args.ensemble)
+    theta = _json_arg(args.theta, "theta")
+    world = _json_arg(args.world, "world")
+    data = simulate_dataset(ensemble, theta, world, trials=args.trials, seed=args.seed,
+                            action_noise=args.action_noise)
+    data.write_csv(Path(args.out))
+    print(f"wrote {len(data.columns['trial'])} rows of {data.n_trials} trials to {args.out}; "
+          f"{data.stopped.mean():.0%} stopped, median stop distance {float(_median(data.stop_distance)):.2f} m",
+          file=sys.stderr)
+    return 0
+
+
+def _median(x):
+    import numpy as np
+    return np.median(x)
+
+
+def cmd_demo(args) -> int:
+    """Load the shipped ensemble, simulate agents, print a behaviour summary."""
+    ensemble = load_bundle(args.ensemble)
+    spec = ensemble.spec
+    m = ensemble.manifest
+    print(f"ensemble {m['name']} (weights sha256 {ensemble.sha256[:12]}…), task {spec.name} v{spec.version}, "
+          f"Δt={spec.world.dt:g} s, world gains {spec.world.gain_v:g} m/s, {spec.world.gain_w:.3g} rad/s")
+    print(f"θ components: {', '.join(f'{c.name} [{c.low:g}, {c.high:g}] {c.unit}' for c in spec.theta)}")
+    cases = [("at the prior centre (believed gains = world)", {}),
+             ("believing a 30% lower forward gain", {"gain_v": 0.7 * spec.world.gain_v}),
+             ("with a wider goal radius", {"goal_radius": spec.theta[spec.index('goal_radius')].high}),
+             ("with a high forward action cost", {"action_cost_v": spec.theta[spec.index('action_cost_v')].high})]
+    print(f"\nsimulated {args.trials} trials per agent, motor noise {args.action_noise}:")
+    print(f"{'agent':<48} {'stopped':>8} {'in radius':>9} {'stop err':>9} {'progress':>9} {'duration':>9} {'speed':>7}")
+    for label, theta in cases:
+        data = simulate_dataset(ensemble, theta, None, trials=args.trials, seed=args.seed,
+                                action_noise=args.action_noise)
+        cols = data.columns
+        radius = data.theta["goal_radius"]
+        trial_end = _last_rows(cols["trial"])
+        start_d = (cols["target_x"][trial_end] ** 2 + cols["target_y"][trial_end] ** 2) ** 0.5
+        travelled = ((cols["x"][trial_end] * cols["target_x"][trial_end]
+                      + cols["y"][trial_end] * cols["target_y"][trial_end]) / start_d)
+        duration = cols["t"][trial_end]
+        moving = cols["v"][cols["t"] > 0]
+        print(f"{label:<48} {data.stopped.mean():>8.0%} {(data.stop_distance <= radius).mean():>9.0%} "
+              f"{data.stop_distance.mean():>8.2f}m {(travelled / start_d).mean():>9.2f} "
+              f"{duration.mean():>8.2f}s {moving.mean():>5.2f}m/s")
+    checks = m.get("metrics", {}).get("checks", {})
+    if checks:
+        print("\nquality checks of this ensemble: "
+              + ", ".join(f"{k}={'pass' if v else 'FAIL'}" for k, v in checks.items()))
+    print("\nnext: `irc simulate --help` writes a dataset; `irc train --config quick --out DIR` trains one.")
+    return 0
+
+
+def _last_rows(trial):
+    import numpy as np
+    return np.flatnonzero(np.r_[trial[1:] != trial[:-1], True])
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="irc", description="IRC Lab Service: inverse rational control "
+                                     "for the catching-fireflies task.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("train", help="train a θ-conditioned ensemble and write a bundle")
+    p.add_argument("--config", choices=sorted(PRESETS), default="default")
+    p.add_argument("--out", required=True, help="bundle folder to write (checkpoints go to OUT.checkpoint)")
+    p.add_argument("--name", default="firefly")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop training after this wall time")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("simulate", help="simulate an agent and write a tidy CSV dataset")
+    p.add_argument("--ensemble", default="default", help="'default' or a bundle folder")
+    p.add_argument("--theta", help="JSON object of θ components (the rest: the prior centre)")
+    p.add_argument("--world", help="JSON object of world parameters (default: the ensemble's world)")
+    p.add_argument("--trials", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--action-noise", type=float, default=0.05, help="std of the motor noise on actions")
+    p.add_argument("--out", required=True, help="CSV file to write")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("demo", help="summarise the behaviour of an ensemble on simulated agents")
+    p.add_argument("--ensemble", default="default")
+    p.add_argument("--trials", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--action-noise", type=float, default=0.05)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (CliError, BundleError, ValueError, KeyError, OSError) as e:
+        message = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+        print(f"irc: error: {message}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
