@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from models.env import FireflyEnv, Policy
+from models.env import Policy, actor_policy
 from models.features import BELIEF_FEATURES, feature_dim
 from models.networks import Actor
 from models.task import TaskSpec
@@ -48,11 +48,7 @@ class Ensemble:
         return self.manifest["weights_sha256"]
 
     def policy(self) -> Policy:
-        actor = self.actor
-
-        def act(env: FireflyEnv) -> torch.Tensor:
-            return actor(env.features())
-        return act
+        return actor_policy(self.actor)
 
 
 def sha256_file(path: Path) -> str:
@@ -118,6 +114,9 @@ def save_bundle(out_dir: Path, spec: TaskSpec, actor: Actor, *, name: str, train
             **(extra or {}),
         }
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=False) + "\n")
+        os.chmod(tmp, 0o755)  # mkdtemp makes it private; a bundle is meant to be read by others
+        for f in (MANIFEST, WEIGHTS):
+            os.chmod(tmp / f, 0o644)
         if out_dir.exists():
             for f in (MANIFEST, WEIGHTS):
                 (out_dir / f).unlink(missing_ok=True)

@@ -15,11 +15,12 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from models.bundle import BundleError, load_bundle, save_bundle
 from models.quality import quality_checks
-from models.simulate import parse_world, simulate_dataset
+from models.simulate import simulate_dataset
 from models.task import default_spec
 from models.td3 import PRESETS, TrainProgress, config_to_dict, preset, train
 
@@ -46,8 +47,9 @@ def _progress_printer(stream=sys.stderr):
 
     def callback(p: TrainProgress) -> None:
         if "bar" not in bar:
+            # Off a terminal (logs, CI) one line every half minute instead of a redrawn bar.
             bar["bar"] = tqdm(total=p.total_updates, unit="upd", file=stream, dynamic_ncols=True,
-                              initial=p.updates)
+                              initial=p.updates, mininterval=0.5 if stream.isatty() else 30.0)
         b = bar["bar"]
         b.update(p.updates - b.n)
         b.set_postfix_str(f"episodes={p.episodes} return={p.mean_return:.2f} success={p.success_rate:.0%} "
@@ -110,14 +112,9 @@ def cmd_simulate(args) -> int:
                             action_noise=args.action_noise)
     data.write_csv(Path(args.out))
     print(f"wrote {len(data.columns['trial'])} rows of {data.n_trials} trials to {args.out}; "
-          f"{data.stopped.mean():.0%} stopped, median stop distance {float(_median(data.stop_distance)):.2f} m",
+          f"{data.stopped.mean():.0%} stopped, median stop distance {np.median(data.stop_distance):.2f} m",
           file=sys.stderr)
     return 0
-
-
-def _median(x):
-    import numpy as np
-    return np.median(x)
 
 
 def cmd_demo(args) -> int:
@@ -137,28 +134,17 @@ def cmd_demo(args) -> int:
     for label, theta in cases:
         data = simulate_dataset(ensemble, theta, None, trials=args.trials, seed=args.seed,
                                 action_noise=args.action_noise)
-        cols = data.columns
-        radius = data.theta["goal_radius"]
-        trial_end = _last_rows(cols["trial"])
-        start_d = (cols["target_x"][trial_end] ** 2 + cols["target_y"][trial_end] ** 2) ** 0.5
-        travelled = ((cols["x"][trial_end] * cols["target_x"][trial_end]
-                      + cols["y"][trial_end] * cols["target_y"][trial_end]) / start_d)
-        duration = cols["t"][trial_end]
-        moving = cols["v"][cols["t"] > 0]
-        print(f"{label:<48} {data.stopped.mean():>8.0%} {(data.stop_distance <= radius).mean():>9.0%} "
-              f"{data.stop_distance.mean():>8.2f}m {(travelled / start_d).mean():>9.2f} "
-              f"{duration.mean():>8.2f}s {moving.mean():>5.2f}m/s")
+        b = data.behaviour
+        in_radius = data.stopped & (data.stop_distance <= data.theta["goal_radius"])
+        print(f"{label:<48} {data.stopped.mean():>8.0%} {in_radius.mean():>9.0%} "
+              f"{b['stop_distance'].mean():>8.2f}m {b['overshoot'].mean():>9.2f} "
+              f"{b['duration'].mean():>8.2f}s {b['speed'].mean():>5.2f}m/s")
     checks = m.get("metrics", {}).get("checks", {})
     if checks:
         print("\nquality checks of this ensemble: "
               + ", ".join(f"{k}={'pass' if v else 'FAIL'}" for k, v in checks.items()))
     print("\nnext: `irc simulate --help` writes a dataset; `irc train --config quick --out DIR` trains one.")
     return 0
-
-
-def _last_rows(trial):
-    import numpy as np
-    return np.flatnonzero(np.r_[trial[1:] != trial[:-1], True])
 
 
 def build_parser() -> argparse.ArgumentParser:

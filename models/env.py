@@ -126,6 +126,13 @@ class FireflyEnv:
 Policy = Callable[[FireflyEnv], torch.Tensor]
 
 
+def actor_policy(actor: Callable[[torch.Tensor], torch.Tensor]) -> Policy:
+    """A network on the belief features as a policy."""
+    def policy(env: FireflyEnv) -> torch.Tensor:
+        return actor(env.features())
+    return policy
+
+
 @dataclass
 class Rollout:
     """Outcome of one batch of episodes; trajectories only when recorded."""

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 
 from models.controllers import ScriptedController, reference_grid
-from models.env import FireflyEnv, Policy, Rollout, rollout, sample_starts
+from models.env import FireflyEnv, Policy, Rollout, actor_policy, rollout, sample_starts
 from models.features import belief_features
 from models.networks import Actor
 from models.task import TaskSpec
@@ -31,12 +31,6 @@ UNITS = {"stop_distance": "m", "overshoot": "progress / target distance", "durat
 class QualityTargets:
     min_success_centre: float = 0.8
     max_return_shortfall_prior: float = 0.05  # relative to the best reference
-
-
-def actor_policy(actor: Actor) -> Policy:
-    def policy(env: FireflyEnv) -> torch.Tensor:
-        return actor(env.features())
-    return policy
 
 
 def theta_input_policy(actor: Actor, theta_input: torch.Tensor) -> Policy:
@@ -107,7 +101,6 @@ def performance(spec: TaskSpec, actor: Actor, seed: int = 0, n_centre: int = 102
     gen = torch.Generator(device=device).manual_seed(seed)
     grid = reference_grid()
     result = {}
-    n_prior = n_thetas * starts_per_theta
     cases = {
         "centre": (spec.theta_at_world().to(device).expand(n_centre, -1).clone(),
                    torch.zeros(n_centre, dtype=torch.long, device=device)),

@@ -22,6 +22,7 @@ import torch
 
 from models.bundle import Ensemble
 from models.env import rollout, sample_starts
+from models.quality import behaviour
 from models.task import World
 
 COLUMNS = ("trial", "t", "x", "y", "heading", "v", "w", "action_v", "action_w", "target_x", "target_y")
@@ -38,6 +39,7 @@ class SimulatedDataset:
     stopped: np.ndarray  # (trials,) bool: the trial ended with a stop (not the step limit)
     stop_distance: np.ndarray  # (trials,) m from the target at the end
     returns: np.ndarray  # (trials,) discounted subjective return
+    behaviour: dict[str, np.ndarray]  # (trials,) each: stop_distance, overshoot, duration, speed
 
     @property
     def n_trials(self) -> int:
@@ -109,4 +111,5 @@ def simulate_dataset(ensemble: Ensemble, theta: Mapping[str, float] | None = Non
         "target_x": targets[:, 0], "target_y": targets[:, 1],
     }
     return SimulatedDataset(columns, spec.theta_dict(theta_vec), world, world.dt, action_noise, seed,
-                            out.stopped.numpy(), out.stop_distance().numpy(), out.returns.numpy())
+                            out.stopped.numpy(), out.stop_distance().numpy(), out.returns.numpy(),
+                            {k: v.numpy() for k, v in behaviour(out, world.dt).items()})

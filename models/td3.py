@@ -25,7 +25,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from models.controllers import ScriptedController
-from models.env import FireflyEnv, rollout, sample_starts
+from models.env import FireflyEnv, actor_policy, rollout, sample_starts
 from models.features import feature_dim
 from models.networks import Actor, Critic
 from models.task import TaskSpec
@@ -37,7 +37,7 @@ class TrainConfig:
     device: str = "auto"  # "auto": CUDA when available, else CPU
     threads: int = 0  # torch CPU threads; 0 leaves torch's default
     n_envs: int = 512
-    total_updates: int = 120_000
+    total_updates: int = 100_000
     updates_per_step: int = 4
     batch_size: int = 256
     actor_lr: float = 3e-4
@@ -142,13 +142,7 @@ def _random_guides(n: int, gen: torch.Generator, device) -> ScriptedController:
                               turn_gain=0.5 + 0.5 * u[:, 2])
 
 
-def _actor_policy(actor: Actor):
-    def policy(env: FireflyEnv) -> torch.Tensor:
-        return actor(env.features())
-    return policy
-
-
-class _EvalSet:
+class EvalSet:
     """Fixed starts and θ draws from the prior (plus the prior centre) for model selection."""
 
     def __init__(self, spec: TaskSpec, n: int, seed: int, device):
@@ -159,7 +153,7 @@ class _EvalSet:
 
     def evaluate(self, actor: Actor) -> tuple[float, float]:
         gen = torch.Generator(device=self.device).manual_seed(self.seed + 104729)
-        out = rollout(self.spec, _actor_policy(actor), self.theta, self.start, gen)
+        out = rollout(self.spec, actor_policy(actor), self.theta, self.start, gen)
         radius = self.theta[:, self.spec.index("goal_radius")]
         return float(out.returns.mean()), float(out.success(radius).float().mean())
 
@@ -177,7 +171,7 @@ def _behaviour_clone(actor: Actor, spec: TaskSpec, cfg: TrainConfig, gen: torch.
     for round_ in range(rounds):
         theta = spec.sample_theta((n,), gen, device=device)
         start = sample_starts(spec, n, gen, device=device)
-        driver = _random_guides(n, gen, device) if round_ == 0 else _actor_policy(actor)
+        driver = _random_guides(n, gen, device) if round_ == 0 else actor_policy(actor)
         out = rollout(spec, driver, theta, start, gen, action_noise=0.1, record_beliefs=True)
         for t, b in enumerate(out.beliefs):
             alive = out.steps >= t  # rows at or before each episode's end
@@ -199,6 +193,13 @@ def _behaviour_clone(actor: Actor, spec: TaskSpec, cfg: TrainConfig, gen: torch.
             opt.zero_grad()
             loss.backward()
             opt.step()
+
+
+def td3_target(reward: torch.Tensor, done: torch.Tensor, q1_next: torch.Tensor, q2_next: torch.Tensor,
+               gamma: float) -> torch.Tensor:
+    """Clipped double-Q target; a terminal (stop or step limit) bootstraps nothing: the next
+    episode has another θ and another start."""
+    return reward + gamma * (1.0 - done) * torch.min(q1_next, q2_next)
 
 
 # -- checkpoints -------------------------------------------------------------------------------
@@ -275,18 +276,20 @@ def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
             "critic_target": critic_target, "best_actor": best_actor}
     opts = {"actor": actor_opt, "critic": critic_opt}
 
+    t_start = time.monotonic()  # the warm start counts as training time
     counters = {"updates": 0, "env_steps": 0, "episodes": 0, "best_eval_return": None,
                 "history": [], "wall_s": 0.0}
     resumed = load_checkpoint(checkpoint_dir, nets, opts, gen, device) if checkpoint_dir else None
     if resumed is not None:
         counters = resumed
+        t_start -= counters["wall_s"]
     else:
         _behaviour_clone(actor, spec, cfg, gen, device)
         actor_target.load_state_dict(actor.state_dict())
         critic_target.load_state_dict(critic.state_dict())
         best_actor.load_state_dict(actor.state_dict())
 
-    eval_set = _EvalSet(spec, cfg.eval_episodes, cfg.seed, device)
+    eval_set = EvalSet(spec, cfg.eval_episodes, cfg.seed, device)
     replay = ReplayBuffer(cfg.replay_size, fdim, device)
     env = FireflyEnv(spec, cfg.n_envs, device, gen)
     env.reset()
@@ -297,9 +300,8 @@ def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
     recent_returns: list[float] = []
     recent_success: list[float] = []
     radius_idx = spec.index("goal_radius")
-    actor_params = list(actor.parameters()) + list(critic.parameters())
+    online_params = list(actor.parameters()) + list(critic.parameters())
     target_params = list(actor_target.parameters()) + list(critic_target.parameters())
-    t_start = time.monotonic() - counters["wall_s"]
     vector_steps = 0
     last_eval = None
 
@@ -322,8 +324,7 @@ def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
             smooth = (cfg.target_noise * torch.randn(act.shape, generator=gen, device=device)
                       ).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
             next_act = (actor_target(next_obs) + smooth).clamp(-1.0, 1.0)
-            q_next = torch.min(*critic_target(next_obs, next_act))
-            y = rew + gamma * (1.0 - done) * q_next
+            y = td3_target(rew, done, *critic_target(next_obs, next_act), gamma=gamma)
         q1, q2 = critic(obs, act)
         critic_loss = ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()
         critic_opt.zero_grad(set_to_none=True)
@@ -336,7 +337,7 @@ def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
             actor_opt.step()
         if step_actor or counters["updates"] < cfg.critic_warmup_updates:
             with torch.no_grad():
-                torch._foreach_lerp_(target_params, actor_params, cfg.tau)
+                torch._foreach_lerp_(target_params, online_params, cfg.tau)
 
     if resumed is None:
         evaluate_and_keep_best()  # the warm-started actor is the first candidate

@@ -139,27 +139,25 @@ def test_filter_linearisation_error_stays_small_at_high_noise():
 
 
 def test_covariance_stays_symmetric_positive_definite_float32():
-    """10^4 random steps in float32, θ drawn across the whole prior box (corners included)."""
+    """10^4 consecutive random steps in float32, θ drawn across the whole prior box (corners included)."""
     gen = torch.Generator().manual_seed(2)
-    n, steps = 512, 10_000 // 20
+    n, steps = 128, 10_000
     theta = SPEC.sample_theta((n,), gen)
     low, high = SPEC.theta_bounds()
-    corners = torch.rand((64, SPEC.theta_dim), generator=gen) < 0.5
-    theta[:64] = torch.where(corners, low, high)
+    corners = torch.rand((32, SPEC.theta_dim), generator=gen) < 0.5
+    theta[:32] = torch.where(corners, low, high)
     params = B.AgentParams.from_theta(SPEC, theta)
     belief = B.initial_belief(torch.zeros((n, 5)), SPEC)
     for t in range(steps):
         action = torch.rand((n, 2), generator=gen) * 2 - 1
         obs = belief.mean[:, B.V:B.W + 1] + torch.randn((n, 2), generator=gen) * 0.5
         belief = B.update(B.predict(belief, action, params, 0.1), obs, params)
-        if t % 20 == 0:
-            # Long trials drift far away: keep the position bounded as real trials are.
-            belief = B.Belief(belief.mean.clone(), belief.cov)
-            belief.mean[:, :2] = belief.mean[:, :2].clamp(-10, 10)
         P = belief.cov
         assert torch.equal(P, P.transpose(-1, -2))
-        assert torch.isfinite(P).all()
-        assert bool((torch.linalg.eigvalsh(P.double()).min(-1).values > 0).all()), f"not PD at step {t}"
+        if t % 10 == 0 or t == steps - 1:
+            assert torch.isfinite(P).all()
+            # Cholesky in float32 itself: what a float32 consumer of P would need.
+            assert bool((torch.linalg.cholesky_ex(P).info == 0).all()), f"not PD at step {t}"
 
 
 def test_stop_reward_matches_definition():
