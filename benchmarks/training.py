@@ -35,7 +35,7 @@ def main(argv=None) -> dict:
     device = cfg.resolved_device()
     torch.manual_seed(cfg.seed)
     eval_set = EvalSet(spec, 512, cfg.seed + 1, device)
-    untrained_return, untrained_success = eval_set.evaluate(Actor(feature_dim(spec), cfg.hidden).to(device))
+    untrained_return, untrained_success = eval_set.evaluate(Actor(feature_dim(spec), cfg.actor_hidden).to(device))
 
     t0 = time.monotonic()
     result = train(spec, cfg)

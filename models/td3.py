@@ -46,7 +46,10 @@ class TrainConfig:
     gamma: float | None = None  # None: the task's discount
     policy_delay: int = 2
     replay_size: int = 1_000_000
-    hidden: tuple[int, ...] = (256, 256)
+    # A narrow actor keeps the inverse's batched likelihood fast (it runs the actor on trials ×
+    # particles × steps); the critic, used only in training, can afford more width.
+    actor_hidden: tuple[int, ...] = (128, 128)
+    critic_hidden: tuple[int, ...] = (256, 256)
     explore_noise: float = 0.1  # Gaussian std added to the actor's action
     target_noise: float = 0.05  # target-policy smoothing (small: the stop disc has radius 0.1)
     target_noise_clip: float = 0.1
@@ -72,7 +75,7 @@ class TrainConfig:
 PRESETS: dict[str, TrainConfig] = {
     "default": TrainConfig(),
     "quick": TrainConfig(n_envs=64, total_updates=1_500, updates_per_step=2, batch_size=128,
-                         hidden=(64, 64), replay_size=100_000, guide_decay_updates=1_000,
+                         actor_hidden=(64, 64), critic_hidden=(64, 64), replay_size=100_000, guide_decay_updates=1_000,
                          bc_updates=200, critic_warmup_updates=200, learning_starts=10,
                          eval_every=500, eval_episodes=128, checkpoint_every=500),
 }
@@ -267,9 +270,8 @@ def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
     gamma = spec.gamma if cfg.gamma is None else cfg.gamma
     fdim = feature_dim(spec)
 
-    actor, critic = Actor(fdim, cfg.hidden).to(device), Critic(fdim, cfg.hidden).to(device)
-    actor_target, critic_target = Actor(fdim, cfg.hidden).to(device), Critic(fdim, cfg.hidden).to(device)
-    best_actor = Actor(fdim, cfg.hidden).to(device)
+    actor, actor_target, best_actor = (Actor(fdim, cfg.actor_hidden).to(device) for _ in range(3))
+    critic, critic_target = (Critic(fdim, cfg.critic_hidden).to(device) for _ in range(2))
     actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr)
     nets = {"actor": actor, "critic": critic, "actor_target": actor_target,
@@ -428,6 +430,6 @@ def config_to_dict(cfg: TrainConfig) -> dict:
 
 def config_from_dict(d: dict) -> TrainConfig:
     d = dict(d)
-    d["hidden"] = tuple(d["hidden"])
+    d["actor_hidden"], d["critic_hidden"] = tuple(d["actor_hidden"]), tuple(d["critic_hidden"])
     return TrainConfig(**d)
 

@@ -32,7 +32,7 @@ def test_stop_actions_of_the_gated_actor_are_reachable():
     assert bool((a.abs() <= 1).all())
 
 
-TINY = dict(n_envs=32, total_updates=120, updates_per_step=2, batch_size=32, hidden=(32, 32), replay_size=10_000,
+TINY = dict(n_envs=32, total_updates=120, updates_per_step=2, batch_size=32, actor_hidden=(32, 32), critic_hidden=(32, 32), replay_size=10_000,
             bc_updates=30, critic_warmup_updates=20, learning_starts=2, eval_every=40, eval_episodes=32,
             checkpoint_every=40, guide_decay_updates=100)
 

@@ -1,0 +1,269 @@
+"""Inverse Rational Control by Monte Carlo EM (DESIGN §5).
+
+    fit(ensemble, trials, options)  ->  FitResult
+
+E-step: L observation sequences per trial drawn from p(o_{1:T} | s, a; θ_k) by the particle
+filter (which also estimates the marginal log-likelihood for convergence and model comparison).
+M-step: Adam on the sample average of the complete-data log-likelihood, samples held fixed.
+`estimator="prior-samples"` is the published variant (o drawn from O(o|s;θ) and redrawn every
+iteration), kept so the two can be compared.
+
+Parameters: free θ components live in an unconstrained space, θ_unit = tanh(z) mapped through
+the prior box (so estimates never leave the ensemble's training support); σ_a through its log.
+Uncertainty: observed information from the outer product of per-trial scores (Fisher identity:
+the marginal score is the posterior mean of the complete-data score), in the natural scale of
+each component (log scale for log-uniform ones); near-singular directions are reported.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+import torch
+
+from models.bundle import Ensemble
+from models.likelihood import PolicyModel, complete_log_likelihood, particle_filter, prior_observations
+from models.trials import Trials
+
+Z90 = 1.6448536269514722  # standard normal quantile of 0.95: two-sided 90 % intervals
+
+
+class FitCancelled(Exception):
+    pass
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    particles: int = 50
+    estimator: str = "mcem"  # "mcem" or "prior-samples"
+    max_iterations: int = 40
+    m_steps: int = 20  # Adam steps per M-step
+    lr: float = 0.05
+    tol: float = 2e-3  # change of the mean per-trial marginal log-likelihood counted as converged
+    patience: int = 2  # consecutive iterations within tol
+    fixed: Mapping[str, float] = field(default_factory=dict)
+    start: Mapping[str, float] | None = None  # initial θ (the rest: the prior centre)
+    starts: int = 1  # multi-start: the best of this many short runs from prior draws is continued
+    start_iterations: int = 4
+    sigma_a_start: float = 0.1
+    seed: int = 0
+    uncertainty: bool = True
+
+
+@dataclass
+class FitResult:
+    theta: dict[str, float]
+    sigma_a: float
+    log_likelihood: float  # particle estimate of ln p(actions | states; θ̂), summed over trials
+    aic: float
+    bic: float
+    n_parameters: int
+    iterations: int
+    converged: bool
+    trace: list[dict]
+    per_trial_log_likelihood: list[float]
+    timing: dict[str, float]
+    free: list[str]
+    fixed: dict[str, float]
+    intervals: dict[str, tuple[float, float]] = field(default_factory=dict)  # 90 % Laplace
+    std_errors: dict[str, float] = field(default_factory=dict)  # in the fit scale (log for log-uniform)
+    correlation: list[list[float]] | None = None
+    warnings: list[str] = field(default_factory=list)
+    bootstrap: dict | None = None
+
+    def to_dict(self) -> dict:
+        return {k: v for k, v in self.__dict__.items()}
+
+
+class _Parameters:
+    """Free θ components as unconstrained z, fixed ones held; σ_a as log σ_a."""
+
+    def __init__(self, spec, fixed: Mapping[str, float], start: torch.Tensor, sigma_a: float, dtype):
+        self.spec = spec
+        for name in fixed:
+            spec.index(name)  # unknown names raise
+        self.fixed_idx = [spec.index(k) for k in fixed]
+        self.free_idx = [i for i in range(spec.theta_dim) if i not in self.fixed_idx]
+        base = start.clone().to(dtype)
+        for k, v in fixed.items():
+            base[spec.index(k)] = float(v)
+        spec.check_theta(base)
+        self.base = base
+        unit = spec.theta_to_unit(base).clamp(-0.999, 0.999)
+        self.z = torch.atanh(unit[self.free_idx]).clone().requires_grad_(True)
+        self.log_sigma = torch.tensor(math.log(sigma_a), dtype=dtype, requires_grad=True)
+
+    def theta(self, z: torch.Tensor | None = None) -> torch.Tensor:
+        z = self.z if z is None else z
+        unit = self.spec.theta_to_unit(self.base).detach().clone()
+        unit = unit.index_put((torch.tensor(self.free_idx, dtype=torch.long),), torch.tanh(z))
+        theta = self.spec.theta_from_unit(unit)
+        # Fixed components exactly as given (no round trip through the unit map).
+        if self.fixed_idx:
+            idx = torch.tensor(self.fixed_idx, dtype=torch.long)
+            theta = theta.index_put((idx,), self.base[idx])
+        return theta
+
+    def sigma(self) -> torch.Tensor:
+        return self.log_sigma.exp()
+
+
+def _check_trials(ensemble: Ensemble, trials: Trials) -> None:
+    if trials.n == 0:
+        raise ValueError("no trials to fit")
+    if not bool(trials.mask[:, 0].all()):
+        raise ValueError("every trial needs its first row")
+    if bool((trials.actions.abs() > 1 + 1e-6).any()):
+        raise ValueError("actions must lie within [-1, 1]")
+
+
+def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
+        progress: Callable[[dict], None] | None = None, should_cancel: Callable[[], bool] | None = None,
+        dt: float | None = None) -> FitResult:
+    """Maximum-likelihood θ (and σ_a) for the recorded trials, by MCEM from one or several starts."""
+    spec = ensemble.spec
+    if options.estimator not in ("mcem", "prior-samples"):
+        raise ValueError(f"unknown estimator {options.estimator!r}; use 'mcem' or 'prior-samples'")
+    if options.particles < 2:
+        raise ValueError("particles must be at least 2")
+    _check_trials(ensemble, trials)
+    dt = spec.world.dt if dt is None else dt
+    model = PolicyModel(spec, ensemble.actor, dt)
+    dtype = trials.states.dtype
+    trials = trials.to(dtype=dtype)
+    gen = torch.Generator().manual_seed(options.seed)
+    t0 = time.monotonic()
+
+    starts = [spec.theta_vector(options.start, dtype)]
+    if options.start is not None:
+        spec.check_theta(starts[0])
+    for _ in range(max(0, options.starts - 1)):
+        starts.append(spec.sample_theta((), gen, dtype))
+    trace: list[dict] = []
+    if len(starts) > 1:
+        # Multi-start: a few iterations from each, continue the best by marginal likelihood.
+        candidates = []
+        for i, s in enumerate(starts):
+            p = _Parameters(spec, options.fixed, s, options.sigma_a_start, dtype)
+            ll, it, _, tr = _em(model, trials, p, options, gen, options.start_iterations, progress, should_cancel,
+                                start_index=i)
+            candidates.append((ll, p))
+            trace.extend(tr)
+        params = max(candidates, key=lambda c: c[0])[1]
+    else:
+        params = _Parameters(spec, options.fixed, starts[0], options.sigma_a_start, dtype)
+    ll, iterations, converged, tr = _em(model, trials, params, options, gen, options.max_iterations, progress,
+                                        should_cancel, start_index=None)
+    trace.extend(tr)
+    t_fit = time.monotonic() - t0
+
+    theta = params.theta().detach()
+    sigma_a = float(params.sigma().detach())
+    pf = particle_filter(model, trials, theta, params.sigma().detach(), options.particles, gen)
+    per_trial = pf.log_marginal
+    k = len(params.free_idx) + 1
+    n_obs = int(trials.mask.sum())
+    total = float(per_trial.sum())
+    result = FitResult(
+        theta=spec.theta_dict(theta), sigma_a=sigma_a, log_likelihood=total,
+        aic=2 * k - 2 * total, bic=k * math.log(n_obs) - 2 * total, n_parameters=k,
+        iterations=iterations, converged=converged, trace=trace, per_trial_log_likelihood=per_trial.tolist(),
+        timing={"fit_s": t_fit}, free=[spec.theta_names[i] for i in params.free_idx],
+        fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx})
+    if options.uncertainty and params.free_idx:
+        t1 = time.monotonic()
+        _laplace(model, trials, params, pf.obs, result)
+        result.timing["uncertainty_s"] = time.monotonic() - t1
+    result.timing["total_s"] = time.monotonic() - t0
+    return result
+
+
+def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress, should_cancel,
+        start_index) -> tuple[float, int, bool, list[dict]]:
+    opt = torch.optim.Adam([params.z, params.log_sigma], lr=options.lr)
+    trace, last, calm = [], None, 0
+    n = trials.n
+    ll = -math.inf
+    converged = False
+    it = 0
+    for it in range(1, max_iterations + 1):
+        if should_cancel is not None and should_cancel():
+            raise FitCancelled("fit cancelled")
+        theta = params.theta().detach()
+        sigma = params.sigma().detach()
+        pf = particle_filter(model, trials, theta, sigma, options.particles, gen)
+        ll = float(pf.log_marginal.sum())
+        obs = pf.obs if options.estimator == "mcem" else prior_observations(model, trials, theta,
+                                                                               options.particles, gen)
+        for _ in range(options.m_steps):
+            opt.zero_grad(set_to_none=True)
+            q = complete_log_likelihood(model, trials, params.theta(), params.sigma(), obs).mean(1).sum() / n
+            (-q).backward()
+            opt.step()
+        entry = {"iteration": it, "log_likelihood": ll, "theta": model.spec.theta_dict(theta),
+                 "sigma_a": float(sigma), "start": start_index, "ess_min": float(pf.ess[trials.mask].min())}
+        trace.append(entry)
+        if progress is not None:
+            progress(entry)
+        if last is not None and abs(ll - last) / n < options.tol:
+            calm += 1
+            if calm >= options.patience:
+                converged = True
+                break
+        else:
+            calm = 0
+        last = ll
+    return ll, it, converged, trace
+
+
+def _laplace(model, trials: Trials, params: _Parameters, obs: torch.Tensor, result: FitResult) -> None:
+    """90 % intervals from the observed information, estimated as Σ_n s_n s_nᵀ with per-trial scores
+    s_n = mean over posterior draws of ∇ complete-data log-likelihood (Fisher identity).
+
+    Per-trial scores come from one backward pass: every trial gets its own copy of the parameters.
+    Fit scale φ: θ itself, or ln θ for log-uniform components; plus ln σ_a (a nuisance)."""
+    spec = model.spec
+    free = params.free_idx
+    theta_hat = params.theta().detach()
+    log_comp = torch.tensor([spec.theta[i].log for i in free])
+    phi_hat = torch.where(log_comp, theta_hat[free].log(), theta_hat[free])
+    n = trials.n
+    phi = phi_hat.expand(n, -1).clone().requires_grad_(True)
+    log_sigma = params.log_sigma.detach().expand(n).clone().requires_grad_(True)
+    theta_n = theta_hat.expand(n, -1).clone()
+    theta_n[:, free] = torch.where(log_comp, phi.exp(), phi)
+    ll = complete_log_likelihood(model, trials, theta_n, log_sigma.exp().view(n, 1, 1), obs).mean(1)
+    g_phi, g_sigma = torch.autograd.grad(ll.sum(), (phi, log_sigma))
+    scores = torch.cat((g_phi, g_sigma.unsqueeze(-1)), -1).double()  # (N, P+1)
+    info = scores.T @ scores
+    names = [spec.theta_names[i] for i in free] + ["log sigma_a"]
+    try:
+        cov = torch.linalg.inv(info)
+    except RuntimeError:
+        cov = torch.linalg.pinv(info)
+        result.warnings.append("the information matrix is singular; intervals use its pseudo-inverse")
+    se = cov.diagonal().clamp_min(0).sqrt()
+    d = se.clamp_min(1e-300)
+    corr = cov / d.unsqueeze(0) / d.unsqueeze(1)
+    for j, i in enumerate(free):
+        c = spec.theta[i]
+        lo, hi = float(phi_hat[j] - Z90 * se[j]), float(phi_hat[j] + Z90 * se[j])
+        if c.log:
+            lo, hi = math.exp(lo), math.exp(hi)
+        result.intervals[c.name] = (max(lo, c.low), min(hi, c.high))
+        result.std_errors[c.name] = float(se[j])
+    result.correlation = corr[:len(free), :len(free)].tolist()
+    # Identifiability: near-singular directions of the correlation-normalised information matrix.
+    scale = info.diagonal().clamp_min(1e-300).sqrt()
+    norm_info = info / scale.unsqueeze(0) / scale.unsqueeze(1)
+    evals, evecs = torch.linalg.eigh(norm_info)
+    for k in range(len(evals)):
+        if float(evals[k]) < 1e-3 * float(evals[-1]):
+            v = evecs[:, k]
+            parts = [f"{v[j]:+.2f}·{names[j]}" for j in torch.argsort(v.abs(), descending=True)[:3].tolist()
+                     if abs(float(v[j])) > 0.2]
+            result.warnings.append(f"weakly identified direction (relative information {float(evals[k]) / float(evals[-1]):.1e}): "
+                                   + " ".join(parts))

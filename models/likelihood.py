@@ -1,0 +1,181 @@
+"""The inverse's likelihood: the agent's latent observations, its beliefs and its actions (DESIGN §5).
+
+Complete-data log-likelihood of one trial given its observation sequence o_{1:T}:
+
+    Σ_t [ ln O(o_t | s_t; θ) + ln π(a_t | b_t; θ) ],   b_t = EKF(b_{t-1}, a_{t-1}, o_t; θ),
+
+with π a Gaussian of std σ_a around the actor's output, censored at the ±1 joystick bounds.
+Sums are per trial over its rows; averages over particles. Everything is batched over
+trials × particles, with a loop over time only.
+
+    action_log_prob(a, mean, σ_a)                      ->  (...)
+    complete_log_likelihood(model, trials, θ, σ_a, o)  ->  (N, L)
+    particle_filter(model, trials, θ, σ_a, L, gen)     ->  log p(a | s; θ) (N,), posterior draws of o
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+
+from models import belief as B
+from models.features import belief_features
+from models.networks import Actor
+from models.task import TaskSpec
+from models.trials import Trials
+
+SATURATION = 1.0 - 1e-4  # |a| at or beyond this counts as a saturated (censored) joystick
+LOG_2PI = math.log(2 * math.pi)
+
+
+class PolicyModel(NamedTuple):
+    spec: TaskSpec
+    actor: Actor
+    dt: float
+
+
+def action_log_prob(action: torch.Tensor, mean: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """ln π(a | mean, σ) per component summed over the 2 action components, (…, 2) → (…).
+
+    Interior values: Gaussian density. Values at a bound: the probability mass the Gaussian puts
+    beyond it (the recorded joystick saturates), so clipped data do not look impossible.
+    """
+    z = (action - mean) / sigma
+    density = -0.5 * z * z - torch.log(sigma) - 0.5 * LOG_2PI
+    upper = torch.special.log_ndtr((mean - 1.0) / sigma)  # P(a* ≥ 1)
+    lower = torch.special.log_ndtr((-1.0 - mean) / sigma)  # P(a* ≤ -1)
+    out = torch.where(action >= SATURATION, upper, torch.where(action <= -SATURATION, lower, density))
+    return out.sum(-1)
+
+
+def _obs_log_prob(obs: torch.Tensor, state: torch.Tensor, params: B.AgentParams) -> torch.Tensor:
+    std = torch.stack((params.obs_noise_v, params.obs_noise_w), -1)
+    z = (obs - state[..., B.V:B.W + 1]) / std
+    return (-0.5 * z * z - torch.log(std) - 0.5 * LOG_2PI).sum(-1)
+
+
+def _broadcast_theta(theta: torch.Tensor, n: int, L: int) -> torch.Tensor:
+    """θ (D,) or (N, D) → (N, L, D)."""
+    if theta.dim() == 1:
+        theta = theta.expand(n, -1)
+    return theta.unsqueeze(1).expand(n, L, theta.shape[-1])
+
+
+def _step_log_prob(model: PolicyModel, belief: B.Belief, t: int, theta: torch.Tensor, action: torch.Tensor,
+                   sigma: torch.Tensor) -> torch.Tensor:
+    steps = torch.full(belief.mean.shape[:-1], t, device=action.device)
+    mean = model.actor(belief_features(belief, steps, theta, model.spec))
+    return action_log_prob(action, mean, sigma)
+
+
+def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor,
+                            obs: torch.Tensor, per_step: bool = False) -> torch.Tensor:
+    """Σ_t ln O(o_t|s_t;θ) + ln π(a_t|b_t;θ) per trial and observation sequence.
+
+    obs (N, L, T+1, 2): obs[:, :, t] is o_t (index 0 unused: b_0 comes from the initial state).
+    theta (D,) or (N, D). Returns (N, L), or (N, L, T+1) per row with per_step.
+    """
+    n, L = obs.shape[:2]
+    T1 = trials.states.shape[1]
+    theta_nl = _broadcast_theta(theta, n, L)
+    params = B.AgentParams.from_theta(model.spec, theta_nl)
+    states = trials.states.unsqueeze(1)  # (N, 1, T+1, 5)
+    actions = trials.actions.unsqueeze(1).expand(n, L, T1, 2)
+    mask = trials.mask.unsqueeze(1).expand(n, L, T1).to(obs.dtype)
+    belief = B.initial_belief(states[:, :, 0].expand(n, L, 5), model.spec)
+    terms = []
+    for t in range(T1):
+        if t > 0:
+            moved = B.update(B.predict(belief, actions[:, :, t - 1], params, model.dt), obs[:, :, t], params)
+            keep = mask[:, :, t].bool().unsqueeze(-1)
+            belief = B.Belief(torch.where(keep, moved.mean, belief.mean),
+                              torch.where(keep.unsqueeze(-1), moved.cov, belief.cov))
+            obs_term = _obs_log_prob(obs[:, :, t], states[:, :, t], params)
+        else:
+            obs_term = torch.zeros((n, L), dtype=obs.dtype, device=obs.device)
+        act_term = _step_log_prob(model, belief, t, theta_nl, actions[:, :, t], sigma_a)
+        terms.append((obs_term + act_term) * mask[:, :, t])
+    out = torch.stack(terms, -1)
+    return out if per_step else out.sum(-1)
+
+
+class ParticleResult(NamedTuple):
+    log_marginal: torch.Tensor  # (N,) estimate of ln p(a_{0:T} | s_{0:T}; θ) per trial
+    obs: torch.Tensor  # (N, L, T+1, 2) draws from p(o_{1:T} | s, a; θ) by ancestor tracing
+    ess: torch.Tensor  # (N, T+1) effective sample size before each resampling
+
+
+def systematic_resample(log_w: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """Ancestor indices (N, L) from log weights (N, L): one uniform per trial, L evenly spaced points."""
+    n, L = log_w.shape
+    w = torch.softmax(log_w, -1)
+    cdf = torch.cumsum(w, -1)
+    cdf[:, -1] = 1.0
+    u = (torch.rand((n, 1), generator=generator, dtype=w.dtype, device=w.device)
+         + torch.arange(L, dtype=w.dtype, device=w.device)) / L
+    return torch.searchsorted(cdf, u).clamp_max(L - 1)
+
+
+@torch.no_grad()
+def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor, L: int,
+                    generator: torch.Generator | None = None) -> ParticleResult:
+    """Bootstrap particle filter over the agent's observations, weighted by its action likelihood.
+
+    Proposal: o_t ~ O(o_t | s_t; θ) (the recorded s_t gives the true velocities); weight
+    π(a_t | b_t; θ); systematic resampling at every present row; the L final particles' ancestral
+    lines are the posterior draws. The product of mean weights estimates the marginal likelihood.
+    """
+    n, T1 = trials.mask.shape
+    dtype, device = trials.states.dtype, trials.states.device
+    theta_nl = _broadcast_theta(theta, n, L)
+    params = B.AgentParams.from_theta(model.spec, theta_nl)
+    obs_std = torch.stack((params.obs_noise_v, params.obs_noise_w), -1)
+    belief = B.initial_belief(trials.states[:, 0].unsqueeze(1).expand(n, L, 5), model.spec)
+    log_marginal = torch.zeros(n, dtype=dtype, device=device)
+    obs_hist = torch.zeros((T1, n, L, 2), dtype=dtype, device=device)
+    ancestors = torch.arange(L, device=device).expand(T1, n, L).clone()
+    ess = torch.full((n, T1), float(L), dtype=dtype, device=device)
+    log_L = math.log(L)
+    for t in range(T1):
+        present = trials.mask[:, t]  # (N,)
+        if t > 0:
+            noise = torch.randn((n, L, 2), generator=generator, dtype=dtype, device=device)
+            obs = trials.states[:, t, B.V:B.W + 1].unsqueeze(1) + obs_std * noise
+            obs_hist[t] = obs
+            moved = B.update(B.predict(belief, trials.actions[:, t - 1].unsqueeze(1).expand(n, L, 2), params,
+                                       model.dt), obs, params)
+            keep = present.view(n, 1, 1)
+            belief = B.Belief(torch.where(keep, moved.mean, belief.mean),
+                              torch.where(keep.unsqueeze(-1), moved.cov, belief.cov))
+        log_w = _step_log_prob(model, belief, t, theta_nl, trials.actions[:, t].unsqueeze(1).expand(n, L, 2),
+                               sigma_a)
+        log_w = torch.where(present.unsqueeze(-1), log_w, torch.zeros_like(log_w))
+        log_marginal += torch.where(present, torch.logsumexp(log_w, -1) - log_L, torch.zeros_like(log_marginal))
+        w = torch.softmax(log_w, -1)
+        ess[:, t] = 1.0 / (w * w).sum(-1)
+        if t > 0:  # b_0 is the same for every particle: nothing to resample
+            idx = systematic_resample(log_w, generator)
+            idx = torch.where(present.unsqueeze(-1), idx, torch.arange(L, device=device))
+            ancestors[t] = idx
+            belief = B.Belief(torch.gather(belief.mean, 1, idx.unsqueeze(-1).expand(n, L, 5)),
+                              torch.gather(belief.cov, 1, idx.view(n, L, 1, 1).expand(n, L, 5, 5)))
+    # Ancestor tracing: the final particle k descends from pre-resampling particle ancestors[T][k]
+    # at T, whose parent at T-1 is ancestors[T-1][that], and so on.
+    draws = torch.zeros((n, L, T1, 2), dtype=dtype, device=device)
+    k = torch.arange(L, device=device).expand(n, L)
+    for t in range(T1 - 1, 0, -1):
+        k = torch.gather(ancestors[t], 1, k)
+        draws[:, :, t] = torch.gather(obs_hist[t], 1, k.unsqueeze(-1).expand(n, L, 2))
+    return ParticleResult(log_marginal, draws, ess)
+
+
+def prior_observations(model: PolicyModel, trials: Trials, theta: torch.Tensor, L: int,
+                       generator: torch.Generator | None = None) -> torch.Tensor:
+    """o_t ~ O(o_t | s_t; θ) independently (the published estimator's samples): (N, L, T+1, 2)."""
+    n, T1 = trials.mask.shape
+    params = B.AgentParams.from_theta(model.spec, _broadcast_theta(theta, n, L))
+    std = torch.stack((params.obs_noise_v, params.obs_noise_w), -1).unsqueeze(2)
+    noise = torch.randn((n, L, T1, 2), generator=generator, dtype=trials.states.dtype, device=trials.states.device)
+    return trials.states[:, :, B.V:B.W + 1].unsqueeze(1) + std * noise
