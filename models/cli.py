@@ -2,6 +2,7 @@
 
   irc train --config default|quick --out DIR     train an ensemble, run its quality checks, write a bundle
   irc simulate --ensemble default --theta JSON   write a simulated dataset (tidy CSV)
+  irc fit FILE --ensemble default --json         fit θ to a dataset by Monte Carlo EM
   irc demo                                       load the shipped ensemble and summarise its behaviour
 
 Errors are one line on stderr and exit status 2.
@@ -20,7 +21,7 @@ import torch
 
 from models.bundle import BundleError, load_bundle, save_bundle
 from models.quality import quality_checks
-from models.simulate import simulate_dataset
+from models.simulate import parse_world, simulate_dataset
 from models.task import default_spec
 from models.td3 import PRESETS, TrainProgress, config_to_dict, preset, train
 
@@ -147,6 +148,79 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _fixed_args(items: list[str]) -> dict[str, float]:
+    fixed = {}
+    for item in items or []:
+        name, sep, value = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError
+            fixed[name.strip()] = float(value)
+        except ValueError:
+            raise CliError(f"--fix expects name=value, got {item!r}") from None
+    return fixed
+
+
+def cmd_fit(args) -> int:
+    from models.inverse import FitOptions, fit, parametric_bootstrap
+    from models.trials import from_columns, infer_dt, read_csv
+
+    path = Path(args.file)
+    if path.suffix.lower() != ".csv":
+        raise CliError(f"{path}: `irc fit` reads CSV files (the service also takes Parquet and JSON)")
+    ensemble = load_bundle(args.ensemble)
+    spec = ensemble.spec
+    world = parse_world(spec.world, _json_arg(args.world, "world"))
+    for key in ("gain_v", "gain_w", "proc_noise_v", "proc_noise_w"):
+        if abs(getattr(world, key) - getattr(spec.world, key)) > 1e-9:
+            raise CliError(f"the ensemble was trained for world {key}={getattr(spec.world, key):g}; "
+                           f"this dataset's world has {getattr(world, key):g}: train an ensemble for that world")
+    columns = read_csv(path)
+    dt = infer_dt(columns)
+    if abs(dt - spec.world.dt) > 1e-6:
+        raise CliError(f"{path}: Δt from the t column is {dt:g} s; the ensemble works at {spec.world.dt:g} s")
+    trials = from_columns(columns)
+    options = FitOptions(particles=args.particles, estimator=args.estimator, fixed=_fixed_args(args.fix),
+                         starts=args.starts, seed=args.seed, max_iterations=args.max_iterations)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    spec.check_theta(spec.theta_vector(options.fixed))  # unknown or out-of-box values: refuse now
+
+    def progress(e: dict) -> None:
+        shown = ", ".join(f"{k}={v:.3g}" for k, v in e["theta"].items() if k not in options.fixed)
+        where = "" if e["start"] is None else f" (start {e['start'] + 1}/{options.starts})"
+        print(f"iteration {e['iteration']}{where}: log-likelihood {e['log_likelihood']:.1f}, {shown}, "
+              f"sigma_a={e['sigma_a']:.3g}", file=sys.stderr, flush=True)
+
+    print(f"fitting {trials.n} trials ({int(trials.mask.sum())} rows) with {ensemble.manifest['name']} "
+          f"(sha256 {ensemble.sha256[:12]}…), {options.particles} particles", file=sys.stderr)
+    result = fit(ensemble, trials, options, progress=progress)
+    if args.bootstrap:
+        result.bootstrap = parametric_bootstrap(
+            ensemble, trials, result, args.bootstrap, options,
+            progress=lambda e: print(f"bootstrap {e['bootstrap_replicate']}/{e['of']}", file=sys.stderr))
+    out = {"dataset": str(path), "n_trials": trials.n, "ensemble": {"name": ensemble.manifest["name"],
+                                                                      "sha256": ensemble.sha256},
+           "estimates": result.theta, "intervals_90": result.intervals, "sigma_a": result.sigma_a,
+           "log_likelihood": result.log_likelihood, "aic": result.aic, "bic": result.bic,
+           "iterations": result.iterations, "converged": result.converged, "free": result.free,
+           "fixed": result.fixed, "warnings": result.warnings, "bootstrap": result.bootstrap,
+           "timing": result.timing}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for name, value in result.theta.items():
+            ci = result.intervals.get(name)
+            tail = f"  90% [{ci[0]:.4g}, {ci[1]:.4g}]" if ci else "  (fixed)" if name in result.fixed else ""
+            print(f"{name:>14} = {value:.4g}{tail}")
+        print(f"{'sigma_a':>14} = {result.sigma_a:.4g}\nlog-likelihood {result.log_likelihood:.2f}, "
+              f"AIC {result.aic:.1f}, BIC {result.bic:.1f}, {result.iterations} iterations, "
+              f"{'converged' if result.converged else 'NOT converged'}")
+        for w in result.warnings:
+            print(f"warning: {w}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="irc", description="IRC Lab Service: inverse rational control "
                                      "for the catching-fireflies task.")
@@ -171,6 +245,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action-noise", type=float, default=0.05, help="std of the motor noise on actions")
     p.add_argument("--out", required=True, help="CSV file to write")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("fit", help="fit θ to a dataset file by Monte Carlo EM")
+    p.add_argument("file", help="tidy CSV (DESIGN data contract, SI units, lab frame)")
+    p.add_argument("--ensemble", default="default", help="'default' or a bundle folder")
+    p.add_argument("--world", help="JSON object of world parameters (default: the ensemble's world)")
+    p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a θ component fixed (repeatable)")
+    p.add_argument("--particles", type=int, default=50)
+    p.add_argument("--starts", type=int, default=1, help="multi-start: best of this many starts")
+    p.add_argument("--max-iterations", type=int, default=40)
+    p.add_argument("--estimator", choices=("mcem", "prior-samples"), default="mcem")
+    p.add_argument("--bootstrap", type=int, default=0, metavar="B", help="parametric-bootstrap replicates")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    p.set_defaults(func=cmd_fit)
 
     p = sub.add_parser("demo", help="summarise the behaviour of an ensemble on simulated agents")
     p.add_argument("--ensemble", default="default")

@@ -267,3 +267,55 @@ def _laplace(model, trials: Trials, params: _Parameters, obs: torch.Tensor, resu
                      if abs(float(v[j])) > 0.2]
             result.warnings.append(f"weakly identified direction (relative information {float(evals[k]) / float(evals[-1]):.1e}): "
                                    + " ".join(parts))
+
+
+def simulate_like(ensemble: Ensemble, trials: Trials, theta: torch.Tensor, sigma_a: float,
+                  generator: torch.Generator) -> Trials:
+    """New trials from θ with the recorded trials' starts (and so their targets), motor noise σ_a."""
+    from models.env import rollout
+    from models.trials import from_rollout
+    start = trials.states[:, 0].clone()
+    out = rollout(ensemble.spec, ensemble.policy(), theta.expand(trials.n, -1).clone().to(start.dtype), start,
+                  generator, action_noise=sigma_a, record=True)
+    return from_rollout(out.states, out.actions, out.steps, out.stopped, trials.ids)
+
+
+def parametric_bootstrap(ensemble: Ensemble, trials: Trials, result: FitResult, replicates: int,
+                         options: FitOptions = FitOptions(), progress: Callable[[dict], None] | None = None,
+                         should_cancel: Callable[[], bool] | None = None) -> dict:
+    """Simulate from θ̂ with the same starts, refit from θ̂, B times: 90 % percentile intervals.
+
+    The refits start at θ̂ (the question is the estimator's spread, not its search) with the same
+    fixed components; each replicate has its own seed, so replicates can run anywhere in any order.
+    """
+    spec = ensemble.spec
+    if replicates < 2:
+        raise ValueError("bootstrap needs at least 2 replicates")
+    theta_hat = spec.theta_vector(result.theta)
+    estimates = []
+    t0 = time.monotonic()
+    for b in range(replicates):
+        if should_cancel is not None and should_cancel():
+            raise FitCancelled("fit cancelled")
+        estimates.append(bootstrap_replicate(ensemble, trials, result, b, options))
+        if progress is not None:
+            progress({"bootstrap_replicate": b + 1, "of": replicates})
+    est = torch.tensor([[e[name] for name in result.free] for e in estimates], dtype=torch.float64)
+    lo = torch.quantile(est, 0.05, dim=0)
+    hi = torch.quantile(est, 0.95, dim=0)
+    return {"replicates": replicates, "intervals": {n: (float(lo[j]), float(hi[j])) for j, n in enumerate(result.free)},
+            "std": {n: float(est[:, j].std()) for j, n in enumerate(result.free)},
+            "bias": {n: float(est[:, j].mean() - theta_hat[spec.index(n)]) for j, n in enumerate(result.free)},
+            "wall_s": time.monotonic() - t0}
+
+
+def bootstrap_replicate(ensemble: Ensemble, trials: Trials, result: FitResult, b: int, options: FitOptions) -> dict:
+    """One replicate: simulate from θ̂, refit from θ̂. Returns the refitted θ (named)."""
+    spec = ensemble.spec
+    gen = torch.Generator().manual_seed(options.seed * 100_003 + b + 1)
+    sim = simulate_like(ensemble, trials, spec.theta_vector(result.theta), result.sigma_a, gen)
+    refit = fit(ensemble, sim, FitOptions(**{**options.__dict__, "start": result.theta, "starts": 1,
+                                             "fixed": result.fixed, "uncertainty": False,
+                                             "seed": options.seed * 100_003 + b + 1,
+                                             "sigma_a_start": result.sigma_a}))
+    return refit.theta

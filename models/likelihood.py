@@ -83,20 +83,19 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
     params = B.AgentParams.from_theta(model.spec, theta_nl)
     states = trials.states.unsqueeze(1)  # (N, 1, T+1, 5)
     actions = trials.actions.unsqueeze(1).expand(n, L, T1, 2)
-    mask = trials.mask.unsqueeze(1).expand(n, L, T1).to(obs.dtype)
+    present = trials.mask.unsqueeze(1).expand(n, L, T1)
     belief = B.initial_belief(states[:, :, 0].expand(n, L, 5), model.spec)
     terms = []
     for t in range(T1):
+        # Rows after a trial's end are padding: their beliefs run on (finite) padding and their
+        # terms are dropped; trials are contiguous, so nothing present depends on them.
         if t > 0:
-            moved = B.update(B.predict(belief, actions[:, :, t - 1], params, model.dt), obs[:, :, t], params)
-            keep = mask[:, :, t].bool().unsqueeze(-1)
-            belief = B.Belief(torch.where(keep, moved.mean, belief.mean),
-                              torch.where(keep.unsqueeze(-1), moved.cov, belief.cov))
+            belief = B.update(B.predict(belief, actions[:, :, t - 1], params, model.dt), obs[:, :, t], params)
             obs_term = _obs_log_prob(obs[:, :, t], states[:, :, t], params)
         else:
             obs_term = torch.zeros((n, L), dtype=obs.dtype, device=obs.device)
         act_term = _step_log_prob(model, belief, t, theta_nl, actions[:, :, t], sigma_a)
-        terms.append((obs_term + act_term) * mask[:, :, t])
+        terms.append(torch.where(present[:, :, t], obs_term + act_term, torch.zeros_like(act_term)))
     out = torch.stack(terms, -1)
     return out if per_step else out.sum(-1)
 
@@ -144,11 +143,8 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
             noise = torch.randn((n, L, 2), generator=generator, dtype=dtype, device=device)
             obs = trials.states[:, t, B.V:B.W + 1].unsqueeze(1) + obs_std * noise
             obs_hist[t] = obs
-            moved = B.update(B.predict(belief, trials.actions[:, t - 1].unsqueeze(1).expand(n, L, 2), params,
-                                       model.dt), obs, params)
-            keep = present.view(n, 1, 1)
-            belief = B.Belief(torch.where(keep, moved.mean, belief.mean),
-                              torch.where(keep.unsqueeze(-1), moved.cov, belief.cov))
+            belief = B.update(B.predict(belief, trials.actions[:, t - 1].unsqueeze(1).expand(n, L, 2), params,
+                                        model.dt), obs, params)
         log_w = _step_log_prob(model, belief, t, theta_nl, trials.actions[:, t].unsqueeze(1).expand(n, L, 2),
                                sigma_a)
         log_w = torch.where(present.unsqueeze(-1), log_w, torch.zeros_like(log_w))

@@ -120,3 +120,57 @@ def test_demo_summarises_the_shipped_ensemble():
     proc = _irc("demo", "--trials", "20")
     assert proc.returncode == 0, proc.stderr
     assert "believing a 30% lower forward gain" in proc.stdout and "quality checks" in proc.stdout
+
+
+@pytest.fixture(scope="module")
+def small_csv(tmp_path_factory):
+    path = tmp_path_factory.mktemp("fit") / "agent.csv"
+    simulate_dataset(ENSEMBLE, {"gain_v": 1.5}, trials=30, seed=8).write_csv(path)
+    return path
+
+
+def test_cli_fit_prints_named_estimates_as_json(small_csv):
+    fixes = [f"--fix={k}={v}" for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k != "gain_v"]
+    proc = _irc("fit", str(small_csv), "--ensemble", "default", "--particles", "8", "--max-iterations", "3",
+                "--threads", "1", "--json", *fixes)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert set(out["estimates"]) == set(SPEC.theta_names)
+    assert out["free"] == ["gain_v"] and set(out["intervals_90"]) == {"gain_v"}
+    assert abs(out["estimates"]["gain_v"] - 1.5) < 0.3
+    assert out["n_trials"] == 30 and out["ensemble"]["sha256"] == ENSEMBLE.sha256
+    assert "iteration 1" in proc.stderr  # progress on stderr
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--fix", "gain_v"], "--fix expects name=value"),
+    (["--fix", "gain=1"], "unknown θ component 'gain'"),
+    (["--world", '{"gain_v": 3.0}'], "trained for world gain_v=2"),
+])
+def test_cli_fit_refuses_bad_options(small_csv, extra, message):
+    proc = _irc("fit", str(small_csv), "--max-iterations", "1", *extra)
+    assert proc.returncode == 2 and message in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+
+
+def test_cli_fit_refuses_a_dataset_at_another_time_step(small_csv, tmp_path):
+    rows = small_csv.read_text().splitlines()
+    header = rows[0].split(",")
+    t = header.index("t")
+    out = [rows[0]]
+    for r in rows[1:]:
+        cells = r.split(",")
+        cells[t] = str(float(cells[t]) * 2)
+        out.append(",".join(cells))
+    bad = tmp_path / "slow.csv"
+    bad.write_text("\n".join(out) + "\n")
+    proc = _irc("fit", str(bad), "--max-iterations", "1")
+    assert proc.returncode == 2 and "Δt from the t column is 0.2 s" in proc.stderr, proc.stderr
+
+
+def test_cli_fit_names_a_bad_cell(tmp_path, small_csv):
+    rows = small_csv.read_text().splitlines()
+    rows[5] = rows[5].replace(rows[5].split(",")[2], "abc", 1)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join(rows) + "\n")
+    proc = _irc("fit", str(bad), "--max-iterations", "1")
+    assert proc.returncode == 2 and "row 6, column x" in proc.stderr, proc.stderr

@@ -1,0 +1,122 @@
+"""Parameter-recovery benchmark: simulated agents with θ drawn from the prior (world φ fixed, so
+θ ≠ φ), N trials each, fitted from random starts with the shipped ensemble.
+
+    python -m benchmarks.recovery [--quick] [--agents K] [--trials N] [--other-ensemble DIR]
+
+Reported twice: data simulated by the fitting ensemble itself (the paper's test) and data simulated
+by an independently trained ensemble (another seed, same config; `--other-ensemble`, default the
+one under benchmarks/data/ when present), so that "recovery" cannot be network quirks.
+Per parameter: median relative error |θ̂ − θ| / θ, median error relative to the prior width,
+Pearson r (true vs estimate), coverage of the 90 % Laplace intervals; wall time per fit; and an
+error-vs-N curve. The last line of output is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from models.bundle import load_bundle
+from models.inverse import FitOptions, fit, simulate_like
+from models.env import sample_starts
+from models.trials import Trials
+
+OTHER = Path(__file__).parent / "data" / "firefly-seed1"
+
+
+def agent_trials(ensemble, theta: torch.Tensor, n: int, seed: int, action_noise: float) -> Trials:
+    gen = torch.Generator().manual_seed(seed)
+    start = sample_starts(ensemble.spec, n, gen)
+    shell = Trials(start.unsqueeze(1), torch.zeros((n, 1, 2)), torch.ones((n, 1), dtype=torch.bool),
+                   list(range(1, n + 1)))
+    return simulate_like(ensemble, shell, theta, action_noise, gen)
+
+
+def _pearson(x: torch.Tensor, y: torch.Tensor) -> float:
+    if len(x) < 3:
+        return float("nan")
+    x, y = x - x.mean(), y - y.mean()
+    den = (x.norm() * y.norm()).item()
+    return float((x * y).sum()) / den if den > 0 else float("nan")
+
+
+def run_condition(fitter, simulator, spec, agents: int, trials: int, options: FitOptions, seed: int,
+                  action_noise: float) -> dict:
+    gen = torch.Generator().manual_seed(seed)
+    truths, estimates, covered, walls = [], [], [], []
+    for k in range(agents):
+        theta = spec.sample_theta((), gen)
+        data = agent_trials(simulator, theta, trials, seed * 1000 + k, action_noise)
+        t0 = time.monotonic()
+        res = fit(fitter, data, FitOptions(**{**options.__dict__, "seed": seed * 1000 + k}))
+        walls.append(time.monotonic() - t0)
+        truths.append(theta)
+        estimates.append(spec.theta_vector(res.theta))
+        covered.append([res.intervals[n][0] <= float(theta[i]) <= res.intervals[n][1]
+                        if n in res.intervals else False for i, n in enumerate(spec.theta_names)])
+    true, est = torch.stack(truths).double(), torch.stack(estimates).double()
+    low, high = spec.theta_bounds(torch.float64)
+    rel = (est - true).abs() / true.abs().clamp_min(1e-12)
+    width = (est - true).abs() / (high - low)
+    cov = torch.tensor(covered, dtype=torch.float64)
+    per = {}
+    for i, name in enumerate(spec.theta_names):
+        per[name] = {"median_relative_error": float(rel[:, i].median()),
+                     "median_error_over_prior_width": float(width[:, i].median()),
+                     "pearson_r": _pearson(true[:, i], est[:, i]), "coverage_90": float(cov[:, i].mean())}
+    return {"agents": agents, "trials": trials, "per_parameter": per,
+            "wall_s_per_fit": sum(walls) / len(walls), "wall_s_max": max(walls)}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.recovery")
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--agents", type=int, default=None)
+    parser.add_argument("--trials", type=int, default=None)
+    parser.add_argument("--particles", type=int, default=None)
+    parser.add_argument("--curve", default=None, help="comma-separated N for the error-vs-N curve")
+    parser.add_argument("--other-ensemble", default=str(OTHER))
+    parser.add_argument("--action-noise", type=float, default=0.05)
+    parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    quick = args.quick
+    agents = args.agents or (2 if quick else 20)
+    trials = args.trials or (40 if quick else 500)
+    curve = [int(x) for x in args.curve.split(",")] if args.curve else ([] if quick else [50, 100, 200, 500, 1000])
+    options = FitOptions(particles=args.particles or (12 if quick else 32), max_iterations=4 if quick else 30,
+                         m_steps=5 if quick else 10, lr=0.08 if quick else 0.05, starts=1 if quick else 3,
+                         start_iterations=2)
+    ens = load_bundle("default")
+    spec = ens.spec
+    report = {"benchmark": "recovery", "quick": quick, "threads": torch.get_num_threads(),
+              "fitting_ensemble": ens.sha256[:12], "options": {k: v for k, v in options.__dict__.items()
+                                                                 if k not in ("fixed", "start")}}
+    t0 = time.monotonic()
+    report["self"] = run_condition(ens, ens, spec, agents, trials, options, args.seed, args.action_noise)
+    other_path = Path(args.other_ensemble)
+    if (other_path / "manifest.json").exists():
+        other = load_bundle(other_path)
+        report["other_ensemble"] = {"path": str(other_path), "sha256": other.sha256[:12], "seed": other.manifest["seed"]}
+        report["other"] = run_condition(ens, other, spec, agents, trials, options, args.seed + 1, args.action_noise)
+    else:
+        report["other_ensemble"] = None
+        report["other_missing"] = f"no bundle at {other_path}"
+    report["error_vs_n"] = []
+    for n in curve:
+        r = run_condition(ens, ens, spec, max(3, agents // 4), n, options, args.seed + 2, args.action_noise)
+        report["error_vs_n"].append({"trials": n, "median_relative_error": {
+            k: v["median_relative_error"] for k, v in r["per_parameter"].items()}, "wall_s_per_fit": r["wall_s_per_fit"]})
+    report["wall_s"] = time.monotonic() - t0
+    print(json.dumps(report))
+    return report
+
+
+if __name__ == "__main__":
+    main()
