@@ -49,6 +49,10 @@ def main(argv=None) -> dict:
         "untrained_return": untrained_return, "trained_return": trained_return,
         "untrained_success": untrained_success, "trained_success": trained_success,
         "learning_happened": trained_return > untrained_return,
+        # Evaluations during training (model selection set): the warm start, then TD3.
+        "warm_start_eval_return": result.history[0]["eval_return"] if result.history else None,
+        "best_eval_return": max((h["eval_return"] for h in result.history), default=None),
+        "last_eval_return": result.history[-1]["eval_return"] if result.history else None,
     }
     if not args.quick:
         t1 = time.monotonic()

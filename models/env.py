@@ -146,6 +146,7 @@ class Rollout:
     states: torch.Tensor | None = None  # (T+1, n, 5) true states, frozen after the end
     actions: torch.Tensor | None = None  # (T+1, n, 2) executed actions (the last one: the stop)
     beliefs: list[B.Belief] | None = None  # T+1 beliefs
+    final_belief: B.Belief | None = None  # the agent's belief when the episode ended
 
     def stop_distance(self) -> torch.Tensor:
         return self.final_state[:, :2].norm(dim=-1)
@@ -194,7 +195,7 @@ def rollout(spec: TaskSpec, policy: Policy, theta: torch.Tensor, start: torch.Te
             states.append(env.state.clone())
             if record_beliefs:
                 beliefs.append(env.belief)
-    out = Rollout(returns, env.steps.clone(), stopped, env.state.clone(), start, theta)
+    out = Rollout(returns, env.steps.clone(), stopped, env.state.clone(), start, theta, final_belief=env.belief)
     if record:
         # Row t pairs s_t with a_t; the state after the last action is final_state.
         out.states = torch.stack(states[:len(actions)])

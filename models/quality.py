@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
+from models import belief as B
 from models.controllers import ScriptedController, reference_grid
 from models.env import FireflyEnv, Policy, Rollout, actor_policy, rollout, sample_starts
 from models.features import belief_features
@@ -24,6 +25,7 @@ from models.networks import Actor
 from models.task import TaskSpec
 
 BEHAVIOUR = ("stop_distance", "overshoot", "duration", "speed")
+INCONSEQUENTIAL = 0.02  # relative change of the value at stake below which not reacting is rational
 UNITS = {"stop_distance": "m", "overshoot": "progress / target distance", "duration": "s", "speed": "m/s"}
 
 
@@ -48,6 +50,15 @@ def behaviour(out: Rollout, dt: float) -> dict[str, torch.Tensor]:
     speed = (out.states[..., 3].abs() * moving).sum(0) / moving.sum(0).clamp_min(1)
     return {"stop_distance": out.stop_distance(), "overshoot": out.progress(),
             "duration": steps * dt, "speed": speed}
+
+
+def value_at_target(out: Rollout, spec: TaskSpec) -> torch.Tensor:
+    """(n,) the stop reward the agent could expect at the end if it stood exactly where it believes
+    the target is: peak · sqrt(det R / det(P + R)). It measures what the agent's uncertainty costs
+    it, i.e. how much a rational agent has at stake when a component changes that uncertainty."""
+    b = out.final_belief
+    centred = B.Belief(torch.zeros_like(b.mean), b.cov)
+    return B.stop_reward(centred, out.theta[:, spec.index("goal_radius")], spec.reward_peak)
 
 
 def _tile_controllers(grid: list[ScriptedController], n: int, device) -> ScriptedController:
@@ -150,7 +161,9 @@ def sensitivity(spec: TaskSpec, actor: Actor, seed: int = 0, points: int = 5, n_
         theta[:, k] = torch.tensor(values, device=device).repeat_interleave(n_starts)
         starts = start.repeat(points, 1)
         roll_gen = torch.Generator(device=device).manual_seed(seed + 13)
-        full = behaviour(rollout(spec, actor_policy(actor), theta, starts, roll_gen, record=True), dt)
+        full_out = rollout(spec, actor_policy(actor), theta, starts, roll_gen, record=True)
+        full = behaviour(full_out, dt)
+        stake = value_at_target(full_out, spec).view(points, n_starts).mean(1)
         roll_gen = torch.Generator(device=device).manual_seed(seed + 13)
         only = behaviour(rollout(spec, theta_input_policy(actor, theta), centre.repeat(points * n_starts, 1),
                                  starts, roll_gen, record=True), dt)
@@ -164,6 +177,12 @@ def sensitivity(spec: TaskSpec, actor: Actor, seed: int = 0, points: int = 5, n_
         visible = {m: abs(entry["ensemble_effect"][m]["z"]) >= 3.0 for m in BEHAVIOUR}
         entry["visible"] = any(visible.values())
         entry["visible_in"] = [m for m, v in visible.items() if v]
+        # A component that barely changes what the agent can expect to earn gives a rational
+        # agent no reason to act differently: report how much is at stake.
+        entry["value_at_target"] = stake.tolist()
+        entry["value_at_target_relative_change"] = float((stake[-1] - stake[0]) / stake.mean())
+        entry["inconsequential"] = (not entry["visible"]
+                                    and abs(entry["value_at_target_relative_change"]) < INCONSEQUENTIAL)
         agree = {}
         for m in BEHAVIOUR:
             ref_eff = entry["reference_effect"][m]

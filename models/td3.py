@@ -46,9 +46,9 @@ class TrainConfig:
     gamma: float | None = None  # None: the task's discount
     policy_delay: int = 2
     replay_size: int = 1_000_000
-    # A narrow actor keeps the inverse's batched likelihood fast (it runs the actor on trials ×
-    # particles × steps); the critic, used only in training, can afford more width.
-    actor_hidden: tuple[int, ...] = (128, 128)
+    # The actor's width sets the cost of the inverse's likelihood (it runs on trials × particles ×
+    # steps); the critic is used in training only.
+    actor_hidden: tuple[int, ...] = (256, 256)
     critic_hidden: tuple[int, ...] = (256, 256)
     explore_noise: float = 0.1  # Gaussian std added to the actor's action
     target_noise: float = 0.05  # target-policy smoothing (small: the stop disc has radius 0.1)
@@ -74,10 +74,10 @@ class TrainConfig:
 
 PRESETS: dict[str, TrainConfig] = {
     "default": TrainConfig(),
-    "quick": TrainConfig(n_envs=64, total_updates=1_500, updates_per_step=2, batch_size=128,
-                         actor_hidden=(64, 64), critic_hidden=(64, 64), replay_size=100_000, guide_decay_updates=1_000,
-                         bc_updates=200, critic_warmup_updates=200, learning_starts=10,
-                         eval_every=500, eval_episodes=128, checkpoint_every=500),
+    "quick": TrainConfig(n_envs=64, total_updates=3_000, updates_per_step=2, batch_size=128,
+                         actor_hidden=(64, 64), critic_hidden=(64, 64), replay_size=100_000,
+                         guide_decay_updates=2_000, bc_updates=3_000, critic_warmup_updates=1_000,
+                         learning_starts=10, eval_every=500, eval_episodes=128, checkpoint_every=500),
 }
 
 

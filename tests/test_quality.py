@@ -77,3 +77,8 @@ def test_believed_gain_changes_behaviour_as_a_rational_agent_would(shipped):
     assert gain["theta_input_only_effect"]["overshoot"]["delta"] < 0
     cost = table["action_cost_v"]
     assert cost["ensemble_effect"]["speed"]["delta"] < 0  # expensive moves: slower
+    # A wider subjective reward makes the same uncertainty cost less: more value at stake.
+    radius = table["goal_radius"]
+    assert radius["value_at_target"][-1] > radius["value_at_target"][0]
+    noise = table["proc_noise_v"]
+    assert noise["value_at_target_relative_change"] < 0
