@@ -180,7 +180,8 @@ def cmd_fit(args) -> int:
     if abs(dt - spec.world.dt) > 1e-6:
         raise CliError(f"{path}: Δt from the t column is {dt:g} s; the ensemble works at {spec.world.dt:g} s")
     trials = from_columns(columns)
-    options = FitOptions(particles=args.particles, estimator=args.estimator, fixed=_fixed_args(args.fix),
+    options = FitOptions(particles=args.particles, estimator=args.estimator, proposal=args.proposal,
+                         fixed=_fixed_args(args.fix),
                          starts=args.starts, seed=args.seed, max_iterations=args.max_iterations)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -251,7 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ensemble", default="default", help="'default' or a bundle folder")
     p.add_argument("--world", help="JSON object of world parameters (default: the ensemble's world)")
     p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a θ component fixed (repeatable)")
-    p.add_argument("--particles", type=int, default=50)
+    p.add_argument("--particles", type=int, default=32)
+    p.add_argument("--proposal", choices=("linearised", "prior"), default="linearised",
+                   help="particle proposal for the agent's observations")
     p.add_argument("--starts", type=int, default=1, help="multi-start: best of this many starts")
     p.add_argument("--max-iterations", type=int, default=40)
     p.add_argument("--estimator", choices=("mcem", "prior-samples"), default="mcem")

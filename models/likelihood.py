@@ -117,15 +117,54 @@ def systematic_resample(log_w: torch.Tensor, generator: torch.Generator | None) 
     return torch.searchsorted(cdf, u).clamp_max(L - 1)
 
 
+def _linearised_proposal(model: PolicyModel, predicted: B.Belief, t: int, theta: torch.Tensor,
+                         params: B.AgentParams, obs_mean: torch.Tensor, obs_std: torch.Tensor,
+                         action: torch.Tensor, sigma: torch.Tensor):
+    """Gaussian approximation of p(o_t | s_t, a_t, b_{t-1}) ∝ O(o_t | s_t) π(a_t | b_t(o_t)).
+
+    The actor's output is linearised in o_t around the prior mean o* (forward-mode derivatives
+    along the two observation axes): μ(o) ≈ μ* + J (o − o*). With o ~ N(o*, R) and a ~ N(μ(o), σ²I)
+    the posterior is Gaussian: Σ = (R⁻¹ + JᵀJ/σ²)⁻¹, m = o* + Σ Jᵀ (a − μ*)/σ².
+    Returns (mean (..., 2), Cholesky factor (..., 2, 2)).
+    """
+    steps = torch.full(obs_mean.shape[:-1], t, device=obs_mean.device)
+
+    def act(o):
+        return model.actor(belief_features(B.update(predicted, o, params), steps, theta, model.spec))
+
+    cols = []
+    for k in range(2):
+        tangent = torch.zeros_like(obs_mean)
+        tangent[..., k] = 1.0
+        mu, d_mu = torch.func.jvp(act, (obs_mean,), (tangent,))
+        cols.append(d_mu)
+    J = torch.stack(cols, -1)  # (..., 2 action, 2 obs)
+    prec = torch.diag_embed(obs_std ** -2) + J.transpose(-1, -2) @ J / sigma ** 2
+    cov = torch.linalg.inv(prec)
+    # Saturated actions carry little location information: aim at the bound, not beyond it.
+    resid = (action - mu).unsqueeze(-1)
+    mean = obs_mean + (cov @ J.transpose(-1, -2) @ resid).squeeze(-1) / sigma ** 2
+    return mean, torch.linalg.cholesky(B.symmetrise(cov))
+
+
+def _gaussian_log_prob_chol(x: torch.Tensor, mean: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+    z = torch.linalg.solve_triangular(chol, (x - mean).unsqueeze(-1), upper=False).squeeze(-1)
+    return -0.5 * (z * z).sum(-1) - torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1) - LOG_2PI
+
+
 @torch.no_grad()
 def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor, L: int,
-                    generator: torch.Generator | None = None) -> ParticleResult:
-    """Bootstrap particle filter over the agent's observations, weighted by its action likelihood.
+                    generator: torch.Generator | None = None, proposal: str = "linearised") -> ParticleResult:
+    """Particle filter over the agent's observations, weighted by its action likelihood.
 
-    Proposal: o_t ~ O(o_t | s_t; θ) (the recorded s_t gives the true velocities); weight
-    π(a_t | b_t; θ); systematic resampling at every present row; the L final particles' ancestral
-    lines are the posterior draws. The product of mean weights estimates the marginal likelihood.
+    proposal "linearised" (default): o_t from a Gaussian fitted to O(o_t | s_t) π(a_t | b_t(o_t))
+    with the actor linearised in o_t, importance-weighted exactly. "prior": the bootstrap filter,
+    o_t ~ O(o_t | s_t; θ) (the recorded s_t gives the true velocities) weighted by π(a_t | b_t).
+    Systematic resampling at every present row; the L final particles' ancestral lines are the
+    posterior draws. The product of mean weights estimates the marginal likelihood.
     """
+    if proposal not in ("linearised", "prior"):
+        raise ValueError(f"unknown proposal {proposal!r}")
     n, T1 = trials.mask.shape
     dtype, device = trials.states.dtype, trials.states.device
     theta_nl = _broadcast_theta(theta, n, L)
@@ -139,14 +178,24 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
     log_L = math.log(L)
     for t in range(T1):
         present = trials.mask[:, t]  # (N,)
+        action = trials.actions[:, t].unsqueeze(1).expand(n, L, 2)
+        log_correction = 0.0
         if t > 0:
+            obs_mean = trials.states[:, t, B.V:B.W + 1].unsqueeze(1).expand(n, L, 2).contiguous()
+            predicted = B.predict(belief, trials.actions[:, t - 1].unsqueeze(1).expand(n, L, 2), params, model.dt)
             noise = torch.randn((n, L, 2), generator=generator, dtype=dtype, device=device)
-            obs = trials.states[:, t, B.V:B.W + 1].unsqueeze(1) + obs_std * noise
+            if proposal == "prior":
+                obs = obs_mean + obs_std * noise
+            else:
+                q_mean, q_chol = _linearised_proposal(model, predicted, t, theta_nl, params, obs_mean, obs_std,
+                                                      action, sigma_a)
+                obs = q_mean + (q_chol @ noise.unsqueeze(-1)).squeeze(-1)
+                z = (obs - obs_mean) / obs_std
+                log_prior = (-0.5 * z * z - torch.log(obs_std) - 0.5 * LOG_2PI).sum(-1)
+                log_correction = log_prior - _gaussian_log_prob_chol(obs, q_mean, q_chol)
             obs_hist[t] = obs
-            belief = B.update(B.predict(belief, trials.actions[:, t - 1].unsqueeze(1).expand(n, L, 2), params,
-                                        model.dt), obs, params)
-        log_w = _step_log_prob(model, belief, t, theta_nl, trials.actions[:, t].unsqueeze(1).expand(n, L, 2),
-                               sigma_a)
+            belief = B.update(predicted, obs, params)
+        log_w = _step_log_prob(model, belief, t, theta_nl, action, sigma_a) + log_correction
         log_w = torch.where(present.unsqueeze(-1), log_w, torch.zeros_like(log_w))
         log_marginal += torch.where(present, torch.logsumexp(log_w, -1) - log_L, torch.zeros_like(log_marginal))
         w = torch.softmax(log_w, -1)

@@ -51,7 +51,8 @@ def test_systematic_resampling_follows_the_weights():
     assert int(counts[3]) == 0
 
 
-def test_particle_filter_marginal_matches_exact_integration():
+@pytest.mark.parametrize("proposal", ["prior", "linearised"])
+def test_particle_filter_marginal_matches_exact_integration(proposal):
     """A two-row trial: p(a_0, a_1 | s) = π(a_0|b_0) ∫ O(o_1|s_1) π(a_1|b_1(o_1)) do_1, by quadrature."""
     d = torch.float64
     model = PolicyModel(SPEC, ENS.actor.double(), SPEC.world.dt)
@@ -80,7 +81,7 @@ def test_particle_filter_marginal_matches_exact_integration():
                               model.actor(belief_features(b1, torch.ones(len(obs)), theta.expand(len(obs), -1), SPEC)),
                               sigma)
     exact = float(lp0 + torch.logsumexp(lp1 + weights.log(), 0))
-    pf = particle_filter(model, trials, theta, sigma, 20000, torch.Generator().manual_seed(0))
+    pf = particle_filter(model, trials, theta, sigma, 20000, torch.Generator().manual_seed(0), proposal)
     assert float(pf.log_marginal[0]) == pytest.approx(exact, abs=0.02)
     ENS.actor.float()
 
@@ -95,6 +96,14 @@ def test_likelihood_peaks_near_the_true_parameter_along_slices():
             theta = SPEC.theta_vector({"gain_v": 1.6, "goal_radius": 0.5, name: v})
             lls.append(float(particle_filter(MODEL, trials, theta, sigma, 32, gen).log_marginal.sum()))
         assert int(np.argmax(lls)) == values.index(true), (name, lls)
+
+
+def test_linearised_proposal_keeps_more_effective_particles():
+    trials = simulate({"gain_v": 1.6}, 20, seed=9)
+    theta, sigma = SPEC.theta_vector({"gain_v": 1.6}), torch.tensor(0.05)
+    ess = {p: particle_filter(MODEL, trials, theta, sigma, 32, torch.Generator().manual_seed(1), p).ess[trials.mask]
+           for p in ("prior", "linearised")}
+    assert float(ess["linearised"].mean()) > float(ess["prior"].mean())
 
 
 def test_complete_likelihood_sums_present_rows_only():
