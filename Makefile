@@ -15,11 +15,12 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# The embedded service: SQLite + filesystem broker + local artifacts under var/, API and worker together.
 run: setup
-	$(VENV)/bin/irc demo
+	$(VENV)/bin/irc serve
 
 test: setup
 	$(PY) -m pytest
 
 clean:
-	rm -rf $(VENV) *.egg-info
+	rm -rf $(VENV) *.egg-info  # var/ (your data) is left alone

@@ -222,7 +222,8 @@ def cmd_fit(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(extend=None) -> argparse.ArgumentParser:
+    """`extend(subparsers)` lets the service add its commands (serve, keys, …) without models/ knowing them."""
     parser = argparse.ArgumentParser(prog="irc", description="IRC Lab Service: inverse rational control "
                                      "for the catching-fireflies task.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -270,11 +271,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--action-noise", type=float, default=0.05)
     p.set_defaults(func=cmd_demo)
+    if extend is not None:
+        extend(sub)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: list[str] | None = None, extend=None) -> int:
+    args = build_parser(extend).parse_args(argv)
     try:
         return args.func(args)
     except (CliError, BundleError, ValueError, KeyError, OSError) as e:

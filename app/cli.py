@@ -1,0 +1,187 @@
+"""`irc`: the science commands of models/ plus the service's: serve, worker, migrate, keys.
+
+  irc serve                       embedded service: migrate, register the shipped ensemble, API + worker
+  irc worker [--queues fit,train] a Celery worker (production: PostgreSQL + Redis)
+  irc migrate                     apply database migrations and register the shipped ensemble
+  irc keys create --lab NAME      a new API key for a lab (printed once, on the last line)
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from models import cli as science_cli
+
+
+def setup_database(settings) -> None:
+    from app.db import session_factory
+    from app.migrate import upgrade
+    from app.registry import register_shipped
+    from app.store import LocalStore
+
+    upgrade(settings.resolved_database_url)
+    with session_factory(settings.resolved_database_url)() as session:
+        register_shipped(session, LocalStore(settings.resolved_artifact_dir))
+
+
+def _redact(url: str) -> str:
+    if "@" in url and "://" in url:
+        scheme, rest = url.split("://", 1)
+        return f"{scheme}://…@{rest.split('@', 1)[1]}"
+    return url
+
+
+def cmd_migrate(args) -> int:
+    from app.settings import get_settings
+    settings = get_settings()
+    setup_database(settings)
+    print(f"database at {_redact(settings.resolved_database_url)} is up to date; firefly:1 (alias default) registered")
+    return 0
+
+
+def cmd_keys(args) -> int:
+    from app.db import session_factory
+    from app.settings import get_settings
+    from app.security import create_key
+    settings = get_settings()
+    setup_database(settings)
+    name = args.lab.strip()
+    if not name or len(name) > 200 or not name.isprintable():
+        raise science_cli.CliError("--lab must be 1–200 printable characters")
+    with session_factory(settings.resolved_database_url)() as session:
+        key = create_key(session, name, admin=args.admin)
+    print(f"new {'admin ' if args.admin else ''}key for lab {name!r} (shown once; only its hash is stored):",
+          file=sys.stderr)
+    print(key)
+    return 0
+
+
+def worker_command(settings, queues: str, concurrency: int | None = None, name: str = "worker") -> list[str]:
+    return [sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", queues,
+            "-c", str(concurrency or settings.worker_concurrency), "--pool", "prefork", "-n", f"{name}@%h",
+            "--loglevel", "INFO", "--without-gossip", "--without-mingle"]
+
+
+def cmd_worker(args) -> int:
+    from app.settings import get_settings
+    settings = get_settings()
+    os.execv(sys.executable, worker_command(settings, args.queues, args.concurrency))
+
+
+class WorkerSupervisor:
+    """Runs the embedded Celery worker as a child process group and restarts it when it dies;
+    gives up loudly (and stops the server) after `max_restarts` deaths within `window_s`."""
+
+    def __init__(self, settings, max_restarts: int = 5, window_s: float = 120.0):
+        self.settings, self.max_restarts, self.window_s = settings, max_restarts, window_s
+        self.proc: subprocess.Popen | None = None
+        self.deaths: list[float] = []
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="irc-worker-supervisor", daemon=True)
+
+    def _spawn(self):
+        self.proc = subprocess.Popen(worker_command(self.settings, "fit,train", name="embedded"),
+                                     start_new_session=True)
+        print(f"irc serve: worker started (pid {self.proc.pid})", file=sys.stderr, flush=True)
+
+    def _kill_group(self):
+        if self.proc is not None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)  # its pool children too: no orphan keeps running
+            except ProcessLookupError:
+                pass
+
+    def _run(self):
+        self._spawn()
+        while not self._stop.is_set():
+            code = self.proc.poll()
+            if code is None:
+                self._stop.wait(0.5)
+                continue
+            self._kill_group()
+            if self._stop.is_set():
+                return
+            now = time.monotonic()
+            self.deaths = [t for t in self.deaths if now - t < self.window_s] + [now]
+            if len(self.deaths) > self.max_restarts:
+                print(f"irc serve: the worker died {len(self.deaths)} times in {self.window_s:.0f} s "
+                      f"(last exit {code}); stopping the server", file=sys.stderr, flush=True)
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            print(f"irc serve: worker exited ({code}); restarting", file=sys.stderr, flush=True)
+            self._spawn()
+
+    def start(self):
+        self.thread.start()
+
+    def stop(self):
+        self._stop.set()
+        if self.proc is not None and self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGTERM)
+                self.proc.wait(timeout=10)
+            except (ProcessLookupError, subprocess.TimeoutExpired):
+                self._kill_group()
+
+
+def cmd_serve(args) -> int:
+    import uvicorn
+
+    from app.main import create_app
+    from app.settings import get_settings
+    settings = get_settings()
+    setup_database(settings)
+    companions = () if args.no_worker else (WorkerSupervisor(settings),)
+    host, port = args.host or settings.host, args.port or settings.port
+    mode = "embedded (SQLite, filesystem broker, local artifacts)" if settings.embedded else "production"
+    print(f"IRC Lab Service, {mode}\n"
+          f"  database  {_redact(settings.resolved_database_url)}\n  artifacts {settings.resolved_artifact_dir}\n"
+          f"  API       http://{host}:{port}/docs  (OpenAPI at /openapi.json)\n"
+          f"  next      create a key: .venv/bin/irc keys create --lab mylab\n"
+          f"            then upload trials: curl -H 'X-API-Key: KEY' -F file=@trials.csv http://{host}:{port}/v1/datasets",
+          file=sys.stderr, flush=True)
+    uvicorn.run(create_app(settings, companions=companions), host=host, port=port, log_level="info")
+    return 0
+
+
+def extend(sub) -> None:
+    p = sub.add_parser("serve", help="run the service (embedded default: API and worker together)")
+    p.add_argument("--host", default=None)
+    p.add_argument("--port", type=int, default=None)
+    p.add_argument("--no-worker", action="store_true", help="API only (workers run elsewhere)")
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("worker", help="run a Celery worker for the fit and train queues")
+    p.add_argument("--queues", default="fit,train")
+    p.add_argument("--concurrency", type=int, default=None)
+    p.set_defaults(func=cmd_worker)
+
+    p = sub.add_parser("migrate", help="apply database migrations; register the shipped ensemble")
+    p.set_defaults(func=cmd_migrate)
+
+    p = sub.add_parser("keys", help="API keys")
+    keys = p.add_subparsers(dest="keys_command", required=True)
+    k = keys.add_parser("create", help="create a key for a lab (printed once, on the last line)")
+    k.add_argument("--lab", required=True)
+    k.add_argument("--admin", action="store_true", help="an admin key (admin routes)")
+    k.set_defaults(func=cmd_keys)
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        return science_cli.main(argv, extend=extend)
+    except Exception as e:  # e.g. the database is unreachable: one line, not a traceback
+        from sqlalchemy.exc import SQLAlchemyError
+        if isinstance(e, SQLAlchemyError):
+            print(f"irc: error: database: {str(e).splitlines()[0]}", file=sys.stderr)
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

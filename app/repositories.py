@@ -1,0 +1,56 @@
+"""Queries scoped by the caller's lab: another lab's rows are invisible (their ids answer 404)."""
+
+from __future__ import annotations
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.orm import Dataset, Job
+from app.problems import not_found
+
+
+class Datasets:
+    def __init__(self, session: Session, lab_id: str):
+        self.session, self.lab_id = session, lab_id
+
+    def _live(self):
+        return select(Dataset).where(Dataset.lab_id == self.lab_id, Dataset.deleted_at.is_(None))
+
+    def get(self, dataset_id: str) -> Dataset:
+        row = self.session.scalar(self._live().where(Dataset.id == dataset_id))
+        if row is None:
+            raise not_found("dataset")
+        return row
+
+    def by_content(self, content_hash: str) -> Dataset | None:
+        return self.session.scalar(self._live().where(Dataset.content_hash == content_hash))
+
+    def page(self, limit: int, offset: int) -> tuple[list[Dataset], int]:
+        total = self.session.scalar(select(func.count()).select_from(self._live().subquery()))
+        rows = self.session.scalars(self._live().order_by(Dataset.created_at.desc(), Dataset.id)
+                                    .limit(limit).offset(offset)).all()
+        return list(rows), int(total)
+
+
+class Jobs:
+    def __init__(self, session: Session, lab_id: str, kind: str):
+        self.session, self.lab_id, self.kind = session, lab_id, kind
+
+    def _live(self):
+        return select(Job).where(Job.lab_id == self.lab_id, Job.kind == self.kind, Job.deleted_at.is_(None))
+
+    def get(self, job_id: str) -> Job:
+        row = self.session.scalar(self._live().where(Job.id == job_id))
+        if row is None:
+            raise not_found(self.kind)
+        return row
+
+    def page(self, limit: int, offset: int, dataset: str | None = None, status: str | None = None):
+        q = self._live()
+        if dataset is not None:
+            q = q.where(Job.dataset_id == dataset)
+        if status is not None:
+            q = q.where(Job.status == status)
+        total = self.session.scalar(select(func.count()).select_from(q.subquery()))
+        rows = self.session.scalars(q.order_by(Job.created_at.desc(), Job.id).limit(limit).offset(offset)).all()
+        return list(rows), int(total)

@@ -1,0 +1,65 @@
+"""One settings class for the app, the worker and the CLI (environment variables prefixed IRC_)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="IRC_", extra="ignore")
+
+    # Embedded default: everything lives under `home` (SQLite, the filesystem broker, artifacts).
+    home: Path = Path("var")
+    database_url: str | None = None  # default sqlite:///<home>/irc.db; production: postgresql+psycopg://…
+    broker_url: str | None = None  # default kombu's filesystem transport under <home>/broker; production: redis://…
+    artifact_dir: Path | None = None  # default <home>/artifacts
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+
+    max_upload_bytes: int = Field(64 * 2**20, gt=0)  # answered with 413 while streaming
+    max_request_bytes: int = Field(1 * 2**20, gt=0)  # any other request body
+    max_upload_rows: int = Field(2_000_000, gt=0)
+    page_size: int = 50
+    max_page_size: int = 200
+
+    # Jobs: the database row is the truth; the lease says who runs it and until when.
+    lease_seconds: float = Field(60.0, gt=0)
+    heartbeat_seconds: float = Field(10.0, gt=0)
+    max_attempts: int = Field(3, ge=1)
+    reaper_interval_seconds: float = Field(15.0, gt=0)
+    requeue_after_seconds: float = Field(120.0, gt=0)  # a queued job nobody claimed gets its doorbell rung again
+    fit_soft_time_limit_s: int = 6 * 3600
+    train_soft_time_limit_s: int = 48 * 3600
+    torch_threads: int = Field(1, ge=1)  # per worker process; the fit's batched ops are tuned for one
+    worker_concurrency: int = Field(1, ge=1)
+    worker_max_memory_mb: int = Field(8192, gt=0)  # a child above this is replaced after its task
+
+    @property
+    def resolved_database_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.home / 'irc.db').resolve()}"
+
+    @property
+    def resolved_broker_url(self) -> str:
+        return self.broker_url or "filesystem://"
+
+    @property
+    def broker_folder(self) -> Path:
+        return (self.home / "broker").resolve()
+
+    @property
+    def resolved_artifact_dir(self) -> Path:
+        return (self.artifact_dir or self.home / "artifacts").resolve()
+
+    @property
+    def embedded(self) -> bool:
+        return self.resolved_broker_url.startswith("filesystem")
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,87 @@
+"""`irc serve`, the embedded service of `make run`, as a real process: first start sets everything
+up; a fit runs; its worker child killed mid-fit is restarted and the job finishes; SIGTERM stops
+the worker too."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+IRC = str(Path(sys.executable).parent / "irc")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _worker_pids(log: Path) -> list[int]:
+    return [int(p) for p in re.findall(r"worker started \(pid (\d+)\)", log.read_text())]
+
+
+def _until(predicate, timeout: float, what: str, log: Path):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.3)
+    raise AssertionError(f"timed out waiting for {what}\n{log.read_text()[-3000:]}")
+
+
+def test_embedded_service_restarts_a_killed_worker_and_finishes_the_fit(tmp_path, simulated_csv):
+    port = _free_port()
+    env = {**os.environ, "IRC_HOME": str(tmp_path / "var"), "IRC_PORT": str(port), "IRC_LEASE_SECONDS": "4",
+           "IRC_HEARTBEAT_SECONDS": "1", "IRC_REAPER_INTERVAL_SECONDS": "0.5", "OMP_NUM_THREADS": "1"}
+    env.pop("IRC_DATABASE_URL", None), env.pop("IRC_BROKER_URL", None)
+    log = tmp_path / "serve.log"
+    with open(log, "wb") as out:
+        server = subprocess.Popen([IRC, "serve"], env=env, stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        _until(lambda: "Uvicorn running" in log.read_text(), 90, "the server", log)
+        assert "/docs" in log.read_text() and "irc keys create" in log.read_text()
+        keys = subprocess.run([IRC, "keys", "create", "--lab", "serve-lab"], env=env, capture_output=True,
+                              text=True, timeout=60, cwd=tmp_path)
+        assert keys.returncode == 0, keys.stderr
+        key = {"X-API-Key": keys.stdout.strip().splitlines()[-1]}
+        with httpx.Client(base_url=base, timeout=30) as client:
+            assert client.get("/readyz").status_code == 200
+            ds = client.post("/v1/datasets", files={"file": ("t.csv", simulated_csv, "text/csv")}, headers=key)
+            assert ds.status_code == 201, ds.text
+            fit = client.post("/v1/fits", json={"dataset": ds.json()["id"], "options": {
+                "particles": 8, "max_iterations": 6, "seed": 1}}, headers=key).json()
+
+            def get():
+                return client.get(f"/v1/fits/{fit['id']}", headers=key).json()
+            _until(lambda: (get()["progress"] or {}).get("iteration", 0) >= 1, 120, "the fit to start", log)
+            first = _worker_pids(log)[-1]
+            os.kill(first, signal.SIGKILL)
+            _until(lambda: len(_worker_pids(log)) >= 2, 30, "the worker restart", log)
+            job = _until(lambda: (j := get())["status"] in ("succeeded", "failed") and j, 180, "the fit", log)
+        assert job["status"] == "succeeded", job["error"]
+        assert job["attempts"] == 2  # the killed attempt, then the one after the lease expired
+        assert "worker exited (-9); restarting" in log.read_text()
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(timeout=30)
+    # No worker is left behind after the server stops.
+    time.sleep(1)
+    assert not any(_alive(pid) for pid in _worker_pids(log))

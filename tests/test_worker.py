@@ -1,0 +1,168 @@
+"""Fits through a real Celery worker process: embedded (SQLite + filesystem broker) and production
+(PostgreSQL + Redis); cancellation; a worker killed mid-fit (the job finishes exactly once)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+
+from tests.conftest import new_key
+from tests.test_api import upload
+
+FAST = {"particles": 8, "max_iterations": 3, "seed": 5}
+
+
+def _env(settings) -> dict:
+    env = {**os.environ, "IRC_HOME": str(settings.home), "IRC_DATABASE_URL": settings.resolved_database_url,
+           "IRC_LEASE_SECONDS": str(settings.lease_seconds), "IRC_HEARTBEAT_SECONDS": str(settings.heartbeat_seconds),
+           "IRC_TORCH_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    if settings.broker_url:
+        env["IRC_BROKER_URL"] = settings.broker_url
+    return env
+
+
+class Worker:
+    def __init__(self, settings, log_path):
+        from app.cli import worker_command
+        self.log = open(log_path, "ab")
+        self.proc = subprocess.Popen(worker_command(settings, "fit,train", concurrency=1), env=_env(settings),
+                                     stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
+
+    def kill(self):
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        self.proc.wait(timeout=10)
+
+    def stop(self):
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        self.log.close()
+
+
+@pytest.fixture
+def worker(settings, tmp_path):
+    workers = []
+
+    def start(for_settings=None):
+        w = Worker(for_settings or settings, tmp_path / "worker.log")
+        workers.append(w)
+        return w
+    yield start
+    for w in workers:
+        w.stop()
+
+
+def wait_for(client, key, fit_id, predicate, timeout=180, log=None):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = client.get(f"/v1/fits/{fit_id}", headers={"X-API-Key": key}).json()
+        if predicate(job):
+            return job
+        time.sleep(0.3)
+    text = log.read_text()[-3000:] if log is not None and log.exists() else ""
+    raise AssertionError(f"fit {fit_id} never reached the state; last: {job['status']} {job.get('error')}\n{text}")
+
+
+def _fit_once(service, settings, worker, tmp_path, simulated_csv):
+    key = new_key(settings, "lab-w")
+    ds = upload(service, key, simulated_csv).json()
+    worker(settings)
+    r = service.post("/v1/fits", json={"dataset": ds["id"], "options": FAST}, headers={"X-API-Key": key})
+    assert r.status_code == 202, r.text
+    job = wait_for(service, key, r.json()["id"], lambda j: j["status"] in ("succeeded", "failed"),
+                   log=tmp_path / "worker.log")
+    assert job["status"] == "succeeded", job["error"]
+    result = job["result"]
+    assert set(result["estimates"]) == {"gain_v", "gain_w", "proc_noise_v", "proc_noise_w", "obs_noise_v",
+                                        "obs_noise_w", "goal_radius", "action_cost_v", "action_cost_w"}
+    assert result["iterations"] == 3 and len(result["trace"]) == 3
+    assert result["ensemble"] == {"name": "firefly", "version": 1, "sha256": job["ensemble"]["sha256"]}
+    assert job["progress"]["stage"] == "em" and job["progress"]["iteration"] == 3
+    assert job["attempts"] == 1
+    assert (settings.resolved_artifact_dir / "fits" / job["id"] / "result.json").is_file()
+    return job
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # embedded: SQLite + filesystem broker
+def test_fit_runs_in_a_real_worker_embedded(service, settings, worker, tmp_path, simulated_csv):
+    _fit_once(service, settings, worker, tmp_path, simulated_csv)
+
+
+@pytest.fixture
+def redis_settings(settings, redis_url):
+    return settings.model_copy(update={"broker_url": redis_url})
+
+
+@pytest.mark.parametrize("database_url", ["postgresql"], indirect=True)  # production: PostgreSQL + Redis
+def test_fit_runs_in_a_real_worker_with_postgres_and_redis(redis_settings, worker, tmp_path, simulated_csv):
+    from fastapi.testclient import TestClient
+    from app.cli import setup_database
+    from app.main import create_app
+    setup_database(redis_settings)
+    with TestClient(create_app(redis_settings, run_reaper=False)) as client:
+        assert client.get("/readyz").json()["checks"] == {"database": "ok", "broker": "ok"}
+        first = _fit_once(client, redis_settings, worker, tmp_path, simulated_csv)
+        # Same dataset, ensemble version, options and seed: the same numbers, bit for bit.
+        key = new_key(redis_settings, "lab-w")
+        again = client.post("/v1/fits", json={"dataset": first["dataset"], "options": FAST},
+                            headers={"X-API-Key": key})
+        assert again.status_code == 202
+        second = wait_for(client, key, again.json()["id"], lambda j: j["status"] == "succeeded")
+        assert second["result"]["estimates"] == first["result"]["estimates"]
+        assert second["result"]["log_likelihood"] == first["result"]["log_likelihood"]
+
+
+def test_running_fit_can_be_cancelled(service, settings, worker, tmp_path, simulated_csv):
+    key = new_key(settings, "lab-c")
+    ds = upload(service, key, simulated_csv).json()
+    worker()
+    fit = service.post("/v1/fits", json={"dataset": ds["id"], "options": {**FAST, "max_iterations": 200,
+                                                                         "uncertainty": False}},
+                       headers={"X-API-Key": key}).json()
+    wait_for(service, key, fit["id"], lambda j: (j["progress"] or {}).get("iteration", 0) >= 1,
+             log=tmp_path / "worker.log")
+    assert service.post(f"/v1/fits/{fit['id']}/cancel", headers={"X-API-Key": key}).json()["cancel_requested"]
+    job = wait_for(service, key, fit["id"], lambda j: j["status"] != "running", timeout=60)
+    assert job["status"] == "cancelled" and job["result"] is None and job["progress"]["iteration"] < 200
+
+
+def test_worker_killed_mid_fit_the_job_completes_exactly_once(tmp_path, settings, worker, simulated_csv):
+    from fastapi.testclient import TestClient
+    from app.cli import setup_database
+    from app.main import create_app
+    short = settings.model_copy(update={"lease_seconds": 4.0, "heartbeat_seconds": 1.0,
+                                        "reaper_interval_seconds": 0.5})
+    setup_database(short)
+    key = new_key(short, "lab-k")
+    with TestClient(create_app(short, run_reaper=True)) as client:  # the API's reaper requeues
+        ds = upload(client, key, simulated_csv).json()
+        first = Worker(short, tmp_path / "worker.log")
+        try:
+            fit = client.post("/v1/fits", json={"dataset": ds["id"], "options": {**FAST, "max_iterations": 6}},
+                              headers={"X-API-Key": key}).json()
+            wait_for(client, key, fit["id"], lambda j: (j["progress"] or {}).get("iteration", 0) >= 1,
+                     log=tmp_path / "worker.log")
+        finally:
+            first.kill()
+        second = Worker(short, tmp_path / "worker.log")
+        try:
+            job = wait_for(client, key, fit["id"], lambda j: j["status"] in ("succeeded", "failed"),
+                           log=tmp_path / "worker.log")
+        finally:
+            second.stop()
+    assert job["status"] == "succeeded" and job["attempts"] == 2
+    from sqlalchemy import func, select
+    from app.db import session_factory
+    from app.orm import Job
+    with session_factory(short.resolved_database_url)() as session:
+        assert session.scalar(select(func.count()).select_from(Job)) == 1

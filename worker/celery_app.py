@@ -1,0 +1,19 @@
+"""The Celery worker application: `celery -A worker.celery_app worker -Q fit,train`."""
+
+from __future__ import annotations
+
+from celery.signals import worker_process_init
+
+from app.broker import make_celery
+from app.settings import get_settings
+
+settings = get_settings()
+app = make_celery(settings)
+app.conf.update(include=["worker.tasks"])
+
+
+@worker_process_init.connect
+def _one_thread_count(**_):
+    # One torch thread count per worker process, chosen by settings (the fit is tuned for one).
+    import torch
+    torch.set_num_threads(settings.torch_threads)
