@@ -141,6 +141,7 @@ def cmd_serve(args) -> int:
     mode = "embedded (SQLite, filesystem broker, local artifacts)" if settings.embedded else "production"
     print(f"IRC Lab Service, {mode}\n"
           f"  database  {_redact(settings.resolved_database_url)}\n  artifacts {settings.resolved_artifact_dir}\n"
+          f"  results   http://{host}:{port}/ui  (the results page: paste your key)\n"
           f"  API       http://{host}:{port}/docs  (OpenAPI at /openapi.json)\n"
           f"  next      create a key: .venv/bin/irc keys create --lab mylab\n"
           f"            then upload trials: curl -H 'X-API-Key: KEY' -F file=@trials.csv http://{host}:{port}/v1/datasets",

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Annotated, Iterator
 
-from fastapi import Depends, Header, Request
+from fastapi import Depends, Header, Query, Request
 from sqlalchemy.orm import Session
 
 from app.orm import ApiKey
@@ -52,6 +53,24 @@ def get_admin(caller: Annotated[Caller, Depends(get_caller)]) -> Caller:
         raise Problem(403, "Forbidden", "this route needs an admin key", slug="forbidden")
     return caller
 
+
+_ID = re.compile(r"[0-9a-f]{32}")  # app.orm.new_id
+
+
+def is_id(value: str | None) -> bool:
+    """Whether `value` can be one of our ids. Anything else is answered as unknown before it reaches
+    a query (PostgreSQL refuses a NUL in text outright, and a 10 kB id is no id)."""
+    return value is not None and _ID.fullmatch(value) is not None
+
+
+# Pages: both backends take OFFSET as a signed 64-bit number; nobody pages past a billion rows.
+Limit = Annotated[int, Query(ge=1, le=200)]
+Offset = Annotated[int, Query(ge=0, le=1_000_000_000)]
+
+# The schema states what app.idempotency accepts (checked there, so a bad key gets its clear 400).
+IdempotencyKey = Annotated[str | None, Header(
+    description="makes the POST safe to retry: the same key with the same request gets the first answer again",
+    json_schema_extra={"minLength": 1, "maxLength": 200, "pattern": "^[ -~]+$"})]
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 SessionDep = Annotated[Session, Depends(get_session)]

@@ -62,6 +62,17 @@ INTEGRATION_ABS_TOL, INTEGRATION_REL_TOL = 1e-3, 1e-3  # heading and position st
 # Values are often written with ~6 significant digits; differences of large coordinates carry that.
 MAGNITUDE_REL_TOL = 1e-5
 TARGET_ABS_TOL = 1e-6
+# Resampling (see _resample). Positions re-integrated by the world at the ensemble's Δt must stay
+# within this distance (m) of the recorded path at every new sample time, unless the lab declares
+# another `position_tolerance`. 0.1 m is a third of the smallest subjective goal radius of the prior
+# box (0.3 m) and half a step at full speed (G_v Δt = 0.2 m): a wrong gain or unit puts the path far
+# outside it (gain_v 10 % off is 0.3 m after 3 m), while the world's own discretisation (it turns at
+# the end of each 0.1 s step, a rig every frame) kept 200 trials of the shipped ensemble's agent,
+# recorded by a rig at 60-200 Hz and resampled by "hold", within 0.06 m.
+DEFAULT_POSITION_TOLERANCE = 0.1
+# Largest |value| accepted (SI). Beyond these the relative tolerance above swallows whole steps, so
+# the kinematics check would pass anything (and the fit's float32 would overflow): far past any rig.
+MAX_ABS = {"t": 1e10, "x": 1e3, "y": 1e3, "target_x": 1e3, "target_y": 1e3, "heading": 1e6, "v": 1e3, "w": 1e3}
 
 # To SI: lengths and times are divided by a power of ten (a short decimal stays short); angles
 # are multiplied by π/180 exactly as math.radians and np.deg2rad do, so that degrees converted here
@@ -72,6 +83,7 @@ RADIANS_PER = {"rad": 1.0, "deg": math.pi / 180.0}
 
 _WORLD_FIELDS = tuple(f.name for f in dataclasses.fields(World))
 _CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")  # control characters but tab and newline
+_FORMULA_START = ("=", "+", "-", "@")  # a spreadsheet cell starting so is a formula
 
 
 # -- errors and metadata -----------------------------------------------------------------------
@@ -95,8 +107,76 @@ class IngestError(ValueError):
                 "field": self.field}
 
 
+StrictFloat = Annotated[float, Strict()]
+FILTER_ORDER = ("too_short", "too_long", "duration", "min_target_distance", "rewarded_only", "conditions",
+                "last_fraction_of_session")
+
+
+class TrialFilters(BaseModel):
+    """Declarative trial filters, in SI units (s, m) whatever the upload's units. Each is a test of a
+    whole trial (after resampling, when asked for); a trial failing several is counted once, under
+    the first of FILTER_ORDER it fails, so the counts add up to the trials excluded."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    duration_s: tuple[StrictFloat, StrictFloat] | None = None  # [min, max] of t_last − t_first, inclusive
+    min_target_distance: StrictFloat | None = None  # m, from the trial's first position to its target
+    rewarded_only: Annotated[bool, Strict()] = False  # trials with `rewarded` true on any row
+    # The trial's condition (its first row's) is one of these.
+    conditions: list[Annotated[str, Strict()] | Annotated[int, Strict()]] | None = None
+    last_fraction_of_session: StrictFloat | None = None  # the last ⌈f·n⌉ of each session's n trials
+
+    @field_validator("duration_s")
+    @classmethod
+    def _duration(cls, value):
+        if value is not None:
+            lo, hi = value
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi):
+                raise ValueError("must be [min, max] seconds with 0 ≤ min ≤ max, both finite")
+        return value
+
+    @field_validator("min_target_distance")
+    @classmethod
+    def _distance(cls, value):
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise ValueError("must be a finite number of metres ≥ 0")
+        return value
+
+    @field_validator("conditions")
+    @classmethod
+    def _conditions(cls, value):
+        if value is None:
+            return None
+        if not value or len(value) > 1000:
+            raise ValueError("must list 1 to 1000 conditions")
+        out = []
+        for c in value:
+            if isinstance(c, bool):
+                raise ValueError("conditions are text (or integers), not true/false")
+            c = str(c).strip()
+            if not c or len(c) > 200 or _CONTROL.search(c) or "\n" in c:
+                raise ValueError(f"{_short(c)} is not a condition: 1 to 200 characters, no control characters")
+            out.append(c)
+        return sorted(set(out))  # a set: order and repeats do not change the meaning
+
+    @field_validator("last_fraction_of_session")
+    @classmethod
+    def _fraction(cls, value):
+        if value is not None and not (math.isfinite(value) and 0 < value <= 1):
+            raise ValueError("must be a fraction f with 0 < f ≤ 1")
+        return value
+
+    def declared(self) -> dict[str, Any]:
+        """The filters in use, normalised (what the content hash and the summary record)."""
+        out = self.model_dump(exclude_defaults=True)
+        if "duration_s" in out:
+            out["duration_s"] = list(out["duration_s"])
+        return out
+
+
 class DatasetMetadata(BaseModel):
-    """What the lab declares about an upload. Values of `world` are in SI units (m, rad, s)."""
+    """What the lab declares about an upload. Values of `world`, `filters` and `position_tolerance`
+    are in SI units (m, rad, s), whatever the upload's units."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -107,17 +187,32 @@ class DatasetMetadata(BaseModel):
     dt: float | None = None  # seconds; None = inferred from the t column
     # Partial overrides of the spec's world φ (models.task.World fields). Strict: "2" or true is refused.
     world: dict[str, Annotated[float, Strict()]] | None = None
+    # The lab's column names → ours ({"their_name": "our_name"}); null drops a column the lab keeps
+    # for itself. Names not listed must be ours already.
+    columns: dict[str, str | None] | None = None
+    # Resampling each trial to the ensemble's Δt: "none" refuses another step; "hold" reads each
+    # recorded sample as holding until the next (a rig's control loop), "linear" as a straight line
+    # between samples (a continuously recorded signal). See _resample.
+    resample: Literal["none", "hold", "linear"] = "none"
+    position_tolerance: StrictFloat = DEFAULT_POSITION_TOLERANCE  # m: re-integrated vs recorded, when resampling
+    filters: TrialFilters | None = None
 
     @field_validator("name")
     @classmethod
     def _name(cls, value: str | None) -> str | None:
         if value is None:
             return None
+        # Checked before stripping: a tab or CR around the name is refused, not silently dropped.
+        if _CONTROL.search(value) or "\n" in value or "\t" in value:
+            raise ValueError("no control characters (tab, CR, newline, …)")
         value = value.strip()
         if len(value) > 200:
             raise ValueError("at most 200 characters")
-        if _CONTROL.search(value) or "\n" in value or "\t" in value:
-            raise ValueError("no control characters")
+        if value[:1] in _FORMULA_START:
+            # A spreadsheet opening an export would evaluate it (CSV/formula injection). Names are
+            # only ever stored as data, but refusing them is simpler than neutralising every export.
+            raise ValueError(f"must not start with {value[0]!r}: a name starting with one of "
+                             f"{' '.join(_FORMULA_START)} would be run as a formula by spreadsheets")
         return value or None
 
     @field_validator("dt")
@@ -139,6 +234,35 @@ class DatasetMetadata(BaseModel):
             if not math.isfinite(x) or x < 0 or (x == 0 and key in ("dt", "gain_v", "gain_w")):
                 kind = "positive" if key in ("dt", "gain_v", "gain_w") else "non-negative"
                 raise ValueError(f"{key} must be a finite {kind} number, got {x!r}")
+        return value
+
+    @field_validator("columns")
+    @classmethod
+    def _columns(cls, value: dict[str, str | None] | None) -> dict[str, str | None] | None:
+        if value is None:
+            return None
+        if len(value) > 1000:
+            raise ValueError("at most 1000 columns can be mapped")
+        mapped_from: dict[str, str] = {}
+        for theirs, ours in value.items():
+            if not theirs or len(theirs) > 1000:
+                raise ValueError("a mapped column name must have 1 to 1000 characters")
+            if ours is None:
+                continue
+            if ours not in KNOWN:
+                hint = f" (did you mean {ours.strip().lower()}?)" if ours.strip().lower() in KNOWN else ""
+                raise ValueError(f"{_short(theirs)} is mapped to {_short(ours)}, which is not one of our "
+                                 f"columns{hint}; known: {', '.join(KNOWN)}")
+            if ours in mapped_from:
+                raise ValueError(f"{_short(mapped_from[ours])} and {_short(theirs)} are both mapped to {ours}")
+            mapped_from[ours] = theirs
+        return value
+
+    @field_validator("position_tolerance")
+    @classmethod
+    def _position_tolerance(cls, value: float) -> float:
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError("must be a finite number of metres > 0")
         return value
 
     @model_validator(mode="after")
@@ -184,14 +308,17 @@ _TYPES = {
     "application/vnd.apache.parquet": "parquet", "application/x-parquet": "parquet",
     "application/parquet": "parquet",
     "application/json": "json", "text/json": "json",
+    "application/x-nwb": "nwb", "application/x-hdf5": "nwb", "application/x-hdf": "nwb",
 }
 _GENERIC_TYPES = {"", "application/octet-stream", "binary/octet-stream", "text/plain"}
-_EXTENSIONS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet", ".json": "json"}
-_HOW = "send CSV (text/csv, .csv), Parquet (application/vnd.apache.parquet, .parquet) or JSON (application/json, .json)"
+_EXTENSIONS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet", ".json": "json", ".nwb": "nwb"}
+_HOW = ("send CSV (text/csv, .csv), Parquet (application/vnd.apache.parquet, .parquet), JSON (application/json, "
+        ".json) or NWB (.nwb)")
+HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"  # NWB files are HDF5 files
 
 
 def detect_format(content: bytes, filename: str | None, content_type: str | None) -> str:
-    """"csv", "parquet" or "json"; the content type wins over the extension, and they must agree."""
+    """"csv", "parquet", "json" or "nwb"; the content type wins over the extension, and they must agree."""
     ctype = (content_type or "").split(";")[0].strip().lower()
     suffix = PurePath(filename).suffix.lower() if filename else ""
     if ctype not in _TYPES and ctype not in _GENERIC_TYPES:
@@ -200,26 +327,34 @@ def detect_format(content: bytes, filename: str | None, content_type: str | None
     if by_type and by_name and by_type != by_name:
         raise IngestError(f"the content type says {by_type} but the file name {filename!r} says {by_name}",
                           code="unsupported-format")
-    parquet_magic = content[:4] == b"PAR1"
-    fmt = by_type or by_name or ("parquet" if parquet_magic else None)
+    parquet_magic, hdf5_magic = content[:4] == b"PAR1", content[:8] == HDF5_MAGIC
+    fmt = by_type or by_name or ("parquet" if parquet_magic else "nwb" if hdf5_magic else None)
     if fmt is None:
         what = f"file name {filename!r}" if suffix else "upload"
         raise IngestError(f"cannot tell the format of this {what}; {_HOW}", code="unsupported-format")
     if parquet_magic != (fmt == "parquet"):
         found = "Parquet" if parquet_magic else "not Parquet"
         raise IngestError(f"the upload was declared {fmt} but its content is {found}", code="unsupported-format")
+    if hdf5_magic != (fmt == "nwb"):
+        found = "HDF5 (NWB)" if hdf5_magic else "not HDF5, so not NWB"
+        raise IngestError(f"the upload was declared {fmt} but its content is {found}", code="unsupported-format")
     return fmt
 
 
 def read_table(content: bytes, filename: str | None = None, content_type: str | None = None, *,
-               max_rows: int = DEFAULT_MAX_ROWS) -> Table:
+               max_rows: int = DEFAULT_MAX_ROWS, columns: Mapping[str, str | None] | None = None) -> Table:
     """An upload as typed columns in the user's units: `trial` as int64 or str, numbers as float64,
-    subject/session/condition as str, rewarded as bool. Nothing is validated beyond types here."""
+    subject/session/condition as str, rewarded as bool. Nothing is validated beyond types here.
+
+    `columns` maps the file's column names to ours (DatasetMetadata.columns; None drops one); every
+    name it maps must be in the file. The table comes back under our names."""
     content = content.encode("utf-8") if isinstance(content, str) else bytes(content)
     if not content or content.isspace():
         raise IngestError("the file is empty", code="empty")
     fmt = detect_format(content, filename, content_type)
-    raw, rows = {"csv": _read_csv, "parquet": _read_parquet, "json": _read_json}[fmt](content, max_rows)
+    mapping = dict(columns or {})
+    readers = {"csv": _read_csv, "parquet": _read_parquet, "json": _read_json, "nwb": _read_nwb}
+    raw, rows = readers[fmt](content, max_rows, mapping)
     _check_names(list(raw))
     if len(rows) == 0:
         raise IngestError("the table has no data rows", code="empty")
@@ -235,16 +370,17 @@ def _decode(content: bytes) -> str:
                           code="unreadable-file") from None
 
 
-def _read_csv(content: bytes, max_rows: int) -> tuple[dict[str, Any], np.ndarray]:
+def _read_csv(content: bytes, max_rows: int, mapping: Mapping[str, str | None]) -> tuple[dict[str, Any], np.ndarray]:
     # Arrow parses a million rows in about a second; Python's csv module takes ten times that but
     # knows the line of every record. The fast path is taken only where its row numbers are exact
     # (one record per line) and nothing is wrong; anything else goes the exact way, whose messages
     # name the line.
-    fast = _read_csv_arrow(content, max_rows)
-    return fast if fast is not None else _read_csv_python(content, max_rows)
+    fast = _read_csv_arrow(content, max_rows, mapping)
+    return fast if fast is not None else _read_csv_python(content, max_rows, mapping)
 
 
-def _read_csv_arrow(content: bytes, max_rows: int) -> tuple[dict[str, Any], np.ndarray] | None:
+def _read_csv_arrow(content: bytes, max_rows: int,
+                    mapping: Mapping[str, str | None]) -> tuple[dict[str, Any], np.ndarray] | None:
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
@@ -253,7 +389,10 @@ def _read_csv_arrow(content: bytes, max_rows: int) -> tuple[dict[str, Any], np.n
     lines = body.count(b"\n") + 1
     if lines > max_rows + 1:
         return None  # the exact reader stops as soon as it has counted too many rows
-    text_columns = {name: pa.string() for name in ("trial",) + OPTIONAL_TEXT}
+    # Our text columns, under the names the file gives them.
+    theirs = {ours: name for name, ours in mapping.items() if ours is not None}
+    text_columns = {theirs.get(name, name): pa.string() for name in ("trial",) + OPTIONAL_TEXT
+                    if name in theirs or name not in mapping}
     convert = pacsv.ConvertOptions(column_types=text_columns, null_values=[], strings_can_be_null=False,
                                    quoted_strings_can_be_null=False)
     try:
@@ -263,18 +402,24 @@ def _read_csv_arrow(content: bytes, max_rows: int) -> tuple[dict[str, Any], np.n
                                convert_options=convert)
     except (pa.ArrowException, ValueError):
         return None
-    names = [name.strip() for name in table.column_names]
-    if table.num_rows + 1 != lines or names != table.column_names:
-        return None  # blank lines or quoted newlines shift row numbers; padded names miss column_types
-    _check_names(names)
     try:
-        columns = {name: _from_arrow(name, col, "CSV") for name, col in zip(names, table.columns)}
+        raw_names = table.column_names
+    except UnicodeDecodeError:  # a header that is not UTF-8: the exact reader names its line
+        return None
+    names = [name.strip() for name in raw_names]
+    if table.num_rows + 1 != lines or names != raw_names:
+        return None  # blank lines or quoted newlines shift row numbers; padded names miss column_types
+    ours = _check_names(names, mapping)
+    try:
+        columns = {name: _from_arrow(name, col, "CSV") for name, col in zip(ours, table.columns)
+                   if name is not None}
     except pa.ArrowException:  # e.g. invalid UTF-8 in a text cell, found only on conversion
         return None
     return columns, np.arange(2, table.num_rows + 2, dtype=np.int64)
 
 
-def _read_csv_python(content: bytes, max_rows: int) -> tuple[dict[str, Any], np.ndarray]:
+def _read_csv_python(content: bytes, max_rows: int,
+                     mapping: Mapping[str, str | None]) -> tuple[dict[str, Any], np.ndarray]:
     reader = csv.reader(io.StringIO(_decode(content), newline=""))
     try:
         header = next((rec for rec in reader if rec), None)
@@ -296,12 +441,13 @@ def _read_csv_python(content: bytes, max_rows: int) -> tuple[dict[str, Any], np.
                 raise IngestError(f"more than {max_rows} rows", code="too-many-rows")
     except csv.Error as e:
         raise IngestError(f"line {reader.line_num}: not readable as CSV ({e})", code="unreadable-file") from None
-    _check_names(header)  # before transposing: duplicated names would silently merge
+    ours = _check_names(header, mapping)  # before transposing: duplicated names would silently merge
     columns = list(zip(*records)) if records else [()] * len(header)
-    return dict(zip(header, columns)), np.asarray(lines, dtype=np.int64)
+    return ({name: c for name, c in zip(ours, columns) if name is not None},
+            np.asarray(lines, dtype=np.int64))
 
 
-def _read_json(content: bytes, max_rows: int) -> tuple[dict[str, Any], np.ndarray]:
+def _read_json(content: bytes, max_rows: int, mapping: Mapping[str, str | None]) -> tuple[dict[str, Any], np.ndarray]:
     try:
         data = json.loads(_decode(content))
     except RecursionError:
@@ -310,10 +456,13 @@ def _read_json(content: bytes, max_rows: int) -> tuple[dict[str, Any], np.ndarra
     except json.JSONDecodeError as e:
         raise IngestError(f"not valid JSON at line {e.lineno}, column {e.colno}: {e.msg}",
                           code="unreadable-file") from None
+    except ValueError:  # the only other ValueError: an integer literal over Python's digit limit
+        raise IngestError(f"not readable JSON: a number has more than {sys.get_int_max_str_digits()} digits",
+                          code="unreadable-file") from None
     if isinstance(data, list):
-        columns = _json_records(data, max_rows)
+        columns = _json_records(data, max_rows, mapping)
     elif isinstance(data, dict):
-        columns = _json_column_arrays(data, max_rows)
+        columns = _json_column_arrays(data, max_rows, mapping)
     else:
         raise IngestError("expected a list of row objects or an object of column arrays, found a "
                           f"{type(data).__name__}", code="unreadable-file")
@@ -321,7 +470,7 @@ def _read_json(content: bytes, max_rows: int) -> tuple[dict[str, Any], np.ndarra
     return columns, np.arange(1, n + 1, dtype=np.int64)
 
 
-def _json_records(data: list, max_rows: int) -> dict[str, list]:
+def _json_records(data: list, max_rows: int, mapping: Mapping[str, str | None]) -> dict[str, list]:
     if len(data) > max_rows:
         raise IngestError(f"more than {max_rows} rows", code="too-many-rows")
     if not data:
@@ -331,21 +480,22 @@ def _json_records(data: list, max_rows: int) -> dict[str, list]:
         raise IngestError(f"expected an object of column values, found a {type(data[bad]).__name__}",
                           row=bad + 1, code="unreadable-file")
     keys = data[0].keys()
-    _check_names(list(keys))
+    ours = _check_names(list(keys), mapping)
     odd = next((i for i, r in enumerate(data) if r.keys() != keys), None)
     if odd is not None:
         missing, extra = sorted(set(keys) - set(data[odd])), sorted(set(data[odd]) - set(keys))
         if missing:
             raise IngestError("this row lacks the column(s) " + ", ".join(missing), row=odd + 1,
                               column=missing[0], code="missing-column")
-        _check_names(list(keys) + extra)  # an unknown column, named as such
+        _check_names(list(keys) + extra, mapping)  # an unknown column, named as such
         raise IngestError("this row has column(s) the first row lacks: " + ", ".join(extra), row=odd + 1,
                           column=extra[0], code="missing-column")
-    return {k: [r[k] for r in data] for k in keys}
+    return {name: [r[k] for r in data] for k, name in zip(keys, ours) if name is not None}
 
 
-def _json_column_arrays(data: dict, max_rows: int) -> dict[str, list]:
-    _check_names(list(data))
+def _json_column_arrays(data: dict, max_rows: int, mapping: Mapping[str, str | None]) -> dict[str, list]:
+    ours = _check_names(list(data), mapping)
+    data = {name: values for name, values in zip(ours, data.values()) if name is not None}
     for name, values in data.items():
         if not isinstance(values, list):
             raise IngestError(f"expected an array of values, found a {type(values).__name__}", column=name,
@@ -360,7 +510,8 @@ def _json_column_arrays(data: dict, max_rows: int) -> dict[str, list]:
     return data
 
 
-def _read_parquet(content: bytes, max_rows: int) -> tuple[dict[str, Any], np.ndarray]:
+def _read_parquet(content: bytes, max_rows: int,
+                  mapping: Mapping[str, str | None]) -> tuple[dict[str, Any], np.ndarray]:
     import pyarrow as pa  # imported here: only Parquet (and large CSV) uploads need it
     import pyarrow.parquet as pq
 
@@ -369,16 +520,158 @@ def _read_parquet(content: bytes, max_rows: int) -> tuple[dict[str, Any], np.nda
         if pf.metadata.num_rows > max_rows:
             raise IngestError(f"more than {max_rows} rows", code="too-many-rows")
         table = pf.read(use_threads=False)  # see _read_csv_arrow
+        names = table.column_names  # UnicodeDecodeError for a name that is not UTF-8
     except IngestError:
         raise
     except Exception as e:  # pyarrow raises a handful of types for corrupt files; all mean the same
         raise IngestError(f"not a readable Parquet file ({type(e).__name__}: {e})", code="unreadable-file") from None
-    _check_names(table.column_names)
+    ours = _check_names(names, mapping)
     try:
-        columns = {name: _from_arrow(name, table.column(name), "Parquet") for name in table.column_names}
+        columns = {name: _from_arrow(name, table.column(i), "Parquet") for i, name in enumerate(ours)
+                   if name is not None}
     except pa.ArrowException as e:
         raise IngestError(f"not a readable Parquet file ({e})", code="unreadable-file") from None
     return columns, np.arange(1, table.num_rows + 1, dtype=np.int64)
+
+
+# NWB: where each of our columns is found (DESIGN §7; the README's Datasets bullet). Series are
+# looked up in every processing module (a "behavior" one, usually), by their interface and name.
+NWB_POSITION = "position"  # a SpatialSeries (x, y) in a Position; the only one if it has another name
+NWB_HEADING = "heading"  # a SpatialSeries in a CompassDirection (the only one), or a TimeSeries
+NWB_PAIRS = {"velocity": ("v", "w"), "joystick": ("action_v", "action_w")}  # n × 2 TimeSeries, or one per column
+NWB_TRIAL_COLUMNS = ("target_x", "target_y", "condition", "rewarded", "subject", "session")
+
+
+def _read_nwb(content: bytes, max_rows: int, mapping: Mapping[str, str | None]) -> tuple[dict[str, Any], np.ndarray]:
+    """Behaviour from an NWB file: positions, heading, velocities and joystick as series sharing
+    one set of time stamps, cut into trials by the trials table (a sample belongs to the trial whose
+    [start_time, stop_time] holds its time stamp; samples outside every trial are left out). Targets
+    and the optional columns come from the trials table (under the lab's names through `mapping`);
+    subject and session, where the table has none, from the file's subject_id and session_id. Data
+    are multiplied by each series' `conversion` (and `offset` added); their units are the metadata's
+    (length_unit, angle_unit), times are NWB's seconds. Rows are sample indices, 1-based."""
+    try:
+        import h5py
+        from pynwb import NWBHDF5IO
+    except ImportError:
+        raise IngestError("NWB uploads need the optional extra: pip install 'irc-lab-service[nwb]'; or send CSV, "
+                          "Parquet or JSON", code="unsupported-format") from None
+    import warnings
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # pynwb warns about cached namespaces and the like
+            with h5py.File(io.BytesIO(content), "r") as h5, NWBHDF5IO(file=h5, mode="r", load_namespaces=True) as io_:
+                return _nwb_columns(io_.read(), max_rows, mapping)
+    except IngestError:
+        raise
+    except Exception as e:  # h5py, hdmf and pynwb raise many types for files they cannot read
+        raise IngestError(f"not a readable NWB file ({type(e).__name__}: {e})"[:500], code="unreadable-file") from None
+
+
+def _nwb_columns(nwb, max_rows: int, mapping: Mapping[str, str | None]) -> tuple[dict[str, Any], np.ndarray]:
+    found: dict[tuple[str, str], Any] = {}  # (interface type, series name) → series
+    for module in nwb.processing.values():
+        for interface in module.data_interfaces.values():
+            kind = type(interface).__name__
+            inner = getattr(interface, "spatial_series", None) or getattr(interface, "time_series", None)
+            if inner is None:
+                found.setdefault(("TimeSeries", interface.name), interface)
+            else:
+                for name, series in inner.items():
+                    found.setdefault((kind, name), series)
+
+    def one(kinds: tuple[str, ...], name: str, alone_ok: bool = False):
+        for kind in kinds:
+            if (kind, name) in found:
+                return found[(kind, name)]
+            of_kind = [v for (k, _), v in found.items() if k == kind]
+            if alone_ok and len(of_kind) == 1:
+                return of_kind[0]
+        return None
+
+    def values(series, width: int) -> np.ndarray:
+        if series.data.shape[0] > max_rows:
+            raise IngestError(f"more than {max_rows} rows", code="too-many-rows")
+        data = np.asarray(series.data[:], dtype=np.float64) * float(series.conversion or 1.0)
+        data = data + float(getattr(series, "offset", 0.0) or 0.0)
+        if data.ndim == 1:
+            data = data[:, None]
+        if data.ndim != 2 or data.shape[1] < width:
+            raise IngestError(f"the NWB series {series.name!r} has shape {data.shape}; expected {width} column(s)",
+                              code="unreadable-file")
+        return data
+
+    position = one(("Position",), NWB_POSITION, alone_ok=True)
+    if position is None:
+        raise IngestError(f"the NWB file has no Position with a SpatialSeries ({NWB_POSITION!r}) for x and y",
+                          column="x", code="missing-column")
+    series = {"x": (position, 0), "y": (position, 1)}
+    heading = one(("CompassDirection",), NWB_HEADING, alone_ok=True) or one(("BehavioralTimeSeries", "TimeSeries"), NWB_HEADING)
+    if heading is None:
+        raise IngestError(f"the NWB file has no heading: a CompassDirection SpatialSeries or a TimeSeries named "
+                          f"{NWB_HEADING!r}", column="heading", code="missing-column")
+    series["heading"] = (heading, 0)
+    for pair, names in NWB_PAIRS.items():
+        both = one(("BehavioralTimeSeries", "TimeSeries"), pair)
+        for k, name in enumerate(names):
+            alone = one(("BehavioralTimeSeries", "TimeSeries"), name)
+            if both is None and alone is None:
+                raise IngestError(f"the NWB file has no {name}: a BehavioralTimeSeries TimeSeries {pair!r} "
+                                  f"({', '.join(names)}) or {name!r}", column=name, code="missing-column")
+            series[name] = (both, k) if both is not None else (alone, 0)
+    stamps = np.asarray(position.get_timestamps(), dtype=np.float64)
+    out: dict[str, Any] = {}
+    for name, (s, k) in series.items():
+        if s is not position and not np.array_equal(np.asarray(s.get_timestamps(), dtype=np.float64), stamps):
+            raise IngestError(f"the NWB series {s.name!r} has other time stamps than {position.name!r}; the "
+                              "behavioural series must share one set of time stamps", column=name,
+                              code="unreadable-file")
+        data = values(s, k + 1)
+        if data.shape[0] != len(stamps):
+            raise IngestError(f"the NWB series {s.name!r} has {data.shape[0]} samples for {len(stamps)} time stamps",
+                              column=name, code="ragged-row")
+        out[name] = data[:, k]
+
+    trials = nwb.trials
+    if trials is None or len(trials) == 0:
+        raise IngestError("the NWB file has no trials table (start_time, stop_time, target_x, target_y)",
+                          column="trial", code="missing-column")
+    start, stop = np.asarray(trials["start_time"][:], float), np.asarray(trials["stop_time"][:], float)
+    ids = np.asarray(trials.id[:])
+    absent = [theirs for theirs in mapping if theirs not in trials.colnames]
+    if absent:
+        raise IngestError(f"metadata.columns maps {', '.join(_short(n) for n in absent[:10])}, but the NWB trials "
+                          f"table has no such column; its columns are {', '.join(map(_short, trials.colnames))}",
+                          column=absent[0][:100], field="columns", code="missing-column")
+    table = {}
+    for name in trials.colnames:
+        ours = mapping.get(name, name)
+        if ours in NWB_TRIAL_COLUMNS:
+            cells = np.asarray(trials[name][:])
+            if cells.dtype.kind in "SUO":  # text (h5py may give bytes)
+                cells = np.array([v.decode() if isinstance(v, bytes) else v for v in cells.tolist()], dtype=object)
+            table[ours] = cells
+    missing = [c for c in ("target_x", "target_y") if c not in table]
+    if missing:
+        raise IngestError(f"the NWB trials table lacks the column(s) {', '.join(missing)} (map a column of yours to "
+                          "them with metadata.columns)", column=missing[0], code="missing-column")
+    order = np.argsort(start, kind="stable")
+    index = np.searchsorted(start[order], stamps, side="right") - 1
+    inside = index >= 0
+    index = order[np.clip(index, 0, None)]
+    inside &= stamps <= stop[index]
+    if not inside.any():
+        raise IngestError("no sample of the NWB file lies within a trial of its trials table", code="empty")
+    index, kept = index[inside], np.flatnonzero(inside)
+    columns: dict[str, Any] = {"trial": ids[index].astype(np.int64), "t": stamps[kept]}
+    columns.update({name: out[name][kept] for name in ("x", "y", "heading", "v", "w", "action_v", "action_w")})
+    for name, cells in table.items():
+        columns[name] = cells[index]
+    if "subject" not in columns and nwb.subject is not None and nwb.subject.subject_id:
+        columns["subject"] = [str(nwb.subject.subject_id)] * len(kept)
+    if "session" not in columns and nwb.session_id:
+        columns["session"] = [str(nwb.session_id)] * len(kept)
+    return columns, kept.astype(np.int64) + 1
 
 
 def _from_arrow(name: str, col, source: str) -> Any:
@@ -405,7 +698,8 @@ def _from_arrow(name: str, col, source: str) -> Any:
     raise IngestError(f"has {source} type {kind}; expected numbers or text", column=name, code="not-a-number")
 
 
-def _check_names(names: list[str]) -> None:
+def _check_names(names: list[str], mapping: Mapping[str, str | None] | None = None) -> list[str | None]:
+    """The file's column names checked, and returned under our names (None: dropped by the mapping)."""
     seen, duplicated = set(), []
     for name in names:
         if name in seen:
@@ -414,17 +708,34 @@ def _check_names(names: list[str]) -> None:
     if duplicated:
         raise IngestError(f"the column {_short(duplicated[0])} appears more than once", column=duplicated[0],
                           code="duplicate-column")
-    unknown = [n for n in names if n not in KNOWN]
+    mapping = mapping or {}
+    absent = [theirs for theirs in mapping if theirs not in seen]
+    if absent:
+        listed = ", ".join(_short(n) for n in absent[:10]) + (f" and {len(absent) - 10} more" if len(absent) > 10 else "")
+        raise IngestError(f"metadata.columns maps {listed}, but the file has no such column; its columns are "
+                          f"{', '.join(_short(n) for n in names[:30])}{' …' if len(names) > 30 else ''}",
+                          column=absent[0][:100], field="columns", code="missing-column")
+    ours = [mapping.get(name, name) for name in names]
+    for name, mapped in zip(names, ours):
+        if mapped is not None and mapped != name and mapped in seen and mapping.get(mapped, mapped) == mapped:
+            raise IngestError(f"metadata.columns maps {_short(name)} to {mapped}, and the file has a column "
+                              f"{mapped} too; drop one of them (map it to null)", column=name[:100], field="columns",
+                              code="duplicate-column")
+    kept = [n for n in ours if n is not None]
+    seen = set(kept)
+    unknown = [theirs for theirs, n in zip(names, ours) if n is not None and n not in KNOWN]
     if unknown:
         hints = [f"{_short(n)} (did you mean {n.strip().lower()}?)" if n.strip().lower() in KNOWN else _short(n)
                  for n in unknown[:10]]
         more = f" and {len(unknown) - 10} more" if len(unknown) > 10 else ""
-        raise IngestError(f"unknown column(s) {', '.join(hints)}{more}; known: {', '.join(KNOWN)}",
-                          column=unknown[0][:100], code="unknown-column")
+        raise IngestError(f"unknown column(s) {', '.join(hints)}{more}; known: {', '.join(KNOWN)}; map a column "
+                          'of yours to one of ours with metadata.columns ({"their_name": "x"}), or drop it '
+                          '({"their_name": null})', column=unknown[0][:100], code="unknown-column")
     missing = [c for c in REQUIRED if c not in seen]
     if missing:
         raise IngestError(f"missing required column(s) {', '.join(missing)}", column=missing[0],
                           code="missing-column")
+    return ours
 
 
 def _short(text: str, limit: int = 40) -> str:
@@ -587,14 +898,17 @@ class PreparedDataset:
     dt: float  # s, the ensemble's Δt (the data matched it)
     world: dict[str, float]  # the world φ the data was checked against (SI)
     summary: dict[str, Any]
+    resample: str = "none"  # DatasetMetadata.resample: the method the trials were resampled by
+    filters: dict[str, Any] = field(default_factory=dict)  # TrialFilters.declared(): the filters applied
     _canonical: bytes | None = field(default=None, repr=False, compare=False)
 
 
 def prepare(columns: Mapping[str, np.ndarray], metadata: DatasetMetadata, spec: TaskSpec) -> PreparedDataset:
     """Validate an upload against the data contract and the ensemble's task; convert to SI."""
-    raw, rows = _normalise(columns)
+    raw, rows = _normalise(columns, metadata)
     _check_finite(raw, rows)
     col = _to_si(raw, metadata)
+    _check_magnitudes(col, rows, metadata)
     # Group rows by trial, keeping file order inside a trial (a stable sort): time must increase in
     # the order the lab wrote the rows. Trials come out sorted by id, as models.trials orders them.
     ids, codes, counts = np.unique(col["trial"], return_inverse=True, return_counts=True)
@@ -605,18 +919,32 @@ def prepare(columns: Mapping[str, np.ndarray], metadata: DatasetMetadata, spec: 
     starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
 
     ctx = _Context(col, rows, same, metadata)
-    dt = _check_time(ctx, spec)
+    _check_trial_identity(ctx)
+    resampling = metadata.resample != "none"
+    dt = _check_resample_time(ctx, spec) if resampling else _check_time(ctx, spec)
     _check_actions(ctx)
     world = _resolve_world(spec, metadata, dt)
     _check_targets(ctx)
-    _check_kinematics(ctx, world)
-    col["heading"] = _unwrap_heading(col, same, starts, counts, world.dt)
+    if resampling:
+        # Kinematics are checked by the resampling itself (velocities and the re-integrated path).
+        col, counts, check = _resample(ctx, world, starts, counts)
+        starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+        codes = np.repeat(np.arange(len(counts)), counts)
+    else:
+        _check_kinematics(ctx, world)
+        col["heading"] = _unwrap_heading(col, same, starts, counts, world.dt)
 
-    keep_trial, excluded = _exclusions(counts, spec)
+    filters = metadata.filters or TrialFilters()
+    keep_trial, excluded = _exclusions(col, counts, starts, spec, filters)
+    # A resampled trial that fails its checks is an error if it is kept: the checks are about the
+    # trials fitted (a trial past the step limit drifts further, and is not used anyway).
+    resampled = check.report(keep_trial, metadata) if resampling else {"method": "none"}
     if not keep_trial.any():
         reasons = ", ".join(f"{k.replace('_', ' ')}: {v}" for k, v in excluded.items() if v)
-        raise IngestError(f"all {len(ids)} trials were excluded ({reasons}); trials need 2 to "
-                          f"{spec.max_steps + 1} rows", code="empty")
+        structural = excluded["too_short"] + excluded["too_long"]
+        why = ([f"trials need 2 to {spec.max_steps + 1} rows"] if structural else []) + \
+            (["loosen the filters"] if sum(excluded.values()) > structural else [])
+        raise IngestError(f"all {len(ids)} trials were excluded ({reasons}); {'; '.join(why)}", code="empty")
     keep = keep_trial[codes]
     out = {k: (_round_significant(v[keep]) if k in NUMERIC else v[keep])
            for k, v in col.items()}
@@ -624,11 +952,18 @@ def prepare(columns: Mapping[str, np.ndarray], metadata: DatasetMetadata, spec: 
     trials = from_columns(out, dtype=torch.float32)
     world_dict = dataclasses.asdict(world)
     summary = _summary(out, trials, ids, len(rows), excluded, world_dict, metadata)
-    return PreparedDataset(out, trials, world.dt, world_dict, summary)
+    summary["resampling"] = resampled
+    summary["filters"] = filters.declared()
+    return PreparedDataset(out, trials, world.dt, world_dict, summary, resample=metadata.resample,
+                           filters=filters.declared())
 
 
-def _normalise(columns: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Typed columns and user row numbers, whether they come from read_table or elsewhere."""
+def _normalise(columns: Mapping[str, np.ndarray], md: DatasetMetadata) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Typed columns and user row numbers, whether they come from read_table (under our names
+    already: pass it the mapping) or elsewhere (renamed here by the metadata's mapping)."""
+    if md.columns and not isinstance(columns, Table):
+        ours = _check_names(list(columns), md.columns)
+        columns = {name: values for name, values in zip(ours, columns.values()) if name is not None}
     _check_names(list(columns))
     lengths = {k: len(v) for k, v in columns.items()}
     n = lengths["trial"]
@@ -652,6 +987,19 @@ def _check_finite(col: Mapping[str, np.ndarray], rows: np.ndarray) -> None:
     if hits:
         row, c, i = min(hits, key=lambda h: (h[0], NUMERIC.index(h[1])))
         raise IngestError(f"{col[c][i]} is not a finite number", row=row, column=c, code="not-finite")
+
+
+def _check_magnitudes(col: Mapping[str, np.ndarray], rows: np.ndarray, md: DatasetMetadata) -> None:
+    hits = []
+    for c, limit in MAX_ABS.items():
+        bad = np.flatnonzero(np.abs(col[c]) > limit)
+        if bad.size:
+            hits.append((rows[bad[0]], NUMERIC.index(c), c, bad[0]))
+    if hits:
+        row, _, c, i = min(hits)
+        factor, unit = _unit(c, md)
+        raise IngestError(f"{col[c][i] * factor:.6g} {unit} is beyond ±{MAX_ABS[c] * factor:g} {unit}, larger than "
+                          "any rig; check the units", row=row, column=c, code="out-of-range")
 
 
 def _to_si(col: Mapping[str, np.ndarray], md: DatasetMetadata) -> dict[str, np.ndarray]:
@@ -680,9 +1028,11 @@ class _Context:
     same: np.ndarray  # (n-1,) step within a trial
     md: DatasetMetadata
 
-    def show(self, value: float, column: str) -> str:
+    def show(self, value: float, column: str, exact: bool = False) -> str:
+        """`value` (SI) in the user's unit, to 6 digits; `exact`: every digit (repr)."""
         factor, unit = _unit(column, self.md)
-        return f"{value * factor:.6g} {unit}".strip()
+        shown = repr(float(value * factor)) if exact else f"{value * factor:.6g}"
+        return f"{shown} {unit}".strip()
 
     def first_step(self, bad: np.ndarray) -> int | None:
         """Index (into the grouped rows) of the earliest file row where step mask `bad` holds."""
@@ -706,8 +1056,8 @@ def _earliest(ctx: _Context, checks: list[tuple[str, np.ndarray]]) -> tuple[str,
     return column, i
 
 
-def _check_time(ctx: _Context, spec: TaskSpec) -> float:
-    """Strictly increasing time at one Δt that is the ensemble's; returns the ensemble's Δt."""
+def _check_monotone(ctx: _Context) -> None:
+    """Time strictly increases within each trial."""
     t, same = ctx.col["t"], ctx.same
     steps = np.diff(t)
     i = ctx.first_step(same & (steps <= 0))
@@ -715,10 +1065,18 @@ def _check_time(ctx: _Context, spec: TaskSpec) -> float:
         if steps[i - 1] == 0:
             what = f"time {ctx.show(t[i], 't')} repeats the previous row of trial {ctx.trial(i)}"
         else:
-            what = (f"time {ctx.show(t[i], 't')} is before the previous row's {ctx.show(t[i - 1], 't')} "
-                    f"in trial {ctx.trial(i)}; time must increase within a trial")
+            # Apart by less than 6 digits show (0.3 after 0.1 + 0.2): show them all.
+            exact = ctx.show(t[i], "t") == ctx.show(t[i - 1], "t")
+            what = (f"time {ctx.show(t[i], 't', exact)} is before the previous row's "
+                    f"{ctx.show(t[i - 1], 't', exact)} in trial {ctx.trial(i)}; time must increase within a trial")
         raise IngestError(what, row=ctx.rows[i], column="t", code="non-monotone-time")
 
+
+def _check_time(ctx: _Context, spec: TaskSpec) -> float:
+    """Strictly increasing time at one Δt that is the ensemble's; returns the ensemble's Δt."""
+    _check_monotone(ctx)
+    t, same = ctx.col["t"], ctx.same
+    steps = np.diff(t)
     within = steps[same]
     if ctx.md.dt is not None:
         dt, source = float(ctx.md.dt), "declared"
@@ -729,15 +1087,39 @@ def _check_time(ctx: _Context, spec: TaskSpec) -> float:
     i = ctx.first_step(same & (np.abs(steps - dt) > DT_STEP_REL_TOL * dt))
     if i is not None:
         raise IngestError(f"the time step from the previous row is {ctx.show(steps[i - 1], 't')}, not "
-                          f"Δt = {ctx.show(dt, 't')} ({source}) within 1 %", row=ctx.rows[i], column="t",
+                          f"Δt = {ctx.show(dt, 't')} ({source}) within 1 %; for trials sampled irregularly, "
+                          f'declare "resample": "hold" (or "linear") in the metadata', row=ctx.rows[i], column="t",
                           code="dt-mismatch")
     expected = spec.world.dt
     if abs(dt - expected) > DT_ENSEMBLE_REL_TOL * expected:
         hint = "" if ctx.md.dt is not None else "; if the time stamps jitter, declare dt in the metadata"
-        raise IngestError(f"Δt = {dt:.6g} s ({source}) differs from the ensemble's Δt = {expected:g} s; "
-                          f"resampling to the ensemble's step is not supported yet{hint}",
-                          field="dt", code="dt-mismatch")
+        raise IngestError(f"Δt = {dt:.6g} s ({source}) differs from the ensemble's Δt = {expected:g} s; declare "
+                          f'"resample": "hold" (or "linear") in the metadata to resample each trial to the '
+                          f"ensemble's step{hint}", field="dt", code="dt-mismatch")
     return float(expected)
+
+
+def _check_resample_time(ctx: _Context, spec: TaskSpec) -> float:
+    """Resampling: time increases within each trial, at any steps; a declared Δt is the target's."""
+    _check_monotone(ctx)
+    expected = spec.world.dt
+    if ctx.md.dt is not None and abs(ctx.md.dt - expected) > DT_ENSEMBLE_REL_TOL * expected:
+        raise IngestError(f"resampling is to the ensemble's Δt = {expected:g} s, but dt = {ctx.md.dt:.6g} s was "
+                          "declared; leave dt out (each trial's own time stamps are used)", field="dt",
+                          code="dt-mismatch")
+    return float(expected)
+
+
+def _check_trial_identity(ctx: _Context) -> None:
+    """subject and session are the same on every row of a trial: a trial id used again under another
+    subject or session would otherwise merge two trials into one."""
+    hit = _earliest(ctx, [(c, np.concatenate(([False], ctx.same & (ctx.col[c][1:] != ctx.col[c][:-1]))))
+                          for c in ("subject", "session") if c in ctx.col])
+    if hit:
+        c, i = hit
+        raise IngestError(f"trial {ctx.trial(i)} has rows of {c} {_short(ctx.col[c][i - 1])} and {_short(ctx.col[c][i])}; "
+                          "trial ids must be unique in a dataset (number the trials of each subject and session "
+                          "apart, e.g. m2-17)", row=ctx.rows[i], column=c, code="trial-id-reused")
 
 
 def _check_actions(ctx: _Context) -> None:
@@ -834,11 +1216,231 @@ def _unwrap_heading(col: Mapping[str, np.ndarray], same: np.ndarray, starts: np.
     return h - 2 * np.pi * cumulative
 
 
-def _exclusions(counts: np.ndarray, spec: TaskSpec) -> tuple[np.ndarray, dict[str, int]]:
-    too_short = counts < 2
-    too_long = counts > spec.max_steps + 1
-    excluded = {"too_short": int(too_short.sum()), "too_long": int(too_long.sum())}
-    return ~(too_short | too_long), excluded
+def _resample(ctx: _Context, world: World, starts: np.ndarray,
+              counts: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, Any]]:
+    """Each trial resampled from its own time stamps to the world's Δt (the ensemble's), DESIGN §2.
+
+    New sample times t0, t0 + Δt, t0 + 2Δt, … within the trial's span [t0, t_last]. Each recorded
+    signal is read as a function of time: with "hold", a joystick sample holds until the next sample
+    (a rig's control loop applies a command for one frame) and a velocity sample holds over the
+    frame that ends at it (v_{j+1} = G_v a_j); with "linear", both are straight lines between
+    samples. Then, on each new step [t_k, t_k + Δt):
+
+    - action a_k = the mean of the joystick over the step, not the joystick held at t_k. The mean is
+      what makes the world's v_{k+1} = G_v a_k hold: G_v times the mean joystick is the mean speed
+      over the step, so v_{k+1} Δt is the distance the animal actually covered in it (for a rig
+      obeying the world at its own frame rate, exactly). A sample held at t_k would ignore every
+      other frame of the step: a joystick moving within a step would put the re-integrated path off
+      the recorded one by the difference, and the velocity check below would fail on good data.
+    - velocities v_{k+1} = G_v a_k, w_{k+1} = G_w a_k (the world's dynamics; with declared world
+      process noise, the recorded mean velocity over the step instead, so the noise the world added
+      is kept), checked against the recorded velocities averaged over the same step, within the
+      velocity tolerance of the plain check plus the gain times the joystick's largest change
+      between two samples in the step or a step next to it (a one-frame difference in how a rig
+      stamps its velocities, or a step straddling a jump of the joystick;
+      with "linear", the first step also allows for the ramp from the velocity before the first
+      action, weighted by the share of the step that first frame takes);
+    - heading and position re-integrated by the world, h' = h + w'Δt, p' = p + v'(cos h', sin h')Δt,
+      from the trial's first recorded state, and compared with the recorded path interpolated
+      linearly at the new times: more than `position_tolerance` (m) anywhere is an error naming the
+      trial and its worst deviation, if the trial is kept (a trial excluded anyway, e.g. past the
+      step limit where the path drifts further, is not held against the upload);
+    - the last row keeps the trial's last recorded action (the stop); text columns are held from the
+      sample at or before each new time; `rewarded` is true on a new row if any sample of its step is.
+
+    Returns the new columns (grouped by trial, SI), the new row counts, and the checks' results."""
+    c, md, dt = ctx.col, ctx.md, world.dt
+    linear = md.resample == "linear"
+    gains = {"v": world.gain_v, "w": world.gain_w}
+    noise = {"v": world.proc_noise_v, "w": world.proc_noise_w}
+    numeric = {k: [] for k in NUMERIC}
+    take, rewarded = [], []
+    check = _Resampled(len(counts), dt)
+    for i, (s, n) in enumerate(zip(starts.tolist(), counts.tolist())):
+        sl = slice(s, s + n)
+        t = c["t"][sl]
+        K = int(np.floor((t[-1] - t[0]) / dt + 1e-9)) if n > 1 else 0
+        if n > 1:
+            check.rate[i] = 1.0 / float(np.median(np.diff(t)))
+        if K == 0:  # shorter than one step: one row, counted as too short
+            for k in NUMERIC:
+                numeric[k].append(c[k][s:s + 1])
+            take.append(np.array([s]))
+            if "rewarded" in c:
+                rewarded.append(np.array([bool(c["rewarded"][sl].any())]))
+            continue
+        tau = t[0] + dt * np.arange(K + 1)
+        mean = {}
+        for comp in ("v", "w"):
+            action, recorded = c[f"action_{comp}"][sl], c[comp][sl]
+            a = np.diff(_integral(t, action if linear else action[:-1], tau, linear)) / dt
+            measured = np.diff(_integral(t, recorded if linear else recorded[1:], tau, linear)) / dt
+            model = gains[comp] * a
+            # The joystick's largest change between two samples within the step or a step next to it.
+            change = np.zeros(K)
+            np.maximum.at(change, np.clip(np.floor((t[:-1] - t[0]) / dt + 1e-9).astype(np.int64), 0, K - 1),
+                          np.abs(np.diff(action)))
+            change = np.maximum(change, np.maximum(np.concatenate(([0.0], change[:-1])),
+                                                   np.concatenate((change[1:], [0.0]))))
+            tol = (VELOCITY_ABS_TOL + VELOCITY_REL_TOL * np.abs(model) + NOISE_SIGMAS * noise[comp]
+                   + gains[comp] * change)
+            if linear:  # the first recorded velocity is the state before the first action: its frame
+                tol[0] += abs(recorded[1] - recorded[0]) * min(1.0, (t[1] - t[0]) / dt)  # may ramp to it
+            error = np.abs(measured - model)
+            k = int(np.argmax(error - tol))
+            check.deviation[comp][i] = float(error.max())
+            if error[k] > tol[k]:
+                j = s + min(int(np.searchsorted(t, tau[k + 1], side="left")), n - 1)
+                why = (f"the world's gain_{comp} {gains[comp]:g} {'m/s' if comp == 'v' else 'rad/s'} × the mean "
+                       f"action_{comp} {a[k]:.4g} over the step from t = {ctx.show(tau[k], 't')} gives "
+                       f"{ctx.show(model[k], comp)}, but the recorded {comp} averages {ctx.show(measured[k], comp)} "
+                       f"over it; tolerance {ctx.show(tol[k], comp)}")
+                check.failures.append((i, ctx.rows[s], ctx.rows[j], comp, f"resampling trial {ctx.trial(s)}: {why}; "
+                                       "check the declared world and units"))
+            mean[comp] = (a, model if noise[comp] == 0 else measured)
+        v = np.concatenate(([c["v"][s]], mean["v"][1]))
+        w = np.concatenate(([c["w"][s]], mean["w"][1]))
+        # The recorded heading unwrapped (±2π jumps undone), so that it interpolates.
+        h_rec = c["heading"][sl]
+        turns = np.round((np.diff(h_rec) - c["w"][sl][1:] * np.diff(t)) / (2 * np.pi))
+        h_rec = h_rec - 2 * np.pi * np.concatenate(([0.0], np.cumsum(turns)))
+        heading = h_rec[0] + dt * np.concatenate(([0.0], np.cumsum(w[1:])))
+        x = c["x"][s] + dt * np.concatenate(([0.0], np.cumsum(v[1:] * np.cos(heading[1:]))))
+        y = c["y"][s] + dt * np.concatenate(([0.0], np.cumsum(v[1:] * np.sin(heading[1:]))))
+        dx, dy = x - np.interp(tau, t, c["x"][sl]), y - np.interp(tau, t, c["y"][sl])
+        deviation = np.hypot(dx, dy)
+        k = int(np.argmax(deviation))
+        check.deviation["position"][i] = float(deviation[k])
+        check.deviation["heading"][i] = float(np.abs(heading - np.interp(tau, t, h_rec)).max())
+        if deviation[k] > md.position_tolerance:
+            j = s + min(int(np.searchsorted(t, tau[k], side="left")), n - 1)
+            check.failures.append((i, ctx.rows[s], ctx.rows[j], "x" if abs(dx[k]) >= abs(dy[k]) else "y",
+                             f"resampled trial {ctx.trial(s)} leaves its recorded path by up to {deviation[k]:.3g} m "
+                             f"(at t = {ctx.show(tau[k], 't')}): its positions, re-integrated by the world "
+                             f"(Δt = {dt:g} s, gain_v {world.gain_v:g} m/s, gain_w {world.gain_w:g} rad/s) from "
+                             f"its first row, must stay within position_tolerance = {md.position_tolerance:g} m of "
+                             "the recorded ones; check the declared world and units, or declare a larger "
+                             "position_tolerance"))
+        numeric["t"].append(tau)
+        for name, values in (("x", x), ("y", y), ("heading", heading), ("v", v), ("w", w)):
+            numeric[name].append(values)
+        for comp in ("v", "w"):
+            numeric[f"action_{comp}"].append(np.concatenate((mean[comp][0], c[f"action_{comp}"][s + n - 1:s + n])))
+        for name in ("target_x", "target_y"):
+            numeric[name].append(np.full(K + 1, c[name][s]))
+        held = np.clip(np.searchsorted(t, tau, side="right") - 1, 0, n - 1)
+        held[-1] = n - 1
+        take.append(s + held)
+        if "rewarded" in c:
+            step = np.clip(np.floor((t - t[0]) / dt + 1e-9).astype(np.int64), 0, K)
+            flags = np.zeros(K + 1, dtype=bool)
+            np.logical_or.at(flags, step, c["rewarded"][sl])
+            rewarded.append(flags)
+    index = np.concatenate(take)
+    out = {k: np.concatenate(v) for k, v in numeric.items()}
+    for k, v in c.items():
+        if k not in out:
+            out[k] = np.concatenate(rewarded) if k == "rewarded" else v[index]
+    out = {k: out[k] for k in c}  # the upload's column order
+    new_counts = np.array([len(i) for i in take], dtype=np.int64)
+    return out, new_counts, check
+
+
+class _Resampled:
+    """What the resampling found, per trial: its source rate, its largest deviations, and the
+    checks it failed (trial index, first row, row, column, message)."""
+
+    def __init__(self, n: int, dt: float):
+        self.dt = dt
+        self.rate = np.full(n, np.nan)
+        self.deviation = {name: np.zeros(n) for name in ("position", "heading", "v", "w")}
+        self.failures: list[tuple[int, int, int, str, str]] = []
+
+    def report(self, keep: np.ndarray, md: DatasetMetadata) -> dict[str, Any]:
+        """The summary's record over the trials kept; the earliest failure of a kept trial is raised."""
+        failed = [f for f in self.failures if keep[f[0]]]
+        if failed:
+            _, _, row, column, message = min(failed, key=lambda f: (f[1], f[2]))
+            raise IngestError(message, row=row, column=column, code="resample-mismatch")
+        rates = self.rate[keep & np.isfinite(self.rate)]
+        worst = {name: float(d[keep].max()) for name, d in self.deviation.items()}
+        return {"method": md.resample, "target_dt": self.dt,
+                "source_rate_hz": ({"min": float(rates.min()), "median": float(np.median(rates)),
+                                    "max": float(rates.max())} if rates.size else None),
+                "position_tolerance_m": md.position_tolerance,
+                "max_position_deviation_m": worst["position"], "max_heading_deviation_rad": worst["heading"],
+                "max_velocity_deviation": {"v": worst["v"], "w": worst["w"]}}
+
+
+def _integral(t: np.ndarray, y: np.ndarray, tau: np.ndarray, linear: bool) -> np.ndarray:
+    """∫ from t[0] to each tau of the signal y(t) sampled at t: with `linear`, y (one value per
+    sample) is a straight line between samples; else y (one value per interval t[j]..t[j+1]) is
+    constant on each interval. tau within [t[0], t[-1]]."""
+    step = np.diff(t)
+    area = (y[:-1] + y[1:]) / 2 * step if linear else y * step
+    cumulative = np.concatenate(([0.0], np.cumsum(area)))
+    j = np.clip(np.searchsorted(t, tau, side="right") - 1, 0, len(t) - 2)
+    into = tau - t[j]
+    if linear:
+        slope = (y[j + 1] - y[j]) / step[j]
+        return cumulative[j] + y[j] * into + 0.5 * slope * into * into
+    return cumulative[j] + y[j] * into
+
+
+def _exclusions(col: Mapping[str, np.ndarray], counts: np.ndarray, starts: np.ndarray, spec: TaskSpec,
+                filters: TrialFilters) -> tuple[np.ndarray, dict[str, int]]:
+    """Which trials are kept, and how many each test excluded. Every test is a property of the
+    trial (as resampled, when it was); a trial failing several is counted under the first of
+    FILTER_ORDER, so the counts add up to the trials excluded. Every test is counted (0 if unused)."""
+    first, last = starts, starts + counts - 1
+    fails = {"too_short": counts < 2, "too_long": counts > spec.max_steps + 1}
+    if filters.duration_s is not None:
+        lo, hi = filters.duration_s
+        duration = col["t"][last] - col["t"][first]
+        fails["duration"] = (duration < lo - 1e-9) | (duration > hi + 1e-9)
+    if filters.min_target_distance is not None:
+        distance = np.hypot(col["target_x"][first] - col["x"][first], col["target_y"][first] - col["y"][first])
+        fails["min_target_distance"] = distance < filters.min_target_distance - 1e-12
+    for name, column in (("rewarded_only", "rewarded"), ("conditions", "condition")):
+        if getattr(filters, name) and column not in col:
+            raise IngestError(f"the filter {name} needs a {column} column, which the upload lacks",
+                              column=column, field=f"filters.{name}", code="missing-column")
+    if filters.rewarded_only:
+        fails["rewarded_only"] = ~np.logical_or.reduceat(col["rewarded"], starts)
+    if filters.conditions is not None:
+        wanted = set(filters.conditions)
+        fails["conditions"] = np.array([c not in wanted for c in col["condition"][first].tolist()], dtype=bool)
+    if filters.last_fraction_of_session is not None:
+        fails["last_fraction_of_session"] = _before_last_fraction(col, first, filters.last_fraction_of_session)
+    removed = np.zeros(len(counts), dtype=bool)
+    excluded = {}
+    for name in FILTER_ORDER:
+        fail = fails.get(name)
+        excluded[name] = 0 if fail is None else int((fail & ~removed).sum())
+        if fail is not None:
+            removed |= fail
+    return ~removed, excluded
+
+
+def _before_last_fraction(col: Mapping[str, np.ndarray], first: np.ndarray, fraction: float) -> np.ndarray:
+    """Per trial: not among the last ⌈fraction·n⌉ of the n trials of its session. A session is a
+    (subject, session) pair (the whole upload where neither column exists); its trials in order of
+    their first time stamp, then of their id."""
+    n = len(first)
+    code = np.zeros(n, dtype=np.int64)
+    for name in ("subject", "session"):
+        if name in col:
+            _, inverse = np.unique(col[name][first], return_inverse=True)
+            code = code * (int(inverse.max()) + 1) + inverse.reshape(-1)
+    order = np.lexsort((np.arange(n), col["t"][first], code))
+    sorted_code = code[order]
+    group_start = np.flatnonzero(np.concatenate(([True], sorted_code[1:] != sorted_code[:-1])))
+    sizes = np.diff(np.concatenate((group_start, [n])))
+    rank = np.arange(n) - np.repeat(group_start, sizes)
+    keep = np.ceil(fraction * sizes - 1e-9).astype(np.int64)
+    out = np.empty(n, dtype=bool)
+    out[order] = rank < np.repeat(sizes - keep, sizes)
+    return out
 
 
 def _round_significant(x: np.ndarray) -> np.ndarray:
@@ -919,11 +1521,17 @@ def _quote(text: str) -> str:
 
 def content_hash(prepared: PreparedDataset, metadata: DatasetMetadata | None = None) -> str:
     """sha256 of what the dataset means: the canonical CSV plus the Δt and world it was checked
-    against. Units and format are already applied, so the same trials as CSV, Parquet or JSON, in m
-    or cm, hash alike. `metadata` is accepted for the call's symmetry; its meaningful parts (units,
-    dt, world) are in `prepared` already, resolved, and its name does not change the meaning."""
-    meaning = json.dumps({"format": CANONICAL_FORMAT, "dt": prepared.dt, "world": prepared.world},
-                         sort_keys=True, separators=(",", ":"))
+    against, the resampling method and the trial filters. Units, column names and format are already
+    applied, so the same trials as CSV, Parquet or JSON, in m or cm, hash alike; the same upload with
+    another filter set is another dataset. `metadata` is accepted for the call's symmetry; its
+    meaningful parts are in `prepared` already, resolved, and its name does not change the meaning."""
+    meaning = {"format": CANONICAL_FORMAT, "dt": prepared.dt, "world": prepared.world}
+    # Only when used, so that the hashes of plain uploads stay what they were.
+    if prepared.resample != "none":
+        meaning["resample"] = prepared.resample
+    if prepared.filters:
+        meaning["filters"] = prepared.filters
+    meaning = json.dumps(meaning, sort_keys=True, separators=(",", ":"))
     h = hashlib.sha256(meaning.encode("utf-8"))
     h.update(b"\n")
     h.update(canonical_csv(prepared))
@@ -933,3 +1541,13 @@ def content_hash(prepared: PreparedDataset, metadata: DatasetMetadata | None = N
 def load_canonical(content: bytes) -> dict[str, np.ndarray]:
     """canonical_csv bytes back to columns (SI, lab frame), exactly: floats round-trip through repr."""
     return dict(read_table(content, "canonical.csv", "text/csv", max_rows=sys.maxsize))
+
+
+def subject_rows(columns: dict, subject: str | None) -> dict:
+    """The canonical columns of one subject's trials (a per-subject fit's options["subject"]), or all."""
+    if subject is None:
+        return columns
+    keep = columns["subject"] == subject if "subject" in columns else None
+    if keep is None or not keep.any():
+        raise ValueError(f"the dataset has no trials of subject {subject!r}")
+    return {k: v[keep] for k, v in columns.items()}

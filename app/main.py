@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
 from app import problems
-from app.api.routes import datasets, ensembles, fits, health
+from app.api.routes import admin, datasets, ensembles, fits, health, reports, ui
 from app.broker import enqueue, make_celery
+from app.cleanup import sweep_orphans
 from app.db import session_factory
 from app.jobs import reap
-from app.limits import BodySizeLimit
-from app.metrics import Metrics
+from app.limits import BodySizeLimit, RateLimit
+from app.metrics import Metrics, RequestMetrics
 from app.settings import Settings, get_settings
 from app.store import LocalStore
 
@@ -28,12 +30,14 @@ Authenticate with your lab's key in `X-API-Key`. Errors are RFC 9457 problem det
 
 
 class Reaper:
-    """Background thread: requeue jobs whose worker died, ring again for unclaimed ones."""
+    """Background thread: requeue jobs whose worker died, ring again for unclaimed ones, and now and
+    then remove artifact folders whose row never committed."""
 
     def __init__(self, app: FastAPI, interval: float):
         self.app, self.interval = app, interval
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="irc-reaper", daemon=True)
+        self.last_sweep = 0.0
 
     def _run(self):
         state = self.app.state
@@ -42,6 +46,10 @@ class Reaper:
                 with state.sessions() as session:
                     counts = reap(session, lambda kind, job_id: enqueue(state.celery, kind, job_id),
                                   state.settings.requeue_after_seconds)
+                    if time.monotonic() - self.last_sweep > state.settings.orphan_sweep_seconds:
+                        self.last_sweep = time.monotonic()
+                        counts["orphans_removed"] = len(sweep_orphans(session, state.store,
+                                                                      state.settings.orphan_age_seconds))
                 if any(counts.values()):
                     log.info("reaper: %s", counts)
             except Exception as e:  # database down: try again next round
@@ -75,8 +83,11 @@ def create_app(settings: Settings | None = None, run_reaper: bool = True, compan
     app.state.celery = make_celery(settings)
     app.state.metrics = Metrics(app.state.sessions)
     problems.install(app)
-    for router in (datasets.router, fits.router, ensembles.router, health.router):
+    for router in (datasets.router, fits.router, ensembles.router, admin.router, health.router):
         app.include_router(router)
-    app.middleware("http")(app.state.metrics.middleware())
+    app.include_router(reports.router)  # fit reports: HTML, JSON, figures, surfaces
+    app.include_router(ui.router)  # the results page at /ui (static files, not in the OpenAPI)
+    app.add_middleware(RequestMetrics, metrics=app.state.metrics)
     app.add_middleware(BodySizeLimit, upload_bytes=settings.max_upload_bytes, other_bytes=settings.max_request_bytes)
+    app.add_middleware(RateLimit, per_minute=settings.rate_limit_per_minute, burst=settings.rate_limit_burst)
     return app

@@ -48,13 +48,31 @@ class Metrics:
                                  buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10))
         self.registry.register(JobCollector(sessions))
 
-    def middleware(self):
-        async def record(request, call_next):
-            t0 = time.perf_counter()
-            response = await call_next(request)
-            route = request.scope.get("route")
+
+
+class RequestMetrics:
+    """ASGI middleware recording request latency by method, route template and status (a plain ASGI
+    wrapper: cheaper per request than a BaseHTTPMiddleware)."""
+
+    def __init__(self, app, metrics: Metrics):
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t0 = time.perf_counter()
+        status = 500
+
+        async def recording_send(message):
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, recording_send)
+        finally:
+            route = scope.get("route")
             # The route template, not the raw path: ids must not explode the label space.
-            self.latency.labels(request.method, getattr(route, "path", "unmatched"),
-                                str(response.status_code)).observe(time.perf_counter() - t0)
-            return response
-        return record
+            self.metrics.latency.labels(scope["method"], getattr(route, "path", "unmatched"),
+                                        str(status)).observe(time.perf_counter() - t0)

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import re
 from dataclasses import dataclass
+from typing import Callable
 
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from app.orm import AliasAudit, EnsembleAlias, EnsembleVersion
+from app.orm import AliasAudit, EnsembleAlias, EnsembleVersion, Job, utcnow
 from app.problems import Problem
 from app.store import LocalStore
 from models.bundle import BundleError, Ensemble, load_bundle, read_manifest, shipped_path
@@ -22,6 +24,11 @@ _REF = re.compile(r"^(?P<name>[a-z][a-z0-9-]{0,99})(?:@(?P<alias>[a-z][a-z0-9-]{
 
 def bundle_key(name: str, version: int) -> str:
     return f"ensembles/{name}/{version}"
+
+
+def checkpoint_key(name: str, version: int) -> str:
+    """Where the training of name:version keeps its checkpoint, so a redelivered job resumes."""
+    return f"ensembles/{name}/{version}.checkpoint"
 
 
 def register_shipped(session: Session, store: LocalStore) -> EnsembleVersion:
@@ -123,3 +130,112 @@ def check_compatible(row: EnsembleVersion, dataset_dt: float, world: dict) -> No
                           f"the dataset's world {key}={value:g} is outside what {ref} was trained for "
                           f"[{lo:g}, {hi:g}]: train an ensemble for that world", slug="ensemble-mismatch",
                           field=f"world.{key}")
+
+
+# -- write side: training reservations, registration, aliases ------------------------------------
+
+def reserve_version(session: Session, name: str, task: str, make_job: Callable[[int], Job],
+                    **fields) -> tuple[Job, EnsembleVersion]:
+    """Reserve the next version number of `name`: a row in status `training`, linked to the job
+    `make_job(version)` builds, both flushed in the session's transaction (the caller commits them
+    together). Two requests racing for one number: the loser's insert violates the unique
+    (name, version), and it retries with the next number."""
+    for _ in range(5):
+        version = next_version(session, name)
+        job = make_job(version)
+        session.add(job)
+        session.flush()
+        row = EnsembleVersion(name=name, version=version, task=task, status="training", job_id=job.id, **fields)
+        session.add(row)
+        try:
+            session.flush()
+            return job, row
+        except IntegrityError:
+            session.rollback()
+    raise Problem(409, "Version conflict", f"could not reserve a version number for {name!r}; retry",
+                  slug="version-conflict")
+
+
+def version_of_job(session: Session, job_id: str) -> EnsembleVersion | None:
+    return session.scalar(select(EnsembleVersion).where(EnsembleVersion.job_id == job_id))
+
+
+def register_trained(session: Session, job_id: str, lease_owner: str, **values) -> bool:
+    """Mark the version a training job reserved `ready`, only while that job is still running
+    under this lease owner: a worker that lost its lease registers nothing. Returns whether it did."""
+    held = (Job.id == job_id, Job.lease_owner == lease_owner, Job.status == "running")
+    session.execute(select(Job.id).where(*held).with_for_update())  # PostgreSQL: the reaper waits for us
+    rc = session.execute(update(EnsembleVersion)
+                         .where(EnsembleVersion.job_id == job_id, EnsembleVersion.status == "training",
+                                select(Job.id).where(*held).exists())
+                         .values(status="ready", **values)).rowcount
+    session.commit()
+    return rc == 1
+
+
+def settle_trainings(session: Session) -> int:
+    """Versions still `training` whose job ended without success become `failed`, with the reason
+    in their metrics. Covers every way a training ends badly: an error or a cancel in the worker,
+    a cancel while queued, the reaper giving up on a job whose workers kept dying."""
+    rows = session.execute(select(EnsembleVersion.id, EnsembleVersion.job_id, Job.status, Job.error)
+                           .join(Job, Job.id == EnsembleVersion.job_id)
+                           .where(EnsembleVersion.status == "training", Job.status.in_(("failed", "cancelled")))
+                           ).all()
+    for version_id, job_id, status, error in rows:
+        detail = (error or {}).get("detail") or ("the training job was cancelled" if status == "cancelled"
+                                                 else "the training job failed")
+        session.execute(update(EnsembleVersion).where(EnsembleVersion.id == version_id,
+                                                      EnsembleVersion.status == "training")
+                        .values(status="failed", metrics={"failure": {"reason": status, "detail": detail,
+                                                                      "job": job_id}}))
+    session.commit()
+    return len(rows)
+
+
+@dataclass(frozen=True)
+class AliasMoved:
+    name: str
+    alias: str
+    version: int
+    previous_version: int | None
+    forced: bool
+    moved: bool
+    actor: str | None
+    at: dt.datetime
+
+
+def move_alias(session: Session, name: str, alias: str, version: int, force: bool, actor: str) -> AliasMoved:
+    """Point name@alias at a ready version (creating the alias if new), with an audit row. A version
+    whose quality checks did not pass needs `force`; the audit records that it was forced."""
+    row = session.scalar(select(EnsembleVersion).where(EnsembleVersion.name == name,
+                                                       EnsembleVersion.version == version))
+    if row is None:
+        raise Problem(404, "Unknown ensemble", f"no ensemble version {name}:{version}", slug="unknown-ensemble")
+    if row.status != "ready":
+        raise Problem(409, "Ensemble not ready", f"{name}:{version} is {row.status}; an alias points only at a "
+                      "ready version", slug="ensemble-not-ready")
+    failed_quality = row.passed_quality is not True
+    if failed_quality and not force:
+        raise Problem(409, "Quality checks failed", f"{name}:{version} did not pass its quality checks; send "
+                      '"force": true to point the alias at it anyway', slug="quality-checks-failed",
+                      checks=(row.metrics or {}).get("checks"))
+    current = session.scalar(select(EnsembleAlias).where(EnsembleAlias.name == name, EnsembleAlias.alias == alias)
+                             .with_for_update())
+    previous = current.version if current is not None else None
+    now = utcnow()
+    if previous == version:  # nothing moves, so nothing to audit
+        session.rollback()
+        return AliasMoved(name, alias, version, previous, False, False, actor, current.updated_at)
+    if current is None:
+        session.add(EnsembleAlias(name=name, alias=alias, version=version, updated_at=now))
+    else:
+        current.version, current.updated_at = version, now
+    session.add(AliasAudit(name=name, alias=alias, from_version=previous, to_version=version,
+                           forced=failed_quality, actor=actor, at=now))
+    try:
+        session.commit()
+    except IntegrityError:  # another admin created the same alias at the same moment
+        session.rollback()
+        raise Problem(409, "Alias changed concurrently", f"{name}@{alias} was changed by another request; retry",
+                      slug="alias-conflict") from None
+    return AliasMoved(name, alias, version, previous, failed_quality, True, actor, now)

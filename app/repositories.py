@@ -5,6 +5,7 @@ from __future__ import annotations
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from app.deps import is_id
 from app.orm import Dataset, Job
 from app.problems import not_found
 
@@ -17,6 +18,8 @@ class Datasets:
         return select(Dataset).where(Dataset.lab_id == self.lab_id, Dataset.deleted_at.is_(None))
 
     def get(self, dataset_id: str) -> Dataset:
+        if not is_id(dataset_id):  # not one of our ids: unknown, before it reaches a query
+            raise not_found("dataset")
         row = self.session.scalar(self._live().where(Dataset.id == dataset_id))
         if row is None:
             raise not_found("dataset")
@@ -40,6 +43,8 @@ class Jobs:
         return select(Job).where(Job.lab_id == self.lab_id, Job.kind == self.kind, Job.deleted_at.is_(None))
 
     def get(self, job_id: str) -> Job:
+        if not is_id(job_id):
+            raise not_found(self.kind)
         row = self.session.scalar(self._live().where(Job.id == job_id))
         if row is None:
             raise not_found(self.kind)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -48,6 +48,7 @@ class FitOptionsIn(BaseModel):
     bootstrap: int = Field(0, ge=0, le=1000, description="parametric-bootstrap replicates (0: none, else ≥ 2)")
     seed: int = Field(0, ge=0, le=2**31 - 1)
     uncertainty: bool = True
+    report: bool = Field(True, description="build the fit report (plots, likelihood surface) after the fit")
 
     @model_validator(mode="after")
     def _bootstrap_size(self):
@@ -63,6 +64,9 @@ class FitCreate(BaseModel):
     dataset: str = Field(min_length=1, max_length=64)
     ensemble: str = Field("firefly@default", max_length=200, description="name@alias or name:version")
     options: FitOptionsIn = Field(default_factory=FitOptionsIn)
+    per_subject: bool = Field(False, description="one fit per subject of the dataset (its `subject` column), in "
+                              "one group: 202 with the fits and the group id; compare them at "
+                              "/v1/fits/compare?group=<id>")
 
 
 class EnsembleRef(BaseModel):
@@ -94,6 +98,47 @@ class JobList(Page):
     items: list[JobOut]
 
 
+class FitGroupOut(BaseModel):
+    """The answer to a per-subject fit request: one queued fit per subject, sharing a group id."""
+    group: str
+    dataset: str
+    subjects: list[str]
+    fits: list[JobOut]
+    links: dict[str, str]
+
+
+class ParameterEstimate(BaseModel):
+    subject: str | None
+    fit: str
+    estimate: float | None
+    interval_90: tuple[float | None, float | None] | None  # None: held fixed, or no interval
+
+
+class FitComparisonRow(BaseModel):
+    fit: str
+    subject: str | None
+    status: JobStatus
+    estimates: dict[str, float | None] | None  # θ̂ by name (None until the fit has succeeded)
+    intervals_90: dict[str, tuple[float | None, float | None]] | None
+    fixed: dict[str, float] | None
+    sigma_a: float | None
+    log_likelihood: float | None
+    n_trials: int | None
+    converged: bool | None
+    error: dict[str, Any] | None
+    links: dict[str, str]
+
+
+class FitComparisonOut(BaseModel):
+    """Fits side by side (a per-subject group, or the fits named): a row per fit, and the same
+    numbers by parameter for plotting subjects against each other."""
+    group: str | None
+    parameters: list[str]
+    units: dict[str, str]
+    rows: list[FitComparisonRow]
+    by_parameter: dict[str, list[ParameterEstimate]]
+
+
 class EnsembleVersionOut(BaseModel):
     name: str
     version: int
@@ -120,3 +165,96 @@ class EnsembleOut(BaseModel):
 class Health(BaseModel):
     status: str
     checks: dict[str, str] = Field(default_factory=dict)
+
+
+# -- admin: training and aliases ---------------------------------------------------------------
+
+EnsembleName = Annotated[str, Field(pattern=r"^[a-z][a-z0-9-]{0,99}$", description="lower-case, e.g. firefly")]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Hidden = Annotated[list[Annotated[int, Field(ge=8, le=1024)]], Field(min_length=1, max_length=4)]
+
+
+class TrainOverridesIn(BaseModel):
+    """Hyper-parameters of models.td3.TrainConfig an admin may set; everything else comes from the
+    preset. The discount is the task's; device and threads are the worker's."""
+    model_config = ConfigDict(extra="forbid")
+
+    n_envs: int | None = Field(None, ge=1, le=4096, description="vectorised environments")
+    total_updates: int | None = Field(None, ge=1, le=2_000_000)
+    updates_per_step: int | None = Field(None, ge=1, le=32)
+    batch_size: int | None = Field(None, ge=8, le=4096)
+    actor_lr: float | None = Field(None, gt=0, le=0.01)
+    critic_lr: float | None = Field(None, gt=0, le=0.01)
+    tau: float | None = Field(None, gt=0, le=1)
+    policy_delay: int | None = Field(None, ge=1, le=10)
+    replay_size: int | None = Field(None, ge=1_000, le=2_000_000)
+    actor_hidden: Hidden | None = None
+    critic_hidden: Hidden | None = None
+    explore_noise: float | None = Field(None, ge=0, le=1)
+    target_noise: float | None = Field(None, ge=0, le=1)
+    target_noise_clip: float | None = Field(None, ge=0, le=1)
+    guide_fraction_start: float | None = Field(None, ge=0, le=1)
+    guide_fraction_end: float | None = Field(None, ge=0, le=1)
+    guide_decay_updates: int | None = Field(None, ge=0, le=2_000_000)
+    guide_noise: float | None = Field(None, ge=0, le=1)
+    stop_explore_prob: float | None = Field(None, ge=0, le=1)
+    bc_updates: int | None = Field(None, ge=0, le=100_000)
+    critic_warmup_updates: int | None = Field(None, ge=0, le=2_000_000)
+    learning_starts: int | None = Field(None, ge=1, le=10_000)
+    eval_every: int | None = Field(None, ge=1, le=2_000_000)
+    eval_episodes: int | None = Field(None, ge=8, le=8192)
+    checkpoint_every: int | None = Field(None, ge=1, le=2_000_000)
+    max_minutes: float | None = Field(None, gt=0, le=48 * 60, description="stop early with the best actor so far")
+
+    def given(self) -> dict[str, Any]:
+        """The overrides actually set, hidden sizes as tuples (TrainConfig's type)."""
+        out = self.model_dump(exclude_none=True)
+        for key in ("actor_hidden", "critic_hidden"):
+            if key in out:
+                out[key] = tuple(out[key])
+        return out
+
+
+class WorldIn(BaseModel):
+    """World φ the ensemble is trained for (unset fields: the default rig)."""
+    model_config = ConfigDict(extra="forbid")
+
+    dt: float | None = Field(None, gt=0, le=1, description="s")
+    gain_v: float | None = Field(None, gt=0, le=100, description="m/s at full forward joystick")
+    gain_w: float | None = Field(None, gt=0, le=100, description="rad/s at full angular joystick")
+    proc_noise_v: float | None = Field(None, ge=0, le=10)
+    proc_noise_w: float | None = Field(None, ge=0, le=10)
+
+
+class TrainingCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"name": "firefly", "preset": "quick"},
+        {"name": "firefly", "preset": "default", "overrides": {"total_updates": 50000}, "seed": 3,
+         "prior": {"goal_radius": [0.4, 0.8]}, "parent_version": 1}]})
+
+    name: EnsembleName = "firefly"
+    preset: Literal["quick", "default"] = "default"
+    overrides: TrainOverridesIn = Field(default_factory=TrainOverridesIn)
+    prior: dict[str, tuple[Finite, Finite]] | None = Field(
+        None, description="θ component → [low, high]: replaces that component's prior box")
+    world: WorldIn | None = None
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    parent_version: int | None = Field(None, ge=1, le=2**31 - 1, description="fine-tune this version's actor (same name)")
+
+
+class AliasMove(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    version: int = Field(ge=1, le=2**31 - 1)
+    force: bool = Field(False, description="point the alias at a version that failed its quality checks")
+
+
+class AliasOut(BaseModel):
+    name: str
+    alias: str
+    version: int
+    previous_version: int | None
+    forced: bool
+    moved: bool  # false when the alias already pointed there (no audit row then)
+    actor: str | None
+    at: dt.datetime

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import re
 import secrets
 
 from sqlalchemy import select
@@ -16,6 +17,7 @@ from sqlalchemy.orm import Session
 from app.orm import ApiKey, Lab
 
 PREFIX = "irc"
+_KEY_ID = re.compile(r"[0-9a-f]{16}")  # secrets.token_hex(8)
 
 
 def _hash(secret: str) -> str:
@@ -37,8 +39,8 @@ def create_key(session: Session, lab_name: str, admin: bool = False) -> str:
 
 def authenticate(session: Session, presented: str) -> ApiKey | None:
     parts = presented.split("_", 2)
-    if len(parts) != 3 or parts[0] != PREFIX or len(parts[1]) != 16:
-        return None
+    if len(parts) != 3 or parts[0] != PREFIX or not _KEY_ID.fullmatch(parts[1]):
+        return None  # before any query: a key id is 16 hex digits (a NUL would upset PostgreSQL)
     row = session.scalar(select(ApiKey).where(ApiKey.key_id == parts[1], ApiKey.revoked_at.is_(None)))
     # Compare even when no row matched, so timing does not tell which key ids exist.
     expected = row.secret_sha256 if row is not None else "0" * 64

@@ -24,6 +24,8 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(64 * 2**20, gt=0)  # answered with 413 while streaming
     max_request_bytes: int = Field(1 * 2**20, gt=0)  # any other request body
     max_upload_rows: int = Field(2_000_000, gt=0)
+    rate_limit_per_minute: int = Field(600, gt=0)  # per API key (keyless: per client IP), per API process
+    rate_limit_burst: int = Field(100, gt=0)
     page_size: int = 50
     max_page_size: int = 200
 
@@ -33,10 +35,15 @@ class Settings(BaseSettings):
     max_attempts: int = Field(3, ge=1)
     reaper_interval_seconds: float = Field(15.0, gt=0)
     requeue_after_seconds: float = Field(120.0, gt=0)  # a queued job nobody claimed gets its doorbell rung again
+    orphan_sweep_seconds: float = Field(600.0, gt=0)  # how often the reaper looks for orphan artifacts
+    orphan_age_seconds: float = Field(3600.0, ge=0)  # older than any upload in flight
     fit_soft_time_limit_s: int = 6 * 3600
     train_soft_time_limit_s: int = 48 * 3600
     torch_threads: int = Field(1, ge=1)  # per worker process; the fit's batched ops are tuned for one
     worker_concurrency: int = Field(1, ge=1)
+    # Fits and trainings are batch work: run them at lower CPU priority so that an API sharing the
+    # machine (the embedded mode, or a small deployment) keeps answering quickly.
+    worker_nice: int = Field(10, ge=0, le=19)
     worker_max_memory_mb: int = Field(8192, gt=0)  # a child above this is replaced after its task
 
     @property

@@ -36,12 +36,13 @@ def agent_trials(ensemble, theta: torch.Tensor, n: int, seed: int, action_noise:
     return simulate_like(ensemble, shell, theta, action_noise, gen)
 
 
-def _pearson(x: torch.Tensor, y: torch.Tensor) -> float:
+def _pearson(x: torch.Tensor, y: torch.Tensor) -> float | None:
+    """None where undefined (fewer than 3 agents, or no spread): the report stays strict JSON."""
     if len(x) < 3:
-        return float("nan")
+        return None
     x, y = x - x.mean(), y - y.mean()
     den = (x.norm() * y.norm()).item()
-    return float((x * y).sum()) / den if den > 0 else float("nan")
+    return float((x * y).sum()) / den if den > 0 else None
 
 
 def run_condition(fitter, simulator, spec, agents: int, trials: int, options: FitOptions, seed: int,

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.bundle import BundleError, load_bundle, save_bundle
-from models.quality import quality_checks
+from models.bundle import BundleError, load_bundle
 from models.simulate import parse_world, simulate_dataset
 from models.task import default_spec
-from models.td3 import PRESETS, TrainProgress, config_to_dict, preset, train
+from models.td3 import PRESETS, TrainProgress, preset
+from models.training_run import run_training
 
 
 class CliError(Exception):
@@ -75,20 +75,20 @@ def cmd_train(args) -> int:
     checkpoint = out.with_name(out.name + ".checkpoint")
     callback, close = _progress_printer()
     t0 = time.monotonic()
+
+    def on_stage(stage: str, result) -> None:
+        if stage == "quality":
+            close()
+            print(f"trained {result.updates} updates, {result.env_steps} env steps in {result.wall_s:.0f} s; "
+                  f"running quality checks…", file=sys.stderr)
+
     try:
-        result = train(spec, cfg, checkpoint_dir=checkpoint, callback=callback)
+        run = run_training(spec, cfg, out, checkpoint, name=args.name, quick_quality=args.config == "quick",
+                           callback=callback, on_stage=on_stage)
     finally:
         close()
-    print(f"trained {result.updates} updates, {result.env_steps} env steps in {result.wall_s:.0f} s; "
-          f"running quality checks…", file=sys.stderr)
-    metrics = quality_checks(spec, result.actor.cpu(), seed=cfg.seed, quick=args.config == "quick")
-    metrics["training"] = {"wall_s": result.wall_s, "updates": result.updates, "env_steps": result.env_steps,
-                           "episodes": result.episodes, "history": result.history,
-                           "device": str(cfg.resolved_device()), "threads": torch.get_num_threads()}
-    manifest = save_bundle(out, spec, result.actor, name=args.name, training=config_to_dict(cfg),
-                           seed=cfg.seed, metrics=metrics)
-    print(_quality_summary(metrics), file=sys.stderr)
-    print(f"bundle written to {out} (sha256 {manifest['weights_sha256'][:12]}…) "
+    print(_quality_summary(run.metrics), file=sys.stderr)
+    print(f"bundle written to {out} (sha256 {run.manifest['weights_sha256'][:12]}…) "
           f"in {time.monotonic() - t0:.0f} s", file=sys.stderr)
     return 0
 

@@ -260,8 +260,14 @@ def load_checkpoint(path: Path, nets: dict[str, torch.nn.Module], opts: dict[str
 
 def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
           callback: Callable[[TrainProgress], None] | None = None,
-          should_stop: Callable[[], bool] | None = None) -> TrainResult:
-    """Train an actor/critic pair over the whole prior box. Resumes from checkpoint_dir if present."""
+          should_stop: Callable[[], bool] | None = None,
+          init_actor: dict[str, torch.Tensor] | None = None) -> TrainResult:
+    """Train an actor/critic pair over the whole prior box. Resumes from checkpoint_dir if present.
+
+    `init_actor` (a state dict of an Actor with cfg.actor_hidden) fine-tunes an existing actor: it
+    replaces the behaviour-cloning warm start, and the critic, which bundles do not keep, learns
+    from scratch during the critic warm-up before the actor moves. A checkpoint wins over it.
+    """
     device = cfg.resolved_device()
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
@@ -286,7 +292,10 @@ def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
         counters = resumed
         t_start -= counters["wall_s"]
     else:
-        _behaviour_clone(actor, spec, cfg, gen, device)
+        if init_actor is not None:
+            actor.load_state_dict(init_actor)
+        else:
+            _behaviour_clone(actor, spec, cfg, gen, device)
         actor_target.load_state_dict(actor.state_dict())
         critic_target.load_state_dict(critic.state_dict())
         best_actor.load_state_dict(actor.state_dict())

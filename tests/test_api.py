@@ -221,3 +221,16 @@ def test_openapi_has_clean_operation_ids(service):
     ids = {op["operationId"] for path in spec["paths"].values() for op in path.values()}
     assert {"create_dataset", "list_datasets", "get_dataset", "delete_dataset", "create_fit", "get_fit",
             "list_fits", "cancel_fit", "list_ensembles", "healthz", "readyz"} <= ids
+
+
+def test_fit_refuses_an_ensemble_not_trained_for_the_dataset_world(service, lab_key):
+    from models.bundle import load_bundle
+    from models.simulate import simulate_dataset
+    from tests.conftest import to_csv
+    slow_rig = simulate_dataset(load_bundle("default"), world={"gain_v": 1.0}, trials=6, seed=2).columns
+    ds = upload(service, lab_key, to_csv(slow_rig), metadata={"world": {"gain_v": 1.0}})
+    assert ds.status_code == 201, ds.text
+    assert ds.json()["world"]["gain_v"] == 1.0
+    body = assert_problem(service.post("/v1/fits", json={"dataset": ds.json()["id"]},
+                                       headers={"X-API-Key": lab_key}), 422, "ensemble-mismatch")
+    assert body["field"] == "world.gain_v" and "train an ensemble for that world" in body["detail"]

@@ -219,7 +219,10 @@ def test_summary_counts_excluded_trials(spec, base):
     prepared, _ = ingest(spec, to_csv(lab))
     s = prepared.summary
     n_base = len(np.unique(base["trial"]))
-    assert s["excluded"] == {"too_short": 1, "too_long": 1}
+    assert s["excluded"] == {"too_short": 1, "too_long": 1, "duration": 0, "min_target_distance": 0,
+                             "rewarded_only": 0, "conditions": 0, "last_fraction_of_session": 0}
+    assert list(s["excluded"]) == list(I.FILTER_ORDER)
+    assert s["filters"] == {} and s["resampling"] == {"method": "none"}
     assert s["n_trials_uploaded"] == n_base + 3 and s["n_trials"] == n_base + 1 == prepared.trials.n
     assert s["n_steps"] == len(base["t"]) + spec.max_steps + 1 == int(prepared.trials.mask.sum())
     assert s["n_rows_uploaded"] == len(lab["t"])

@@ -13,7 +13,7 @@ import pytest
 from tests.conftest import new_key
 from tests.test_api import upload
 
-FAST = {"particles": 8, "max_iterations": 3, "seed": 5}
+FAST = {"particles": 8, "max_iterations": 3, "seed": 5, "report": False}  # reports: tests/test_report.py
 
 
 def _env(settings) -> dict:

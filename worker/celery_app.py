@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 from celery.signals import worker_process_init
 
 from app.broker import make_celery
@@ -13,7 +15,8 @@ app.conf.update(include=["worker.tasks"])
 
 
 @worker_process_init.connect
-def _one_thread_count(**_):
+def _configure_pool_process(**_):
     # One torch thread count per worker process, chosen by settings (the fit is tuned for one).
     import torch
     torch.set_num_threads(settings.torch_threads)
+    os.nice(settings.worker_nice)

@@ -2,7 +2,7 @@
 
 A duplicate delivery (the row is already claimed or finished) exits at once; a task that lost its
 lease stops writing (every write is fenced by the lease owner); cancellation is checked between
-EM iterations.
+EM iterations (fits) and between vector steps (trainings).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import uuid
 from celery.exceptions import SoftTimeLimitExceeded
 
 from app import jobs as job_rows
-from app.broker import FIT_TASK
+from app.broker import FIT_TASK, TRAIN_TASK
 from app.db import session_factory
 from app.settings import get_settings
 from app.store import LocalStore
@@ -97,7 +97,8 @@ def run_job(job_id: str, body) -> str:
         error = {"title": "Time limit", "detail": "the job ran past its time limit"}
     except Exception as e:
         from models.inverse import FitCancelled
-        if isinstance(e, FitCancelled):
+        from models.training_run import TrainingCancelled
+        if isinstance(e, (FitCancelled, TrainingCancelled)):
             status, error = "cancelled", None
         else:
             log.error("job %s failed:\n%s", job_id, traceback.format_exc())
@@ -120,3 +121,12 @@ def job_cancelled():
 def fit_task(job_id: str) -> str:
     from worker.fit import run_fit
     return run_job(job_id, run_fit)
+
+
+@app.task(name=TRAIN_TASK, acks_late=True, reject_on_worker_lost=True,
+          soft_time_limit=settings.train_soft_time_limit_s, time_limit=settings.train_soft_time_limit_s + 120)
+def train_task(job_id: str) -> str:
+    from worker.train import after_training, run_train
+    outcome = run_job(job_id, run_train)
+    after_training(job_id)
+    return outcome

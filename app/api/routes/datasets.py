@@ -7,24 +7,40 @@ import json
 import re
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, Header, Query, Response, UploadFile
+from fastapi import APIRouter, File, Form, Response, UploadFile
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from sqlalchemy import update
 from sqlalchemy.exc import IntegrityError
 
 from app import jobs as job_rows
-from app.deps import CallerDep, SessionDep, SettingsDep, StoreDep
+from app.deps import CallerDep, IdempotencyKey, Limit, Offset, SessionDep, SettingsDep, StoreDep, is_id
 from app.idempotency import remember, replay
 from app.ingest import DatasetMetadata, IngestError, canonical_csv, content_hash, prepare, read_table
 from app.orm import Dataset, Job, new_id, utcnow
-from app.problems import Problem
+from app.problems import Problem, not_found
 from app.registry import default_spec_of_registry
 from app.repositories import Datasets, Jobs
 from app.schemas import DatasetList, DatasetOut
 
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
 PROBLEM = {"content": {"application/problem+json": {}}}
+# OpenAPI links: what a client (or a stateful fuzzer) can do next with a new dataset.
+LINKS = {"links": {
+    "GetDataset": {"operationId": "get_dataset", "parameters": {"dataset_id": "$response.body#/id"}},
+    "DeleteDataset": {"operationId": "delete_dataset", "parameters": {"dataset_id": "$response.body#/id"}},
+    "FitDataset": {"operationId": "create_fit", "requestBody": {"dataset": "$response.body#/id"}},
+    "ListFitsOfDataset": {"operationId": "list_fits", "parameters": {"dataset": "$response.body#/id"}},
+}}
+EXAMPLE_CSV = ("trial,t,x,y,heading,v,w,action_v,action_w,target_x,target_y\n"
+               "1,0.0,0,0,0,0,0,0.5,0,1.5,0.2\n1,0.1,0.1,0,0,1,0,0,0,1.5,0.2\n")
+
+METADATA_HELP = (
+    'JSON: {"name", "length_unit": "m"|"cm"|"mm", "angle_unit": "rad"|"deg", "time_unit": "s"|"ms", "dt", '
+    '"world", "columns": {"their_name": "our_name" or null to drop}, "resample": "none"|"hold"|"linear" '
+    '(to the ensemble\'s Δt), "position_tolerance" (m, with resampling; default 0.1), "filters": '
+    '{"duration_s": [min, max], "min_target_distance": m, "rewarded_only": true, "conditions": [...], '
+    '"last_fraction_of_session": f}}; world, filters and tolerances in SI units')
 
 
 def dataset_out(row: Dataset) -> DatasetOut:
@@ -44,27 +60,29 @@ def _label(filename: str | None) -> str | None:
 
 
 def _metadata(text: str | None) -> DatasetMetadata:
-    if text is None or not text.strip():
+    if text is None or text.strip() in ("", "null"):  # absent, empty or JSON null: nothing declared
         return DatasetMetadata()
     try:
         return DatasetMetadata.model_validate_json(text)
     except ValidationError as e:
         errors = [{"field": "metadata." + ".".join(str(p) for p in err["loc"]) if err["loc"] else "metadata",
-                   "message": err["msg"]} for err in e.errors()]
+                   "message": err["msg"].removeprefix("Value error, ")} for err in e.errors()]
         raise Problem(422, "Invalid metadata", "; ".join(f"{x['field']}: {x['message']}" for x in errors[:5]),
                       slug="invalid-metadata", errors=errors) from None
 
 
 @router.post("", status_code=201, response_model=DatasetOut, operation_id="create_dataset",
              summary="Upload trials (CSV, Parquet or JSON in the tidy format)",
-             responses={200: {"description": "the same content was uploaded before: that dataset",
-                              "model": DatasetOut}, 413: PROBLEM, 422: PROBLEM})
+             responses={201: LINKS, 200: {"description": "the same content was uploaded before: that dataset",
+                                          "model": DatasetOut, **LINKS}, 413: PROBLEM, 422: PROBLEM},
+             openapi_extra={"requestBody": {"content": {"multipart/form-data": {"encoding": {"file": {
+                 "contentType": "text/csv, application/vnd.apache.parquet, application/json"}}}}}})
 def create_dataset(response: Response, session: SessionDep, store: StoreDep, settings: SettingsDep,
                    caller: CallerDep,
-                   file: Annotated[UploadFile, File(description="the trials: CSV, Parquet or JSON")],
-                   metadata: Annotated[str | None, Form(description='JSON: {"name", "length_unit": "m"|"cm"|"mm", '
-                                                      '"angle_unit": "rad"|"deg", "time_unit": "s"|"ms", "dt", "world"}')] = None,
-                   idempotency_key: Annotated[str | None, Header()] = None):
+                   file: Annotated[UploadFile, File(description="the trials: CSV, Parquet or JSON",
+                                                    examples=[EXAMPLE_CSV])],
+                   metadata: Annotated[str | None, Form(description=METADATA_HELP)] = None,
+                   idempotency_key: IdempotencyKey = None):
     content = file.file.read()
     meta = _metadata(metadata)
     request_sha = hashlib.sha256(content + b"\0" + (metadata or "").encode()).hexdigest()
@@ -73,7 +91,8 @@ def create_dataset(response: Response, session: SessionDep, store: StoreDep, set
         return replayed
     spec = default_spec_of_registry(session)
     try:
-        columns = read_table(content, file.filename, file.content_type, max_rows=settings.max_upload_rows)
+        columns = read_table(content, file.filename, file.content_type, max_rows=settings.max_upload_rows,
+                             columns=meta.columns)
         prepared = prepare(columns, meta, spec)
     except IngestError as e:
         raise Problem(422, "Invalid dataset", str(e), slug=e.code, row=e.row, column=e.column,
@@ -120,20 +139,26 @@ def _existing(row: Dataset) -> JSONResponse:
 
 @router.get("", response_model=DatasetList, operation_id="list_datasets", summary="Your lab's datasets, newest first")
 def list_datasets(session: SessionDep, settings: SettingsDep, caller: CallerDep,
-                  limit: Annotated[int, Query(ge=1, le=200)] = 50, offset: Annotated[int, Query(ge=0)] = 0):
+                  limit: Limit = 50, offset: Offset = 0):
     rows, total = Datasets(session, caller.lab_id).page(limit, offset)
     return DatasetList(items=[dataset_out(r) for r in rows], total=total, limit=limit, offset=offset)
 
 
 @router.get("/{dataset_id}", response_model=DatasetOut, operation_id="get_dataset", responses={404: PROBLEM})
 def get_dataset(dataset_id: str, session: SessionDep, caller: CallerDep):
-    return dataset_out(Datasets(session, caller.lab_id).get(dataset_id))
+    return dataset_out(_dataset(session, caller, dataset_id))
+
+
+def _dataset(session, caller, dataset_id: str) -> Dataset:
+    if not is_id(dataset_id):
+        raise not_found("dataset")
+    return Datasets(session, caller.lab_id).get(dataset_id)
 
 
 @router.delete("/{dataset_id}", status_code=204, operation_id="delete_dataset", responses={404: PROBLEM},
                summary="Delete a dataset and its fits (queued fits are cancelled, running ones asked to stop)")
 def delete_dataset(dataset_id: str, session: SessionDep, caller: CallerDep):
-    row = Datasets(session, caller.lab_id).get(dataset_id)
+    row = _dataset(session, caller, dataset_id)
     now = utcnow()
     fits, _ = Jobs(session, caller.lab_id, "fit").page(10_000, 0, dataset=row.id)
     for job in fits:

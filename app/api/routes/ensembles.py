@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from typing import Annotated
+
+from fastapi import APIRouter, Path as FastAPIPath
 from sqlalchemy import func, select
 
 from app.deps import CallerDep, SessionDep
@@ -55,7 +57,8 @@ def list_versions(name: str, session: SessionDep, caller: CallerDep):
 
 @router.get("/{name}/versions/{version}", response_model=EnsembleVersionOut, operation_id="get_ensemble_version",
             responses={404: PROBLEM}, summary="One version with its manifest and quality metrics")
-def get_version(name: str, version: int, session: SessionDep, caller: CallerDep):
+def get_version(name: str, version: Annotated[int, FastAPIPath(ge=1, le=2**31 - 1)], session: SessionDep,
+                caller: CallerDep):
     row = session.scalar(select(EnsembleVersion).where(EnsembleVersion.name == name,
                                                        EnsembleVersion.version == version))
     if row is None:

@@ -1,0 +1,142 @@
+"""One training run, shared by `irc train` and the service's training worker:
+train (resuming from a checkpoint) → quality checks → bundle.
+
+Also the θ-prior / world construction of a training request, so that the service validates a
+request with exactly the rules the run applies.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import torch
+
+from models.bundle import Ensemble, actor_hidden, save_bundle
+from models.features import feature_dim
+from models.quality import quality_checks
+from models.simulate import parse_world
+from models.task import TaskSpec, World, default_spec
+from models.td3 import TrainConfig, TrainProgress, TrainResult, config_to_dict, train
+
+
+class TrainingCancelled(Exception):
+    """should_stop() said stop: no quality checks, no bundle."""
+
+
+class SpecError(ValueError):
+    """A training request's world or prior that cannot define a task; `field` names the culprit."""
+
+    def __init__(self, message: str, field: str):
+        super().__init__(message)
+        self.field = field
+
+
+@dataclass
+class TrainingRun:
+    manifest: dict
+    result: TrainResult
+    resumed_from: int | None  # updates of the checkpoint the run started from (None: from scratch)
+
+    @property
+    def metrics(self) -> dict:
+        return self.manifest["metrics"]
+
+
+def build_spec(world: Mapping[str, float] | None = None,
+               prior: Mapping[str, Sequence[float]] | None = None) -> TaskSpec:
+    """The default task for a world φ (gain priors scale with the world's gains), with some θ prior
+    boxes replaced. A component whose default box excludes 0 (gains, noises, goal radius) must stay
+    positive, the others (costs) non-negative."""
+    try:
+        w = parse_world(World(), world)
+    except ValueError as e:
+        raise SpecError(str(e), "world") from None
+    spec = default_spec(w)
+    if not prior:
+        return spec
+    defaults = {c.name: c for c in spec.theta}
+    for name, box in prior.items():
+        field = f"prior.{name}"
+        if name not in defaults:
+            raise SpecError(f"unknown θ component {name!r}; known: {', '.join(defaults)}", field)
+        if len(box) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in box):
+            raise SpecError(f"{name}: the prior box is two finite numbers [low, high]", field)
+        low, high = float(box[0]), float(box[1])
+        positive = defaults[name].log or defaults[name].low > 0
+        if not low < high:
+            raise SpecError(f"{name}: the prior box needs low < high, got [{low:g}, {high:g}]", field)
+        if low < 0 or (positive and low <= 0):
+            raise SpecError(f"{name}: the prior box must be {'positive' if positive else 'non-negative'}, "
+                            f"got [{low:g}, {high:g}]", field)
+    theta = tuple(dataclasses.replace(c, low=float(prior[c.name][0]), high=float(prior[c.name][1]))
+                  if c.name in prior else c for c in spec.theta)
+    return dataclasses.replace(spec, theta=theta)
+
+
+def resume_point(checkpoint_dir: Path | None) -> int | None:
+    """Updates of the checkpoint a run in checkpoint_dir would resume from (None: none there)."""
+    meta = Path(checkpoint_dir) / "checkpoint.json" if checkpoint_dir is not None else None
+    if meta is None or not meta.is_file():
+        return None
+    try:
+        return int(json.loads(meta.read_text())["updates"])
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
+def check_parent(parent: Ensemble, spec: TaskSpec, cfg: TrainConfig) -> None:
+    """A parent can seed the new actor only if the networks have the same shape."""
+    if feature_dim(parent.spec) != feature_dim(spec):
+        raise ValueError(f"the parent ensemble's feature layout ({feature_dim(parent.spec)} inputs) differs from "
+                         f"this task's ({feature_dim(spec)})")
+    hidden = actor_hidden(parent.actor)
+    if tuple(cfg.actor_hidden) != hidden:
+        raise ValueError(f"actor_hidden {list(cfg.actor_hidden)} differs from the parent's {list(hidden)}; "
+                         f"fine-tuning keeps the parent's architecture")
+
+
+def run_training(spec: TaskSpec, cfg: TrainConfig, out_dir: Path, checkpoint_dir: Path | None = None, *,
+                 name: str = "firefly", quick_quality: bool = False,
+                 callback: Callable[[TrainProgress], None] | None = None,
+                 should_stop: Callable[[], bool] | None = None,
+                 on_stage: Callable[[str, TrainResult], None] | None = None,
+                 parent: Ensemble | None = None, lineage: dict | None = None) -> TrainingRun:
+    """Train (resuming from checkpoint_dir when it holds a checkpoint), run the quality checks and
+    write the bundle to out_dir. `parent` fine-tunes its actor (bundles keep no critic, so the
+    critic starts fresh); `lineage` is recorded in the manifest. `on_stage("quality" | "saving",
+    result)` tells the caller where the run is after training. Raises TrainingCancelled when
+    should_stop() stopped the training."""
+    if parent is not None:
+        check_parent(parent, spec, cfg)
+    resumed_from = resume_point(checkpoint_dir)
+    stopped = False
+
+    def stop() -> bool:
+        nonlocal stopped
+        stopped = stopped or (should_stop is not None and should_stop())
+        return stopped
+
+    init_actor = {k: v.detach().clone() for k, v in parent.actor.state_dict().items()} if parent else None
+    result = train(spec, cfg, checkpoint_dir=checkpoint_dir, callback=callback, should_stop=stop,
+                   init_actor=init_actor)
+    if stopped:
+        raise TrainingCancelled(f"training cancelled after {result.updates} updates")
+    if on_stage is not None:
+        on_stage("quality", result)
+    metrics = quality_checks(spec, result.actor.cpu(), seed=cfg.seed, quick=quick_quality)
+    metrics["training"] = {"wall_s": result.wall_s, "updates": result.updates, "env_steps": result.env_steps,
+                           "episodes": result.episodes, "history": result.history,
+                           "device": str(cfg.resolved_device()), "threads": torch.get_num_threads(),
+                           "resumed_from_updates": resumed_from}
+    if on_stage is not None:
+        on_stage("saving", result)
+    extra = {"lineage": {**(lineage or {}), "warm_start": "actor" if parent is not None else None}} \
+        if parent is not None or lineage else None
+    manifest = save_bundle(Path(out_dir), spec, result.actor, name=name, training=config_to_dict(cfg),
+                           seed=cfg.seed, metrics=metrics, extra=extra)
+    return TrainingRun(manifest, result, resumed_from)
