@@ -36,7 +36,7 @@ services:
       postgres: {condition: service_healthy}
   api:
     <<: *irc
-    command: ["irc", "serve", "--no-worker", "--host", "0.0.0.0"]
+    command: ["irc", "serve", "--no-worker", "--workers", "2", "--host", "0.0.0.0"]
     ports: ["8000:8000"]
     healthcheck: {test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz')"], interval: 5s, retries: 12}
   worker:

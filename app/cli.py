@@ -134,6 +134,11 @@ def cmd_serve(args) -> int:
 
     from app.main import create_app
     from app.settings import get_settings
+    if args.workers > 1 and not args.no_worker:
+        raise science_cli.CliError("--workers > 1 runs API processes only: add --no-worker and run "
+                                   "`irc worker` for the jobs")
+    if args.workers < 1:
+        raise science_cli.CliError("--workers must be at least 1")
     settings = get_settings()
     setup_database(settings)
     companions = () if args.no_worker else (WorkerSupervisor(settings),)
@@ -146,6 +151,11 @@ def cmd_serve(args) -> int:
           f"  next      create a key: .venv/bin/irc keys create --lab mylab\n"
           f"            then upload trials: curl -H 'X-API-Key: KEY' -F file=@trials.csv http://{host}:{port}/v1/datasets",
           file=sys.stderr, flush=True)
+    if args.workers > 1:
+        # Several API processes: a slow request (an upload being validated) no longer stalls the others.
+        uvicorn.run("app.main:create_app", factory=True, host=host, port=port, log_level="info",
+                    workers=args.workers)
+        return 0
     uvicorn.run(create_app(settings, companions=companions), host=host, port=port, log_level="info")
     return 0
 
@@ -155,6 +165,7 @@ def extend(sub) -> None:
     p.add_argument("--host", default=None)
     p.add_argument("--port", type=int, default=None)
     p.add_argument("--no-worker", action="store_true", help="API only (workers run elsewhere)")
+    p.add_argument("--workers", type=int, default=1, help="API processes (with --no-worker)")
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("worker", help="run a Celery worker for the fit and train queues")

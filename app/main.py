@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -63,6 +64,9 @@ def create_app(settings: Settings | None = None, run_reaper: bool = True, compan
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        # Everything loaded so far (torch, numpy, the routes) lives as long as the process: keep it out of
+        # the garbage collector's full sweeps, which otherwise stall requests for tens of milliseconds.
+        gc.freeze()
         reaper = Reaper(app, settings.reaper_interval_seconds) if run_reaper else None
         if reaper:
             reaper.thread.start()

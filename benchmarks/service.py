@@ -73,7 +73,7 @@ def _quantiles(xs: list[float]) -> dict:
 class Stack:
     """API + two workers on a fresh PostgreSQL database and a Redis database."""
 
-    def __init__(self, home: Path):
+    def __init__(self, home: Path, api_processes: int):
         self.db = f"irc_bench_{uuid.uuid4().hex[:8]}"
         self.admin = create_engine(POSTGRES, isolation_level="AUTOCOMMIT")
         with self.admin.connect() as c:
@@ -89,7 +89,8 @@ class Stack:
                              capture_output=True, text=True)
         self.key = out.stdout.strip().splitlines()[-1]
         self.log = open(home / "stack.log", "wb")
-        self.procs = [subprocess.Popen([IRC, "serve", "--no-worker"], env=self.env, stdout=self.log,
+        self.procs = [subprocess.Popen([IRC, "serve", "--no-worker", "--workers", str(api_processes)], env=self.env,
+                                       stdout=self.log,
                                        stderr=subprocess.STDOUT, start_new_session=True)]
         for k in range(2):
             self.procs.append(subprocess.Popen([IRC, "worker", "--concurrency", "1"], env=self.env, stdout=self.log,
@@ -147,10 +148,10 @@ async def _load(stack: Stack, clients: int, seconds: float, interval: float, dat
             return r
 
         async def poller(i: int):
-            endpoints = [("GET /v1/fits/{id}", lambda: f"/v1/fits/{long_fits[i % len(long_fits)]}"),
-                         ("GET /v1/fits", lambda: "/v1/fits?limit=20"),
-                         ("GET /v1/datasets", lambda: "/v1/datasets?limit=20"),
-                         ("GET /v1/datasets/{id}", lambda: f"/v1/datasets/{dataset_id}")]
+            endpoints = [("GET /v1/fits/{id}", lambda: f"/v1/fits/{long_fits[i % len(long_fits)]}")] if long_fits else []
+            endpoints += [("GET /v1/fits", lambda: "/v1/fits?limit=20"),
+                          ("GET /v1/datasets", lambda: "/v1/datasets?limit=20"),
+                          ("GET /v1/datasets/{id}", lambda: f"/v1/datasets/{dataset_id}")]
             k = i
             while time.monotonic() < stop:
                 name, url = endpoints[k % len(endpoints)]
@@ -183,14 +184,16 @@ def main(argv=None) -> int:
     parser.add_argument("--clients", type=int, default=None)
     parser.add_argument("--seconds", type=float, default=None)
     parser.add_argument("--interval", type=float, default=0.5, help="think time per client between requests (s)")
+    parser.add_argument("--api-processes", type=int, default=2, help="uvicorn worker processes of the API")
+    parser.add_argument("--long-fits", type=int, default=2, help="fits kept running during the load (0: a control)")
     args = parser.parse_args(argv)
     clients = args.clients or (10 if args.quick else 50)
     seconds = args.seconds or (8.0 if args.quick else 30.0)
     small, big = _datasets(3 if args.quick else 6)
     home = Path(tempfile.mkdtemp(prefix="irc-bench-"))
-    stack = Stack(home)
+    stack = Stack(home, args.api_processes)
     report: dict = {"benchmark": "service", "quick": args.quick, "clients": clients, "seconds": seconds,
-                    "interval_s": args.interval,
+                    "interval_s": args.interval, "api_processes": args.api_processes, "long_fits": args.long_fits,
                     "workers": 2, "database": "postgresql", "broker": "redis"}
     try:
         headers = {"X-API-Key": stack.key}
@@ -202,7 +205,8 @@ def main(argv=None) -> int:
             report["upload_500_trials_bytes"] = len(big)
             dataset_id = r.json()["id"]
             long_fits = [client.post("/v1/fits", json={"dataset": dataset_id, "options": {
-                "max_iterations": 500, "seed": s, "uncertainty": False}}).json()["id"] for s in range(2)]
+                "max_iterations": 500, "seed": s, "uncertainty": False, "report": False}}).json()["id"]
+                for s in range(args.long_fits)]
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline and not all(
                     client.get(f"/v1/fits/{f}").json()["status"] == "running" for f in long_fits):

@@ -85,3 +85,10 @@ def test_embedded_service_restarts_a_killed_worker_and_finishes_the_fit(tmp_path
     # No worker is left behind after the server stops.
     time.sleep(1)
     assert not any(_alive(pid) for pid in _worker_pids(log))
+
+
+def test_serve_refuses_several_api_processes_with_the_embedded_worker(tmp_path):
+    run = subprocess.run([IRC, "serve", "--workers", "2"], capture_output=True, text=True, timeout=60, cwd=tmp_path,
+                         env={**os.environ, "IRC_HOME": str(tmp_path / "var")})
+    assert run.returncode == 2 and "--no-worker" in run.stderr and len(run.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "var").exists()  # refused before touching anything

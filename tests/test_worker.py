@@ -90,6 +90,9 @@ def _fit_once(service, settings, worker, tmp_path, simulated_csv):
     assert job["progress"]["stage"] == "em" and job["progress"]["iteration"] == 3
     assert job["attempts"] == 1
     assert (settings.resolved_artifact_dir / "fits" / job["id"] / "result.json").is_file()
+    # Lists carry the result without what grows with iterations and trials.
+    item = next(i for i in service.get("/v1/fits", headers={"X-API-Key": key}).json()["items"] if i["id"] == job["id"])
+    assert "trace" not in item["result"] and item["result"]["estimates"] == result["estimates"]
     return job
 
 

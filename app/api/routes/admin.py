@@ -16,10 +16,10 @@ from sqlalchemy import select
 
 from app import jobs as job_rows
 from app.api.routes.fits import PROBLEM, job_out, submit
-from app.deps import AdminDep, Limit, Offset, SessionDep, SettingsDep, is_id
+from app.deps import AdminDep, Limit, Offset, SessionDep, SettingsDep
 from app.idempotency import replay
 from app.orm import EnsembleVersion, Job, new_id
-from app.problems import Problem, not_found
+from app.problems import Problem
 from app.registry import move_alias, reserve_version, settle_trainings
 from app.repositories import Jobs
 from app.schemas import AliasMove, AliasOut, JobList, JobOut, JobStatus, TrainingCreate
@@ -58,8 +58,6 @@ def _training_config(body: TrainingCreate, parent: EnsembleVersion | None) -> di
 
 
 def _training(session, admin, training_id: str) -> Job:
-    if not is_id(training_id):  # not one of our ids: unknown, before it reaches a query
-        raise not_found("train")
     return Jobs(session, admin.lab_id, "train").get(training_id)
 
 
@@ -103,7 +101,7 @@ def list_trainings(session: SessionDep, admin: AdminDep, status: JobStatus | Non
                    limit: Limit = 50, offset: Offset = 0):
     settle_trainings(session)
     rows, total = Jobs(session, admin.lab_id, "train").page(limit, offset, status=status)
-    return JobList(items=[job_out(r) for r in rows], total=total, limit=limit, offset=offset)
+    return JobList(items=[job_out(r, listing=True) for r in rows], total=total, limit=limit, offset=offset)
 
 
 @router.get("/trainings/{training_id}", response_model=JobOut, operation_id="get_training",

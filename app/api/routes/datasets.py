@@ -14,11 +14,11 @@ from sqlalchemy import update
 from sqlalchemy.exc import IntegrityError
 
 from app import jobs as job_rows
-from app.deps import CallerDep, IdempotencyKey, Limit, Offset, SessionDep, SettingsDep, StoreDep, is_id
+from app.deps import CallerDep, IdempotencyKey, Limit, Offset, SessionDep, SettingsDep, StoreDep
 from app.idempotency import remember, replay
 from app.ingest import DatasetMetadata, IngestError, canonical_csv, content_hash, prepare, read_table
 from app.orm import Dataset, Job, new_id, utcnow
-from app.problems import Problem, not_found
+from app.problems import Problem
 from app.registry import default_spec_of_registry
 from app.repositories import Datasets, Jobs
 from app.schemas import DatasetList, DatasetOut
@@ -150,8 +150,6 @@ def get_dataset(dataset_id: str, session: SessionDep, caller: CallerDep):
 
 
 def _dataset(session, caller, dataset_id: str) -> Dataset:
-    if not is_id(dataset_id):
-        raise not_found("dataset")
     return Datasets(session, caller.lab_id).get(dataset_id)
 
 

@@ -32,7 +32,14 @@ MAX_SUBJECTS = 100  # fits one per-subject request may queue
 MAX_COMPARED = 100  # fits one comparison may name
 
 
-def job_out(job: Job) -> JobOut:
+# Left out of list items (GET one fit has them): they grow with iterations and trials.
+LIST_OMITS = ("trace", "per_trial_log_likelihood", "correlation")
+
+
+def job_out(job: Job, listing: bool = False) -> JobOut:
+    result = job.result
+    if listing and result is not None:
+        result = {k: v for k, v in result.items() if k not in LIST_OMITS}
     base = f"/v1/{'fits' if job.kind == 'fit' else 'admin/trainings'}/{job.id}"
     links = {"self": base, "cancel": base + "/cancel"}
     if job.dataset_id:
@@ -41,7 +48,7 @@ def job_out(job: Job) -> JobOut:
                   ensemble=EnsembleRef(ref=job.ensemble_ref, name=job.ensemble_name, version=job.ensemble_version,
                                        sha256=job.ensemble_sha256),
                   options=job.options, attempts=job.attempts, cancel_requested=job.cancel_requested,
-                  progress=job.progress, result=job.result, error=job.error, created_at=job.created_at,
+                  progress=job.progress, result=result, error=job.error, created_at=job.created_at,
                   started_at=job.started_at, finished_at=job.finished_at, links=links)
 
 
@@ -88,8 +95,6 @@ def create_fit(body: FitCreate, request: Request, response: Response, session: S
     if replayed is not None:
         return replayed
     try:
-        if not is_id(body.dataset):
-            raise not_found("dataset")
         dataset = Datasets(session, caller.lab_id).get(body.dataset)
     except Problem:
         raise Problem(422, "Unknown dataset", f"no dataset {body.dataset!r} in your lab", slug="unknown-dataset",
@@ -147,13 +152,15 @@ def submit_group(request: Request, session, jobs: list[Job], group: str, dataset
     return out
 
 
-@router.get("", response_model=JobList, operation_id="list_fits", summary="Your lab's fits, newest first")
+@router.get("", response_model=JobList, operation_id="list_fits", summary="Your lab's fits, newest first",
+            description="Items carry their result without the trace, per-trial log-likelihoods and "
+                        "correlation matrix; GET /v1/fits/{id} has everything.")
 def list_fits(session: SessionDep, caller: CallerDep, dataset: str | None = None, status: JobStatus | None = None,
               limit: Limit = 50, offset: Offset = 0):
     if dataset is not None and not is_id(dataset):
         return JobList(items=[], total=0, limit=limit, offset=offset)  # no dataset has that id
     rows, total = Jobs(session, caller.lab_id, "fit").page(limit, offset, dataset=dataset, status=status)
-    return JobList(items=[job_out(r) for r in rows], total=total, limit=limit, offset=offset)
+    return JobList(items=[job_out(r, listing=True) for r in rows], total=total, limit=limit, offset=offset)
 
 
 @router.get("/compare", response_model=FitComparisonOut, operation_id="compare_fits",
@@ -214,8 +221,6 @@ def get_fit(fit_id: str, session: SessionDep, caller: CallerDep):
 
 
 def _fit(session, caller, fit_id: str) -> Job:
-    if not is_id(fit_id):
-        raise not_found("fit")
     return Jobs(session, caller.lab_id, "fit").get(fit_id)
 
 
