@@ -123,10 +123,11 @@ class WorkerSupervisor:
         self._stop.set()
         if self.proc is not None and self.proc.poll() is None:
             try:
-                os.killpg(self.proc.pid, signal.SIGTERM)
+                os.killpg(self.proc.pid, signal.SIGTERM)  # warm shutdown: the running task's lease lapses
                 self.proc.wait(timeout=10)
             except (ProcessLookupError, subprocess.TimeoutExpired):
                 self._kill_group()
+                self.proc.wait(timeout=10)  # reaped here, not left to whoever adopts it
 
 
 def cmd_serve(args) -> int:

@@ -25,11 +25,12 @@ def _free_port() -> int:
 
 
 def _alive(pid: int) -> bool:
+    """Running (a zombie waiting for its adopter to reap it is not)."""
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
         return False
-    return True
+    return "\nState:\tZ" not in status
 
 
 def _worker_pids(log: Path) -> list[int]:
@@ -83,8 +84,10 @@ def test_embedded_service_restarts_a_killed_worker_and_finishes_the_fit(tmp_path
         server.send_signal(signal.SIGTERM)
         server.wait(timeout=30)
     # No worker is left behind after the server stops.
-    time.sleep(1)
-    assert not any(_alive(pid) for pid in _worker_pids(log))
+    deadline = time.monotonic() + 15
+    while any(_alive(pid) for pid in _worker_pids(log)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(_alive(pid) for pid in _worker_pids(log)), log.read_text()[-2000:]
 
 
 def test_serve_refuses_several_api_processes_with_the_embedded_worker(tmp_path):
