@@ -93,6 +93,14 @@ def service(settings):
         yield client
 
 
+def free_port() -> int:
+    """A TCP port on loopback that nothing listens on now (for servers the tests start)."""
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def new_key(settings, lab: str, admin: bool = False) -> str:
     from app.db import session_factory
     from app.security import create_key

@@ -18,9 +18,9 @@ import httpx
 import pytest
 from sqlalchemy import func, select
 
-from tests.conftest import REQUIRE_SERVICES, new_key
+from tests.conftest import REQUIRE_SERVICES, free_port, new_key
 from tests.test_api import assert_problem, upload
-from tests.test_serve import IRC, _free_port, _until
+from tests.test_serve import IRC, _until
 from tests.test_worker import FAST, Worker, wait_for
 
 PG_BIN = Path("/usr/lib/postgresql/15/bin")
@@ -84,7 +84,7 @@ class PrivatePostgres:
 
 @pytest.fixture
 def private_postgres(tmp_path):
-    pg = PrivatePostgres(Path(f"/tmp/irc-pg-{os.getpid()}-{_free_port()}"), _free_port())
+    pg = PrivatePostgres(Path(f"/tmp/irc-pg-{os.getpid()}-{free_port()}"), free_port())
     pg.start()
     yield pg
     try:
@@ -96,7 +96,7 @@ def private_postgres(tmp_path):
 
 @pytest.fixture
 def private_redis():
-    r = PrivateRedis(_free_port())
+    r = PrivateRedis(free_port())
     r.start()
     yield r
     if r.proc.poll() is None:
@@ -203,7 +203,7 @@ def test_api_killed_mid_upload_leaves_nothing_half_written(tmp_path, settings, s
     from app.orm import Dataset
     from app.store import LocalStore
     from app.cleanup import sweep_orphans
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "IRC_HOME": str(settings.home), "IRC_DATABASE_URL": settings.resolved_database_url,
            "IRC_PORT": str(port), "OMP_NUM_THREADS": "1"}
     log = tmp_path / "api.log"

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -21,6 +20,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import free_port
+
 BIN = Path(sys.executable).parent
 HOOKS = Path(__file__).with_name("schemathesis_hooks.py")
 EXAMPLES = int(os.environ.get("IRC_FUZZ_EXAMPLES", "25"))
@@ -28,18 +29,12 @@ SEED = int(os.environ.get("IRC_FUZZ_SEED", "1"))
 CHECKS = "not_a_server_error,response_schema_conformance,status_code_conformance,content_type_conformance"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def live_server(tmp_path):
     """(base URL, lab key, server log) of a real server, stopped afterwards."""
     if not (BIN / "schemathesis").exists():
         pytest.skip("schemathesis is not installed (pip install -e '.[dev]')")
-    port = _free_port()
+    port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("IRC_")}
     env.update(IRC_HOME=str(tmp_path / "home"), IRC_PORT=str(port), OMP_NUM_THREADS="1",
                # The fuzzer is one client sending as fast as it can: not what the rate limit is for.

@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -15,13 +14,9 @@ from pathlib import Path
 
 import httpx
 
+from tests.conftest import free_port
+
 IRC = str(Path(sys.executable).parent / "irc")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _alive(pid: int) -> bool:
@@ -48,7 +43,7 @@ def _until(predicate, timeout: float, what: str, log: Path):
 
 
 def test_embedded_service_restarts_a_killed_worker_and_finishes_the_fit(tmp_path, simulated_csv):
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "IRC_HOME": str(tmp_path / "var"), "IRC_PORT": str(port), "IRC_LEASE_SECONDS": "4",
            "IRC_HEARTBEAT_SECONDS": "1", "IRC_REAPER_INTERVAL_SECONDS": "0.5", "OMP_NUM_THREADS": "1"}
     env.pop("IRC_DATABASE_URL", None), env.pop("IRC_BROKER_URL", None)

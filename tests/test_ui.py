@@ -17,7 +17,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -27,7 +26,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.conftest import REQUIRE_SERVICES
+from tests.conftest import REQUIRE_SERVICES, free_port
 
 IRC = str(Path(sys.executable).parent / "irc")
 SHOTS = (Path(__file__).with_name("screenshots") if os.environ.get("IRC_UPDATE_SCREENSHOTS") == "1"
@@ -94,16 +93,10 @@ def _chromium():
     return browser, driver
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def served(tmp_path):
     """A real `irc serve` (API + worker) on a free port, and a lab key for it."""
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "IRC_HOME": str(tmp_path / "var"), "IRC_PORT": str(port), "IRC_TORCH_THREADS": "1",
            "OMP_NUM_THREADS": "1", "IRC_REAPER_INTERVAL_SECONDS": "0.5"}
     env.pop("IRC_DATABASE_URL", None), env.pop("IRC_BROKER_URL", None)
