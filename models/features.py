@@ -26,7 +26,7 @@ import math
 
 import torch
 
-from models.belief import PX, PY, H, V, W, Belief
+from models.belief import PX, PY, H, V, W, Belief, PoseBelief
 from models.task import TaskSpec
 
 BELIEF_FEATURES = 14
@@ -48,22 +48,42 @@ def target_geometry(belief: Belief) -> tuple[torch.Tensor, torch.Tensor]:
     return distance, bearing
 
 
-def belief_features(belief: Belief, steps: torch.Tensor, theta: torch.Tensor, spec: TaskSpec) -> torch.Tensor:
+def _covariance_entries(belief: Belief | PoseBelief):
+    """(xx, yy, xy, xh, yh, hh, vv, ww) of the belief covariance, from either representation."""
+    if isinstance(belief, PoseBelief):
+        xx, xy, xh, yy, yh, hh = belief.pose.unbind(-1)
+        vv, ww = belief.vel.unbind(-1)
+        return xx, yy, xy, xh, yh, hh, vv, ww
+    P = belief.cov
+    return (P[..., PX, PX], P[..., PY, PY], P[..., PX, PY], P[..., PX, H], P[..., PY, H], P[..., H, H],
+            P[..., V, V], P[..., W, W])
+
+
+def belief_features(belief: Belief | PoseBelief, steps: torch.Tensor, theta: torch.Tensor,
+                    spec: TaskSpec) -> torch.Tensor:
     """(..., feature_dim) normalised features; steps (...) is the elapsed step count."""
+    return torch.cat((belief_part(belief, steps, spec), spec.theta_to_unit(theta)), -1)
+
+
+def belief_part(belief: Belief | PoseBelief, steps: torch.Tensor | int, spec: TaskSpec) -> torch.Tensor:
+    """The first BELIEF_FEATURES entries (..., 14); steps (...) or one count for the whole batch."""
     lo, hi = spec.feature_log_var_range
     max_gain_v = spec.theta[spec.index("gain_v")].high
     max_gain_w = spec.theta[spec.index("gain_w")].high
     distance, bearing = target_geometry(belief)
-    P, h = belief.cov, belief.mean[..., H]
+    h = belief.mean[..., H]
     c, s = torch.cos(h), torch.sin(h)
-    pxx, pyy, pxy = P[..., PX, PX], P[..., PY, PY], P[..., PX, PY]
+    pxx, pyy, pxy, pxh, pyh, phh, pvv, pww = _covariance_entries(belief)
     # Position covariance in the heading frame (forward f, lateral l).
     pff = c * c * pxx + 2 * c * s * pxy + s * s * pyy
     pll = s * s * pxx - 2 * c * s * pxy + c * c * pyy
     pfl = (c * c - s * s) * pxy + c * s * (pyy - pxx)
-    plh = -s * P[..., PX, H] + c * P[..., PY, H]
-    phh = P[..., H, H]
+    plh = -s * pxh + c * pyh
     tiny = 1e-12
+    if isinstance(steps, torch.Tensor):
+        elapsed = 2.0 * steps.to(distance.dtype) / spec.max_steps - 1.0
+    else:
+        elapsed = torch.full_like(distance, 2.0 * steps / spec.max_steps - 1.0)
 
     def log_var(x):
         return 2.0 * (torch.log(x.clamp_min(tiny)) - lo) / (hi - lo) - 1.0
@@ -76,11 +96,11 @@ def belief_features(belief: Belief, steps: torch.Tensor, theta: torch.Tensor, sp
         bearing / math.pi,
         belief.mean[..., V] / max_gain_v,
         belief.mean[..., W] / max_gain_w,
-        2.0 * steps.to(theta.dtype) / spec.max_steps - 1.0,
+        elapsed,
         log_var(pff), log_var(pll), corr(pfl, pff, pll),
         log_var(phh), corr(plh, pll, phh),
-        log_var(P[..., V, V]), log_var(P[..., W, W]),
+        log_var(pvv), log_var(pww),
         distance * torch.cos(bearing) / spec.target_distance[1],
         distance * torch.sin(bearing) / spec.target_distance[1],
     ]
-    return torch.cat((torch.stack(parts, -1), spec.theta_to_unit(theta)), -1)
+    return torch.stack(parts, -1)

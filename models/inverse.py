@@ -25,7 +25,8 @@ from typing import Callable, Mapping
 import torch
 
 from models.bundle import Ensemble
-from models.likelihood import PolicyModel, complete_log_likelihood, particle_filter, prior_observations
+from models.likelihood import (CHUNK_ROWS, PolicyModel, backward_in_chunks, complete_log_likelihood, particle_filter,
+                               prior_observations)
 from models.trials import Trials
 
 Z90 = 1.6448536269514722  # standard normal quantile of 0.95: two-sided 90 % intervals
@@ -179,7 +180,9 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx})
     if options.uncertainty and params.free_idx:
         t1 = time.monotonic()
-        _laplace(model, trials, params, pf.obs, result)
+        second = particle_filter(model, trials, theta, params.sigma().detach(), options.particles, gen,
+                                 options.proposal)
+        _laplace(model, trials, params, (pf.obs, second.obs), result)
         result.timing["uncertainty_s"] = time.monotonic() - t1
     result.timing["total_s"] = time.monotonic() - t0
     return result
@@ -204,8 +207,7 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
                                                                                options.particles, gen)
         for _ in range(options.m_steps):
             opt.zero_grad(set_to_none=True)
-            q = complete_log_likelihood(model, trials, params.theta(), params.sigma(), obs).mean(1).sum() / n
-            (-q).backward()
+            backward_in_chunks(model, trials, params.theta, params.sigma, obs, -1.0 / n)  # ascend Q / n
             opt.step()
         entry = {"iteration": it, "log_likelihood": ll, "theta": model.spec.theta_dict(theta),
                  "sigma_a": float(sigma), "start": start_index, "ess_min": float(pf.ess[trials.mask].min())}
@@ -223,11 +225,37 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
     return ll, it, converged, trace
 
 
-def _laplace(model, trials: Trials, params: _Parameters, obs: torch.Tensor, result: FitResult) -> None:
-    """90 % intervals from the observed information, estimated as Σ_n s_n s_nᵀ with per-trial scores
-    s_n = mean over posterior draws of ∇ complete-data log-likelihood (Fisher identity).
+def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor, phi_hat: torch.Tensor,
+            log_comp: torch.Tensor) -> torch.Tensor:
+    """Per-trial scores (N, P+1): the mean over the draws obs of ∇ complete-data log-likelihood with
+    respect to (φ, ln σ_a), φ the fit scale. Every trial gets its own copy of the parameters, so one
+    backward pass per chunk of trials gives all of them."""
+    free = params.free_idx
+    theta_hat = params.theta().detach()
+    out = []
+    for idx in torch.split(torch.arange(trials.n), max(1, CHUNK_ROWS // obs.shape[1])):
+        sub = trials.subset(idx).trimmed()
+        m = len(idx)
+        phi = phi_hat.expand(m, -1).clone().requires_grad_(True)
+        log_sigma = params.log_sigma.detach().expand(m).clone().requires_grad_(True)
+        theta_m = theta_hat.expand(m, -1).clone()
+        theta_m[:, free] = torch.where(log_comp, phi.exp(), phi)
+        ll = complete_log_likelihood(model, sub, theta_m, log_sigma.exp(), obs[idx, :, :sub.mask.shape[1]]).mean(1)
+        g_phi, g_sigma = torch.autograd.grad(ll.sum(), (phi, log_sigma))
+        out.append(torch.cat((g_phi, g_sigma.unsqueeze(-1)), -1))
+    return torch.cat(out).double()
 
-    Per-trial scores come from one backward pass: every trial gets its own copy of the parameters.
+
+def _laplace(model, trials: Trials, params: _Parameters, draws: tuple[torch.Tensor, torch.Tensor],
+             result: FitResult) -> None:
+    """90 % intervals from the observed information, estimated from per-trial scores s_n (Fisher
+    identity: the marginal score is the posterior mean of the complete-data score).
+
+    The plain estimate Σ_n s_n s_nᵀ is biased upwards twice over, which made intervals too narrow:
+    the Monte Carlo noise of each ŝ_n adds its variance, and away from the exact maximum the mean
+    score adds N s̄ s̄ᵀ. So the scores are computed on two independent sets of posterior draws and
+    the information is the symmetrised cross-product of the centred scores,
+    N/(N−1) · ½ Σ_n (ŝ¹_n − s̄¹)(ŝ²_n − s̄²)ᵀ + transpose, whose expectation is free of both.
     Fit scale φ: θ itself, or ln θ for log-uniform components; plus ln σ_a (a nuisance)."""
     spec = model.spec
     free = params.free_idx
@@ -235,14 +263,17 @@ def _laplace(model, trials: Trials, params: _Parameters, obs: torch.Tensor, resu
     log_comp = torch.tensor([spec.theta[i].log for i in free])
     phi_hat = torch.where(log_comp, theta_hat[free].log(), theta_hat[free])
     n = trials.n
-    phi = phi_hat.expand(n, -1).clone().requires_grad_(True)
-    log_sigma = params.log_sigma.detach().expand(n).clone().requires_grad_(True)
-    theta_n = theta_hat.expand(n, -1).clone()
-    theta_n[:, free] = torch.where(log_comp, phi.exp(), phi)
-    ll = complete_log_likelihood(model, trials, theta_n, log_sigma.exp().view(n, 1, 1), obs).mean(1)
-    g_phi, g_sigma = torch.autograd.grad(ll.sum(), (phi, log_sigma))
-    scores = torch.cat((g_phi, g_sigma.unsqueeze(-1)), -1).double()  # (N, P+1)
-    info = scores.T @ scores
+    s1, s2 = (_scores(model, trials, params, obs, phi_hat, log_comp) for obs in draws)
+    c1, c2 = s1 - s1.mean(0), s2 - s2.mean(0)
+    unbiased = n / max(n - 1, 1)
+    info = 0.5 * (c1.T @ c2 + c2.T @ c1) * unbiased
+    if n < 2 or float(torch.linalg.eigvalsh(info).min()) <= 0:
+        # Too few trials for the noise-free estimate to be positive definite: fall back to the
+        # pooled scores, which err on the narrow side, and say so.
+        c = 0.5 * (c1 + c2)
+        info = c.T @ c * unbiased if n > 1 else (0.5 * (s1 + s2)).T @ (0.5 * (s1 + s2))
+        result.warnings.append("the information estimate is dominated by Monte Carlo noise (too few trials or "
+                               "particles); intervals may be too narrow")
     names = [spec.theta_names[i] for i in free] + ["log sigma_a"]
     try:
         cov = torch.linalg.inv(info)

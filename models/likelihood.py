@@ -10,18 +10,19 @@ trials × particles, with a loop over time only.
 
     action_log_prob(a, mean, σ_a)                      ->  (...)
     complete_log_likelihood(model, trials, θ, σ_a, o)  ->  (N, L)
+    backward_in_chunks(model, trials, θ(), σ_a(), o, w) ->  the same summed, gradients accumulated
     particle_filter(model, trials, θ, σ_a, L, gen)     ->  log p(a | s; θ) (N,), posterior draws of o
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import torch
 
 from models import belief as B
-from models.features import belief_features
+from models.features import belief_part
 from models.networks import Actor
 from models.task import TaskSpec
 from models.trials import Trials
@@ -56,18 +57,44 @@ def _obs_log_prob(obs: torch.Tensor, state: torch.Tensor, params: B.AgentParams)
     return (-0.5 * z * z - torch.log(std) - 0.5 * LOG_2PI).sum(-1)
 
 
-def _broadcast_theta(theta: torch.Tensor, n: int, L: int) -> torch.Tensor:
-    """θ (D,) or (N, D) → (N, L, D)."""
-    if theta.dim() == 1:
-        theta = theta.expand(n, -1)
-    return theta.unsqueeze(1).expand(n, L, theta.shape[-1])
+def _per_trial(x: torch.Tensor, n: int, trailing: int) -> torch.Tensor:
+    """θ (D,) or (N, D) → (N or 1, 1, D); σ_a () or (N,) → (N or 1, 1, 1): broadcastable over
+    (trials, particles) and sliceable by the running trials."""
+    x = x.reshape(-1, *x.shape[x.dim() - trailing:]) if trailing else x.reshape(-1)
+    if x.shape[0] not in (1, n):
+        raise ValueError(f"expected 1 or {n} rows, got {x.shape[0]}")
+    return x.unsqueeze(1) if trailing else x.view(-1, 1, 1)
 
 
-def _step_log_prob(model: PolicyModel, belief: B.Belief, t: int, theta: torch.Tensor, action: torch.Tensor,
-                   sigma: torch.Tensor) -> torch.Tensor:
-    steps = torch.full(belief.mean.shape[:-1], t, device=action.device)
-    mean = model.actor(belief_features(belief, steps, theta, model.spec))
-    return action_log_prob(action, mean, sigma)
+def _by_length(trials: Trials) -> tuple[torch.Tensor, list[int]]:
+    """Order putting the longest trials first, and how many trials are still running at each row.
+
+    Trials are contiguous (present rows, then padding), so after sorting the running ones at row t
+    are the first n_t: the batch shrinks with time instead of computing padding."""
+    lengths = trials.lengths
+    order = torch.argsort(lengths, descending=True, stable=True)
+    T1 = trials.mask.shape[1]
+    running = (lengths.unsqueeze(1) > torch.arange(T1, device=lengths.device)).sum(0).tolist()
+    return order, running
+
+
+def _policy_log_prob(model: PolicyModel, belief: B.PoseBelief, t: int, theta_unit: torch.Tensor,
+                     action: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """ln π(a_t | b_t; θ) for a belief batch (…); theta_unit (θ through the prior box) broadcastable."""
+    return action_log_prob(action, _policy_mean(model, belief, t, theta_unit), sigma)
+
+
+def _policy_mean(model: PolicyModel, belief: B.PoseBelief, t: int, theta_unit: torch.Tensor) -> torch.Tensor:
+    return model.actor.forward_split(belief_part(belief, t, model.spec), theta_unit)
+
+
+def _initial(states: torch.Tensor, spec: TaskSpec) -> B.PoseBelief:
+    """b_0 for each trial (states (N, T+1, 5)), one particle wide (N, 1): the same for every particle."""
+    return B.PoseBelief.from_belief(B.initial_belief(states[:, 0].unsqueeze(1), spec))
+
+
+def _slice(belief: B.PoseBelief, n: int) -> B.PoseBelief:
+    return B.PoseBelief(belief.mean[:n], belief.pose[:n], belief.vel[:n])
 
 
 def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor,
@@ -75,29 +102,64 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
     """Σ_t ln O(o_t|s_t;θ) + ln π(a_t|b_t;θ) per trial and observation sequence.
 
     obs (N, L, T+1, 2): obs[:, :, t] is o_t (index 0 unused: b_0 comes from the initial state).
-    theta (D,) or (N, D). Returns (N, L), or (N, L, T+1) per row with per_step.
+    theta (D,) or (N, D); sigma_a () or (N,). Returns (N, L), or (N, L, T+1) per row with per_step
+    (zero on padding rows).
     """
     n, L = obs.shape[:2]
-    T1 = trials.states.shape[1]
-    theta_nl = _broadcast_theta(theta, n, L)
-    params = B.AgentParams.from_theta(model.spec, theta_nl)
-    states = trials.states.unsqueeze(1)  # (N, 1, T+1, 5)
-    actions = trials.actions.unsqueeze(1).expand(n, L, T1, 2)
-    present = trials.mask.unsqueeze(1).expand(n, L, T1)
-    belief = B.initial_belief(states[:, :, 0].expand(n, L, 5), model.spec)
+    order, running = _by_length(trials)
+    states, actions, obs = trials.states[order], trials.actions[order], obs[order]
+    theta = _per_trial(theta, n, 1)
+    sigma = _per_trial(sigma_a, n, 0)
+    if theta.shape[0] == n:
+        theta = theta[order]
+    if sigma.shape[0] == n:
+        sigma = sigma[order]
+    params = B.AgentParams.from_theta(model.spec, theta)  # each (N or 1, 1)
+    theta_unit = model.spec.theta_to_unit(theta)
+    belief = _initial(states, model.spec)
     terms = []
-    for t in range(T1):
-        # Rows after a trial's end are padding: their beliefs run on (finite) padding and their
-        # terms are dropped; trials are contiguous, so nothing present depends on them.
+    for t, n_t in enumerate(running):
+        if n_t == 0:
+            terms.append(torch.zeros((n, L), dtype=obs.dtype, device=obs.device))
+            continue
+        th, sg = theta_unit[:n_t], sigma[:n_t]
         if t > 0:
-            belief = B.update(B.predict(belief, actions[:, :, t - 1], params, model.dt), obs[:, :, t], params)
-            obs_term = _obs_log_prob(obs[:, :, t], states[:, :, t], params)
+            p_t = B.AgentParams(*(x[:n_t] for x in params))
+            belief = B.predict_update_pose(_slice(belief, n_t), actions[:n_t, t - 1].unsqueeze(1), obs[:n_t, :, t],
+                                           p_t, model.dt)
+            term = _obs_log_prob(obs[:n_t, :, t], states[:n_t, t].unsqueeze(1), p_t)
         else:
-            obs_term = torch.zeros((n, L), dtype=obs.dtype, device=obs.device)
-        act_term = _step_log_prob(model, belief, t, theta_nl, actions[:, :, t], sigma_a)
-        terms.append(torch.where(present[:, :, t], obs_term + act_term, torch.zeros_like(act_term)))
+            term = 0.0
+        term = term + _policy_log_prob(model, belief, t, th, actions[:n_t, t].unsqueeze(1), sg)
+        terms.append(torch.nn.functional.pad(term.expand(n_t, L), (0, 0, 0, n - n_t)))
     out = torch.stack(terms, -1)
-    return out if per_step else out.sum(-1)
+    if not per_step:
+        out = out.sum(-1)
+    return out[torch.argsort(order)]
+
+
+CHUNK_ROWS = 8192  # trials × particles per chunk: the actor's activations stay cache- and page-friendly
+
+
+def backward_in_chunks(model: PolicyModel, trials: Trials, theta_fn: Callable[[], torch.Tensor],
+                       sigma_fn: Callable[[], torch.Tensor], obs: torch.Tensor, scale: float,
+                       chunk_rows: int = CHUNK_ROWS) -> float:
+    """Backpropagate scale · Σ_n mean_l complete_log_likelihood chunk by chunk over trials.
+
+    The parameters behind theta_fn and sigma_fn accumulate .grad as if the whole sum had been
+    differentiated at once, but peak memory is one chunk's graph (trials of similar length go
+    together, so the shrinking batch still pays off). Returns the (unscaled) sum.
+    """
+    per_chunk = max(1, chunk_rows // obs.shape[1])
+    order = torch.argsort(trials.lengths, descending=True, stable=True)
+    total = 0.0
+    for idx in torch.split(order, per_chunk):
+        sub = trials.subset(idx).trimmed()
+        ll = complete_log_likelihood(model, sub, theta_fn(), sigma_fn(), obs[idx, :, :sub.mask.shape[1]])
+        q = ll.mean(1).sum()
+        (scale * q).backward()
+        total += float(q.detach())
+    return total
 
 
 class ParticleResult(NamedTuple):
@@ -117,31 +179,28 @@ def systematic_resample(log_w: torch.Tensor, generator: torch.Generator | None) 
     return torch.searchsorted(cdf, u).clamp_max(L - 1)
 
 
-def _linearised_proposal(model: PolicyModel, predicted: B.Belief, t: int, theta: torch.Tensor,
-                         params: B.AgentParams, obs_mean: torch.Tensor, obs_std: torch.Tensor,
+def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, prev_action: torch.Tensor, t: int,
+                         theta_unit: torch.Tensor, params: B.AgentParams, obs_mean: torch.Tensor, obs_std: torch.Tensor,
                          action: torch.Tensor, sigma: torch.Tensor):
     """Gaussian approximation of p(o_t | s_t, a_t, b_{t-1}) ∝ O(o_t | s_t) π(a_t | b_t(o_t)).
 
     The actor's output is linearised in o_t around the prior mean o* (forward-mode derivatives
-    along the two observation axes): μ(o) ≈ μ* + J (o − o*). With o ~ N(o*, R) and a ~ N(μ(o), σ²I)
-    the posterior is Gaussian: Σ = (R⁻¹ + JᵀJ/σ²)⁻¹, m = o* + Σ Jᵀ (a − μ*)/σ².
-    Returns (mean (..., 2), Cholesky factor (..., 2, 2)).
+    along the two observation axes, in one vectorised pass): μ(o) ≈ μ* + J (o − o*). With
+    o ~ N(o*, R) and a ~ N(μ(o), σ²I) the posterior is Gaussian: Σ = (R⁻¹ + JᵀJ/σ²)⁻¹,
+    m = o* + Σ Jᵀ (a − μ*)/σ². Returns (mean (..., 2), Cholesky factor (..., 2, 2)).
     """
-    steps = torch.full(obs_mean.shape[:-1], t, device=obs_mean.device)
 
     def act(o):
-        return model.actor(belief_features(B.update(predicted, o, params), steps, theta, model.spec))
+        return _policy_mean(model, B.predict_update_pose(belief, prev_action, o, params, model.dt), t, theta_unit)
 
-    cols = []
-    for k in range(2):
-        tangent = torch.zeros_like(obs_mean)
-        tangent[..., k] = 1.0
-        mu, d_mu = torch.func.jvp(act, (obs_mean,), (tangent,))
-        cols.append(d_mu)
-    J = torch.stack(cols, -1)  # (..., 2 action, 2 obs)
-    prec = torch.diag_embed(obs_std ** -2) + J.transpose(-1, -2) @ J / sigma ** 2
+    def along(tangent):
+        return torch.func.jvp(act, (obs_mean,), (tangent.expand_as(obs_mean),))
+
+    eye = torch.eye(2, dtype=obs_mean.dtype, device=obs_mean.device)
+    mu, d_mu = torch.func.vmap(along, out_dims=(None, -1))(eye)  # primal once, both tangents batched
+    J = d_mu  # (..., 2 action, 2 obs)
+    prec = torch.diag_embed(obs_std ** -2).expand_as(J) + J.transpose(-1, -2) @ J / sigma.unsqueeze(-1) ** 2
     cov = torch.linalg.inv(prec)
-    # Saturated actions carry little location information: aim at the bound, not beyond it.
     resid = (action - mu).unsqueeze(-1)
     mean = obs_mean + (cov @ J.transpose(-1, -2) @ resid).squeeze(-1) / sigma ** 2
     return mean, torch.linalg.cholesky(B.symmetrise(cov))
@@ -160,67 +219,81 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
     proposal "linearised" (default): o_t from a Gaussian fitted to O(o_t | s_t) π(a_t | b_t(o_t))
     with the actor linearised in o_t, importance-weighted exactly. "prior": the bootstrap filter,
     o_t ~ O(o_t | s_t; θ) (the recorded s_t gives the true velocities) weighted by π(a_t | b_t).
-    Systematic resampling at every present row; the L final particles' ancestral lines are the
-    posterior draws. The product of mean weights estimates the marginal likelihood.
+    Systematic resampling at every row; the L final particles' ancestral lines are the posterior
+    draws. The product of mean weights estimates the marginal likelihood. theta (D,) or (N, D),
+    sigma_a () or (N,). Trials run longest first, so finished ones drop out of the batch.
     """
     if proposal not in ("linearised", "prior"):
         raise ValueError(f"unknown proposal {proposal!r}")
     n, T1 = trials.mask.shape
     dtype, device = trials.states.dtype, trials.states.device
-    theta_nl = _broadcast_theta(theta, n, L)
-    params = B.AgentParams.from_theta(model.spec, theta_nl)
-    obs_std = torch.stack((params.obs_noise_v, params.obs_noise_w), -1)
-    belief = B.initial_belief(trials.states[:, 0].unsqueeze(1).expand(n, L, 5), model.spec)
+    order, running = _by_length(trials)
+    states, actions = trials.states[order], trials.actions[order]
+    theta = _per_trial(theta, n, 1)
+    sigma = _per_trial(sigma_a, n, 0)
+    if theta.shape[0] == n:
+        theta = theta[order]
+    if sigma.shape[0] == n:
+        sigma = sigma[order]
+    params = B.AgentParams.from_theta(model.spec, theta)  # each (N or 1, 1)
+    theta_unit = model.spec.theta_to_unit(theta)
+    obs_std_all = torch.stack((params.obs_noise_v, params.obs_noise_w), -1)  # (N or 1, 1, 2)
     log_marginal = torch.zeros(n, dtype=dtype, device=device)
     obs_hist = torch.zeros((T1, n, L, 2), dtype=dtype, device=device)
     ancestors = torch.arange(L, device=device).expand(T1, n, L).clone()
     ess = torch.full((n, T1), float(L), dtype=dtype, device=device)
     log_L = math.log(L)
-    for t in range(T1):
-        present = trials.mask[:, t]  # (N,)
-        action = trials.actions[:, t].unsqueeze(1).expand(n, L, 2)
-        log_correction = 0.0
-        if t > 0:
-            obs_mean = trials.states[:, t, B.V:B.W + 1].unsqueeze(1).expand(n, L, 2).contiguous()
-            predicted = B.predict(belief, trials.actions[:, t - 1].unsqueeze(1).expand(n, L, 2), params, model.dt)
-            noise = torch.randn((n, L, 2), generator=generator, dtype=dtype, device=device)
-            if proposal == "prior":
-                obs = obs_mean + obs_std * noise
-            else:
-                q_mean, q_chol = _linearised_proposal(model, predicted, t, theta_nl, params, obs_mean, obs_std,
-                                                      action, sigma_a)
-                obs = q_mean + (q_chol @ noise.unsqueeze(-1)).squeeze(-1)
-                z = (obs - obs_mean) / obs_std
-                log_prior = (-0.5 * z * z - torch.log(obs_std) - 0.5 * LOG_2PI).sum(-1)
-                log_correction = log_prior - _gaussian_log_prob_chol(obs, q_mean, q_chol)
-            obs_hist[t] = obs
-            belief = B.update(predicted, obs, params)
-        log_w = _step_log_prob(model, belief, t, theta_nl, action, sigma_a) + log_correction
-        log_w = torch.where(present.unsqueeze(-1), log_w, torch.zeros_like(log_w))
-        log_marginal += torch.where(present, torch.logsumexp(log_w, -1) - log_L, torch.zeros_like(log_marginal))
+    # b_0 is the same for every particle: its action term is one number per trial, no resampling.
+    belief = _initial(states, model.spec)
+    log_marginal += _policy_log_prob(model, belief, 0, theta_unit, actions[:, 0].unsqueeze(1), sigma)[:, 0]
+    belief = B.PoseBelief(*(x.expand(n, L, x.shape[-1]) for x in belief))
+    for t in range(1, T1):
+        m = running[t]
+        if m == 0:
+            break
+        th, sg = theta_unit[:m], sigma[:m]
+        p_t = B.AgentParams(*(x[:m] for x in params))
+        obs_std = obs_std_all[:m]
+        belief = _slice(belief, m)
+        action = actions[:m, t].unsqueeze(1).expand(m, L, 2)
+        prev_action = actions[:m, t - 1].unsqueeze(1)
+        obs_mean = states[:m, t, B.V:B.W + 1].unsqueeze(1).expand(m, L, 2).contiguous()
+        noise = torch.randn((m, L, 2), generator=generator, dtype=dtype, device=device)
+        if proposal == "prior":
+            obs = obs_mean + obs_std * noise
+            log_correction = 0.0
+        else:
+            q_mean, q_chol = _linearised_proposal(model, belief, prev_action, t, th, p_t, obs_mean, obs_std, action,
+                                                  sg)
+            obs = q_mean + (q_chol @ noise.unsqueeze(-1)).squeeze(-1)
+            z = (obs - obs_mean) / obs_std
+            log_prior = (-0.5 * z * z - torch.log(obs_std) - 0.5 * LOG_2PI).sum(-1)
+            log_correction = log_prior - _gaussian_log_prob_chol(obs, q_mean, q_chol)
+        obs_hist[t, :m] = obs
+        belief = B.predict_update_pose(belief, prev_action, obs, p_t, model.dt)
+        log_w = _policy_log_prob(model, belief, t, th, action, sg) + log_correction
+        log_marginal[:m] += torch.logsumexp(log_w, -1) - log_L
         w = torch.softmax(log_w, -1)
-        ess[:, t] = 1.0 / (w * w).sum(-1)
-        if t > 0:  # b_0 is the same for every particle: nothing to resample
-            idx = systematic_resample(log_w, generator)
-            idx = torch.where(present.unsqueeze(-1), idx, torch.arange(L, device=device))
-            ancestors[t] = idx
-            belief = B.Belief(torch.gather(belief.mean, 1, idx.unsqueeze(-1).expand(n, L, 5)),
-                              torch.gather(belief.cov, 1, idx.view(n, L, 1, 1).expand(n, L, 5, 5)))
+        ess[:m, t] = 1.0 / (w * w).sum(-1)
+        idx = systematic_resample(log_w, generator)
+        ancestors[t, :m] = idx
+        belief = B.PoseBelief(*(torch.gather(x, 1, idx.unsqueeze(-1).expand(m, L, x.shape[-1])) for x in belief))
     # Ancestor tracing: the final particle k descends from pre-resampling particle ancestors[T][k]
-    # at T, whose parent at T-1 is ancestors[T-1][that], and so on.
+    # at T, whose parent at T-1 is ancestors[T-1][that], and so on (identity past a trial's end).
     draws = torch.zeros((n, L, T1, 2), dtype=dtype, device=device)
     k = torch.arange(L, device=device).expand(n, L)
     for t in range(T1 - 1, 0, -1):
         k = torch.gather(ancestors[t], 1, k)
         draws[:, :, t] = torch.gather(obs_hist[t], 1, k.unsqueeze(-1).expand(n, L, 2))
-    return ParticleResult(log_marginal, draws, ess)
+    inverse = torch.argsort(order)
+    return ParticleResult(log_marginal[inverse], draws[inverse], ess[inverse])
 
 
 def prior_observations(model: PolicyModel, trials: Trials, theta: torch.Tensor, L: int,
                        generator: torch.Generator | None = None) -> torch.Tensor:
     """o_t ~ O(o_t | s_t; θ) independently (the published estimator's samples): (N, L, T+1, 2)."""
     n, T1 = trials.mask.shape
-    params = B.AgentParams.from_theta(model.spec, _broadcast_theta(theta, n, L))
-    std = torch.stack((params.obs_noise_v, params.obs_noise_w), -1).unsqueeze(2)
+    params = B.AgentParams.from_theta(model.spec, _per_trial(theta, n, 1))  # each (N or 1, 1)
+    std = torch.stack((params.obs_noise_v, params.obs_noise_w), -1).unsqueeze(2)  # (N or 1, 1, 1, 2)
     noise = torch.randn((n, L, T1, 2), generator=generator, dtype=trials.states.dtype, device=trials.states.device)
     return trials.states[:, :, B.V:B.W + 1].unsqueeze(1) + std * noise

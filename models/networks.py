@@ -36,6 +36,19 @@ class Actor(nn.Module):
         move, gate_logit = self.parts(features)
         return move * torch.sigmoid(gate_logit).unsqueeze(-1)
 
+    def forward_split(self, belief_part: torch.Tensor, theta_unit: torch.Tensor) -> torch.Tensor:
+        """forward(cat(belief_part, theta_unit)) without building the concatenation.
+
+        θ is the same for every particle and time step of a trial, so its share of the first
+        layer, W_θ θ + b, is one bias per trial (theta_unit broadcastable to belief_part's batch).
+        """
+        first = self.net[0]
+        k = belief_part.shape[-1]
+        bias = theta_unit @ first.weight[:, k:].T + first.bias  # (..., hidden) per trial
+        hidden = belief_part @ first.weight[:, :k].T + bias
+        out = self.net[1:](hidden)
+        return torch.tanh(out[..., :-1]) * torch.sigmoid(out[..., -1]).unsqueeze(-1)
+
     def parts(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(move (..., 2) in [-1, 1], gate logit (...)): a = move · sigmoid(gate)."""
         out = self.net(features)

@@ -292,12 +292,6 @@ def _surface_subset(trials: Trials, max_trials: int) -> tuple[Trials, list[int]]
     return trials.subset(index), index
 
 
-def _trim(trials: Trials) -> Trials:
-    """Drop the padding columns past the longest trial of this batch."""
-    T1 = int(trials.lengths.max())
-    return Trials(trials.states[:, :T1], trials.actions[:, :T1], trials.mask[:, :T1], trials.ids)
-
-
 def marginal_grid(model: PolicyModel, trials: Trials, thetas: torch.Tensor, sigma_a: float, particles: int,
                   proposal: str, generator: torch.Generator) -> torch.Tensor:
     """Σ_n ln p(a_n | s_n; θ_g) for every θ_g of thetas (G, D): trials × grid points tiled as one batch
@@ -310,7 +304,7 @@ def marginal_grid(model: PolicyModel, trials: Trials, thetas: torch.Tensor, sigm
     n_groups = min(4, trials.n)
     sigma = torch.tensor(float(sigma_a), dtype=trials.states.dtype)
     for group in torch.tensor_split(order, n_groups):
-        sub = _trim(trials.subset(group))
+        sub = trials.subset(group).trimmed()
         grid_chunk = max(1, per_chunk // sub.n)
         for g0 in range(0, G, grid_chunk):
             th = thetas[g0:g0 + grid_chunk].to(sub.states.dtype)
@@ -438,7 +432,7 @@ def examples_data(ensemble: Ensemble, trials: Trials, fit: FitView, k: int, gene
     spec = ensemble.spec
     dt = spec.world.dt if dt is None else dt
     index = pick_examples(trials, k)
-    sub = _trim(trials.subset(index))
+    sub = trials.subset(index).trimmed()
     model = PolicyModel(spec, ensemble.actor, dt)
     theta = fit.theta_vector(spec).to(sub.states.dtype)
     pf = particle_filter(model, sub, theta, torch.tensor(fit.sigma_a), EXAMPLE_PARTICLES, generator, fit.proposal)

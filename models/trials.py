@@ -37,6 +37,11 @@ class Trials:
         return Trials(self.states.to(device=device, dtype=dtype), self.actions.to(device=device, dtype=dtype),
                       self.mask.to(device=device), self.ids)
 
+    def trimmed(self) -> "Trials":
+        """The same trials without the padding columns past the longest one."""
+        T1 = int(self.lengths.max())
+        return Trials(self.states[:, :T1], self.actions[:, :T1], self.mask[:, :T1], self.ids)
+
     def subset(self, index) -> "Trials":
         index = torch.as_tensor(index, dtype=torch.long)
         return Trials(self.states[index], self.actions[index], self.mask[index], [self.ids[i] for i in index.tolist()])

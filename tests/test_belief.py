@@ -61,6 +61,34 @@ def test_golden_batched_equals_one_by_one():
     assert torch.allclose(post.cov, expected, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-9), (torch.float32, 1e-4)])
+def test_closed_form_step_reproduces_golden_vectors(dtype, tol):
+    """predict_update (the likelihood's elementwise step) equals predict → update on every case."""
+    for case in _golden_cases():
+        params = B.AgentParams.from_theta(SPEC, SPEC.theta_vector(case["theta"], dtype=dtype))
+        belief = B.Belief(torch.tensor(case["mean"], dtype=dtype), torch.tensor(case["cov"], dtype=dtype))
+        post = B.predict_update(belief, torch.tensor(case["action"], dtype=dtype),
+                                torch.tensor(case["observation"], dtype=dtype), params, case["dt"])
+        assert _rel_err(post.mean, case["expected"]["mean"]) < tol
+        assert _rel_err(post.cov, case["expected"]["cov"]) < tol
+
+
+def test_closed_form_step_tracks_general_filter_over_many_steps():
+    gen = torch.Generator().manual_seed(3)
+    d = torch.float64
+    theta = SPEC.sample_theta((64,), gen).to(d)
+    params = B.AgentParams.from_theta(SPEC, theta)
+    general = fast = B.initial_belief(torch.zeros((64, 5), dtype=d), SPEC)
+    for _ in range(200):
+        action = torch.rand((64, 2), generator=gen, dtype=d) * 2 - 1
+        obs = general.mean[:, B.V:B.W + 1] + torch.randn((64, 2), generator=gen, dtype=d) * 0.3
+        general = B.update(B.predict(general, action, params, 0.1), obs, params)
+        fast = B.predict_update(fast, action, obs, params, 0.1)
+    assert torch.allclose(fast.mean, general.mean, rtol=1e-9, atol=1e-12)
+    assert torch.allclose(fast.cov, general.cov, rtol=1e-9, atol=1e-12)
+    assert torch.equal(fast.cov, fast.cov.transpose(-1, -2))
+
+
 def test_jacobians_equal_autograd():
     gen = torch.Generator().manual_seed(0)
     d = torch.float64
@@ -138,7 +166,12 @@ def test_filter_linearisation_error_stays_small_at_high_noise():
     assert 4.8 < float(nees.mean()) < 5.0 * 1.05
 
 
-def test_covariance_stays_symmetric_positive_definite_float32():
+def _general_step(belief, action, obs, params, dt):
+    return B.update(B.predict(belief, action, params, dt), obs, params)
+
+
+@pytest.mark.parametrize("step", [_general_step, B.predict_update], ids=["general", "closed-form"])
+def test_covariance_stays_symmetric_positive_definite_float32(step):
     """10^4 consecutive random steps in float32, θ drawn across the whole prior box (corners included)."""
     gen = torch.Generator().manual_seed(2)
     n, steps = 128, 10_000
@@ -151,7 +184,7 @@ def test_covariance_stays_symmetric_positive_definite_float32():
     for t in range(steps):
         action = torch.rand((n, 2), generator=gen) * 2 - 1
         obs = belief.mean[:, B.V:B.W + 1] + torch.randn((n, 2), generator=gen) * 0.5
-        belief = B.update(B.predict(belief, action, params, 0.1), obs, params)
+        belief = step(belief, action, obs, params, 0.1)
         P = belief.cov
         assert torch.equal(P, P.transpose(-1, -2))
         if t % 10 == 0 or t == steps - 1:
