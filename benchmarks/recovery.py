@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -48,13 +49,17 @@ def _pearson(x: torch.Tensor, y: torch.Tensor) -> float | None:
 def run_condition(fitter, simulator, spec, agents: int, trials: int, options: FitOptions, seed: int,
                   action_noise: float) -> dict:
     gen = torch.Generator().manual_seed(seed)
-    truths, estimates, covered, walls = [], [], [], []
+    truths, estimates, covered, walls, fits = [], [], [], [], []
     for k in range(agents):
         theta = spec.sample_theta((), gen)
         data = agent_trials(simulator, theta, trials, seed * 1000 + k, action_noise)
         t0 = time.monotonic()
         res = fit(fitter, data, FitOptions(**{**options.__dict__, "seed": seed * 1000 + k}))
         walls.append(time.monotonic() - t0)
+        fits.append({"truth": spec.theta_dict(theta), "estimate": res.theta, "intervals": res.intervals,
+                     "iterations": res.iterations, "converged": res.converged, "wall_s": walls[-1]})
+        print(f"agent {k + 1}/{agents}: {walls[-1]:.0f} s, {res.iterations} iterations, "
+              f"converged {res.converged}", file=sys.stderr, flush=True)
         truths.append(theta)
         estimates.append(spec.theta_vector(res.theta))
         covered.append([res.intervals[n][0] <= float(theta[i]) <= res.intervals[n][1]
@@ -70,7 +75,7 @@ def run_condition(fitter, simulator, spec, agents: int, trials: int, options: Fi
                      "median_error_over_prior_width": float(width[:, i].median()),
                      "pearson_r": _pearson(true[:, i], est[:, i]), "coverage_90": float(cov[:, i].mean())}
     return {"agents": agents, "trials": trials, "per_parameter": per,
-            "wall_s_per_fit": sum(walls) / len(walls), "wall_s_max": max(walls)}
+            "wall_s_per_fit": sum(walls) / len(walls), "wall_s_max": max(walls), "fits": fits}
 
 
 def main(argv=None) -> dict:
@@ -79,7 +84,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--agents", type=int, default=None)
     parser.add_argument("--trials", type=int, default=None)
     parser.add_argument("--particles", type=int, default=None)
-    parser.add_argument("--curve", default=None, help="comma-separated N for the error-vs-N curve")
+    parser.add_argument("--curve", default=None, help="comma-separated N for the error-vs-N curve, or none")
+    parser.add_argument("--conditions", default="self,other",
+                        help="which to run: self, other or both (comma-separated); run them as two processes "
+                             "to use two cores")
     parser.add_argument("--other-ensemble", default=str(OTHER))
     parser.add_argument("--action-noise", type=float, default=0.05)
     parser.add_argument("--threads", type=int, default=0)
@@ -90,7 +98,13 @@ def main(argv=None) -> dict:
     quick = args.quick
     agents = args.agents or (2 if quick else 20)
     trials = args.trials or (40 if quick else 500)
-    curve = [int(x) for x in args.curve.split(",")] if args.curve else ([] if quick else [50, 100, 200, 500, 1000])
+    if args.curve == "none":
+        curve = []
+    else:
+        curve = [int(x) for x in args.curve.split(",")] if args.curve else ([] if quick else [50, 100, 200, 500, 1000])
+    conditions = {c.strip() for c in args.conditions.split(",")}
+    if not conditions <= {"self", "other"}:
+        parser.error("--conditions takes self, other or self,other")
     options = FitOptions(particles=args.particles or (12 if quick else 32), max_iterations=4 if quick else 30,
                          m_steps=5 if quick else 10, lr=0.08 if quick else 0.05, starts=1 if quick else 3,
                          start_iterations=2)
@@ -100,9 +114,12 @@ def main(argv=None) -> dict:
               "fitting_ensemble": ens.sha256[:12], "options": {k: v for k, v in options.__dict__.items()
                                                                  if k not in ("fixed", "start")}}
     t0 = time.monotonic()
-    report["self"] = run_condition(ens, ens, spec, agents, trials, options, args.seed, args.action_noise)
+    if "self" in conditions:
+        report["self"] = run_condition(ens, ens, spec, agents, trials, options, args.seed, args.action_noise)
     other_path = Path(args.other_ensemble)
-    if (other_path / "manifest.json").exists():
+    if "other" not in conditions:
+        pass
+    elif (other_path / "manifest.json").exists():
         other = load_bundle(other_path)
         report["other_ensemble"] = {"path": str(other_path), "sha256": other.sha256[:12], "seed": other.manifest["seed"]}
         report["other"] = run_condition(ens, other, spec, agents, trials, options, args.seed + 1, args.action_noise)

@@ -198,7 +198,7 @@ def cmd_fit(args) -> int:
     result = fit(ensemble, trials, options, progress=progress)
     if args.bootstrap:
         result.bootstrap = parametric_bootstrap(
-            ensemble, trials, result, args.bootstrap, options,
+            ensemble, trials, result, args.bootstrap, options, workers=args.bootstrap_workers,
             progress=lambda e: print(f"bootstrap {e['bootstrap_replicate']}/{e['of']}", file=sys.stderr))
     out = {"dataset": str(path), "n_trials": trials.n, "ensemble": {"name": ensemble.manifest["name"],
                                                                       "sha256": ensemble.sha256},
@@ -260,6 +260,8 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--max-iterations", type=int, default=40)
     p.add_argument("--estimator", choices=("mcem", "prior-samples"), default="mcem")
     p.add_argument("--bootstrap", type=int, default=0, metavar="B", help="parametric-bootstrap replicates")
+    p.add_argument("--bootstrap-workers", type=int, default=1, metavar="W",
+                   help="run the replicates in W processes (one torch thread each)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")

@@ -47,12 +47,16 @@ class FitOptions:
     max_iterations: int = 40
     m_steps: int = 10  # Adam steps per M-step
     lr: float = 0.05
-    tol: float = 2e-3  # change of the mean per-trial marginal log-likelihood counted as converged
-    patience: int = 2  # consecutive iterations within tol
+    # Converged after `patience` consecutive iterations whose gain in the marginal log-likelihood is
+    # below tol per trial or within two Monte Carlo standard errors of zero (the particle estimate's
+    # noise, ~10 at 500 trials, is far above any useful tol, so a fixed tol alone never triggers).
+    tol: float = 2e-3
+    patience: int = 2
     fixed: Mapping[str, float] = field(default_factory=dict)
     start: Mapping[str, float] | None = None  # initial θ (the rest: the prior centre)
     starts: int = 1  # multi-start: the best of this many short runs from prior draws is continued
     start_iterations: int = 4
+    start_trials: int = 100  # the short runs use this many of the trials (all when fewer)
     sigma_a_start: float = 0.1
     seed: int = 0
     uncertainty: bool = True
@@ -149,11 +153,15 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         starts.append(spec.sample_theta((), gen, dtype))
     trace: list[dict] = []
     if len(starts) > 1:
-        # Multi-start: a few iterations from each, continue the best by marginal likelihood.
+        # Multi-start: a few iterations from each on a subset of the trials (the choice of basin
+        # needs far fewer trials than the final estimate), continue the best by marginal likelihood.
+        subset = trials
+        if trials.n > options.start_trials > 0:
+            subset = trials.subset(torch.randperm(trials.n, generator=gen)[:options.start_trials]).trimmed()
         candidates = []
         for i, s in enumerate(starts):
             p = _Parameters(spec, options.fixed, s, options.sigma_a_start, dtype)
-            ll, it, _, tr = _em(model, trials, p, options, gen, options.start_iterations, progress, should_cancel,
+            ll, it, _, tr = _em(model, subset, p, options, gen, options.start_iterations, progress, should_cancel,
                                 start_index=i)
             candidates.append((ll, p))
             trace.extend(tr)
@@ -203,6 +211,7 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
         sigma = params.sigma().detach()
         pf = particle_filter(model, trials, theta, sigma, options.particles, gen, options.proposal)
         ll = float(pf.log_marginal.sum())
+        noise = _log_marginal_variance(pf, trials)
         obs = pf.obs if options.estimator == "mcem" else prior_observations(model, trials, theta,
                                                                                options.particles, gen)
         for _ in range(options.m_steps):
@@ -211,18 +220,29 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
             opt.step()
         entry = {"iteration": it, "log_likelihood": ll, "theta": model.spec.theta_dict(theta),
                  "sigma_a": float(sigma), "start": start_index, "ess_min": float(pf.ess[trials.mask].min())}
+        if last is not None:
+            gain = ll - last[0]
+            se = math.sqrt(noise + last[1])  # the two estimates are independent
+            entry["gain"], entry["gain_se"] = gain, se
+            calm = calm + 1 if gain <= max(options.tol * n, 2.0 * se) else 0
         trace.append(entry)
         if progress is not None:
             progress(entry)
-        if last is not None and abs(ll - last) / n < options.tol:
-            calm += 1
-            if calm >= options.patience:
-                converged = True
-                break
-        else:
-            calm = 0
-        last = ll
+        if calm >= options.patience:
+            converged = True
+            break
+        last = (ll, noise)
     return ll, it, converged, trace
+
+
+def _log_marginal_variance(pf, trials: Trials) -> float:
+    """Monte Carlo variance of the summed log-marginal estimate, from the filter's own weights.
+
+    With resampling at every row, the mean weight at row t has relative variance (L/ESS_t − 1)/L,
+    so Var ln Ẑ_n ≈ Σ_t (1/ESS_t − 1/L); trials are independent, so the variances add."""
+    L = pf.obs.shape[1]
+    ess = pf.ess.double()[trials.mask]
+    return float((1.0 / ess - 1.0 / L).clamp_min(0).sum())
 
 
 def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor, phi_hat: torch.Tensor,
@@ -317,31 +337,66 @@ def simulate_like(ensemble: Ensemble, trials: Trials, theta: torch.Tensor, sigma
 
 def parametric_bootstrap(ensemble: Ensemble, trials: Trials, result: FitResult, replicates: int,
                          options: FitOptions = FitOptions(), progress: Callable[[dict], None] | None = None,
-                         should_cancel: Callable[[], bool] | None = None) -> dict:
+                         should_cancel: Callable[[], bool] | None = None, workers: int = 1) -> dict:
     """Simulate from θ̂ with the same starts, refit from θ̂, B times: 90 % percentile intervals.
 
     The refits start at θ̂ (the question is the estimator's spread, not its search) with the same
-    fixed components; each replicate has its own seed, so replicates can run anywhere in any order.
+    fixed components; each replicate has its own seed, so replicates can run anywhere in any order
+    and the result does not depend on `workers` (processes, one torch thread each; 1: in this one).
     """
     spec = ensemble.spec
     if replicates < 2:
         raise ValueError("bootstrap needs at least 2 replicates")
+    if workers < 1:
+        raise ValueError("workers must be at least 1")
     theta_hat = spec.theta_vector(result.theta)
-    estimates = []
+    estimates: dict[int, dict] = {}
     t0 = time.monotonic()
-    for b in range(replicates):
-        if should_cancel is not None and should_cancel():
-            raise FitCancelled("fit cancelled")
-        estimates.append(bootstrap_replicate(ensemble, trials, result, b, options))
+
+    def done(b: int, estimate: dict) -> None:
+        estimates[b] = estimate
         if progress is not None:
-            progress({"bootstrap_replicate": b + 1, "of": replicates})
-    est = torch.tensor([[e[name] for name in result.free] for e in estimates], dtype=torch.float64)
+            progress({"bootstrap_replicate": len(estimates), "of": replicates})
+
+    if workers == 1:
+        for b in range(replicates):
+            if should_cancel is not None and should_cancel():
+                raise FitCancelled("fit cancelled")
+            done(b, bootstrap_replicate(ensemble, trials, result, b, options))
+    else:
+        _bootstrap_in_processes(ensemble, trials, result, replicates, options, workers, done, should_cancel)
+    est = torch.tensor([[estimates[b][name] for name in result.free] for b in range(replicates)],
+                       dtype=torch.float64)
     lo = torch.quantile(est, 0.05, dim=0)
     hi = torch.quantile(est, 0.95, dim=0)
     return {"replicates": replicates, "intervals": {n: (float(lo[j]), float(hi[j])) for j, n in enumerate(result.free)},
             "std": {n: float(est[:, j].std()) for j, n in enumerate(result.free)},
             "bias": {n: float(est[:, j].mean() - theta_hat[spec.index(n)]) for j, n in enumerate(result.free)},
-            "wall_s": time.monotonic() - t0}
+            "wall_s": time.monotonic() - t0, "workers": workers}
+
+
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def _bootstrap_in_processes(ensemble, trials, result, replicates, options, workers, done, should_cancel) -> None:
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    import multiprocessing
+
+    # spawn: a fresh interpreter per worker (forking a process that holds torch threads is unsafe).
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_one_thread)
+    try:
+        pending = {pool.submit(bootstrap_replicate, ensemble, trials, result, b, options): b
+                   for b in range(replicates)}
+        while pending:
+            finished, _ = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
+            for future in finished:
+                done(pending.pop(future), future.result())
+            if pending and should_cancel is not None and should_cancel():
+                raise FitCancelled("fit cancelled")
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def bootstrap_replicate(ensemble: Ensemble, trials: Trials, result: FitResult, b: int, options: FitOptions) -> dict:

@@ -10,7 +10,7 @@ from models import belief as B
 from models.bundle import load_bundle
 from models.env import rollout, sample_starts
 from models.features import belief_features
-from models.inverse import FitCancelled, FitOptions, fit
+from models.inverse import FitCancelled, FitOptions, fit, parametric_bootstrap
 from models.likelihood import (PolicyModel, action_log_prob, complete_log_likelihood, particle_filter,
                                systematic_resample)
 from models.trials import Trials, from_rollout
@@ -158,3 +158,21 @@ def test_fit_can_be_cancelled_between_iterations():
 
     with pytest.raises(FitCancelled):
         fit(ENS, trials, _quick(max_iterations=10), should_cancel=cancel)
+
+
+def test_bootstrap_in_processes_equals_in_process():
+    """Replicates carry their own seeds: two worker processes give exactly the one-process result."""
+    trials = simulate({"gain_v": 1.6}, 8, seed=11)
+    centre = SPEC.theta_dict(SPEC.theta_centre())
+    fixed = {k: v for k, v in centre.items() if k != "gain_v"}
+    options = _quick(fixed=fixed, seed=2, max_iterations=2)
+    res = fit(ENS, trials, options)
+    seen = []
+    one = parametric_bootstrap(ENS, trials, res, 3, options, progress=seen.append)
+    two = parametric_bootstrap(ENS, trials, res, 3, options, workers=2)
+    assert [e["bootstrap_replicate"] for e in seen] == [1, 2, 3]
+    assert one["intervals"] == two["intervals"] and one["std"] == two["std"]
+    lo, hi = one["intervals"]["gain_v"]
+    assert lo <= hi and one["std"]["gain_v"] > 0
+    with pytest.raises(ValueError, match="at least 2"):
+        parametric_bootstrap(ENS, trials, res, 1, options)
