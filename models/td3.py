@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Callable
 
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from models.controllers import ScriptedController
@@ -228,32 +229,40 @@ def _restore_optimizer(prefix: str, opt: torch.optim.Optimizer, tensors: dict[st
 
 def save_checkpoint(path: Path, nets: dict[str, torch.nn.Module], opts: dict[str, torch.optim.Optimizer],
                     counters: dict, gen: torch.Generator) -> None:
-    """Weights + optimiser moments as safetensors, counters as JSON; written atomically."""
+    """Weights, optimiser moments and RNG state as safetensors with the counters in its metadata:
+    one file renamed into place, so a kill at any moment leaves the previous or the new checkpoint."""
     path.mkdir(parents=True, exist_ok=True)
     tensors = {f"{name}.{k}": v.detach().clone().contiguous()
                for name, net in nets.items() for k, v in net.state_dict().items()}
     for name, opt in opts.items():
         tensors.update(_flatten_optimizer(f"opt_{name}", opt))
     tensors["rng_state"] = gen.get_state().clone()
-    tmp_w, tmp_j = path / "checkpoint.safetensors.tmp", path / "checkpoint.json.tmp"
-    save_file({k: v.cpu() for k, v in tensors.items()}, str(tmp_w))
-    tmp_j.write_text(json.dumps(counters))
-    tmp_w.replace(path / "checkpoint.safetensors")
-    tmp_j.replace(path / "checkpoint.json")
+    tmp = path / "checkpoint.safetensors.tmp"
+    save_file({k: v.cpu() for k, v in tensors.items()}, str(tmp), metadata={"counters": json.dumps(counters)})
+    tmp.replace(path / "checkpoint.safetensors")
+
+
+def checkpoint_counters(path: Path) -> dict | None:
+    """The counters (updates, env steps, …) of the checkpoint in path, None when there is none."""
+    weights = Path(path) / "checkpoint.safetensors"
+    if not weights.is_file():
+        return None
+    with safe_open(str(weights), framework="pt") as f:
+        return json.loads(f.metadata()["counters"])
 
 
 def load_checkpoint(path: Path, nets: dict[str, torch.nn.Module], opts: dict[str, torch.optim.Optimizer],
                     gen: torch.Generator, device) -> dict | None:
-    weights, meta = path / "checkpoint.safetensors", path / "checkpoint.json"
-    if not (weights.exists() and meta.exists()):
+    counters = checkpoint_counters(path)
+    if counters is None:
         return None
-    tensors = load_file(str(weights), device=str(device))
+    tensors = load_file(str(path / "checkpoint.safetensors"), device=str(device))
     for name, net in nets.items():
         net.load_state_dict({k[len(name) + 1:]: v for k, v in tensors.items() if k.startswith(name + ".")})
     for name, opt in opts.items():
         _restore_optimizer(f"opt_{name}", opt, tensors)
     gen.set_state(tensors["rng_state"].cpu())
-    return json.loads(meta.read_text())
+    return counters
 
 
 # -- training ----------------------------------------------------------------------------------

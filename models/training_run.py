@@ -8,7 +8,6 @@ request with exactly the rules the run applies.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +20,7 @@ from models.features import feature_dim
 from models.quality import quality_checks
 from models.simulate import parse_world
 from models.task import TaskSpec, World, default_spec
-from models.td3 import TrainConfig, TrainProgress, TrainResult, config_to_dict, train
+from models.td3 import TrainConfig, TrainProgress, TrainResult, checkpoint_counters, config_to_dict, train
 
 
 class TrainingCancelled(Exception):
@@ -80,12 +79,12 @@ def build_spec(world: Mapping[str, float] | None = None,
 
 def resume_point(checkpoint_dir: Path | None) -> int | None:
     """Updates of the checkpoint a run in checkpoint_dir would resume from (None: none there)."""
-    meta = Path(checkpoint_dir) / "checkpoint.json" if checkpoint_dir is not None else None
-    if meta is None or not meta.is_file():
+    if checkpoint_dir is None:
         return None
     try:
-        return int(json.loads(meta.read_text())["updates"])
-    except (ValueError, KeyError, TypeError):
+        counters = checkpoint_counters(Path(checkpoint_dir))
+        return None if counters is None else int(counters["updates"])
+    except (ValueError, KeyError, TypeError, OSError):
         return None
 
 

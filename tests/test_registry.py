@@ -291,7 +291,7 @@ def test_training_worker_killed_mid_job_resumes_from_its_checkpoint(settings, wo
                                         "reaper_interval_seconds": 0.5})
     setup_database(short)
     key = new_key(short, "lab-admin", admin=True)
-    checkpoint = short.resolved_artifact_dir / checkpoint_key("firefly", 2) / "checkpoint.json"
+    checkpoint = short.resolved_artifact_dir / checkpoint_key("firefly", 2) / "checkpoint.safetensors"
     log = tmp_path / "worker.log"
     with TestClient(create_app(short, run_reaper=True)) as client:  # the API's reaper requeues
         first = workers(short)

@@ -10,7 +10,7 @@ from models.bundle import BundleError, load_bundle, save_bundle
 from models.features import feature_dim
 from models.networks import Actor
 from models.task import default_spec
-from models.td3 import TrainProgress, preset, td3_target, train
+from models.td3 import TrainProgress, checkpoint_counters, preset, td3_target, train
 
 SPEC = default_spec()
 
@@ -44,8 +44,8 @@ def test_training_reports_progress_and_resumes_from_its_checkpoint(tmp_path):
                   callback=seen.append)
     assert first.updates == 80 and seen and seen[-1].updates == 80
     assert (tmp_path / "checkpoint.safetensors").exists()
-    meta = json.loads((tmp_path / "checkpoint.json").read_text())
-    assert meta["updates"] == 80
+    assert checkpoint_counters(tmp_path)["updates"] == 80
+    assert not list(tmp_path.glob("*.tmp"))
     resumed = train(SPEC, cfg, checkpoint_dir=tmp_path, callback=seen.append)
     # It continues from 80, not from zero, with the counters carried over.
     assert resumed.updates == 120

@@ -87,7 +87,7 @@ def run_job(job_id: str, body) -> str:
     try:
         with Lease(sessions, job_id, owner) as lease:
             if job.cancel_requested:
-                raise job_cancelled()
+                raise CancelledBeforeStart(job_id)
             result = body(job, lease, sessions, store)
             status = "succeeded"
     except LeaseLost:
@@ -96,9 +96,7 @@ def run_job(job_id: str, body) -> str:
     except SoftTimeLimitExceeded:
         error = {"title": "Time limit", "detail": "the job ran past its time limit"}
     except Exception as e:
-        from models.inverse import FitCancelled
-        from models.training_run import TrainingCancelled
-        if isinstance(e, (FitCancelled, TrainingCancelled)):
+        if isinstance(e, _cancellations()):
             status, error = "cancelled", None
         else:
             log.error("job %s failed:\n%s", job_id, traceback.format_exc())
@@ -111,9 +109,15 @@ def run_job(job_id: str, body) -> str:
     return status
 
 
-def job_cancelled():
+class CancelledBeforeStart(Exception):
+    """The job was cancelled while it waited in the queue."""
+
+
+def _cancellations() -> tuple[type[Exception], ...]:
+    # Imported when first needed: the Celery parent process never loads torch, its children do.
     from models.inverse import FitCancelled
-    return FitCancelled("fit cancelled")
+    from models.training_run import TrainingCancelled
+    return CancelledBeforeStart, FitCancelled, TrainingCancelled
 
 
 @app.task(name=FIT_TASK, acks_late=True, reject_on_worker_lost=True,
