@@ -49,22 +49,29 @@ def _pearson(x: torch.Tensor, y: torch.Tensor) -> float | None:
 def run_condition(fitter, simulator, spec, agents: int, trials: int, options: FitOptions, seed: int,
                   action_noise: float) -> dict:
     gen = torch.Generator().manual_seed(seed)
-    truths, estimates, covered, walls, fits = [], [], [], [], []
+    walls, fits = [], []
     for k in range(agents):
         theta = spec.sample_theta((), gen)
         data = agent_trials(simulator, theta, trials, seed * 1000 + k, action_noise)
         t0 = time.monotonic()
         res = fit(fitter, data, FitOptions(**{**options.__dict__, "seed": seed * 1000 + k}))
         walls.append(time.monotonic() - t0)
-        fits.append({"truth": spec.theta_dict(theta), "estimate": res.theta, "intervals": res.intervals,
-                     "iterations": res.iterations, "converged": res.converged, "wall_s": walls[-1]})
-        print(f"agent {k + 1}/{agents}: {walls[-1]:.0f} s, {res.iterations} iterations, "
-              f"converged {res.converged}", file=sys.stderr, flush=True)
-        truths.append(theta)
-        estimates.append(spec.theta_vector(res.theta))
-        covered.append([res.intervals[n][0] <= float(theta[i]) <= res.intervals[n][1]
-                        if n in res.intervals else False for i, n in enumerate(spec.theta_names)])
-    true, est = torch.stack(truths).double(), torch.stack(estimates).double()
+        fits.append({"agent": k + 1, "truth": spec.theta_dict(theta), "estimate": res.theta,
+                     "intervals": res.intervals, "iterations": res.iterations, "converged": res.converged,
+                     "wall_s": walls[-1]})
+        # One JSON line per fit on stderr: a long run that is stopped early can still be summarised
+        # (--summarise FILE).
+        print(json.dumps(fits[-1]), file=sys.stderr, flush=True)
+    return {"agents": agents, "trials": trials, **summarise(spec, fits)}
+
+
+def summarise(spec, fits: list[dict]) -> dict:
+    """Per-parameter error, correlation and coverage over fits (dicts with truth, estimate, intervals)."""
+    true = torch.tensor([[f["truth"][n] for n in spec.theta_names] for f in fits], dtype=torch.float64)
+    est = torch.tensor([[f["estimate"][n] for n in spec.theta_names] for f in fits], dtype=torch.float64)
+    covered = [[n in f["intervals"] and f["intervals"][n][0] <= f["truth"][n] <= f["intervals"][n][1]
+                for n in spec.theta_names] for f in fits]
+    walls = [f["wall_s"] for f in fits]
     low, high = spec.theta_bounds(torch.float64)
     rel = (est - true).abs() / true.abs().clamp_min(1e-12)
     width = (est - true).abs() / (high - low)
@@ -74,8 +81,8 @@ def run_condition(fitter, simulator, spec, agents: int, trials: int, options: Fi
         per[name] = {"median_relative_error": float(rel[:, i].median()),
                      "median_error_over_prior_width": float(width[:, i].median()),
                      "pearson_r": _pearson(true[:, i], est[:, i]), "coverage_90": float(cov[:, i].mean())}
-    return {"agents": agents, "trials": trials, "per_parameter": per,
-            "wall_s_per_fit": sum(walls) / len(walls), "wall_s_max": max(walls), "fits": fits}
+    return {"fits_done": len(fits), "per_parameter": per, "wall_s_per_fit": sum(walls) / len(walls),
+            "wall_s_max": max(walls), "converged": sum(f["converged"] for f in fits), "fits": fits}
 
 
 def main(argv=None) -> dict:
@@ -92,7 +99,14 @@ def main(argv=None) -> dict:
     parser.add_argument("--action-noise", type=float, default=0.05)
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--summarise", metavar="FILE", default=None,
+                        help="summarise the per-fit JSON lines a run wrote on stderr, instead of running")
     args = parser.parse_args(argv)
+    if args.summarise:
+        lines = [json.loads(x) for x in Path(args.summarise).read_text().splitlines() if x.startswith("{")]
+        report = {"benchmark": "recovery", "summary_of": args.summarise, **summarise(load_bundle("default").spec, lines)}
+        print(json.dumps(report))
+        return report
     if args.threads:
         torch.set_num_threads(args.threads)
     quick = args.quick

@@ -78,6 +78,20 @@ def _by_length(trials: Trials) -> tuple[torch.Tensor, list[int]]:
     return order, running
 
 
+def _sorted_parameters(model: PolicyModel, theta: torch.Tensor, sigma_a: torch.Tensor, order: torch.Tensor):
+    """θ, σ_a in the trials' running order, shaped (N or 1, 1, ·); the filter's parameters; θ in
+    the unit box (the actor's input)."""
+    n = len(order)
+    theta = _per_trial(theta, n, 1)
+    sigma = _per_trial(sigma_a, n, 0)
+    if theta.shape[0] == n:
+        theta = theta[order]
+    if sigma.shape[0] == n:
+        sigma = sigma[order]
+    params = B.AgentParams.from_theta(model.spec, theta)  # each (N or 1, 1)
+    return theta, sigma, params, model.spec.theta_to_unit(theta)
+
+
 def _policy_log_prob(model: PolicyModel, belief: B.PoseBelief, t: int, theta_unit: torch.Tensor,
                      action: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
     """ln π(a_t | b_t; θ) for a belief batch (…); theta_unit (θ through the prior box) broadcastable."""
@@ -108,14 +122,7 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
     n, L = obs.shape[:2]
     order, running = _by_length(trials)
     states, actions, obs = trials.states[order], trials.actions[order], obs[order]
-    theta = _per_trial(theta, n, 1)
-    sigma = _per_trial(sigma_a, n, 0)
-    if theta.shape[0] == n:
-        theta = theta[order]
-    if sigma.shape[0] == n:
-        sigma = sigma[order]
-    params = B.AgentParams.from_theta(model.spec, theta)  # each (N or 1, 1)
-    theta_unit = model.spec.theta_to_unit(theta)
+    theta, sigma, params, theta_unit = _sorted_parameters(model, theta, sigma_a, order)
     belief = _initial(states, model.spec)
     terms = []
     for t, n_t in enumerate(running):
@@ -229,14 +236,7 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
     dtype, device = trials.states.dtype, trials.states.device
     order, running = _by_length(trials)
     states, actions = trials.states[order], trials.actions[order]
-    theta = _per_trial(theta, n, 1)
-    sigma = _per_trial(sigma_a, n, 0)
-    if theta.shape[0] == n:
-        theta = theta[order]
-    if sigma.shape[0] == n:
-        sigma = sigma[order]
-    params = B.AgentParams.from_theta(model.spec, theta)  # each (N or 1, 1)
-    theta_unit = model.spec.theta_to_unit(theta)
+    theta, sigma, params, theta_unit = _sorted_parameters(model, theta, sigma_a, order)
     obs_std_all = torch.stack((params.obs_noise_v, params.obs_noise_w), -1)  # (N or 1, 1, 2)
     log_marginal = torch.zeros(n, dtype=dtype, device=device)
     obs_hist = torch.zeros((T1, n, L, 2), dtype=dtype, device=device)

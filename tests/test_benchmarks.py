@@ -4,6 +4,9 @@ import json
 import subprocess
 import sys
 
+import pytest
+import torch
+
 
 def test_training_benchmark_quick_shows_learning():
     proc = subprocess.run([sys.executable, "-m", "benchmarks.training", "--quick", "--threads", "1"],
@@ -33,3 +36,25 @@ def test_recovery_benchmark_quick_reports_every_parameter():
     per = report["self"]["per_parameter"]
     assert len(per) == 9 and all(0 <= v["coverage_90"] <= 1 for v in per.values())
     assert report["self"]["wall_s_per_fit"] > 0
+
+
+def test_recovery_summary_of_a_stopped_run(tmp_path, capsys):
+    """The per-fit lines of a run stopped early are summarised the same way as a finished run."""
+    from benchmarks import recovery
+    from models.task import default_spec
+    spec = default_spec()
+    lines = []
+    for k, scale in enumerate((1.0, 1.1, 0.95)):
+        truth = spec.theta_dict(spec.sample_theta((), torch.Generator().manual_seed(k)))
+        estimate = {n: v * scale for n, v in truth.items()}
+        intervals = {n: (v * 0.98, v * 1.02) for n, v in estimate.items()}
+        lines.append(json.dumps({"agent": k + 1, "truth": truth, "estimate": estimate, "intervals": intervals,
+                                 "iterations": 5, "converged": True, "wall_s": 10.0 + k}))
+    log = tmp_path / "stderr.log"
+    log.write_text("agent progress that is not JSON\n" + "\n".join(lines) + "\n")
+    report = recovery.main(["--summarise", str(log)])
+    assert json.loads(capsys.readouterr().out.splitlines()[-1]) == json.loads(json.dumps(report))
+    gain = report["per_parameter"]["gain_v"]
+    assert report["fits_done"] == 3 and report["wall_s_per_fit"] == 11.0
+    assert gain["coverage_90"] == 1 / 3  # only the exact estimate's interval holds the truth
+    assert gain["median_relative_error"] == pytest.approx(0.05)
