@@ -18,6 +18,7 @@ from app.db import session_factory
 from app.jobs import reap
 from app.limits import BodySizeLimit, RateLimit
 from app.metrics import Metrics, RequestMetrics
+from app.offload import IngestPool
 from app.settings import Settings, get_settings
 from app.store import LocalStore
 
@@ -67,6 +68,7 @@ def create_app(settings: Settings | None = None, run_reaper: bool = True, compan
         # Everything loaded so far (torch, numpy, the routes) lives as long as the process: keep it out of
         # the garbage collector's full sweeps, which otherwise stall requests for tens of milliseconds.
         gc.freeze()
+        app.state.ingest.start()
         reaper = Reaper(app, settings.reaper_interval_seconds) if run_reaper else None
         if reaper:
             reaper.thread.start()
@@ -79,6 +81,7 @@ def create_app(settings: Settings | None = None, run_reaper: bool = True, compan
                 companion.stop()
             if reaper:
                 reaper.stop.set()
+            app.state.ingest.stop()
 
     app = FastAPI(title="IRC Lab Service", version="1", description=DESCRIPTION, lifespan=lifespan)
     app.state.settings = settings
@@ -86,6 +89,7 @@ def create_app(settings: Settings | None = None, run_reaper: bool = True, compan
     app.state.store = LocalStore(settings.resolved_artifact_dir)
     app.state.celery = make_celery(settings)
     app.state.metrics = Metrics(app.state.sessions)
+    app.state.ingest = IngestPool(settings.ingest_processes, settings.ingest_nice)
     problems.install(app)
     for router in (datasets.router, fits.router, ensembles.router, admin.router, health.router):
         app.include_router(router)

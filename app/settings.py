@@ -26,6 +26,11 @@ class Settings(BaseSettings):
     max_upload_rows: int = Field(2_000_000, gt=0)
     rate_limit_per_minute: int = Field(600, gt=0)  # per API key (keyless: per client IP), per API process
     rate_limit_burst: int = Field(100, gt=0)
+    # Uploads are read and checked (CPU-bound, holding the GIL) in this many processes per API
+    # process, so that the API's other requests do not queue behind them; 0 checks them inline, in
+    # the request's thread (as a notebook would). At `ingest_nice` lower CPU priority than the API.
+    ingest_processes: int = Field(1, ge=0, le=64)
+    ingest_nice: int = Field(5, ge=0, le=19)
     page_size: int = 50
     max_page_size: int = 200
 

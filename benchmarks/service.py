@@ -2,12 +2,17 @@
 C concurrent clients poll fits and list datasets and fits while two long fits run and uploads
 arrive; a 500-trial upload is timed; small fits submitted during the load must all complete.
 
-    python -m benchmarks.service [--quick] [--clients C] [--seconds S] [--interval I]
+    python -m benchmarks.service [--quick] [--clients C] [--seconds S] [--interval I] [--lockstep]
+                                 [--upload-trials N]
 
-Each client polls like a lab's script or the results page does: a request, then `--interval`
-seconds of think time (default 0.5 s, so 50 clients offer up to 100 requests/s). `--interval 0`
-makes a closed loop that measures capacity instead (every latency is then queueing behind 49
-others, by construction).
+Each client polls like a lab's script or the results page does: a request, then a think time
+drawn uniformly from [0.5, 1.5] × `--interval` (mean 0.5 s by default, so 50 clients offer up to
+100 requests/s); the clients start spread over one interval, as independent labs do. `--lockstep`
+starts them all at once with a fixed think time instead: then every request of a wave queues
+behind the others of its wave until the waves drift apart (several seconds on 2 cores), which
+measures burst handling, not the steady state. `--interval 0` makes a closed loop that measures
+capacity instead (every latency is then queueing behind 49 others, by construction). Uploads
+during the load have `--upload-trials` trials (default 20; 500 makes each about 1.2 MB).
 
 Needs the PostgreSQL and Redis of this machine (IRC_TEST_POSTGRES_URL / IRC_TEST_REDIS_URL, as
 the tests). Reports p50/p95/p99 latency per endpoint, throughput, errors, jobs completed and lost.
@@ -21,6 +26,7 @@ import argparse
 import asyncio
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -33,6 +39,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 from sqlalchemy import create_engine, text
+
+from app.settings import Settings
 
 IRC = str(Path(sys.executable).parent / "irc")
 POSTGRES = os.environ.get("IRC_TEST_POSTGRES_URL", "postgresql+psycopg://127.0.0.1:5432/test")
@@ -53,11 +61,11 @@ def _csv(columns: dict) -> bytes:
     return ("\n".join(rows) + "\n").encode()
 
 
-def _datasets(n_small: int):
+def _datasets(n_small: int, small_trials: int = 20):
     from models.bundle import load_bundle
     from models.simulate import simulate_dataset
     ens = load_bundle("default")
-    small = [_csv(simulate_dataset(ens, trials=20, seed=100 + k).columns) for k in range(n_small)]
+    small = [_csv(simulate_dataset(ens, trials=small_trials, seed=100 + k).columns) for k in range(n_small)]
     big = _csv(simulate_dataset(ens, trials=500, seed=7).columns)
     return small, big
 
@@ -123,10 +131,11 @@ class Stack:
 
 
 async def _load(stack: Stack, clients: int, seconds: float, interval: float, dataset_id: str, long_fits: list[str],
-                uploads: list[bytes]) -> tuple[dict, int, int, list[str]]:
+                uploads: list[bytes], lockstep: bool = False) -> tuple[dict, int, dict, int, list[str]]:
     headers = {"X-API-Key": stack.key}
     latencies: dict[str, list[float]] = {}
     errors = 0
+    error_kinds: dict[str, int] = {}  # "HTTP 503", "ReadError", …: what went wrong, not only how often
     requests = 0
     small_fits: list[str] = []
     stop = time.monotonic() + seconds
@@ -138,13 +147,14 @@ async def _load(stack: Stack, clients: int, seconds: float, interval: float, dat
             t0 = time.perf_counter()
             try:
                 r = await client.request(method, url, **kw)
-                ok = r.status_code < 400
-            except httpx.HTTPError:
-                r, ok = None, False
+                ok, kind = r.status_code < 400, f"{name}: HTTP {r.status_code}"
+            except httpx.HTTPError as e:
+                r, ok, kind = None, False, f"{name}: {type(e).__name__}"
             latencies.setdefault(name, []).append(time.perf_counter() - t0)
             requests += 1
             if not ok:
                 errors += 1
+                error_kinds[kind] = error_kinds.get(kind, 0) + 1
             return r
 
         async def poller(i: int):
@@ -153,12 +163,15 @@ async def _load(stack: Stack, clients: int, seconds: float, interval: float, dat
                           ("GET /v1/datasets", lambda: "/v1/datasets?limit=20"),
                           ("GET /v1/datasets/{id}", lambda: f"/v1/datasets/{dataset_id}")]
             k = i
+            think = random.Random(i)  # the same draws every run
+            if interval and not lockstep:
+                await asyncio.sleep(interval * i / clients)
             while time.monotonic() < stop:
                 name, url = endpoints[k % len(endpoints)]
                 await call(name, "GET", url())
                 k += 1
                 if interval:
-                    await asyncio.sleep(interval)
+                    await asyncio.sleep(interval if lockstep else interval * think.uniform(0.5, 1.5))
 
         async def uploader():
             for content in uploads:
@@ -175,7 +188,7 @@ async def _load(stack: Stack, clients: int, seconds: float, interval: float, dat
                 await asyncio.sleep(seconds / (len(uploads) + 1))
 
         await asyncio.gather(*(poller(i) for i in range(clients)), uploader())
-    return latencies, errors, requests, small_fits
+    return latencies, errors, error_kinds, requests, small_fits
 
 
 def main(argv=None) -> int:
@@ -183,18 +196,25 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--clients", type=int, default=None)
     parser.add_argument("--seconds", type=float, default=None)
-    parser.add_argument("--interval", type=float, default=0.5, help="think time per client between requests (s)")
+    parser.add_argument("--interval", type=float, default=0.5, help="mean think time per client between requests (s)")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="all clients start at once and think exactly --interval (a burst test)")
+    parser.add_argument("--upload-trials", type=int, default=20, help="trials of each upload during the load")
     parser.add_argument("--api-processes", type=int, default=2, help="uvicorn worker processes of the API")
     parser.add_argument("--long-fits", type=int, default=2, help="fits kept running during the load (0: a control)")
     args = parser.parse_args(argv)
+    load_before = os.getloadavg()  # the machine is shared: a busy one says why numbers moved
     clients = args.clients or (10 if args.quick else 50)
     seconds = args.seconds or (8.0 if args.quick else 30.0)
-    small, big = _datasets(3 if args.quick else 6)
+    small, big = _datasets(3 if args.quick else 6, args.upload_trials)
     home = Path(tempfile.mkdtemp(prefix="irc-bench-"))
     stack = Stack(home, args.api_processes)
     report: dict = {"benchmark": "service", "quick": args.quick, "clients": clients, "seconds": seconds,
-                    "interval_s": args.interval, "api_processes": args.api_processes, "long_fits": args.long_fits,
-                    "workers": 2, "database": "postgresql", "broker": "redis"}
+                    "interval_s": args.interval, "lockstep": args.lockstep, "upload_trials": args.upload_trials,
+                    "api_processes": args.api_processes, "long_fits": args.long_fits,
+                    "workers": 2, "database": "postgresql", "broker": "redis",
+                    # IRC_INGEST_PROCESSES=0 in the environment measures uploads checked inline
+                    "ingest_processes": Settings().ingest_processes, "load_average_before": load_before}
     try:
         headers = {"X-API-Key": stack.key}
         with httpx.Client(base_url=stack.base, headers=headers, timeout=60) as client:
@@ -213,8 +233,8 @@ def main(argv=None) -> int:
                 time.sleep(0.5)
             report["long_fits_running"] = [client.get(f"/v1/fits/{f}").json()["status"] for f in long_fits]
         t_load = time.perf_counter()
-        latencies, errors, requests, small_fits = asyncio.run(
-            _load(stack, clients, seconds, args.interval, dataset_id, long_fits, small))
+        latencies, errors, error_kinds, requests, small_fits = asyncio.run(
+            _load(stack, clients, seconds, args.interval, dataset_id, long_fits, small, args.lockstep))
         wall = time.perf_counter() - t_load
         with httpx.Client(base_url=stack.base, headers=headers, timeout=60) as client:
             for f in long_fits:  # free the workers for the small fits
@@ -228,7 +248,7 @@ def main(argv=None) -> int:
                 time.sleep(1)
         gets = [x for name, xs in latencies.items() if name.startswith("GET") for x in xs]
         report.update({
-            "requests": requests, "errors": errors, "throughput_rps": requests / wall,
+            "requests": requests, "errors": errors, "error_kinds": error_kinds, "throughput_rps": requests / wall,
             "latency": {name: _quantiles(xs) for name, xs in sorted(latencies.items())},
             "get_p99_ms": _quantiles(gets).get("p99_ms"), "get_p50_ms": _quantiles(gets).get("p50_ms"),
             "jobs_submitted_during_load": len(small_fits),

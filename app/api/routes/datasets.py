@@ -7,7 +7,7 @@ import json
 import re
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, Response, UploadFile
+from fastapi import APIRouter, File, Form, Request, Response, UploadFile
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from sqlalchemy import update
@@ -16,7 +16,8 @@ from sqlalchemy.exc import IntegrityError
 from app import jobs as job_rows
 from app.deps import CallerDep, IdempotencyKey, Limit, Offset, SessionDep, SettingsDep, StoreDep
 from app.idempotency import remember, replay
-from app.ingest import DatasetMetadata, IngestError, canonical_csv, content_hash, prepare, read_table
+from app.ingest import DatasetMetadata, IngestError
+from app.offload import IngestUnavailable, ingest
 from app.orm import Dataset, Job, new_id, utcnow
 from app.problems import Problem
 from app.registry import default_spec_of_registry
@@ -74,11 +75,12 @@ def _metadata(text: str | None) -> DatasetMetadata:
 @router.post("", status_code=201, response_model=DatasetOut, operation_id="create_dataset",
              summary="Upload trials (CSV, Parquet or JSON in the tidy format)",
              responses={201: LINKS, 200: {"description": "the same content was uploaded before: that dataset",
-                                          "model": DatasetOut, **LINKS}, 413: PROBLEM, 422: PROBLEM},
+                                          "model": DatasetOut, **LINKS}, 413: PROBLEM, 422: PROBLEM,
+                        503: PROBLEM},
              openapi_extra={"requestBody": {"content": {"multipart/form-data": {"encoding": {"file": {
                  "contentType": "text/csv, application/vnd.apache.parquet, application/json"}}}}}})
-def create_dataset(response: Response, session: SessionDep, store: StoreDep, settings: SettingsDep,
-                   caller: CallerDep,
+def create_dataset(request: Request, response: Response, session: SessionDep, store: StoreDep,
+                   settings: SettingsDep, caller: CallerDep,
                    file: Annotated[UploadFile, File(description="the trials: CSV, Parquet or JSON",
                                                     examples=[EXAMPLE_CSV])],
                    metadata: Annotated[str | None, Form(description=METADATA_HELP)] = None,
@@ -91,24 +93,27 @@ def create_dataset(response: Response, session: SessionDep, store: StoreDep, set
         return replayed
     spec = default_spec_of_registry(session)
     try:
-        columns = read_table(content, file.filename, file.content_type, max_rows=settings.max_upload_rows,
-                             columns=meta.columns)
-        prepared = prepare(columns, meta, spec)
+        # In a pool process (app.offload): checking the upload holds the GIL for its whole run.
+        ingested = request.app.state.ingest.run(ingest, content, file.filename, file.content_type,
+                                                settings.max_upload_rows, meta, spec)
     except IngestError as e:
         raise Problem(422, "Invalid dataset", str(e), slug=e.code, row=e.row, column=e.column,
                       field=e.field) from None
-    digest = content_hash(prepared, meta)
+    except IngestUnavailable as e:
+        raise Problem(503, "Service unavailable", f"{e}; nothing was stored, retry shortly",
+                      slug="ingest-unavailable", headers={"Retry-After": "1"}) from None
+    digest = ingested.digest
     repo = Datasets(session, caller.lab_id)
     existing = repo.by_content(digest)
     if existing is not None:
         return _existing(existing)
     row = Dataset(id=new_id(), lab_id=caller.lab_id, name=meta.name, filename=_label(file.filename),
-                  content_hash=digest, n_trials=prepared.summary["n_trials"], n_steps=prepared.summary["n_steps"],
-                  dt=prepared.dt, world=prepared.world, declared=json.loads(meta.model_dump_json()),
-                  summary=prepared.summary)
+                  content_hash=digest, n_trials=ingested.summary["n_trials"], n_steps=ingested.summary["n_steps"],
+                  dt=ingested.dt, world=ingested.world, declared=json.loads(meta.model_dump_json()),
+                  summary=ingested.summary)
     prefix = f"datasets/{row.id}"
     # Files first, then the row: a crash in between leaves only an orphan folder, which cleanup removes.
-    store.put(f"{prefix}/canonical.csv", canonical_csv(prepared))
+    store.put(f"{prefix}/canonical.csv", ingested.canonical)
     store.put(f"{prefix}/upload", content)
     session.add(row)
     try:
