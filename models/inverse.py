@@ -25,8 +25,8 @@ from typing import Callable, Mapping
 import torch
 
 from models.bundle import Ensemble
-from models.likelihood import (CHUNK_ROWS, PolicyModel, backward_in_chunks, complete_log_likelihood, particle_filter,
-                               prior_observations)
+from models.likelihood import (PolicyModel, backward_in_chunks, complete_log_likelihood, particle_filter,
+                               prior_observations, trial_chunks)
 from models.trials import Trials
 
 Z90 = 1.6448536269514722  # standard normal quantile of 0.95: two-sided 90 % intervals
@@ -253,14 +253,13 @@ def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor, phi_h
     free = params.free_idx
     theta_hat = params.theta().detach()
     out = []
-    for idx in torch.split(torch.arange(trials.n), max(1, CHUNK_ROWS // obs.shape[1])):
-        sub = trials.subset(idx).trimmed()
+    for idx, sub, sub_obs in trial_chunks(trials, obs):
         m = len(idx)
         phi = phi_hat.expand(m, -1).clone().requires_grad_(True)
         log_sigma = params.log_sigma.detach().expand(m).clone().requires_grad_(True)
         theta_m = theta_hat.expand(m, -1).clone()
         theta_m[:, free] = torch.where(log_comp, phi.exp(), phi)
-        ll = complete_log_likelihood(model, sub, theta_m, log_sigma.exp(), obs[idx, :, :sub.mask.shape[1]]).mean(1)
+        ll = complete_log_likelihood(model, sub, theta_m, log_sigma.exp(), sub_obs).mean(1)
         g_phi, g_sigma = torch.autograd.grad(ll.sum(), (phi, log_sigma))
         out.append(torch.cat((g_phi, g_sigma.unsqueeze(-1)), -1))
     return torch.cat(out).double()

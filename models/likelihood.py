@@ -79,8 +79,8 @@ def _by_length(trials: Trials) -> tuple[torch.Tensor, list[int]]:
 
 
 def _sorted_parameters(model: PolicyModel, theta: torch.Tensor, sigma_a: torch.Tensor, order: torch.Tensor):
-    """θ, σ_a in the trials' running order, shaped (N or 1, 1, ·); the filter's parameters; θ in
-    the unit box (the actor's input)."""
+    """σ_a in the trials' running order, shaped (N or 1, 1, 1); the filter's parameters and θ in the
+    unit box (the actor's input), each (N or 1, 1, ·) in the same order."""
     n = len(order)
     theta = _per_trial(theta, n, 1)
     sigma = _per_trial(sigma_a, n, 0)
@@ -89,7 +89,7 @@ def _sorted_parameters(model: PolicyModel, theta: torch.Tensor, sigma_a: torch.T
     if sigma.shape[0] == n:
         sigma = sigma[order]
     params = B.AgentParams.from_theta(model.spec, theta)  # each (N or 1, 1)
-    return theta, sigma, params, model.spec.theta_to_unit(theta)
+    return sigma, params, model.spec.theta_to_unit(theta)
 
 
 def _policy_log_prob(model: PolicyModel, belief: B.PoseBelief, t: int, theta_unit: torch.Tensor,
@@ -122,7 +122,7 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
     n, L = obs.shape[:2]
     order, running = _by_length(trials)
     states, actions, obs = trials.states[order], trials.actions[order], obs[order]
-    theta, sigma, params, theta_unit = _sorted_parameters(model, theta, sigma_a, order)
+    sigma, params, theta_unit = _sorted_parameters(model, theta, sigma_a, order)
     belief = _initial(states, model.spec)
     terms = []
     for t, n_t in enumerate(running):
@@ -148,6 +148,16 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
 CHUNK_ROWS = 8192  # trials × particles per chunk: the actor's activations stay cache- and page-friendly
 
 
+def trial_chunks(trials: Trials, obs: torch.Tensor, order: torch.Tensor | None = None,
+                 chunk_rows: int = CHUNK_ROWS):
+    """(trial indices, those trials without padding columns, their draws) in chunks of about
+    chunk_rows trials × particles, taking the trials in `order` (default: as given)."""
+    order = torch.arange(trials.n) if order is None else order
+    for idx in torch.split(order, max(1, chunk_rows // obs.shape[1])):
+        sub = trials.subset(idx).trimmed()
+        yield idx, sub, obs[idx, :, :sub.mask.shape[1]]
+
+
 def backward_in_chunks(model: PolicyModel, trials: Trials, theta_fn: Callable[[], torch.Tensor],
                        sigma_fn: Callable[[], torch.Tensor], obs: torch.Tensor, scale: float,
                        chunk_rows: int = CHUNK_ROWS) -> float:
@@ -157,12 +167,10 @@ def backward_in_chunks(model: PolicyModel, trials: Trials, theta_fn: Callable[[]
     differentiated at once, but peak memory is one chunk's graph (trials of similar length go
     together, so the shrinking batch still pays off). Returns the (unscaled) sum.
     """
-    per_chunk = max(1, chunk_rows // obs.shape[1])
     order = torch.argsort(trials.lengths, descending=True, stable=True)
     total = 0.0
-    for idx in torch.split(order, per_chunk):
-        sub = trials.subset(idx).trimmed()
-        ll = complete_log_likelihood(model, sub, theta_fn(), sigma_fn(), obs[idx, :, :sub.mask.shape[1]])
+    for _, sub, sub_obs in trial_chunks(trials, obs, order, chunk_rows):
+        ll = complete_log_likelihood(model, sub, theta_fn(), sigma_fn(), sub_obs)
         q = ll.mean(1).sum()
         (scale * q).backward()
         total += float(q.detach())
@@ -236,7 +244,7 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
     dtype, device = trials.states.dtype, trials.states.device
     order, running = _by_length(trials)
     states, actions = trials.states[order], trials.actions[order]
-    theta, sigma, params, theta_unit = _sorted_parameters(model, theta, sigma_a, order)
+    sigma, params, theta_unit = _sorted_parameters(model, theta, sigma_a, order)
     obs_std_all = torch.stack((params.obs_noise_v, params.obs_noise_w), -1)  # (N or 1, 1, 2)
     log_marginal = torch.zeros(n, dtype=dtype, device=device)
     obs_hist = torch.zeros((T1, n, L, 2), dtype=dtype, device=device)
