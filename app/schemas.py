@@ -44,6 +44,9 @@ class FitOptionsIn(BaseModel):
     particles: int = Field(32, ge=4, le=512)
     max_iterations: int = Field(40, ge=1, le=500)
     estimator: Literal["mcem", "prior-samples"] = "mcem"
+    optimizer: Literal["scoring", "adam"] | None = Field(
+        None, description="adam (default): the classical EM M-step; scoring (experimental, mcem only): EM, "
+                          "then Fisher scoring on the marginal likelihood to its maximum")
     proposal: Literal["linearised", "prior"] = "linearised"
     bootstrap: int = Field(0, ge=0, le=1000, description="parametric-bootstrap replicates (0: none, else ≥ 2)")
     seed: int = Field(0, ge=0, le=2**31 - 1)
@@ -54,6 +57,8 @@ class FitOptionsIn(BaseModel):
     def _bootstrap_size(self):
         if self.bootstrap == 1:
             raise ValueError("bootstrap needs 0 or at least 2 replicates")
+        if self.optimizer == "scoring" and self.estimator == "prior-samples":
+            raise ValueError("the prior-samples estimator has no posterior draws to score; use optimizer 'adam'")
         return self
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -57,12 +58,26 @@ def run_condition(fitter, simulator, spec, agents: int, trials: int, options: Fi
         res = fit(fitter, data, FitOptions(**{**options.__dict__, "seed": seed * 1000 + k}))
         walls.append(time.monotonic() - t0)
         fits.append({"agent": k + 1, "truth": spec.theta_dict(theta), "estimate": res.theta,
-                     "intervals": res.intervals, "iterations": res.iterations, "converged": res.converged,
-                     "wall_s": walls[-1]})
+                     "intervals": res.intervals, "std_errors": res.std_errors,
+                     "monte_carlo_errors": res.monte_carlo_errors, "iterations": res.iterations,
+                     "converged": res.converged, "wall_s": walls[-1]})
         # One JSON line per fit on stderr: a long run that is stopped early can still be summarised
         # (--summarise FILE).
         print(json.dumps(fits[-1]), file=sys.stderr, flush=True)
     return {"agents": agents, "trials": trials, **summarise(spec, fits)}
+
+
+def _median_abs_z(component, fits: list[dict]) -> float | None:
+    """Median |θ̂ − θ| / SE in the fit scale (log for log-uniform components): about 0.67 when the
+    standard errors are right. None where no fit reported one."""
+    z = []
+    for f in fits:
+        se = f.get("std_errors", {}).get(component.name)
+        if se:
+            est, true = f["estimate"][component.name], f["truth"][component.name]
+            err = math.log(est / true) if component.log else est - true
+            z.append(abs(err) / se)
+    return float(torch.tensor(z).median()) if z else None
 
 
 def summarise(spec, fits: list[dict]) -> dict:
@@ -80,7 +95,8 @@ def summarise(spec, fits: list[dict]) -> dict:
     for i, name in enumerate(spec.theta_names):
         per[name] = {"median_relative_error": float(rel[:, i].median()),
                      "median_error_over_prior_width": float(width[:, i].median()),
-                     "pearson_r": _pearson(true[:, i], est[:, i]), "coverage_90": float(cov[:, i].mean())}
+                     "pearson_r": _pearson(true[:, i], est[:, i]), "coverage_90": float(cov[:, i].mean()),
+                     "median_abs_z": _median_abs_z(spec.theta[i], fits)}
     return {"fits_done": len(fits), "per_parameter": per, "wall_s_per_fit": sum(walls) / len(walls),
             "wall_s_max": max(walls), "converged": sum(f["converged"] for f in fits), "fits": fits}
 
@@ -97,6 +113,8 @@ def main(argv=None) -> dict:
                              "to use two cores")
     parser.add_argument("--other-ensemble", default=str(OTHER))
     parser.add_argument("--action-noise", type=float, default=0.05)
+    parser.add_argument("--optimizer", choices=("adam", "scoring"), default=None,
+                        help="the fit's optimizer (default: the fit's own default, adam)")
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--summarise", metavar="FILE", default=None,
@@ -121,7 +139,7 @@ def main(argv=None) -> dict:
         parser.error("--conditions takes self, other or self,other")
     options = FitOptions(particles=args.particles or (12 if quick else 32), max_iterations=4 if quick else 30,
                          m_steps=5 if quick else 10, lr=0.08 if quick else 0.05, starts=1 if quick else 3,
-                         start_iterations=2)
+                         start_iterations=2, optimizer=args.optimizer)
     ens = load_bundle("default")
     spec = ens.spec
     report = {"benchmark": "recovery", "quick": quick, "threads": torch.get_num_threads(),

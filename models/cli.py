@@ -180,8 +180,10 @@ def cmd_fit(args) -> int:
     if abs(dt - spec.world.dt) > 1e-6:
         raise CliError(f"{path}: Δt from the t column is {dt:g} s; the ensemble works at {spec.world.dt:g} s")
     trials = from_columns(columns)
+    if args.optimizer == "scoring" and args.estimator == "prior-samples":
+        raise CliError("the prior-samples estimator has no posterior draws to score; use --optimizer adam")
     options = FitOptions(particles=args.particles, estimator=args.estimator, proposal=args.proposal,
-                         fixed=_fixed_args(args.fix),
+                         optimizer=args.optimizer, fixed=_fixed_args(args.fix),
                          starts=args.starts, seed=args.seed, max_iterations=args.max_iterations)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -202,7 +204,8 @@ def cmd_fit(args) -> int:
             progress=lambda e: print(f"bootstrap {e['bootstrap_replicate']}/{e['of']}", file=sys.stderr))
     out = {"dataset": str(path), "n_trials": trials.n, "ensemble": {"name": ensemble.manifest["name"],
                                                                       "sha256": ensemble.sha256},
-           "estimates": result.theta, "intervals_90": result.intervals, "sigma_a": result.sigma_a,
+           "estimates": result.theta, "intervals_90": result.intervals, "std_errors": result.std_errors,
+           "monte_carlo_errors": result.monte_carlo_errors, "sigma_a": result.sigma_a,
            "log_likelihood": result.log_likelihood, "aic": result.aic, "bic": result.bic,
            "iterations": result.iterations, "converged": result.converged, "free": result.free,
            "fixed": result.fixed, "warnings": result.warnings, "bootstrap": result.bootstrap,
@@ -259,6 +262,9 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--starts", type=int, default=1, help="multi-start: best of this many starts")
     p.add_argument("--max-iterations", type=int, default=40)
     p.add_argument("--estimator", choices=("mcem", "prior-samples"), default="mcem")
+    p.add_argument("--optimizer", choices=("scoring", "adam"), default=None,
+                   help="adam (default): the classical EM M-step; scoring (experimental, mcem only): EM, "
+                        "then Fisher scoring on the marginal likelihood to its maximum")
     p.add_argument("--bootstrap", type=int, default=0, metavar="B", help="parametric-bootstrap replicates")
     p.add_argument("--bootstrap-workers", type=int, default=1, metavar="W",
                    help="run the replicates in W processes (one torch thread each)")

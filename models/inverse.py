@@ -20,13 +20,13 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Mapping
+from typing import Callable, Mapping, NamedTuple
 
 import torch
 
 from models.bundle import Ensemble
-from models.likelihood import (PolicyModel, backward_in_chunks, complete_log_likelihood, particle_filter,
-                               prior_observations, trial_chunks)
+from models.likelihood import (SATURATION, PolicyModel, backward_in_chunks, complete_log_likelihood, particle_filter,
+                               prior_observations, standardised_noise, trial_chunks)
 from models.trials import Trials
 
 Z90 = 1.6448536269514722  # standard normal quantile of 0.95: two-sided 90 % intervals
@@ -45,8 +45,19 @@ class FitOptions:
     # within 2 of the truth's in 118 s; the bootstrap with 50 was 24 below after 185 s.
     proposal: str = "linearised"
     max_iterations: int = 40
+    # "adam" (default): the classical M-step, Adam on the sample average with the draws held fixed.
+    # "scoring" (experimental, mcem only): EM until calm, then Fisher scoring on the marginal
+    # likelihood with score and information from the E-step's posterior draws (see _scoring).
+    optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
     lr: float = 0.05
+    max_step: float = 0.25  # scoring: largest step per iteration, as a fraction of each box width
+    # Particles of the scoring phase and of the final filter (None: 4 × particles). The draws'
+    # O(1/L) bias moves the root of the estimated score, and unlike the noise it does not average
+    # out over trials: on 60 simulated trials the maximum found with 16 particles was 4.7 standard
+    # errors from the one with 64, which was within its noise of zero.
+    scoring_particles: int | None = None
+    average: int = 4  # scoring: iterates averaged once within reach of the maximum
     # Converged after `patience` consecutive iterations whose gain in the marginal log-likelihood is
     # below tol per trial or within two Monte Carlo standard errors of zero (the particle estimate's
     # noise, ~10 at 500 trials, is far above any useful tol, so a fixed tol alone never triggers).
@@ -55,7 +66,7 @@ class FitOptions:
     fixed: Mapping[str, float] = field(default_factory=dict)
     start: Mapping[str, float] | None = None  # initial θ (the rest: the prior centre)
     starts: int = 1  # multi-start: the best of this many short runs from prior draws is continued
-    start_iterations: int = 4
+    start_iterations: int = 4  # EM iterations of each short run at most (they stop when calm)
     start_trials: int = 100  # the short runs use this many of the trials (all when fewer)
     sigma_a_start: float = 0.1
     seed: int = 0
@@ -79,6 +90,7 @@ class FitResult:
     fixed: dict[str, float]
     intervals: dict[str, tuple[float, float]] = field(default_factory=dict)  # 90 % Laplace
     std_errors: dict[str, float] = field(default_factory=dict)  # in the fit scale (log for log-uniform)
+    monte_carlo_errors: dict[str, float] = field(default_factory=dict)  # their Monte Carlo share, same scale
     correlation: list[list[float]] | None = None
     warnings: list[str] = field(default_factory=list)
     bootstrap: dict | None = None
@@ -119,6 +131,31 @@ class _Parameters:
     def sigma(self) -> torch.Tensor:
         return self.log_sigma.exp()
 
+    def log_components(self) -> torch.Tensor:
+        """(F,) bool: which free components the fit scale φ takes the logarithm of."""
+        return torch.tensor([self.spec.theta[i].log for i in self.free_idx])
+
+    def phi(self) -> torch.Tensor:
+        """(F+1,) float64: the fit scale, free θ (ln θ for log-uniform components) and ln σ_a."""
+        theta = self.theta().detach().double()[self.free_idx]
+        return torch.cat((torch.where(self.log_components(), theta.log(), theta),
+                          self.log_sigma.detach().double().reshape(1)))
+
+    def phi_box(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(F,) bounds of the free components in the fit scale: the prior box."""
+        comps = [self.spec.theta[i] for i in self.free_idx]
+        lo = torch.tensor([math.log(c.low) if c.log else c.low for c in comps], dtype=torch.float64)
+        hi = torch.tensor([math.log(c.high) if c.log else c.high for c in comps], dtype=torch.float64)
+        return lo, hi
+
+    def set_phi(self, phi: torch.Tensor) -> None:
+        """Move to φ (clipped just inside the box, where tanh is still invertible)."""
+        with torch.no_grad():
+            lo, hi = self.phi_box()
+            unit = (2.0 * (phi[:-1] - lo) / (hi - lo) - 1.0).clamp(-0.999, 0.999)
+            self.z.copy_(torch.atanh(unit).to(self.z.dtype))
+            self.log_sigma.copy_(phi[-1].to(self.log_sigma.dtype))
+
 
 def _check_trials(ensemble: Ensemble, trials: Trials) -> None:
     if trials.n == 0:
@@ -136,6 +173,11 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
     spec = ensemble.spec
     if options.estimator not in ("mcem", "prior-samples"):
         raise ValueError(f"unknown estimator {options.estimator!r}; use 'mcem' or 'prior-samples'")
+    optimizer = options.optimizer or "adam"
+    if optimizer not in ("scoring", "adam"):
+        raise ValueError(f"unknown optimizer {optimizer!r}; use 'scoring' or 'adam'")
+    if optimizer == "scoring" and options.estimator != "mcem":
+        raise ValueError("the prior-samples estimator has no posterior draws to score; use optimizer='adam'")
     if options.particles < 2:
         raise ValueError("particles must be at least 2")
     _check_trials(ensemble, trials)
@@ -153,7 +195,7 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         starts.append(spec.sample_theta((), gen, dtype))
     trace: list[dict] = []
     if len(starts) > 1:
-        # Multi-start: a few iterations from each on a subset of the trials (the choice of basin
+        # Multi-start: a few EM iterations from each on a subset of the trials (the choice of basin
         # needs far fewer trials than the final estimate), continue the best by marginal likelihood.
         subset = trials
         if trials.n > options.start_trials > 0:
@@ -161,21 +203,33 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         candidates = []
         for i, s in enumerate(starts):
             p = _Parameters(spec, options.fixed, s, options.sigma_a_start, dtype)
-            ll, it, _, tr = _em(model, subset, p, options, gen, options.start_iterations, progress, should_cancel,
-                                start_index=i)
-            candidates.append((ll, p))
-            trace.extend(tr)
+            run = _em(model, subset, p, options, gen, options.start_iterations, progress, should_cancel, start_index=i)
+            candidates.append((run.log_likelihood, p))
+            trace.extend(run.trace)
         params = max(candidates, key=lambda c: c[0])[1]
     else:
         params = _Parameters(spec, options.fixed, starts[0], options.sigma_a_start, dtype)
-    ll, iterations, converged, tr = _em(model, trials, params, options, gen, options.max_iterations, progress,
-                                        should_cancel, start_index=None)
-    trace.extend(tr)
+    # EM until its gains are lost in the Monte Carlo noise (it reaches the basin robustly), then
+    # scoring from there to the maximum itself. A bootstrap refit (one explicit start at θ̂) is in
+    # the basin already and goes straight to scoring.
+    iterations, run = 0, None
+    if optimizer == "adam" or options.start is None or options.starts > 1:
+        run = _em(model, trials, params, options, gen, options.max_iterations, progress, should_cancel,
+                  start_index=None)
+        trace.extend(run.trace)
+        iterations = run.iterations
+    if optimizer == "scoring":
+        run = _scoring(model, trials, params, options, gen, max(options.average, options.max_iterations - iterations),
+                       progress, should_cancel, start_index=None, first_iteration=iterations + 1)
+        trace.extend(run.trace)
+        iterations += run.iterations
+    converged = run.converged
     t_fit = time.monotonic() - t0
 
     theta = params.theta().detach()
     sigma_a = float(params.sigma().detach())
-    pf = particle_filter(model, trials, theta, params.sigma().detach(), options.particles, gen, options.proposal)
+    final_particles = _scoring_particles(options) if optimizer == "scoring" else options.particles
+    pf = particle_filter(model, trials, theta, params.sigma().detach(), final_particles, gen, options.proposal)
     per_trial = pf.log_marginal
     k = len(params.free_idx) + 1
     n_obs = int(trials.mask.sum())
@@ -188,16 +242,142 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx})
     if options.uncertainty and params.free_idx:
         t1 = time.monotonic()
-        second = particle_filter(model, trials, theta, params.sigma().detach(), options.particles, gen,
+        second = particle_filter(model, trials, theta, params.sigma().detach(), final_particles, gen,
                                  options.proposal)
-        _laplace(model, trials, params, (pf.obs, second.obs), result)
+        _laplace(model, trials, params, (pf.obs, second.obs), result, run.monte_carlo_cov)
         result.timing["uncertainty_s"] = time.monotonic() - t1
     result.timing["total_s"] = time.monotonic() - t0
     return result
 
 
+class _Run(NamedTuple):
+    log_likelihood: float  # the last particle estimate of the marginal log-likelihood
+    iterations: int
+    converged: bool
+    trace: list[dict]
+    monte_carlo_cov: torch.Tensor | None  # (F+1, F+1) of the returned estimate, where known
+
+
+def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress,
+             should_cancel, start_index, first_iteration: int = 1) -> _Run:
+    """Fisher scoring on the marginal log-likelihood ℓ(φ) = Σ_n ln p(a_n | s_n; φ).
+
+    Each iteration: the particle filter at φ_k gives ℓ̂(φ_k) and posterior draws; the per-trial
+    scores s_n (Fisher identity: ∇ℓ_n is the posterior mean of the complete-data score) give the
+    gradient g = Σ s_n and the BHHH information H = Σ s_n s_nᵀ; φ_{k+1} = φ_k + H⁻¹g.
+
+    Why not EM's M-step: the complete-data information about the observation noise is that of N·T
+    observed draws, far above what the actions carry, so EM moves those directions by a small
+    fraction of the remaining distance per iteration (rate = the fraction of missing information)
+    and its gains fall under the Monte Carlo noise long before the maximum: fits stopped 1–10 % off
+    along flat directions. Scoring uses the observed information, so near the maximum it converges
+    in a few iterations whatever the missing information. (Far from it the BHHH information is
+    inflated by the misfit: the basin search runs EM first, see fit.)
+
+    Monte Carlo noise: each iteration runs two independent filters of L particles; g is the mean of
+    their scores and H is the noise-free cross-product of the two sets, kept within [0.3, 1] of the
+    plain Σ ŝ_n ŝ_nᵀ of the mean scores (see _denoised_information). The plain one, inflated by each
+    ŝ_n's Monte Carlo variance, shortened both the steps and the statistic by the Monte Carlo share:
+    on 60 trials a fit "converged" while still drifting 2 standard errors short of the maximum. The
+    two sets' difference estimates the Monte Carlo covariance of g, C = ¼ Σ (ŝ¹_n − ŝ²_n)(…)ᵀ, so
+    the score statistic gᵀH⁻¹g − tr(H⁻¹C) measures the remaining distance (in squared standard
+    errors, ~0 at the maximum), and H⁻¹CH⁻¹ is the Monte Carlo covariance of each step's landing.
+
+    σ_a (a nuisance) takes the exact EM update for a Gaussian instead, σ² ← σ² (1 + g_σ / n_a) with
+    g_σ the score of ln σ_a and n_a the unsaturated action components: BHHH's step in a scale
+    parameter shrinks by the squared misfit, so a start with σ_a far below the residuals would crawl,
+    and with it every θ step (they scale with σ_a²).
+
+    Each θ step is capped at max_step of the box width per coordinate. Within reach (statistic below
+    1 twice in a row: about one standard error from the maximum) the next `average` steps' results are
+    averaged: near the maximum each lands on it plus Monte Carlo noise, and their mean shrinks that
+    noise. (Landing at statistic < number of parameters averaged iterates still drifting along the
+    weakest direction: on 60 trials that ended 2 standard errors short of the maximum.)
+    """
+    lo, hi = params.phi_box()
+    cap = options.max_step * (hi - lo)
+    unsaturated = int(((trials.actions.abs() < SATURATION) & trials.mask.unsqueeze(-1)).sum())
+    particles = _scoring_particles(options)
+    trace: list[dict] = []
+    landed: list[tuple[torch.Tensor, torch.Tensor]] = []  # (φ landed on, its Monte Carlo covariance)
+    previous = None  # (ℓ̂, its Monte Carlo variance) of the last iterate
+    near = 0  # iterations in a row within about one standard error of the maximum
+    ll, it = -math.inf, 0
+    for it in range(1, max_iterations + 1):
+        if should_cancel is not None and should_cancel():
+            raise FitCancelled("fit cancelled")
+        theta, sigma = params.theta().detach(), params.sigma().detach()
+        pfs = [particle_filter(model, trials, theta, sigma, particles, gen, options.proposal) for _ in range(2)]
+        ll = 0.5 * sum(float(pf.log_marginal.sum()) for pf in pfs)
+        noise = 0.25 * sum(_log_marginal_variance(pf, trials) for pf in pfs)
+        phi = params.phi()
+        s1, s2 = (_scores(model, trials, params, pf.obs) for pf in pfs)  # (N, F+1) each
+        g = 0.5 * (s1 + s2).sum(0)
+        info = _denoised_information(s1, s2)
+        info_inv = torch.linalg.inv(info)
+        d = s1 - s2
+        noise_g = 0.25 * d.T @ d
+        statistic = float(g @ info_inv @ g - (info_inv * noise_g).sum())
+        step_theta = g[:0]
+        if len(g) > 1:
+            step_theta = torch.linalg.solve(info[:-1, :-1], g[:-1])
+            step_theta = step_theta * min(1.0, float((cap / step_theta.abs().clamp_min(1e-300)).min()))
+        step_sigma = 0.5 * math.log(min(4.0, max(0.25, 1.0 + float(g[-1]) / max(unsaturated, 1))))
+        new = phi + torch.cat((step_theta, torch.tensor([step_sigma], dtype=phi.dtype)))
+        new[:-1] = torch.maximum(torch.minimum(new[:-1], hi), lo)
+        entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "log_likelihood": ll,
+                 "theta": model.spec.theta_dict(theta), "sigma_a": float(sigma), "start": start_index,
+                 "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs), "score_statistic": statistic}
+        if previous is not None:
+            entry["gain"], entry["gain_se"] = ll - previous[0], math.sqrt(noise + previous[1])
+        trace.append(entry)
+        if progress is not None:
+            progress(entry)
+        if landed and statistic > 4 * len(g):
+            landed.clear()  # thrown out of reach (a filter's bad draw): land again before averaging
+            near = 0
+        near = near + 1 if statistic < 1.0 else 0
+        if landed or near >= 2:
+            landed.append((new, info_inv @ noise_g @ info_inv))  # the first landing and the next average−1
+        if len(landed) >= options.average:
+            break
+        previous = (ll, noise)
+        params.set_phi(new)
+    converged = len(landed) >= options.average
+    monte_carlo_cov = None
+    if landed:
+        params.set_phi(torch.stack([x for x, _ in landed]).mean(0))
+        # Mean of k landings, each the maximum plus its own (independent) Monte Carlo error.
+        monte_carlo_cov = torch.stack([c for _, c in landed]).mean(0) / len(landed)
+    return _Run(ll, it, converged, trace, monte_carlo_cov)
+
+
+def _denoised_information(s1: torch.Tensor, s2: torch.Tensor) -> torch.Tensor:
+    """Information from per-trial scores (N, P) on two independent sets of draws.
+
+    The cross-product ½ Σ (ŝ¹ŝ²ᵀ + ŝ²ŝ¹ᵀ) has no Monte Carlo inflation but is itself noisy, and can
+    be near-singular in weak directions (one inverted step jumped to the box edge). So it is taken
+    relative to the plain Σ ŝŝᵀ of the mean scores M (positive definite, inflated): with M = R Rᵀ,
+    the eigenvalues of R⁻¹ (cross) R⁻ᵀ (1 − each direction's Monte Carlo share) are kept in
+    [0.3, 1], so no step is more than 3.3 times M's, nor shorter (with 10 times, a 60-trial fit
+    overshot the weakest direction by 80 % and took 6 iterations to come back)."""
+    mean = 0.5 * (s1 + s2)
+    plain = mean.T @ mean
+    plain = plain + (1e-9 * float(plain.diagonal().mean()) + 1e-12) * torch.eye(plain.shape[0], dtype=plain.dtype)
+    R = torch.linalg.cholesky(plain)
+    cross = 0.5 * (s1.T @ s2 + s2.T @ s1)
+    rel = torch.linalg.solve_triangular(R, torch.linalg.solve_triangular(R, cross, upper=False).T, upper=False)
+    evals, evecs = torch.linalg.eigh(0.5 * (rel + rel.T))
+    rel = evecs @ torch.diag(evals.clamp(0.3, 1.0)) @ evecs.T
+    return R @ rel @ R.T
+
+
+def _scoring_particles(options: FitOptions) -> int:
+    return options.scoring_particles or 4 * options.particles
+
+
 def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress, should_cancel,
-        start_index) -> tuple[float, int, bool, list[dict]]:
+        start_index) -> _Run:
     opt = torch.optim.Adam([params.z, params.log_sigma], lr=options.lr)
     trace, last, calm = [], None, 0
     n = trials.n
@@ -218,7 +398,7 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
             opt.zero_grad(set_to_none=True)
             backward_in_chunks(model, trials, params.theta, params.sigma, obs, -1.0 / n)  # ascend Q / n
             opt.step()
-        entry = {"iteration": it, "log_likelihood": ll, "theta": model.spec.theta_dict(theta),
+        entry = {"iteration": it, "phase": "em", "log_likelihood": ll, "theta": model.spec.theta_dict(theta),
                  "sigma_a": float(sigma), "start": start_index, "ess_min": float(pf.ess[trials.mask].min())}
         if last is not None:
             gain = ll - last[0]
@@ -232,7 +412,7 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
             converged = True
             break
         last = (ll, noise)
-    return ll, it, converged, trace
+    return _Run(ll, it, converged, trace, None)
 
 
 def _log_marginal_variance(pf, trials: Trials) -> float:
@@ -245,28 +425,32 @@ def _log_marginal_variance(pf, trials: Trials) -> float:
     return float((1.0 / ess - 1.0 / L).clamp_min(0).sum())
 
 
-def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor, phi_hat: torch.Tensor,
-            log_comp: torch.Tensor) -> torch.Tensor:
-    """Per-trial scores (N, P+1): the mean over the draws obs of ∇ complete-data log-likelihood with
-    respect to (φ, ln σ_a), φ the fit scale. Every trial gets its own copy of the parameters, so one
+def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor) -> torch.Tensor:
+    """Per-trial scores (N, F+1) float64 at the current parameters: the mean over the posterior
+    draws obs of ∇ complete-data log-likelihood with respect to φ (the fit scale: free θ, ln θ for
+    log-uniform components, and ln σ_a). The draws enter as standardised noise (see
+    likelihood.standardised_noise). Every trial gets its own copy of the parameters, so one
     backward pass per chunk of trials gives all of them."""
     free = params.free_idx
+    log_comp = params.log_components()
     theta_hat = params.theta().detach()
+    phi_hat = params.phi()[:-1].to(theta_hat.dtype)
+    eps = standardised_noise(model, trials, theta_hat, obs)
     out = []
-    for idx, sub, sub_obs in trial_chunks(trials, obs):
+    for idx, sub, sub_eps in trial_chunks(trials, eps):
         m = len(idx)
         phi = phi_hat.expand(m, -1).clone().requires_grad_(True)
         log_sigma = params.log_sigma.detach().expand(m).clone().requires_grad_(True)
         theta_m = theta_hat.expand(m, -1).clone()
         theta_m[:, free] = torch.where(log_comp, phi.exp(), phi)
-        ll = complete_log_likelihood(model, sub, theta_m, log_sigma.exp(), sub_obs).mean(1)
+        ll = complete_log_likelihood(model, sub, theta_m, log_sigma.exp(), sub_eps, noise=True).mean(1)
         g_phi, g_sigma = torch.autograd.grad(ll.sum(), (phi, log_sigma))
         out.append(torch.cat((g_phi, g_sigma.unsqueeze(-1)), -1))
     return torch.cat(out).double()
 
 
 def _laplace(model, trials: Trials, params: _Parameters, draws: tuple[torch.Tensor, torch.Tensor],
-             result: FitResult) -> None:
+             result: FitResult, monte_carlo_cov: torch.Tensor | None = None) -> None:
     """90 % intervals from the observed information, estimated from per-trial scores s_n (Fisher
     identity: the marginal score is the posterior mean of the complete-data score).
 
@@ -275,14 +459,15 @@ def _laplace(model, trials: Trials, params: _Parameters, draws: tuple[torch.Tens
     score adds N s̄ s̄ᵀ. So the scores are computed on two independent sets of posterior draws and
     the information is the symmetrised cross-product of the centred scores,
     N/(N−1) · ½ Σ_n (ŝ¹_n − s̄¹)(ŝ²_n − s̄²)ᵀ + transpose, whose expectation is free of both.
-    Fit scale φ: θ itself, or ln θ for log-uniform components; plus ln σ_a (a nuisance)."""
+    Fit scale φ: θ itself, or ln θ for log-uniform components; plus ln σ_a (a nuisance).
+
+    monte_carlo_cov (F+1, F+1): the Monte Carlo covariance of θ̂ itself (the estimate is an average
+    of noisy iterates), added to the inverse information so the intervals carry both errors."""
     spec = model.spec
     free = params.free_idx
-    theta_hat = params.theta().detach()
-    log_comp = torch.tensor([spec.theta[i].log for i in free])
-    phi_hat = torch.where(log_comp, theta_hat[free].log(), theta_hat[free])
+    phi_hat = params.phi()[:-1]
     n = trials.n
-    s1, s2 = (_scores(model, trials, params, obs, phi_hat, log_comp) for obs in draws)
+    s1, s2 = (_scores(model, trials, params, obs) for obs in draws)
     c1, c2 = s1 - s1.mean(0), s2 - s2.mean(0)
     unbiased = n / max(n - 1, 1)
     info = 0.5 * (c1.T @ c2 + c2.T @ c1) * unbiased
@@ -299,6 +484,10 @@ def _laplace(model, trials: Trials, params: _Parameters, draws: tuple[torch.Tens
     except RuntimeError:
         cov = torch.linalg.pinv(info)
         result.warnings.append("the information matrix is singular; intervals use its pseudo-inverse")
+    if monte_carlo_cov is not None:
+        result.monte_carlo_errors = {spec.theta_names[i]: float(monte_carlo_cov[j, j].clamp_min(0).sqrt())
+                                     for j, i in enumerate(free)}
+        cov = cov + monte_carlo_cov
     se = cov.diagonal().clamp_min(0).sqrt()
     d = se.clamp_min(1e-300)
     corr = cov / d.unsqueeze(0) / d.unsqueeze(1)

@@ -10,6 +10,7 @@ trials × particles, with a loop over time only.
 
     action_log_prob(a, mean, σ_a)                      ->  (...)
     complete_log_likelihood(model, trials, θ, σ_a, o)  ->  (N, L)
+    standardised_noise(model, trials, θ, o)            ->  ε = (o − (v, w)) / σ_obs(θ), the same shape
     backward_in_chunks(model, trials, θ(), σ_a(), o, w) ->  the same summed, gradients accumulated
     particle_filter(model, trials, θ, σ_a, L, gen)     ->  log p(a | s; θ) (N,), posterior draws of o
 """
@@ -51,8 +52,12 @@ def action_log_prob(action: torch.Tensor, mean: torch.Tensor, sigma: torch.Tenso
     return out.sum(-1)
 
 
+def _obs_std(params: B.AgentParams) -> torch.Tensor:
+    return torch.stack((params.obs_noise_v, params.obs_noise_w), -1)
+
+
 def _obs_log_prob(obs: torch.Tensor, state: torch.Tensor, params: B.AgentParams) -> torch.Tensor:
-    std = torch.stack((params.obs_noise_v, params.obs_noise_w), -1)
+    std = _obs_std(params)
     z = (obs - state[..., B.V:B.W + 1]) / std
     return (-0.5 * z * z - torch.log(std) - 0.5 * LOG_2PI).sum(-1)
 
@@ -112,12 +117,18 @@ def _slice(belief: B.PoseBelief, n: int) -> B.PoseBelief:
 
 
 def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor,
-                            obs: torch.Tensor, per_step: bool = False) -> torch.Tensor:
+                            obs: torch.Tensor, per_step: bool = False, noise: bool = False) -> torch.Tensor:
     """Σ_t ln O(o_t|s_t;θ) + ln π(a_t|b_t;θ) per trial and observation sequence.
 
     obs (N, L, T+1, 2): obs[:, :, t] is o_t (index 0 unused: b_0 comes from the initial state).
     theta (D,) or (N, D); sigma_a () or (N,). Returns (N, L), or (N, L, T+1) per row with per_step
     (zero on padding rows).
+
+    noise: obs holds the standardised observation noise ε_t (see standardised_noise) and
+    o_t = (v_t, w_t) + σ_obs(θ) ε_t moves with θ; the returned sum is Σ_t ln π(a_t|b_t;θ), the
+    complete-data log-likelihood of (ε, a) up to ln N(ε; 0, I), which does not depend on θ. Its
+    θ-gradient has the same posterior mean (the marginal score) with far less Monte Carlo noise in
+    the observation-noise directions, where ∇ ln O(o|s;θ) of fixed draws is large and random.
     """
     n, L = obs.shape[:2]
     order, running = _by_length(trials)
@@ -132,9 +143,11 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
         th, sg = theta_unit[:n_t], sigma[:n_t]
         if t > 0:
             p_t = B.AgentParams(*(x[:n_t] for x in params))
-            belief = B.predict_update_pose(_slice(belief, n_t), actions[:n_t, t - 1].unsqueeze(1), obs[:n_t, :, t],
-                                           p_t, model.dt)
-            term = _obs_log_prob(obs[:n_t, :, t], states[:n_t, t].unsqueeze(1), p_t)
+            o_t = obs[:n_t, :, t]
+            if noise:
+                o_t = states[:n_t, t, B.V:B.W + 1].unsqueeze(1) + _obs_std(p_t) * o_t
+            belief = B.predict_update_pose(_slice(belief, n_t), actions[:n_t, t - 1].unsqueeze(1), o_t, p_t, model.dt)
+            term = 0.0 if noise else _obs_log_prob(o_t, states[:n_t, t].unsqueeze(1), p_t)
         else:
             term = 0.0
         term = term + _policy_log_prob(model, belief, t, th, actions[:n_t, t].unsqueeze(1), sg)
@@ -245,7 +258,7 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
     order, running = _by_length(trials)
     states, actions = trials.states[order], trials.actions[order]
     sigma, params, theta_unit = _sorted_parameters(model, theta, sigma_a, order)
-    obs_std_all = torch.stack((params.obs_noise_v, params.obs_noise_w), -1)  # (N or 1, 1, 2)
+    obs_std_all = _obs_std(params)  # (N or 1, 1, 2)
     log_marginal = torch.zeros(n, dtype=dtype, device=device)
     obs_hist = torch.zeros((T1, n, L, 2), dtype=dtype, device=device)
     ancestors = torch.arange(L, device=device).expand(T1, n, L).clone()
@@ -302,6 +315,16 @@ def prior_observations(model: PolicyModel, trials: Trials, theta: torch.Tensor, 
     """o_t ~ O(o_t | s_t; θ) independently (the published estimator's samples): (N, L, T+1, 2)."""
     n, T1 = trials.mask.shape
     params = B.AgentParams.from_theta(model.spec, _per_trial(theta, n, 1))  # each (N or 1, 1)
-    std = torch.stack((params.obs_noise_v, params.obs_noise_w), -1).unsqueeze(2)  # (N or 1, 1, 1, 2)
+    std = _obs_std(params).unsqueeze(2)  # (N or 1, 1, 1, 2)
     noise = torch.randn((n, L, T1, 2), generator=generator, dtype=trials.states.dtype, device=trials.states.device)
     return trials.states[:, :, B.V:B.W + 1].unsqueeze(1) + std * noise
+
+
+def standardised_noise(model: PolicyModel, trials: Trials, theta: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+    """ε = (o − (v, w)) / σ_obs(θ) for draws obs (N, L, T+1, 2) made at θ (D,) or (N, D): the
+    draws in the form complete_log_likelihood(..., noise=True) takes (zero on padding rows)."""
+    n = trials.n
+    params = B.AgentParams.from_theta(model.spec, _per_trial(theta, n, 1))  # each (N or 1, 1)
+    std = _obs_std(params).unsqueeze(2)  # (N or 1, 1, 1, 2)
+    eps = (obs - trials.states[:, :, B.V:B.W + 1].unsqueeze(1)) / std
+    return eps * trials.mask[:, None, :, None]

@@ -1,5 +1,6 @@
 """The inverse: action likelihood, particle filter, MCEM fit."""
 
+import copy
 import math
 
 import numpy as np
@@ -10,9 +11,9 @@ from models import belief as B
 from models.bundle import load_bundle
 from models.env import rollout, sample_starts
 from models.features import belief_features
-from models.inverse import FitCancelled, FitOptions, fit, parametric_bootstrap
+from models.inverse import FitCancelled, FitOptions, _Parameters, _scores, fit, parametric_bootstrap
 from models.likelihood import (PolicyModel, action_log_prob, complete_log_likelihood, particle_filter,
-                               systematic_resample)
+                               standardised_noise, systematic_resample)
 from models.trials import Trials, from_rollout
 
 ENS = load_bundle("default")
@@ -51,39 +52,89 @@ def test_systematic_resampling_follows_the_weights():
     assert int(counts[3]) == 0
 
 
-@pytest.mark.parametrize("proposal", ["prior", "linearised"])
-def test_particle_filter_marginal_matches_exact_integration(proposal):
-    """A two-row trial: p(a_0, a_1 | s) = π(a_0|b_0) ∫ O(o_1|s_1) π(a_1|b_1(o_1)) do_1, by quadrature."""
+def _two_row_case():
+    """A two-row trial whose marginal p(a_0, a_1 | s; θ) = π(a_0|b_0) ∫ O(o_1|s_1) π(a_1|b_1(o_1)) do_1
+    can be integrated by quadrature. Returns (model, trials, θ, σ_a, exact: θ, σ_a → ln p)."""
     d = torch.float64
-    model = PolicyModel(SPEC, ENS.actor.double(), SPEC.world.dt)
+    model = PolicyModel(SPEC, copy.deepcopy(ENS.actor).double(), SPEC.world.dt)
     theta = SPEC.theta_vector({"obs_noise_v": 0.4, "obs_noise_w": 0.3, "proc_noise_v": 0.5}, dtype=d)
     s0 = torch.tensor([-2.0, -0.5, 0.0, 0.0, 0.0], dtype=d)
     a0 = torch.tensor([0.9, 0.3], dtype=d)
     s1 = B.transition(s0, a0, torch.tensor(SPEC.world.gain_v, dtype=d), torch.tensor(SPEC.world.gain_w, dtype=d), 0.1)
     a1 = torch.tensor([0.8, 0.1], dtype=d)
-    sigma = torch.tensor(0.08, dtype=d)
     trials = Trials(torch.stack((s0, s1)).unsqueeze(0), torch.stack((a0, a1)).unsqueeze(0),
                     torch.ones((1, 2), dtype=torch.bool), [1])
-    params = B.AgentParams.from_theta(SPEC, theta)
-    # Gauss–Hermite quadrature over o_1 = (v_1, w_1) + obs noise.
-    x, w = np.polynomial.hermite_e.hermegauss(80)
+    x, w = np.polynomial.hermite_e.hermegauss(80)  # Gauss–Hermite over o_1 = (v_1, w_1) + obs noise
     x, w = torch.tensor(x, dtype=d), torch.tensor(w / w.sum(), dtype=d)
-    ov = s1[3] + params.obs_noise_v * x
-    ow = s1[4] + params.obs_noise_w * x
-    obs = torch.stack(torch.meshgrid(ov, ow, indexing="ij"), -1).reshape(-1, 2)
     weights = (w.unsqueeze(1) * w.unsqueeze(0)).reshape(-1)
-    b0 = B.initial_belief(s0, SPEC)
-    b1 = B.update(B.predict(B.Belief(b0.mean.expand(len(obs), 5), b0.cov.expand(len(obs), 5, 5)),
-                            a0.expand(len(obs), 2), params, 0.1), obs, params)
-    with torch.no_grad():
+
+    grid = torch.stack(torch.meshgrid(x, x, indexing="ij"), -1).reshape(-1, 2)
+
+    @torch.no_grad()
+    def exact(theta, sigma, noise=None):
+        """By quadrature; or, given standardised noise draws (M, 2), their plain Monte Carlo average."""
+        params = B.AgentParams.from_theta(SPEC, theta)
+        nodes, log_w = (grid, weights.log()) if noise is None else (noise, torch.full((len(noise),), -math.log(len(noise)), dtype=d))
+        obs = s1[3:5] + torch.stack((params.obs_noise_v, params.obs_noise_w), -1) * nodes
+        b0 = B.initial_belief(s0, SPEC)
+        b1 = B.update(B.predict(B.Belief(b0.mean.expand(len(obs), 5), b0.cov.expand(len(obs), 5, 5)),
+                                a0.expand(len(obs), 2), params, 0.1), obs, params)
         lp0 = action_log_prob(a0, model.actor(belief_features(b0, torch.tensor(0), theta, SPEC)), sigma)
-        lp1 = action_log_prob(a1.expand(len(obs), 2),
-                              model.actor(belief_features(b1, torch.ones(len(obs)), theta.expand(len(obs), -1), SPEC)),
-                              sigma)
-    exact = float(lp0 + torch.logsumexp(lp1 + weights.log(), 0))
+        features = belief_features(b1, torch.ones(len(obs)), theta.expand(len(obs), -1), SPEC)
+        lp1 = action_log_prob(a1.expand(len(obs), 2), model.actor(features), sigma)
+        return float(lp0 + torch.logsumexp(lp1 + log_w, 0))
+
+    return model, trials, theta, torch.tensor(0.08, dtype=d), exact
+
+
+@pytest.mark.parametrize("proposal", ["prior", "linearised"])
+def test_particle_filter_marginal_matches_exact_integration(proposal):
+    model, trials, theta, sigma, exact = _two_row_case()
     pf = particle_filter(model, trials, theta, sigma, 20000, torch.Generator().manual_seed(0), proposal)
-    assert float(pf.log_marginal[0]) == pytest.approx(exact, abs=0.02)
-    ENS.actor.float()
+    assert float(pf.log_marginal[0]) == pytest.approx(exact(theta, sigma), abs=0.02)
+
+
+def test_posterior_draws_give_the_exact_marginal_score():
+    """Fisher identity, as the fit uses it: the posterior mean over the filter's draws of the
+    complete-data score (draws as standardised noise) is the derivative of the marginal.
+
+    The reference derivative is a central difference of the marginal integrated over 4·10⁵ fixed
+    noise draws (the ReLU actor makes the integrand kinked, and quadrature's derivative converges
+    too slowly: 80 to 300 nodes move it by 8 %)."""
+    model, trials, theta, sigma, integral = _two_row_case()
+    draws = torch.randn((400_000, 2), generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+
+    def exact(theta, sigma):
+        return integral(theta, sigma, draws)
+
+    pf = particle_filter(model, trials, theta, sigma, 20000, torch.Generator().manual_seed(3))
+    params = _Parameters(SPEC, {}, theta, float(sigma), torch.float64)
+    score = _scores(model, trials, params, pf.obs)[0]  # d/dφ: ln θ for log-uniform components, then ln σ_a
+    h = 1e-4
+    for name in ("gain_v", "proc_noise_v", "obs_noise_v", "obs_noise_w", "goal_radius"):
+        i = SPEC.index(name)
+        step = torch.zeros_like(theta)
+        step[i] = h
+        up, down = (theta * torch.exp(step), theta * torch.exp(-step)) if SPEC.theta[i].log else (theta + step, theta - step)
+        numeric = (exact(up, sigma) - exact(down, sigma)) / (2 * h)
+        assert float(score[i]) == pytest.approx(numeric, rel=0.03, abs=0.01), name
+    numeric = (exact(theta, sigma * math.exp(h)) - exact(theta, sigma * math.exp(-h))) / (2 * h)
+    assert float(score[-1]) == pytest.approx(numeric, rel=0.03, abs=0.01)
+
+
+def test_noise_parameterised_draws_leave_out_only_the_observation_density():
+    """complete_log_likelihood(ε, noise=True) = complete_log_likelihood(o) − Σ_t ln O(o_t | s_t; θ)."""
+    trials = simulate({}, 5, seed=12)
+    theta = SPEC.theta_vector({"obs_noise_v": 0.3, "obs_noise_w": 0.2})
+    obs = torch.randn((5, 3, trials.states.shape[1], 2)) * 0.2 + trials.states[:, None, :, 3:5]
+    eps = standardised_noise(MODEL, trials, theta, obs)
+    std = torch.tensor([0.3, 0.2])
+    z = (obs - trials.states[:, None, :, 3:5]) / std
+    log_obs = (-0.5 * z * z - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)[..., 1:]
+    log_obs = (log_obs * trials.mask[:, None, 1:]).sum(-1)
+    full = complete_log_likelihood(MODEL, trials, theta, torch.tensor(0.1), obs)
+    policy_only = complete_log_likelihood(MODEL, trials, theta, torch.tensor(0.1), eps, noise=True)
+    assert torch.allclose(policy_only, full - log_obs, rtol=1e-4, atol=1e-3)
 
 
 def test_likelihood_peaks_near_the_true_parameter_along_slices():
@@ -136,6 +187,30 @@ def test_fit_recovers_a_believed_gain_and_keeps_fixed_parameters_fixed():
     assert lo < res.theta["gain_v"] < hi
     assert seen and seen[-1]["iteration"] == res.iterations
     assert math.isfinite(res.log_likelihood) and res.aic > -2 * res.log_likelihood
+
+
+def test_scoring_continues_em_and_reports_its_monte_carlo_error():
+    """optimizer="scoring": EM first, then scoring; the Monte Carlo share of each standard error is
+    reported and counted in it."""
+    true = {"gain_v": 1.5, "obs_noise_w": 0.3}
+    trials = simulate(true, 60, seed=14)
+    centre = SPEC.theta_dict(SPEC.theta_centre())
+    fixed = {k: v for k, v in centre.items() if k not in true}
+    res = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=20, optimizer="scoring"))
+    phases = [e["phase"] for e in res.trace]
+    assert phases[0] == "em" and phases[-1] == "scoring"
+    assert [e["iteration"] for e in res.trace] == list(range(1, len(res.trace) + 1))
+    assert abs(res.theta["gain_v"] - 1.5) / 1.5 < 0.05
+    for name in true:
+        assert 0 < res.monte_carlo_errors[name] < res.std_errors[name]
+
+
+def test_scoring_needs_posterior_draws():
+    trials = simulate({}, 3, seed=6)
+    with pytest.raises(ValueError, match="no posterior draws"):
+        fit(ENS, trials, FitOptions(estimator="prior-samples", optimizer="scoring"))
+    with pytest.raises(ValueError, match="unknown optimizer"):
+        fit(ENS, trials, FitOptions(optimizer="newton"))
 
 
 def test_out_of_box_values_are_refused():
