@@ -289,10 +289,12 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     and with it every θ step (they scale with σ_a²).
 
     Each θ step is capped at max_step of the box width per coordinate. Within reach (statistic below
-    1 twice in a row: about one standard error from the maximum) the next `average` steps' results are
-    averaged: near the maximum each lands on it plus Monte Carlo noise, and their mean shrinks that
-    noise. (Landing at statistic < number of parameters averaged iterates still drifting along the
-    weakest direction: on 60 trials that ended 2 standard errors short of the maximum.)
+    1 plus twice its own Monte Carlo standard deviation, twice in a row: about one standard error
+    from the maximum as far as the noise can tell) the next `average` steps' results are averaged:
+    near the maximum each lands on it plus Monte Carlo noise, and their mean shrinks that noise.
+    (Landing at statistic < number of parameters averaged iterates still drifting along the weakest
+    direction: on 60 trials that ended 2 standard errors short of the maximum; < 1 alone was rarely
+    met twice, the statistic's noise being about ±3 there.)
     """
     lo, hi = params.phi_box()
     cap = options.max_step * (hi - lo)
@@ -301,7 +303,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     trace: list[dict] = []
     landed: list[tuple[torch.Tensor, torch.Tensor]] = []  # (φ landed on, its Monte Carlo covariance)
     previous = None  # (ℓ̂, its Monte Carlo variance) of the last iterate
-    near = 0  # iterations in a row within about one standard error of the maximum
+    near = 0  # iterations in a row within reach of the maximum
     ll, it = -math.inf, 0
     for it in range(1, max_iterations + 1):
         if should_cancel is not None and should_cancel():
@@ -317,7 +319,10 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         info_inv = torch.linalg.inv(info)
         d = s1 - s2
         noise_g = 0.25 * d.T @ d
-        statistic = float(g @ info_inv @ g - (info_inv * noise_g).sum())
+        spread = info_inv @ noise_g
+        statistic = float(g @ info_inv @ g - spread.trace())
+        # The statistic's own Monte Carlo standard deviation at the maximum, √(2 tr((H⁻¹C)²)).
+        statistic_sd = math.sqrt(max(2.0 * float((spread @ spread).trace()), 0.0))
         step_theta = g[:0]
         if len(g) > 1:
             step_theta = torch.linalg.solve(info[:-1, :-1], g[:-1])
@@ -327,7 +332,8 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         new[:-1] = torch.maximum(torch.minimum(new[:-1], hi), lo)
         entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "log_likelihood": ll,
                  "theta": model.spec.theta_dict(theta), "sigma_a": float(sigma), "start": start_index,
-                 "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs), "score_statistic": statistic}
+                 "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs), "score_statistic": statistic,
+                 "score_statistic_sd": statistic_sd}
         if previous is not None:
             entry["gain"], entry["gain_se"] = ll - previous[0], math.sqrt(noise + previous[1])
         trace.append(entry)
@@ -336,7 +342,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         if landed and statistic > 4 * len(g):
             landed.clear()  # thrown out of reach (a filter's bad draw): land again before averaging
             near = 0
-        near = near + 1 if statistic < 1.0 else 0
+        near = near + 1 if statistic < 1.0 + 2.0 * statistic_sd else 0
         if landed or near >= 2:
             landed.append((new, info_inv @ noise_g @ info_inv))  # the first landing and the next average−1
         if len(landed) >= options.average:

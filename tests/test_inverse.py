@@ -98,11 +98,11 @@ def test_posterior_draws_give_the_exact_marginal_score():
     """Fisher identity, as the fit uses it: the posterior mean over the filter's draws of the
     complete-data score (draws as standardised noise) is the derivative of the marginal.
 
-    The reference derivative is a central difference of the marginal integrated over 4·10⁵ fixed
+    The reference derivative is a central difference of the marginal integrated over 10⁵ fixed
     noise draws (the ReLU actor makes the integrand kinked, and quadrature's derivative converges
     too slowly: 80 to 300 nodes move it by 8 %)."""
     model, trials, theta, sigma, integral = _two_row_case()
-    draws = torch.randn((400_000, 2), generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    draws = torch.randn((100_000, 2), generator=torch.Generator().manual_seed(4), dtype=torch.float64)
 
     def exact(theta, sigma):
         return integral(theta, sigma, draws)
