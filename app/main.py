@@ -19,6 +19,7 @@ from app.jobs import reap
 from app.limits import BodySizeLimit, RateLimit
 from app.metrics import Metrics, RequestMetrics
 from app.offload import IngestPool
+from app.registry import settle_trainings
 from app.settings import Settings, get_settings
 from app.store import LocalStore
 
@@ -48,6 +49,9 @@ class Reaper:
                 with state.sessions() as session:
                     counts = reap(session, lambda kind, job_id: enqueue(state.celery, kind, job_id),
                                   state.settings.requeue_after_seconds)
+                    # A training the reaper gave up on (or any that ended badly) stops showing as
+                    # `training` now, not at the next admin request.
+                    counts["trainings_settled"] = settle_trainings(session)
                     if time.monotonic() - self.last_sweep > state.settings.orphan_sweep_seconds:
                         self.last_sweep = time.monotonic()
                         counts["orphans_removed"] = len(sweep_orphans(session, state.store,

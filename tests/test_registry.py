@@ -282,6 +282,34 @@ def test_quick_training_through_a_real_worker_registers_a_new_version(service, s
 
 
 @SQLITE
+def test_the_reaper_settles_a_training_whose_job_ended_without_success(settings):
+    """No admin request needed: the API's reaper marks the version failed with the job's reason."""
+    from fastapi.testclient import TestClient
+    from sqlalchemy import update
+    from app.cli import setup_database
+    from app.main import create_app
+    from app.orm import EnsembleVersion, Job
+    setup_database(settings)
+    key = new_key(settings, "lab-admin", admin=True)
+    with TestClient(create_app(settings, run_reaper=True)) as client:  # no worker: the job stays queued
+        job = train(client, key, {"name": "firefly", "preset": "quick"}).json()
+        with sessions(settings)() as session:  # what the reaper does past the attempts cap
+            session.execute(update(Job).where(Job.id == job["id"]).values(
+                status="failed", error={"title": "WorkerLost", "detail": "the worker died on every attempt"}))
+            session.commit()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            with sessions(settings)() as session:
+                version = session.scalar(select(EnsembleVersion).where(EnsembleVersion.job_id == job["id"]))
+            if version.status != "training":
+                break
+            time.sleep(0.2)
+    assert version.status == "failed"
+    assert version.metrics["failure"] == {"reason": "failed", "detail": "the worker died on every attempt",
+                                          "job": job["id"]}
+
+
+@SQLITE
 def test_training_worker_killed_mid_job_resumes_from_its_checkpoint(settings, workers, tmp_path):
     from fastapi.testclient import TestClient
     from app.cli import setup_database
