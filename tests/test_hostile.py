@@ -525,6 +525,9 @@ CORPUS = [
         ("bootstrap needs 0 or at least 2",), "invalid-request", needs_dataset=True),
     Bad("fit-estimator-unknown", fit({"dataset": "$DATASET", "options": {"estimator": "magic"}}), 422,
         ("options.estimator",), "invalid-request", needs_dataset=True),
+    Bad("fit-scoring-prior-samples", fit({"dataset": "$DATASET", "options": {"estimator": "prior-samples",
+                                                                            "optimizer": "scoring"}}), 422,
+        ("no posterior draws to score",), "invalid-request", needs_dataset=True),
     Bad("fit-fixed-nan", raw("POST", "/v1/fits", lambda ctx: ('{"dataset": "%s", "options": {"fixed": {"gain_v": '
                                                              'NaN}}}' % ctx.dataset).encode(), "application/json"),
         422, ("options.fixed.gain_v=nan is outside the ensemble's prior box",), needs_dataset=True),
