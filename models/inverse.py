@@ -141,18 +141,22 @@ class _Parameters:
         return torch.cat((torch.where(self.log_components(), theta.log(), theta),
                           self.log_sigma.detach().double().reshape(1)))
 
+    def free_theta(self, phi: torch.Tensor) -> torch.Tensor:
+        """The free θ components (…, F) from their fit scale φ (…, F)."""
+        return torch.where(self.log_components(), phi.exp(), phi)
+
     def phi_box(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(F,) bounds of the free components in the fit scale: the prior box."""
-        comps = [self.spec.theta[i] for i in self.free_idx]
-        lo = torch.tensor([math.log(c.low) if c.log else c.low for c in comps], dtype=torch.float64)
-        hi = torch.tensor([math.log(c.high) if c.log else c.high for c in comps], dtype=torch.float64)
-        return lo, hi
+        low, high = (b[self.free_idx] for b in self.spec.theta_bounds(torch.float64))
+        log = self.log_components()
+        return torch.where(log, low.log(), low), torch.where(log, high.log(), high)
 
     def set_phi(self, phi: torch.Tensor) -> None:
         """Move to φ (clipped just inside the box, where tanh is still invertible)."""
         with torch.no_grad():
-            lo, hi = self.phi_box()
-            unit = (2.0 * (phi[:-1] - lo) / (hi - lo) - 1.0).clamp(-0.999, 0.999)
+            theta = self.base.double().index_put((torch.tensor(self.free_idx, dtype=torch.long),),
+                                                 self.free_theta(phi[:-1]))
+            unit = self.spec.theta_to_unit(theta)[self.free_idx].clamp(-0.999, 0.999)
             self.z.copy_(torch.atanh(unit).to(self.z.dtype))
             self.log_sigma.copy_(phi[-1].to(self.log_sigma.dtype))
 
@@ -344,7 +348,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
             near = 0
         near = near + 1 if statistic < 1.0 + 2.0 * statistic_sd else 0
         if landed or near >= 2:
-            landed.append((new, info_inv @ noise_g @ info_inv))  # the first landing and the next average−1
+            landed.append((new, spread @ info_inv))  # H⁻¹CH⁻¹; the first landing and the next average−1
         if len(landed) >= options.average:
             break
         previous = (ll, noise)
@@ -438,7 +442,6 @@ def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor) -> to
     likelihood.standardised_noise). Every trial gets its own copy of the parameters, so one
     backward pass per chunk of trials gives all of them."""
     free = params.free_idx
-    log_comp = params.log_components()
     theta_hat = params.theta().detach()
     phi_hat = params.phi()[:-1].to(theta_hat.dtype)
     eps = standardised_noise(model, trials, theta_hat, obs)
@@ -448,7 +451,7 @@ def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor) -> to
         phi = phi_hat.expand(m, -1).clone().requires_grad_(True)
         log_sigma = params.log_sigma.detach().expand(m).clone().requires_grad_(True)
         theta_m = theta_hat.expand(m, -1).clone()
-        theta_m[:, free] = torch.where(log_comp, phi.exp(), phi)
+        theta_m[:, free] = params.free_theta(phi)
         ll = complete_log_likelihood(model, sub, theta_m, log_sigma.exp(), sub_eps, noise=True).mean(1)
         g_phi, g_sigma = torch.autograd.grad(ll.sum(), (phi, log_sigma))
         out.append(torch.cat((g_phi, g_sigma.unsqueeze(-1)), -1))

@@ -56,6 +56,11 @@ def _obs_std(params: B.AgentParams) -> torch.Tensor:
     return torch.stack((params.obs_noise_v, params.obs_noise_w), -1)
 
 
+def _obs_std_per_trial(model: PolicyModel, theta: torch.Tensor, n: int) -> torch.Tensor:
+    """σ_obs for θ (D,) or (N, D), shaped (N or 1, 1, 1, 2) against draws (N, L, T+1, 2)."""
+    return _obs_std(B.AgentParams.from_theta(model.spec, _per_trial(theta, n, 1))).unsqueeze(2)
+
+
 def _obs_log_prob(obs: torch.Tensor, state: torch.Tensor, params: B.AgentParams) -> torch.Tensor:
     std = _obs_std(params)
     z = (obs - state[..., B.V:B.W + 1]) / std
@@ -314,8 +319,7 @@ def prior_observations(model: PolicyModel, trials: Trials, theta: torch.Tensor, 
                        generator: torch.Generator | None = None) -> torch.Tensor:
     """o_t ~ O(o_t | s_t; θ) independently (the published estimator's samples): (N, L, T+1, 2)."""
     n, T1 = trials.mask.shape
-    params = B.AgentParams.from_theta(model.spec, _per_trial(theta, n, 1))  # each (N or 1, 1)
-    std = _obs_std(params).unsqueeze(2)  # (N or 1, 1, 1, 2)
+    std = _obs_std_per_trial(model, theta, n)
     noise = torch.randn((n, L, T1, 2), generator=generator, dtype=trials.states.dtype, device=trials.states.device)
     return trials.states[:, :, B.V:B.W + 1].unsqueeze(1) + std * noise
 
@@ -323,8 +327,6 @@ def prior_observations(model: PolicyModel, trials: Trials, theta: torch.Tensor, 
 def standardised_noise(model: PolicyModel, trials: Trials, theta: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
     """ε = (o − (v, w)) / σ_obs(θ) for draws obs (N, L, T+1, 2) made at θ (D,) or (N, D): the
     draws in the form complete_log_likelihood(..., noise=True) takes (zero on padding rows)."""
-    n = trials.n
-    params = B.AgentParams.from_theta(model.spec, _per_trial(theta, n, 1))  # each (N or 1, 1)
-    std = _obs_std(params).unsqueeze(2)  # (N or 1, 1, 1, 2)
+    std = _obs_std_per_trial(model, theta, trials.n)
     eps = (obs - trials.states[:, :, B.V:B.W + 1].unsqueeze(1)) / std
     return eps * trials.mask[:, None, :, None]
