@@ -32,10 +32,11 @@ def test_likelihood_benchmark_quick_reports_both_sizes():
 
 
 def test_recovery_benchmark_quick_reports_every_parameter():
-    report = _last_json(["benchmarks.recovery", "--quick", "--threads", "1"])
-    per = report["self"]["per_parameter"]
-    assert len(per) == 9 and all(0 <= v["coverage_90"] <= 1 for v in per.values())
-    assert report["self"]["wall_s_per_fit"] > 0
+    report = _last_json(["benchmarks.recovery", "--quick", "--agents", "1", "--threads", "1"])
+    for condition in ("self", "other"):
+        per = report[condition]["per_parameter"]
+        assert len(per) == 9 and all(0 <= v["coverage_90"] <= 1 for v in per.values())
+        assert report[condition]["fits_done"] == 1 and report[condition]["wall_s_per_fit"] > 0
 
 
 def test_recovery_summary_of_a_stopped_run(tmp_path, capsys):
