@@ -67,17 +67,22 @@ def run_condition(fitter, simulator, spec, agents: int, trials: int, options: Fi
     return {"agents": agents, "trials": trials, **summarise(spec, fits)}
 
 
-def _median_abs_z(component, fits: list[dict]) -> float | None:
-    """Median |θ̂ − θ| / SE in the fit scale (log for log-uniform components): about 0.67 when the
-    standard errors are right. None where no fit reported one."""
-    z = []
+def _standard_errors(component, fits: list[dict]) -> tuple[list[float], list[float]]:
+    """Per fit that reported one: |θ̂ − θ| / SE, and the SE as a fraction of θ̂, both in the fit
+    scale (log for log-uniform components, where the SE is already relative)."""
+    z, rel = [], []
     for f in fits:
         se = f.get("std_errors", {}).get(component.name)
         if se:
             est, true = f["estimate"][component.name], f["truth"][component.name]
             err = math.log(est / true) if component.log else est - true
             z.append(abs(err) / se)
-    return float(torch.tensor(z).median()) if z else None
+            rel.append(se if component.log else se / max(abs(est), 1e-12))
+    return z, rel
+
+
+def _median(x: list[float]) -> float | None:
+    return float(torch.tensor(x).median()) if x else None
 
 
 def summarise(spec, fits: list[dict]) -> dict:
@@ -93,10 +98,14 @@ def summarise(spec, fits: list[dict]) -> dict:
     cov = torch.tensor(covered, dtype=torch.float64)
     per = {}
     for i, name in enumerate(spec.theta_names):
+        z, rel_se = _standard_errors(spec.theta[i], fits)
         per[name] = {"median_relative_error": float(rel[:, i].median()),
                      "median_error_over_prior_width": float(width[:, i].median()),
                      "pearson_r": _pearson(true[:, i], est[:, i]), "coverage_90": float(cov[:, i].mean()),
-                     "median_abs_z": _median_abs_z(spec.theta[i], fits)}
+                     # about 0.67 when the standard errors are right
+                     "median_abs_z": _median(z),
+                     # what the information allows: a miss with a large one is a flat direction
+                     "median_relative_std_error": _median(rel_se)}
     return {"fits_done": len(fits), "per_parameter": per, "wall_s_per_fit": sum(walls) / len(walls),
             "wall_s_max": max(walls), "converged": sum(f["converged"] for f in fits), "fits": fits}
 

@@ -1,6 +1,7 @@
 """Benchmarks run and print one JSON object on their last line."""
 
 import json
+import math
 import subprocess
 import sys
 
@@ -49,8 +50,11 @@ def test_recovery_summary_of_a_stopped_run(tmp_path, capsys):
         truth = spec.theta_dict(spec.sample_theta((), torch.Generator().manual_seed(k)))
         estimate = {n: v * scale for n, v in truth.items()}
         intervals = {n: (v * 0.98, v * 1.02) for n, v in estimate.items()}
+        # SE 0.01 in the fit scale: absolute for the gains, relative for the (log-scale) noise stds
+        std_errors = {n: 0.01 for n in estimate}
         lines.append(json.dumps({"agent": k + 1, "truth": truth, "estimate": estimate, "intervals": intervals,
-                                 "iterations": 5, "converged": True, "wall_s": 10.0 + k}))
+                                 "std_errors": std_errors, "iterations": 5, "converged": True,
+                                 "wall_s": 10.0 + k}))
     log = tmp_path / "stderr.log"
     log.write_text("agent progress that is not JSON\n" + "\n".join(lines) + "\n")
     report = recovery.main(["--summarise", str(log)])
@@ -59,3 +63,11 @@ def test_recovery_summary_of_a_stopped_run(tmp_path, capsys):
     assert report["fits_done"] == 3 and report["wall_s_per_fit"] == 11.0
     assert gain["coverage_90"] == 1 / 3  # only the exact estimate's interval holds the truth
     assert gain["median_relative_error"] == pytest.approx(0.05)
+    # |θ̂ − θ| / SE: gain_v is linear (its SE absolute), obs_noise_v log-scale (its SE relative)
+    fits = [json.loads(x) for x in lines]
+    z_gain = sorted(abs(f["estimate"]["gain_v"] - f["truth"]["gain_v"]) / 0.01 for f in fits)
+    assert gain["median_abs_z"] == pytest.approx(z_gain[1])
+    assert gain["median_relative_std_error"] == pytest.approx(sorted(0.01 / f["estimate"]["gain_v"] for f in fits)[1])
+    noise = report["per_parameter"]["obs_noise_v"]
+    assert noise["median_abs_z"] == pytest.approx(-math.log(0.95) / 0.01)  # of 0, ln 1.1, -ln 0.95
+    assert noise["median_relative_std_error"] == pytest.approx(0.01)
