@@ -4,7 +4,8 @@
 
 E-step: L observation sequences per trial drawn from p(o_{1:T} | s, a; θ_k) by the particle
 filter (which also estimates the marginal log-likelihood for convergence and model comparison).
-M-step: Adam on the sample average of the complete-data log-likelihood, samples held fixed.
+M-step: Adam on the sample average of the complete-data log-likelihood, the draws' standardised
+observation noise held fixed (FitOptions.latent).
 `estimator="prior-samples"` is the published variant (o drawn from O(o|s;θ) and redrawn every
 iteration), kept so the two can be compared.
 
@@ -53,6 +54,14 @@ class FitOptions:
     # max_iterations, so a capped fit runs longer, and every default fit would pay the 4× particles.
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
+    # What the M-step holds fixed (mcem): "noise", the posterior draws' standardised observation noise
+    # ε, so that o = (v, w) + σ_obs(θ) ε moves with θ; or "observations", the draws o themselves.
+    # Both are EM for the same likelihood (ε and o are two choices of missing data); they differ in
+    # where EM crawls. With o fixed, the M-step can hardly move the observation noise the draws were
+    # made at: on a simulated agent (500 trials, obs_noise_v 0.067, gain_v 2.70) EM from 8 starts
+    # ended at obs_noise_v 0.35, gain_v 2.06, ln p̂ 1150 below the truth's, and called it converged.
+    # With ε fixed, from the prior centre: obs_noise_v 0.069, gain_v 2.64 in 22 iterations (255 s).
+    latent: str = "noise"
     lr: float = 0.05
     max_step: float = 0.25  # scoring: largest step per iteration, as a fraction of each box width
     # Particles of the scoring phase and of the final filter (None: 4 × particles). The draws'
@@ -185,6 +194,8 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         raise ValueError(f"unknown optimizer {optimizer!r}; use 'scoring' or 'adam'")
     if optimizer == "scoring" and options.estimator != "mcem":
         raise ValueError("the prior-samples estimator has no posterior draws to score; use optimizer='adam'")
+    if options.latent not in ("noise", "observations"):
+        raise ValueError(f"unknown latent {options.latent!r}; use 'noise' or 'observations'")
     if options.particles < 2:
         raise ValueError("particles must be at least 2")
     _check_trials(ensemble, trials)
@@ -195,11 +206,13 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
     gen = torch.Generator().manual_seed(options.seed)
     t0 = time.monotonic()
 
+    # The given θ or the prior centre, and for multi-start a Latin hypercube over the prior box (it
+    # spans every component's range, which a few plain prior draws often do not).
     starts = [spec.theta_vector(options.start, dtype)]
     if options.start is not None:
         spec.check_theta(starts[0])
-    for _ in range(max(0, options.starts - 1)):
-        starts.append(spec.sample_theta((), gen, dtype))
+    if options.starts > 1:
+        starts.extend(spec.stratified_theta(options.starts - 1, gen, dtype).unbind(0))
     trace: list[dict] = []
     if len(starts) > 1:
         # Multi-start: a few EM iterations from each on a subset of the trials (the choice of basin
@@ -273,11 +286,11 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     scores s_n (Fisher identity: ∇ℓ_n is the posterior mean of the complete-data score) give the
     gradient g = Σ s_n and the BHHH information H = Σ s_n s_nᵀ; φ_{k+1} = φ_k + H⁻¹g.
 
-    Why not EM's M-step: the complete-data information about the observation noise is that of N·T
-    observed draws, far above what the actions carry, so EM moves those directions by a small
-    fraction of the remaining distance per iteration (rate = the fraction of missing information)
-    and its gains fall under the Monte Carlo noise long before the maximum: fits stopped 1–10 % off
-    along flat directions. Scoring uses the observed information, so near the maximum it converges
+    Why not EM's M-step alone: EM moves each direction by a fraction of the remaining distance per
+    iteration (rate = the fraction of missing information, largest along the observation noise,
+    most of all with the draws o held fixed: their complete-data information is that of N·T observed
+    draws) and its gains fall under the Monte Carlo noise before the maximum: fits stopped 1–10 %
+    off along flat directions. Scoring uses the observed information, so near the maximum it converges
     in a few iterations whatever the missing information. (Far from it the BHHH information is
     inflated by the misfit: the basin search runs EM first, see fit.)
 
@@ -392,6 +405,8 @@ def _scoring_particles(options: FitOptions) -> int:
 def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress, should_cancel,
         start_index) -> _Run:
     opt = torch.optim.Adam([params.z, params.log_sigma], lr=options.lr)
+    mcem = options.estimator == "mcem"
+    non_centred = mcem and options.latent == "noise"
     trace, last, calm = [], None, 0
     n = trials.n
     ll = -math.inf
@@ -405,11 +420,14 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
         pf = particle_filter(model, trials, theta, sigma, options.particles, gen, options.proposal)
         ll = float(pf.log_marginal.sum())
         noise = _log_marginal_variance(pf, trials)
-        obs = pf.obs if options.estimator == "mcem" else prior_observations(model, trials, theta,
-                                                                               options.particles, gen)
+        if mcem:
+            obs = standardised_noise(model, trials, theta, pf.obs) if non_centred else pf.obs
+        else:
+            obs = prior_observations(model, trials, theta, options.particles, gen)
         for _ in range(options.m_steps):
             opt.zero_grad(set_to_none=True)
-            backward_in_chunks(model, trials, params.theta, params.sigma, obs, -1.0 / n)  # ascend Q / n
+            backward_in_chunks(model, trials, params.theta, params.sigma, obs, -1.0 / n,  # ascend Q / n
+                               noise=non_centred)
             opt.step()
         entry = {"iteration": it, "phase": "em", "log_likelihood": ll, "theta": model.spec.theta_dict(theta),
                  "sigma_a": float(sigma), "start": start_index, "ess_min": float(pf.ess[trials.mask].min())}

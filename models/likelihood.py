@@ -178,17 +178,18 @@ def trial_chunks(trials: Trials, obs: torch.Tensor, order: torch.Tensor | None =
 
 def backward_in_chunks(model: PolicyModel, trials: Trials, theta_fn: Callable[[], torch.Tensor],
                        sigma_fn: Callable[[], torch.Tensor], obs: torch.Tensor, scale: float,
-                       chunk_rows: int = CHUNK_ROWS) -> float:
+                       chunk_rows: int = CHUNK_ROWS, noise: bool = False) -> float:
     """Backpropagate scale · Σ_n mean_l complete_log_likelihood chunk by chunk over trials.
 
     The parameters behind theta_fn and sigma_fn accumulate .grad as if the whole sum had been
     differentiated at once, but peak memory is one chunk's graph (trials of similar length go
-    together, so the shrinking batch still pays off). Returns the (unscaled) sum.
+    together, so the shrinking batch still pays off). Returns the (unscaled) sum. noise: obs holds
+    standardised noise (see complete_log_likelihood).
     """
     order = torch.argsort(trials.lengths, descending=True, stable=True)
     total = 0.0
     for _, sub, sub_obs in trial_chunks(trials, obs, order, chunk_rows):
-        ll = complete_log_likelihood(model, sub, theta_fn(), sigma_fn(), sub_obs)
+        ll = complete_log_likelihood(model, sub, theta_fn(), sigma_fn(), sub_obs, noise=noise)
         q = ll.mean(1).sum()
         (scale * q).backward()
         total += float(q.detach())

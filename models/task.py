@@ -122,6 +122,14 @@ class TaskSpec:
         u = torch.rand((*shape, self.theta_dim), generator=generator, dtype=dtype, device=device)
         return self.theta_from_unit(2.0 * u - 1.0)
 
+    def stratified_theta(self, n: int, generator: torch.Generator | None = None, dtype=torch.float32) -> torch.Tensor:
+        """n draws from the prior (n, D) as a Latin hypercube: each component's range is cut into n
+        equal strata (in the fit scale) and every stratum holds exactly one draw, so even a few
+        starts span each component's range instead of clustering by chance."""
+        strata = torch.argsort(torch.rand((self.theta_dim, n), generator=generator), dim=1).T  # (n, D)
+        u = (strata + torch.rand((n, self.theta_dim), generator=generator)) / n
+        return self.theta_from_unit((2.0 * u - 1.0).to(dtype))
+
     def check_theta(self, theta: torch.Tensor) -> None:
         """Refuse θ outside the prior box, naming the offending component."""
         low, high = self.theta_bounds(theta.dtype)

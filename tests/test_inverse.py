@@ -196,7 +196,7 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     trials = simulate(true, 30, seed=14)
     centre = SPEC.theta_dict(SPEC.theta_centre())
     fixed = {k: v for k, v in centre.items() if k not in true}
-    res = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=12, optimizer="scoring"))
+    res = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=16, optimizer="scoring"))
     phases = [e["phase"] for e in res.trace]
     assert phases[0] == "em" and phases[-1] == "scoring"
     assert [e["iteration"] for e in res.trace] == list(range(1, len(res.trace) + 1))
@@ -205,12 +205,31 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
         assert 0 < res.monte_carlo_errors[name] < res.std_errors[name]
 
 
-def test_scoring_needs_posterior_draws():
+def test_em_holding_the_noise_fixed_escapes_the_trusted_model_mode():
+    """An agent that trusts its observations (low obs_noise_v) and has a high believed gain. With the
+    draws o held fixed in the M-step, EM from the prior centre stays near the observation noise it
+    drew them at and bends the gain instead; with their standardised noise ε held fixed (the
+    default), o moves with θ and EM heads for the truth."""
+    true = {"gain_v": 2.6, "obs_noise_v": 0.05}
+    trials = simulate(true, 30, seed=14)
+    centre = SPEC.theta_dict(SPEC.theta_centre())  # gain_v 2.0, obs_noise_v 0.21
+    fixed = {k: v for k, v in centre.items() if k not in true}
+    fits = {latent: fit(ENS, trials, _quick(fixed=fixed, seed=6, latent=latent, uncertainty=False)).theta
+            for latent in ("noise", "observations")}
+    noise_error = {k: abs(math.log(f["obs_noise_v"] / 0.05)) for k, f in fits.items()}
+    gain_error = {k: abs(f["gain_v"] - 2.6) for k, f in fits.items()}
+    assert noise_error["noise"] < 0.5 * noise_error["observations"], fits
+    assert gain_error["noise"] < 0.8 * gain_error["observations"], fits
+
+
+def test_unknown_or_incompatible_options_are_refused():
     trials = simulate({}, 3, seed=6)
     with pytest.raises(ValueError, match="no posterior draws"):
         fit(ENS, trials, FitOptions(estimator="prior-samples", optimizer="scoring"))
     with pytest.raises(ValueError, match="unknown optimizer"):
         fit(ENS, trials, FitOptions(optimizer="newton"))
+    with pytest.raises(ValueError, match="unknown latent"):
+        fit(ENS, trials, FitOptions(latent="beliefs"))
 
 
 def test_out_of_box_values_are_refused():

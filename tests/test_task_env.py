@@ -42,6 +42,16 @@ def test_theta_unit_mapping_inverts_and_prior_draws_stay_in_the_box():
                           atol=1e-12)
 
 
+def test_stratified_draws_put_one_draw_in_every_stratum_of_every_component():
+    n = 7
+    theta = SPEC.stratified_theta(n, torch.Generator().manual_seed(3), dtype=torch.float64)
+    assert theta.shape == (n, SPEC.theta_dim)
+    SPEC.check_theta(theta)
+    stratum = ((SPEC.theta_to_unit(theta) + 1) / 2 * n).floor().long()  # (n, D) in 0..n-1
+    for j in range(SPEC.theta_dim):
+        assert sorted(stratum[:, j].tolist()) == list(range(n)), SPEC.theta_names[j]
+
+
 def test_theta_outside_the_box_and_unknown_names_are_refused():
     with pytest.raises(ValueError, match="goal_radius=5 is outside the prior box"):
         SPEC.check_theta(SPEC.theta_vector({"goal_radius": 5.0}))
