@@ -4,8 +4,8 @@
 
 Sizes: the paper's (N=500 trials, T=15 steps, L=50 particles) and N=100, T=15, L=10. A step is
 one evaluation of the complete-data log-likelihood of all trials × particles with its gradient
-with respect to θ and σ_a (what one M-step iteration costs: backward_in_chunks, as the fit runs
-it); the particle filter (one E-step) is timed too. Peak RSS and threads are reported. The last line of output is one JSON object.
+with respect to θ and σ_a (what one M-step iteration costs: backward_in_chunks on the draws'
+standardised noise, as the fit runs it); the particle filter (one E-step) is timed too. Peak RSS and threads are reported. The last line of output is one JSON object.
 """
 
 from __future__ import annotations
@@ -19,7 +19,8 @@ import torch
 
 from models import belief as B
 from models.bundle import load_bundle
-from models.likelihood import PolicyModel, backward_in_chunks, particle_filter, prior_observations
+from models.likelihood import (PolicyModel, backward_in_chunks, particle_filter, prior_observations,
+                               standardised_noise)
 from models.trials import Trials
 
 SIZES = ((500, 15, 50), (100, 15, 10))
@@ -47,13 +48,13 @@ def time_size(model: PolicyModel, n: int, T: int, L: int, repeats: int, gen) -> 
     spec = model.spec
     trials = synthetic_trials(spec, n, T, gen)
     theta0 = spec.theta_centre()
-    obs = prior_observations(model, trials, theta0, L, gen)
+    eps = standardised_noise(model, trials, theta0, prior_observations(model, trials, theta0, L, gen))
     theta = theta0.clone().requires_grad_(True)
     log_sigma = torch.tensor(-2.0, requires_grad=True)
     times = []
     for _ in range(repeats + 1):  # the first run warms up allocators and kernels
         t0 = time.perf_counter()
-        backward_in_chunks(model, trials, lambda: theta, log_sigma.exp, obs, 1.0)
+        backward_in_chunks(model, trials, lambda: theta, log_sigma.exp, eps, 1.0, noise=True)
         times.append(time.perf_counter() - t0)
         theta.grad = None
         log_sigma.grad = None

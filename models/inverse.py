@@ -50,7 +50,8 @@ class FitOptions:
     # "scoring" (experimental, mcem only): EM until calm, then Fisher scoring on the marginal
     # likelihood with score and information from the E-step's posterior draws (see _scoring).
     # On simulated agents its 90 % intervals held the truth 70 % (N = 200) and 59 % (N = 500) of
-    # the time, adam's 17–50 % (N = 200). Not the default yet: each phase has its own
+    # the time, adam's 17–50 % (N = 200), with the draws o held fixed in EM; with ε held fixed,
+    # 67 % (85 of 126 intervals, 14 agents, N = 500). Not the default yet: each phase has its own
     # max_iterations, so a capped fit runs longer, and every default fit would pay the 4× particles.
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
