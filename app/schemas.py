@@ -40,7 +40,8 @@ class FitOptionsIn(BaseModel):
 
     fixed: dict[str, float] = Field(default_factory=dict, description="θ components held at these values")
     start: dict[str, float] | None = Field(None, description="initial θ (the rest: the prior centre)")
-    starts: int = Field(1, ge=1, le=16, description="multi-start: best of this many prior draws")
+    starts: int = Field(1, ge=1, le=16, description="multi-start: short EM runs from the prior centre (or start) and a Latin "
+                                                  "hypercube over the prior box; the best is continued")
     particles: int = Field(32, ge=4, le=512)
     max_iterations: int = Field(40, ge=1, le=500)
     estimator: Literal["mcem", "prior-samples"] = "mcem"

@@ -78,7 +78,7 @@ class FitOptions:
     patience: int = 2
     fixed: Mapping[str, float] = field(default_factory=dict)
     start: Mapping[str, float] | None = None  # initial θ (the rest: the prior centre)
-    starts: int = 1  # multi-start: the best of this many short runs from prior draws is continued
+    starts: int = 1  # multi-start: the best of this many short runs (see fit for the starts) is continued
     start_iterations: int = 4  # EM iterations of each short run at most (they stop when calm)
     start_trials: int = 100  # the short runs use this many of the trials (all when fewer)
     sigma_a_start: float = 0.1
