@@ -5,7 +5,14 @@
 Sizes: the paper's (N=500 trials, T=15 steps, L=50 particles) and N=100, T=15, L=10. A step is
 one evaluation of the complete-data log-likelihood of all trials × particles with its gradient
 with respect to θ and σ_a (what one M-step iteration costs: backward_in_chunks on the draws'
-standardised noise, as the fit runs it); the particle filter (one E-step) is timed too. Peak RSS and threads are reported. The last line of output is one JSON object.
+standardised noise, as the fit runs it); the particle filter (one E-step) is timed too.
+
+The trials are the shipped agent's own (θ at the prior centre, motor noise 0.05), cut to exactly T
+rows, so that the particle filter's posterior draws are the ones a fit's M-step runs on. Those
+share their early history, which the likelihood evaluates once per distinct prefix: the step is
+timed on them (seconds_per_step, the headline) and on independent prior draws, where every row is
+distinct (seconds_per_step_distinct_draws, the worst case). Peak RSS and threads are reported.
+The last line of output is one JSON object.
 """
 
 from __future__ import annotations
@@ -17,40 +24,36 @@ import time
 
 import torch
 
-from models import belief as B
 from models.bundle import load_bundle
+from models.env import rollout, sample_starts
 from models.likelihood import (PolicyModel, backward_in_chunks, particle_filter, prior_observations,
                                standardised_noise)
-from models.trials import Trials
+from models.trials import Trials, from_rollout
 
 SIZES = ((500, 15, 50), (100, 15, 10))
 
 
-def synthetic_trials(spec, n: int, T: int, gen: torch.Generator) -> Trials:
-    """n trials of exactly T rows driven by smooth random joystick actions in the default world."""
-    state = torch.zeros((n, 5))
-    d = 1.0 + 3.0 * torch.rand(n, generator=gen)
-    ang = (torch.rand(n, generator=gen) * 2 - 1) * spec.target_angle
-    state[:, 0], state[:, 1] = -d * torch.cos(ang), -d * torch.sin(ang)
-    action = torch.stack((0.5 + 0.4 * torch.rand(n, generator=gen), 0.3 * torch.randn(n, generator=gen)), -1)
-    states, actions = [], []
-    w = spec.world
-    for _ in range(T):
-        action = (action + 0.1 * torch.randn((n, 2), generator=gen)).clamp(-0.95, 0.95)
-        states.append(state)
-        actions.append(action)
-        state = B.transition(state, action, torch.tensor(w.gain_v), torch.tensor(w.gain_w), w.dt)
-    return Trials(torch.stack(states, 1), torch.stack(actions, 1), torch.ones((n, T), dtype=torch.bool),
-                  list(range(n)))
+def agent_trials(ensemble, theta: torch.Tensor, n: int, T: int, sigma_a: float, gen: torch.Generator) -> Trials:
+    """n trials of exactly T rows: the ensemble's agent at θ with motor noise σ_a, from random starts,
+    keeping trials that last at least T rows and cutting them there."""
+    spec = ensemble.spec
+    kept: list[Trials] = []
+    have = 0
+    while have < n:
+        start = sample_starts(spec, 2 * n, gen)
+        out = rollout(spec, ensemble.policy(), theta.expand(2 * n, -1).clone(), start, gen,
+                      action_noise=sigma_a, record=True)
+        batch = from_rollout(out.states, out.actions, out.steps, out.stopped)
+        long_enough = torch.nonzero(batch.lengths >= T).squeeze(1)[:n - have]
+        kept.append(batch.subset(long_enough))
+        have += len(long_enough)
+    return Trials(torch.cat([k.states[:, :T] for k in kept]), torch.cat([k.actions[:, :T] for k in kept]),
+                  torch.ones((n, T), dtype=torch.bool), list(range(n)))
 
 
-def time_size(model: PolicyModel, n: int, T: int, L: int, repeats: int, gen) -> dict:
-    spec = model.spec
-    trials = synthetic_trials(spec, n, T, gen)
-    theta0 = spec.theta_centre()
-    eps = standardised_noise(model, trials, theta0, prior_observations(model, trials, theta0, L, gen))
-    theta = theta0.clone().requires_grad_(True)
-    log_sigma = torch.tensor(-2.0, requires_grad=True)
+def _step_seconds(model: PolicyModel, trials: Trials, eps: torch.Tensor, repeats: int) -> float:
+    theta = model.spec.theta_centre().requires_grad_(True)
+    log_sigma = torch.tensor(-3.0, requires_grad=True)
     times = []
     for _ in range(repeats + 1):  # the first run warms up allocators and kernels
         t0 = time.perf_counter()
@@ -58,13 +61,36 @@ def time_size(model: PolicyModel, n: int, T: int, L: int, repeats: int, gen) -> 
         times.append(time.perf_counter() - t0)
         theta.grad = None
         log_sigma.grad = None
-    step_s = min(times[1:])
+    return min(times[1:])
+
+
+def time_size(ensemble, model: PolicyModel, n: int, T: int, L: int, repeats: int, gen) -> dict:
+    spec = model.spec
+    theta = spec.theta_centre()
+    sigma_a = torch.tensor(0.05)
+    trials = agent_trials(ensemble, theta, n, T, float(sigma_a), gen)
     t0 = time.perf_counter()
-    particle_filter(model, trials, theta0, torch.tensor(0.1), L, gen)
+    pf = particle_filter(model, trials, theta, sigma_a, L, gen)
     pf_s = time.perf_counter() - t0
+    posterior = standardised_noise(model, trials, theta, pf.obs)
+    prior = standardised_noise(model, trials, theta, prior_observations(model, trials, theta, L, gen))
+    step_s = _step_seconds(model, trials, posterior, repeats)
+    distinct_s = _step_seconds(model, trials, prior, repeats)
     return {"N": n, "T": T, "L": L, "seconds_per_step": round(step_s, 4),
             "particle_steps_per_s": round(n * T * L / step_s),
+            "seconds_per_step_distinct_draws": round(distinct_s, 4),
+            "distinct_prefix_fraction": round(_distinct_fraction(pf.obs), 3),
             "particle_filter_s": round(pf_s, 4), "particle_filter_steps_per_s": round(n * T * L / pf_s)}
+
+
+def _distinct_fraction(draws: torch.Tensor) -> float:
+    """The share of trial × particle × row prefixes o_{1:t} that are distinct, draws (N, L, T, 2)."""
+    n, L, T1, _ = draws.shape
+    distinct = 0
+    for t in range(1, T1):
+        prefixes = draws[:, :, 1:t + 1].reshape(n, L, -1)
+        distinct += sum(torch.unique(p, dim=0).shape[0] for p in prefixes)
+    return distinct / (n * L * (T1 - 1))
 
 
 def main(argv=None) -> dict:
@@ -79,7 +105,7 @@ def main(argv=None) -> dict:
     model = PolicyModel(ens.spec, ens.actor, ens.spec.world.dt)
     gen = torch.Generator().manual_seed(0)
     repeats = 1 if args.quick else 3
-    results = [time_size(model, n, T, L, repeats, gen) for n, T, L in SIZES]
+    results = [time_size(ens, model, n, T, L, repeats, gen) for n, T, L in SIZES]
     report = {"benchmark": "likelihood", "threads": torch.get_num_threads(),
               "actor_hidden": ens.manifest["architecture"]["actor"]["hidden"],
               "sizes": results, "paper_size_seconds_per_step": results[0]["seconds_per_step"],

@@ -561,7 +561,8 @@ def parametric_bootstrap(ensemble: Ensemble, trials: Trials, result: FitResult, 
 
     The refits start at θ̂ (the question is the estimator's spread, not its search) with the same
     fixed components; each replicate has its own seed, so replicates can run anywhere in any order
-    and the result does not depend on `workers` (processes, one torch thread each; 1: in this one).
+    and the result does not depend on `workers` (processes, one torch thread each; 1: in this one,
+    which with one thread gives the same bits; other thread counts can change float rounding).
     """
     spec = ensemble.spec
     if replicates < 2:

@@ -121,6 +121,28 @@ def _slice(belief: B.PoseBelief, n: int) -> B.PoseBelief:
     return B.PoseBelief(belief.mean[:n], belief.pose[:n], belief.vel[:n])
 
 
+def _distinct_prefixes(node: torch.Tensor, value: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distinct (parent node, o_t) pairs: node (m, L) each draw's node at t−1, value (m, L, 2) its o_t.
+
+    Returns (first (R,): the flat index of one draw per distinct pair, inverse (m, L): each draw's
+    new node in 0..R−1). Exact comparison is right: copies made by resampling are bitwise equal."""
+    m, L = node.shape
+    # Refine the group id one component at a time with 1-D uniques (torch.unique over rows is
+    # slow): id · K + (the component's rank among its K distinct values) is exact in int64.
+    inverse = node.reshape(-1)
+    for component in value.detach().reshape(m * L, -1).unbind(-1):
+        values, rank = torch.unique(component, return_inverse=True)
+        _, inverse = torch.unique(inverse * len(values) + rank, return_inverse=True)
+    first = torch.full((int(inverse.max()) + 1,), m * L, dtype=torch.long, device=node.device)
+    first = first.scatter_reduce(0, inverse, torch.arange(m * L, device=node.device), "amin")
+    return first, inverse.view(m, L)
+
+
+def _rows(x, index: torch.Tensor):
+    """Per-trial values (N or 1, ...) for the rows whose trials are `index` (shared ones as they are)."""
+    return x if x.shape[0] == 1 else x[index]
+
+
 def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor,
                             obs: torch.Tensor, per_step: bool = False, noise: bool = False) -> torch.Tensor:
     """Σ_t ln O(o_t|s_t;θ) + ln π(a_t|b_t;θ) per trial and observation sequence.
@@ -134,29 +156,40 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
     complete-data log-likelihood of (ε, a) up to ln N(ε; 0, I), which does not depend on θ. Its
     θ-gradient has the same posterior mean (the marginal score) with far less Monte Carlo noise in
     the observation-noise directions, where ∇ ln O(o|s;θ) of fixed draws is large and random.
+
+    Each distinct prefix o_{1:t} is evaluated once. A particle filter's posterior draws share their
+    early history (every resampling copies particles, and ancestor tracing follows the copies):
+    on simulated agents (500 trials, 32 or 128 particles) only 27–31 % of the trial × particle ×
+    row beliefs were distinct. So the draws become a tree, one node per distinct (parent, o_t),
+    with rows = all running trials' nodes at t; results are gathered back per draw.
     """
     n, L = obs.shape[:2]
     order, running = _by_length(trials)
     states, actions, obs = trials.states[order], trials.actions[order], obs[order]
     sigma, params, theta_unit = _sorted_parameters(model, theta, sigma_a, order)
-    belief = _initial(states, model.spec)
-    terms = []
-    for t, n_t in enumerate(running):
+    belief = _initial(states, model.spec)  # one node per trial: (N, 1, ·)
+    node = torch.arange(n, device=obs.device).unsqueeze(1).expand(n, L)  # each draw's node at t
+    terms = [_policy_log_prob(model, belief, 0, theta_unit, actions[:, 0].unsqueeze(1), sigma).expand(n, L)]
+    for t, n_t in enumerate(running[1:], start=1):
         if n_t == 0:
             terms.append(torch.zeros((n, L), dtype=obs.dtype, device=obs.device))
             continue
-        th, sg = theta_unit[:n_t], sigma[:n_t]
-        if t > 0:
-            p_t = B.AgentParams(*(x[:n_t] for x in params))
-            o_t = obs[:n_t, :, t]
-            if noise:
-                o_t = states[:n_t, t, B.V:B.W + 1].unsqueeze(1) + _obs_std(p_t) * o_t
-            belief = B.predict_update_pose(_slice(belief, n_t), actions[:n_t, t - 1].unsqueeze(1), o_t, p_t, model.dt)
-            term = 0.0 if noise else _obs_log_prob(o_t, states[:n_t, t].unsqueeze(1), p_t)
-        else:
-            term = 0.0
-        term = term + _policy_log_prob(model, belief, t, th, actions[:n_t, t].unsqueeze(1), sg)
-        terms.append(torch.nn.functional.pad(term.expand(n_t, L), (0, 0, 0, n - n_t)))
+        first, new_node = _distinct_prefixes(node[:n_t], obs[:n_t, :, t])
+        parent = node[:n_t].reshape(-1)[first]  # (R,) each node's parent among the nodes at t − 1
+        trial = first // L  # (R,) each node's trial
+        node = new_node
+        p_t = B.AgentParams(*(_rows(x, trial) for x in params))  # each (R or 1, 1)
+        o_t = obs[:n_t, :, t].reshape(-1, 1, 2)[first]  # (R, 1, 2)
+        state = states[trial, t].unsqueeze(1)  # (R, 1, 5)
+        if noise:
+            o_t = state[..., B.V:B.W + 1] + _obs_std(p_t) * o_t
+        belief = B.predict_update_pose(B.PoseBelief(*(x[parent] for x in belief)),
+                                       actions[trial, t - 1].unsqueeze(1), o_t, p_t, model.dt)
+        term = _policy_log_prob(model, belief, t, _rows(theta_unit, trial), actions[trial, t].unsqueeze(1),
+                                _rows(sigma, trial))
+        if not noise:
+            term = term + _obs_log_prob(o_t, state, p_t)
+        terms.append(torch.nn.functional.pad(term[:, 0][node], (0, 0, 0, n - n_t)))  # (N, L)
     out = torch.stack(terms, -1)
     if not per_step:
         out = out.sum(-1)

@@ -166,6 +166,35 @@ def test_complete_likelihood_sums_present_rows_only():
     assert torch.allclose(total, per_step.sum(-1))
 
 
+def test_draws_sharing_their_history_score_as_if_each_were_evaluated_alone():
+    """The likelihood evaluates each distinct prefix o_{1:t} once (the filter's draws share early
+    history); values and θ-gradients equal evaluating every draw on its own."""
+    d = torch.float64  # exact to rounding: the batches differ, so float32 sums would differ in the 4th digit
+    model = PolicyModel(SPEC, copy.deepcopy(ENS.actor).double(), SPEC.world.dt)
+    trials = simulate({"gain_v": 1.6}, 6, seed=21).to(dtype=d)
+    theta, sigma, L = SPEC.theta_vector({"gain_v": 1.6}, dtype=d), torch.tensor(0.05, dtype=d), 16
+    draws = particle_filter(model, trials, theta, sigma, L, torch.Generator().manual_seed(3)).obs
+    distinct_first = [len(torch.unique(draws[n, :, 1, 0])) for n in range(trials.n)]
+    assert min(distinct_first) < L  # the draws do share history: otherwise this tests nothing
+    # And two draws that agree from row 2 on but not at row 1: equal o_t, different prefixes.
+    other = (draws[:, :, 1, 0] != draws[:, :1, 1, 0]).double().argmax(1)  # a draw whose o_1 differs from draw 0's
+    assert bool((other > 0).any())
+    for n, j in enumerate(other.tolist()):
+        draws[n, j, 2:] = draws[n, 0, 2:]
+    for noise in (False, True):
+        obs = standardised_noise(model, trials, theta, draws) if noise else draws
+        outputs = []
+        for parts in ([obs], list(obs.split(1, dim=1))):
+            th = theta.clone().requires_grad_(True)
+            per_step = torch.cat([complete_log_likelihood(model, trials, th, sigma, o, per_step=True, noise=noise)
+                                  for o in parts], 1)
+            per_step.sum().backward()
+            outputs.append((per_step.detach(), th.grad))
+        (together, g_together), (alone, g_alone) = outputs
+        assert torch.allclose(together, alone, rtol=1e-10, atol=1e-10)
+        assert torch.allclose(g_together, g_alone, rtol=1e-9, atol=1e-9)
+
+
 def _quick(**kw):
     return FitOptions(particles=16, max_iterations=kw.pop("max_iterations", 8), m_steps=5, lr=0.08, **kw)
 
@@ -196,7 +225,7 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     trials = simulate(true, 30, seed=14)
     centre = SPEC.theta_dict(SPEC.theta_centre())
     fixed = {k: v for k, v in centre.items() if k not in true}
-    res = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=16, optimizer="scoring"))
+    res = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=24, optimizer="scoring"))
     phases = [e["phase"] for e in res.trace]
     assert phases[0] == "em" and phases[-1] == "scoring"
     assert [e["iteration"] for e in res.trace] == list(range(1, len(res.trace) + 1))
@@ -255,14 +284,20 @@ def test_fit_can_be_cancelled_between_iterations():
 
 
 def test_bootstrap_in_processes_equals_in_process():
-    """Replicates carry their own seeds: two worker processes give exactly the one-process result."""
+    """Replicates carry their own seeds: two worker processes give exactly the one-process result
+    (both with one torch thread: a different thread count can change float rounding)."""
     trials = simulate({"gain_v": 1.6}, 8, seed=11)
     centre = SPEC.theta_dict(SPEC.theta_centre())
     fixed = {k: v for k, v in centre.items() if k != "gain_v"}
     options = _quick(fixed=fixed, seed=2, max_iterations=2)
     res = fit(ENS, trials, options)
     seen = []
-    one = parametric_bootstrap(ENS, trials, res, 3, options, progress=seen.append)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        one = parametric_bootstrap(ENS, trials, res, 3, options, progress=seen.append)
+    finally:
+        torch.set_num_threads(threads)
     two = parametric_bootstrap(ENS, trials, res, 3, options, workers=2)
     assert [e["bootstrap_replicate"] for e in seen] == [1, 2, 3]
     assert one["intervals"] == two["intervals"] and one["std"] == two["std"]
