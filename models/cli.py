@@ -192,6 +192,8 @@ def cmd_fit(args) -> int:
     def progress(e: dict) -> None:
         shown = ", ".join(f"{k}={v:.3g}" for k, v in e["theta"].items() if k not in options.fixed)
         where = "" if e["start"] is None else f" (start {e['start'] + 1}/{options.starts})"
+        if e.get("phase", "em") != "em":
+            where += f" ({e['phase']})"
         print(f"iteration {e['iteration']}{where}: log-likelihood {e['log_likelihood']:.1f}, {shown}, "
               f"sigma_a={e['sigma_a']:.3g}", file=sys.stderr, flush=True)
 
@@ -209,7 +211,7 @@ def cmd_fit(args) -> int:
            "log_likelihood": result.log_likelihood, "aic": result.aic, "bic": result.bic,
            "iterations": result.iterations, "converged": result.converged, "free": result.free,
            "fixed": result.fixed, "warnings": result.warnings, "bootstrap": result.bootstrap,
-           "timing": result.timing}
+           "sensory_check": result.sensory_check, "timing": result.timing}
     if args.json:
         print(json.dumps(out))
     else:

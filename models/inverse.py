@@ -81,6 +81,9 @@ class FitOptions:
     starts: int = 1  # multi-start: the best of this many short runs (see fit for the starts) is continued
     start_iterations: int = 4  # EM iterations of each short run at most (they stop when calm)
     start_trials: int = 100  # the short runs use this many of the trials (all when fewer)
+    # Multi-start only: after EM, a short EM run (on the starts' subset) from the opposite hypothesis
+    # about how far the agent trusts its observations (see _sensory_check); 0 turns it off.
+    sensory_check_iterations: int = 6
     sigma_a_start: float = 0.1
     seed: int = 0
     uncertainty: bool = True
@@ -107,6 +110,7 @@ class FitResult:
     correlation: list[list[float]] | None = None
     warnings: list[str] = field(default_factory=list)
     bootstrap: dict | None = None
+    sensory_check: dict | None = None  # the opposite observation-noise hypothesis, where it was tried
 
     def to_dict(self) -> dict:
         return {k: v for k, v in self.__dict__.items()}
@@ -233,14 +237,28 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
     # EM until its gains are lost in the Monte Carlo noise (it reaches the basin robustly), then
     # scoring from there to the maximum itself. A bootstrap refit (one explicit start at θ̂) is in
     # the basin already and goes straight to scoring.
-    iterations, run = 0, None
+    iterations, run, check = 0, None, None
     if optimizer == "adam" or options.start is None or options.starts > 1:
         run = _em(model, trials, params, options, gen, options.max_iterations, progress, should_cancel,
                   start_index=None)
         trace.extend(run.trace)
-        iterations = run.iterations
+        iterations = em_iterations = run.iterations
+        if options.starts > 1 and options.sensory_check_iterations > 0:
+            check, twin_trace, twin = _sensory_check(model, trials, subset, params, run, options, gen, progress,
+                                                     should_cancel, iterations + 1)
+            trace.extend(twin_trace)
+            iterations += len(twin_trace)
+            if twin is not None:  # the opposite hypothesis explains the behaviour better: EM from there
+                params = twin
+                run = _em(model, trials, params, options, gen, options.max_iterations, progress, should_cancel,
+                          start_index=None, first_iteration=iterations + 1)
+                trace.extend(run.trace)
+                iterations += run.iterations
+                em_iterations = run.iterations
     if optimizer == "scoring":
-        run = _scoring(model, trials, params, options, gen, max(options.average, options.max_iterations - iterations),
+        # Its budget is what the (last) EM run left of max_iterations, at least `average`.
+        budget = max(options.average, options.max_iterations - (em_iterations if run is not None else 0))
+        run = _scoring(model, trials, params, options, gen, budget,
                        progress, should_cancel, start_index=None, first_iteration=iterations + 1)
         trace.extend(run.trace)
         iterations += run.iterations
@@ -260,7 +278,7 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         aic=2 * k - 2 * total, bic=k * math.log(n_obs) - 2 * total, n_parameters=k,
         iterations=iterations, converged=converged, trace=trace, per_trial_log_likelihood=per_trial.tolist(),
         timing={"fit_s": t_fit}, free=[spec.theta_names[i] for i in params.free_idx],
-        fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx})
+        fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx}, sensory_check=check)
     if options.uncertainty and params.free_idx:
         t1 = time.monotonic()
         second = particle_filter(model, trials, theta, params.sigma().detach(), final_particles, gen,
@@ -277,6 +295,56 @@ class _Run(NamedTuple):
     converged: bool
     trace: list[dict]
     monte_carlo_cov: torch.Tensor | None  # (F+1, F+1) of the returned estimate, where known
+    log_likelihood_variance: float = 0.0  # the Monte Carlo variance of log_likelihood
+
+
+OBS_NOISE = ("obs_noise_v", "obs_noise_w")
+TWIN_UNIT = 0.75  # the opposite hypothesis starts three quarters of the way out in the other half
+
+
+def _sensory_twin(spec, params: _Parameters, options: FitOptions) -> _Parameters | None:
+    """The current estimate with every free observation-noise component moved to the other half of
+    its prior range (unit coordinate ±0.75), everything else as estimated; None when both are fixed."""
+    moved = [i for i in (spec.index(n) for n in OBS_NOISE) if i in params.free_idx]
+    if not moved:
+        return None
+    unit = spec.theta_to_unit(params.theta().detach()).clone()
+    for i in moved:
+        unit[i] = -TWIN_UNIT if float(unit[i]) > 0 else TWIN_UNIT
+    return _Parameters(spec, options.fixed, spec.theta_from_unit(unit), float(params.sigma().detach()),
+                       unit.dtype)
+
+
+def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, run: _Run, options: FitOptions,
+                   gen, progress, should_cancel, first_iteration: int):
+    """Try the opposite hypothesis about the agent's trust in its observations; keep the better.
+
+    Behaviour can often be explained two ways: the agent trusts its observations (low observation
+    noise) with one set of believed gains, or it ignores them and relies on its internal model (high
+    observation noise) with another. Between the two lies a valley of the likelihood that EM does not
+    cross: on a simulated agent (500 trials, obs_noise_v 0.82, gain_v 1.89) EM from 3 starts ended at
+    obs_noise_v 0.044, gain_v 1.70, far below the truth's likelihood (its 90 % interval 104 standard
+    errors off). So: a short EM run on the multi-start subset from the estimate with the observation
+    noise moved to the other half of its range (_sensory_twin), then one particle filter on all the
+    trials at its end. It replaces the estimate when its marginal log-likelihood is higher by more
+    than twice the Monte Carlo standard error of the difference. Returns (the outcome or None where
+    both observation noises are fixed, the short run's trace, the parameters to continue from when
+    they replace the estimate, else None)."""
+    twin = _sensory_twin(model.spec, params, options)
+    if twin is None:
+        return None, [], None
+    spec = model.spec
+    start = spec.theta_dict(twin.theta().detach())
+    short = _em(model, subset, twin, options, gen, options.sensory_check_iterations, progress, should_cancel,
+                start_index=None, first_iteration=first_iteration, phase="sensory check")
+    pf = particle_filter(model, trials, twin.theta().detach(), twin.sigma().detach(), options.particles, gen,
+                         options.proposal)
+    ll = float(pf.log_marginal.sum())
+    se = math.sqrt(_log_marginal_variance(pf, trials) + run.log_likelihood_variance)
+    switched = ll > run.log_likelihood + 2.0 * se
+    outcome = {"start": start, "end": spec.theta_dict(twin.theta().detach()), "log_likelihood": ll,
+               "estimate_log_likelihood": run.log_likelihood, "difference_se": se, "switched": switched}
+    return outcome, short.trace, twin if switched else None
 
 
 def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress,
@@ -320,6 +388,9 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     lo, hi = params.phi_box()
     cap = options.max_step * (hi - lo)
     unsaturated = int(((trials.actions.abs() < SATURATION) & trials.mask.unsqueeze(-1)).sum())
+    # All of it on the scoring particles. (An approach on EM's 32 with a switch once within reach
+    # was no cheaper: Monte Carlo noise inflates the plain information that bounds the steps, and on
+    # a simulated agent with 500 trials it took 12 iterations to get within reach against 6.)
     particles = _scoring_particles(options)
     trace: list[dict] = []
     landed: list[tuple[torch.Tensor, torch.Tensor]] = []  # (φ landed on, its Monte Carlo covariance)
@@ -354,7 +425,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "log_likelihood": ll,
                  "theta": model.spec.theta_dict(theta), "sigma_a": float(sigma), "start": start_index,
                  "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs), "score_statistic": statistic,
-                 "score_statistic_sd": statistic_sd}
+                 "score_statistic_sd": statistic_sd, "particles": particles}
         if previous is not None:
             entry["gain"], entry["gain_se"] = ll - previous[0], math.sqrt(noise + previous[1])
         trace.append(entry)
@@ -404,13 +475,13 @@ def _scoring_particles(options: FitOptions) -> int:
 
 
 def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress, should_cancel,
-        start_index) -> _Run:
+        start_index, first_iteration: int = 1, phase: str = "em") -> _Run:
     opt = torch.optim.Adam([params.z, params.log_sigma], lr=options.lr)
     mcem = options.estimator == "mcem"
     non_centred = mcem and options.latent == "noise"
     trace, last, calm = [], None, 0
     n = trials.n
-    ll = -math.inf
+    ll, noise = -math.inf, 0.0
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):
@@ -430,7 +501,8 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
             backward_in_chunks(model, trials, params.theta, params.sigma, obs, -1.0 / n,  # ascend Q / n
                                noise=non_centred)
             opt.step()
-        entry = {"iteration": it, "phase": "em", "log_likelihood": ll, "theta": model.spec.theta_dict(theta),
+        entry = {"iteration": first_iteration + it - 1, "phase": phase, "log_likelihood": ll,
+                 "theta": model.spec.theta_dict(theta),
                  "sigma_a": float(sigma), "start": start_index, "ess_min": float(pf.ess[trials.mask].min())}
         if last is not None:
             gain = ll - last[0]
@@ -444,7 +516,7 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
             converged = True
             break
         last = (ll, noise)
-    return _Run(ll, it, converged, trace, None)
+    return _Run(ll, it, converged, trace, None, noise)
 
 
 def _log_marginal_variance(pf, trials: Trials) -> float:

@@ -215,12 +215,15 @@ def estimates_figure(spec: TaskSpec, d: dict) -> bytes:
 
 # -- convergence ------------------------------------------------------------------------------------
 def em_runs(trace: list[dict]) -> tuple[dict[str, list[dict]], str | None]:
-    """Trace entries by run ("main", "start 0", …) and the start the main run continued (the one whose
-    last marginal log-likelihood was highest, as models.inverse.fit chooses)."""
+    """Trace entries by run ("main", "start 0", …, and "sensory check": the short run from the opposite
+    observation-noise hypothesis) and the start the main run continued (the one whose last marginal
+    log-likelihood was highest, as models.inverse.fit chooses)."""
     runs: dict[str, list[dict]] = {}
     for e in trace:
-        runs.setdefault("main" if e.get("start") is None else f"start {e['start']}", []).append(e)
-    starts = [k for k in runs if k != "main"]
+        key = ("sensory check" if e.get("phase") == "sensory check" else
+               "main" if e.get("start") is None else f"start {e['start']}")
+        runs.setdefault(key, []).append(e)
+    starts = [k for k in runs if k.startswith("start ")]
     chosen = max(starts, key=lambda k: runs[k][-1]["log_likelihood"] or -math.inf) if starts else None
     return runs, chosen
 
@@ -233,7 +236,7 @@ def convergence_data(spec: TaskSpec, fit: FitView) -> dict:
     out = {}
     for key, entries in runs.items():
         out[key] = {"iteration": [e["iteration"] for e in entries],
-                    "step": [e["iteration"] + (offset if key == "main" else 0) for e in entries],
+                    "step": [e["iteration"] + (0 if key.startswith("start ") else offset) for e in entries],
                     "log_likelihood": [e["log_likelihood"] for e in entries],
                     "sigma_a": [e.get("sigma_a") for e in entries],
                     "theta": {n: [e["theta"][n] for e in entries] for n in spec.theta_names}}
@@ -253,6 +256,9 @@ def convergence_figure(spec: TaskSpec, d: dict) -> bytes:
             y = [np.nan if v is None else v for v in y]
             if key == "main":
                 ax.plot(r["step"], y, "-o", color=MODEL_COLOUR, ms=3, lw=1.6, label="EM run")
+            elif key == "sensory check":
+                ax.plot(r["step"], y, "-s", color="tab:orange", ms=3, lw=1.0,
+                        label="opposite observation-noise hypothesis (short run, starts' subset)")
             else:
                 chosen = key == d["chosen_start"]
                 ax.plot(r["step"], y, color="0.35" if chosen else "0.7", lw=1.2 if chosen else 0.8,

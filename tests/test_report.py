@@ -33,7 +33,8 @@ def fitted(simulated):
     torch.set_num_threads(1)
     ens = load_bundle("default")
     trials = from_columns(simulated)
-    result = fit(ens, trials, FitOptions(particles=8, max_iterations=1, starts=2, start_iterations=1, seed=5))
+    result = fit(ens, trials, FitOptions(particles=8, max_iterations=1, starts=2, start_iterations=1,
+                                         sensory_check_iterations=1, seed=5))
     # Bootstrap intervals as the worker would attach them (a real bootstrap refits B times: too slow here).
     result.bootstrap = {"replicates": 2, "intervals": {n: (0.9 * result.theta[n], 1.1 * result.theta[n])
                                                        for n in result.free}}
@@ -62,7 +63,8 @@ def test_report_json_has_the_numbers_plotted(report, fitted):
     assert est["gain_v"]["unit"] == "m/s" and est["gain_v"]["prior"] == [1.0, 3.0]
     assert est["obs_noise_v"]["log"] and est["gain_v"]["laplace_90"] and est["gain_v"]["bootstrap_90"]
     assert est["gain_v"]["value"] == pytest.approx(result.theta["gain_v"])
-    assert len(d["convergence"]["runs"]["main"]["log_likelihood"]) == result.iterations
+    runs = d["convergence"]["runs"]
+    assert len(runs["main"]["log_likelihood"]) + len(runs["sensory check"]["log_likelihood"]) == result.iterations
     s = d["surface"]
     ll = np.asarray(s["log_likelihood"], float)
     assert ll.shape == (7, 7) and np.isfinite(ll).all()

@@ -68,7 +68,8 @@ def run_fit(job: Job, lease, sessions, store: LocalStore) -> dict:
         last.update(progress)
 
     def on_iteration(e: dict) -> None:
-        report({"stage": "em", "iteration": e["iteration"], "max_iterations": options.max_iterations,
+        report({"stage": "em", "phase": e["phase"], "iteration": e["iteration"],
+                "max_iterations": options.max_iterations,
                 "start": e["start"], "starts": options.starts, "log_likelihood": e["log_likelihood"],
                 "theta": e["theta"], "sigma_a": e["sigma_a"]})
 
@@ -87,7 +88,8 @@ def run_fit(job: Job, lease, sessions, store: LocalStore) -> dict:
         "log_likelihood": result.log_likelihood, "aic": result.aic, "bic": result.bic,
         "n_parameters": result.n_parameters, "iterations": result.iterations, "converged": result.converged,
         "free": result.free, "fixed": result.fixed, "correlation": result.correlation,
-        "warnings": result.warnings, "bootstrap": result.bootstrap, "timing": result.timing,
+        "warnings": result.warnings, "bootstrap": result.bootstrap, "sensory_check": result.sensory_check,
+        "timing": result.timing,
         "trace": result.trace, "per_trial_log_likelihood": result.per_trial_log_likelihood,
         "n_trials": trials.n, "units": {c.name: c.unit for c in ensemble.spec.theta},
         "subject": job.options.get("subject"),

@@ -369,7 +369,10 @@ function progressText(fit) {
   const p = fit.progress || {};
   if (fit.status === "queued") return "waiting for a worker";
   if (fit.status !== "running") return fit.status === "succeeded" && fit.result ? `${fit.result.iterations} EM iterations` : "";
-  if (p.stage === "em") return `EM iteration ${p.iteration} of ${p.max_iterations}`;
+  if (p.stage === "em") {
+    const phase = p.phase && p.phase !== "em" ? ` (${p.phase})` : "";
+    return `EM iteration ${p.iteration} of ${p.max_iterations}${phase}`;
+  }
   if (p.stage === "bootstrap") return `bootstrap ${p.replicate} of ${p.of}`;
   if (p.stage === "report") return `building the report (${p.section})`;
   return "starting";
