@@ -60,7 +60,8 @@ def run_condition(fitter, simulator, spec, agents: int, trials: int, options: Fi
         fits.append({"agent": k + 1, "truth": spec.theta_dict(theta), "estimate": res.theta,
                      "intervals": res.intervals, "std_errors": res.std_errors,
                      "monte_carlo_errors": res.monte_carlo_errors, "iterations": res.iterations,
-                     "converged": res.converged, "wall_s": walls[-1]})
+                     "converged": res.converged, "wall_s": walls[-1], "log_likelihood": res.log_likelihood,
+                     "sensory_check": res.sensory_check})
         # One JSON line per fit on stderr: a long run that is stopped early can still be summarised
         # (--summarise FILE).
         print(json.dumps(fits[-1]), file=sys.stderr, flush=True)
@@ -96,18 +97,23 @@ def summarise(spec, fits: list[dict]) -> dict:
     rel = (est - true).abs() / true.abs().clamp_min(1e-12)
     width = (est - true).abs() / (high - low)
     cov = torch.tensor(covered, dtype=torch.float64)
+    done = torch.tensor([bool(f["converged"]) for f in fits])
     per = {}
     for i, name in enumerate(spec.theta_names):
         z, rel_se = _standard_errors(spec.theta[i], fits)
         per[name] = {"median_relative_error": float(rel[:, i].median()),
                      "median_error_over_prior_width": float(width[:, i].median()),
                      "pearson_r": _pearson(true[:, i], est[:, i]), "coverage_90": float(cov[:, i].mean()),
+                     # the same over the fits that converged (a capped fit can be far from its maximum)
+                     "coverage_90_converged": float(cov[done, i].mean()) if bool(done.any()) else None,
                      # about 0.67 when the standard errors are right
                      "median_abs_z": _median(z),
                      # what the information allows: a miss with a large one is a flat direction
                      "median_relative_std_error": _median(rel_se)}
     return {"fits_done": len(fits), "per_parameter": per, "wall_s_per_fit": sum(walls) / len(walls),
-            "wall_s_max": max(walls), "converged": sum(f["converged"] for f in fits), "fits": fits}
+            "wall_s_max": max(walls), "converged": sum(f["converged"] for f in fits),
+            "sensory_check_switched": sum(bool((f.get("sensory_check") or {}).get("switched")) for f in fits),
+            "fits": fits}
 
 
 def main(argv=None) -> dict:

@@ -18,6 +18,7 @@ each component (log scale for log-uniform ones); near-singular directions are re
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -299,52 +300,66 @@ class _Run(NamedTuple):
 
 
 OBS_NOISE = ("obs_noise_v", "obs_noise_w")
-TWIN_UNIT = 0.75  # the opposite hypothesis starts three quarters of the way out in the other half
+TWIN_UNIT = 0.75  # the other hypotheses start three quarters of the way out in their half of the range
 
 
-def _sensory_twin(spec, params: _Parameters, options: FitOptions) -> _Parameters | None:
-    """The current estimate with every free observation-noise component moved to the other half of
-    its prior range (unit coordinate ±0.75), everything else as estimated; None when both are fixed."""
+def _sensory_twins(spec, params: _Parameters, options: FitOptions) -> list[_Parameters]:
+    """The current estimate with the free observation-noise components moved into every other
+    combination of halves of their prior ranges (unit coordinates ±0.75), everything else as
+    estimated: with both free, the three regimes (low, high), (high, low), (high, high) around an
+    estimate in the (low, low) one; none when both are fixed."""
     moved = [i for i in (spec.index(n) for n in OBS_NOISE) if i in params.free_idx]
-    if not moved:
-        return None
-    unit = spec.theta_to_unit(params.theta().detach()).clone()
-    for i in moved:
-        unit[i] = -TWIN_UNIT if float(unit[i]) > 0 else TWIN_UNIT
-    return _Parameters(spec, options.fixed, spec.theta_from_unit(unit), float(params.sigma().detach()),
-                       unit.dtype)
+    unit = spec.theta_to_unit(params.theta().detach())
+    own = tuple(float(unit[i]) > 0 for i in moved)
+    twins = []
+    for halves in itertools.product((False, True), repeat=len(moved)):
+        if halves == own:
+            continue
+        u = unit.clone()
+        for i, high in zip(moved, halves):
+            u[i] = TWIN_UNIT if high else -TWIN_UNIT
+        twins.append(_Parameters(spec, options.fixed, spec.theta_from_unit(u), float(params.sigma().detach()),
+                                 u.dtype))
+    return twins
 
 
 def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, run: _Run, options: FitOptions,
                    gen, progress, should_cancel, first_iteration: int):
-    """Try the opposite hypothesis about the agent's trust in its observations; keep the better.
+    """Try the other hypotheses about the agent's trust in its observations; keep the best.
 
     Behaviour can often be explained two ways: the agent trusts its observations (low observation
     noise) with one set of believed gains, or it ignores them and relies on its internal model (high
     observation noise) with another. Between the two lies a valley of the likelihood that EM does not
-    cross: on a simulated agent (500 trials, obs_noise_v 0.82, gain_v 1.89) EM from 3 starts ended at
-    obs_noise_v 0.044, gain_v 1.70, far below the truth's likelihood (its 90 % interval 104 standard
-    errors off). So: a short EM run on the multi-start subset from the estimate with the observation
-    noise moved to the other half of its range (_sensory_twin), then one particle filter on all the
-    trials at its end. It replaces the estimate when its marginal log-likelihood is higher by more
-    than twice the Monte Carlo standard error of the difference. Returns (the outcome or None where
-    both observation noises are fixed, the short run's trace, the parameters to continue from when
-    they replace the estimate, else None)."""
-    twin = _sensory_twin(model.spec, params, options)
-    if twin is None:
-        return None, [], None
+    cross: on a simulated agent (500 trials, obs_noise_v 0.82, obs_noise_w 0.44, gain_v 1.89) EM
+    from 3 starts ended at obs_noise_v 0.07, gain_v 1.80, ln p̂ 1650 below the truth's (its 90 %
+    interval 104 standard errors off). The two components need not agree, so each other
+    combination of halves is tried (_sensory_twins): a short EM run on the multi-start subset from
+    there, then one particle filter on all the trials at its end. The best replaces the estimate
+    when its marginal log-likelihood is higher by more than twice the Monte Carlo standard error of
+    the difference. Returns (the outcome, or None where both observation noises are fixed; the
+    short runs' trace; the parameters to continue from when they replace the estimate, else None)."""
     spec = model.spec
-    start = spec.theta_dict(twin.theta().detach())
-    short = _em(model, subset, twin, options, gen, options.sensory_check_iterations, progress, should_cancel,
-                start_index=None, first_iteration=first_iteration, phase="sensory check")
-    pf = particle_filter(model, trials, twin.theta().detach(), twin.sigma().detach(), options.particles, gen,
-                         options.proposal)
-    ll = float(pf.log_marginal.sum())
-    se = math.sqrt(_log_marginal_variance(pf, trials) + run.log_likelihood_variance)
-    switched = ll > run.log_likelihood + 2.0 * se
-    outcome = {"start": start, "end": spec.theta_dict(twin.theta().detach()), "log_likelihood": ll,
-               "estimate_log_likelihood": run.log_likelihood, "difference_se": se, "switched": switched}
-    return outcome, short.trace, twin if switched else None
+    twins = _sensory_twins(spec, params, options)
+    if not twins:
+        return None, [], None
+    trace, tried = [], []
+    for j, twin in enumerate(twins):
+        start = spec.theta_dict(twin.theta().detach())
+        short = _em(model, subset, twin, options, gen, options.sensory_check_iterations, progress, should_cancel,
+                    start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check")
+        for e in short.trace:
+            e["hypothesis"] = j
+        trace.extend(short.trace)
+        pf = particle_filter(model, trials, twin.theta().detach(), twin.sigma().detach(), options.particles, gen,
+                             options.proposal)
+        tried.append({"start": start, "end": spec.theta_dict(twin.theta().detach()),
+                      "log_likelihood": float(pf.log_marginal.sum()),
+                      "difference_se": math.sqrt(_log_marginal_variance(pf, trials) + run.log_likelihood_variance)})
+    best = max(range(len(twins)), key=lambda j: tried[j]["log_likelihood"])
+    switched = tried[best]["log_likelihood"] > run.log_likelihood + 2.0 * tried[best]["difference_se"]
+    outcome = {"hypotheses": tried, "estimate_log_likelihood": run.log_likelihood, "switched": switched,
+               "best": best}
+    return outcome, trace, twins[best] if switched else None
 
 
 def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress,

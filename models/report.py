@@ -215,12 +215,12 @@ def estimates_figure(spec: TaskSpec, d: dict) -> bytes:
 
 # -- convergence ------------------------------------------------------------------------------------
 def em_runs(trace: list[dict]) -> tuple[dict[str, list[dict]], str | None]:
-    """Trace entries by run ("main", "start 0", …, and "sensory check": the short run from the opposite
-    observation-noise hypothesis) and the start the main run continued (the one whose last marginal
+    """Trace entries by run ("main", "start 0", …, and "sensory check 1", …: the short runs from the
+    other observation-noise hypotheses) and the start the main run continued (the one whose last marginal
     log-likelihood was highest, as models.inverse.fit chooses)."""
     runs: dict[str, list[dict]] = {}
     for e in trace:
-        key = ("sensory check" if e.get("phase") == "sensory check" else
+        key = (f"sensory check {e.get('hypothesis', 0) + 1}" if e.get("phase") == "sensory check" else
                "main" if e.get("start") is None else f"start {e['start']}")
         runs.setdefault(key, []).append(e)
     starts = [k for k in runs if k.startswith("start ")]
@@ -256,9 +256,9 @@ def convergence_figure(spec: TaskSpec, d: dict) -> bytes:
             y = [np.nan if v is None else v for v in y]
             if key == "main":
                 ax.plot(r["step"], y, "-o", color=MODEL_COLOUR, ms=3, lw=1.6, label="EM run")
-            elif key == "sensory check":
+            elif key.startswith("sensory check"):
                 ax.plot(r["step"], y, "-s", color="tab:orange", ms=3, lw=1.0,
-                        label="opposite observation-noise hypothesis (short run, starts' subset)")
+                        label="other observation-noise hypotheses (short runs, starts' subset)")
             else:
                 chosen = key == d["chosen_start"]
                 ax.plot(r["step"], y, color="0.35" if chosen else "0.7", lw=1.2 if chosen else 0.8,

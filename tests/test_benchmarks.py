@@ -53,8 +53,8 @@ def test_recovery_summary_of_a_stopped_run(tmp_path, capsys):
         # SE 0.01 in the fit scale: absolute for the gains, relative for the (log-scale) noise stds
         std_errors = {n: 0.01 for n in estimate}
         lines.append(json.dumps({"agent": k + 1, "truth": truth, "estimate": estimate, "intervals": intervals,
-                                 "std_errors": std_errors, "iterations": 5, "converged": True,
-                                 "wall_s": 10.0 + k}))
+                                 "std_errors": std_errors, "iterations": 5, "converged": k > 0,
+                                 "sensory_check": {"switched": k == 2}, "wall_s": 10.0 + k}))
     log = tmp_path / "stderr.log"
     log.write_text("agent progress that is not JSON\n" + "\n".join(lines) + "\n")
     report = recovery.main(["--summarise", str(log)])
@@ -62,6 +62,8 @@ def test_recovery_summary_of_a_stopped_run(tmp_path, capsys):
     gain = report["per_parameter"]["gain_v"]
     assert report["fits_done"] == 3 and report["wall_s_per_fit"] == 11.0
     assert gain["coverage_90"] == 1 / 3  # only the exact estimate's interval holds the truth
+    assert gain["coverage_90_converged"] == 0.0  # and that fit did not converge
+    assert report["converged"] == 2 and report["sensory_check_switched"] == 1
     assert gain["median_relative_error"] == pytest.approx(0.05)
     # |θ̂ − θ| / SE: gain_v is linear (its SE absolute), obs_noise_v log-scale (its SE relative)
     fits = [json.loads(x) for x in lines]

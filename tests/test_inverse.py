@@ -12,7 +12,7 @@ from models.bundle import load_bundle
 from models.env import rollout, sample_starts
 from models.features import belief_features
 from models.inverse import (FitCancelled, FitOptions, _log_marginal_variance, _Parameters, _Run, _scores,
-                            _sensory_check, _sensory_twin, fit, parametric_bootstrap)
+                            _sensory_check, _sensory_twins, fit, parametric_bootstrap)
 from models.likelihood import (PolicyModel, action_log_prob, complete_log_likelihood, particle_filter,
                                standardised_noise, systematic_resample)
 from models.trials import Trials, from_rollout
@@ -252,43 +252,50 @@ def test_em_holding_the_noise_fixed_escapes_the_trusted_model_mode():
     assert gain_error["noise"] < 0.8 * gain_error["observations"], fits
 
 
-def test_sensory_twin_moves_only_the_free_observation_noises_to_the_other_half():
+def test_sensory_twins_cover_every_other_regime_of_the_free_observation_noises():
     theta = SPEC.theta_vector({"obs_noise_v": 0.05, "obs_noise_w": 0.5, "gain_v": 2.4})
-    params = _Parameters(SPEC, {}, theta, 0.1, torch.float32)
-    twin_unit = SPEC.theta_to_unit(_sensory_twin(SPEC, params, FitOptions()).theta().detach())
-    unit = SPEC.theta_to_unit(theta)
     iv, iw = SPEC.index("obs_noise_v"), SPEC.index("obs_noise_w")
-    assert float(unit[iv]) < 0 < float(unit[iw])
-    assert float(twin_unit[iv]) == pytest.approx(0.75, abs=1e-4) and float(twin_unit[iw]) == pytest.approx(-0.75, abs=1e-4)
+    unit = SPEC.theta_to_unit(theta)
+    assert float(unit[iv]) < 0 < float(unit[iw])  # the estimate's regime: (low, high)
     others = [i for i in range(SPEC.theta_dim) if i not in (iv, iw)]
-    assert torch.allclose(twin_unit[others], unit[others], atol=1e-4)
-    fixed_v = FitOptions(fixed={"obs_noise_v": 0.05})
-    twin = _sensory_twin(SPEC, _Parameters(SPEC, fixed_v.fixed, theta, 0.1, torch.float32), fixed_v).theta()
-    assert float(twin[iv]) == pytest.approx(0.05, rel=1e-6) and float(SPEC.theta_to_unit(twin)[iw]) == pytest.approx(-0.75, abs=1e-4)
-    both = FitOptions(fixed={"obs_noise_v": 0.05, "obs_noise_w": 0.5})
-    assert _sensory_twin(SPEC, _Parameters(SPEC, both.fixed, theta, 0.1, torch.float32), both) is None
+
+    def twins(fixed):
+        options = FitOptions(fixed=fixed)
+        params = _Parameters(SPEC, options.fixed, theta, 0.1, torch.float32)
+        return [SPEC.theta_to_unit(t.theta().detach()) for t in _sensory_twins(SPEC, params, options)]
+
+    regimes = set()
+    for u in twins({}):
+        assert torch.allclose(u[others], unit[others], atol=1e-4)
+        assert abs(float(u[iv])) == pytest.approx(0.75, abs=1e-4) and abs(float(u[iw])) == pytest.approx(0.75, abs=1e-4)
+        regimes.add((float(u[iv]) > 0, float(u[iw]) > 0))
+    assert regimes == {(False, False), (True, False), (True, True)}
+    (only_w,) = twins({"obs_noise_v": 0.05})
+    assert float(SPEC.theta_from_unit(only_w)[iv]) == pytest.approx(0.05, rel=1e-5)
+    assert float(only_w[iw]) == pytest.approx(-0.75, abs=1e-4)
+    assert twins({"obs_noise_v": 0.05, "obs_noise_w": 0.5}) == []
 
 
-def test_sensory_check_takes_the_opposite_hypothesis_only_when_it_explains_the_actions_better():
+def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_actions_better():
     """An agent that ignores its observations (high observation noise). From an estimate that has
-    it trusting them, the check's short run from the other half wins; from the truth, it does not."""
+    it trusting them, the check's short run from the other half wins; from the truth, it does not.
+    (obs_noise_w is fixed: one other hypothesis each, to keep the test short.)"""
     true = {"gain_v": 1.9, "obs_noise_v": 0.8, "obs_noise_w": 0.5}
     trials = simulate(true, 40, seed=31)
-    options = _quick(seed=3, sensory_check_iterations=3)
+    options = _quick(seed=3, sensory_check_iterations=3, fixed={"obs_noise_w": 0.5})
     outcomes = {}
-    for name, start in (("trusting", {**true, "gain_v": 1.6, "obs_noise_v": 0.067, "obs_noise_w": 0.06}),
-                        ("truth", true)):
-        params = _Parameters(SPEC, {}, SPEC.theta_vector(start), 0.05, torch.float32)
+    for name, start in (("trusting", {**true, "gain_v": 1.6, "obs_noise_v": 0.067}), ("truth", true)):
+        params = _Parameters(SPEC, options.fixed, SPEC.theta_vector(start), 0.05, torch.float32)
         gen = torch.Generator().manual_seed(4)
         pf = particle_filter(MODEL, trials, params.theta().detach(), params.sigma().detach(), 16, gen)
         run = _Run(float(pf.log_marginal.sum()), 1, False, [], None, _log_marginal_variance(pf, trials))
         outcome, trace, twin = _sensory_check(MODEL, trials, trials, params, run, options, gen, None, None, 5)
         assert [e["iteration"] for e in trace] == list(range(5, 5 + len(trace)))
-        assert {e["phase"] for e in trace} == {"sensory check"}
+        assert {e["phase"] for e in trace} == {"sensory check"} and len(outcome["hypotheses"]) == 1
         assert outcome["switched"] == (twin is not None)
         outcomes[name] = (outcome, twin)
     outcome, twin = outcomes["trusting"]
-    assert outcome["switched"] and outcome["log_likelihood"] > outcome["estimate_log_likelihood"], outcome
+    assert outcome["switched"] and outcome["hypotheses"][0]["log_likelihood"] > outcome["estimate_log_likelihood"]
     assert twin.theta()[SPEC.index("obs_noise_v")] > 0.3
     assert not outcomes["truth"][0]["switched"], outcomes["truth"][0]
 

@@ -64,7 +64,8 @@ def test_report_json_has_the_numbers_plotted(report, fitted):
     assert est["obs_noise_v"]["log"] and est["gain_v"]["laplace_90"] and est["gain_v"]["bootstrap_90"]
     assert est["gain_v"]["value"] == pytest.approx(result.theta["gain_v"])
     runs = d["convergence"]["runs"]
-    assert len(runs["main"]["log_likelihood"]) + len(runs["sensory check"]["log_likelihood"]) == result.iterations
+    checks = [len(r["log_likelihood"]) for k, r in runs.items() if k.startswith("sensory check")]
+    assert len(checks) == 3 and len(runs["main"]["log_likelihood"]) + sum(checks) == result.iterations
     s = d["surface"]
     ll = np.asarray(s["log_likelihood"], float)
     assert ll.shape == (7, 7) and np.isfinite(ll).all()
