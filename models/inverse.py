@@ -82,7 +82,7 @@ class FitOptions:
     starts: int = 1  # multi-start: the best of this many short runs (see fit for the starts) is continued
     start_iterations: int = 4  # EM iterations of each short run at most (they stop when calm)
     start_trials: int = 100  # the short runs use this many of the trials (all when fewer)
-    # Multi-start only: after EM, a short EM run (on the starts' subset) from the opposite hypothesis
+    # Multi-start only: after EM, short EM runs (on the starts' subset) from the other hypotheses
     # about how far the agent trusts its observations (see _sensory_check); 0 turns it off.
     sensory_check_iterations: int = 6
     sigma_a_start: float = 0.1
@@ -111,7 +111,7 @@ class FitResult:
     correlation: list[list[float]] | None = None
     warnings: list[str] = field(default_factory=list)
     bootstrap: dict | None = None
-    sensory_check: dict | None = None  # the opposite observation-noise hypothesis, where it was tried
+    sensory_check: dict | None = None  # the other observation-noise hypotheses, where tried
 
     def to_dict(self) -> dict:
         return {k: v for k, v in self.__dict__.items()}
@@ -249,7 +249,7 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
                                                      should_cancel, iterations + 1)
             trace.extend(twin_trace)
             iterations += len(twin_trace)
-            if twin is not None:  # the opposite hypothesis explains the behaviour better: EM from there
+            if twin is not None:  # another hypothesis explains the behaviour better: EM from there
                 params = twin
                 run = _em(model, trials, params, options, gen, options.max_iterations, progress, should_cancel,
                           start_index=None, first_iteration=iterations + 1)
@@ -523,7 +523,11 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
             gain = ll - last[0]
             se = math.sqrt(noise + last[1])  # the two estimates are independent
             entry["gain"], entry["gain_se"] = gain, se
-            calm = calm + 1 if gain <= max(options.tol * n, 2.0 * se) else 0
+            # Calm: no gain beyond the noise, and no loss far beyond it either (a fixed number of Adam
+            # steps can overshoot: after a switch to another sensory hypothesis one M-step lost 2500,
+            # and counting that as calm stopped EM there). Losses of 2–3 se are common near the
+            # maximum (the variance estimate is on the low side): 5 se, or a run never settles.
+            calm = calm + 1 if -(options.tol * n + 5.0 * se) <= gain <= max(options.tol * n, 2.0 * se) else 0
         trace.append(entry)
         if progress is not None:
             progress(entry)
