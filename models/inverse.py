@@ -257,8 +257,9 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
                 iterations += run.iterations
                 em_iterations = run.iterations
     if optimizer == "scoring":
-        # Its budget is what the (last) EM run left of max_iterations, at least `average`.
-        budget = max(options.average, options.max_iterations - (em_iterations if run is not None else 0))
+        # Its budget is what the (last) EM run left of max_iterations, and at least enough to land
+        # (two iterations within reach, then `average` more), however long EM took.
+        budget = max(options.average + 4, options.max_iterations - (em_iterations if run is not None else 0))
         run = _scoring(model, trials, params, options, gen, budget,
                        progress, should_cancel, start_index=None, first_iteration=iterations + 1)
         trace.extend(run.trace)
@@ -331,7 +332,7 @@ def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, r
     noise) with one set of believed gains, or it ignores them and relies on its internal model (high
     observation noise) with another. Between the two lies a valley of the likelihood that EM does not
     cross: on a simulated agent (500 trials, obs_noise_v 0.82, obs_noise_w 0.44, gain_v 1.89) EM
-    from 3 starts ended at obs_noise_v 0.07, gain_v 1.80, ln p̂ 1650 below the truth's (its 90 %
+    from 3 starts ended at obs_noise_v 0.07, gain_v 1.80, ln p̂ 1680 below the truth's (its 90 %
     interval 104 standard errors off). The two components need not agree, so each other
     combination of halves is tried (_sensory_twins): a short EM run on the multi-start subset from
     there, then one particle filter on all the trials at its end. The best replaces the estimate

@@ -226,7 +226,7 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     trials = simulate(true, 30, seed=14)
     centre = SPEC.theta_dict(SPEC.theta_centre())
     fixed = {k: v for k, v in centre.items() if k not in true}
-    res = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=24, optimizer="scoring"))
+    res = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=32, optimizer="scoring"))
     phases = [e["phase"] for e in res.trace]
     assert phases[0] == "em" and phases[-1] == "scoring"
     assert [e["iteration"] for e in res.trace] == list(range(1, len(res.trace) + 1))
