@@ -24,26 +24,22 @@ import time
 
 import torch
 
+from benchmarks.recovery import agent_trials as simulated_trials
 from models.bundle import load_bundle
-from models.env import rollout, sample_starts
-from models.likelihood import (PolicyModel, backward_in_chunks, particle_filter, prior_observations,
-                               standardised_noise)
-from models.trials import Trials, from_rollout
+from models.likelihood import (PolicyModel, _distinct_prefixes, backward_in_chunks, particle_filter,
+                               prior_observations, standardised_noise)
+from models.trials import Trials
 
 SIZES = ((500, 15, 50), (100, 15, 10))
 
 
-def agent_trials(ensemble, theta: torch.Tensor, n: int, T: int, sigma_a: float, gen: torch.Generator) -> Trials:
+def agent_trials(ensemble, theta: torch.Tensor, n: int, T: int, sigma_a: float, seed: int) -> Trials:
     """n trials of exactly T rows: the ensemble's agent at θ with motor noise σ_a, from random starts,
     keeping trials that last at least T rows and cutting them there."""
-    spec = ensemble.spec
     kept: list[Trials] = []
     have = 0
     while have < n:
-        start = sample_starts(spec, 2 * n, gen)
-        out = rollout(spec, ensemble.policy(), theta.expand(2 * n, -1).clone(), start, gen,
-                      action_noise=sigma_a, record=True)
-        batch = from_rollout(out.states, out.actions, out.steps, out.stopped)
+        batch = simulated_trials(ensemble, theta, 2 * n, seed + len(kept), sigma_a)
         long_enough = torch.nonzero(batch.lengths >= T).squeeze(1)[:n - have]
         kept.append(batch.subset(long_enough))
         have += len(long_enough)
@@ -68,7 +64,7 @@ def time_size(ensemble, model: PolicyModel, n: int, T: int, L: int, repeats: int
     spec = model.spec
     theta = spec.theta_centre()
     sigma_a = torch.tensor(0.05)
-    trials = agent_trials(ensemble, theta, n, T, float(sigma_a), gen)
+    trials = agent_trials(ensemble, theta, n, T, float(sigma_a), seed=n)
     t0 = time.perf_counter()
     pf = particle_filter(model, trials, theta, sigma_a, L, gen)
     pf_s = time.perf_counter() - t0
@@ -84,12 +80,14 @@ def time_size(ensemble, model: PolicyModel, n: int, T: int, L: int, repeats: int
 
 
 def _distinct_fraction(draws: torch.Tensor) -> float:
-    """The share of trial × particle × row prefixes o_{1:t} that are distinct, draws (N, L, T, 2)."""
+    """The share of trial × particle × row prefixes o_{1:t} that are distinct (the nodes the
+    likelihood evaluates), draws (N, L, T, 2) of trials that all last T rows."""
     n, L, T1, _ = draws.shape
+    node = torch.arange(n).unsqueeze(1).expand(n, L)
     distinct = 0
     for t in range(1, T1):
-        prefixes = draws[:, :, 1:t + 1].reshape(n, L, -1)
-        distinct += sum(torch.unique(p, dim=0).shape[0] for p in prefixes)
+        first, node = _distinct_prefixes(node, draws[:, :, t])
+        distinct += len(first)
     return distinct / (n * L * (T1 - 1))
 
 
