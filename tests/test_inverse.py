@@ -158,6 +158,22 @@ def test_linearised_proposal_keeps_more_effective_particles():
     assert float(ess["linearised"].mean()) > float(ess["prior"].mean())
 
 
+def test_actor_gives_the_same_actions_however_its_rows_are_batched():
+    # forward_split: the θ share of the first layer as a bias, inside the matmul for one shared θ,
+    # and chunked rows with ReLU in place when no gradient is wanted (chunks of 7: a ragged last one).
+    gen = torch.Generator().manual_seed(0)
+    part = torch.randn((5, 6, 14), generator=gen)
+    shared = SPEC.theta_to_unit(SPEC.theta_centre()).expand(1, 1, -1)
+    per_trial = torch.rand((5, 1, SPEC.theta_dim), generator=gen) * 2 - 1
+    for theta_unit in (shared, per_trial):
+        whole = ENS.actor(torch.cat((part, theta_unit.expand(5, 6, -1)), -1)).detach()
+        with torch.no_grad():
+            chunked = ENS.actor.forward_split(part, theta_unit, chunk_rows=7)
+        assert chunked.shape == (5, 6, 2)
+        assert torch.allclose(chunked, whole, atol=1e-6)
+        assert torch.allclose(ENS.actor.forward_split(part, theta_unit), whole, atol=1e-6)
+
+
 def test_complete_likelihood_sums_present_rows_only():
     trials = simulate({}, 4, seed=3)
     obs = torch.randn((4, 3, trials.states.shape[1], 2)) * 0.1 + trials.states[:, None, :, 3:5]
