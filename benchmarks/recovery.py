@@ -38,6 +38,17 @@ def agent_trials(ensemble, theta: torch.Tensor, n: int, seed: int, action_noise:
     return simulate_like(ensemble, shell, theta, action_noise, gen)
 
 
+def _phases(trace: list[dict]) -> dict:
+    """Iterations and seconds per phase of a fit (multi-start runs count as "starts")."""
+    out: dict[str, dict] = {}
+    for entry in trace:
+        name = "starts" if entry.get("start") is not None else entry["phase"]
+        phase = out.setdefault(name, {"iterations": 0, "seconds": 0.0})
+        phase["iterations"] += 1
+        phase["seconds"] += entry.get("seconds", 0.0)
+    return out
+
+
 def _pearson(x: torch.Tensor, y: torch.Tensor) -> float | None:
     """None where undefined (fewer than 3 agents, or no spread): the report stays strict JSON."""
     if len(x) < 3:
@@ -57,11 +68,12 @@ def run_condition(fitter, simulator, spec, agents: int, trials: int, options: Fi
         t0 = time.monotonic()
         res = fit(fitter, data, FitOptions(**{**options.__dict__, "seed": seed * 1000 + k}))
         walls.append(time.monotonic() - t0)
-        fits.append({"agent": k + 1, "truth": spec.theta_dict(theta), "estimate": res.theta,
+        fits.append({"agent": k + 1, "truth": spec.theta_dict(theta), "estimate": res.theta, "sigma_a": res.sigma_a,
                      "intervals": res.intervals, "std_errors": res.std_errors,
                      "monte_carlo_errors": res.monte_carlo_errors, "iterations": res.iterations,
                      "converged": res.converged, "wall_s": walls[-1], "log_likelihood": res.log_likelihood,
-                     "sensory_check": res.sensory_check})
+                     "sensory_check": res.sensory_check, "phases": _phases(res.trace), "timing": res.timing,
+                     "score_at_estimate": res.score_at_estimate})
         # One JSON line per fit on stderr: a long run that is stopped early can still be summarised
         # (--summarise FILE).
         print(json.dumps(fits[-1]), file=sys.stderr, flush=True)

@@ -71,6 +71,14 @@ class FitOptions:
     # out over trials: on 60 simulated trials the maximum found with 16 particles was 4.7 standard
     # errors from the one with 64, which was within its noise of zero.
     scoring_particles: int | None = None
+    # Particles of the two filters behind the intervals (and the reported log-likelihood; None:
+    # max(512, 4 × particles)). The information is the cross-product of per-trial scores along
+    # ancestral lines, which at few particles share their early history, and it comes out too
+    # high in the noise directions: on a simulated agent (500 trials) the standard errors of
+    # proc_noise_w / obs_noise_w were 0.011 / 0.013 from 128 particles, 0.022 / 0.015 from 512 and
+    # 0.021 / 0.021 from 1024 (the gains' and costs' alike at all three); on three agents the
+    # noise parameters' standard errors from 128 were 0.47–1.0 of those from 512.
+    uncertainty_particles: int | None = None
     average: int = 4  # scoring: iterates averaged once within reach of the maximum
     # Converged after `patience` consecutive iterations whose gain in the marginal log-likelihood is
     # below tol per trial or within two Monte Carlo standard errors of zero (the particle estimate's
@@ -112,6 +120,9 @@ class FitResult:
     warnings: list[str] = field(default_factory=list)
     bootstrap: dict | None = None
     sensory_check: dict | None = None  # the other observation-noise hypotheses, where tried
+    # The marginal score at θ̂ on the uncertainty's two filters: how far from the maximum θ̂ is
+    # (see _laplace), where intervals were computed.
+    score_at_estimate: dict | None = None
 
     def to_dict(self) -> dict:
         return {k: v for k, v in self.__dict__.items()}
@@ -269,7 +280,11 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
 
     theta = params.theta().detach()
     sigma_a = float(params.sigma().detach())
-    final_particles = _scoring_particles(options) if optimizer == "scoring" else options.particles
+    uncertain = options.uncertainty and bool(params.free_idx)
+    if uncertain:
+        final_particles = _uncertainty_particles(options)
+    else:
+        final_particles = _scoring_particles(options) if optimizer == "scoring" else options.particles
     pf = particle_filter(model, trials, theta, params.sigma().detach(), final_particles, gen, options.proposal)
     per_trial = pf.log_marginal
     k = len(params.free_idx) + 1
@@ -281,7 +296,7 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         iterations=iterations, converged=converged, trace=trace, per_trial_log_likelihood=per_trial.tolist(),
         timing={"fit_s": t_fit}, free=[spec.theta_names[i] for i in params.free_idx],
         fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx}, sensory_check=check)
-    if options.uncertainty and params.free_idx:
+    if uncertain:
         t1 = time.monotonic()
         second = particle_filter(model, trials, theta, params.sigma().detach(), final_particles, gen,
                                  options.proposal)
@@ -416,6 +431,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     for it in range(1, max_iterations + 1):
         if should_cancel is not None and should_cancel():
             raise FitCancelled("fit cancelled")
+        t_it = time.monotonic()
         theta, sigma = params.theta().detach(), params.sigma().detach()
         pfs = [particle_filter(model, trials, theta, sigma, particles, gen, options.proposal) for _ in range(2)]
         ll = 0.5 * sum(float(pf.log_marginal.sum()) for pf in pfs)
@@ -441,7 +457,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "log_likelihood": ll,
                  "theta": model.spec.theta_dict(theta), "sigma_a": float(sigma), "start": start_index,
                  "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs), "score_statistic": statistic,
-                 "score_statistic_sd": statistic_sd, "particles": particles}
+                 "score_statistic_sd": statistic_sd, "particles": particles, "seconds": time.monotonic() - t_it}
         if previous is not None:
             entry["gain"], entry["gain_se"] = ll - previous[0], math.sqrt(noise + previous[1])
         trace.append(entry)
@@ -490,6 +506,10 @@ def _scoring_particles(options: FitOptions) -> int:
     return options.scoring_particles or 4 * options.particles
 
 
+def _uncertainty_particles(options: FitOptions) -> int:
+    return options.uncertainty_particles or max(512, 4 * options.particles)
+
+
 def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress, should_cancel,
         start_index, first_iteration: int = 1, phase: str = "em") -> _Run:
     opt = torch.optim.Adam([params.z, params.log_sigma], lr=options.lr)
@@ -503,6 +523,7 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
     for it in range(1, max_iterations + 1):
         if should_cancel is not None and should_cancel():
             raise FitCancelled("fit cancelled")
+        t_it = time.monotonic()
         theta = params.theta().detach()
         sigma = params.sigma().detach()
         pf = particle_filter(model, trials, theta, sigma, options.particles, gen, options.proposal)
@@ -519,7 +540,8 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
             opt.step()
         entry = {"iteration": first_iteration + it - 1, "phase": phase, "log_likelihood": ll,
                  "theta": model.spec.theta_dict(theta),
-                 "sigma_a": float(sigma), "start": start_index, "ess_min": float(pf.ess[trials.mask].min())}
+                 "sigma_a": float(sigma), "start": start_index, "ess_min": float(pf.ess[trials.mask].min()),
+                 "seconds": time.monotonic() - t_it}
         if last is not None:
             gain = ll - last[0]
             se = math.sqrt(noise + last[1])  # the two estimates are independent
@@ -607,6 +629,7 @@ def _laplace(model, trials: Trials, params: _Parameters, draws: tuple[torch.Tens
     except RuntimeError:
         cov = torch.linalg.pinv(info)
         result.warnings.append("the information matrix is singular; intervals use its pseudo-inverse")
+    result.score_at_estimate = {**_score_at_estimate(s1, s2, cov, names), "particles": int(draws[0].shape[1])}
     if monte_carlo_cov is not None:
         result.monte_carlo_errors = {spec.theta_names[i]: float(monte_carlo_cov[j, j].clamp_min(0).sqrt())
                                      for j, i in enumerate(free)}
@@ -633,6 +656,24 @@ def _laplace(model, trials: Trials, params: _Parameters, draws: tuple[torch.Tens
                      if abs(float(v[j])) > 0.2]
             result.warnings.append(f"weakly identified direction (relative information {float(evals[k]) / float(evals[-1]):.1e}): "
                                    + " ".join(parts))
+
+
+def _score_at_estimate(s1: torch.Tensor, s2: torch.Tensor, cov: torch.Tensor, names: list[str]) -> dict:
+    """How far θ̂ is from the maximum, from per-trial scores (N, P) on two independent sets of draws
+    and the inverse information cov (P, P): the Newton step I⁻¹g to the maximum, in the fit scale and
+    in standard errors, with its Monte Carlo standard deviation (from C, the Monte Carlo covariance
+    of g, as in _scoring), and the score statistic gᵀI⁻¹g − tr(I⁻¹C) (~0 ± its sd at the maximum)."""
+    g = 0.5 * (s1 + s2).sum(0)
+    d = s1 - s2
+    noise_g = 0.25 * d.T @ d
+    step = cov @ g
+    step_sd = (cov @ noise_g @ cov).diagonal().clamp_min(0).sqrt()
+    se = cov.diagonal().clamp_min(1e-300).sqrt()
+    spread = cov @ noise_g
+    return {"score_statistic": float(g @ step - spread.trace()),
+            "score_statistic_sd": math.sqrt(max(2.0 * float((spread @ spread).trace()), 0.0)),
+            "newton_step": dict(zip(names, step.tolist())), "newton_step_sd": dict(zip(names, step_sd.tolist())),
+            "newton_step_over_se": dict(zip(names, (step / se).tolist()))}
 
 
 def simulate_like(ensemble: Ensemble, trials: Trials, theta: torch.Tensor, sigma_a: float,

@@ -237,7 +237,7 @@ def test_fit_recovers_a_believed_gain_and_keeps_fixed_parameters_fixed():
 
 def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     """optimizer="scoring": EM first, then scoring; the Monte Carlo share of each standard error is
-    reported and counted in it."""
+    reported and counted in it, and the score at the estimate says how far the maximum is."""
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
     centre = SPEC.theta_dict(SPEC.theta_centre())
@@ -249,6 +249,15 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     assert abs(res.theta["gain_v"] - 1.5) / 1.5 < 0.05
     for name in true:
         assert 0 < res.monte_carlo_errors[name] < res.std_errors[name]
+    # The score at the estimate: within its Monte Carlo noise of zero here, and from an estimate left
+    # far off (one EM iteration from gain_v 2.5) large, with a Newton step back towards the truth.
+    far = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=1, start={**centre, "gain_v": 2.5}))
+    near, off = res.score_at_estimate, far.score_at_estimate
+    assert set(near["newton_step"]) == {"gain_v", "obs_noise_w", "log sigma_a"}
+    assert near["particles"] == 512  # the intervals' filters: max(512, 4 × particles) by default
+    assert near["score_statistic"] < 1 + 3 * near["score_statistic_sd"]
+    assert far.theta["gain_v"] > 2.0 and off["score_statistic"] > 10 * max(1.0, off["score_statistic_sd"])
+    assert off["newton_step"]["gain_v"] < 0 and off["newton_step_over_se"]["gain_v"] < -3
 
 
 def test_em_holding_the_noise_fixed_escapes_the_trusted_model_mode():
