@@ -281,12 +281,14 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
     theta = params.theta().detach()
     sigma_a = float(params.sigma().detach())
     uncertain = options.uncertainty and bool(params.free_idx)
+    t1 = time.monotonic()
     if uncertain:
-        final_particles = _uncertainty_particles(options)
+        per_trial, scores = _uncertainty_scores(model, trials, params, _uncertainty_particles(options), gen,
+                                                options.proposal)
     else:
         final_particles = _scoring_particles(options) if optimizer == "scoring" else options.particles
-    pf = particle_filter(model, trials, theta, params.sigma().detach(), final_particles, gen, options.proposal)
-    per_trial = pf.log_marginal
+        per_trial = particle_filter(model, trials, theta, params.sigma().detach(), final_particles, gen,
+                                    options.proposal).log_marginal
     k = len(params.free_idx) + 1
     n_obs = int(trials.mask.sum())
     total = float(per_trial.sum())
@@ -297,10 +299,8 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         timing={"fit_s": t_fit}, free=[spec.theta_names[i] for i in params.free_idx],
         fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx}, sensory_check=check)
     if uncertain:
-        t1 = time.monotonic()
-        second = particle_filter(model, trials, theta, params.sigma().detach(), final_particles, gen,
-                                 options.proposal)
-        _laplace(model, trials, params, (pf.obs, second.obs), result, run.monte_carlo_cov)
+        _laplace(model, trials, params, scores, result, run.monte_carlo_cov)
+        result.score_at_estimate["particles"] = _uncertainty_particles(options)
         result.timing["uncertainty_s"] = time.monotonic() - t1
     result.timing["total_s"] = time.monotonic() - t0
     return result
@@ -594,7 +594,26 @@ def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor) -> to
     return torch.cat(out).double()
 
 
-def _laplace(model, trials: Trials, params: _Parameters, draws: tuple[torch.Tensor, torch.Tensor],
+UNCERTAINTY_ROWS = 500 * 512  # trials × particles per filter of the uncertainty: bounded memory
+
+
+def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: int, gen,
+                        proposal: str) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    """Per-trial log-likelihoods (N,) from the first of two independent filters of `particles` at the
+    current parameters, and both filters' per-trial scores (N, F+1) (see _laplace), run over
+    chunks of trials so that memory stays bounded whatever the number of trials."""
+    theta, sigma = params.theta().detach(), params.sigma().detach()
+    per_trial, s1, s2 = [], [], []
+    for idx in torch.split(torch.arange(trials.n), max(1, UNCERTAINTY_ROWS // particles)):
+        sub = trials.subset(idx).trimmed()
+        first, second = (particle_filter(model, sub, theta, sigma, particles, gen, proposal) for _ in range(2))
+        per_trial.append(first.log_marginal)
+        s1.append(_scores(model, sub, params, first.obs))
+        s2.append(_scores(model, sub, params, second.obs))
+    return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2))
+
+
+def _laplace(model, trials: Trials, params: _Parameters, scores: tuple[torch.Tensor, torch.Tensor],
              result: FitResult, monte_carlo_cov: torch.Tensor | None = None) -> None:
     """90 % intervals from the observed information, estimated from per-trial scores s_n (Fisher
     identity: the marginal score is the posterior mean of the complete-data score).
@@ -612,7 +631,7 @@ def _laplace(model, trials: Trials, params: _Parameters, draws: tuple[torch.Tens
     free = params.free_idx
     phi_hat = params.phi()[:-1]
     n = trials.n
-    s1, s2 = (_scores(model, trials, params, obs) for obs in draws)
+    s1, s2 = scores
     c1, c2 = s1 - s1.mean(0), s2 - s2.mean(0)
     unbiased = n / max(n - 1, 1)
     info = 0.5 * (c1.T @ c2 + c2.T @ c1) * unbiased
@@ -629,7 +648,7 @@ def _laplace(model, trials: Trials, params: _Parameters, draws: tuple[torch.Tens
     except RuntimeError:
         cov = torch.linalg.pinv(info)
         result.warnings.append("the information matrix is singular; intervals use its pseudo-inverse")
-    result.score_at_estimate = {**_score_at_estimate(s1, s2, cov, names), "particles": int(draws[0].shape[1])}
+    result.score_at_estimate = _score_at_estimate(s1, s2, cov, names)
     if monte_carlo_cov is not None:
         result.monte_carlo_errors = {spec.theta_names[i]: float(monte_carlo_cov[j, j].clamp_min(0).sqrt())
                                      for j, i in enumerate(free)}

@@ -260,6 +260,23 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     assert off["newton_step"]["gain_v"] < 0 and off["newton_step_over_se"]["gain_v"] < -3
 
 
+def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
+    import models.inverse as inverse
+    trials = simulate({}, 12, seed=21)
+    params = _Parameters(SPEC, {}, SPEC.theta_centre(), 0.05, trials.states.dtype)
+    monkeypatch.setattr(inverse, "UNCERTAINTY_ROWS", 16 * 5)  # chunks of 5, 5 and 2 trials
+    per_trial, (s1, s2) = inverse._uncertainty_scores(MODEL, trials, params, 16, torch.Generator().manual_seed(3),
+                                                      "linearised")
+    assert per_trial.shape == (12,) and s1.shape == s2.shape == (12, SPEC.theta_dim + 1)
+    gen = torch.Generator().manual_seed(3)
+    theta, sigma = params.theta().detach(), params.sigma().detach()
+    for idx in (range(0, 5), range(5, 10), range(10, 12)):
+        sub = trials.subset(list(idx)).trimmed()
+        first, second = (particle_filter(MODEL, sub, theta, sigma, 16, gen) for _ in range(2))
+        assert torch.equal(per_trial[list(idx)], first.log_marginal)
+        assert torch.allclose(s2[list(idx)], _scores(MODEL, sub, params, second.obs))
+
+
 def test_em_holding_the_noise_fixed_escapes_the_trusted_model_mode():
     """An agent that trusts its observations (low obs_noise_v) and has a high believed gain. With the
     draws o held fixed in the M-step, EM from the prior centre stays near the observation noise it
