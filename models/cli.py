@@ -211,7 +211,8 @@ def cmd_fit(args) -> int:
            "log_likelihood": result.log_likelihood, "aic": result.aic, "bic": result.bic,
            "iterations": result.iterations, "converged": result.converged, "free": result.free,
            "fixed": result.fixed, "warnings": result.warnings, "bootstrap": result.bootstrap,
-           "sensory_check": result.sensory_check, "timing": result.timing}
+           "sensory_check": result.sensory_check, "score_at_estimate": result.score_at_estimate,
+           "timing": result.timing}
     if args.json:
         print(json.dumps(out))
     else:
