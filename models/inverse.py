@@ -283,8 +283,8 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
     uncertain = options.uncertainty and bool(params.free_idx)
     t1 = time.monotonic()
     if uncertain:
-        per_trial, scores, refined = _uncertainty_scores(model, trials, params, _uncertainty_particles(options), gen,
-                                                         options.proposal)
+        per_trial, scores = _uncertainty_scores(model, trials, params, _uncertainty_particles(options), gen,
+                                                options.proposal)
     else:
         final_particles = _scoring_particles(options) if optimizer == "scoring" else options.particles
         per_trial = particle_filter(model, trials, theta, params.sigma().detach(), final_particles, gen,
@@ -300,8 +300,7 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx}, sensory_check=check)
     if uncertain:
         _laplace(model, trials, params, scores, result, run.monte_carlo_cov)
-        result.score_at_estimate.update(particles=_uncertainty_particles(options), refined_trials=refined,
-                                        refined_particles=REFINE_FACTOR * _uncertainty_particles(options))
+        result.score_at_estimate["particles"] = _uncertainty_particles(options)
         result.timing["uncertainty_s"] = time.monotonic() - t1
     result.timing["total_s"] = time.monotonic() - t0
     return result
@@ -596,40 +595,22 @@ def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor) -> to
 
 
 UNCERTAINTY_ROWS = 500 * 512  # trials × particles per filter of the uncertainty: bounded memory
-# A trial whose effective sample size fell below REFINE_ESS of the particles at some row in either
-# filter is filtered again with REFINE_FACTOR times the particles. Where the agent stops, its action
-# is a steep function of the belief, and a cloud of particles whose histories put it on the wrong
-# side of the stop loses the trial: on one simulated trial with 128 particles the estimate of its
-# log-likelihood was 18 ± 1 in 8 of 12 runs and −5 to −230 in the others (ESS 1–16 at the stop);
-# with 1024, 16–21 in 12 of 12. Such trials also give the scores, so the information, their error.
-REFINE_ESS = 0.05
-REFINE_FACTOR = 8
 
 
 def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: int, gen,
-                        proposal: str) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor], int]:
+                        proposal: str) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
     """Per-trial log-likelihoods (N,) from the first of two independent filters of `particles` at the
-    current parameters, both filters' per-trial scores (N, F+1) (see _laplace), and how many trials
-    were filtered again with more particles (see REFINE_ESS). Runs over chunks of trials so that
-    memory stays bounded whatever the number of trials."""
+    current parameters, and both filters' per-trial scores (N, F+1) (see _laplace), run over
+    chunks of trials so that memory stays bounded whatever the number of trials."""
     theta, sigma = params.theta().detach(), params.sigma().detach()
-
-    def run(sub: Trials, L: int):
-        first, second = (particle_filter(model, sub, theta, sigma, L, gen, proposal) for _ in range(2))
-        weak = torch.minimum(first.ess.min(1).values, second.ess.min(1).values) < REFINE_ESS * L
-        return first.log_marginal, _scores(model, sub, params, first.obs), _scores(model, sub, params, second.obs), weak
-
-    per_trial, s1, s2, refined = [], [], [], 0
+    per_trial, s1, s2 = [], [], []
     for idx in torch.split(torch.arange(trials.n), max(1, UNCERTAINTY_ROWS // particles)):
-        ll, a, b, weak = run(trials.subset(idx).trimmed(), particles)
-        redo = torch.nonzero(weak).squeeze(1)
-        for part in torch.split(redo, max(1, UNCERTAINTY_ROWS // (particles * REFINE_FACTOR))) if len(redo) else ():
-            ll[part], a[part], b[part], _ = run(trials.subset(idx[part]).trimmed(), particles * REFINE_FACTOR)
-        refined += len(redo)
-        per_trial.append(ll)
-        s1.append(a)
-        s2.append(b)
-    return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2)), refined
+        sub = trials.subset(idx).trimmed()
+        first, second = (particle_filter(model, sub, theta, sigma, particles, gen, proposal) for _ in range(2))
+        per_trial.append(first.log_marginal)
+        s1.append(_scores(model, sub, params, first.obs))
+        s2.append(_scores(model, sub, params, second.obs))
+    return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2))
 
 
 def _laplace(model, trials: Trials, params: _Parameters, scores: tuple[torch.Tensor, torch.Tensor],

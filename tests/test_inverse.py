@@ -260,13 +260,12 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     assert off["newton_step"]["gain_v"] < 0 and off["newton_step_over_se"]["gain_v"] < -3
 
 
-def test_uncertainty_runs_over_chunks_of_trials_in_their_order_and_refines_weak_trials(monkeypatch):
+def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
     import models.inverse as inverse
     trials = simulate({}, 12, seed=21)
     params = _Parameters(SPEC, {}, SPEC.theta_centre(), 0.05, trials.states.dtype)
     monkeypatch.setattr(inverse, "UNCERTAINTY_ROWS", 16 * 5)  # chunks of 5, 5 and 2 trials
-    monkeypatch.setattr(inverse, "REFINE_ESS", 0.0)  # no trial filtered again
-    per_trial, (s1, s2), _ = inverse._uncertainty_scores(MODEL, trials, params, 16, torch.Generator().manual_seed(3),
+    per_trial, (s1, s2) = inverse._uncertainty_scores(MODEL, trials, params, 16, torch.Generator().manual_seed(3),
                                                       "linearised")
     assert per_trial.shape == (12,) and s1.shape == s2.shape == (12, SPEC.theta_dim + 1)
     gen = torch.Generator().manual_seed(3)
@@ -276,22 +275,6 @@ def test_uncertainty_runs_over_chunks_of_trials_in_their_order_and_refines_weak_
         first, second = (particle_filter(MODEL, sub, theta, sigma, 16, gen) for _ in range(2))
         assert torch.equal(per_trial[list(idx)], first.log_marginal)
         assert torch.allclose(s2[list(idx)], _scores(MODEL, sub, params, second.obs))
-    # Every trial below the ESS threshold: each chunk is filtered again, two trials at a time, with
-    # twice the particles, and those results replace the first ones.
-    monkeypatch.setattr(inverse, "REFINE_ESS", 1.1)
-    monkeypatch.setattr(inverse, "REFINE_FACTOR", 2)
-    per_trial, (s1, s2), refined = inverse._uncertainty_scores(MODEL, trials, params, 16,
-                                                               torch.Generator().manual_seed(3), "linearised")
-    assert refined == 12
-    gen = torch.Generator().manual_seed(3)
-    for chunk in (range(0, 5), range(5, 10), range(10, 12)):
-        for _ in range(2):
-            particle_filter(MODEL, trials.subset(list(chunk)).trimmed(), theta, sigma, 16, gen)
-        for part in [list(chunk)[i:i + 2] for i in range(0, len(chunk), 2)]:
-            sub = trials.subset(part).trimmed()
-            first, second = (particle_filter(MODEL, sub, theta, sigma, 32, gen) for _ in range(2))
-            assert torch.equal(per_trial[part], first.log_marginal)
-            assert torch.allclose(s1[part], _scores(MODEL, sub, params, first.obs))
 
 
 def test_em_holding_the_noise_fixed_escapes_the_trusted_model_mode():
