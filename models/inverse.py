@@ -52,7 +52,8 @@ class FitOptions:
     # likelihood with score and information from the E-step's posterior draws (see _scoring).
     # On simulated agents its 90 % intervals held the truth 70 % (N = 200) and 59 % (N = 500) of
     # the time, adam's 17–50 % (N = 200), with the draws o held fixed in EM; with ε held fixed,
-    # 67 % (85 of 126 intervals, 14 agents, N = 500). Not the default yet: each phase has its own
+    # 67 % (85 of 126 intervals, 14 agents, N = 500); with the sensory check and scoring's budget
+    # of at least average + 4, 84 % (53 of 63, 7 agents, N = 500, all converged). Not the default yet: each phase has its own
     # max_iterations, so a capped fit runs longer, and every default fit would pay the 4× particles.
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
@@ -76,8 +77,9 @@ class FitOptions:
     # ancestral lines, which at few particles share their early history, and it comes out too
     # high in the noise directions: on a simulated agent (500 trials) the standard errors of
     # proc_noise_w / obs_noise_w were 0.011 / 0.013 from 128 particles, 0.022 / 0.015 from 512 and
-    # 0.021 / 0.021 from 1024 (the gains' and costs' alike at all three); on three agents the
-    # noise parameters' standard errors from 128 were 0.47–1.0 of those from 512.
+    # 0.021 / 0.021 from 1024 (the gains' and costs' alike at all three). Over 6 agents the noise
+    # parameters' standard errors from 128 were a median 0.89–1.0 of those from 512, down to
+    # 0.47–0.64 on two of them (coverage of the 90 % intervals 45 of 54 with either).
     uncertainty_particles: int | None = None
     average: int = 4  # scoring: iterates averaged once within reach of the maximum
     # Converged after `patience` consecutive iterations whose gain in the marginal log-likelihood is
