@@ -77,9 +77,9 @@ class FitOptions:
     # ancestral lines, which at few particles share their early history, and it comes out too
     # high in the noise directions: on a simulated agent (500 trials) the standard errors of
     # proc_noise_w / obs_noise_w were 0.011 / 0.013 from 128 particles, 0.022 / 0.015 from 512 and
-    # 0.021 / 0.021 from 1024 (the gains' and costs' alike at all three). Over 6 agents the noise
+    # 0.021 / 0.021 from 1024 (the gains' and costs' alike at all three). Over 7 agents the noise
     # parameters' standard errors from 128 were a median 0.89–1.0 of those from 512, down to
-    # 0.47–0.64 on two of them (coverage of the 90 % intervals 45 of 54 with either).
+    # 0.47–0.64 on two of them (coverage of the 90 % intervals 53 of 63 with either).
     uncertainty_particles: int | None = None
     average: int = 4  # scoring: iterates averaged once within reach of the maximum
     # Converged after `patience` consecutive iterations whose gain in the marginal log-likelihood is
