@@ -44,7 +44,7 @@ class Actor(nn.Module):
         layer, W_θ θ + b, is one bias per trial (theta_unit broadcastable to belief_part's batch).
         With one θ for the whole batch the bias goes inside the matmul; with no gradient wanted as
         well (the particle filter), the rows run in chunks of chunk_rows with ReLU in place, so the
-        activations stay in cache: 2.5× faster at 64000 rows (hidden 256, one thread).
+        activations stay in cache: 2.4× faster at 64000 rows (hidden 256, one thread).
         """
         first = self.net[0]
         k = belief_part.shape[-1]
