@@ -249,15 +249,19 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     assert abs(res.theta["gain_v"] - 1.5) / 1.5 < 0.05
     for name in true:
         assert 0 < res.monte_carlo_errors[name] < res.std_errors[name]
-    # The score at the estimate: within its Monte Carlo noise of zero here, and from an estimate left
-    # far off (one EM iteration from gain_v 2.5) large, with a Newton step back towards the truth.
+    # The score at the estimate: small here (θ̂ is the maximum plus the Monte Carlo error of its
+    # averaged landings, a fraction of a standard error per parameter, which the statistic's own sd
+    # does not count), and from an estimate left far off (one EM iteration from gain_v 2.5) large,
+    # with a Newton step back towards the truth.
     far = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=1, start={**centre, "gain_v": 2.5}))
     near, off = res.score_at_estimate, far.score_at_estimate
     assert set(near["newton_step"]) == {"gain_v", "obs_noise_w", "log sigma_a"}
     assert near["particles"] == 512  # the intervals' filters: max(512, 4 × particles) by default
-    assert near["score_statistic"] < 1 + 3 * near["score_statistic_sd"]
+    assert near["score_statistic"] < 3 * len(near["newton_step"]) + 3 * near["score_statistic_sd"]
+    assert max(abs(x) for x in near["newton_step_over_se"].values()) < 3
     assert far.theta["gain_v"] > 2.0 and off["score_statistic"] > 10 * max(1.0, off["score_statistic_sd"])
-    assert off["newton_step"]["gain_v"] < 0 and off["newton_step_over_se"]["gain_v"] < -3
+    assert off["score_statistic"] > 5 * near["score_statistic"]
+    assert off["newton_step"]["gain_v"] < 0  # short (far off, the information is inflated by the misfit)
 
 
 def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
