@@ -74,9 +74,9 @@ class FitOptions:
     # errors from the one with 64, which was within its noise of zero.
     scoring_particles: int | None = None
     # Particles of the two filters behind the intervals (and the reported log-likelihood; None:
-    # max(512, 4 × particles)). The information is the cross-product of per-trial scores along
-    # ancestral lines, which at few particles share their early history, and it comes out too
-    # high in the noise directions: on a simulated agent (500 trials) the standard errors of
+    # 16 × particles, at most 2048: 512 at the default 32). The information is the cross-product
+    # of per-trial scores along ancestral lines, which at few particles share their early history,
+    # and it comes out too high in the noise directions: on a simulated agent (500 trials) the standard errors of
     # proc_noise_w / obs_noise_w were 0.011 / 0.013 from 128 particles, 0.022 / 0.015 from 512 and
     # 0.021 / 0.021 from 1024 (the gains' and costs' alike at all three). Over 7 agents the noise
     # parameters' standard errors from 128 were a median 0.89–1.0 of those from 512, down to
@@ -510,7 +510,7 @@ def _scoring_particles(options: FitOptions) -> int:
 
 
 def _uncertainty_particles(options: FitOptions) -> int:
-    return options.uncertainty_particles or max(512, 4 * options.particles)
+    return options.uncertainty_particles or min(16 * options.particles, 2048)
 
 
 def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress, should_cancel,

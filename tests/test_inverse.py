@@ -256,7 +256,7 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     far = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=1, start={**centre, "gain_v": 2.5}))
     near, off = res.score_at_estimate, far.score_at_estimate
     assert set(near["newton_step"]) == {"gain_v", "obs_noise_w", "log sigma_a"}
-    assert near["particles"] == 512  # the intervals' filters: max(512, 4 × particles) by default
+    assert near["particles"] == 16 * 16  # the intervals' filters: 16 × particles by default
     assert near["score_statistic"] < 3 * len(near["newton_step"]) + 3 * near["score_statistic_sd"]
     assert max(abs(x) for x in near["newton_step_over_se"].values()) < 3
     assert far.theta["gain_v"] > 2.0 and off["score_statistic"] > 10 * max(1.0, off["score_statistic_sd"])
