@@ -441,15 +441,9 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         noise = 0.25 * sum(_log_marginal_variance(pf, trials) for pf in pfs)
         phi = params.phi()
         s1, s2 = (_scores(model, trials, params, pf.obs) for pf in pfs)  # (N, F+1) each
-        g = 0.5 * (s1 + s2).sum(0)
         info = _denoised_information(s1, s2)
         info_inv = torch.linalg.inv(info)
-        d = s1 - s2
-        noise_g = 0.25 * d.T @ d
-        spread = info_inv @ noise_g
-        statistic = float(g @ info_inv @ g - spread.trace())
-        # The statistic's own Monte Carlo standard deviation at the maximum, √(2 tr((H⁻¹C)²)).
-        statistic_sd = math.sqrt(max(2.0 * float((spread @ spread).trace()), 0.0))
+        g, _, spread, statistic, statistic_sd = _score_statistic(s1, s2, info_inv)
         step_theta = g[:0]
         if len(g) > 1:
             step_theta = torch.linalg.solve(info[:-1, :-1], g[:-1])
@@ -483,6 +477,19 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         # Mean of k landings, each the maximum plus its own (independent) Monte Carlo error.
         monte_carlo_cov = torch.stack([c for _, c in landed]).mean(0) / len(landed)
     return _Run(ll, it, converged, trace, monte_carlo_cov)
+
+
+def _score_statistic(s1: torch.Tensor, s2: torch.Tensor, info_inv: torch.Tensor):
+    """From per-trial scores (N, P) on two independent sets of draws and an inverse information
+    (P, P): the gradient g = Σ of the mean scores, the Monte Carlo covariance C of g, H⁻¹C, the score
+    statistic gᵀH⁻¹g − tr(H⁻¹C) (~0 at the maximum) and its own Monte Carlo sd there, √(2 tr((H⁻¹C)²))."""
+    g = 0.5 * (s1 + s2).sum(0)
+    d = s1 - s2
+    noise_g = 0.25 * d.T @ d
+    spread = info_inv @ noise_g
+    statistic = float(g @ info_inv @ g - spread.trace())
+    statistic_sd = math.sqrt(max(2.0 * float((spread @ spread).trace()), 0.0))
+    return g, noise_g, spread, statistic, statistic_sd
 
 
 def _denoised_information(s1: torch.Tensor, s2: torch.Tensor) -> torch.Tensor:
@@ -685,15 +692,11 @@ def _score_at_estimate(s1: torch.Tensor, s2: torch.Tensor, cov: torch.Tensor, na
     and the inverse information cov (P, P): the Newton step I⁻¹g to the maximum, in the fit scale and
     in standard errors, with its Monte Carlo standard deviation (from C, the Monte Carlo covariance
     of g, as in _scoring), and the score statistic gᵀI⁻¹g − tr(I⁻¹C) (~0 ± its sd at the maximum)."""
-    g = 0.5 * (s1 + s2).sum(0)
-    d = s1 - s2
-    noise_g = 0.25 * d.T @ d
+    g, noise_g, _, statistic, statistic_sd = _score_statistic(s1, s2, cov)
     step = cov @ g
     step_sd = (cov @ noise_g @ cov).diagonal().clamp_min(0).sqrt()
     se = cov.diagonal().clamp_min(1e-300).sqrt()
-    spread = cov @ noise_g
-    return {"score_statistic": float(g @ step - spread.trace()),
-            "score_statistic_sd": math.sqrt(max(2.0 * float((spread @ spread).trace()), 0.0)),
+    return {"score_statistic": statistic, "score_statistic_sd": statistic_sd,
             "newton_step": dict(zip(names, step.tolist())), "newton_step_sd": dict(zip(names, step_sd.tolist())),
             "newton_step_over_se": dict(zip(names, (step / se).tolist()))}
 
