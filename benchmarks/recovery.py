@@ -5,7 +5,8 @@
 
 Reported twice: data simulated by the fitting ensemble itself (the paper's test) and data simulated
 by an independently trained ensemble (another seed, same config; `--other-ensemble`, default the
-one under benchmarks/data/ when present), so that "recovery" cannot be network quirks.
+one under benchmarks/data/ when present), so that "recovery" cannot be network quirks. There each
+fit also reports how far the two ensembles' actions differ at the agent's θ (policy_disagreement).
 Per parameter: median relative error |θ̂ − θ| / θ, median error relative to the prior width,
 Pearson r (true vs estimate), coverage of the 90 % Laplace intervals; wall time per fit; and an
 error-vs-N curve. The last line of output is one JSON object.
@@ -24,7 +25,7 @@ import torch
 
 from models.bundle import load_bundle
 from models.inverse import FitOptions, fit, simulate_like
-from models.env import sample_starts
+from models.env import rollout, sample_starts
 from models.trials import Trials
 
 OTHER = Path(__file__).parent / "data" / "firefly-seed1"
@@ -36,6 +37,27 @@ def agent_trials(ensemble, theta: torch.Tensor, n: int, seed: int, action_noise:
     shell = Trials(start.unsqueeze(1), torch.zeros((n, 1, 2)), torch.ones((n, 1), dtype=torch.bool),
                    list(range(1, n + 1)))
     return simulate_like(ensemble, shell, theta, action_noise, gen)
+
+
+def policy_disagreement(fitter, simulator, theta: torch.Tensor, n: int, seed: int, action_noise: float) -> dict:
+    """How differently two ensembles act at the same θ and the same belief: both actors on the
+    beliefs of n episodes run by the simulating one (without motor noise). Where they differ by a few
+    σ_a, no θ makes the fitting ensemble behave like the other: the other condition's errors are then
+    the networks' disagreement, not the fit's."""
+    differences = []
+
+    def policy(env):
+        features = env.features()
+        with torch.no_grad():
+            mine, theirs = fitter.actor(features), simulator.actor(features)
+        differences.append((mine - theirs).abs()[env.active])
+        return theirs
+
+    gen = torch.Generator().manual_seed(seed)
+    rollout(simulator.spec, policy, theta.expand(n, -1).clone(), sample_starts(simulator.spec, n, gen), gen)
+    d = torch.cat(differences)  # (steps, 2): |Δ linear|, |Δ angular|
+    return {"median_abs_difference": dict(zip(("linear", "angular"), d.median(0).values.tolist())),
+            "steps_over_2_sigma_a": float((d.max(-1).values > 2 * action_noise).double().mean()), "steps": len(d)}
 
 
 def _phases(trace: list[dict]) -> dict:
@@ -74,10 +96,16 @@ def run_condition(fitter, simulator, spec, agents: int, trials: int, options: Fi
                      "converged": res.converged, "wall_s": walls[-1], "log_likelihood": res.log_likelihood,
                      "sensory_check": res.sensory_check, "phases": _phases(res.trace), "timing": res.timing,
                      "score_at_estimate": res.score_at_estimate})
+        if simulator is not fitter:
+            fits[-1]["policy_disagreement"] = policy_disagreement(fitter, simulator, theta, min(trials, 200),
+                                                                  seed * 1000 + k, action_noise)
         # One JSON line per fit on stderr: a long run that is stopped early can still be summarised
         # (--summarise FILE).
         print(json.dumps(fits[-1]), file=sys.stderr, flush=True)
-    return {"agents": agents, "trials": trials, **summarise(spec, fits)}
+    out = {"agents": agents, "trials": trials, **summarise(spec, fits)}
+    if simulator is not fitter:
+        out["median_steps_over_2_sigma_a"] = _median([f["policy_disagreement"]["steps_over_2_sigma_a"] for f in fits])
+    return out
 
 
 def _standard_errors(component, fits: list[dict]) -> tuple[list[float], list[float]]:

@@ -286,8 +286,8 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
     uncertain = options.uncertainty and bool(params.free_idx)
     t1 = time.monotonic()
     if uncertain:
-        per_trial, scores = _uncertainty_scores(model, trials, params, _uncertainty_particles(options), gen,
-                                                options.proposal)
+        uncertainty_particles = _uncertainty_particles(options)
+        per_trial, scores = _uncertainty_scores(model, trials, params, uncertainty_particles, gen, options.proposal)
     else:
         final_particles = _scoring_particles(options) if optimizer == "scoring" else options.particles
         per_trial = particle_filter(model, trials, theta, params.sigma().detach(), final_particles, gen,
@@ -303,7 +303,7 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx}, sensory_check=check)
     if uncertain:
         _laplace(model, trials, params, scores, result, run.monte_carlo_cov)
-        result.score_at_estimate["particles"] = _uncertainty_particles(options)
+        result.score_at_estimate["particles"] = uncertainty_particles
         result.timing["uncertainty_s"] = time.monotonic() - t1
     result.timing["total_s"] = time.monotonic() - t0
     return result

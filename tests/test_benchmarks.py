@@ -38,6 +38,19 @@ def test_recovery_benchmark_quick_reports_every_parameter():
         per = report[condition]["per_parameter"]
         assert len(per) == 9 and all(0 <= v["coverage_90"] <= 1 for v in per.values())
         assert report[condition]["fits_done"] == 1 and report[condition]["wall_s_per_fit"] > 0
+    assert 0 <= report["other"]["fits"][0]["policy_disagreement"]["steps_over_2_sigma_a"] <= 1
+    assert "policy_disagreement" not in report["self"]["fits"][0]
+
+
+def test_policy_disagreement_is_zero_for_one_ensemble_and_not_for_two():
+    from benchmarks import recovery
+    from models.bundle import load_bundle
+    shipped, other = load_bundle("default"), load_bundle(recovery.OTHER)
+    theta = shipped.spec.theta_centre()
+    same = recovery.policy_disagreement(shipped, shipped, theta, 10, 0, 0.05)
+    assert same["median_abs_difference"] == {"linear": 0.0, "angular": 0.0} and same["steps_over_2_sigma_a"] == 0
+    apart = recovery.policy_disagreement(shipped, other, theta, 10, 0, 0.05)
+    assert apart["steps"] > 10 and max(apart["median_abs_difference"].values()) > 0
 
 
 def test_recovery_summary_of_a_stopped_run(tmp_path, capsys):
