@@ -53,7 +53,8 @@ class FitOptions:
     # On simulated agents its 90 % intervals held the truth 70 % (N = 200) and 59 % (N = 500) of
     # the time, adam's 17–50 % (N = 200), with the draws o held fixed in EM; with ε held fixed,
     # 67 % (85 of 126 intervals, 14 agents, N = 500); with the sensory check and scoring's budget
-    # of at least average + 4, 84 % (53 of 63, 7 agents, N = 500, all converged). Not the default
+    # of at least average + 4, 84 % (53 of 63, 7 agents, N = 500, all converged); over 20 agents
+    # (seed 7, the 7 among them) 73 %, 85 % on the 16 whose score at the estimate was small. Not the default
     # yet: each phase has its own max_iterations, so a capped fit runs longer, and every default
     # fit would pay the 4× particles.
     optimizer: str | None = None
