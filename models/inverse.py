@@ -305,6 +305,7 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
     if uncertain:
         _laplace(model, trials, params, scores, result, run.monte_carlo_cov)
         result.score_at_estimate["particles"] = uncertainty_particles
+        _warn_off_maximum(result)
         result.timing["uncertainty_s"] = time.monotonic() - t1
     result.timing["total_s"] = time.monotonic() - t0
     return result
@@ -686,6 +687,23 @@ def _laplace(model, trials: Trials, params: _Parameters, scores: tuple[torch.Ten
                      if abs(float(v[j])) > 0.2]
             result.warnings.append(f"weakly identified direction (relative information {float(evals[k]) / float(evals[-1]):.1e}): "
                                    + " ".join(parts))
+
+
+def _warn_off_maximum(result: FitResult) -> None:
+    """Warn where the score at θ̂ says it is not the maximum of the likelihood as the intervals'
+    filters (more particles than the fit's own) estimate it: a score statistic beyond 3 per
+    parameter plus 3 of its sds, and a Newton step over 3 standard errors. On 20 simulated agents
+    (500 trials each) the 4 fits past both held 26 of the 48 misses of the 90 % intervals (statistic
+    89–218, steps 7–13 SE; the other 16 at most 18 and 3.4, and 85 % of their intervals held)."""
+    at = result.score_at_estimate
+    steps = at["newton_step_over_se"]
+    name = max(steps, key=lambda k: abs(steps[k]))
+    if at["score_statistic"] > 3 * len(steps) + 3 * at["score_statistic_sd"] and abs(steps[name]) > 3:
+        result.warnings.append(
+            f"the estimate is not at the maximum of the likelihood as {at['particles']} particles estimate it "
+            f"(score statistic {at['score_statistic']:.0f} ± {at['score_statistic_sd']:.0f}, a Newton step of "
+            f"{steps[name]:+.1f} standard errors in {name}): its intervals are not to be trusted; refit with "
+            f"more iterations or particles, or check them with the parametric bootstrap")
 
 
 def _score_at_estimate(s1: torch.Tensor, s2: torch.Tensor, cov: torch.Tensor, names: list[str]) -> dict:

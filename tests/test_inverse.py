@@ -262,6 +262,8 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     assert far.theta["gain_v"] > 2.0 and off["score_statistic"] > 10 * max(1.0, off["score_statistic_sd"])
     assert off["score_statistic"] > 5 * near["score_statistic"]
     assert off["newton_step"]["gain_v"] < 0  # short (far off, the information is inflated by the misfit)
+    assert any("not at the maximum" in w for w in far.warnings)
+    assert not any("not at the maximum" in w for w in res.warnings)
 
 
 def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
