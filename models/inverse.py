@@ -54,9 +54,9 @@ class FitOptions:
     # the time, adam's 17–50 % (N = 200), with the draws o held fixed in EM; with ε held fixed,
     # 67 % (85 of 126 intervals, 14 agents, N = 500); with the sensory check and scoring's budget
     # of at least average + 4, 84 % (53 of 63, 7 agents, N = 500, all converged); over 20 agents
-    # (seed 7, the 7 among them) 73 %, 85 % on the 16 whose score at the estimate was small. Not the default
-    # yet: each phase has its own max_iterations, so a capped fit runs longer, and every default
-    # fit would pay the 4× particles.
+    # (seed 7, the 7 among them) 73 %, 85 % on the 16 whose score at the estimate was small. Not
+    # the default yet: each phase has its own max_iterations, so a capped fit runs longer, and
+    # every default fit would pay the 4× particles.
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
     # What the M-step holds fixed (mcem): "noise", the posterior draws' standardised observation noise
@@ -77,9 +77,9 @@ class FitOptions:
     # Particles of the two filters behind the intervals (and the reported log-likelihood; None:
     # 16 × particles, at most 2048: 512 at the default 32). The information is the cross-product
     # of per-trial scores along ancestral lines, which at few particles share their early history,
-    # and it comes out too high in the noise directions: on a simulated agent (500 trials) the standard errors of
-    # proc_noise_w / obs_noise_w were 0.011 / 0.013 from 128 particles, 0.022 / 0.015 from 512 and
-    # 0.021 / 0.021 from 1024 (the gains' and costs' alike at all three). Over 7 agents the noise
+    # and it comes out too high in the noise directions: on a simulated agent (500 trials) the
+    # standard errors of proc_noise_w / obs_noise_w were 0.011 / 0.013 from 128 particles,
+    # 0.022 / 0.015 from 512 and 0.021 / 0.021 from 1024 (the gains' and costs' alike at all three). Over 7 agents the noise
     # parameters' standard errors from 128 were a median 0.89–1.0 of those from 512, down to
     # 0.47–0.64 on two of them (coverage of the 90 % intervals 53 of 63 with either).
     uncertainty_particles: int | None = None
