@@ -90,12 +90,12 @@ def run_condition(fitter, simulator, spec, agents: int, trials: int, options: Fi
         t0 = time.monotonic()
         res = fit(fitter, data, FitOptions(**{**options.__dict__, "seed": seed * 1000 + k}))
         walls.append(time.monotonic() - t0)
-        fits.append({"agent": k + 1, "truth": spec.theta_dict(theta), "estimate": res.theta, "sigma_a": res.sigma_a,
+        fits.append({"agent": k + 1, "trials": trials, "truth": spec.theta_dict(theta), "estimate": res.theta, "sigma_a": res.sigma_a,
                      "intervals": res.intervals, "std_errors": res.std_errors,
                      "monte_carlo_errors": res.monte_carlo_errors, "iterations": res.iterations,
                      "converged": res.converged, "wall_s": walls[-1], "log_likelihood": res.log_likelihood,
                      "sensory_check": res.sensory_check, "phases": _phases(res.trace), "timing": res.timing,
-                     "score_at_estimate": res.score_at_estimate})
+                     "score_at_estimate": res.score_at_estimate, "refinement": res.refinement})
         if simulator is not fitter:
             fits[-1]["policy_disagreement"] = policy_disagreement(fitter, simulator, theta, min(trials, 200),
                                                                   seed * 1000 + k, action_noise)
@@ -164,8 +164,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--particles", type=int, default=None)
     parser.add_argument("--curve", default=None, help="comma-separated N for the error-vs-N curve, or none")
     parser.add_argument("--conditions", default="self,other",
-                        help="which to run: self, other or both (comma-separated); run them as two processes "
-                             "to use two cores")
+                        help="which to run: self, other or both (comma-separated), or none (the error-vs-N "
+                             "curve only); run them as separate processes to use two cores")
     parser.add_argument("--other-ensemble", default=str(OTHER))
     parser.add_argument("--action-noise", type=float, default=0.05)
     parser.add_argument("--optimizer", choices=("adam", "scoring"), default=None,
@@ -189,9 +189,9 @@ def main(argv=None) -> dict:
         curve = []
     else:
         curve = [int(x) for x in args.curve.split(",")] if args.curve else ([] if quick else [50, 100, 200, 500, 1000])
-    conditions = {c.strip() for c in args.conditions.split(",")}
+    conditions = {c.strip() for c in args.conditions.split(",")} - {"none"}
     if not conditions <= {"self", "other"}:
-        parser.error("--conditions takes self, other or self,other")
+        parser.error("--conditions takes self, other, self,other or none")
     options = FitOptions(particles=args.particles or (12 if quick else 32), max_iterations=4 if quick else 30,
                          m_steps=5 if quick else 10, lr=0.08 if quick else 0.05, starts=1 if quick else 3,
                          start_iterations=2, optimizer=args.optimizer)

@@ -212,7 +212,7 @@ def cmd_fit(args) -> int:
            "iterations": result.iterations, "converged": result.converged, "free": result.free,
            "fixed": result.fixed, "warnings": result.warnings, "bootstrap": result.bootstrap,
            "sensory_check": result.sensory_check, "score_at_estimate": result.score_at_estimate,
-           "timing": result.timing}
+           "refinement": result.refinement, "timing": result.timing}
     if args.json:
         print(json.dumps(out))
     else:

@@ -83,6 +83,9 @@ class FitOptions:
     # parameters' standard errors from 128 were a median 0.89–1.0 of those from 512, down to
     # 0.47–0.64 on two of them (coverage of the 90 % intervals 53 of 63 with either).
     uncertainty_particles: int | None = None
+    # Newton steps on the intervals' filters where their score says θ̂ is clearly not the maximum
+    # (see _refine); 0 turns it off.
+    refine_iterations: int = 3
     average: int = 4  # scoring: iterates averaged once within reach of the maximum
     # Converged after `patience` consecutive iterations whose gain in the marginal log-likelihood is
     # below tol per trial or within two Monte Carlo standard errors of zero (the particle estimate's
@@ -127,6 +130,7 @@ class FitResult:
     # The marginal score at θ̂ on the uncertainty's two filters: how far from the maximum θ̂ is
     # (see _laplace), where intervals were computed.
     score_at_estimate: dict | None = None
+    refinement: dict | None = None  # the Newton steps that moved θ̂ there, where taken (see _refine)
 
     def to_dict(self) -> dict:
         return {k: v for k, v in self.__dict__.items()}
@@ -286,9 +290,15 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
     sigma_a = float(params.sigma().detach())
     uncertain = options.uncertainty and bool(params.free_idx)
     t1 = time.monotonic()
+    refinement, refine_cov = None, None
     if uncertain:
         uncertainty_particles = _uncertainty_particles(options)
-        per_trial, scores = _uncertainty_scores(model, trials, params, uncertainty_particles, gen, options.proposal)
+        per_trial, scores, refinement, refine_trace, refine_cov = _refine(
+            model, trials, params, options, gen, uncertainty_particles, progress, should_cancel, iterations + 1)
+        trace.extend(refine_trace)
+        iterations += len(refine_trace)
+        theta = params.theta().detach()
+        sigma_a = float(params.sigma().detach())
     else:
         final_particles = _scoring_particles(options) if optimizer == "scoring" else options.particles
         per_trial = particle_filter(model, trials, theta, params.sigma().detach(), final_particles, gen,
@@ -301,9 +311,11 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         aic=2 * k - 2 * total, bic=k * math.log(n_obs) - 2 * total, n_parameters=k,
         iterations=iterations, converged=converged, trace=trace, per_trial_log_likelihood=per_trial.tolist(),
         timing={"fit_s": t_fit}, free=[spec.theta_names[i] for i in params.free_idx],
-        fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx}, sensory_check=check)
+        fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx}, sensory_check=check,
+        refinement=refinement)
     if uncertain:
-        _laplace(model, trials, params, scores, result, run.monte_carlo_cov)
+        # A refined θ̂ is one Newton landing: its Monte Carlo error replaces the optimizer's.
+        _laplace(model, params, scores, result, run.monte_carlo_cov if refinement is None else refine_cov)
         result.score_at_estimate["particles"] = uncertainty_particles
         _warn_off_maximum(result)
         result.timing["uncertainty_s"] = time.monotonic() - t1
@@ -423,7 +435,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     """
     lo, hi = params.phi_box()
     cap = options.max_step * (hi - lo)
-    unsaturated = int(((trials.actions.abs() < SATURATION) & trials.mask.unsqueeze(-1)).sum())
+    unsaturated = _unsaturated(trials)
     # All of it on the scoring particles. (An approach on EM's 32 with a switch once within reach
     # was no cheaper: Monte Carlo noise inflates the plain information that bounds the steps, and on
     # a simulated agent with 500 trials it took 12 iterations to get within reach against 6.)
@@ -446,13 +458,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         info = _denoised_information(s1, s2)
         info_inv = torch.linalg.inv(info)
         g, _, spread, statistic, statistic_sd = _score_statistic(s1, s2, info_inv)
-        step_theta = g[:0]
-        if len(g) > 1:
-            step_theta = torch.linalg.solve(info[:-1, :-1], g[:-1])
-            step_theta = step_theta * min(1.0, float((cap / step_theta.abs().clamp_min(1e-300)).min()))
-        step_sigma = 0.5 * math.log(min(4.0, max(0.25, 1.0 + float(g[-1]) / max(unsaturated, 1))))
-        new = phi + torch.cat((step_theta, torch.tensor([step_sigma], dtype=phi.dtype)))
-        new[:-1] = torch.maximum(torch.minimum(new[:-1], hi), lo)
+        new = _scoring_step(phi, g, info, cap, (lo, hi), unsaturated)
         entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "log_likelihood": ll,
                  "theta": model.spec.theta_dict(theta), "sigma_a": float(sigma), "start": start_index,
                  "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs), "score_statistic": statistic,
@@ -479,6 +485,25 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         # Mean of k landings, each the maximum plus its own (independent) Monte Carlo error.
         monte_carlo_cov = torch.stack([c for _, c in landed]).mean(0) / len(landed)
     return _Run(ll, it, converged, trace, monte_carlo_cov)
+
+
+def _unsaturated(trials: Trials) -> int:
+    """How many recorded action components are inside the joystick's bounds (σ_a's data)."""
+    return int(((trials.actions.abs() < SATURATION) & trials.mask.unsqueeze(-1)).sum())
+
+
+def _scoring_step(phi: torch.Tensor, g: torch.Tensor, info: torch.Tensor, cap: torch.Tensor,
+                  box: tuple[torch.Tensor, torch.Tensor], unsaturated: int) -> torch.Tensor:
+    """One step of _scoring from φ (F+1,) with score g and information (F+1, F+1): Newton in θ,
+    each coordinate capped at cap and the result kept in the box; the EM update for ln σ_a."""
+    step_theta = g[:0]
+    if len(g) > 1:
+        step_theta = torch.linalg.solve(info[:-1, :-1], g[:-1])
+        step_theta = step_theta * min(1.0, float((cap / step_theta.abs().clamp_min(1e-300)).min()))
+    step_sigma = 0.5 * math.log(min(4.0, max(0.25, 1.0 + float(g[-1]) / max(unsaturated, 1))))
+    new = phi + torch.cat((step_theta, torch.tensor([step_sigma], dtype=phi.dtype)))
+    new[:-1] = torch.maximum(torch.minimum(new[:-1], box[1]), box[0])
+    return new
 
 
 def _score_statistic(s1: torch.Tensor, s2: torch.Tensor, info_inv: torch.Tensor):
@@ -625,7 +650,7 @@ def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: i
     return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2))
 
 
-def _laplace(model, trials: Trials, params: _Parameters, scores: tuple[torch.Tensor, torch.Tensor],
+def _laplace(model, params: _Parameters, scores: tuple[torch.Tensor, torch.Tensor],
              result: FitResult, monte_carlo_cov: torch.Tensor | None = None) -> None:
     """90 % intervals from the observed information, estimated from per-trial scores s_n (Fisher
     identity: the marginal score is the posterior mean of the complete-data score).
@@ -642,19 +667,12 @@ def _laplace(model, trials: Trials, params: _Parameters, scores: tuple[torch.Ten
     spec = model.spec
     free = params.free_idx
     phi_hat = params.phi()[:-1]
-    n = trials.n
     s1, s2 = scores
-    c1, c2 = s1 - s1.mean(0), s2 - s2.mean(0)
-    unbiased = n / max(n - 1, 1)
-    info = 0.5 * (c1.T @ c2 + c2.T @ c1) * unbiased
-    if n < 2 or float(torch.linalg.eigvalsh(info).min()) <= 0:
-        # Too few trials for the noise-free estimate to be positive definite: fall back to the
-        # pooled scores, which err on the narrow side, and say so.
-        c = 0.5 * (c1 + c2)
-        info = c.T @ c * unbiased if n > 1 else (0.5 * (s1 + s2)).T @ (0.5 * (s1 + s2))
+    info, noise_free = _centred_information(s1, s2)
+    if not noise_free:
         result.warnings.append("the information estimate is dominated by Monte Carlo noise (too few trials or "
                                "particles); intervals may be too narrow")
-    names = [spec.theta_names[i] for i in free] + ["log sigma_a"]
+    names = _names(params)
     try:
         cov = torch.linalg.inv(info)
     except RuntimeError:
@@ -689,16 +707,107 @@ def _laplace(model, trials: Trials, params: _Parameters, scores: tuple[torch.Ten
                                    + " ".join(parts))
 
 
-def _warn_off_maximum(result: FitResult) -> None:
-    """Warn where the score at θ̂ says it is not the maximum of the likelihood as the intervals'
-    filters (more particles than the fit's own) estimate it: a score statistic beyond 3 per
-    parameter plus 3 of its sds, and a Newton step over 3 standard errors. On 20 simulated agents
-    (500 trials each) the 4 fits past both held 26 of the 48 misses of the 90 % intervals (statistic
-    89–218, steps 7–13 SE; the other 16 at most 18 and 3.4, and 85 % of their intervals held)."""
-    at = result.score_at_estimate
+def _centred_information(s1: torch.Tensor, s2: torch.Tensor) -> tuple[torch.Tensor, bool]:
+    """The observed information from per-trial scores (N, P) on two independent sets of draws: the
+    symmetrised cross-product of the centred scores (see _laplace), and True; or, where too few
+    trials make that not positive definite, the pooled scores' (narrow-side) estimate and False."""
+    n = s1.shape[0]
+    c1, c2 = s1 - s1.mean(0), s2 - s2.mean(0)
+    unbiased = n / max(n - 1, 1)
+    info = 0.5 * (c1.T @ c2 + c2.T @ c1) * unbiased
+    if n >= 2 and float(torch.linalg.eigvalsh(info).min()) > 0:
+        return info, True
+    c = 0.5 * (c1 + c2)
+    return (c.T @ c * unbiased if n > 1 else (0.5 * (s1 + s2)).T @ (0.5 * (s1 + s2))), False
+
+
+def _names(params: _Parameters) -> list[str]:
+    return [params.spec.theta_names[i] for i in params.free_idx] + ["log sigma_a"]
+
+
+def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen, particles: int, progress,
+            should_cancel, first_iteration: int):
+    """The intervals' scores at θ̂, after scoring steps on them where they say θ̂ is clearly not
+    the maximum (_off_maximum).
+
+    The fit's own filters (scoring's 4 × particles) lose trials where the agent stops, and their
+    maximum then is not the likelihood's; the intervals' filters (16 ×) see it closer. On 20
+    simulated agents (500 trials each) 4 fits ended 7–13 standard errors from that maximum and held
+    26 of the 48 misses of the 90 % intervals. So from such a θ̂: steps as scoring's (_scoring_step)
+    on the intervals' scores, until the score statistic is within 1 per parameter plus 2 sd of zero
+    and no Newton step is over 2 standard errors, or refine_iterations steps are spent. It is a local
+    method: far from the maximum the scores' information is inflated by the misfit and the steps are
+    short. A fit already at its maximum pays nothing. Returns (per-trial log-likelihoods and both
+    score sets at the final θ̂, as _uncertainty_scores; the refinement's record or None; its trace;
+    the Monte Carlo covariance of the last landing, H⁻¹CH⁻¹, or None)."""
+    per_trial, scores = _uncertainty_scores(model, trials, params, particles, gen, options.proposal)
+    names = _names(params)
+    lo, hi = params.phi_box()
+    cap = options.max_step * (hi - lo)
+    unsaturated = _unsaturated(trials)
+    trace: list[dict] = []
+    record, landing_cov = None, None
+    for step_index in range(options.refine_iterations + 1):
+        try:  # the score at θ̂ as the intervals will report it (_laplace)
+            at = _score_at_estimate(*scores, torch.linalg.inv(_centred_information(*scores)[0]), names)
+        except RuntimeError:  # singular: _laplace will say so
+            break
+        if record is None:
+            if options.refine_iterations == 0 or _off_maximum(at) is None:
+                break
+            record = {"from": model.spec.theta_dict(params.theta().detach()), "particles": particles,
+                      "score_statistic": [at["score_statistic"]], "steps": 0, "reached": False}
+        else:
+            record["score_statistic"].append(at["score_statistic"])
+            if (at["score_statistic"] < len(names) + 2 * at["score_statistic_sd"]
+                    and max(abs(x) for x in at["newton_step_over_se"].values()) < 2):
+                record["reached"] = True
+                break
+        if step_index == options.refine_iterations:
+            break
+        if should_cancel is not None and should_cancel():
+            raise FitCancelled("fit cancelled")
+        t_it = time.monotonic()
+        # The step as scoring's: far from the maximum the centred information need not be positive
+        # definite, and the de-noised BHHH one bounds the steps.
+        info = _denoised_information(*scores)
+        info_inv = torch.linalg.inv(info)
+        g, _, spread, _, _ = _score_statistic(*scores, info_inv)
+        params.set_phi(_scoring_step(params.phi(), g, info, cap, (lo, hi), unsaturated))
+        landing_cov = spread @ info_inv
+        per_trial, scores = _uncertainty_scores(model, trials, params, particles, gen, options.proposal)
+        record["steps"] += 1
+        entry = {"iteration": first_iteration + len(trace), "phase": "refine",
+                 "log_likelihood": float(per_trial.sum()), "theta": model.spec.theta_dict(params.theta().detach()),
+                 "sigma_a": float(params.sigma().detach()), "start": None, "particles": particles,
+                 "seconds": time.monotonic() - t_it}
+        trace.append(entry)
+        if progress is not None:
+            progress(entry)
+    return per_trial, scores, record, trace, landing_cov
+
+
+def _off_maximum(at: dict) -> str | None:
+    """The component of the largest Newton step where the score at θ̂ says θ̂ is clearly not the
+    maximum (a score statistic beyond 3 per parameter plus 3 of its sds, and a Newton step over 3
+    standard errors), else None."""
     steps = at["newton_step_over_se"]
     name = max(steps, key=lambda k: abs(steps[k]))
     if at["score_statistic"] > 3 * len(steps) + 3 * at["score_statistic_sd"] and abs(steps[name]) > 3:
+        return name
+    return None
+
+
+def _warn_off_maximum(result: FitResult) -> None:
+    """Warn where, after _refine, the score at θ̂ still says it is not the maximum of the likelihood
+    as the intervals' filters (more particles than the fit's own) estimate it (_off_maximum). On 20
+    simulated agents (500 trials each, before _refine existed) the 4 fits past that held 26 of the
+    48 misses of the 90 % intervals (statistic 89–218, steps 7–13 SE; the other 16 at most 18 and
+    3.4, and 85 % of their intervals held)."""
+    at = result.score_at_estimate
+    name = _off_maximum(at)
+    if name is not None:
+        steps = at["newton_step_over_se"]
         result.warnings.append(
             f"the estimate is not at the maximum of the likelihood as {at['particles']} particles estimate it "
             f"(score statistic {at['score_statistic']:.0f} ± {at['score_statistic_sd']:.0f}, a Newton step of "

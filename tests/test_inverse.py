@@ -253,8 +253,10 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     # averaged landings, a fraction of a standard error per parameter, which the statistic's own sd
     # does not count), and from an estimate left far off (one EM iteration from gain_v 2.5) large,
     # with a Newton step back towards the truth.
-    far = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=1, start={**centre, "gain_v": 2.5}))
+    far = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=1, start={**centre, "gain_v": 2.5},
+                                  refine_iterations=0))
     near, off = res.score_at_estimate, far.score_at_estimate
+    assert res.refinement is None and far.refinement is None  # at its maximum; refinement off
     assert set(near["newton_step"]) == {"gain_v", "obs_noise_w", "log sigma_a"}
     assert near["particles"] == 16 * 16  # the intervals' filters: 16 × particles by default
     assert near["score_statistic"] < 3 * len(near["newton_step"]) + 3 * near["score_statistic_sd"]
@@ -264,6 +266,56 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     assert off["newton_step"]["gain_v"] < 0  # short (far off, the information is inflated by the misfit)
     assert any("not at the maximum" in w for w in far.warnings)
     assert not any("not at the maximum" in w for w in res.warnings)
+    # With the refinement on (the default) the same fit goes on by scoring steps on the intervals'
+    # filters (_refine; too far off here to land in 3) and reports them.
+    refined = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=1, start={**centre, "gain_v": 2.5}))
+    record = refined.refinement
+    assert record["from"] == far.theta and record["steps"] >= 1
+    assert [e["phase"] for e in refined.trace] == [e["phase"] for e in far.trace] + ["refine"] * record["steps"]
+    assert [e["iteration"] for e in refined.trace] == list(range(1, refined.iterations + 1))
+    assert refined.trace[-1]["theta"] == refined.theta
+    assert record["score_statistic"][-1] == refined.score_at_estimate["score_statistic"]
+
+
+def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypatch):
+    """_refine on the scores of a known quadratic log-likelihood (per-trial scores u_n − A(φ − φ*)/N
+    with A = Σ u_n u_nᵀ, two draw sets with independent noise): from 8 standard errors off along
+    gain_v it steps to within 2 of φ* and says so; from φ* it takes no step."""
+    import models.inverse as inverse
+    n = 200
+    trials = simulate({}, 20, seed=21)  # only its actions are read (σ_a's EM update)
+    centre = SPEC.theta_dict(SPEC.theta_centre())
+    params = _Parameters(SPEC, {k: v for k, v in centre.items() if k not in ("gain_v", "obs_noise_w")},
+                         SPEC.theta_centre(), 0.05, torch.float32)
+    target = params.phi()
+    gen = torch.Generator().manual_seed(0)
+    u = torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    u = u - u.mean(0)
+    info = u.T @ u
+    se = info.inverse().diagonal().sqrt()
+
+    def scores(model, trials, params, particles, gen_, proposal):
+        s = u - (info @ (params.phi() - target)) / n
+        return torch.zeros(n), tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
+                                     for _ in range(2))
+
+    monkeypatch.setattr(inverse, "_uncertainty_scores", scores)
+    params.set_phi(target + torch.tensor([8.0, 0.0, 0.0], dtype=torch.float64) * se)
+    start = SPEC.theta_dict(params.theta().detach())
+    seen = []
+    _, final, record, trace, landing_cov = inverse._refine(MODEL, trials, params, FitOptions(), None, 256,
+                                                           seen.append, None, first_iteration=5)
+    assert record["from"] == start and record["particles"] == 256 and record["reached"]
+    assert 1 <= record["steps"] <= 3 and len(record["score_statistic"]) == record["steps"] + 1
+    assert record["score_statistic"][0] > 50 and record["score_statistic"][-1] < 3 + 2
+    assert ((params.phi() - target).abs() < 2 * se).all()
+    assert [e["iteration"] for e in trace] == list(range(5, 5 + record["steps"])) and seen == trace
+    assert {e["phase"] for e in trace} == {"refine"} and trace[-1]["theta"] == SPEC.theta_dict(params.theta().detach())
+    assert landing_cov.shape == (3, 3) and bool((landing_cov.diagonal() > 0).all())
+    assert final[0].shape == (n, 3)
+    params.set_phi(target)
+    _, _, record, trace, landing_cov = inverse._refine(MODEL, trials, params, FitOptions(), None, 256, None, None, 1)
+    assert record is None and trace == [] and landing_cov is None and torch.allclose(params.phi(), target)
 
 
 def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):

@@ -89,7 +89,7 @@ def run_fit(job: Job, lease, sessions, store: LocalStore) -> dict:
         "n_parameters": result.n_parameters, "iterations": result.iterations, "converged": result.converged,
         "free": result.free, "fixed": result.fixed, "correlation": result.correlation,
         "warnings": result.warnings, "bootstrap": result.bootstrap, "sensory_check": result.sensory_check,
-        "score_at_estimate": result.score_at_estimate,
+        "score_at_estimate": result.score_at_estimate, "refinement": result.refinement,
         "timing": result.timing,
         "trace": result.trace, "per_trial_log_likelihood": result.per_trial_log_likelihood,
         "n_trials": trials.n, "units": {c.name: c.unit for c in ensemble.spec.theta},
