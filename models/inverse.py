@@ -83,7 +83,7 @@ class FitOptions:
     # parameters' standard errors from 128 were a median 0.89–1.0 of those from 512, down to
     # 0.47–0.64 on two of them (coverage of the 90 % intervals 53 of 63 with either).
     uncertainty_particles: int | None = None
-    # Newton steps on the intervals' filters where their score says θ̂ is clearly not the maximum
+    # Scoring steps on the intervals' filters where their score says θ̂ is clearly not the maximum
     # (see _refine); 0 turns it off.
     refine_iterations: int = 3
     average: int = 4  # scoring: iterates averaged once within reach of the maximum
@@ -130,7 +130,7 @@ class FitResult:
     # The marginal score at θ̂ on the uncertainty's two filters: how far from the maximum θ̂ is
     # (see _laplace), where intervals were computed.
     score_at_estimate: dict | None = None
-    refinement: dict | None = None  # the Newton steps that moved θ̂ there, where taken (see _refine)
+    refinement: dict | None = None  # the scoring steps that moved θ̂ there, where taken (see _refine)
 
     def to_dict(self) -> dict:
         return {k: v for k, v in self.__dict__.items()}
@@ -756,9 +756,11 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
             if options.refine_iterations == 0 or _off_maximum(at) is None:
                 break
             record = {"from": model.spec.theta_dict(params.theta().detach()), "particles": particles,
-                      "score_statistic": [at["score_statistic"]], "steps": 0, "reached": False}
+                      "score_statistic": [at["score_statistic"]], "log_likelihood": [float(per_trial.sum())],
+                      "steps": 0, "reached": False}
         else:
             record["score_statistic"].append(at["score_statistic"])
+            record["log_likelihood"].append(float(per_trial.sum()))
             if (at["score_statistic"] < len(names) + 2 * at["score_statistic_sd"]
                     and max(abs(x) for x in at["newton_step_over_se"].values()) < 2):
                 record["reached"] = True

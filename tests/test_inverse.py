@@ -275,6 +275,7 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     assert [e["iteration"] for e in refined.trace] == list(range(1, refined.iterations + 1))
     assert refined.trace[-1]["theta"] == refined.theta
     assert record["score_statistic"][-1] == refined.score_at_estimate["score_statistic"]
+    assert record["log_likelihood"][-1] == refined.log_likelihood
 
 
 def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypatch):
@@ -306,7 +307,8 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
     _, final, record, trace, landing_cov = inverse._refine(MODEL, trials, params, FitOptions(), None, 256,
                                                            seen.append, None, first_iteration=5)
     assert record["from"] == start and record["particles"] == 256 and record["reached"]
-    assert 1 <= record["steps"] <= 3 and len(record["score_statistic"]) == record["steps"] + 1
+    assert 1 <= record["steps"] <= 3
+    assert len(record["score_statistic"]) == len(record["log_likelihood"]) == record["steps"] + 1
     assert record["score_statistic"][0] > 50 and record["score_statistic"][-1] < 3 + 2
     assert ((params.phi() - target).abs() < 2 * se).all()
     assert [e["iteration"] for e in trace] == list(range(5, 5 + record["steps"])) and seen == trace
