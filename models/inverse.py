@@ -802,19 +802,27 @@ def _off_maximum(at: dict) -> str | None:
 
 def _warn_off_maximum(result: FitResult) -> None:
     """Warn where, after _refine, the score at θ̂ still says it is not the maximum of the likelihood
-    as the intervals' filters (more particles than the fit's own) estimate it (_off_maximum). On 20
-    simulated agents (500 trials each, before _refine existed) the 4 fits past that held 26 of the
-    48 misses of the 90 % intervals (statistic 89–218, steps 7–13 SE; the other 16 at most 18 and
-    3.4, and 85 % of their intervals held)."""
-    at = result.score_at_estimate
+    as the intervals' filters (more particles than the fit's own) estimate it (_off_maximum), or a
+    refinement stopped before it reached that maximum. On 20 simulated agents (500 trials each,
+    before _refine existed) the 4 fits past that held 26 of the 48 misses of the 90 % intervals
+    (statistic 89–218, steps 7–13 SE; the other 16 at most 18 and 3.4, and 85 % of their intervals
+    held)."""
+    at, refined = result.score_at_estimate, result.refinement
     name = _off_maximum(at)
+    advice = "refit with more iterations or particles, or check them with the parametric bootstrap"
     if name is not None:
         steps = at["newton_step_over_se"]
         result.warnings.append(
             f"the estimate is not at the maximum of the likelihood as {at['particles']} particles estimate it "
             f"(score statistic {at['score_statistic']:.0f} ± {at['score_statistic_sd']:.0f}, a Newton step of "
-            f"{steps[name]:+.1f} standard errors in {name}): its intervals are not to be trusted; refit with "
-            f"more iterations or particles, or check them with the parametric bootstrap")
+            f"{steps[name]:+.1f} standard errors in {name}): its intervals are not to be trusted; {advice}")
+    elif refined is not None and not refined["reached"]:
+        # Below the threshold that started the refinement is not at the maximum: on a simulated
+        # agent the statistic went 74 → 35 in 3 steps and 2 of its 9 intervals held.
+        result.warnings.append(
+            f"the estimate was refined in {refined['steps']} steps on {at['particles']} particles but did not "
+            f"reach the maximum (score statistic {refined['score_statistic'][0]:.0f} → {at['score_statistic']:.0f} "
+            f"± {at['score_statistic_sd']:.0f}): its intervals are not to be trusted; {advice}")
 
 
 def _score_at_estimate(s1: torch.Tensor, s2: torch.Tensor, cov: torch.Tensor, names: list[str]) -> dict:

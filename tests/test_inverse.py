@@ -270,7 +270,8 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     # filters (_refine; too far off here to land in 3) and reports them.
     refined = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=1, start={**centre, "gain_v": 2.5}))
     record = refined.refinement
-    assert record["from"] == far.theta and record["steps"] >= 1
+    assert record["from"] == far.theta and record["steps"] == 3 and not record["reached"]
+    assert any("did not reach the maximum" in w or "not at the maximum" in w for w in refined.warnings)
     assert [e["phase"] for e in refined.trace] == [e["phase"] for e in far.trace] + ["refine"] * record["steps"]
     assert [e["iteration"] for e in refined.trace] == list(range(1, refined.iterations + 1))
     assert refined.trace[-1]["theta"] == refined.theta
