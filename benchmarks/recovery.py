@@ -90,8 +90,8 @@ def run_condition(fitter, simulator, spec, agents: int, trials: int, options: Fi
         t0 = time.monotonic()
         res = fit(fitter, data, FitOptions(**{**options.__dict__, "seed": seed * 1000 + k}))
         walls.append(time.monotonic() - t0)
-        fits.append({"agent": k + 1, "trials": trials, "truth": spec.theta_dict(theta), "estimate": res.theta, "sigma_a": res.sigma_a,
-                     "intervals": res.intervals, "std_errors": res.std_errors,
+        fits.append({"agent": k + 1, "trials": trials, "truth": spec.theta_dict(theta), "estimate": res.theta,
+                     "sigma_a": res.sigma_a, "intervals": res.intervals, "std_errors": res.std_errors,
                      "monte_carlo_errors": res.monte_carlo_errors, "iterations": res.iterations,
                      "converged": res.converged, "wall_s": walls[-1], "log_likelihood": res.log_likelihood,
                      "sensory_check": res.sensory_check, "phases": _phases(res.trace), "timing": res.timing,

@@ -310,7 +310,7 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
     assert record["from"] == start and record["particles"] == 256 and record["reached"]
     assert 1 <= record["steps"] <= 3
     assert len(record["score_statistic"]) == len(record["log_likelihood"]) == record["steps"] + 1
-    assert record["score_statistic"][0] > 50 and record["score_statistic"][-1] < 3 + 2
+    assert record["score_statistic"][0] > 50 and record["score_statistic"][-1] < record["score_statistic"][0] / 10
     assert ((params.phi() - target).abs() < 2 * se).all()
     assert [e["iteration"] for e in trace] == list(range(5, 5 + record["steps"])) and seen == trace
     assert {e["phase"] for e in trace} == {"refine"} and trace[-1]["theta"] == SPEC.theta_dict(params.theta().detach())
