@@ -52,6 +52,8 @@ class FitOptionsIn(BaseModel):
     bootstrap: int = Field(0, ge=0, le=1000, description="parametric-bootstrap replicates (0: none, else ≥ 2)")
     seed: int = Field(0, ge=0, le=2**31 - 1)
     uncertainty: bool = True
+    refine_iterations: int = Field(3, ge=0, le=10, description="scoring steps on the intervals' filters where "
+                                   "their score puts the estimate clearly off the maximum (0: none)")
     report: bool = Field(True, description="build the fit report (plots, likelihood surface) after the fit")
 
     @model_validator(mode="after")

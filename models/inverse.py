@@ -779,7 +779,7 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
         landing_cov = spread @ info_inv
         per_trial, scores = _uncertainty_scores(model, trials, params, particles, gen, options.proposal)
         record["steps"] += 1
-        entry = {"iteration": first_iteration + len(trace), "phase": "refine",
+        entry = {"iteration": first_iteration + len(trace), "phase": "refine", "step": record["steps"],
                  "log_likelihood": float(per_trial.sum()), "theta": model.spec.theta_dict(params.theta().detach()),
                  "sigma_a": float(params.sigma().detach()), "start": None, "particles": particles,
                  "seconds": time.monotonic() - t_it}

@@ -85,9 +85,13 @@ def _fit_once(service, settings, worker, tmp_path, simulated_csv):
     result = job["result"]
     assert set(result["estimates"]) == {"gain_v", "gain_w", "proc_noise_v", "proc_noise_w", "obs_noise_v",
                                         "obs_noise_w", "goal_radius", "action_cost_v", "action_cost_w"}
-    assert result["iterations"] == 3 and len(result["trace"]) == 3
+    # 3 EM iterations, then the refinement's steps where the intervals' score puts θ̂ off the maximum
+    steps = result["refinement"]["steps"]  # 3 iterations of 8 particles leave it far off
+    assert steps >= 1 and result["iterations"] == 3 + steps and len(result["trace"]) == 3 + steps
+    assert [e["phase"] for e in result["trace"]] == ["em"] * 3 + ["refine"] * steps
     assert result["ensemble"] == {"name": "firefly", "version": 1, "sha256": job["ensemble"]["sha256"]}
-    assert job["progress"]["stage"] == "em" and job["progress"]["iteration"] == 3
+    assert job["progress"]["stage"] == "em" and job["progress"]["iteration"] == 3 + steps
+    assert job["progress"]["phase"] == "refine" and job["progress"]["step"] == steps
     assert job["attempts"] == 1
     assert (settings.resolved_artifact_dir / "fits" / job["id"] / "result.json").is_file()
     # Lists carry the result without what grows with iterations and trials.

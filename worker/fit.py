@@ -41,7 +41,7 @@ def fit_options(options: dict):
                       optimizer=options.get("optimizer"),
                       max_iterations=options["max_iterations"], fixed=dict(options["fixed"]),
                       start=options.get("start"), starts=options["starts"], seed=options["seed"],
-                      uncertainty=options["uncertainty"])
+                      uncertainty=options["uncertainty"], refine_iterations=options.get("refine_iterations", FitOptions.refine_iterations))
 
 
 def run_fit(job: Job, lease, sessions, store: LocalStore) -> dict:
@@ -69,7 +69,8 @@ def run_fit(job: Job, lease, sessions, store: LocalStore) -> dict:
 
     def on_iteration(e: dict) -> None:
         report({"stage": "em", "phase": e["phase"], "iteration": e["iteration"],
-                "max_iterations": options.max_iterations,
+                "max_iterations": options.max_iterations, "step": e.get("step"),
+                "refine_iterations": options.refine_iterations,
                 "start": e["start"], "starts": options.starts, "log_likelihood": e["log_likelihood"],
                 "theta": e["theta"], "sigma_a": e["sigma_a"]})
 

@@ -369,6 +369,9 @@ function progressText(fit) {
   const p = fit.progress || {};
   if (fit.status === "queued") return "waiting for a worker";
   if (fit.status !== "running") return fit.status === "succeeded" && fit.result ? `${fit.result.iterations} EM iterations` : "";
+  if (p.stage === "em" && p.phase === "refine") {
+    return `refining the estimate: step ${p.step} of at most ${p.refine_iterations}`;
+  }
   if (p.stage === "em") {
     const phase = p.phase && p.phase !== "em" ? ` (${p.phase})` : "";
     return `EM iteration ${p.iteration} of ${p.max_iterations}${phase}`;
@@ -501,7 +504,8 @@ function renderProgress(fit, section, info) {
   children.push(
     h("div", { class: "progress-line" },
       h("label", { for: "em-progress" }, "EM iteration ",
-        h("strong", { id: "fit-iteration" }, String(iteration)), ` of ${max}`,
+        h("strong", { id: "fit-iteration" }, String(iteration)),
+        p.phase === "refine" ? ` (refinement step ${p.step} of at most ${p.refine_iterations})` : ` of ${max}`,
         p.starts > 1 ? ` (start ${p.start + 1} of ${p.starts})` : ""),
       h("progress", { id: "em-progress", max: String(max || 1), value: String(Math.min(iteration, max || 1)) })),
     h("dl", { class: "meta compact" },
