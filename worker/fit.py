@@ -41,7 +41,8 @@ def fit_options(options: dict):
                       optimizer=options.get("optimizer"),
                       max_iterations=options["max_iterations"], fixed=dict(options["fixed"]),
                       start=options.get("start"), starts=options["starts"], seed=options["seed"],
-                      uncertainty=options["uncertainty"], refine_iterations=options.get("refine_iterations", FitOptions.refine_iterations))
+                      uncertainty=options["uncertainty"],
+                      refine_iterations=options.get("refine_iterations", FitOptions.refine_iterations))
 
 
 def run_fit(job: Job, lease, sessions, store: LocalStore) -> dict:
