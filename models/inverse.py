@@ -286,23 +286,21 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
     converged = run.converged
     t_fit = time.monotonic() - t0
 
-    theta = params.theta().detach()
-    sigma_a = float(params.sigma().detach())
     uncertain = options.uncertainty and bool(params.free_idx)
     t1 = time.monotonic()
     refinement, refine_cov = None, None
-    if uncertain:
+    if uncertain:  # the refinement may move θ̂ (and σ_a): read them after it
         uncertainty_particles = _uncertainty_particles(options)
         per_trial, scores, refinement, refine_trace, refine_cov = _refine(
             model, trials, params, options, gen, uncertainty_particles, progress, should_cancel, iterations + 1)
         trace.extend(refine_trace)
         iterations += len(refine_trace)
-        theta = params.theta().detach()
-        sigma_a = float(params.sigma().detach())
     else:
         final_particles = _scoring_particles(options) if optimizer == "scoring" else options.particles
-        per_trial = particle_filter(model, trials, theta, params.sigma().detach(), final_particles, gen,
-                                    options.proposal).log_marginal
+        per_trial = particle_filter(model, trials, params.theta().detach(), params.sigma().detach(),
+                                    final_particles, gen, options.proposal).log_marginal
+    theta = params.theta().detach()
+    sigma_a = float(params.sigma().detach())
     k = len(params.free_idx) + 1
     n_obs = int(trials.mask.sum())
     total = float(per_trial.sum())
