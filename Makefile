@@ -19,8 +19,10 @@ setup: $(STAMP)
 run: setup
 	$(VENV)/bin/irc serve
 
+# Two processes, a test file each at a time (pytest-xdist): most tests run one torch thread or wait
+# on a worker process, so the two cores halve the suite's wall time.
 test: setup
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --dist loadfile
 
 clean:
 	rm -rf $(VENV) *.egg-info  # var/ (your data) is left alone

@@ -15,7 +15,13 @@ import numpy as np
 import pytest
 
 POSTGRES_ADMIN_URL = os.environ.get("IRC_TEST_POSTGRES_URL", "postgresql+psycopg://127.0.0.1:5432/test")
-REDIS_URL = os.environ.get("IRC_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
+# Under pytest-xdist (make test runs two processes) each process has its own Redis database: a
+# session's flushdb must not empty another's queues.
+_XDIST_INDEX = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:])
+REDIS_URL = os.environ.get("IRC_TEST_REDIS_URL", f"redis://127.0.0.1:6379/{15 - _XDIST_INDEX}")
+if "PYTEST_XDIST_WORKER" in os.environ:  # two processes on two cores: one torch thread each
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
 REQUIRE_SERVICES = os.environ.get("IRC_REQUIRE_SERVICES") == "1"
 
 

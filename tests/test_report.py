@@ -155,7 +155,7 @@ def test_report_endpoints_through_the_real_worker(service, settings, tmp_path, s
     h = {"X-API-Key": key}
     ds = upload(service, key, simulated_csv).json()
     r = service.post("/v1/fits", json={"dataset": ds["id"], "options": {"particles": 8, "max_iterations": 1,
-                                                                        "seed": 5}}, headers=h)
+                                                                        "seed": 5, "refine_iterations": 0}}, headers=h)
     assert r.status_code == 202, r.text
     fit_id = r.json()["id"]
     base = f"/v1/fits/{fit_id}"

@@ -33,7 +33,7 @@ SHOTS = (Path(__file__).with_name("screenshots") if os.environ.get("IRC_UPDATE_S
          else Path(tempfile.mkdtemp(prefix="irc-ui-shots-")))
 WINDOW = (1280, 1000)
 # Long enough to watch it run (a few seconds of EM), short enough for the suite.
-FIT_OPTIONS = {"particles": 8, "max_iterations": 8, "seed": 1, "report": True}
+FIT_OPTIONS = {"particles": 8, "max_iterations": 8, "seed": 1, "report": True, "refine_iterations": 0}
 
 
 # ---------------------------------------------------------------- the routes, without a browser

@@ -13,7 +13,9 @@ import pytest
 from tests.conftest import new_key
 from tests.test_api import upload
 
-FAST = {"particles": 8, "max_iterations": 3, "seed": 5, "report": False}  # reports: tests/test_report.py
+# Reports: tests/test_report.py. The refinement after EM (up to 3 more filter pairs at 16 × particles)
+# is off where a test is about something else: test_fit_runs_in_a_real_worker_embedded runs it.
+FAST = {"particles": 8, "max_iterations": 3, "seed": 5, "report": False, "refine_iterations": 0}
 
 
 def _env(settings) -> dict:
@@ -73,11 +75,11 @@ def wait_for(client, key, fit_id, predicate, timeout=180, log=None):
     raise AssertionError(f"fit {fit_id} never reached the state; last: {job['status']} {job.get('error')}\n{text}")
 
 
-def _fit_once(service, settings, worker, tmp_path, simulated_csv):
+def _fit_once(service, settings, worker, tmp_path, simulated_csv, options=FAST):
     key = new_key(settings, "lab-w")
     ds = upload(service, key, simulated_csv).json()
     worker(settings)
-    r = service.post("/v1/fits", json={"dataset": ds["id"], "options": FAST}, headers={"X-API-Key": key})
+    r = service.post("/v1/fits", json={"dataset": ds["id"], "options": options}, headers={"X-API-Key": key})
     assert r.status_code == 202, r.text
     job = wait_for(service, key, r.json()["id"], lambda j: j["status"] in ("succeeded", "failed"),
                    log=tmp_path / "worker.log")
@@ -86,12 +88,17 @@ def _fit_once(service, settings, worker, tmp_path, simulated_csv):
     assert set(result["estimates"]) == {"gain_v", "gain_w", "proc_noise_v", "proc_noise_w", "obs_noise_v",
                                         "obs_noise_w", "goal_radius", "action_cost_v", "action_cost_w"}
     # 3 EM iterations, then the refinement's steps where the intervals' score puts θ̂ off the maximum
-    steps = result["refinement"]["steps"]  # 3 iterations of 8 particles leave it far off
-    assert steps >= 1 and result["iterations"] == 3 + steps and len(result["trace"]) == 3 + steps
+    if options["refine_iterations"]:
+        steps = result["refinement"]["steps"]  # 3 iterations of 8 particles leave it far off
+        assert steps >= 1
+        assert job["progress"]["phase"] == "refine" and job["progress"]["step"] == steps
+    else:
+        steps = 0
+        assert result["refinement"] is None and job["progress"]["phase"] == "em"
+    assert result["iterations"] == 3 + steps and len(result["trace"]) == 3 + steps
     assert [e["phase"] for e in result["trace"]] == ["em"] * 3 + ["refine"] * steps
     assert result["ensemble"] == {"name": "firefly", "version": 1, "sha256": job["ensemble"]["sha256"]}
     assert job["progress"]["stage"] == "em" and job["progress"]["iteration"] == 3 + steps
-    assert job["progress"]["phase"] == "refine" and job["progress"]["step"] == steps
     assert job["attempts"] == 1
     assert (settings.resolved_artifact_dir / "fits" / job["id"] / "result.json").is_file()
     # Lists carry the result without what grows with iterations and trials.
@@ -102,7 +109,7 @@ def _fit_once(service, settings, worker, tmp_path, simulated_csv):
 
 @pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # embedded: SQLite + filesystem broker
 def test_fit_runs_in_a_real_worker_embedded(service, settings, worker, tmp_path, simulated_csv):
-    _fit_once(service, settings, worker, tmp_path, simulated_csv)
+    _fit_once(service, settings, worker, tmp_path, simulated_csv, {**FAST, "refine_iterations": 3})
 
 
 @pytest.fixture
