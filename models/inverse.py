@@ -69,15 +69,17 @@ class FitOptions:
     latent: str = "noise"
     lr: float = 0.05
     max_step: float = 0.25  # scoring: largest step per iteration, as a fraction of each box width
-    # Particles of the scoring phase and of the final filter (None: 4 × particles). The draws'
-    # O(1/L) bias moves the root of the estimated score, and unlike the noise it does not average
-    # out over trials: on 60 simulated trials the maximum found with 16 particles was 4.7 standard
-    # errors from the one with 64, which was within its noise of zero.
+    # Particles of the scoring phase and of the final filter (None: 4 × particles, and × √(N/500)
+    # past N = 500 trials, see REFERENCE_TRIALS). The draws' O(1/L) bias moves the root of the
+    # estimated score, and unlike the noise it does not average out over trials: on 60 simulated
+    # trials the maximum found with 16 particles was 4.7 standard errors from the one with 64,
+    # which was within its noise of zero.
     scoring_particles: int | None = None
     # Particles of the two filters behind the intervals (and the reported log-likelihood; None:
-    # 16 × particles, at most 2048: 512 at the default 32). The information is the cross-product
-    # of per-trial scores along ancestral lines, which at few particles share their early history,
-    # and it comes out too high in the noise directions: on a simulated agent (500 trials) the
+    # 16 × particles, × √(N/500) past N = 500 trials, at most 2048: 512 at the default 32 up to
+    # 500 trials). The information is the cross-product of per-trial scores along ancestral lines,
+    # which at few particles share their early history, and it comes out too high in the noise
+    # directions: on a simulated agent (500 trials) the
     # standard errors of proc_noise_w / obs_noise_w were 0.011 / 0.013 from 128 particles,
     # 0.022 / 0.015 from 512 and 0.021 / 0.021 from 1024 (the gains' and costs' alike at all three). Over 7 agents the noise
     # parameters' standard errors from 128 were a median 0.89–1.0 of those from 512, down to
@@ -290,13 +292,13 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
     t1 = time.monotonic()
     refinement, refine_cov = None, None
     if uncertain:  # the refinement may move θ̂ (and σ_a): read them after it
-        uncertainty_particles = _uncertainty_particles(options)
+        uncertainty_particles = _uncertainty_particles(options, trials.n)
         per_trial, scores, refinement, refine_trace, refine_cov = _refine(
             model, trials, params, options, gen, uncertainty_particles, progress, should_cancel, iterations + 1)
         trace.extend(refine_trace)
         iterations += len(refine_trace)
     else:
-        final_particles = _scoring_particles(options) if optimizer == "scoring" else options.particles
+        final_particles = _scoring_particles(options, trials.n) if optimizer == "scoring" else options.particles
         per_trial = particle_filter(model, trials, params.theta().detach(), params.sigma().detach(),
                                     final_particles, gen, options.proposal).log_marginal
     theta = params.theta().detach()
@@ -437,7 +439,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     # All of it on the scoring particles. (An approach on EM's 32 with a switch once within reach
     # was no cheaper: Monte Carlo noise inflates the plain information that bounds the steps, and on
     # a simulated agent with 500 trials it took 12 iterations to get within reach against 6.)
-    particles = _scoring_particles(options)
+    particles = _scoring_particles(options, trials.n)
     trace: list[dict] = []
     landed: list[tuple[torch.Tensor, torch.Tensor]] = []  # (φ landed on, its Monte Carlo covariance)
     previous = None  # (ℓ̂, its Monte Carlo variance) of the last iterate
@@ -537,12 +539,24 @@ def _denoised_information(s1: torch.Tensor, s2: torch.Tensor) -> torch.Tensor:
     return R @ rel @ R.T
 
 
-def _scoring_particles(options: FitOptions) -> int:
-    return options.scoring_particles or 4 * options.particles
+# The draws' O(1/L) bias per trial adds up over the N trials (O(N/L) in the summed score) while the
+# standard errors shrink like 1/√N, so at a fixed L the bias moves θ̂ by O(√N/L) standard errors. Past
+# this many trials the scoring and the intervals' particles grow like √N, which keeps that share where
+# it is at this N. On 3 simulated agents at N = 1000 (128 / 512 particles against 181 / 724): 16
+# against 17 of 27 intervals held, one more refinement reached the maximum, 26 % more wall time.
+REFERENCE_TRIALS = 500
 
 
-def _uncertainty_particles(options: FitOptions) -> int:
-    return options.uncertainty_particles or min(16 * options.particles, 2048)
+def _trials_factor(n_trials: int) -> float:
+    return max(1.0, math.sqrt(n_trials / REFERENCE_TRIALS))
+
+
+def _scoring_particles(options: FitOptions, n_trials: int) -> int:
+    return options.scoring_particles or round(4 * options.particles * _trials_factor(n_trials))
+
+
+def _uncertainty_particles(options: FitOptions, n_trials: int) -> int:
+    return options.uncertainty_particles or min(round(16 * options.particles * _trials_factor(n_trials)), 2048)
 
 
 def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress, should_cancel,

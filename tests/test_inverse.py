@@ -279,6 +279,18 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     assert record["log_likelihood"][-1] == refined.log_likelihood
 
 
+def test_scoring_and_interval_particles_grow_like_the_root_of_the_trials_past_500():
+    """The draws' bias in the summed score grows like N / L and the standard errors shrink like 1/√N:
+    past 500 trials L grows like √N; set counts and the intervals' cap of 2048 win."""
+    import models.inverse as inverse
+    o = FitOptions()  # 32 particles
+    assert inverse._scoring_particles(o, 60) == inverse._scoring_particles(o, 500) == 128
+    assert inverse._scoring_particles(o, 2000) == 256 and inverse._uncertainty_particles(o, 2000) == 1024
+    assert inverse._uncertainty_particles(o, 500) == 512 and inverse._uncertainty_particles(o, 10**6) == 2048
+    set_counts = FitOptions(scoring_particles=64, uncertainty_particles=300)
+    assert inverse._scoring_particles(set_counts, 2000) == 64 and inverse._uncertainty_particles(set_counts, 2000) == 300
+
+
 def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypatch):
     """_refine on the scores of a known quadratic log-likelihood (per-trial scores u_n − A(φ − φ*)/N
     with A = Σ u_n u_nᵀ, two draw sets with independent noise): from 8 standard errors off along
