@@ -79,11 +79,11 @@ class FitOptions:
     # 16 × particles, × √(N/500) past N = 500 trials, at most 2048: 512 at the default 32 up to
     # 500 trials). The information is the cross-product of per-trial scores along ancestral lines,
     # which at few particles share their early history, and it comes out too high in the noise
-    # directions: on a simulated agent (500 trials) the
-    # standard errors of proc_noise_w / obs_noise_w were 0.011 / 0.013 from 128 particles,
-    # 0.022 / 0.015 from 512 and 0.021 / 0.021 from 1024 (the gains' and costs' alike at all three). Over 7 agents the noise
-    # parameters' standard errors from 128 were a median 0.89–1.0 of those from 512, down to
-    # 0.47–0.64 on two of them (coverage of the 90 % intervals 53 of 63 with either).
+    # directions: on a simulated agent (500 trials) the standard errors of proc_noise_w /
+    # obs_noise_w were 0.011 / 0.013 from 128 particles, 0.022 / 0.015 from 512 and 0.021 / 0.021
+    # from 1024 (the gains' and costs' alike at all three). Over 7 agents the noise parameters'
+    # standard errors from 128 were a median 0.89–1.0 of those from 512, down to 0.47–0.64 on two
+    # of them (coverage of the 90 % intervals 53 of 63 with either).
     uncertainty_particles: int | None = None
     # Scoring steps on the intervals' filters where their score says θ̂ is clearly not the maximum
     # (see _refine); 0 turns it off.
