@@ -27,8 +27,9 @@ from typing import Callable, Mapping, NamedTuple
 import torch
 
 from models.bundle import Ensemble
-from models.likelihood import (SATURATION, PolicyModel, backward_in_chunks, complete_log_likelihood, particle_filter,
-                               prior_observations, standardised_noise, trial_chunks)
+from models.likelihood import (SATURATION, ParticleResult, PolicyModel, backward_in_chunks, boosted_particle_filter,
+                               complete_log_likelihood, particle_filter, prior_observations, standardised_noise,
+                               trial_chunks)
 from models.trials import Trials
 
 Z90 = 1.6448536269514722  # standard normal quantile of 0.95: two-sided 90 % intervals
@@ -85,6 +86,16 @@ class FitOptions:
     # standard errors from 128 were a median 0.89–1.0 of those from 512, down to 0.47–0.64 on two
     # of them (coverage of the 90 % intervals 53 of 63 with either).
     uncertainty_particles: int | None = None
+    # Scoring's and the intervals' filters run again with boost × their particles on the trials
+    # where some row's effective sample size fell below boost_below particles (see
+    # likelihood.boosted_particle_filter): the filter loses trials where the agent decelerates or
+    # stops, and their draws bias the score. At the true θ of two simulated agents (500 trials),
+    # the root of the score from two 128-particle filters was a squared distance of 32–95
+    # (standard errors², 10 parameters; two repeats each) from that of two 2048-particle filters
+    # (4.1–4.6 SE in gain_v on one); boosted (12–26 % of trials), 0.7–9.3, at 1.4–2.1 × the
+    # filter's time. At 512 particles the floor boosts 4–10 % of trials, +29–37 %. 1 turns it off.
+    boost: int = 4
+    boost_below: float = 13.0
     # Scoring steps on the intervals' filters where their score says θ̂ is clearly not the maximum
     # (see _refine); 0 turns it off.
     refine_iterations: int = 3
@@ -299,8 +310,8 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         iterations += len(refine_trace)
     else:
         final_particles = _scoring_particles(options, trials.n) if optimizer == "scoring" else options.particles
-        per_trial = particle_filter(model, trials, params.theta().detach(), params.sigma().detach(),
-                                    final_particles, gen, options.proposal).log_marginal
+        per_trial = _filter(model, trials, params.theta().detach(), params.sigma().detach(), final_particles, gen,
+                            options).log_marginal
     theta = params.theta().detach()
     sigma_a = float(params.sigma().detach())
     k = len(params.free_idx) + 1
@@ -450,7 +461,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
             raise FitCancelled("fit cancelled")
         t_it = time.monotonic()
         theta, sigma = params.theta().detach(), params.sigma().detach()
-        pfs = [particle_filter(model, trials, theta, sigma, particles, gen, options.proposal) for _ in range(2)]
+        pfs = [_filter(model, trials, theta, sigma, particles, gen, options) for _ in range(2)]
         ll = 0.5 * sum(float(pf.log_marginal.sum()) for pf in pfs)
         noise = 0.25 * sum(_log_marginal_variance(pf, trials) for pf in pfs)
         phi = params.phi()
@@ -610,12 +621,22 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
     return _Run(ll, it, converged, trace, None, noise)
 
 
+def _filter(model, trials: Trials, theta: torch.Tensor, sigma: torch.Tensor, particles: int, gen,
+            options: FitOptions) -> ParticleResult:
+    """The filter of scoring, the intervals and the final log-likelihood: `particles`, and
+    options.boost × as many on the trials it loses. (EM and the sensory check, which look for the
+    basin, keep the plain filter: at EM's 32 particles the floor would boost most trials.)"""
+    return boosted_particle_filter(model, trials, theta, sigma, particles, gen, options.proposal, options.boost,
+                                   options.boost_below)
+
+
 def _log_marginal_variance(pf, trials: Trials) -> float:
     """Monte Carlo variance of the summed log-marginal estimate, from the filter's own weights.
 
     With resampling at every row, the mean weight at row t has relative variance (L/ESS_t − 1)/L,
-    so Var ln Ẑ_n ≈ Σ_t (1/ESS_t − 1/L); trials are independent, so the variances add."""
-    L = pf.obs.shape[1]
+    so Var ln Ẑ_n ≈ Σ_t (1/ESS_t − 1/L) (L: the trial's own particles, boosted or not); trials are
+    independent, so the variances add."""
+    L = pf.particles.double().unsqueeze(1).expand_as(pf.ess)[trials.mask]
     ess = pf.ess.double()[trials.mask]
     return float((1.0 / ess - 1.0 / L).clamp_min(0).sum())
 
@@ -647,7 +668,7 @@ UNCERTAINTY_ROWS = 500 * 512  # trials × particles per filter of the uncertaint
 
 
 def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: int, gen,
-                        proposal: str) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+                        options: FitOptions) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
     """Per-trial log-likelihoods (N,) from the first of two independent filters of `particles` at the
     current parameters, and both filters' per-trial scores (N, F+1) (see _laplace), run over
     chunks of trials so that memory stays bounded whatever the number of trials."""
@@ -655,7 +676,7 @@ def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: i
     per_trial, s1, s2 = [], [], []
     for idx in torch.split(torch.arange(trials.n), max(1, UNCERTAINTY_ROWS // particles)):
         sub = trials.subset(idx).trimmed()
-        first, second = (particle_filter(model, sub, theta, sigma, particles, gen, proposal) for _ in range(2))
+        first, second = (_filter(model, sub, theta, sigma, particles, gen, options) for _ in range(2))
         per_trial.append(first.log_marginal)
         s1.append(_scores(model, sub, params, first.obs))
         s2.append(_scores(model, sub, params, second.obs))
@@ -752,7 +773,7 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
     short. A fit already at its maximum pays nothing. Returns (per-trial log-likelihoods and both
     score sets at the final θ̂, as _uncertainty_scores; the refinement's record or None; its trace;
     the Monte Carlo covariance of the last landing, H⁻¹CH⁻¹, or None)."""
-    per_trial, scores = _uncertainty_scores(model, trials, params, particles, gen, options.proposal)
+    per_trial, scores = _uncertainty_scores(model, trials, params, particles, gen, options)
     names = _names(params)
     lo, hi = params.phi_box()
     cap = options.max_step * (hi - lo)
@@ -789,7 +810,7 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
         g, _, spread, _, _ = _score_statistic(*scores, info_inv)
         params.set_phi(_scoring_step(params.phi(), g, info, cap, (lo, hi), unsaturated))
         landing_cov = spread @ info_inv
-        per_trial, scores = _uncertainty_scores(model, trials, params, particles, gen, options.proposal)
+        per_trial, scores = _uncertainty_scores(model, trials, params, particles, gen, options)
         record["steps"] += 1
         entry = {"iteration": first_iteration + len(trace), "phase": "refine", "step": record["steps"],
                  "log_likelihood": float(per_trial.sum()), "theta": model.spec.theta_dict(params.theta().detach()),

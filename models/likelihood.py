@@ -13,6 +13,7 @@ trials × particles, with a loop over time only.
     standardised_noise(model, trials, θ, o)            ->  ε = (o − (v, w)) / σ_obs(θ), the same shape
     backward_in_chunks(model, trials, θ(), σ_a(), o, w) ->  the same summed, gradients accumulated
     particle_filter(model, trials, θ, σ_a, L, gen)     ->  log p(a | s; θ) (N,), posterior draws of o
+    boosted_particle_filter(..., boost)                ->  the same, with boost × L on the trials it loses
 """
 
 from __future__ import annotations
@@ -233,6 +234,7 @@ class ParticleResult(NamedTuple):
     log_marginal: torch.Tensor  # (N,) estimate of ln p(a_{0:T} | s_{0:T}; θ) per trial
     obs: torch.Tensor  # (N, L, T+1, 2) draws from p(o_{1:T} | s, a; θ) by ancestor tracing
     ess: torch.Tensor  # (N, T+1) effective sample size before each resampling
+    particles: torch.Tensor  # (N,) long: the particles each trial's filter ran with
 
 
 def systematic_resample(log_w: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
@@ -353,7 +355,51 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
         k = torch.gather(ancestors[t], 1, k)
         draws[:, :, t] = torch.gather(obs_hist[t], 1, k.unsqueeze(-1).expand(n, L, 2))
     inverse = torch.argsort(order)
-    return ParticleResult(log_marginal[inverse], draws[inverse], ess[inverse])
+    return ParticleResult(log_marginal[inverse], draws[inverse], ess[inverse],
+                          torch.full((n,), L, dtype=torch.long, device=device))
+
+
+def boosted_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor, L: int,
+                            generator: torch.Generator | None = None, proposal: str = "linearised",
+                            boost: int = 1, below: float = 13.0) -> ParticleResult:
+    """particle_filter with L particles, run again with boost × L on the trials where some row's
+    effective sample size fell below `below` particles; their draws are L of the larger filter's
+    lines.
+
+    The filter loses trials where the agent decelerates or stops: its action is a steep function of
+    the believed distance there, the few particle histories that explain it carry all the weight
+    (ESS of 1–5 particles out of 64 or 1024), and such a trial's log-marginal estimate falls far
+    short (on a simulated agent with 500 trials, one trial was 84 below at 64 particles against
+    1024; ten trials held 53–75 % of the whole shortfall). Their draws then bias the score. The
+    floor is a number of particles, not a share: a trial's Monte Carlo error goes with its worst
+    rows' effective sample size, whatever L. The second filter is independent of the first, so
+    choosing the trials by the first biases nothing.
+    The draws kept are every boost-th final line from a random offset: after the last systematic
+    resampling that is systematic resampling with L points (the shapes stay (N, L, ·))."""
+    pf = particle_filter(model, trials, theta, sigma_a, L, generator, proposal)
+    if boost <= 1:
+        return pf
+    min_ess = pf.ess.masked_fill(~trials.mask, math.inf).amin(1)
+    hard = torch.nonzero(min_ess < below).squeeze(1)
+    if len(hard) == 0:
+        return pf
+    sub = trials.subset(hard).trimmed()
+    n = trials.n
+    theta_rows = theta[hard] if theta.dim() == 2 and theta.shape[0] == n else theta
+    sigma_rows = sigma_a[hard] if sigma_a.dim() == 1 and sigma_a.shape[0] == n else sigma_a
+    again = particle_filter(model, sub, theta_rows, sigma_rows, boost * L, generator, proposal)
+    offset = torch.randint(boost, (len(hard), 1), generator=generator, device=hard.device)
+    lines = offset + boost * torch.arange(L, device=hard.device)  # (H, L)
+    T1 = sub.mask.shape[1]
+    obs, ess, particles = pf.obs.clone(), pf.ess.clone(), pf.particles.clone()
+    obs[hard] = 0.0
+    obs[hard, :, :T1] = torch.gather(again.obs, 1, lines[:, :, None, None].expand(-1, -1, T1, 2))
+    ess[hard] = float(boost * L)
+    ess[hard, :T1] = again.ess
+    particles[hard] = boost * L
+    log_marginal = pf.log_marginal.clone()
+    log_marginal[hard] = again.log_marginal
+    return ParticleResult(log_marginal, obs, ess, particles)
 
 
 def prior_observations(model: PolicyModel, trials: Trials, theta: torch.Tensor, L: int,

@@ -13,8 +13,8 @@ from models.env import rollout, sample_starts
 from models.features import belief_features
 from models.inverse import (FitCancelled, FitOptions, _log_marginal_variance, _Parameters, _Run, _scores,
                             _sensory_check, _sensory_twins, fit, parametric_bootstrap)
-from models.likelihood import (PolicyModel, action_log_prob, complete_log_likelihood, particle_filter,
-                               standardised_noise, systematic_resample)
+from models.likelihood import (PolicyModel, action_log_prob, boosted_particle_filter, complete_log_likelihood,
+                               particle_filter, standardised_noise, systematic_resample)
 from models.trials import Trials, from_rollout
 
 ENS = load_bundle("default")
@@ -156,6 +156,28 @@ def test_linearised_proposal_keeps_more_effective_particles():
     ess = {p: particle_filter(MODEL, trials, theta, sigma, 32, torch.Generator().manual_seed(1), p).ess[trials.mask]
            for p in ("prior", "linearised")}
     assert float(ess["linearised"].mean()) > float(ess["prior"].mean())
+
+
+def test_boosted_filter_refilters_the_trials_it_loses_with_more_particles():
+    trials = simulate({"gain_v": 1.6, "goal_radius": 0.5}, 40, seed=5)
+    theta, sigma, L = SPEC.theta_vector({"gain_v": 1.6, "goal_radius": 0.5}), torch.tensor(0.05), 16
+    plain = particle_filter(MODEL, trials, theta, sigma, L, torch.Generator().manual_seed(1))
+    boosted = boosted_particle_filter(MODEL, trials, theta, sigma, L, torch.Generator().manual_seed(1), boost=8,
+                                      below=1.6)
+    hard = plain.ess.masked_fill(~trials.mask, math.inf).amin(1) < 1.6
+    assert 0 < int(hard.sum()) < trials.n  # some trials lost, not all: otherwise this tests nothing
+    assert boosted.particles.tolist() == [8 * L if h else L for h in hard.tolist()]
+    # The others are the first filter's, untouched; the shapes are the plain filter's.
+    assert torch.equal(boosted.log_marginal[~hard], plain.log_marginal[~hard])
+    assert torch.equal(boosted.obs[~hard], plain.obs[~hard])
+    assert boosted.obs.shape == plain.obs.shape and boosted.ess.shape == plain.ess.shape
+    padding = ~trials.mask[hard].unsqueeze(1).unsqueeze(-1).expand(-1, L, -1, 2)
+    assert torch.all(boosted.obs[hard][padding] == 0)
+    # And the lost trials' log-marginal is nearer a 512-particle filter's (here 2 against 28 off).
+    lost = trials.subset(torch.nonzero(hard).squeeze(1)).trimmed()
+    reference = particle_filter(MODEL, lost, theta, sigma, 512, torch.Generator().manual_seed(2)).log_marginal
+    assert float((reference - boosted.log_marginal[hard]).abs().sum()) < 0.25 * float(
+        (reference - plain.log_marginal[hard]).abs().sum())
 
 
 def test_actor_gives_the_same_actions_however_its_rows_are_batched():
@@ -308,7 +330,7 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
     info = u.T @ u
     se = info.inverse().diagonal().sqrt()
 
-    def scores(model, trials, params, particles, gen_, proposal):
+    def scores(model, trials, params, particles, gen_, options):
         s = u - (info @ (params.phi() - target)) / n
         return torch.zeros(n), tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
                                      for _ in range(2))
@@ -338,14 +360,16 @@ def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
     trials = simulate({}, 12, seed=21)
     params = _Parameters(SPEC, {}, SPEC.theta_centre(), 0.05, trials.states.dtype)
     monkeypatch.setattr(inverse, "UNCERTAINTY_ROWS", 16 * 5)  # chunks of 5, 5 and 2 trials
+    options = FitOptions()
     per_trial, (s1, s2) = inverse._uncertainty_scores(MODEL, trials, params, 16, torch.Generator().manual_seed(3),
-                                                      "linearised")
+                                                      options)
     assert per_trial.shape == (12,) and s1.shape == s2.shape == (12, SPEC.theta_dim + 1)
     gen = torch.Generator().manual_seed(3)
     theta, sigma = params.theta().detach(), params.sigma().detach()
     for idx in (range(0, 5), range(5, 10), range(10, 12)):
         sub = trials.subset(list(idx)).trimmed()
-        first, second = (particle_filter(MODEL, sub, theta, sigma, 16, gen) for _ in range(2))
+        first, second = (boosted_particle_filter(MODEL, sub, theta, sigma, 16, gen, options.proposal, options.boost,
+                                                 options.boost_below) for _ in range(2))
         assert torch.equal(per_trial[list(idx)], first.log_marginal)
         assert torch.allclose(s2[list(idx)], _scores(MODEL, sub, params, second.obs))
 
