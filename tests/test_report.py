@@ -98,7 +98,9 @@ def test_html_is_self_contained(report):
     inlined = [base64.b64decode(s.split(",", 1)[1]) for s in sources]
     assert all(s.startswith("data:image/png;base64,") for s in sources)
     assert inlined == [report.figures[n] for n in FIGURES]
-    assert "http" not in html and "<link" not in html and "<script" not in html
+    # Nothing fetched from elsewhere: no URL outside the inlined images (whose base64 can spell "http").
+    text = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", html)
+    assert "http" not in text and "<link" not in text and "<script" not in text
     assert "gain_v" in html and "KS D" in html
 
 
