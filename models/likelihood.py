@@ -390,9 +390,8 @@ def boosted_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Ten
     again = particle_filter(model, sub, theta_rows, sigma_rows, boost * L, generator, proposal)
     offset = torch.randint(boost, (len(hard), 1), generator=generator, device=hard.device)
     lines = offset + boost * torch.arange(L, device=hard.device)  # (H, L)
-    T1 = sub.mask.shape[1]
+    T1 = sub.mask.shape[1]  # the lost trials' longest: their draws past it are zero already
     obs, ess, particles = pf.obs.clone(), pf.ess.clone(), pf.particles.clone()
-    obs[hard] = 0.0
     obs[hard, :, :T1] = torch.gather(again.obs, 1, lines[:, :, None, None].expand(-1, -1, T1, 2))
     ess[hard] = float(boost * L)
     ess[hard, :T1] = again.ess

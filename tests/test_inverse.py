@@ -368,8 +368,7 @@ def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
     theta, sigma = params.theta().detach(), params.sigma().detach()
     for idx in (range(0, 5), range(5, 10), range(10, 12)):
         sub = trials.subset(list(idx)).trimmed()
-        first, second = (boosted_particle_filter(MODEL, sub, theta, sigma, 16, gen, options.proposal, options.boost,
-                                                 options.boost_below) for _ in range(2))
+        first, second = (inverse._filter(MODEL, sub, theta, sigma, 16, gen, options) for _ in range(2))
         assert torch.equal(per_trial[list(idx)], first.log_marginal)
         assert torch.allclose(s2[list(idx)], _scores(MODEL, sub, params, second.obs))
 
