@@ -81,11 +81,15 @@ def _pearson(x: torch.Tensor, y: torch.Tensor) -> float | None:
 
 
 def run_condition(fitter, simulator, spec, agents: int, trials: int, options: FitOptions, seed: int,
-                  action_noise: float) -> dict:
+                  action_noise: float, only: range | None = None) -> dict:
+    """only: fit just these agents (numbered from 1) of the K; the others' θ are still drawn, so
+    agent k is the same agent in every slice of the run."""
     gen = torch.Generator().manual_seed(seed)
     walls, fits = [], []
     for k in range(agents):
         theta = spec.sample_theta((), gen)
+        if only is not None and k + 1 not in only:
+            continue
         data = agent_trials(simulator, theta, trials, seed * 1000 + k, action_noise)
         t0 = time.monotonic()
         res = fit(fitter, data, FitOptions(**{**options.__dict__, "seed": seed * 1000 + k}))
@@ -170,6 +174,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--action-noise", type=float, default=0.05)
     parser.add_argument("--optimizer", choices=("adam", "scoring"), default=None,
                         help="the fit's optimizer (default: the fit's own default, adam)")
+    parser.add_argument("--only", metavar="A-B", default=None,
+                        help="fit only agents A to B of the K (the same agents as in the whole run): run "
+                             "slices as separate processes to use more cores, then --summarise their stderr")
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--summarise", metavar="FILE", default=None,
@@ -190,6 +197,12 @@ def main(argv=None) -> dict:
     else:
         curve = [int(x) for x in args.curve.split(",")] if args.curve else ([] if quick else [50, 100, 200, 500, 1000])
     conditions = {c.strip() for c in args.conditions.split(",")} - {"none"}
+    only = None
+    if args.only:
+        first, _, last = args.only.partition("-")
+        if not (first.isdigit() and last.isdigit() and 1 <= int(first) <= int(last) <= agents):
+            parser.error(f"--only takes A-B with 1 ≤ A ≤ B ≤ {agents} (the number of agents)")
+        only = range(int(first), int(last) + 1)
     if not conditions <= {"self", "other"}:
         parser.error("--conditions takes self, other, self,other or none")
     options = FitOptions(particles=args.particles or (12 if quick else 32), max_iterations=4 if quick else 30,
@@ -202,14 +215,15 @@ def main(argv=None) -> dict:
                                                                  if k not in ("fixed", "start")}}
     t0 = time.monotonic()
     if "self" in conditions:
-        report["self"] = run_condition(ens, ens, spec, agents, trials, options, args.seed, args.action_noise)
+        report["self"] = run_condition(ens, ens, spec, agents, trials, options, args.seed, args.action_noise, only)
     other_path = Path(args.other_ensemble)
     if "other" not in conditions:
         pass
     elif (other_path / "manifest.json").exists():
         other = load_bundle(other_path)
         report["other_ensemble"] = {"path": str(other_path), "sha256": other.sha256[:12], "seed": other.manifest["seed"]}
-        report["other"] = run_condition(ens, other, spec, agents, trials, options, args.seed + 1, args.action_noise)
+        report["other"] = run_condition(ens, other, spec, agents, trials, options, args.seed + 1, args.action_noise,
+                                        only)
     else:
         report["other_ensemble"] = None
         report["other_missing"] = f"no bundle at {other_path}"

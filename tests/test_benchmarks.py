@@ -86,3 +86,32 @@ def test_recovery_summary_of_a_stopped_run(tmp_path, capsys):
     noise = report["per_parameter"]["obs_noise_v"]
     assert noise["median_abs_z"] == pytest.approx(-math.log(0.95) / 0.01)  # of 0, ln 1.1, -ln 0.95
     assert noise["median_relative_std_error"] == pytest.approx(0.01)
+
+
+def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
+    """--only A-B fits agents A..B of the K, each on the same θ and data as the whole run does."""
+    from types import SimpleNamespace
+
+    from benchmarks import recovery
+    from models.bundle import load_bundle
+    from models.inverse import FitOptions
+    ens = load_bundle("default")
+    centre = ens.spec.theta_dict(ens.spec.theta_centre())
+    fitted = []
+
+    def fake_fit(ensemble, data, options):
+        fitted.append((options.seed, data.actions.clone()))
+        return SimpleNamespace(theta=centre, sigma_a=0.05, intervals={}, std_errors={}, monte_carlo_errors={},
+                               iterations=1, converged=True, log_likelihood=0.0, sensory_check=None, trace=[],
+                               timing={}, score_at_estimate={}, refinement=None)
+
+    monkeypatch.setattr(recovery, "fit", fake_fit)
+    whole = recovery.run_condition(ens, ens, ens.spec, 3, 4, FitOptions(), 7, 0.05)
+    everyone = list(fitted)
+    fitted.clear()
+    part = recovery.run_condition(ens, ens, ens.spec, 3, 4, FitOptions(), 7, 0.05, only=range(2, 4))
+    assert [f["agent"] for f in part["fits"]] == [2, 3] and [f["truth"] for f in part["fits"]] == \
+        [f["truth"] for f in whole["fits"][1:]]
+    assert [s for s, _ in fitted] == [7001, 7002]
+    assert all(torch.equal(a, b) for (_, a), (_, b) in zip(fitted, everyone[1:]))
+    assert not torch.equal(everyone[0][1], everyone[1][1])
