@@ -47,7 +47,7 @@ class FitOptions:
     # Measured on 100 simulated trials: linearised with 20 particles reached a marginal likelihood
     # within 2 of the truth's in 118 s; the bootstrap with 50 was 24 below after 185 s.
     proposal: str = "linearised"
-    max_iterations: int = 40
+    max_iterations: int = 40  # each EM run's cap (with scoring: the basin search before it)
     # "adam" (default): the classical M-step, Adam on the sample average with the draws held fixed.
     # "scoring" (experimental, mcem only): EM until calm, then Fisher scoring on the marginal
     # likelihood with score and information from the E-step's posterior draws (see _scoring).
@@ -70,6 +70,9 @@ class FitOptions:
     latent: str = "noise"
     lr: float = 0.05
     max_step: float = 0.25  # scoring: largest step per iteration, as a fraction of each box width
+    # Scoring's own cap. (It had what EM left of max_iterations, at least average + 4: on four
+    # simulated agents (500 trials) EM spent all 30, scoring's 8 did not land, and no fit converged.)
+    scoring_iterations: int = 20
     # Particles of the scoring phase and of the final filter (None: 4 × particles, and × √(N/500)
     # past N = 500 trials, see REFERENCE_TRIALS). The draws' O(1/L) bias moves the root of the
     # estimated score, and unlike the noise it does not average out over trials: on 60 simulated
@@ -275,7 +278,7 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         run = _em(model, trials, params, options, gen, options.max_iterations, progress, should_cancel,
                   start_index=None)
         trace.extend(run.trace)
-        iterations = em_iterations = run.iterations
+        iterations = run.iterations
         if options.starts > 1 and options.sensory_check_iterations > 0:
             check, twin_trace, twin = _sensory_check(model, trials, subset, params, run, options, gen, progress,
                                                      should_cancel, iterations + 1)
@@ -287,12 +290,8 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
                           start_index=None, first_iteration=iterations + 1)
                 trace.extend(run.trace)
                 iterations += run.iterations
-                em_iterations = run.iterations
     if optimizer == "scoring":
-        # Its budget is what the (last) EM run left of max_iterations, and at least enough to land
-        # (two iterations within reach, then `average` more), however long EM took.
-        budget = max(options.average + 4, options.max_iterations - (em_iterations if run is not None else 0))
-        run = _scoring(model, trials, params, options, gen, budget,
+        run = _scoring(model, trials, params, options, gen, options.scoring_iterations,
                        progress, should_cancel, start_index=None, first_iteration=iterations + 1)
         trace.extend(run.trace)
         iterations += run.iterations
@@ -326,7 +325,7 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         refinement=refinement)
     if uncertain:
         # A refined θ̂ is one Newton landing: its Monte Carlo error replaces the optimizer's.
-        _laplace(model, params, scores, result, run.monte_carlo_cov if refinement is None else refine_cov)
+        _laplace(model, params, scores, result, run.monte_carlo_cov if refine_cov is None else refine_cov)
         result.score_at_estimate["particles"] = uncertainty_particles
         _warn_off_maximum(result)
         result.timing["uncertainty_s"] = time.monotonic() - t1
@@ -770,9 +769,12 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
     on the intervals' scores, until the score statistic is within 1 per parameter plus 2 sd of zero
     and no Newton step is over 2 standard errors, or refine_iterations steps are spent. It is a local
     method: far from the maximum the scores' information is inflated by the misfit and the steps are
-    short. A fit already at its maximum pays nothing. Returns (per-trial log-likelihoods and both
-    score sets at the final θ̂, as _uncertainty_scores; the refinement's record or None; its trace;
-    the Monte Carlo covariance of the last landing, H⁻¹CH⁻¹, or None)."""
+    short. A step that lands further from the maximum than it started (a larger statistic: where
+    the information understates the curvature, Newton overshoots; on a simulated agent one step went
+    63 → 91) is undone, and the steps after it are half as long. A fit already at its maximum pays
+    nothing. Returns (per-trial log-likelihoods and both score sets at the final θ̂, as
+    _uncertainty_scores; the refinement's record or None; its trace; the Monte Carlo covariance of
+    the last landing kept, H⁻¹CH⁻¹, or None)."""
     per_trial, scores = _uncertainty_scores(model, trials, params, particles, gen, options)
     names = _names(params)
     lo, hi = params.phi_box()
@@ -780,6 +782,8 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
     unsaturated = _unsaturated(trials)
     trace: list[dict] = []
     record, landing_cov = None, None
+    kept = None  # (φ, per-trial log-likelihoods, scores, score at it, landing covariance) of the last point kept
+    length = 1.0  # of the next step, as a fraction of scoring's
     for step_index in range(options.refine_iterations + 1):
         try:  # the score at θ̂ as the intervals will report it (_laplace)
             at = _score_at_estimate(*scores, torch.linalg.inv(_centred_information(*scores)[0]), names)
@@ -790,7 +794,7 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
                 break
             record = {"from": model.spec.theta_dict(params.theta().detach()), "particles": particles,
                       "score_statistic": [at["score_statistic"]], "log_likelihood": [float(per_trial.sum())],
-                      "steps": 0, "reached": False}
+                      "steps": 0, "undone": 0, "reached": False}
         else:
             record["score_statistic"].append(at["score_statistic"])
             record["log_likelihood"].append(float(per_trial.sum()))
@@ -798,6 +802,12 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
                     and max(abs(x) for x in at["newton_step_over_se"].values()) < 2):
                 record["reached"] = True
                 break
+            if at["score_statistic"] > kept[3]["score_statistic"]:  # further off: back, and shorter steps
+                phi, per_trial, scores, at, landing_cov = kept
+                params.set_phi(phi)
+                record["undone"] += 1
+                trace[-1]["undone"] = True
+                length /= 2
         if step_index == options.refine_iterations:
             break
         if should_cancel is not None and should_cancel():
@@ -808,7 +818,9 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
         info = _denoised_information(*scores)
         info_inv = torch.linalg.inv(info)
         g, _, spread, _, _ = _score_statistic(*scores, info_inv)
-        params.set_phi(_scoring_step(params.phi(), g, info, cap, (lo, hi), unsaturated))
+        phi = params.phi()
+        kept = (phi, per_trial, scores, at, landing_cov)
+        params.set_phi(phi + length * (_scoring_step(phi, g, info, cap, (lo, hi), unsaturated) - phi))
         landing_cov = spread @ info_inv
         per_trial, scores = _uncertainty_scores(model, trials, params, particles, gen, options)
         record["steps"] += 1

@@ -355,6 +355,40 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
     assert record is None and trace == [] and landing_cov is None and torch.allclose(params.phi(), target)
 
 
+def test_refinement_undoes_a_step_that_lands_further_off_and_shortens_the_next(monkeypatch):
+    """_refine where the scores' information is a third of the curvature (per-trial scores
+    u_n − 3A(φ − φ*)/N with A = Σ u_n u_nᵀ): a full Newton step from 2 standard errors off lands 4
+    on the other side. It is undone, and the half-length steps after it close in on φ*."""
+    import models.inverse as inverse
+    n = 200
+    trials = simulate({}, 20, seed=21)
+    centre = SPEC.theta_dict(SPEC.theta_centre())
+    params = _Parameters(SPEC, {k: v for k, v in centre.items() if k not in ("gain_v", "obs_noise_w")},
+                         SPEC.theta_centre(), 0.05, torch.float32)
+    target = params.phi()
+    gen = torch.Generator().manual_seed(0)
+    u = torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    u = u - u.mean(0)
+    info = u.T @ u
+    se = info.inverse().diagonal().sqrt()
+
+    def scores(model, trials, params, particles, gen_, options):
+        s = u - 3 * (info @ (params.phi() - target)) / n
+        return torch.zeros(n), tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
+                                     for _ in range(2))
+
+    monkeypatch.setattr(inverse, "_uncertainty_scores", scores)
+    params.set_phi(target + torch.tensor([2.0, 0.0, 0.0], dtype=torch.float64) * se)  # steps inside the cap
+    _, _, record, trace, _ = inverse._refine(MODEL, trials, params, FitOptions(refine_iterations=6), None, 256,
+                                             None, None, 1)
+    assert record["undone"] == 1 and trace[0]["undone"] and not any(e.get("undone") for e in trace[1:])
+    assert record["score_statistic"][1] > record["score_statistic"][0]  # the overshoot
+    assert record["reached"] and ((params.phi() - target).abs() < 2 * se).all()
+    # The steps kept bring the statistic down every time, so θ̂ is where it is least.
+    kept = [x for x, e in zip(record["score_statistic"][1:], trace) if not e.get("undone")]
+    assert kept == sorted(kept, reverse=True) and kept[-1] == min(record["score_statistic"])
+
+
 def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
     import models.inverse as inverse
     trials = simulate({}, 12, seed=21)
