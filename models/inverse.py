@@ -469,7 +469,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         info_inv = torch.linalg.inv(info)
         g, _, spread, statistic, statistic_sd = _score_statistic(s1, s2, info_inv)
         new = _scoring_step(phi, g, info, cap, (lo, hi), unsaturated)
-        entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "log_likelihood": ll,
+        entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "step": it, "log_likelihood": ll,
                  "theta": model.spec.theta_dict(theta), "sigma_a": float(sigma), "start": start_index,
                  "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs), "score_statistic": statistic,
                  "score_statistic_sd": statistic_sd, "particles": particles, "seconds": time.monotonic() - t_it}

@@ -267,6 +267,8 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     res = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=32, optimizer="scoring"))
     phases = [e["phase"] for e in res.trace]
     assert phases[0] == "em" and phases[-1] == "scoring"
+    steps = [e["step"] for e in res.trace if e["phase"] == "scoring"]  # what the progress line counts
+    assert steps == list(range(1, len(steps) + 1)) and len(steps) <= FitOptions().scoring_iterations
     assert [e["iteration"] for e in res.trace] == list(range(1, len(res.trace) + 1))
     assert abs(res.theta["gain_v"] - 1.5) / 1.5 < 0.05
     for name in true:

@@ -372,6 +372,9 @@ function progressText(fit) {
   if (p.stage === "em" && p.phase === "refine") {
     return `refining the estimate: step ${p.step} of at most ${p.refine_iterations}`;
   }
+  if (p.stage === "em" && p.phase === "scoring") {
+    return `scoring to the maximum: step ${p.step} of at most ${p.scoring_iterations}`;
+  }
   if (p.stage === "em") {
     const phase = p.phase && p.phase !== "em" ? ` (${p.phase})` : "";
     return `EM iteration ${p.iteration} of ${p.max_iterations}${phase}`;
@@ -505,7 +508,8 @@ function renderProgress(fit, section, info) {
     h("div", { class: "progress-line" },
       h("label", { for: "em-progress" }, "EM iteration ",
         h("strong", { id: "fit-iteration" }, String(iteration)),
-        p.phase === "refine" ? ` (refinement step ${p.step} of at most ${p.refine_iterations})` : ` of ${max}`,
+        p.phase === "refine" ? ` (refinement step ${p.step} of at most ${p.refine_iterations})`
+          : p.phase === "scoring" ? ` (scoring step ${p.step} of at most ${p.scoring_iterations})` : ` of ${max}`,
         p.starts > 1 ? ` (start ${p.start + 1} of ${p.starts})` : ""),
       h("progress", { id: "em-progress", max: String(max || 1), value: String(Math.min(iteration, max || 1)) })),
     h("dl", { class: "meta compact" },
