@@ -667,19 +667,21 @@ UNCERTAINTY_ROWS = 500 * 512  # trials × particles per filter of the uncertaint
 
 
 def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: int, gen,
-                        options: FitOptions) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+                        options: FitOptions) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor], float]:
     """Per-trial log-likelihoods (N,) from the first of two independent filters of `particles` at the
-    current parameters, and both filters' per-trial scores (N, F+1) (see _laplace), run over
-    chunks of trials so that memory stays bounded whatever the number of trials."""
+    current parameters, both filters' per-trial scores (N, F+1) (see _laplace), and the Monte Carlo
+    variance of the log-likelihoods' sum, run over chunks of trials so that memory stays bounded
+    whatever the number of trials."""
     theta, sigma = params.theta().detach(), params.sigma().detach()
-    per_trial, s1, s2 = [], [], []
+    per_trial, s1, s2, variance = [], [], [], 0.0
     for idx in torch.split(torch.arange(trials.n), max(1, UNCERTAINTY_ROWS // particles)):
         sub = trials.subset(idx).trimmed()
         first, second = (_filter(model, sub, theta, sigma, particles, gen, options) for _ in range(2))
         per_trial.append(first.log_marginal)
+        variance += _log_marginal_variance(first, sub)
         s1.append(_scores(model, sub, params, first.obs))
         s2.append(_scores(model, sub, params, second.obs))
-    return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2))
+    return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2)), variance
 
 
 def _laplace(model, params: _Parameters, scores: tuple[torch.Tensor, torch.Tensor],
@@ -769,20 +771,21 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
     on the intervals' scores, until the score statistic is within 1 per parameter plus 2 sd of zero
     and no Newton step is over 2 standard errors, or refine_iterations steps are spent. It is a local
     method: far from the maximum the scores' information is inflated by the misfit and the steps are
-    short. A step that lands further from the maximum than it started (a larger statistic: where
-    the information understates the curvature, Newton overshoots; on a simulated agent one step went
-    63 → 91) is undone, and the steps after it are half as long. A fit already at its maximum pays
-    nothing. Returns (per-trial log-likelihoods and both score sets at the final θ̂, as
+    short. A step whose log-likelihood is lower than where it started by more than twice the Monte
+    Carlo standard error of the difference (Newton overshoots where the information understates the
+    curvature) is undone, and the steps after it are half as long. (Not by the score statistic: on a
+    simulated agent a step raised it 35 → 63 while the log-likelihood rose by 36.) A fit already at
+    its maximum pays nothing. Returns (per-trial log-likelihoods and both score sets at the final θ̂, as
     _uncertainty_scores; the refinement's record or None; its trace; the Monte Carlo covariance of
     the last landing kept, H⁻¹CH⁻¹, or None)."""
-    per_trial, scores = _uncertainty_scores(model, trials, params, particles, gen, options)
+    per_trial, scores, variance = _uncertainty_scores(model, trials, params, particles, gen, options)
     names = _names(params)
     lo, hi = params.phi_box()
     cap = options.max_step * (hi - lo)
     unsaturated = _unsaturated(trials)
     trace: list[dict] = []
     record, landing_cov = None, None
-    kept = None  # (φ, per-trial log-likelihoods, scores, score at it, landing covariance) of the last point kept
+    kept = None  # (φ, per-trial log-likelihoods, scores, their variance, score, landing covariance) of the last point kept
     length = 1.0  # of the next step, as a fraction of scoring's
     for step_index in range(options.refine_iterations + 1):
         try:  # the score at θ̂ as the intervals will report it (_laplace)
@@ -802,8 +805,8 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
                     and max(abs(x) for x in at["newton_step_over_se"].values()) < 2):
                 record["reached"] = True
                 break
-            if at["score_statistic"] > kept[3]["score_statistic"]:  # further off: back, and shorter steps
-                phi, per_trial, scores, at, landing_cov = kept
+            if float(per_trial.sum()) < float(kept[1].sum()) - 2 * math.sqrt(variance + kept[3]):  # downhill
+                phi, per_trial, scores, variance, at, landing_cov = kept
                 params.set_phi(phi)
                 record["undone"] += 1
                 trace[-1]["undone"] = True
@@ -819,10 +822,10 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
         info_inv = torch.linalg.inv(info)
         g, _, spread, _, _ = _score_statistic(*scores, info_inv)
         phi = params.phi()
-        kept = (phi, per_trial, scores, at, landing_cov)
+        kept = (phi, per_trial, scores, variance, at, landing_cov)
         params.set_phi(phi + length * (_scoring_step(phi, g, info, cap, (lo, hi), unsaturated) - phi))
         landing_cov = spread @ info_inv
-        per_trial, scores = _uncertainty_scores(model, trials, params, particles, gen, options)
+        per_trial, scores, variance = _uncertainty_scores(model, trials, params, particles, gen, options)
         record["steps"] += 1
         entry = {"iteration": first_iteration + len(trace), "phase": "refine", "step": record["steps"],
                  "log_likelihood": float(per_trial.sum()), "theta": model.spec.theta_dict(params.theta().detach()),

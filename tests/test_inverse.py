@@ -335,7 +335,7 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
     def scores(model, trials, params, particles, gen_, options):
         s = u - (info @ (params.phi() - target)) / n
         return torch.zeros(n), tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
-                                     for _ in range(2))
+                                     for _ in range(2)), 1.0
 
     monkeypatch.setattr(inverse, "_uncertainty_scores", scores)
     params.set_phi(target + torch.tensor([8.0, 0.0, 0.0], dtype=torch.float64) * se)
@@ -359,8 +359,9 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
 
 def test_refinement_undoes_a_step_that_lands_further_off_and_shortens_the_next(monkeypatch):
     """_refine where the scores' information is a third of the curvature (per-trial scores
-    u_n − 3A(φ − φ*)/N with A = Σ u_n u_nᵀ): a full Newton step from 2 standard errors off lands 4
-    on the other side. It is undone, and the half-length steps after it close in on φ*."""
+    u_n − 3A(φ − φ*)/N with A = Σ u_n u_nᵀ, the log-likelihood −3/2 (φ − φ*)ᵀA(φ − φ*)): a full
+    Newton step from 2 standard errors off lands 4 on the other side, 18 lower. It is undone, and
+    the half-length steps after it close in on φ*."""
     import models.inverse as inverse
     n = 200
     trials = simulate({}, 20, seed=21)
@@ -375,20 +376,22 @@ def test_refinement_undoes_a_step_that_lands_further_off_and_shortens_the_next(m
     se = info.inverse().diagonal().sqrt()
 
     def scores(model, trials, params, particles, gen_, options):
-        s = u - 3 * (info @ (params.phi() - target)) / n
-        return torch.zeros(n), tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
-                                     for _ in range(2))
+        d = params.phi() - target
+        s = u - 3 * (info @ d) / n
+        log_likelihood = -1.5 * d @ info @ d
+        return log_likelihood.expand(n) / n, tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
+                                                   for _ in range(2)), 1.0
 
     monkeypatch.setattr(inverse, "_uncertainty_scores", scores)
     params.set_phi(target + torch.tensor([2.0, 0.0, 0.0], dtype=torch.float64) * se)  # steps inside the cap
     _, _, record, trace, _ = inverse._refine(MODEL, trials, params, FitOptions(refine_iterations=6), None, 256,
                                              None, None, 1)
     assert record["undone"] == 1 and trace[0]["undone"] and not any(e.get("undone") for e in trace[1:])
-    assert record["score_statistic"][1] > record["score_statistic"][0]  # the overshoot
+    assert record["log_likelihood"][1] < record["log_likelihood"][0] - 2  # the overshoot
     assert record["reached"] and ((params.phi() - target).abs() < 2 * se).all()
-    # The steps kept bring the statistic down every time, so θ̂ is where it is least.
-    kept = [x for x, e in zip(record["score_statistic"][1:], trace) if not e.get("undone")]
-    assert kept == sorted(kept, reverse=True) and kept[-1] == min(record["score_statistic"])
+    # The steps kept raise the log-likelihood every time, so θ̂ is where it is highest.
+    kept = [x for x, e in zip(record["log_likelihood"][1:], trace) if not e.get("undone")]
+    assert kept == sorted(kept) and kept[-1] == max(record["log_likelihood"])
 
 
 def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
@@ -397,16 +400,19 @@ def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
     params = _Parameters(SPEC, {}, SPEC.theta_centre(), 0.05, trials.states.dtype)
     monkeypatch.setattr(inverse, "UNCERTAINTY_ROWS", 16 * 5)  # chunks of 5, 5 and 2 trials
     options = FitOptions()
-    per_trial, (s1, s2) = inverse._uncertainty_scores(MODEL, trials, params, 16, torch.Generator().manual_seed(3),
-                                                      options)
+    per_trial, (s1, s2), variance = inverse._uncertainty_scores(MODEL, trials, params, 16,
+                                                                torch.Generator().manual_seed(3), options)
     assert per_trial.shape == (12,) and s1.shape == s2.shape == (12, SPEC.theta_dim + 1)
     gen = torch.Generator().manual_seed(3)
     theta, sigma = params.theta().detach(), params.sigma().detach()
+    chunk_variances = []
     for idx in (range(0, 5), range(5, 10), range(10, 12)):
         sub = trials.subset(list(idx)).trimmed()
         first, second = (inverse._filter(MODEL, sub, theta, sigma, 16, gen, options) for _ in range(2))
         assert torch.equal(per_trial[list(idx)], first.log_marginal)
         assert torch.allclose(s2[list(idx)], _scores(MODEL, sub, params, second.obs))
+        chunk_variances.append(inverse._log_marginal_variance(first, sub))
+    assert variance == pytest.approx(sum(chunk_variances)) and variance > 0
 
 
 def test_em_holding_the_noise_fixed_escapes_the_trusted_model_mode():
