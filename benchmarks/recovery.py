@@ -205,7 +205,10 @@ def main(argv=None) -> dict:
         only = range(int(first), int(last) + 1)
     if not conditions <= {"self", "other"}:
         parser.error("--conditions takes self, other, self,other or none")
-    options = FitOptions(particles=args.particles or (12 if quick else 32), max_iterations=4 if quick else 30,
+    # With scoring, EM only has to find the basin: 15 iterations (then scoring's own 20). On four
+    # simulated agents EM's 30 were all spent, still crawling, before scoring ever started.
+    em_iterations = 4 if quick else 15 if args.optimizer == "scoring" else 30
+    options = FitOptions(particles=args.particles or (12 if quick else 32), max_iterations=em_iterations,
                          m_steps=5 if quick else 10, lr=0.08 if quick else 0.05, starts=1 if quick else 3,
                          start_iterations=2, optimizer=args.optimizer)
     ens = load_bundle("default")

@@ -280,16 +280,12 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         trace.extend(run.trace)
         iterations = run.iterations
         if options.starts > 1 and options.sensory_check_iterations > 0:
-            check, twin_trace, twin = _sensory_check(model, trials, subset, params, run, options, gen, progress,
-                                                     should_cancel, iterations + 1)
+            check, twin_trace, twin, twin_run = _sensory_check(model, trials, subset, params, options, gen,
+                                                               progress, should_cancel, iterations + 1)
             trace.extend(twin_trace)
             iterations += len(twin_trace)
-            if twin is not None:  # another hypothesis explains the behaviour better: EM from there
-                params = twin
-                run = _em(model, trials, params, options, gen, options.max_iterations, progress, should_cancel,
-                          start_index=None, first_iteration=iterations + 1)
-                trace.extend(run.trace)
-                iterations += run.iterations
+            if twin is not None:  # another hypothesis explains the behaviour better (after its own EM run)
+                params, run = twin, twin_run
     if optimizer == "scoring":
         run = _scoring(model, trials, params, options, gen, options.scoring_iterations,
                        progress, should_cancel, start_index=None, first_iteration=iterations + 1)
@@ -366,8 +362,8 @@ def _sensory_twins(spec, params: _Parameters, options: FitOptions) -> list[_Para
     return twins
 
 
-def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, run: _Run, options: FitOptions,
-                   gen, progress, should_cancel, first_iteration: int):
+def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, options: FitOptions, gen,
+                   progress, should_cancel, first_iteration: int):
     """Try the other hypotheses about the agent's trust in its observations; keep the best.
 
     Behaviour can often be explained two ways: the agent trusts its observations (low observation
@@ -377,14 +373,22 @@ def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, r
     from 3 starts ended at obs_noise_v 0.07, gain_v 1.80, ln p̂ 1680 below the truth's (its 90 %
     interval 104 standard errors off). The two components need not agree, so each other
     combination of halves is tried (_sensory_twins): a short EM run on the multi-start subset from
-    there, then one particle filter on all the trials at its end. The best replaces the estimate
-    when its marginal log-likelihood is higher by more than twice the Monte Carlo standard error of
-    the difference. Returns (the outcome, or None where both observation noises are fixed; the
-    short runs' trace; the parameters to continue from when they replace the estimate, else None)."""
+    there, then one particle filter on all the trials at its end. The best of them goes on by EM on
+    all the trials (up to max_iterations), and replaces the estimate when its marginal
+    log-likelihood on the scoring particles (boosted, see _filter) is higher by more than twice the
+    Monte Carlo standard error of the difference.
+
+    Why not compare the short runs themselves: on a simulated agent (500 trials, gain_w 1.08,
+    proc_noise_w 0.72, obs_noise_w 0.10) EM ended at 1.54, 0.21, 0.28, 170 below the truth's
+    log-likelihood on 128 particles. The short run from the low-noise half was the best hypothesis
+    but still 740 below the estimate (at 128 particles; 1170 at EM's 32, whose bias differs between
+    the two regimes by hundreds), and it took EM on all the trials to end 120 above it, next to the
+    truth. Returns (the outcome, or None where both observation noises are fixed; the runs' trace;
+    the parameters and EM run to continue from when they replace the estimate, else None, None)."""
     spec = model.spec
     twins = _sensory_twins(spec, params, options)
     if not twins:
-        return None, [], None
+        return None, [], None, None
     trace, tried = [], []
     for j, twin in enumerate(twins):
         start = spec.theta_dict(twin.theta().detach())
@@ -396,13 +400,24 @@ def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, r
         pf = particle_filter(model, trials, twin.theta().detach(), twin.sigma().detach(), options.particles, gen,
                              options.proposal)
         tried.append({"start": start, "end": spec.theta_dict(twin.theta().detach()),
-                      "log_likelihood": float(pf.log_marginal.sum()),
-                      "difference_se": math.sqrt(_log_marginal_variance(pf, trials) + run.log_likelihood_variance)})
+                      "log_likelihood": float(pf.log_marginal.sum())})
     best = max(range(len(twins)), key=lambda j: tried[j]["log_likelihood"])
-    switched = tried[best]["log_likelihood"] > run.log_likelihood + 2.0 * tried[best]["difference_se"]
-    outcome = {"hypotheses": tried, "estimate_log_likelihood": run.log_likelihood, "switched": switched,
-               "best": best}
-    return outcome, trace, twins[best] if switched else None
+    run = _em(model, trials, twins[best], options, gen, options.max_iterations, progress, should_cancel,
+              start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check")
+    for e in run.trace:
+        e["hypothesis"], e["all_trials"] = best, True
+    trace.extend(run.trace)
+    particles = _scoring_particles(options, trials.n)
+    ours, theirs = (_filter(model, trials, p.theta().detach(), p.sigma().detach(), particles, gen, options)
+                    for p in (params, twins[best]))
+    difference_se = math.sqrt(_log_marginal_variance(ours, trials) + _log_marginal_variance(theirs, trials))
+    continued = {"hypothesis": best, "iterations": run.iterations, "converged": run.converged,
+                 "end": spec.theta_dict(twins[best].theta().detach()), "particles": particles,
+                 "log_likelihood": float(theirs.log_marginal.sum()),
+                 "estimate_log_likelihood": float(ours.log_marginal.sum()), "difference_se": difference_se}
+    switched = continued["log_likelihood"] > continued["estimate_log_likelihood"] + 2.0 * difference_se
+    outcome = {"hypotheses": tried, "best": best, "continued": continued, "switched": switched}
+    return (outcome, trace, twins[best], run) if switched else (outcome, trace, None, None)
 
 
 def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress,

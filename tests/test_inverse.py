@@ -11,8 +11,8 @@ from models import belief as B
 from models.bundle import load_bundle
 from models.env import rollout, sample_starts
 from models.features import belief_features
-from models.inverse import (FitCancelled, FitOptions, _log_marginal_variance, _Parameters, _Run, _scores,
-                            _sensory_check, _sensory_twins, fit, parametric_bootstrap)
+from models.inverse import (FitCancelled, FitOptions, _Parameters, _scores, _sensory_check, _sensory_twins, fit,
+                            parametric_bootstrap)
 from models.likelihood import (PolicyModel, action_log_prob, boosted_particle_filter, complete_log_likelihood,
                                particle_filter, standardised_noise, systematic_resample)
 from models.trials import Trials, from_rollout
@@ -458,7 +458,7 @@ def test_sensory_twins_cover_every_other_regime_of_the_free_observation_noises()
 
 def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_actions_better():
     """An agent that ignores its observations (high observation noise). From an estimate that has
-    it trusting them, the check's short run from the other half wins; from the truth, it does not.
+    it trusting them, the check's run from the other half wins; from the truth, it does not.
     (obs_noise_w is fixed: one other hypothesis each, to keep the test short.)"""
     true = {"gain_v": 1.9, "obs_noise_v": 0.8, "obs_noise_w": 0.5}
     trials = simulate(true, 40, seed=31)
@@ -467,16 +467,20 @@ def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_action
     for name, start in (("trusting", {**true, "gain_v": 1.6, "obs_noise_v": 0.067}), ("truth", true)):
         params = _Parameters(SPEC, options.fixed, SPEC.theta_vector(start), 0.05, torch.float32)
         gen = torch.Generator().manual_seed(4)
-        pf = particle_filter(MODEL, trials, params.theta().detach(), params.sigma().detach(), 16, gen)
-        run = _Run(float(pf.log_marginal.sum()), 1, False, [], None, _log_marginal_variance(pf, trials))
-        outcome, trace, twin = _sensory_check(MODEL, trials, trials, params, run, options, gen, None, None, 5)
+        outcome, trace, twin, run = _sensory_check(MODEL, trials, trials, params, options, gen, None, None, 5)
         assert [e["iteration"] for e in trace] == list(range(5, 5 + len(trace)))
         assert {e["phase"] for e in trace} == {"sensory check"} and len(outcome["hypotheses"]) == 1
-        assert outcome["switched"] == (twin is not None)
-        outcomes[name] = (outcome, twin)
-    outcome, twin = outcomes["trusting"]
-    assert outcome["switched"] and outcome["hypotheses"][0]["log_likelihood"] > outcome["estimate_log_likelihood"]
-    assert twin.theta()[SPEC.index("obs_noise_v")] > 0.3
+        # the short run, then the best hypothesis's EM run on all the trials
+        continued = outcome["continued"]
+        assert [bool(e.get("all_trials")) for e in trace] == [False] * 3 + [True] * continued["iterations"]
+        assert continued["particles"] == 4 * options.particles and continued["hypothesis"] == 0
+        assert outcome["switched"] == (twin is not None) == (run is not None)
+        outcomes[name] = (outcome, twin, run)
+    outcome, twin, run = outcomes["trusting"]
+    continued = outcome["continued"]
+    assert outcome["switched"] and continued["log_likelihood"] > continued["estimate_log_likelihood"]
+    assert twin.theta()[SPEC.index("obs_noise_v")] > 0.3 and continued["end"] == SPEC.theta_dict(twin.theta().detach())
+    assert run.iterations == continued["iterations"]
     assert not outcomes["truth"][0]["switched"], outcomes["truth"][0]
 
 
