@@ -315,10 +315,12 @@ def test_scoring_and_interval_particles_grow_like_the_root_of_the_trials_past_50
     assert inverse._scoring_particles(set_counts, 2000) == 64 and inverse._uncertainty_particles(set_counts, 2000) == 300
 
 
-def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypatch):
-    """_refine on the scores of a known quadratic log-likelihood (per-trial scores u_n − A(φ − φ*)/N
-    with A = Σ u_n u_nᵀ, two draw sets with independent noise): from 8 standard errors off along
-    gain_v it steps to within 2 of φ* and says so; from φ* it takes no step."""
+def _quadratic_scores(monkeypatch, curvature: float = 1.0):
+    """_uncertainty_scores replaced by those of a known quadratic log-likelihood of gain_v,
+    obs_noise_w and ln σ_a: per-trial scores u_n − c A(φ − φ*)/N with A = Σ u_n u_nᵀ (c the
+    curvature's ratio to the scores' information), two draw sets with independent noise, and the
+    log-likelihood −c/2 (φ − φ*)ᵀA(φ − φ*). Returns (trials, parameters at φ*, φ*, the standard
+    errors A⁻¹ gives, N)."""
     import models.inverse as inverse
     n = 200
     trials = simulate({}, 20, seed=21)  # only its actions are read (σ_a's EM update)
@@ -330,14 +332,24 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
     u = torch.randn(n, 3, generator=gen, dtype=torch.float64)
     u = u - u.mean(0)
     info = u.T @ u
-    se = info.inverse().diagonal().sqrt()
 
     def scores(model, trials, params, particles, gen_, options):
-        s = u - (info @ (params.phi() - target)) / n
-        return torch.zeros(n), tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
-                                     for _ in range(2)), 1.0
+        d = params.phi() - target
+        s = u - curvature * (info @ d) / n
+        log_likelihood = -0.5 * curvature * d @ info @ d
+        return log_likelihood.expand(n) / n, tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
+                                                   for _ in range(2)), 1.0
 
     monkeypatch.setattr(inverse, "_uncertainty_scores", scores)
+    return trials, params, target, info.inverse().diagonal().sqrt(), n
+
+
+def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypatch):
+    """_refine on the scores of a known quadratic log-likelihood (_quadratic_scores): from 8
+    standard errors off along gain_v it steps to within 2 of φ* and says so; from φ* it takes no
+    step."""
+    import models.inverse as inverse
+    trials, params, target, se, n = _quadratic_scores(monkeypatch)
     params.set_phi(target + torch.tensor([8.0, 0.0, 0.0], dtype=torch.float64) * se)
     start = SPEC.theta_dict(params.theta().detach())
     seen = []
@@ -358,31 +370,11 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
 
 
 def test_refinement_undoes_a_step_that_lands_further_off_and_shortens_the_next(monkeypatch):
-    """_refine where the scores' information is a third of the curvature (per-trial scores
-    u_n − 3A(φ − φ*)/N with A = Σ u_n u_nᵀ, the log-likelihood −3/2 (φ − φ*)ᵀA(φ − φ*)): a full
-    Newton step from 2 standard errors off lands 4 on the other side, 18 lower. It is undone, and
-    the half-length steps after it close in on φ*."""
+    """_refine where the scores' information is a third of the curvature (_quadratic_scores with
+    c = 3): a full Newton step from 2 standard errors off lands 4 on the other side, 18 lower. It
+    is undone, and the half-length steps after it close in on φ*."""
     import models.inverse as inverse
-    n = 200
-    trials = simulate({}, 20, seed=21)
-    centre = SPEC.theta_dict(SPEC.theta_centre())
-    params = _Parameters(SPEC, {k: v for k, v in centre.items() if k not in ("gain_v", "obs_noise_w")},
-                         SPEC.theta_centre(), 0.05, torch.float32)
-    target = params.phi()
-    gen = torch.Generator().manual_seed(0)
-    u = torch.randn(n, 3, generator=gen, dtype=torch.float64)
-    u = u - u.mean(0)
-    info = u.T @ u
-    se = info.inverse().diagonal().sqrt()
-
-    def scores(model, trials, params, particles, gen_, options):
-        d = params.phi() - target
-        s = u - 3 * (info @ d) / n
-        log_likelihood = -1.5 * d @ info @ d
-        return log_likelihood.expand(n) / n, tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
-                                                   for _ in range(2)), 1.0
-
-    monkeypatch.setattr(inverse, "_uncertainty_scores", scores)
+    trials, params, target, se, _ = _quadratic_scores(monkeypatch, curvature=3.0)
     params.set_phi(target + torch.tensor([2.0, 0.0, 0.0], dtype=torch.float64) * se)  # steps inside the cap
     _, _, record, trace, _ = inverse._refine(MODEL, trials, params, FitOptions(refine_iterations=6), None, 256,
                                              None, None, 1)
