@@ -335,7 +335,6 @@ class _Run(NamedTuple):
     converged: bool
     trace: list[dict]
     monte_carlo_cov: torch.Tensor | None  # (F+1, F+1) of the returned estimate, where known
-    log_likelihood_variance: float = 0.0  # the Monte Carlo variance of log_likelihood
 
 
 OBS_NOISE = ("obs_noise_v", "obs_noise_w")
@@ -632,7 +631,7 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
             converged = True
             break
         last = (ll, noise)
-    return _Run(ll, it, converged, trace, None, noise)
+    return _Run(ll, it, converged, trace, None)
 
 
 def _filter(model, trials: Trials, theta: torch.Tensor, sigma: torch.Tensor, particles: int, gen,
@@ -800,7 +799,7 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
     unsaturated = _unsaturated(trials)
     trace: list[dict] = []
     record, landing_cov = None, None
-    kept = None  # (φ, per-trial log-likelihoods, scores, their variance, score, landing covariance) of the last point kept
+    kept = None  # the last point kept: (φ, per-trial log-likelihoods, scores, their variance, score, landing cov)
     length = 1.0  # of the next step, as a fraction of scoring's
     for step_index in range(options.refine_iterations + 1):
         try:  # the score at θ̂ as the intervals will report it (_laplace)
