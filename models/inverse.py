@@ -280,12 +280,12 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         trace.extend(run.trace)
         iterations = run.iterations
         if options.starts > 1 and options.sensory_check_iterations > 0:
-            check, twin_trace, twin, twin_run = _sensory_check(model, trials, subset, params, options, gen,
-                                                               progress, should_cancel, iterations + 1)
-            trace.extend(twin_trace)
-            iterations += len(twin_trace)
-            if twin is not None:  # another hypothesis explains the behaviour better (after its own EM run)
-                params, run = twin, twin_run
+            check, check_trace, chosen, chosen_run = _sensory_check(model, trials, subset, params, run, options,
+                                                                    gen, progress, should_cancel, iterations + 1)
+            trace.extend(check_trace)
+            iterations += len(check_trace)
+            if chosen is not None:  # another hypothesis (or the estimate after more EM) to go on from
+                params, run = chosen, chosen_run
     if optimizer == "scoring":
         run = _scoring(model, trials, params, options, gen, options.scoring_iterations,
                        progress, should_cancel, start_index=None, first_iteration=iterations + 1)
@@ -361,8 +361,8 @@ def _sensory_twins(spec, params: _Parameters, options: FitOptions) -> list[_Para
     return twins
 
 
-def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, options: FitOptions, gen,
-                   progress, should_cancel, first_iteration: int):
+def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, estimate_run: _Run,
+                   options: FitOptions, gen, progress, should_cancel, first_iteration: int):
     """Try the other hypotheses about the agent's trust in its observations; keep the best.
 
     Behaviour can often be explained two ways: the agent trusts its observations (low observation
@@ -375,7 +375,10 @@ def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, o
     there, then one particle filter on all the trials at its end. The best of them goes on by EM on
     all the trials (up to max_iterations), and replaces the estimate when its marginal
     log-likelihood on the scoring particles (boosted, see _filter) is higher by more than twice the
-    Monte Carlo standard error of the difference.
+    Monte Carlo standard error of the difference. Where the estimate's own EM run (estimate_run)
+    had not converged, it first goes on by as many iterations, and the two are compared again: on
+    another simulated agent a hypothesis won only by its extra iterations (135 above an estimate
+    EM's 15 had left short), and the fit that followed it held 2 of 9 intervals, 9 of 9 without.
 
     Why not compare the short runs themselves: on a simulated agent (500 trials, gain_w 1.08,
     proc_noise_w 0.72, obs_noise_w 0.10) EM ended at 1.54, 0.21, 0.28, 170 below the truth's
@@ -383,7 +386,8 @@ def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, o
     but still 740 below the estimate (at 128 particles; 1170 at EM's 32, whose bias differs between
     the two regimes by hundreds), and it took EM on all the trials to end 120 above it, next to the
     truth. Returns (the outcome, or None where both observation noises are fixed; the runs' trace;
-    the parameters and EM run to continue from when they replace the estimate, else None, None)."""
+    the parameters and EM run to continue from, the hypothesis's or the continued estimate's, or
+    None, None where the estimate stands as it was)."""
     spec = model.spec
     twins = _sensory_twins(spec, params, options)
     if not twins:
@@ -415,8 +419,24 @@ def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, o
                  "log_likelihood": float(theirs.log_marginal.sum()),
                  "estimate_log_likelihood": float(ours.log_marginal.sum()), "difference_se": difference_se}
     switched = continued["log_likelihood"] > continued["estimate_log_likelihood"] + 2.0 * difference_se
+    ours_run = None
+    if switched and not estimate_run.converged:
+        # The hypothesis had more EM than the estimate: give the estimate as much before it loses.
+        ours_run = _em(model, trials, params, options, gen, options.max_iterations, progress, should_cancel,
+                       start_index=None, first_iteration=first_iteration + len(trace))
+        trace.extend(ours_run.trace)
+        ours = _filter(model, trials, params.theta().detach(), params.sigma().detach(), particles, gen, options)
+        difference_se = math.sqrt(_log_marginal_variance(ours, trials) + _log_marginal_variance(theirs, trials))
+        continued["estimate_continued"] = {"iterations": ours_run.iterations, "converged": ours_run.converged,
+                                           "log_likelihood": float(ours.log_marginal.sum()),
+                                           "difference_se": difference_se}
+        switched = continued["log_likelihood"] > float(ours.log_marginal.sum()) + 2.0 * difference_se
     outcome = {"hypotheses": tried, "best": best, "continued": continued, "switched": switched}
-    return (outcome, trace, twins[best], run) if switched else (outcome, trace, None, None)
+    if switched:
+        return outcome, trace, twins[best], run
+    if ours_run is not None:
+        return outcome, trace, params, ours_run
+    return outcome, trace, None, None
 
 
 def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress,

@@ -11,8 +11,8 @@ from models import belief as B
 from models.bundle import load_bundle
 from models.env import rollout, sample_starts
 from models.features import belief_features
-from models.inverse import (FitCancelled, FitOptions, _Parameters, _scores, _sensory_check, _sensory_twins, fit,
-                            parametric_bootstrap)
+from models.inverse import (FitCancelled, FitOptions, _Parameters, _Run, _scores, _sensory_check, _sensory_twins,
+                            fit, parametric_bootstrap)
 from models.likelihood import (PolicyModel, action_log_prob, boosted_particle_filter, complete_log_likelihood,
                                particle_filter, standardised_noise, systematic_resample)
 from models.trials import Trials, from_rollout
@@ -459,21 +459,27 @@ def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_action
     for name, start in (("trusting", {**true, "gain_v": 1.6, "obs_noise_v": 0.067}), ("truth", true)):
         params = _Parameters(SPEC, options.fixed, SPEC.theta_vector(start), 0.05, torch.float32)
         gen = torch.Generator().manual_seed(4)
-        outcome, trace, twin, run = _sensory_check(MODEL, trials, trials, params, options, gen, None, None, 5)
+        # The trusting estimate's EM had not converged: before it loses, it gets as much EM as the hypothesis.
+        estimate_run = _Run(0.0, 1, name == "truth", [], None)
+        outcome, trace, chosen, run = _sensory_check(MODEL, trials, trials, params, estimate_run, options, gen,
+                                                     None, None, 5)
         assert [e["iteration"] for e in trace] == list(range(5, 5 + len(trace)))
-        assert {e["phase"] for e in trace} == {"sensory check"} and len(outcome["hypotheses"]) == 1
-        # the short run, then the best hypothesis's EM run on all the trials
+        assert len(outcome["hypotheses"]) == 1
+        # the short run, the best hypothesis's EM run on all the trials, and (trusting) the estimate's
         continued = outcome["continued"]
-        assert [bool(e.get("all_trials")) for e in trace] == [False] * 3 + [True] * continued["iterations"]
+        assert [(e["phase"], bool(e.get("all_trials"))) for e in trace][:3 + continued["iterations"]] == \
+            [("sensory check", False)] * 3 + [("sensory check", True)] * continued["iterations"]
         assert continued["particles"] == 4 * options.particles and continued["hypothesis"] == 0
-        assert outcome["switched"] == (twin is not None) == (run is not None)
-        outcomes[name] = (outcome, twin, run)
-    outcome, twin, run = outcomes["trusting"]
-    continued = outcome["continued"]
-    assert outcome["switched"] and continued["log_likelihood"] > continued["estimate_log_likelihood"]
+        assert (chosen is not None) == (run is not None)
+        outcomes[name] = (outcome, trace, chosen, run)
+    outcome, trace, twin, run = outcomes["trusting"]
+    continued, again = outcome["continued"], outcome["continued"]["estimate_continued"]
+    assert [e["phase"] for e in trace[-again["iterations"]:]] == ["em"] * again["iterations"]
+    assert outcome["switched"] and continued["log_likelihood"] > again["log_likelihood"] + 2 * again["difference_se"]
     assert twin.theta()[SPEC.index("obs_noise_v")] > 0.3 and continued["end"] == SPEC.theta_dict(twin.theta().detach())
     assert run.iterations == continued["iterations"]
-    assert not outcomes["truth"][0]["switched"], outcomes["truth"][0]
+    outcome, trace, chosen, run = outcomes["truth"]
+    assert not outcome["switched"] and chosen is None and "estimate_continued" not in outcome["continued"], outcome
 
 
 def test_unknown_or_incompatible_options_are_refused():
