@@ -1,7 +1,7 @@
 """Parameter-recovery benchmark: simulated agents with θ drawn from the prior (world φ fixed, so
 θ ≠ φ), N trials each, fitted from random starts with the shipped ensemble.
 
-    python -m benchmarks.recovery [--quick] [--agents K] [--trials N] [--other-ensemble DIR]
+    python -m benchmarks.recovery [--quick] [--agents K] [--trials N] [--other-ensemble DIR] [--only A-B]
 
 Reported twice: data simulated by the fitting ensemble itself (the paper's test) and data simulated
 by an independently trained ensemble (another seed, same config; `--other-ensemble`, default the
