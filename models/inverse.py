@@ -411,26 +411,28 @@ def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, e
         e["hypothesis"], e["all_trials"] = best, True
     trace.extend(run.trace)
     particles = _scoring_particles(options, trials.n)
-    ours, theirs = (_filter(model, trials, p.theta().detach(), p.sigma().detach(), particles, gen, options)
-                    for p in (params, twins[best]))
-    difference_se = math.sqrt(_log_marginal_variance(ours, trials) + _log_marginal_variance(theirs, trials))
+
+    def on_scoring_particles(p: _Parameters) -> tuple[float, float]:  # ln p̂ and its Monte Carlo variance
+        pf = _filter(model, trials, p.theta().detach(), p.sigma().detach(), particles, gen, options)
+        return float(pf.log_marginal.sum()), _log_marginal_variance(pf, trials)
+
+    (ours, ours_variance), (theirs, theirs_variance) = on_scoring_particles(params), on_scoring_particles(twins[best])
+    difference_se = math.sqrt(ours_variance + theirs_variance)
     continued = {"hypothesis": best, "iterations": run.iterations, "converged": run.converged,
                  "end": spec.theta_dict(twins[best].theta().detach()), "particles": particles,
-                 "log_likelihood": float(theirs.log_marginal.sum()),
-                 "estimate_log_likelihood": float(ours.log_marginal.sum()), "difference_se": difference_se}
-    switched = continued["log_likelihood"] > continued["estimate_log_likelihood"] + 2.0 * difference_se
+                 "log_likelihood": theirs, "estimate_log_likelihood": ours, "difference_se": difference_se}
+    switched = theirs > ours + 2.0 * difference_se
     ours_run = None
     if switched and not estimate_run.converged:
         # The hypothesis had more EM than the estimate: give the estimate as much before it loses.
         ours_run = _em(model, trials, params, options, gen, options.max_iterations, progress, should_cancel,
                        start_index=None, first_iteration=first_iteration + len(trace))
         trace.extend(ours_run.trace)
-        ours = _filter(model, trials, params.theta().detach(), params.sigma().detach(), particles, gen, options)
-        difference_se = math.sqrt(_log_marginal_variance(ours, trials) + _log_marginal_variance(theirs, trials))
+        ours, ours_variance = on_scoring_particles(params)
+        difference_se = math.sqrt(ours_variance + theirs_variance)
         continued["estimate_continued"] = {"iterations": ours_run.iterations, "converged": ours_run.converged,
-                                           "log_likelihood": float(ours.log_marginal.sum()),
-                                           "difference_se": difference_se}
-        switched = continued["log_likelihood"] > float(ours.log_marginal.sum()) + 2.0 * difference_se
+                                           "log_likelihood": ours, "difference_se": difference_se}
+        switched = theirs > ours + 2.0 * difference_se
     outcome = {"hypotheses": tried, "best": best, "continued": continued, "switched": switched}
     if switched:
         return outcome, trace, twins[best], run
@@ -839,12 +841,13 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
                     and max(abs(x) for x in at["newton_step_over_se"].values()) < 2):
                 record["reached"] = True
                 break
-            if float(per_trial.sum()) < float(kept[1].sum()) - 2 * math.sqrt(variance + kept[3]):  # downhill
+            _, kept_per_trial, _, kept_variance, _, _ = kept
+            if float(per_trial.sum()) < float(kept_per_trial.sum()) - 2 * math.sqrt(variance + kept_variance):
                 phi, per_trial, scores, variance, at, landing_cov = kept
                 params.set_phi(phi)
                 record["undone"] += 1
                 trace[-1]["undone"] = True
-                length /= 2
+                length /= 2  # downhill: back, and shorter steps
         if step_index == options.refine_iterations:
             break
         if should_cancel is not None and should_cancel():
