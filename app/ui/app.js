@@ -375,6 +375,10 @@ function progressText(fit) {
   if (p.stage === "em" && p.phase === "scoring") {
     return `scoring to the maximum: step ${p.step} of at most ${p.scoring_iterations}`;
   }
+  if (p.stage === "em" && p.phase === "sensory check") {
+    // Its runs come after the first EM run's max_iterations, each with a cap of its own.
+    return `checking the other sensory hypotheses: EM iteration ${p.iteration}`;
+  }
   if (p.stage === "em") {
     const phase = p.phase && p.phase !== "em" ? ` (${p.phase})` : "";
     return `EM iteration ${p.iteration} of ${p.max_iterations}${phase}`;
@@ -488,6 +492,7 @@ function renderMeta(fit, meta, datasetName) {
     ...row("Ensemble", `${fit.ensemble.name} v${fit.ensemble.version}`,
       fit.ensemble.ref ? h("span", { class: "muted" }, ` (${fit.ensemble.ref})`) : null),
     ...row("Options", `${o.particles} particles, up to ${o.max_iterations} EM iterations`
+      + `${o.optimizer === "scoring" ? " then Fisher scoring" : o.optimizer ? ` (${o.optimizer})` : ""}`
       + `${o.starts > 1 ? `, ${o.starts} starts` : ""}${o.bootstrap ? `, ${o.bootstrap} bootstrap replicates` : ""}`),
     ...row("Created", when(fit.created_at)),
     ...row("Started", when(fit.started_at)),
@@ -509,7 +514,8 @@ function renderProgress(fit, section, info) {
       h("label", { for: "em-progress" }, "EM iteration ",
         h("strong", { id: "fit-iteration" }, String(iteration)),
         p.phase === "refine" ? ` (refinement step ${p.step} of at most ${p.refine_iterations})`
-          : p.phase === "scoring" ? ` (scoring step ${p.step} of at most ${p.scoring_iterations})` : ` of ${max}`,
+          : p.phase === "scoring" ? ` (scoring step ${p.step} of at most ${p.scoring_iterations})`
+          : p.phase === "sensory check" ? " (sensory check)" : ` of ${max}`,
         p.starts > 1 ? ` (start ${p.start + 1} of ${p.starts})` : ""),
       h("progress", { id: "em-progress", max: String(max || 1), value: String(Math.min(iteration, max || 1)) })),
     h("dl", { class: "meta compact" },
