@@ -7,6 +7,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from models.inverse import FitOptions
+
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
 
@@ -40,14 +42,17 @@ class FitOptionsIn(BaseModel):
 
     fixed: dict[str, float] = Field(default_factory=dict, description="θ components held at these values")
     start: dict[str, float] | None = Field(None, description="initial θ (the rest: the prior centre)")
-    starts: int = Field(1, ge=1, le=16, description="multi-start: short EM runs from the prior centre (or start) and a Latin "
-                                                  "hypercube over the prior box; the best is continued")
+    starts: int = Field(3, ge=1, le=16, description="multi-start: short EM runs from the prior centre (or start) and a Latin "
+                                                  "hypercube over the prior box; the best is continued, and with more "
+                                                  "than one the other sensory hypotheses are checked")
     particles: int = Field(32, ge=4, le=512)
-    max_iterations: int = Field(40, ge=1, le=500)
+    max_iterations: int | None = Field(None, ge=1, le=500, description="each EM run's cap (default: 15 under scoring, "
+                                                                      "where EM only finds the basin; 40 under adam)")
     estimator: Literal["mcem", "prior-samples"] = "mcem"
     optimizer: Literal["scoring", "adam"] | None = Field(
-        None, description="adam (default): the classical EM M-step; scoring (experimental, mcem only): EM, "
-                          "then Fisher scoring on the marginal likelihood to its maximum")
+        None, description="scoring (default, mcem only): EM, then Fisher scoring on the marginal likelihood to its "
+                          "maximum, the configuration whose interval coverage the recovery benchmark measures; adam "
+                          "(the default for prior-samples): the classical EM M-step alone")
     proposal: Literal["linearised", "prior"] = "linearised"
     bootstrap: int = Field(0, ge=0, le=1000, description="parametric-bootstrap replicates (0: none, else ≥ 2)")
     seed: int = Field(0, ge=0, le=2**31 - 1)
@@ -62,6 +67,10 @@ class FitOptionsIn(BaseModel):
             raise ValueError("bootstrap needs 0 or at least 2 replicates")
         if self.optimizer == "scoring" and self.estimator == "prior-samples":
             raise ValueError("the prior-samples estimator has no posterior draws to score; use optimizer 'adam'")
+        # Stored as run: the defaults that depend on other options are filled in here.
+        resolved = FitOptions(estimator=self.estimator, optimizer=self.optimizer,
+                              max_iterations=self.max_iterations).resolved()
+        self.optimizer, self.max_iterations = resolved.optimizer, resolved.max_iterations
         return self
 
 

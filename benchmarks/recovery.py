@@ -173,7 +173,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--other-ensemble", default=str(OTHER))
     parser.add_argument("--action-noise", type=float, default=0.05)
     parser.add_argument("--optimizer", choices=("adam", "scoring"), default=None,
-                        help="the fit's optimizer (default: the fit's own default, adam)")
+                        help="the fit's optimizer (default: the fit's own default, scoring; adam under --quick)")
     parser.add_argument("--only", metavar="A-B", default=None,
                         help="fit only agents A to B of the K (the same agents as in the whole run): run "
                              "slices as separate processes to use more cores, then --summarise their stderr")
@@ -205,12 +205,13 @@ def main(argv=None) -> dict:
         only = range(int(first), int(last) + 1)
     if not conditions <= {"self", "other"}:
         parser.error("--conditions takes self, other, self,other or none")
-    # With scoring, EM only has to find the basin: 15 iterations (then scoring's own 20). On four
-    # simulated agents EM's 30 were all spent, still crawling, before scoring ever started.
-    em_iterations = 4 if quick else 15 if args.optimizer == "scoring" else 30
-    options = FitOptions(particles=args.particles or (12 if quick else 32), max_iterations=em_iterations,
-                         m_steps=5 if quick else 10, lr=0.08 if quick else 0.05, starts=1 if quick else 3,
-                         start_iterations=2, optimizer=args.optimizer)
+    # The defaults a lab gets (FitOptions, the API's and `irc fit`'s). --quick checks the machinery
+    # in under a minute: one start, few particles and iterations, and adam unless told otherwise.
+    options = FitOptions(optimizer=args.optimizer, particles=args.particles or FitOptions.particles)
+    if quick:
+        options = FitOptions(optimizer=args.optimizer or "adam", particles=args.particles or 12, max_iterations=4,
+                             m_steps=5, lr=0.08, starts=1)
+    options = options.resolved()
     ens = load_bundle("default")
     spec = ens.spec
     report = {"benchmark": "recovery", "quick": quick, "threads": torch.get_num_threads(),

@@ -184,7 +184,7 @@ def cmd_fit(args) -> int:
         raise CliError("the prior-samples estimator has no posterior draws to score; use --optimizer adam")
     options = FitOptions(particles=args.particles, estimator=args.estimator, proposal=args.proposal,
                          optimizer=args.optimizer, fixed=_fixed_args(args.fix),
-                         starts=args.starts, seed=args.seed, max_iterations=args.max_iterations)
+                         starts=args.starts, seed=args.seed, max_iterations=args.max_iterations).resolved()
     if args.threads:
         torch.set_num_threads(args.threads)
     spec.check_theta(spec.theta_vector(options.fixed))  # unknown or out-of-box values: refuse now
@@ -230,6 +230,7 @@ def cmd_fit(args) -> int:
 
 def build_parser(extend=None) -> argparse.ArgumentParser:
     """`extend(subparsers)` lets the service add its commands (serve, keys, …) without models/ knowing them."""
+    from models.inverse import FitOptions
     parser = argparse.ArgumentParser(prog="irc", description="IRC Lab Service: inverse rational control "
                                      "for the catching-fireflies task.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -262,12 +263,14 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--particles", type=int, default=32)
     p.add_argument("--proposal", choices=("linearised", "prior"), default="linearised",
                    help="particle proposal for the agent's observations")
-    p.add_argument("--starts", type=int, default=1, help="multi-start: best of this many starts")
-    p.add_argument("--max-iterations", type=int, default=40)
+    p.add_argument("--starts", type=int, default=FitOptions.starts,
+                   help=f"multi-start: best of this many starts (default {FitOptions.starts})")
+    p.add_argument("--max-iterations", type=int, default=None,
+                   help="each EM run's cap (default: 15 under scoring, 40 under adam)")
     p.add_argument("--estimator", choices=("mcem", "prior-samples"), default="mcem")
     p.add_argument("--optimizer", choices=("scoring", "adam"), default=None,
-                   help="adam (default): the classical EM M-step; scoring (experimental, mcem only): EM, "
-                        "then Fisher scoring on the marginal likelihood to its maximum")
+                   help="scoring (default, mcem only): EM, then Fisher scoring on the marginal likelihood to its "
+                        "maximum; adam (the default for prior-samples): the classical EM M-step alone")
     p.add_argument("--bootstrap", type=int, default=0, metavar="B", help="parametric-bootstrap replicates")
     p.add_argument("--bootstrap-workers", type=int, default=1, metavar="W",
                    help="run the replicates in W processes (one torch thread each)")

@@ -21,7 +21,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Mapping, NamedTuple
 
 import torch
@@ -47,17 +47,18 @@ class FitOptions:
     # Measured on 100 simulated trials: linearised with 20 particles reached a marginal likelihood
     # within 2 of the truth's in 118 s; the bootstrap with 50 was 24 below after 185 s.
     proposal: str = "linearised"
-    max_iterations: int = 40  # each EM run's cap (with scoring: the basin search before it)
-    # "adam" (default): the classical M-step, Adam on the sample average with the draws held fixed.
-    # "scoring" (experimental, mcem only): EM until calm, then Fisher scoring on the marginal
+    # Each EM run's cap. None: 15 under scoring (EM only finds the basin there), 40 under adam
+    # (EM is the whole fit). See resolved().
+    max_iterations: int | None = None
+    # "scoring" (the default, mcem only): EM until calm, then Fisher scoring on the marginal
     # likelihood with score and information from the E-step's posterior draws (see _scoring).
-    # On simulated agents its 90 % intervals held the truth 70 % (N = 200) and 59 % (N = 500) of
-    # the time, adam's 17–50 % (N = 200), with the draws o held fixed in EM; with ε held fixed,
-    # 67 % (85 of 126 intervals, 14 agents, N = 500); with the sensory check and scoring's budget
-    # of at least average + 4, 84 % (53 of 63, 7 agents, N = 500, all converged); over 20 agents
-    # (seed 7, the 7 among them) 73 %, 85 % on the 16 whose score at the estimate was small. Not
-    # the default yet: each phase has its own max_iterations, so a capped fit runs longer, and
-    # every default fit would pay the 4× particles.
+    # "adam": the classical M-step alone, Adam on the sample average with the draws held fixed.
+    # None: scoring, or adam for the prior-samples estimator (it has no posterior draws to score).
+    # Scoring is the default because its intervals are the ones whose calibration was measured
+    # and holds up: on simulated agents (N = 200) adam's 90 % intervals held the truth 17–50 % of
+    # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500) 96 of
+    # 117 on 13 of its 20 agents (82 %), all 10 of one run converged. The price: 4 × the particles
+    # in scoring, and a fit of 500 trials takes 10–30 minutes on one thread.
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
     # What the M-step holds fixed (mcem): "noise", the posterior draws' standardised observation noise
@@ -110,8 +111,11 @@ class FitOptions:
     patience: int = 2
     fixed: Mapping[str, float] = field(default_factory=dict)
     start: Mapping[str, float] | None = None  # initial θ (the rest: the prior centre)
-    starts: int = 1  # multi-start: the best of this many short runs (see fit for the starts) is continued
-    start_iterations: int = 4  # EM iterations of each short run at most (they stop when calm)
+    # Multi-start: the best of this many short runs (see fit for the starts) is continued. 3, with
+    # 2 iterations each: the configuration benchmarks.recovery measures (a single start sat in the
+    # wrong basin on simulated agents, see _sensory_check, which needs more than one start).
+    starts: int = 3
+    start_iterations: int = 2  # EM iterations of each short run at most (they stop when calm)
     start_trials: int = 100  # the short runs use this many of the trials (all when fewer)
     # Multi-start only: after EM, short EM runs (on the starts' subset) from the other hypotheses
     # about how far the agent trusts its observations (see _sensory_check); 0 turns it off.
@@ -119,6 +123,18 @@ class FitOptions:
     sigma_a_start: float = 0.1
     seed: int = 0
     uncertainty: bool = True
+
+    def resolved(self) -> FitOptions:
+        """These options with the defaults that depend on other options filled in: the optimizer
+        (see optimizer) and each EM run's cap (see max_iterations)."""
+        optimizer = self.optimizer or ("adam" if self.estimator == "prior-samples" else "scoring")
+        cap = self.max_iterations if self.max_iterations is not None else EM_ITERATIONS.get(optimizer, 40)
+        return replace(self, optimizer=optimizer, max_iterations=cap)
+
+
+# Each EM run's cap by optimizer (FitOptions.max_iterations None). Under scoring EM only finds the
+# basin: with 30, on four simulated agents EM spent them all still crawling before scoring started.
+EM_ITERATIONS = {"scoring": 15, "adam": 40}
 
 
 @dataclass
@@ -230,7 +246,8 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
     spec = ensemble.spec
     if options.estimator not in ("mcem", "prior-samples"):
         raise ValueError(f"unknown estimator {options.estimator!r}; use 'mcem' or 'prior-samples'")
-    optimizer = options.optimizer or "adam"
+    options = options.resolved()
+    optimizer = options.optimizer
     if optimizer not in ("scoring", "adam"):
         raise ValueError(f"unknown optimizer {optimizer!r}; use 'scoring' or 'adam'")
     if optimizer == "scoring" and options.estimator != "mcem":

@@ -125,6 +125,22 @@ def test_fit_is_queued_with_location_and_the_resolved_ensemble(service, lab_key,
     assert cancelled["status"] == "cancelled"
 
 
+def test_fit_defaults_are_the_measured_configuration_and_are_stored_as_run(service, lab_key, simulated_csv):
+    """No options: scoring after EM capped at 15, from 3 starts (what benchmarks.recovery measures);
+    the prior-samples estimator has nothing to score and gets adam with EM's 40. Either way the
+    stored options say what will run."""
+    ds = upload(service, lab_key, simulated_csv).json()
+    headers = {"X-API-Key": lab_key}
+    plain = service.post("/v1/fits", json={"dataset": ds["id"]}, headers=headers).json()["options"]
+    assert (plain["optimizer"], plain["max_iterations"], plain["starts"], plain["particles"]) == ("scoring", 15, 3, 32)
+    published = service.post("/v1/fits", json={"dataset": ds["id"], "options": {"estimator": "prior-samples"}},
+                             headers=headers).json()["options"]
+    assert (published["optimizer"], published["max_iterations"]) == ("adam", 40)
+    told = service.post("/v1/fits", json={"dataset": ds["id"], "options": {"optimizer": "adam", "max_iterations": 7}},
+                        headers=headers).json()["options"]
+    assert (told["optimizer"], told["max_iterations"]) == ("adam", 7)
+
+
 @pytest.mark.parametrize("options, field", [
     ({"fixed": {"gain_v": 9.0}}, "options.fixed.gain_v"),
     ({"fixed": {"no_such": 1.0}}, "options.fixed.no_such"),

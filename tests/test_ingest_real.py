@@ -604,7 +604,8 @@ def test_a_per_subject_fit_fits_its_subjects_trials_only(service, settings, lab_
     from app.jobs import claim
     from app.store import LocalStore
     from worker.fit import run_fit
-    options = {"particles": 4, "max_iterations": 1, "seed": 1, "report": False, "uncertainty": False}
+    options = {"particles": 4, "max_iterations": 1, "seed": 1, "report": False, "uncertainty": False,
+               "optimizer": "adam", "starts": 1}
     group = service.post("/v1/fits", json={"dataset": two_subjects["id"], "per_subject": True, "options": options},
                          headers={"X-API-Key": lab_key}).json()
     m2 = group["fits"][1]

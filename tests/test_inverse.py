@@ -235,6 +235,8 @@ def test_draws_sharing_their_history_score_as_if_each_were_evaluated_alone():
 
 
 def _quick(**kw):
+    """A small fit: the classical EM from one start unless told otherwise."""
+    kw = {"optimizer": "adam", "starts": 1, **kw}
     return FitOptions(particles=16, max_iterations=kw.pop("max_iterations", 8), m_steps=5, lr=0.08, **kw)
 
 

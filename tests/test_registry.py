@@ -354,7 +354,8 @@ def test_a_tampered_bundle_is_refused_at_load(service, settings, lab_key, worker
     ds = upload(service, lab_key, simulated_csv).json()
     workers(settings)
     r = service.post("/v1/fits", json={"dataset": ds["id"], "ensemble": "firefly:2",
-                                       "options": {"particles": 8, "max_iterations": 2, "refine_iterations": 0}},
+                                       "options": {"particles": 8, "max_iterations": 2, "refine_iterations": 0,
+                                                   "optimizer": "adam", "starts": 1}},
                      headers={"X-API-Key": lab_key})
     assert r.status_code == 202, r.text
     deadline = time.monotonic() + 120

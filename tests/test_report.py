@@ -34,7 +34,7 @@ def fitted(simulated):
     ens = load_bundle("default")
     trials = from_columns(simulated)
     result = fit(ens, trials, FitOptions(particles=8, max_iterations=1, starts=2, start_iterations=1,
-                                         sensory_check_iterations=1, seed=5))
+                                         sensory_check_iterations=1, seed=5, optimizer="adam"))
     # Bootstrap intervals as the worker would attach them (a real bootstrap refits B times: too slow here).
     result.bootstrap = {"replicates": 2, "intervals": {n: (0.9 * result.theta[n], 1.1 * result.theta[n])
                                                        for n in result.free}}
@@ -126,7 +126,8 @@ def test_report_failure_does_not_fail_the_fit(service, settings, simulated_csv, 
     key = new_key(settings, "lab-f")
     ds = upload(service, key, simulated_csv).json()
     fit = service.post("/v1/fits", json={"dataset": ds["id"], "options": {"particles": 4, "max_iterations": 1,
-                                                                          "uncertainty": False}},
+                                                                          "uncertainty": False, "optimizer": "adam",
+                                                                          "starts": 1}},
                        headers={"X-API-Key": key}).json()
     sessions = session_factory(settings.resolved_database_url)
     with sessions() as session:
@@ -158,7 +159,8 @@ def test_report_endpoints_through_the_real_worker(service, settings, tmp_path, s
     h = {"X-API-Key": key}
     ds = upload(service, key, simulated_csv).json()
     r = service.post("/v1/fits", json={"dataset": ds["id"], "options": {"particles": 8, "max_iterations": 1,
-                                                                        "seed": 5, "refine_iterations": 0}}, headers=h)
+                                                                        "seed": 5, "refine_iterations": 0,
+                                                                        "optimizer": "adam", "starts": 1}}, headers=h)
     assert r.status_code == 202, r.text
     fit_id = r.json()["id"]
     base = f"/v1/fits/{fit_id}"

@@ -63,7 +63,8 @@ def test_embedded_service_restarts_a_killed_worker_and_finishes_the_fit(tmp_path
             ds = client.post("/v1/datasets", files={"file": ("t.csv", simulated_csv, "text/csv")}, headers=key)
             assert ds.status_code == 201, ds.text
             fit = client.post("/v1/fits", json={"dataset": ds.json()["id"], "options": {
-                "particles": 8, "max_iterations": 6, "seed": 1, "report": False, "refine_iterations": 0}}, headers=key).json()
+                "particles": 8, "max_iterations": 6, "seed": 1, "report": False, "refine_iterations": 0,
+                "optimizer": "adam", "starts": 1}}, headers=key).json()
 
             def get():
                 return client.get(f"/v1/fits/{fit['id']}", headers=key).json()

@@ -132,7 +132,7 @@ def small_csv(tmp_path_factory):
 def test_cli_fit_prints_named_estimates_as_json(small_csv):
     fixes = [f"--fix={k}={v}" for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k != "gain_v"]
     proc = _irc("fit", str(small_csv), "--ensemble", "default", "--particles", "8", "--max-iterations", "3",
-                "--threads", "1", "--json", *fixes)
+                "--optimizer", "adam", "--starts", "1", "--threads", "1", "--json", *fixes)
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert set(out["estimates"]) == set(SPEC.theta_names)

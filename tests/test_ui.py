@@ -33,7 +33,8 @@ SHOTS = (Path(__file__).with_name("screenshots") if os.environ.get("IRC_UPDATE_S
          else Path(tempfile.mkdtemp(prefix="irc-ui-shots-")))
 WINDOW = (1280, 1000)
 # Long enough to watch it run (a few seconds of EM), short enough for the suite.
-FIT_OPTIONS = {"particles": 8, "max_iterations": 8, "seed": 1, "report": True, "refine_iterations": 0}
+FIT_OPTIONS = {"particles": 8, "max_iterations": 8, "seed": 1, "report": True, "refine_iterations": 0, "optimizer": "adam",
+               "starts": 1}
 
 
 # ---------------------------------------------------------------- the routes, without a browser
@@ -300,7 +301,8 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
         wait(lambda: (d.find_elements(By.ID, "fit") and d.find_element(By.ID, "fit").get_attribute("data-fit") != fit_id
                       and d.find_elements(By.ID, "cancel-fit")), what="the new fit")
         second = d.find_element(By.ID, "fit").get_attribute("data-fit")
-        assert api.get(f"/v1/fits/{second}").json()["options"]["particles"] == 32  # the defaults
+        defaults = api.get(f"/v1/fits/{second}").json()["options"]
+        assert (defaults["particles"], defaults["optimizer"], defaults["starts"]) == (32, "scoring", 3)
         d.find_element(By.ID, "cancel-fit").click()
         wait(lambda: d.find_element(By.ID, "fit").get_attribute("data-status") == "cancelled", 60, "the cancel")
 

@@ -15,7 +15,9 @@ from tests.test_api import upload
 
 # Reports: tests/test_report.py. The refinement after EM (up to 3 more filter pairs at 16 × particles)
 # is off where a test is about something else: test_fit_runs_in_a_real_worker_embedded runs it.
-FAST = {"particles": 8, "max_iterations": 3, "seed": 5, "report": False, "refine_iterations": 0}
+# The service's machinery, not the science: the classical EM, one start, few particles and iterations.
+FAST = {"particles": 8, "max_iterations": 3, "seed": 5, "report": False, "refine_iterations": 0, "optimizer": "adam",
+        "starts": 1}
 
 
 def _env(settings) -> dict:

@@ -42,7 +42,7 @@ def fit_options(options: dict):
                       max_iterations=options["max_iterations"], fixed=dict(options["fixed"]),
                       start=options.get("start"), starts=options["starts"], seed=options["seed"],
                       uncertainty=options["uncertainty"],
-                      refine_iterations=options.get("refine_iterations", FitOptions.refine_iterations))
+                      refine_iterations=options.get("refine_iterations", FitOptions.refine_iterations)).resolved()
 
 
 def run_fit(job: Job, lease, sessions, store: LocalStore) -> dict:
