@@ -56,8 +56,8 @@ class FitOptions:
     # None: scoring, or adam for the prior-samples estimator (it has no posterior draws to score).
     # Scoring is the default because its intervals are the ones whose calibration was measured
     # and holds up: on simulated agents (N = 200) adam's 90 % intervals held the truth 17–50 % of
-    # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500) 96 of
-    # 117 on 13 of its 20 agents (82 %), all 10 of one run converged. The price: 4 × the particles
+    # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500) 113 of
+    # 135 on 15 of its 20 agents (84 %), all 12 of one run converged. The price: 4 × the particles
     # in scoring, and a fit of 500 trials takes 10–30 minutes on one thread.
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
