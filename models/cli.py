@@ -184,7 +184,7 @@ def cmd_fit(args) -> int:
         raise CliError("the prior-samples estimator has no posterior draws to score; use --optimizer adam")
     options = FitOptions(particles=args.particles, estimator=args.estimator, proposal=args.proposal,
                          optimizer=args.optimizer, fixed=_fixed_args(args.fix),
-                         starts=args.starts, seed=args.seed, max_iterations=args.max_iterations).resolved()
+                         starts=args.starts, seed=args.seed, max_iterations=args.max_iterations)
     if args.threads:
         torch.set_num_threads(args.threads)
     spec.check_theta(spec.theta_vector(options.fixed))  # unknown or out-of-box values: refuse now

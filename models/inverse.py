@@ -128,7 +128,9 @@ class FitOptions:
         """These options with the defaults that depend on other options filled in: the optimizer
         (see optimizer) and each EM run's cap (see max_iterations)."""
         optimizer = self.optimizer or ("adam" if self.estimator == "prior-samples" else "scoring")
-        cap = self.max_iterations if self.max_iterations is not None else EM_ITERATIONS.get(optimizer, 40)
+        cap = self.max_iterations
+        if cap is None:
+            cap = EM_ITERATIONS.get(optimizer, EM_ITERATIONS["adam"])
         return replace(self, optimizer=optimizer, max_iterations=cap)
 
 
