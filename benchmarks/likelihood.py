@@ -4,8 +4,9 @@
 
 Sizes: the paper's (N=500 trials, T=15 steps, L=50 particles) and N=100, T=15, L=10. A step is
 one evaluation of the complete-data log-likelihood of all trials × particles with its gradient
-with respect to θ and σ_a (what one M-step iteration costs: backward_in_chunks on the draws'
-standardised noise, as the fit runs it); the particle filter (one E-step) is timed too.
+with respect to θ and σ_a (what one of an M-step's Adam steps costs: backward_in_chunks on the
+draws' standardised noise, as the fit runs it); the draws' prefix trees, built once per M-step
+(prefix_tree_s), and the particle filter (one E-step) are timed too.
 
 The trials are the shipped agent's own (θ at the prior centre, motor noise 0.05), cut to exactly T
 rows, so that the particle filter's posterior draws are the ones a fit's M-step runs on. Those
@@ -25,8 +26,9 @@ import time
 import torch
 
 from benchmarks.recovery import agent_trials as simulated_trials
+from models.allocator import retain_freed_memory
 from models.bundle import load_bundle
-from models.likelihood import (PolicyModel, _distinct_prefixes, backward_in_chunks, particle_filter,
+from models.likelihood import (PolicyModel, _distinct_prefixes, backward_in_chunks, draw_chunks, particle_filter,
                                prior_observations, standardised_noise)
 from models.trials import Trials
 
@@ -47,17 +49,22 @@ def agent_trials(ensemble, theta: torch.Tensor, n: int, T: int, sigma_a: float, 
                   torch.ones((n, T), dtype=torch.bool), list(range(n)))
 
 
-def _step_seconds(model: PolicyModel, trials: Trials, eps: torch.Tensor, repeats: int) -> float:
+def _step_seconds(model: PolicyModel, trials: Trials, eps: torch.Tensor, repeats: int) -> tuple[float, float]:
+    """(seconds per gradient step on the draws' chunks, seconds to build the chunks' prefix trees:
+    once per M-step, for all of its options.m_steps gradient steps)."""
     theta = model.spec.theta_centre().requires_grad_(True)
     log_sigma = torch.tensor(-3.0, requires_grad=True)
-    times = []
+    times, tree_times = [], []
     for _ in range(repeats + 1):  # the first run warms up allocators and kernels
         t0 = time.perf_counter()
-        backward_in_chunks(model, trials, lambda: theta, log_sigma.exp, eps, 1.0, noise=True)
+        chunks = draw_chunks(trials, eps)
+        tree_times.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        backward_in_chunks(model, chunks, lambda: theta, log_sigma.exp, 1.0, noise=True)
         times.append(time.perf_counter() - t0)
         theta.grad = None
         log_sigma.grad = None
-    return min(times[1:])
+    return min(times[1:]), min(tree_times[1:])
 
 
 def time_size(ensemble, model: PolicyModel, n: int, T: int, L: int, repeats: int, gen) -> dict:
@@ -70,10 +77,10 @@ def time_size(ensemble, model: PolicyModel, n: int, T: int, L: int, repeats: int
     pf_s = time.perf_counter() - t0
     posterior = standardised_noise(model, trials, theta, pf.obs)
     prior = standardised_noise(model, trials, theta, prior_observations(model, trials, theta, L, gen))
-    step_s = _step_seconds(model, trials, posterior, repeats)
-    distinct_s = _step_seconds(model, trials, prior, repeats)
+    step_s, tree_s = _step_seconds(model, trials, posterior, repeats)
+    distinct_s, _ = _step_seconds(model, trials, prior, repeats)
     return {"N": n, "T": T, "L": L, "seconds_per_step": round(step_s, 4),
-            "particle_steps_per_s": round(n * T * L / step_s),
+            "particle_steps_per_s": round(n * T * L / step_s), "prefix_tree_s": round(tree_s, 4),
             "seconds_per_step_distinct_draws": round(distinct_s, 4),
             "distinct_prefix_fraction": round(_distinct_fraction(pf.obs), 3),
             "particle_filter_s": round(pf_s, 4), "particle_filter_steps_per_s": round(n * T * L / pf_s)}
@@ -99,6 +106,7 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    retain_freed_memory()  # as fit does
     ens = load_bundle(args.ensemble)
     model = PolicyModel(ens.spec, ens.actor, ens.spec.world.dt)
     gen = torch.Generator().manual_seed(0)

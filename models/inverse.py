@@ -26,10 +26,11 @@ from typing import Callable, Mapping, NamedTuple
 
 import torch
 
+from models.allocator import retain_freed_memory
 from models.bundle import Ensemble
 from models.likelihood import (SATURATION, ParticleResult, PolicyModel, backward_in_chunks, boosted_particle_filter,
-                               complete_log_likelihood, particle_filter, prior_observations, standardised_noise,
-                               trial_chunks)
+                               complete_log_likelihood, draw_chunks, particle_filter, prior_observations,
+                               standardised_noise, trial_chunks)
 from models.trials import Trials
 
 Z90 = 1.6448536269514722  # standard normal quantile of 0.95: two-sided 90 % intervals
@@ -259,6 +260,7 @@ def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
     if options.particles < 2:
         raise ValueError("particles must be at least 2")
     _check_trials(ensemble, trials)
+    retain_freed_memory()  # the filter and the likelihood reallocate the same buffers all fit long
     dt = spec.world.dt if dt is None else dt
     model = PolicyModel(spec, ensemble.actor, dt)
     dtype = trials.states.dtype
@@ -647,10 +649,10 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
             obs = standardised_noise(model, trials, theta, pf.obs) if non_centred else pf.obs
         else:
             obs = prior_observations(model, trials, theta, options.particles, gen)
+        chunks = draw_chunks(trials, obs)  # the M-step's draws are fixed: their tree is built once
         for _ in range(options.m_steps):
             opt.zero_grad(set_to_none=True)
-            backward_in_chunks(model, trials, params.theta, params.sigma, obs, -1.0 / n,  # ascend Q / n
-                               noise=non_centred)
+            backward_in_chunks(model, chunks, params.theta, params.sigma, -1.0 / n, noise=non_centred)  # ascend Q / n
             opt.step()
         entry = {"iteration": first_iteration + it - 1, "phase": phase, "log_likelihood": ll,
                  "theta": model.spec.theta_dict(theta),

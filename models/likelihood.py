@@ -11,7 +11,8 @@ trials × particles, with a loop over time only.
     action_log_prob(a, mean, σ_a)                      ->  (...)
     complete_log_likelihood(model, trials, θ, σ_a, o)  ->  (N, L)
     standardised_noise(model, trials, θ, o)            ->  ε = (o − (v, w)) / σ_obs(θ), the same shape
-    backward_in_chunks(model, trials, θ(), σ_a(), o, w) ->  the same summed, gradients accumulated
+    prefix_tree(trials, o)                             ->  the draws' distinct prefixes, reusable
+    backward_in_chunks(model, draw_chunks(trials, o), θ(), σ_a(), w)  ->  the same summed, gradients accumulated
     particle_filter(model, trials, θ, σ_a, L, gen)     ->  log p(a | s; θ) (N,), posterior draws of o
     boosted_particle_filter(..., boost)                ->  the same, with boost × L on the trials it loses
 """
@@ -144,8 +145,38 @@ def _rows(x, index: torch.Tensor):
     return x if x.shape[0] == 1 else x[index]
 
 
+class PrefixTree(NamedTuple):
+    """The draws' distinct prefixes o_{1:t} as a tree (see complete_log_likelihood), in the trials'
+    running order. It depends on the draws alone, so an M-step's Adam steps, which all run on the
+    same draws, build it once."""
+
+    order: torch.Tensor  # (N,) the trials, longest first
+    running: list[int]  # how many trials are still running at each row
+    # per row t ≥ 1 (None where no trial runs): first (R,) one draw per node, parent (R,) each node's
+    # parent among the nodes at t − 1, trial (R,) each node's trial, node (n_t, L) each draw's node
+    rows: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None]
+
+
+def prefix_tree(trials: Trials, obs: torch.Tensor) -> PrefixTree:
+    """The tree of obs (N, L, T+1, 2): one node per distinct (parent, o_t) at each row."""
+    n, L = obs.shape[:2]
+    order, running = _by_length(trials)
+    obs = obs[order]
+    node = torch.arange(n, device=obs.device).unsqueeze(1).expand(n, L)  # each draw's node at t
+    rows: list = []
+    for t, n_t in enumerate(running[1:], start=1):
+        if n_t == 0:
+            rows.append(None)
+            continue
+        first, new_node = _distinct_prefixes(node[:n_t], obs[:n_t, :, t])
+        rows.append((first, node[:n_t].reshape(-1)[first], first // L, new_node))
+        node = new_node
+    return PrefixTree(order, running, rows)
+
+
 def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor,
-                            obs: torch.Tensor, per_step: bool = False, noise: bool = False) -> torch.Tensor:
+                            obs: torch.Tensor, per_step: bool = False, noise: bool = False,
+                            tree: PrefixTree | None = None) -> torch.Tensor:
     """Σ_t ln O(o_t|s_t;θ) + ln π(a_t|b_t;θ) per trial and observation sequence.
 
     obs (N, L, T+1, 2): obs[:, :, t] is o_t (index 0 unused: b_0 comes from the initial state).
@@ -161,24 +192,22 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
     Each distinct prefix o_{1:t} is evaluated once. A particle filter's posterior draws share their
     early history (every resampling copies particles, and ancestor tracing follows the copies):
     on simulated agents (500 trials, 32 or 128 particles) only 27–31 % of the trial × particle ×
-    row beliefs were distinct. So the draws become a tree, one node per distinct (parent, o_t),
-    with rows = all running trials' nodes at t; results are gathered back per draw.
+    row beliefs were distinct. So the draws become a tree (prefix_tree; pass `tree` to reuse one
+    built for these trials and draws), one node per distinct (parent, o_t), with rows = all running
+    trials' nodes at t; results are gathered back per draw.
     """
     n, L = obs.shape[:2]
-    order, running = _by_length(trials)
+    tree = prefix_tree(trials, obs) if tree is None else tree
+    order = tree.order
     states, actions, obs = trials.states[order], trials.actions[order], obs[order]
     sigma, params, theta_unit = _sorted_parameters(model, theta, sigma_a, order)
     belief = _initial(states, model.spec)  # one node per trial: (N, 1, ·)
-    node = torch.arange(n, device=obs.device).unsqueeze(1).expand(n, L)  # each draw's node at t
     terms = [_policy_log_prob(model, belief, 0, theta_unit, actions[:, 0].unsqueeze(1), sigma).expand(n, L)]
-    for t, n_t in enumerate(running[1:], start=1):
-        if n_t == 0:
+    for t, (n_t, row) in enumerate(zip(tree.running[1:], tree.rows), start=1):
+        if row is None:
             terms.append(torch.zeros((n, L), dtype=obs.dtype, device=obs.device))
             continue
-        first, new_node = _distinct_prefixes(node[:n_t], obs[:n_t, :, t])
-        parent = node[:n_t].reshape(-1)[first]  # (R,) each node's parent among the nodes at t − 1
-        trial = first // L  # (R,) each node's trial
-        node = new_node
+        first, parent, trial, node = row
         p_t = B.AgentParams(*(_rows(x, trial) for x in params))  # each (R or 1, 1)
         o_t = obs[:n_t, :, t].reshape(-1, 1, 2)[first]  # (R, 1, 2)
         state = states[trial, t].unsqueeze(1)  # (R, 1, 5)
@@ -210,20 +239,34 @@ def trial_chunks(trials: Trials, obs: torch.Tensor, order: torch.Tensor | None =
         yield idx, sub, obs[idx, :, :sub.mask.shape[1]]
 
 
-def backward_in_chunks(model: PolicyModel, trials: Trials, theta_fn: Callable[[], torch.Tensor],
-                       sigma_fn: Callable[[], torch.Tensor], obs: torch.Tensor, scale: float,
-                       chunk_rows: int = CHUNK_ROWS, noise: bool = False) -> float:
-    """Backpropagate scale · Σ_n mean_l complete_log_likelihood chunk by chunk over trials.
+class DrawChunk(NamedTuple):
+    trials: Trials  # a chunk of the trials, without padding columns
+    obs: torch.Tensor  # their draws (n, L, T+1, 2)
+    tree: PrefixTree  # the draws' prefix tree
+
+
+def draw_chunks(trials: Trials, obs: torch.Tensor, chunk_rows: int = CHUNK_ROWS) -> list[DrawChunk]:
+    """The trials and their draws obs in chunks of about chunk_rows trials × particles, trials of
+    similar length together (so the shrinking batch still pays off), each with its prefix tree:
+    what backward_in_chunks runs on, built once for all of an M-step's gradient evaluations."""
+    order = torch.argsort(trials.lengths, descending=True, stable=True)
+    return [DrawChunk(sub, sub_obs, prefix_tree(sub, sub_obs))
+            for _, sub, sub_obs in trial_chunks(trials, obs, order, chunk_rows)]
+
+
+def backward_in_chunks(model: PolicyModel, chunks: list[DrawChunk], theta_fn: Callable[[], torch.Tensor],
+                       sigma_fn: Callable[[], torch.Tensor], scale: float, noise: bool = False) -> float:
+    """Backpropagate scale · Σ_n mean_l complete_log_likelihood chunk by chunk over trials
+    (chunks from draw_chunks).
 
     The parameters behind theta_fn and sigma_fn accumulate .grad as if the whole sum had been
-    differentiated at once, but peak memory is one chunk's graph (trials of similar length go
-    together, so the shrinking batch still pays off). Returns the (unscaled) sum. noise: obs holds
-    standardised noise (see complete_log_likelihood).
+    differentiated at once, but peak memory is one chunk's graph. Returns the (unscaled) sum.
+    noise: the draws are standardised noise (see complete_log_likelihood).
     """
-    order = torch.argsort(trials.lengths, descending=True, stable=True)
     total = 0.0
-    for _, sub, sub_obs in trial_chunks(trials, obs, order, chunk_rows):
-        ll = complete_log_likelihood(model, sub, theta_fn(), sigma_fn(), sub_obs, noise=noise)
+    for chunk in chunks:
+        ll = complete_log_likelihood(model, chunk.trials, theta_fn(), sigma_fn(), chunk.obs, noise=noise,
+                                     tree=chunk.tree)
         q = ll.mean(1).sum()
         (scale * q).backward()
         total += float(q.detach())

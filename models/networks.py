@@ -51,19 +51,24 @@ class Actor(nn.Module):
         bias = theta_unit @ first.weight[:, k:].T + first.bias  # (..., hidden) per trial
         weight = first.weight[:, :k]
         if bias.numel() != bias.shape[-1]:
-            return self._head(self.net[1:](belief_part @ weight.T + bias))
+            return self._after_first(belief_part @ weight.T + bias)
         bias = bias.reshape(-1)
         rows = belief_part.shape[:-1]
         if torch.is_grad_enabled() or belief_part[..., 0].numel() <= chunk_rows:
-            return self._head(self.net[1:](F.linear(belief_part, weight, bias)))
+            return self._after_first(F.linear(belief_part, weight, bias))
         flat = belief_part.reshape(-1, k)
         out = torch.empty((flat.shape[0], self.net[-1].out_features - 1), dtype=flat.dtype, device=flat.device)
         for i in range(0, flat.shape[0], chunk_rows):
-            x = F.linear(flat[i:i + chunk_rows], weight, bias)
-            for layer in self.net[1:]:
-                x = x.relu_() if isinstance(layer, nn.ReLU) else layer(x)
-            out[i:i + chunk_rows] = self._head(x)
+            out[i:i + chunk_rows] = self._after_first(F.linear(flat[i:i + chunk_rows], weight, bias))
         return out.reshape(*rows, -1)
+
+    def _after_first(self, x: torch.Tensor) -> torch.Tensor:
+        """The rest of the network from the first layer's output, ReLU in place (no layer's
+        backward needs the pre-activation, so this is safe under autograd too, one allocation
+        fewer per layer)."""
+        for layer in self.net[1:]:
+            x = x.relu_() if isinstance(layer, nn.ReLU) else layer(x)
+        return self._head(x)
 
     @staticmethod
     def _head(out: torch.Tensor) -> torch.Tensor:

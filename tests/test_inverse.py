@@ -13,8 +13,9 @@ from models.env import rollout, sample_starts
 from models.features import belief_features
 from models.inverse import (FitCancelled, FitOptions, _Parameters, _Run, _scores, _sensory_check, _sensory_twins,
                             fit, parametric_bootstrap)
-from models.likelihood import (PolicyModel, action_log_prob, boosted_particle_filter, complete_log_likelihood,
-                               particle_filter, standardised_noise, systematic_resample)
+from models.likelihood import (PolicyModel, action_log_prob, backward_in_chunks, boosted_particle_filter,
+                               complete_log_likelihood, draw_chunks, particle_filter, standardised_noise,
+                               systematic_resample)
 from models.trials import Trials, from_rollout
 
 ENS = load_bundle("default")
@@ -232,6 +233,30 @@ def test_draws_sharing_their_history_score_as_if_each_were_evaluated_alone():
         (together, g_together), (alone, g_alone) = outputs
         assert torch.allclose(together, alone, rtol=1e-10, atol=1e-10)
         assert torch.allclose(g_together, g_alone, rtol=1e-9, atol=1e-9)
+
+
+def test_chunked_backward_on_prebuilt_trees_equals_one_backward_of_the_whole_sum():
+    """An M-step's gradient steps run on draw_chunks (trials in chunks, each with its prefix tree
+    built once): repeated, they accumulate the gradient of the whole sum, every time the same."""
+    d = torch.float64
+    model = PolicyModel(SPEC, copy.deepcopy(ENS.actor).double(), SPEC.world.dt)
+    trials = simulate({"obs_noise_v": 0.3}, 9, seed=22).to(dtype=d)
+    theta, sigma, L = SPEC.theta_vector({"obs_noise_v": 0.3}, dtype=d), torch.tensor(0.05, dtype=d), 8
+    eps = standardised_noise(model, trials, theta, particle_filter(model, trials, theta, sigma, L,
+                                                                   torch.Generator().manual_seed(4)).obs)
+    chunks = draw_chunks(trials, eps, chunk_rows=3 * L)
+    assert len(chunks) == 3 and sorted(sum((c.trials.ids for c in chunks), [])) == sorted(trials.ids)
+    th = theta.clone().requires_grad_(True)
+    whole = complete_log_likelihood(model, trials, th, sigma, eps, noise=True).mean(1).sum()
+    (expected,) = torch.autograd.grad(0.5 * whole, th)
+    grads = []
+    for _ in range(2):  # the trees are reused: the second pass must see the same draws
+        th.grad = None
+        total = backward_in_chunks(model, chunks, lambda: th, lambda: sigma, 0.5, noise=True)
+        grads.append(th.grad.clone())
+        assert total == pytest.approx(float(whole), rel=1e-12)
+    assert torch.allclose(grads[0], expected, rtol=1e-10, atol=1e-10)
+    assert torch.equal(grads[0], grads[1])
 
 
 def _quick(**kw):

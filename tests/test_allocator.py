@@ -1,0 +1,39 @@
+"""The fit keeps freed memory for reuse instead of faulting fresh pages in for every batch."""
+
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Three rounds of allocating, touching and freeing 30 blocks of 4 MiB (the filter's activations
+# are of that size); prints the page faults of the last round.
+CYCLES = """
+import resource, sys, torch
+if sys.argv[1] == "retain":
+    from models.allocator import retain_freed_memory
+    assert retain_freed_memory() and retain_freed_memory()
+def cycle():
+    blocks = [torch.empty(1 << 20).fill_(1.0) for _ in range(30)]
+    del blocks
+cycle(); cycle()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+cycle()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def _last_round_faults(mode: str) -> int:
+    out = subprocess.run([sys.executable, "-c", CYCLES, mode], cwd=ROOT, capture_output=True, text=True,
+                         check=True, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    return int(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="the setting is glibc's mallopt")
+def test_freed_blocks_are_reused_without_faulting_their_pages_in_again():
+    plain, retained = _last_round_faults("plain"), _last_round_faults("retain")
+    assert plain > 20_000  # 120 MiB of fresh pages: the allocator gave the memory back
+    assert retained < plain / 5
