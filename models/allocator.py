@@ -2,10 +2,12 @@
 
 The particle filter and the likelihood allocate and free the same few-MB activations (trials ×
 particles × 256 hidden units) thousands of times per fit. glibc serves blocks that large with
-mmap, or trims them off the heap top once freed, so every allocation faults its pages in afresh:
-at N = 500 trials and 32 particles the filter spent a fifth of its time zero-filling new pages
-(aten::copy_ of the first touch). With blocks up to 32 MiB kept on the heap and up to 1 GiB of
-freed memory kept at its top, the same filter ran 25–30 % faster (one thread), bit for bit the same.
+mmap, or trims them off the heap top once freed, so allocations fault their pages in afresh: at
+N = 500 trials and 32 particles the filter spent about a tenth of its time in the first touch of
+new output buffers (aten::copy_ of 8192 × 256 blocks in a profile). With blocks up to 32 MiB kept
+on the heap and up to 1 GiB of freed memory kept at its top (and the M-step's prefix tree built once,
+see likelihood.draw_chunks), a whole fit (500 trials, the
+defaults, one thread) took 653 s instead of 683 s, with bit for bit the same result.
 
     retain_freed_memory()  ->  whether the setting took (False off glibc)
 """
