@@ -5,9 +5,9 @@ particles × 256 hidden units) thousands of times per fit. glibc serves blocks t
 mmap, or trims them off the heap top once freed, so allocations fault their pages in afresh: at
 N = 500 trials and 32 particles the filter spent about a tenth of its time in the first touch of
 new output buffers (aten::copy_ of 8192 × 256 blocks in a profile). With blocks up to 32 MiB kept
-on the heap and up to 1 GiB of freed memory kept at its top (and the M-step's prefix tree built once,
-see likelihood.draw_chunks), a whole fit (500 trials, the
-defaults, one thread) took 653 s instead of 683 s, with bit for bit the same result.
+on the heap and up to 1 GiB of freed memory kept at its top (and the M-step's prefix tree built
+once, see likelihood.draw_chunks), a whole fit (500 trials, the defaults, one thread) took 653 s
+instead of 683 s, with bit for bit the same result.
 
     retain_freed_memory()  ->  whether the setting took (False off glibc)
 """
