@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from models.inverse import FitOptions
+from models.inverse import EM_ITERATIONS, FitOptions
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
@@ -42,12 +42,13 @@ class FitOptionsIn(BaseModel):
 
     fixed: dict[str, float] = Field(default_factory=dict, description="θ components held at these values")
     start: dict[str, float] | None = Field(None, description="initial θ (the rest: the prior centre)")
-    starts: int = Field(3, ge=1, le=16, description="multi-start: short EM runs from the prior centre (or start) and a Latin "
+    starts: int = Field(FitOptions.starts, ge=1, le=16, description="multi-start: short EM runs from the prior centre (or start) and a Latin "
                                                   "hypercube over the prior box; the best is continued, and with more "
                                                   "than one the other sensory hypotheses are checked")
-    particles: int = Field(32, ge=4, le=512)
-    max_iterations: int | None = Field(None, ge=1, le=500, description="each EM run's cap (default: 15 under scoring, "
-                                                                      "where EM only finds the basin; 40 under adam)")
+    particles: int = Field(FitOptions.particles, ge=4, le=512)
+    max_iterations: int | None = Field(
+        None, ge=1, le=500, description=f"each EM run's cap (default: {EM_ITERATIONS['scoring']} under scoring, where "
+                                        f"EM only finds the basin; {EM_ITERATIONS['adam']} under adam)")
     estimator: Literal["mcem", "prior-samples"] = "mcem"
     optimizer: Literal["scoring", "adam"] | None = Field(
         None, description="scoring (default, mcem only): EM, then Fisher scoring on the marginal likelihood to its "

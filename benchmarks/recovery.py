@@ -207,10 +207,11 @@ def main(argv=None) -> dict:
         parser.error("--conditions takes self, other, self,other or none")
     # The defaults a lab gets (FitOptions, the API's and `irc fit`'s). --quick checks the machinery
     # in under a minute: one start, few particles and iterations, and adam unless told otherwise.
-    options = FitOptions(optimizer=args.optimizer, particles=args.particles or FitOptions.particles)
     if quick:
         options = FitOptions(optimizer=args.optimizer or "adam", particles=args.particles or 12, max_iterations=4,
                              m_steps=5, lr=0.08, starts=1)
+    else:
+        options = FitOptions(optimizer=args.optimizer, particles=args.particles or FitOptions.particles)
     options = options.resolved()
     ens = load_bundle("default")
     spec = ens.spec

@@ -230,7 +230,7 @@ def cmd_fit(args) -> int:
 
 def build_parser(extend=None) -> argparse.ArgumentParser:
     """`extend(subparsers)` lets the service add its commands (serve, keys, …) without models/ knowing them."""
-    from models.inverse import FitOptions
+    from models.inverse import EM_ITERATIONS, FitOptions
     parser = argparse.ArgumentParser(prog="irc", description="IRC Lab Service: inverse rational control "
                                      "for the catching-fireflies task.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -260,13 +260,14 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--ensemble", default="default", help="'default' or a bundle folder")
     p.add_argument("--world", help="JSON object of world parameters (default: the ensemble's world)")
     p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a θ component fixed (repeatable)")
-    p.add_argument("--particles", type=int, default=32)
+    p.add_argument("--particles", type=int, default=FitOptions.particles)
     p.add_argument("--proposal", choices=("linearised", "prior"), default="linearised",
                    help="particle proposal for the agent's observations")
     p.add_argument("--starts", type=int, default=FitOptions.starts,
                    help=f"multi-start: best of this many starts (default {FitOptions.starts})")
     p.add_argument("--max-iterations", type=int, default=None,
-                   help="each EM run's cap (default: 15 under scoring, 40 under adam)")
+                   help=f"each EM run's cap (default: {EM_ITERATIONS['scoring']} under scoring, "
+                        f"{EM_ITERATIONS['adam']} under adam)")
     p.add_argument("--estimator", choices=("mcem", "prior-samples"), default="mcem")
     p.add_argument("--optimizer", choices=("scoring", "adam"), default=None,
                    help="scoring (default, mcem only): EM, then Fisher scoring on the marginal likelihood to its "

@@ -48,8 +48,8 @@ class FitOptions:
     # Measured on 100 simulated trials: linearised with 20 particles reached a marginal likelihood
     # within 2 of the truth's in 118 s; the bootstrap with 50 was 24 below after 185 s.
     proposal: str = "linearised"
-    # Each EM run's cap. None: 15 under scoring (EM only finds the basin there), 40 under adam
-    # (EM is the whole fit). See resolved().
+    # Each EM run's cap. None: EM_ITERATIONS by optimizer (under scoring EM only finds the basin;
+    # under adam it is the whole fit). See resolved().
     max_iterations: int | None = None
     # "scoring" (the default, mcem only): EM until calm, then Fisher scoring on the marginal
     # likelihood with score and information from the E-step's posterior draws (see _scoring).
@@ -57,9 +57,9 @@ class FitOptions:
     # None: scoring, or adam for the prior-samples estimator (it has no posterior draws to score).
     # Scoring is the default because its intervals are the ones whose calibration was measured
     # and holds up: on simulated agents (N = 200) adam's 90 % intervals held the truth 17–50 % of
-    # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500) 113 of
-    # 135 on 15 of its 20 agents (84 %), all 12 of one run converged. The price: 4 × the particles
-    # in scoring, and a fit of 500 trials takes 10–30 minutes on one thread.
+    # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500) 150 of
+    # 180 on its 20 agents (83 %), all converged. The price: 4 × the particles in scoring, and a
+    # fit of 500 trials takes 10–30 minutes on one thread.
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
     # What the M-step holds fixed (mcem): "noise", the posterior draws' standardised observation noise
