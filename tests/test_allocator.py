@@ -10,12 +10,17 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 # Three rounds of allocating, touching and freeing 30 blocks of 4 MiB (the filter's activations
-# are of that size); prints the page faults of the last round.
+# are of that size); prints the page faults of the last round. "plain" pins glibc's default
+# thresholds (128 KiB) without their dynamic adjustment, which made the baseline depend on what the
+# process had freed before (in one suite run it kept the memory too): a baseline that gives it back.
 CYCLES = """
-import resource, sys, torch
+import ctypes, resource, sys, torch
+from models import allocator
 if sys.argv[1] == "retain":
-    from models.allocator import retain_freed_memory
-    assert retain_freed_memory() and retain_freed_memory()
+    assert allocator.retain_freed_memory() and allocator.retain_freed_memory()
+else:
+    libc = ctypes.CDLL(None)
+    assert libc.mallopt(allocator.M_MMAP_THRESHOLD, 128 << 10) and libc.mallopt(allocator.M_TRIM_THRESHOLD, 128 << 10)
 def cycle():
     blocks = [torch.empty(1 << 20).fill_(1.0) for _ in range(30)]
     del blocks
