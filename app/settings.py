@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 from pathlib import Path
 
@@ -44,12 +45,21 @@ class Settings(BaseSettings):
     orphan_age_seconds: float = Field(3600.0, ge=0)  # older than any upload in flight
     fit_soft_time_limit_s: int = 6 * 3600
     train_soft_time_limit_s: int = 48 * 3600
-    torch_threads: int = Field(1, ge=1)  # per worker process; the fit's batched ops are tuned for one
+    # Per worker process; None: the machine's cores shared among its worker_concurrency processes. A
+    # fit spreads its filters' shards and gradients' chunks over them (models.parallel): on this
+    # project's 2-core machine one 500-trial fit took 474 s on two threads, 653 s on one.
+    torch_threads: int | None = Field(None, ge=1)
     worker_concurrency: int = Field(1, ge=1)
     # Fits and trainings are batch work: run them at lower CPU priority so that an API sharing the
     # machine (the embedded mode, or a small deployment) keeps answering quickly.
     worker_nice: int = Field(10, ge=0, le=19)
     worker_max_memory_mb: int = Field(8192, gt=0)  # a child above this is replaced after its task
+
+    @property
+    def resolved_torch_threads(self) -> int:
+        if self.torch_threads is not None:
+            return self.torch_threads
+        return max(1, len(os.sched_getaffinity(0)) // self.worker_concurrency)
 
     @property
     def resolved_database_url(self) -> str:

@@ -28,9 +28,10 @@ import torch
 
 from models.allocator import retain_freed_memory
 from models.bundle import Ensemble
-from models.likelihood import (SATURATION, ParticleResult, PolicyModel, backward_in_chunks, boosted_particle_filter,
-                               complete_log_likelihood, draw_chunks, particle_filter, prior_observations,
-                               standardised_noise, trial_chunks)
+from models import parallel
+from models.likelihood import (SATURATION, ParticleResult, PolicyModel, backward_in_chunks, complete_log_likelihood,
+                               draw_chunks, prior_observations, sharded_particle_filter, standardised_noise,
+                               trial_chunks)
 from models.trials import Trials
 
 Z90 = 1.6448536269514722  # standard normal quantile of 0.95: two-sided 90 % intervals
@@ -245,7 +246,16 @@ def _check_trials(ensemble: Ensemble, trials: Trials) -> None:
 def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
         progress: Callable[[dict], None] | None = None, should_cancel: Callable[[], bool] | None = None,
         dt: float | None = None) -> FitResult:
-    """Maximum-likelihood θ (and σ_a) for the recorded trials, by MCEM from one or several starts."""
+    """Maximum-likelihood θ (and σ_a) for the recorded trials, by MCEM from one or several starts.
+
+    It uses as many CPU threads as torch has (torch.set_num_threads), for its filters' shards and
+    its gradients' chunks (see models.parallel); the result does not depend on how many. progress
+    and should_cancel are called from the calling thread only."""
+    with parallel.threads(torch.get_num_threads()):
+        return _fit(ensemble, trials, options, progress, should_cancel, dt)
+
+
+def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, should_cancel, dt) -> FitResult:
     spec = ensemble.spec
     if options.estimator not in ("mcem", "prior-samples"):
         raise ValueError(f"unknown estimator {options.estimator!r}; use 'mcem' or 'prior-samples'")
@@ -421,8 +431,8 @@ def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, e
         for e in short.trace:
             e["hypothesis"] = j
         trace.extend(short.trace)
-        pf = particle_filter(model, trials, twin.theta().detach(), twin.sigma().detach(), options.particles, gen,
-                             options.proposal)
+        pf = sharded_particle_filter(model, trials, twin.theta().detach(), twin.sigma().detach(), options.particles,
+                                     gen, options.proposal)
         tried.append({"start": start, "end": spec.theta_dict(twin.theta().detach()),
                       "log_likelihood": float(pf.log_marginal.sum())})
     best = max(range(len(twins)), key=lambda j: tried[j]["log_likelihood"])
@@ -642,7 +652,7 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
         t_it = time.monotonic()
         theta = params.theta().detach()
         sigma = params.sigma().detach()
-        pf = particle_filter(model, trials, theta, sigma, options.particles, gen, options.proposal)
+        pf = sharded_particle_filter(model, trials, theta, sigma, options.particles, gen, options.proposal)
         ll = float(pf.log_marginal.sum())
         noise = _log_marginal_variance(pf, trials)
         if mcem:
@@ -682,7 +692,7 @@ def _filter(model, trials: Trials, theta: torch.Tensor, sigma: torch.Tensor, par
     """The filter of scoring, the intervals and the final log-likelihood: `particles`, and
     options.boost × as many on the trials it loses. (EM and the sensory check, which look for the
     basin, keep the plain filter: at EM's 32 particles the floor would boost most trials.)"""
-    return boosted_particle_filter(model, trials, theta, sigma, particles, gen, options.proposal, options.boost,
+    return sharded_particle_filter(model, trials, theta, sigma, particles, gen, options.proposal, options.boost,
                                    options.boost_below)
 
 
@@ -707,17 +717,20 @@ def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor) -> to
     theta_hat = params.theta().detach()
     phi_hat = params.phi()[:-1].to(theta_hat.dtype)
     eps = standardised_noise(model, trials, theta_hat, obs)
-    out = []
-    for idx, sub, sub_eps in trial_chunks(trials, eps):
+
+    def chunk_scores(chunk) -> torch.Tensor:  # (m, F+1) for a chunk's m trials
+        idx, sub, sub_eps = chunk
         m = len(idx)
-        phi = phi_hat.expand(m, -1).clone().requires_grad_(True)
-        log_sigma = params.log_sigma.detach().expand(m).clone().requires_grad_(True)
-        theta_m = theta_hat.expand(m, -1).clone()
-        theta_m[:, free] = params.free_theta(phi)
-        ll = complete_log_likelihood(model, sub, theta_m, log_sigma.exp(), sub_eps, noise=True).mean(1)
-        g_phi, g_sigma = torch.autograd.grad(ll.sum(), (phi, log_sigma))
-        out.append(torch.cat((g_phi, g_sigma.unsqueeze(-1)), -1))
-    return torch.cat(out).double()
+        with torch.enable_grad():
+            phi = phi_hat.expand(m, -1).clone().requires_grad_(True)
+            log_sigma = params.log_sigma.detach().expand(m).clone().requires_grad_(True)
+            theta_m = theta_hat.expand(m, -1).clone()
+            theta_m[:, free] = params.free_theta(phi)
+            ll = complete_log_likelihood(model, sub, theta_m, log_sigma.exp(), sub_eps, noise=True).mean(1)
+            g_phi, g_sigma = torch.autograd.grad(ll.sum(), (phi, log_sigma))
+        return torch.cat((g_phi, g_sigma.unsqueeze(-1)), -1)
+
+    return torch.cat(parallel.map(chunk_scores, trial_chunks(trials, eps))).double()
 
 
 UNCERTAINTY_ROWS = 500 * 512  # trials × particles per filter of the uncertainty: bounded memory

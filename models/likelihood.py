@@ -15,6 +15,7 @@ trials × particles, with a loop over time only.
     backward_in_chunks(model, draw_chunks(trials, o), θ(), σ_a(), w)  ->  the same summed, gradients accumulated
     particle_filter(model, trials, θ, σ_a, L, gen)     ->  log p(a | s; θ) (N,), posterior draws of o
     boosted_particle_filter(..., boost)                ->  the same, with boost × L on the trials it loses
+    sharded_particle_filter(..., boost)                ->  the same on shards of the trials, over threads
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from typing import Callable, NamedTuple
 import torch
 
 from models import belief as B
+from models import parallel
 from models.features import belief_part
 from models.networks import Actor
 from models.task import TaskSpec
@@ -250,8 +252,8 @@ def draw_chunks(trials: Trials, obs: torch.Tensor, chunk_rows: int = CHUNK_ROWS)
     similar length together (so the shrinking batch still pays off), each with its prefix tree:
     what backward_in_chunks runs on, built once for all of an M-step's gradient evaluations."""
     order = torch.argsort(trials.lengths, descending=True, stable=True)
-    return [DrawChunk(sub, sub_obs, prefix_tree(sub, sub_obs))
-            for _, sub, sub_obs in trial_chunks(trials, obs, order, chunk_rows)]
+    return parallel.map(lambda c: DrawChunk(c[1], c[2], prefix_tree(c[1], c[2])),
+                        trial_chunks(trials, obs, order, chunk_rows))
 
 
 def backward_in_chunks(model: PolicyModel, chunks: list[DrawChunk], theta_fn: Callable[[], torch.Tensor],
@@ -259,18 +261,29 @@ def backward_in_chunks(model: PolicyModel, chunks: list[DrawChunk], theta_fn: Ca
     """Backpropagate scale · Σ_n mean_l complete_log_likelihood chunk by chunk over trials
     (chunks from draw_chunks).
 
-    The parameters behind theta_fn and sigma_fn accumulate .grad as if the whole sum had been
-    differentiated at once, but peak memory is one chunk's graph. Returns the (unscaled) sum.
+    The parameters behind theta_fn (θ (D,)) and sigma_fn (σ_a ()) accumulate .grad as if the whole
+    sum had been differentiated at once, but peak memory is one chunk's graph per thread: each
+    chunk's gradient with respect to θ and σ_a (over parallel.map's threads), summed in the chunks'
+    order, then one backward through theta_fn and sigma_fn. Returns the (unscaled) sum.
     noise: the draws are standardised noise (see complete_log_likelihood).
     """
-    total = 0.0
-    for chunk in chunks:
-        ll = complete_log_likelihood(model, chunk.trials, theta_fn(), sigma_fn(), chunk.obs, noise=noise,
-                                     tree=chunk.tree)
-        q = ll.mean(1).sum()
-        (scale * q).backward()
-        total += float(q.detach())
-    return total
+    theta, sigma = theta_fn(), sigma_fn()
+
+    def chunk_gradient(chunk: DrawChunk) -> tuple[float, torch.Tensor, torch.Tensor]:
+        with torch.enable_grad():
+            th, sg = theta.detach().requires_grad_(True), sigma.detach().requires_grad_(True)
+            q = complete_log_likelihood(model, chunk.trials, th, sg, chunk.obs, noise=noise, tree=chunk.tree).mean(1).sum()
+            g_theta, g_sigma = torch.autograd.grad(q, (th, sg))
+        return float(q.detach()), g_theta, g_sigma
+
+    parts = parallel.map(chunk_gradient, chunks)
+    if not parts:
+        return 0.0
+    ends = [(x, scale * torch.stack([p[i] for p in parts]).sum(0))
+            for i, x in ((1, theta), (2, sigma)) if x.requires_grad]
+    if ends:
+        torch.autograd.backward(*zip(*ends))
+    return sum(p[0] for p in parts)
 
 
 class ParticleResult(NamedTuple):
@@ -305,24 +318,30 @@ def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, prev_action: 
     (m, 1, 2, 2), one per trial).
     """
     mu = _policy_mean(model, B.predict_update_pose(belief, prev_action, obs_mean, params, model.dt), t, theta_unit)
-    # One Jacobian per trial, at the particles' mean belief: forward mode over m rows instead of
-    # m × L (the slope varies little across a trial's particles; the weights stay exact anyway).
-    centre = B.PoseBelief(*(x.mean(1, keepdim=True) for x in belief))  # (m, 1, ·)
-    centre_obs = obs_mean[:, :1]
-
-    def act(o):
-        return _policy_mean(model, B.predict_update_pose(centre, prev_action, o, params, model.dt), t, theta_unit)
-
-    def along(tangent):
-        return torch.func.jvp(act, (centre_obs,), (tangent.expand_as(centre_obs),))[1]
-
-    eye = torch.eye(2, dtype=obs_mean.dtype, device=obs_mean.device)
-    J = torch.func.vmap(along, out_dims=-1)(eye)  # (m, 1, 2 action, 2 obs), both tangents batched
+    # One Jacobian per trial, at the particles' mean belief: m rows instead of m × L (the slope
+    # varies little across a trial's particles; the weights stay exact anyway).
+    centre = B.PoseBelief(*(x.mean(1, keepdim=True).expand(-1, 2, -1) for x in belief))  # (m, 2, ·)
+    J = _observation_jacobian(
+        lambda o: _policy_mean(model, B.predict_update_pose(centre, prev_action, o, params, model.dt), t, theta_unit),
+        obs_mean[:, :1])
     prec = torch.diag_embed(obs_std ** -2).expand_as(J) + J.transpose(-1, -2) @ J / sigma.unsqueeze(-1) ** 2
     cov = torch.linalg.inv(prec)
     resid = (action - mu).unsqueeze(-1)
     mean = obs_mean + (cov @ J.transpose(-1, -2) @ resid).squeeze(-1) / sigma ** 2
     return mean, torch.linalg.cholesky(B.symmetrise(cov))
+
+
+def _observation_jacobian(act: Callable[[torch.Tensor], torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
+    """∂act/∂o at obs (m, 1, 2): (m, 1, 2 action, 2 obs). act maps o (m, 2, 2) to actions (m, 2, 2)
+    row by row, the belief it starts from held twice along dim 1: copy i's action i is
+    differentiated, so one reverse pass gives both rows of J. (Reverse mode, not torch.func's
+    forward mode: that keeps its transform levels process-wide and breaks in threads, see
+    models.parallel.)"""
+    with torch.enable_grad():
+        o = obs.expand(-1, 2, -1).detach().clone().requires_grad_(True)
+        out = act(o)
+        (grad,) = torch.autograd.grad(torch.diagonal(out, dim1=1, dim2=2).sum(), o)
+    return grad.unsqueeze(1)
 
 
 def _gaussian_log_prob_chol(x: torch.Tensor, mean: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
@@ -427,9 +446,7 @@ def boosted_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Ten
     if len(hard) == 0:
         return pf
     sub = trials.subset(hard).trimmed()
-    n = trials.n
-    theta_rows = theta[hard] if theta.dim() == 2 and theta.shape[0] == n else theta
-    sigma_rows = sigma_a[hard] if sigma_a.dim() == 1 and sigma_a.shape[0] == n else sigma_a
+    theta_rows, sigma_rows = _trial_parameters(theta, sigma_a, hard, trials.n)
     again = particle_filter(model, sub, theta_rows, sigma_rows, boost * L, generator, proposal)
     offset = torch.randint(boost, (len(hard), 1), generator=generator, device=hard.device)
     lines = offset + boost * torch.arange(L, device=hard.device)  # (H, L)
@@ -441,6 +458,59 @@ def boosted_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Ten
     particles[hard] = boost * L
     log_marginal = pf.log_marginal.clone()
     log_marginal[hard] = again.log_marginal
+    return ParticleResult(log_marginal, obs, ess, particles)
+
+
+def _trial_parameters(theta: torch.Tensor, sigma_a: torch.Tensor, idx: torch.Tensor, n: int):
+    """θ (D,) or (N, D) and σ_a () or (N,) for the trials idx of n (shared ones as they are)."""
+    return (theta[idx] if theta.dim() == 2 and theta.shape[0] == n else theta,
+            sigma_a[idx] if sigma_a.dim() == 1 and sigma_a.shape[0] == n else sigma_a)
+
+
+# Trials per shard of sharded_particle_filter: 4 shards of 500 trials, enough to keep two threads
+# busy while trials of every length go to each (one shard below 250 trials).
+SHARD_TRIALS = 125
+
+
+def sharded_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor, L: int,
+                            generator: torch.Generator | None = None, proposal: str = "linearised",
+                            boost: int = 1, below: float = 13.0, shard_trials: int | None = None) -> ParticleResult:
+    """boosted_particle_filter (boost 1: particle_filter) on n // shard_trials shards of the trials,
+    over parallel.map's threads; the same ParticleResult, in the trials' order.
+
+    The trials' filters are independent of each other, so shards change nothing but the random
+    numbers: shard k takes every k-th trial by length (each gets trials of every length, so they
+    take about as long) and its own generator, seeded from `generator`. The shards depend on the
+    trials alone, so the result does not depend on the number of threads. With one shard the
+    filter runs on `generator` itself. shard_trials None: SHARD_TRIALS."""
+    n = trials.n
+    shards = n // (shard_trials or SHARD_TRIALS)
+    if shards <= 1:
+        return boosted_particle_filter(model, trials, theta, sigma_a, L, generator, proposal, boost, below)
+    device = trials.states.device
+    by_length = torch.argsort(trials.lengths, descending=True, stable=True)
+    groups = [by_length[k::shards] for k in range(shards)]
+    seeds = torch.randint(2 ** 62, (shards,), generator=generator, device=generator.device if generator else None)
+
+    def run(k: int) -> ParticleResult:
+        shard_gen = torch.Generator(device=device).manual_seed(int(seeds[k]))
+        theta_rows, sigma_rows = _trial_parameters(theta, sigma_a, groups[k], n)
+        return boosted_particle_filter(model, trials.subset(groups[k]).trimmed(), theta_rows, sigma_rows, L,
+                                       shard_gen, proposal, boost, below)
+
+    results = parallel.map(run, range(shards))
+    T1 = trials.mask.shape[1]
+    log_marginal = torch.empty(n, dtype=trials.states.dtype, device=device)
+    obs = torch.zeros((n, L, T1, 2), dtype=trials.states.dtype, device=device)
+    ess = torch.empty((n, T1), dtype=trials.states.dtype, device=device)
+    particles = torch.empty(n, dtype=torch.long, device=device)
+    for idx, r in zip(groups, results):
+        t1 = r.ess.shape[1]  # the shard's longest trial: past it, its rows are padding
+        log_marginal[idx] = r.log_marginal
+        obs[idx, :, :t1] = r.obs
+        ess[idx] = r.particles.unsqueeze(1).to(ess.dtype)  # padding rows, as the filter leaves them
+        ess[idx, :t1] = r.ess
+        particles[idx] = r.particles
     return ParticleResult(log_marginal, obs, ess, particles)
 
 

@@ -182,3 +182,13 @@ def test_worker_killed_mid_fit_the_job_completes_exactly_once(tmp_path, settings
     from app.orm import Job
     with session_factory(short.resolved_database_url)() as session:
         assert session.scalar(select(func.count()).select_from(Job)) == 1
+
+
+def test_worker_threads_default_to_the_cores_shared_among_its_processes(monkeypatch):
+    from app.settings import Settings
+    monkeypatch.delenv("IRC_TORCH_THREADS", raising=False)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(8)))
+    assert Settings().resolved_torch_threads == 8
+    assert Settings(worker_concurrency=3).resolved_torch_threads == 2
+    assert Settings(worker_concurrency=16).resolved_torch_threads == 1
+    assert Settings(torch_threads=3, worker_concurrency=2).resolved_torch_threads == 3

@@ -16,7 +16,7 @@ app.conf.update(include=["worker.tasks"])
 
 @worker_process_init.connect
 def _configure_pool_process(**_):
-    # One torch thread count per worker process, chosen by settings (the fit is tuned for one).
+    # One torch thread count per worker process, chosen by settings: a fit uses that many threads.
     import torch
-    torch.set_num_threads(settings.torch_threads)
+    torch.set_num_threads(settings.resolved_torch_threads)
     os.nice(settings.worker_nice)
