@@ -205,7 +205,7 @@ def test_api_killed_mid_upload_leaves_nothing_half_written(tmp_path, settings, s
     from app.cleanup import sweep_orphans
     port = free_port()
     env = {**os.environ, "IRC_HOME": str(settings.home), "IRC_DATABASE_URL": settings.resolved_database_url,
-           "IRC_PORT": str(port), "OMP_NUM_THREADS": "1"}
+           "IRC_PORT": str(port), "IRC_TORCH_THREADS": "1", "OMP_NUM_THREADS": "1"}
     log = tmp_path / "api.log"
     from app.cli import setup_database
     setup_database(settings)

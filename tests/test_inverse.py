@@ -291,7 +291,7 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     trials = simulate(true, 30, seed=14)
     centre = SPEC.theta_dict(SPEC.theta_centre())
     fixed = {k: v for k, v in centre.items() if k not in true}
-    res = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=32, optimizer="scoring"))
+    res = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=8, optimizer="scoring"))  # EM finds the basin
     phases = [e["phase"] for e in res.trace]
     assert phases[0] == "em" and phases[-1] == "scoring"
     steps = [e["step"] for e in res.trace if e["phase"] == "scoring"]  # what the progress line counts

@@ -36,7 +36,7 @@ def live_server(tmp_path):
         pytest.skip("schemathesis is not installed (pip install -e '.[dev]')")
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("IRC_")}
-    env.update(IRC_HOME=str(tmp_path / "home"), IRC_PORT=str(port), OMP_NUM_THREADS="1",
+    env.update(IRC_HOME=str(tmp_path / "home"), IRC_PORT=str(port), IRC_TORCH_THREADS="1", OMP_NUM_THREADS="1",
                # The fuzzer is one client sending as fast as it can: not what the rate limit is for.
                IRC_RATE_LIMIT_PER_MINUTE="10000000", IRC_RATE_LIMIT_BURST="1000000")
     made = subprocess.run([str(BIN / "irc"), "keys", "create", "--lab", "fuzz"], env=env, capture_output=True,

@@ -45,7 +45,8 @@ def _until(predicate, timeout: float, what: str, log: Path):
 def test_embedded_service_restarts_a_killed_worker_and_finishes_the_fit(tmp_path, simulated_csv):
     port = free_port()
     env = {**os.environ, "IRC_HOME": str(tmp_path / "var"), "IRC_PORT": str(port), "IRC_LEASE_SECONDS": "4",
-           "IRC_HEARTBEAT_SECONDS": "1", "IRC_REAPER_INTERVAL_SECONDS": "0.5", "OMP_NUM_THREADS": "1"}
+           "IRC_HEARTBEAT_SECONDS": "1", "IRC_REAPER_INTERVAL_SECONDS": "0.5", "IRC_TORCH_THREADS": "1",
+           "OMP_NUM_THREADS": "1"}
     env.pop("IRC_DATABASE_URL", None), env.pop("IRC_BROKER_URL", None)
     log = tmp_path / "serve.log"
     with open(log, "wb") as out:
