@@ -13,6 +13,8 @@ rows, so that the particle filter's posterior draws are the ones a fit's M-step 
 share their early history, which the likelihood evaluates once per distinct prefix: the step is
 timed on them (seconds_per_step, the headline) and on independent prior draws, where every row is
 distinct (seconds_per_step_distinct_draws, the worst case). Peak RSS and threads are reported.
+With --threads N the work is spread as a fit spreads it (models.parallel: the filter's shards and
+the gradient's chunks over N threads, torch's ops one thread each).
 The last line of output is one JSON object.
 """
 
@@ -28,8 +30,9 @@ import torch
 from benchmarks.recovery import agent_trials as simulated_trials
 from models.allocator import retain_freed_memory
 from models.bundle import load_bundle
-from models.likelihood import (PolicyModel, _distinct_prefixes, backward_in_chunks, draw_chunks, particle_filter,
-                               prior_observations, standardised_noise)
+from models import parallel
+from models.likelihood import (PolicyModel, _distinct_prefixes, backward_in_chunks, draw_chunks, prior_observations,
+                               sharded_particle_filter, standardised_noise)
 from models.trials import Trials
 
 SIZES = ((500, 15, 50), (100, 15, 10))
@@ -73,7 +76,7 @@ def time_size(ensemble, model: PolicyModel, n: int, T: int, L: int, repeats: int
     sigma_a = torch.tensor(0.05)
     trials = agent_trials(ensemble, theta, n, T, float(sigma_a), seed=n)
     t0 = time.perf_counter()
-    pf = particle_filter(model, trials, theta, sigma_a, L, gen)
+    pf = sharded_particle_filter(model, trials, theta, sigma_a, L, gen)
     pf_s = time.perf_counter() - t0
     posterior = standardised_noise(model, trials, theta, pf.obs)
     prior = standardised_noise(model, trials, theta, prior_observations(model, trials, theta, L, gen))
@@ -111,8 +114,10 @@ def main(argv=None) -> dict:
     model = PolicyModel(ens.spec, ens.actor, ens.spec.world.dt)
     gen = torch.Generator().manual_seed(0)
     repeats = 1 if args.quick else 3
-    results = [time_size(ens, model, n, T, L, repeats, gen) for n, T, L in SIZES]
-    report = {"benchmark": "likelihood", "threads": torch.get_num_threads(),
+    threads = torch.get_num_threads()
+    with parallel.threads(threads):  # as fit spreads its work
+        results = [time_size(ens, model, n, T, L, repeats, gen) for n, T, L in SIZES]
+    report = {"benchmark": "likelihood", "threads": threads,
               "actor_hidden": ens.manifest["architecture"]["actor"]["hidden"],
               "sizes": results, "paper_size_seconds_per_step": results[0]["seconds_per_step"],
               "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}

@@ -1,6 +1,7 @@
 """A fit over several threads: the filters' shards and the gradients' chunks (models.parallel)."""
 
 import threading
+from contextlib import contextmanager
 
 import pytest
 import torch
@@ -28,25 +29,24 @@ def simulate(theta: dict, n: int, seed: int) -> Trials:
     return from_rollout(out.states, out.actions, out.steps, out.stopped)
 
 
-@pytest.fixture
-def two_threads():
-    """torch's thread count at 2 for the test (the suite runs one per process), restored after."""
+@contextmanager
+def torch_threads(n: int):
     before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(before)
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 @pytest.fixture
 def one_thread():
     """torch's ops on one thread, as within parallel.threads (more would change float rounding)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    with torch_threads(1):
+        yield
 
 
-def test_map_keeps_the_order_and_a_pieces_own_map_runs_in_its_thread(two_threads):
+def test_map_keeps_the_order_and_a_pieces_own_map_runs_in_its_thread():
     seen = []  # (the piece's thread, its own items' threads)
 
     def piece(x):
@@ -54,10 +54,11 @@ def test_map_keeps_the_order_and_a_pieces_own_map_runs_in_its_thread(two_threads
         seen.append((threading.get_ident(), set(inner)))
         return [x * 10 + i for i in range(x)]
 
-    with parallel.threads(2):
-        assert torch.get_num_threads() == 1  # torch's ops one thread each while the pool runs
-        assert parallel.map(piece, range(6)) == [[x * 10 + i for i in range(x)] for x in range(6)]
-    assert torch.get_num_threads() == 2  # restored
+    with torch_threads(2):
+        with parallel.threads(2):
+            assert torch.get_num_threads() == 1  # torch's ops one thread each while the pool runs
+            assert parallel.map(piece, range(6)) == [[x * 10 + i for i in range(x)] for x in range(6)]
+        assert torch.get_num_threads() == 2  # restored
     assert all(inner == {me} for me, inner in seen)  # a nested map does not wait on the pool
     assert threading.get_ident() not in {me for me, _ in seen}  # the pieces ran in the pool
     assert parallel.map(lambda _: threading.get_ident(), [1, 2]) == [threading.get_ident()] * 2  # no pool: here
@@ -149,14 +150,10 @@ def test_a_fit_on_two_threads_is_the_fit_on_one(monkeypatch):
     options = FitOptions(particles=8, max_iterations=2, m_steps=2, scoring_iterations=1, starts=1, fixed=fixed,
                          uncertainty_particles=16, refine_iterations=0, seed=3)
     results, callers = [], set()
-    before = torch.get_num_threads()
-    try:
-        for n in (1, 2):
-            torch.set_num_threads(n)
+    for n in (1, 2):
+        with torch_threads(n):
             results.append(fit(ENS, trials, options, progress=lambda e: callers.add(threading.get_ident())))
             assert torch.get_num_threads() == n
-    finally:
-        torch.set_num_threads(before)
     one, two = results
     assert [e["phase"] for e in one.trace] == ["em"] * 2 + ["scoring"]
     assert one.theta == two.theta and one.sigma_a == two.sigma_a and one.log_likelihood == two.log_likelihood
