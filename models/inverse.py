@@ -59,8 +59,9 @@ class FitOptions:
     # Scoring is the default because its intervals are the ones whose calibration was measured
     # and holds up: on simulated agents (N = 200) adam's 90 % intervals held the truth 17–50 % of
     # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500) 150 of
-    # 180 on its 20 agents (83 %), all converged. The price: 4 × the particles in scoring, and a
-    # fit of 500 trials takes 10–30 minutes on one thread.
+    # 180 on its 20 agents (83 %), all converged; agents 1–7 again on two threads (the shards'
+    # random streams), 55 of 63. The price: 4 × the particles in scoring, and a fit of 500 trials
+    # takes 10–30 minutes on one thread, 6.5–12.5 on two.
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
     # What the M-step holds fixed (mcem): "noise", the posterior draws' standardised observation noise
@@ -977,7 +978,7 @@ def parametric_bootstrap(ensemble: Ensemble, trials: Trials, result: FitResult, 
     The refits start at θ̂ (the question is the estimator's spread, not its search) with the same
     fixed components; each replicate has its own seed, so replicates can run anywhere in any order
     and the result does not depend on `workers` (processes, one torch thread each; 1: in this one,
-    which with one thread gives the same bits; other thread counts can change float rounding).
+    over its torch threads as fit spreads them, which gives the same bits).
     """
     spec = ensemble.spec
     if replicates < 2:
