@@ -2,9 +2,11 @@
 
 torch's own intra-op threads buy a fit almost nothing (its batched ops take milliseconds each: a
 whole fit of 500 trials took 628 s on two threads against 653 s on one), but whole pieces run side
-by side in Python threads, torch releasing the GIL inside its kernels: two 128-particle filters of
-500 trials took 16.4 s one after the other and 10.4 s in two threads, an M-step gradient's 8 chunks
-3.2 s and 1.8 s.
+by side in Python threads, torch releasing the GIL inside its kernels. On 500 simulated trials,
+two threads against one: a 128-particle filter (4 shards) 7.2–7.4 s against 12.8–15.4 s, its
+draws' gradient (8 chunks) 1.8 s against 3.1–3.5 s; whole fits 391–741 s (benchmarks.recovery,
+agents 1–7). Where the ops are small the GIL caps it: benchmarks.likelihood's step at the paper's
+size (draws sharing most of their prefixes) 0.88 s against 0.91 s.
 
     with parallel.threads(n):     # n threads for the pieces; torch's ops one thread each meanwhile
         parallel.map(fn, items)   # [fn(x) for x in items], in order, spread over the n threads
