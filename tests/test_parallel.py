@@ -7,26 +7,12 @@ import pytest
 import torch
 
 import models.likelihood as likelihood
-from models import parallel
-from models.bundle import load_bundle
-from models.env import rollout, sample_starts
-from models.inverse import FitOptions, fit
-from models.likelihood import (PolicyModel, _observation_jacobian, _policy_mean, backward_in_chunks,
-                               boosted_particle_filter, draw_chunks, particle_filter, sharded_particle_filter,
-                               standardised_noise)
 from models import belief as B
-from models.trials import Trials, from_rollout
-
-ENS = load_bundle("default")
-SPEC = ENS.spec
-MODEL = PolicyModel(SPEC, ENS.actor, SPEC.world.dt)
-
-
-def simulate(theta: dict, n: int, seed: int) -> Trials:
-    gen = torch.Generator().manual_seed(seed)
-    out = rollout(SPEC, ENS.policy(), SPEC.theta_vector(theta).expand(n, -1).clone(), sample_starts(SPEC, n, gen),
-                  gen, action_noise=0.05, record=True)
-    return from_rollout(out.states, out.actions, out.steps, out.stopped)
+from models import parallel
+from models.inverse import FitOptions, fit
+from models.likelihood import (_observation_jacobian, _policy_mean, backward_in_chunks, boosted_particle_filter,
+                               draw_chunks, particle_filter, sharded_particle_filter, standardised_noise)
+from tests.test_inverse import ENS, MODEL, SPEC, simulate
 
 
 @contextmanager
