@@ -304,9 +304,9 @@ def systematic_resample(log_w: torch.Tensor, generator: torch.Generator | None) 
     return torch.searchsorted(cdf, u).clamp_max(L - 1)
 
 
-def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, prev_action: torch.Tensor, t: int,
-                         theta_unit: torch.Tensor, params: B.AgentParams, obs_mean: torch.Tensor, obs_std: torch.Tensor,
-                         action: torch.Tensor, sigma: torch.Tensor):
+def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, parents: torch.Tensor, prev_action: torch.Tensor,
+                         t: int, theta_unit: torch.Tensor, params: B.AgentParams, obs_mean: torch.Tensor,
+                         obs_std: torch.Tensor, action: torch.Tensor, sigma: torch.Tensor):
     """Gaussian approximation of p(o_t | s_t, a_t, b_{t-1}) ∝ O(o_t | s_t) π(a_t | b_t(o_t)).
 
     The actor's output is linearised in o_t around the prior mean o*: μ(o) ≈ μ* + J (o − o*), μ* per
@@ -316,8 +316,12 @@ def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, prev_action: 
     2.9 s instead of 7.8 s. With o ~ N(o*, R) and a ~ N(μ(o), σ²I) the posterior is Gaussian:
     Σ = (R⁻¹ + JᵀJ/σ²)⁻¹, m = o* + Σ Jᵀ (a − μ*)/σ². Returns (mean (m, L, 2), Cholesky factor of Σ
     (m, 1, 2, 2), one per trial).
+
+    parents (m, L): the resampled ancestor of each particle (sorted per trial, as systematic_resample
+    returns them). Copies of one ancestor hold the same belief, so μ* is computed once per distinct
+    ancestor: on simulated agents 76–83 % of the particles, and one per trial at t = 1.
     """
-    mu = _policy_mean(model, B.predict_update_pose(belief, prev_action, obs_mean, params, model.dt), t, theta_unit)
+    mu = _distinct_prior_action(model, belief, parents, prev_action, t, theta_unit, params, obs_mean[:, :1])
     # One Jacobian per trial, at the particles' mean belief: m rows instead of m × L (the slope
     # varies little across a trial's particles; the weights stay exact anyway).
     centre = B.PoseBelief(*(x.mean(1, keepdim=True).expand(-1, 2, -1) for x in belief))  # (m, 2, ·)
@@ -329,6 +333,22 @@ def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, prev_action: 
     resid = (action - mu).unsqueeze(-1)
     mean = obs_mean + (cov @ J.transpose(-1, -2) @ resid).squeeze(-1) / sigma ** 2
     return mean, torch.linalg.cholesky(B.symmetrise(cov))
+
+
+def _distinct_prior_action(model: PolicyModel, belief: B.PoseBelief, parents: torch.Tensor, prev_action: torch.Tensor,
+                           t: int, theta_unit: torch.Tensor, params: B.AgentParams, obs: torch.Tensor) -> torch.Tensor:
+    """μ* (m, L, 2): the actor at b_t(o) from each particle's belief (m, L, ·), one row per distinct
+    parent (parents (m, L), sorted per trial); obs (m, 1, 2) and the per-trial inputs as the filter's."""
+    m, L = parents.shape
+    new = torch.ones_like(parents, dtype=torch.bool)
+    new[:, 1:] = parents[:, 1:] != parents[:, :-1]
+    trial, particle = torch.nonzero(new, as_tuple=True)  # (R,) each: one particle per distinct parent
+    position = (torch.cumsum(new.reshape(-1), 0) - 1).view(m, L)  # each particle's distinct row
+    distinct = B.PoseBelief(*(x[trial, particle].unsqueeze(1) for x in belief))  # (R, 1, ·)
+    rows = B.AgentParams(*(_rows(x, trial) for x in params))
+    b_t = B.predict_update_pose(distinct, prev_action[trial], obs[trial], rows, model.dt)
+    mu = _policy_mean(model, b_t, t, _rows(theta_unit, trial))  # (R, 1, 2)
+    return mu[:, 0][position]
 
 
 def _observation_jacobian(act: Callable[[torch.Tensor], torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
@@ -378,6 +398,7 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
     belief = _initial(states, model.spec)
     log_marginal += _policy_log_prob(model, belief, 0, theta_unit, actions[:, 0].unsqueeze(1), sigma)[:, 0]
     belief = B.PoseBelief(*(x.expand(n, L, x.shape[-1]) for x in belief))
+    parents = torch.zeros((n, L), dtype=torch.long, device=device)  # each particle's resampled ancestor
     for t in range(1, T1):
         m = running[t]
         if m == 0:
@@ -394,8 +415,8 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
             obs = obs_mean + obs_std * noise
             log_correction = 0.0
         else:
-            q_mean, q_chol = _linearised_proposal(model, belief, prev_action, t, th, p_t, obs_mean, obs_std, action,
-                                                  sg)
+            q_mean, q_chol = _linearised_proposal(model, belief, parents[:m], prev_action, t, th, p_t, obs_mean,
+                                                  obs_std, action, sg)
             obs = q_mean + (q_chol @ noise.unsqueeze(-1)).squeeze(-1)
             z = (obs - obs_mean) / obs_std
             log_prior = (-0.5 * z * z - torch.log(obs_std) - 0.5 * LOG_2PI).sum(-1)
@@ -408,6 +429,7 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
         ess[:m, t] = 1.0 / (w * w).sum(-1)
         idx = systematic_resample(log_w, generator)
         ancestors[t, :m] = idx
+        parents = idx
         belief = B.PoseBelief(*(torch.gather(x, 1, idx.unsqueeze(-1).expand(m, L, x.shape[-1])) for x in belief))
     # Ancestor tracing: the final particle k descends from pre-resampling particle ancestors[T][k]
     # at T, whose parent at T-1 is ancestors[T-1][that], and so on (identity past a trial's end).

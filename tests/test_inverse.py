@@ -13,7 +13,8 @@ from models.env import rollout, sample_starts
 from models.features import belief_features
 from models.inverse import (FitCancelled, FitOptions, _Parameters, _Run, _scores, _sensory_check, _sensory_twins,
                             fit, parametric_bootstrap)
-from models.likelihood import (PolicyModel, action_log_prob, backward_in_chunks, boosted_particle_filter,
+import models.likelihood as likelihood
+from models.likelihood import (PolicyModel, _policy_mean, action_log_prob, backward_in_chunks, boosted_particle_filter,
                                complete_log_likelihood, draw_chunks, particle_filter, standardised_noise,
                                systematic_resample)
 from models.trials import Trials, from_rollout
@@ -157,6 +158,32 @@ def test_linearised_proposal_keeps_more_effective_particles():
     ess = {p: particle_filter(MODEL, trials, theta, sigma, 32, torch.Generator().manual_seed(1), p).ess[trials.mask]
            for p in ("prior", "linearised")}
     assert float(ess["linearised"].mean()) > float(ess["prior"].mean())
+
+
+def test_proposal_mean_action_is_computed_once_per_distinct_ancestor(monkeypatch):
+    """μ* from the resampled particles' distinct ancestors equals the actor on every particle, and
+    the actor sees one row per distinct ancestor (6 of 3 × 4 particles here)."""
+    trials = simulate({}, 3, seed=2)
+    theta = SPEC.theta_centre()
+    params = B.AgentParams.from_theta(SPEC, theta.view(1, 1, -1))
+    unit = SPEC.theta_to_unit(theta).view(1, 1, -1)
+    start = B.PoseBelief.from_belief(B.initial_belief(trials.states[:, 0].unsqueeze(1), SPEC))
+    prev_action = trials.actions[:, 0].unsqueeze(1)
+    spread = torch.randn((3, 4, 2), generator=torch.Generator().manual_seed(0)) * 0.1
+    before = B.predict_update_pose(B.PoseBelief(*(x.expand(3, 4, -1) for x in start)), prev_action,
+                                   trials.states[:, 1, B.V:B.W + 1].unsqueeze(1) + spread, params, MODEL.dt)
+    parents = torch.tensor([[0, 0, 2, 3], [1, 1, 1, 1], [0, 2, 2, 2]])
+    belief = B.PoseBelief(*(torch.gather(x, 1, parents.unsqueeze(-1).expand(-1, -1, x.shape[-1])) for x in before))
+    obs = trials.states[:, 2, B.V:B.W + 1].unsqueeze(1)  # (3, 1, 2)
+    rows = []
+    forward_split = MODEL.actor.forward_split
+    monkeypatch.setattr(MODEL.actor, "forward_split", lambda b, u: rows.append(b.shape[:-1]) or forward_split(b, u))
+    mu = likelihood._distinct_prior_action(MODEL, belief, parents, prev_action, 2, unit, params, obs)
+    assert rows == [(6, 1)]
+    monkeypatch.undo()
+    expected = _policy_mean(MODEL, B.predict_update_pose(belief, prev_action, obs.expand(3, 4, 2), params, MODEL.dt),
+                            2, unit)
+    assert mu.shape == (3, 4, 2) and torch.allclose(mu, expected, atol=1e-6)
 
 
 def test_boosted_filter_refilters_the_trials_it_loses_with_more_particles():
@@ -488,13 +515,13 @@ def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_action
         gen = torch.Generator().manual_seed(4)
         # The trusting estimate's EM had not converged: before it loses, it gets as much EM as the hypothesis.
         estimate_run = _Run(0.0, 1, name == "truth", [], None)
-        outcome, trace, chosen, run = _sensory_check(MODEL, trials, trials, params, estimate_run, options, gen,
+        outcome, trace, chosen, run = _sensory_check(MODEL, trials, trials, trials, params, estimate_run, options, gen,
                                                      None, None, 5)
         assert [e["iteration"] for e in trace] == list(range(5, 5 + len(trace)))
         assert len(outcome["hypotheses"]) == 1
-        # the short run, the best hypothesis's EM run on all the trials, and (trusting) the estimate's
+        # the short run, the best hypothesis's continued EM run, and (trusting) the estimate's
         continued = outcome["continued"]
-        assert [(e["phase"], bool(e.get("all_trials"))) for e in trace][:3 + continued["iterations"]] == \
+        assert [(e["phase"], bool(e.get("continued"))) for e in trace][:3 + continued["iterations"]] == \
             [("sensory check", False)] * 3 + [("sensory check", True)] * continued["iterations"]
         assert continued["particles"] == 4 * options.particles and continued["hypothesis"] == 0
         assert (chosen is not None) == (run is not None)
