@@ -120,6 +120,11 @@ class FitOptions:
     starts: int = 3
     start_iterations: int = 2  # EM iterations of each short run at most (they stop when calm)
     start_trials: int = 100  # the short runs use this many of the trials (all when fewer)
+    # Under scoring, EM and the sensory check's runs (the basin search) use this many of the trials
+    # (all when fewer; 0: all), scoring and the intervals all of them: EM's M-steps were the fit's
+    # largest cost, and scoring, a Newton method, goes the rest of the way in a few iterations. The
+    # subset holds the starts' one. (Under adam EM is the whole fit and uses all the trials.)
+    em_trials: int = 250
     # Multi-start only: after EM, short EM runs (on the starts' subset) from the other hypotheses
     # about how far the agent trusts its observations (see _sensory_check); 0 turns it off.
     sensory_check_iterations: int = 6
@@ -287,12 +292,14 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     if options.starts > 1:
         starts.extend(spec.stratified_theta(options.starts - 1, gen, dtype).unbind(0))
     trace: list[dict] = []
+    # The basin search's subsets: the first trials of one random order (drawn only where one is taken).
+    sizes = ([options.start_trials] if len(starts) > 1 else []) + ([options.em_trials] if optimizer == "scoring" else [])
+    order = torch.randperm(trials.n, generator=gen) if any(trials.n > k > 0 for k in sizes) else None
+    em_trials = _first_trials(trials, order, options.em_trials) if optimizer == "scoring" else trials
     if len(starts) > 1:
         # Multi-start: a few EM iterations from each on a subset of the trials (the choice of basin
         # needs far fewer trials than the final estimate), continue the best by marginal likelihood.
-        subset = trials
-        if trials.n > options.start_trials > 0:
-            subset = trials.subset(torch.randperm(trials.n, generator=gen)[:options.start_trials]).trimmed()
+        subset = _first_trials(trials, order, options.start_trials)
         candidates = []
         for i, s in enumerate(starts):
             p = _Parameters(spec, options.fixed, s, options.sigma_a_start, dtype)
@@ -307,13 +314,14 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     # the basin already and goes straight to scoring.
     iterations, run, check = 0, None, None
     if optimizer == "adam" or options.start is None or options.starts > 1:
-        run = _em(model, trials, params, options, gen, options.max_iterations, progress, should_cancel,
+        run = _em(model, em_trials, params, options, gen, options.max_iterations, progress, should_cancel,
                   start_index=None)
         trace.extend(run.trace)
         iterations = run.iterations
         if options.starts > 1 and options.sensory_check_iterations > 0:
-            check, check_trace, chosen, chosen_run = _sensory_check(model, trials, subset, params, run, options,
-                                                                    gen, progress, should_cancel, iterations + 1)
+            check, check_trace, chosen, chosen_run = _sensory_check(model, trials, em_trials, subset, params, run,
+                                                                    options, gen, progress, should_cancel,
+                                                                    iterations + 1)
             trace.extend(check_trace)
             iterations += len(check_trace)
             if chosen is not None:  # another hypothesis (or the estimate after more EM) to go on from
@@ -361,6 +369,11 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     return result
 
 
+def _first_trials(trials: Trials, order: torch.Tensor | None, n: int) -> Trials:
+    """The first n trials in `order` (all of them when there are no more than n, or n is 0)."""
+    return trials.subset(order[:n]).trimmed() if trials.n > n > 0 and order is not None else trials
+
+
 class _Run(NamedTuple):
     log_likelihood: float  # the last particle estimate of the marginal log-likelihood
     iterations: int
@@ -393,8 +406,8 @@ def _sensory_twins(spec, params: _Parameters, options: FitOptions) -> list[_Para
     return twins
 
 
-def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, estimate_run: _Run,
-                   options: FitOptions, gen, progress, should_cancel, first_iteration: int):
+def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, params: _Parameters,
+                   estimate_run: _Run, options: FitOptions, gen, progress, should_cancel, first_iteration: int):
     """Try the other hypotheses about the agent's trust in its observations; keep the best.
 
     Behaviour can often be explained two ways: the agent trusts its observations (low observation
@@ -404,10 +417,10 @@ def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, e
     from 3 starts ended at obs_noise_v 0.07, gain_v 1.80, ln p̂ 1680 below the truth's (its 90 %
     interval 104 standard errors off). The two components need not agree, so each other
     combination of halves is tried (_sensory_twins): a short EM run on the multi-start subset from
-    there, then one particle filter on all the trials at its end. The best of them goes on by EM on
-    all the trials (up to max_iterations), and replaces the estimate when its marginal
-    log-likelihood on the scoring particles (boosted, see _filter) is higher by more than twice the
-    Monte Carlo standard error of the difference. Where the estimate's own EM run (estimate_run)
+    there, then one particle filter on EM's trials (em_trials) at its end. The best of them goes on
+    by EM on those (up to max_iterations), and replaces the estimate when its marginal
+    log-likelihood on all the trials and the scoring particles (boosted, see _filter) is higher by
+    more than twice the Monte Carlo standard error of the difference. Where the estimate's own EM run (estimate_run)
     had not converged, it first goes on by as many iterations, and the two are compared again: on
     another simulated agent a hypothesis won only by its extra iterations (135 above an estimate
     EM's 15 had left short), and the fit that followed it held 2 of 9 intervals, 9 of 9 without.
@@ -432,15 +445,15 @@ def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, e
         for e in short.trace:
             e["hypothesis"] = j
         trace.extend(short.trace)
-        pf = sharded_particle_filter(model, trials, twin.theta().detach(), twin.sigma().detach(), options.particles,
-                                     gen, options.proposal)
+        pf = sharded_particle_filter(model, em_trials, twin.theta().detach(), twin.sigma().detach(),
+                                     options.particles, gen, options.proposal)
         tried.append({"start": start, "end": spec.theta_dict(twin.theta().detach()),
                       "log_likelihood": float(pf.log_marginal.sum())})
     best = max(range(len(twins)), key=lambda j: tried[j]["log_likelihood"])
-    run = _em(model, trials, twins[best], options, gen, options.max_iterations, progress, should_cancel,
+    run = _em(model, em_trials, twins[best], options, gen, options.max_iterations, progress, should_cancel,
               start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check")
     for e in run.trace:
-        e["hypothesis"], e["all_trials"] = best, True
+        e["hypothesis"], e["continued"] = best, True
     trace.extend(run.trace)
     particles = _scoring_particles(options, trials.n)
 
@@ -457,7 +470,7 @@ def _sensory_check(model, trials: Trials, subset: Trials, params: _Parameters, e
     ours_run = None
     if switched and not estimate_run.converged:
         # The hypothesis had more EM than the estimate: give the estimate as much before it loses.
-        ours_run = _em(model, trials, params, options, gen, options.max_iterations, progress, should_cancel,
+        ours_run = _em(model, em_trials, params, options, gen, options.max_iterations, progress, should_cancel,
                        start_index=None, first_iteration=first_iteration + len(trace))
         trace.extend(ours_run.trace)
         ours, ours_variance = on_scoring_particles(params)
@@ -665,7 +678,7 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
             opt.zero_grad(set_to_none=True)
             backward_in_chunks(model, chunks, params.theta, params.sigma, -1.0 / n, noise=non_centred)  # ascend Q / n
             opt.step()
-        entry = {"iteration": first_iteration + it - 1, "phase": phase, "log_likelihood": ll,
+        entry = {"iteration": first_iteration + it - 1, "phase": phase, "trials": n, "log_likelihood": ll,
                  "theta": model.spec.theta_dict(theta),
                  "sigma_a": float(sigma), "start": start_index, "ess_min": float(pf.ess[trials.mask].min()),
                  "seconds": time.monotonic() - t_it}

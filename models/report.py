@@ -216,12 +216,12 @@ def estimates_figure(spec: TaskSpec, d: dict) -> bytes:
 # -- convergence ------------------------------------------------------------------------------------
 def em_runs(trace: list[dict]) -> tuple[dict[str, list[dict]], str | None]:
     """Trace entries by run ("main", "start 0", …, "sensory check 1", …: the short runs from the
-    other observation-noise hypotheses, and "sensory check k (all trials)": the best one's EM run on
-    all the trials) and the start the main run continued (the one whose last marginal
+    other observation-noise hypotheses, and "sensory check k (continued)": the best one's EM run on
+    EM's trials) and the start the main run continued (the one whose last marginal
     log-likelihood was highest, as models.inverse.fit chooses)."""
     runs: dict[str, list[dict]] = {}
     for e in trace:
-        key = (f"sensory check {e.get('hypothesis', 0) + 1}{' (all trials)' if e.get('all_trials') else ''}"
+        key = (f"sensory check {e.get('hypothesis', 0) + 1}{' (continued)' if e.get('continued') else ''}"
                if e.get("phase") == "sensory check" else
                "main" if e.get("start") is None else f"start {e['start']}")
         runs.setdefault(key, []).append(e)
@@ -258,9 +258,9 @@ def convergence_figure(spec: TaskSpec, d: dict) -> bytes:
             y = [np.nan if v is None else v for v in y]
             if key == "main":
                 ax.plot(r["step"], y, "-o", color=MODEL_COLOUR, ms=3, lw=1.6, label="EM run")
-            elif key.endswith("(all trials)"):
+            elif key.endswith("(continued)"):
                 ax.plot(r["step"], y, "-s", color="tab:red", ms=3, lw=1.2,
-                        label="best other hypothesis, EM on all trials")
+                        label="best other hypothesis, EM continued")
             elif key.startswith("sensory check"):
                 ax.plot(r["step"], y, "-s", color="tab:orange", ms=3, lw=1.0,
                         label="other observation-noise hypotheses (short runs, starts' subset)")

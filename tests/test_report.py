@@ -66,7 +66,7 @@ def test_report_json_has_the_numbers_plotted(report, fitted):
     runs = d["convergence"]["runs"]
     checks = [len(r["log_likelihood"]) for k, r in runs.items() if k.startswith("sensory check")]
     # three short runs, and the best one's EM run on all the trials
-    assert len(checks) == 4 and sum(k.endswith("(all trials)") for k in runs) == 1 and len(runs["main"]["log_likelihood"]) + sum(checks) == result.iterations
+    assert len(checks) == 4 and sum(k.endswith("(continued)") for k in runs) == 1 and len(runs["main"]["log_likelihood"]) + sum(checks) == result.iterations
     s = d["surface"]
     ll = np.asarray(s["log_likelihood"], float)
     assert ll.shape == (7, 7) and np.isfinite(ll).all()
