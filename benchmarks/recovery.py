@@ -60,14 +60,18 @@ def policy_disagreement(fitter, simulator, theta: torch.Tensor, n: int, seed: in
             "steps_over_2_sigma_a": float((d.max(-1).values > 2 * action_noise).double().mean()), "steps": len(d)}
 
 
-def _phases(trace: list[dict]) -> dict:
-    """Iterations and seconds per phase of a fit (multi-start runs count as "starts")."""
+def _phases(trace: list[dict], timing: dict) -> dict:
+    """Iterations and seconds per phase of a fit (multi-start runs count as "starts"): the fit's wall
+    time for the phase where its timing has one (the short runs side by side overlap), else the
+    entries' seconds summed."""
     out: dict[str, dict] = {}
     for entry in trace:
         name = "starts" if entry.get("start") is not None else entry["phase"]
         phase = out.setdefault(name, {"iterations": 0, "seconds": 0.0})
         phase["iterations"] += 1
         phase["seconds"] += entry.get("seconds", 0.0)
+    for name, phase in out.items():
+        phase["seconds"] = timing.get(name.replace(" ", "_") + "_s", phase["seconds"])
     return out
 
 
@@ -98,7 +102,7 @@ def run_condition(fitter, simulator, spec, agents: int, trials: int, options: Fi
                      "sigma_a": res.sigma_a, "intervals": res.intervals, "std_errors": res.std_errors,
                      "monte_carlo_errors": res.monte_carlo_errors, "iterations": res.iterations,
                      "converged": res.converged, "wall_s": walls[-1], "log_likelihood": res.log_likelihood,
-                     "sensory_check": res.sensory_check, "phases": _phases(res.trace), "timing": res.timing,
+                     "sensory_check": res.sensory_check, "phases": _phases(res.trace, res.timing), "timing": res.timing,
                      "score_at_estimate": res.score_at_estimate, "refinement": res.refinement})
         if simulator is not fitter:
             fits[-1]["policy_disagreement"] = policy_disagreement(fitter, simulator, theta, min(trials, 200),

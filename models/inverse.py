@@ -22,7 +22,7 @@ import itertools
 import math
 import time
 from dataclasses import dataclass, field, replace
-from typing import Callable, Mapping, NamedTuple
+from typing import Callable, Mapping, NamedTuple, TypeVar
 
 import torch
 
@@ -33,6 +33,8 @@ from models.likelihood import (SATURATION, ParticleResult, PolicyModel, backward
                                draw_chunks, prior_observations, sharded_particle_filter, standardised_noise,
                                trial_chunks)
 from models.trials import Trials
+
+Out = TypeVar("Out")
 
 Z90 = 1.6448536269514722  # standard normal quantile of 0.95: two-sided 90 % intervals
 
@@ -159,6 +161,8 @@ class FitResult:
     converged: bool
     trace: list[dict]
     per_trial_log_likelihood: list[float]
+    # Wall seconds: fit_s (to θ̂), uncertainty_s, total_s, and per phase where it ran: starts_s, em_s,
+    # sensory_check_s, scoring_s.
     timing: dict[str, float]
     free: list[str]
     fixed: dict[str, float]
@@ -292,6 +296,7 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     if options.starts > 1:
         starts.extend(spec.stratified_theta(options.starts - 1, gen, dtype).unbind(0))
     trace: list[dict] = []
+    timing: dict[str, float] = {}  # wall seconds per phase (side-by-side runs' own seconds overlap)
     # The basin search's subsets: the first trials of one random order (drawn only where one is taken).
     sizes = ([options.start_trials] if len(starts) > 1 else []) + ([options.em_trials] if optimizer == "scoring" else [])
     order = torch.randperm(trials.n, generator=gen) if any(trials.n > k > 0 for k in sizes) else None
@@ -300,13 +305,19 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
         # Multi-start: a few EM iterations from each on a subset of the trials (the choice of basin
         # needs far fewer trials than the final estimate), continue the best by marginal likelihood.
         subset = _first_trials(trials, order, options.start_trials)
-        candidates = []
-        for i, s in enumerate(starts):
-            p = _Parameters(spec, options.fixed, s, options.sigma_a_start, dtype)
-            run = _em(model, subset, p, options, gen, options.start_iterations, progress, should_cancel, start_index=i)
-            candidates.append((run.log_likelihood, p))
-            trace.extend(run.trace)
-        params = max(candidates, key=lambda c: c[0])[1]
+
+        def short_run(i: int, run_gen: torch.Generator) -> tuple[_Run, _Parameters]:
+            p = _Parameters(spec, options.fixed, starts[i], options.sigma_a_start, dtype)
+            return _em(model, subset, p, options, run_gen, options.start_iterations, None, None, start_index=i), p
+
+        candidates = _side_by_side(short_run, len(starts), gen, should_cancel)
+        for run, _ in candidates:  # each numbered from 1, as its start says
+            for e in run.trace:
+                trace.append(e)
+                if progress is not None:
+                    progress(e)
+        params = max(candidates, key=lambda c: c[0].log_likelihood)[1]
+        timing["starts_s"] = time.monotonic() - t0
     else:
         params = _Parameters(spec, options.fixed, starts[0], options.sigma_a_start, dtype)
     # EM until its gains are lost in the Monte Carlo noise (it reaches the basin robustly), then
@@ -314,11 +325,14 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     # the basin already and goes straight to scoring.
     iterations, run, check = 0, None, None
     if optimizer == "adam" or options.start is None or options.starts > 1:
+        t = time.monotonic()
         run = _em(model, em_trials, params, options, gen, options.max_iterations, progress, should_cancel,
                   start_index=None)
         trace.extend(run.trace)
         iterations = run.iterations
+        timing["em_s"] = time.monotonic() - t
         if options.starts > 1 and options.sensory_check_iterations > 0:
+            t = time.monotonic()
             check, check_trace, chosen, chosen_run = _sensory_check(model, trials, em_trials, subset, params, run,
                                                                     options, gen, progress, should_cancel,
                                                                     iterations + 1)
@@ -326,11 +340,14 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
             iterations += len(check_trace)
             if chosen is not None:  # another hypothesis (or the estimate after more EM) to go on from
                 params, run = chosen, chosen_run
+            timing["sensory_check_s"] = time.monotonic() - t
     if optimizer == "scoring":
+        t = time.monotonic()
         run = _scoring(model, trials, params, options, gen, options.scoring_iterations,
                        progress, should_cancel, start_index=None, first_iteration=iterations + 1)
         trace.extend(run.trace)
         iterations += run.iterations
+        timing["scoring_s"] = time.monotonic() - t
     converged = run.converged
     t_fit = time.monotonic() - t0
 
@@ -356,7 +373,7 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
         theta=spec.theta_dict(theta), sigma_a=sigma_a, log_likelihood=total,
         aic=2 * k - 2 * total, bic=k * math.log(n_obs) - 2 * total, n_parameters=k,
         iterations=iterations, converged=converged, trace=trace, per_trial_log_likelihood=per_trial.tolist(),
-        timing={"fit_s": t_fit}, free=[spec.theta_names[i] for i in params.free_idx],
+        timing={**timing, "fit_s": t_fit}, free=[spec.theta_names[i] for i in params.free_idx],
         fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx}, sensory_check=check,
         refinement=refinement)
     if uncertain:
@@ -367,6 +384,20 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
         result.timing["uncertainty_s"] = time.monotonic() - t1
     result.timing["total_s"] = time.monotonic() - t0
     return result
+
+
+def _side_by_side(run_one: Callable[[int, torch.Generator], Out], count: int, gen: torch.Generator,
+                  should_cancel) -> list[Out]:
+    """[run_one(k, its own generator) for k < count] over parallel.map's threads. The multi-start's
+    and the sensory check's short runs are independent, and on their subset of trials each keeps one
+    thread busy: side by side they take 2 of 3 runs' time on two threads. Each generator is seeded
+    from gen, so the results do not depend on the threads. The runs get no progress callback or
+    cancel check (those belong to the caller's thread): it checks for a cancel before, and reports
+    the runs' trace after."""
+    if should_cancel is not None and should_cancel():
+        raise FitCancelled("fit cancelled")
+    seeds = torch.randint(2 ** 62, (count,), generator=gen).tolist()
+    return parallel.map(lambda k: run_one(k, torch.Generator().manual_seed(seeds[k])), range(count))
 
 
 def _first_trials(trials: Trials, order: torch.Tensor | None, n: int) -> Trials:
@@ -437,18 +468,27 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     twins = _sensory_twins(spec, params, options)
     if not twins:
         return None, [], None, None
-    trace, tried = [], []
-    for j, twin in enumerate(twins):
+
+    def short_run(j: int, run_gen: torch.Generator) -> tuple[_Run, dict]:
+        twin = twins[j]
         start = spec.theta_dict(twin.theta().detach())
-        short = _em(model, subset, twin, options, gen, options.sensory_check_iterations, progress, should_cancel,
-                    start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check")
+        short = _em(model, subset, twin, options, run_gen, options.sensory_check_iterations, None, None,
+                    start_index=None, phase="sensory check")
         for e in short.trace:
             e["hypothesis"] = j
-        trace.extend(short.trace)
         pf = sharded_particle_filter(model, em_trials, twin.theta().detach(), twin.sigma().detach(),
-                                     options.particles, gen, options.proposal)
-        tried.append({"start": start, "end": spec.theta_dict(twin.theta().detach()),
-                      "log_likelihood": float(pf.log_marginal.sum())})
+                                     options.particles, run_gen, options.proposal)
+        return short, {"start": start, "end": spec.theta_dict(twin.theta().detach()),
+                       "log_likelihood": float(pf.log_marginal.sum())}
+
+    trace, tried = [], []
+    for short, hypothesis in _side_by_side(short_run, len(twins), gen, should_cancel):
+        for e in short.trace:  # numbered on from the fit's trace
+            e["iteration"] = first_iteration + len(trace)
+            trace.append(e)
+            if progress is not None:
+                progress(e)
+        tried.append(hypothesis)
     best = max(range(len(twins)), key=lambda j: tried[j]["log_likelihood"])
     run = _em(model, em_trials, twins[best], options, gen, options.max_iterations, progress, should_cancel,
               start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check")

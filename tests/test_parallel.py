@@ -127,21 +127,33 @@ def test_chunked_gradient_in_threads_equals_the_one_thread_gradient(one_thread):
 
 
 def test_a_fit_on_two_threads_is_the_fit_on_one(monkeypatch):
-    """Shards (3 here) and chunks are the same whatever the threads: so is the result, and progress
-    comes from the calling thread."""
+    """Shards (3 here), chunks and the side-by-side short runs (multi-start, sensory check) are the
+    same whatever the threads: so is the result, and progress comes from the calling thread, with
+    the iterations numbered in order."""
     monkeypatch.setattr(likelihood, "SHARD_TRIALS", 8)
     trials = simulate({"gain_v": 1.4}, 24, seed=12)
     centre = SPEC.theta_dict(SPEC.theta_centre())
-    fixed = {k: v for k, v in centre.items() if k not in ("gain_v", "goal_radius")}
-    options = FitOptions(particles=8, max_iterations=2, m_steps=2, scoring_iterations=1, starts=1, fixed=fixed,
-                         uncertainty_particles=16, refine_iterations=0, seed=3)
-    results, callers = [], set()
+    fixed = {k: v for k, v in centre.items() if k not in ("gain_v", "goal_radius", "obs_noise_v")}
+    options = FitOptions(particles=8, max_iterations=2, m_steps=2, scoring_iterations=1, starts=2, start_iterations=1,
+                         start_trials=12, sensory_check_iterations=1, fixed=fixed, uncertainty_particles=16,
+                         refine_iterations=0, seed=3)
+    results, reported = [], []
     for n in (1, 2):
         with torch_threads(n):
-            results.append(fit(ENS, trials, options, progress=lambda e: callers.add(threading.get_ident())))
+            reported.append([])
+            results.append(fit(ENS, trials, options,
+                               progress=lambda e: reported[-1].append((threading.get_ident(), e))))
             assert torch.get_num_threads() == n
     one, two = results
-    assert [e["phase"] for e in one.trace] == ["em"] * 2 + ["scoring"]
+    phases = [e["phase"] if e.get("start") is None else f"start {e['start']}" for e in one.trace]
+    assert phases[:4] == ["start 0", "start 1", "em", "em"] and phases[4] == "sensory check"
+    assert phases[-1] == "scoring"
+    later = [e["iteration"] for e in one.trace[2:]]  # after the starts' runs (each numbered from 1)
+    assert later == list(range(1, len(later) + 1))
+    assert [(e["phase"], e["iteration"]) for e in one.trace] == [(e["phase"], e["iteration"]) for e in two.trace]
     assert one.theta == two.theta and one.sigma_a == two.sigma_a and one.log_likelihood == two.log_likelihood
-    assert one.std_errors == two.std_errors
-    assert callers == {threading.get_ident()}
+    assert one.std_errors == two.std_errors and one.sensory_check == two.sensory_check
+    for calls, result in zip(reported, results):
+        assert {caller for caller, _ in calls} == {threading.get_ident()}
+        assert [(e["phase"], e["iteration"], e["start"]) for _, e in calls] == \
+            [(e["phase"], e["iteration"], e["start"]) for e in result.trace]
