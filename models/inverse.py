@@ -62,8 +62,8 @@ class FitOptions:
     # and holds up: on simulated agents (N = 200) adam's 90 % intervals held the truth 17–50 % of
     # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500) 150 of
     # 180 on its 20 agents (83 %), all converged; agents 1–7 again on two threads (the shards'
-    # random streams), 55 of 63. The price: 4 × the particles in scoring, and a fit of 500 trials
-    # takes 10–30 minutes on one thread, 6.5–12.5 on two.
+    # random streams), 55 of 63; with EM on a subset (em_trials), agents 1–11, 90 of 99. The price:
+    # 4 × the particles in scoring, and a fit of 500 trials takes 5.5–10 minutes on two threads.
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
     # What the M-step holds fixed (mcem): "noise", the posterior draws' standardised observation noise
@@ -125,7 +125,9 @@ class FitOptions:
     # Under scoring, EM and the sensory check's runs (the basin search) use this many of the trials
     # (all when fewer; 0: all), scoring and the intervals all of them: EM's M-steps were the fit's
     # largest cost, and scoring, a Newton method, goes the rest of the way in a few iterations. The
-    # subset holds the starts' one. (Under adam EM is the whole fit and uses all the trials.)
+    # subset holds the starts' one. (Under adam EM is the whole fit and uses all the trials.) On
+    # agents 1–7 of benchmarks.recovery (seed 7, two threads; the filter's μ* deduplicated too):
+    # mean 449 s per fit against 532 s, EM 71 s against 102 s, 57 of 63 intervals held against 55.
     em_trials: int = 250
     # Multi-start only: after EM, short EM runs (on the starts' subset) from the other hypotheses
     # about how far the agent trusts its observations (see _sensory_check); 0 turns it off.
@@ -389,8 +391,10 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
 def _side_by_side(run_one: Callable[[int, torch.Generator], Out], count: int, gen: torch.Generator,
                   should_cancel) -> list[Out]:
     """[run_one(k, its own generator) for k < count] over parallel.map's threads. The multi-start's
-    and the sensory check's short runs are independent, and on their subset of trials each keeps one
-    thread busy: side by side they take 2 of 3 runs' time on two threads. Each generator is seeded
+    and the sensory check's short runs are independent, and on their subset of trials each keeps
+    one thread busy (one shard, one chunk), so three take two runs' time at best on two threads
+    (the multi-start: 14 s a fit over agents 8–11 of benchmarks.recovery, 20 s over 1–7 before;
+    small ops hold the GIL part of the time). Each generator is seeded
     from gen, so the results do not depend on the threads. The runs get no progress callback or
     cancel check (those belong to the caller's thread): it checks for a cancel before, and reports
     the runs' trace after."""
