@@ -394,10 +394,9 @@ def _side_by_side(run_one: Callable[[int, torch.Generator], Out], count: int, ge
     and the sensory check's short runs are independent, and on their subset of trials each keeps
     one thread busy (one shard, one chunk), so three take two runs' time at best on two threads
     (the multi-start: 14 s a fit over agents 8–11 of benchmarks.recovery, 20 s over 1–7 before;
-    small ops hold the GIL part of the time). Each generator is seeded
-    from gen, so the results do not depend on the threads. The runs get no progress callback or
-    cancel check (those belong to the caller's thread): it checks for a cancel before, and reports
-    the runs' trace after."""
+    small ops hold the GIL part of the time). Each generator is seeded from gen, so the results do
+    not depend on the threads. The runs get no progress callback or cancel check (those belong to
+    the caller's thread): it checks for a cancel before, and reports the runs' trace after."""
     if should_cancel is not None and should_cancel():
         raise FitCancelled("fit cancelled")
     seeds = torch.randint(2 ** 62, (count,), generator=gen).tolist()
@@ -455,10 +454,11 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     there, then one particle filter on EM's trials (em_trials) at its end. The best of them goes on
     by EM on those (up to max_iterations), and replaces the estimate when its marginal
     log-likelihood on all the trials and the scoring particles (boosted, see _filter) is higher by
-    more than twice the Monte Carlo standard error of the difference. Where the estimate's own EM run (estimate_run)
-    had not converged, it first goes on by as many iterations, and the two are compared again: on
-    another simulated agent a hypothesis won only by its extra iterations (135 above an estimate
-    EM's 15 had left short), and the fit that followed it held 2 of 9 intervals, 9 of 9 without.
+    more than twice the Monte Carlo standard error of the difference. Where the estimate's own EM
+    run (estimate_run) had not converged, it first goes on by as many iterations, and the two are
+    compared again: on another simulated agent a hypothesis won only by its extra iterations (135
+    above an estimate EM's 15 had left short), and the fit that followed it held 2 of 9
+    intervals, 9 of 9 without.
 
     Why not compare the short runs themselves: on a simulated agent (500 trials, gain_w 1.08,
     proc_noise_w 0.72, obs_noise_w 0.10) EM ended at 1.54, 0.21, 0.28, 170 below the truth's
