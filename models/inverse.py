@@ -399,8 +399,8 @@ def _side_by_side(run_one: Callable[[int, torch.Generator], Out], count: int, ge
     the caller's thread): it checks for a cancel before, and reports the runs' trace after."""
     if should_cancel is not None and should_cancel():
         raise FitCancelled("fit cancelled")
-    seeds = torch.randint(2 ** 62, (count,), generator=gen).tolist()
-    return parallel.map(lambda k: run_one(k, torch.Generator().manual_seed(seeds[k])), range(count))
+    run_gens = parallel.generators(gen, count)
+    return parallel.map(lambda k: run_one(k, run_gens[k]), range(count))
 
 
 def _first_trials(trials: Trials, order: torch.Tensor | None, n: int) -> Trials:

@@ -512,13 +512,12 @@ def sharded_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Ten
     device = trials.states.device
     by_length = torch.argsort(trials.lengths, descending=True, stable=True)
     groups = [by_length[k::shards] for k in range(shards)]
-    seeds = torch.randint(2 ** 62, (shards,), generator=generator, device=generator.device if generator else None)
+    shard_gens = parallel.generators(generator, shards, device)
 
     def run(k: int) -> ParticleResult:
-        shard_gen = torch.Generator(device=device).manual_seed(int(seeds[k]))
         theta_rows, sigma_rows = _trial_parameters(theta, sigma_a, groups[k], n)
         return boosted_particle_filter(model, trials.subset(groups[k]).trimmed(), theta_rows, sigma_rows, L,
-                                       shard_gen, proposal, boost, below)
+                                       shard_gens[k], proposal, boost, below)
 
     results = parallel.map(run, range(shards))
     T1 = trials.mask.shape[1]

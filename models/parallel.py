@@ -51,6 +51,13 @@ def threads(n: int) -> Iterator[None]:
         torch.set_num_threads(intra_op)
 
 
+def generators(gen: torch.Generator | None, count: int, device=None) -> list[torch.Generator]:
+    """count generators for count pieces of work, seeded by one draw from gen (torch's default
+    generator where None): each piece has its own random stream, fixed whichever thread runs it."""
+    seeds = torch.randint(2 ** 62, (count,), generator=gen, device=gen.device if gen is not None else None)
+    return [torch.Generator(device=device).manual_seed(int(s)) for s in seeds]
+
+
 def map(fn: Callable[[T], R], items: Iterable[T]) -> list[R]:  # noqa: A001 (parallel.map reads as meant)
     """[fn(x) for x in items] in order, over the open pool's threads where there is one."""
     items = list(items)
