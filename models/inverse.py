@@ -30,8 +30,8 @@ from models.allocator import retain_freed_memory
 from models.bundle import Ensemble
 from models import parallel
 from models.likelihood import (SATURATION, ParticleResult, PolicyModel, backward_in_chunks, complete_log_likelihood,
-                               draw_chunks, prior_observations, sharded_particle_filter, standardised_noise,
-                               trial_chunks)
+                               draw_chunks, ess_share, prior_observations, sharded_particle_filter,
+                               standardised_noise, trial_chunks)
 from models.trials import Trials
 
 Out = TypeVar("Out")
@@ -325,7 +325,7 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     # EM until its gains are lost in the Monte Carlo noise (it reaches the basin robustly), then
     # scoring from there to the maximum itself. A bootstrap refit (one explicit start at θ̂) is in
     # the basin already and goes straight to scoring.
-    iterations, run, check = 0, None, None
+    iterations, run, check, start_filter = 0, None, None, None
     if optimizer == "adam" or options.start is None or options.starts > 1:
         t = time.monotonic()
         run = _em(model, em_trials, params, options, gen, options.max_iterations, progress, should_cancel,
@@ -335,9 +335,8 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
         timing["em_s"] = time.monotonic() - t
         if options.starts > 1 and options.sensory_check_iterations > 0:
             t = time.monotonic()
-            check, check_trace, chosen, chosen_run = _sensory_check(model, trials, em_trials, subset, params, run,
-                                                                    options, gen, progress, should_cancel,
-                                                                    iterations + 1)
+            check, check_trace, chosen, chosen_run, start_filter = _sensory_check(
+                model, trials, em_trials, subset, params, run, options, gen, progress, should_cancel, iterations + 1)
             trace.extend(check_trace)
             iterations += len(check_trace)
             if chosen is not None:  # another hypothesis (or the estimate after more EM) to go on from
@@ -346,7 +345,8 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     if optimizer == "scoring":
         t = time.monotonic()
         run = _scoring(model, trials, params, options, gen, options.scoring_iterations,
-                       progress, should_cancel, start_index=None, first_iteration=iterations + 1)
+                       progress, should_cancel, start_index=None, first_iteration=iterations + 1,
+                       first_filter=start_filter)
         trace.extend(run.trace)
         iterations += run.iterations
         timing["scoring_s"] = time.monotonic() - t
@@ -359,13 +359,14 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     if uncertain:  # the refinement may move θ̂ (and σ_a): read them after it
         uncertainty_particles = _uncertainty_particles(options, trials.n)
         per_trial, scores, refinement, refine_trace, refine_cov = _refine(
-            model, trials, params, options, gen, uncertainty_particles, progress, should_cancel, iterations + 1)
+            model, trials, params, options, gen, uncertainty_particles, progress, should_cancel, iterations + 1,
+            run.ess_share)
         trace.extend(refine_trace)
         iterations += len(refine_trace)
     else:
         final_particles = _scoring_particles(options, trials.n) if optimizer == "scoring" else options.particles
         per_trial = _filter(model, trials, params.theta().detach(), params.sigma().detach(), final_particles, gen,
-                            options).log_marginal
+                            options, run.ess_share).log_marginal
     theta = params.theta().detach()
     sigma_a = float(params.sigma().detach())
     k = len(params.free_idx) + 1
@@ -414,6 +415,9 @@ class _Run(NamedTuple):
     converged: bool
     trace: list[dict]
     monte_carlo_cov: torch.Tensor | None  # (F+1, F+1) of the returned estimate, where known
+    # (N,) scoring's: its last filters' ESS share per trial (likelihood.ess_share), which the
+    # intervals' filters at the nearby θ̂ boost by
+    ess_share: torch.Tensor | None = None
 
 
 OBS_NOISE = ("obs_noise_v", "obs_noise_w")
@@ -467,11 +471,12 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     the two regimes by hundreds), and it took EM on all the trials to end 120 above it, next to the
     truth. Returns (the outcome, or None where both observation noises are fixed; the runs' trace;
     the parameters and EM run to continue from, the hypothesis's or the continued estimate's, or
-    None, None where the estimate stands as it was)."""
+    None, None where the estimate stands as it was; and the scoring-particle filter at the point the
+    fit goes on from, which _scoring takes as its first)."""
     spec = model.spec
     twins = _sensory_twins(spec, params, options)
     if not twins:
-        return None, [], None, None
+        return None, [], None, None, None
 
     def short_run(j: int, run_gen: torch.Generator) -> tuple[_Run, dict]:
         twin = twins[j]
@@ -501,11 +506,12 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     trace.extend(run.trace)
     particles = _scoring_particles(options, trials.n)
 
-    def on_scoring_particles(p: _Parameters) -> tuple[float, float]:  # ln p̂ and its Monte Carlo variance
+    def on_scoring_particles(p: _Parameters) -> tuple[float, float, ParticleResult]:  # ln p̂, its MC variance
         pf = _filter(model, trials, p.theta().detach(), p.sigma().detach(), particles, gen, options)
-        return float(pf.log_marginal.sum()), _log_marginal_variance(pf, trials)
+        return float(pf.log_marginal.sum()), _log_marginal_variance(pf, trials), pf
 
-    (ours, ours_variance), (theirs, theirs_variance) = on_scoring_particles(params), on_scoring_particles(twins[best])
+    (ours, ours_variance, ours_pf), (theirs, theirs_variance, theirs_pf) = (on_scoring_particles(params),
+                                                                            on_scoring_particles(twins[best]))
     difference_se = math.sqrt(ours_variance + theirs_variance)
     continued = {"hypothesis": best, "iterations": run.iterations, "converged": run.converged,
                  "end": spec.theta_dict(twins[best].theta().detach()), "particles": particles,
@@ -517,21 +523,21 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
         ours_run = _em(model, em_trials, params, options, gen, options.max_iterations, progress, should_cancel,
                        start_index=None, first_iteration=first_iteration + len(trace))
         trace.extend(ours_run.trace)
-        ours, ours_variance = on_scoring_particles(params)
+        ours, ours_variance, ours_pf = on_scoring_particles(params)
         difference_se = math.sqrt(ours_variance + theirs_variance)
         continued["estimate_continued"] = {"iterations": ours_run.iterations, "converged": ours_run.converged,
                                            "log_likelihood": ours, "difference_se": difference_se}
         switched = theirs > ours + 2.0 * difference_se
     outcome = {"hypotheses": tried, "best": best, "continued": continued, "switched": switched}
     if switched:
-        return outcome, trace, twins[best], run
+        return outcome, trace, twins[best], run, theirs_pf
     if ours_run is not None:
-        return outcome, trace, params, ours_run
-    return outcome, trace, None, None
+        return outcome, trace, params, ours_run, ours_pf
+    return outcome, trace, None, None, ours_pf
 
 
 def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress,
-             should_cancel, start_index, first_iteration: int = 1) -> _Run:
+             should_cancel, start_index, first_iteration: int = 1, first_filter: ParticleResult | None = None) -> _Run:
     """Fisher scoring on the marginal log-likelihood ℓ(φ) = Σ_n ln p(a_n | s_n; φ).
 
     Each iteration: the particle filter at φ_k gives ℓ̂(φ_k) and posterior draws; the per-trial
@@ -580,12 +586,15 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     previous = None  # (ℓ̂, its Monte Carlo variance) of the last iterate
     near = 0  # iterations in a row within reach of the maximum
     ll, it = -math.inf, 0
+    share = None if first_filter is None else ess_share([first_filter], trials.mask)
     for it in range(1, max_iterations + 1):
         if should_cancel is not None and should_cancel():
             raise FitCancelled("fit cancelled")
         t_it = time.monotonic()
         theta, sigma = params.theta().detach(), params.sigma().detach()
-        pfs = [_filter(model, trials, theta, sigma, particles, gen, options) for _ in range(2)]
+        pfs = [first_filter] if it == 1 and first_filter is not None else []
+        pfs += [_filter(model, trials, theta, sigma, particles, gen, options, share) for _ in range(2 - len(pfs))]
+        share = ess_share(pfs, trials.mask)
         ll = 0.5 * sum(float(pf.log_marginal.sum()) for pf in pfs)
         noise = 0.25 * sum(_log_marginal_variance(pf, trials) for pf in pfs)
         phi = params.phi()
@@ -619,7 +628,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         params.set_phi(torch.stack([x for x, _ in landed]).mean(0))
         # Mean of k landings, each the maximum plus its own (independent) Monte Carlo error.
         monte_carlo_cov = torch.stack([c for _, c in landed]).mean(0) / len(landed)
-    return _Run(ll, it, converged, trace, monte_carlo_cov)
+    return _Run(ll, it, converged, trace, monte_carlo_cov, share)
 
 
 def _unsaturated(trials: Trials) -> int:
@@ -746,12 +755,15 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
 
 
 def _filter(model, trials: Trials, theta: torch.Tensor, sigma: torch.Tensor, particles: int, gen,
-            options: FitOptions) -> ParticleResult:
+            options: FitOptions, share: torch.Tensor | None = None) -> ParticleResult:
     """The filter of scoring, the intervals and the final log-likelihood: `particles`, and
     options.boost × as many on the trials it loses. (EM and the sensory check, which look for the
-    basin, keep the plain filter: at EM's 32 particles the floor would boost most trials.)"""
+    basin, keep the plain filter: at EM's 32 particles the floor would boost most trials.)
+    share (N,): earlier filters' ESS share at a nearby θ (likelihood.ess_share); the trials they
+    say this filter would lose go straight to the boosted particles."""
+    lost = None if share is None else share * particles < options.boost_below
     return sharded_particle_filter(model, trials, theta, sigma, particles, gen, options.proposal, options.boost,
-                                   options.boost_below)
+                                   options.boost_below, lost=lost)
 
 
 def _log_marginal_variance(pf, trials: Trials) -> float:
@@ -794,22 +806,25 @@ def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor) -> to
 UNCERTAINTY_ROWS = 500 * 512  # trials × particles per filter of the uncertainty: bounded memory
 
 
-def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: int, gen,
-                        options: FitOptions) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor], float]:
+def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: int, gen, options: FitOptions,
+                        share: torch.Tensor | None = None):
     """Per-trial log-likelihoods (N,) from the first of two independent filters of `particles` at the
-    current parameters, both filters' per-trial scores (N, F+1) (see _laplace), and the Monte Carlo
-    variance of the log-likelihoods' sum, run over chunks of trials so that memory stays bounded
-    whatever the number of trials."""
+    current parameters, both filters' per-trial scores (N, F+1) (see _laplace), the Monte Carlo
+    variance of the log-likelihoods' sum, and the two filters' ESS share (N,) (likelihood.ess_share;
+    `share` is the previous filters', see _filter), run over chunks of trials so that memory stays
+    bounded whatever the number of trials."""
     theta, sigma = params.theta().detach(), params.sigma().detach()
-    per_trial, s1, s2, variance = [], [], [], 0.0
+    per_trial, s1, s2, shares, variance = [], [], [], [], 0.0
     for idx in torch.split(torch.arange(trials.n), max(1, UNCERTAINTY_ROWS // particles)):
         sub = trials.subset(idx).trimmed()
-        first, second = (_filter(model, sub, theta, sigma, particles, gen, options) for _ in range(2))
+        first, second = (_filter(model, sub, theta, sigma, particles, gen, options,
+                                 None if share is None else share[idx]) for _ in range(2))
         per_trial.append(first.log_marginal)
         variance += _log_marginal_variance(first, sub)
         s1.append(_scores(model, sub, params, first.obs))
         s2.append(_scores(model, sub, params, second.obs))
-    return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2)), variance
+        shares.append(ess_share([first, second], sub.mask))
+    return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2)), variance, torch.cat(shares)
 
 
 def _laplace(model, params: _Parameters, scores: tuple[torch.Tensor, torch.Tensor],
@@ -888,7 +903,7 @@ def _names(params: _Parameters) -> list[str]:
 
 
 def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen, particles: int, progress,
-            should_cancel, first_iteration: int):
+            should_cancel, first_iteration: int, share: torch.Tensor | None = None):
     """The intervals' scores at θ̂, after scoring steps on them where they say θ̂ is clearly not
     the maximum (_off_maximum).
 
@@ -906,7 +921,7 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
     its maximum pays nothing. Returns (per-trial log-likelihoods and both score sets at the final θ̂, as
     _uncertainty_scores; the refinement's record or None; its trace; the Monte Carlo covariance of
     the last landing kept, H⁻¹CH⁻¹, or None)."""
-    per_trial, scores, variance = _uncertainty_scores(model, trials, params, particles, gen, options)
+    per_trial, scores, variance, share = _uncertainty_scores(model, trials, params, particles, gen, options, share)
     names = _names(params)
     lo, hi = params.phi_box()
     cap = options.max_step * (hi - lo)
@@ -954,7 +969,8 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
         kept = (phi, per_trial, scores, variance, at, landing_cov)
         params.set_phi(phi + length * (_scoring_step(phi, g, info, cap, (lo, hi), unsaturated) - phi))
         landing_cov = spread @ info_inv
-        per_trial, scores, variance = _uncertainty_scores(model, trials, params, particles, gen, options)
+        per_trial, scores, variance, share = _uncertainty_scores(model, trials, params, particles, gen, options,
+                                                                 share)
         record["steps"] += 1
         entry = {"iteration": first_iteration + len(trace), "phase": "refine", "step": record["steps"],
                  "log_likelihood": float(per_trial.sum()), "theta": model.spec.theta_dict(params.theta().detach()),
