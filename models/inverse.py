@@ -30,8 +30,8 @@ from models.allocator import retain_freed_memory
 from models.bundle import Ensemble
 from models import parallel
 from models.likelihood import (SATURATION, ParticleResult, PolicyModel, backward_in_chunks, complete_log_likelihood,
-                               draw_chunks, ess_share, prior_observations, sharded_particle_filter,
-                               standardised_noise, trial_chunks)
+                               draw_chunks, prior_observations, sharded_particle_filter, standardised_noise,
+                               trial_chunks)
 from models.trials import Trials
 
 Out = TypeVar("Out")
@@ -359,14 +359,13 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     if uncertain:  # the refinement may move θ̂ (and σ_a): read them after it
         uncertainty_particles = _uncertainty_particles(options, trials.n)
         per_trial, scores, refinement, refine_trace, refine_cov = _refine(
-            model, trials, params, options, gen, uncertainty_particles, progress, should_cancel, iterations + 1,
-            run.ess_share)
+            model, trials, params, options, gen, uncertainty_particles, progress, should_cancel, iterations + 1)
         trace.extend(refine_trace)
         iterations += len(refine_trace)
     else:
         final_particles = _scoring_particles(options, trials.n) if optimizer == "scoring" else options.particles
         per_trial = _filter(model, trials, params.theta().detach(), params.sigma().detach(), final_particles, gen,
-                            options, run.ess_share).log_marginal
+                            options).log_marginal
     theta = params.theta().detach()
     sigma_a = float(params.sigma().detach())
     k = len(params.free_idx) + 1
@@ -415,9 +414,6 @@ class _Run(NamedTuple):
     converged: bool
     trace: list[dict]
     monte_carlo_cov: torch.Tensor | None  # (F+1, F+1) of the returned estimate, where known
-    # (N,) scoring's: its last filters' ESS share per trial (likelihood.ess_share), which the
-    # intervals' filters at the nearby θ̂ boost by
-    ess_share: torch.Tensor | None = None
 
 
 OBS_NOISE = ("obs_noise_v", "obs_noise_w")
@@ -560,6 +556,8 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     two sets' difference estimates the Monte Carlo covariance of g, C = ¼ Σ (ŝ¹_n − ŝ²_n)(…)ᵀ, so
     the score statistic gᵀH⁻¹g − tr(H⁻¹C) measures the remaining distance (in squared standard
     errors, ~0 at the maximum), and H⁻¹CH⁻¹ is the Monte Carlo covariance of each step's landing.
+    Given first_filter (the sensory check's filter of L particles at this very φ), the first
+    iteration takes it as one of its two: one filter fewer.
 
     σ_a (a nuisance) takes the exact EM update for a Gaussian instead, σ² ← σ² (1 + g_σ / n_a) with
     g_σ the score of ln σ_a and n_a the unsaturated action components: BHHH's step in a scale
@@ -586,15 +584,13 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     previous = None  # (ℓ̂, its Monte Carlo variance) of the last iterate
     near = 0  # iterations in a row within reach of the maximum
     ll, it = -math.inf, 0
-    share = None if first_filter is None else ess_share([first_filter], trials.mask)
     for it in range(1, max_iterations + 1):
         if should_cancel is not None and should_cancel():
             raise FitCancelled("fit cancelled")
         t_it = time.monotonic()
         theta, sigma = params.theta().detach(), params.sigma().detach()
         pfs = [first_filter] if it == 1 and first_filter is not None else []
-        pfs += [_filter(model, trials, theta, sigma, particles, gen, options, share) for _ in range(2 - len(pfs))]
-        share = ess_share(pfs, trials.mask)
+        pfs += [_filter(model, trials, theta, sigma, particles, gen, options) for _ in range(2 - len(pfs))]
         ll = 0.5 * sum(float(pf.log_marginal.sum()) for pf in pfs)
         noise = 0.25 * sum(_log_marginal_variance(pf, trials) for pf in pfs)
         phi = params.phi()
@@ -628,7 +624,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         params.set_phi(torch.stack([x for x, _ in landed]).mean(0))
         # Mean of k landings, each the maximum plus its own (independent) Monte Carlo error.
         monte_carlo_cov = torch.stack([c for _, c in landed]).mean(0) / len(landed)
-    return _Run(ll, it, converged, trace, monte_carlo_cov, share)
+    return _Run(ll, it, converged, trace, monte_carlo_cov)
 
 
 def _unsaturated(trials: Trials) -> int:
@@ -755,15 +751,12 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
 
 
 def _filter(model, trials: Trials, theta: torch.Tensor, sigma: torch.Tensor, particles: int, gen,
-            options: FitOptions, share: torch.Tensor | None = None) -> ParticleResult:
+            options: FitOptions) -> ParticleResult:
     """The filter of scoring, the intervals and the final log-likelihood: `particles`, and
     options.boost × as many on the trials it loses. (EM and the sensory check, which look for the
-    basin, keep the plain filter: at EM's 32 particles the floor would boost most trials.)
-    share (N,): earlier filters' ESS share at a nearby θ (likelihood.ess_share); the trials they
-    say this filter would lose go straight to the boosted particles."""
-    lost = None if share is None else share * particles < options.boost_below
+    basin, keep the plain filter: at EM's 32 particles the floor would boost most trials.)"""
     return sharded_particle_filter(model, trials, theta, sigma, particles, gen, options.proposal, options.boost,
-                                   options.boost_below, lost=lost)
+                                   options.boost_below)
 
 
 def _log_marginal_variance(pf, trials: Trials) -> float:
@@ -806,25 +799,22 @@ def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor) -> to
 UNCERTAINTY_ROWS = 500 * 512  # trials × particles per filter of the uncertainty: bounded memory
 
 
-def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: int, gen, options: FitOptions,
-                        share: torch.Tensor | None = None):
+def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: int, gen,
+                        options: FitOptions) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor], float]:
     """Per-trial log-likelihoods (N,) from the first of two independent filters of `particles` at the
-    current parameters, both filters' per-trial scores (N, F+1) (see _laplace), the Monte Carlo
-    variance of the log-likelihoods' sum, and the two filters' ESS share (N,) (likelihood.ess_share;
-    `share` is the previous filters', see _filter), run over chunks of trials so that memory stays
-    bounded whatever the number of trials."""
+    current parameters, both filters' per-trial scores (N, F+1) (see _laplace), and the Monte Carlo
+    variance of the log-likelihoods' sum, run over chunks of trials so that memory stays bounded
+    whatever the number of trials."""
     theta, sigma = params.theta().detach(), params.sigma().detach()
-    per_trial, s1, s2, shares, variance = [], [], [], [], 0.0
+    per_trial, s1, s2, variance = [], [], [], 0.0
     for idx in torch.split(torch.arange(trials.n), max(1, UNCERTAINTY_ROWS // particles)):
         sub = trials.subset(idx).trimmed()
-        first, second = (_filter(model, sub, theta, sigma, particles, gen, options,
-                                 None if share is None else share[idx]) for _ in range(2))
+        first, second = (_filter(model, sub, theta, sigma, particles, gen, options) for _ in range(2))
         per_trial.append(first.log_marginal)
         variance += _log_marginal_variance(first, sub)
         s1.append(_scores(model, sub, params, first.obs))
         s2.append(_scores(model, sub, params, second.obs))
-        shares.append(ess_share([first, second], sub.mask))
-    return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2)), variance, torch.cat(shares)
+    return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2)), variance
 
 
 def _laplace(model, params: _Parameters, scores: tuple[torch.Tensor, torch.Tensor],
@@ -903,7 +893,7 @@ def _names(params: _Parameters) -> list[str]:
 
 
 def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen, particles: int, progress,
-            should_cancel, first_iteration: int, share: torch.Tensor | None = None):
+            should_cancel, first_iteration: int):
     """The intervals' scores at θ̂, after scoring steps on them where they say θ̂ is clearly not
     the maximum (_off_maximum).
 
@@ -921,7 +911,7 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
     its maximum pays nothing. Returns (per-trial log-likelihoods and both score sets at the final θ̂, as
     _uncertainty_scores; the refinement's record or None; its trace; the Monte Carlo covariance of
     the last landing kept, H⁻¹CH⁻¹, or None)."""
-    per_trial, scores, variance, share = _uncertainty_scores(model, trials, params, particles, gen, options, share)
+    per_trial, scores, variance = _uncertainty_scores(model, trials, params, particles, gen, options)
     names = _names(params)
     lo, hi = params.phi_box()
     cap = options.max_step * (hi - lo)
@@ -969,8 +959,7 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
         kept = (phi, per_trial, scores, variance, at, landing_cov)
         params.set_phi(phi + length * (_scoring_step(phi, g, info, cap, (lo, hi), unsaturated) - phi))
         landing_cov = spread @ info_inv
-        per_trial, scores, variance, share = _uncertainty_scores(model, trials, params, particles, gen, options,
-                                                                 share)
+        per_trial, scores, variance = _uncertainty_scores(model, trials, params, particles, gen, options)
         record["steps"] += 1
         entry = {"iteration": first_iteration + len(trace), "phase": "refine", "step": record["steps"],
                  "log_likelihood": float(per_trial.sum()), "theta": model.spec.theta_dict(params.theta().detach()),

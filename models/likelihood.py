@@ -445,7 +445,7 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
 
 def boosted_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor, L: int,
                             generator: torch.Generator | None = None, proposal: str = "linearised",
-                            boost: int = 1, below: float = 13.0, lost: torch.Tensor | None = None) -> ParticleResult:
+                            boost: int = 1, below: float = 13.0) -> ParticleResult:
     """particle_filter with L particles, run again with boost × L on the trials where some row's
     effective sample size fell below `below` particles; their draws are L of the larger filter's
     lines.
@@ -459,71 +459,27 @@ def boosted_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Ten
     rows' effective sample size, whatever L. The second filter is independent of the first, so
     choosing the trials by the first biases nothing.
     The draws kept are every boost-th final line from a random offset: after the last systematic
-    resampling that is systematic resampling with L points (the shapes stay (N, L, ·)).
-
-    lost (N,) bool, optional: trials an earlier filter lost (see ess_share). They go straight to
-    boost × L and skip the first pass, whose results the second would replace: an optimizer's
-    filters at nearby θ lose mostly the same trials (12–49 % of the trial rows on three simulated
-    agents at 128 particles). An earlier, independent filter chose them, so that biases nothing
-    either."""
+    resampling that is systematic resampling with L points (the shapes stay (N, L, ·))."""
+    pf = particle_filter(model, trials, theta, sigma_a, L, generator, proposal)
     if boost <= 1:
-        return particle_filter(model, trials, theta, sigma_a, L, generator, proposal)
-    n = trials.n
-    known = torch.zeros(n, dtype=torch.bool, device=trials.mask.device) if lost is None else lost
-    rest = torch.nonzero(~known).squeeze(1)
-    parts: list[tuple[torch.Tensor, ParticleResult]] = []
-    hard = torch.nonzero(known).squeeze(1)
-    if len(rest) == n:
-        pf = particle_filter(model, trials, theta, sigma_a, L, generator, proposal)
-        new = torch.nonzero(_min_ess(pf, trials.mask) < below).squeeze(1)
-        if len(new) == 0:
-            return pf
-        parts.append((rest, pf))
-        hard = new
-    elif len(rest) > 0:
-        sub = trials.subset(rest).trimmed()
-        pf = particle_filter(model, sub, *_trial_parameters(theta, sigma_a, rest, n), L, generator, proposal)
-        parts.append((rest, pf))
-        hard = torch.cat((hard, rest[_min_ess(pf, sub.mask) < below])).sort().values
+        return pf
+    min_ess = pf.ess.masked_fill(~trials.mask, math.inf).amin(1)
+    hard = torch.nonzero(min_ess < below).squeeze(1)
+    if len(hard) == 0:
+        return pf
     sub = trials.subset(hard).trimmed()
-    again = particle_filter(model, sub, *_trial_parameters(theta, sigma_a, hard, n), boost * L, generator, proposal)
+    theta_rows, sigma_rows = _trial_parameters(theta, sigma_a, hard, trials.n)
+    again = particle_filter(model, sub, theta_rows, sigma_rows, boost * L, generator, proposal)
     offset = torch.randint(boost, (len(hard), 1), generator=generator, device=hard.device)
     lines = offset + boost * torch.arange(L, device=hard.device)  # (H, L)
-    parts.append((hard, again._replace(obs=torch.gather(again.obs, 1, lines[:, :, None, None].expand(
-        -1, -1, sub.mask.shape[1], 2)))))
-    return _assembled(trials, L, parts)
-
-
-def _min_ess(pf: ParticleResult, mask: torch.Tensor) -> torch.Tensor:
-    """(N,) each trial's lowest effective sample size over its rows."""
-    return pf.ess.masked_fill(~mask, math.inf).amin(1)
-
-
-def ess_share(pfs: list[ParticleResult], mask: torch.Tensor) -> torch.Tensor:
-    """(N,) each trial's lowest effective sample size over its rows as a share of the particles it ran
-    with, the highest among the filters pfs (of the same trials). A filter of L particles at a nearby
-    θ is then likely to lose the trials where share × L < below: boosted_particle_filter's `lost`.
-    (The share falls, if anything, as the particles grow, so a trial that a boosted filter still
-    found hard counts as lost.)"""
-    return torch.stack([_min_ess(pf, mask) / pf.particles.to(pf.ess.dtype) for pf in pfs]).amax(0)
-
-
-def _assembled(trials: Trials, L: int, parts: list[tuple[torch.Tensor, ParticleResult]]) -> ParticleResult:
-    """One ParticleResult for all the trials from filters of some of them (trial indices, their
-    result on those trials alone, without padding columns past the longest)."""
-    n, T1 = trials.mask.shape
-    dtype, device = trials.states.dtype, trials.states.device
-    log_marginal = torch.empty(n, dtype=dtype, device=device)
-    obs = torch.zeros((n, L, T1, 2), dtype=dtype, device=device)
-    ess = torch.empty((n, T1), dtype=dtype, device=device)
-    particles = torch.empty(n, dtype=torch.long, device=device)
-    for idx, r in parts:
-        t1 = r.ess.shape[1]  # the part's longest trial: past it, its rows are padding
-        log_marginal[idx] = r.log_marginal
-        obs[idx, :, :t1] = r.obs
-        ess[idx] = r.particles.unsqueeze(1).to(ess.dtype)  # padding rows, as the filter leaves them
-        ess[idx, :t1] = r.ess
-        particles[idx] = r.particles
+    T1 = sub.mask.shape[1]  # the lost trials' longest: their draws past it are zero already
+    obs, ess, particles = pf.obs.clone(), pf.ess.clone(), pf.particles.clone()
+    obs[hard, :, :T1] = torch.gather(again.obs, 1, lines[:, :, None, None].expand(-1, -1, T1, 2))
+    ess[hard] = float(boost * L)
+    ess[hard, :T1] = again.ess
+    particles[hard] = boost * L
+    log_marginal = pf.log_marginal.clone()
+    log_marginal[hard] = again.log_marginal
     return ParticleResult(log_marginal, obs, ess, particles)
 
 
@@ -540,8 +496,7 @@ SHARD_TRIALS = 125
 
 def sharded_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor, L: int,
                             generator: torch.Generator | None = None, proposal: str = "linearised",
-                            boost: int = 1, below: float = 13.0, shard_trials: int | None = None,
-                            lost: torch.Tensor | None = None) -> ParticleResult:
+                            boost: int = 1, below: float = 13.0, shard_trials: int | None = None) -> ParticleResult:
     """boosted_particle_filter (boost 1: particle_filter) on n // shard_trials shards of the trials,
     over parallel.map's threads; the same ParticleResult, in the trials' order.
 
@@ -553,7 +508,7 @@ def sharded_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Ten
     n = trials.n
     shards = n // (shard_trials or SHARD_TRIALS)
     if shards <= 1:
-        return boosted_particle_filter(model, trials, theta, sigma_a, L, generator, proposal, boost, below, lost)
+        return boosted_particle_filter(model, trials, theta, sigma_a, L, generator, proposal, boost, below)
     device = trials.states.device
     by_length = torch.argsort(trials.lengths, descending=True, stable=True)
     groups = [by_length[k::shards] for k in range(shards)]
@@ -562,10 +517,22 @@ def sharded_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Ten
     def run(k: int) -> ParticleResult:
         theta_rows, sigma_rows = _trial_parameters(theta, sigma_a, groups[k], n)
         return boosted_particle_filter(model, trials.subset(groups[k]).trimmed(), theta_rows, sigma_rows, L,
-                                       shard_gens[k], proposal, boost, below,
-                                       None if lost is None else lost[groups[k]])
+                                       shard_gens[k], proposal, boost, below)
 
-    return _assembled(trials, L, list(zip(groups, parallel.map(run, range(shards)))))
+    results = parallel.map(run, range(shards))
+    T1 = trials.mask.shape[1]
+    log_marginal = torch.empty(n, dtype=trials.states.dtype, device=device)
+    obs = torch.zeros((n, L, T1, 2), dtype=trials.states.dtype, device=device)
+    ess = torch.empty((n, T1), dtype=trials.states.dtype, device=device)
+    particles = torch.empty(n, dtype=torch.long, device=device)
+    for idx, r in zip(groups, results):
+        t1 = r.ess.shape[1]  # the shard's longest trial: past it, its rows are padding
+        log_marginal[idx] = r.log_marginal
+        obs[idx, :, :t1] = r.obs
+        ess[idx] = r.particles.unsqueeze(1).to(ess.dtype)  # padding rows, as the filter leaves them
+        ess[idx, :t1] = r.ess
+        particles[idx] = r.particles
+    return ParticleResult(log_marginal, obs, ess, particles)
 
 
 def prior_observations(model: PolicyModel, trials: Trials, theta: torch.Tensor, L: int,

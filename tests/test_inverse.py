@@ -14,9 +14,9 @@ from models.features import belief_features
 from models.inverse import (FitCancelled, FitOptions, _Parameters, _Run, _scores, _sensory_check, _sensory_twins,
                             fit, parametric_bootstrap)
 import models.likelihood as likelihood
-from models.likelihood import (ParticleResult, PolicyModel, _policy_mean, action_log_prob, backward_in_chunks,
-                               boosted_particle_filter, complete_log_likelihood, draw_chunks, ess_share,
-                               particle_filter, standardised_noise, systematic_resample)
+from models.likelihood import (PolicyModel, _policy_mean, action_log_prob, backward_in_chunks, boosted_particle_filter,
+                               complete_log_likelihood, draw_chunks, particle_filter, standardised_noise,
+                               systematic_resample)
 from models.trials import Trials, from_rollout
 
 ENS = load_bundle("default")
@@ -208,48 +208,6 @@ def test_boosted_filter_refilters_the_trials_it_loses_with_more_particles():
         (reference - plain.log_marginal[hard]).abs().sum())
 
 
-def test_boosted_filter_sends_trials_known_lost_straight_to_more_particles():
-    trials = simulate({"gain_v": 1.6, "goal_radius": 0.5}, 40, seed=5)
-    theta, sigma, L = SPEC.theta_vector({"gain_v": 1.6, "goal_radius": 0.5}), torch.tensor(0.05), 16
-    plain = particle_filter(MODEL, trials, theta, sigma, L, torch.Generator().manual_seed(1))
-    found = ess_share([plain], trials.mask) * L < 1.6
-    assert torch.equal(found, plain.ess.masked_fill(~trials.mask, math.inf).amin(1) < 1.6)
-    assert 0 < int(found.sum()) < trials.n
-    # The known trials run at 8 L whatever this filter would find; the rest at L, boosted where lost.
-    known = torch.zeros(trials.n, dtype=torch.bool)
-    known[::3] = True
-    pf = boosted_particle_filter(MODEL, trials, theta, sigma, L, torch.Generator().manual_seed(2), boost=8,
-                                 below=1.6, lost=known)
-    assert torch.all(pf.particles[known] == 8 * L)
-    rest = torch.nonzero(~known).squeeze(1)
-    first = particle_filter(MODEL, trials.subset(rest).trimmed(), theta, sigma, L, torch.Generator().manual_seed(2))
-    rest_lost = first.ess.masked_fill(~trials.mask[rest][:, :first.ess.shape[1]], math.inf).amin(1) < 1.6
-    assert 0 < int(rest_lost.sum()) < len(rest)
-    assert pf.particles[rest].tolist() == [8 * L if h else L for h in rest_lost.tolist()]
-    assert torch.equal(pf.log_marginal[rest[~rest_lost]], first.log_marginal[~rest_lost])
-    assert pf.obs.shape == plain.obs.shape and pf.ess.shape == plain.ess.shape
-    # All known: one filter of 8 L and nothing else, its draws every 8th line from one offset.
-    gen = torch.Generator().manual_seed(4)
-    every = boosted_particle_filter(MODEL, trials, theta, sigma, L, torch.Generator().manual_seed(4), boost=8,
-                                    below=1.6, lost=torch.ones(trials.n, dtype=torch.bool))
-    big = particle_filter(MODEL, trials, theta, sigma, 8 * L, gen)
-    assert torch.equal(every.log_marginal, big.log_marginal) and torch.equal(every.ess, big.ess)
-    offset = torch.randint(8, (trials.n, 1), generator=gen)
-    lines = offset + 8 * torch.arange(L)
-    assert torch.equal(every.obs, torch.gather(big.obs, 1, lines[:, :, None, None].expand(-1, -1, big.obs.shape[2], 2)))
-
-
-def test_ess_share_is_each_trials_worst_row_per_particle_the_best_among_the_filters():
-    mask = torch.ones((3, 2), dtype=torch.bool)
-    mask[2, 1] = False  # a padding row's ESS does not count
-    ess = torch.tensor([[60.0, 40.0], [20.0, 128.0], [100.0, 1.0]])
-    boosted = ParticleResult(torch.zeros(3), torch.zeros((3, 1, 2, 2)), ess, torch.tensor([512, 128, 512]))
-    assert torch.allclose(ess_share([boosted], mask), torch.tensor([40 / 512, 20 / 128, 100 / 512]))
-    worse = boosted._replace(ess=torch.ones((3, 2)))
-    assert torch.allclose(ess_share([boosted, worse], mask), ess_share([boosted], mask))
-    assert torch.allclose(ess_share([worse], mask), torch.tensor([1 / 512, 1 / 128, 1 / 512]))
-
-
 def test_actor_gives_the_same_actions_however_its_rows_are_batched():
     # forward_split: the θ share of the first layer as a bias, inside the matmul for one shared θ,
     # and chunked rows with ReLU in place when no gradient is wanted (chunks of 7: a ragged last one).
@@ -399,46 +357,32 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     assert record["log_likelihood"][-1] == refined.log_likelihood
 
 
-def test_scoring_and_the_intervals_pass_each_filters_lost_trials_on_to_the_next(monkeypatch):
-    """Each of scoring's and the intervals' filters gets the ESS share of the filters before it (so
-    the trials those lost go straight to the boosted particles): scoring's first pair none, each
-    later pair the pair before's, the intervals' first pair scoring's last. Given the filter at
-    its start, scoring runs one filter fewer."""
+def test_scoring_takes_the_filter_at_its_start_as_its_first(monkeypatch):
+    """Given the sensory check's filter at the point it starts from, scoring's first iteration runs
+    one filter (not two) and averages the given one's log-likelihood with it; the next iteration
+    runs two of its own."""
     import models.inverse as inverse
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
     calls, own = [], inverse._filter
 
-    def spy(model, trials_, theta, sigma, particles, gen, options, share=None):
-        pf = own(model, trials_, theta, sigma, particles, gen, options, share)
-        calls.append((particles, share, pf))
-        return pf
+    def spy(*args):
+        calls.append(own(*args))
+        return calls[-1]
 
     monkeypatch.setattr(inverse, "_filter", spy)
-    res = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=4, optimizer="scoring", refine_iterations=0))
-    scoring = [c for c in calls if c[0] == 64]
-    intervals = [c for c in calls if c[0] == 256]
-    steps = sum(e["phase"] == "scoring" for e in res.trace)
-    assert len(scoring) == 2 * steps >= 4 and len(intervals) == 2 and len(calls) == len(scoring) + 2
-    assert scoring[0][1] is None and scoring[1][1] is None
-    for k in range(2, len(scoring), 2):
-        before = ess_share([scoring[k - 2][2], scoring[k - 1][2]], trials.mask)
-        assert torch.equal(scoring[k][1], before) and torch.equal(scoring[k + 1][1], before)
-    last = ess_share([scoring[-2][2], scoring[-1][2]], trials.mask)
-    assert all(torch.equal(c[1], last) for c in intervals)
-    # Given the filter at its start (the sensory check's), scoring's first pair is that and one more.
-    calls.clear()
     params = _Parameters(SPEC, fixed, SPEC.theta_vector(true), 0.05, torch.float32)
     options = _quick(fixed=fixed, seed=6, optimizer="scoring")
     given = own(MODEL, trials, params.theta().detach(), params.sigma().detach(), 64, torch.Generator().manual_seed(8),
                 options)
-    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 1, None, None, None,
+    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 2, None, None, None,
                            first_filter=given)
-    assert len(calls) == 1 and torch.equal(calls[0][1], ess_share([given], trials.mask))
+    assert run.iterations == 2 and len(calls) == 3
     assert run.trace[0]["log_likelihood"] == pytest.approx(
-        0.5 * float(given.log_marginal.sum() + calls[0][2].log_marginal.sum()))
-
+        0.5 * float(given.log_marginal.sum() + calls[0].log_marginal.sum()))
+    assert run.trace[1]["log_likelihood"] == pytest.approx(
+        0.5 * float(calls[1].log_marginal.sum() + calls[2].log_marginal.sum()))
 
 def test_scoring_and_interval_particles_grow_like_the_root_of_the_trials_past_500():
     """The draws' bias in the summed score grows like N / L and the standard errors shrink like 1/√N:
@@ -470,12 +414,12 @@ def _quadratic_scores(monkeypatch, curvature: float = 1.0):
     u = u - u.mean(0)
     info = u.T @ u
 
-    def scores(model, trials, params, particles, gen_, options, share):
+    def scores(model, trials, params, particles, gen_, options):
         d = params.phi() - target
         s = u - curvature * (info @ d) / n
         log_likelihood = -0.5 * curvature * d @ info @ d
         return log_likelihood.expand(n) / n, tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
-                                                   for _ in range(2)), 1.0, torch.ones(n)
+                                                   for _ in range(2)), 1.0
 
     monkeypatch.setattr(inverse, "_uncertainty_scores", scores)
     return trials, params, target, info.inverse().diagonal().sqrt(), n
@@ -529,26 +473,18 @@ def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
     params = _Parameters(SPEC, {}, SPEC.theta_centre(), 0.05, trials.states.dtype)
     monkeypatch.setattr(inverse, "UNCERTAINTY_ROWS", 16 * 5)  # chunks of 5, 5 and 2 trials
     options = FitOptions()
-    earlier = torch.ones(12, dtype=torch.float64)
-    earlier[[0, 6, 11]] = 0.0  # an earlier filter's ESS share: these three go straight to the boost
-    per_trial, (s1, s2), variance, share = inverse._uncertainty_scores(MODEL, trials, params, 16,
-                                                                       torch.Generator().manual_seed(3), options,
-                                                                       earlier)
-    assert per_trial.shape == share.shape == (12,) and s1.shape == s2.shape == (12, SPEC.theta_dim + 1)
+    per_trial, (s1, s2), variance = inverse._uncertainty_scores(MODEL, trials, params, 16,
+                                                                torch.Generator().manual_seed(3), options)
+    assert per_trial.shape == (12,) and s1.shape == s2.shape == (12, SPEC.theta_dim + 1)
     gen = torch.Generator().manual_seed(3)
     theta, sigma = params.theta().detach(), params.sigma().detach()
     chunk_variances = []
     for idx in (range(0, 5), range(5, 10), range(10, 12)):
         sub = trials.subset(list(idx)).trimmed()
-        first, second = (inverse._filter(MODEL, sub, theta, sigma, 16, gen, options, earlier[list(idx)])
-                         for _ in range(2))
+        first, second = (inverse._filter(MODEL, sub, theta, sigma, 16, gen, options) for _ in range(2))
         assert torch.equal(per_trial[list(idx)], first.log_marginal)
         assert torch.allclose(s2[list(idx)], _scores(MODEL, sub, params, second.obs))
-        assert torch.equal(share[list(idx)], ess_share([first, second], sub.mask))
         chunk_variances.append(inverse._log_marginal_variance(first, sub))
-    # (The shares passed on send those trials to the boosted filter, so the chunks' draws above depend on them.)
-    boosted = inverse._filter(MODEL, trials, theta, sigma, 16, gen, options, earlier).particles
-    assert boosted[[0, 6, 11]].tolist() == [16 * options.boost] * 3
     assert variance == pytest.approx(sum(chunk_variances)) and variance > 0
 
 
