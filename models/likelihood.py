@@ -459,7 +459,11 @@ def boosted_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Ten
     rows' effective sample size, whatever L. The second filter is independent of the first, so
     choosing the trials by the first biases nothing.
     The draws kept are every boost-th final line from a random offset: after the last systematic
-    resampling that is systematic resampling with L points (the shapes stay (N, L, ·))."""
+    resampling that is systematic resampling with L points (the shapes stay (N, L, ·)).
+    (Sending the trials an earlier filter at a nearby θ lost straight to boost × L does not pay:
+    being lost is not persistent enough. At three simulated agents' true θ (500 trials, 128
+    particles), another independent filter lost 63–71 % of the trials one filter lost, and a carried
+    trial costs boost first passes against 1 + boost · p.)"""
     pf = particle_filter(model, trials, theta, sigma_a, L, generator, proposal)
     if boost <= 1:
         return pf
