@@ -384,6 +384,7 @@ def test_scoring_takes_the_filter_at_its_start_as_its_first(monkeypatch):
     assert run.trace[1]["log_likelihood"] == pytest.approx(
         0.5 * float(calls[1].log_marginal.sum() + calls[2].log_marginal.sum()))
 
+
 def test_scoring_and_interval_particles_grow_like_the_root_of_the_trials_past_500():
     """The draws' bias in the summed score grows like N / L and the standard errors shrink like 1/√N:
     past 500 trials L grows like √N; set counts and the intervals' cap of 2048 win."""
