@@ -2,6 +2,7 @@
 θ ≠ φ), N trials each, fitted from random starts with the shipped ensemble.
 
     python -m benchmarks.recovery [--quick] [--agents K] [--trials N] [--other-ensemble DIR] [--only A-B]
+        [--set NAME=VALUE ...]
 
 Reported twice: data simulated by the fitting ensemble itself (the paper's test) and data simulated
 by an independently trained ensemble (another seed, same config; `--other-ensemble`, default the
@@ -15,6 +16,7 @@ error-vs-N curve. The last line of output is one JSON object.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -165,6 +167,27 @@ def summarise(spec, fits: list[dict]) -> dict:
             "fits": fits}
 
 
+_OPTION_TYPES = {"int": (int,), "float": (int, float), "str": (str,), "bool": (bool,), "None": (type(None),)}
+
+
+def fit_option(text: str) -> tuple[str, object]:
+    """NAME=VALUE for --set: a FitOptions field (not fixed or start) and a JSON value of its type
+    (64, 0.5, true, null, or a bare word for a string field). ValueError names what is wrong."""
+    name, eq, raw = text.partition("=")
+    fields = {f.name: f for f in dataclasses.fields(FitOptions) if f.name not in ("fixed", "start")}
+    if not eq or name not in fields:
+        raise ValueError(f"expected NAME=VALUE with NAME one of {', '.join(fields)}; got {text!r}")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    allowed = [t for part in str(fields[name].type).split("|") for t in _OPTION_TYPES[part.strip()]]
+    # bool is an int to isinstance: an int field takes no true/false
+    if not any(type(value) is t or (t is float and type(value) is int) for t in allowed):
+        raise ValueError(f"{text!r}: {name} takes {fields[name].type}")
+    return name, value
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.recovery")
     parser.add_argument("--quick", action="store_true")
@@ -184,6 +207,9 @@ def main(argv=None) -> dict:
                              "slices as separate processes to use more cores, then --summarise their stderr")
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="overrides",
+                        help="override a FitOptions field (repeatable), e.g. --set scoring_particles=64: to "
+                             "measure what a setting buys in time and calibration")
     parser.add_argument("--summarise", metavar="FILE", default=None,
                         help="summarise the per-fit JSON lines a run wrote on stderr, instead of running")
     args = parser.parse_args(argv)
@@ -210,6 +236,10 @@ def main(argv=None) -> dict:
         only = range(int(first), int(last) + 1)
     if not conditions <= {"self", "other"}:
         parser.error("--conditions takes self, other, self,other or none")
+    try:
+        overrides = dict(fit_option(x) for x in args.overrides)
+    except ValueError as e:
+        parser.error(f"--set: {e}")
     # The defaults a lab gets (FitOptions, the API's and `irc fit`'s). --quick checks the machinery
     # in under a minute: one start, few particles and iterations, and adam unless told otherwise.
     if quick:
@@ -217,7 +247,7 @@ def main(argv=None) -> dict:
                              m_steps=5, lr=0.08, starts=1)
     else:
         options = FitOptions(optimizer=args.optimizer, particles=args.particles or FitOptions.particles)
-    options = options.resolved()
+    options = dataclasses.replace(options, **overrides).resolved()
     ens = load_bundle("default")
     spec = ens.spec
     report = {"benchmark": "recovery", "quick": quick, "threads": torch.get_num_threads(),

@@ -115,3 +115,23 @@ def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
     assert [s for s, _ in fitted] == [7001, 7002]
     assert all(torch.equal(a, b) for (_, a), (_, b) in zip(fitted, everyone[1:]))
     assert not torch.equal(everyone[0][1], everyone[1][1])
+
+
+def test_recovery_set_overrides_fit_options_and_refuses_what_is_not_one(capsys):
+    """--set NAME=VALUE reaches the fit's options by their own types; anything else is a one-line error."""
+    from benchmarks import recovery
+    assert recovery.fit_option("scoring_particles=64") == ("scoring_particles", 64)
+    assert recovery.fit_option("scoring_particles=null") == ("scoring_particles", None)
+    assert recovery.fit_option("lr=1") == ("lr", 1) and recovery.fit_option("uncertainty=false") == ("uncertainty", False)
+    assert recovery.fit_option("optimizer=adam") == ("optimizer", "adam")
+    report = recovery.main(["--conditions", "none", "--curve", "none", "--set", "scoring_particles=64",
+                            "--set", "average=2"])
+    assert report["options"]["scoring_particles"] == 64 and report["options"]["average"] == 2
+    assert report["options"]["particles"] == 32  # the rest as a lab gets them
+    capsys.readouterr()
+    for bad in ("particles=many", "average=true", "fixed={}", "no_such_option=1", "particles"):
+        with pytest.raises(SystemExit) as exit_:
+            recovery.main(["--conditions", "none", "--curve", "none", "--set", bad])
+        assert exit_.value.code == 2
+        message = capsys.readouterr().err.strip().splitlines()[-1]
+        assert message.startswith("python -m benchmarks.recovery: error: --set:") and repr(bad) in message
