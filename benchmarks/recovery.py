@@ -240,7 +240,7 @@ def main(argv=None) -> dict:
         overrides = dict(fit_option(x) for x in args.overrides)
     except ValueError as e:
         parser.error(f"--set: {e}")
-    # The defaults a lab gets (FitOptions, the API's and `irc fit`'s). --quick checks the machinery
+    # The defaults a lab gets (FitOptions, the API's and `irc fit`'s), less what --set overrides. --quick checks the machinery
     # in under a minute: one start, few particles and iterations, and adam unless told otherwise.
     if quick:
         options = FitOptions(optimizer=args.optimizer or "adam", particles=args.particles or 12, max_iterations=4,

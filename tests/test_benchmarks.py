@@ -120,6 +120,7 @@ def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
 def test_recovery_set_overrides_fit_options_and_refuses_what_is_not_one(capsys):
     """--set NAME=VALUE reaches the fit's options by their own types; anything else is a one-line error."""
     from benchmarks import recovery
+    from models.inverse import FitOptions
     assert recovery.fit_option("scoring_particles=64") == ("scoring_particles", 64)
     assert recovery.fit_option("scoring_particles=null") == ("scoring_particles", None)
     assert recovery.fit_option("lr=1") == ("lr", 1) and recovery.fit_option("uncertainty=false") == ("uncertainty", False)
@@ -127,7 +128,7 @@ def test_recovery_set_overrides_fit_options_and_refuses_what_is_not_one(capsys):
     report = recovery.main(["--conditions", "none", "--curve", "none", "--set", "scoring_particles=64",
                             "--set", "average=2"])
     assert report["options"]["scoring_particles"] == 64 and report["options"]["average"] == 2
-    assert report["options"]["particles"] == 32  # the rest as a lab gets them
+    assert report["options"]["particles"] == FitOptions.particles  # the rest as a lab gets them
     capsys.readouterr()
     for bad in ("particles=many", "average=true", "fixed={}", "no_such_option=1", "particles"):
         with pytest.raises(SystemExit) as exit_:
