@@ -78,6 +78,13 @@ def _phases(trace: list[dict], timing: dict) -> dict:
     return out
 
 
+def _scoring_steps(trace: list[dict]) -> list[dict]:
+    """Scoring's iterations, one record each: how the score statistic (squared standard errors to
+    the maximum) came down, what each iteration gained and cost, and the filters' worst ESS."""
+    keys = ("score_statistic", "score_statistic_sd", "log_likelihood", "gain", "gain_se", "ess_min", "seconds")
+    return [{k: e[k] for k in keys if k in e} for e in trace if e.get("phase") == "scoring"]
+
+
 def _pearson(x: torch.Tensor, y: torch.Tensor) -> float | None:
     """None where undefined (fewer than 3 agents, or no spread): the report stays strict JSON."""
     if len(x) < 3:
@@ -106,7 +113,8 @@ def run_condition(fitter, simulator, spec, agents: int, trials: int, options: Fi
                      "monte_carlo_errors": res.monte_carlo_errors, "iterations": res.iterations,
                      "converged": res.converged, "wall_s": walls[-1], "log_likelihood": res.log_likelihood,
                      "sensory_check": res.sensory_check, "phases": _phases(res.trace, res.timing), "timing": res.timing,
-                     "score_at_estimate": res.score_at_estimate, "refinement": res.refinement})
+                     "score_at_estimate": res.score_at_estimate, "refinement": res.refinement,
+                     "scoring_steps": _scoring_steps(res.trace)})
         if simulator is not fitter:
             fits[-1]["policy_disagreement"] = policy_disagreement(fitter, simulator, theta, min(trials, 200),
                                                                   seed * 1000 + k, action_noise)
@@ -246,7 +254,7 @@ def main(argv=None) -> dict:
         options = FitOptions(optimizer=args.optimizer or "adam", particles=args.particles or 12, max_iterations=4,
                              m_steps=5, lr=0.08, starts=1)
     else:
-        options = FitOptions(optimizer=args.optimizer, particles=args.particles or FitOptions.particles)
+        options = FitOptions(optimizer=args.optimizer, particles=args.particles)
     options = dataclasses.replace(options, **overrides).resolved()
     ens = load_bundle("default")
     spec = ens.spec

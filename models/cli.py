@@ -184,7 +184,7 @@ def cmd_fit(args) -> int:
         raise CliError("the prior-samples estimator has no posterior draws to score; use --optimizer adam")
     options = FitOptions(particles=args.particles, estimator=args.estimator, proposal=args.proposal,
                          optimizer=args.optimizer, fixed=_fixed_args(args.fix),
-                         starts=args.starts, seed=args.seed, max_iterations=args.max_iterations)
+                         starts=args.starts, seed=args.seed, max_iterations=args.max_iterations).resolved()
     if args.threads:
         torch.set_num_threads(args.threads)
     spec.check_theta(spec.theta_vector(options.fixed))  # unknown or out-of-box values: refuse now
@@ -230,7 +230,7 @@ def cmd_fit(args) -> int:
 
 def build_parser(extend=None) -> argparse.ArgumentParser:
     """`extend(subparsers)` lets the service add its commands (serve, keys, …) without models/ knowing them."""
-    from models.inverse import EM_ITERATIONS, FitOptions
+    from models.inverse import EM_ITERATIONS, PARTICLES, FitOptions
     parser = argparse.ArgumentParser(prog="irc", description="IRC Lab Service: inverse rational control "
                                      "for the catching-fireflies task.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -260,7 +260,9 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--ensemble", default="default", help="'default' or a bundle folder")
     p.add_argument("--world", help="JSON object of world parameters (default: the ensemble's world)")
     p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a θ component fixed (repeatable)")
-    p.add_argument("--particles", type=int, default=FitOptions.particles)
+    p.add_argument("--particles", type=int, default=None,
+                   help=f"EM's particles (default: {PARTICLES['scoring']} under scoring, whose own filters take "
+                        f"8 × and the intervals' 16 ×; {PARTICLES['adam']} under adam)")
     p.add_argument("--proposal", choices=("linearised", "prior"), default="linearised",
                    help="particle proposal for the agent's observations")
     p.add_argument("--starts", type=int, default=FitOptions.starts,

@@ -45,7 +45,9 @@ class FitCancelled(Exception):
 
 @dataclass(frozen=True)
 class FitOptions:
-    particles: int = 32
+    # EM's particles (the E-step of the basin search, or the whole fit under adam). None: PARTICLES
+    # by optimizer (see resolved); scoring and the intervals take multiples of it.
+    particles: int | None = None
     estimator: str = "mcem"  # "mcem" or "prior-samples"
     # Particle proposal for o_t: "linearised" (the actor linearised in o_t) or "prior" (bootstrap).
     # Measured on 100 simulated trials: linearised with 20 particles reached a marginal likelihood
@@ -60,10 +62,9 @@ class FitOptions:
     # None: scoring, or adam for the prior-samples estimator (it has no posterior draws to score).
     # Scoring is the default because its intervals are the ones whose calibration was measured
     # and holds up: on simulated agents (N = 200) adam's 90 % intervals held the truth 17–50 % of
-    # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500) 150 of
-    # 180 on its 20 agents (83 %), all converged; agents 1–7 again on two threads (the shards'
-    # random streams), 55 of 63; with EM on a subset (em_trials), agents 1–11, 90 of 99. The price:
-    # 4 × the particles in scoring, and a fit of 500 trials takes 5.5–10 minutes on two threads.
+    # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500, see
+    # PARTICLES) 153 of 180 on its 20 agents (85 %), all converged. The price: 8 × EM's particles in
+    # scoring, and a fit of 500 trials takes 2.5–7 minutes on two threads.
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
     # What the M-step holds fixed (mcem): "noise", the posterior draws' standardised observation noise
@@ -79,17 +80,18 @@ class FitOptions:
     # Scoring's own cap. (It had what EM left of max_iterations, at least average + 4: on four
     # simulated agents (500 trials) EM spent all 30, scoring's 8 did not land, and no fit converged.)
     scoring_iterations: int = 20
-    # Particles of the scoring phase and of the final filter (None: 4 × particles, and × √(N/500)
-    # past N = 500 trials, see REFERENCE_TRIALS). The draws' O(1/L) bias moves the root of the
-    # estimated score, and unlike the noise it does not average out over trials: on 60 simulated
-    # trials the maximum found with 16 particles was 4.7 standard errors from the one with 64,
-    # which was within its noise of zero.
+    # Particles of the scoring phase and of the final filter (None: 8 × particles, 128 at scoring's
+    # 16, and × √(N/500) past N = 500 trials, see REFERENCE_TRIALS). The draws' O(1/L) bias moves
+    # the root of the estimated score, and unlike the noise it does not average out over trials: on
+    # 60 simulated trials the maximum found with 16 particles was 4.7 standard errors from the one
+    # with 64, which was within its noise of zero. (At 4 × 16 = 64 on 500 trials, agents 1–5 of
+    # benchmarks.recovery: gain_w held 1 of 5 intervals against 3 of 5 at 128, for 3 % less time.)
     scoring_particles: int | None = None
     # Particles of the two filters behind the intervals (and the reported log-likelihood; None:
-    # 16 × particles, × √(N/500) past N = 500 trials, at most 2048: 512 at the default 32 up to
-    # 500 trials). The information is the cross-product of per-trial scores along ancestral lines,
-    # which at few particles share their early history, and it comes out too high in the noise
-    # directions: on a simulated agent (500 trials) the standard errors of proc_noise_w /
+    # 16 × particles, × √(N/500) past N = 500 trials, at most 2048: 256 at scoring's 16 up to 500
+    # trials, 512 at adam's 32). The information is the cross-product of per-trial scores along
+    # ancestral lines, which at few particles share their early history, and it comes out too high
+    # in the noise directions: on a simulated agent (500 trials) the standard errors of proc_noise_w /
     # obs_noise_w were 0.011 / 0.013 from 128 particles, 0.022 / 0.015 from 512 and 0.021 / 0.021
     # from 1024 (the gains' and costs' alike at all three). Over 7 agents the noise parameters'
     # standard errors from 128 were a median 0.89–1.0 of those from 512, down to 0.47–0.64 on two
@@ -108,7 +110,7 @@ class FitOptions:
     # Scoring steps on the intervals' filters where their score says θ̂ is clearly not the maximum
     # (see _refine); 0 turns it off.
     refine_iterations: int = 3
-    average: int = 4  # scoring: iterates averaged once within reach of the maximum
+    average: int = 2  # scoring: iterates averaged once within reach of the maximum
     # Converged after `patience` consecutive iterations whose gain in the marginal log-likelihood is
     # below tol per trial or within two Monte Carlo standard errors of zero (the particle estimate's
     # noise, ~10 at 500 trials, is far above any useful tol, so a fixed tol alone never triggers).
@@ -127,28 +129,38 @@ class FitOptions:
     # largest cost, and scoring, a Newton method, goes the rest of the way in a few iterations. The
     # subset holds the starts' one. (Under adam EM is the whole fit and uses all the trials.) On
     # agents 1–7 of benchmarks.recovery (seed 7, two threads; the filter's μ* deduplicated too):
-    # mean 449 s per fit against 532 s, EM 71 s against 102 s, 57 of 63 intervals held against 55.
-    em_trials: int = 250
+    # mean 449 s per fit against 532 s, EM 71 s against 102 s, 57 of 63 intervals held against 55
+    # (with 250 trials; 150 with the cheaper basin search of PARTICLES).
+    em_trials: int = 150
     # Multi-start only: after EM, short EM runs (on the starts' subset) from the other hypotheses
     # about how far the agent trusts its observations (see _sensory_check); 0 turns it off.
-    sensory_check_iterations: int = 6
+    sensory_check_iterations: int = 4
     sigma_a_start: float = 0.1
     seed: int = 0
     uncertainty: bool = True
 
     def resolved(self) -> FitOptions:
         """These options with the defaults that depend on other options filled in: the optimizer
-        (see optimizer) and each EM run's cap (see max_iterations)."""
+        (see optimizer), EM's particles (see particles) and each EM run's cap (see max_iterations)."""
         optimizer = self.optimizer or ("adam" if self.estimator == "prior-samples" else "scoring")
         cap = self.max_iterations
         if cap is None:
             cap = EM_ITERATIONS.get(optimizer, EM_ITERATIONS["adam"])
-        return replace(self, optimizer=optimizer, max_iterations=cap)
+        particles = self.particles
+        if particles is None:
+            particles = PARTICLES.get(optimizer, PARTICLES["adam"])
+        return replace(self, optimizer=optimizer, max_iterations=cap, particles=particles)
 
 
-# Each EM run's cap by optimizer (FitOptions.max_iterations None). Under scoring EM only finds the
-# basin: with 30, on four simulated agents EM spent them all still crawling before scoring started.
-EM_ITERATIONS = {"scoring": 15, "adam": 40}
+# Each EM run's cap and EM's particles by optimizer (FitOptions.max_iterations and particles None).
+# Under scoring EM only finds the basin (with 30 iterations, on four simulated agents EM spent them
+# all still crawling before scoring started), and scoring and the intervals, on their own multiples
+# of the particles, go the rest of the way. A cheaper basin search costs scoring little: on the 20
+# agents of benchmarks.recovery (seed 7, two threads) 16 particles and 10 iterations (with em_trials
+# 150, sensory_check_iterations 4 and average 2) took 145–391 s per fit, mean 224 s, against 441–459 s
+# at 32 and 15 (em_trials 250, 6, 4), and held 153 of 180 intervals against 150, all converged.
+EM_ITERATIONS = {"scoring": 10, "adam": 40}
+PARTICLES = {"scoring": 16, "adam": 32}
 
 
 @dataclass
@@ -692,7 +704,7 @@ def _trials_factor(n_trials: int) -> float:
 
 
 def _scoring_particles(options: FitOptions, n_trials: int) -> int:
-    return options.scoring_particles or round(4 * options.particles * _trials_factor(n_trials))
+    return options.scoring_particles or round(8 * options.particles * _trials_factor(n_trials))
 
 
 def _uncertainty_particles(options: FitOptions, n_trials: int) -> int:
@@ -754,7 +766,7 @@ def _filter(model, trials: Trials, theta: torch.Tensor, sigma: torch.Tensor, par
             options: FitOptions) -> ParticleResult:
     """The filter of scoring, the intervals and the final log-likelihood: `particles`, and
     options.boost × as many on the trials it loses. (EM and the sensory check, which look for the
-    basin, keep the plain filter: at EM's 32 particles the floor would boost most trials.)"""
+    basin, keep the plain filter: at EM's 16 or 32 particles the floor would boost most trials.)"""
     return sharded_particle_filter(model, trials, theta, sigma, particles, gen, options.proposal, options.boost,
                                    options.boost_below)
 
@@ -897,7 +909,7 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
     """The intervals' scores at θ̂, after scoring steps on them where they say θ̂ is clearly not
     the maximum (_off_maximum).
 
-    The fit's own filters (scoring's 4 × particles) lose trials where the agent stops, and their
+    The fit's own filters (scoring's 8 × particles) lose trials where the agent stops, and their
     maximum then is not the likelihood's; the intervals' filters (16 ×) see it closer. On 20
     simulated agents (500 trials each) 4 fits ended 7–13 standard errors from that maximum and held
     26 of the 48 misses of the 90 % intervals. So from such a θ̂: steps as scoring's (_scoring_step)

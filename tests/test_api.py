@@ -126,16 +126,16 @@ def test_fit_is_queued_with_location_and_the_resolved_ensemble(service, lab_key,
 
 
 def test_fit_defaults_are_the_measured_configuration_and_are_stored_as_run(service, lab_key, simulated_csv):
-    """No options: scoring after EM capped at 15, from 3 starts (what benchmarks.recovery measures);
-    the prior-samples estimator has nothing to score and gets adam with EM's 40. Either way the
-    stored options say what will run."""
+    """No options: scoring after EM capped at 10 on 16 particles, from 3 starts (what
+    benchmarks.recovery measures); the prior-samples estimator has nothing to score and gets adam
+    with EM's 40 on 32. Either way the stored options say what will run."""
     ds = upload(service, lab_key, simulated_csv).json()
     headers = {"X-API-Key": lab_key}
     plain = service.post("/v1/fits", json={"dataset": ds["id"]}, headers=headers).json()["options"]
-    assert (plain["optimizer"], plain["max_iterations"], plain["starts"], plain["particles"]) == ("scoring", 15, 3, 32)
+    assert (plain["optimizer"], plain["max_iterations"], plain["starts"], plain["particles"]) == ("scoring", 10, 3, 16)
     published = service.post("/v1/fits", json={"dataset": ds["id"], "options": {"estimator": "prior-samples"}},
                              headers=headers).json()["options"]
-    assert (published["optimizer"], published["max_iterations"]) == ("adam", 40)
+    assert (published["optimizer"], published["max_iterations"], published["particles"]) == ("adam", 40, 32)
     told = service.post("/v1/fits", json={"dataset": ds["id"], "options": {"optimizer": "adam", "max_iterations": 7}},
                         headers=headers).json()["options"]
     assert (told["optimizer"], told["max_iterations"]) == ("adam", 7)

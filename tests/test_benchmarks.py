@@ -128,7 +128,7 @@ def test_recovery_set_overrides_fit_options_and_refuses_what_is_not_one(capsys):
     report = recovery.main(["--conditions", "none", "--curve", "none", "--set", "scoring_particles=64",
                             "--set", "average=2"])
     assert report["options"]["scoring_particles"] == 64 and report["options"]["average"] == 2
-    assert report["options"]["particles"] == FitOptions.particles  # the rest as a lab gets them
+    assert report["options"]["particles"] == FitOptions().resolved().particles  # the rest as a lab gets them
     capsys.readouterr()
     for bad in ("particles=many", "average=true", "fixed={}", "no_such_option=1", "particles"):
         with pytest.raises(SystemExit) as exit_:

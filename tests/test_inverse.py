@@ -389,10 +389,13 @@ def test_scoring_and_interval_particles_grow_like_the_root_of_the_trials_past_50
     """The draws' bias in the summed score grows like N / L and the standard errors shrink like 1/√N:
     past 500 trials L grows like √N; set counts and the intervals' cap of 2048 win."""
     import models.inverse as inverse
-    o = FitOptions()  # 32 particles
+    o = FitOptions().resolved()  # scoring, 16 particles
+    assert o.particles == 16
     assert inverse._scoring_particles(o, 60) == inverse._scoring_particles(o, 500) == 128
-    assert inverse._scoring_particles(o, 2000) == 256 and inverse._uncertainty_particles(o, 2000) == 1024
-    assert inverse._uncertainty_particles(o, 500) == 512 and inverse._uncertainty_particles(o, 10**6) == 2048
+    assert inverse._scoring_particles(o, 2000) == 256 and inverse._uncertainty_particles(o, 2000) == 512
+    assert inverse._uncertainty_particles(o, 500) == 256 and inverse._uncertainty_particles(o, 10**6) == 2048
+    adam = FitOptions(optimizer="adam").resolved()  # the classical fit keeps its 32
+    assert adam.particles == 32 and inverse._uncertainty_particles(adam, 500) == 512
     set_counts = FitOptions(scoring_particles=64, uncertainty_particles=300)
     assert inverse._scoring_particles(set_counts, 2000) == 64 and inverse._uncertainty_particles(set_counts, 2000) == 300
 
@@ -551,9 +554,9 @@ def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_action
         continued = outcome["continued"]
         assert [(e["phase"], bool(e.get("continued"))) for e in trace][:3 + continued["iterations"]] == \
             [("sensory check", False)] * 3 + [("sensory check", True)] * continued["iterations"]
-        assert continued["particles"] == 4 * options.particles and continued["hypothesis"] == 0
+        assert continued["particles"] == 8 * options.particles and continued["hypothesis"] == 0
         assert (chosen is not None) == (run is not None)
-        assert start_filter.obs.shape[1] == 4 * options.particles
+        assert start_filter.obs.shape[1] == 8 * options.particles
         outcomes[name] = (outcome, trace, chosen, run, float(start_filter.log_marginal.sum()))
     outcome, trace, twin, run, start_ll = outcomes["trusting"]
     continued, again = outcome["continued"], outcome["continued"]["estimate_continued"]
