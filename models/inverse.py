@@ -64,7 +64,7 @@ class FitOptions:
     # and holds up: on simulated agents (N = 200) adam's 90 % intervals held the truth 17–50 % of
     # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500, see
     # PARTICLES) 153 of 180 on its 20 agents (85 %), all converged. The price: 8 × EM's particles in
-    # scoring, and a fit of 500 trials takes 2.5–7 minutes on two threads.
+    # scoring, and a fit of 500 trials takes 2.5–15 minutes on two threads.
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
     # What the M-step holds fixed (mcem): "noise", the posterior draws' standardised observation noise
@@ -158,7 +158,8 @@ class FitOptions:
 # of the particles, go the rest of the way. A cheaper basin search costs scoring little: on the 20
 # agents of benchmarks.recovery (seed 7, two threads) 16 particles and 10 iterations (with em_trials
 # 150, sensory_check_iterations 4 and average 2) took 145–391 s per fit, mean 224 s, against 441–459 s
-# at 32 and 15 (em_trials 250, 6, 4), and held 153 of 180 intervals against 150, all converged.
+# at 32 and 15 (em_trials 250, 6, 4), and held 153 of 180 intervals against 150, all converged. On
+# seed 8's agents 1–10 (harder: 6 switched hypotheses) 256–899 s, mean 440 s, 74 of 90 held.
 EM_ITERATIONS = {"scoring": 10, "adam": 40}
 PARTICLES = {"scoring": 16, "adam": 32}
 
