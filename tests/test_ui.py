@@ -302,7 +302,7 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
                       and d.find_elements(By.ID, "cancel-fit")), what="the new fit")
         second = d.find_element(By.ID, "fit").get_attribute("data-fit")
         defaults = api.get(f"/v1/fits/{second}").json()["options"]
-        assert (defaults["particles"], defaults["optimizer"], defaults["starts"]) == (32, "scoring", 3)
+        assert (defaults["particles"], defaults["optimizer"], defaults["starts"]) == (16, "scoring", 3)
         d.find_element(By.ID, "cancel-fit").click()
         wait(lambda: d.find_element(By.ID, "fit").get_attribute("data-status") == "cancelled", 60, "the cancel")
 
