@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from models.inverse import EM_ITERATIONS, PARTICLES, FitOptions
+from models.inverse import EM_ITERATIONS, PARTICLES_HELP, FitOptions
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
@@ -45,9 +45,7 @@ class FitOptionsIn(BaseModel):
     starts: int = Field(FitOptions.starts, ge=1, le=16, description="multi-start: short EM runs from the prior centre (or start) and a Latin "
                                                   "hypercube over the prior box; the best is continued, and with more "
                                                   "than one the other sensory hypotheses are checked")
-    particles: int | None = Field(
-        None, ge=4, le=512, description=f"EM's particles (default: {PARTICLES['scoring']} under scoring, whose own "
-                                        f"filters take 8 × and the intervals' 16 ×; {PARTICLES['adam']} under adam)")
+    particles: int | None = Field(None, ge=4, le=512, description=PARTICLES_HELP)
     max_iterations: int | None = Field(
         None, ge=1, le=500, description=f"each EM run's cap (default: {EM_ITERATIONS['scoring']} under scoring, where "
                                         f"EM only finds the basin; {EM_ITERATIONS['adam']} under adam)")

@@ -230,7 +230,7 @@ def cmd_fit(args) -> int:
 
 def build_parser(extend=None) -> argparse.ArgumentParser:
     """`extend(subparsers)` lets the service add its commands (serve, keys, …) without models/ knowing them."""
-    from models.inverse import EM_ITERATIONS, PARTICLES, FitOptions
+    from models.inverse import EM_ITERATIONS, PARTICLES_HELP, FitOptions
     parser = argparse.ArgumentParser(prog="irc", description="IRC Lab Service: inverse rational control "
                                      "for the catching-fireflies task.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -260,9 +260,7 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--ensemble", default="default", help="'default' or a bundle folder")
     p.add_argument("--world", help="JSON object of world parameters (default: the ensemble's world)")
     p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a θ component fixed (repeatable)")
-    p.add_argument("--particles", type=int, default=None,
-                   help=f"EM's particles (default: {PARTICLES['scoring']} under scoring, whose own filters take "
-                        f"8 × and the intervals' 16 ×; {PARTICLES['adam']} under adam)")
+    p.add_argument("--particles", type=int, default=None, help=PARTICLES_HELP)
     p.add_argument("--proposal", choices=("linearised", "prior"), default="linearised",
                    help="particle proposal for the agent's observations")
     p.add_argument("--starts", type=int, default=FitOptions.starts,

@@ -162,6 +162,11 @@ class FitOptions:
 # seed 8's agents 1–10 (harder: 6 switched hypotheses) 256–899 s, mean 440 s, 74 of 90 held.
 EM_ITERATIONS = {"scoring": 10, "adam": 40}
 PARTICLES = {"scoring": 16, "adam": 32}
+# Scoring's and the intervals' particles per EM particle (FitOptions.scoring_particles and
+# uncertainty_particles None), before the √(N/500) growth past REFERENCE_TRIALS.
+SCORING_FACTOR, UNCERTAINTY_FACTOR = 8, 16
+PARTICLES_HELP = (f"EM's particles (default: {PARTICLES['scoring']} under scoring, whose own filters take "
+                  f"{SCORING_FACTOR} × and the intervals' {UNCERTAINTY_FACTOR} ×; {PARTICLES['adam']} under adam)")
 
 
 @dataclass
@@ -705,11 +710,11 @@ def _trials_factor(n_trials: int) -> float:
 
 
 def _scoring_particles(options: FitOptions, n_trials: int) -> int:
-    return options.scoring_particles or round(8 * options.particles * _trials_factor(n_trials))
+    return options.scoring_particles or round(SCORING_FACTOR * options.particles * _trials_factor(n_trials))
 
 
 def _uncertainty_particles(options: FitOptions, n_trials: int) -> int:
-    return options.uncertainty_particles or min(round(16 * options.particles * _trials_factor(n_trials)), 2048)
+    return options.uncertainty_particles or min(round(UNCERTAINTY_FACTOR * options.particles * _trials_factor(n_trials)), 2048)
 
 
 def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress, should_cancel,
