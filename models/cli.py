@@ -69,6 +69,10 @@ def cmd_train(args) -> int:
         overrides["threads"] = args.threads
     if args.max_minutes is not None:
         overrides["max_minutes"] = args.max_minutes
+    if args.updates is not None:
+        if args.updates < 1:
+            raise CliError("--updates must be at least 1")
+        overrides["total_updates"] = args.updates
     cfg = preset(args.config, **overrides)
     spec = default_spec()
     out = Path(args.out)
@@ -243,6 +247,8 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--max-minutes", type=float, default=None, help="stop training after this wall time")
+    p.add_argument("--updates", type=int, default=None,
+                   help="TD3 updates in all (default: the config's; the warm start comes before them)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("simulate", help="simulate an agent and write a tidy CSV dataset")

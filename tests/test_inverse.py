@@ -287,8 +287,9 @@ def test_chunked_backward_on_prebuilt_trees_equals_one_backward_of_the_whole_sum
 
 
 def _quick(**kw):
-    """A small fit: the classical EM from one start unless told otherwise."""
-    kw = {"optimizer": "adam", "starts": 1, **kw}
+    """A small fit: the classical EM from one start unless told otherwise (scoring, where asked for,
+    on 4 × EM's particles: the suite's budget, not the default's 8 ×)."""
+    kw = {"optimizer": "adam", "starts": 1, "scoring_particles": 64, **kw}
     return FitOptions(particles=16, max_iterations=kw.pop("max_iterations", 8), m_steps=5, lr=0.08, **kw)
 
 
@@ -554,9 +555,9 @@ def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_action
         continued = outcome["continued"]
         assert [(e["phase"], bool(e.get("continued"))) for e in trace][:3 + continued["iterations"]] == \
             [("sensory check", False)] * 3 + [("sensory check", True)] * continued["iterations"]
-        assert continued["particles"] == 8 * options.particles and continued["hypothesis"] == 0
+        assert continued["particles"] == options.scoring_particles and continued["hypothesis"] == 0
         assert (chosen is not None) == (run is not None)
-        assert start_filter.obs.shape[1] == 8 * options.particles
+        assert start_filter.obs.shape[1] == options.scoring_particles
         outcomes[name] = (outcome, trace, chosen, run, float(start_filter.log_marginal.sum()))
     outcome, trace, twin, run, start_ll = outcomes["trusting"]
     continued, again = outcome["continued"], outcome["continued"]["estimate_continued"]

@@ -134,9 +134,9 @@ def test_a_fit_on_two_threads_is_the_fit_on_one(monkeypatch):
     trials = simulate({"gain_v": 1.4}, 24, seed=12)
     centre = SPEC.theta_dict(SPEC.theta_centre())
     fixed = {k: v for k, v in centre.items() if k not in ("gain_v", "goal_radius", "obs_noise_v")}
-    options = FitOptions(particles=8, max_iterations=2, m_steps=2, scoring_iterations=1, starts=2, start_iterations=1,
-                         start_trials=12, sensory_check_iterations=1, fixed=fixed, uncertainty_particles=16,
-                         refine_iterations=0, seed=3)
+    options = FitOptions(particles=8, max_iterations=2, m_steps=2, scoring_iterations=1, scoring_particles=32,
+                         starts=2, start_iterations=1, start_trials=12, sensory_check_iterations=1, fixed=fixed,
+                         uncertainty_particles=16, refine_iterations=0, seed=3)
     results, reported = [], []
     for n in (1, 2):
         with torch_threads(n):

@@ -250,7 +250,7 @@ def test_quick_training_through_a_real_worker_registers_a_new_version(service, s
     admin, lab = {"X-API-Key": admin_key}, {"X-API-Key": lab_key}
     workers(settings)
     t0 = time.monotonic()
-    job = train(service, admin_key, {"name": "firefly", "preset": "quick", "seed": 1}).json()
+    job = train(service, admin_key, {"name": "firefly", "preset": "quick", "seed": 1, "overrides": SMALL}).json()
     seen: list[dict] = []
     done = wait_training(service, admin_key, job["id"], lambda j: j["status"] not in ("queued", "running"),
                          log=tmp_path / "worker.log", seen=seen)
@@ -260,15 +260,15 @@ def test_quick_training_through_a_real_worker_registers_a_new_version(service, s
     # Progress was pollable while it ran: updates, episodes, return, success, ETA.
     running = [j["progress"] for j in seen if (j["progress"] or {}).get("stage") == "training"]
     assert running and {"updates", "total_updates", "episodes", "mean_return", "success_rate", "eta_s"} <= set(running[0])
-    assert running[-1]["updates"] <= running[-1]["total_updates"] == 3000
+    assert running[-1]["updates"] <= running[-1]["total_updates"] == SMALL["total_updates"]
     # The new version: ready, its bundle loads (sha256-checked) from the store, metrics and lineage in the registry.
     v2 = service.get("/v1/ensembles/firefly/versions/2", headers=lab).json()
     assert v2["status"] == "ready" and v2["seed"] == 1 and v2["parent_version"] is None
     assert done["result"]["ensemble"]["sha256"] == v2["sha256"] == v2["manifest"]["weights_sha256"]
     ens = load_bundle(settings.resolved_artifact_dir / bundle_key("firefly", 2))
-    assert ens.sha256 == v2["sha256"] and ens.manifest["training"]["total_updates"] == 3000
+    assert ens.sha256 == v2["sha256"] and ens.manifest["training"]["total_updates"] == SMALL["total_updates"]
     assert set(v2["metrics"]["sensitivity"]) == set(ens.spec.theta_names)
-    assert v2["metrics"]["training"]["updates"] == 3000 and v2["passed_quality"] == v2["metrics"]["passed"]
+    assert v2["metrics"]["training"]["updates"] == SMALL["total_updates"] and v2["passed_quality"] == v2["metrics"]["passed"]
     assert not (settings.resolved_artifact_dir / checkpoint_key("firefly", 2)).exists()  # registered: no longer needed
     # Aliases are left alone until an admin moves one.
     assert service.get("/v1/ensembles/firefly@default", headers=lab).json()["version"] == 1
@@ -324,7 +324,7 @@ def test_training_worker_killed_mid_job_resumes_from_its_checkpoint(settings, wo
     with TestClient(create_app(short, run_reaper=True)) as client:  # the API's reaper requeues
         first = workers(short)
         job = train(client, key, {"name": "firefly", "preset": "quick",
-                                  "overrides": {**SMALL, "total_updates": 3000}}).json()
+                                  "overrides": {**SMALL, "total_updates": 1500}}).json()
         wait_training(client, key, job["id"], lambda j: (j["progress"] or {}).get("updates", 0) >= 300
                       and checkpoint.exists(), log=log)
         first.kill()
@@ -339,7 +339,7 @@ def test_training_worker_killed_mid_job_resumes_from_its_checkpoint(settings, wo
     # The second attempt reported no update count below its checkpoint: it did not start from zero.
     assert min(p["updates"] for p in second if "updates" in p) >= resumed_from
     assert done["result"]["training"]["resumed_from_updates"] == resumed_from
-    assert done["result"]["training"]["updates"] == 3000
+    assert done["result"]["training"]["updates"] == 1500
     print(f"killed after the checkpoint at {resumed_from} updates; the redelivered job resumed there")
 
 

@@ -33,8 +33,8 @@ def fitted(simulated):
     torch.set_num_threads(1)
     ens = load_bundle("default")
     trials = from_columns(simulated)
-    result = fit(ens, trials, FitOptions(particles=8, max_iterations=1, starts=2, start_iterations=1,
-                                         sensory_check_iterations=1, seed=5, optimizer="adam"))
+    result = fit(ens, trials, FitOptions(particles=8, scoring_particles=32, max_iterations=1, starts=2, start_iterations=1,
+                                         sensory_check_iterations=1, refine_iterations=0, seed=5, optimizer="adam"))
     # Bootstrap intervals as the worker would attach them (a real bootstrap refits B times: too slow here).
     result.bootstrap = {"replicates": 2, "intervals": {n: (0.9 * result.theta[n], 1.1 * result.theta[n])
                                                        for n in result.free}}

@@ -106,13 +106,13 @@ def test_cli_errors_are_one_line(tmp_path, args, message):
 
 def test_cli_train_quick_writes_a_loadable_bundle_with_metrics(tmp_path):
     out = tmp_path / "ens"
-    proc = _irc("train", "--config", "quick", "--out", str(out), "--seed", "1", "--threads", "1")
+    proc = _irc("train", "--config", "quick", "--updates", "1200", "--out", str(out), "--seed", "1", "--threads", "1")
     assert proc.returncode == 0, proc.stderr[-2000:]
     ens = load_bundle(out)
     metrics = ens.manifest["metrics"]
     assert set(metrics["sensitivity"]) == set(SPEC.theta_names)
     assert {"centre", "prior"} <= set(metrics["performance"])
-    assert metrics["training"]["updates"] == ens.manifest["training"]["total_updates"]
+    assert metrics["training"]["updates"] == ens.manifest["training"]["total_updates"] == 1200
     assert "checks" in metrics
 
 
