@@ -110,7 +110,7 @@ class FitOptions:
     # Scoring steps on the intervals' filters where their score says θ̂ is clearly not the maximum
     # (see _refine); 0 turns it off.
     refine_iterations: int = 3
-    average: int = 2  # scoring: iterates averaged once within reach of the maximum
+    average: int = 2  # scoring: landings averaged, from this many iterates in a row within reach of the maximum
     # Converged after `patience` consecutive iterations whose gain in the marginal log-likelihood is
     # below tol per trial or within two Monte Carlo standard errors of zero (the particle estimate's
     # noise, ~10 at 500 trials, is far above any useful tol, so a fixed tol alone never triggers).
@@ -582,13 +582,16 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     parameter shrinks by the squared misfit, so a start with σ_a far below the residuals would crawl,
     and with it every θ step (they scale with σ_a²).
 
-    Each θ step is capped at max_step of the box width per coordinate. Within reach (statistic below
-    1 plus twice its own Monte Carlo standard deviation, twice in a row: about one standard error
-    from the maximum as far as the noise can tell) the next `average` steps' results are averaged:
-    near the maximum each lands on it plus Monte Carlo noise, and their mean shrinks that noise.
-    (Landing at statistic < number of parameters averaged iterates still drifting along the weakest
-    direction: on 60 trials that ended 2 standard errors short of the maximum; < 1 alone was rarely
-    met twice, the statistic's noise being about ±3 there.)
+    Each θ step is capped at max_step of the box width per coordinate. The fit lands on the mean of
+    the steps' results from `average` consecutive iterates within reach (statistic below 1 plus
+    twice its own Monte Carlo standard deviation: about one standard error from the maximum as far
+    as the noise can tell); an iterate out of reach drops the landings so far. Near the maximum each
+    step lands on it plus Monte Carlo noise, and their mean shrinks that noise. (Landing at
+    statistic < number of parameters averaged iterates still drifting along the weakest direction:
+    on 60 trials that ended 2 standard errors short of the maximum; < 1 alone was rarely met twice,
+    the statistic's noise being about ±3 there. The landings used to begin one iterate later, at
+    the second in a row within reach: on seed 8's agents 1–3 of benchmarks.recovery 6, 6 and 10
+    scoring iterations against 5, 5 and 9 now, and 36 of 45 intervals held on agents 1–5 either way.)
     """
     lo, hi = params.phi_box()
     cap = options.max_step * (hi - lo)
@@ -600,7 +603,6 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     trace: list[dict] = []
     landed: list[tuple[torch.Tensor, torch.Tensor]] = []  # (φ landed on, its Monte Carlo covariance)
     previous = None  # (ℓ̂, its Monte Carlo variance) of the last iterate
-    near = 0  # iterations in a row within reach of the maximum
     ll, it = -math.inf, 0
     for it in range(1, max_iterations + 1):
         if should_cancel is not None and should_cancel():
@@ -626,12 +628,10 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         trace.append(entry)
         if progress is not None:
             progress(entry)
-        if landed and statistic > 4 * len(g):
-            landed.clear()  # thrown out of reach (a filter's bad draw): land again before averaging
-            near = 0
-        near = near + 1 if statistic < 1.0 + 2.0 * statistic_sd else 0
-        if landed or near >= 2:
-            landed.append((new, spread @ info_inv))  # H⁻¹CH⁻¹; the first landing and the next average−1
+        if statistic < 1.0 + 2.0 * statistic_sd:
+            landed.append((new, spread @ info_inv))  # H⁻¹CH⁻¹
+        else:
+            landed.clear()  # out of reach (or thrown out by a filter's bad draw): land again from within
         if len(landed) >= options.average:
             break
         previous = (ll, noise)

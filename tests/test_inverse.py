@@ -386,6 +386,25 @@ def test_scoring_takes_the_filter_at_its_start_as_its_first(monkeypatch):
         0.5 * float(calls[1].log_marginal.sum() + calls[2].log_marginal.sum()))
 
 
+def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach():
+    """Scoring ends on the mean of the landings from `average` consecutive iterates within reach of
+    the maximum (statistic below 1 + 2 sd), the first such run of them: none of it waits for a
+    confirmation beforehand, and an iterate out of reach starts the run over."""
+    import models.inverse as inverse
+    true = {"gain_v": 1.5, "obs_noise_w": 0.3}
+    trials = simulate(true, 30, seed=14)
+    fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
+    params = _Parameters(SPEC, fixed, SPEC.theta_vector({**true, "gain_v": 1.6}), 0.05, torch.float32)
+    options = _quick(fixed=fixed, seed=6, optimizer="scoring")
+    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 8, None, None, None)
+    within = [e["score_statistic"] < 1 + 2 * e["score_statistic_sd"] for e in run.trace]
+    assert run.converged and not within[0], within  # it had to get there
+    assert within[-options.average:] == [True] * options.average
+    assert True in within[:-options.average], within  # here a landing was dropped on the way
+    assert not any(all(within[i:i + options.average]) for i in range(len(within) - options.average)), within
+    assert run.monte_carlo_cov is not None and abs(float(params.theta()[SPEC.index("gain_v")]) - 1.5) < 0.2
+
+
 def test_scoring_and_interval_particles_grow_like_the_root_of_the_trials_past_500():
     """The draws' bias in the summed score grows like N / L and the standard errors shrink like 1/√N:
     past 500 trials L grows like √N; set counts and the intervals' cap of 2048 win."""
