@@ -388,8 +388,8 @@ def test_scoring_takes_the_filter_at_its_start_as_its_first(monkeypatch):
 
 def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach():
     """Scoring ends on the mean of the landings from `average` consecutive iterates within reach of
-    the maximum (statistic below 1 + 2 sd), the first such run of them: none of it waits for a
-    confirmation beforehand, and an iterate out of reach starts the run over."""
+    the maximum (statistic below 1 + 2 sd): the first such run, its first iterate's landing included;
+    an iterate out of reach drops the landings so far."""
     import models.inverse as inverse
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
