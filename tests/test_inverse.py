@@ -386,23 +386,36 @@ def test_scoring_takes_the_filter_at_its_start_as_its_first(monkeypatch):
         0.5 * float(calls[1].log_marginal.sum() + calls[2].log_marginal.sum()))
 
 
-def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach():
+def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach(monkeypatch):
     """Scoring ends on the mean of the landings from `average` consecutive iterates within reach of
     the maximum (statistic below 1 + 2 sd): the first such run, its first iterate's landing included;
-    an iterate out of reach drops the landings so far."""
+    an iterate out of reach drops the landings so far. The real filters and steps, with the
+    iterates' reach scripted (out, in, out, in, in): which iterates a filter's noise puts within
+    reach differs between machines."""
     import models.inverse as inverse
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
     params = _Parameters(SPEC, fixed, SPEC.theta_vector({**true, "gain_v": 1.6}), 0.05, torch.float32)
     options = _quick(fixed=fixed, seed=6, optimizer="scoring")
+    reach = iter([False, True, False, True, True, True, True, True])
+    steps, own_statistic, own_step = [], inverse._score_statistic, inverse._scoring_step
+
+    def scripted_statistic(*args):
+        g, noise_g, spread, _, sd = own_statistic(*args)
+        return g, noise_g, spread, 0.0 if next(reach) else 1e3, sd
+
+    def recorded_step(*args):
+        steps.append(own_step(*args))
+        return steps[-1]
+
+    monkeypatch.setattr(inverse, "_score_statistic", scripted_statistic)
+    monkeypatch.setattr(inverse, "_scoring_step", recorded_step)
     run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 8, None, None, None)
-    within = [e["score_statistic"] < 1 + 2 * e["score_statistic_sd"] for e in run.trace]
-    assert run.converged and not within[0], within  # it had to get there
-    assert within[-options.average:] == [True] * options.average
-    assert True in within[:-options.average], within  # here a landing was dropped on the way
-    assert not any(all(within[i:i + options.average]) for i in range(len(within) - options.average)), within
-    assert run.monte_carlo_cov is not None and abs(float(params.theta()[SPEC.index("gain_v")]) - 1.5) < 0.2
+    assert options.average == 2 and run.converged and run.iterations == 5  # not at the first in reach, the 2nd
+    assert [e["score_statistic"] for e in run.trace] == [1e3, 0.0, 1e3, 0.0, 0.0]
+    assert torch.allclose(params.phi(), 0.5 * (steps[3] + steps[4]).double(), atol=1e-5)
+    assert run.monte_carlo_cov is not None and abs(float(params.theta().detach()[SPEC.index("gain_v")]) - 1.5) < 0.2
 
 
 def test_scoring_and_interval_particles_grow_like_the_root_of_the_trials_past_500():
