@@ -473,10 +473,13 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     by EM on those (up to max_iterations), and replaces the estimate when its marginal
     log-likelihood on all the trials and the scoring particles (boosted, see _filter) is higher by
     more than twice the Monte Carlo standard error of the difference. Where the estimate's own EM
-    run (estimate_run) had not converged, it first goes on by as many iterations, and the two are
-    compared again: on another simulated agent a hypothesis won only by its extra iterations (135
-    above an estimate EM's 15 had left short), and the fit that followed it held 2 of 9
-    intervals, 9 of 9 without.
+    run (estimate_run) had not converged, it goes on by as many iterations, side by side with the
+    hypothesis's run, before the two are compared: on another simulated agent a hypothesis won only
+    by its extra iterations (135 above an estimate EM's 15 had left short), and the fit that
+    followed it held 2 of 9 intervals, 9 of 9 without. (It went on only where the hypothesis had
+    won against the estimate as it was, then the two were compared again: on seed 8's agents 1–5
+    of benchmarks.recovery that was every time, one EM run after the other and a third filter.
+    On EM's trials each run keeps one thread busy, so two take one's time on two threads.)
 
     Why not compare the short runs themselves: on a simulated agent (500 trials, gain_w 1.08,
     proc_noise_w 0.72, obs_noise_w 0.10) EM ended at 1.54, 0.21, 0.28, 170 below the truth's
@@ -513,11 +516,23 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
                 progress(e)
         tried.append(hypothesis)
     best = max(range(len(twins)), key=lambda j: tried[j]["log_likelihood"])
-    run = _em(model, em_trials, twins[best], options, gen, options.max_iterations, progress, should_cancel,
-              start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check")
+    ours_run = None
+    if estimate_run.converged:
+        run = _em(model, em_trials, twins[best], options, gen, options.max_iterations, progress, should_cancel,
+                  start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check")
+    else:  # the hypothesis's run and the estimate's (the caller's params) side by side
+        def continued_run(j: int, run_gen: torch.Generator) -> _Run:
+            return _em(model, em_trials, params if j else twins[best], options, run_gen, options.max_iterations,
+                       None, None, start_index=None, phase="em" if j else "sensory check")
+
+        run, ours_run = _side_by_side(continued_run, 2, gen, should_cancel)
     for e in run.trace:
         e["hypothesis"], e["continued"] = best, True
-    trace.extend(run.trace)
+    for e in run.trace + (ours_run.trace if ours_run is not None else []):  # numbered on, then reported
+        e["iteration"] = first_iteration + len(trace)
+        trace.append(e)
+        if progress is not None and ours_run is not None:
+            progress(e)
     particles = _scoring_particles(options, trials.n)
 
     def on_scoring_particles(p: _Parameters) -> tuple[float, float, ParticleResult]:  # ln p̂, its MC variance
@@ -530,18 +545,9 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     continued = {"hypothesis": best, "iterations": run.iterations, "converged": run.converged,
                  "end": spec.theta_dict(twins[best].theta().detach()), "particles": particles,
                  "log_likelihood": theirs, "estimate_log_likelihood": ours, "difference_se": difference_se}
+    if ours_run is not None:
+        continued["estimate_continued"] = {"iterations": ours_run.iterations, "converged": ours_run.converged}
     switched = theirs > ours + 2.0 * difference_se
-    ours_run = None
-    if switched and not estimate_run.converged:
-        # The hypothesis had more EM than the estimate: give the estimate as much before it loses.
-        ours_run = _em(model, em_trials, params, options, gen, options.max_iterations, progress, should_cancel,
-                       start_index=None, first_iteration=first_iteration + len(trace))
-        trace.extend(ours_run.trace)
-        ours, ours_variance, ours_pf = on_scoring_particles(params)
-        difference_se = math.sqrt(ours_variance + theirs_variance)
-        continued["estimate_continued"] = {"iterations": ours_run.iterations, "converged": ours_run.converged,
-                                           "log_likelihood": ours, "difference_se": difference_se}
-        switched = theirs > ours + 2.0 * difference_se
     outcome = {"hypotheses": tried, "best": best, "continued": continued, "switched": switched}
     if switched:
         return outcome, trace, twins[best], run, theirs_pf
@@ -619,10 +625,13 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         info_inv = torch.linalg.inv(info)
         g, _, spread, statistic, statistic_sd = _score_statistic(s1, s2, info_inv)
         new = _scoring_step(phi, g, info, cap, (lo, hi), unsaturated)
-        entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "step": it, "log_likelihood": ll,
-                 "theta": model.spec.theta_dict(theta), "sigma_a": float(sigma), "start": start_index,
-                 "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs), "score_statistic": statistic,
-                 "score_statistic_sd": statistic_sd, "particles": particles, "seconds": time.monotonic() - t_it}
+        # score_noise: tr(H⁻¹C), what the statistic subtracts for the noise in g; it is also the
+        # expected statistic one Newton step on (where the landing's own error H⁻¹CH⁻¹ puts it).
+        entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "step": it, "trials": trials.n,
+                 "log_likelihood": ll, "theta": model.spec.theta_dict(theta), "sigma_a": float(sigma),
+                 "start": start_index, "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs),
+                 "score_statistic": statistic, "score_statistic_sd": statistic_sd,
+                 "score_noise": float(spread.trace()), "particles": particles, "seconds": time.monotonic() - t_it}
         if previous is not None:
             entry["gain"], entry["gain_se"] = ll - previous[0], math.sqrt(noise + previous[1])
         trace.append(entry)
@@ -980,7 +989,8 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
         per_trial, scores, variance = _uncertainty_scores(model, trials, params, particles, gen, options)
         record["steps"] += 1
         entry = {"iteration": first_iteration + len(trace), "phase": "refine", "step": record["steps"],
-                 "log_likelihood": float(per_trial.sum()), "theta": model.spec.theta_dict(params.theta().detach()),
+                 "trials": trials.n, "log_likelihood": float(per_trial.sum()),
+                 "theta": model.spec.theta_dict(params.theta().detach()),
                  "sigma_a": float(params.sigma().detach()), "start": None, "particles": particles,
                  "seconds": time.monotonic() - t_it}
         trace.append(entry)

@@ -577,7 +577,7 @@ def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_action
     for name, start in (("trusting", {**true, "gain_v": 1.6, "obs_noise_v": 0.067}), ("truth", true)):
         params = _Parameters(SPEC, options.fixed, SPEC.theta_vector(start), 0.05, torch.float32)
         gen = torch.Generator().manual_seed(4)
-        # The trusting estimate's EM had not converged: before it loses, it gets as much EM as the hypothesis.
+        # The trusting estimate's EM had not converged: it gets as much EM as the hypothesis before the two are compared.
         estimate_run = _Run(0.0, 1, name == "truth", [], None)
         outcome, trace, chosen, run, start_filter = _sensory_check(MODEL, trials, trials, trials, params, estimate_run,
                                                                    options, gen, None, None, 5)
@@ -594,7 +594,8 @@ def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_action
     outcome, trace, twin, run, start_ll = outcomes["trusting"]
     continued, again = outcome["continued"], outcome["continued"]["estimate_continued"]
     assert [e["phase"] for e in trace[-again["iterations"]:]] == ["em"] * again["iterations"]
-    assert outcome["switched"] and continued["log_likelihood"] > again["log_likelihood"] + 2 * again["difference_se"]
+    assert again["iterations"] >= 1  # beside the hypothesis's run, and compared after it
+    assert outcome["switched"] and continued["log_likelihood"] > continued["estimate_log_likelihood"] + 2 * continued["difference_se"]
     assert twin.theta()[SPEC.index("obs_noise_v")] > 0.3 and continued["end"] == SPEC.theta_dict(twin.theta().detach())
     assert run.iterations == continued["iterations"]
     assert start_ll == continued["log_likelihood"]  # the filter scoring goes on from is the winner's
