@@ -232,7 +232,7 @@ def em_runs(trace: list[dict]) -> tuple[dict[str, list[dict]], str | None]:
 
 def convergence_data(spec: TaskSpec, fit: FitView) -> dict:
     """Per run: iteration, step (a running count: the main run follows the multi-start phase), the
-    marginal log-likelihood, σ_a and θ at each E-step."""
+    marginal log-likelihood and the number of trials it is over, σ_a and θ at each E-step."""
     runs, chosen = em_runs(fit.trace)
     offset = max((len(v) for k, v in runs.items() if k != "main"), default=0)
     out = {}
@@ -240,6 +240,7 @@ def convergence_data(spec: TaskSpec, fit: FitView) -> dict:
         out[key] = {"iteration": [e["iteration"] for e in entries],
                     "step": [e["iteration"] + (0 if key.startswith("start ") else offset) for e in entries],
                     "log_likelihood": [e["log_likelihood"] for e in entries],
+                    "trials": [e.get("trials") for e in entries],  # the trials each estimate is over
                     "sigma_a": [e.get("sigma_a") for e in entries],
                     "theta": {n: [e["theta"][n] for e in entries] for n in spec.theta_names}}
     return {"runs": out, "chosen_start": chosen, "final": {"theta": fit.theta, "sigma_a": fit.sigma_a}}
@@ -252,9 +253,14 @@ def convergence_figure(spec: TaskSpec, d: dict) -> bytes:
     rows = math.ceil(len(panels) / cols)
     fig = Figure(figsize=(14, 2.4 * rows + 0.6), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    # The basin search and the first scoring steps run on subsets of the trials, the rest on all of
+    # them: per trial, the phases' log-likelihoods are on one scale (totals jump between them).
+    per_trial = all(n for r in d["runs"].values() for n in r.get("trials", [None]))
     for ax, panel in zip(axes, panels):
         for key, r in d["runs"].items():
             y = r[panel] if panel in ("log_likelihood", "sigma_a") else r["theta"][panel]
+            if panel == "log_likelihood" and per_trial:
+                y = [v / n if v is not None else None for v, n in zip(y, r["trials"])]
             y = [np.nan if v is None else v for v in y]
             if key == "main":
                 ax.plot(r["step"], y, "-o", color=MODEL_COLOUR, ms=3, lw=1.6, label="EM run")
@@ -269,8 +275,8 @@ def convergence_figure(spec: TaskSpec, d: dict) -> bytes:
                 ax.plot(r["step"], y, color="0.35" if chosen else "0.7", lw=1.2 if chosen else 0.8,
                         ls="-" if chosen else "--", label="continued start" if chosen else "other starts")
         if panel == "log_likelihood":
-            ax.set_title("marginal log-likelihood", fontsize=10)
-            ax.set_ylabel("ln p(a | s; θ)")
+            ax.set_title("marginal log-likelihood" + (" per trial" if per_trial else ""), fontsize=10)
+            ax.set_ylabel("ln p(a | s; θ) / trials" if per_trial else "ln p(a | s; θ)")
         elif panel == "sigma_a":
             ax.set_title("σ_a (motor noise)", fontsize=10)
             ax.set_ylabel("joystick units")
@@ -289,7 +295,8 @@ def convergence_figure(spec: TaskSpec, d: dict) -> bytes:
     seen: dict = {}
     for h, lab in zip(*axes[0].get_legend_handles_labels()):
         seen.setdefault(lab, h)
-    fig.legend(list(seen.values()), list(seen.keys()), loc="outside upper right", ncols=3, fontsize=9)
+    # below the panels: at the top, beside the title, the legend ran over it
+    fig.legend(list(seen.values()), list(seen.keys()), loc="outside lower center", ncols=5, fontsize=9)
     fig.suptitle("EM convergence (each parameter's y range is its prior box; dotted: the final estimate)",
                  fontsize=12, x=0.01, ha="left")
     return png(fig)

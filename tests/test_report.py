@@ -67,6 +67,9 @@ def test_report_json_has_the_numbers_plotted(report, fitted):
     checks = [len(r["log_likelihood"]) for k, r in runs.items() if k.startswith("sensory check")]
     # three short runs, and the best one's EM run on all the trials
     assert len(checks) == 4 and sum(k.endswith("(continued)") for k in runs) == 1 and len(runs["main"]["log_likelihood"]) + sum(checks) == result.iterations
+    # each estimate's number of trials (the figure plots per trial: phases run on different subsets)
+    assert all(len(r["trials"]) == len(r["log_likelihood"]) and all(n >= 1 for n in r["trials"]) for r in runs.values())
+    assert runs["main"]["trials"][-1] == trials.n
     s = d["surface"]
     ll = np.asarray(s["log_likelihood"], float)
     assert ll.shape == (7, 7) and np.isfinite(ll).all()
