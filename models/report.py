@@ -253,8 +253,8 @@ def convergence_figure(spec: TaskSpec, d: dict) -> bytes:
     rows = math.ceil(len(panels) / cols)
     fig = Figure(figsize=(14, 2.4 * rows + 0.6), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False).ravel()
-    # The basin search and the first scoring steps run on subsets of the trials, the rest on all of
-    # them: per trial, the phases' log-likelihoods are on one scale (totals jump between them).
+    # The basin search runs on subsets of the trials, scoring and the refinement on all of them:
+    # per trial, the phases' log-likelihoods are on one scale (the totals jump between them).
     per_trial = all(n for r in d["runs"].values() for n in r.get("trials", [None]))
     for ax, panel in zip(axes, panels):
         for key, r in d["runs"].items():
