@@ -508,18 +508,24 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
                        "log_likelihood": float(pf.log_marginal.sum())}
 
     trace, tried = [], []
-    for short, hypothesis in _side_by_side(short_run, len(twins), gen, should_cancel):
-        for e in short.trace:  # numbered on from the fit's trace
+
+    def number_on(entries: list[dict]) -> None:
+        """Side-by-side runs' entries: numbered on from the fit's trace, then reported."""
+        for e in entries:
             e["iteration"] = first_iteration + len(trace)
             trace.append(e)
             if progress is not None:
                 progress(e)
+
+    for short, hypothesis in _side_by_side(short_run, len(twins), gen, should_cancel):
+        number_on(short.trace)
         tried.append(hypothesis)
     best = max(range(len(twins)), key=lambda j: tried[j]["log_likelihood"])
     ours_run = None
-    if estimate_run.converged:
+    if estimate_run.converged:  # the hypothesis's run alone, numbered and reported as it goes
         run = _em(model, em_trials, twins[best], options, gen, options.max_iterations, progress, should_cancel,
                   start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check")
+        trace.extend(run.trace)
     else:  # the hypothesis's run and the estimate's (the caller's params) side by side
         def continued_run(j: int, run_gen: torch.Generator) -> _Run:
             return _em(model, em_trials, params if j else twins[best], options, run_gen, options.max_iterations,
@@ -528,11 +534,8 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
         run, ours_run = _side_by_side(continued_run, 2, gen, should_cancel)
     for e in run.trace:
         e["hypothesis"], e["continued"] = best, True
-    for e in run.trace + (ours_run.trace if ours_run is not None else []):  # numbered on, then reported
-        e["iteration"] = first_iteration + len(trace)
-        trace.append(e)
-        if progress is not None and ours_run is not None:
-            progress(e)
+    if ours_run is not None:
+        number_on(run.trace + ours_run.trace)
     particles = _scoring_particles(options, trials.n)
 
     def on_scoring_particles(p: _Parameters) -> tuple[float, float, ParticleResult]:  # ln p̂, its MC variance
