@@ -29,9 +29,9 @@ import torch
 from models.allocator import retain_freed_memory
 from models.bundle import Ensemble
 from models import parallel
-from models.likelihood import (SATURATION, ParticleResult, PolicyModel, backward_in_chunks, complete_log_likelihood,
-                               draw_chunks, prior_observations, sharded_particle_filter, standardised_noise,
-                               trial_chunks)
+from models.likelihood import (SATURATION, ParticleResult, PolicyModel, backward_in_chunks, boosted_particle_filter,
+                               complete_log_likelihood, draw_chunks, prior_observations, sharded_particle_filter,
+                               standardised_noise, trial_chunks)
 from models.trials import Trials
 
 Out = TypeVar("Out")
@@ -538,12 +538,10 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
         number_on(run.trace + ours_run.trace)
     particles = _scoring_particles(options, trials.n)
 
-    def on_scoring_particles(p: _Parameters) -> tuple[float, float, ParticleResult]:  # ln p̂, its MC variance
-        pf = _filter(model, trials, p.theta().detach(), p.sigma().detach(), particles, gen, options)
-        return float(pf.log_marginal.sum()), _log_marginal_variance(pf, trials), pf
-
-    (ours, ours_variance, ours_pf), (theirs, theirs_variance, theirs_pf) = (on_scoring_particles(params),
-                                                                            on_scoring_particles(twins[best]))
+    points = [(p.theta().detach(), p.sigma().detach()) for p in (params, twins[best])]
+    ours_pf, theirs_pf = _filters(model, trials, points, particles, gen, options)
+    (ours, ours_variance), (theirs, theirs_variance) = (
+        (float(pf.log_marginal.sum()), _log_marginal_variance(pf, trials)) for pf in (ours_pf, theirs_pf))
     difference_se = math.sqrt(ours_variance + theirs_variance)
     continued = {"hypothesis": best, "iterations": run.iterations, "converged": run.converged,
                  "end": spec.theta_dict(twins[best].theta().detach()), "particles": particles,
@@ -618,12 +616,14 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
             raise FitCancelled("fit cancelled")
         t_it = time.monotonic()
         theta, sigma = params.theta().detach(), params.sigma().detach()
-        pfs = [first_filter] if it == 1 and first_filter is not None else []
-        pfs += [_filter(model, trials, theta, sigma, particles, gen, options) for _ in range(2 - len(pfs))]
+        if it == 1 and first_filter is not None:  # one filter to run: its shards side by side
+            pfs = [first_filter, _filter(model, trials, theta, sigma, particles, gen, options)]
+        else:
+            pfs = _filters(model, trials, [(theta, sigma)] * 2, particles, gen, options)
         ll = 0.5 * sum(float(pf.log_marginal.sum()) for pf in pfs)
         noise = 0.25 * sum(_log_marginal_variance(pf, trials) for pf in pfs)
         phi = params.phi()
-        s1, s2 = (_scores(model, trials, params, pf.obs) for pf in pfs)  # (N, F+1) each
+        s1, s2 = _paired_scores(model, trials, params, pfs)  # (N, F+1) each
         info = _denoised_information(s1, s2)
         info_inv = torch.linalg.inv(info)
         g, _, spread, statistic, statistic_sd = _score_statistic(s1, s2, info_inv)
@@ -789,6 +789,21 @@ def _filter(model, trials: Trials, theta: torch.Tensor, sigma: torch.Tensor, par
                                    options.boost_below)
 
 
+def _filters(model, trials: Trials, points: list[tuple[torch.Tensor, torch.Tensor]], particles: int, gen,
+             options: FitOptions) -> list[ParticleResult]:
+    """_filter at each (θ, σ_a) of points, the filters side by side over parallel.map's threads:
+    each filter is one piece on all the trials, with its own generator (seeded from gen), so the
+    results do not depend on the threads. Scoring, the sensory check's comparison and the intervals
+    run their filters in pairs. A filter's shards pay its per-row overhead (about a thousand small ops
+    a row) once each: on 500 simulated trials at 128 particles one filter took 4.5–5.0 s on one
+    thread and its 4 shards 5.4–6.8 s, and two filters side by side 6.6–7.7 s on two threads against
+    8.2–9.1 s for the two sharded filters one after the other."""
+    gens = parallel.generators(gen, len(points))
+    return parallel.map(lambda k: boosted_particle_filter(model, trials, *points[k], particles, gens[k],
+                                                          options.proposal, options.boost, options.boost_below),
+                        range(len(points)))
+
+
 def _log_marginal_variance(pf, trials: Trials) -> float:
     """Monte Carlo variance of the summed log-marginal estimate, from the filter's own weights.
 
@@ -826,6 +841,11 @@ def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor) -> to
     return torch.cat(parallel.map(chunk_scores, trial_chunks(trials, eps))).double()
 
 
+def _paired_scores(model, trials: Trials, params: _Parameters, pfs: list[ParticleResult]) -> list[torch.Tensor]:
+    """_scores on each filter's draws, side by side (each filter's chunks in turn on its thread)."""
+    return parallel.map(lambda pf: _scores(model, trials, params, pf.obs), pfs)
+
+
 UNCERTAINTY_ROWS = 500 * 512  # trials × particles per filter of the uncertainty: bounded memory
 
 
@@ -839,11 +859,11 @@ def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: i
     per_trial, s1, s2, variance = [], [], [], 0.0
     for idx in torch.split(torch.arange(trials.n), max(1, UNCERTAINTY_ROWS // particles)):
         sub = trials.subset(idx).trimmed()
-        first, second = (_filter(model, sub, theta, sigma, particles, gen, options) for _ in range(2))
+        first, second = _filters(model, sub, [(theta, sigma)] * 2, particles, gen, options)
         per_trial.append(first.log_marginal)
         variance += _log_marginal_variance(first, sub)
-        s1.append(_scores(model, sub, params, first.obs))
-        s2.append(_scores(model, sub, params, second.obs))
+        for s, scores in zip((s1, s2), _paired_scores(model, sub, params, [first, second])):
+            s.append(scores)
     return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2)), variance
 
 

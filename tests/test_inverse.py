@@ -366,13 +366,19 @@ def test_scoring_takes_the_filter_at_its_start_as_its_first(monkeypatch):
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
-    calls, own = [], inverse._filter
+    calls, own, own_pair = [], inverse._filter, inverse._filters
 
     def spy(*args):
         calls.append(own(*args))
         return calls[-1]
 
+    def spy_pair(*args):
+        pair = own_pair(*args)
+        calls.extend(pair)
+        return pair
+
     monkeypatch.setattr(inverse, "_filter", spy)
+    monkeypatch.setattr(inverse, "_filters", spy_pair)
     params = _Parameters(SPEC, fixed, SPEC.theta_vector(true), 0.05, torch.float32)
     options = _quick(fixed=fixed, seed=6, optimizer="scoring")
     given = own(MODEL, trials, params.theta().detach(), params.sigma().detach(), 64, torch.Generator().manual_seed(8),
@@ -518,7 +524,7 @@ def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
     chunk_variances = []
     for idx in (range(0, 5), range(5, 10), range(10, 12)):
         sub = trials.subset(list(idx)).trimmed()
-        first, second = (inverse._filter(MODEL, sub, theta, sigma, 16, gen, options) for _ in range(2))
+        first, second = inverse._filters(MODEL, sub, [(theta, sigma)] * 2, 16, gen, options)
         assert torch.equal(per_trial[list(idx)], first.log_marginal)
         assert torch.allclose(s2[list(idx)], _scores(MODEL, sub, params, second.obs))
         chunk_variances.append(inverse._log_marginal_variance(first, sub))
