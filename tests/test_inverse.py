@@ -262,6 +262,31 @@ def test_draws_sharing_their_history_score_as_if_each_were_evaluated_alone():
         assert torch.allclose(g_together, g_alone, rtol=1e-9, atol=1e-9)
 
 
+def test_actor_passes_over_many_rows_equal_one_pass_per_row(monkeypatch):
+    """complete_log_likelihood runs the belief recursion row by row and the actor over the pending
+    rows' nodes at once (likelihood.ACTOR_ROWS at a time): values and gradients, θ per trial
+    included, equal one actor pass per row, whether the batch holds every row or a few."""
+    d = torch.float64
+    model = PolicyModel(SPEC, copy.deepcopy(ENS.actor).double(), SPEC.world.dt)
+    trials = simulate({"gain_w": 1.2}, 7, seed=23).to(dtype=d)
+    theta = SPEC.theta_vector({"gain_w": 1.2}, dtype=d)
+    sigma = torch.tensor(0.05, dtype=d)
+    obs = particle_filter(model, trials, theta, sigma, 8, torch.Generator().manual_seed(5)).obs
+    per_trial = theta.expand(trials.n, -1) * torch.linspace(0.95, 1.05, trials.n, dtype=d).unsqueeze(1)
+    outputs = {}
+    for rows in (1, 40, 10 ** 9):  # a pass per row, a few rows per pass, all rows in one pass
+        monkeypatch.setattr(likelihood, "ACTOR_ROWS", rows)
+        th = per_trial.clone().requires_grad_(True)
+        sg = sigma.clone().requires_grad_(True)
+        per_step = complete_log_likelihood(model, trials, th, sg, obs, per_step=True)
+        torch.autograd.backward(per_step.sum())
+        outputs[rows] = (per_step.detach(), th.grad, sg.grad)
+    for rows in (40, 10 ** 9):
+        for a, b in zip(outputs[1], outputs[rows]):
+            assert torch.allclose(a, b, rtol=1e-10, atol=1e-10)
+    assert bool((outputs[1][0][trials.mask.unsqueeze(1).expand_as(outputs[1][0])] != 0).all())
+
+
 def test_chunked_backward_on_prebuilt_trees_equals_one_backward_of_the_whole_sum():
     """An M-step's gradient steps run on draw_chunks (trials in chunks, each with its prefix tree
     built once): repeated, they accumulate the gradient of the whole sum, every time the same."""
