@@ -176,6 +176,18 @@ def prefix_tree(trials: Trials, obs: torch.Tensor) -> PrefixTree:
     return PrefixTree(order, running, rows)
 
 
+class _PendingRow(NamedTuple):
+    """A row t of complete_log_likelihood whose nodes' beliefs wait for the actor."""
+    t: int
+    running: int  # trials still running at t
+    trial: torch.Tensor  # (R,) each node's trial
+    node: torch.Tensor  # (running, L) each draw's node
+    belief: B.PoseBelief  # (R, 1, ·)
+    o_t: torch.Tensor  # (R, 1, 2)
+    state: torch.Tensor  # (R, 1, 5)
+    params: B.AgentParams  # each (R or 1, 1)
+
+
 def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor,
                             obs: torch.Tensor, per_step: bool = False, noise: bool = False,
                             tree: PrefixTree | None = None) -> torch.Tensor:
@@ -205,25 +217,24 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
     sigma, params, theta_unit = _sorted_parameters(model, theta, sigma_a, order)
     belief = _initial(states, model.spec)  # one node per trial: (N, 1, ·)
     terms = [_policy_log_prob(model, belief, 0, theta_unit, actions[:, 0].unsqueeze(1), sigma).expand(n, L)]
-    pending: list = []  # rows whose beliefs wait for one actor pass: (t, trial, node, n_t, belief, o_t, state, p_t)
+    pending: list[_PendingRow] = []
 
     def flush() -> None:
         """The pending rows' action terms in one actor pass (the belief recursion is sequential in t,
         the actor is not: one pass over many rows instead of one per row)."""
         if not pending:
             return
-        rows = torch.cat([torch.full((len(r[1]), 1), r[0], dtype=torch.long, device=obs.device) for r in pending])
-        trial = torch.cat([r[1] for r in pending])
-        beliefs = B.PoseBelief(*(torch.cat(parts) for parts in zip(*(r[4] for r in pending))))
-        term = _policy_log_prob(model, beliefs, rows, _rows(theta_unit, trial), actions[trial, rows[:, 0]].unsqueeze(1),
-                                _rows(sigma, trial))  # (R, 1) over the pending rows' nodes
-        for (t, _, node, n_t, _, o_t, state, p_t), row_term in zip(pending, term.split([len(r[1]) for r in pending])):
+        steps = torch.cat([torch.full((len(r.trial), 1), r.t, dtype=torch.long, device=obs.device) for r in pending])
+        trial = torch.cat([r.trial for r in pending])
+        beliefs = B.PoseBelief(*(torch.cat(parts) for parts in zip(*(r.belief for r in pending))))
+        term = _policy_log_prob(model, beliefs, steps, _rows(theta_unit, trial),
+                                actions[trial, steps[:, 0]].unsqueeze(1), _rows(sigma, trial))  # (R, 1)
+        for r, row_term in zip(pending, term.split([len(r.trial) for r in pending])):
             if not noise:
-                row_term = row_term + _obs_log_prob(o_t, state, p_t)
-            terms[t] = torch.nn.functional.pad(row_term[:, 0][node], (0, 0, 0, n - n_t))  # (N, L)
+                row_term = row_term + _obs_log_prob(r.o_t, r.state, r.params)
+            terms[r.t] = torch.nn.functional.pad(row_term[:, 0][r.node], (0, 0, 0, n - r.running))  # (N, L)
         pending.clear()
 
-    waiting = 0
     for t, (n_t, row) in enumerate(zip(tree.running[1:], tree.rows), start=1):
         terms.append(torch.zeros((n, L), dtype=obs.dtype, device=obs.device))
         if row is None:
@@ -236,11 +247,9 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
             o_t = state[..., B.V:B.W + 1] + _obs_std(p_t) * o_t
         belief = B.predict_update_pose(B.PoseBelief(*(x[parent] for x in belief)),
                                        actions[trial, t - 1].unsqueeze(1), o_t, p_t, model.dt)
-        pending.append((t, trial, node, n_t, belief, o_t, state, p_t))
-        waiting += len(trial)
-        if waiting >= ACTOR_ROWS:
+        pending.append(_PendingRow(t, n_t, trial, node, belief, o_t, state, p_t))
+        if sum(len(r.trial) for r in pending) >= ACTOR_ROWS:
             flush()
-            waiting = 0
     flush()
     out = torch.stack(terms, -1)
     if not per_step:
@@ -254,6 +263,7 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
 # (an M-step's) took 0.094–0.096 s instead of 0.137–0.163 s on one thread, on 500 × 128 (scoring's
 # scores) 1.66–1.69 s instead of 1.74–1.81 s: the actor's ops no longer pay their overhead per row.
 ACTOR_ROWS = 32768
+
 CHUNK_ROWS = 8192  # trials × particles per chunk: the actor's activations stay cache- and page-friendly
 
 
