@@ -63,8 +63,8 @@ class FitOptions:
     # Scoring is the default because its intervals are the ones whose calibration was measured
     # and holds up: on simulated agents (N = 200) adam's 90 % intervals held the truth 17–50 % of
     # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500, see
-    # PARTICLES) 155 of 180 on its 20 agents (86 %), all converged. The price: 8 × EM's particles in
-    # scoring, and a fit of 500 trials takes 2–6 minutes on two threads (114–357 s, mean 190 s).
+    # PARTICLES) 158 of 180 on its 20 agents (88 %), all converged. The price: 8 × EM's particles in
+    # scoring, and a fit of 500 trials takes 2–6 minutes on two threads (104–358 s, mean 182 s).
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
     # What the M-step holds fixed (mcem): "noise", the posterior draws' standardised observation noise
