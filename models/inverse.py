@@ -29,9 +29,9 @@ import torch
 from models.allocator import retain_freed_memory
 from models.bundle import Ensemble
 from models import parallel
-from models.likelihood import (SATURATION, ParticleResult, PolicyModel, backward_in_chunks, boosted_particle_filter,
-                               complete_log_likelihood, draw_chunks, prior_observations, sharded_particle_filter,
-                               standardised_noise, trial_chunks)
+from models.likelihood import (SATURATION, ParticleResult, PolicyModel, backward_in_chunks, complete_log_likelihood,
+                               draw_chunks, prior_observations, sharded_particle_filter, standardised_noise,
+                               trial_chunks)
 from models.trials import Trials
 
 Out = TypeVar("Out")
@@ -781,12 +781,13 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
 
 
 def _filter(model, trials: Trials, theta: torch.Tensor, sigma: torch.Tensor, particles: int, gen,
-            options: FitOptions) -> ParticleResult:
+            options: FitOptions, shard_trials: int | None = None) -> ParticleResult:
     """The filter of scoring, the intervals and the final log-likelihood: `particles`, and
     options.boost × as many on the trials it loses. (EM and the sensory check, which look for the
-    basin, keep the plain filter: at EM's 16 or 32 particles the floor would boost most trials.)"""
+    basin, keep the plain filter: at EM's 16 or 32 particles the floor would boost most trials.)
+    shard_trials: as sharded_particle_filter's."""
     return sharded_particle_filter(model, trials, theta, sigma, particles, gen, options.proposal, options.boost,
-                                   options.boost_below)
+                                   options.boost_below, shard_trials)
 
 
 def _filters(model, trials: Trials, points: list[tuple[torch.Tensor, torch.Tensor]], particles: int, gen,
@@ -799,9 +800,8 @@ def _filters(model, trials: Trials, points: list[tuple[torch.Tensor, torch.Tenso
     thread and its 4 shards 5.4–6.8 s, and two filters side by side 6.6–7.7 s on two threads against
     8.2–9.1 s for the two sharded filters one after the other."""
     gens = parallel.generators(gen, len(points))
-    return parallel.map(lambda k: boosted_particle_filter(model, trials, *points[k], particles, gens[k],
-                                                          options.proposal, options.boost, options.boost_below),
-                        range(len(points)))
+    return parallel.map(lambda k: _filter(model, trials, *points[k], particles, gens[k], options,
+                                          shard_trials=trials.n), range(len(points)))
 
 
 def _log_marginal_variance(pf, trials: Trials) -> float:
@@ -862,8 +862,9 @@ def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: i
         first, second = _filters(model, sub, [(theta, sigma)] * 2, particles, gen, options)
         per_trial.append(first.log_marginal)
         variance += _log_marginal_variance(first, sub)
-        for s, scores in zip((s1, s2), _paired_scores(model, sub, params, [first, second])):
-            s.append(scores)
+        first_scores, second_scores = _paired_scores(model, sub, params, [first, second])
+        s1.append(first_scores)
+        s2.append(second_scores)
     return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2)), variance
 
 

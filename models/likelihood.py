@@ -216,7 +216,8 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
     states, actions, obs = trials.states[order], trials.actions[order], obs[order]
     sigma, params, theta_unit = _sorted_parameters(model, theta, sigma_a, order)
     belief = _initial(states, model.spec)  # one node per trial: (N, 1, ·)
-    terms = [_policy_log_prob(model, belief, 0, theta_unit, actions[:, 0].unsqueeze(1), sigma).expand(n, L)]
+    terms: list[torch.Tensor | None] = [
+        _policy_log_prob(model, belief, 0, theta_unit, actions[:, 0].unsqueeze(1), sigma).expand(n, L)]
     pending: list[_PendingRow] = []
 
     def flush() -> None:
@@ -236,9 +237,10 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
         pending.clear()
 
     for t, (n_t, row) in enumerate(zip(tree.running[1:], tree.rows), start=1):
-        terms.append(torch.zeros((n, L), dtype=obs.dtype, device=obs.device))
         if row is None:
+            terms.append(torch.zeros((n, L), dtype=obs.dtype, device=obs.device))
             continue
+        terms.append(None)  # flush fills it in
         first, parent, trial, node = row
         p_t = B.AgentParams(*(_rows(x, trial) for x in params))  # each (R or 1, 1)
         o_t = obs[:n_t, :, t].reshape(-1, 1, 2)[first]  # (R, 1, 2)

@@ -391,19 +391,13 @@ def test_scoring_takes_the_filter_at_its_start_as_its_first(monkeypatch):
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
-    calls, own, own_pair = [], inverse._filter, inverse._filters
+    calls, own = [], inverse._filter
 
-    def spy(*args):
-        calls.append(own(*args))
+    def spy(*args, **kwargs):  # every filter of scoring, alone or one of a pair (see _filters)
+        calls.append(own(*args, **kwargs))
         return calls[-1]
 
-    def spy_pair(*args):
-        pair = own_pair(*args)
-        calls.extend(pair)
-        return pair
-
     monkeypatch.setattr(inverse, "_filter", spy)
-    monkeypatch.setattr(inverse, "_filters", spy_pair)
     params = _Parameters(SPEC, fixed, SPEC.theta_vector(true), 0.05, torch.float32)
     options = _quick(fixed=fixed, seed=6, optimizer="scoring")
     given = own(MODEL, trials, params.theta().detach(), params.sigma().detach(), 64, torch.Generator().manual_seed(8),
