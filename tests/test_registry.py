@@ -381,7 +381,13 @@ def test_running_training_can_be_cancelled_and_its_version_fails(service, settin
     assert done["status"] == "cancelled" and done["result"] is None and done["progress"]["updates"] < 50_000
     v2 = service.get("/v1/ensembles/firefly/versions/2", headers=admin).json()
     assert v2["status"] == "failed" and v2["metrics"]["failure"]["reason"] == "cancelled" and v2["sha256"] is None
-    assert not (settings.resolved_artifact_dir / checkpoint_key("firefly", 2)).exists()
+    # The job reads cancelled as soon as the worker records it; the checkpoint goes once its task is
+    # over (worker.train.after_training), a moment later.
+    checkpoint = settings.resolved_artifact_dir / checkpoint_key("firefly", 2)
+    deadline = time.monotonic() + 30
+    while checkpoint.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not checkpoint.exists()
 
 
 def test_a_worker_that_lost_its_lease_registers_nothing(service, settings, admin_key):
