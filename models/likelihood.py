@@ -262,9 +262,12 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
 # Nodes per actor pass of complete_log_likelihood: the activations (rows × 256 hidden units, kept
 # for the backward pass) stay bounded whatever the trials' length and the draws' sharing. Against
 # one pass per row, a gradient step on the filter's draws of 150 simulated trials × 16 particles
-# (an M-step's) took 0.094–0.096 s instead of 0.137–0.163 s on one thread, on 500 × 128 (scoring's
-# scores) 1.66–1.69 s instead of 1.74–1.81 s: the actor's ops no longer pay their overhead per row.
-ACTOR_ROWS = 32768
+# (an M-step's) took 0.094–0.096 s instead of 0.137–0.163 s on one thread. Small enough that two
+# threads' activations (scores in pairs, the sensory check's runs side by side) stay in a shared
+# 32 MB L3 cache: on a 2-core AMD EPYC, scores on two filters' draws (500 trials × 128 particles)
+# took 4.2–4.7 s side by side with 2048 nodes a pass against 6.5–8.6 s with 32 768, and 10 Adam
+# steps on 150 × 16 1.6–1.8 s alone and 1.9–2.5 s two at once against 2.0–2.6 s and 2.6–2.9 s.
+ACTOR_ROWS = 2048
 
 CHUNK_ROWS = 8192  # trials × particles per chunk: the actor's activations stay cache- and page-friendly
 

@@ -7,6 +7,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+# Rows per chunk of Actor.forward_split without gradients (the particle filter). Each layer's
+# output (rows × 256 × 4 bytes) is then 2 MB, and the two threads of filters side by side keep
+# theirs in the shared 32 MB L3 cache of a 2-core AMD EPYC: two filters of 500 simulated trials ×
+# 128 particles (boosted) took 8.4–9.5 s side by side with 2048 rows against 9.1–10.3 s with 8192
+# (three rounds, interleaved; the same results to the bit). The actor alone on 64 000 rows, two
+# threads at once: 48–66 GFLOP/s each with 1024–3072 rows against 37–61 with 8192.
+FORWARD_ROWS = 2048
+
 
 def mlp(sizes: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
@@ -37,14 +45,16 @@ class Actor(nn.Module):
         move, gate_logit = self.parts(features)
         return move * torch.sigmoid(gate_logit).unsqueeze(-1)
 
-    def forward_split(self, belief_part: torch.Tensor, theta_unit: torch.Tensor, chunk_rows: int = 8192) -> torch.Tensor:
+    def forward_split(self, belief_part: torch.Tensor, theta_unit: torch.Tensor,
+                      chunk_rows: int = FORWARD_ROWS) -> torch.Tensor:
         """forward(cat(belief_part, theta_unit)) without building the concatenation.
 
         θ is the same for every particle and time step of a trial, so its share of the first
         layer, W_θ θ + b, is one bias per trial (theta_unit broadcastable to belief_part's batch).
         With one θ for the whole batch the bias goes inside the matmul; with no gradient wanted as
         well (the particle filter), the rows run in chunks of chunk_rows with ReLU in place, so the
-        activations stay in cache: 2.4× faster at 64000 rows (hidden 256, one thread).
+        activations stay in cache (FORWARD_ROWS): 2.4× faster at 64000 rows than one product over all
+        of them (hidden 256, one thread, an earlier machine).
         """
         first = self.net[0]
         k = belief_part.shape[-1]
