@@ -269,7 +269,9 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
 # steps on 150 × 16 1.6–1.8 s alone and 1.9–2.5 s two at once against 2.0–2.6 s and 2.6–2.9 s.
 ACTOR_ROWS = 2048
 
-CHUNK_ROWS = 8192  # trials × particles per chunk: the actor's activations stay cache- and page-friendly
+# Trials × particles per chunk of the M-steps' and the scores' gradients: one chunk's autograd graph
+# per thread at a time (see backward_in_chunks); the actor's passes within a chunk are ACTOR_ROWS.
+CHUNK_ROWS = 8192
 
 
 def trial_chunks(trials: Trials, obs: torch.Tensor, order: torch.Tensor | None = None,
