@@ -29,9 +29,9 @@ import torch
 from models.allocator import retain_freed_memory
 from models.bundle import Ensemble
 from models import parallel
-from models.likelihood import (SATURATION, ParticleResult, PolicyModel, backward_in_chunks, complete_log_likelihood,
-                               draw_chunks, prior_observations, sharded_particle_filter, standardised_noise,
-                               trial_chunks)
+from models.likelihood import (CHUNK_ROWS, SATURATION, ParticleResult, PolicyModel, backward_in_chunks,
+                               complete_log_likelihood, draw_chunks, prior_observations, sharded_particle_filter,
+                               standardised_noise, trial_chunks)
 from models.trials import Trials
 
 Out = TypeVar("Out")
@@ -107,6 +107,15 @@ class FitOptions:
     # filter's time. At 512 particles the floor boosts 4–10 % of trials, +29–37 %. 1 turns it off.
     boost: int = 4
     boost_below: float = 13.0
+    # Draws per trial behind the scores of scoring and the intervals (every k-th of the filter's
+    # lines, see _score_draws; 0: all). The scores' Monte Carlo noise comes from the filter, not
+    # from how many of its lines are averaged. At points near two simulated agents' θ (500 trials),
+    # two 128-particle filters' score pairs took 2.1–2.2 s from 32 lines against 4.1–4.7 s from all,
+    # the statistic's noise term tr(H⁻¹C) 3.8–4.3 against 3.1–4.0; two 256-particle filters' took
+    # 2.3–2.6 s against 6.9–7.9 s, and the standard errors came out the same within 3 %. Seed 7's
+    # agents 1–10 of benchmarks.recovery (with ALONE_CHUNKS): mean 126 s per fit against 155 s,
+    # scoring 5.2–10.6 s per iteration against 7.2–13.9 s, 81 of 90 intervals held against 82.
+    score_lines: int = 32
     # Scoring steps on the intervals' filters where their score says θ̂ is clearly not the maximum
     # (see _refine); 0 turns it off.
     refine_iterations: int = 3
@@ -347,7 +356,7 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     if optimizer == "adam" or options.start is None or options.starts > 1:
         t = time.monotonic()
         run = _em(model, em_trials, params, options, gen, options.max_iterations, progress, should_cancel,
-                  start_index=None)
+                  start_index=None, alone=True)
         trace.extend(run.trace)
         iterations = run.iterations
         timing["em_s"] = time.monotonic() - t
@@ -524,7 +533,7 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     ours_run = None
     if estimate_run.converged:  # the hypothesis's run alone, numbered and reported as it goes
         run = _em(model, em_trials, twins[best], options, gen, options.max_iterations, progress, should_cancel,
-                  start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check")
+                  start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check", alone=True)
         trace.extend(run.trace)
     else:  # the hypothesis's run and the estimate's (the caller's params) side by side
         def continued_run(j: int, run_gen: torch.Generator) -> _Run:
@@ -623,7 +632,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         ll = 0.5 * sum(float(pf.log_marginal.sum()) for pf in pfs)
         noise = 0.25 * sum(_log_marginal_variance(pf, trials) for pf in pfs)
         phi = params.phi()
-        s1, s2 = _paired_scores(model, trials, params, pfs)  # (N, F+1) each
+        s1, s2 = _paired_scores(model, trials, params, pfs, options.score_lines, gen)  # (N, F+1) each
         info = _denoised_information(s1, s2)
         info_inv = torch.linalg.inv(info)
         g, _, spread, statistic, statistic_sd = _score_statistic(s1, s2, info_inv)
@@ -730,8 +739,11 @@ def _uncertainty_particles(options: FitOptions, n_trials: int) -> int:
 
 
 def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress, should_cancel,
-        start_index, first_iteration: int = 1, phase: str = "em") -> _Run:
+        start_index, first_iteration: int = 1, phase: str = "em", alone: bool = False) -> _Run:
+    """EM from params (moved in place) on trials. alone: the run has the threads to itself (not side
+    by side with other runs), so its M-steps come in at least ALONE_CHUNKS chunks."""
     opt = torch.optim.Adam([params.z, params.log_sigma], lr=options.lr)
+    chunk_rows = _em_chunk_rows(trials.n, options.particles) if alone else CHUNK_ROWS
     mcem = options.estimator == "mcem"
     non_centred = mcem and options.latent == "noise"
     trace, last, calm = [], None, 0
@@ -752,7 +764,7 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
             obs = standardised_noise(model, trials, theta, pf.obs) if non_centred else pf.obs
         else:
             obs = prior_observations(model, trials, theta, options.particles, gen)
-        chunks = draw_chunks(trials, obs)  # the M-step's draws are fixed: their tree is built once
+        chunks = draw_chunks(trials, obs, chunk_rows)  # the M-step's draws are fixed: their tree is built once
         for _ in range(options.m_steps):
             opt.zero_grad(set_to_none=True)
             backward_in_chunks(model, chunks, params.theta, params.sigma, -1.0 / n, noise=non_centred)  # ascend Q / n
@@ -778,6 +790,20 @@ def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterat
             break
         last = (ll, noise)
     return _Run(ll, it, converged, trace, None)
+
+
+# M-step chunks of a run that has the threads to itself (_em's alone), at least: on EM's 150 trials
+# × 16 particles CHUNK_ROWS makes one, and one thread sat idle through EM and the sensory check's
+# continued run. With two, an EM iteration on 150 simulated trials took 1.50–1.57 s against
+# 1.78–1.96 s on two threads (three runs of 6 iterations each, interleaved; the filter's shards did
+# not pay there, small ops: 0.33–0.35 s against 0.29–0.32 s). A constant, not the number of
+# threads, so that the results do not depend on it.
+ALONE_CHUNKS = 2
+
+
+def _em_chunk_rows(n_trials: int, particles: int) -> int:
+    """Trials × particles per M-step chunk of an EM run alone: at least ALONE_CHUNKS chunks."""
+    return min(CHUNK_ROWS, -(-n_trials // ALONE_CHUNKS) * particles)
 
 
 def _filter(model, trials: Trials, theta: torch.Tensor, sigma: torch.Tensor, particles: int, gen,
@@ -841,9 +867,26 @@ def _scores(model, trials: Trials, params: _Parameters, obs: torch.Tensor) -> to
     return torch.cat(parallel.map(chunk_scores, trial_chunks(trials, eps))).double()
 
 
-def _paired_scores(model, trials: Trials, params: _Parameters, pfs: list[ParticleResult]) -> list[torch.Tensor]:
-    """_scores on each filter's draws, side by side (each filter's chunks in turn on its thread)."""
-    return parallel.map(lambda pf: _scores(model, trials, params, pf.obs), pfs)
+def _paired_scores(model, trials: Trials, params: _Parameters, pfs: list[ParticleResult], lines: int,
+                   gen: torch.Generator) -> list[torch.Tensor]:
+    """_scores on each filter's draws (at most `lines` of them a trial, see _score_draws), side by
+    side (each filter's chunks in turn on its thread)."""
+    draws = [_score_draws(pf.obs, lines, gen) for pf in pfs]
+    return parallel.map(lambda obs: _scores(model, trials, params, obs), draws)
+
+
+def _score_draws(obs: torch.Tensor, lines: int, gen: torch.Generator) -> torch.Tensor:
+    """Of a filter's draws obs (N, L, T+1, 2), every (L // lines)-th line of each trial from a
+    uniform random offset (all of them where lines is 0 or at least L). The lines are the filter's
+    last systematic resampling, at points (u + k) / L, so these are systematic resampling with
+    L // stride points from the same weights: the scores' expectation is the filter's, only their
+    Monte Carlo noise grows (and the paired scores measure it). See FitOptions.score_lines."""
+    n, L = obs.shape[:2]
+    stride = L // lines if 0 < lines < L else 1
+    if stride == 1:
+        return obs
+    keep = torch.randint(stride, (n, 1), generator=gen) + stride * torch.arange(L // stride)  # (N, L // stride)
+    return torch.gather(obs, 1, keep[:, :, None, None].expand(-1, -1, *obs.shape[2:]))
 
 
 UNCERTAINTY_ROWS = 500 * 512  # trials × particles per filter of the uncertainty: bounded memory
@@ -862,7 +905,7 @@ def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: i
         first, second = _filters(model, sub, [(theta, sigma)] * 2, particles, gen, options)
         per_trial.append(first.log_marginal)
         variance += _log_marginal_variance(first, sub)
-        first_scores, second_scores = _paired_scores(model, sub, params, [first, second])
+        first_scores, second_scores = _paired_scores(model, sub, params, [first, second], options.score_lines, gen)
         s1.append(first_scores)
         s2.append(second_scores)
     return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2)), variance

@@ -11,8 +11,8 @@ from models import belief as B
 from models.bundle import load_bundle
 from models.env import rollout, sample_starts
 from models.features import belief_features
-from models.inverse import (FitCancelled, FitOptions, _Parameters, _Run, _scores, _sensory_check, _sensory_twins,
-                            fit, parametric_bootstrap)
+from models.inverse import (FitCancelled, FitOptions, _Parameters, _Run, _score_draws, _scores, _sensory_check,
+                            _sensory_twins, fit, parametric_bootstrap)
 import models.likelihood as likelihood
 from models.likelihood import (PolicyModel, _policy_mean, action_log_prob, backward_in_chunks, boosted_particle_filter,
                                complete_log_likelihood, draw_chunks, particle_filter, standardised_noise,
@@ -112,7 +112,10 @@ def test_posterior_draws_give_the_exact_marginal_score():
 
     pf = particle_filter(model, trials, theta, sigma, 20000, torch.Generator().manual_seed(3))
     params = _Parameters(SPEC, {}, theta, float(sigma), torch.float64)
-    score = _scores(model, trials, params, pf.obs)[0]  # d/dφ: ln θ for log-uniform components, then ln σ_a
+    # d/dφ (ln θ for log-uniform components, then ln σ_a) on all the draws, and on every 8th line
+    # (score_lines), which estimates the same
+    scores = [_scores(model, trials, params, obs)[0]
+              for obs in (pf.obs, _score_draws(pf.obs, 2500, torch.Generator().manual_seed(5)))]
     h = 1e-4
     for name in ("gain_v", "proc_noise_v", "obs_noise_v", "obs_noise_w", "goal_radius"):
         i = SPEC.index(name)
@@ -120,9 +123,26 @@ def test_posterior_draws_give_the_exact_marginal_score():
         step[i] = h
         up, down = (theta * torch.exp(step), theta * torch.exp(-step)) if SPEC.theta[i].log else (theta + step, theta - step)
         numeric = (exact(up, sigma) - exact(down, sigma)) / (2 * h)
-        assert float(score[i]) == pytest.approx(numeric, rel=0.03, abs=0.01), name
+        for score in scores:
+            assert float(score[i]) == pytest.approx(numeric, rel=0.03, abs=0.01), name
     numeric = (exact(theta, sigma * math.exp(h)) - exact(theta, sigma * math.exp(-h))) / (2 * h)
-    assert float(score[-1]) == pytest.approx(numeric, rel=0.03, abs=0.01)
+    for score in scores:
+        assert float(score[-1]) == pytest.approx(numeric, rel=0.03, abs=0.01)
+
+
+def test_score_draws_are_every_kth_line_from_a_uniform_offset():
+    """Fewer lines for the scores (score_lines): every k-th of each trial's lines from its own
+    random offset, which after the filter's systematic resampling is systematic resampling with
+    fewer points. All of them where lines is 0 or at least L."""
+    n, L = 4000, 8
+    obs = torch.arange(L, dtype=torch.float64).view(1, L, 1, 1).expand(n, L, 3, 2).clone()  # each value its line
+    assert _score_draws(obs, 0, torch.Generator()) is obs and _score_draws(obs, L, torch.Generator()) is obs
+    kept = _score_draws(obs, 2, torch.Generator().manual_seed(1))
+    assert kept.shape == (n, 2, 3, 2)
+    offset = kept[:, 0, 0, 0]
+    assert torch.equal(kept[:, 1, 0, 0], offset + 4) and torch.equal(kept, kept[:, :, :1].expand_as(kept))
+    counts = torch.bincount(offset.long(), minlength=4)
+    assert len(counts) == 4 and int(counts.min()) > 900 and int(counts.max()) < 1100  # uniform: 1000 ± 3 sd
 
 
 def test_noise_parameterised_draws_leave_out_only_the_observation_density():
@@ -548,6 +568,35 @@ def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
         assert torch.allclose(s2[list(idx)], _scores(MODEL, sub, params, second.obs))
         chunk_variances.append(inverse._log_marginal_variance(first, sub))
     assert variance == pytest.approx(sum(chunk_variances)) and variance > 0
+
+
+def test_em_alone_spreads_its_m_steps_over_chunks_and_moves_as_in_one(monkeypatch):
+    """An EM run with the threads to itself (alone) splits each M-step into ALONE_CHUNKS chunks of
+    the trials; the gradient is the same sum, so it moves as the one-chunk run does (to rounding)."""
+    import models.inverse as inverse
+    d = torch.float64  # Adam's first steps go by the gradients' signs: no rounding to tell apart
+    model = PolicyModel(SPEC, copy.deepcopy(ENS.actor).double(), SPEC.world.dt)
+    trials = simulate({"gain_v": 2.4}, 12, seed=23).to(dtype=d)
+    options = _quick().resolved()
+    chunk_counts = []
+    real_draw_chunks = inverse.draw_chunks
+
+    def counted(trials, obs, chunk_rows):
+        chunks = real_draw_chunks(trials, obs, chunk_rows)
+        chunk_counts.append(len(chunks))
+        return chunks
+
+    monkeypatch.setattr(inverse, "draw_chunks", counted)
+    ends = {}
+    for alone in (False, True):
+        chunk_counts.clear()
+        params = _Parameters(SPEC, {}, SPEC.theta_centre(), 0.1, d)
+        run = inverse._em(model, trials, params, options, torch.Generator().manual_seed(8), 2, None, None, None,
+                          alone=alone)
+        assert run.iterations == 2 and chunk_counts == [inverse.ALONE_CHUNKS if alone else 1] * 2
+        ends[alone] = params.theta().detach()
+    assert not torch.allclose(ends[False], SPEC.theta_centre(d))
+    assert torch.allclose(ends[True], ends[False], rtol=1e-9, atol=1e-12)
 
 
 def test_em_holding_the_noise_fixed_escapes_the_trusted_model_mode():
