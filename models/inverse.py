@@ -63,8 +63,9 @@ class FitOptions:
     # Scoring is the default because its intervals are the ones whose calibration was measured
     # and holds up: on simulated agents (N = 200) adam's 90 % intervals held the truth 17–50 % of
     # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500, see
-    # PARTICLES) 158 of 180 on its 20 agents (88 %), all converged. The price: 8 × EM's particles in
-    # scoring, and a fit of 500 trials takes 2–6 minutes on two threads (104–358 s, mean 182 s).
+    # PARTICLES) 156–158 of 180 on its 20 agents (87–88 %), all converged. The price: 8 × EM's
+    # particles in scoring, and a fit of 500 trials takes 1–4 minutes on two threads (77–224 s,
+    # mean 125 s, median 118 s, on the latest machine; see score_lines).
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
     # What the M-step holds fixed (mcem): "noise", the posterior draws' standardised observation noise
@@ -876,16 +877,18 @@ def _paired_scores(model, trials: Trials, params: _Parameters, pfs: list[Particl
 
 
 def _score_draws(obs: torch.Tensor, lines: int, gen: torch.Generator) -> torch.Tensor:
-    """Of a filter's draws obs (N, L, T+1, 2), every (L // lines)-th line of each trial from a
-    uniform random offset (all of them where lines is 0 or at least L). The lines are the filter's
-    last systematic resampling, at points (u + k) / L, so these are systematic resampling with
-    L // stride points from the same weights: the scores' expectation is the filter's, only their
-    Monte Carlo noise grows (and the paired scores measure it). See FitOptions.score_lines."""
+    """`lines` of each trial's lines of a filter's draws obs (N, L, T+1, 2) (all of them where lines
+    is 0 or at least L): lines ⌊(v + j) L / lines⌋ for j < lines, v uniform per trial, every
+    (L / lines)-th from a random offset where that divides. The lines are the filter's last
+    systematic resampling, at points (u + k) / L of its weights, so these are systematic resampling
+    with `lines` points from the same weights (each line kept with probability lines / L): the
+    scores' expectation is the filter's, only their Monte Carlo noise grows (and the paired scores
+    measure it). See FitOptions.score_lines."""
     n, L = obs.shape[:2]
-    stride = L // lines if 0 < lines < L else 1
-    if stride == 1:
+    if lines <= 0 or lines >= L:
         return obs
-    keep = torch.randint(stride, (n, 1), generator=gen) + stride * torch.arange(L // stride)  # (N, L // stride)
+    v = torch.rand((n, 1), generator=gen, dtype=torch.float64)
+    keep = ((v + torch.arange(lines, dtype=torch.float64)) * (L / lines)).long().clamp_max(L - 1)  # (N, lines)
     return torch.gather(obs, 1, keep[:, :, None, None].expand(-1, -1, *obs.shape[2:]))
 
 

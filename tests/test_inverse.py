@@ -130,19 +130,27 @@ def test_posterior_draws_give_the_exact_marginal_score():
         assert float(score[-1]) == pytest.approx(numeric, rel=0.03, abs=0.01)
 
 
-def test_score_draws_are_every_kth_line_from_a_uniform_offset():
+def test_score_draws_are_a_systematic_sample_of_the_lines():
     """Fewer lines for the scores (score_lines): every k-th of each trial's lines from its own
-    random offset, which after the filter's systematic resampling is systematic resampling with
-    fewer points. All of them where lines is 0 or at least L."""
-    n, L = 4000, 8
-    obs = torch.arange(L, dtype=torch.float64).view(1, L, 1, 1).expand(n, L, 3, 2).clone()  # each value its line
-    assert _score_draws(obs, 0, torch.Generator()) is obs and _score_draws(obs, L, torch.Generator()) is obs
+    random offset where k divides L, and in general a systematic sample that keeps each line with
+    probability lines / L. All of them where lines is 0 or at least L."""
+    n = 4000
+
+    def lines_of(L):  # draws whose every value is its line's index
+        return torch.arange(L, dtype=torch.float64).view(1, L, 1, 1).expand(n, L, 3, 2).clone()
+
+    obs = lines_of(8)
+    assert _score_draws(obs, 0, torch.Generator()) is obs and _score_draws(obs, 8, torch.Generator()) is obs
     kept = _score_draws(obs, 2, torch.Generator().manual_seed(1))
-    assert kept.shape == (n, 2, 3, 2)
+    assert kept.shape == (n, 2, 3, 2) and torch.equal(kept, kept[:, :, :1].expand_as(kept))
     offset = kept[:, 0, 0, 0]
-    assert torch.equal(kept[:, 1, 0, 0], offset + 4) and torch.equal(kept, kept[:, :, :1].expand_as(kept))
+    assert torch.equal(kept[:, 1, 0, 0], offset + 4)
     counts = torch.bincount(offset.long(), minlength=4)
-    assert len(counts) == 4 and int(counts.min()) > 900 and int(counts.max()) < 1100  # uniform: 1000 ± 3 sd
+    assert len(counts) == 4 and int(counts.min()) > 900 and int(counts.max()) < 1100  # uniform: 1000 ± 3.6 sd
+    kept = _score_draws(lines_of(10), 4, torch.Generator().manual_seed(2))[:, :, 0, 0].long()  # 10 lines, 4 kept
+    assert bool((kept[:, 1:] > kept[:, :-1]).all())  # distinct, in order
+    counts = torch.bincount(kept.reshape(-1), minlength=10)
+    assert len(counts) == 10 and int(counts.min()) > 1500 and int(counts.max()) < 1700  # each 0.4 × 4000 ± 3.2 sd
 
 
 def test_noise_parameterised_draws_leave_out_only_the_observation_density():
