@@ -22,7 +22,7 @@ import itertools
 import math
 import time
 from dataclasses import dataclass, field, replace
-from typing import Callable, Mapping, NamedTuple, TypeVar
+from typing import Callable, Mapping, NamedTuple
 
 import torch
 
@@ -34,7 +34,6 @@ from models.likelihood import (CHUNK_ROWS, SATURATION, ParticleResult, PolicyMod
                                standardised_noise, trial_chunks)
 from models.trials import Trials
 
-Out = TypeVar("Out")
 
 Z90 = 1.6448536269514722  # standard normal quantile of 0.95: two-sided 90 % intervals
 
@@ -326,7 +325,7 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     if options.starts > 1:
         starts.extend(spec.stratified_theta(options.starts - 1, gen, dtype).unbind(0))
     trace: list[dict] = []
-    timing: dict[str, float] = {}  # wall seconds per phase (side-by-side runs' own seconds overlap)
+    timing: dict[str, float] = {}  # wall seconds per phase (a batch's runs share their iterations' seconds)
     # The basin search's subsets: the first trials of one random order (drawn only where one is taken).
     sizes = ([options.start_trials] if len(starts) > 1 else []) + ([options.em_trials] if optimizer == "scoring" else [])
     order = torch.randperm(trials.n, generator=gen) if any(trials.n > k > 0 for k in sizes) else None
@@ -335,13 +334,11 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
         # Multi-start: a few EM iterations from each on a subset of the trials (the choice of basin
         # needs far fewer trials than the final estimate), continue the best by marginal likelihood.
         subset = _first_trials(trials, order, options.start_trials)
-
-        def short_run(i: int, run_gen: torch.Generator) -> tuple[_Run, _Parameters]:
-            p = _Parameters(spec, options.fixed, starts[i], options.sigma_a_start, dtype)
-            return _em(model, subset, p, options, run_gen, options.start_iterations, None, None, start_index=i), p
-
-        candidates = _side_by_side(short_run, len(starts), gen, should_cancel)
-        for run, _ in candidates:  # each numbered from 1, as its start says
+        start_params = [_Parameters(spec, options.fixed, s, options.sigma_a_start, dtype) for s in starts]
+        short_runs = _em_runs(model, subset, start_params, options, parallel.generators(gen, len(starts)),
+                              options.start_iterations, None, should_cancel, list(range(len(starts))))
+        candidates = list(zip(short_runs, start_params))
+        for run, _ in candidates:  # each numbered from 1, as its start says, and reported after
             for e in run.trace:
                 trace.append(e)
                 if progress is not None:
@@ -357,7 +354,7 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     if optimizer == "adam" or options.start is None or options.starts > 1:
         t = time.monotonic()
         run = _em(model, em_trials, params, options, gen, options.max_iterations, progress, should_cancel,
-                  start_index=None, alone=True)
+                  start_index=None)
         trace.extend(run.trace)
         iterations = run.iterations
         timing["em_s"] = time.monotonic() - t
@@ -416,21 +413,6 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     return result
 
 
-def _side_by_side(run_one: Callable[[int, torch.Generator], Out], count: int, gen: torch.Generator,
-                  should_cancel) -> list[Out]:
-    """[run_one(k, its own generator) for k < count] over parallel.map's threads. The multi-start's
-    and the sensory check's short runs are independent, and on their subset of trials each keeps
-    one thread busy (one shard, one chunk), so three take two runs' time at best on two threads
-    (the multi-start: 14 s a fit over agents 8–11 of benchmarks.recovery, 20 s over 1–7 before;
-    small ops hold the GIL part of the time). Each generator is seeded from gen, so the results do
-    not depend on the threads. The runs get no progress callback or cancel check (those belong to
-    the caller's thread): it checks for a cancel before, and reports the runs' trace after."""
-    if should_cancel is not None and should_cancel():
-        raise FitCancelled("fit cancelled")
-    run_gens = parallel.generators(gen, count)
-    return parallel.map(lambda k: run_one(k, run_gens[k]), range(count))
-
-
 def _first_trials(trials: Trials, order: torch.Tensor | None, n: int) -> Trials:
     """The first n trials in `order` (all of them when there are no more than n, or n is 0)."""
     return trials.subset(order[:n]).trimmed() if trials.n > n > 0 and order is not None else trials
@@ -483,13 +465,12 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     by EM on those (up to max_iterations), and replaces the estimate when its marginal
     log-likelihood on all the trials and the scoring particles (boosted, see _filter) is higher by
     more than twice the Monte Carlo standard error of the difference. Where the estimate's own EM
-    run (estimate_run) had not converged, it goes on by as many iterations, side by side with the
-    hypothesis's run, before the two are compared: on another simulated agent a hypothesis won only
+    run (estimate_run) had not converged, it goes on by as many iterations, in one batch with the
+    hypothesis's run (see _em_runs), before the two are compared: on another simulated agent a hypothesis won only
     by its extra iterations (135 above an estimate EM's 15 had left short), and the fit that
     followed it held 2 of 9 intervals, 9 of 9 without. (It went on only where the hypothesis had
     won against the estimate as it was, then the two were compared again: on seed 8's agents 1–5
-    of benchmarks.recovery that was every time, one EM run after the other and a third filter.
-    On EM's trials each run keeps one thread busy, so two take one's time on two threads.)
+    of benchmarks.recovery that was every time, one EM run after the other and a third filter.)
 
     Why not compare the short runs themselves: on a simulated agent (500 trials, gain_w 1.08,
     proc_noise_w 0.72, obs_noise_w 0.10) EM ended at 1.54, 0.21, 0.28, 170 below the truth's
@@ -505,18 +486,17 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     if not twins:
         return None, [], None, None, None
 
-    def short_run(j: int, run_gen: torch.Generator) -> tuple[_Run, dict]:
-        twin = twins[j]
-        start = spec.theta_dict(twin.theta().detach())
-        short = _em(model, subset, twin, options, run_gen, options.sensory_check_iterations, None, None,
-                    start_index=None, phase="sensory check")
-        for e in short.trace:
-            e["hypothesis"] = j
-        pf = sharded_particle_filter(model, em_trials, twin.theta().detach(), twin.sigma().detach(),
-                                     options.particles, run_gen, options.proposal)
-        return short, {"start": start, "end": spec.theta_dict(twin.theta().detach()),
-                       "log_likelihood": float(pf.log_marginal.sum())}
+    starts = [spec.theta_dict(twin.theta().detach()) for twin in twins]
+    run_gens = parallel.generators(gen, len(twins))
+    shorts = _em_runs(model, subset, twins, options, run_gens, options.sensory_check_iterations, None,
+                      should_cancel, [None] * len(twins), phases=["sensory check"] * len(twins))
 
+    def end_filter(j: int) -> float:  # each hypothesis's marginal log-likelihood on EM's trials
+        pf = sharded_particle_filter(model, em_trials, twins[j].theta().detach(), twins[j].sigma().detach(),
+                                     options.particles, run_gens[j], options.proposal)
+        return float(pf.log_marginal.sum())
+
+    ends = parallel.map(end_filter, range(len(twins)))
     trace, tried = [], []
 
     def number_on(entries: list[dict]) -> None:
@@ -527,21 +507,22 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
             if progress is not None:
                 progress(e)
 
-    for short, hypothesis in _side_by_side(short_run, len(twins), gen, should_cancel):
+    for j, short in enumerate(shorts):
+        for e in short.trace:
+            e["hypothesis"] = j
         number_on(short.trace)
-        tried.append(hypothesis)
+        tried.append({"start": starts[j], "end": spec.theta_dict(twins[j].theta().detach()),
+                      "log_likelihood": ends[j]})
     best = max(range(len(twins)), key=lambda j: tried[j]["log_likelihood"])
     ours_run = None
     if estimate_run.converged:  # the hypothesis's run alone, numbered and reported as it goes
         run = _em(model, em_trials, twins[best], options, gen, options.max_iterations, progress, should_cancel,
-                  start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check", alone=True)
+                  start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check")
         trace.extend(run.trace)
-    else:  # the hypothesis's run and the estimate's (the caller's params) side by side
-        def continued_run(j: int, run_gen: torch.Generator) -> _Run:
-            return _em(model, em_trials, params if j else twins[best], options, run_gen, options.max_iterations,
-                       None, None, start_index=None, phase="em" if j else "sensory check")
-
-        run, ours_run = _side_by_side(continued_run, 2, gen, should_cancel)
+    else:  # the hypothesis's run and the estimate's (the caller's params) in one batch
+        run, ours_run = _em_runs(model, em_trials, [twins[best], params], options, parallel.generators(gen, 2),
+                                 options.max_iterations, None, should_cancel, [None, None],
+                                 phases=["sensory check", "em"])
     for e in run.trace:
         e["hypothesis"], e["continued"] = best, True
     if ours_run is not None:
@@ -740,62 +721,108 @@ def _uncertainty_particles(options: FitOptions, n_trials: int) -> int:
 
 
 def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress, should_cancel,
-        start_index, first_iteration: int = 1, phase: str = "em", alone: bool = False) -> _Run:
-    """EM from params (moved in place) on trials. alone: the run has the threads to itself (not side
-    by side with other runs), so its M-steps come in at least ALONE_CHUNKS chunks."""
-    opt = torch.optim.Adam([params.z, params.log_sigma], lr=options.lr)
-    chunk_rows = _em_chunk_rows(trials.n, options.particles) if alone else CHUNK_ROWS
+        start_index, first_iteration: int = 1, phase: str = "em") -> _Run:
+    """EM from params (moved in place) on trials, with the threads to itself: _em_runs of one run."""
+    return _em_runs(model, trials, [params], options, [gen], max_iterations, progress, should_cancel,
+                    [start_index], first_iteration, [phase])[0]
+
+
+def _em_runs(model, trials, runs: list[_Parameters], options: FitOptions, gens: list[torch.Generator],
+             max_iterations, progress, should_cancel, start_indices: list[int | None], first_iteration: int = 1,
+             phases: list[str] | None = None) -> list[_Run]:
+    """EM from each of runs (moved in place) on the same trials, each run as it would go alone (its
+    own generator, Adam, trace and stop) but their M-steps in one batch: θ and σ_a a row per trial.
+
+    The multi-start's and the sensory check's short runs and its continued pair are independent
+    fits of the same trials. Side by side, one a thread, the small ops of each held the GIL part of
+    the time; batched, every gradient evaluation is one set of larger ops for all of them, in at
+    least ALONE_CHUNKS chunks. Three short runs (100 simulated trials, 16 particles, a filter and 10
+    M-step gradients each) took 2.76–3.33 s side by side on two threads and 2.19–2.23 s batched.
+    Adam is elementwise, so one optimizer per run is the same as one over their stacked parameters;
+    a run that has converged leaves the batch. Each iteration's filters (one per run, its own
+    generator) run side by side. Entries report the iteration's seconds, shared by the batch."""
+    phases = phases or ["em"] * len(runs)
+    opts = [torch.optim.Adam([p.z, p.log_sigma], lr=options.lr) for p in runs]
     mcem = options.estimator == "mcem"
     non_centred = mcem and options.latent == "noise"
-    trace, last, calm = [], None, 0
     n = trials.n
-    ll, noise = -math.inf, 0.0
-    converged = False
-    it = 0
+    traces: list[list[dict]] = [[] for _ in runs]
+    last: list[tuple[float, float] | None] = [None] * len(runs)
+    calm = [0] * len(runs)
+    ll = [-math.inf] * len(runs)
+    iterations = [0] * len(runs)
+    converged = [False] * len(runs)
+    batch_trials, batch_of = None, None
     for it in range(1, max_iterations + 1):
+        active = [r for r in range(len(runs)) if not converged[r]]
+        if not active:
+            break
         if should_cancel is not None and should_cancel():
             raise FitCancelled("fit cancelled")
         t_it = time.monotonic()
-        theta = params.theta().detach()
-        sigma = params.sigma().detach()
-        pf = sharded_particle_filter(model, trials, theta, sigma, options.particles, gen, options.proposal)
-        ll = float(pf.log_marginal.sum())
-        noise = _log_marginal_variance(pf, trials)
-        if mcem:
-            obs = standardised_noise(model, trials, theta, pf.obs) if non_centred else pf.obs
+        thetas = [runs[r].theta().detach() for r in active]
+        sigmas = [runs[r].sigma().detach() for r in active]
+
+        def e_step(k: int) -> tuple[ParticleResult, torch.Tensor]:
+            r = active[k]
+            pf = sharded_particle_filter(model, trials, thetas[k], sigmas[k], options.particles, gens[r],
+                                         options.proposal)
+            if not mcem:
+                return pf, prior_observations(model, trials, thetas[k], options.particles, gens[r])
+            return pf, standardised_noise(model, trials, thetas[k], pf.obs) if non_centred else pf.obs
+
+        steps = parallel.map(e_step, range(len(active)))
+        if batch_of != active:  # the runs' trials one after the other (each run's draws are its own)
+            batch_trials = trials if len(active) == 1 else trials.subset(torch.arange(n).repeat(len(active)))
+            batch_of = active
+        # The M-step's draws are fixed: their tree is built once.
+        chunks = draw_chunks(batch_trials, torch.cat([obs for _, obs in steps]),
+                             _em_chunk_rows(batch_trials.n, options.particles))
+        if len(active) == 1:
+            theta_fn, sigma_fn = runs[active[0]].theta, runs[active[0]].sigma
         else:
-            obs = prior_observations(model, trials, theta, options.particles, gen)
-        chunks = draw_chunks(trials, obs, chunk_rows)  # the M-step's draws are fixed: their tree is built once
+            def theta_fn() -> torch.Tensor:  # (R·n, D)
+                return torch.cat([runs[r].theta().expand(n, -1) for r in active])
+
+            def sigma_fn() -> torch.Tensor:  # (R·n,)
+                return torch.cat([runs[r].sigma().expand(n) for r in active])
         for _ in range(options.m_steps):
-            opt.zero_grad(set_to_none=True)
-            backward_in_chunks(model, chunks, params.theta, params.sigma, -1.0 / n, noise=non_centred)  # ascend Q / n
-            opt.step()
-        entry = {"iteration": first_iteration + it - 1, "phase": phase, "trials": n, "log_likelihood": ll,
-                 "theta": model.spec.theta_dict(theta),
-                 "sigma_a": float(sigma), "start": start_index, "ess_min": float(pf.ess[trials.mask].min()),
-                 "seconds": time.monotonic() - t_it}
-        if last is not None:
-            gain = ll - last[0]
-            se = math.sqrt(noise + last[1])  # the two estimates are independent
-            entry["gain"], entry["gain_se"] = gain, se
-            # Calm: no gain beyond the noise, and no loss far beyond it either (a fixed number of Adam
-            # steps can overshoot: after a switch to another sensory hypothesis one M-step lost 2500,
-            # and counting that as calm stopped EM there). Losses of 2–3 se are common near the
-            # maximum (the variance estimate is on the low side): 5 se, or a run never settles.
-            calm = calm + 1 if -(options.tol * n + 5.0 * se) <= gain <= max(options.tol * n, 2.0 * se) else 0
-        trace.append(entry)
-        if progress is not None:
-            progress(entry)
-        if calm >= options.patience:
-            converged = True
-            break
-        last = (ll, noise)
-    return _Run(ll, it, converged, trace, None)
+            for r in active:
+                opts[r].zero_grad(set_to_none=True)
+            backward_in_chunks(model, chunks, theta_fn, sigma_fn, -1.0 / n, noise=non_centred)  # ascend Q / n
+            for r in active:
+                opts[r].step()
+        seconds = time.monotonic() - t_it
+        for k, r in enumerate(active):
+            pf = steps[k][0]
+            ll[r] = float(pf.log_marginal.sum())
+            noise = _log_marginal_variance(pf, trials)
+            iterations[r] = it
+            entry = {"iteration": first_iteration + it - 1, "phase": phases[r], "trials": n,
+                     "log_likelihood": ll[r], "theta": model.spec.theta_dict(thetas[k]),
+                     "sigma_a": float(sigmas[k]), "start": start_indices[r],
+                     "ess_min": float(pf.ess[trials.mask].min()), "seconds": seconds}
+            if last[r] is not None:
+                gain = ll[r] - last[r][0]
+                se = math.sqrt(noise + last[r][1])  # the two estimates are independent
+                entry["gain"], entry["gain_se"] = gain, se
+                # Calm: no gain beyond the noise, and no loss far beyond it either (a fixed number of
+                # Adam steps can overshoot: after a switch to another sensory hypothesis one M-step
+                # lost 2500, and counting that as calm stopped EM there). Losses of 2–3 se are common
+                # near the maximum (the variance estimate is on the low side): 5 se, or a run never
+                # settles.
+                tol = options.tol * n
+                calm[r] = calm[r] + 1 if -(tol + 5.0 * se) <= gain <= max(tol, 2.0 * se) else 0
+            traces[r].append(entry)
+            if progress is not None:
+                progress(entry)
+            converged[r] = calm[r] >= options.patience
+            last[r] = (ll[r], noise)
+    return [_Run(ll[r], iterations[r], converged[r], traces[r], None) for r in range(len(runs))]
 
 
-# M-step chunks of a run that has the threads to itself (_em's alone), at least: on EM's 150 trials
-# × 16 particles CHUNK_ROWS makes one, and one thread sat idle through EM and the sensory check's
-# continued run. With two, an EM iteration on 150 simulated trials took 1.50–1.57 s against
+# M-step chunks of an EM batch (_em_runs), at least: on EM's 150 trials × 16 particles CHUNK_ROWS
+# makes one, and one thread sat idle through EM and the sensory check's continued run. With two, an EM iteration on 150 simulated trials took 1.50–1.57 s against
 # 1.78–1.96 s on two threads (three runs of 6 iterations each, interleaved; the filter's shards did
 # not pay there, small ops: 0.33–0.35 s against 0.29–0.32 s). A constant, not the number of
 # threads, so that the results do not depend on it.
@@ -803,7 +830,7 @@ ALONE_CHUNKS = 2
 
 
 def _em_chunk_rows(n_trials: int, particles: int) -> int:
-    """Trials × particles per M-step chunk of an EM run alone: at least ALONE_CHUNKS chunks."""
+    """Trials × particles per M-step chunk of an EM batch: at least ALONE_CHUNKS chunks."""
     return min(CHUNK_ROWS, -(-n_trials // ALONE_CHUNKS) * particles)
 
 

@@ -263,7 +263,7 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
 # for the backward pass) stay bounded whatever the trials' length and the draws' sharing. Against
 # one pass per row, a gradient step on the filter's draws of 150 simulated trials × 16 particles
 # (an M-step's) took 0.094–0.096 s instead of 0.137–0.163 s on one thread. Small enough that two
-# threads' activations (scores in pairs, the sensory check's runs side by side) stay in a shared
+# threads' activations (scores in pairs, an M-step's chunks) stay in a shared
 # 32 MB L3 cache: on a 2-core AMD EPYC, scores on two filters' draws (500 trials × 128 particles)
 # took 4.2–4.7 s side by side with 2048 nodes a pass against 6.5–8.6 s with 32 768, and 10 Adam
 # steps on 150 × 16 1.6–1.8 s alone and 1.9–2.5 s two at once against 2.0–2.6 s and 2.6–2.9 s.
@@ -288,6 +288,7 @@ class DrawChunk(NamedTuple):
     trials: Trials  # a chunk of the trials, without padding columns
     obs: torch.Tensor  # their draws (n, L, T+1, 2)
     tree: PrefixTree  # the draws' prefix tree
+    index: torch.Tensor  # (n,) long: the chunk's trials among all of them
 
 
 def draw_chunks(trials: Trials, obs: torch.Tensor, chunk_rows: int = CHUNK_ROWS) -> list[DrawChunk]:
@@ -295,7 +296,7 @@ def draw_chunks(trials: Trials, obs: torch.Tensor, chunk_rows: int = CHUNK_ROWS)
     similar length together (so the shrinking batch still pays off), each with its prefix tree:
     what backward_in_chunks runs on, built once for all of an M-step's gradient evaluations."""
     order = torch.argsort(trials.lengths, descending=True, stable=True)
-    return parallel.map(lambda c: DrawChunk(c[1], c[2], prefix_tree(c[1], c[2])),
+    return parallel.map(lambda c: DrawChunk(c[1], c[2], prefix_tree(c[1], c[2]), c[0]),
                         trial_chunks(trials, obs, order, chunk_rows))
 
 
@@ -304,17 +305,23 @@ def backward_in_chunks(model: PolicyModel, chunks: list[DrawChunk], theta_fn: Ca
     """Backpropagate scale · Σ_n mean_l complete_log_likelihood chunk by chunk over trials
     (chunks from draw_chunks).
 
-    The parameters behind theta_fn (θ (D,)) and sigma_fn (σ_a ()) accumulate .grad as if the whole
-    sum had been differentiated at once, but peak memory is one chunk's graph per thread: each
-    chunk's gradient with respect to θ and σ_a (over parallel.map's threads), summed in the chunks'
-    order, then one backward through theta_fn and sigma_fn. Returns the (unscaled) sum.
-    noise: the draws are standardised noise (see complete_log_likelihood).
+    The parameters behind theta_fn (θ (D,), or (N, D) a row per trial) and sigma_fn (σ_a (), or
+    (N,)) accumulate .grad as if the whole sum had been differentiated at once, but peak memory is
+    one chunk's graph per thread: each chunk's gradient with respect to θ and σ_a (over
+    parallel.map's threads), summed in the chunks' order, then one backward through theta_fn and
+    sigma_fn. Rows per trial let one pass serve several fits at once (see inverse._em_runs).
+    Returns the (unscaled) sum. noise: the draws are standardised noise (see complete_log_likelihood).
     """
     theta, sigma = theta_fn(), sigma_fn()
+    n = sum(len(c.index) for c in chunks)
+    per_trial = [x.dim() > 0 and x.shape[0] == n and x.dim() == d for x, d in ((theta, 2), (sigma, 1))]
+
+    def rows(x: torch.Tensor, own: bool, chunk: DrawChunk) -> torch.Tensor:
+        return (x.detach()[chunk.index] if own else x.detach()).requires_grad_(True)
 
     def chunk_gradient(chunk: DrawChunk) -> tuple[float, torch.Tensor, torch.Tensor]:
         with torch.enable_grad():
-            th, sg = theta.detach().requires_grad_(True), sigma.detach().requires_grad_(True)
+            th, sg = rows(theta, per_trial[0], chunk), rows(sigma, per_trial[1], chunk)
             q = complete_log_likelihood(model, chunk.trials, th, sg, chunk.obs, noise=noise, tree=chunk.tree).mean(1).sum()
             g_theta, g_sigma = torch.autograd.grad(q, (th, sg))
         return float(q.detach()), g_theta, g_sigma
@@ -322,8 +329,17 @@ def backward_in_chunks(model: PolicyModel, chunks: list[DrawChunk], theta_fn: Ca
     parts = parallel.map(chunk_gradient, chunks)
     if not parts:
         return 0.0
-    ends = [(x, scale * torch.stack([p[i] for p in parts]).sum(0))
-            for i, x in ((1, theta), (2, sigma)) if x.requires_grad]
+
+    def summed(i: int, x: torch.Tensor, own: bool) -> torch.Tensor:
+        if not own:
+            return scale * torch.stack([p[i] for p in parts]).sum(0)
+        g = torch.zeros_like(x)
+        for chunk, p in zip(chunks, parts):
+            g[chunk.index] = p[i]  # each trial is in one chunk
+        return scale * g
+
+    ends = [(x, summed(i, x, own)) for i, x, own in ((1, theta, per_trial[0]), (2, sigma, per_trial[1]))
+            if x.requires_grad]
     if ends:
         torch.autograd.backward(*zip(*ends))
     return sum(p[0] for p in parts)

@@ -1,6 +1,6 @@
 """A fit's independent pieces of work (filter shards, gradient chunks, the filters that scoring, the
-sensory check and the intervals run in pairs, the multi-start's and the sensory check's short runs)
-spread over CPU threads.
+sensory check and the intervals run in pairs, the filters of a batch of EM runs) spread over CPU
+threads.
 
 torch's own intra-op threads buy a fit almost nothing (its batched ops take milliseconds each: a
 whole fit of 500 trials took 628 s on two threads against 653 s on one), but whole pieces run side
