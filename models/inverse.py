@@ -62,9 +62,9 @@ class FitOptions:
     # Scoring is the default because its intervals are the ones whose calibration was measured
     # and holds up: on simulated agents (N = 200) adam's 90 % intervals held the truth 17–50 % of
     # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500, see
-    # PARTICLES) 156–158 of 180 on its 20 agents (87–88 %), all converged. The price: 8 × EM's
-    # particles in scoring, and a fit of 500 trials takes 1–4 minutes on two threads (77–224 s,
-    # mean 125 s, median 118 s, on the latest machine; see score_lines).
+    # PARTICLES) 145–158 of 180 on its 20 agents (81–88 %; 19 or 20 converged). The price: 8 ×
+    # EM's particles in scoring, and a fit of 500 trials takes 1–4 minutes on two threads (70–254 s,
+    # mean 127 s, median 120 s, on the seventh machine of the README; see score_lines).
     optimizer: str | None = None
     m_steps: int = 10  # Adam steps per M-step
     # What the M-step holds fixed (mcem): "noise", the posterior draws' standardised observation noise
@@ -466,9 +466,9 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     log-likelihood on all the trials and the scoring particles (boosted, see _filter) is higher by
     more than twice the Monte Carlo standard error of the difference. Where the estimate's own EM
     run (estimate_run) had not converged, it goes on by as many iterations, in one batch with the
-    hypothesis's run (see _em_runs), before the two are compared: on another simulated agent a hypothesis won only
-    by its extra iterations (135 above an estimate EM's 15 had left short), and the fit that
-    followed it held 2 of 9 intervals, 9 of 9 without. (It went on only where the hypothesis had
+    hypothesis's run (see _em_runs), before the two are compared: on another simulated agent a
+    hypothesis won only by its extra iterations (135 above an estimate EM's 15 had left short), and
+    the fit that followed it held 2 of 9 intervals, 9 of 9 without. (It went on only where the hypothesis had
     won against the estimate as it was, then the two were compared again: on seed 8's agents 1–5
     of benchmarks.recovery that was every time, one EM run after the other and a third filter.)
 
@@ -822,10 +822,11 @@ def _em_runs(model, trials, runs: list[_Parameters], options: FitOptions, gens: 
 
 
 # M-step chunks of an EM batch (_em_runs), at least: on EM's 150 trials × 16 particles CHUNK_ROWS
-# makes one, and one thread sat idle through EM and the sensory check's continued run. With two, an EM iteration on 150 simulated trials took 1.50–1.57 s against
-# 1.78–1.96 s on two threads (three runs of 6 iterations each, interleaved; the filter's shards did
-# not pay there, small ops: 0.33–0.35 s against 0.29–0.32 s). A constant, not the number of
-# threads, so that the results do not depend on it.
+# makes one, and one thread sat idle through EM and the sensory check's continued run. With two,
+# an EM iteration on 150 simulated trials took 1.50–1.57 s against 1.78–1.96 s on two threads
+# (three runs of 6 iterations each, interleaved; the filter's shards did not pay there, small ops:
+# 0.33–0.35 s against 0.29–0.32 s). A constant, not the number of threads, so that the results do
+# not depend on it.
 ALONE_CHUNKS = 2
 
 

@@ -612,8 +612,8 @@ def test_em_runs_batch_their_m_steps_and_each_moves_as_it_would_alone(monkeypatc
             alone.append((run, p.theta().detach()))
         (one, one_end), (two, two_end) = alone[-2:]
         assert not torch.allclose(two_end, starts[k])
-        assert torch.allclose(two_end, one_end, rtol=1e-9, atol=1e-12) and one.trace[-1]["log_likelihood"] == pytest.approx(
-            two.trace[-1]["log_likelihood"], rel=1e-9)
+        assert torch.allclose(two_end, one_end, rtol=1e-9, atol=1e-12)
+        assert one.trace[-1]["log_likelihood"] == pytest.approx(two.trace[-1]["log_likelihood"], rel=1e-9)
     batch = [params(0), params(1)]
     chunk_counts.clear()
     runs = inverse._em_runs(model, trials, batch, options, [torch.Generator().manual_seed(8 + k) for k in range(2)], 4,
@@ -623,7 +623,8 @@ def test_em_runs_batch_their_m_steps_and_each_moves_as_it_would_alone(monkeypatc
         assert (run.iterations, run.converged) == (own.iterations, own.converged)
         assert [e["start"] for e in run.trace] == [k] * run.iterations
         assert torch.allclose(batch[k].theta().detach(), own_end, rtol=1e-9, atol=1e-12)
-        assert [e["log_likelihood"] for e in run.trace] == pytest.approx([e["log_likelihood"] for e in own.trace], rel=1e-9)
+        own_ll = [e["log_likelihood"] for e in own.trace]
+        assert [e["log_likelihood"] for e in run.trace] == pytest.approx(own_ll, rel=1e-9)
     assert [n for n, _ in chunk_counts] == [24, 24, 24, 12]  # one batch of both runs' trials, then one run's
     assert [(run.iterations, run.converged) for run in runs] == [(3, True), (4, False)]
 
@@ -679,7 +680,8 @@ def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_action
     outcomes = {}
     for name, start in (("trusting", {**true, "gain_v": 1.6, "obs_noise_v": 0.067}), ("truth", true)):
         params = _Parameters(SPEC, options.fixed, SPEC.theta_vector(start), 0.05, torch.float32)
-        gen = torch.Generator().manual_seed(5)  # (from 4 the run from the other half ended 3 short: 40 trials, 8 iterations)
+        # (From 4 the run from the other half ended 3 short: 40 trials, 8 iterations.)
+        gen = torch.Generator().manual_seed(5)
         # The trusting estimate's EM had not converged: it gets as much EM as the hypothesis before the two are compared.
         estimate_run = _Run(0.0, 1, name == "truth", [], None)
         outcome, trace, chosen, run, start_filter = _sensory_check(MODEL, trials, trials, trials, params, estimate_run,
@@ -700,7 +702,8 @@ def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_action
     assert again["iterations"] >= 1  # beside the hypothesis's run, and compared after it
     assert outcome["switched"] and continued["log_likelihood"] > continued["estimate_log_likelihood"] + 2 * continued["difference_se"]
     # In the half of the range it started from (unit 0.75), the agent ignoring its observations (0.28 here, 0.8 true).
-    assert SPEC.theta_to_unit(twin.theta().detach())[SPEC.index("obs_noise_v")] > 0 and continued["end"] == SPEC.theta_dict(twin.theta().detach())
+    assert SPEC.theta_to_unit(twin.theta().detach())[SPEC.index("obs_noise_v")] > 0
+    assert continued["end"] == SPEC.theta_dict(twin.theta().detach())
     assert run.iterations == continued["iterations"]
     assert start_ll == continued["log_likelihood"]  # the filter scoring goes on from is the winner's
     outcome, trace, chosen, run, start_ll = outcomes["truth"]
