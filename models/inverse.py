@@ -468,9 +468,10 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     run (estimate_run) had not converged, it goes on by as many iterations, in one batch with the
     hypothesis's run (see _em_runs), before the two are compared: on another simulated agent a
     hypothesis won only by its extra iterations (135 above an estimate EM's 15 had left short), and
-    the fit that followed it held 2 of 9 intervals, 9 of 9 without. (It went on only where the hypothesis had
-    won against the estimate as it was, then the two were compared again: on seed 8's agents 1–5
-    of benchmarks.recovery that was every time, one EM run after the other and a third filter.)
+    the fit that followed it held 2 of 9 intervals, 9 of 9 without. (It went on only where the
+    hypothesis had won against the estimate as it was, then the two were compared again: on seed
+    8's agents 1–5 of benchmarks.recovery that was every time, one EM run after the other and a
+    third filter.)
 
     Why not compare the short runs themselves: on a simulated agent (500 trials, gain_w 1.08,
     proc_noise_w 0.72, obs_noise_w 0.10) EM ended at 1.54, 0.21, 0.28, 170 below the truth's
@@ -746,11 +747,11 @@ def _em_runs(model, trials, runs: list[_Parameters], options: FitOptions, gens: 
     mcem = options.estimator == "mcem"
     non_centred = mcem and options.latent == "noise"
     n = trials.n
+    tol = options.tol * n
     traces: list[list[dict]] = [[] for _ in runs]
     last: list[tuple[float, float] | None] = [None] * len(runs)
     calm = [0] * len(runs)
     ll = [-math.inf] * len(runs)
-    iterations = [0] * len(runs)
     converged = [False] * len(runs)
     batch_trials, batch_of = None, None
     for it in range(1, max_iterations + 1):
@@ -797,7 +798,6 @@ def _em_runs(model, trials, runs: list[_Parameters], options: FitOptions, gens: 
             pf = steps[k][0]
             ll[r] = float(pf.log_marginal.sum())
             noise = _log_marginal_variance(pf, trials)
-            iterations[r] = it
             entry = {"iteration": first_iteration + it - 1, "phase": phases[r], "trials": n,
                      "log_likelihood": ll[r], "theta": model.spec.theta_dict(thetas[k]),
                      "sigma_a": float(sigmas[k]), "start": start_indices[r],
@@ -811,14 +811,13 @@ def _em_runs(model, trials, runs: list[_Parameters], options: FitOptions, gens: 
                 # lost 2500, and counting that as calm stopped EM there). Losses of 2–3 se are common
                 # near the maximum (the variance estimate is on the low side): 5 se, or a run never
                 # settles.
-                tol = options.tol * n
                 calm[r] = calm[r] + 1 if -(tol + 5.0 * se) <= gain <= max(tol, 2.0 * se) else 0
             traces[r].append(entry)
             if progress is not None:
                 progress(entry)
             converged[r] = calm[r] >= options.patience
             last[r] = (ll[r], noise)
-    return [_Run(ll[r], iterations[r], converged[r], traces[r], None) for r in range(len(runs))]
+    return [_Run(ll[r], len(traces[r]), converged[r], traces[r], None) for r in range(len(runs))]
 
 
 # M-step chunks of an EM batch (_em_runs), at least: on EM's 150 trials × 16 particles CHUNK_ROWS

@@ -263,10 +263,10 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
 # for the backward pass) stay bounded whatever the trials' length and the draws' sharing. Against
 # one pass per row, a gradient step on the filter's draws of 150 simulated trials × 16 particles
 # (an M-step's) took 0.094–0.096 s instead of 0.137–0.163 s on one thread. Small enough that two
-# threads' activations (scores in pairs, an M-step's chunks) stay in a shared
-# 32 MB L3 cache: on a 2-core AMD EPYC, scores on two filters' draws (500 trials × 128 particles)
-# took 4.2–4.7 s side by side with 2048 nodes a pass against 6.5–8.6 s with 32 768, and 10 Adam
-# steps on 150 × 16 1.6–1.8 s alone and 1.9–2.5 s two at once against 2.0–2.6 s and 2.6–2.9 s.
+# threads' activations (scores in pairs, an M-step's chunks) stay in a shared 32 MB L3 cache: on a
+# 2-core AMD EPYC, scores on two filters' draws (500 trials × 128 particles) took 4.2–4.7 s side by
+# side with 2048 nodes a pass against 6.5–8.6 s with 32 768, and 10 Adam steps on 150 × 16
+# 1.6–1.8 s alone and 1.9–2.5 s two at once against 2.0–2.6 s and 2.6–2.9 s.
 ACTOR_ROWS = 2048
 
 # Trials × particles per chunk of the M-steps' and the scores' gradients: one chunk's autograd graph
@@ -314,7 +314,7 @@ def backward_in_chunks(model: PolicyModel, chunks: list[DrawChunk], theta_fn: Ca
     """
     theta, sigma = theta_fn(), sigma_fn()
     n = sum(len(c.index) for c in chunks)
-    per_trial = [x.dim() > 0 and x.shape[0] == n and x.dim() == d for x, d in ((theta, 2), (sigma, 1))]
+    per_trial = [x.dim() == d and x.shape[0] == n for x, d in ((theta, 2), (sigma, 1))]
 
     def rows(x: torch.Tensor, own: bool, chunk: DrawChunk) -> torch.Tensor:
         return (x.detach()[chunk.index] if own else x.detach()).requires_grad_(True)
