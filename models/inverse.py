@@ -80,15 +80,6 @@ class FitOptions:
     # Scoring's own cap. (It had what EM left of max_iterations, at least average + 4: on four
     # simulated agents (500 trials) EM spent all 30, scoring's 8 did not land, and no fit converged.)
     scoring_iterations: int = 20
-    # Under scoring, after the basin search on a subset of the trials (em_trials): scoring on that
-    # subset first (the "approach"), for at most this many iterations, until an iterate's score
-    # statistic is below the number of parameters plus twice its sd (0 turns it off). Far from the
-    # maximum scoring's steps cover a third to a half of the way (BHHH overstates the curvature
-    # there, see _scoring), at the cost per iteration of the trials it runs on; the subset's maximum
-    # is a few standard errors from all the trials' (expected squared distance about
-    # P · (N / em_trials − 1) for P parameters, 23 at 150 of 500 trials), so closer than that is
-    # not worth the subset's iterations.
-    approach_iterations: int = 8
     # Particles of the scoring phase and of the final filter (None: 8 × particles, 128 at scoring's
     # 16, and × √(N/500) past N = 500 trials, see REFERENCE_TRIALS). The draws' O(1/L) bias moves
     # the root of the estimated score, and unlike the noise it does not average out over trials: on
@@ -200,7 +191,7 @@ class FitResult:
     trace: list[dict]
     per_trial_log_likelihood: list[float]
     # Wall seconds: fit_s (to θ̂), uncertainty_s, total_s, and per phase where it ran: starts_s, em_s,
-    # sensory_check_s, approach_s, scoring_s.
+    # sensory_check_s, scoring_s.
     timing: dict[str, float]
     free: list[str]
     fixed: dict[str, float]
@@ -378,19 +369,6 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
             timing["sensory_check_s"] = time.monotonic() - t
     if optimizer == "scoring":
         t = time.monotonic()
-        if run is not None and em_trials.n < trials.n and options.approach_iterations > 0:
-            # Scoring on EM's trials first, to within reach of their maximum: see approach_iterations.
-            approach = _scoring(model, em_trials, params, replace(options, average=1), gen,
-                                options.approach_iterations, progress, should_cancel, start_index=None,
-                                first_iteration=iterations + 1,
-                                first_filter=_filter_rows(start_filter, order[:em_trials.n], em_trials,
-                                                          _scoring_particles(options, em_trials.n)),
-                                reach=len(params.free_idx) + 1.0, phase="approach")
-            trace.extend(approach.trace)
-            iterations += approach.iterations
-            start_filter = None  # θ has moved
-            timing["approach_s"] = time.monotonic() - t
-            t = time.monotonic()
         run = _scoring(model, trials, params, options, gen, options.scoring_iterations,
                        progress, should_cancel, start_index=None, first_iteration=iterations + 1,
                        first_filter=start_filter)
@@ -433,16 +411,6 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
         result.timing["uncertainty_s"] = time.monotonic() - t1
     result.timing["total_s"] = time.monotonic() - t0
     return result
-
-
-def _filter_rows(pf: ParticleResult | None, index: torch.Tensor, sub: Trials, particles: int) -> ParticleResult | None:
-    """A filter's results for the trials `index` (sub: those trials, trimmed), where it ran with
-    `particles` (else None): each trial's filter is independent of the others', so the rows of one
-    on all the trials are one on those."""
-    if pf is None or pf.obs.shape[1] != particles:
-        return None
-    T1 = sub.mask.shape[1]
-    return ParticleResult(pf.log_marginal[index], pf.obs[index, :, :T1], pf.ess[index, :T1], pf.particles[index])
 
 
 def _first_trials(trials: Trials, order: torch.Tensor | None, n: int) -> Trials:
@@ -584,8 +552,7 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
 
 
 def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress,
-             should_cancel, start_index, first_iteration: int = 1, first_filter: ParticleResult | None = None,
-             reach: float = 1.0, phase: str = "scoring") -> _Run:
+             should_cancel, start_index, first_iteration: int = 1, first_filter: ParticleResult | None = None) -> _Run:
     """Fisher scoring on the marginal log-likelihood ℓ(φ) = Σ_n ln p(a_n | s_n; φ).
 
     Each iteration: the particle filter at φ_k gives ℓ̂(φ_k) and posterior draws; the per-trial
@@ -626,8 +593,6 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     the statistic's noise being about ±3 there. The landings used to begin one iterate later, at
     the second in a row within reach: on seed 8's agents 1–3 of benchmarks.recovery 6, 6 and 10
     scoring iterations against 5, 5 and 9 now, and 36 of 45 intervals held on agents 1–5 either way.)
-    reach replaces the 1 of "within reach" (the approach on a subset of the trials lands from
-    further off, see FitOptions.approach_iterations); phase names the trace's entries.
     """
     lo, hi = params.phi_box()
     cap = options.max_step * (hi - lo)
@@ -659,7 +624,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         new = _scoring_step(phi, g, info, cap, (lo, hi), unsaturated)
         # score_noise: tr(H⁻¹C), what the statistic subtracts for the noise in g; it is also the
         # expected statistic one Newton step on (where the landing's own error H⁻¹CH⁻¹ puts it).
-        entry = {"iteration": first_iteration + it - 1, "phase": phase, "step": it, "trials": trials.n,
+        entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "step": it, "trials": trials.n,
                  "log_likelihood": ll, "theta": model.spec.theta_dict(theta), "sigma_a": float(sigma),
                  "start": start_index, "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs),
                  "score_statistic": statistic, "score_statistic_sd": statistic_sd,
@@ -669,7 +634,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         trace.append(entry)
         if progress is not None:
             progress(entry)
-        if statistic < reach + 2.0 * statistic_sd:
+        if statistic < 1.0 + 2.0 * statistic_sd:
             landed.append((new, spread @ info_inv))  # H⁻¹CH⁻¹
         else:
             landed.clear()  # out of reach (or thrown out by a filter's bad draw): land again from within

@@ -1,7 +1,6 @@
 """The inverse: action likelihood, particle filter, MCEM fit."""
 
 import copy
-from dataclasses import replace
 import math
 
 import numpy as np
@@ -439,54 +438,6 @@ def test_scoring_takes_the_filter_at_its_start_as_its_first(monkeypatch):
     assert run.trace[1]["log_likelihood"] == pytest.approx(
         0.5 * float(calls[1].log_marginal.sum() + calls[2].log_marginal.sum()))
 
-
-
-def test_scoring_approaches_on_ems_trials_first(monkeypatch):
-    """Where the basin search ran on a subset of the trials, scoring runs on that subset first (the
-    approach, at most approach_iterations), its first iteration on the sensory check's filter's rows
-    of those trials, then on all of them; approach_iterations=0 goes straight to all the trials."""
-    import models.inverse as inverse
-    true = {"gain_v": 1.5, "obs_noise_v": 0.3}
-    trials = simulate(true, 24, seed=14)
-    centre = SPEC.theta_dict(SPEC.theta_centre())
-    fixed = {k: v for k, v in centre.items() if k not in ("gain_v", "obs_noise_v")}
-    filtered = []
-    own = inverse._filter
-
-    def spy(model, trials, *args, **kwargs):
-        filtered.append(trials.n)
-        return own(model, trials, *args, **kwargs)
-
-    monkeypatch.setattr(inverse, "_filter", spy)
-    options = FitOptions(particles=8, max_iterations=2, m_steps=2, scoring_iterations=2, scoring_particles=32,
-                         starts=2, start_iterations=1, start_trials=12, em_trials=12, sensory_check_iterations=1,
-                         fixed=fixed, uncertainty=False, seed=3, approach_iterations=2)
-    res = fit(ENS, trials, options)
-    phases = [e["phase"] for e in res.trace if e.get("start") is None]
-    approach = [e for e in res.trace if e["phase"] == "approach"]
-    assert 1 <= len(approach) <= 2 and [e["step"] for e in approach] == list(range(1, len(approach) + 1))
-    assert {e["trials"] for e in approach} == {12}
-    first = phases.index("approach")
-    assert "sensory check" in phases[:first] and set(phases[first + len(approach):]) == {"scoring"}
-    assert {e["trials"] for e in res.trace if e["phase"] == "scoring"} == {24}
-    assert filtered.count(12) == 2 * len(approach) - 1  # one filter fewer: the comparison's rows
-    assert "approach_s" in res.timing
-    res = fit(ENS, trials, replace(options, approach_iterations=0))
-    assert "approach" not in {e["phase"] for e in res.trace} and "approach_s" not in res.timing
-
-
-def test_filter_rows_are_a_filter_on_those_trials():
-    import models.inverse as inverse
-    trials = simulate({}, 6, seed=2)
-    pf = likelihood.particle_filter(MODEL, trials, SPEC.theta_centre(), torch.tensor(0.05), 8,
-                                    torch.Generator().manual_seed(1))
-    index = torch.tensor([4, 1])
-    sub = trials.subset(index).trimmed()
-    rows = inverse._filter_rows(pf, index, sub, 8)
-    T1 = sub.mask.shape[1]
-    assert torch.equal(rows.log_marginal, pf.log_marginal[index]) and rows.obs.shape == (2, 8, T1, 2)
-    assert torch.equal(rows.obs, pf.obs[index, :, :T1]) and torch.equal(rows.ess, pf.ess[index, :T1])
-    assert inverse._filter_rows(pf, index, sub, 16) is None and inverse._filter_rows(None, index, sub, 8) is None
 
 def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach(monkeypatch):
     """Scoring ends on the mean of the landings from `average` consecutive iterates within reach of

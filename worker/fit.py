@@ -72,7 +72,6 @@ def run_fit(job: Job, lease, sessions, store: LocalStore) -> dict:
         report({"stage": "em", "phase": e["phase"], "iteration": e["iteration"],
                 "max_iterations": options.max_iterations, "step": e.get("step"),
                 "refine_iterations": options.refine_iterations, "scoring_iterations": options.scoring_iterations,
-                "approach_iterations": options.approach_iterations,
                 "start": e["start"], "starts": options.starts, "log_likelihood": e["log_likelihood"],
                 "theta": e["theta"], "sigma_a": e["sigma_a"]})
 

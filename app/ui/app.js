@@ -372,9 +372,6 @@ function progressText(fit) {
   if (p.stage === "em" && p.phase === "refine") {
     return `refining the estimate: step ${p.step} of at most ${p.refine_iterations}`;
   }
-  if (p.stage === "em" && p.phase === "approach") {
-    return `scoring on the basin search's trials: step ${p.step} of at most ${p.approach_iterations}`;
-  }
   if (p.stage === "em" && p.phase === "scoring") {
     return `scoring to the maximum: step ${p.step} of at most ${p.scoring_iterations}`;
   }
@@ -517,7 +514,6 @@ function renderProgress(fit, section, info) {
       h("label", { for: "em-progress" }, "EM iteration ",
         h("strong", { id: "fit-iteration" }, String(iteration)),
         p.phase === "refine" ? ` (refinement step ${p.step} of at most ${p.refine_iterations})`
-          : p.phase === "approach" ? ` (approach step ${p.step} of at most ${p.approach_iterations})`
           : p.phase === "scoring" ? ` (scoring step ${p.step} of at most ${p.scoring_iterations})`
           : p.phase === "sensory check" ? " (sensory check)" : ` of ${max}`,
         p.starts > 1 ? ` (start ${p.start + 1} of ${p.starts})` : ""),
