@@ -749,9 +749,11 @@ def _em_runs(model, trials, runs: list[_Parameters], options: FitOptions, gens: 
     stopped; each _Run returns its own), or None for a new one. A new Adam's first steps move every
     coordinate by the full rate whatever its gradient: on a simulated agent the sensory check's
     continuation of EM's nearly converged estimate, with a new Adam, lost 1537 in its first
-    iteration and took 5 to climb back; with EM's, it gained 47 and was calm after 4. (A new run
-    from elsewhere, as the check's hypothesis, wants a new one: an Adam carried over from its
-    short run remembers the gradients far from the basin, hundreds of times larger, and crawls.)"""
+    iteration and took 5 to climb back; with EM's, it gained 49 and was calm after 5. (A new run
+    from elsewhere, as the check's hypothesis, wants a new one: an Adam carried over from its short
+    run remembers the far larger gradients of its start and crawls: in the sensory check's test,
+    its 8 iterations ended 62 above where they began against 290 with a new Adam, and the
+    hypothesis lost, 817 against the estimate's 991, where with a new Adam it won with 1023.)"""
     phases = phases or ["em"] * len(runs)
     opts = [opt if opt is not None else torch.optim.Adam([p.z, p.log_sigma], lr=options.lr)
             for p, opt in zip(runs, optimizers or [None] * len(runs))]
