@@ -424,7 +424,6 @@ class _Run(NamedTuple):
     converged: bool
     trace: list[dict]
     monte_carlo_cov: torch.Tensor | None  # (F+1, F+1) of the returned estimate, where known
-    optimizer: torch.optim.Adam | None = None  # an EM run's Adam, for a run that goes on later (_em_runs)
 
 
 OBS_NOISE = ("obs_noise_v", "obs_noise_w")
@@ -466,13 +465,13 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     by EM on those (up to max_iterations), and replaces the estimate when its marginal
     log-likelihood on all the trials and the scoring particles (boosted, see _filter) is higher by
     more than twice the Monte Carlo standard error of the difference. Where the estimate's own EM
-    run (estimate_run) had not converged, it goes on (with that run's Adam) by as many iterations,
-    in one batch with the hypothesis's run (see _em_runs), before the two are compared: on another
-    simulated agent a hypothesis won only by its extra iterations (135 above an estimate EM's 15
-    had left short), and the fit that followed it held 2 of 9 intervals, 9 of 9 without. (It went
-    on only where the hypothesis had won against the estimate as it was, then the two were
-    compared again: on seed 8's agents 1–5 of benchmarks.recovery that was every time, one EM run
-    after the other and a third filter.)
+    run (estimate_run) had not converged, it goes on by as many iterations, in one batch with the
+    hypothesis's run (see _em_runs), before the two are compared: on another simulated agent a
+    hypothesis won only by its extra iterations (135 above an estimate EM's 15 had left short), and
+    the fit that followed it held 2 of 9 intervals, 9 of 9 without. (It went on only where the
+    hypothesis had won against the estimate as it was, then the two were compared again: on seed
+    8's agents 1–5 of benchmarks.recovery that was every time, one EM run after the other and a
+    third filter.)
 
     Why not compare the short runs themselves: on a simulated agent (500 trials, gain_w 1.08,
     proc_noise_w 0.72, obs_noise_w 0.10) EM ended at 1.54, 0.21, 0.28, 170 below the truth's
@@ -524,8 +523,7 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     else:  # the hypothesis's run and the estimate's (the caller's params) in one batch
         run, ours_run = _em_runs(model, em_trials, [twins[best], params], options, parallel.generators(gen, 2),
                                  options.max_iterations, None, should_cancel, [None, None],
-                                 phases=["sensory check", "em"],
-                                 optimizers=[None, estimate_run.optimizer])
+                                 phases=["sensory check", "em"])
     for e in run.trace:
         e["hypothesis"], e["continued"] = best, True
     if ours_run is not None:
@@ -724,15 +722,15 @@ def _uncertainty_particles(options: FitOptions, n_trials: int) -> int:
 
 
 def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress, should_cancel,
-        start_index, first_iteration: int = 1, phase: str = "em", optimizer: torch.optim.Adam | None = None) -> _Run:
+        start_index, first_iteration: int = 1, phase: str = "em") -> _Run:
     """EM from params (moved in place) on trials, with the threads to itself: _em_runs of one run."""
     return _em_runs(model, trials, [params], options, [gen], max_iterations, progress, should_cancel,
-                    [start_index], first_iteration, [phase], [optimizer])[0]
+                    [start_index], first_iteration, [phase])[0]
 
 
 def _em_runs(model, trials, runs: list[_Parameters], options: FitOptions, gens: list[torch.Generator],
              max_iterations, progress, should_cancel, start_indices: list[int | None], first_iteration: int = 1,
-             phases: list[str] | None = None, optimizers: list[torch.optim.Adam | None] | None = None) -> list[_Run]:
+             phases: list[str] | None = None) -> list[_Run]:
     """EM from each of runs (moved in place) on the same trials, each run as it would go alone (its
     own generator, Adam, trace and stop) but their M-steps in one batch: θ and σ_a a row per trial.
 
@@ -743,20 +741,9 @@ def _em_runs(model, trials, runs: list[_Parameters], options: FitOptions, gens: 
     M-step gradients each) took 2.76–3.33 s side by side on two threads and 2.19–2.23 s batched.
     Adam is elementwise, so one optimizer per run is the same as one over their stacked parameters;
     a run that has converged leaves the batch. Each iteration's filters (one per run, its own
-    generator) run side by side. Entries report the iteration's seconds, shared by the batch.
-
-    optimizers: a run's Adam from an earlier call on the same trials (the run goes on where it
-    stopped; each _Run returns its own), or None for a new one. A new Adam's first steps move every
-    coordinate by the full rate whatever its gradient: on a simulated agent the sensory check's
-    continuation of EM's nearly converged estimate, with a new Adam, lost 1537 in its first
-    iteration and took 5 to climb back; with EM's, it gained 49 and was calm after 5. (A new run
-    from elsewhere, as the check's hypothesis, wants a new one: an Adam carried over from its short
-    run remembers the far larger gradients of its start and crawls: in the sensory check's test,
-    its 8 iterations ended 62 above where they began against 290 with a new Adam, and the
-    hypothesis lost, 817 against the estimate's 991, where with a new Adam it won with 1023.)"""
+    generator) run side by side. Entries report the iteration's seconds, shared by the batch."""
     phases = phases or ["em"] * len(runs)
-    opts = [opt if opt is not None else torch.optim.Adam([p.z, p.log_sigma], lr=options.lr)
-            for p, opt in zip(runs, optimizers or [None] * len(runs))]
+    opts = [torch.optim.Adam([p.z, p.log_sigma], lr=options.lr) for p in runs]
     mcem = options.estimator == "mcem"
     non_centred = mcem and options.latent == "noise"
     n = trials.n
@@ -830,7 +817,7 @@ def _em_runs(model, trials, runs: list[_Parameters], options: FitOptions, gens: 
                 progress(entry)
             converged[r] = calm[r] >= options.patience
             last[r] = (ll[r], noise)
-    return [_Run(ll[r], len(traces[r]), converged[r], traces[r], None, opts[r]) for r in range(len(runs))]
+    return [_Run(ll[r], len(traces[r]), converged[r], traces[r], None) for r in range(len(runs))]
 
 
 # M-step chunks of an EM batch (_em_runs), at least: on EM's 150 trials × 16 particles CHUNK_ROWS

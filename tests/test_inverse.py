@@ -629,36 +629,6 @@ def test_em_runs_batch_their_m_steps_and_each_moves_as_it_would_alone(monkeypatc
     assert [(run.iterations, run.converged) for run in runs] == [(3, True), (4, False)]
 
 
-
-def test_an_em_run_goes_on_with_its_optimizer_as_if_it_had_not_stopped():
-    """EM run for 2 iterations and then 2 more with the Adam it returned (and its generator) ends
-    where 4 iterations in one go end; with a new Adam the second leg goes elsewhere (its first steps
-    move every coordinate by the full rate)."""
-    import models.inverse as inverse
-    d = torch.float64
-    model = PolicyModel(SPEC, copy.deepcopy(ENS.actor).double(), SPEC.world.dt)
-    trials = simulate({"gain_v": 2.4}, 12, seed=23).to(dtype=d)
-    options = _quick(patience=10).resolved()  # no run stops before its cap
-    start = SPEC.theta_from_unit(torch.full((SPEC.theta_dim,), 0.5, dtype=d))
-
-    def em(p, gen, iterations, optimizer=None):
-        return inverse._em(model, trials, p, options, gen, iterations, None, None, None, optimizer=optimizer)
-
-    whole = _Parameters(SPEC, {}, start, 0.2, d)
-    in_one = em(whole, torch.Generator().manual_seed(3), 4)
-    ends = []
-    for carry in (True, False):
-        p, gen = _Parameters(SPEC, {}, start, 0.2, d), torch.Generator().manual_seed(3)
-        first = em(p, gen, 2)
-        second = em(p, gen, 2, first.optimizer if carry else None)
-        assert first.iterations == second.iterations == 2
-        ends.append(p.theta().detach())
-        if carry:
-            lls = [e["log_likelihood"] for e in first.trace + second.trace]
-            assert lls == pytest.approx([e["log_likelihood"] for e in in_one.trace], rel=1e-9)
-    assert torch.allclose(ends[0], whole.theta().detach(), rtol=1e-9, atol=1e-12)
-    assert not torch.allclose(ends[1], whole.theta().detach(), rtol=1e-4, atol=1e-6)
-
 def test_em_holding_the_noise_fixed_escapes_the_trusted_model_mode():
     """An agent that trusts its observations (low obs_noise_v) and has a high believed gain. With the
     draws o held fixed in the M-step, EM from the prior centre stays near the observation noise it
