@@ -365,7 +365,8 @@ def systematic_resample(log_w: torch.Tensor, generator: torch.Generator | None) 
 
 def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, parents: torch.Tensor, prev_action: torch.Tensor,
                          t: int, theta_unit: torch.Tensor, params: B.AgentParams, obs_mean: torch.Tensor,
-                         obs_std: torch.Tensor, action: torch.Tensor, sigma: torch.Tensor):
+                         obs_std: torch.Tensor, action: torch.Tensor, sigma: torch.Tensor,
+                         prior_model: PolicyModel | None = None):
     """Gaussian approximation of p(o_t | s_t, a_t, b_{t-1}) ∝ O(o_t | s_t) π(a_t | b_t(o_t)).
 
     The actor's output is linearised in o_t around the prior mean o*: μ(o) ≈ μ* + J (o − o*), μ* per
@@ -378,9 +379,11 @@ def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, parents: torc
 
     parents (m, L): the resampled ancestor of each particle (sorted per trial, as systematic_resample
     returns them). Copies of one ancestor hold the same belief, so μ* is computed once per distinct
-    ancestor: on simulated agents 76–83 % of the particles, and one per trial at t = 1.
+    ancestor: on simulated agents 76–83 % of the particles, and one per trial at t = 1. prior_model:
+    the model μ* is taken from (default: model; see _proposal_model), J is always the actor's.
     """
-    mu = _distinct_prior_action(model, belief, parents, prev_action, t, theta_unit, params, obs_mean[:, :1])
+    mu = _distinct_prior_action(prior_model or model, belief, parents, prev_action, t, theta_unit, params,
+                                obs_mean[:, :1])
     # One Jacobian per trial, at the particles' mean belief: m rows instead of m × L (the slope
     # varies little across a trial's particles; the weights stay exact anyway).
     centre = B.PoseBelief(*(x.mean(1, keepdim=True).expand(-1, 2, -1) for x in belief))  # (m, 2, ·)
@@ -408,6 +411,43 @@ def _distinct_prior_action(model: PolicyModel, belief: B.PoseBelief, parents: to
     b_t = B.predict_update_pose(distinct, prev_action[trial], obs[trial], rows, model.dt)
     mu = _policy_mean(model, b_t, t, _rows(theta_unit, trial))  # (R, 1, 2)
     return mu[:, 0][position]
+
+
+# Rank of the actor's hidden layers in the proposal's μ* (see _proposal_model); 0: the actor itself.
+# On 500 trials simulated at three agents' θ (benchmarks.recovery, seed 7), 128 particles, one
+# thread: the filter 13–19 % faster with the same effective sample size (100.4, 107.4–107.5 and
+# 104.2–104.3 mean) and log-marginal (means of 4 filters within their spread). Two 256-particle
+# boosted filters at two fits' θ̂: 17.1 s against 21.2 s and 9.8 s against 11.4 s, log-marginal
+# 12415 ± 18 against 12386 ± 37 and 13301 ± 4 against 13300 ± 5 (mean ± sd over 6).
+PROPOSAL_RANK = 32
+# Below this many rows along the recorded trajectories, the proposal keeps the actor itself (its
+# μ* pass is cheap there, and too few rows leave the projection's directions underdetermined).
+PROPOSAL_MIN_ROWS = 512
+
+
+def _proposal_model(model: PolicyModel, states: torch.Tensor, actions: torch.Tensor, running: list[int],
+                    params: B.AgentParams, theta_unit: torch.Tensor) -> PolicyModel:
+    """The model with the actor projected (Actor.projected) on the beliefs along each trial with o_t
+    the recorded velocities: the prior-mean observation the proposal's μ* is taken at, from every
+    particle's belief, which spreads around this one. For μ* only: the proposal may be anything
+    (the weights stay exact), and μ* is about half of the filter's actor passes (one per distinct
+    parent; the weights' pass is one per particle). states, actions, params and theta_unit in the
+    trials' running order (see particle_filter)."""
+    rows = sum(running[1:])
+    if PROPOSAL_RANK <= 0 or rows < PROPOSAL_MIN_ROWS:
+        return model
+    belief = _initial(states, model.spec)
+    parts, thetas = [], []
+    for t, m in enumerate(running[1:], start=1):
+        if m == 0:
+            break
+        p_t = B.AgentParams(*(x[:m] for x in params))
+        belief = B.predict_update_pose(_slice(belief, m), actions[:m, t - 1].unsqueeze(1),
+                                       states[:m, t, B.V:B.W + 1].unsqueeze(1), p_t, model.dt)
+        parts.append(belief_part(belief, t, model.spec)[:, 0])
+        thetas.append(theta_unit[:m, 0] if theta_unit.shape[0] > 1 else theta_unit[0])
+    theta_rows = torch.cat(thetas) if theta_unit.shape[0] > 1 else theta_unit[0]
+    return model._replace(actor=model.actor.projected(torch.cat(parts), theta_rows, PROPOSAL_RANK))
 
 
 def _observation_jacobian(act: Callable[[torch.Tensor], torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
@@ -458,6 +498,8 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
     log_marginal += _policy_log_prob(model, belief, 0, theta_unit, actions[:, 0].unsqueeze(1), sigma)[:, 0]
     belief = B.PoseBelief(*(x.expand(n, L, x.shape[-1]) for x in belief))
     parents = torch.zeros((n, L), dtype=torch.long, device=device)  # each particle's resampled ancestor
+    prior_model = (_proposal_model(model, states, actions, running, params, theta_unit)
+                   if proposal == "linearised" else model)
     for t in range(1, T1):
         m = running[t]
         if m == 0:
@@ -475,7 +517,7 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
             log_correction = 0.0
         else:
             q_mean, q_chol = _linearised_proposal(model, belief, parents[:m], prev_action, t, th, p_t, obs_mean,
-                                                  obs_std, action, sg)
+                                                  obs_std, action, sg, prior_model)
             obs = q_mean + (q_chol @ noise.unsqueeze(-1)).squeeze(-1)
             z = (obs - obs_mean) / obs_std
             log_prior = (-0.5 * z * z - torch.log(obs_std) - 0.5 * LOG_2PI).sum(-1)

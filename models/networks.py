@@ -80,6 +80,43 @@ class Actor(nn.Module):
             x = x.relu_() if isinstance(layer, nn.ReLU) else layer(x)
         return self._head(x)
 
+    def projected(self, belief_rows: torch.Tensor, theta_unit: torch.Tensor, rank: int) -> Actor:
+        """A cheaper approximation of this actor, fitted to the inputs it will see: each hidden
+        layer after the first (W: width × width) becomes Q Qᵀ W, two products through `rank`
+        dimensions, with Q the top principal directions of W's output on the rows given
+        (belief_rows (R, k) with theta_unit (R or 1, F − k), as forward_split takes them).
+
+        The activations a trial's beliefs produce span few directions (θ is fixed, the belief
+        features are 14): on the particle filter's μ* rows of a simulated agent (500 trials), the
+        second layer's output had its 32nd eigenvalue 2·10⁻⁶ of its first, and rank 32 fitted to
+        those rows put the actions within 0.012 σ_a of the actor's at the median, 0.18 σ_a at the
+        99th percentile (σ_a 0.05). Fitted to that agent's rows and used at another agent's θ, the
+        filter's mean effective sample size fell from 100 to 85 of 128 particles: hence fitted per
+        use. Shares the original's other layers; a layer no wider than 2 × rank stays as it is."""
+        layers = list(self.net)
+        first = self.net[0]
+        k = belief_rows.shape[-1]
+        with torch.no_grad():
+            x = torch.relu(belief_rows @ first.weight[:, :k].T + theta_unit @ first.weight[:, k:].T + first.bias)
+            for i in range(2, len(layers) - 1, 2):  # the hidden Linear layers after the first
+                layer = layers[i]
+                if layer.out_features > 2 * rank:
+                    gram = layer.weight @ (x.T @ x) @ layer.weight.T  # Σ z zᵀ of the outputs z = W x
+                    q = torch.linalg.eigh(gram.double())[1][:, -rank:].to(x.dtype)  # (width, rank): the top ones
+                    # skip_init: the weights are set next (and the global generator stays untouched)
+                    down = nn.utils.skip_init(nn.Linear, layer.in_features, rank, bias=False, dtype=x.dtype,
+                                              device=x.device)
+                    up = nn.utils.skip_init(nn.Linear, rank, layer.out_features, dtype=x.dtype, device=x.device)
+                    down.weight.copy_(q.T @ layer.weight)
+                    up.weight.copy_(q)
+                    up.bias.copy_(layer.bias)
+                    layers[i] = nn.Sequential(down, up).requires_grad_(False)
+                x = torch.relu(layer(x))  # the next layer fits to the exact activations
+        approx = Actor.__new__(Actor)
+        nn.Module.__init__(approx)
+        approx.net = nn.Sequential(*layers)
+        return approx
+
     @staticmethod
     def _head(out: torch.Tensor) -> torch.Tensor:
         return torch.tanh(out[..., :-1]) * torch.sigmoid(out[..., -1]).unsqueeze(-1)
