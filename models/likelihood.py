@@ -386,7 +386,7 @@ def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, parents: torc
                                 obs_mean[:, :1])
     # One Jacobian per trial, at the particles' mean belief: m rows instead of m × L (the slope
     # varies little across a trial's particles; the weights stay exact anyway).
-    centre = B.PoseBelief(*(x.mean(1, keepdim=True).expand(-1, 2, -1) for x in belief))  # (m, 2, ·)
+    centre = B.PoseBelief(*(x.mean(1, keepdim=True).expand(-1, 3, -1) for x in belief))  # (m, 3, ·)
     J = _observation_jacobian(
         lambda o: _policy_mean(model, B.predict_update_pose(centre, prev_action, o, params, model.dt), t, theta_unit),
         obs_mean[:, :1])
@@ -450,17 +450,23 @@ def _proposal_model(model: PolicyModel, states: torch.Tensor, actions: torch.Ten
     return model._replace(actor=model.actor.projected(torch.cat(parts), theta_rows, PROPOSAL_RANK))
 
 
+# Forward-difference step of _observation_jacobian, in the observations' units (m/s, rad/s).
+JACOBIAN_STEP = 1e-3
+
+
 def _observation_jacobian(act: Callable[[torch.Tensor], torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
-    """∂act/∂o at obs (m, 1, 2): (m, 1, 2 action, 2 obs). act maps o (m, 2, 2) to actions (m, 2, 2)
-    row by row, the belief it starts from held twice along dim 1: copy i's action i is
-    differentiated, so one reverse pass gives both rows of J. (Reverse mode, not torch.func's
-    forward mode: that keeps its transform levels process-wide and breaks in threads, see
-    models.parallel.)"""
-    with torch.enable_grad():
-        o = obs.expand(-1, 2, -1).detach().clone().requires_grad_(True)
-        out = act(o)
-        (grad,) = torch.autograd.grad(torch.diagonal(out, dim1=1, dim2=2).sum(), o)
-    return grad.unsqueeze(1)
+    """∂act/∂o at obs (m, 1, 2) by forward differences: (m, 1, 2 action, 2 obs). act maps o (m, 3, 2)
+    to actions (m, 3, 2) row by row, the belief it starts from held three times along dim 1: at o,
+    and o moved by JACOBIAN_STEP along each axis, in one pass without gradients.
+
+    J only shapes the proposal (the weights are exact whatever it is). Against one reverse pass
+    through both rows (autograd's graph and backward over some 300 small ops a row): a filter of 150
+    simulated trials at 16 particles (EM's E-step) took 0.56 s against 0.80 s, with the same
+    effective sample size (13.63 of 16, mean over 3 filters); at 500 trials and 128 particles,
+    where the rows are large, no faster or slower (5.8 s against 5.6 s)."""
+    step = JACOBIAN_STEP * torch.eye(2, dtype=obs.dtype, device=obs.device)  # (2 axis, 2)
+    out = act(torch.cat((obs, obs + step), 1))  # (m, 3, 2 action)
+    return ((out[:, 1:] - out[:, :1]).transpose(1, 2) / JACOBIAN_STEP).unsqueeze(1)
 
 
 def _gaussian_log_prob_chol(x: torch.Tensor, mean: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:

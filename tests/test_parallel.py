@@ -51,8 +51,8 @@ def test_map_keeps_the_order_and_a_pieces_own_map_runs_in_its_thread():
 
 
 def test_the_proposal_jacobian_equals_forward_mode_differentiation():
-    """The linearised proposal's ∂μ/∂o (one reverse pass for both rows) against torch.func.jacfwd
-    row by row, on beliefs a filter actually visits."""
+    """The linearised proposal's ∂μ/∂o (forward differences, one pass for both axes) against
+    torch.func.jacfwd row by row, on beliefs a filter actually visits."""
     trials = simulate({}, 6, seed=3)
     theta = SPEC.theta_centre()
     params = B.AgentParams.from_theta(SPEC, theta.view(1, 1, -1))
@@ -70,7 +70,8 @@ def test_the_proposal_jacobian_equals_forward_mode_differentiation():
     for i in range(6):
         row = lambda o: act(torch.cat((obs[:i], o.view(1, 1, 2), obs[i + 1:]))).reshape(6, 2)[i]  # noqa: E731
         expected = torch.func.jacfwd(row)(obs[i, 0])
-        assert torch.allclose(J[i, 0], expected, rtol=1e-4, atol=1e-6)
+        # the difference's truncation and float32 rounding: about 1e-3 of the largest entries
+        assert torch.allclose(J[i, 0], expected, rtol=1e-2, atol=1e-3 * float(expected.abs().max()))
     assert J.abs().max() > 0
 
 
