@@ -62,7 +62,7 @@ class FitOptions:
     # Scoring is the default because its intervals are the ones whose calibration was measured
     # and holds up: on simulated agents (N = 200) adam's 90 % intervals held the truth 17–50 % of
     # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500, see
-    # PARTICLES) 145–158 of 180 on its 20 agents (81–88 %; 19 or 20 converged). The price: 8 ×
+    # PARTICLES) 144–158 of 180 on its 20 agents (80–88 %; 19 or 20 converged). The price: 8 ×
     # EM's particles in scoring, and a fit of 500 trials takes 1–4 minutes on two threads (70–254 s,
     # mean 127 s, median 120 s, on the seventh machine of the README; see score_lines).
     optimizer: str | None = None
@@ -471,7 +471,12 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     the fit that followed it held 2 of 9 intervals, 9 of 9 without. (It went on only where the
     hypothesis had won against the estimate as it was, then the two were compared again: on seed
     8's agents 1–5 of benchmarks.recovery that was every time, one EM run after the other and a
-    third filter.)
+    third filter.) The hypothesis's continued run goes on to max_iterations even when calm: at EM's
+    16 particles two calm iterations are no sign of a maximum. On seed 7's agent 16 of
+    benchmarks.recovery (the agent below) it fell calm after 4 (gains 21 and −7, se 12) and lost by
+    149; run on, its iterations gained 75, 161, −210, 27, −35 and 194 (the se is far below their
+    real spread), it won by 181, and the fit held 8 of 9 intervals against 2 (ln p̂ 11603 against
+    11329; the truth's 11592–11600 by two 256-particle boosted filters).
 
     Why not compare the short runs themselves: on a simulated agent (500 trials, gain_w 1.08,
     proc_noise_w 0.72, obs_noise_w 0.10) EM ended at 1.54, 0.21, 0.28, 170 below the truth's
@@ -518,12 +523,13 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     ours_run = None
     if estimate_run.converged:  # the hypothesis's run alone, numbered and reported as it goes
         run = _em(model, em_trials, twins[best], options, gen, options.max_iterations, progress, should_cancel,
-                  start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check")
+                  start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check",
+                  stop_when_calm=False)
         trace.extend(run.trace)
     else:  # the hypothesis's run and the estimate's (the caller's params) in one batch
         run, ours_run = _em_runs(model, em_trials, [twins[best], params], options, parallel.generators(gen, 2),
                                  options.max_iterations, None, should_cancel, [None, None],
-                                 phases=["sensory check", "em"])
+                                 phases=["sensory check", "em"], stop_when_calm=[False, True])
     for e in run.trace:
         e["hypothesis"], e["continued"] = best, True
     if ours_run is not None:
@@ -722,17 +728,19 @@ def _uncertainty_particles(options: FitOptions, n_trials: int) -> int:
 
 
 def _em(model, trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress, should_cancel,
-        start_index, first_iteration: int = 1, phase: str = "em") -> _Run:
+        start_index, first_iteration: int = 1, phase: str = "em", stop_when_calm: bool = True) -> _Run:
     """EM from params (moved in place) on trials, with the threads to itself: _em_runs of one run."""
     return _em_runs(model, trials, [params], options, [gen], max_iterations, progress, should_cancel,
-                    [start_index], first_iteration, [phase])[0]
+                    [start_index], first_iteration, [phase], [stop_when_calm])[0]
 
 
 def _em_runs(model, trials, runs: list[_Parameters], options: FitOptions, gens: list[torch.Generator],
              max_iterations, progress, should_cancel, start_indices: list[int | None], first_iteration: int = 1,
-             phases: list[str] | None = None) -> list[_Run]:
+             phases: list[str] | None = None, stop_when_calm: list[bool] | None = None) -> list[_Run]:
     """EM from each of runs (moved in place) on the same trials, each run as it would go alone (its
     own generator, Adam, trace and stop) but their M-steps in one batch: θ and σ_a a row per trial.
+    stop_when_calm (default all True): per run, whether it stops once converged (see FitOptions.tol)
+    or goes on to max_iterations, its converged flag then telling whether it was calm at the end.
 
     The multi-start's and the sensory check's short runs and its continued pair are independent
     fits of the same trials. Side by side, one a thread, the small ops of each held the GIL part of
@@ -743,6 +751,7 @@ def _em_runs(model, trials, runs: list[_Parameters], options: FitOptions, gens: 
     a run that has converged leaves the batch. Each iteration's filters (one per run, its own
     generator) run side by side. Entries report the iteration's seconds, shared by the batch."""
     phases = phases or ["em"] * len(runs)
+    stop_when_calm = stop_when_calm or [True] * len(runs)
     opts = [torch.optim.Adam([p.z, p.log_sigma], lr=options.lr) for p in runs]
     mcem = options.estimator == "mcem"
     non_centred = mcem and options.latent == "noise"
@@ -755,7 +764,7 @@ def _em_runs(model, trials, runs: list[_Parameters], options: FitOptions, gens: 
     converged = [False] * len(runs)
     batch_trials, batch_of = None, None
     for it in range(1, max_iterations + 1):
-        active = [r for r in range(len(runs)) if not converged[r]]
+        active = [r for r in range(len(runs)) if not (converged[r] and stop_when_calm[r])]
         if not active:
             break
         if should_cancel is not None and should_cancel():

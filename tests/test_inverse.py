@@ -723,6 +723,20 @@ def test_sensory_twins_cover_every_other_regime_of_the_free_observation_noises()
     assert twins({"obs_noise_v": 0.05, "obs_noise_w": 0.5}) == []
 
 
+def test_sensory_check_runs_the_hypothesis_to_the_cap_when_calm_and_the_estimate_to_its_stop():
+    """A tolerance so loose that every iteration with a gain is calm: the estimate's continued run
+    stops at its second iteration, the hypothesis's goes on to max_iterations (and says it was calm)."""
+    trials = simulate({"obs_noise_v": 0.8}, 24, seed=32)
+    options = _quick(seed=3, sensory_check_iterations=2, max_iterations=4, tol=1e9, patience=1,
+                     fixed={"obs_noise_w": 0.5})
+    params = _Parameters(SPEC, options.fixed, SPEC.theta_vector({"obs_noise_v": 0.067}), 0.05, torch.float32)
+    outcome, trace, *_ = _sensory_check(MODEL, trials, trials, trials, params, _Run(0.0, 1, False, [], None),
+                                        options, torch.Generator().manual_seed(5), None, None, 1)
+    assert outcome["continued"]["iterations"] == 4 and outcome["continued"]["converged"]
+    assert outcome["continued"]["estimate_continued"] == {"iterations": 2, "converged": True}
+    assert sum(bool(e.get("continued")) for e in trace) == 4 and [e["phase"] for e in trace].count("em") == 2
+
+
 def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_actions_better():
     """An agent that ignores its observations (high observation noise). From an estimate that has
     it trusting them, the check's run from the other half wins; from the truth, it does not.
@@ -746,6 +760,8 @@ def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_action
         assert [(e["phase"], bool(e.get("continued"))) for e in trace][:3 + continued["iterations"]] == \
             [("sensory check", False)] * 3 + [("sensory check", True)] * continued["iterations"]
         assert continued["particles"] == options.scoring_particles and continued["hypothesis"] == 0
+        # The hypothesis's run goes on to the cap, calm or not (EM's calm is no sign of a maximum).
+        assert continued["iterations"] == options.max_iterations
         assert (chosen is not None) == (run is not None)
         assert start_filter.obs.shape[1] == options.scoring_particles
         outcomes[name] = (outcome, trace, chosen, run, float(start_filter.log_marginal.sum()))
