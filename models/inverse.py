@@ -748,8 +748,9 @@ def _em_runs(model, trials, runs: list[_Parameters], options: FitOptions, gens: 
     least ALONE_CHUNKS chunks. Three short runs (100 simulated trials, 16 particles, a filter and 10
     M-step gradients each) took 2.76–3.33 s side by side on two threads and 2.19–2.23 s batched.
     Adam is elementwise, so one optimizer per run is the same as one over their stacked parameters;
-    a run that has converged leaves the batch. Each iteration's filters (one per run, its own
-    generator) run side by side. Entries report the iteration's seconds, shared by the batch."""
+    a run that has converged leaves the batch (unless it goes on, see stop_when_calm). Each
+    iteration's filters (one per run, its own generator) run side by side. Entries report the
+    iteration's seconds, shared by the batch."""
     phases = phases or ["em"] * len(runs)
     stop_when_calm = stop_when_calm or [True] * len(runs)
     opts = [torch.optim.Adam([p.z, p.log_sigma], lr=options.lr) for p in runs]
