@@ -134,13 +134,23 @@ class FitOptions:
     start_iterations: int = 2  # EM iterations of each short run at most (they stop when calm)
     start_trials: int = 100  # the short runs use this many of the trials (all when fewer)
     # Under scoring, EM and the sensory check's runs (the basin search) use this many of the trials
-    # (all when fewer; 0: all), scoring and the intervals all of them: EM's M-steps were the fit's
-    # largest cost, and scoring, a Newton method, goes the rest of the way in a few iterations. The
+    # (all when fewer; 0: all), scoring (after its approach, see scoring_approach) and the intervals
+    # all of them: EM's M-steps were the fit's largest cost, and scoring, a Newton method, goes the
+    # rest of the way in a few iterations. The
     # subset holds the starts' one. (Under adam EM is the whole fit and uses all the trials.) On
     # agents 1–7 of benchmarks.recovery (seed 7, two threads; the filter's μ* deduplicated too):
     # mean 449 s per fit against 532 s, EM 71 s against 102 s, 57 of 63 intervals held against 55
     # (with 250 trials; 150 with the cheaper basin search of PARTICLES).
     em_trials: int = 150
+    # Under scoring with em_trials fewer than the trials: scoring's climb first on EM's trials, up
+    # to their maximum (the first iterate within reach, or the first that stalls, moved on by its
+    # step; at most half of scoring_iterations), then on all of them. EM leaves the estimate far
+    # below the maximum (scoring climbed 260 in 7 iterations from EM's end on a simulated agent),
+    # and an iteration on 150 of 500 trials costs about 0.4 of one on all. On seed 7's agents 3–7 of
+    # benchmarks.recovery, interleaved with it off: scoring on all the trials took 3–5 iterations
+    # after the approach's 3–10, against 6–7 without, 239 against 294 s in all (with the stall stop,
+    # agent 6's 10 approach iterations would have been 3), 40 against 35 of 45 intervals held.
+    scoring_approach: bool = True
     # Multi-start only: after EM, short EM runs (on the starts' subset) from the other hypotheses
     # about how far the agent trusts its observations (see _sensory_check); 0 turns it off.
     sensory_check_iterations: int = 4
@@ -369,9 +379,20 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
             timing["sensory_check_s"] = time.monotonic() - t
     if optimizer == "scoring":
         t = time.monotonic()
-        run = _scoring(model, trials, params, options, gen, options.scoring_iterations,
+        steps = 0
+        if options.scoring_approach and run is not None and em_trials.n < trials.n:  # not from θ̂ (bootstrap)
+            first = None if start_filter is None else _filter_subset(start_filter, order[:em_trials.n], em_trials)
+            approach = _scoring(model, em_trials, params, options, gen, options.scoring_iterations // 2, progress,
+                                should_cancel, start_index=None, first_iteration=iterations + 1, first_filter=first,
+                                approach=True)
+            trace.extend(approach.trace)
+            iterations += approach.iterations
+            steps, start_filter = approach.iterations, None  # the filter was at the approach's start
+            timing["approach_s"] = time.monotonic() - t
+            t = time.monotonic()
+        run = _scoring(model, trials, params, options, gen, options.scoring_iterations - steps,
                        progress, should_cancel, start_index=None, first_iteration=iterations + 1,
-                       first_filter=start_filter)
+                       first_filter=start_filter, first_step=steps + 1)
         trace.extend(run.trace)
         iterations += run.iterations
         timing["scoring_s"] = time.monotonic() - t
@@ -416,6 +437,13 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
 def _first_trials(trials: Trials, order: torch.Tensor | None, n: int) -> Trials:
     """The first n trials in `order` (all of them when there are no more than n, or n is 0)."""
     return trials.subset(order[:n]).trimmed() if trials.n > n > 0 and order is not None else trials
+
+
+def _filter_subset(pf: ParticleResult, index: torch.Tensor, subset: Trials) -> ParticleResult:
+    """A filter's results on the trials `index` of the ones it ran on, as `subset` (those trials,
+    trimmed) has them: each trial's filter is independent of the others'."""
+    width = subset.mask.shape[1]
+    return ParticleResult(pf.log_marginal[index], pf.obs[index, :, :width], pf.ess[index, :width], pf.particles[index])
 
 
 class _Run(NamedTuple):
@@ -556,7 +584,8 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
 
 
 def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, gen, max_iterations, progress,
-             should_cancel, start_index, first_iteration: int = 1, first_filter: ParticleResult | None = None) -> _Run:
+             should_cancel, start_index, first_iteration: int = 1, first_filter: ParticleResult | None = None,
+             approach: bool = False, first_step: int = 1) -> _Run:
     """Fisher scoring on the marginal log-likelihood ℓ(φ) = Σ_n ln p(a_n | s_n; φ).
 
     Each iteration: the particle filter at φ_k gives ℓ̂(φ_k) and posterior draws; the per-trial
@@ -597,7 +626,14 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     the statistic's noise being about ±3 there. The landings used to begin one iterate later, at
     the second in a row within reach: on seed 8's agents 1–3 of benchmarks.recovery 6, 6 and 10
     scoring iterations against 5, 5 and 9 now, and 36 of 45 intervals held on agents 1–5 either way.)
-    """
+
+    approach: stop at the first iterate within reach, moved on by its step (a subset's maximum, see
+    FitOptions.scoring_approach), converged then meaning reached; or, not converged, at the first
+    that gained no more than twice the Monte Carlo standard error of its gain, moved on as well: on
+    a simulated agent's 150 trials the statistic sat at 7–13 with an sd of 0.3–0.8 for 8
+    iterations gaining −6 to 4 (a maximum the box cuts off does not come within reach), while all
+    500 trials came within reach in one step. Entries are numbered from first_step and marked
+    "approach"."""
     lo, hi = params.phi_box()
     cap = options.max_step * (hi - lo)
     unsaturated = _unsaturated(trials)
@@ -628,16 +664,27 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         new = _scoring_step(phi, g, info, cap, (lo, hi), unsaturated)
         # score_noise: tr(H⁻¹C), what the statistic subtracts for the noise in g; it is also the
         # expected statistic one Newton step on (where the landing's own error H⁻¹CH⁻¹ puts it).
-        entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "step": it, "trials": trials.n,
+        entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "step": first_step + it - 1,
+                 "trials": trials.n,
                  "log_likelihood": ll, "theta": model.spec.theta_dict(theta), "sigma_a": float(sigma),
                  "start": start_index, "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs),
                  "score_statistic": statistic, "score_statistic_sd": statistic_sd,
                  "score_noise": float(spread.trace()), "particles": particles, "seconds": time.monotonic() - t_it}
         if previous is not None:
             entry["gain"], entry["gain_se"] = ll - previous[0], math.sqrt(noise + previous[1])
+        if approach:
+            entry["approach"] = True
         trace.append(entry)
         if progress is not None:
             progress(entry)
+        if approach:
+            params.set_phi(new)
+            if statistic < 1.0 + 2.0 * statistic_sd:
+                return _Run(ll, it, True, trace, None)
+            if "gain" in entry and entry["gain"] < 2.0 * entry["gain_se"]:  # stalled (see below)
+                return _Run(ll, it, False, trace, None)
+            previous = (ll, noise)
+            continue
         if statistic < 1.0 + 2.0 * statistic_sd:
             landed.append((new, spread @ info_inv))  # H⁻¹CH⁻¹
         else:

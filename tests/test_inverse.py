@@ -1,6 +1,7 @@
 """The inverse: action likelihood, particle filter, MCEM fit."""
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -522,6 +523,89 @@ def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach(monkeypatch
     assert [e["score_statistic"] for e in run.trace] == [1e3, 0.0, 1e3, 0.0, 0.0]
     assert torch.allclose(params.phi(), 0.5 * (steps[3] + steps[4]).double(), atol=1e-5)
     assert run.monte_carlo_cov is not None and abs(float(params.theta().detach()[SPEC.index("gain_v")]) - 1.5) < 0.2
+
+
+def test_scoring_approach_stops_at_its_first_iterate_within_reach(monkeypatch):
+    """approach=True: scoring stops at the first iterate within reach (statistic below 1 + 2 sd),
+    moved on by that iterate's step, and reports it reached; its entries are marked and numbered
+    from first_step. The real filters and steps, with the reach scripted (out, out, in) and each
+    iterate's filters 10⁴ higher than the last's (a climb, not a stall)."""
+    import models.inverse as inverse
+    true = {"gain_v": 1.5, "obs_noise_w": 0.3}
+    trials = simulate(true, 30, seed=14)
+    fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
+    params = _Parameters(SPEC, fixed, SPEC.theta_vector({**true, "gain_v": 1.6}), 0.05, torch.float32)
+    options = _quick(fixed=fixed, seed=6, optimizer="scoring")
+    reach = iter([False, False, True, True, True])
+    steps, own_statistic, own_step = [], inverse._score_statistic, inverse._scoring_step
+
+    def scripted_statistic(*args):
+        g, noise_g, spread, _, sd = own_statistic(*args)
+        return g, noise_g, spread, 0.0 if next(reach) else 1e3, sd
+
+    def recorded_step(*args):
+        steps.append(own_step(*args))
+        return steps[-1]
+
+    own_filters, climbed = inverse._filters, []
+
+    def climbing_filters(model, trials, *rest):
+        climbed.append(1e4 * len(climbed) / trials.n)
+        return [pf._replace(log_marginal=pf.log_marginal + climbed[-1]) for pf in own_filters(model, trials, *rest)]
+
+    monkeypatch.setattr(inverse, "_score_statistic", scripted_statistic)
+    monkeypatch.setattr(inverse, "_scoring_step", recorded_step)
+    monkeypatch.setattr(inverse, "_filters", climbing_filters)
+    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None,
+                           approach=True, first_step=4)
+    assert run.converged and run.iterations == 3 and run.monte_carlo_cov is None
+    assert [e["step"] for e in run.trace] == [4, 5, 6] and all(e["approach"] for e in run.trace)
+    assert torch.allclose(params.phi(), steps[2].double(), atol=1e-5)  # the third iterate's step, not a mean
+    # Out of reach throughout, and every gain within its noise (scripted far above the 10⁴): the
+    # first iterate with a gain, the second, is the last, moved on by its step.
+    reach = iter([False] * 5)
+    monkeypatch.setattr(inverse, "_log_marginal_variance", lambda pf, trials: 1e12)
+    steps.clear()
+    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(10), 5, None, None, None,
+                           approach=True)
+    assert not run.converged and run.iterations == 2 and run.trace[-1]["gain_se"] == pytest.approx(1e6)
+    assert torch.allclose(params.phi(), steps[1].double(), atol=1e-5)
+
+
+def test_filter_subset_is_the_filter_on_those_trials():
+    """_filter_subset: the per-trial results of the chosen trials, trimmed as Trials.subset().trimmed()."""
+    import models.inverse as inverse
+    trials = simulate({"gain_v": 1.5}, 6, seed=3)
+    pf = inverse._filter(MODEL, trials, SPEC.theta_vector({"gain_v": 1.5}), torch.tensor(0.05), 8,
+                         torch.Generator().manual_seed(1), FitOptions())
+    index = torch.tensor([4, 1])
+    sub = trials.subset(index).trimmed()
+    part = inverse._filter_subset(pf, index, sub)
+    width = sub.mask.shape[1]
+    assert part.obs.shape[0] == 2 and part.obs.shape[2] == width and part.ess.shape == (2, width)
+    assert torch.equal(part.log_marginal, pf.log_marginal[index]) and torch.equal(part.particles, pf.particles[index])
+    assert torch.equal(part.obs, pf.obs[index, :, :width]) and torch.equal(part.ess, pf.ess[index, :width])
+
+
+def test_scoring_climbs_on_em_trials_first_then_on_all_of_them():
+    """With em_trials fewer than the trials, scoring's approach runs on EM's trials and stops once
+    within reach; scoring goes on from there on all the trials, its steps numbered on; a refit from
+    θ̂ (the bootstrap's: no EM) has no approach."""
+    true = {"gain_v": 1.5, "obs_noise_w": 0.3}
+    trials = simulate(true, 30, seed=14)
+    fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
+    options = _quick(fixed=fixed, seed=6, max_iterations=4, optimizer="scoring", em_trials=12, uncertainty=False)
+    res = fit(ENS, trials, options)
+    scoring = [e for e in res.trace if e["phase"] == "scoring"]
+    approach = [e for e in scoring if e.get("approach")]
+    assert approach and scoring[:len(approach)] == approach and len(approach) <= options.scoring_iterations // 2
+    assert {e["trials"] for e in approach} == {12} and {e["trials"] for e in scoring[len(approach):]} == {30}
+    reached = [e["score_statistic"] < 1 + 2 * e["score_statistic_sd"] for e in approach]
+    assert not any(reached[:-1]) and (reached[-1] or len(approach) == options.scoring_iterations // 2)
+    assert [e["step"] for e in scoring] == list(range(1, len(scoring) + 1))
+    assert len(scoring) <= options.scoring_iterations and res.timing["approach_s"] > 0
+    refit = fit(ENS, trials, dataclasses.replace(options, start=res.theta, sigma_a_start=res.sigma_a))
+    assert refit.trace and not any(e.get("approach") for e in refit.trace) and refit.trace[0]["phase"] == "scoring"
 
 
 def test_scoring_and_interval_particles_grow_like_the_root_of_the_trials_past_500():

@@ -70,7 +70,8 @@ def run_fit(job: Job, lease, sessions, store: LocalStore) -> dict:
 
     def on_iteration(e: dict) -> None:
         report({"stage": "em", "phase": e["phase"], "iteration": e["iteration"],
-                "max_iterations": options.max_iterations, "step": e.get("step"),
+                "max_iterations": options.max_iterations, "step": e.get("step"), "trials": e.get("trials"),
+                "approach": bool(e.get("approach")),
                 "refine_iterations": options.refine_iterations, "scoring_iterations": options.scoring_iterations,
                 "start": e["start"], "starts": options.starts, "log_likelihood": e["log_likelihood"],
                 "theta": e["theta"], "sigma_a": e["sigma_a"]})

@@ -373,7 +373,9 @@ function progressText(fit) {
     return `refining the estimate: step ${p.step} of at most ${p.refine_iterations}`;
   }
   if (p.stage === "em" && p.phase === "scoring") {
-    return `scoring to the maximum: step ${p.step} of at most ${p.scoring_iterations}`;
+    // The approach climbs on EM's subset of the trials first (models.inverse.FitOptions.scoring_approach).
+    const on = p.approach ? ` (on EM's ${p.trials} trials first)` : "";
+    return `scoring to the maximum${on}: step ${p.step} of at most ${p.scoring_iterations}`;
   }
   if (p.stage === "em" && p.phase === "sensory check") {
     // Its runs come after the first EM run's max_iterations, each with a cap of its own.
