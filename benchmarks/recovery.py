@@ -65,9 +65,9 @@ def policy_disagreement(fitter, simulator, theta: torch.Tensor, n: int, seed: in
 def _phases(trace: list[dict], timing: dict) -> dict:
     """Iterations and seconds per phase of a fit (multi-start runs count as "starts"): the fit's wall
     time for the phase where its timing has one (the short runs of a batch share their iterations'
-    seconds), else the entries' seconds summed. Scoring's approach on EM's trials is "approach". Iterations go by the entries' phase: where the
+    seconds), else the entries' seconds summed. Iterations go by the entries' phase: where the
     sensory check gives the estimate more EM, those are "em" iterations, and their time is the
-    sensory check's."""
+    sensory check's; scoring's approach on EM's trials is "approach"."""
     out: dict[str, dict] = {}
     for entry in trace:
         name = ("starts" if entry.get("start") is not None else "approach" if entry.get("approach")

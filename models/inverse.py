@@ -136,9 +136,8 @@ class FitOptions:
     # Under scoring, EM and the sensory check's runs (the basin search) use this many of the trials
     # (all when fewer; 0: all), scoring (after its approach, see scoring_approach) and the intervals
     # all of them: EM's M-steps were the fit's largest cost, and scoring, a Newton method, goes the
-    # rest of the way in a few iterations. The
-    # subset holds the starts' one. (Under adam EM is the whole fit and uses all the trials.) On
-    # agents 1–7 of benchmarks.recovery (seed 7, two threads; the filter's μ* deduplicated too):
+    # rest of the way in a few iterations. The subset holds the starts' one. (Under adam EM is the
+    # whole fit and uses all the trials.) On agents 1–7 of benchmarks.recovery (seed 7, two threads; the filter's μ* deduplicated too):
     # mean 449 s per fit against 532 s, EM 71 s against 102 s, 57 of 63 intervals held against 55
     # (with 250 trials; 150 with the cheaper basin search of PARTICLES).
     em_trials: int = 150
@@ -632,7 +631,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     that gained no more than twice the Monte Carlo standard error of its gain, moved on as well: on
     a simulated agent's 150 trials the statistic sat at 7–13 with an sd of 0.3–0.8 for 8
     iterations gaining −6 to 4 (a maximum the box cuts off does not come within reach), while all
-    500 trials came within reach in one step. Entries are numbered from first_step and marked
+    500 trials came within reach in two steps. Entries are numbered from first_step and marked
     "approach"."""
     lo, hi = params.phi_box()
     cap = options.max_step * (hi - lo)
@@ -665,8 +664,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         # score_noise: tr(H⁻¹C), what the statistic subtracts for the noise in g; it is also the
         # expected statistic one Newton step on (where the landing's own error H⁻¹CH⁻¹ puts it).
         entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "step": first_step + it - 1,
-                 "trials": trials.n,
-                 "log_likelihood": ll, "theta": model.spec.theta_dict(theta), "sigma_a": float(sigma),
+                 "trials": trials.n, "log_likelihood": ll, "theta": model.spec.theta_dict(theta), "sigma_a": float(sigma),
                  "start": start_index, "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs),
                  "score_statistic": statistic, "score_statistic_sd": statistic_sd,
                  "score_noise": float(spread.trace()), "particles": particles, "seconds": time.monotonic() - t_it}
@@ -681,7 +679,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
             params.set_phi(new)
             if statistic < 1.0 + 2.0 * statistic_sd:
                 return _Run(ll, it, True, trace, None)
-            if "gain" in entry and entry["gain"] < 2.0 * entry["gain_se"]:  # stalled (see below)
+            if "gain" in entry and entry["gain"] < 2.0 * entry["gain_se"]:  # stalled (see the docstring)
                 return _Run(ll, it, False, trace, None)
             previous = (ll, noise)
             continue
