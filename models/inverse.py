@@ -137,9 +137,10 @@ class FitOptions:
     # (all when fewer; 0: all), scoring (after its approach, see scoring_approach) and the intervals
     # all of them: EM's M-steps were the fit's largest cost, and scoring, a Newton method, goes the
     # rest of the way in a few iterations. The subset holds the starts' one. (Under adam EM is the
-    # whole fit and uses all the trials.) On agents 1–7 of benchmarks.recovery (seed 7, two threads; the filter's μ* deduplicated too):
-    # mean 449 s per fit against 532 s, EM 71 s against 102 s, 57 of 63 intervals held against 55
-    # (with 250 trials; 150 with the cheaper basin search of PARTICLES).
+    # whole fit and uses all the trials.) On agents 1–7 of benchmarks.recovery (seed 7, two
+    # threads; the filter's μ* deduplicated too): mean 449 s per fit against 532 s, EM 71 s against
+    # 102 s, 57 of 63 intervals held against 55 (with 250 trials; 150 with the cheaper basin search
+    # of PARTICLES).
     em_trials: int = 150
     # Under scoring with em_trials fewer than the trials: scoring's climb first on EM's trials, up
     # to their maximum (the first iterate within reach, or the first that stalls, moved on by its
