@@ -493,24 +493,21 @@ def test_scoring_takes_the_filter_at_its_start_as_its_first(monkeypatch):
         0.5 * float(calls[1].log_marginal.sum() + calls[2].log_marginal.sum()))
 
 
-def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach(monkeypatch):
-    """Scoring ends on the mean of the landings from `average` consecutive iterates within reach of
-    the maximum (statistic below 1 + 2 sd): the first such run, its first iterate's landing included;
-    an iterate out of reach drops the landings so far. The real filters and steps, with the
-    iterates' reach scripted (out, in, out, in, in): which iterates a filter's noise puts within
-    reach differs between machines."""
+def _scripted_scoring(monkeypatch, reach: list[bool]):
+    """Scoring on 30 simulated trials (gain_v and obs_noise_w free, from gain_v 1.6) with the real
+    filters and steps, each iterate's reach scripted by `reach` (consumed in order, True: within
+    reach; which iterates a filter's noise puts within reach differs between machines) and its
+    steps recorded. Returns (trials, parameters, options, the steps)."""
     import models.inverse as inverse
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
     params = _Parameters(SPEC, fixed, SPEC.theta_vector({**true, "gain_v": 1.6}), 0.05, torch.float32)
-    options = _quick(fixed=fixed, seed=6, optimizer="scoring")
-    reach = iter([False, True, False, True, True, True, True, True])
     steps, own_statistic, own_step = [], inverse._score_statistic, inverse._scoring_step
 
     def scripted_statistic(*args):
         g, noise_g, spread, _, sd = own_statistic(*args)
-        return g, noise_g, spread, 0.0 if next(reach) else 1e3, sd
+        return g, noise_g, spread, 0.0 if reach.pop(0) else 1e3, sd
 
     def recorded_step(*args):
         steps.append(own_step(*args))
@@ -518,6 +515,15 @@ def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach(monkeypatch
 
     monkeypatch.setattr(inverse, "_score_statistic", scripted_statistic)
     monkeypatch.setattr(inverse, "_scoring_step", recorded_step)
+    return trials, params, _quick(fixed=fixed, seed=6, optimizer="scoring"), steps
+
+
+def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach(monkeypatch):
+    """Scoring ends on the mean of the landings from `average` consecutive iterates within reach of
+    the maximum (statistic below 1 + 2 sd): the first such run, its first iterate's landing included;
+    an iterate out of reach drops the landings so far. Reach scripted (out, in, out, in, in)."""
+    import models.inverse as inverse
+    trials, params, options, steps = _scripted_scoring(monkeypatch, [False, True, False, True, True, True, True, True])
     run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 8, None, None, None)
     assert options.average == 2 and run.converged and run.iterations == 5  # not at the first in reach, the 2nd
     assert [e["score_statistic"] for e in run.trace] == [1e3, 0.0, 1e3, 0.0, 0.0]
@@ -525,45 +531,30 @@ def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach(monkeypatch
     assert run.monte_carlo_cov is not None and abs(float(params.theta().detach()[SPEC.index("gain_v")]) - 1.5) < 0.2
 
 
-def test_scoring_approach_stops_at_its_first_iterate_within_reach(monkeypatch):
+def test_scoring_approach_stops_at_its_first_iterate_within_reach_or_stalled(monkeypatch):
     """approach=True: scoring stops at the first iterate within reach (statistic below 1 + 2 sd),
     moved on by that iterate's step, and reports it reached; its entries are marked and numbered
-    from first_step. The real filters and steps, with the reach scripted (out, out, in) and each
-    iterate's filters 10⁴ higher than the last's (a climb, not a stall)."""
+    from first_step. Reach scripted (out, out, in), and each iterate's filters 10⁴ higher than the
+    last's (a climb, not a stall). Then, out of reach throughout with every gain within its noise,
+    it stops at the first iterate with a gain, not reached."""
     import models.inverse as inverse
-    true = {"gain_v": 1.5, "obs_noise_w": 0.3}
-    trials = simulate(true, 30, seed=14)
-    fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
-    params = _Parameters(SPEC, fixed, SPEC.theta_vector({**true, "gain_v": 1.6}), 0.05, torch.float32)
-    options = _quick(fixed=fixed, seed=6, optimizer="scoring")
-    reach = iter([False, False, True, True, True])
-    steps, own_statistic, own_step = [], inverse._score_statistic, inverse._scoring_step
-
-    def scripted_statistic(*args):
-        g, noise_g, spread, _, sd = own_statistic(*args)
-        return g, noise_g, spread, 0.0 if next(reach) else 1e3, sd
-
-    def recorded_step(*args):
-        steps.append(own_step(*args))
-        return steps[-1]
-
+    reach = [False, False, True, True, True]
+    trials, params, options, steps = _scripted_scoring(monkeypatch, reach)
     own_filters, climbed = inverse._filters, []
 
     def climbing_filters(model, trials, *rest):
         climbed.append(1e4 * len(climbed) / trials.n)
         return [pf._replace(log_marginal=pf.log_marginal + climbed[-1]) for pf in own_filters(model, trials, *rest)]
 
-    monkeypatch.setattr(inverse, "_score_statistic", scripted_statistic)
-    monkeypatch.setattr(inverse, "_scoring_step", recorded_step)
     monkeypatch.setattr(inverse, "_filters", climbing_filters)
     run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None,
                            approach=True, first_step=4)
     assert run.converged and run.iterations == 3 and run.monte_carlo_cov is None
     assert [e["step"] for e in run.trace] == [4, 5, 6] and all(e["approach"] for e in run.trace)
     assert torch.allclose(params.phi(), steps[2].double(), atol=1e-5)  # the third iterate's step, not a mean
-    # Out of reach throughout, and every gain within its noise (scripted far above the 10⁴): the
-    # first iterate with a gain, the second, is the last, moved on by its step.
-    reach = iter([False] * 5)
+    # The gains' noise scripted far above the 10⁴: the second iterate, the first with a gain, is the
+    # last, moved on by its step.
+    reach[:] = [False] * 5
     monkeypatch.setattr(inverse, "_log_marginal_variance", lambda pf, trials: 1e12)
     steps.clear()
     run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(10), 5, None, None, None,
