@@ -149,7 +149,10 @@ class FitOptions:
     # and an iteration on 150 of 500 trials costs about 0.4 of one on all. On seed 7's agents 3–7 of
     # benchmarks.recovery, interleaved with it off: scoring on all the trials took 3–5 iterations
     # after the approach's 3–10, against 6–7 without, 239 against 294 s in all (with the stall stop,
-    # agent 6's 10 approach iterations would have been 3), 40 against 35 of 45 intervals held.
+    # agent 6's 10 approach iterations would have been 3), 40 against 35 of 45 intervals held. Seed
+    # 7's 20 agents with it: mean 137 s per fit, median 111 s, 147 of 180 held (without it, on the
+    # README's tenth machine: 153 s, 120 s, 149). Agent 13 ended 65 below its maximum with it,
+    # where the score statistic understated the distance (see the README's eleventh machine).
     scoring_approach: bool = True
     # Multi-start only: after EM, short EM runs (on the starts' subset) from the other hypotheses
     # about how far the agent trusts its observations (see _sensory_check); 0 turns it off.
