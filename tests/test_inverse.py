@@ -580,8 +580,8 @@ def test_filter_subset_is_the_filter_on_those_trials():
 
 def test_scoring_climbs_on_em_trials_first_then_on_all_of_them():
     """With em_trials fewer than the trials, scoring's approach runs on EM's trials and stops once
-    within reach; scoring goes on from there on all the trials, its steps numbered on; a refit from
-    θ̂ (the bootstrap's: no EM) has no approach."""
+    within reach (or stalled); scoring goes on from there on all the trials, its steps numbered on;
+    a refit from θ̂ (the bootstrap's: no EM) has no approach."""
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
@@ -591,8 +591,10 @@ def test_scoring_climbs_on_em_trials_first_then_on_all_of_them():
     approach = [e for e in scoring if e.get("approach")]
     assert approach and scoring[:len(approach)] == approach and len(approach) <= options.scoring_iterations // 2
     assert {e["trials"] for e in approach} == {12} and {e["trials"] for e in scoring[len(approach):]} == {30}
-    reached = [e["score_statistic"] < 1 + 2 * e["score_statistic_sd"] for e in approach]
-    assert not any(reached[:-1]) and (reached[-1] or len(approach) == options.scoring_iterations // 2)
+    # It stops at the first iterate within reach, or the first that stalls, or at its cap.
+    stops = [e["score_statistic"] < 1 + 2 * e["score_statistic_sd"] or e.get("gain", math.inf) < 2 * e.get("gain_se", 0)
+             for e in approach]
+    assert not any(stops[:-1]) and (stops[-1] or len(approach) == options.scoring_iterations // 2)
     assert [e["step"] for e in scoring] == list(range(1, len(scoring) + 1))
     assert len(scoring) <= options.scoring_iterations and res.timing["approach_s"] > 0
     refit = fit(ENS, trials, dataclasses.replace(options, start=res.theta, sigma_a_start=res.sigma_a))
