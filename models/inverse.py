@@ -668,26 +668,26 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         # score_noise: tr(H⁻¹C), what the statistic subtracts for the noise in g; it is also the
         # expected statistic one Newton step on (where the landing's own error H⁻¹CH⁻¹ puts it).
         entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "step": first_step + it - 1,
-                 "trials": trials.n, "log_likelihood": ll, "theta": model.spec.theta_dict(theta), "sigma_a": float(sigma),
-                 "start": start_index, "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs),
+                 "trials": trials.n, "log_likelihood": ll, "theta": model.spec.theta_dict(theta),
+                 "sigma_a": float(sigma), "start": start_index,
+                 "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs),
                  "score_statistic": statistic, "score_statistic_sd": statistic_sd,
-                 "score_noise": float(spread.trace()), "particles": particles, "seconds": time.monotonic() - t_it}
+                 "score_noise": float(spread.trace()), "particles": particles, "seconds": time.monotonic() - t_it,
+                 **({"approach": True} if approach else {})}
         if previous is not None:
             entry["gain"], entry["gain_se"] = ll - previous[0], math.sqrt(noise + previous[1])
-        if approach:
-            entry["approach"] = True
         trace.append(entry)
         if progress is not None:
             progress(entry)
+        within_reach = statistic < 1.0 + 2.0 * statistic_sd
         if approach:
             params.set_phi(new)
-            if statistic < 1.0 + 2.0 * statistic_sd:
-                return _Run(ll, it, True, trace, None)
-            if "gain" in entry and entry["gain"] < 2.0 * entry["gain_se"]:  # stalled (see the docstring)
-                return _Run(ll, it, False, trace, None)
+            stalled = "gain" in entry and entry["gain"] < 2.0 * entry["gain_se"]  # see the docstring
+            if within_reach or stalled:
+                return _Run(ll, it, within_reach, trace, None)
             previous = (ll, noise)
             continue
-        if statistic < 1.0 + 2.0 * statistic_sd:
+        if within_reach:
             landed.append((new, spread @ info_inv))  # H⁻¹CH⁻¹
         else:
             landed.clear()  # out of reach (or thrown out by a filter's bad draw): land again from within
