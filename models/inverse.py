@@ -364,7 +364,9 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     # scoring from there to the maximum itself. A bootstrap refit (one explicit start at θ̂) is in
     # the basin already and goes straight to scoring.
     iterations, run, check, start_filter = 0, None, None, None
-    if optimizer == "adam" or options.start is None or options.starts > 1:
+    searched = optimizer == "adam" or options.start is None or options.starts > 1  # not from θ̂ (bootstrap)
+    approach = searched and optimizer == "scoring" and options.scoring_approach and em_trials.n < trials.n
+    if searched:
         t = time.monotonic()
         run = _em(model, em_trials, params, options, gen, options.max_iterations, progress, should_cancel,
                   start_index=None)
@@ -374,7 +376,8 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
         if options.starts > 1 and options.sensory_check_iterations > 0:
             t = time.monotonic()
             check, check_trace, chosen, chosen_run, start_filter = _sensory_check(
-                model, trials, em_trials, subset, params, run, options, gen, progress, should_cancel, iterations + 1)
+                model, em_trials if approach else trials, em_trials, subset, params, run, options, gen, progress,
+                should_cancel, iterations + 1)
             trace.extend(check_trace)
             iterations += len(check_trace)
             if chosen is not None:  # another hypothesis (or the estimate after more EM) to go on from
@@ -383,14 +386,13 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     if optimizer == "scoring":
         t = time.monotonic()
         steps = 0
-        if options.scoring_approach and run is not None and em_trials.n < trials.n:  # not from θ̂ (bootstrap)
-            first = None if start_filter is None else _filter_subset(start_filter, order[:em_trials.n], em_trials)
-            approach = _scoring(model, em_trials, params, options, gen, options.scoring_iterations // 2, progress,
-                                should_cancel, start_index=None, first_iteration=iterations + 1, first_filter=first,
-                                approach=True)
-            trace.extend(approach.trace)
-            iterations += approach.iterations
-            steps, start_filter = approach.iterations, None  # the filter was at the approach's start
+        if approach:  # the sensory check's filter (start_filter) ran on EM's trials too
+            climb = _scoring(model, em_trials, params, options, gen, options.scoring_iterations // 2, progress,
+                             should_cancel, start_index=None, first_iteration=iterations + 1,
+                             first_filter=start_filter, approach=True)
+            trace.extend(climb.trace)
+            iterations += climb.iterations
+            steps, start_filter = climb.iterations, None  # the filter was at the approach's start
             timing["approach_s"] = time.monotonic() - t
             t = time.monotonic()
         run = _scoring(model, trials, params, options, gen, options.scoring_iterations - steps,
@@ -442,13 +444,6 @@ def _first_trials(trials: Trials, order: torch.Tensor | None, n: int) -> Trials:
     return trials.subset(order[:n]).trimmed() if trials.n > n > 0 and order is not None else trials
 
 
-def _filter_subset(pf: ParticleResult, index: torch.Tensor, subset: Trials) -> ParticleResult:
-    """A filter's results on the trials `index` of the ones it ran on, as `subset` (those trials,
-    trimmed) has them: each trial's filter is independent of the others'."""
-    width = subset.mask.shape[1]
-    return ParticleResult(pf.log_marginal[index], pf.obs[index, :, :width], pf.ess[index, :width], pf.particles[index])
-
-
 class _Run(NamedTuple):
     log_likelihood: float  # the last particle estimate of the marginal log-likelihood
     iterations: int
@@ -481,7 +476,7 @@ def _sensory_twins(spec, params: _Parameters, options: FitOptions) -> list[_Para
     return twins
 
 
-def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, params: _Parameters,
+def _sensory_check(model, comparison_trials: Trials, em_trials: Trials, subset: Trials, params: _Parameters,
                    estimate_run: _Run, options: FitOptions, gen, progress, should_cancel, first_iteration: int):
     """Try the other hypotheses about the agent's trust in its observations; keep the best.
 
@@ -494,8 +489,11 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
     combination of halves is tried (_sensory_twins): a short EM run on the multi-start subset from
     there, then one particle filter on EM's trials (em_trials) at its end. The best of them goes on
     by EM on those (up to max_iterations), and replaces the estimate when its marginal
-    log-likelihood on all the trials and the scoring particles (boosted, see _filter) is higher by
-    more than twice the Monte Carlo standard error of the difference. Where the estimate's own EM
+    log-likelihood on comparison_trials and the scoring particles (boosted, see _filter) is higher
+    by more than twice the Monte Carlo standard error of the difference. comparison_trials are the
+    trials the fit goes on with, so that the winner's filter is scoring's first: EM's under
+    scoring's approach (the comparison on all 500 of a simulated agent's trials took 6 s of the
+    check's 35, and the approach used 150 of them), else all of them. Where the estimate's own EM
     run (estimate_run) had not converged, it goes on by as many iterations, in one batch with the
     hypothesis's run (see _em_runs), before the two are compared: on another simulated agent a
     hypothesis won only by its extra iterations (135 above an estimate EM's 15 had left short), and
@@ -565,15 +563,16 @@ def _sensory_check(model, trials: Trials, em_trials: Trials, subset: Trials, par
         e["hypothesis"], e["continued"] = best, True
     if ours_run is not None:
         number_on(run.trace + ours_run.trace)
-    particles = _scoring_particles(options, trials.n)
+    particles = _scoring_particles(options, comparison_trials.n)
 
     points = [(p.theta().detach(), p.sigma().detach()) for p in (params, twins[best])]
-    ours_pf, theirs_pf = _filters(model, trials, points, particles, gen, options)
+    ours_pf, theirs_pf = _filters(model, comparison_trials, points, particles, gen, options)
     (ours, ours_variance), (theirs, theirs_variance) = (
-        (float(pf.log_marginal.sum()), _log_marginal_variance(pf, trials)) for pf in (ours_pf, theirs_pf))
+        (float(pf.log_marginal.sum()), _log_marginal_variance(pf, comparison_trials)) for pf in (ours_pf, theirs_pf))
     difference_se = math.sqrt(ours_variance + theirs_variance)
     continued = {"hypothesis": best, "iterations": run.iterations, "converged": run.converged,
                  "end": spec.theta_dict(twins[best].theta().detach()), "particles": particles,
+                 "trials": comparison_trials.n,
                  "log_likelihood": theirs, "estimate_log_likelihood": ours, "difference_se": difference_se}
     if ours_run is not None:
         continued["estimate_continued"] = {"iterations": ours_run.iterations, "converged": ours_run.converged}

@@ -563,30 +563,18 @@ def test_scoring_approach_stops_at_its_first_iterate_within_reach_or_stalled(mon
     assert torch.allclose(params.phi(), steps[1].double(), atol=1e-5)
 
 
-def test_filter_subset_is_the_filter_on_those_trials():
-    """_filter_subset: the per-trial results of the chosen trials, trimmed as Trials.subset().trimmed()."""
-    import models.inverse as inverse
-    trials = simulate({"gain_v": 1.5}, 6, seed=3)
-    pf = inverse._filter(MODEL, trials, SPEC.theta_vector({"gain_v": 1.5}), torch.tensor(0.05), 8,
-                         torch.Generator().manual_seed(1), FitOptions())
-    index = torch.tensor([4, 1])
-    sub = trials.subset(index).trimmed()
-    part = inverse._filter_subset(pf, index, sub)
-    width = sub.mask.shape[1]
-    assert part.obs.shape[0] == 2 and part.obs.shape[2] == width and part.ess.shape == (2, width)
-    assert torch.equal(part.log_marginal, pf.log_marginal[index]) and torch.equal(part.particles, pf.particles[index])
-    assert torch.equal(part.obs, pf.obs[index, :, :width]) and torch.equal(part.ess, pf.ess[index, :width])
-
-
 def test_scoring_climbs_on_em_trials_first_then_on_all_of_them():
     """With em_trials fewer than the trials, scoring's approach runs on EM's trials and stops once
     within reach (or stalled); scoring goes on from there on all the trials, its steps numbered on;
-    a refit from θ̂ (the bootstrap's: no EM) has no approach."""
+    the sensory check compares its hypotheses on EM's trials, where the approach goes on; a refit
+    from θ̂ (the bootstrap's: no EM) has no approach."""
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
-    options = _quick(fixed=fixed, seed=6, max_iterations=4, optimizer="scoring", em_trials=12, uncertainty=False)
+    options = _quick(fixed=fixed, seed=6, max_iterations=4, optimizer="scoring", em_trials=12, uncertainty=False,
+                     starts=2, start_trials=12, start_iterations=1, sensory_check_iterations=1)
     res = fit(ENS, trials, options)
+    assert res.sensory_check["continued"]["trials"] == 12
     scoring = [e for e in res.trace if e["phase"] == "scoring"]
     approach = [e for e in scoring if e.get("approach")]
     assert approach and scoring[:len(approach)] == approach and len(approach) <= options.scoring_iterations // 2
@@ -597,8 +585,11 @@ def test_scoring_climbs_on_em_trials_first_then_on_all_of_them():
     assert not any(stops[:-1]) and (stops[-1] or len(approach) == options.scoring_iterations // 2)
     assert [e["step"] for e in scoring] == list(range(1, len(scoring) + 1))
     assert len(scoring) <= options.scoring_iterations and res.timing["approach_s"] > 0
-    refit = fit(ENS, trials, dataclasses.replace(options, start=res.theta, sigma_a_start=res.sigma_a))
+    refit = fit(ENS, trials, dataclasses.replace(options, start=res.theta, sigma_a_start=res.sigma_a, starts=1))
     assert refit.trace and not any(e.get("approach") for e in refit.trace) and refit.trace[0]["phase"] == "scoring"
+    # Without the approach the check compares on all the trials, where scoring goes on.
+    whole = fit(ENS, trials, dataclasses.replace(options, scoring_approach=False))
+    assert whole.sensory_check["continued"]["trials"] == 30 and not any(e.get("approach") for e in whole.trace)
 
 
 def test_scoring_and_interval_particles_grow_like_the_root_of_the_trials_past_500():
