@@ -518,6 +518,39 @@ def _scripted_scoring(monkeypatch, reach: list[bool]):
     return trials, params, _quick(fixed=fixed, seed=6, optimizer="scoring"), steps
 
 
+def test_an_iterate_one_noisy_newton_step_from_the_maximum_is_within_reach():
+    """Per-trial scores of a quadratic log-likelihood (N trials, 10 parameters) with Monte Carlo
+    noise on each of two sets (tr(H⁻¹C) about 4, as on 500 simulated trials at 128 particles): from
+    an iterate at the maximum a Newton step lands off it by its own noise, H⁻¹δg. The next iterate
+    is then as close as the noise allows, and _within_reach (given the last iterate's noise) takes
+    nearly all of them; the bare 1 + 2 sd took about half. An iterate 40 squared standard errors
+    away is out of reach."""
+    import models.inverse as inverse
+    gen = torch.Generator().manual_seed(3)
+    n, p, noise = 400, 10, 0.9
+    u = torch.randn((n, p), generator=gen, dtype=torch.float64)
+    u -= u.mean(0)  # the per-trial scores at the maximum: Σ u_n = 0
+    info = u.T @ u
+    info_inv = torch.linalg.inv(info)
+
+    def iterate(delta):  # statistic, sd and tr(H⁻¹C) at φ* + δ, from two noisy score sets
+        pair = [u - (info @ delta) / n + noise * torch.randn((n, p), generator=gen, dtype=torch.float64)
+                for _ in range(2)]
+        g, _, spread, statistic, sd = inverse._score_statistic(*pair, info_inv)
+        return g, statistic, sd, float(spread.trace())
+
+    taken, bare = 0, 0
+    for _ in range(300):
+        g, statistic, sd, spread = iterate(torch.zeros(p, dtype=torch.float64))
+        landing = info_inv @ g  # the step from the maximum: its Monte Carlo error alone
+        _, next_statistic, next_sd, _ = iterate(landing)
+        taken += inverse._within_reach(next_statistic, next_sd, (spread, sd))
+        bare += inverse._within_reach(next_statistic, next_sd, None)
+    assert taken > 0.85 * 300 and bare < 0.7 * 300, (taken, bare)
+    far = torch.linalg.cholesky(info_inv) @ torch.full((p,), math.sqrt(40.0 / p), dtype=torch.float64)
+    assert sum(inverse._within_reach(*iterate(far)[1:3], (spread, sd)) for _ in range(100)) < 5
+
+
 def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach(monkeypatch):
     """Scoring ends on the mean of the landings from `average` consecutive iterates within reach of
     the maximum (statistic below 1 + 2 sd): the first such run, its first iterate's landing included;
