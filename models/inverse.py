@@ -619,9 +619,10 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     and with it every θ step (they scale with σ_a²).
 
     Each θ step is capped at max_step of the box width per coordinate. The fit lands on the mean of
-    the steps' results from `average` consecutive iterates within reach (see _within_reach: about
-    one standard error beyond where the last step's own Monte Carlo error puts an iterate, as far
-    as the noise can tell); an iterate out of reach drops the landings so far. Near the maximum each
+    the steps' results from `average` consecutive iterates within reach (statistic below 1 plus
+    twice its own Monte Carlo standard deviation: about one standard error from the maximum as far
+    as the noise can tell; after a landing, beyond where its own Monte Carlo error puts the next
+    iterate, see _within_reach); an iterate out of reach drops the landings so far. Near the maximum each
     step lands on it plus Monte Carlo noise, and their mean shrinks that noise. (Landing at
     statistic < number of parameters averaged iterates still drifting along the weakest direction:
     on 60 trials that ended 2 standard errors short of the maximum; < 1 alone was rarely met twice,
@@ -646,7 +647,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     trace: list[dict] = []
     landed: list[tuple[torch.Tensor, torch.Tensor]] = []  # (φ landed on, its Monte Carlo covariance)
     previous = None  # (ℓ̂, its Monte Carlo variance) of the last iterate
-    last_noise = None  # (tr(H⁻¹C), the statistic's sd) of the last iterate: see _within_reach
+    landing_noise = None  # (tr(H⁻¹C), the statistic's sd) of the last iterate where it landed: see _within_reach
     ll, it = -math.inf, 0
     for it in range(1, max_iterations + 1):
         if should_cancel is not None and should_cancel():
@@ -679,8 +680,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         trace.append(entry)
         if progress is not None:
             progress(entry)
-        within_reach = _within_reach(statistic, statistic_sd, last_noise)
-        last_noise = (entry["score_noise"], statistic_sd)
+        within_reach = _within_reach(statistic, statistic_sd, landing_noise)
         if approach:
             params.set_phi(new)
             stalled = "gain" in entry and entry["gain"] < 2.0 * entry["gain_se"]  # see the docstring
@@ -690,8 +690,10 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
             continue
         if within_reach:
             landed.append((new, spread @ info_inv))  # H⁻¹CH⁻¹
+            landing_noise = (entry["score_noise"], statistic_sd)
         else:
             landed.clear()  # out of reach (or thrown out by a filter's bad draw): land again from within
+            landing_noise = None
         if len(landed) >= options.average:
             break
         previous = (ll, noise)
@@ -705,10 +707,10 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     return _Run(ll, it, converged, trace, monte_carlo_cov)
 
 
-def _within_reach(statistic: float, statistic_sd: float, last: tuple[float, float] | None) -> bool:
-    """Whether an iterate of _scoring is within reach of the maximum, given the last iterate's
-    score noise tr(H⁻¹C) and statistic sd (last; None for a run's first iterate): its statistic
-    below 1 + tr(H⁻¹C) + 2 √(sd² + sd_last²), or 1 + 2 sd without a last iterate.
+def _within_reach(statistic: float, statistic_sd: float, landing: tuple[float, float] | None) -> bool:
+    """Whether an iterate of _scoring is within reach of the maximum: its score statistic below
+    1 + 2 sd; or, right after a landing (the last iterate's tr(H⁻¹C) and statistic sd, else None),
+    below 1 + tr(H⁻¹C)_last + 2 √(sd² + sd_last²).
 
     A Newton step from next to the maximum lands on it plus the step's Monte Carlo error H⁻¹δg
     (δg ~ N(0, C)), so the next iterate's distance, which its statistic estimates, is the last
@@ -716,11 +718,14 @@ def _within_reach(statistic: float, statistic_sd: float, last: tuple[float, floa
     iterates one step from a landing were out of reach by that noise alone, each dropping the
     landing: on seed 7's agents 1–9 of benchmarks.recovery 3 of the 12 iterates after one within
     reach (statistics 3.2, 9.4 and 5.0 with sds of 0.9, 3.8 and 1.3 after floors of 1.1, 4.4 and
-    2.7), which cost 2, 4 and 2 more iterations on all the trials."""
-    if last is None:
+    2.7), which cost 2, 4 and 2 more iterations on all the trials. The first landing keeps the bare
+    test: with the floor everywhere (the statistic's sd is 4–7 on 500 trials at 128 particles, so
+    the allowance was 10–20) scoring and the approach stopped from iterates still far out (agent 7
+    landed from a statistic of 14.6), and agents 1–9 held 67 of 81 intervals against 74."""
+    if landing is None:
         return statistic < 1.0 + 2.0 * statistic_sd
-    last_noise, last_sd = last
-    return statistic < 1.0 + last_noise + 2.0 * math.sqrt(statistic_sd ** 2 + last_sd ** 2)
+    landing_noise, landing_sd = landing
+    return statistic < 1.0 + landing_noise + 2.0 * math.sqrt(statistic_sd ** 2 + landing_sd ** 2)
 
 
 def _unsaturated(trials: Trials) -> int:

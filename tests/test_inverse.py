@@ -522,9 +522,9 @@ def test_an_iterate_one_noisy_newton_step_from_the_maximum_is_within_reach():
     """Per-trial scores of a quadratic log-likelihood (N trials, 10 parameters) with Monte Carlo
     noise on each of two sets (tr(H⁻¹C) about 4, as on 500 simulated trials at 128 particles): from
     an iterate at the maximum a Newton step lands off it by its own noise, H⁻¹δg. The next iterate
-    is then as close as the noise allows, and _within_reach (given the last iterate's noise) takes
-    nearly all of them; the bare 1 + 2 sd took about half. An iterate 40 squared standard errors
-    away is out of reach."""
+    is then as close as the noise allows, and _within_reach (given the landing's noise) takes
+    nearly all of them; the bare 1 + 2 sd (a first landing's test) took about half. An iterate 40
+    squared standard errors away is out of reach."""
     import models.inverse as inverse
     gen = torch.Generator().manual_seed(3)
     n, p, noise = 400, 10, 0.9
@@ -553,7 +553,7 @@ def test_an_iterate_one_noisy_newton_step_from_the_maximum_is_within_reach():
 
 def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach(monkeypatch):
     """Scoring ends on the mean of the landings from `average` consecutive iterates within reach of
-    the maximum (statistic below 1 + 2 sd): the first such run, its first iterate's landing included;
+    the maximum (see _within_reach): the first such run, its first iterate's landing included;
     an iterate out of reach drops the landings so far. Reach scripted (out, in, out, in, in)."""
     import models.inverse as inverse
     trials, params, options, steps = _scripted_scoring(monkeypatch, [False, True, False, True, True, True, True, True])
@@ -565,7 +565,7 @@ def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach(monkeypatch
 
 
 def test_scoring_approach_stops_at_its_first_iterate_within_reach_or_stalled(monkeypatch):
-    """approach=True: scoring stops at the first iterate within reach (statistic below 1 + 2 sd),
+    """approach=True: scoring stops at the first iterate within reach (see _within_reach),
     moved on by that iterate's step, and reports it reached; its entries are marked and numbered
     from first_step. Reach scripted (out, out, in), and each iterate's filters 10⁴ higher than the
     last's (a climb, not a stall). Then, out of reach throughout with every gain within its noise,
@@ -601,6 +601,7 @@ def test_scoring_climbs_on_em_trials_first_then_on_all_of_them():
     within reach (or stalled); scoring goes on from there on all the trials, its steps numbered on;
     the sensory check compares its hypotheses on EM's trials, where the approach goes on; a refit
     from θ̂ (the bootstrap's: no EM) has no approach."""
+    import models.inverse as inverse
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
@@ -613,8 +614,8 @@ def test_scoring_climbs_on_em_trials_first_then_on_all_of_them():
     assert approach and scoring[:len(approach)] == approach and len(approach) <= options.scoring_iterations // 2
     assert {e["trials"] for e in approach} == {12} and {e["trials"] for e in scoring[len(approach):]} == {30}
     # It stops at the first iterate within reach, or the first that stalls, or at its cap.
-    stops = [e["score_statistic"] < 1 + 2 * e["score_statistic_sd"] or e.get("gain", math.inf) < 2 * e.get("gain_se", 0)
-             for e in approach]
+    stops = [inverse._within_reach(e["score_statistic"], e["score_statistic_sd"], None)  # no landings in it
+             or e.get("gain", math.inf) < 2 * e.get("gain_se", 0) for e in approach]
     assert not any(stops[:-1]) and (stops[-1] or len(approach) == options.scoring_iterations // 2)
     assert [e["step"] for e in scoring] == list(range(1, len(scoring) + 1))
     assert len(scoring) <= options.scoring_iterations and res.timing["approach_s"] > 0
