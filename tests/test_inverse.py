@@ -564,6 +564,29 @@ def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach(monkeypatch
     assert run.monte_carlo_cov is not None and abs(float(params.theta().detach()[SPEC.index("gain_v")]) - 1.5) < 0.2
 
 
+def test_scoring_allows_for_a_landings_noise_only_right_after_it(monkeypatch):
+    """Reach scripted (out, in, out, in, in): _within_reach gets the last iterate's score noise and
+    statistic sd only where that iterate landed, None for the first iterate and after one out of
+    reach; in the approach (no landings) always None."""
+    import models.inverse as inverse
+    trials, params, options, steps = _scripted_scoring(monkeypatch, [False, True, False, True, True] * 2)
+    asked = []
+
+    def recorded_reach(statistic, sd, landing):
+        asked.append(landing)
+        return statistic < 1.0
+
+    monkeypatch.setattr(inverse, "_within_reach", recorded_reach)
+    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 8, None, None, None)
+    assert run.converged and run.iterations == 5
+    noise = [(e["score_noise"], e["score_statistic_sd"]) for e in run.trace]
+    assert asked == [None, None, noise[1], None, noise[3]]
+    asked.clear()
+    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None,
+                           approach=True)
+    assert asked == [None] * run.iterations
+
+
 def test_scoring_approach_stops_at_its_first_iterate_within_reach_or_stalled(monkeypatch):
     """approach=True: scoring stops at the first iterate within reach (see _within_reach),
     moved on by that iterate's step, and reports it reached; its entries are marked and numbered
