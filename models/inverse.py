@@ -714,14 +714,17 @@ def _within_reach(statistic: float, statistic_sd: float, landing: tuple[float, f
 
     A Newton step from next to the maximum lands on it plus the step's Monte Carlo error H⁻¹δg
     (δg ~ N(0, C)), so the next iterate's distance, which its statistic estimates, is the last
-    tr(H⁻¹C) on average, spread by about the last sd. With the bare 1 + 2 sd about half of the
-    iterates one step from a landing were out of reach by that noise alone, each dropping the
-    landing: on seed 7's agents 1–9 of benchmarks.recovery 3 of the 12 iterates after one within
-    reach (statistics 3.2, 9.4 and 5.0 with sds of 0.9, 3.8 and 1.3 after floors of 1.1, 4.4 and
-    2.7), which cost 2, 4 and 2 more iterations on all the trials. The first landing keeps the bare
-    test: with the floor everywhere (the statistic's sd is 4–7 on 500 trials at 128 particles, so
-    the allowance was 10–20) scoring and the approach stopped from iterates still far out (agent 7
-    landed from a statistic of 14.6), and agents 1–9 held 67 of 81 intervals against 74."""
+    tr(H⁻¹C) on average, spread by about the last sd. With the bare 1 + 2 sd a third or more of the
+    iterates one step from a landing are out of reach by that noise alone (34–40 % for a quadratic
+    log-likelihood of 10 parameters with tr(H⁻¹C) 4), each dropping the landing: on seed 7's agents
+    1–9 of benchmarks.recovery 3 of the 12 iterates after one within reach (statistics 3.2, 9.4 and
+    5.0 with sds of 0.9, 3.8 and 1.3 after floors of 1.1, 4.4 and 2.7), which cost 2, 4 and 2 more
+    iterations on all the trials; with the allowance 38 iterations on all the trials against 46 and
+    72 of 81 intervals held against 74 (seed 7's 20 agents: mean 116 s per fit, 146 of 180 held, see
+    the README's twelfth machine). The first landing keeps the bare test: with the allowance
+    everywhere (the statistic's sd is 4–7 on 500 trials at 128 particles, so it was 10–20) scoring
+    and the approach stopped from iterates still far out (agent 7 landed from a statistic of 14.6),
+    and agents 1–9 held 67 of 81 intervals."""
     if landing is None:
         return statistic < 1.0 + 2.0 * statistic_sd
     landing_noise, landing_sd = landing

@@ -523,7 +523,7 @@ def test_an_iterate_one_noisy_newton_step_from_the_maximum_is_within_reach():
     noise on each of two sets (tr(H⁻¹C) about 4, as on 500 simulated trials at 128 particles): from
     an iterate at the maximum a Newton step lands off it by its own noise, H⁻¹δg. The next iterate
     is then as close as the noise allows, and _within_reach (given the landing's noise) takes
-    nearly all of them; the bare 1 + 2 sd (a first landing's test) took about half. An iterate 40
+    nearly all of them; the bare 1 + 2 sd (a first landing's test) took about two thirds. An iterate 40
     squared standard errors away is out of reach."""
     import models.inverse as inverse
     gen = torch.Generator().manual_seed(3)
