@@ -622,8 +622,10 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     the steps' results from `average` consecutive iterates within reach (statistic below 1 plus
     twice its own Monte Carlo standard deviation: about one standard error from the maximum as far
     as the noise can tell; after a landing, beyond where its own Monte Carlo error puts the next
-    iterate, see _within_reach); an iterate out of reach drops the landings so far. Near the maximum each
-    step lands on it plus Monte Carlo noise, and their mean shrinks that noise. (Landing at
+    iterate, see _within_reach; and not where the step into it gained more than the last statistic
+    said was left, see _gained_beyond_reach); an iterate out of reach drops the landings so far.
+    Near the maximum each step lands on it plus Monte Carlo noise, and their mean shrinks that
+    noise. (Landing at
     statistic < number of parameters averaged iterates still drifting along the weakest direction:
     on 60 trials that ended 2 standard errors short of the maximum; < 1 alone was rarely met twice,
     the statistic's noise being about ±3 there. The landings used to begin one iterate later, at
@@ -646,7 +648,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     particles = _scoring_particles(options, trials.n)
     trace: list[dict] = []
     landed: list[tuple[torch.Tensor, torch.Tensor]] = []  # (φ landed on, its Monte Carlo covariance)
-    previous = None  # (ℓ̂, its Monte Carlo variance) of the last iterate
+    previous = None  # (ℓ̂, its Monte Carlo variance, score statistic, its sd) of the last iterate
     landing_noise = None  # (tr(H⁻¹C), the statistic's sd) of the last iterate where it landed: see _within_reach
     ll, it = -math.inf, 0
     for it in range(1, max_iterations + 1):
@@ -681,12 +683,15 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         if progress is not None:
             progress(entry)
         within_reach = _within_reach(statistic, statistic_sd, landing_noise)
+        if within_reach and previous is not None and _gained_beyond_reach(entry, *previous[2:]):
+            within_reach = False
+            entry["gained_beyond_reach"] = True
         if approach:
             params.set_phi(new)
             stalled = "gain" in entry and entry["gain"] < 2.0 * entry["gain_se"]  # see the docstring
             if within_reach or stalled:
                 return _Run(ll, it, within_reach, trace, None)
-            previous = (ll, noise)
+            previous = (ll, noise, statistic, statistic_sd)
             continue
         if within_reach:
             landed.append((new, spread @ info_inv))  # H⁻¹CH⁻¹
@@ -696,7 +701,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
             landing_noise = None
         if len(landed) >= options.average:
             break
-        previous = (ll, noise)
+        previous = (ll, noise, statistic, statistic_sd)
         params.set_phi(new)
     converged = len(landed) >= options.average
     monte_carlo_cov = None
@@ -729,6 +734,24 @@ def _within_reach(statistic: float, statistic_sd: float, landing: tuple[float, f
         return statistic < 1.0 + 2.0 * statistic_sd
     landing_noise, landing_sd = landing
     return statistic < 1.0 + landing_noise + 2.0 * math.sqrt(statistic_sd ** 2 + landing_sd ** 2)
+
+
+def _gained_beyond_reach(entry: dict, last_statistic: float, last_sd: float) -> bool:
+    """Whether the step into this iterate of _scoring (its entry's gain and gain_se) gained more
+    log-likelihood than the last iterate's score statistic said was left to gain: half the statistic
+    (ℓ(φ*) − ℓ(φ) = ½ gᵀH⁻¹g for a quadratic log-likelihood), beyond twice the Monte Carlo sd of the
+    two (√(gain_se² + (½ sd)²)).
+
+    The statistic uses the scores' outer product as the curvature, and far from the maximum that
+    overstates it (it carries the spread of the trials' own curvatures), so the statistic
+    understates the distance: on seed 7's agent 13 of benchmarks.recovery an iterate at statistic
+    7.8 ± 7.2 (within reach: a landing) was followed by a gain of 37 ± 6 to one at 17 ± 4 (within
+    reach after a landing), and scoring stopped there about 110 below the maximum, holding 2 of 9
+    intervals. The gains are measured by the filters' marginal likelihoods, which do not depend on
+    that curvature."""
+    if "gain" not in entry:
+        return False
+    return entry["gain"] - 0.5 * last_statistic > 2.0 * math.sqrt(entry["gain_se"] ** 2 + 0.25 * last_sd ** 2)
 
 
 def _unsaturated(trials: Trials) -> int:

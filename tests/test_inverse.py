@@ -497,7 +497,8 @@ def _scripted_scoring(monkeypatch, reach: list[bool]):
     """Scoring on 30 simulated trials (gain_v and obs_noise_w free, from gain_v 1.6) with the real
     filters and steps, each iterate's reach scripted by `reach` (consumed in order, True: within
     reach; which iterates a filter's noise puts within reach differs between machines) and its
-    steps recorded. Returns (trials, parameters, options, the steps)."""
+    steps recorded. The filters' log-likelihoods are flat (every gain 0, so none is beyond reach,
+    see _gained_beyond_reach). Returns (trials, parameters, options, the steps)."""
     import models.inverse as inverse
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
@@ -513,9 +514,28 @@ def _scripted_scoring(monkeypatch, reach: list[bool]):
         steps.append(own_step(*args))
         return steps[-1]
 
+    def flat_filters(*args):
+        return [pf._replace(log_marginal=torch.zeros_like(pf.log_marginal)) for pf in own_filters(*args)]
+
+    own_filters = inverse._filters
     monkeypatch.setattr(inverse, "_score_statistic", scripted_statistic)
     monkeypatch.setattr(inverse, "_scoring_step", recorded_step)
+    monkeypatch.setattr(inverse, "_filters", flat_filters)
     return trials, params, _quick(fixed=fixed, seed=6, optimizer="scoring"), steps
+
+
+def _climbing_filters(monkeypatch):
+    """Each pair of scoring's filters 100 higher in summed log-likelihood than the last pair (a
+    climb far beyond the filters' noise on 30 trials); returns the filters it replaced."""
+    import models.inverse as inverse
+    own_filters, climbed = inverse._filters, []
+
+    def climbing_filters(model, trials, *rest):
+        climbed.append(100.0 * len(climbed) / trials.n)
+        return [pf._replace(log_marginal=pf.log_marginal + climbed[-1]) for pf in own_filters(model, trials, *rest)]
+
+    monkeypatch.setattr(inverse, "_filters", climbing_filters)
+    return own_filters
 
 
 def test_an_iterate_one_noisy_newton_step_from_the_maximum_is_within_reach():
@@ -587,28 +607,49 @@ def test_scoring_allows_for_a_landings_noise_only_right_after_it(monkeypatch):
     assert asked == [None] * run.iterations
 
 
+def test_a_step_that_gains_more_than_the_statistic_said_was_left_is_not_a_landing():
+    """Half the last statistic is what a quadratic log-likelihood has left to gain: a step that
+    gains beyond it by more than twice the noise of the two is a sign that the statistic
+    understated the distance (agent 13's numbers), a Newton step's gain of half the statistic is not."""
+    import models.inverse as inverse
+    assert inverse._gained_beyond_reach({"gain": 37.0, "gain_se": 5.7}, 7.8, 7.2)
+    assert not inverse._gained_beyond_reach({"gain": 3.9, "gain_se": 5.7}, 7.8, 7.2)
+    assert not inverse._gained_beyond_reach({"gain": 15.0, "gain_se": 5.7}, 7.8, 7.2)  # within the noise
+    assert not inverse._gained_beyond_reach({"log_likelihood": 1.0}, 7.8, 7.2)  # a first iterate: no gain
+
+
+def test_scoring_does_not_land_where_the_last_step_gained_beyond_reach(monkeypatch):
+    """Reach scripted in throughout (statistic 0), each iterate's filters 100 higher than the
+    last's: every step gains beyond what the statistic said was left, so no iterate after the first
+    is within reach and scoring does not converge; with flat ones it lands on the first two."""
+    import models.inverse as inverse
+    trials, params, options, steps = _scripted_scoring(monkeypatch, [True] * 8)
+    own_filters = _climbing_filters(monkeypatch)
+    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 4, None, None, None)
+    assert not run.converged and run.iterations == 4
+    assert [bool(e.get("gained_beyond_reach")) for e in run.trace] == [False, True, True, True]
+    monkeypatch.setattr(inverse, "_filters", own_filters)
+    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 4, None, None, None)
+    assert run.converged and run.iterations == 2 and not any(e.get("gained_beyond_reach") for e in run.trace)
+
+
 def test_scoring_approach_stops_at_its_first_iterate_within_reach_or_stalled(monkeypatch):
     """approach=True: scoring stops at the first iterate within reach (see _within_reach),
     moved on by that iterate's step, and reports it reached; its entries are marked and numbered
-    from first_step. Reach scripted (out, out, in), and each iterate's filters 10⁴ higher than the
-    last's (a climb, not a stall). Then, out of reach throughout with every gain within its noise,
-    it stops at the first iterate with a gain, not reached."""
+    from first_step. Reach scripted (out, out, in: statistics 10³, 10³, 0), and each iterate's filters
+    100 higher than the last's (a climb, not a stall, and within the 500 the statistic left). Then,
+    out of reach throughout with every gain within its noise, it stops at the first iterate with a
+    gain, not reached."""
     import models.inverse as inverse
     reach = [False, False, True, True, True]
     trials, params, options, steps = _scripted_scoring(monkeypatch, reach)
-    own_filters, climbed = inverse._filters, []
-
-    def climbing_filters(model, trials, *rest):
-        climbed.append(1e4 * len(climbed) / trials.n)
-        return [pf._replace(log_marginal=pf.log_marginal + climbed[-1]) for pf in own_filters(model, trials, *rest)]
-
-    monkeypatch.setattr(inverse, "_filters", climbing_filters)
+    _climbing_filters(monkeypatch)
     run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None,
                            approach=True, first_step=4)
     assert run.converged and run.iterations == 3 and run.monte_carlo_cov is None
     assert [e["step"] for e in run.trace] == [4, 5, 6] and all(e["approach"] for e in run.trace)
     assert torch.allclose(params.phi(), steps[2].double(), atol=1e-5)  # the third iterate's step, not a mean
-    # The gains' noise scripted far above the 10⁴: the second iterate, the first with a gain, is the
+    # The gains' noise scripted far above the 100: the second iterate, the first with a gain, is the
     # last, moved on by its step.
     reach[:] = [False] * 5
     monkeypatch.setattr(inverse, "_log_marginal_variance", lambda pf, trials: 1e12)
