@@ -625,12 +625,12 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     iterate, see _within_reach; and not where the step into it gained more than the last statistic
     said was left, see _gained_beyond_reach); an iterate out of reach drops the landings so far.
     Near the maximum each step lands on it plus Monte Carlo noise, and their mean shrinks that
-    noise. (Landing at
-    statistic < number of parameters averaged iterates still drifting along the weakest direction:
-    on 60 trials that ended 2 standard errors short of the maximum; < 1 alone was rarely met twice,
-    the statistic's noise being about ±3 there. The landings used to begin one iterate later, at
-    the second in a row within reach: on seed 8's agents 1–3 of benchmarks.recovery 6, 6 and 10
-    scoring iterations against 5, 5 and 9 now, and 36 of 45 intervals held on agents 1–5 either way.)
+    noise. (Landing at statistic < number of parameters averaged iterates still drifting along the
+    weakest direction: on 60 trials that ended 2 standard errors short of the maximum; < 1 alone
+    was rarely met twice, the statistic's noise being about ±3 there. The landings used to begin
+    one iterate later, at the second in a row within reach: on seed 8's agents 1–3 of
+    benchmarks.recovery 6, 6 and 10 scoring iterations against 5, 5 and 9 now, and 36 of 45
+    intervals held on agents 1–5 either way.)
 
     approach: stop at the first iterate within reach, moved on by its step (a subset's maximum, see
     FitOptions.scoring_approach), converged then meaning reached; or, not converged, at the first
@@ -746,9 +746,11 @@ def _gained_beyond_reach(entry: dict, last_statistic: float, last_sd: float) -> 
     overstates it (it carries the spread of the trials' own curvatures), so the statistic
     understates the distance: on seed 7's agent 13 of benchmarks.recovery an iterate at statistic
     7.8 ± 7.2 (within reach: a landing) was followed by a gain of 37 ± 6 to one at 17 ± 4 (within
-    reach after a landing), and scoring stopped there about 110 below the maximum, holding 2 of 9
+    reach after a landing), and scoring stopped there, about 70 below the maximum, holding 2 of 9
     intervals. The gains are measured by the filters' marginal likelihoods, which do not depend on
-    that curvature."""
+    that curvature. On seed 7's 20 agents 6 fits then ended 5–22 higher in log-likelihood, for 112
+    scoring iterations on all the trials against 93 (the README's thirteenth machine); agent 13's
+    own filters lose trials at every iterate, and it ended where it had."""
     if "gain" not in entry:
         return False
     return entry["gain"] - 0.5 * last_statistic > 2.0 * math.sqrt(entry["gain_se"] ** 2 + 0.25 * last_sd ** 2)
