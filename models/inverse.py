@@ -679,19 +679,19 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
                  **({"approach": True} if approach else {})}
         if previous is not None:
             entry["gain"], entry["gain_se"] = ll - previous[0], math.sqrt(noise + previous[1])
-        trace.append(entry)
-        if progress is not None:
-            progress(entry)
         within_reach = _within_reach(statistic, statistic_sd, landing_noise)
         if within_reach and previous is not None and _gained_beyond_reach(entry, *previous[2:]):
             within_reach = False
-            entry["gained_beyond_reach"] = True
+            entry["gained_beyond_reach"] = True  # before progress sees the entry
+        trace.append(entry)
+        if progress is not None:
+            progress(entry)
+        previous = (ll, noise, statistic, statistic_sd)
         if approach:
             params.set_phi(new)
             stalled = "gain" in entry and entry["gain"] < 2.0 * entry["gain_se"]  # see the docstring
             if within_reach or stalled:
                 return _Run(ll, it, within_reach, trace, None)
-            previous = (ll, noise, statistic, statistic_sd)
             continue
         if within_reach:
             landed.append((new, spread @ info_inv))  # H⁻¹CH⁻¹
@@ -701,7 +701,6 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
             landing_noise = None
         if len(landed) >= options.average:
             break
-        previous = (ll, noise, statistic, statistic_sd)
         params.set_phi(new)
     converged = len(landed) >= options.average
     monte_carlo_cov = None
