@@ -113,7 +113,8 @@ def run_condition(fitter, simulator, spec, agents: int, trials: int, options: Fi
         walls.append(time.monotonic() - t0)
         fits.append({"agent": k + 1, "trials": trials, "truth": spec.theta_dict(theta), "estimate": res.theta,
                      "sigma_a": res.sigma_a, "intervals": res.intervals, "std_errors": res.std_errors,
-                     "monte_carlo_errors": res.monte_carlo_errors, "iterations": res.iterations,
+                     "monte_carlo_errors": res.monte_carlo_errors, "off_maximum_errors": res.off_maximum_errors,
+                     "iterations": res.iterations,
                      "converged": res.converged, "wall_s": walls[-1], "log_likelihood": res.log_likelihood,
                      "sensory_check": res.sensory_check, "phases": _phases(res.trace, res.timing), "timing": res.timing,
                      "score_at_estimate": res.score_at_estimate, "refinement": res.refinement,

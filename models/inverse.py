@@ -211,6 +211,9 @@ class FitResult:
     intervals: dict[str, tuple[float, float]] = field(default_factory=dict)  # 90 % Laplace
     std_errors: dict[str, float] = field(default_factory=dict)  # in the fit scale (log for log-uniform)
     monte_carlo_errors: dict[str, float] = field(default_factory=dict)  # their Monte Carlo share, same scale
+    # Their share for the distance to the maximum that the intervals' own scores see beyond their
+    # noise (see _laplace), same scale.
+    off_maximum_errors: dict[str, float] = field(default_factory=dict)
     correlation: list[list[float]] | None = None
     warnings: list[str] = field(default_factory=list)
     bootstrap: dict | None = None
@@ -1064,7 +1067,20 @@ def _laplace(model, params: _Parameters, scores: tuple[torch.Tensor, torch.Tenso
     Fit scale φ: θ itself, or ln θ for log-uniform components; plus ln σ_a (a nuisance).
 
     monte_carlo_cov (F+1, F+1): the Monte Carlo covariance of θ̂ itself (the estimate is an average
-    of noisy iterates), added to the inverse information so the intervals carry both errors."""
+    of noisy iterates), added to the inverse information so the intervals carry both errors.
+
+    And where these scores put the maximum further from θ̂ than their own Monte Carlo noise
+    explains, that distance: per component the Newton step δ_j to the maximum and its Monte Carlo
+    sd σ_j (score_at_estimate), b_j² = max(δ_j² − σ_j², 0) (E δ_j² = b_j² + σ_j² for a true distance
+    b_j) is added to the variance (off_maximum_errors: b_j). A N(b, s²) error lies within
+    ±1.645 √(s² + b²) 90 % of the time or more whatever b (89.998 % at its least, b = 0.37 s). Why: scoring's information is bounded
+    below by 0.3 of the scores' plain outer product (_denoised_information), and along the
+    direction where the Monte Carlo share is largest (mostly obs_noise_w and proc_noise_w) its own
+    eigenvalue was 0.015–0.17 at a simulated agent's θ (its sampling sd 0.14–0.2, so not to be
+    trusted lower): scoring moves about a fifth of the way to the maximum per step along it, the
+    statistic weighs what is left there by the same fifth, and fits land short of the maximum
+    where the landings' Monte Carlo error does not say so. (Moving θ̂ by the step instead adds its
+    noise, 0.4–2.4 standard errors in those components at 256 particles, to every fit.)"""
     spec = model.spec
     free = params.free_idx
     phi_hat = params.phi()[:-1]
@@ -1079,11 +1095,15 @@ def _laplace(model, params: _Parameters, scores: tuple[torch.Tensor, torch.Tenso
     except RuntimeError:
         cov = torch.linalg.pinv(info)
         result.warnings.append("the information matrix is singular; intervals use its pseudo-inverse")
-    result.score_at_estimate = _score_at_estimate(s1, s2, cov, names)
+    at = result.score_at_estimate = _score_at_estimate(s1, s2, cov, names)
     if monte_carlo_cov is not None:
         result.monte_carlo_errors = {spec.theta_names[i]: float(monte_carlo_cov[j, j].clamp_min(0).sqrt())
                                      for j, i in enumerate(free)}
         cov = cov + monte_carlo_cov
+    off = torch.tensor([max(at["newton_step"][n] ** 2 - at["newton_step_sd"][n] ** 2, 0.0) for n in names],
+                       dtype=cov.dtype)  # (F+1,) b_j²: see the docstring
+    result.off_maximum_errors = {spec.theta_names[i]: math.sqrt(float(off[j])) for j, i in enumerate(free)}
+    cov = cov + torch.diag(off)
     se = cov.diagonal().clamp_min(0).sqrt()
     d = se.clamp_min(1e-300)
     corr = cov / d.unsqueeze(0) / d.unsqueeze(1)

@@ -102,6 +102,7 @@ def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
     def fake_fit(ensemble, data, options):
         fitted.append((options.seed, data.actions.clone()))
         return SimpleNamespace(theta=centre, sigma_a=0.05, intervals={}, std_errors={}, monte_carlo_errors={},
+                               off_maximum_errors={},
                                iterations=1, converged=True, log_likelihood=0.0, sensory_check=None, trace=[],
                                timing={}, score_at_estimate={}, refinement=None)
 

@@ -3,6 +3,7 @@
 import copy
 import dataclasses
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -12,8 +13,8 @@ from models import belief as B
 from models.bundle import load_bundle
 from models.env import rollout, sample_starts
 from models.features import belief_features
-from models.inverse import (FitCancelled, FitOptions, _Parameters, _Run, _score_draws, _scores, _sensory_check,
-                            _sensory_twins, fit, parametric_bootstrap)
+from models.inverse import (FitCancelled, FitOptions, FitResult, _Parameters, _Run, _laplace, _score_draws, _scores,
+                            _sensory_check, _sensory_twins, fit, parametric_bootstrap)
 import models.likelihood as likelihood
 from models.likelihood import (PolicyModel, _policy_mean, action_log_prob, backward_in_chunks, boosted_particle_filter,
                                complete_log_likelihood, draw_chunks, particle_filter, standardised_noise,
@@ -463,6 +464,49 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     assert refined.trace[-1]["theta"] == refined.theta
     assert record["score_statistic"][-1] == refined.score_at_estimate["score_statistic"]
     assert record["log_likelihood"][-1] == refined.log_likelihood
+
+
+def test_intervals_widen_by_the_distance_to_the_maximum_their_scores_see_beyond_their_noise():
+    """_laplace: where the intervals' scores put the maximum further from θ̂ than their Monte Carlo
+    noise explains (Newton step δ, its sd σ), b² = δ² − σ² joins each variance, so the interval
+    covers the maximum they point at; at the maximum (the scores' sum only Monte Carlo noise) the
+    intervals stay as they were, within a few per cent."""
+    centre = SPEC.theta_dict(SPEC.theta_centre())
+    free = ("gain_v", "obs_noise_w")
+    fixed = {k: v for k, v in centre.items() if k not in free}
+    params = _Parameters(SPEC, fixed, SPEC.theta_centre(torch.float64), 0.1, torch.float64)
+    model = SimpleNamespace(spec=SPEC)
+    gen = torch.Generator().manual_seed(3)
+    n = 500
+    signal = 2.0 * torch.randn((n, 3), generator=gen, dtype=torch.float64)
+    signal = signal - signal.mean(0)  # Σ s_n = 0: θ̂ is the maximum
+    noise = [0.5 * torch.randn((n, 3), generator=gen, dtype=torch.float64) for _ in range(2)]
+
+    def laplace(offset: float) -> FitResult:
+        shifted = signal + torch.tensor([offset, 0.0, 0.0], dtype=torch.float64)  # a gradient in gain_v
+        result = FitResult(theta={}, sigma_a=0.1, log_likelihood=0.0, aic=0.0, bic=0.0, n_parameters=3,
+                           iterations=1, converged=True, trace=[], per_trial_log_likelihood=[], timing={},
+                           free=list(free), fixed=fixed)
+        _laplace(model, params, (shifted + noise[0], shifted + noise[1]), result)
+        return result
+
+    at_maximum, off = laplace(0.0), laplace(0.6)
+    for result in (at_maximum, off):
+        at = result.score_at_estimate
+        for name in free:
+            delta, sd = at["newton_step"][name], at["newton_step_sd"][name]
+            assert result.off_maximum_errors[name] == pytest.approx(math.sqrt(max(delta ** 2 - sd ** 2, 0.0)))
+    step = off.score_at_estimate["newton_step"]["gain_v"]
+    assert step > 5 * off.score_at_estimate["newton_step_sd"]["gain_v"]
+    assert step > 5 * at_maximum.std_errors["gain_v"]
+    lo, hi = off.intervals["gain_v"]
+    assert lo < centre["gain_v"] + step < hi  # the maximum the scores point at
+    for name in free:
+        assert off.std_errors[name] ** 2 == pytest.approx(at_maximum.std_errors[name] ** 2
+                                                          - at_maximum.off_maximum_errors[name] ** 2
+                                                          + off.off_maximum_errors[name] ** 2, rel=1e-6)
+        bare = math.sqrt(at_maximum.std_errors[name] ** 2 - at_maximum.off_maximum_errors[name] ** 2)
+        assert at_maximum.std_errors[name] < 1.05 * bare
 
 
 def test_scoring_takes_the_filter_at_its_start_as_its_first(monkeypatch):

@@ -87,7 +87,8 @@ def run_fit(job: Job, lease, sessions, store: LocalStore) -> dict:
                                        "theta": result.theta, "log_likelihood": result.log_likelihood}))
     out = json_safe({
         "estimates": result.theta, "intervals_90": result.intervals, "std_errors": result.std_errors,
-        "monte_carlo_errors": result.monte_carlo_errors, "sigma_a": result.sigma_a,
+        "monte_carlo_errors": result.monte_carlo_errors,
+        "off_maximum_errors": result.off_maximum_errors, "sigma_a": result.sigma_a,
         "log_likelihood": result.log_likelihood, "aic": result.aic, "bic": result.bic,
         "n_parameters": result.n_parameters, "iterations": result.iterations, "converged": result.converged,
         "free": result.free, "fixed": result.fixed, "correlation": result.correlation,
