@@ -1079,8 +1079,11 @@ def _laplace(model, params: _Parameters, scores: tuple[torch.Tensor, torch.Tenso
     eigenvalue was 0.015–0.17 at a simulated agent's θ (its sampling sd 0.14–0.2, so not to be
     trusted lower): scoring moves about a fifth of the way to the maximum per step along it, the
     statistic weighs what is left there by the same fifth, and fits land short of the maximum
-    where the landings' Monte Carlo error does not say so. (Moving θ̂ by the step instead adds its
-    noise, 0.4–2.4 standard errors in those components at 256 particles, to every fit.)"""
+    where the landings' Monte Carlo error does not say so. On seed 7's 20 agents of
+    benchmarks.recovery (the same scores): 153 of 180 intervals held against 146, obs_noise_w 16
+    of 20 against 12, the median interval 0–5 % wider (the README's fourteenth machine). (Moving
+    θ̂ by the step instead adds its noise, a median 0.4–0.5 standard errors in those components at
+    256 particles and up to 2.4, to every fit.)"""
     spec = model.spec
     free = params.free_idx
     phi_hat = params.phi()[:-1]
