@@ -1073,8 +1073,9 @@ def _laplace(model, params: _Parameters, scores: tuple[torch.Tensor, torch.Tenso
     explains, that distance: per component the Newton step δ_j to the maximum and its Monte Carlo
     sd σ_j (score_at_estimate), b_j² = max(δ_j² − σ_j², 0) (E δ_j² = b_j² + σ_j² for a true distance
     b_j) is added to the variance (off_maximum_errors: b_j). A N(b, s²) error lies within
-    ±1.645 √(s² + b²) 90 % of the time or more whatever b (89.998 % at its least, b = 0.37 s). Why: scoring's information is bounded
-    below by 0.3 of the scores' plain outer product (_denoised_information), and along the
+    ±1.645 √(s² + b²) 90 % of the time or more whatever b (89.998 % at its least, b = 0.37 s).
+    Why: scoring's information is bounded below by 0.3 of the scores' plain outer product
+    (_denoised_information), and along the
     direction where the Monte Carlo share is largest (mostly obs_noise_w and proc_noise_w) its own
     eigenvalue was 0.015–0.17 at a simulated agent's θ (its sampling sd 0.14–0.2, so not to be
     trusted lower): scoring moves about a fifth of the way to the maximum per step along it, the
