@@ -1075,10 +1075,9 @@ def _laplace(model, params: _Parameters, scores: tuple[torch.Tensor, torch.Tenso
     b_j) is added to the variance (off_maximum_errors: b_j). A N(b, s²) error lies within
     ±1.645 √(s² + b²) 90 % of the time or more whatever b (89.998 % at its least, b = 0.37 s).
     Why: scoring's information is bounded below by 0.3 of the scores' plain outer product
-    (_denoised_information), and along the
-    direction where the Monte Carlo share is largest (mostly obs_noise_w and proc_noise_w) its own
-    eigenvalue was 0.015–0.17 at a simulated agent's θ (its sampling sd 0.14–0.2, so not to be
-    trusted lower): scoring moves about a fifth of the way to the maximum per step along it, the
+    (_denoised_information), and along the direction where the Monte Carlo share is largest
+    (mostly obs_noise_w and proc_noise_w) its own eigenvalue was 0.015–0.17 at a simulated agent's
+    θ (its sampling sd 0.14–0.2, so not to be trusted lower): scoring moves about a fifth of the way to the maximum per step along it, the
     statistic weighs what is left there by the same fifth, and fits land short of the maximum
     where the landings' Monte Carlo error does not say so. On seed 7's 20 agents of
     benchmarks.recovery (the same scores): 153 of 180 intervals held against 146, obs_noise_w 16
