@@ -4,7 +4,6 @@ include θ mapped to [-1, 1]), so one network pair serves the whole prior box.""
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 # Rows per chunk of Actor.forward_split without gradients (the particle filter). Each layer's
@@ -14,6 +13,22 @@ from torch import nn
 # (three rounds, interleaved; the same results to the bit). The actor alone on 64 000 rows, two
 # threads at once: 48–66 GFLOP/s each with 1024–3072 rows against 37–61 with 8192.
 FORWARD_ROWS = 2048
+
+
+def _linear(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """layer(x) for a Linear (or a Sequential of them, Actor.projected's): the product, then the
+    bias added in place, the same numbers. F.linear's addmm first copies the bias out to every row
+    of its output: in the particle filter (rows of 2048 × 256, one thread) on an Intel Ice Lake that
+    copy took 0.42 ms against the in-place add's 0.10, and the filter of 500 trials × 128 particles
+    went from 6.8 s to 5.8 s (min of 5, interleaved). On an AMD Zen 2, whose addmm costs no more than
+    the product, the in-place add costs 0.5 ms a layer and the filter took the same (6.9 s against
+    6.9, min of 8)."""
+    if isinstance(layer, nn.Sequential):
+        for part in layer:
+            x = _linear(part, x)
+        return x
+    out = torch.matmul(x, layer.weight.T)
+    return out if layer.bias is None else out.add_(layer.bias)
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:
@@ -65,19 +80,19 @@ class Actor(nn.Module):
         bias = bias.reshape(-1)
         rows = belief_part.shape[:-1]
         if torch.is_grad_enabled() or belief_part[..., 0].numel() <= chunk_rows:
-            return self._after_first(F.linear(belief_part, weight, bias))
+            return self._after_first(torch.matmul(belief_part, weight.T).add_(bias))
         flat = belief_part.reshape(-1, k)
         out = torch.empty((flat.shape[0], self.net[-1].out_features - 1), dtype=flat.dtype, device=flat.device)
         for i in range(0, flat.shape[0], chunk_rows):
-            out[i:i + chunk_rows] = self._after_first(F.linear(flat[i:i + chunk_rows], weight, bias))
+            out[i:i + chunk_rows] = self._after_first(torch.mm(flat[i:i + chunk_rows], weight.T).add_(bias))
         return out.reshape(*rows, -1)
 
     def _after_first(self, x: torch.Tensor) -> torch.Tensor:
-        """The rest of the network from the first layer's output, ReLU in place (no layer's
-        backward needs the pre-activation, so this is safe under autograd too, one allocation
-        fewer per layer)."""
+        """The rest of the network from the first layer's output, ReLU and the biases in place (no
+        layer's backward needs its output or pre-activation, so this is safe under autograd too,
+        one allocation fewer per layer)."""
         for layer in self.net[1:]:
-            x = x.relu_() if isinstance(layer, nn.ReLU) else layer(x)
+            x = x.relu_() if isinstance(layer, nn.ReLU) else _linear(layer, x)
         return self._head(x)
 
     def projected(self, belief_rows: torch.Tensor, theta_unit: torch.Tensor, rank: int) -> Actor:
