@@ -88,9 +88,9 @@ class Actor(nn.Module):
         return out.reshape(*rows, -1)
 
     def _after_first(self, x: torch.Tensor) -> torch.Tensor:
-        """The rest of the network from the first layer's output, ReLU and the biases in place (no
-        layer's backward needs its output or pre-activation, so this is safe under autograd too,
-        one allocation fewer per layer)."""
+        """The rest of the network from the first layer's output, ReLU and the biases in place (a
+        product's backward needs only its inputs and ReLU's only its output, so this is safe under
+        autograd too, one allocation fewer per layer)."""
         for layer in self.net[1:]:
             x = x.relu_() if isinstance(layer, nn.ReLU) else _linear(layer, x)
         return self._head(x)
