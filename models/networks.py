@@ -27,8 +27,13 @@ def _linear(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
         for part in layer:
             x = _linear(part, x)
         return x
-    out = torch.matmul(x, layer.weight.T)
-    return out if layer.bias is None else out.add_(layer.bias)
+    return _affine(x, layer.weight, layer.bias)
+
+
+def _affine(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """x Wᵀ + b, the bias added in place after the product (see _linear)."""
+    out = torch.matmul(x, weight.T)
+    return out if bias is None else out.add_(bias)
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:
@@ -80,11 +85,11 @@ class Actor(nn.Module):
         bias = bias.reshape(-1)
         rows = belief_part.shape[:-1]
         if torch.is_grad_enabled() or belief_part[..., 0].numel() <= chunk_rows:
-            return self._after_first(torch.matmul(belief_part, weight.T).add_(bias))
+            return self._after_first(_affine(belief_part, weight, bias))
         flat = belief_part.reshape(-1, k)
         out = torch.empty((flat.shape[0], self.net[-1].out_features - 1), dtype=flat.dtype, device=flat.device)
         for i in range(0, flat.shape[0], chunk_rows):
-            out[i:i + chunk_rows] = self._after_first(torch.mm(flat[i:i + chunk_rows], weight.T).add_(bias))
+            out[i:i + chunk_rows] = self._after_first(_affine(flat[i:i + chunk_rows], weight, bias))
         return out.reshape(*rows, -1)
 
     def _after_first(self, x: torch.Tensor) -> torch.Tensor:
