@@ -107,13 +107,27 @@ def _sorted_parameters(model: PolicyModel, theta: torch.Tensor, sigma_a: torch.T
 
 
 def _policy_log_prob(model: PolicyModel, belief: B.PoseBelief, t: int, theta_unit: torch.Tensor,
-                     action: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
-    """ln π(a_t | b_t; θ) for a belief batch (…); theta_unit (θ through the prior box) broadcastable."""
-    return action_log_prob(action, _policy_mean(model, belief, t, theta_unit), sigma)
+                     action: torch.Tensor, sigma: torch.Tensor, grouped: bool = False) -> torch.Tensor:
+    """ln π(a_t | b_t; θ) for a belief batch (…); theta_unit (θ through the prior box) broadcastable.
+    grouped: the batch is (m, L) with each trial's L particles close together (see _policy_mean)."""
+    return action_log_prob(action, _policy_mean(model, belief, t, theta_unit, grouped), sigma)
 
 
-def _policy_mean(model: PolicyModel, belief: B.PoseBelief, t: int, theta_unit: torch.Tensor) -> torch.Tensor:
-    return model.actor.forward_split(belief_part(belief, t, model.spec), theta_unit)
+# Particles per trial from which the filter's weights take Actor.forward_grouped (a trial's
+# particles at one step as a group). Its per-group work pays off only over enough rows: on the
+# filter's weight rows of a simulated agent (500 trials, one thread, an AMD Zen 3) it took 0.49 ×
+# forward_split's time at 128 particles, 0.81 × at 64, 1.4 × at 32 and 2.3 × at 16. The whole
+# filter of 500 trials × 128 particles (boosted): 4.38–4.45 s against 4.92–5.35 s (min and median
+# of 4, interleaved), its log-marginal 13285 ± 14 against 13286 ± 12 (mean ± sd over the 4 seeds).
+GROUPED_PARTICLES = 64
+
+
+def _policy_mean(model: PolicyModel, belief: B.PoseBelief, t: int, theta_unit: torch.Tensor,
+                 grouped: bool = False) -> torch.Tensor:
+    part = belief_part(belief, t, model.spec)
+    if grouped and part.dim() == 3 and part.shape[1] >= GROUPED_PARTICLES:
+        return model.actor.forward_grouped(part, theta_unit)
+    return model.actor.forward_split(part, theta_unit)
 
 
 def _initial(states: torch.Tensor, spec: TaskSpec) -> B.PoseBelief:
@@ -530,7 +544,7 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
             log_correction = log_prior - _gaussian_log_prob_chol(obs, q_mean, q_chol)
         obs_hist[t, :m] = obs
         belief = B.predict_update_pose(belief, prev_action, obs, p_t, model.dt)
-        log_w = _policy_log_prob(model, belief, t, th, action, sg) + log_correction
+        log_w = _policy_log_prob(model, belief, t, th, action, sg, grouped=True) + log_correction
         log_marginal[:m] += torch.logsumexp(log_w, -1) - log_L
         w = torch.softmax(log_w, -1)
         ess[:m, t] = 1.0 / (w * w).sum(-1)

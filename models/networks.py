@@ -13,6 +13,9 @@ from torch import nn
 # (three rounds, interleaved; the same results to the bit). The actor alone on 64 000 rows, two
 # threads at once: 48–66 GFLOP/s each with 1024–3072 rows against 37–61 with 8192.
 FORWARD_ROWS = 2048
+# Actor.forward_grouped: a group with more first-layer units of mixed sign than this takes the
+# plain product (its folded form would cost about as much).
+GROUPED_MIXED_MAX = 96
 
 
 def _linear(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
@@ -92,11 +95,87 @@ class Actor(nn.Module):
             out[i:i + chunk_rows] = self._after_first(_affine(flat[i:i + chunk_rows], weight, bias))
         return out.reshape(*rows, -1)
 
+    @torch.no_grad()
+    def forward_grouped(self, belief_part: torch.Tensor, theta_unit: torch.Tensor,
+                        chunk_rows: int = FORWARD_ROWS) -> torch.Tensor:
+        """forward_split(belief_part (G, R, k), theta_unit) for groups of R rows that lie close
+        together (the particle filter's: a trial's particles at one step), without gradients; the
+        same function, rounded differently.
+
+        The second layer's product is the network's cost (width² a row against the first layer's
+        width × k, k = 14). Within a group most first-layer units have one sign on every row: on a
+        simulated agent's filter (500 trials × 128 particles) 93 of 256 were positive on all of a
+        trial's particles and 145 non-positive on all, a median 12 mixed. On a unit positive
+        throughout, ReLU is the identity and the unit is affine in the row's k inputs, so those
+        units' share of the product folds into one (width × k) matrix per group, W₂ D W₁; only the
+        mixed units' share is a product per row. So a row costs width × (k + mixed) instead of
+        width², and a group width² × (k + 1) once. Groups with more than GROUPED_MIXED_MAX mixed
+        units (a trial's particles spread wide) take the plain product. theta_unit broadcastable to
+        (G, 1, F − k)."""
+        first, second = self.net[0], self.net[2]
+        if not (isinstance(second, nn.Linear) and isinstance(self.net[1], nn.ReLU)):
+            return self.forward_split(belief_part, theta_unit, chunk_rows)  # e.g. a projected actor
+        groups, rows, k = belief_part.shape
+        w1, w2 = first.weight[:, :k], second.weight  # (H, k), (H2, H)
+        bias = theta_unit @ first.weight[:, k:].T + first.bias  # (G or 1, 1, H)
+        bias = bias.reshape(-1, 1, w1.shape[0]).expand(groups, 1, -1)
+        out = torch.empty((groups, rows, self.net[-1].out_features - 1), dtype=belief_part.dtype,
+                          device=belief_part.device)
+        step = max(1, chunk_rows // rows)
+        for i in range(0, groups, step):
+            x, c = belief_part[i:i + step], bias[i:i + step]  # (g, R, k), (g, 1, H)
+            u = torch.matmul(x, w1.T).add_(c)  # the first layer's output before ReLU, (g, R, H)
+            low, high = u.amin(1), u.amax(1)  # (g, H) each (aminmax over this dim is 10× slower)
+            always = low > 0  # ReLU is the identity on these units, for every row of the group
+            mixed = (high > 0) & ~always
+            count = mixed.sum(1)  # (g,)
+            heavy = count > GROUPED_MIXED_MAX
+            if not bool(heavy.any()):
+                z = self._folded_second(x, u, c, always, mixed, int(count.max()))
+            else:
+                z = torch.empty((x.shape[0], rows, w2.shape[0]), dtype=x.dtype, device=x.device)
+                h = heavy.nonzero().squeeze(1)
+                z[h] = _affine(u[h].relu_(), w2, second.bias)
+                light = (~heavy).nonzero().squeeze(1)
+                if len(light):
+                    z[light] = self._folded_second(x[light], u[light], c[light], always[light], mixed[light],
+                                                   int(count[light].max()))
+            out[i:i + step] = self._after(z, 3)
+        return out
+
+    def _folded_second(self, x: torch.Tensor, u: torch.Tensor, c: torch.Tensor, always: torch.Tensor,
+                       mixed: torch.Tensor, width: int) -> torch.Tensor:
+        """The second layer's output before ReLU, (g, R, H2), from the rows x (g, R, k), the first
+        layer's pre-activations u (g, R, H) and bias c (g, 1, H), folding the always-positive units
+        (always (g, H)) into one matrix per group and taking the mixed units (mixed (g, H), at most
+        `width` per group) as a product over them alone (see forward_grouped): one batched product
+        of [x | 1 | relu(u_F)] (g, R, k + 1 + F) with [W₂ D W₁ | W₂ D c + b₂ | W₂[:, F]]ᵀ."""
+        g, rows, k = x.shape
+        w1 = self.net[0].weight[:, :k]
+        w2, b2 = self.net[2].weight, self.net[2].bias
+        hidden = w1.shape[0]
+        # W₂ D [W₁ | c] for every group in one product (hidden × g(k + 1) columns).
+        on = always.to(x.dtype).unsqueeze(-1)  # (g, H, 1)
+        folded_in = torch.cat((on * w1, on * c.transpose(1, 2)), -1)  # (g, H, k + 1)
+        fold = (w2 @ folded_in.transpose(0, 1).reshape(hidden, -1)).view(-1, g, k + 1).permute(1, 2, 0)  # (g, k + 1, H2)
+        fold[:, k] += b2
+        # The mixed units first (a stable sort keeps the order fixed); past a group's own count the
+        # selection is zeroed, so the padding adds exact zeros.
+        unit = torch.argsort(mixed.to(torch.uint8), dim=1, descending=True, stable=True)[:, :width]  # (g, F)
+        keep = torch.gather(mixed, 1, unit).to(x.dtype).unsqueeze(1)  # (g, 1, F)
+        h = torch.gather(u, 2, unit.unsqueeze(1).expand(-1, rows, -1)).relu_().mul_(keep)  # (g, R, F)
+        inputs = torch.cat((x, torch.ones((g, rows, 1), dtype=x.dtype, device=x.device), h), -1)
+        return torch.bmm(inputs, torch.cat((fold, w2.T[unit]), 1))
+
     def _after_first(self, x: torch.Tensor) -> torch.Tensor:
         """The rest of the network from the first layer's output, ReLU and the biases in place (a
         product's backward needs only its inputs and ReLU's only its output, so this is safe under
         autograd too, one allocation fewer per layer)."""
-        for layer in self.net[1:]:
+        return self._after(x, 1)
+
+    def _after(self, x: torch.Tensor, start: int) -> torch.Tensor:
+        """The network from layer `start` of net on (see _after_first), then the head."""
+        for layer in self.net[start:]:
             x = x.relu_() if isinstance(layer, nn.ReLU) else _linear(layer, x)
         return self._head(x)
 

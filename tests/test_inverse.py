@@ -16,6 +16,7 @@ from models.features import belief_features
 from models.inverse import (FitCancelled, FitOptions, FitResult, _Parameters, _Run, _laplace, _score_draws, _scores,
                             _sensory_check, _sensory_twins, fit, parametric_bootstrap)
 import models.likelihood as likelihood
+import models.networks as networks
 from models.likelihood import (PolicyModel, _policy_mean, action_log_prob, backward_in_chunks, boosted_particle_filter,
                                complete_log_likelihood, draw_chunks, particle_filter, standardised_noise,
                                systematic_resample)
@@ -307,6 +308,37 @@ def test_actor_gives_the_same_actions_however_its_rows_are_batched():
         assert torch.allclose(ENS.actor.forward_split(part, theta_unit), whole, atol=1e-6)
 
 
+@pytest.mark.parametrize("mixed_max", [0, 96, 256])
+def test_grouped_actor_gives_the_same_actions_as_the_plain_one(mixed_max, monkeypatch):
+    # forward_grouped folds each group's always-positive first-layer units into one matrix; groups
+    # with more than GROUPED_MIXED_MAX mixed units take the plain product (0: all of them; 256:
+    # none). Groups of close rows (a trial's particles) and of spread ones, chunks of 3 groups (a
+    # ragged last one), one θ for all and one per group.
+    monkeypatch.setattr(networks, "GROUPED_MIXED_MAX", mixed_max)
+    folded = []
+    fold = ENS.actor._folded_second
+    monkeypatch.setattr(ENS.actor, "_folded_second", lambda *a: folded.append(a[0].shape[0]) or fold(*a))
+    gen = torch.Generator().manual_seed(0)
+    centre = torch.rand((7, 1, 14), generator=gen) * 2 - 1
+    spread = torch.tensor([0.01, 0.01, 0.03, 0.03, 0.1, 1.0, 3.0]).view(7, 1, 1)
+    part = centre + spread * torch.randn((7, 40, 14), generator=gen)
+    shared = SPEC.theta_to_unit(SPEC.theta_centre()).expand(1, 1, -1)
+    per_group = torch.rand((7, 1, SPEC.theta_dim), generator=gen) * 2 - 1
+    first = ENS.actor.net[0]
+    expected = 0
+    for theta_unit in (shared, per_group):
+        whole = ENS.actor(torch.cat((part, theta_unit.expand(7, 40, -1)), -1)).detach()
+        grouped = ENS.actor.forward_grouped(part, theta_unit, chunk_rows=3 * 40)
+        assert grouped.shape == (7, 40, 2)
+        assert torch.allclose(grouped, whole, atol=1e-5)
+        u = part @ first.weight[:, :14].T + theta_unit @ first.weight[:, 14:].T + first.bias  # (7, 40, 256)
+        mixed = ((u > 0).any(1) & (u <= 0).any(1)).sum(1)  # (7,)
+        if mixed_max == 96:  # the close groups fold and the widest do not: both paths, in one chunk
+            assert 0 < int((mixed <= 96).sum()) < 7 and bool(mixed[-1] > 96)
+        expected += int((mixed <= mixed_max).sum())
+    assert sum(folded) == expected
+
+
 def test_complete_likelihood_sums_present_rows_only():
     trials = simulate({}, 4, seed=3)
     obs = torch.randn((4, 3, trials.states.shape[1], 2)) * 0.1 + trials.states[:, None, :, 3:5]
@@ -447,7 +479,9 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     assert set(near["newton_step"]) == {"gain_v", "obs_noise_w", "log sigma_a"}
     assert near["particles"] == 16 * 16  # the intervals' filters: 16 × particles by default
     assert near["score_statistic"] < 3 * len(near["newton_step"]) + 3 * near["score_statistic_sd"]
-    assert max(abs(x) for x in near["newton_step_over_se"].values()) < 3
+    # The Newton step has Monte Carlo noise of its own: over seeds 0–9 of this fit its largest
+    # component was 0.5–3.4 standard errors (mean 1.7).
+    assert max(abs(x) for x in near["newton_step_over_se"].values()) < 4
     assert far.theta["gain_v"] > 2.0 and off["score_statistic"] > 10 * max(1.0, off["score_statistic_sd"])
     assert off["score_statistic"] > 5 * near["score_statistic"]
     assert off["newton_step"]["gain_v"] < 0  # short (far off, the information is inflated by the misfit)
