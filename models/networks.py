@@ -79,10 +79,9 @@ class Actor(nn.Module):
         activations stay in cache (FORWARD_ROWS): 2.4× faster at 64000 rows than one product over all
         of them (hidden 256, one thread, an earlier machine).
         """
-        first = self.net[0]
         k = belief_part.shape[-1]
-        bias = theta_unit @ first.weight[:, k:].T + first.bias  # (..., hidden) per trial
-        weight = first.weight[:, :k]
+        bias = self._theta_bias(theta_unit, k)  # (..., hidden) per trial
+        weight = self.net[0].weight[:, :k]
         if bias.numel() != bias.shape[-1]:
             return self._after_first(belief_part @ weight.T + bias)
         bias = bias.reshape(-1)
@@ -117,8 +116,7 @@ class Actor(nn.Module):
             return self.forward_split(belief_part, theta_unit, chunk_rows)  # e.g. a projected actor
         groups, rows, k = belief_part.shape
         w1, w2 = first.weight[:, :k], second.weight  # (H, k), (H2, H)
-        bias = theta_unit @ first.weight[:, k:].T + first.bias  # (G or 1, 1, H)
-        bias = bias.reshape(-1, 1, w1.shape[0]).expand(groups, 1, -1)
+        bias = self._theta_bias(theta_unit, k).reshape(-1, 1, w1.shape[0]).expand(groups, 1, -1)  # (G, 1, H)
         out = torch.empty((groups, rows, self.net[-1].out_features - 1), dtype=belief_part.dtype,
                           device=belief_part.device)
         step = max(1, chunk_rows // rows)
@@ -135,13 +133,19 @@ class Actor(nn.Module):
             else:
                 z = torch.empty((x.shape[0], rows, w2.shape[0]), dtype=x.dtype, device=x.device)
                 h = heavy.nonzero().squeeze(1)
-                z[h] = _affine(u[h].relu_(), w2, second.bias)
+                z[h] = _linear(second, u[h].relu_())
                 light = (~heavy).nonzero().squeeze(1)
                 if len(light):
                     z[light] = self._folded_second(x[light], u[light], c[light], always[light], mixed[light],
                                                    int(count[light].max()))
             out[i:i + step] = self._after(z, 3)
         return out
+
+    def _theta_bias(self, theta_unit: torch.Tensor, k: int) -> torch.Tensor:
+        """θ's share of the first layer with its bias, W_θ θ + b (..., hidden): one per trial, the
+        belief's k inputs taking the first k columns."""
+        first = self.net[0]
+        return theta_unit @ first.weight[:, k:].T + first.bias
 
     def _folded_second(self, x: torch.Tensor, u: torch.Tensor, c: torch.Tensor, always: torch.Tensor,
                        mixed: torch.Tensor, width: int) -> torch.Tensor:
