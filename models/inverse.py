@@ -432,6 +432,7 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
         timing={**timing, "fit_s": t_fit}, free=[spec.theta_names[i] for i in params.free_idx],
         fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx}, sensory_check=check,
         refinement=refinement)
+    _warn_not_converged(result, optimizer, run)
     if uncertain:
         # A refined θ̂ is one Newton landing: its Monte Carlo error replaces the optimizer's.
         _laplace(model, params, scores, result, run.monte_carlo_cov if refine_cov is None else refine_cov)
@@ -1263,6 +1264,27 @@ def _warn_off_maximum(result: FitResult) -> None:
             f"the estimate was refined in {refined['steps']} steps on {at['particles']} particles but did not "
             f"reach the maximum (score statistic {refined['score_statistic'][0]:.0f} → {at['score_statistic']:.0f} "
             f"± {at['score_statistic_sd']:.0f}): its intervals are not to be trusted; {advice}")
+
+
+def _warn_not_converged(result: FitResult, optimizer: str, run: _Run) -> None:
+    """Warn where the optimizer's last run (scoring's on all the trials, or EM's under adam) stopped at
+    its cap instead of at the maximum, unless the refinement reached the maximum the intervals'
+    filters see. Such an estimate is not a maximum by the fit's own test, and its intervals assume
+    one; the result said so only in its converged flag (benchmarks.recovery's other condition, seed
+    8: 13 of 20 fits did not converge)."""
+    if result.converged or (result.refinement is not None and result.refinement["reached"]):
+        return
+    cap = f"{run.iterations} iteration{'' if run.iterations == 1 else 's'}"
+    if optimizer == "scoring":
+        last = run.trace[-1] if run.trace else {}
+        where = (f" (last score statistic {last['score_statistic']:.0f} ± {last['score_statistic_sd']:.0f})"
+                 if "score_statistic" in last else "")
+        how = f"scoring stopped at its cap of {cap} without landing on the maximum{where}"
+    else:
+        how = f"EM stopped at its cap of {cap} still gaining beyond its Monte Carlo noise"
+    result.warnings.append(
+        f"the fit did not converge: {how}; the estimate may be off the maximum and its intervals are not to "
+        "be trusted: refit with more particles or iterations, or check it with the parametric bootstrap")
 
 
 def _score_at_estimate(s1: torch.Tensor, s2: torch.Tensor, cov: torch.Tensor, names: list[str]) -> dict:

@@ -1044,6 +1044,27 @@ def test_out_of_box_values_are_refused():
         fit(ENS, trials, _quick(fixed={"gain": 1.0}))
 
 
+def test_a_fit_that_stops_at_its_cap_says_so_in_its_warnings():
+    """A fit whose optimizer spends its cap (one scoring iteration cannot land twice; one EM
+    iteration cannot be calm twice) warns that it did not converge and how; a converged one and one
+    whose refinement reached the maximum do not."""
+    import models.inverse as inverse
+    trials = simulate({"gain_v": 1.5}, 20, seed=8)
+    fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k != "gain_v"}
+    scoring = fit(ENS, trials, _quick(fixed=fixed, optimizer="scoring", max_iterations=1, scoring_iterations=1,
+                                      uncertainty=False))
+    em = fit(ENS, trials, _quick(fixed=fixed, max_iterations=1, uncertainty=False))
+    for res, how in ((scoring, "scoring stopped at its cap of 1 iteration without landing on the maximum (last "
+                                "score statistic"), (em, "EM stopped at its cap of 1 iteration still gaining")):
+        notes = [w for w in res.warnings if w.startswith("the fit did not converge")]
+        assert not res.converged and len(notes) == 1 and how in notes[0], res.warnings
+    for converged, refinement in ((True, None), (False, {"reached": True})):
+        res = copy.copy(em)
+        res.converged, res.refinement, res.warnings = converged, refinement, []
+        inverse._warn_not_converged(res, "adam", _Run(0.0, 1, converged, [], None))
+        assert res.warnings == []
+
+
 def test_fit_can_be_cancelled_between_iterations():
     trials = simulate({}, 5, seed=7)
     calls = {"n": 0}
