@@ -1241,6 +1241,10 @@ def _off_maximum(at: dict) -> str | None:
     return None
 
 
+# What the warnings that a fit's intervals are not to be trusted advise.
+_REFIT_ADVICE = "refit with more iterations or particles, or check them with the parametric bootstrap"
+
+
 def _warn_off_maximum(result: FitResult) -> None:
     """Warn where, after _refine, the score at θ̂ still says it is not the maximum of the likelihood
     as the intervals' filters (more particles than the fit's own) estimate it (_off_maximum), or a
@@ -1250,20 +1254,19 @@ def _warn_off_maximum(result: FitResult) -> None:
     held)."""
     at, refined = result.score_at_estimate, result.refinement
     name = _off_maximum(at)
-    advice = "refit with more iterations or particles, or check them with the parametric bootstrap"
     if name is not None:
         steps = at["newton_step_over_se"]
         result.warnings.append(
             f"the estimate is not at the maximum of the likelihood as {at['particles']} particles estimate it "
             f"(score statistic {at['score_statistic']:.0f} ± {at['score_statistic_sd']:.0f}, a Newton step of "
-            f"{steps[name]:+.1f} standard errors in {name}): its intervals are not to be trusted; {advice}")
+            f"{steps[name]:+.1f} standard errors in {name}): its intervals are not to be trusted; {_REFIT_ADVICE}")
     elif refined is not None and not refined["reached"]:
         # Below the threshold that started the refinement is not at the maximum: on a simulated
         # agent the statistic went 74 → 35 in 3 steps and 2 of its 9 intervals held.
         result.warnings.append(
             f"the estimate was refined in {refined['steps']} steps on {at['particles']} particles but did not "
             f"reach the maximum (score statistic {refined['score_statistic'][0]:.0f} → {at['score_statistic']:.0f} "
-            f"± {at['score_statistic_sd']:.0f}): its intervals are not to be trusted; {advice}")
+            f"± {at['score_statistic_sd']:.0f}): its intervals are not to be trusted; {_REFIT_ADVICE}")
 
 
 def _warn_not_converged(result: FitResult, optimizer: str, run: _Run) -> None:
@@ -1282,9 +1285,8 @@ def _warn_not_converged(result: FitResult, optimizer: str, run: _Run) -> None:
         how = f"scoring stopped at its cap of {cap} without landing on the maximum{where}"
     else:
         how = f"EM stopped at its cap of {cap} still gaining beyond its Monte Carlo noise"
-    result.warnings.append(
-        f"the fit did not converge: {how}; the estimate may be off the maximum and its intervals are not to "
-        "be trusted: refit with more particles or iterations, or check it with the parametric bootstrap")
+    result.warnings.append(f"the fit did not converge: {how}; the estimate may be off the maximum and its intervals "
+                           f"are not to be trusted; {_REFIT_ADVICE}")
 
 
 def _score_at_estimate(s1: torch.Tensor, s2: torch.Tensor, cov: torch.Tensor, names: list[str]) -> dict:
