@@ -142,6 +142,7 @@ class FitComparisonRow(BaseModel):
     fixed: dict[str, float] | None
     sigma_a: float | None
     log_likelihood: float | None
+    log_likelihood_se: float | None  # its Monte Carlo standard error (None without intervals)
     n_trials: int | None
     converged: bool | None
     error: dict[str, Any] | None

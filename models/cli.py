@@ -213,8 +213,8 @@ def cmd_fit(args) -> int:
            "estimates": result.theta, "intervals_90": result.intervals, "std_errors": result.std_errors,
            "monte_carlo_errors": result.monte_carlo_errors,
            "off_maximum_errors": result.off_maximum_errors, "sigma_a": result.sigma_a,
-           "log_likelihood": result.log_likelihood, "aic": result.aic, "bic": result.bic,
-           "iterations": result.iterations, "converged": result.converged, "free": result.free,
+           "log_likelihood": result.log_likelihood, "log_likelihood_se": result.log_likelihood_se,
+           "aic": result.aic, "bic": result.bic, "iterations": result.iterations, "converged": result.converged, "free": result.free,
            "fixed": result.fixed, "warnings": result.warnings, "bootstrap": result.bootstrap,
            "sensory_check": result.sensory_check, "score_at_estimate": result.score_at_estimate,
            "refinement": result.refinement, "timing": result.timing}
@@ -225,7 +225,8 @@ def cmd_fit(args) -> int:
             ci = result.intervals.get(name)
             tail = f"  90% [{ci[0]:.4g}, {ci[1]:.4g}]" if ci else "  (fixed)" if name in result.fixed else ""
             print(f"{name:>14} = {value:.4g}{tail}")
-        print(f"{'sigma_a':>14} = {result.sigma_a:.4g}\nlog-likelihood {result.log_likelihood:.2f}, "
+        se = f" ± {result.log_likelihood_se:.1f} (Monte Carlo)" if result.log_likelihood_se is not None else ""
+        print(f"{'sigma_a':>14} = {result.sigma_a:.4g}\nlog-likelihood {result.log_likelihood:.2f}{se}, "
               f"AIC {result.aic:.1f}, BIC {result.bic:.1f}, {result.iterations} iterations, "
               f"{'converged' if result.converged else 'NOT converged'}")
         for w in result.warnings:

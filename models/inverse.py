@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import statistics
 import time
 from dataclasses import dataclass, field, replace
 from typing import Callable, Mapping, NamedTuple
@@ -196,6 +197,9 @@ class FitResult:
     theta: dict[str, float]
     sigma_a: float
     log_likelihood: float  # particle estimate of ln p(actions | states; θ̂), summed over trials
+    # Its Monte Carlo standard error, from the intervals' two independent filters (see
+    # _Filtered.paired_variance; None where no intervals were computed). AIC and BIC carry twice it.
+    log_likelihood_se: float | None
     aic: float
     bic: float
     n_parameters: int
@@ -409,11 +413,13 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
 
     uncertain = options.uncertainty and bool(params.free_idx)
     t1 = time.monotonic()
-    refinement, refine_cov = None, None
+    refinement, refine_cov, log_likelihood_se = None, None, None
     if uncertain:  # the refinement may move θ̂ (and σ_a): read them after it
         uncertainty_particles = _uncertainty_particles(options, trials.n)
-        per_trial, scores, refinement, refine_trace, refine_cov = _refine(
+        at_estimate, refinement, refine_trace, refine_cov = _refine(
             model, trials, params, options, gen, uncertainty_particles, progress, should_cancel, iterations + 1)
+        per_trial, scores = at_estimate.per_trial, at_estimate.scores
+        log_likelihood_se = math.sqrt(at_estimate.paired_variance())
         trace.extend(refine_trace)
         iterations += len(refine_trace)
     else:
@@ -426,7 +432,7 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     n_obs = int(trials.mask.sum())
     total = float(per_trial.sum())
     result = FitResult(
-        theta=spec.theta_dict(theta), sigma_a=sigma_a, log_likelihood=total,
+        theta=spec.theta_dict(theta), sigma_a=sigma_a, log_likelihood=total, log_likelihood_se=log_likelihood_se,
         aic=2 * k - 2 * total, bic=k * math.log(n_obs) - 2 * total, n_parameters=k,
         iterations=iterations, converged=converged, trace=trace, per_trial_log_likelihood=per_trial.tolist(),
         timing={**timing, "fit_s": t_fit}, free=[spec.theta_names[i] for i in params.free_idx],
@@ -626,8 +632,9 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     the steps' results from `average` consecutive iterates within reach (statistic below 1 plus
     twice its own Monte Carlo standard deviation: about one standard error from the maximum as far
     as the noise can tell; after a landing, beyond where its own Monte Carlo error puts the next
-    iterate, see _within_reach; and not where the step into it gained more than the last statistic
-    said was left, see _gained_beyond_reach); an iterate out of reach drops the landings so far.
+    iterate, see _within_reach; not where the step into it gained more than the last statistic
+    said was left, see _gained_beyond_reach; nor where that sd is far above the run's, see
+    _noise_spiked); an iterate out of reach drops the landings so far.
     Near the maximum each step lands on it plus Monte Carlo noise, and their mean shrinks that
     noise. (Landing at statistic < number of parameters averaged iterates still drifting along the
     weakest direction: on 60 trials that ended 2 standard errors short of the maximum; < 1 alone
@@ -636,13 +643,13 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     benchmarks.recovery 6, 6 and 10 scoring iterations against 5, 5 and 9 now, and 36 of 45
     intervals held on agents 1–5 either way.)
 
-    approach: stop at the first iterate within reach, moved on by its step (a subset's maximum, see
-    FitOptions.scoring_approach), converged then meaning reached; or, not converged, at the first
-    that gained no more than twice the Monte Carlo standard error of its gain, moved on as well: on
-    a simulated agent's 150 trials the statistic sat at 7–13 with an sd of 0.3–0.8 for 8
-    iterations gaining −6 to 4 (a maximum the box cuts off does not come within reach), while all
-    500 trials came within reach in two steps. Entries are numbered from first_step and marked
-    "approach"."""
+    approach: stop at the first iterate within reach (by the same tests), moved on by its step (a
+    subset's maximum, see FitOptions.scoring_approach), converged then meaning reached; or, not
+    converged, at the first that gained no more than twice the Monte Carlo standard error of its
+    gain, moved on as well: on a simulated agent's 150 trials the statistic sat at 7–13 with an sd
+    of 0.3–0.8 for 8 iterations gaining −6 to 4 (a maximum the box cuts off does not come within
+    reach), while all 500 trials came within reach in two steps. Entries are numbered from
+    first_step and marked "approach"."""
     lo, hi = params.phi_box()
     cap = options.max_step * (hi - lo)
     unsaturated = _unsaturated(trials)
@@ -654,6 +661,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     landed: list[tuple[torch.Tensor, torch.Tensor]] = []  # (φ landed on, its Monte Carlo covariance)
     previous = None  # (ℓ̂, its Monte Carlo variance, score statistic, its sd) of the last iterate
     landing_noise = None  # (tr(H⁻¹C), the statistic's sd) of the last iterate where it landed: see _within_reach
+    sds: list[float] = []  # the score statistic's Monte Carlo sd at each iterate so far: see _noise_spiked
     ll, it = -math.inf, 0
     for it in range(1, max_iterations + 1):
         if should_cancel is not None and should_cancel():
@@ -687,6 +695,10 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         if within_reach and previous is not None and _gained_beyond_reach(entry, *previous[2:]):
             within_reach = False
             entry["gained_beyond_reach"] = True  # before progress sees the entry
+        sds.append(statistic_sd)
+        if within_reach and _noise_spiked(sds):
+            within_reach = False
+            entry["noise_spiked"] = True
         trace.append(entry)
         if progress is not None:
             progress(entry)
@@ -757,6 +769,21 @@ def _gained_beyond_reach(entry: dict, last_statistic: float, last_sd: float) -> 
     if "gain" not in entry:
         return False
     return entry["gain"] - 0.5 * last_statistic > 2.0 * math.sqrt(entry["gain_se"] ** 2 + 0.25 * last_sd ** 2)
+
+
+# How many times the median of a scoring run's statistic sds an iterate's may be and still land.
+NOISE_SPIKE = 3.0
+
+
+def _noise_spiked(sds: list[float]) -> bool:
+    """Whether the last of a scoring run's score-statistic sds (one per iterate so far) is more than
+    NOISE_SPIKE times their median: the two filters then disagree on a few lost trials' scores far
+    beyond the rest, C is their disagreement, and the reach test, statistic < 1 + 2 sd, is vacuous.
+    Such an iterate does not land. On seed 7's agent 13 of benchmarks.recovery scoring landed from
+    an iterate at 45.0 ± 25.7 (the run's median sd 6.4; its tr(H⁻¹C) 22.7 against 5–12) and ended
+    157 below the truth in ln p̂ by 2048-particle filters, holding 1 of 9 intervals; over the 20
+    agents' 168 iterates the next largest ratio was 2.2, at an iterate out of reach."""
+    return sds[-1] > NOISE_SPIKE * statistics.median(sds)
 
 
 def _unsaturated(trials: Trials) -> int:
@@ -1036,23 +1063,39 @@ def _score_draws(obs: torch.Tensor, lines: int, gen: torch.Generator) -> torch.T
 UNCERTAINTY_ROWS = 500 * 512  # trials × particles per filter of the uncertainty: bounded memory
 
 
+class _Filtered(NamedTuple):
+    """The intervals' two independent filters at one point (see _uncertainty_scores)."""
+    per_trial: torch.Tensor  # (N,) the first filter's log-likelihoods
+    second: torch.Tensor  # (N,) the second's
+    scores: tuple[torch.Tensor, torch.Tensor]  # (N, F+1) each: the two filters' per-trial scores
+    variance: float  # Monte Carlo variance of per_trial's sum from the first filter's own weights
+
+    def paired_variance(self) -> float:
+        """Monte Carlo variance of per_trial's sum from the two filters' disagreement, ½ Σ_n (a_n − b_n)²
+        (the trials' filters are independent). At 20 simulated agents' estimates (benchmarks.recovery,
+        seed 7, 256 particles) it was 1.4–3.1 × the weights' standard error on the well-behaved fits
+        (median 1.8) and 4.1–9.7 × where the filter loses trials: the weights' formula does not see the
+        variance that resampling carries along the ancestral lines."""
+        return 0.5 * float(((self.per_trial.double() - self.second.double()) ** 2).sum())
+
+
 def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: int, gen,
-                        options: FitOptions) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor], float]:
-    """Per-trial log-likelihoods (N,) from the first of two independent filters of `particles` at the
-    current parameters, both filters' per-trial scores (N, F+1) (see _laplace), and the Monte Carlo
-    variance of the log-likelihoods' sum, run over chunks of trials so that memory stays bounded
-    whatever the number of trials."""
+                        options: FitOptions) -> _Filtered:
+    """Two independent filters of `particles` at the current parameters: their per-trial
+    log-likelihoods, per-trial scores (see _laplace) and the first's weights' Monte Carlo variance,
+    run over chunks of trials so that memory stays bounded whatever the number of trials."""
     theta, sigma = params.theta().detach(), params.sigma().detach()
-    per_trial, s1, s2, variance = [], [], [], 0.0
+    per_trial, second, s1, s2, variance = [], [], [], [], 0.0
     for idx in torch.split(torch.arange(trials.n), max(1, UNCERTAINTY_ROWS // particles)):
         sub = trials.subset(idx).trimmed()
-        first, second = _filters(model, sub, [(theta, sigma)] * 2, particles, gen, options)
+        first, other = _filters(model, sub, [(theta, sigma)] * 2, particles, gen, options)
         per_trial.append(first.log_marginal)
+        second.append(other.log_marginal)
         variance += _log_marginal_variance(first, sub)
-        first_scores, second_scores = _paired_scores(model, sub, params, [first, second], options.score_lines, gen)
+        first_scores, second_scores = _paired_scores(model, sub, params, [first, other], options.score_lines, gen)
         s1.append(first_scores)
         s2.append(second_scores)
-    return torch.cat(per_trial), (torch.cat(s1), torch.cat(s2)), variance
+    return _Filtered(torch.cat(per_trial), torch.cat(second), (torch.cat(s1), torch.cat(s2)), variance)
 
 
 def _laplace(model, params: _Parameters, scores: tuple[torch.Tensor, torch.Tensor],
@@ -1166,39 +1209,39 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
     Carlo standard error of the difference (Newton overshoots where the information understates the
     curvature) is undone, and the steps after it are half as long. (Not by the score statistic: on a
     simulated agent a step raised it 35 → 63 while the log-likelihood rose by 36.) A fit already at
-    its maximum pays nothing. Returns (per-trial log-likelihoods and both score sets at the final θ̂, as
-    _uncertainty_scores; the refinement's record or None; its trace; the Monte Carlo covariance of
-    the last landing kept, H⁻¹CH⁻¹, or None)."""
-    per_trial, scores, variance = _uncertainty_scores(model, trials, params, particles, gen, options)
+    its maximum pays nothing. Returns (the two filters at the final θ̂, as _uncertainty_scores; the
+    refinement's record or None; its trace; the Monte Carlo covariance of the last landing kept,
+    H⁻¹CH⁻¹, or None)."""
+    here = _uncertainty_scores(model, trials, params, particles, gen, options)
     names = _names(params)
     lo, hi = params.phi_box()
     cap = options.max_step * (hi - lo)
     unsaturated = _unsaturated(trials)
     trace: list[dict] = []
     record, landing_cov = None, None
-    kept = None  # the last point kept: (φ, per-trial log-likelihoods, scores, their variance, score, landing cov)
+    kept = None  # the last point kept: (φ, its filters, its score, the landing cov)
     length = 1.0  # of the next step, as a fraction of scoring's
     for step_index in range(options.refine_iterations + 1):
         try:  # the score at θ̂ as the intervals will report it (_laplace)
-            at = _score_at_estimate(*scores, torch.linalg.inv(_centred_information(*scores)[0]), names)
+            at = _score_at_estimate(*here.scores, torch.linalg.inv(_centred_information(*here.scores)[0]), names)
         except RuntimeError:  # singular: _laplace will say so
             break
         if record is None:
             if options.refine_iterations == 0 or _off_maximum(at) is None:
                 break
             record = {"from": model.spec.theta_dict(params.theta().detach()), "particles": particles,
-                      "score_statistic": [at["score_statistic"]], "log_likelihood": [float(per_trial.sum())],
+                      "score_statistic": [at["score_statistic"]], "log_likelihood": [float(here.per_trial.sum())],
                       "steps": 0, "undone": 0, "reached": False}
         else:
             record["score_statistic"].append(at["score_statistic"])
-            record["log_likelihood"].append(float(per_trial.sum()))
+            record["log_likelihood"].append(float(here.per_trial.sum()))
             if (at["score_statistic"] < len(names) + 2 * at["score_statistic_sd"]
                     and max(abs(x) for x in at["newton_step_over_se"].values()) < 2):
                 record["reached"] = True
                 break
-            _, kept_per_trial, _, kept_variance, _, _ = kept
-            if float(per_trial.sum()) < float(kept_per_trial.sum()) - 2 * math.sqrt(variance + kept_variance):
-                phi, per_trial, scores, variance, at, landing_cov = kept
+            before = kept[1]
+            if float(here.per_trial.sum()) < float(before.per_trial.sum()) - 2 * math.sqrt(here.variance + before.variance):
+                phi, here, at, landing_cov = kept
                 params.set_phi(phi)
                 record["undone"] += 1
                 trace[-1]["undone"] = True
@@ -1210,24 +1253,24 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
         t_it = time.monotonic()
         # The step as scoring's: far from the maximum the centred information need not be positive
         # definite, and the de-noised BHHH one bounds the steps.
-        info = _denoised_information(*scores)
+        info = _denoised_information(*here.scores)
         info_inv = torch.linalg.inv(info)
-        g, _, spread, _, _ = _score_statistic(*scores, info_inv)
+        g, _, spread, _, _ = _score_statistic(*here.scores, info_inv)
         phi = params.phi()
-        kept = (phi, per_trial, scores, variance, at, landing_cov)
+        kept = (phi, here, at, landing_cov)
         params.set_phi(phi + length * (_scoring_step(phi, g, info, cap, (lo, hi), unsaturated) - phi))
         landing_cov = spread @ info_inv
-        per_trial, scores, variance = _uncertainty_scores(model, trials, params, particles, gen, options)
+        here = _uncertainty_scores(model, trials, params, particles, gen, options)
         record["steps"] += 1
         entry = {"iteration": first_iteration + len(trace), "phase": "refine", "step": record["steps"],
-                 "trials": trials.n, "log_likelihood": float(per_trial.sum()),
+                 "trials": trials.n, "log_likelihood": float(here.per_trial.sum()),
                  "theta": model.spec.theta_dict(params.theta().detach()),
                  "sigma_a": float(params.sigma().detach()), "start": None, "particles": particles,
                  "seconds": time.monotonic() - t_it}
         trace.append(entry)
         if progress is not None:
             progress(entry)
-    return per_trial, scores, record, trace, landing_cov
+    return here, record, trace, landing_cov
 
 
 def _off_maximum(at: dict) -> str | None:

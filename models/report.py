@@ -58,6 +58,7 @@ class FitView:
     theta: dict[str, float]
     sigma_a: float
     log_likelihood: float | None
+    log_likelihood_se: float | None
     free: list[str]
     fixed: dict[str, float]
     laplace: dict[str, tuple[float, float]]
@@ -73,7 +74,8 @@ class FitView:
         theta = d.get("estimates") or d["theta"]
         boot = (d.get("bootstrap") or {}).get("intervals")
         return cls(theta={k: float(v) for k, v in theta.items()}, sigma_a=float(d["sigma_a"]),
-                   log_likelihood=d.get("log_likelihood"), free=list(d.get("free") or theta),
+                   log_likelihood=d.get("log_likelihood"), log_likelihood_se=d.get("log_likelihood_se"),
+                   free=list(d.get("free") or theta),
                    fixed=dict(d.get("fixed") or {}),
                    laplace={k: tuple(v) for k, v in (d.get("intervals_90") or d.get("intervals") or {}).items()},
                    bootstrap={k: tuple(v) for k, v in boot.items()} if boot else None,
@@ -652,7 +654,8 @@ def build_report(ensemble: Ensemble, trials: Trials, result: FitResult | Mapping
     fit = FitView.of(result, proposal)
     gen = torch.Generator().manual_seed(int(seed))
     data: dict = {"meta": {"n_trials": trials.n, "seed": int(seed), "theta": fit.theta, "sigma_a": fit.sigma_a,
-                           "log_likelihood": fit.log_likelihood, "ensemble": ensemble.manifest.get("name"),
+                           "log_likelihood": fit.log_likelihood, "log_likelihood_se": fit.log_likelihood_se,
+                           "ensemble": ensemble.manifest.get("name"),
                            "ensemble_sha256": ensemble.manifest.get("weights_sha256"),
                            "figures": [], "timing_s": {}}}
     figures: dict[str, bytes] = {}
@@ -715,11 +718,12 @@ def _fmt(v) -> str:
 def render_html(report: Report) -> str:
     d, esc = report.data, _html.escape
     meta = d["meta"]
+    se = f" ± {_fmt(meta['log_likelihood_se'])}" if meta.get("log_likelihood_se") is not None else ""
     parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{esc(report.title)}</title>"
              f"<style>{_CSS}</style></head><body><h1>{esc(report.title)}</h1>",
              f"<p>{meta['n_trials']} trials · ensemble {esc(str(meta.get('ensemble')))} "
              f"({esc(str(meta.get('ensemble_sha256') or '')[:12])}) · ln p(a|s; θ̂) = {_fmt(meta['log_likelihood'])}"
-             f" · σ_a = {_fmt(meta['sigma_a'])} · seed {meta['seed']}</p>"]
+             f"{se} · σ_a = {_fmt(meta['sigma_a'])} · seed {meta['seed']}</p>"]
     if "estimates" in d:
         parts.append("<h2>Estimates</h2><table><tr><th>parameter</th><th>unit</th><th>θ̂</th><th>Laplace 90 %</th>"
                      "<th>bootstrap 90 %</th><th>prior box</th></tr>")

@@ -450,6 +450,25 @@ def test_fit_recovers_a_believed_gain_and_keeps_fixed_parameters_fixed():
     assert lo < res.theta["gain_v"] < hi
     assert seen and seen[-1]["iteration"] == res.iterations
     assert math.isfinite(res.log_likelihood) and res.aic > -2 * res.log_likelihood
+    assert res.log_likelihood_se is not None and res.log_likelihood_se > 0  # the intervals' two filters
+
+
+def test_the_log_likelihoods_monte_carlo_error_is_that_of_independent_filters():
+    """_Filtered.paired_variance, from two filters' per-trial disagreement, is the variance of a
+    filter's summed log-likelihood: over 30 pairs of filters at one θ (40 trials, 16 particles) its
+    mean is within the sampling error of the sums' own variance across the 30 first filters."""
+    import models.inverse as inverse
+    trials = simulate({"gain_v": 1.5}, 40, seed=31)
+    params = _Parameters(SPEC, {}, SPEC.theta_vector({"gain_v": 1.5}), 0.05, trials.states.dtype)
+    options = FitOptions(boost=1)
+    gen = torch.Generator().manual_seed(4)
+    sums, paired = [], []
+    for _ in range(30):
+        filtered = inverse._uncertainty_scores(MODEL, trials, params, 16, gen, options)
+        sums.append(float(filtered.per_trial.double().sum()))
+        paired.append(filtered.paired_variance())
+    empirical = float(torch.tensor(sums, dtype=torch.float64).var())
+    assert 0.55 < (sum(paired) / len(paired)) / empirical < 1.8
 
 
 def test_scoring_continues_em_and_reports_its_monte_carlo_error():
@@ -518,7 +537,7 @@ def test_intervals_widen_by_the_distance_to_the_maximum_their_scores_see_beyond_
 
     def laplace(offset: float) -> FitResult:
         shifted = signal + torch.tensor([offset, 0.0, 0.0], dtype=torch.float64)  # a gradient in gain_v
-        result = FitResult(theta={}, sigma_a=0.1, log_likelihood=0.0, aic=0.0, bic=0.0, n_parameters=3,
+        result = FitResult(theta={}, sigma_a=0.1, log_likelihood=0.0, log_likelihood_se=None, aic=0.0, bic=0.0, n_parameters=3,
                            iterations=1, converged=True, trace=[], per_trial_log_likelihood=[], timing={},
                            free=list(free), fixed=fixed)
         _laplace(model, params, (shifted + noise[0], shifted + noise[1]), result)
@@ -571,12 +590,14 @@ def test_scoring_takes_the_filter_at_its_start_as_its_first(monkeypatch):
         0.5 * float(calls[1].log_marginal.sum() + calls[2].log_marginal.sum()))
 
 
-def _scripted_scoring(monkeypatch, reach: list[bool]):
+def _scripted_scoring(monkeypatch, reach: list[bool], sds: list[float] | None = None):
     """Scoring on 30 simulated trials (gain_v and obs_noise_w free, from gain_v 1.6) with the real
     filters and steps, each iterate's reach scripted by `reach` (consumed in order, True: within
     reach; which iterates a filter's noise puts within reach differs between machines) and its
-    steps recorded. The filters' log-likelihoods are flat (every gain 0, so none is beyond reach,
-    see _gained_beyond_reach). Returns (trials, parameters, options, the steps)."""
+    steps recorded. The statistic's sd is scripted too, by `sds` (consumed in order; None: 1 at
+    every iterate, so that no iterate's noise spikes, see _noise_spiked). The filters'
+    log-likelihoods are flat (every gain 0, so none is beyond reach, see _gained_beyond_reach).
+    Returns (trials, parameters, options, the steps)."""
     import models.inverse as inverse
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
@@ -585,8 +606,8 @@ def _scripted_scoring(monkeypatch, reach: list[bool]):
     steps, own_statistic, own_step = [], inverse._score_statistic, inverse._scoring_step
 
     def scripted_statistic(*args):
-        g, noise_g, spread, _, sd = own_statistic(*args)
-        return g, noise_g, spread, 0.0 if reach.pop(0) else 1e3, sd
+        g, noise_g, spread, _, _ = own_statistic(*args)
+        return g, noise_g, spread, 0.0 if reach.pop(0) else 1e3, sds.pop(0) if sds is not None else 1.0
 
     def recorded_step(*args):
         steps.append(own_step(*args))
@@ -711,6 +732,23 @@ def test_scoring_does_not_land_where_the_last_step_gained_beyond_reach(monkeypat
     assert run.converged and run.iterations == 2 and not any(e.get("gained_beyond_reach") for e in run.trace)
 
 
+def test_scoring_does_not_land_where_the_statistics_noise_spikes(monkeypatch):
+    """Reach scripted (out, out, in, in, in) with statistic sds (1, 1, 10, 1, 1): the third
+    iterate's sd is 10 times the run's median, its reach test vacuous, so it does not land, and
+    scoring lands on the fourth and fifth; with the sds all 1 it lands on the third and fourth."""
+    import models.inverse as inverse
+    reach = [False, False, True, True, True]
+    trials, params, options, steps = _scripted_scoring(monkeypatch, list(reach), [1.0, 1.0, 10.0, 1.0, 1.0])
+    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None)
+    assert run.converged and run.iterations == 5
+    assert [bool(e.get("noise_spiked")) for e in run.trace] == [False, False, True, False, False]
+    assert torch.allclose(params.phi(), 0.5 * (steps[3] + steps[4]).double(), atol=1e-5)
+    monkeypatch.undo()  # the first script's patches, before the second's wrap them
+    trials, params, options, steps = _scripted_scoring(monkeypatch, list(reach))
+    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None)
+    assert run.converged and run.iterations == 4 and not any(e.get("noise_spiked") for e in run.trace)
+
+
 def test_scoring_approach_stops_at_its_first_iterate_within_reach_or_stalled(monkeypatch):
     """approach=True: scoring stops at the first iterate within reach (see _within_reach),
     moved on by that iterate's step, and reports it reached; its entries are marked and numbered
@@ -755,8 +793,9 @@ def test_scoring_climbs_on_em_trials_first_then_on_all_of_them():
     approach = [e for e in scoring if e.get("approach")]
     assert approach and scoring[:len(approach)] == approach and len(approach) <= options.scoring_iterations // 2
     assert {e["trials"] for e in approach} == {12} and {e["trials"] for e in scoring[len(approach):]} == {30}
-    # It stops at the first iterate within reach, or the first that stalls, or at its cap.
-    stops = [inverse._within_reach(e["score_statistic"], e["score_statistic_sd"], None)  # no landings in it
+    # It stops at the first iterate within reach (no landings in it; not where the statistic's noise
+    # spiked), or the first that stalls, or at its cap.
+    stops = [(inverse._within_reach(e["score_statistic"], e["score_statistic_sd"], None) and not e.get("noise_spiked"))
              or e.get("gain", math.inf) < 2 * e.get("gain_se", 0) for e in approach]
     assert not any(stops[:-1]) and (stops[-1] or len(approach) == options.scoring_iterations // 2)
     assert [e["step"] for e in scoring] == list(range(1, len(scoring) + 1))
@@ -805,8 +844,9 @@ def _quadratic_scores(monkeypatch, curvature: float = 1.0):
         d = params.phi() - target
         s = u - curvature * (info @ d) / n
         log_likelihood = -0.5 * curvature * d @ info @ d
-        return log_likelihood.expand(n) / n, tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
-                                                   for _ in range(2)), 1.0
+        per_trial = log_likelihood.expand(n) / n
+        return inverse._Filtered(per_trial, per_trial, tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
+                                                             for _ in range(2)), 1.0)
 
     monkeypatch.setattr(inverse, "_uncertainty_scores", scores)
     return trials, params, target, info.inverse().diagonal().sqrt(), n
@@ -821,8 +861,8 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
     params.set_phi(target + torch.tensor([8.0, 0.0, 0.0], dtype=torch.float64) * se)
     start = SPEC.theta_dict(params.theta().detach())
     seen = []
-    _, final, record, trace, landing_cov = inverse._refine(MODEL, trials, params, FitOptions(), None, 256,
-                                                           seen.append, None, first_iteration=5)
+    final, record, trace, landing_cov = inverse._refine(MODEL, trials, params, FitOptions(), None, 256,
+                                                        seen.append, None, first_iteration=5)
     assert record["from"] == start and record["particles"] == 256 and record["reached"]
     assert 1 <= record["steps"] <= 3
     assert len(record["score_statistic"]) == len(record["log_likelihood"]) == record["steps"] + 1
@@ -831,9 +871,9 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
     assert [e["iteration"] for e in trace] == list(range(5, 5 + record["steps"])) and seen == trace
     assert {e["phase"] for e in trace} == {"refine"} and trace[-1]["theta"] == SPEC.theta_dict(params.theta().detach())
     assert landing_cov.shape == (3, 3) and bool((landing_cov.diagonal() > 0).all())
-    assert final[0].shape == (n, 3)
+    assert final.scores[0].shape == (n, 3)
     params.set_phi(target)
-    _, _, record, trace, landing_cov = inverse._refine(MODEL, trials, params, FitOptions(), None, 256, None, None, 1)
+    _, record, trace, landing_cov = inverse._refine(MODEL, trials, params, FitOptions(), None, 256, None, None, 1)
     assert record is None and trace == [] and landing_cov is None and torch.allclose(params.phi(), target)
 
 
@@ -844,8 +884,8 @@ def test_refinement_undoes_a_step_that_lands_further_off_and_shortens_the_next(m
     import models.inverse as inverse
     trials, params, target, se, _ = _quadratic_scores(monkeypatch, curvature=3.0)
     params.set_phi(target + torch.tensor([2.0, 0.0, 0.0], dtype=torch.float64) * se)  # steps inside the cap
-    _, _, record, trace, _ = inverse._refine(MODEL, trials, params, FitOptions(refine_iterations=6), None, 256,
-                                             None, None, 1)
+    _, record, trace, _ = inverse._refine(MODEL, trials, params, FitOptions(refine_iterations=6), None, 256,
+                                          None, None, 1)
     assert record["undone"] == 1 and trace[0]["undone"] and not any(e.get("undone") for e in trace[1:])
     assert record["log_likelihood"][1] < record["log_likelihood"][0] - 2  # the overshoot
     assert record["reached"] and ((params.phi() - target).abs() < 2 * se).all()
@@ -860,8 +900,8 @@ def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
     params = _Parameters(SPEC, {}, SPEC.theta_centre(), 0.05, trials.states.dtype)
     monkeypatch.setattr(inverse, "UNCERTAINTY_ROWS", 16 * 5)  # chunks of 5, 5 and 2 trials
     options = FitOptions()
-    per_trial, (s1, s2), variance = inverse._uncertainty_scores(MODEL, trials, params, 16,
-                                                                torch.Generator().manual_seed(3), options)
+    filtered = inverse._uncertainty_scores(MODEL, trials, params, 16, torch.Generator().manual_seed(3), options)
+    per_trial, (s1, s2), variance = filtered.per_trial, filtered.scores, filtered.variance
     assert per_trial.shape == (12,) and s1.shape == s2.shape == (12, SPEC.theta_dim + 1)
     gen = torch.Generator().manual_seed(3)
     theta, sigma = params.theta().detach(), params.sigma().detach()
@@ -870,6 +910,7 @@ def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
         sub = trials.subset(list(idx)).trimmed()
         first, second = inverse._filters(MODEL, sub, [(theta, sigma)] * 2, 16, gen, options)
         assert torch.equal(per_trial[list(idx)], first.log_marginal)
+        assert torch.equal(filtered.second[list(idx)], second.log_marginal)
         assert torch.allclose(s2[list(idx)], _scores(MODEL, sub, params, second.obs))
         chunk_variances.append(inverse._log_marginal_variance(first, sub))
     assert variance == pytest.approx(sum(chunk_variances)) and variance > 0

@@ -137,6 +137,7 @@ def test_cli_fit_prints_named_estimates_as_json(small_csv):
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert set(out["estimates"]) == set(SPEC.theta_names)
     assert out["free"] == ["gain_v"] and set(out["intervals_90"]) == {"gain_v"}
+    assert out["log_likelihood_se"] > 0  # from the intervals' two filters
     assert abs(out["estimates"]["gain_v"] - 1.5) < 0.3
     assert out["n_trials"] == 30 and out["ensemble"]["sha256"] == ENSEMBLE.sha256
     assert "iteration 1" in proc.stderr  # progress on stderr

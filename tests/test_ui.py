@@ -275,7 +275,8 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
         assert len(rows) == len(job["result"]["estimates"]) == 9
         estimates = d.find_element(By.ID, "estimates").text
         assert "gain_v" in estimates and "m/s" in estimates and "[" in estimates
-        assert "σ_a" in d.find_element(By.ID, "fit-stats").text
+        stats = d.find_element(By.ID, "fit-stats").text
+        assert "σ_a" in stats and job["result"]["log_likelihood_se"] > 0 and "(Monte Carlo)" in stats
         wait(lambda: js("return [...document.querySelectorAll('#figures img')]"
                         ".filter(i => i.complete && i.naturalWidth > 0 && i.src.startsWith('blob:')).length")
              == len(job["result"]["report"]["figures"]) >= 1, 30, "the report figures")

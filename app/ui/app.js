@@ -570,7 +570,8 @@ async function renderOutcome(fit, outcome, info, mine) {
         { id: "estimates", class: "params" }),
       h("dl", { class: "meta compact", id: "fit-stats" },
         ...stat("σ_a (motor noise)", fmt(r.sigma_a)),
-        ...stat("Log-likelihood", fmt(r.log_likelihood, 6)),
+        ...stat("Log-likelihood", r.log_likelihood_se == null ? fmt(r.log_likelihood, 6)
+          : `${fmt(r.log_likelihood, 6)} ± ${fmt(r.log_likelihood_se, 2)} (Monte Carlo)`),
         ...stat("AIC / BIC", `${fmt(r.aic, 6)} / ${fmt(r.bic, 6)}`),
         ...stat("EM iterations", `${r.iterations}${r.converged ? " (converged)" : " (not converged)"}`),
         ...stat("Trials", r.n_trials))),

@@ -206,6 +206,7 @@ def comparison(jobs: list[Job], group: str | None) -> FitComparisonOut:
             fit=job.id, subject=subject, status=job.status, estimates=result and result.get("estimates"),
             intervals_90=intervals if result else None, fixed=result and result.get("fixed"),
             sigma_a=result and result.get("sigma_a"), log_likelihood=result and result.get("log_likelihood"),
+            log_likelihood_se=result and result.get("log_likelihood_se"),
             n_trials=result and result.get("n_trials"), converged=result and result.get("converged"),
             error=job.error, links={"self": f"/v1/fits/{job.id}", "report": f"/v1/fits/{job.id}/report"}))
         for name in parameters:
