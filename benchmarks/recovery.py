@@ -84,7 +84,7 @@ def _scoring_steps(trace: list[dict]) -> list[dict]:
     """Scoring's iterations, one record each: how the score statistic (squared standard errors to
     the maximum) came down, what each iteration gained and cost, and the filters' worst ESS."""
     keys = ("score_statistic", "score_statistic_sd", "score_noise", "log_likelihood", "gain", "gain_se", "ess_min",
-            "gained_beyond_reach", "seconds")
+            "gained_beyond_reach", "noise_spiked", "seconds")
     return [{k: e[k] for k in keys if k in e} for e in trace if e.get("phase") == "scoring"]
 
 

@@ -198,7 +198,7 @@ class FitResult:
     sigma_a: float
     log_likelihood: float  # particle estimate of ln p(actions | states; θ̂), summed over trials
     # Its Monte Carlo standard error, from the intervals' two independent filters (see
-    # _Filtered.paired_variance; None where no intervals were computed). AIC and BIC carry twice it.
+    # _paired_variance; None where no intervals were computed). AIC and BIC carry twice it.
     log_likelihood_se: float | None
     aic: float
     bic: float
@@ -419,7 +419,7 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
         at_estimate, refinement, refine_trace, refine_cov = _refine(
             model, trials, params, options, gen, uncertainty_particles, progress, should_cancel, iterations + 1)
         per_trial, scores = at_estimate.per_trial, at_estimate.scores
-        log_likelihood_se = math.sqrt(at_estimate.paired_variance())
+        log_likelihood_se = math.sqrt(at_estimate.variance())
         trace.extend(refine_trace)
         iterations += len(refine_trace)
     else:
@@ -621,7 +621,15 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
     the score statistic gᵀH⁻¹g − tr(H⁻¹C) measures the remaining distance (in squared standard
     errors, ~0 at the maximum), and H⁻¹CH⁻¹ is the Monte Carlo covariance of each step's landing.
     Given first_filter (the sensory check's filter of L particles at this very φ), the first
-    iteration takes it as one of its two: one filter fewer.
+    iteration takes it as one of its two: one filter fewer. Each iterate's gain in ℓ̂ over the last
+    is judged against the Monte Carlo error the two filters' per-trial disagreement gives
+    (_paired_variance; the weights' own estimate is 1.4–10 × too small): on benchmarks.recovery's
+    seed 7 and 8 (20 agents each) 152 and 154 of 180 intervals held against 148 and 153 with the
+    weights', in a mean 56.6 and 53.1 s per fit against 57.7 and 59.6 s (fewer gains taken for
+    more than the statistic said was left, see _gained_beyond_reach). Of the 15 fits it changed
+    (seed 7's agent 13 aside, see _noise_spiked), ln p̂ at the estimate rose by 6.5–24 on seven,
+    fell by 9 and 17 on two and by 108 on seed 8's agent 6 (7 of 9 held against 8), and moved by
+    less than 5 on the rest (a filter's own error there is 5–10).
 
     σ_a (a nuisance) takes the exact EM update for a Gaussian instead, σ² ← σ² (1 + g_σ / n_a) with
     g_σ the score of ln σ_a and n_a the unsaturated action components: BHHH's step in a scale
@@ -673,7 +681,7 @@ def _scoring(model, trials: Trials, params: _Parameters, options: FitOptions, ge
         else:
             pfs = _filters(model, trials, [(theta, sigma)] * 2, particles, gen, options)
         ll = 0.5 * sum(float(pf.log_marginal.sum()) for pf in pfs)
-        noise = 0.25 * sum(_log_marginal_variance(pf, trials) for pf in pfs)
+        noise = 0.5 * _paired_variance(pfs[0].log_marginal, pfs[1].log_marginal)  # of the two filters' mean
         phi = params.phi()
         s1, s2 = _paired_scores(model, trials, params, pfs, options.score_lines, gen)  # (N, F+1) each
         info = _denoised_information(s1, s2)
@@ -781,8 +789,13 @@ def _noise_spiked(sds: list[float]) -> bool:
     beyond the rest, C is their disagreement, and the reach test, statistic < 1 + 2 sd, is vacuous.
     Such an iterate does not land. On seed 7's agent 13 of benchmarks.recovery scoring landed from
     an iterate at 45.0 ± 25.7 (the run's median sd 6.4; its tr(H⁻¹C) 22.7 against 5–12) and ended
-    157 below the truth in ln p̂ by 2048-particle filters, holding 1 of 9 intervals; over the 20
-    agents' 168 iterates the next largest ratio was 2.2, at an iterate out of reach."""
+    157 below the truth in ln p̂ by 2048-particle filters, holding 1 of 9 intervals, and said it had
+    converged. With this test it spends scoring's cap and says it did not converge (115 s against
+    103; ln p̂ 13 795 against 13 692; 4 of 9 held). The next largest ratios over those 20 agents'
+    168 iterates and seed 8's 20 were 2.2–2.7, so no other fit of the 40 changed. (Those were
+    iterates within reach too: 2.6 and 2.7 where scoring landed, on fits that held 8 and 7 of 9,
+    2.2–2.5 where an approach stopped; at 2 the test would have changed four fits that mostly
+    did well.)"""
     return sds[-1] > NOISE_SPIKE * statistics.median(sds)
 
 
@@ -999,6 +1012,20 @@ def _filters(model, trials: Trials, points: list[tuple[torch.Tensor, torch.Tenso
                                           shard_trials=trials.n), range(len(points)))
 
 
+def _paired_variance(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Monte Carlo variance of one filter's summed log-likelihood from two independent filters'
+    per-trial ones a, b (N,): ½ Σ_n (a_n − b_n)² (the trials' filters are independent).
+
+    The weights' own estimate (_log_marginal_variance) misses the variance that resampling carries
+    along the ancestral lines. At 20 simulated agents' estimates (benchmarks.recovery, seed 7, two
+    256-particle filters) this one's standard error was 1.4–3.0 × the weights' on the 16 whose
+    filters kept their trials (median 1.8) and 3.5–9.8 × on three that lost some; over 30 pairs of
+    16-particle filters on 40 trials it matched the sums' variance across filters (0.86 and 1.16 of
+    it, on two seeds) where the weights' gave 0.8–1 %. Scoring's gains and the refinement's undo
+    read it (EM and the sensory check, which run one filter per point, read the weights')."""
+    return 0.5 * float(((a.double() - b.double()) ** 2).sum())
+
+
 def _log_marginal_variance(pf, trials: Trials) -> float:
     """Monte Carlo variance of the summed log-marginal estimate, from the filter's own weights.
 
@@ -1068,34 +1095,28 @@ class _Filtered(NamedTuple):
     per_trial: torch.Tensor  # (N,) the first filter's log-likelihoods
     second: torch.Tensor  # (N,) the second's
     scores: tuple[torch.Tensor, torch.Tensor]  # (N, F+1) each: the two filters' per-trial scores
-    variance: float  # Monte Carlo variance of per_trial's sum from the first filter's own weights
 
-    def paired_variance(self) -> float:
-        """Monte Carlo variance of per_trial's sum from the two filters' disagreement, ½ Σ_n (a_n − b_n)²
-        (the trials' filters are independent). At 20 simulated agents' estimates (benchmarks.recovery,
-        seed 7, 256 particles) it was 1.4–3.1 × the weights' standard error on the well-behaved fits
-        (median 1.8) and 4.1–9.7 × where the filter loses trials: the weights' formula does not see the
-        variance that resampling carries along the ancestral lines."""
-        return 0.5 * float(((self.per_trial.double() - self.second.double()) ** 2).sum())
+    def variance(self) -> float:
+        """Monte Carlo variance of per_trial's sum (see _paired_variance)."""
+        return _paired_variance(self.per_trial, self.second)
 
 
 def _uncertainty_scores(model, trials: Trials, params: _Parameters, particles: int, gen,
                         options: FitOptions) -> _Filtered:
     """Two independent filters of `particles` at the current parameters: their per-trial
-    log-likelihoods, per-trial scores (see _laplace) and the first's weights' Monte Carlo variance,
-    run over chunks of trials so that memory stays bounded whatever the number of trials."""
+    log-likelihoods and per-trial scores (see _laplace), run over chunks of trials so that memory
+    stays bounded whatever the number of trials."""
     theta, sigma = params.theta().detach(), params.sigma().detach()
-    per_trial, second, s1, s2, variance = [], [], [], [], 0.0
+    per_trial, second, s1, s2 = [], [], [], []
     for idx in torch.split(torch.arange(trials.n), max(1, UNCERTAINTY_ROWS // particles)):
         sub = trials.subset(idx).trimmed()
         first, other = _filters(model, sub, [(theta, sigma)] * 2, particles, gen, options)
         per_trial.append(first.log_marginal)
         second.append(other.log_marginal)
-        variance += _log_marginal_variance(first, sub)
         first_scores, second_scores = _paired_scores(model, sub, params, [first, other], options.score_lines, gen)
         s1.append(first_scores)
         s2.append(second_scores)
-    return _Filtered(torch.cat(per_trial), torch.cat(second), (torch.cat(s1), torch.cat(s2)), variance)
+    return _Filtered(torch.cat(per_trial), torch.cat(second), (torch.cat(s1), torch.cat(s2)))
 
 
 def _laplace(model, params: _Parameters, scores: tuple[torch.Tensor, torch.Tensor],
@@ -1240,7 +1261,8 @@ def _refine(model, trials: Trials, params: _Parameters, options: FitOptions, gen
                 record["reached"] = True
                 break
             before = kept[1]
-            if float(here.per_trial.sum()) < float(before.per_trial.sum()) - 2 * math.sqrt(here.variance + before.variance):
+            if float(here.per_trial.sum()) < float(before.per_trial.sum()) - 2 * math.sqrt(here.variance()
+                                                                                          + before.variance()):
                 phi, here, at, landing_cov = kept
                 params.set_phi(phi)
                 record["undone"] += 1

@@ -454,7 +454,7 @@ def test_fit_recovers_a_believed_gain_and_keeps_fixed_parameters_fixed():
 
 
 def test_the_log_likelihoods_monte_carlo_error_is_that_of_independent_filters():
-    """_Filtered.paired_variance, from two filters' per-trial disagreement, is the variance of a
+    """_Filtered.variance, from two filters' per-trial disagreement, is the variance of a
     filter's summed log-likelihood: over 30 pairs of filters at one θ (40 trials, 16 particles) its
     mean is within the sampling error of the sums' own variance across the 30 first filters."""
     import models.inverse as inverse
@@ -466,7 +466,7 @@ def test_the_log_likelihoods_monte_carlo_error_is_that_of_independent_filters():
     for _ in range(30):
         filtered = inverse._uncertainty_scores(MODEL, trials, params, 16, gen, options)
         sums.append(float(filtered.per_trial.double().sum()))
-        paired.append(filtered.paired_variance())
+        paired.append(filtered.variance())
     empirical = float(torch.tensor(sums, dtype=torch.float64).var())
     assert 0.55 < (sum(paired) / len(paired)) / empirical < 1.8
 
@@ -768,7 +768,7 @@ def test_scoring_approach_stops_at_its_first_iterate_within_reach_or_stalled(mon
     # The gains' noise scripted far above the 100: the second iterate, the first with a gain, is the
     # last, moved on by its step.
     reach[:] = [False] * 5
-    monkeypatch.setattr(inverse, "_log_marginal_variance", lambda pf, trials: 1e12)
+    monkeypatch.setattr(inverse, "_paired_variance", lambda a, b: 1e12)
     steps.clear()
     run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(10), 5, None, None, None,
                            approach=True)
@@ -845,8 +845,10 @@ def _quadratic_scores(monkeypatch, curvature: float = 1.0):
         s = u - curvature * (info @ d) / n
         log_likelihood = -0.5 * curvature * d @ info @ d
         per_trial = log_likelihood.expand(n) / n
-        return inverse._Filtered(per_trial, per_trial, tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
-                                                             for _ in range(2)), 1.0)
+        second = per_trial.clone()
+        second[0] += math.sqrt(2.0)  # the two filters' disagreement: a Monte Carlo variance of 1
+        return inverse._Filtered(per_trial, second, tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
+                                                          for _ in range(2)))
 
     monkeypatch.setattr(inverse, "_uncertainty_scores", scores)
     return trials, params, target, info.inverse().diagonal().sqrt(), n
@@ -901,19 +903,18 @@ def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
     monkeypatch.setattr(inverse, "UNCERTAINTY_ROWS", 16 * 5)  # chunks of 5, 5 and 2 trials
     options = FitOptions()
     filtered = inverse._uncertainty_scores(MODEL, trials, params, 16, torch.Generator().manual_seed(3), options)
-    per_trial, (s1, s2), variance = filtered.per_trial, filtered.scores, filtered.variance
+    per_trial, (s1, s2) = filtered.per_trial, filtered.scores
     assert per_trial.shape == (12,) and s1.shape == s2.shape == (12, SPEC.theta_dim + 1)
     gen = torch.Generator().manual_seed(3)
     theta, sigma = params.theta().detach(), params.sigma().detach()
-    chunk_variances = []
     for idx in (range(0, 5), range(5, 10), range(10, 12)):
         sub = trials.subset(list(idx)).trimmed()
         first, second = inverse._filters(MODEL, sub, [(theta, sigma)] * 2, 16, gen, options)
         assert torch.equal(per_trial[list(idx)], first.log_marginal)
         assert torch.equal(filtered.second[list(idx)], second.log_marginal)
         assert torch.allclose(s2[list(idx)], _scores(MODEL, sub, params, second.obs))
-        chunk_variances.append(inverse._log_marginal_variance(first, sub))
-    assert variance == pytest.approx(sum(chunk_variances)) and variance > 0
+    difference = (filtered.per_trial - filtered.second).double()
+    assert filtered.variance() == pytest.approx(0.5 * float((difference ** 2).sum())) and filtered.variance() > 0
 
 
 def test_em_runs_batch_their_m_steps_and_each_moves_as_it_would_alone(monkeypatch):
