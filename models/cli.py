@@ -214,8 +214,8 @@ def cmd_fit(args) -> int:
            "monte_carlo_errors": result.monte_carlo_errors,
            "off_maximum_errors": result.off_maximum_errors, "sigma_a": result.sigma_a,
            "log_likelihood": result.log_likelihood, "log_likelihood_se": result.log_likelihood_se,
-           "aic": result.aic, "bic": result.bic, "iterations": result.iterations, "converged": result.converged, "free": result.free,
-           "fixed": result.fixed, "warnings": result.warnings, "bootstrap": result.bootstrap,
+           "aic": result.aic, "bic": result.bic, "iterations": result.iterations, "converged": result.converged,
+           "free": result.free, "fixed": result.fixed, "warnings": result.warnings, "bootstrap": result.bootstrap,
            "sensory_check": result.sensory_check, "score_at_estimate": result.score_at_estimate,
            "refinement": result.refinement, "timing": result.timing}
     if args.json:

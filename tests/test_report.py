@@ -187,6 +187,8 @@ def test_report_endpoints_through_the_real_worker(service, settings, tmp_path, s
     data = service.get(base + "/report.json", headers=h)
     assert data.status_code == 200 and data.headers["content-type"].startswith("application/json")
     assert data.json()["meta"]["figures"] == list(FIGURES)
+    se = data.json()["meta"]["log_likelihood_se"]  # the result's, in the page's header beside ln p̂
+    assert se == job["result"]["log_likelihood_se"] > 0 and " ± " in page.text.split("</p>")[0]
     assert np.asarray(data.json()["surface"]["log_likelihood"]).shape == (11, 11)
     for name in FIGURES:
         img = service.get(f"{base}/report/{name}.png", headers=h)
