@@ -537,7 +537,8 @@ def test_intervals_widen_by_the_distance_to_the_maximum_their_scores_see_beyond_
 
     def laplace(offset: float) -> FitResult:
         shifted = signal + torch.tensor([offset, 0.0, 0.0], dtype=torch.float64)  # a gradient in gain_v
-        result = FitResult(theta={}, sigma_a=0.1, log_likelihood=0.0, log_likelihood_se=None, aic=0.0, bic=0.0, n_parameters=3,
+        result = FitResult(theta={}, sigma_a=0.1, log_likelihood=0.0, log_likelihood_se=None, aic=0.0, bic=0.0,
+                           n_parameters=3,
                            iterations=1, converged=True, trace=[], per_trial_log_likelihood=[], timing={},
                            free=list(free), fixed=fixed)
         _laplace(model, params, (shifted + noise[0], shifted + noise[1]), result)
@@ -847,8 +848,8 @@ def _quadratic_scores(monkeypatch, curvature: float = 1.0):
         per_trial = log_likelihood.expand(n) / n
         second = per_trial.clone()
         second[0] += math.sqrt(2.0)  # the two filters' disagreement: a Monte Carlo variance of 1
-        return inverse._Filtered(per_trial, second, tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
-                                                          for _ in range(2)))
+        noisy = tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64) for _ in range(2))
+        return inverse._Filtered(per_trial, second, noisy)
 
     monkeypatch.setattr(inverse, "_uncertainty_scores", scores)
     return trials, params, target, info.inverse().diagonal().sqrt(), n
