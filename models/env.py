@@ -1,22 +1,32 @@
-"""Vectorised firefly environment: n episodes as one batch, the agent believing θ, the world φ.
+"""Vectorised firefly environment: n episodes as one batch, the agent believing θ.
 
 Per step the agent, holding belief b_t, emits a_t. If ‖a_t‖ ≤ stop_threshold it stops: it receives
-the stop reward under b_t and the episode ends (a true terminal). Otherwise the world moves by φ,
-the agent observes its velocities with its own sensory noise (θ's obs_noise) and updates b by the
-EKF under θ. Every step costs c_v a_v² + c_w a_w² (subjective). Reaching max_steps ends the
-episode too; the elapsed-time feature makes that a terminal of the Markov state, not a truncation.
+the stop reward under b_t and the episode ends (a true terminal). Otherwise the world moves, the
+agent observes its velocities with its own sensory noise (θ's obs_noise) and updates b by the EKF
+under θ. Every step costs c_v a_v² + c_w a_w² (subjective). Reaching max_steps ends the episode
+too; the elapsed-time feature makes that a terminal of the Markov state, not a truncation.
+
+Which world moves: a rig φ (a `World`: the experimenter's gains and process noise, as in recorded
+or simulated data), or `THETA_WORLD`, the agent's own model (θ's gains and process noise). Training
+uses the latter, as the paper's Algorithm 1 does ("sample s_{t+1} ~ T(s_{t+1}|s_t, a_t; θ)"): the
+agent is then rational under its model and its policy depends on θ and the belief only, not on
+the rig, so one ensemble serves every rig with its Δt.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Literal
 
 import torch
 
 from models import belief as B
 from models.features import belief_features
 from models.task import TaskSpec, World
+
+
+THETA_WORLD: Literal["theta"] = "theta"  # the world moves by the agent's own model θ
+Dynamics = World | Literal["theta"]
 
 
 def sample_starts(spec: TaskSpec, n: int, generator: torch.Generator | None = None,
@@ -44,13 +54,17 @@ class StepResult:
 
 
 class FireflyEnv:
-    """Batched episodes. Tensors: state (n, 5), belief, theta (n, D), steps (n,)."""
+    """Batched episodes. Tensors: state (n, 5), belief, theta (n, D), steps (n,).
+
+    world: a rig φ (default: the spec's) or THETA_WORLD (the agent's own model moves the world).
+    Δt is always the spec's."""
 
     def __init__(self, spec: TaskSpec, n: int, device: str | torch.device = "cpu",
-                 generator: torch.Generator | None = None, world: World | None = None,
+                 generator: torch.Generator | None = None, world: Dynamics | None = None,
                  dtype=torch.float32):
         self.spec, self.n, self.device, self.dtype = spec, n, torch.device(device), dtype
-        self.world = world or spec.world
+        self.theta_world = world == THETA_WORLD
+        self.world = spec.world if world is None or self.theta_world else world
         self.generator = generator
         self.state = torch.zeros((n, 5), dtype=dtype, device=self.device)
         self.theta = spec.theta_centre(dtype).to(self.device).expand(n, -1).clone()
@@ -102,12 +116,16 @@ class FireflyEnv:
         reward = torch.where(self.active, -cost + torch.where(stopped, bonus, 0.0), 0.0)
 
         moving = self.active & ~stopped
-        gains = (torch.full_like(action[:, 0], world.gain_v), torch.full_like(action[:, 0], world.gain_w))
-        world_noise = torch.stack((torch.full_like(action[:, 0], world.proc_noise_v),
-                                   torch.full_like(action[:, 0], world.proc_noise_w)), -1)
-        eta = self._noise(world_noise) if (world.proc_noise_v > 0 or world.proc_noise_w > 0) else None
-        new_state = B.transition(self.state, action, *gains, world.dt, eta)
         params = self.params
+        if self.theta_world:
+            gains = (params.gain_v, params.gain_w)
+            eta = self._noise(torch.stack((params.proc_noise_v, params.proc_noise_w), -1))
+        else:
+            gains = (torch.full_like(action[:, 0], world.gain_v), torch.full_like(action[:, 0], world.gain_w))
+            world_noise = torch.stack((torch.full_like(action[:, 0], world.proc_noise_v),
+                                       torch.full_like(action[:, 0], world.proc_noise_w)), -1)
+            eta = self._noise(world_noise) if (world.proc_noise_v > 0 or world.proc_noise_w > 0) else None
+        new_state = B.transition(self.state, action, *gains, world.dt, eta)
         obs_std = torch.stack((params.obs_noise_v, params.obs_noise_w), -1)
         obs = new_state[:, B.V:B.W + 1] + self._noise(obs_std)
         new_belief = B.update(B.predict(self.belief, action, params, world.dt), obs, params)
@@ -164,11 +182,13 @@ class Rollout:
 
 @torch.no_grad()
 def rollout(spec: TaskSpec, policy: Policy, theta: torch.Tensor, start: torch.Tensor,
-            generator: torch.Generator | None = None, world: World | None = None,
+            generator: torch.Generator | None = None, world: Dynamics | None = None,
             action_noise: float = 0.0, record: bool = False, record_beliefs: bool = False) -> Rollout:
-    """Run episodes to their end. theta (n, D), start (n, 5). Executed action = clip(π + noise).
+    """Run episodes to their end. theta (n, D), start (n, 5). Executed action = clip(π + noise),
+    the motor noise on every action, the stop included (a noisy stop may fail to be one).
 
-    record keeps states and actions per step; record_beliefs keeps the beliefs too.
+    world: a rig φ (default: the spec's) or THETA_WORLD. record keeps states and actions per step;
+    record_beliefs keeps the beliefs too.
     """
     record = record or record_beliefs
     n = start.shape[0]

@@ -2,7 +2,7 @@
 
 - success rate (true stop within the agent's goal radius), stop error and mean discounted
   subjective return at the prior centre (where the believed gains equal the world's: θ = φ) and
-  averaged over the prior (θ ≠ φ);
+  averaged over the prior (θ ≠ φ), in the world and with the motor noise the agent trained in;
 - the same return for the best scripted reference controller on the same starts, chosen per θ
   from a grid of speeds, stop distances and turn gains: a rational ensemble matches or beats it;
 - a behaviour-sensitivity table: each θ component swept over its prior with the others at the
@@ -19,7 +19,7 @@ import torch
 
 from models import belief as B
 from models.controllers import ScriptedController, reference_grid
-from models.env import FireflyEnv, Policy, Rollout, actor_policy, rollout, sample_starts
+from models.env import Dynamics, FireflyEnv, Policy, Rollout, actor_policy, rollout, sample_starts
 from models.features import belief_features
 from models.networks import Actor
 from models.task import TaskSpec
@@ -68,18 +68,20 @@ def _tile_controllers(grid: list[ScriptedController], n: int, device) -> Scripte
 
 
 def best_reference(spec: TaskSpec, theta: torch.Tensor, start: torch.Tensor, group: torch.Tensor,
-                   seed: int, record: bool = False) -> tuple[Rollout, torch.Tensor]:
+                   seed: int, record: bool = False, world: Dynamics | None = None,
+                   motor_noise: float = 0.0) -> tuple[Rollout, torch.Tensor]:
     """Rollout of the best grid controller per θ group, on the given starts.
 
     theta (n, D), start (n, 5), group (n,) integer ids of episodes that share θ. All grid
     controllers run as one batch; the best per group is the one with the highest mean return.
     Returns the rollout restricted to those controllers (n episodes) and the grid index per group.
+    world and motor_noise as in `rollout`.
     """
     grid = reference_grid()
     G, n = len(grid), start.shape[0]
     gen = torch.Generator(device=start.device).manual_seed(seed)
     out = rollout(spec, _tile_controllers(grid, n, start.device), theta.repeat(G, 1), start.repeat(G, 1),
-                  gen, record=record)
+                  gen, record=record, world=world, action_noise=motor_noise)
     returns = out.returns.view(G, n)
     n_groups = int(group.max()) + 1
     sums = torch.zeros((G, n_groups), dtype=returns.dtype, device=returns.device)
@@ -106,8 +108,9 @@ def _config(c: ScriptedController) -> dict:
 
 @torch.no_grad()
 def performance(spec: TaskSpec, actor: Actor, seed: int = 0, n_centre: int = 1024, n_thetas: int = 128,
-                starts_per_theta: int = 16) -> dict:
-    """Ensemble vs best scripted reference at the prior centre (θ = φ) and over the prior."""
+                starts_per_theta: int = 16, world: Dynamics | None = None, motor_noise: float = 0.0) -> dict:
+    """Ensemble vs best scripted reference at the prior centre (θ = φ) and over the prior, both in
+    `world` with `motor_noise` (the conditions the agent is to be rational in)."""
     device = next(actor.parameters()).device
     gen = torch.Generator(device=device).manual_seed(seed)
     grid = reference_grid()
@@ -120,8 +123,9 @@ def performance(spec: TaskSpec, actor: Actor, seed: int = 0, n_centre: int = 102
     }
     for name, (theta, group) in cases.items():
         start = sample_starts(spec, theta.shape[0], gen, device=device)
-        ens = rollout(spec, actor_policy(actor), theta, start, torch.Generator(device=device).manual_seed(seed + 1))
-        ref, best = best_reference(spec, theta, start, group, seed + 2)
+        ens = rollout(spec, actor_policy(actor), theta, start, torch.Generator(device=device).manual_seed(seed + 1),
+                      world=world, action_noise=motor_noise)
+        ref, best = best_reference(spec, theta, start, group, seed + 2, world=world, motor_noise=motor_noise)
         entry = {"ensemble": _summary(ens, spec), "reference": _summary(ref, spec)}
         if name == "centre":
             entry["theta"] = spec.theta_dict(theta[0].cpu())
@@ -202,13 +206,16 @@ def _paired_effect(x: torch.Tensor) -> dict:
 
 
 def quality_checks(spec: TaskSpec, actor: Actor, seed: int = 0, quick: bool = False,
-                   targets: QualityTargets = QualityTargets()) -> dict:
-    """All metrics of DESIGN §4 plus pass/fail flags against the targets."""
+                   targets: QualityTargets = QualityTargets(), world: Dynamics | None = None,
+                   motor_noise: float = 0.0) -> dict:
+    """Performance against the references (in the training world, with its motor noise), the
+    behaviour-sensitivity table (in the rig, noise-free) and pass/fail flags against the targets."""
     if quick:
-        perf = performance(spec, actor, seed, n_centre=128, n_thetas=16, starts_per_theta=8)
+        perf = performance(spec, actor, seed, n_centre=128, n_thetas=16, starts_per_theta=8, world=world,
+                           motor_noise=motor_noise)
         sens = sensitivity(spec, actor, seed, points=3, n_starts=32)
     else:
-        perf = performance(spec, actor, seed)
+        perf = performance(spec, actor, seed, world=world, motor_noise=motor_noise)
         sens = sensitivity(spec, actor, seed)
     c, p = perf["centre"], perf["prior"]
     checks = {

@@ -5,7 +5,13 @@ replay buffer of normalised features, twin critics with clipped double-Q, target
 smoothing, delayed actor updates and a true terminal mask (stop or step limit; θ is resampled for
 the next episode, so nothing is bootstrapped across episodes).
 
-What keeps the learner out of the "stop at step 1" collapse (DESIGN §4): a behaviour-cloning warm
+The agent learns as the paper's Algorithm 1 has it: the world it acts in moves by its own model θ
+(θ's gains and process noise), so it is rational under that model and its policy does not depend
+on the rig. Every executed action carries the motor noise that data carry (the stop included: a
+noisy stop may fail to be one); the replay keeps the intended action, so the critic values an
+intention under the noise that will execute it.
+
+What keeps the learner out of the "stop at step 1" collapse: a behaviour-cloning warm
 start on the scripted controller, a critic warm-up before the actor moves, a decaying fraction of
 environments driven by a noisy scripted controller, the noise-free action executed whenever the
 actor already wants to stop, and occasional random actions inside the stop disc.
@@ -26,7 +32,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from models.controllers import ScriptedController
-from models.env import FireflyEnv, actor_policy, rollout, sample_starts
+from models.env import THETA_WORLD, Dynamics, FireflyEnv, actor_policy, rollout, sample_starts
 from models.features import feature_dim
 from models.networks import Actor, Critic
 from models.task import TaskSpec
@@ -66,6 +72,15 @@ class TrainConfig:
     eval_episodes: int = 768
     checkpoint_every: int = 10_000
     max_minutes: float | None = None  # stop early (with the best actor so far) past this
+    # "theta": the world moves by the agent's θ (the paper's Algorithm 1); "rig": by the spec's φ.
+    world: str = "theta"
+    motor_noise: float = 0.05  # std of the noise on every executed action (simulated data's default)
+
+    def dynamics(self, spec: TaskSpec) -> Dynamics:
+        """The world the agent trains in: THETA_WORLD or the spec's rig."""
+        if self.world not in ("theta", "rig"):
+            raise ValueError(f"unknown training world {self.world!r}; known: theta, rig")
+        return THETA_WORLD if self.world == "theta" else spec.world
 
     def resolved_device(self) -> torch.device:
         if self.device == "auto":
@@ -147,17 +162,20 @@ def _random_guides(n: int, gen: torch.Generator, device) -> ScriptedController:
 
 
 class EvalSet:
-    """Fixed starts and θ draws from the prior (plus the prior centre) for model selection."""
+    """Fixed starts, θ draws from the prior and noise for model selection, in the training world."""
 
-    def __init__(self, spec: TaskSpec, n: int, seed: int, device):
+    def __init__(self, spec: TaskSpec, n: int, seed: int, device, world: Dynamics | None = None,
+                 motor_noise: float = 0.0):
         gen = torch.Generator(device=device).manual_seed(seed + 7919)
         self.spec, self.seed, self.device = spec, seed, device
+        self.world, self.motor_noise = world, motor_noise
         self.start = sample_starts(spec, n, gen, device=device)
         self.theta = spec.sample_theta((n,), gen, device=device)
 
     def evaluate(self, actor: Actor) -> tuple[float, float]:
         gen = torch.Generator(device=self.device).manual_seed(self.seed + 104729)
-        out = rollout(self.spec, actor_policy(actor), self.theta, self.start, gen)
+        out = rollout(self.spec, actor_policy(actor), self.theta, self.start, gen, world=self.world,
+                      action_noise=self.motor_noise)
         radius = self.theta[:, self.spec.index("goal_radius")]
         return float(out.returns.mean()), float(out.success(radius).float().mean())
 
@@ -168,7 +186,8 @@ def _behaviour_clone(actor: Actor, spec: TaskSpec, cfg: TrainConfig, gen: torch.
     from its own mistakes, stops included)."""
     guide = ScriptedController(speed=1.0, stop_distance=0.1, turn_gain=1.0)
     n = min(cfg.n_envs * 2, 2048)
-    label_env = FireflyEnv(spec, n, device)
+    world = cfg.dynamics(spec)
+    label_env = FireflyEnv(spec, n, device, world=world)
     xs, ys = [], []
     opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
     rounds = 3
@@ -176,7 +195,8 @@ def _behaviour_clone(actor: Actor, spec: TaskSpec, cfg: TrainConfig, gen: torch.
         theta = spec.sample_theta((n,), gen, device=device)
         start = sample_starts(spec, n, gen, device=device)
         driver = _random_guides(n, gen, device) if round_ == 0 else actor_policy(actor)
-        out = rollout(spec, driver, theta, start, gen, action_noise=0.1, record_beliefs=True)
+        out = rollout(spec, driver, theta, start, gen, world=world, action_noise=max(0.1, cfg.motor_noise),
+                      record_beliefs=True)
         for t, b in enumerate(out.beliefs):
             alive = out.steps >= t  # rows at or before each episode's end
             label_env.belief, label_env.theta = b, theta
@@ -309,9 +329,10 @@ def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
         critic_target.load_state_dict(critic.state_dict())
         best_actor.load_state_dict(actor.state_dict())
 
-    eval_set = EvalSet(spec, cfg.eval_episodes, cfg.seed, device)
+    world = cfg.dynamics(spec)
+    eval_set = EvalSet(spec, cfg.eval_episodes, cfg.seed, device, world, cfg.motor_noise)
     replay = ReplayBuffer(cfg.replay_size, fdim, device)
-    env = FireflyEnv(spec, cfg.n_envs, device, gen)
+    env = FireflyEnv(spec, cfg.n_envs, device, gen, world=world)
     env.reset()
     guided = torch.zeros(cfg.n_envs, dtype=torch.bool, device=device)
     guides = _random_guides(cfg.n_envs, gen, device)
@@ -385,8 +406,12 @@ def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
             g_action = torch.where(g_stop.unsqueeze(-1), g_action, g_action + g_noise)
             action = torch.where(guided.unsqueeze(-1), g_action, action)
         action = action.clamp(-1.0, 1.0)
+        executed = action
+        if cfg.motor_noise > 0:
+            motor = cfg.motor_noise * torch.randn(action.shape, generator=gen, device=device)
+            executed = (action + motor).clamp(-1.0, 1.0)
 
-        result = env.step(action)
+        result = env.step(executed)
         next_obs = env.features()
         replay.add(obs, action, result.reward, next_obs, result.done)
         counters["env_steps"] += cfg.n_envs

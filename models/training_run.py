@@ -127,7 +127,8 @@ def run_training(spec: TaskSpec, cfg: TrainConfig, out_dir: Path, checkpoint_dir
         raise TrainingCancelled(f"training cancelled after {result.updates} updates")
     if on_stage is not None:
         on_stage("quality", result)
-    metrics = quality_checks(spec, result.actor.cpu(), seed=cfg.seed, quick=quick_quality)
+    metrics = quality_checks(spec, result.actor.cpu(), seed=cfg.seed, quick=quick_quality,
+                             world=cfg.dynamics(spec), motor_noise=cfg.motor_noise)
     metrics["training"] = {"wall_s": result.wall_s, "updates": result.updates, "env_steps": result.env_steps,
                            "episodes": result.episodes, "history": result.history,
                            "device": str(cfg.resolved_device()), "threads": torch.get_num_threads(),
