@@ -1,4 +1,4 @@
-"""Uploaded trials → a validated dataset in SI units (DESIGN §7).
+"""Uploaded trials → a validated dataset in SI units (see docs/data-contract.md).
 
 Pure functions, no web or database imports: the service and the worker call them, and so can a
 notebook. The pipeline is
@@ -33,9 +33,9 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Strict, ValidationError, field_validator, model_validator
 
-from models.simulate import parse_world
-from models.task import TaskSpec, World
-from models.trials import REQUIRED, Trials, from_columns
+from models.data.simulate import parse_world
+from models.task.spec import TaskSpec, World
+from models.data.trials import REQUIRED, Trials, from_columns
 
 OPTIONAL_TEXT = ("subject", "session", "condition")
 OPTIONAL = OPTIONAL_TEXT + ("rewarded",)
@@ -534,7 +534,7 @@ def _read_parquet(content: bytes, max_rows: int,
     return columns, np.arange(1, table.num_rows + 1, dtype=np.int64)
 
 
-# NWB: where each of our columns is found (DESIGN §7; the README's Datasets bullet). Series are
+# NWB: where each of our columns is found (see docs/data-contract.md). Series are
 # looked up in every processing module (a "behavior" one, usually), by their interface and name.
 NWB_POSITION = "position"  # a SpatialSeries (x, y) in a Position; the only one if it has another name
 NWB_HEADING = "heading"  # a SpatialSeries in a CompassDirection (the only one), or a TimeSeries
@@ -910,7 +910,7 @@ def prepare(columns: Mapping[str, np.ndarray], metadata: DatasetMetadata, spec: 
     col = _to_si(raw, metadata)
     _check_magnitudes(col, rows, metadata)
     # Group rows by trial, keeping file order inside a trial (a stable sort): time must increase in
-    # the order the lab wrote the rows. Trials come out sorted by id, as models.trials orders them.
+    # the order the lab wrote the rows. Trials come out sorted by id, as models.data.trials orders them.
     ids, codes, counts = np.unique(col["trial"], return_inverse=True, return_counts=True)
     order = np.argsort(codes, kind="stable")
     col = {k: v[order] for k, v in col.items()}
@@ -1159,7 +1159,7 @@ def _wrap(angle: np.ndarray) -> np.ndarray:
 
 
 def _check_kinematics(ctx: _Context, world: World) -> None:
-    """Each step obeys the world's dynamics (DESIGN §2), checked step by step (no accumulation):
+    """Each step obeys the world's dynamics (docs/science/task.md), checked step by step (no accumulation):
     v' = G_v a_v (+ noise), w' = G_w a_w (+ noise), h' = h + w' Δt, p' = p + v' (cos h', sin h') Δt.
     Headings may be wrapped (±2π jumps are accepted)."""
     c, same, dt = ctx.col, ctx.same, world.dt
@@ -1218,7 +1218,7 @@ def _unwrap_heading(col: Mapping[str, np.ndarray], same: np.ndarray, starts: np.
 
 def _resample(ctx: _Context, world: World, starts: np.ndarray,
               counts: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, Any]]:
-    """Each trial resampled from its own time stamps to the world's Δt (the ensemble's), DESIGN §2.
+    """Each trial resampled from its own time stamps to the world's Δt (the ensemble's), docs/science/task.md.
 
     New sample times t0, t0 + Δt, t0 + 2Δt, … within the trial's span [t0, t_last]. Each recorded
     signal is read as a function of time: with "hold", a joystick sample holds until the next sample

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from app.ingest import DatasetMetadata, canonical_csv, content_hash, prepare, read_table
-from models.task import TaskSpec
+from models.task.spec import TaskSpec
 
 # What a pool process has loaded before it is forked: the first upload then pays no imports.
 PRELOAD = ["app.offload", "pyarrow.csv", "pandas"]

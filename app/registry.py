@@ -14,8 +14,8 @@ from sqlalchemy.orm import Session
 from app.orm import AliasAudit, EnsembleAlias, EnsembleVersion, Job, utcnow
 from app.problems import Problem
 from app.store import LocalStore
-from models.bundle import BundleError, Ensemble, load_bundle, read_manifest, shipped_path
-from models.task import TaskSpec
+from models.agent.bundle import BundleError, Ensemble, load_bundle, read_manifest, shipped_path
+from models.task.spec import TaskSpec
 
 SHIPPED_NAME = "firefly"
 DEFAULT_ALIAS = "default"

@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from models.inverse import EM_ITERATIONS, PARTICLES_HELP, FitOptions
+from models.inference import EM_ITERATIONS, PARTICLES_HELP, FitOptions
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
@@ -195,7 +195,7 @@ Hidden = Annotated[list[Annotated[int, Field(ge=8, le=1024)]], Field(min_length=
 
 
 class TrainOverridesIn(BaseModel):
-    """Hyper-parameters of models.td3.TrainConfig an admin may set; everything else comes from the
+    """Hyper-parameters of models.agent.td3.TrainConfig an admin may set; everything else comes from the
     preset. The discount is the task's; device and threads are the worker's."""
     model_config = ConfigDict(extra="forbid")
 

@@ -46,7 +46,7 @@ class Settings(BaseSettings):
     fit_soft_time_limit_s: int = 6 * 3600
     train_soft_time_limit_s: int = 48 * 3600
     # Per worker process; None: the machine's cores shared among its worker_concurrency processes. A
-    # fit spreads its filters' shards and gradients' chunks over them (models.parallel): on a 2-core
+    # fit spreads its filters' shards and gradients' chunks over them (models.runtime.parallel): on a 2-core
     # machine a 500-trial fit took 391–741 s on two threads, 10–29 minutes on one beside another fit.
     torch_threads: int | None = Field(None, ge=1)
     worker_concurrency: int = Field(1, ge=1)

@@ -13,7 +13,7 @@ rows, so that the particle filter's posterior draws are the ones a fit's M-step 
 share their early history, which the likelihood evaluates once per distinct prefix: the step is
 timed on them (seconds_per_step, the headline) and on independent prior draws, where every row is
 distinct (seconds_per_step_distinct_draws, the worst case). Peak RSS and threads are reported.
-With --threads N the work is spread as a fit spreads it (models.parallel: the filter's shards and
+With --threads N the work is spread as a fit spreads it (models.runtime.parallel: the filter's shards and
 the gradient's chunks over N threads, torch's ops one thread each).
 The last line of output is one JSON object.
 """
@@ -28,12 +28,14 @@ import time
 import torch
 
 from benchmarks.recovery import agent_trials as simulated_trials
-from models.allocator import retain_freed_memory
-from models.bundle import load_bundle
-from models import parallel
-from models.likelihood import (PolicyModel, _distinct_prefixes, backward_in_chunks, draw_chunks, prior_observations,
-                               sharded_particle_filter, standardised_noise)
-from models.trials import Trials
+from models.runtime.allocator import retain_freed_memory
+from models.agent.bundle import load_bundle
+from models.runtime import parallel
+from models.inference.likelihood import (backward_in_chunks, distinct_prefixes, draw_chunks, prior_observations,
+                                         standardised_noise)
+from models.inference.particle_filter import sharded_particle_filter
+from models.inference.policy import PolicyModel
+from models.data.trials import Trials
 
 SIZES = ((500, 15, 50), (100, 15, 10))
 
@@ -54,7 +56,7 @@ def agent_trials(ensemble, theta: torch.Tensor, n: int, T: int, sigma_a: float, 
 
 def _step_seconds(model: PolicyModel, trials: Trials, eps: torch.Tensor, repeats: int) -> tuple[float, float]:
     """(seconds per gradient step on the draws' chunks, seconds to build the chunks' prefix trees:
-    once per M-step, for all of its options.m_steps gradient steps)."""
+    once per M-step, for all of its Tuning.m_steps gradient steps)."""
     theta = model.spec.theta_centre().requires_grad_(True)
     log_sigma = torch.tensor(-3.0, requires_grad=True)
     times, tree_times = [], []
@@ -96,7 +98,7 @@ def _distinct_fraction(draws: torch.Tensor) -> float:
     node = torch.arange(n).unsqueeze(1).expand(n, L)
     distinct = 0
     for t in range(1, T1):
-        first, node = _distinct_prefixes(node, draws[:, :, t])
+        first, node = distinct_prefixes(node, draws[:, :, t])
         distinct += len(first)
     return distinct / (n * L * (T1 - 1))
 

@@ -25,10 +25,10 @@ from pathlib import Path
 
 import torch
 
-from models.bundle import load_bundle
-from models.inverse import FitOptions, fit, simulate_like
-from models.env import rollout, sample_starts
-from models.trials import Trials
+from models.agent.bundle import load_bundle
+from models.inference import FitOptions, Tuning, fit, simulate_like
+from models.task.env import rollout, sample_starts
+from models.data.trials import Trials
 
 OTHER = Path(__file__).parent / "data" / "firefly-seed1"
 
@@ -109,7 +109,7 @@ def run_condition(fitter, simulator, spec, agents: int, trials: int, options: Fi
             continue
         data = agent_trials(simulator, theta, trials, seed * 1000 + k, action_noise)
         t0 = time.monotonic()
-        res = fit(fitter, data, FitOptions(**{**options.__dict__, "seed": seed * 1000 + k}))
+        res = fit(fitter, data, options.replaced(seed=seed * 1000 + k))
         walls.append(time.monotonic() - t0)
         fits.append({"agent": k + 1, "trials": trials, "truth": spec.theta_dict(theta), "estimate": res.theta,
                      "sigma_a": res.sigma_a, "intervals": res.intervals, "std_errors": res.std_errors,
@@ -186,7 +186,8 @@ def fit_option(text: str) -> tuple[str, object]:
     """NAME=VALUE for --set: a FitOptions field (not fixed or start) and a JSON value of its type
     (64, 0.5, true, null, or a bare word for a string field). ValueError names what is wrong."""
     name, eq, raw = text.partition("=")
-    fields = {f.name: f for f in dataclasses.fields(FitOptions) if f.name not in ("fixed", "start")}
+    fields = {f.name: f for f in dataclasses.fields(FitOptions) + dataclasses.fields(Tuning)
+              if f.name not in ("fixed", "start", "tuning")}
     if not eq or name not in fields:
         raise ValueError(f"expected NAME=VALUE with NAME one of {', '.join(fields)}; got {text!r}")
     try:
@@ -255,15 +256,15 @@ def main(argv=None) -> dict:
     # The defaults a lab gets (FitOptions, the API's and `irc fit`'s), less what --set overrides. --quick checks the machinery
     # in under a minute: one start, few particles and iterations, and adam unless told otherwise.
     if quick:
-        options = FitOptions(optimizer=args.optimizer or "adam", particles=args.particles or 12, max_iterations=4,
-                             m_steps=5, lr=0.08, starts=1)
+        options = FitOptions.of(optimizer=args.optimizer or "adam", particles=args.particles or 12, max_iterations=4,
+                                m_steps=5, lr=0.08, starts=1)
     else:
         options = FitOptions(optimizer=args.optimizer, particles=args.particles)
-    options = dataclasses.replace(options, **overrides).resolved()
+    options = options.replaced(**overrides).resolved()
     ens = load_bundle("default")
     spec = ens.spec
     report = {"benchmark": "recovery", "quick": quick, "threads": torch.get_num_threads(),
-              "fitting_ensemble": ens.sha256[:12], "options": {k: v for k, v in options.__dict__.items()
+              "fitting_ensemble": ens.sha256[:12], "options": {k: v for k, v in options.flat().items()
                                                                  if k not in ("fixed", "start")}}
     t0 = time.monotonic()
     if "self" in conditions:

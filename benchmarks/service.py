@@ -62,8 +62,8 @@ def _csv(columns: dict) -> bytes:
 
 
 def _datasets(n_small: int, small_trials: int = 20):
-    from models.bundle import load_bundle
-    from models.simulate import simulate_dataset
+    from models.agent.bundle import load_bundle
+    from models.data.simulate import simulate_dataset
     ens = load_bundle("default")
     small = [_csv(simulate_dataset(ens, trials=small_trials, seed=100 + k).columns) for k in range(n_small)]
     big = _csv(simulate_dataset(ens, trials=500, seed=7).columns)

@@ -15,12 +15,12 @@ import time
 
 import torch
 
-from models.bundle import save_bundle
-from models.features import feature_dim
-from models.networks import Actor
-from models.quality import quality_checks
-from models.task import default_spec
-from models.td3 import EvalSet, config_to_dict, preset, train
+from models.agent.bundle import save_bundle
+from models.task.features import feature_dim
+from models.agent.networks import Actor
+from models.agent.quality import quality_checks
+from models.task.spec import default_spec
+from models.agent.td3 import EvalSet, config_to_dict, preset, train
 
 
 def main(argv=None) -> dict:

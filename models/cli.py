@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.bundle import BundleError, load_bundle
-from models.simulate import parse_world, simulate_dataset
-from models.task import default_spec
-from models.td3 import PRESETS, TrainProgress, preset
-from models.training_run import run_training
+from models.agent.bundle import BundleError, load_bundle
+from models.data.simulate import parse_world, simulate_dataset
+from models.task.spec import default_spec
+from models.agent.td3 import PRESETS, TrainProgress, preset
+from models.agent.training import run_training
 
 
 class CliError(Exception):
@@ -166,8 +166,8 @@ def _fixed_args(items: list[str]) -> dict[str, float]:
 
 
 def cmd_fit(args) -> int:
-    from models.inverse import FitOptions, fit, parametric_bootstrap
-    from models.trials import from_columns, infer_dt, read_csv
+    from models.inference import FitOptions, fit, parametric_bootstrap
+    from models.data.trials import from_columns, infer_dt, read_csv
 
     path = Path(args.file)
     if path.suffix.lower() != ".csv":
@@ -208,16 +208,8 @@ def cmd_fit(args) -> int:
         result.bootstrap = parametric_bootstrap(
             ensemble, trials, result, args.bootstrap, options, workers=args.bootstrap_workers,
             progress=lambda e: print(f"bootstrap {e['bootstrap_replicate']}/{e['of']}", file=sys.stderr))
-    out = {"dataset": str(path), "n_trials": trials.n, "ensemble": {"name": ensemble.manifest["name"],
-                                                                      "sha256": ensemble.sha256},
-           "estimates": result.theta, "intervals_90": result.intervals, "std_errors": result.std_errors,
-           "monte_carlo_errors": result.monte_carlo_errors,
-           "off_maximum_errors": result.off_maximum_errors, "sigma_a": result.sigma_a,
-           "log_likelihood": result.log_likelihood, "log_likelihood_se": result.log_likelihood_se,
-           "aic": result.aic, "bic": result.bic, "iterations": result.iterations, "converged": result.converged,
-           "free": result.free, "fixed": result.fixed, "warnings": result.warnings, "bootstrap": result.bootstrap,
-           "sensory_check": result.sensory_check, "score_at_estimate": result.score_at_estimate,
-           "refinement": result.refinement, "timing": result.timing}
+    out = result.to_json(dataset=str(path), n_trials=trials.n, units={c.name: c.unit for c in spec.theta},
+                         ensemble={"name": ensemble.manifest["name"], "sha256": ensemble.sha256})
     if args.json:
         print(json.dumps(out))
     else:
@@ -236,7 +228,7 @@ def cmd_fit(args) -> int:
 
 def build_parser(extend=None) -> argparse.ArgumentParser:
     """`extend(subparsers)` lets the service add its commands (serve, keys, …) without models/ knowing them."""
-    from models.inverse import EM_ITERATIONS, PARTICLES_HELP, FitOptions
+    from models.inference import EM_ITERATIONS, PARTICLES_HELP, FitOptions
     parser = argparse.ArgumentParser(prog="irc", description="IRC Lab Service: inverse rational control "
                                      "for the catching-fireflies task.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -264,7 +256,7 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("fit", help="fit θ to a dataset file by Monte Carlo EM")
-    p.add_argument("file", help="tidy CSV (DESIGN data contract, SI units, lab frame)")
+    p.add_argument("file", help="tidy CSV (docs/data-contract.md: SI units, lab frame)")
     p.add_argument("--ensemble", default="default", help="'default' or a bundle folder")
     p.add_argument("--world", help="JSON object of world parameters (default: the ensemble's world)")
     p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a θ component fixed (repeatable)")

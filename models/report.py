@@ -1,4 +1,4 @@
-"""The fit report: what a lab looks at to judge a fit (DESIGN §5), as PNG figures, one
+"""The fit report: what a lab looks at to judge a fit (docs/science/inverse.md), as PNG figures, one
 self-contained HTML page and JSON holding every number plotted.
 
     build_report(ensemble, trials, result, seed=...)  ->  Report (.figures, .data, .html())
@@ -34,13 +34,14 @@ from matplotlib.figure import Figure
 from matplotlib.colors import BoundaryNorm
 from matplotlib.patches import Circle, Ellipse, Rectangle
 
-from models import belief as B
-from models.bundle import Ensemble
-from models.features import belief_features
-from models.inverse import FitResult, simulate_like
-from models.likelihood import PolicyModel, particle_filter
-from models.task import TaskSpec
-from models.trials import Trials
+from models.task import belief as B
+from models.agent.bundle import Ensemble
+from models.task.features import belief_features
+from models.inference import FitResult, simulate_like
+from models.inference.particle_filter import particle_filter
+from models.inference.policy import PolicyModel
+from models.task.spec import TaskSpec
+from models.data.trials import Trials
 
 FIGURES = ("estimates", "convergence", "surface", "examples", "ppc", "identifiability")
 SURFACE_PARTICLES = 8  # particles per trial and grid point: the surface's scale dwarfs the estimator's noise
@@ -220,7 +221,7 @@ def em_runs(trace: list[dict]) -> tuple[dict[str, list[dict]], str | None]:
     """Trace entries by run ("main", "start 0", …, "sensory check 1", …: the short runs from the
     other observation-noise hypotheses, and "sensory check k (continued)": the best one's EM run on
     EM's trials) and the start the main run continued (the one whose last marginal
-    log-likelihood was highest, as models.inverse.fit chooses)."""
+    log-likelihood was highest, as models.inference.fit chooses)."""
     runs: dict[str, list[dict]] = {}
     for e in trace:
         key = (f"sensory check {e.get('hypothesis', 0) + 1}{' (continued)' if e.get('continued') else ''}"

@@ -136,8 +136,8 @@ def to_csv(columns: dict) -> bytes:
 @pytest.fixture(scope="session")
 def simulated():
     """A small simulated dataset (θ ≠ φ) from the shipped ensemble, as tidy columns."""
-    from models.bundle import load_bundle
-    from models.simulate import simulate_dataset
+    from models.agent.bundle import load_bundle
+    from models.data.simulate import simulate_dataset
     data = simulate_dataset(load_bundle("default"), theta={"gain_v": 1.6, "goal_radius": 0.5}, trials=24, seed=3)
     return data.columns
 

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # process had freed before (in one suite run it kept the memory too): a baseline that gives it back.
 CYCLES = """
 import ctypes, resource, sys, torch
-from models import allocator
+from models.runtime import allocator
 if sys.argv[1] == "retain":
     assert allocator.retain_freed_memory() and allocator.retain_freed_memory()
 else:

@@ -240,8 +240,8 @@ def test_openapi_has_clean_operation_ids(service):
 
 
 def test_fit_refuses_an_ensemble_not_trained_for_the_dataset_world(service, lab_key):
-    from models.bundle import load_bundle
-    from models.simulate import simulate_dataset
+    from models.agent.bundle import load_bundle
+    from models.data.simulate import simulate_dataset
     from tests.conftest import to_csv
     slow_rig = simulate_dataset(load_bundle("default"), world={"gain_v": 1.0}, trials=6, seed=2).columns
     ds = upload(service, lab_key, to_csv(slow_rig), metadata={"world": {"gain_v": 1.0}})

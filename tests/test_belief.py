@@ -9,8 +9,8 @@ import pytest
 import torch
 from scipy.stats import chi2
 
-from models import belief as B
-from models.task import default_spec
+from models.task import belief as B
+from models.task.spec import default_spec
 
 GOLDEN = Path(__file__).parent / "data" / "firefly_ekf_v1.json"
 SPEC = default_spec()

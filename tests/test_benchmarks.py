@@ -44,7 +44,7 @@ def test_recovery_benchmark_quick_reports_every_parameter():
 
 def test_policy_disagreement_is_zero_for_one_ensemble_and_not_for_two():
     from benchmarks import recovery
-    from models.bundle import load_bundle
+    from models.agent.bundle import load_bundle
     shipped, other = load_bundle("default"), load_bundle(recovery.OTHER)
     theta = shipped.spec.theta_centre()
     same = recovery.policy_disagreement(shipped, shipped, theta, 10, 0, 0.05)
@@ -56,7 +56,7 @@ def test_policy_disagreement_is_zero_for_one_ensemble_and_not_for_two():
 def test_recovery_summary_of_a_stopped_run(tmp_path, capsys):
     """The per-fit lines of a run stopped early are summarised the same way as a finished run."""
     from benchmarks import recovery
-    from models.task import default_spec
+    from models.task.spec import default_spec
     spec = default_spec()
     lines = []
     for k, scale in enumerate((1.0, 1.1, 0.95)):
@@ -93,8 +93,8 @@ def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
     from types import SimpleNamespace
 
     from benchmarks import recovery
-    from models.bundle import load_bundle
-    from models.inverse import FitOptions
+    from models.agent.bundle import load_bundle
+    from models.inference import FitOptions
     ens = load_bundle("default")
     centre = ens.spec.theta_dict(ens.spec.theta_centre())
     fitted = []
@@ -121,7 +121,7 @@ def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
 def test_recovery_set_overrides_fit_options_and_refuses_what_is_not_one(capsys):
     """--set NAME=VALUE reaches the fit's options by their own types; anything else is a one-line error."""
     from benchmarks import recovery
-    from models.inverse import FitOptions
+    from models.inference import FitOptions
     assert recovery.fit_option("scoring_particles=64") == ("scoring_particles", 64)
     assert recovery.fit_option("scoring_particles=null") == ("scoring_particles", None)
     assert recovery.fit_option("lr=1") == ("lr", 1) and recovery.fit_option("uncertainty=false") == ("uncertainty", False)

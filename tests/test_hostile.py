@@ -856,7 +856,7 @@ def test_bundles_load_only_through_the_checked_loader():
 def test_bundle_sha256_is_checked_at_load(tmp_path):
     from app.registry import load_ensemble
     from app.store import LocalStore
-    from models.bundle import BundleError, read_manifest, shipped_path
+    from models.agent.bundle import BundleError, read_manifest, shipped_path
     store = LocalStore(tmp_path / "store")
     store.copy_tree(shipped_path("default"), "ensembles/firefly/1")
     folder = store.path("ensembles/firefly/1")

@@ -15,10 +15,10 @@ import pytest
 import torch
 
 from app import ingest as I
-from models.bundle import load_bundle
-from models.simulate import simulate_dataset
-from models.task import World
-from models.trials import REQUIRED, from_columns
+from models.agent.bundle import load_bundle
+from models.data.simulate import simulate_dataset
+from models.task.spec import World
+from models.data.trials import REQUIRED, from_columns
 
 
 # -- data --------------------------------------------------------------------------------------
@@ -52,7 +52,7 @@ def lab(base) -> dict[str, np.ndarray]:
 
 
 def synthetic_trial(trial, n, *, a_v=0.5, a_w=0.2, target=(2.0, 0.5), world=World(), noise=(0.0, 0.0), seed=0):
-    """One trial of n rows obeying DESIGN §2 exactly (float64), optionally with world noise."""
+    """One trial of n rows obeying the world's dynamics exactly (float64), optionally with world noise."""
     rng = np.random.default_rng(seed)
     rows = {k: [] for k in REQUIRED}
     x = y = h = v = w = 0.0

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from app import ingest as I
-from models.bundle import load_bundle
-from models.task import World
-from models.trials import REQUIRED, from_columns
+from models.agent.bundle import load_bundle
+from models.task.spec import World
+from models.data.trials import REQUIRED, from_columns
 from tests.test_api import assert_problem, upload
 from tests.test_ingest import concat, raises, synthetic_trial, to_csv, to_json_records, to_parquet
 
@@ -37,7 +37,7 @@ def digest(spec, content, filename="data.csv", **metadata) -> str:
 
 
 def rig_trial(trial, times, a_v, a_w, *, target=(2.0, 0.8), world=World()) -> dict[str, np.ndarray]:
-    """A rig that obeys the world (DESIGN §2) at its own frame times `times` (any, even irregular):
+    """A rig that obeys the world's dynamics at its own frame times `times` (any, even irregular):
     v_{j+1} = G_v a_j, h_{j+1} = h_j + w_{j+1} δ_j, p_{j+1} = p_j + v_{j+1}(cos, sin)(h_{j+1}) δ_j."""
     times, a_v, a_w = (np.asarray(x, dtype=float) for x in (times, a_v, a_w))
     step = np.diff(times)

@@ -1,7 +1,6 @@
 """The inverse: action likelihood, particle filter, MCEM fit."""
 
 import copy
-import dataclasses
 import math
 from types import SimpleNamespace
 
@@ -9,18 +8,23 @@ import numpy as np
 import pytest
 import torch
 
-from models import belief as B
-from models.bundle import load_bundle
-from models.env import rollout, sample_starts
-from models.features import belief_features
-from models.inverse import (FitCancelled, FitOptions, FitResult, _Parameters, _Run, _laplace, _score_draws, _scores,
-                            _sensory_check, _sensory_twins, fit, parametric_bootstrap)
-import models.likelihood as likelihood
-import models.networks as networks
-from models.likelihood import (PolicyModel, _policy_mean, action_log_prob, backward_in_chunks, boosted_particle_filter,
-                               complete_log_likelihood, draw_chunks, particle_filter, standardised_noise,
-                               systematic_resample)
-from models.trials import Trials, from_rollout
+from models.task import belief as B
+from models.agent.bundle import load_bundle
+from models.task.env import rollout, sample_starts
+from models.task.features import belief_features, belief_part
+from models.inference import FitCancelled, FitOptions, FitResult, fit, parametric_bootstrap
+from models.inference import (diagnostics, em as em_phase, filtering, intervals, likelihood, options as fit_options,
+                              particle_filter as pf_module, refine as refine_phase, scoring as scoring_phase)
+from models.inference.em import Run
+from models.inference.intervals import laplace
+from models.inference.parameters import Parameters
+from models.inference.scores import score_draws, score_statistic, trial_scores
+from models.inference.sensory import sensory_check, sensory_twins
+import models.agent.networks as networks
+from models.inference.likelihood import backward_in_chunks, complete_log_likelihood, draw_chunks, standardised_noise
+from models.inference.particle_filter import boosted_particle_filter, particle_filter, systematic_resample
+from models.inference.policy import PolicyModel, action_log_prob, policy_mean
+from models.data.trials import Trials, from_rollout
 
 ENS = load_bundle("default")
 SPEC = ENS.spec
@@ -97,8 +101,8 @@ def _two_row_case():
 def test_particle_filter_marginal_matches_exact_integration(proposal, monkeypatch):
     model, trials, theta, sigma, exact = _two_row_case()
     if proposal == "linearised-projected":  # μ* from a projected actor (see _proposal_model) even on one row
-        monkeypatch.setattr(likelihood, "PROPOSAL_MIN_ROWS", 0)
-        monkeypatch.setattr(likelihood, "PROPOSAL_RANK", 4)
+        monkeypatch.setattr(pf_module, "PROPOSAL_MIN_ROWS", 0)
+        monkeypatch.setattr(pf_module, "PROPOSAL_RANK", 4)
         proposal = "linearised"
     pf = particle_filter(model, trials, theta, sigma, 20000, torch.Generator().manual_seed(0), proposal)
     assert float(pf.log_marginal[0]) == pytest.approx(exact(theta, sigma), abs=0.02)
@@ -118,11 +122,11 @@ def test_posterior_draws_give_the_exact_marginal_score():
         return integral(theta, sigma, draws)
 
     pf = particle_filter(model, trials, theta, sigma, 20000, torch.Generator().manual_seed(3))
-    params = _Parameters(SPEC, {}, theta, float(sigma), torch.float64)
+    params = Parameters(SPEC, {}, theta, float(sigma), torch.float64)
     # d/dφ (ln θ for log-uniform components, then ln σ_a) on all the draws, and on every 8th line
     # (score_lines), which estimates the same
-    scores = [_scores(model, trials, params, obs)[0]
-              for obs in (pf.obs, _score_draws(pf.obs, 2500, torch.Generator().manual_seed(5)))]
+    scores = [trial_scores(model, trials, params, obs)[0]
+              for obs in (pf.obs, score_draws(pf.obs, 2500, torch.Generator().manual_seed(5)))]
     h = 1e-4
     for name in ("gain_v", "proc_noise_v", "obs_noise_v", "obs_noise_w", "goal_radius"):
         i = SPEC.index(name)
@@ -147,14 +151,14 @@ def test_score_draws_are_a_systematic_sample_of_the_lines():
         return torch.arange(L, dtype=torch.float64).view(1, L, 1, 1).expand(n, L, 3, 2).clone()
 
     obs = lines_of(8)
-    assert _score_draws(obs, 0, torch.Generator()) is obs and _score_draws(obs, 8, torch.Generator()) is obs
-    kept = _score_draws(obs, 2, torch.Generator().manual_seed(1))
+    assert score_draws(obs, 0, torch.Generator()) is obs and score_draws(obs, 8, torch.Generator()) is obs
+    kept = score_draws(obs, 2, torch.Generator().manual_seed(1))
     assert kept.shape == (n, 2, 3, 2) and torch.equal(kept, kept[:, :, :1].expand_as(kept))
     offset = kept[:, 0, 0, 0]
     assert torch.equal(kept[:, 1, 0, 0], offset + 4)
     counts = torch.bincount(offset.long(), minlength=4)
     assert len(counts) == 4 and int(counts.min()) > 900 and int(counts.max()) < 1100  # uniform: 1000 ± 3.6 sd
-    kept = _score_draws(lines_of(10), 4, torch.Generator().manual_seed(2))[:, :, 0, 0].long()  # 10 lines, 4 kept
+    kept = score_draws(lines_of(10), 4, torch.Generator().manual_seed(2))[:, :, 0, 0].long()  # 10 lines, 4 kept
     assert bool((kept[:, 1:] > kept[:, :-1]).all())  # distinct, in order
     counts = torch.bincount(kept.reshape(-1), minlength=10)
     assert len(counts) == 10 and int(counts.min()) > 1500 and int(counts.max()) < 1700  # each 0.4 × 4000 ± 3.2 sd
@@ -217,7 +221,7 @@ def test_projected_actor_acts_as_the_actor_on_beliefs_around_its_rows():
             if noisy:
                 o = o + std * torch.randn((n, particles, 2), generator=gen)
             belief = B.predict_update_pose(belief, trials.actions[:, t - 1].unsqueeze(1), o, params, MODEL.dt)
-            rows.append(likelihood.belief_part(belief, t, SPEC)[trials.mask[:, t]].reshape(-1, 14))
+            rows.append(belief_part(belief, t, SPEC)[trials.mask[:, t]].reshape(-1, 14))
         return torch.cat(rows)
 
     projected = ENS.actor.projected(beliefs(1, noisy=False), unit[0], 32)
@@ -234,9 +238,9 @@ def test_projected_actor_acts_as_the_actor_on_beliefs_around_its_rows():
 def test_projected_proposal_keeps_the_effective_particles(monkeypatch):
     trials = simulate({"gain_v": 1.6, "obs_noise_w": 0.3}, 40, seed=4)
     theta, sigma = SPEC.theta_vector({"gain_v": 1.6, "obs_noise_w": 0.3}), torch.tensor(0.05)
-    ess, default = {}, likelihood.PROPOSAL_RANK
+    ess, default = {}, pf_module.PROPOSAL_RANK
     for rank in (0, default):
-        monkeypatch.setattr(likelihood, "PROPOSAL_RANK", rank)
+        monkeypatch.setattr(pf_module, "PROPOSAL_RANK", rank)
         ess[rank] = float(particle_filter(MODEL, trials, theta, sigma, 32, torch.Generator().manual_seed(1)
                                           ).ess[trials.mask].mean())
     assert ess[default] > 0.97 * ess[0]
@@ -260,10 +264,10 @@ def test_proposal_mean_action_is_computed_once_per_distinct_ancestor(monkeypatch
     rows = []
     forward_split = MODEL.actor.forward_split
     monkeypatch.setattr(MODEL.actor, "forward_split", lambda b, u: rows.append(b.shape[:-1]) or forward_split(b, u))
-    mu = likelihood._distinct_prior_action(MODEL, belief, parents, prev_action, 2, unit, params, obs)
+    mu = pf_module.distinct_prior_action(MODEL, belief, parents, prev_action, 2, unit, params, obs)
     assert rows == [(6, 1)]
     monkeypatch.undo()
-    expected = _policy_mean(MODEL, B.predict_update_pose(belief, prev_action, obs.expand(3, 4, 2), params, MODEL.dt),
+    expected = policy_mean(MODEL, B.predict_update_pose(belief, prev_action, obs.expand(3, 4, 2), params, MODEL.dt),
                             2, unit)
     assert mu.shape == (3, 4, 2) and torch.allclose(mu, expected, atol=1e-6)
 
@@ -430,7 +434,7 @@ def _quick(**kw):
     """A small fit: the classical EM from one start unless told otherwise (scoring, where asked for,
     on 4 × EM's particles: the suite's budget, not the default's 8 ×)."""
     kw = {"optimizer": "adam", "starts": 1, "scoring_particles": 64, **kw}
-    return FitOptions(particles=16, max_iterations=kw.pop("max_iterations", 8), m_steps=5, lr=0.08, **kw)
+    return FitOptions.of(particles=16, max_iterations=kw.pop("max_iterations", 8), m_steps=5, lr=0.08, **kw)
 
 
 def test_fit_recovers_a_believed_gain_and_keeps_fixed_parameters_fixed():
@@ -454,17 +458,16 @@ def test_fit_recovers_a_believed_gain_and_keeps_fixed_parameters_fixed():
 
 
 def test_the_log_likelihoods_monte_carlo_error_is_that_of_independent_filters():
-    """_Filtered.variance, from two filters' per-trial disagreement, is the variance of a
+    """Filtered.variance, from two filters' per-trial disagreement, is the variance of a
     filter's summed log-likelihood: over 30 pairs of filters at one θ (40 trials, 16 particles) its
     mean is within the sampling error of the sums' own variance across the 30 first filters."""
-    import models.inverse as inverse
     trials = simulate({"gain_v": 1.5}, 40, seed=31)
-    params = _Parameters(SPEC, {}, SPEC.theta_vector({"gain_v": 1.5}), 0.05, trials.states.dtype)
-    options = FitOptions(boost=1)
+    params = Parameters(SPEC, {}, SPEC.theta_vector({"gain_v": 1.5}), 0.05, trials.states.dtype)
+    options = FitOptions.of(boost=1)
     gen = torch.Generator().manual_seed(4)
     sums, paired = [], []
     for _ in range(30):
-        filtered = inverse._uncertainty_scores(MODEL, trials, params, 16, gen, options)
+        filtered = intervals.uncertainty_scores(MODEL, trials, params, 16, gen, options)
         sums.append(float(filtered.per_trial.double().sum()))
         paired.append(filtered.variance())
     empirical = float(torch.tensor(sums, dtype=torch.float64).var())
@@ -482,7 +485,7 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     phases = [e["phase"] for e in res.trace]
     assert phases[0] == "em" and phases[-1] == "scoring"
     steps = [e["step"] for e in res.trace if e["phase"] == "scoring"]  # what the progress line counts
-    assert steps == list(range(1, len(steps) + 1)) and len(steps) <= FitOptions().scoring_iterations
+    assert steps == list(range(1, len(steps) + 1)) and len(steps) <= FitOptions().tuning.scoring_iterations
     assert [e["iteration"] for e in res.trace] == list(range(1, len(res.trace) + 1))
     assert abs(res.theta["gain_v"] - 1.5) / 1.5 < 0.05
     for name in true:
@@ -520,14 +523,14 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
 
 
 def test_intervals_widen_by_the_distance_to_the_maximum_their_scores_see_beyond_their_noise():
-    """_laplace: where the intervals' scores put the maximum further from θ̂ than their Monte Carlo
+    """laplace: where the intervals' scores put the maximum further from θ̂ than their Monte Carlo
     noise explains (Newton step δ, its sd σ), b² = δ² − σ² joins each variance, so the interval
     covers the maximum they point at; at the maximum (the scores' sum only Monte Carlo noise) the
     intervals stay as they were, within a few per cent."""
     centre = SPEC.theta_dict(SPEC.theta_centre())
     free = ("gain_v", "obs_noise_w")
     fixed = {k: v for k, v in centre.items() if k not in free}
-    params = _Parameters(SPEC, fixed, SPEC.theta_centre(torch.float64), 0.1, torch.float64)
+    params = Parameters(SPEC, fixed, SPEC.theta_centre(torch.float64), 0.1, torch.float64)
     model = SimpleNamespace(spec=SPEC)
     gen = torch.Generator().manual_seed(3)
     n = 500
@@ -535,16 +538,16 @@ def test_intervals_widen_by_the_distance_to_the_maximum_their_scores_see_beyond_
     signal = signal - signal.mean(0)  # Σ s_n = 0: θ̂ is the maximum
     noise = [0.5 * torch.randn((n, 3), generator=gen, dtype=torch.float64) for _ in range(2)]
 
-    def laplace(offset: float) -> FitResult:
+    def intervals_at(offset: float) -> FitResult:
         shifted = signal + torch.tensor([offset, 0.0, 0.0], dtype=torch.float64)  # a gradient in gain_v
         result = FitResult(theta={}, sigma_a=0.1, log_likelihood=0.0, log_likelihood_se=None, aic=0.0, bic=0.0,
                            n_parameters=3,
                            iterations=1, converged=True, trace=[], per_trial_log_likelihood=[], timing={},
                            free=list(free), fixed=fixed)
-        _laplace(model, params, (shifted + noise[0], shifted + noise[1]), result)
+        laplace(model, params, (shifted + noise[0], shifted + noise[1]), result)
         return result
 
-    at_maximum, off = laplace(0.0), laplace(0.6)
+    at_maximum, off = intervals_at(0.0), intervals_at(0.6)
     for result in (at_maximum, off):
         at = result.score_at_estimate
         for name in free:
@@ -567,22 +570,22 @@ def test_scoring_takes_the_filter_at_its_start_as_its_first(monkeypatch):
     """Given the sensory check's filter at the point it starts from, scoring's first iteration runs
     one filter (not two) and averages the given one's log-likelihood with it; the next iteration
     runs two of its own."""
-    import models.inverse as inverse
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
-    calls, own = [], inverse._filter
+    calls, own = [], filtering.run_filter
 
-    def spy(*args, **kwargs):  # every filter of scoring, alone or one of a pair (see _filters)
+    def spy(*args, **kwargs):  # every filter of scoring, alone or one of a pair (see run_filters)
         calls.append(own(*args, **kwargs))
         return calls[-1]
 
-    monkeypatch.setattr(inverse, "_filter", spy)
-    params = _Parameters(SPEC, fixed, SPEC.theta_vector(true), 0.05, torch.float32)
+    monkeypatch.setattr(scoring_phase, "run_filter", spy)
+    monkeypatch.setattr(filtering, "run_filter", spy)
+    params = Parameters(SPEC, fixed, SPEC.theta_vector(true), 0.05, torch.float32)
     options = _quick(fixed=fixed, seed=6, optimizer="scoring")
     given = own(MODEL, trials, params.theta().detach(), params.sigma().detach(), 64, torch.Generator().manual_seed(8),
                 options)
-    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 2, None, None, None,
+    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 2, None, None, None,
                            first_filter=given)
     assert run.iterations == 2 and len(calls) == 3
     assert run.trace[0]["log_likelihood"] == pytest.approx(
@@ -599,12 +602,11 @@ def _scripted_scoring(monkeypatch, reach: list[bool], sds: list[float] | None = 
     every iterate, so that no iterate's noise spikes, see _noise_spiked). The filters'
     log-likelihoods are flat (every gain 0, so none is beyond reach, see _gained_beyond_reach).
     Returns (trials, parameters, options, the steps)."""
-    import models.inverse as inverse
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
-    params = _Parameters(SPEC, fixed, SPEC.theta_vector({**true, "gain_v": 1.6}), 0.05, torch.float32)
-    steps, own_statistic, own_step = [], inverse._score_statistic, inverse._scoring_step
+    params = Parameters(SPEC, fixed, SPEC.theta_vector({**true, "gain_v": 1.6}), 0.05, torch.float32)
+    steps, own_statistic, own_step = [], scoring_phase.score_statistic, scoring_phase.scoring_step
 
     def scripted_statistic(*args):
         g, noise_g, spread, _, _ = own_statistic(*args)
@@ -617,24 +619,23 @@ def _scripted_scoring(monkeypatch, reach: list[bool], sds: list[float] | None = 
     def flat_filters(*args):
         return [pf._replace(log_marginal=torch.zeros_like(pf.log_marginal)) for pf in own_filters(*args)]
 
-    own_filters = inverse._filters
-    monkeypatch.setattr(inverse, "_score_statistic", scripted_statistic)
-    monkeypatch.setattr(inverse, "_scoring_step", recorded_step)
-    monkeypatch.setattr(inverse, "_filters", flat_filters)
+    own_filters = scoring_phase.run_filters
+    monkeypatch.setattr(scoring_phase, "score_statistic", scripted_statistic)
+    monkeypatch.setattr(scoring_phase, "scoring_step", recorded_step)
+    monkeypatch.setattr(scoring_phase, "run_filters", flat_filters)
     return trials, params, _quick(fixed=fixed, seed=6, optimizer="scoring"), steps
 
 
 def _climbing_filters(monkeypatch):
     """Each pair of scoring's filters 100 higher in summed log-likelihood than the last pair (a
     climb far beyond the filters' noise on 30 trials); returns the filters it replaced."""
-    import models.inverse as inverse
-    own_filters, climbed = inverse._filters, []
+    own_filters, climbed = scoring_phase.run_filters, []
 
     def climbing_filters(model, trials, *rest):
         climbed.append(100.0 * len(climbed) / trials.n)
         return [pf._replace(log_marginal=pf.log_marginal + climbed[-1]) for pf in own_filters(model, trials, *rest)]
 
-    monkeypatch.setattr(inverse, "_filters", climbing_filters)
+    monkeypatch.setattr(scoring_phase, "run_filters", climbing_filters)
     return own_filters
 
 
@@ -645,7 +646,6 @@ def test_an_iterate_one_noisy_newton_step_from_the_maximum_is_within_reach():
     is then as close as the noise allows, and _within_reach (given the landing's noise) takes
     nearly all of them; the bare 1 + 2 sd (a first landing's test) took about two thirds. An iterate 40
     squared standard errors away is out of reach."""
-    import models.inverse as inverse
     gen = torch.Generator().manual_seed(3)
     n, p, noise = 400, 10, 0.9
     u = torch.randn((n, p), generator=gen, dtype=torch.float64)
@@ -656,7 +656,7 @@ def test_an_iterate_one_noisy_newton_step_from_the_maximum_is_within_reach():
     def iterate(delta):  # statistic, sd and tr(H⁻¹C) at φ* + δ, from two noisy score sets
         pair = [u - (info @ delta) / n + noise * torch.randn((n, p), generator=gen, dtype=torch.float64)
                 for _ in range(2)]
-        g, _, spread, statistic, sd = inverse._score_statistic(*pair, info_inv)
+        g, _, spread, statistic, sd = score_statistic(*pair, info_inv)
         return g, statistic, sd, float(spread.trace())
 
     taken, bare = 0, 0
@@ -664,21 +664,20 @@ def test_an_iterate_one_noisy_newton_step_from_the_maximum_is_within_reach():
         g, statistic, sd, spread = iterate(torch.zeros(p, dtype=torch.float64))
         landing = info_inv @ g  # the step from the maximum: its Monte Carlo error alone
         _, next_statistic, next_sd, _ = iterate(landing)
-        taken += inverse._within_reach(next_statistic, next_sd, (spread, sd))
-        bare += inverse._within_reach(next_statistic, next_sd, None)
+        taken += scoring_phase.is_within_reach(next_statistic, next_sd, (spread, sd))
+        bare += scoring_phase.is_within_reach(next_statistic, next_sd, None)
     assert taken > 0.85 * 300 and bare < 0.7 * 300, (taken, bare)
     far = torch.linalg.cholesky(info_inv) @ torch.full((p,), math.sqrt(40.0 / p), dtype=torch.float64)
-    assert sum(inverse._within_reach(*iterate(far)[1:3], (spread, sd)) for _ in range(100)) < 5
+    assert sum(scoring_phase.is_within_reach(*iterate(far)[1:3], (spread, sd)) for _ in range(100)) < 5
 
 
 def test_scoring_lands_from_the_first_iterates_in_a_row_within_reach(monkeypatch):
     """Scoring ends on the mean of the landings from `average` consecutive iterates within reach of
     the maximum (see _within_reach): the first such run, its first iterate's landing included;
     an iterate out of reach drops the landings so far. Reach scripted (out, in, out, in, in)."""
-    import models.inverse as inverse
     trials, params, options, steps = _scripted_scoring(monkeypatch, [False, True, False, True, True, True, True, True])
-    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 8, None, None, None)
-    assert options.average == 2 and run.converged and run.iterations == 5  # not at the first in reach, the 2nd
+    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 8, None, None, None)
+    assert options.tuning.average == 2 and run.converged and run.iterations == 5  # not at the first in reach, the 2nd
     assert [e["score_statistic"] for e in run.trace] == [1e3, 0.0, 1e3, 0.0, 0.0]
     assert torch.allclose(params.phi(), 0.5 * (steps[3] + steps[4]).double(), atol=1e-5)
     assert run.monte_carlo_cov is not None and abs(float(params.theta().detach()[SPEC.index("gain_v")]) - 1.5) < 0.2
@@ -688,7 +687,6 @@ def test_scoring_allows_for_a_landings_noise_only_right_after_it(monkeypatch):
     """Reach scripted (out, in, out, in, in): _within_reach gets the last iterate's score noise and
     statistic sd only where that iterate landed, None for the first iterate and after one out of
     reach; in the approach (no landings) always None."""
-    import models.inverse as inverse
     trials, params, options, steps = _scripted_scoring(monkeypatch, [False, True, False, True, True] * 2)
     asked = []
 
@@ -696,13 +694,13 @@ def test_scoring_allows_for_a_landings_noise_only_right_after_it(monkeypatch):
         asked.append(landing)
         return statistic < 1.0
 
-    monkeypatch.setattr(inverse, "_within_reach", recorded_reach)
-    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 8, None, None, None)
+    monkeypatch.setattr(scoring_phase, "is_within_reach", recorded_reach)
+    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 8, None, None, None)
     assert run.converged and run.iterations == 5
     noise = [(e["score_noise"], e["score_statistic_sd"]) for e in run.trace]
     assert asked == [None, None, noise[1], None, noise[3]]
     asked.clear()
-    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None,
+    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None,
                            approach=True)
     assert asked == [None] * run.iterations
 
@@ -711,25 +709,23 @@ def test_a_step_that_gains_more_than_the_statistic_said_was_left_is_not_a_landin
     """Half the last statistic is what a quadratic log-likelihood has left to gain: a step that
     gains beyond it by more than twice the noise of the two is a sign that the statistic
     understated the distance (agent 13's numbers), a Newton step's gain of half the statistic is not."""
-    import models.inverse as inverse
-    assert inverse._gained_beyond_reach({"gain": 37.0, "gain_se": 5.7}, 7.8, 7.2)
-    assert not inverse._gained_beyond_reach({"gain": 3.9, "gain_se": 5.7}, 7.8, 7.2)
-    assert not inverse._gained_beyond_reach({"gain": 15.0, "gain_se": 5.7}, 7.8, 7.2)  # within the noise
-    assert not inverse._gained_beyond_reach({"log_likelihood": 1.0}, 7.8, 7.2)  # a first iterate: no gain
+    assert scoring_phase.gained_beyond_reach({"gain": 37.0, "gain_se": 5.7}, 7.8, 7.2)
+    assert not scoring_phase.gained_beyond_reach({"gain": 3.9, "gain_se": 5.7}, 7.8, 7.2)
+    assert not scoring_phase.gained_beyond_reach({"gain": 15.0, "gain_se": 5.7}, 7.8, 7.2)  # within the noise
+    assert not scoring_phase.gained_beyond_reach({"log_likelihood": 1.0}, 7.8, 7.2)  # a first iterate: no gain
 
 
 def test_scoring_does_not_land_where_the_last_step_gained_beyond_reach(monkeypatch):
     """Reach scripted in throughout (statistic 0), each iterate's filters 100 higher than the
     last's: every step gains beyond what the statistic said was left, so no iterate after the first
     is within reach and scoring does not converge; with flat ones it lands on the first two."""
-    import models.inverse as inverse
     trials, params, options, steps = _scripted_scoring(monkeypatch, [True] * 8)
     own_filters = _climbing_filters(monkeypatch)
-    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 4, None, None, None)
+    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 4, None, None, None)
     assert not run.converged and run.iterations == 4
     assert [bool(e.get("gained_beyond_reach")) for e in run.trace] == [False, True, True, True]
-    monkeypatch.setattr(inverse, "_filters", own_filters)
-    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 4, None, None, None)
+    monkeypatch.setattr(scoring_phase, "run_filters", own_filters)
+    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 4, None, None, None)
     assert run.converged and run.iterations == 2 and not any(e.get("gained_beyond_reach") for e in run.trace)
 
 
@@ -737,16 +733,15 @@ def test_scoring_does_not_land_where_the_statistics_noise_spikes(monkeypatch):
     """Reach scripted (out, out, in, in, in) with statistic sds (1, 1, 10, 1, 1): the third
     iterate's sd is 10 times the run's median, its reach test vacuous, so it does not land, and
     scoring lands on the fourth and fifth; with the sds all 1 it lands on the third and fourth."""
-    import models.inverse as inverse
     reach = [False, False, True, True, True]
     trials, params, options, steps = _scripted_scoring(monkeypatch, list(reach), [1.0, 1.0, 10.0, 1.0, 1.0])
-    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None)
+    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None)
     assert run.converged and run.iterations == 5
     assert [bool(e.get("noise_spiked")) for e in run.trace] == [False, False, True, False, False]
     assert torch.allclose(params.phi(), 0.5 * (steps[3] + steps[4]).double(), atol=1e-5)
     monkeypatch.undo()  # the first script's patches, before the second's wrap them
     trials, params, options, steps = _scripted_scoring(monkeypatch, list(reach))
-    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None)
+    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None)
     assert run.converged and run.iterations == 4 and not any(e.get("noise_spiked") for e in run.trace)
 
 
@@ -757,11 +752,10 @@ def test_scoring_approach_stops_at_its_first_iterate_within_reach_or_stalled(mon
     100 higher than the last's (a climb, not a stall, and within the 500 the statistic left). Then,
     out of reach throughout with every gain within its noise, it stops at the first iterate with a
     gain, not reached."""
-    import models.inverse as inverse
     reach = [False, False, True, True, True]
     trials, params, options, steps = _scripted_scoring(monkeypatch, reach)
     _climbing_filters(monkeypatch)
-    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None,
+    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None,
                            approach=True, first_step=4)
     assert run.converged and run.iterations == 3 and run.monte_carlo_cov is None
     assert [e["step"] for e in run.trace] == [4, 5, 6] and all(e["approach"] for e in run.trace)
@@ -769,9 +763,9 @@ def test_scoring_approach_stops_at_its_first_iterate_within_reach_or_stalled(mon
     # The gains' noise scripted far above the 100: the second iterate, the first with a gain, is the
     # last, moved on by its step.
     reach[:] = [False] * 5
-    monkeypatch.setattr(inverse, "_paired_variance", lambda a, b: 1e12)
+    monkeypatch.setattr(scoring_phase, "paired_variance", lambda a, b: 1e12)
     steps.clear()
-    run = inverse._scoring(MODEL, trials, params, options, torch.Generator().manual_seed(10), 5, None, None, None,
+    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(10), 5, None, None, None,
                            approach=True)
     assert not run.converged and run.iterations == 2 and run.trace[-1]["gain_se"] == pytest.approx(1e6)
     assert torch.allclose(params.phi(), steps[1].double(), atol=1e-5)
@@ -782,7 +776,6 @@ def test_scoring_climbs_on_em_trials_first_then_on_all_of_them():
     within reach (or stalled); scoring goes on from there on all the trials, its steps numbered on;
     the sensory check compares its hypotheses on EM's trials, where the approach goes on; a refit
     from θ̂ (the bootstrap's: no EM) has no approach."""
-    import models.inverse as inverse
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
@@ -792,35 +785,34 @@ def test_scoring_climbs_on_em_trials_first_then_on_all_of_them():
     assert res.sensory_check["continued"]["trials"] == 12
     scoring = [e for e in res.trace if e["phase"] == "scoring"]
     approach = [e for e in scoring if e.get("approach")]
-    assert approach and scoring[:len(approach)] == approach and len(approach) <= options.scoring_iterations // 2
+    assert approach and scoring[:len(approach)] == approach and len(approach) <= options.tuning.scoring_iterations // 2
     assert {e["trials"] for e in approach} == {12} and {e["trials"] for e in scoring[len(approach):]} == {30}
     # It stops at the first iterate within reach (no landings in it; not where the statistic's noise
     # spiked), or the first that stalls, or at its cap.
-    stops = [(inverse._within_reach(e["score_statistic"], e["score_statistic_sd"], None) and not e.get("noise_spiked"))
+    stops = [(scoring_phase.is_within_reach(e["score_statistic"], e["score_statistic_sd"], None) and not e.get("noise_spiked"))
              or e.get("gain", math.inf) < 2 * e.get("gain_se", 0) for e in approach]
-    assert not any(stops[:-1]) and (stops[-1] or len(approach) == options.scoring_iterations // 2)
+    assert not any(stops[:-1]) and (stops[-1] or len(approach) == options.tuning.scoring_iterations // 2)
     assert [e["step"] for e in scoring] == list(range(1, len(scoring) + 1))
-    assert len(scoring) <= options.scoring_iterations and res.timing["approach_s"] > 0
-    refit = fit(ENS, trials, dataclasses.replace(options, start=res.theta, sigma_a_start=res.sigma_a, starts=1))
+    assert len(scoring) <= options.tuning.scoring_iterations and res.timing["approach_s"] > 0
+    refit = fit(ENS, trials, options.replaced(start=res.theta, sigma_a_start=res.sigma_a, starts=1))
     assert refit.trace and not any(e.get("approach") for e in refit.trace) and refit.trace[0]["phase"] == "scoring"
     # Without the approach the check compares on all the trials, where scoring goes on.
-    whole = fit(ENS, trials, dataclasses.replace(options, scoring_approach=False))
+    whole = fit(ENS, trials, options.replaced(scoring_approach=False))
     assert whole.sensory_check["continued"]["trials"] == 30 and not any(e.get("approach") for e in whole.trace)
 
 
 def test_scoring_and_interval_particles_grow_like_the_root_of_the_trials_past_500():
     """The draws' bias in the summed score grows like N / L and the standard errors shrink like 1/√N:
     past 500 trials L grows like √N; set counts and the intervals' cap of 2048 win."""
-    import models.inverse as inverse
     o = FitOptions().resolved()  # scoring, 16 particles
     assert o.particles == 16
-    assert inverse._scoring_particles(o, 60) == inverse._scoring_particles(o, 500) == 128
-    assert inverse._scoring_particles(o, 2000) == 256 and inverse._uncertainty_particles(o, 2000) == 512
-    assert inverse._uncertainty_particles(o, 500) == 256 and inverse._uncertainty_particles(o, 10**6) == 2048
+    assert fit_options.scoring_particle_count(o, 60) == fit_options.scoring_particle_count(o, 500) == 128
+    assert fit_options.scoring_particle_count(o, 2000) == 256 and fit_options.uncertainty_particle_count(o, 2000) == 512
+    assert fit_options.uncertainty_particle_count(o, 500) == 256 and fit_options.uncertainty_particle_count(o, 10**6) == 2048
     adam = FitOptions(optimizer="adam").resolved()  # the classical fit keeps its 32
-    assert adam.particles == 32 and inverse._uncertainty_particles(adam, 500) == 512
-    set_counts = FitOptions(scoring_particles=64, uncertainty_particles=300)
-    assert inverse._scoring_particles(set_counts, 2000) == 64 and inverse._uncertainty_particles(set_counts, 2000) == 300
+    assert adam.particles == 32 and fit_options.uncertainty_particle_count(adam, 500) == 512
+    set_counts = FitOptions.of(scoring_particles=64, uncertainty_particles=300)
+    assert fit_options.scoring_particle_count(set_counts, 2000) == 64 and fit_options.uncertainty_particle_count(set_counts, 2000) == 300
 
 
 def _quadratic_scores(monkeypatch, curvature: float = 1.0):
@@ -829,11 +821,10 @@ def _quadratic_scores(monkeypatch, curvature: float = 1.0):
     curvature's ratio to the scores' information), two draw sets with independent noise, and the
     log-likelihood −c/2 (φ − φ*)ᵀA(φ − φ*). Returns (trials, parameters at φ*, φ*, the standard
     errors A⁻¹ gives, N)."""
-    import models.inverse as inverse
     n = 200
     trials = simulate({}, 20, seed=21)  # only its actions are read (σ_a's EM update)
     centre = SPEC.theta_dict(SPEC.theta_centre())
-    params = _Parameters(SPEC, {k: v for k, v in centre.items() if k not in ("gain_v", "obs_noise_w")},
+    params = Parameters(SPEC, {k: v for k, v in centre.items() if k not in ("gain_v", "obs_noise_w")},
                          SPEC.theta_centre(), 0.05, torch.float32)
     target = params.phi()
     gen = torch.Generator().manual_seed(0)
@@ -849,9 +840,9 @@ def _quadratic_scores(monkeypatch, curvature: float = 1.0):
         second = per_trial.clone()
         second[0] += math.sqrt(2.0)  # the two filters' disagreement: a Monte Carlo variance of 1
         noisy = tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64) for _ in range(2))
-        return inverse._Filtered(per_trial, second, noisy)
+        return intervals.Filtered(per_trial, second, noisy)
 
-    monkeypatch.setattr(inverse, "_uncertainty_scores", scores)
+    monkeypatch.setattr(refine_phase, "uncertainty_scores", scores)
     return trials, params, target, info.inverse().diagonal().sqrt(), n
 
 
@@ -859,12 +850,11 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
     """_refine on the scores of a known quadratic log-likelihood (_quadratic_scores): from 8
     standard errors off along gain_v it steps to within 2 of φ* and says so; from φ* it takes no
     step."""
-    import models.inverse as inverse
     trials, params, target, se, n = _quadratic_scores(monkeypatch)
     params.set_phi(target + torch.tensor([8.0, 0.0, 0.0], dtype=torch.float64) * se)
     start = SPEC.theta_dict(params.theta().detach())
     seen = []
-    final, record, trace, landing_cov = inverse._refine(MODEL, trials, params, FitOptions(), None, 256,
+    final, record, trace, landing_cov = refine_phase.refine(MODEL, trials, params, FitOptions(), None, 256,
                                                         seen.append, None, first_iteration=5)
     assert record["from"] == start and record["particles"] == 256 and record["reached"]
     assert 1 <= record["steps"] <= 3
@@ -876,7 +866,7 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
     assert landing_cov.shape == (3, 3) and bool((landing_cov.diagonal() > 0).all())
     assert final.scores[0].shape == (n, 3)
     params.set_phi(target)
-    _, record, trace, landing_cov = inverse._refine(MODEL, trials, params, FitOptions(), None, 256, None, None, 1)
+    _, record, trace, landing_cov = refine_phase.refine(MODEL, trials, params, FitOptions(), None, 256, None, None, 1)
     assert record is None and trace == [] and landing_cov is None and torch.allclose(params.phi(), target)
 
 
@@ -884,10 +874,9 @@ def test_refinement_undoes_a_step_that_lands_further_off_and_shortens_the_next(m
     """_refine where the scores' information is a third of the curvature (_quadratic_scores with
     c = 3): a full Newton step from 2 standard errors off lands 4 on the other side, 18 lower. It
     is undone, and the half-length steps after it close in on φ*."""
-    import models.inverse as inverse
     trials, params, target, se, _ = _quadratic_scores(monkeypatch, curvature=3.0)
     params.set_phi(target + torch.tensor([2.0, 0.0, 0.0], dtype=torch.float64) * se)  # steps inside the cap
-    _, record, trace, _ = inverse._refine(MODEL, trials, params, FitOptions(refine_iterations=6), None, 256,
+    _, record, trace, _ = refine_phase.refine(MODEL, trials, params, FitOptions(refine_iterations=6), None, 256,
                                           None, None, 1)
     assert record["undone"] == 1 and trace[0]["undone"] and not any(e.get("undone") for e in trace[1:])
     assert record["log_likelihood"][1] < record["log_likelihood"][0] - 2  # the overshoot
@@ -898,22 +887,21 @@ def test_refinement_undoes_a_step_that_lands_further_off_and_shortens_the_next(m
 
 
 def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
-    import models.inverse as inverse
     trials = simulate({}, 12, seed=21)
-    params = _Parameters(SPEC, {}, SPEC.theta_centre(), 0.05, trials.states.dtype)
-    monkeypatch.setattr(inverse, "UNCERTAINTY_ROWS", 16 * 5)  # chunks of 5, 5 and 2 trials
+    params = Parameters(SPEC, {}, SPEC.theta_centre(), 0.05, trials.states.dtype)
+    monkeypatch.setattr(intervals, "UNCERTAINTY_ROWS", 16 * 5)  # chunks of 5, 5 and 2 trials
     options = FitOptions()
-    filtered = inverse._uncertainty_scores(MODEL, trials, params, 16, torch.Generator().manual_seed(3), options)
+    filtered = intervals.uncertainty_scores(MODEL, trials, params, 16, torch.Generator().manual_seed(3), options)
     per_trial, (s1, s2) = filtered.per_trial, filtered.scores
     assert per_trial.shape == (12,) and s1.shape == s2.shape == (12, SPEC.theta_dim + 1)
     gen = torch.Generator().manual_seed(3)
     theta, sigma = params.theta().detach(), params.sigma().detach()
     for idx in (range(0, 5), range(5, 10), range(10, 12)):
         sub = trials.subset(list(idx)).trimmed()
-        first, second = inverse._filters(MODEL, sub, [(theta, sigma)] * 2, 16, gen, options)
+        first, second = filtering.run_filters(MODEL, sub, [(theta, sigma)] * 2, 16, gen, options)
         assert torch.equal(per_trial[list(idx)], first.log_marginal)
         assert torch.equal(filtered.second[list(idx)], second.log_marginal)
-        assert torch.allclose(s2[list(idx)], _scores(MODEL, sub, params, second.obs))
+        assert torch.allclose(s2[list(idx)], trial_scores(MODEL, sub, params, second.obs))
     difference = (filtered.per_trial - filtered.second).double()
     assert filtered.variance() == pytest.approx(0.5 * float((difference ** 2).sum())) and filtered.variance() > 0
 
@@ -922,32 +910,31 @@ def test_em_runs_batch_their_m_steps_and_each_moves_as_it_would_alone(monkeypatc
     """EM splits each M-step into ALONE_CHUNKS chunks of the trials, and runs batched in _em_runs
     (θ and σ_a a row per trial) move each as it would alone with its generator: the gradients are
     the same sums, Adam is elementwise (to rounding), and each stops by its own trace."""
-    import models.inverse as inverse
     d = torch.float64  # Adam's first steps go by the gradients' signs: no rounding to tell apart
     model = PolicyModel(SPEC, copy.deepcopy(ENS.actor).double(), SPEC.world.dt)
     trials = simulate({"gain_v": 2.4}, 12, seed=23).to(dtype=d)
     options = _quick(patience=1, tol=1.0).resolved()  # the first start is calm by its third iteration, the second not
     chunk_counts = []
-    real_draw_chunks = inverse.draw_chunks
+    real_draw_chunks = em_phase.draw_chunks
 
     def counted(trials, obs, chunk_rows):
         chunks = real_draw_chunks(trials, obs, chunk_rows)
         chunk_counts.append((trials.n, len(chunks)))
         return chunks
 
-    monkeypatch.setattr(inverse, "draw_chunks", counted)
+    monkeypatch.setattr(em_phase, "draw_chunks", counted)
     starts = [SPEC.theta_centre(d), SPEC.theta_from_unit(torch.full((SPEC.theta_dim,), 0.5, dtype=d))]
 
-    def params(k: int) -> _Parameters:
-        return _Parameters(SPEC, {}, starts[k], 0.1 if k == 0 else 0.3, d)
+    def params(k: int) -> Parameters:
+        return Parameters(SPEC, {}, starts[k], 0.1 if k == 0 else 0.3, d)
 
     alone = []
     for k in range(2):
-        for pieces in (1, inverse.ALONE_CHUNKS):
-            monkeypatch.setattr(inverse, "ALONE_CHUNKS", pieces)
+        for pieces in (1, em_phase.ALONE_CHUNKS):
+            monkeypatch.setattr(em_phase, "ALONE_CHUNKS", pieces)
             chunk_counts.clear()
             p = params(k)
-            run = inverse._em(model, trials, p, options, torch.Generator().manual_seed(8 + k), 4, None, None, None)
+            run = em_phase.em(model, trials, p, options, torch.Generator().manual_seed(8 + k), 4, None, None, None)
             assert chunk_counts == [(12, pieces)] * run.iterations
             alone.append((run, p.theta().detach()))
         (one, one_end), (two, two_end) = alone[-2:]
@@ -956,7 +943,7 @@ def test_em_runs_batch_their_m_steps_and_each_moves_as_it_would_alone(monkeypatc
         assert one.trace[-1]["log_likelihood"] == pytest.approx(two.trace[-1]["log_likelihood"], rel=1e-9)
     batch = [params(0), params(1)]
     chunk_counts.clear()
-    runs = inverse._em_runs(model, trials, batch, options, [torch.Generator().manual_seed(8 + k) for k in range(2)], 4,
+    runs = em_phase.em_runs(model, trials, batch, options, [torch.Generator().manual_seed(8 + k) for k in range(2)], 4,
                             None, None, [0, 1])
     for k, run in enumerate(runs):
         own, own_end = alone[2 * k + 1]
@@ -995,8 +982,8 @@ def test_sensory_twins_cover_every_other_regime_of_the_free_observation_noises()
 
     def twins(fixed):
         options = FitOptions(fixed=fixed)
-        params = _Parameters(SPEC, options.fixed, theta, 0.1, torch.float32)
-        return [SPEC.theta_to_unit(t.theta().detach()) for t in _sensory_twins(SPEC, params, options)]
+        params = Parameters(SPEC, options.fixed, theta, 0.1, torch.float32)
+        return [SPEC.theta_to_unit(t.theta().detach()) for t in sensory_twins(SPEC, params, options)]
 
     regimes = set()
     for u in twins({}):
@@ -1016,8 +1003,8 @@ def test_sensory_check_runs_the_hypothesis_to_the_cap_when_calm_and_the_estimate
     trials = simulate({"obs_noise_v": 0.8}, 24, seed=32)
     options = _quick(seed=3, sensory_check_iterations=2, max_iterations=4, tol=1e9, patience=1,
                      fixed={"obs_noise_w": 0.5})
-    params = _Parameters(SPEC, options.fixed, SPEC.theta_vector({"obs_noise_v": 0.067}), 0.05, torch.float32)
-    outcome, trace, *_ = _sensory_check(MODEL, trials, trials, trials, params, _Run(0.0, 1, False, [], None),
+    params = Parameters(SPEC, options.fixed, SPEC.theta_vector({"obs_noise_v": 0.067}), 0.05, torch.float32)
+    outcome, trace, *_ = sensory_check(MODEL, trials, trials, trials, params, Run(0.0, 1, False, [], None),
                                         options, torch.Generator().manual_seed(5), None, None, 1)
     assert outcome["continued"]["iterations"] == 4 and outcome["continued"]["converged"]
     assert outcome["continued"]["estimate_continued"] == {"iterations": 2, "converged": True}
@@ -1033,12 +1020,12 @@ def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_action
     options = _quick(seed=3, sensory_check_iterations=3, fixed={"obs_noise_w": 0.5})
     outcomes = {}
     for name, start in (("trusting", {**true, "gain_v": 1.6, "obs_noise_v": 0.067}), ("truth", true)):
-        params = _Parameters(SPEC, options.fixed, SPEC.theta_vector(start), 0.05, torch.float32)
+        params = Parameters(SPEC, options.fixed, SPEC.theta_vector(start), 0.05, torch.float32)
         # (From 4 the run from the other half ended 3 short: 40 trials, 8 iterations.)
         gen = torch.Generator().manual_seed(5)
         # The trusting estimate's EM had not converged: it gets as much EM as the hypothesis before the two are compared.
-        estimate_run = _Run(0.0, 1, name == "truth", [], None)
-        outcome, trace, chosen, run, start_filter = _sensory_check(MODEL, trials, trials, trials, params, estimate_run,
+        estimate_run = Run(0.0, 1, name == "truth", [], None)
+        outcome, trace, chosen, run, start_filter = sensory_check(MODEL, trials, trials, trials, params, estimate_run,
                                                                    options, gen, None, None, 5)
         assert [e["iteration"] for e in trace] == list(range(5, 5 + len(trace)))
         assert len(outcome["hypotheses"]) == 1
@@ -1046,11 +1033,11 @@ def test_sensory_check_takes_another_hypothesis_only_when_it_explains_the_action
         continued = outcome["continued"]
         assert [(e["phase"], bool(e.get("continued"))) for e in trace][:3 + continued["iterations"]] == \
             [("sensory check", False)] * 3 + [("sensory check", True)] * continued["iterations"]
-        assert continued["particles"] == options.scoring_particles and continued["hypothesis"] == 0
+        assert continued["particles"] == options.tuning.scoring_particles and continued["hypothesis"] == 0
         # The hypothesis's run goes on to the cap, calm or not (EM's calm is no sign of a maximum).
         assert continued["iterations"] == options.max_iterations
         assert (chosen is not None) == (run is not None)
-        assert start_filter.obs.shape[1] == options.scoring_particles
+        assert start_filter.obs.shape[1] == options.tuning.scoring_particles
         outcomes[name] = (outcome, trace, chosen, run, float(start_filter.log_marginal.sum()))
     outcome, trace, twin, run, start_ll = outcomes["trusting"]
     continued, again = outcome["continued"], outcome["continued"]["estimate_continued"]
@@ -1074,7 +1061,7 @@ def test_unknown_or_incompatible_options_are_refused():
     with pytest.raises(ValueError, match="unknown optimizer"):
         fit(ENS, trials, FitOptions(optimizer="newton"))
     with pytest.raises(ValueError, match="unknown latent"):
-        fit(ENS, trials, FitOptions(latent="beliefs"))
+        fit(ENS, trials, FitOptions.of(latent="beliefs"))
 
 
 def test_out_of_box_values_are_refused():
@@ -1091,7 +1078,6 @@ def test_a_fit_that_stops_at_its_cap_says_so_in_its_warnings():
     """A fit whose optimizer spends its cap (one scoring iteration cannot land twice; one EM
     iteration cannot be calm twice) warns that it did not converge and how; a converged one and one
     whose refinement reached the maximum do not."""
-    import models.inverse as inverse
     trials = simulate({"gain_v": 1.5}, 20, seed=8)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k != "gain_v"}
     scoring = fit(ENS, trials, _quick(fixed=fixed, optimizer="scoring", max_iterations=1, scoring_iterations=1,
@@ -1104,7 +1090,7 @@ def test_a_fit_that_stops_at_its_cap_says_so_in_its_warnings():
     for converged, refinement in ((True, None), (False, {"reached": True})):
         res = copy.copy(em)
         res.converged, res.refinement, res.warnings = converged, refinement, []
-        inverse._warn_not_converged(res, "adam", _Run(0.0, 1, converged, [], None))
+        diagnostics.warn_not_converged(res, "adam", Run(0.0, 1, converged, [], None))
         assert res.warnings == []
 
 

@@ -52,7 +52,7 @@ def test_ingest_error_pickles_with_its_fields(error):
 def test_pool_answers_exactly_as_inline(simulated_csv):
     from app.ingest import DatasetMetadata, IngestError
     from app.offload import IngestPool, ingest
-    from models.bundle import load_bundle
+    from models.agent.bundle import load_bundle
     spec = load_bundle("default").spec
     bad = simulated_csv.replace(b"\n1,", b"\n1,nan-ish,", 1)
     cases = [(simulated_csv, DatasetMetadata(name="m")), (simulated_csv, DatasetMetadata(length_unit="cm")),

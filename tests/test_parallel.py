@@ -1,17 +1,18 @@
-"""A fit over several threads: the filters' shards and the gradients' chunks (models.parallel)."""
+"""A fit over several threads: the filters' shards and the gradients' chunks (models.runtime.parallel)."""
 
 import threading
 from contextlib import contextmanager
 
 import pytest
 import torch
-
-import models.likelihood as likelihood
-from models import belief as B
-from models import parallel
-from models.inverse import FitOptions, fit
-from models.likelihood import (_observation_jacobian, _policy_mean, backward_in_chunks, boosted_particle_filter,
-                               draw_chunks, particle_filter, sharded_particle_filter, standardised_noise)
+from models.task import belief as B
+from models.runtime import parallel
+from models.inference import FitOptions, fit
+from models.inference import particle_filter as pf_module
+from models.inference.likelihood import backward_in_chunks, draw_chunks, standardised_noise
+from models.inference.particle_filter import (boosted_particle_filter, observation_jacobian, particle_filter,
+                                              sharded_particle_filter)
+from models.inference.policy import policy_mean
 from tests.test_inverse import ENS, MODEL, SPEC, simulate
 
 
@@ -63,9 +64,9 @@ def test_the_proposal_jacobian_equals_forward_mode_differentiation():
 
     def act(o):
         start = B.PoseBelief(*(x.expand(-1, o.shape[1], -1) for x in belief))
-        return _policy_mean(MODEL, B.predict_update_pose(start, prev_action, o, params, MODEL.dt), 1, unit)
+        return policy_mean(MODEL, B.predict_update_pose(start, prev_action, o, params, MODEL.dt), 1, unit)
 
-    J = _observation_jacobian(act, obs)  # (m, 1, 2, 2)
+    J = observation_jacobian(act, obs)  # (m, 1, 2, 2)
     assert J.shape == (6, 1, 2, 2)
     for i in range(6):
         row = lambda o: act(torch.cat((obs[:i], o.view(1, 1, 2), obs[i + 1:]))).reshape(6, 2)[i]  # noqa: E731
@@ -131,11 +132,11 @@ def test_a_fit_on_two_threads_is_the_fit_on_one(monkeypatch):
     """Shards (3 here), chunks and the side-by-side short runs (multi-start, sensory check) are the
     same whatever the threads: so is the result, and progress comes from the calling thread, with
     the iterations numbered in order."""
-    monkeypatch.setattr(likelihood, "SHARD_TRIALS", 8)
+    monkeypatch.setattr(pf_module, "SHARD_TRIALS", 8)
     trials = simulate({"gain_v": 1.4}, 24, seed=12)
     centre = SPEC.theta_dict(SPEC.theta_centre())
     fixed = {k: v for k, v in centre.items() if k not in ("gain_v", "goal_radius", "obs_noise_v")}
-    options = FitOptions(particles=8, max_iterations=2, m_steps=2, scoring_iterations=1, scoring_particles=32,
+    options = FitOptions.of(particles=8, max_iterations=2, m_steps=2, scoring_iterations=1, scoring_particles=32,
                          starts=2, start_iterations=1, start_trials=12, sensory_check_iterations=1, fixed=fixed,
                          uncertainty_particles=16, refine_iterations=0, seed=3)
     results, reported = [], []

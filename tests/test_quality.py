@@ -3,11 +3,11 @@
 import pytest
 import torch
 
-from models.bundle import load_bundle, shipped_path
-from models.controllers import ScriptedController, reference_grid
-from models.env import rollout, sample_starts
-from models.quality import behaviour, best_reference, performance, sensitivity
-from models.task import default_spec
+from models.agent.bundle import load_bundle, shipped_path
+from models.agent.controllers import ScriptedController, reference_grid
+from models.task.env import rollout, sample_starts
+from models.agent.quality import behaviour, best_reference, performance, sensitivity
+from models.task.spec import default_spec
 
 SPEC = default_spec()
 

@@ -74,7 +74,7 @@ def register_copy_of_shipped(settings, version: int, **fields) -> None:
     from app.orm import EnsembleVersion
     from app.registry import bundle_key
     from app.store import LocalStore
-    from models.bundle import read_manifest, shipped_path
+    from models.agent.bundle import read_manifest, shipped_path
     manifest = read_manifest(shipped_path("default"))
     key = bundle_key("firefly", version)
     LocalStore(settings.resolved_artifact_dir).copy_tree(shipped_path("default"), key)
@@ -132,7 +132,7 @@ def test_training_requests_are_validated(service, admin_key, body, status, field
 
 def test_overrides_are_real_train_config_fields():
     from app.schemas import TrainOverridesIn
-    from models.td3 import PRESETS, TrainConfig
+    from models.agent.td3 import PRESETS, TrainConfig
     assert set(TrainOverridesIn.model_fields) <= {f.name for f in dataclasses.fields(TrainConfig)}
     assert {"gamma", "seed", "device", "threads"}.isdisjoint(TrainOverridesIn.model_fields)
     from app.schemas import TrainingCreate
@@ -219,9 +219,9 @@ def test_alias_moves_only_when_asked_with_an_audit_row(service, settings, admin_
 # -- models: the shared training path -------------------------------------------------------------
 
 def test_fine_tuning_starts_from_the_parent_actor(tmp_path):
-    from models.bundle import load_bundle
-    from models.td3 import preset
-    from models.training_run import run_training
+    from models.agent.bundle import load_bundle
+    from models.agent.td3 import preset
+    from models.agent.training import run_training
     parent = load_bundle("default")
     # The actor moves only after the critic warm-up, so with fewer updates than that the new
     # bundle's actor is the parent's exactly: proof that it started there and skipped the
@@ -246,7 +246,7 @@ def test_fine_tuning_starts_from_the_parent_actor(tmp_path):
 def test_quick_training_through_a_real_worker_registers_a_new_version(service, settings, admin_key, lab_key,
                                                                       workers, tmp_path):
     from app.registry import bundle_key, checkpoint_key
-    from models.bundle import load_bundle
+    from models.agent.bundle import load_bundle
     admin, lab = {"X-API-Key": admin_key}, {"X-API-Key": lab_key}
     workers(settings)
     t0 = time.monotonic()

@@ -27,13 +27,13 @@ def _is_png(data: bytes) -> bool:
 
 @pytest.fixture(scope="module")
 def fitted(simulated):
-    from models.bundle import load_bundle
-    from models.inverse import FitOptions, fit
-    from models.trials import from_columns
+    from models.agent.bundle import load_bundle
+    from models.inference import FitOptions, fit
+    from models.data.trials import from_columns
     torch.set_num_threads(1)
     ens = load_bundle("default")
     trials = from_columns(simulated)
-    result = fit(ens, trials, FitOptions(particles=8, scoring_particles=32, max_iterations=1, starts=2, start_iterations=1,
+    result = fit(ens, trials, FitOptions.of(particles=8, scoring_particles=32, max_iterations=1, starts=2, start_iterations=1,
                                          sensory_check_iterations=1, refine_iterations=0, seed=5, optimizer="adam"))
     # Bootstrap intervals as the worker would attach them (a real bootstrap refits B times: too slow here).
     result.bootstrap = {"replicates": 2, "intervals": {n: (0.9 * result.theta[n], 1.1 * result.theta[n])

@@ -8,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from models.bundle import load_bundle
-from models.simulate import COLUMNS, simulate_dataset
+from models.agent.bundle import load_bundle
+from models.data.simulate import COLUMNS, simulate_dataset
 
 ENSEMBLE = load_bundle("default")
 SPEC = ENSEMBLE.spec

@@ -5,10 +5,10 @@ import math
 import pytest
 import torch
 
-from models import belief as B
-from models.env import FireflyEnv, rollout, sample_starts
-from models.features import belief_features, feature_dim
-from models.task import TaskSpec, default_spec
+from models.task import belief as B
+from models.task.env import FireflyEnv, rollout, sample_starts
+from models.task.features import belief_features, feature_dim
+from models.task.spec import TaskSpec, default_spec
 
 SPEC = default_spec()
 

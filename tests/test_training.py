@@ -6,11 +6,11 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from models.bundle import BundleError, load_bundle, save_bundle
-from models.features import feature_dim
-from models.networks import Actor
-from models.task import default_spec
-from models.td3 import TrainProgress, checkpoint_counters, preset, td3_target, train
+from models.agent.bundle import BundleError, load_bundle, save_bundle
+from models.task.features import feature_dim
+from models.agent.networks import Actor
+from models.task.spec import default_spec
+from models.agent.td3 import TrainProgress, checkpoint_counters, preset, td3_target, train
 
 SPEC = default_spec()
 

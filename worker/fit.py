@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import time
 
 import torch
@@ -17,6 +16,7 @@ from app.ingest import load_canonical, subject_rows
 from app.orm import Dataset, EnsembleVersion, Job
 from app.registry import load_ensemble
 from app.store import LocalStore
+from models.inference.result import json_safe
 
 log = logging.getLogger("irc.worker")
 # The report's likelihood surface: the two gains on an 11 × 11 grid (few particles, ≤ 200 trials).
@@ -24,19 +24,11 @@ REPORT_SURFACE = ("gain_v", "gain_w")
 REPORT_SURFACE_N = 11
 
 
-def json_safe(value):
-    """JSON for every backend: PostgreSQL's JSON refuses NaN and infinities."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    return value
+
 
 
 def fit_options(options: dict):
-    from models.inverse import FitOptions
+    from models.inference import FitOptions
     return FitOptions(particles=options["particles"], estimator=options["estimator"], proposal=options["proposal"],
                       optimizer=options.get("optimizer"),
                       max_iterations=options["max_iterations"], fixed=dict(options["fixed"]),
@@ -46,8 +38,8 @@ def fit_options(options: dict):
 
 
 def run_fit(job: Job, lease, sessions, store: LocalStore) -> dict:
-    from models.inverse import FitCancelled, fit, parametric_bootstrap
-    from models.trials import from_columns
+    from models.inference import FitCancelled, fit, parametric_bootstrap
+    from models.data.trials import from_columns
     from worker.tasks import LeaseLost
 
     with sessions() as session:
@@ -72,7 +64,7 @@ def run_fit(job: Job, lease, sessions, store: LocalStore) -> dict:
         report({"stage": "em", "phase": e["phase"], "iteration": e["iteration"],
                 "max_iterations": options.max_iterations, "step": e.get("step"), "trials": e.get("trials"),
                 "approach": bool(e.get("approach")),
-                "refine_iterations": options.refine_iterations, "scoring_iterations": options.scoring_iterations,
+                "refine_iterations": options.refine_iterations, "scoring_iterations": options.tuning.scoring_iterations,
                 "start": e["start"], "starts": options.starts, "log_likelihood": e["log_likelihood"],
                 "theta": e["theta"], "sigma_a": e["sigma_a"]})
 
@@ -85,22 +77,9 @@ def run_fit(job: Job, lease, sessions, store: LocalStore) -> dict:
             ensemble, trials, result, replicates, options, should_cancel=lease.should_stop,
             progress=lambda e: report({"stage": "bootstrap", "replicate": e["bootstrap_replicate"], "of": e["of"],
                                        "theta": result.theta, "log_likelihood": result.log_likelihood}))
-    out = json_safe({
-        "estimates": result.theta, "intervals_90": result.intervals, "std_errors": result.std_errors,
-        "monte_carlo_errors": result.monte_carlo_errors,
-        "off_maximum_errors": result.off_maximum_errors, "sigma_a": result.sigma_a,
-        "log_likelihood": result.log_likelihood, "log_likelihood_se": result.log_likelihood_se,
-        "aic": result.aic, "bic": result.bic, "n_parameters": result.n_parameters, "iterations": result.iterations,
-        "converged": result.converged,
-        "free": result.free, "fixed": result.fixed, "correlation": result.correlation,
-        "warnings": result.warnings, "bootstrap": result.bootstrap, "sensory_check": result.sensory_check,
-        "score_at_estimate": result.score_at_estimate, "refinement": result.refinement,
-        "timing": result.timing,
-        "trace": result.trace, "per_trial_log_likelihood": result.per_trial_log_likelihood,
-        "n_trials": trials.n, "units": {c.name: c.unit for c in ensemble.spec.theta},
-        "subject": job.options.get("subject"),
-        "ensemble": {"name": job.ensemble_name, "version": job.ensemble_version, "sha256": job.ensemble_sha256},
-    })
+    out = result.to_json(
+        n_trials=trials.n, units={c.name: c.unit for c in ensemble.spec.theta}, subject=job.options.get("subject"),
+        ensemble={"name": job.ensemble_name, "version": job.ensemble_version, "sha256": job.ensemble_sha256})
 
     def on_section(name: str) -> None:
         if lease.should_stop():

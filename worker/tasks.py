@@ -115,8 +115,8 @@ class CancelledBeforeStart(Exception):
 
 def _cancellations() -> tuple[type[Exception], ...]:
     # Imported when first needed: the Celery parent process never loads torch, its children do.
-    from models.inverse import FitCancelled
-    from models.training_run import TrainingCancelled
+    from models.inference import FitCancelled
+    from models.agent.training import TrainingCancelled
     return CancelledBeforeStart, FitCancelled, TrainingCancelled
 
 

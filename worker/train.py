@@ -1,4 +1,4 @@
-"""The training job: the reserved version's config → models.training_run (train, quality checks,
+"""The training job: the reserved version's config → models.agent.training (train, quality checks,
 bundle) → the bundle in the artifact store → the version registered `ready`.
 
 The checkpoint lives in the artifact store under a key derived from the version, so a job
@@ -20,7 +20,7 @@ from app.registry import (bundle_key, checkpoint_key, load_ensemble, register_tr
                           version_of_job)
 from app.settings import get_settings
 from app.store import LocalStore
-from worker.fit import json_safe
+from models.inference.result import json_safe
 
 PROGRESS_INTERVAL_S = 1.0  # the trainer reports every vector step; the row needs far fewer writes
 
@@ -80,9 +80,9 @@ def _publish(store: LocalStore, bundle_dir: Path, key: str, sessions, job: Job, 
 
 
 def run_train(job: Job, lease, sessions, store: LocalStore) -> dict:
-    from models.task import TaskSpec
-    from models.td3 import config_from_dict
-    from models.training_run import TrainingCancelled, resume_point, run_training
+    from models.task.spec import TaskSpec
+    from models.agent.td3 import config_from_dict
+    from models.agent.training import TrainingCancelled, resume_point, run_training
     from worker.tasks import LeaseLost
 
     name, version, options = job.ensemble_name, job.ensemble_version, job.options

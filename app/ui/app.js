@@ -373,7 +373,7 @@ function progressText(fit) {
     return `refining the estimate: step ${p.step} of at most ${p.refine_iterations}`;
   }
   if (p.stage === "em" && p.phase === "scoring") {
-    // The approach climbs on EM's subset of the trials first (models.inverse.FitOptions.scoring_approach).
+    // The approach climbs on EM's subset of the trials first (models.inference Tuning.scoring_approach).
     const on = p.approach ? ` (on EM's ${p.trials} trials first)` : "";
     return `scoring to the maximum${on}: step ${p.step} of at most ${p.scoring_iterations}`;
   }

@@ -23,8 +23,8 @@ from app.problems import Problem
 from app.registry import move_alias, reserve_version, settle_trainings
 from app.repositories import Jobs
 from app.schemas import AliasMove, AliasOut, JobList, JobOut, JobStatus, TrainingCreate
-from models.td3 import config_to_dict, preset
-from models.training_run import SpecError, build_spec
+from models.agent.td3 import config_to_dict, preset
+from models.agent.training import SpecError, build_spec
 
 router = APIRouter(prefix="/v1/admin", tags=["admin"])
 CREATE_ENDPOINT = "POST /v1/admin/ensembles"

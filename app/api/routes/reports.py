@@ -115,7 +115,7 @@ def compute_surface(session, store: LocalStore, job: Job, x: str, y: str, n: int
     deterministic subset of trials sized by SURFACE_BUDGET (the JSON says how many were used)."""
     from app.ingest import load_canonical, subject_rows
     from models.report import surface
-    from models.trials import from_columns
+    from models.data.trials import from_columns
     ensemble = load_ensemble(store, _ensemble_row(session, job).location, job.ensemble_sha256)
     columns = load_canonical(store.get(f"datasets/{job.dataset_id}/canonical.csv"))
     trials = from_columns(subject_rows(columns, (job.options or {}).get("subject")))  # a per-subject fit

@@ -1,4 +1,4 @@
-"""Trials as padded tensors in the firefly-centred frame, from the tidy data contract (DESIGN §7).
+"""Trials as padded tensors in the firefly-centred frame, from the tidy data contract (docs/data-contract.md).
 
 A trial has rows t = 0..K: the world state s_t and the action a_t taken there (the last row's
 action is the stop, or the action at the step limit). Trials of different lengths are batched

@@ -21,10 +21,10 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from models.env import Policy, actor_policy
-from models.features import BELIEF_FEATURES, feature_dim
-from models.networks import Actor
-from models.task import TaskSpec
+from models.task.env import Policy, actor_policy
+from models.task.features import BELIEF_FEATURES, feature_dim
+from models.agent.networks import Actor
+from models.task.spec import TaskSpec
 
 BUNDLE_FORMAT = "irc-ensemble/1"
 FEATURES_VERSION = "firefly-belief-v1"

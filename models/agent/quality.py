@@ -17,12 +17,12 @@ from dataclasses import dataclass
 
 import torch
 
-from models import belief as B
-from models.controllers import ScriptedController, reference_grid
-from models.env import Dynamics, FireflyEnv, Policy, Rollout, actor_policy, rollout, sample_starts
-from models.features import belief_features
-from models.networks import Actor
-from models.task import TaskSpec
+from models.task import belief as B
+from models.agent.controllers import ScriptedController, reference_grid
+from models.task.env import Dynamics, FireflyEnv, Policy, Rollout, actor_policy, rollout, sample_starts
+from models.task.features import belief_features
+from models.agent.networks import Actor
+from models.task.spec import TaskSpec
 
 BEHAVIOUR = ("stop_distance", "overshoot", "duration", "speed")
 INCONSEQUENTIAL = 0.02  # relative change of the value at stake below which not reacting is rational

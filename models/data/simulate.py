@@ -1,4 +1,4 @@
-"""Simulated agents: datasets in the tidy data contract of DESIGN §7.
+"""Simulated agents: datasets in the tidy data contract (docs/data-contract.md).
 
 The agent believes θ (any subset named; the rest at the prior centre), the world moves by φ, and
 the executed joystick action is the actor's output plus Gaussian motor noise, clipped to [-1, 1]
@@ -20,10 +20,10 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from models.bundle import Ensemble
-from models.env import rollout, sample_starts
-from models.quality import behaviour
-from models.task import World
+from models.agent.bundle import Ensemble
+from models.task.env import rollout, sample_starts
+from models.agent.quality import behaviour
+from models.task.spec import World
 
 COLUMNS = ("trial", "t", "x", "y", "heading", "v", "w", "action_v", "action_w", "target_x", "target_y")
 

@@ -26,8 +26,8 @@ import math
 
 import torch
 
-from models.belief import PX, PY, H, V, W, Belief, PoseBelief
-from models.task import TaskSpec
+from models.task.belief import PX, PY, H, V, W, Belief, PoseBelief
+from models.task.spec import TaskSpec
 
 BELIEF_FEATURES = 14
 

@@ -20,9 +20,9 @@ from typing import Callable, Literal
 
 import torch
 
-from models import belief as B
-from models.features import belief_features
-from models.task import TaskSpec, World
+from models.task import belief as B
+from models.task.features import belief_features
+from models.task.spec import TaskSpec, World
 
 
 THETA_WORLD: Literal["theta"] = "theta"  # the world moves by the agent's own model θ

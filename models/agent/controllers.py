@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import torch
 
-from models.env import FireflyEnv
-from models.features import target_geometry
+from models.task.env import FireflyEnv
+from models.task.features import target_geometry
 
 
 @dataclass(frozen=True)

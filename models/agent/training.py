@@ -15,12 +15,12 @@ from typing import Callable, Mapping, Sequence
 
 import torch
 
-from models.bundle import Ensemble, actor_hidden, save_bundle
-from models.features import feature_dim
-from models.quality import quality_checks
-from models.simulate import parse_world
-from models.task import TaskSpec, World, default_spec
-from models.td3 import TrainConfig, TrainProgress, TrainResult, checkpoint_counters, config_to_dict, train
+from models.agent.bundle import Ensemble, actor_hidden, save_bundle
+from models.task.features import feature_dim
+from models.agent.quality import quality_checks
+from models.data.simulate import parse_world
+from models.task.spec import TaskSpec, World, default_spec
+from models.agent.td3 import TrainConfig, TrainProgress, TrainResult, checkpoint_counters, config_to_dict, train
 
 
 class TrainingCancelled(Exception):

@@ -31,11 +31,11 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from models.controllers import ScriptedController
-from models.env import THETA_WORLD, Dynamics, FireflyEnv, actor_policy, rollout, sample_starts
-from models.features import feature_dim
-from models.networks import Actor, Critic
-from models.task import TaskSpec
+from models.agent.controllers import ScriptedController
+from models.task.env import THETA_WORLD, Dynamics, FireflyEnv, actor_policy, rollout, sample_starts
+from models.task.features import feature_dim
+from models.agent.networks import Actor, Critic
+from models.task.spec import TaskSpec
 
 
 @dataclass(frozen=True)

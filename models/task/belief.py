@@ -1,4 +1,4 @@
-"""Firefly dynamics and the agent's extended Kalman filter belief (DESIGN §2–3).
+"""Firefly dynamics and the agent's extended Kalman filter belief (docs/science/task.md, docs/science/belief.md).
 
 Small pure functions, batched over any leading shape `...`:
 
@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import torch
 
-from models.task import TaskSpec
+from models.task.spec import TaskSpec
 
 # Indices into the state vector (p_x, p_y, heading, v, w).
 PX, PY, H, V, W = range(5)

@@ -1,0 +1,100 @@
+"""The parametric bootstrap: simulate from θ̂ with the recorded trials' starts, refit from θ̂."""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import torch
+
+from models.agent.bundle import Ensemble
+from models.data.trials import Trials
+from models.inference.options import FitCancelled, FitOptions
+from models.inference.pipeline import fit
+from models.inference.result import FitResult
+
+
+def simulate_like(ensemble: Ensemble, trials: Trials, theta: torch.Tensor, sigma_a: float,
+                  generator: torch.Generator) -> Trials:
+    """New trials from θ with the recorded trials' starts (and so their targets), motor noise σ_a."""
+    from models.task.env import rollout
+    from models.data.trials import from_rollout
+    start = trials.states[:, 0].clone()
+    out = rollout(ensemble.spec, ensemble.policy(), theta.expand(trials.n, -1).clone().to(start.dtype), start,
+                  generator, action_noise=sigma_a, record=True)
+    return from_rollout(out.states, out.actions, out.steps, out.stopped, trials.ids)
+
+
+def parametric_bootstrap(ensemble: Ensemble, trials: Trials, result: FitResult, replicates: int,
+                         options: FitOptions = FitOptions(), progress: Callable[[dict], None] | None = None,
+                         should_cancel: Callable[[], bool] | None = None, workers: int = 1) -> dict:
+    """Simulate from θ̂ with the same starts, refit from θ̂, B times: 90 % percentile intervals.
+
+    The refits start at θ̂ (the question is the estimator's spread, not its search) with the same
+    fixed components; each replicate has its own seed, so replicates can run anywhere in any order
+    and the result does not depend on `workers` (processes, one torch thread each; 1: in this one,
+    over its torch threads as fit spreads them, which gives the same bits).
+    """
+    spec = ensemble.spec
+    if replicates < 2:
+        raise ValueError("bootstrap needs at least 2 replicates")
+    if workers < 1:
+        raise ValueError("workers must be at least 1")
+    theta_hat = spec.theta_vector(result.theta)
+    estimates: dict[int, dict] = {}
+    t0 = time.monotonic()
+
+    def done(b: int, estimate: dict) -> None:
+        estimates[b] = estimate
+        if progress is not None:
+            progress({"bootstrap_replicate": len(estimates), "of": replicates})
+
+    if workers == 1:
+        for b in range(replicates):
+            if should_cancel is not None and should_cancel():
+                raise FitCancelled("fit cancelled")
+            done(b, bootstrap_replicate(ensemble, trials, result, b, options))
+    else:
+        _bootstrap_in_processes(ensemble, trials, result, replicates, options, workers, done, should_cancel)
+    est = torch.tensor([[estimates[b][name] for name in result.free] for b in range(replicates)],
+                       dtype=torch.float64)
+    lo = torch.quantile(est, 0.05, dim=0)
+    hi = torch.quantile(est, 0.95, dim=0)
+    return {"replicates": replicates, "intervals": {n: (float(lo[j]), float(hi[j])) for j, n in enumerate(result.free)},
+            "std": {n: float(est[:, j].std()) for j, n in enumerate(result.free)},
+            "bias": {n: float(est[:, j].mean() - theta_hat[spec.index(n)]) for j, n in enumerate(result.free)},
+            "wall_s": time.monotonic() - t0, "workers": workers}
+
+
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def _bootstrap_in_processes(ensemble, trials, result, replicates, options, workers, done, should_cancel) -> None:
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    import multiprocessing
+
+    # spawn: a fresh interpreter per worker (forking a process that holds torch threads is unsafe).
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_one_thread)
+    try:
+        pending = {pool.submit(bootstrap_replicate, ensemble, trials, result, b, options): b
+                   for b in range(replicates)}
+        while pending:
+            finished, _ = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
+            for future in finished:
+                done(pending.pop(future), future.result())
+            if pending and should_cancel is not None and should_cancel():
+                raise FitCancelled("fit cancelled")
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def bootstrap_replicate(ensemble: Ensemble, trials: Trials, result: FitResult, b: int, options: FitOptions) -> dict:
+    """One replicate: simulate from θ̂, refit from θ̂. Returns the refitted θ (named)."""
+    spec = ensemble.spec
+    gen = torch.Generator().manual_seed(options.seed * 100_003 + b + 1)
+    sim = simulate_like(ensemble, trials, spec.theta_vector(result.theta), result.sigma_a, gen)
+    refit = fit(ensemble, sim, options.replaced(start=result.theta, starts=1, fixed=result.fixed, uncertainty=False,
+                                                seed=options.seed * 100_003 + b + 1, sigma_a_start=result.sigma_a))
+    return refit.theta
