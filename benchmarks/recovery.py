@@ -1,13 +1,20 @@
 """Parameter-recovery benchmark: simulated agents with θ drawn from the prior (world φ fixed, so
-θ ≠ φ), N trials each, fitted from random starts with the shipped ensemble.
+θ ≠ φ), N trials each, fitted from random starts with an ensemble (default: the shipped one).
 
-    python -m benchmarks.recovery [--quick] [--agents K] [--trials N] [--other-ensemble DIR] [--only A-B]
-        [--set NAME=VALUE ...]
+    python -m benchmarks.recovery [--quick] [--agents K] [--trials N] [--conditions self,heldout-network]
+        [--fitter DIR] [--heldout DIR,DIR] [--second-fitter DIR] [--only A-B] [--set NAME=VALUE ...]
 
-Reported twice: data simulated by the fitting ensemble itself (the paper's test) and data simulated
-by an independently trained ensemble (another seed, same config; `--other-ensemble`, default the
-one under benchmarks/data/ when present), so that "recovery" cannot be network quirks. There each
-fit also reports how far the two ensembles' actions differ at the agent's θ (policy_disagreement).
+Conditions (the data of agent k):
+- `self`: simulated by the fitting ensemble's own networks (member k mod K): the paper's test;
+- `heldout-network`: simulated by networks of the same recipe trained with seeds that are in no
+  fitting ensemble (`--heldout`, default benchmarks/data/heldout-*), network k mod H, so that
+  "recovery" cannot be network quirks; each fit also reports how far the fitter's mean action and
+  the data's network differ at the agent's θ (policy_disagreement);
+- `reproducibility`: the held-out networks' data fitted once by the fitter and once by a second
+  ensemble trained from disjoint seeds (`--second-fitter`): per parameter the median
+  |θ̂₁ − θ̂₂| in combined standard errors;
+- `other`: simulated by one other network given by `--other-ensemble` (the older, single-network
+  comparison).
 Per parameter: median relative error |θ̂ − θ| / θ, median error relative to the prior width,
 Pearson r (true vs estimate), coverage of the 90 % Laplace intervals; wall time per fit; and an
 error-vs-N curve. The last line of output is one JSON object.
@@ -30,7 +37,10 @@ from models.inference import FitOptions, Tuning, fit, simulate_like
 from models.task.env import rollout, sample_starts
 from models.data.trials import Trials
 
-OTHER = Path(__file__).parent / "data" / "firefly-seed1"
+DATA = Path(__file__).parent / "data"
+OTHER = DATA / "firefly-seed1"
+HELDOUT = sorted(str(p) for p in DATA.glob("heldout-*") if (p / "manifest.json").exists())
+SECOND = DATA / "firefly-disjoint"
 
 
 def agent_trials(ensemble, theta: torch.Tensor, n: int, seed: int, action_noise: float) -> Trials:
@@ -97,37 +107,69 @@ def _pearson(x: torch.Tensor, y: torch.Tensor) -> float | None:
     return float((x * y).sum()) / den if den > 0 else None
 
 
-def run_condition(fitter, simulator, spec, agents: int, trials: int, options: FitOptions, seed: int,
-                  action_noise: float, only: range | None = None) -> dict:
-    """only: fit just these agents (numbered from 1) of the K; the others' θ are still drawn, so
-    agent k is the same agent in every slice of the run."""
+def _record(k: int, trials: int, spec, theta: torch.Tensor, res, wall: float, simulator: str) -> dict:
+    return {"agent": k + 1, "trials": trials, "simulator": simulator, "truth": spec.theta_dict(theta),
+            "estimate": res.theta, "sigma_a": res.sigma_a, "motor_noise": res.motor_noise, "intervals": res.intervals,
+            "std_errors": res.std_errors, "monte_carlo_errors": res.monte_carlo_errors,
+            "off_maximum_errors": res.off_maximum_errors, "between_network": res.between_network,
+            "goodness_z": (res.goodness_of_fit or {}).get("z"), "warnings": res.warnings,
+            "iterations": res.iterations, "converged": res.converged, "wall_s": wall,
+            "log_likelihood": res.log_likelihood, "sensory_check": res.sensory_check,
+            "phases": _phases(res.trace, res.timing), "timing": res.timing,
+            "score_at_estimate": res.score_at_estimate, "refinement": res.refinement,
+            "scoring_steps": _scoring_steps(res.trace)}
+
+
+def run_condition(fitters, simulators, spec, agents: int, trials: int, options: FitOptions, seed: int,
+                  action_noise: float, only: range | None = None, names: list[str] | None = None) -> dict:
+    """Agent k's data from simulators[k mod len] (one-network bundles), fitted by each of fitters
+    (one, or two for reproducibility). only: fit just these agents (numbered from 1) of the K; the
+    others' θ are still drawn, so agent k is the same agent in every slice of the run."""
+    fitters = fitters if isinstance(fitters, list) else [fitters]
     gen = torch.Generator().manual_seed(seed)
-    walls, fits = [], []
+    runs: list[list[dict]] = [[] for _ in fitters]
     for k in range(agents):
         theta = spec.sample_theta((), gen)
         if only is not None and k + 1 not in only:
             continue
+        simulator = simulators[k % len(simulators)]
+        label = names[k % len(names)] if names else str(k % len(simulators))
         data = agent_trials(simulator, theta, trials, seed * 1000 + k, action_noise)
-        t0 = time.monotonic()
-        res = fit(fitter, data, options.replaced(seed=seed * 1000 + k))
-        walls.append(time.monotonic() - t0)
-        fits.append({"agent": k + 1, "trials": trials, "truth": spec.theta_dict(theta), "estimate": res.theta,
-                     "sigma_a": res.sigma_a, "intervals": res.intervals, "std_errors": res.std_errors,
-                     "monte_carlo_errors": res.monte_carlo_errors, "off_maximum_errors": res.off_maximum_errors,
-                     "iterations": res.iterations,
-                     "converged": res.converged, "wall_s": walls[-1], "log_likelihood": res.log_likelihood,
-                     "sensory_check": res.sensory_check, "phases": _phases(res.trace, res.timing), "timing": res.timing,
-                     "score_at_estimate": res.score_at_estimate, "refinement": res.refinement,
-                     "scoring_steps": _scoring_steps(res.trace)})
-        if simulator is not fitter:
-            fits[-1]["policy_disagreement"] = policy_disagreement(fitter, simulator, theta, min(trials, 200),
-                                                                  seed * 1000 + k, action_noise)
-        # One JSON line per fit on stderr: a long run that is stopped early can still be summarised
-        # (--summarise FILE).
-        print(json.dumps(fits[-1]), file=sys.stderr, flush=True)
-    out = {"agents": agents, "trials": trials, **summarise(spec, fits)}
-    if simulator is not fitter:
-        out["median_steps_over_2_sigma_a"] = _median([f["policy_disagreement"]["steps_over_2_sigma_a"] for f in fits])
+        for j, fitter in enumerate(fitters):
+            t0 = time.monotonic()
+            res = fit(fitter, data, options.replaced(seed=seed * 1000 + k))
+            runs[j].append(_record(k, trials, spec, theta, res, time.monotonic() - t0, label))
+            if simulator.actor is not fitter.actor:
+                runs[j][-1]["policy_disagreement"] = policy_disagreement(fitter, simulator, theta, min(trials, 200),
+                                                                         seed * 1000 + k, action_noise)
+            runs[j][-1]["fitter"] = j
+            # One JSON line per fit on stderr: a long run that is stopped early can still be summarised
+            # (--summarise FILE).
+            print(json.dumps(runs[j][-1]), file=sys.stderr, flush=True)
+    out = {"agents": agents, "trials": trials, **summarise(spec, runs[0])}
+    disagreement = [f["policy_disagreement"]["steps_over_2_sigma_a"] for f in runs[0] if "policy_disagreement" in f]
+    if disagreement:
+        out["median_steps_over_2_sigma_a"] = _median(disagreement)
+    if len(fitters) == 2:
+        out["second_fitter"] = summarise(spec, runs[1])
+        out["reproducibility"] = reproducibility(spec, runs[0], runs[1])
+    return out
+
+
+def reproducibility(spec, first: list[dict], second: list[dict]) -> dict:
+    """Per parameter, over the agents both fitted: the median |θ̂₁ − θ̂₂| / √(se₁² + se₂²) in the fit
+    scale (log for log-uniform components), and how many agents stay within 1."""
+    out = {}
+    for c in spec.theta:
+        z = []
+        for a, b in zip(first, second):
+            s1, s2 = a["std_errors"].get(c.name), b["std_errors"].get(c.name)
+            if not s1 or not s2:
+                continue
+            x, y = a["estimate"][c.name], b["estimate"][c.name]
+            d = math.log(x / y) if c.log else x - y
+            z.append(abs(d) / math.sqrt(s1 * s1 + s2 * s2))
+        out[c.name] = {"median_combined_se": _median(z), "within_1": sum(v <= 1 for v in z), "agents": len(z)}
     return out
 
 
@@ -201,6 +243,12 @@ def fit_option(text: str) -> tuple[str, object]:
     return name, value
 
 
+def _seeds(ens) -> list[int]:
+    """The training seeds of a bundle's networks."""
+    members = ens.manifest.get("members")
+    return [int(m["seed"]) for m in members] if members else [int(ens.manifest["seed"])]
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.recovery")
     parser.add_argument("--quick", action="store_true")
@@ -208,9 +256,14 @@ def main(argv=None) -> dict:
     parser.add_argument("--trials", type=int, default=None)
     parser.add_argument("--particles", type=int, default=None)
     parser.add_argument("--curve", default=None, help="comma-separated N for the error-vs-N curve, or none")
-    parser.add_argument("--conditions", default="self,other",
-                        help="which to run: self, other or both (comma-separated), or none (the error-vs-N "
-                             "curve only); run them as separate processes to use two cores")
+    parser.add_argument("--conditions", default="self,heldout-network",
+                        help="which to run, comma-separated: self, heldout-network, reproducibility, other; or none "
+                             "(the error-vs-N curve only); run them as separate processes to use two cores")
+    parser.add_argument("--fitter", default="default", help="the fitting ensemble: a shipped name or a bundle folder")
+    parser.add_argument("--heldout", default=",".join(HELDOUT),
+                        help="comma-separated bundle folders of networks in no fitting ensemble (heldout-network)")
+    parser.add_argument("--second-fitter", default=str(SECOND),
+                        help="an ensemble from seeds disjoint from the fitter's (reproducibility)")
     parser.add_argument("--other-ensemble", default=str(OTHER))
     parser.add_argument("--action-noise", type=float, default=0.05)
     parser.add_argument("--optimizer", choices=("adam", "scoring"), default=None,
@@ -228,7 +281,11 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if args.summarise:
         lines = [json.loads(x) for x in Path(args.summarise).read_text().splitlines() if x.startswith("{")]
-        report = {"benchmark": "recovery", "summary_of": args.summarise, **summarise(load_bundle("default").spec, lines)}
+        first = [x for x in lines if x.get("fitter", 0) == 0]
+        report = {"benchmark": "recovery", "summary_of": args.summarise, **summarise(load_bundle(args.fitter).spec, first)}
+        second = [x for x in lines if x.get("fitter") == 1]
+        if second:
+            report["reproducibility"] = reproducibility(load_bundle(args.fitter).spec, first, second)
         print(json.dumps(report))
         return report
     if args.threads:
@@ -247,8 +304,8 @@ def main(argv=None) -> dict:
         if not (first.isdigit() and last.isdigit() and 1 <= int(first) <= int(last) <= agents):
             parser.error(f"--only takes A-B with 1 ≤ A ≤ B ≤ {agents} (the number of agents)")
         only = range(int(first), int(last) + 1)
-    if not conditions <= {"self", "other"}:
-        parser.error("--conditions takes self, other, self,other or none")
+    if not conditions <= {"self", "heldout-network", "reproducibility", "other"}:
+        parser.error("--conditions takes self, heldout-network, reproducibility, other (comma-separated) or none")
     try:
         overrides = dict(fit_option(x) for x in args.overrides)
     except ValueError as e:
@@ -261,28 +318,52 @@ def main(argv=None) -> dict:
     else:
         options = FitOptions(optimizer=args.optimizer, particles=args.particles)
     options = options.replaced(**overrides).resolved()
-    ens = load_bundle("default")
+    ens = load_bundle(args.fitter)
     spec = ens.spec
+    members = [ens.member(k) for k in range(ens.size)]
     report = {"benchmark": "recovery", "quick": quick, "threads": torch.get_num_threads(),
-              "fitting_ensemble": ens.sha256[:12], "options": {k: v for k, v in options.flat().items()
-                                                                 if k not in ("fixed", "start")}}
+              "fitting_ensemble": {"ref": args.fitter, "sha256": ens.sha256[:12], "networks": ens.size,
+                                   "seeds": _seeds(ens)},
+              "options": {k: v for k, v in options.flat().items() if k not in ("fixed", "start")}}
     t0 = time.monotonic()
     if "self" in conditions:
-        report["self"] = run_condition(ens, ens, spec, agents, trials, options, args.seed, args.action_noise, only)
+        report["self"] = run_condition(ens, members, spec, agents, trials, options, args.seed, args.action_noise, only,
+                                       names=[f"member seed {s}" for s in _seeds(ens)])
+    heldout_paths = [p for p in args.heldout.split(",") if p]
+    if conditions & {"heldout-network", "reproducibility"}:
+        if not heldout_paths:
+            parser.error("heldout-network and reproducibility need --heldout bundles")
+        heldout = [load_bundle(p) for p in heldout_paths]
+        report["heldout_networks"] = [{"path": p, "seed": h.manifest["seed"], "sha256": h.sha256[:12]}
+                                      for p, h in zip(heldout_paths, heldout)]
+        overlap = set(_seeds(ens)) & {h.manifest["seed"] for h in heldout}
+        if overlap:
+            parser.error(f"held-out networks share seeds {sorted(overlap)} with the fitter")
+        names = [f"held-out seed {h.manifest['seed']}" for h in heldout]
+        if "heldout-network" in conditions:
+            report["heldout-network"] = run_condition(ens, heldout, spec, agents, trials, options, args.seed + 1,
+                                                      args.action_noise, only, names)
+        if "reproducibility" in conditions:
+            second = load_bundle(args.second_fitter)
+            if set(_seeds(second)) & set(_seeds(ens)):
+                parser.error("the second fitter shares seeds with the fitter")
+            report["second_fitter"] = {"ref": args.second_fitter, "sha256": second.sha256[:12], "seeds": _seeds(second)}
+            report["reproducibility"] = run_condition([ens, second], heldout, spec, agents, trials, options,
+                                                      args.seed + 1, args.action_noise, only, names)
     other_path = Path(args.other_ensemble)
     if "other" not in conditions:
         pass
     elif (other_path / "manifest.json").exists():
         other = load_bundle(other_path)
         report["other_ensemble"] = {"path": str(other_path), "sha256": other.sha256[:12], "seed": other.manifest["seed"]}
-        report["other"] = run_condition(ens, other, spec, agents, trials, options, args.seed + 1, args.action_noise,
+        report["other"] = run_condition(ens, [other], spec, agents, trials, options, args.seed + 1, args.action_noise,
                                         only)
     else:
         report["other_ensemble"] = None
         report["other_missing"] = f"no bundle at {other_path}"
     report["error_vs_n"] = []
     for n in curve:
-        r = run_condition(ens, ens, spec, max(3, agents // 4), n, options, args.seed + 2, args.action_noise)
+        r = run_condition(ens, members, spec, max(3, agents // 4), n, options, args.seed + 2, args.action_noise)
         report["error_vs_n"].append({"trials": n, "median_relative_error": {
             k: v["median_relative_error"] for k, v in r["per_parameter"].items()}, "wall_s_per_fit": r["wall_s_per_fit"]})
     report["wall_s"] = time.monotonic() - t0

@@ -138,7 +138,7 @@ def test_posterior_draws_give_the_exact_marginal_score():
             assert float(score[i]) == pytest.approx(numeric, rel=0.03, abs=0.01), name
     numeric = (exact(theta, sigma * math.exp(h)) - exact(theta, sigma * math.exp(-h))) / (2 * h)
     for score in scores:
-        assert float(score[-1]) == pytest.approx(numeric, rel=0.03, abs=0.01)
+        assert float(score[-2:].sum()) == pytest.approx(numeric, rel=0.03, abs=0.01)  # both channels
 
 
 def test_score_draws_are_a_systematic_sample_of_the_lines():
@@ -498,7 +498,7 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
                                   refine_iterations=0))
     near, off = res.score_at_estimate, far.score_at_estimate
     assert res.refinement is None and far.refinement is None  # at its maximum; refinement off
-    assert set(near["newton_step"]) == {"gain_v", "obs_noise_w", "log sigma_a"}
+    assert set(near["newton_step"]) == {"gain_v", "obs_noise_w", "log sigma_v", "log sigma_w"}
     assert near["particles"] == 16 * 16  # the intervals' filters: 16 × particles by default
     assert near["score_statistic"] < 3 * len(near["newton_step"]) + 3 * near["score_statistic_sd"]
     # The Newton step has Monte Carlo noise of its own: over seeds 0–9 of this fit its largest
@@ -534,14 +534,14 @@ def test_intervals_widen_by_the_distance_to_the_maximum_their_scores_see_beyond_
     model = SimpleNamespace(spec=SPEC)
     gen = torch.Generator().manual_seed(3)
     n = 500
-    signal = 2.0 * torch.randn((n, 3), generator=gen, dtype=torch.float64)
+    signal = 2.0 * torch.randn((n, 4), generator=gen, dtype=torch.float64)  # gain_v, obs_noise_w, ln σ_v, ln σ_w
     signal = signal - signal.mean(0)  # Σ s_n = 0: θ̂ is the maximum
-    noise = [0.5 * torch.randn((n, 3), generator=gen, dtype=torch.float64) for _ in range(2)]
+    noise = [0.5 * torch.randn((n, 4), generator=gen, dtype=torch.float64) for _ in range(2)]
 
     def intervals_at(offset: float) -> FitResult:
-        shifted = signal + torch.tensor([offset, 0.0, 0.0], dtype=torch.float64)  # a gradient in gain_v
-        result = FitResult(theta={}, sigma_a=0.1, log_likelihood=0.0, log_likelihood_se=None, aic=0.0, bic=0.0,
-                           n_parameters=3,
+        shifted = signal + torch.tensor([offset, 0.0, 0.0, 0.0], dtype=torch.float64)  # a gradient in gain_v
+        result = FitResult(theta={}, sigma_a=0.1, motor_noise={"action_v": 0.1, "action_w": 0.1}, log_likelihood=0.0,
+                           log_likelihood_se=None, aic=0.0, bic=0.0, n_parameters=4,
                            iterations=1, converged=True, trace=[], per_trial_log_likelihood=[], timing={},
                            free=list(free), fixed=fixed)
         laplace(model, params, (shifted + noise[0], shifted + noise[1]), result)
@@ -817,7 +817,7 @@ def test_scoring_and_interval_particles_grow_like_the_root_of_the_trials_past_50
 
 def _quadratic_scores(monkeypatch, curvature: float = 1.0):
     """_uncertainty_scores replaced by those of a known quadratic log-likelihood of gain_v,
-    obs_noise_w and ln σ_a: per-trial scores u_n − c A(φ − φ*)/N with A = Σ u_n u_nᵀ (c the
+    obs_noise_w and ln σ_a per channel: per-trial scores u_n − c A(φ − φ*)/N with A = Σ u_n u_nᵀ (c the
     curvature's ratio to the scores' information), two draw sets with independent noise, and the
     log-likelihood −c/2 (φ − φ*)ᵀA(φ − φ*). Returns (trials, parameters at φ*, φ*, the standard
     errors A⁻¹ gives, N)."""
@@ -828,7 +828,7 @@ def _quadratic_scores(monkeypatch, curvature: float = 1.0):
                          SPEC.theta_centre(), 0.05, torch.float32)
     target = params.phi()
     gen = torch.Generator().manual_seed(0)
-    u = torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    u = torch.randn(n, 4, generator=gen, dtype=torch.float64)  # gain_v, obs_noise_w, ln σ_v, ln σ_w
     u = u - u.mean(0)
     info = u.T @ u
 
@@ -839,7 +839,7 @@ def _quadratic_scores(monkeypatch, curvature: float = 1.0):
         per_trial = log_likelihood.expand(n) / n
         second = per_trial.clone()
         second[0] += math.sqrt(2.0)  # the two filters' disagreement: a Monte Carlo variance of 1
-        noisy = tuple(s + 0.05 * torch.randn(n, 3, generator=gen, dtype=torch.float64) for _ in range(2))
+        noisy = tuple(s + 0.05 * torch.randn(n, 4, generator=gen, dtype=torch.float64) for _ in range(2))
         return intervals.Filtered(per_trial, second, noisy)
 
     monkeypatch.setattr(refine_phase, "uncertainty_scores", scores)
@@ -851,7 +851,7 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
     standard errors off along gain_v it steps to within 2 of φ* and says so; from φ* it takes no
     step."""
     trials, params, target, se, n = _quadratic_scores(monkeypatch)
-    params.set_phi(target + torch.tensor([8.0, 0.0, 0.0], dtype=torch.float64) * se)
+    params.set_phi(target + torch.tensor([8.0, 0.0, 0.0, 0.0], dtype=torch.float64) * se)
     start = SPEC.theta_dict(params.theta().detach())
     seen = []
     final, record, trace, landing_cov = refine_phase.refine(MODEL, trials, params, FitOptions(), None, 256,
@@ -863,8 +863,8 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
     assert ((params.phi() - target).abs() < 2 * se).all()
     assert [e["iteration"] for e in trace] == list(range(5, 5 + record["steps"])) and seen == trace
     assert {e["phase"] for e in trace} == {"refine"} and trace[-1]["theta"] == SPEC.theta_dict(params.theta().detach())
-    assert landing_cov.shape == (3, 3) and bool((landing_cov.diagonal() > 0).all())
-    assert final.scores[0].shape == (n, 3)
+    assert landing_cov.shape == (4, 4) and bool((landing_cov.diagonal() > 0).all())
+    assert final.scores[0].shape == (n, 4)
     params.set_phi(target)
     _, record, trace, landing_cov = refine_phase.refine(MODEL, trials, params, FitOptions(), None, 256, None, None, 1)
     assert record is None and trace == [] and landing_cov is None and torch.allclose(params.phi(), target)
@@ -875,7 +875,7 @@ def test_refinement_undoes_a_step_that_lands_further_off_and_shortens_the_next(m
     c = 3): a full Newton step from 2 standard errors off lands 4 on the other side, 18 lower. It
     is undone, and the half-length steps after it close in on φ*."""
     trials, params, target, se, _ = _quadratic_scores(monkeypatch, curvature=3.0)
-    params.set_phi(target + torch.tensor([2.0, 0.0, 0.0], dtype=torch.float64) * se)  # steps inside the cap
+    params.set_phi(target + torch.tensor([2.0, 0.0, 0.0, 0.0], dtype=torch.float64) * se)  # steps inside the cap
     _, record, trace, _ = refine_phase.refine(MODEL, trials, params, FitOptions(refine_iterations=6), None, 256,
                                           None, None, 1)
     assert record["undone"] == 1 and trace[0]["undone"] and not any(e.get("undone") for e in trace[1:])
@@ -893,7 +893,7 @@ def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
     options = FitOptions()
     filtered = intervals.uncertainty_scores(MODEL, trials, params, 16, torch.Generator().manual_seed(3), options)
     per_trial, (s1, s2) = filtered.per_trial, filtered.scores
-    assert per_trial.shape == (12,) and s1.shape == s2.shape == (12, SPEC.theta_dim + 1)
+    assert per_trial.shape == (12,) and s1.shape == s2.shape == (12, SPEC.theta_dim + 2)
     gen = torch.Generator().manual_seed(3)
     theta, sigma = params.theta().detach(), params.sigma().detach()
     for idx in (range(0, 5), range(5, 10), range(10, 12)):
@@ -913,7 +913,7 @@ def test_em_runs_batch_their_m_steps_and_each_moves_as_it_would_alone(monkeypatc
     d = torch.float64  # Adam's first steps go by the gradients' signs: no rounding to tell apart
     model = PolicyModel(SPEC, copy.deepcopy(ENS.actor).double(), SPEC.world.dt)
     trials = simulate({"gain_v": 2.4}, 12, seed=23).to(dtype=d)
-    options = _quick(patience=1, tol=1.0).resolved()  # the first start is calm by its third iteration, the second not
+    options = _quick(patience=1, tol=2.0).resolved()  # the first start is calm by its third iteration, the second not
     chunk_counts = []
     real_draw_chunks = em_phase.draw_chunks
 

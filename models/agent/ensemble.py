@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from models.agent.networks import Actor
+from models.task.env import FireflyEnv, Policy
 
 
 class ActorEnsemble(nn.Module):
@@ -66,3 +67,20 @@ def action_moments(stacked: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     k = stacked.shape[0]
     mean = stacked.mean(0)
     return mean, stacked.var(0, correction=1) * spread_factor(k)
+
+
+def model_policy(actor: Actor | ActorEnsemble, motor_noise: torch.Tensor,
+                 generator: torch.Generator | None = None) -> Policy:
+    """The inverse's own model of the agent as a policy to simulate with: the mean action plus a
+    Gaussian of std σ_a per channel (motor_noise (2,)), and with an ensemble the members' spread
+    added to its variance (see action_moments): what the likelihood says an agent does."""
+    def policy(env: FireflyEnv) -> torch.Tensor:
+        features = env.features()
+        if isinstance(actor, ActorEnsemble):
+            mean, spread = action_moments(actor.members_forward(features))
+            std = torch.sqrt(motor_noise.to(mean.dtype) ** 2 + spread)
+        else:
+            mean = actor(features)
+            std = motor_noise.to(mean.dtype).expand_as(mean)
+        return mean + std * torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+    return policy

@@ -19,6 +19,7 @@ import torch
 
 from models.task import belief as B
 from models.agent.controllers import ScriptedController, reference_grid
+from models.agent.ensemble import ActorEnsemble
 from models.task.env import Dynamics, FireflyEnv, Policy, Rollout, actor_policy, rollout, sample_starts
 from models.task.features import belief_features
 from models.agent.networks import Actor
@@ -107,7 +108,7 @@ def _config(c: ScriptedController) -> dict:
 
 
 @torch.no_grad()
-def performance(spec: TaskSpec, actor: Actor, seed: int = 0, n_centre: int = 1024, n_thetas: int = 128,
+def performance(spec: TaskSpec, actor: Actor | ActorEnsemble, seed: int = 0, n_centre: int = 1024, n_thetas: int = 128,
                 starts_per_theta: int = 16, world: Dynamics | None = None, motor_noise: float = 0.0) -> dict:
     """Ensemble vs best scripted reference at the prior centre (θ = φ) and over the prior, both in
     `world` with `motor_noise` (the conditions the agent is to be rational in)."""
@@ -145,7 +146,7 @@ def _linspace_prior(c, k: int) -> list[float]:
 
 
 @torch.no_grad()
-def sensitivity(spec: TaskSpec, actor: Actor, seed: int = 0, points: int = 5, n_starts: int = 256) -> dict:
+def sensitivity(spec: TaskSpec, actor: Actor | ActorEnsemble, seed: int = 0, points: int = 5, n_starts: int = 256) -> dict:
     """Behaviour as each θ component sweeps its prior (others at the centre, world fixed).
 
     Per component: the sweep values; mean behaviour of the ensemble, of the ensemble with only its
@@ -226,5 +227,65 @@ def quality_checks(spec: TaskSpec, actor: Actor, seed: int = 0, quick: bool = Fa
         "every_component_visible": all(e["visible"] for e in sens.values()),
     }
     return {"performance": perf, "sensitivity": sens, "checks": checks, "passed": all(checks.values()),
+            "targets": {"min_success_centre": targets.min_success_centre,
+                        "max_return_shortfall_prior": targets.max_return_shortfall_prior}}
+
+
+@torch.no_grad()
+def agreement(spec: TaskSpec, ensemble: ActorEnsemble, seed: int = 0, n: int = 512, world: Dynamics | None = None,
+              motor_noise: float = 0.0) -> dict:
+    """How far the members' actions lie apart where the ensemble's mean policy goes: at every step
+    of n episodes over the prior, each channel's members' standard deviation (median and 90th
+    percentile), and the share of steps where it exceeds twice the motor noise (there a recorded
+    action tells little about θ; see docs/design/ensemble-likelihood.md)."""
+    device = next(ensemble.parameters()).device
+    gen = torch.Generator(device=device).manual_seed(seed + 23)
+    theta = spec.sample_theta((n,), gen, device=device)
+    out = rollout(spec, actor_policy(ensemble), theta, sample_starts(spec, n, gen, device=device), gen, world=world,
+                  action_noise=motor_noise, record_beliefs=True)
+    sds = []
+    for t, b in enumerate(out.beliefs):
+        alive = out.steps >= t
+        if not bool(alive.any()):
+            break
+        steps = torch.full((n,), t, dtype=torch.long, device=device)
+        sds.append(ensemble.members_forward(belief_features(b, steps, theta, spec)).std(0, correction=1)[alive])
+    sd = torch.cat(sds)  # (steps, 2)
+    out_stats = {}
+    for j, channel in enumerate(("action_v", "action_w")):
+        col = sd[:, j]
+        entry = {"median_sd": float(col.median()), "p90_sd": float(torch.quantile(col, 0.9))}
+        if motor_noise > 0:
+            entry["share_above_twice_motor_noise"] = float((col > 2 * motor_noise).float().mean())
+        out_stats[channel] = entry
+    return {"members": ensemble.size, "steps": int(sd.shape[0]), "motor_noise": motor_noise, **out_stats}
+
+
+def ensemble_checks(spec: TaskSpec, ensemble: ActorEnsemble, member_metrics: list[dict], seed: int = 0,
+                    quick: bool = False, targets: QualityTargets = QualityTargets(), world: Dynamics | None = None,
+                    motor_noise: float = 0.0) -> dict:
+    """The set's checks. Each member must reach the target success and match or beat the references
+    on return (its own checks of those); the members' mean action, as a policy, must do the same and
+    show every θ component in its behaviour (a single member may miss a component's z ≥ 3 by
+    chance of its seed, as a weak one can; the mean is what the inverse reads). With how far the
+    members disagree (agreement)."""
+    sizes = dict(n_centre=128, n_thetas=16, starts_per_theta=8) if quick else {}
+    perf = performance(spec, ensemble, seed, world=world, motor_noise=motor_noise, **sizes)
+    sens = sensitivity(spec, ensemble, seed, points=3, n_starts=32) if quick else sensitivity(spec, ensemble, seed)
+    c, p = perf["centre"], perf["prior"]
+    performing = ("success_centre", "return_centre_vs_reference", "return_prior_vs_reference")
+    checks = {
+        "every_member_performs": all(all(m.get("checks", {}).get(k, False) for k in performing)
+                                     for m in member_metrics),
+        "mean_policy_success_centre": c["ensemble"]["success_rate"] >= targets.min_success_centre,
+        "mean_policy_return_centre_vs_reference": c["ensemble"]["mean_return"] >= c["reference"]["mean_return"],
+        "mean_policy_return_prior_vs_reference": p["ensemble"]["mean_return"]
+        >= (1 - targets.max_return_shortfall_prior) * p["reference"]["mean_return"],
+        "every_component_visible": all(e["visible"] for e in sens.values()),
+    }
+    return {"performance": perf, "sensitivity": sens,
+            "agreement": agreement(spec, ensemble, seed, 128 if quick else 512, world, motor_noise),
+            "checks": checks, "passed": all(checks.values()),
+            "members_passed": [bool(m.get("passed")) for m in member_metrics],
             "targets": {"min_success_centre": targets.min_success_centre,
                         "max_return_shortfall_prior": targets.max_return_shortfall_prior}}

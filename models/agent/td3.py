@@ -219,6 +219,15 @@ def _behaviour_clone(actor: Actor, spec: TaskSpec, cfg: TrainConfig, gen: torch.
             opt.step()
 
 
+def executed_action(intended: torch.Tensor, motor_noise: float, gen: torch.Generator) -> torch.Tensor:
+    """What the world executes of an intended action (n, 2): clip(a + N(0, motor_noise²)) on every
+    action, the stop included, as simulated data carry it. The replay keeps the intended one."""
+    if motor_noise <= 0:
+        return intended
+    noise = motor_noise * torch.randn(intended.shape, generator=gen, device=intended.device, dtype=intended.dtype)
+    return (intended + noise).clamp(-1.0, 1.0)
+
+
 def td3_target(reward: torch.Tensor, done: torch.Tensor, q1_next: torch.Tensor, q2_next: torch.Tensor,
                gamma: float) -> torch.Tensor:
     """Clipped double-Q target; a terminal (stop or step limit) bootstraps nothing: the next
@@ -406,12 +415,7 @@ def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
             g_action = torch.where(g_stop.unsqueeze(-1), g_action, g_action + g_noise)
             action = torch.where(guided.unsqueeze(-1), g_action, action)
         action = action.clamp(-1.0, 1.0)
-        executed = action
-        if cfg.motor_noise > 0:
-            motor = cfg.motor_noise * torch.randn(action.shape, generator=gen, device=device)
-            executed = (action + motor).clamp(-1.0, 1.0)
-
-        result = env.step(executed)
+        result = env.step(executed_action(action, cfg.motor_noise, gen))
         next_obs = env.features()
         replay.add(obs, action, result.reward, next_obs, result.done)
         counters["env_steps"] += cfg.n_envs

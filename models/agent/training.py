@@ -1,5 +1,6 @@
 """One training run, shared by `irc train` and the service's training worker:
-train (resuming from a checkpoint) → quality checks → bundle.
+train (resuming from a checkpoint) → quality checks → bundle; and an ensemble's K members of one
+recipe (different seeds) joined into one bundle with the set's checks.
 
 Also the θ-prior / world construction of a training request, so that the service validates a
 request with exactly the rules the run applies.
@@ -8,6 +9,7 @@ request with exactly the rules the run applies.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -140,3 +142,89 @@ def run_training(spec: TaskSpec, cfg: TrainConfig, out_dir: Path, checkpoint_dir
     manifest = save_bundle(Path(out_dir), spec, result.actor, name=name, training=config_to_dict(cfg),
                            seed=cfg.seed, metrics=metrics, extra=extra)
     return TrainingRun(manifest, result, resumed_from)
+
+
+# Config fields that may differ between the members of one recipe: how each was run, not what.
+RUN_FIELDS = ("seed", "device", "threads", "max_minutes")
+
+
+def same_recipe(configs: Sequence[Mapping]) -> None:
+    """Refuse member configs that differ in anything but RUN_FIELDS, or repeat a seed."""
+    first = {k: v for k, v in configs[0].items() if k not in RUN_FIELDS}
+    for c in configs[1:]:
+        other = {k: v for k, v in c.items() if k not in RUN_FIELDS}
+        diff = sorted(k for k in set(first) | set(other) if first.get(k) != other.get(k))
+        if diff:
+            raise ValueError(f"the members were not trained with one recipe: they differ in {', '.join(diff)}")
+    seeds = [c.get("seed") for c in configs]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"the members repeat a seed: {seeds}")
+
+
+def assemble_ensemble(members: Sequence[Ensemble], out_dir: Path, *, name: str = "firefly", quick_quality: bool = False,
+                      extra: dict | None = None) -> dict:
+    """One ensemble bundle (format 2) from K ≥ 2 one-network bundles of one recipe and task, with the
+    set's checks (models.agent.quality.ensemble_checks) beside each member's own. Returns the manifest."""
+    from models.agent.bundle import Member, save_members_bundle
+    from models.agent.ensemble import ActorEnsemble
+    from models.agent.quality import ensemble_checks
+    from models.agent.td3 import config_from_dict
+
+    if len(members) < 2:
+        raise ValueError("an ensemble needs at least 2 members")
+    tasks = {json.dumps(m.manifest["task"], sort_keys=True) for m in members}
+    if len(tasks) != 1:
+        raise ValueError("the members were trained for different tasks")
+    same_recipe([m.manifest["training"] for m in members])
+    spec = members[0].spec
+    cfg = config_from_dict(members[0].manifest["training"])
+    parts = [Member(m.actor, int(m.manifest["seed"]), {k: v for k, v in m.manifest["metrics"].items() if k != "training"},
+                    m.manifest["metrics"].get("training", {})) for m in members]
+    network = ActorEnsemble([m.actor for m in members])
+    metrics = ensemble_checks(spec, network, [p.metrics for p in parts], seed=parts[0].seed, quick=quick_quality,
+                              world=cfg.dynamics(spec), motor_noise=cfg.motor_noise)
+    training = {k: v for k, v in members[0].manifest["training"].items() if k not in RUN_FIELDS}
+    training["seeds"] = [p.seed for p in parts]
+    return save_members_bundle(Path(out_dir), spec, parts, name=name, training=training, metrics=metrics, extra=extra)
+
+
+def _train_member(spec_dict: dict, cfg_dict: dict, out_dir: str, checkpoint_dir: str, quick_quality: bool) -> str:
+    """One member in a process of its own (one torch thread): the bundle folder it wrote."""
+    from models.agent.td3 import config_from_dict
+    torch.set_num_threads(1)
+    run_training(TaskSpec.from_dict(spec_dict), config_from_dict(cfg_dict), Path(out_dir), Path(checkpoint_dir),
+                 quick_quality=quick_quality)
+    return out_dir
+
+
+def train_ensemble(spec: TaskSpec, cfg: TrainConfig, seeds: Sequence[int], out_dir: Path, *, workers: int = 2,
+                   name: str = "firefly", quick_quality: bool = False,
+                   on_member: Callable[[int, int], None] | None = None) -> dict:
+    """Train one member per seed with one recipe, `workers` at a time in processes of one thread each
+    (two one-thread processes do about 1.4 × the work of one two-thread process), each resuming from
+    its checkpoint beside out_dir, then assemble them. on_member(done, of) after each. Returns the
+    manifest."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    import multiprocessing
+
+    if len(seeds) < 2:
+        raise ValueError("an ensemble needs at least 2 seeds")
+    out_dir = Path(out_dir)
+    work = out_dir.with_name(out_dir.name + ".members")
+    jobs = {s: (str(work / f"seed-{s}"), str(work / f"seed-{s}.checkpoint")) for s in seeds}
+    pool = ProcessPoolExecutor(max_workers=max(1, workers), mp_context=multiprocessing.get_context("spawn"))
+    try:
+        futures = [pool.submit(_train_member, spec.to_dict(), config_to_dict(dataclasses.replace(cfg, seed=s, threads=1)),
+                               bundle, checkpoint, quick_quality) for s, (bundle, checkpoint) in jobs.items()]
+        for done, future in enumerate(as_completed(futures), start=1):
+            future.result()
+            if on_member is not None:
+                on_member(done, len(futures))
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    from models.agent.bundle import load_bundle
+    manifest = assemble_ensemble([load_bundle(jobs[s][0]) for s in seeds], out_dir, name=name,
+                                 quick_quality=quick_quality)
+    import shutil
+    shutil.rmtree(work, ignore_errors=True)
+    return manifest

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import Callable
+from typing import Callable, Sequence
 
 import torch
 
@@ -14,14 +14,18 @@ from models.inference.pipeline import fit
 from models.inference.result import FitResult
 
 
-def simulate_like(ensemble: Ensemble, trials: Trials, theta: torch.Tensor, sigma_a: float,
+def simulate_like(ensemble: Ensemble, trials: Trials, theta: torch.Tensor, motor_noise: float | Sequence[float],
                   generator: torch.Generator) -> Trials:
-    """New trials from θ with the recorded trials' starts (and so their targets), motor noise σ_a."""
-    from models.task.env import rollout
+    """New trials from θ with the recorded trials' starts (and so their targets), by the inverse's
+    own model of the agent (models.agent.ensemble.model_policy): motor noise σ_a (one std, or one
+    per action channel), with an ensemble's spread added."""
+    from models.agent.ensemble import model_policy
     from models.data.trials import from_rollout
+    from models.task.env import rollout
     start = trials.states[:, 0].clone()
-    out = rollout(ensemble.spec, ensemble.policy(), theta.expand(trials.n, -1).clone().to(start.dtype), start,
-                  generator, action_noise=sigma_a, record=True)
+    sigma = torch.as_tensor(motor_noise, dtype=start.dtype).reshape(-1).expand(2)
+    out = rollout(ensemble.spec, model_policy(ensemble.actor, sigma, generator),
+                  theta.expand(trials.n, -1).clone().to(start.dtype), start, generator, record=True)
     return from_rollout(out.states, out.actions, out.steps, out.stopped, trials.ids)
 
 
@@ -94,7 +98,8 @@ def bootstrap_replicate(ensemble: Ensemble, trials: Trials, result: FitResult, b
     """One replicate: simulate from θ̂, refit from θ̂. Returns the refitted θ (named)."""
     spec = ensemble.spec
     gen = torch.Generator().manual_seed(options.seed * 100_003 + b + 1)
-    sim = simulate_like(ensemble, trials, spec.theta_vector(result.theta), result.sigma_a, gen)
+    motor = (result.motor_noise["action_v"], result.motor_noise["action_w"])
+    sim = simulate_like(ensemble, trials, spec.theta_vector(result.theta), motor, gen)
     refit = fit(ensemble, sim, options.replaced(start=result.theta, starts=1, fixed=result.fixed, uncertainty=False,
-                                                seed=options.seed * 100_003 + b + 1, sigma_a_start=result.sigma_a))
+                                                seed=options.seed * 100_003 + b + 1, sigma_a_start=motor))
     return refit.theta

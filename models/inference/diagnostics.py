@@ -35,6 +35,24 @@ def warn_off_maximum(result: FitResult) -> None:
             f"± {at['score_statistic_sd']:.0f}): its intervals are not to be trusted; {REFIT_ADVICE}")
 
 
+# The share of a component's variance between networks above which the fit warns.
+BETWEEN_NETWORK_DOMINATES = 0.5
+
+
+def warn_between_networks(result: FitResult) -> None:
+    """Warn where most of a component's uncertainty comes from the networks' disagreement rather
+    than from the data (see docs/design/between-network.md): more trials will not narrow it."""
+    between = result.between_network
+    if between is None:
+        return
+    names = [n for n, share in between["share"].items() if share > BETWEEN_NETWORK_DOMINATES]
+    if names:
+        shown = ", ".join(f"{n} ({between['share'][n]:.0%})" for n in names)
+        result.warnings.append(
+            f"most of the uncertainty of {shown} lies between the ensemble's {between['members']} networks, not in "
+            f"the data: rational agents of this task family differ there, so more trials will not narrow it")
+
+
 def warn_not_converged(result: FitResult, optimizer: str, run: Run) -> None:
     """Warn where the optimizer's last run (scoring's on all the trials, or EM's under adam) stopped at
     its cap instead of at the maximum, unless the refinement reached the maximum the intervals'

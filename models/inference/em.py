@@ -14,7 +14,7 @@ from models.runtime import parallel
 from models.inference.likelihood import (CHUNK_ROWS, backward_in_chunks, draw_chunks, prior_observations,
                                          standardised_noise)
 from models.inference.options import FitCancelled, FitOptions
-from models.inference.parameters import Parameters
+from models.inference.parameters import Parameters, motor_fields
 from models.inference.particle_filter import ParticleResult, sharded_particle_filter
 from models.inference.filtering import log_marginal_variance
 
@@ -95,8 +95,8 @@ def em_runs(model, trials, runs: list[Parameters], options: FitOptions, gens: li
             def theta_fn() -> torch.Tensor:  # (R·n, D)
                 return torch.cat([runs[r].theta().expand(n, -1) for r in active])
 
-            def sigma_fn() -> torch.Tensor:  # (R·n,)
-                return torch.cat([runs[r].sigma().expand(n) for r in active])
+            def sigma_fn() -> torch.Tensor:  # (R·n, 2)
+                return torch.cat([runs[r].sigma().expand(n, -1) for r in active])
         for _ in range(options.tuning.m_steps):
             for r in active:
                 opts[r].zero_grad(set_to_none=True)
@@ -110,7 +110,7 @@ def em_runs(model, trials, runs: list[Parameters], options: FitOptions, gens: li
             noise = log_marginal_variance(pf, trials)
             entry = {"iteration": first_iteration + it - 1, "phase": phases[r], "trials": n,
                      "log_likelihood": ll[r], "theta": model.spec.theta_dict(thetas[k]),
-                     "sigma_a": float(sigmas[k]), "start": start_indices[r],
+                     **motor_fields(sigmas[k]), "start": start_indices[r],
                      "ess_min": float(pf.ess[trials.mask].min()), "seconds": seconds}
             if last[r] is not None:
                 gain = ll[r] - last[r][0]

@@ -11,9 +11,12 @@ import torch
 from models.data.trials import Trials
 from models.inference.filtering import paired_variance, run_filters
 from models.inference.options import Z90, FitOptions
-from models.inference.parameters import Parameters
+from models.inference.parameters import MOTOR_CHANNELS, Parameters
 from models.inference.result import FitResult
-from models.inference.scores import centred_information, paired_scores, parameter_names, score_at_estimate
+from models.agent.ensemble import ActorEnsemble, spread_factor
+from models.runtime import parallel
+from models.inference.scores import (centred_information, parameter_names, score_at_estimate, score_draws, scores_on,
+                                     trial_scores)
 
 
 UNCERTAINTY_ROWS = 500 * 512  # trials × particles per filter of the uncertainty: bounded memory
@@ -24,6 +27,9 @@ class Filtered(NamedTuple):
     per_trial: torch.Tensor  # (N,) the first filter's log-likelihoods
     second: torch.Tensor  # (N,) the second's
     scores: tuple[torch.Tensor, torch.Tensor]  # (N, F+1) each: the two filters' per-trial scores
+    # The first filter's draws behind its scores, per chunk of trials: (trial indices, those trials,
+    # their draws). What each member's score at this point is computed on (see member_scores).
+    draws: tuple[tuple[torch.Tensor, Trials, torch.Tensor], ...] = ()
 
     def variance(self) -> float:
         """Monte Carlo variance of per_trial's sum (see paired_variance)."""
@@ -36,20 +42,48 @@ def uncertainty_scores(model, trials: Trials, params: Parameters, particles: int
     log-likelihoods and per-trial scores (see laplace), run over chunks of trials so that memory
     stays bounded whatever the number of trials."""
     theta, sigma = params.theta().detach(), params.sigma().detach()
-    per_trial, second, s1, s2 = [], [], [], []
+    per_trial, second, s1, s2, draws = [], [], [], [], []
     for idx in torch.split(torch.arange(trials.n), max(1, UNCERTAINTY_ROWS // particles)):
         sub = trials.subset(idx).trimmed()
         first, other = run_filters(model, sub, [(theta, sigma)] * 2, particles, gen, options)
         per_trial.append(first.log_marginal)
         second.append(other.log_marginal)
-        first_scores, second_scores = paired_scores(model, sub, params, [first, other], options.tuning.score_lines, gen)
+        lines = [score_draws(pf.obs, options.tuning.score_lines, gen) for pf in (first, other)]
+        first_scores, second_scores = scores_on(model, sub, params, lines)
         s1.append(first_scores)
         s2.append(second_scores)
-    return Filtered(torch.cat(per_trial), torch.cat(second), (torch.cat(s1), torch.cat(s2)))
+        draws.append((idx, sub, lines[0]))
+    return Filtered(torch.cat(per_trial), torch.cat(second), (torch.cat(s1), torch.cat(s2)), tuple(draws))
+
+
+def between_network_cov(members: torch.Tensor, info_inv: torch.Tensor) -> torch.Tensor:
+    """The between-network covariance of θ̂ (P, P), from the members' summed scores at θ̂ (K, P):
+    member k alone would move θ̂ by about H⁻¹ S_k (one Newton step), so the spread of those steps
+    is the spread of the estimates K networks would give, and another network (the data's) lies
+    (1 + 1/K) times that far (Rubin's rules: see docs/design/between-network.md)."""
+    k = members.shape[0]
+    steps = members.double() @ info_inv.T  # (K, P): H⁻¹ S_k
+    centred = steps - steps.mean(0)
+    return spread_factor(k) * centred.T @ centred / (k - 1)
+
+
+def member_scores(model, params: Parameters, at: Filtered) -> torch.Tensor | None:
+    """(K, F+1) float64: each member's marginal score at θ̂, summed over the trials, on the first
+    filter's draws: the score of the data under member k's action with the ensemble's spread (see
+    docs/design/between-network.md). None for a one-network model."""
+    if not isinstance(model.actor, ActorEnsemble):
+        return None
+
+    def one(k: int) -> torch.Tensor:
+        view = model._replace(member=k)
+        return sum(trial_scores(view, sub, params, obs).sum(0) for _, sub, obs in at.draws)
+
+    return torch.stack(parallel.map(one, range(model.actor.size)))
 
 
 def laplace(model, params: Parameters, scores: tuple[torch.Tensor, torch.Tensor],
-             result: FitResult, monte_carlo_cov: torch.Tensor | None = None) -> None:
+            result: FitResult, monte_carlo_cov: torch.Tensor | None = None,
+            members: torch.Tensor | None = None) -> None:
     """90 % intervals from the observed information, estimated from per-trial scores s_n (Fisher
     identity: the marginal score is the posterior mean of the complete-data score).
 
@@ -80,7 +114,7 @@ def laplace(model, params: Parameters, scores: tuple[torch.Tensor, torch.Tensor]
     256 particles and up to 2.4, to every fit.)"""
     spec = model.spec
     free = params.free_idx
-    phi_hat = params.phi()[:-1]
+    phi_hat = params.phi()[:-MOTOR_CHANNELS]
     s1, s2 = scores
     info, noise_free = centred_information(s1, s2)
     if not noise_free:
@@ -92,6 +126,7 @@ def laplace(model, params: Parameters, scores: tuple[torch.Tensor, torch.Tensor]
     except RuntimeError:
         cov = torch.linalg.pinv(info)
         result.warnings.append("the information matrix is singular; intervals use its pseudo-inverse")
+    info_inv = cov
     at = result.score_at_estimate = score_at_estimate(s1, s2, cov, names)
     if monte_carlo_cov is not None:
         result.monte_carlo_errors = {spec.theta_names[i]: float(monte_carlo_cov[j, j].clamp_min(0).sqrt())
@@ -101,6 +136,14 @@ def laplace(model, params: Parameters, scores: tuple[torch.Tensor, torch.Tensor]
                        dtype=cov.dtype)  # (F+1,) b_j²: see the docstring
     result.off_maximum_errors = {spec.theta_names[i]: math.sqrt(float(off[j])) for j, i in enumerate(free)}
     cov = cov + torch.diag(off)
+    if members is not None:
+        between = between_network_cov(members, info_inv)
+        cov = cov + between
+        share = between.diagonal() / cov.diagonal().clamp_min(1e-300)
+        result.between_network = {
+            "members": members.shape[0],
+            "errors": {spec.theta_names[i]: float(between[j, j].clamp_min(0).sqrt()) for j, i in enumerate(free)},
+            "share": {spec.theta_names[i]: float(share[j]) for j, i in enumerate(free)}}
     se = cov.diagonal().clamp_min(0).sqrt()
     d = se.clamp_min(1e-300)
     corr = cov / d.unsqueeze(0) / d.unsqueeze(1)

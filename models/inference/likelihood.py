@@ -26,7 +26,7 @@ from models.task import belief as B
 from models.runtime import parallel
 from models.data.trials import Trials
 from models.inference.policy import (PolicyModel, by_length, initial_pose, observation_log_prob, observation_std, observation_std_per_trial,
-                                     policy_log_prob, rows_of, sorted_parameters)
+                                     policy_log_prob, rows_of, sigma_per_trial, sorted_parameters)
 
 def distinct_prefixes(node: torch.Tensor, value: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Distinct (parent node, o_t) pairs: node (m, L) each draw's node at t−1, value (m, L, 2) its o_t.
@@ -93,7 +93,7 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
     """Σ_t ln O(o_t|s_t;θ) + ln π(a_t|b_t;θ) per trial and observation sequence.
 
     obs (N, L, T+1, 2): obs[:, :, t] is o_t (index 0 unused: b_0 comes from the initial state).
-    theta (D,) or (N, D); sigma_a () or (N,). Returns (N, L), or (N, L, T+1) per row with per_step
+    theta (D,) or (N, D); sigma_a () or (2,) shared, (N,) or (N, 2) per trial. Returns (N, L), or (N, L, T+1) per row with per_step
     (zero on padding rows).
 
     noise: obs holds the standardised observation noise ε_t (see standardised_noise) and
@@ -204,8 +204,8 @@ def backward_in_chunks(model: PolicyModel, chunks: list[DrawChunk], theta_fn: Ca
     """Backpropagate scale · Σ_n mean_l complete_log_likelihood chunk by chunk over trials
     (chunks from draw_chunks).
 
-    The parameters behind theta_fn (θ (D,), or (N, D) a row per trial) and sigma_fn (σ_a (), or
-    (N,)) accumulate .grad as if the whole sum had been differentiated at once, but peak memory is
+    The parameters behind theta_fn (θ (D,), or (N, D) a row per trial) and sigma_fn (σ_a () or
+    (2,), or a row per trial) accumulate .grad as if the whole sum had been differentiated at once, but peak memory is
     one chunk's graph per thread: each chunk's gradient with respect to θ and σ_a (over
     parallel.map's threads), summed in the chunks' order, then one backward through theta_fn and
     sigma_fn. Rows per trial let one pass serve several fits at once (see inverse._em_runs).
@@ -213,7 +213,7 @@ def backward_in_chunks(model: PolicyModel, chunks: list[DrawChunk], theta_fn: Ca
     """
     theta, sigma = theta_fn(), sigma_fn()
     n = sum(len(c.index) for c in chunks)
-    per_trial = [x.dim() == d and x.shape[0] == n for x, d in ((theta, 2), (sigma, 1))]
+    per_trial = [theta.dim() == 2 and theta.shape[0] == n, sigma_per_trial(sigma, n)]
 
     def rows(x: torch.Tensor, own: bool, chunk: DrawChunk) -> torch.Tensor:
         return (x.detach()[chunk.index] if own else x.detach()).requires_grad_(True)

@@ -101,7 +101,9 @@ class Tuning:
     # Multi-start only: after EM, short EM runs (on the starts' subset) from the other hypotheses
     # about how far the agent trusts its observations (see sensory_check); 0 turns it off.
     sensory_check_iterations: int = 4
-    sigma_a_start: float = 0.1
+    # Replicates simulated at θ̂ for the goodness-of-fit check (see models.inference.goodness; 0: off).
+    goodness_replicates: int = 2
+    sigma_a_start: float | tuple[float, float] = 0.1  # both channels, or (forward, angular)
 
 
 @dataclass(frozen=True)

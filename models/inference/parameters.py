@@ -1,19 +1,31 @@
 """The fit's parameters: free θ components in an unconstrained space (θ_unit = tanh(z) through the
-prior box, so estimates never leave the ensemble's training support), fixed ones held, σ_a through
-its logarithm; and the fit scale φ that scores and intervals use."""
+prior box, so estimates never leave the ensemble's training support), fixed ones held, and the
+motor noise σ_a per action channel (forward, angular) through its logarithm; and the fit scale φ
+that scores and intervals use: the free θ (ln θ for log-uniform components), ln σ_v, ln σ_w."""
 
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import torch
+
+MOTOR_CHANNELS = 2  # σ_a per action channel: the fit scale's last two entries
+MOTOR_NAMES = ("log sigma_v", "log sigma_w")
+
+
+def motor_fields(sigma: torch.Tensor) -> dict:
+    """The motor noise as the trace and the result report it: per channel (`motor_noise`), and as one
+    number (`sigma_a`, their root mean square: what a reader of a single σ_a expects)."""
+    v, w = (float(x) for x in sigma.detach().reshape(-1).expand(MOTOR_CHANNELS))
+    return {"sigma_a": math.sqrt(0.5 * (v * v + w * w)), "motor_noise": {"action_v": v, "action_w": w}}
 
 
 class Parameters:
     """Free θ components as unconstrained z, fixed ones held; σ_a as log σ_a."""
 
-    def __init__(self, spec, fixed: Mapping[str, float], start: torch.Tensor, sigma_a: float, dtype):
+    def __init__(self, spec, fixed: Mapping[str, float], start: torch.Tensor,
+                 sigma_a: float | Sequence[float] | torch.Tensor, dtype):
         self.spec = spec
         for name in fixed:
             spec.index(name)  # unknown names raise
@@ -26,7 +38,8 @@ class Parameters:
         self.base = base
         unit = spec.theta_to_unit(base).clamp(-0.999, 0.999)
         self.z = torch.atanh(unit[self.free_idx]).clone().requires_grad_(True)
-        self.log_sigma = torch.tensor(math.log(sigma_a), dtype=dtype, requires_grad=True)
+        sigma = torch.as_tensor(sigma_a, dtype=torch.float64).reshape(-1).expand(MOTOR_CHANNELS)
+        self.log_sigma = sigma.log().to(dtype).clone().requires_grad_(True)  # (2,): forward, angular
 
     def copy(self) -> "Parameters":
         """The same parameters as new leaves (a phase moves its own copy, not its caller's)."""
@@ -48,6 +61,7 @@ class Parameters:
         return theta
 
     def sigma(self) -> torch.Tensor:
+        """(2,) the motor noise std of the forward and the angular action."""
         return self.log_sigma.exp()
 
     def log_components(self) -> torch.Tensor:
@@ -55,10 +69,9 @@ class Parameters:
         return torch.tensor([self.spec.theta[i].log for i in self.free_idx])
 
     def phi(self) -> torch.Tensor:
-        """(F+1,) float64: the fit scale, free θ (ln θ for log-uniform components) and ln σ_a."""
+        """(F+2,) float64: the fit scale, free θ (ln θ for log-uniform components), ln σ_v, ln σ_w."""
         theta = self.theta().detach().double()[self.free_idx]
-        return torch.cat((torch.where(self.log_components(), theta.log(), theta),
-                          self.log_sigma.detach().double().reshape(1)))
+        return torch.cat((torch.where(self.log_components(), theta.log(), theta), self.log_sigma.detach().double()))
 
     def free_theta(self, phi: torch.Tensor) -> torch.Tensor:
         """The free θ components (…, F) from their fit scale φ (…, F)."""
@@ -74,7 +87,7 @@ class Parameters:
         """Move to φ (clipped just inside the box, where tanh is still invertible)."""
         with torch.no_grad():
             theta = self.base.double().index_put((torch.tensor(self.free_idx, dtype=torch.long),),
-                                                 self.free_theta(phi[:-1]))
+                                                 self.free_theta(phi[:-MOTOR_CHANNELS]))
             unit = self.spec.theta_to_unit(theta)[self.free_idx].clamp(-0.999, 0.999)
             self.z.copy_(torch.atanh(unit).to(self.z.dtype))
-            self.log_sigma.copy_(phi[-1].to(self.log_sigma.dtype))
+            self.log_sigma.copy_(phi[-MOTOR_CHANNELS:].to(self.log_sigma.dtype))

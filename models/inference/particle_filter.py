@@ -19,8 +19,9 @@ from models.task import belief as B
 from models.runtime import parallel
 from models.task.features import belief_part
 from models.data.trials import Trials
-from models.inference.policy import (LOG_2PI, PolicyModel, by_length, first_rows, initial_pose, observation_std,
-                                     policy_log_prob, policy_mean, rows_of, sorted_parameters)
+from models.inference.policy import (LOG_2PI, PolicyModel, action_scale, by_length, first_rows, initial_pose,
+                                     observation_std, policy_log_prob, policy_mean, policy_moments, rows_of,
+                                     sigma_per_trial, sorted_parameters)
 
 class ParticleResult(NamedTuple):
     log_marginal: torch.Tensor  # (N,) estimate of ln p(a_{0:T} | s_{0:T}; θ) per trial
@@ -50,9 +51,10 @@ def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, parents: torc
     particle, J per trial at the particles' mean belief (forward-mode derivatives along the two
     observation axes in one vectorised pass). Against a J per particle: the same effective sample
     size and log-marginal noise on 100 simulated trials, and the filter at N=500, T=15, L=50 in
-    2.9 s instead of 7.8 s. With o ~ N(o*, R) and a ~ N(μ(o), σ²I) the posterior is Gaussian:
-    Σ = (R⁻¹ + JᵀJ/σ²)⁻¹, m = o* + Σ Jᵀ (a − μ*)/σ². Returns (mean (m, L, 2), Cholesky factor of Σ
-    (m, 1, 2, 2), one per trial).
+    2.9 s instead of 7.8 s. With o ~ N(o*, R) and a ~ N(μ(o), S), S = diag(s²) the action
+    Gaussian's variance per channel (σ_a², plus an ensemble's spread at the mean belief), the posterior
+    is Gaussian: Σ = (R⁻¹ + JᵀS⁻¹J)⁻¹, m = o* + Σ JᵀS⁻¹(a − μ*). Returns (mean (m, L, 2), Cholesky
+    factor of Σ (m, 1, 2, 2), one per trial).
 
     parents (m, L): the resampled ancestor of each particle (sorted per trial, as systematic_resample
     returns them). Copies of one ancestor hold the same belief, so μ* is computed once per distinct
@@ -64,13 +66,21 @@ def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, parents: torc
     # One Jacobian per trial, at the particles' mean belief: m rows instead of m × L (the slope
     # varies little across a trial's particles; the weights stay exact anyway).
     centre = B.PoseBelief(*(x.mean(1, keepdim=True).expand(-1, 3, -1) for x in belief))  # (m, 3, ·)
-    J = observation_jacobian(
-        lambda o: policy_mean(model, B.predict_update_pose(centre, prev_action, o, params, model.dt), t, theta_unit),
-        obs_mean[:, :1])
-    prec = torch.diag_embed(obs_std ** -2).expand_as(J) + J.transpose(-1, -2) @ J / sigma.unsqueeze(-1) ** 2
+    spreads = []
+
+    def act(o: torch.Tensor) -> torch.Tensor:
+        mean, spread = policy_moments(model, B.predict_update_pose(centre, prev_action, o, params, model.dt), t,
+                                      theta_unit)
+        spreads.append(spread)
+        return mean
+
+    J = observation_jacobian(act, obs_mean[:, :1])
+    scale = action_scale(sigma, None if spreads[0] is None else spreads[0][:, :1])  # (m or 1, 1, 1 or 2)
+    weight = (scale ** -2).unsqueeze(-1)  # S⁻¹ per action channel, against J's rows
+    prec = torch.diag_embed(obs_std ** -2).expand_as(J) + J.transpose(-1, -2) @ (weight * J)
     cov = torch.linalg.inv(prec)
     resid = (action - mu).unsqueeze(-1)
-    mean = obs_mean + (cov @ J.transpose(-1, -2) @ resid).squeeze(-1) / sigma ** 2
+    mean = obs_mean + (cov @ J.transpose(-1, -2) @ (weight * resid)).squeeze(-1)
     return mean, torch.linalg.cholesky(B.symmetrise(cov))
 
 
@@ -161,7 +171,7 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
     o_t ~ O(o_t | s_t; θ) (the recorded s_t gives the true velocities) weighted by π(a_t | b_t).
     Systematic resampling at every row; the L final particles' ancestral lines are the posterior
     draws. The product of mean weights estimates the marginal likelihood. theta (D,) or (N, D),
-    sigma_a () or (N,). Trials run longest first, so finished ones drop out of the batch.
+    sigma_a () or (2,) shared, (N,) or (N, 2) per trial. Trials run longest first, so finished ones drop out of the batch.
     """
     if proposal not in ("linearised", "prior"):
         raise ValueError(f"unknown proposal {proposal!r}")
@@ -272,9 +282,10 @@ def boosted_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Ten
 
 
 def _trial_parameters(theta: torch.Tensor, sigma_a: torch.Tensor, idx: torch.Tensor, n: int):
-    """θ (D,) or (N, D) and σ_a () or (N,) for the trials idx of n (shared ones as they are)."""
+    """θ (D,) or (N, D) and σ_a (see motor_noise_per_trial) for the trials idx of n (shared ones as
+    they are)."""
     return (theta[idx] if theta.dim() == 2 and theta.shape[0] == n else theta,
-            sigma_a[idx] if sigma_a.dim() == 1 and sigma_a.shape[0] == n else sigma_a)
+            sigma_a[idx] if sigma_per_trial(sigma_a, n) else sigma_a)
 
 
 # Trials per shard of sharded_particle_filter: 4 shards of 500 trials, enough to keep two threads

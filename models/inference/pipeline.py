@@ -27,12 +27,13 @@ from models.runtime.allocator import retain_freed_memory
 from models.agent.bundle import Ensemble
 from models.runtime import parallel
 from models.data.trials import Trials
-from models.inference.diagnostics import warn_not_converged, warn_off_maximum
+from models.inference.diagnostics import warn_between_networks, warn_not_converged, warn_off_maximum
+from models.inference.goodness import box_edges, goodness_of_fit, goodness_warnings
 from models.inference.em import Run, em, em_runs
 from models.inference.filtering import run_filter
-from models.inference.intervals import Filtered, laplace
+from models.inference.intervals import Filtered, laplace, member_scores
 from models.inference.options import FitOptions, scoring_particle_count, uncertainty_particle_count
-from models.inference.parameters import Parameters
+from models.inference.parameters import MOTOR_CHANNELS, Parameters, motor_fields
 from models.inference.particle_filter import ParticleResult
 from models.inference.policy import PolicyModel
 from models.inference.refine import refine
@@ -274,11 +275,11 @@ def assemble_result(ctx: FitContext, state: FitState, uncertainty: Uncertainty |
                                ctx.gen, options).log_marginal
         log_likelihood_se = None
     theta = params.theta().detach()
-    k = len(params.free_idx) + 1
+    k = len(params.free_idx) + MOTOR_CHANNELS
     n_obs = int(trials.mask.sum())
     total = float(per_trial.sum())
     result = FitResult(
-        theta=spec.theta_dict(theta), sigma_a=float(params.sigma().detach()), log_likelihood=total,
+        theta=spec.theta_dict(theta), **motor_fields(params.sigma()), log_likelihood=total,
         log_likelihood_se=log_likelihood_se, aic=2 * k - 2 * total, bic=k * math.log(n_obs) - 2 * total,
         n_parameters=k, iterations=state.iterations, converged=state.run.converged, trace=list(state.trace),
         per_trial_log_likelihood=per_trial.tolist(), timing={**state.timing, "fit_s": t_fit},
@@ -289,9 +290,18 @@ def assemble_result(ctx: FitContext, state: FitState, uncertainty: Uncertainty |
     if uncertainty is not None:
         # A refined θ̂ is one Newton landing: its Monte Carlo error replaces the optimizer's.
         landing = state.run.monte_carlo_cov if uncertainty.landing_cov is None else uncertainty.landing_cov
-        laplace(ctx.model, params, uncertainty.at_estimate.scores, result, landing)
+        laplace(ctx.model, params, uncertainty.at_estimate.scores, result, landing,
+                members=member_scores(ctx.model, params, uncertainty.at_estimate))
         result.score_at_estimate["particles"] = uncertainty.particles
         warn_off_maximum(result)
+        warn_between_networks(result)
+        if options.tuning.goodness_replicates > 0:
+            result.goodness_of_fit = goodness_of_fit(ctx.model, trials, params, per_trial, uncertainty.particles,
+                                                     options, ctx.gen)
+    edges = box_edges(params)
+    if result.goodness_of_fit is not None or edges:
+        result.goodness_of_fit = {**(result.goodness_of_fit or {}), "at_box_edge": edges}
+    result.warnings.extend(goodness_warnings(result.goodness_of_fit if uncertainty is not None else None, edges))
     return result
 
 

@@ -11,7 +11,7 @@ import torch
 from models.data.trials import Trials
 from models.inference.intervals import uncertainty_scores
 from models.inference.options import FitCancelled, FitOptions
-from models.inference.parameters import Parameters
+from models.inference.parameters import Parameters, motor_fields
 from models.inference.scores import (centred_information, denoised_information, parameter_names, score_at_estimate,
                                      score_statistic)
 from models.inference.scoring import count_unsaturated, scoring_step
@@ -90,7 +90,7 @@ def refine(model, trials: Trials, params: Parameters, options: FitOptions, gen, 
         entry = {"iteration": first_iteration + len(trace), "phase": "refine", "step": record["steps"],
                  "trials": trials.n, "log_likelihood": float(here.per_trial.sum()),
                  "theta": model.spec.theta_dict(params.theta().detach()),
-                 "sigma_a": float(params.sigma().detach()), "start": None, "particles": particles,
+                 **motor_fields(params.sigma()), "start": None, "particles": particles,
                  "seconds": time.monotonic() - t_it}
         trace.append(entry)
         if progress is not None:

@@ -11,7 +11,8 @@ from typing import Any
 @dataclass
 class FitResult:
     theta: dict[str, float]
-    sigma_a: float
+    sigma_a: float  # the motor noise as one number: the root mean square of motor_noise's two
+    motor_noise: dict[str, float]  # its std per action channel: action_v, action_w
     log_likelihood: float  # particle estimate of ln p(actions | states; θ̂), summed over trials
     # Its Monte Carlo standard error, from the intervals' two independent filters (see
     # paired_variance; None where no intervals were computed). AIC and BIC carry twice it.
@@ -42,6 +43,12 @@ class FitResult:
     # (see laplace), where intervals were computed.
     score_at_estimate: dict | None = None
     refinement: dict | None = None  # the scoring steps that moved θ̂ there, where taken (see refine)
+    # With an ensemble: the between-network part of each free component's uncertainty, already in the
+    # intervals: its sd in the fit scale (`errors`) and its share of the variance (`share`).
+    between_network: dict | None = None
+    # The data's log-likelihood against the model's own simulated behaviour, and estimates on an edge
+    # of the prior box (see models.inference.goodness).
+    goodness_of_fit: dict | None = None
 
     def to_dict(self) -> dict:
         return {k: v for k, v in self.__dict__.items()}
@@ -54,12 +61,13 @@ class FitResult:
         out = {
             "estimates": self.theta, "intervals_90": self.intervals, "std_errors": self.std_errors,
             "monte_carlo_errors": self.monte_carlo_errors, "off_maximum_errors": self.off_maximum_errors,
-            "sigma_a": self.sigma_a, "log_likelihood": self.log_likelihood,
+            "sigma_a": self.sigma_a, "motor_noise": self.motor_noise, "log_likelihood": self.log_likelihood,
             "log_likelihood_se": self.log_likelihood_se, "aic": self.aic, "bic": self.bic,
             "n_parameters": self.n_parameters, "iterations": self.iterations, "converged": self.converged,
             "free": self.free, "fixed": self.fixed, "correlation": self.correlation, "warnings": self.warnings,
             "bootstrap": self.bootstrap, "sensory_check": self.sensory_check,
-            "score_at_estimate": self.score_at_estimate, "refinement": self.refinement, "timing": self.timing,
+            "score_at_estimate": self.score_at_estimate, "refinement": self.refinement,
+            "between_network": self.between_network, "goodness_of_fit": self.goodness_of_fit, "timing": self.timing,
             "trace": self.trace, "per_trial_log_likelihood": self.per_trial_log_likelihood,
         }
         return json_safe({**context, **out})

@@ -11,19 +11,19 @@ import torch
 from models.runtime import parallel
 from models.data.trials import Trials
 from models.inference.likelihood import complete_log_likelihood, standardised_noise, trial_chunks
-from models.inference.parameters import Parameters
+from models.inference.parameters import MOTOR_CHANNELS, MOTOR_NAMES, Parameters
 from models.inference.particle_filter import ParticleResult
 
 
 def trial_scores(model, trials: Trials, params: Parameters, obs: torch.Tensor) -> torch.Tensor:
-    """Per-trial scores (N, F+1) float64 at the current parameters: the mean over the posterior
+    """Per-trial scores (N, F+2) float64 at the current parameters: the mean over the posterior
     draws obs of ∇ complete-data log-likelihood with respect to φ (the fit scale: free θ, ln θ for
-    log-uniform components, and ln σ_a). The draws enter as standardised noise (see
+    log-uniform components, and ln σ_a per action channel). The draws enter as standardised noise (see
     likelihood.standardised_noise). Every trial gets its own copy of the parameters, so one
     backward pass per chunk of trials gives all of them."""
     free = params.free_idx
     theta_hat = params.theta().detach()
-    phi_hat = params.phi()[:-1].to(theta_hat.dtype)
+    phi_hat = params.phi()[:-MOTOR_CHANNELS].to(theta_hat.dtype)
     eps = standardised_noise(model, trials, theta_hat, obs)
 
     def chunk_scores(chunk) -> torch.Tensor:  # (m, F+1) for a chunk's m trials
@@ -31,12 +31,12 @@ def trial_scores(model, trials: Trials, params: Parameters, obs: torch.Tensor) -
         m = len(idx)
         with torch.enable_grad():
             phi = phi_hat.expand(m, -1).clone().requires_grad_(True)
-            log_sigma = params.log_sigma.detach().expand(m).clone().requires_grad_(True)
+            log_sigma = params.log_sigma.detach().expand(m, -1).clone().requires_grad_(True)
             theta_m = theta_hat.expand(m, -1).clone()
             theta_m[:, free] = params.free_theta(phi)
             ll = complete_log_likelihood(model, sub, theta_m, log_sigma.exp(), sub_eps, noise=True).mean(1)
             g_phi, g_sigma = torch.autograd.grad(ll.sum(), (phi, log_sigma))
-        return torch.cat((g_phi, g_sigma.unsqueeze(-1)), -1)
+        return torch.cat((g_phi, g_sigma), -1)
 
     return torch.cat(parallel.map(chunk_scores, trial_chunks(trials, eps))).double()
 
@@ -45,7 +45,11 @@ def paired_scores(model, trials: Trials, params: Parameters, pfs: list[ParticleR
                    gen: torch.Generator) -> list[torch.Tensor]:
     """trial_scores on each filter's draws (at most `lines` of them a trial, see score_draws), side by
     side (each filter's chunks in turn on its thread)."""
-    draws = [score_draws(pf.obs, lines, gen) for pf in pfs]
+    return scores_on(model, trials, params, [score_draws(pf.obs, lines, gen) for pf in pfs])
+
+
+def scores_on(model, trials: Trials, params: Parameters, draws: list[torch.Tensor]) -> list[torch.Tensor]:
+    """trial_scores on each set of draws, side by side."""
     return parallel.map(lambda obs: trial_scores(model, trials, params, obs), draws)
 
 
@@ -113,7 +117,7 @@ def centred_information(s1: torch.Tensor, s2: torch.Tensor) -> tuple[torch.Tenso
 
 
 def parameter_names(params: Parameters) -> list[str]:
-    return [params.spec.theta_names[i] for i in params.free_idx] + ["log sigma_a"]
+    return [params.spec.theta_names[i] for i in params.free_idx] + list(MOTOR_NAMES)
 
 
 def score_at_estimate(s1: torch.Tensor, s2: torch.Tensor, cov: torch.Tensor, names: list[str]) -> dict:

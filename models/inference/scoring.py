@@ -14,7 +14,7 @@ from models.inference.em import Run
 from models.inference.filtering import paired_variance, run_filter, run_filters
 from models.inference.policy import SATURATION
 from models.inference.options import FitCancelled, FitOptions, scoring_particle_count
-from models.inference.parameters import Parameters
+from models.inference.parameters import MOTOR_CHANNELS, Parameters, motor_fields
 from models.inference.particle_filter import ParticleResult
 from models.inference.scores import denoised_information, paired_scores, score_statistic
 
@@ -116,7 +116,7 @@ def scoring(model, trials: Trials, params: Parameters, options: FitOptions, gen,
         # expected statistic one Newton step on (where the landing's own error H⁻¹CH⁻¹ puts it).
         entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "step": first_step + it - 1,
                  "trials": trials.n, "log_likelihood": ll, "theta": model.spec.theta_dict(theta),
-                 "sigma_a": float(sigma), "start": start_index,
+                 **motor_fields(sigma), "start": start_index,
                  "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs),
                  "score_statistic": statistic, "score_statistic_sd": statistic_sd,
                  "score_noise": float(spread.trace()), "particles": particles, "seconds": time.monotonic() - t_it,
@@ -223,20 +223,23 @@ def noise_spiked(sds: list[float]) -> bool:
     return sds[-1] > NOISE_SPIKE * statistics.median(sds)
 
 
-def count_unsaturated(trials: Trials) -> int:
-    """How many recorded action components are inside the joystick's bounds (σ_a's data)."""
-    return int(((trials.actions.abs() < SATURATION) & trials.mask.unsqueeze(-1)).sum())
+def count_unsaturated(trials: Trials) -> torch.Tensor:
+    """(2,) how many recorded actions of each channel are inside the joystick's bounds (σ_a's data)."""
+    return ((trials.actions.abs() < SATURATION) & trials.mask.unsqueeze(-1)).sum((0, 1))
 
 
 def scoring_step(phi: torch.Tensor, g: torch.Tensor, info: torch.Tensor, cap: torch.Tensor,
-                  box: tuple[torch.Tensor, torch.Tensor], unsaturated: int) -> torch.Tensor:
-    """One step of scoring from φ (F+1,) with score g and information (F+1, F+1): Newton in θ,
-    each coordinate capped at cap and the result kept in the box; the EM update for ln σ_a."""
+                  box: tuple[torch.Tensor, torch.Tensor], unsaturated: torch.Tensor) -> torch.Tensor:
+    """One step of scoring from φ (F+2,) with score g and information (F+2, F+2): Newton in θ,
+    each coordinate capped at cap and the result kept in the box; the EM update for ln σ_a per
+    action channel (unsaturated (2,): each channel's unsaturated actions)."""
+    k = MOTOR_CHANNELS
     step_theta = g[:0]
-    if len(g) > 1:
-        step_theta = torch.linalg.solve(info[:-1, :-1], g[:-1])
+    if len(g) > k:
+        step_theta = torch.linalg.solve(info[:-k, :-k], g[:-k])
         step_theta = step_theta * min(1.0, float((cap / step_theta.abs().clamp_min(1e-300)).min()))
-    step_sigma = 0.5 * math.log(min(4.0, max(0.25, 1.0 + float(g[-1]) / max(unsaturated, 1))))
-    new = phi + torch.cat((step_theta, torch.tensor([step_sigma], dtype=phi.dtype)))
-    new[:-1] = torch.maximum(torch.minimum(new[:-1], box[1]), box[0])
+    ratio = 1.0 + g[-k:] / unsaturated.to(g.dtype).clamp_min(1.0)
+    step_sigma = 0.5 * ratio.clamp(0.25, 4.0).log()
+    new = phi + torch.cat((step_theta, step_sigma.to(phi.dtype)))
+    new[:-k] = torch.maximum(torch.minimum(new[:-k], box[1]), box[0])
     return new

@@ -34,7 +34,7 @@ def sensory_twins(spec, params: Parameters, options: FitOptions) -> list[Paramet
         u = unit.clone()
         for i, high in zip(moved, halves):
             u[i] = TWIN_UNIT if high else -TWIN_UNIT
-        twins.append(Parameters(spec, options.fixed, spec.theta_from_unit(u), float(params.sigma().detach()),
+        twins.append(Parameters(spec, options.fixed, spec.theta_from_unit(u), params.sigma().detach(),
                                  u.dtype))
     return twins
 

@@ -183,9 +183,11 @@ class Rollout:
 @torch.no_grad()
 def rollout(spec: TaskSpec, policy: Policy, theta: torch.Tensor, start: torch.Tensor,
             generator: torch.Generator | None = None, world: Dynamics | None = None,
-            action_noise: float = 0.0, record: bool = False, record_beliefs: bool = False) -> Rollout:
+            action_noise: float | tuple[float, float] = 0.0, record: bool = False,
+            record_beliefs: bool = False) -> Rollout:
     """Run episodes to their end. theta (n, D), start (n, 5). Executed action = clip(π + noise),
-    the motor noise on every action, the stop included (a noisy stop may fail to be one).
+    the motor noise (one std, or one per action channel) on every action, the stop included (a
+    noisy stop may fail to be one).
 
     world: a rig φ (default: the spec's) or THETA_WORLD. record keeps states and actions per step;
     record_beliefs keeps the beliefs too.
@@ -198,13 +200,15 @@ def rollout(spec: TaskSpec, policy: Policy, theta: torch.Tensor, start: torch.Te
     discount = torch.ones_like(returns)
     stopped = torch.zeros(n, dtype=torch.bool, device=start.device)
     states, actions, beliefs = [env.state.clone()], [], [env.belief]
+    noise_std = torch.as_tensor(action_noise, dtype=start.dtype, device=start.device)  # () or (2,) per channel
+    noisy = bool((noise_std > 0).any())
     for _ in range(spec.max_steps + 1):
         if not bool(env.active.any()):
             break
         action = policy(env)
-        if action_noise > 0:
-            action = action + action_noise * torch.randn(action.shape, generator=generator,
-                                                         dtype=action.dtype, device=action.device)
+        if noisy:
+            action = action + noise_std * torch.randn(action.shape, generator=generator,
+                                                      dtype=action.dtype, device=action.device)
         action = torch.where(env.active.unsqueeze(-1), action.clamp(-1.0, 1.0), 0.0)
         result = env.step(action)
         returns += discount * result.reward
