@@ -1,0 +1,98 @@
+"""The agent's beliefs per time step under θ̂: what a lab regresses against neural data.
+
+The agent's observations are unobserved, so its belief at each step is uncertain too. The particle
+filter at θ̂ draws the observation sequences from their posterior given the recorded states and
+actions; along each draw the agent's own EKF gives its belief. Per trial and step the table holds
+the belief averaged over those draws (believed position relative to the target, heading, speeds,
+the agent's own variances, believed distance and bearing to the target), the spread of the
+believed position, heading and speeds across the draws (how well the data pin the belief down),
+the predicted mean action and the recorded action's residual from it.
+
+    table = posterior_beliefs(model, trials, θ̂, σ̂, particles=128, generator=gen)   # columns
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from models.data.trials import Trials
+from models.inference.particle_filter import sharded_particle_filter
+from models.inference.policy import PolicyModel, initial_pose, policy_mean
+from models.task import belief as B
+from models.task.features import wrap_angle
+
+# Columns of the table, in order (SI units, angles in rad; positions relative to the target).
+BELIEF_COLUMNS = (
+    "trial", "step", "believed_px", "believed_py", "believed_heading", "believed_v", "believed_w",
+    "var_px", "var_py", "cov_pxpy", "var_heading", "var_v", "var_w",
+    "believed_distance", "believed_bearing",
+    "spread_px", "spread_py", "spread_heading", "spread_v", "spread_w",
+    "predicted_action_v", "predicted_action_w", "residual_action_v", "residual_action_w",
+)
+
+
+@torch.no_grad()
+def posterior_beliefs(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor,
+                      particles: int = 128, generator: torch.Generator | None = None, boost: int = 4,
+                      progress=None) -> dict[str, np.ndarray]:
+    """The belief table (BELIEF_COLUMNS, one row per trial and recorded step) at θ (D,) and σ_a.
+
+    particles: the filter's (the trials it loses are filtered again with boost × as many, as the
+    fit's own filters are). progress(done, of) is called per step of the EKF pass."""
+    pf = sharded_particle_filter(model, trials, theta, sigma_a, particles, generator, boost=boost)
+    obs = pf.obs  # (N, L, T+1, 2): posterior draws of each trial's observations
+    n, L, T1 = obs.shape[:3]
+    params = B.AgentParams.from_theta(model.spec, theta.reshape(1, 1, -1))
+    theta_unit = model.spec.theta_to_unit(theta).reshape(1, 1, -1)
+    belief = initial_pose(trials.states, model.spec)
+    belief = B.PoseBelief(*(x.expand(n, L, x.shape[-1]) for x in belief))
+    rows: list[dict[str, torch.Tensor]] = []
+    for t in range(T1):
+        if t > 0:
+            belief = B.predict_update_pose(belief, trials.actions[:, t - 1].unsqueeze(1), obs[:, :, t], params,
+                                           model.dt)
+        predicted = policy_mean(model, belief, t, theta_unit)  # (N, L, 2)
+        rows.append(_summarise(belief, predicted, trials.actions[:, t]))
+        if progress is not None:
+            progress(t + 1, T1)
+    mask = trials.mask  # (N, T+1): the recorded rows
+    table = {name: torch.stack([r[name] for r in rows], 1)[mask].double().numpy() for name in rows[0]}
+    trial_ids = np.asarray(trials.ids, dtype=object)
+    step = torch.arange(T1).expand(n, T1)[mask].numpy()
+    trial_index = torch.arange(n).unsqueeze(1).expand(n, T1)[mask].numpy()
+    out = {"trial": trial_ids[trial_index], "step": step}
+    out.update({name: table[name] for name in BELIEF_COLUMNS if name in table})
+    return out
+
+
+def _summarise(belief: B.PoseBelief, predicted: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
+    """One step's columns from the L draws' beliefs (N, L, ·), predicted actions (N, L, 2) and the
+    recorded action (N, 2): each (N,)."""
+    mean, pose, vel = belief
+    centre = mean.mean(1)
+    heading = _circular_mean(mean[..., B.H])
+    spread = mean.std(1, correction=0)
+    spread_heading = wrap_angle(mean[..., B.H] - heading.unsqueeze(1)).pow(2).mean(1).sqrt()
+    px, py = mean[..., B.PX], mean[..., B.PY]
+    distance = torch.sqrt(px * px + py * py)
+    bearing = wrap_angle(torch.atan2(-py, -px) - mean[..., B.H])
+    predicted_mean = predicted.mean(1)
+    return {
+        "believed_px": centre[:, B.PX], "believed_py": centre[:, B.PY], "believed_heading": heading,
+        "believed_v": centre[:, B.V], "believed_w": centre[:, B.W],
+        # The agent's own uncertainty, averaged over the draws (xx, xy, xh, yy, yh, hh; v, w).
+        "var_px": pose[..., 0].mean(1), "var_py": pose[..., 3].mean(1), "cov_pxpy": pose[..., 1].mean(1),
+        "var_heading": pose[..., 5].mean(1), "var_v": vel[..., 0].mean(1), "var_w": vel[..., 1].mean(1),
+        "believed_distance": distance.mean(1), "believed_bearing": _circular_mean(bearing),
+        "spread_px": spread[:, B.PX], "spread_py": spread[:, B.PY], "spread_heading": spread_heading,
+        "spread_v": spread[:, B.V], "spread_w": spread[:, B.W],
+        "predicted_action_v": predicted_mean[:, 0], "predicted_action_w": predicted_mean[:, 1],
+        "residual_action_v": action[:, 0] - predicted_mean[:, 0],
+        "residual_action_w": action[:, 1] - predicted_mean[:, 1],
+    }
+
+
+def _circular_mean(angle: torch.Tensor) -> torch.Tensor:
+    """The mean direction over the last dimension (angles wrap: the mean of −π + ε and π − ε is π)."""
+    return torch.atan2(angle.sin().mean(-1), angle.cos().mean(-1))
