@@ -3,8 +3,10 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# The service's tests (the science core's are still at tests/ root, and `make test` runs them too).
+SERVICE_TESTS := tests/app tests/worker tests/models
 
-.PHONY: setup run test clean
+.PHONY: setup run lint imports typecheck unit check test clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,10 +21,30 @@ setup: $(STAMP)
 run: setup
 	$(VENV)/bin/irc serve
 
+# The shape of the code, enforced: lint (pyproject's [tool.ruff]), the import contracts between
+# packages and layers ([tool.importlinter]), and the types of app/ ([tool.mypy]; `mypy` alone also
+# reports models/inference's, which do not pass yet).
+lint: setup
+	$(VENV)/bin/ruff check .
+
+imports: setup
+	$(VENV)/bin/lint-imports
+
+typecheck: setup
+	$(VENV)/bin/mypy app
+
+# The quick tests: in-process, SQLite at most (tests/conftest.py marks them `unit`), spread test by
+# test over the two cores (none waits on a process of its own, so files need not stay together).
+unit: setup
+	$(PY) -m pytest -q -m unit -n 2 --dist load $(SERVICE_TESTS)
+
+# What to run before a commit: under two minutes on 2 cores (1:40 with both busy with trainings).
+check: lint imports typecheck unit
+
 # Two processes, a test file each at a time (pytest-xdist): most tests run one torch thread or wait
-# on a worker process, so the two cores halve the suite's wall time.
-test: setup
+# on a worker process, so the two cores halve the suite's wall time. The shape checks come first.
+test: setup lint imports typecheck
 	$(PY) -m pytest -n 2 --dist loadfile
 
 clean:
-	rm -rf $(VENV) *.egg-info  # var/ (your data) is left alone
+	rm -rf $(VENV) *.egg-info .mypy_cache .ruff_cache .import_linter_cache  # var/ (your data) is left alone

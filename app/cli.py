@@ -8,21 +8,26 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import signal
 import subprocess
 import sys
 import threading
 import time
+from typing import TYPE_CHECKING
 
 from models import cli as science_cli
 
+if TYPE_CHECKING:
+    from app.core.settings import Settings
 
-def setup_database(settings) -> None:
-    from app.db import session_factory
-    from app.migrate import upgrade
-    from app.registry import register_shipped
-    from app.store import LocalStore
+
+def setup_database(settings: Settings) -> None:
+    from app.db.migrate import upgrade
+    from app.db.session import session_factory
+    from app.services.registry import register_shipped
+    from app.storage.store import LocalStore
 
     upgrade(settings.resolved_database_url)
     with session_factory(settings.resolved_database_url)() as session:
@@ -36,18 +41,18 @@ def _redact(url: str) -> str:
     return url
 
 
-def cmd_migrate(args) -> int:
-    from app.settings import get_settings
+def cmd_migrate(args: argparse.Namespace) -> int:
+    from app.core.settings import get_settings
     settings = get_settings()
     setup_database(settings)
     print(f"database at {_redact(settings.resolved_database_url)} is up to date; firefly:1 (alias default) registered")
     return 0
 
 
-def cmd_keys(args) -> int:
-    from app.db import session_factory
-    from app.settings import get_settings
-    from app.security import create_key
+def cmd_keys(args: argparse.Namespace) -> int:
+    from app.core.settings import get_settings
+    from app.db.session import session_factory
+    from app.services.keys import create_key
     settings = get_settings()
     setup_database(settings)
     name = args.lab.strip()
@@ -61,14 +66,14 @@ def cmd_keys(args) -> int:
     return 0
 
 
-def worker_command(settings, queues: str, concurrency: int | None = None, name: str = "worker") -> list[str]:
+def worker_command(settings: Settings, queues: str, concurrency: int | None = None, name: str = "worker") -> list[str]:
     return [sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", queues,
             "-c", str(concurrency or settings.worker_concurrency), "--pool", "prefork", "-n", f"{name}@%h",
             "--loglevel", "INFO", "--without-gossip", "--without-mingle"]
 
 
-def cmd_worker(args) -> int:
-    from app.settings import get_settings
+def cmd_worker(args: argparse.Namespace) -> int:
+    from app.core.settings import get_settings
     settings = get_settings()
     os.execv(sys.executable, worker_command(settings, args.queues, args.concurrency))
 
@@ -77,29 +82,30 @@ class WorkerSupervisor:
     """Runs the embedded Celery worker as a child process group and restarts it when it dies;
     gives up loudly (and stops the server) after `max_restarts` deaths within `window_s`."""
 
-    def __init__(self, settings, max_restarts: int = 5, window_s: float = 120.0):
+    def __init__(self, settings: Settings, max_restarts: int = 5, window_s: float = 120.0):
         self.settings, self.max_restarts, self.window_s = settings, max_restarts, window_s
         self.proc: subprocess.Popen | None = None
         self.deaths: list[float] = []
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="irc-worker-supervisor", daemon=True)
 
-    def _spawn(self):
+    def _spawn(self) -> subprocess.Popen[bytes]:
         self.proc = subprocess.Popen(worker_command(self.settings, "fit,train", name="embedded"),
                                      start_new_session=True)
         print(f"irc serve: worker started (pid {self.proc.pid})", file=sys.stderr, flush=True)
+        return self.proc
 
-    def _kill_group(self):
+    def _kill_group(self) -> None:
         if self.proc is not None:
             try:
                 os.killpg(self.proc.pid, signal.SIGKILL)  # its pool children too: no orphan keeps running
             except ProcessLookupError:
                 pass
 
-    def _run(self):
-        self._spawn()
+    def _run(self) -> None:
+        proc = self._spawn()
         while not self._stop.is_set():
-            code = self.proc.poll()
+            code = proc.poll()
             if code is None:
                 self._stop.wait(0.5)
                 continue
@@ -114,12 +120,12 @@ class WorkerSupervisor:
                 os.kill(os.getpid(), signal.SIGTERM)
                 return
             print(f"irc serve: worker exited ({code}); restarting", file=sys.stderr, flush=True)
-            self._spawn()
+            proc = self._spawn()
 
-    def start(self):
+    def start(self) -> None:
         self.thread.start()
 
-    def stop(self):
+    def stop(self) -> None:
         self._stop.set()
         if self.proc is not None and self.proc.poll() is None:
             try:
@@ -130,11 +136,11 @@ class WorkerSupervisor:
                 self.proc.wait(timeout=10)  # reaped here, not left to whoever adopts it
 
 
-def cmd_serve(args) -> int:
+def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from app.core.settings import get_settings
     from app.main import create_app
-    from app.settings import get_settings
     if args.workers > 1 and not args.no_worker:
         raise science_cli.CliError("--workers > 1 runs API processes only: add --no-worker and run "
                                    "`irc worker` for the jobs")
@@ -161,7 +167,7 @@ def cmd_serve(args) -> int:
     return 0
 
 
-def extend(sub) -> None:
+def extend(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("serve", help="run the service (embedded default: API and worker together)")
     p.add_argument("--host", default=None)
     p.add_argument("--port", type=int, default=None)

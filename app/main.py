@@ -3,27 +3,22 @@
 from __future__ import annotations
 
 import gc
-import logging
-import threading
-import time
 from contextlib import asynccontextmanager
+from typing import AsyncIterator, Protocol
 
 from fastapi import FastAPI
 
-from app import problems
 from app.api.routes import admin, datasets, ensembles, fits, health, reports, ui
-from app.broker import enqueue, make_celery
-from app.cleanup import sweep_orphans
-from app.db import session_factory
-from app.jobs import reap
-from app.limits import BodySizeLimit, RateLimit
-from app.metrics import Metrics, RequestMetrics
-from app.offload import IngestPool
-from app.registry import settle_trainings
-from app.settings import Settings, get_settings
-from app.store import LocalStore
-
-log = logging.getLogger("irc.api")
+from app.core import problems
+from app.core.broker import make_celery
+from app.core.limits import BodySizeLimit, RateLimit
+from app.core.metrics import Metrics, RequestMetrics
+from app.core.settings import Settings, get_settings
+from app.db.session import session_factory
+from app.ingest.offload import IngestPool
+from app.services.jobs import JobCollector
+from app.services.reaper import Reaper
+from app.storage.store import LocalStore
 
 DESCRIPTION = """Inverse Rational Control for behavioural labs: upload trials of an animal in the
 catching-fireflies task, fit the internal model (believed gains, noises, goal radius, action costs)
@@ -32,48 +27,27 @@ that makes its behaviour rational, and read estimates with intervals and diagnos
 Authenticate with your lab's key in `X-API-Key`. Errors are RFC 9457 problem details."""
 
 
-class Reaper:
-    """Background thread: requeue jobs whose worker died, ring again for unclaimed ones, and now and
-    then remove artifact folders whose row never committed."""
+class Companion(Protocol):
+    """Something that lives as long as the app (the embedded worker's supervisor)."""
 
-    def __init__(self, app: FastAPI, interval: float):
-        self.app, self.interval = app, interval
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, name="irc-reaper", daemon=True)
-        self.last_sweep = 0.0
+    def start(self) -> None: ...
 
-    def _run(self):
-        state = self.app.state
-        while not self.stop.wait(self.interval):
-            try:
-                with state.sessions() as session:
-                    counts = reap(session, lambda kind, job_id: enqueue(state.celery, kind, job_id),
-                                  state.settings.requeue_after_seconds)
-                    # A training the reaper gave up on (or any that ended badly) stops showing as
-                    # `training` now, not at the next admin request.
-                    counts["trainings_settled"] = settle_trainings(session)
-                    if time.monotonic() - self.last_sweep > state.settings.orphan_sweep_seconds:
-                        self.last_sweep = time.monotonic()
-                        counts["orphans_removed"] = len(sweep_orphans(session, state.store,
-                                                                      state.settings.orphan_age_seconds))
-                if any(counts.values()):
-                    log.info("reaper: %s", counts)
-            except Exception as e:  # database down: try again next round
-                log.warning("reaper round failed: %s", e)
+    def stop(self) -> None: ...
 
 
-def create_app(settings: Settings | None = None, run_reaper: bool = True, companions: tuple = ()) -> FastAPI:
+def create_app(settings: Settings | None = None, run_reaper: bool = True,
+               companions: tuple[Companion, ...] = ()) -> FastAPI:
     """`companions`: objects with start()/stop() that live as long as the app (the embedded worker
     supervisor); stopped in the lifespan, before the server re-raises a termination signal."""
     settings = settings or get_settings()
 
     @asynccontextmanager
-    async def lifespan(app: FastAPI):
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # Everything loaded so far (torch, numpy, the routes) lives as long as the process: keep it out of
         # the garbage collector's full sweeps, which otherwise stall requests for tens of milliseconds.
         gc.freeze()
         app.state.ingest.start()
-        reaper = Reaper(app, settings.reaper_interval_seconds) if run_reaper else None
+        reaper = Reaper(app.state, settings.reaper_interval_seconds) if run_reaper else None
         if reaper:
             reaper.thread.start()
         for companion in companions:
@@ -92,7 +66,7 @@ def create_app(settings: Settings | None = None, run_reaper: bool = True, compan
     app.state.sessions = session_factory(settings.resolved_database_url)
     app.state.store = LocalStore(settings.resolved_artifact_dir)
     app.state.celery = make_celery(settings)
-    app.state.metrics = Metrics(app.state.sessions)
+    app.state.metrics = Metrics(JobCollector(app.state.sessions))
     app.state.ingest = IngestPool(settings.ingest_processes, settings.ingest_nice)
     problems.install(app)
     for router in (datasets.router, fits.router, ensembles.router, admin.router, health.router):

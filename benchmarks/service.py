@@ -40,7 +40,7 @@ import httpx
 import numpy as np
 from sqlalchemy import create_engine, text
 
-from app.settings import Settings
+from app.core.settings import Settings
 
 IRC = str(Path(sys.executable).parent / "irc")
 POSTGRES = os.environ.get("IRC_TEST_POSTGRES_URL", "postgresql+psycopg://127.0.0.1:5432/test")

@@ -3,8 +3,8 @@
 from alembic import context
 from sqlalchemy import create_engine, pool
 
-from app.orm import Base
-from app.settings import Settings
+from app.core.settings import Settings
+from app.db.orm import Base
 
 config = context.config
 target_metadata = Base.metadata

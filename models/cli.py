@@ -20,10 +20,11 @@ import numpy as np
 import torch
 
 from models.agent.bundle import BundleError, load_bundle
-from models.data.simulate import parse_world, simulate_dataset
-from models.task.spec import default_spec
 from models.agent.td3 import PRESETS, TrainProgress, preset
 from models.agent.training import run_training
+from models.data.simulate import parse_world, simulate_dataset
+from models.data.trials import Trials
+from models.task.spec import TaskSpec, default_spec
 
 
 class CliError(Exception):
@@ -165,25 +166,35 @@ def _fixed_args(items: list[str]) -> dict[str, float]:
     return fixed
 
 
+def _read_trials(path: Path, spec: TaskSpec, world: dict) -> Trials:
+    """The trials of a tidy CSV by the rules an upload to the service meets (models/data: the same
+    columns, units, time steps, kinematics and trial limits), in the world the ensemble was trained
+    for; a file the service refuses is refused here with the same reason, naming row and column."""
+    from models.data.contract import DataContractError
+    from models.data.declaration import Declaration
+    from models.data.reading import read_csv_file
+    from models.data.validation import prepare
+    try:
+        return prepare(read_csv_file(path), Declaration(world=world), spec).trials
+    except DataContractError as e:
+        raise CliError(f"{path}: {e}") from None
+
+
 def cmd_fit(args) -> int:
     from models.inference import FitOptions, fit, parametric_bootstrap
-    from models.data.trials import from_columns, infer_dt, read_csv
 
     path = Path(args.file)
     if path.suffix.lower() != ".csv":
         raise CliError(f"{path}: `irc fit` reads CSV files (the service also takes Parquet and JSON)")
     ensemble = load_bundle(args.ensemble)
     spec = ensemble.spec
-    world = parse_world(spec.world, _json_arg(args.world, "world"))
+    world_overrides = _json_arg(args.world, "world")
+    world = parse_world(spec.world, world_overrides)
     for key in ("gain_v", "gain_w", "proc_noise_v", "proc_noise_w"):
         if abs(getattr(world, key) - getattr(spec.world, key)) > 1e-9:
             raise CliError(f"the ensemble was trained for world {key}={getattr(spec.world, key):g}; "
                            f"this dataset's world has {getattr(world, key):g}: train an ensemble for that world")
-    columns = read_csv(path)
-    dt = infer_dt(columns)
-    if abs(dt - spec.world.dt) > 1e-6:
-        raise CliError(f"{path}: Δt from the t column is {dt:g} s; the ensemble works at {spec.world.dt:g} s")
-    trials = from_columns(columns)
+    trials = _read_trials(path, spec, world_overrides)
     if args.optimizer == "scoring" and args.estimator == "prior-samples":
         raise CliError("the prior-samples estimator has no posterior draws to score; use --optimizer adam")
     options = FitOptions(particles=args.particles, estimator=args.estimator, proposal=args.proposal,

@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 REQUIRE_AUDIT = os.environ.get("IRC_REQUIRE_AUDIT") == "1"
+pytestmark = pytest.mark.integration  # asks PyPI's vulnerability data
 
 PIP_AUDIT = Path(sys.executable).parent / "pip-audit"
 

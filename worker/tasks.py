@@ -8,75 +8,36 @@ EM iterations (fits) and between vector steps (trainings).
 from __future__ import annotations
 
 import logging
-import os
-import socket
-import threading
 import traceback
-import uuid
+from typing import Any, Callable
 
 from celery.exceptions import SoftTimeLimitExceeded
+from sqlalchemy.orm import Session, sessionmaker
 
-from app import jobs as job_rows
-from app.broker import FIT_TASK, TRAIN_TASK
-from app.db import session_factory
-from app.settings import get_settings
-from app.store import LocalStore
+from app.core.broker import FIT_TASK, TRAIN_TASK
+from app.core.settings import get_settings
+from app.db.orm import Job
+from app.db.session import session_factory
+from app.services import jobs as job_rows
+from app.storage.store import LocalStore
 from worker.celery_app import app, settings
+from worker.lease import JobLease, Lease, LeaseLost, new_owner
 
 log = logging.getLogger("irc.worker")
 
-
-class LeaseLost(Exception):
-    pass
+JobBody = Callable[[Job, JobLease, sessionmaker[Session], LocalStore], dict[str, Any]]
 
 
-class Lease:
-    """Renews the job's lease every heartbeat from a thread; tells the task when to stop."""
-
-    def __init__(self, sessions, job_id: str, owner: str):
-        self.sessions, self.job_id, self.owner = sessions, job_id, owner
-        self.cancelled = threading.Event()
-        self.lost = threading.Event()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"lease-{job_id[:8]}", daemon=True)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join(timeout=5)
-
-    def _run(self):
-        while not self._stop.wait(settings.heartbeat_seconds):
-            try:
-                with self.sessions() as session:
-                    owner, cancel = job_rows.heartbeat(session, self.job_id, self.owner, settings.lease_seconds)
-            except Exception as e:  # database blip: the lease has slack for a few missed beats
-                log.warning("heartbeat for %s failed: %s", self.job_id, e)
-                continue
-            if not owner:
-                self.lost.set()
-            if cancel:
-                self.cancelled.set()
-
-    def should_stop(self) -> bool:
-        if self.lost.is_set():
-            raise LeaseLost(self.job_id)
-        return self.cancelled.is_set()
+class CancelledBeforeStart(Exception):
+    """The job was cancelled while it waited in the queue."""
 
 
-def _owner() -> str:
-    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
-
-
-def run_job(job_id: str, body) -> str:
+def run_job(job_id: str, body: JobBody) -> str:
     """Claim, run `body(job, lease, sessions, store) -> result dict`, finish. Returns the outcome."""
     cfg = get_settings()
     sessions = session_factory(cfg.resolved_database_url)
     store = LocalStore(cfg.resolved_artifact_dir)
-    owner = _owner()
+    owner = new_owner()
     with sessions() as session:
         job = job_rows.claim(session, job_id, owner, cfg.lease_seconds)
     if job is None:
@@ -85,7 +46,7 @@ def run_job(job_id: str, body) -> str:
     log.info("job %s: claimed by %s (attempt %d)", job_id, owner, job.attempts)
     status, result, error = "failed", None, None
     try:
-        with Lease(sessions, job_id, owner) as lease:
+        with Lease(sessions, job_id, owner, cfg.heartbeat_seconds, cfg.lease_seconds) as lease:
             if job.cancel_requested:
                 raise CancelledBeforeStart(job_id)
             result = body(job, lease, sessions, store)
@@ -109,14 +70,10 @@ def run_job(job_id: str, body) -> str:
     return status
 
 
-class CancelledBeforeStart(Exception):
-    """The job was cancelled while it waited in the queue."""
-
-
 def _cancellations() -> tuple[type[Exception], ...]:
     # Imported when first needed: the Celery parent process never loads torch, its children do.
-    from models.inference import FitCancelled
     from models.agent.training import TrainingCancelled
+    from models.inference import FitCancelled
     return CancelledBeforeStart, FitCancelled, TrainingCancelled
 
 

@@ -103,3 +103,37 @@ def bootstrap_replicate(ensemble: Ensemble, trials: Trials, result: FitResult, b
     refit = fit(ensemble, sim, options.replaced(start=result.theta, starts=1, fixed=result.fixed, uncertainty=False,
                                                 seed=options.seed * 100_003 + b + 1, sigma_a_start=motor))
     return refit.theta
+
+
+def recovery_replicate(ensemble: Ensemble, trials: Trials, result: FitResult, b: int,
+                       options: FitOptions = FitOptions()) -> dict:
+    """One replicate of the design check: trials simulated at θ̂ with the dataset's own starts (and
+    so its trial count and target layout), fitted as a lab's fit is (from random starts, with
+    intervals). Returns its estimates and 90 % intervals."""
+    spec = ensemble.spec
+    seed = options.seed * 100_003 + 50_000 + b
+    gen = torch.Generator().manual_seed(seed)
+    motor = (result.motor_noise["action_v"], result.motor_noise["action_w"])
+    sim = simulate_like(ensemble, trials, spec.theta_vector(result.theta), motor, gen)
+    refit = fit(ensemble, sim, options.replaced(fixed=result.fixed, seed=seed))
+    return {"estimates": refit.theta, "intervals": {k: list(v) for k, v in refit.intervals.items()},
+            "converged": refit.converged}
+
+
+def summarise_recovery(truth: dict[str, float], free: list[str], replicates: list[dict]) -> dict:
+    """Can this design identify θ? Over the replicates fitted at the truth θ̂: per free component the
+    bias and spread of the estimates (also relative to the truth) and how often the 90 % interval
+    held the truth."""
+    per = {}
+    for name in free:
+        est = torch.tensor([r["estimates"][name] for r in replicates], dtype=torch.float64)
+        held = [r["intervals"][name][0] <= truth[name] <= r["intervals"][name][1]
+                for r in replicates if name in r["intervals"]]
+        bias = float(est.mean() - truth[name])
+        spread = float(est.std()) if len(est) > 1 else 0.0
+        per[name] = {"truth": truth[name], "bias": bias, "spread": spread,
+                     "relative_bias": bias / abs(truth[name]) if truth[name] else None,
+                     "relative_spread": spread / abs(truth[name]) if truth[name] else None,
+                     "coverage_90": sum(held) / len(held) if held else None}
+    return {"replicates": len(replicates), "converged": sum(bool(r["converged"]) for r in replicates),
+            "per_parameter": per}

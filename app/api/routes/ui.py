@@ -19,7 +19,7 @@ from pathlib import Path
 from fastapi import APIRouter, Response
 from fastapi.responses import RedirectResponse
 
-from app.problems import Problem
+from app.core.problems import Problem
 
 router = APIRouter(include_in_schema=False)
 
@@ -44,17 +44,17 @@ def _file(path: Path, media_type: str) -> Response:
 
 
 @router.get("/ui")
-def index():
+def index() -> Response:
     return _file(INDEX, "text/html; charset=utf-8")
 
 
 @router.get("/ui/")
-def index_slash():
+def index_slash() -> RedirectResponse:
     return RedirectResponse("/ui", status_code=308)
 
 
 @router.get("/ui/static/{name}")
-def static(name: str):
+def static(name: str) -> Response:
     asset = ASSETS.get(name)
     if asset is None:
         raise Problem(404, "Not found", "no such file of the web UI", slug="not-found")

@@ -16,7 +16,6 @@ from models.task.env import THETA_WORLD, FireflyEnv
 from models.task.features import feature_dim
 from models.task.spec import default_spec
 
-pytestmark = pytest.mark.unit
 SPEC = default_spec()
 
 
@@ -147,20 +146,30 @@ def test_members_must_share_one_recipe_and_not_a_seed():
         same_recipe([base, dict(base)])
 
 
+@pytest.mark.integration  # the set's quality checks roll out every reference controller: about a minute
 def test_members_of_one_recipe_assemble_with_the_sets_checks(tmp_path):
-    """Two one-network bundles of one (quick) recipe join into one ensemble bundle whose metrics
-    judge the mean policy and report how far the members disagree."""
-    from models.agent.training import run_training
+    """Two one-network bundles of one recipe join into one ensemble bundle whose metrics judge the
+    mean policy and report how far the members disagree; bundles of two recipes do not join."""
+    from models.agent.bundle import save_bundle
+    from models.agent.td3 import config_to_dict
     bundles = []
-    for seed in (1, 2):
-        cfg = preset("quick", seed=seed, threads=1, total_updates=200, bc_updates=200, critic_warmup_updates=100)
-        run_training(SPEC, cfg, tmp_path / f"m{seed}", quick_quality=True)
+    for seed, actor in zip((1, 2), _actors(2, seed=9)):
+        training = config_to_dict(preset("quick", seed=seed))
+        metrics = {"passed": True, "checks": {"success_centre": True, "return_centre_vs_reference": True,
+                                              "return_prior_vs_reference": True}, "training": {"wall_s": 1.0}}
+        save_bundle(tmp_path / f"m{seed}", SPEC, actor, name="firefly", training=training, seed=seed, metrics=metrics)
         bundles.append(load_bundle(tmp_path / f"m{seed}"))
     manifest = assemble_ensemble(bundles, tmp_path / "ens", quick_quality=True)
     metrics = manifest["metrics"]
-    assert set(metrics["checks"]) >= {"every_member_performs", "mean_policy_return_prior_vs_reference",
+    assert set(metrics["checks"]) == {"every_member_performs", "mean_policy_success_centre",
+                                      "mean_policy_return_centre_vs_reference", "mean_policy_return_prior_vs_reference",
                                       "every_component_visible"}
-    assert metrics["passed"] == all(metrics["checks"].values())
-    assert metrics["agreement"]["members"] == 2 and metrics["agreement"]["action_w"]["median_sd"] >= 0
+    assert metrics["checks"]["every_member_performs"] and metrics["passed"] == all(metrics["checks"].values())
+    assert metrics["agreement"]["members"] == 2 and metrics["agreement"]["action_w"]["median_sd"] > 0
     assert manifest["training"]["seeds"] == [1, 2] and "seed" not in manifest["training"]
+    assert [m["training"] for m in manifest["members"]] == [{"wall_s": 1.0}] * 2
     assert load_bundle(tmp_path / "ens").size == 2
+    other = config_to_dict(preset("quick", seed=3, total_updates=10))
+    save_bundle(tmp_path / "m3", SPEC, _actors(1)[0], name="firefly", training=other, seed=3, metrics={"passed": True})
+    with pytest.raises(ValueError, match="total_updates"):
+        assemble_ensemble([bundles[0], load_bundle(tmp_path / "m3")], tmp_path / "bad")

@@ -8,7 +8,6 @@ from scipy import stats
 
 from models.inference.compare import NotComparable, chi2_sf, compare_fits, likelihood_ratio, normal_sf, vuong
 
-pytestmark = pytest.mark.unit
 
 
 def _fit(free, ll, per_trial=None, se=1.0, sha="e1", n_trials=100):

@@ -1,0 +1,51 @@
+"""The Celery configuration shared by the API (which only sends) and the workers.
+
+The broker is a doorbell: a lost message costs latency, never a job, because the reaper rings
+again for any queued job nobody claimed and for any running job whose lease expired.
+"""
+
+from __future__ import annotations
+
+from celery import Celery
+
+from app.core.settings import Settings
+
+FIT_TASK, TRAIN_TASK = "irc.fit", "irc.train"
+QUEUES = {FIT_TASK: "fit", TRAIN_TASK: "train"}
+
+
+def make_celery(settings: Settings) -> Celery:
+    celery = Celery("irc", broker=settings.resolved_broker_url)
+    transport_options: dict[str, object]
+    if settings.embedded:
+        folder = settings.broker_folder
+        for sub in ("queue", "processed", "control"):
+            (folder / sub).mkdir(parents=True, exist_ok=True)
+        transport_options = {"data_folder_in": str(folder / "queue"), "data_folder_out": str(folder / "queue"),
+                             "processed_folder": str(folder / "processed"), "store_processed": False,
+                             "control_folder": str(folder / "control")}
+    else:
+        # Unacked messages come back after this long; leases and the reaper do the fast recovery.
+        transport_options = {"visibility_timeout": 4 * 3600}
+    celery.conf.update(
+        broker_transport_options=transport_options,
+        broker_connection_retry_on_startup=True,
+        broker_connection_timeout=3,
+        task_routes={name: {"queue": queue} for name, queue in QUEUES.items()},
+        task_default_queue="fit",
+        task_acks_late=True,  # a task's message is acknowledged when it ends, so a dead worker's comes back
+        task_reject_on_worker_lost=True,
+        task_ignore_result=True,  # results live in the database
+        worker_prefetch_multiplier=1,  # long jobs: never hoard messages
+        worker_max_tasks_per_child=20,
+        worker_max_memory_per_child=settings.worker_max_memory_mb * 1024,
+        worker_concurrency=settings.worker_concurrency,
+        worker_hijack_root_logger=False,
+        task_serializer="json", accept_content=["json"],  # never pickle
+    )
+    return celery
+
+
+def enqueue(celery: Celery, kind: str, job_id: str) -> None:
+    name = FIT_TASK if kind == "fit" else TRAIN_TASK
+    celery.send_task(name, args=[job_id], queue=QUEUES[name], retry=False)

@@ -1,0 +1,80 @@
+"""The likelihood-ratio test's false-positive rate on data simulated from the smaller model.
+
+    python -m benchmarks.comparison [--quick] [--replicates R] [--trials N] [--free a,b] [--extra c]
+
+Each replicate draws θ from the prior, simulates N trials with the shipped ensemble's own model at
+that θ, and fits them twice: with `--free` components free and the `--extra` one fixed at its true
+value (the smaller model, which is true), and with the extra one free too (the bigger). The test
+should reject the smaller model at its level (5 %) about 5 % of the time; the p-values should be
+uniform (a Kolmogorov–Smirnov distance to the uniform is reported). The last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+
+from models.agent.bundle import load_bundle
+from models.inference import FitOptions, fit, simulate_like
+from models.inference.compare import compare_fits
+from models.data.trials import Trials
+from models.task.env import sample_starts
+
+
+def replicate(ens, r: int, trials: int, free: list[str], extra: str, options: FitOptions) -> dict:
+    spec = ens.spec
+    gen = torch.Generator().manual_seed(10_007 + r)
+    theta = spec.sample_theta((), gen)
+    start = sample_starts(spec, trials, gen)
+    shell = Trials(start.unsqueeze(1), torch.zeros((trials, 1, 2)), torch.ones((trials, 1), dtype=torch.bool),
+                   list(range(1, trials + 1)))
+    data = simulate_like(ens, shell, theta, 0.05, gen)
+    truth = spec.theta_dict(theta)
+    held = {k: v for k, v in truth.items() if k not in free}
+    small = fit(ens, data, options.replaced(fixed=held, seed=r))
+    big = fit(ens, data, options.replaced(fixed={k: v for k, v in held.items() if k != extra}, seed=r))
+    context = {"n_trials": data.n, "ensemble": {"sha256": ens.sha256}}
+    out = compare_fits(small.to_json(**context), big.to_json(**context))
+    return {"replicate": r, "statistic": out["test"]["statistic"], "p_value": out["test"]["p_value"],
+            "rejects": out["test"]["rejects_smaller"], "decided_by_noise": out["test"]["decided_by_monte_carlo_error"]}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.comparison")
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--replicates", type=int, default=None)
+    parser.add_argument("--trials", type=int, default=None)
+    parser.add_argument("--free", default="gain_v,goal_radius")
+    parser.add_argument("--extra", default="action_cost_v")
+    parser.add_argument("--threads", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    replicates = args.replicates or (2 if args.quick else 40)
+    trials = args.trials or (20 if args.quick else 150)
+    free = [x for x in args.free.split(",") if x]
+    options = FitOptions.of(starts=1, particles=8 if args.quick else 16, max_iterations=2 if args.quick else None,
+                            scoring_particles=32 if args.quick else None,
+                            uncertainty_particles=32 if args.quick else None, goodness_replicates=0)
+    ens = load_bundle("default")
+    t0 = time.monotonic()
+    rows = []
+    for r in range(replicates):
+        rows.append(replicate(ens, r, trials, free, args.extra, options))
+        print(json.dumps(rows[-1]), flush=True)
+    p = torch.tensor(sorted(x["p_value"] for x in rows), dtype=torch.float64)
+    n = len(p)
+    ks = float(torch.max(torch.maximum(torch.arange(1, n + 1) / n - p, p - torch.arange(n) / n)))
+    report = {"benchmark": "comparison", "replicates": n, "trials": trials, "free": free, "extra": args.extra,
+              "false_positive_rate": sum(x["rejects"] for x in rows) / n, "level": 0.05,
+              "ks_distance_to_uniform": ks, "decided_by_monte_carlo_error": sum(x["decided_by_noise"] for x in rows),
+              "wall_s": time.monotonic() - t0}
+    print(json.dumps(report))
+    return report
+
+
+if __name__ == "__main__":
+    main()

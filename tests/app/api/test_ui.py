@@ -1,0 +1,320 @@
+"""The results page at /ui, end to end: a real `irc serve` (API + embedded worker) and headless
+Chromium driven by Selenium. A lab enters its key, uploads trials, sees the list, watches a fit's
+progress update live and reads the finished fit's estimates and report figures.
+
+Screenshots of the three key states (ui-list.png, ui-running.png, ui-report.png) are checked to be
+valid PNGs of the expected size and not blank, and written to a temporary folder; with
+IRC_UPDATE_SCREENSHOTS=1 they replace the reference copies kept in tests/screenshots/.
+
+Needs Debian's chromium and chromium-driver and the selenium package: without them the browser
+test skips, unless IRC_REQUIRE_SERVICES=1 (as in .ci/run), which makes it a failure.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import shutil
+import signal
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.conftest import REQUIRE_SERVICES
+from tests.helpers.api import free_port
+from tests.helpers.processes import IRC
+
+SHOTS = (Path(__file__).parents[2] / "screenshots" if os.environ.get("IRC_UPDATE_SCREENSHOTS") == "1"
+         else Path(tempfile.mkdtemp(prefix="irc-ui-shots-")))
+WINDOW = (1280, 1000)
+# Long enough to watch it run (a few seconds of EM), short enough for the suite.
+FIT_OPTIONS = {"particles": 8, "max_iterations": 8, "seed": 1, "report": True, "refine_iterations": 0,
+               "optimizer": "adam",
+               "starts": 1}
+
+
+# ---------------------------------------------------------------- the routes, without a browser
+
+@pytest.fixture
+def ui_client(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from app.core.settings import Settings
+    from app.main import create_app
+    app = create_app(Settings(home=tmp_path / "home", database_url=f"sqlite:///{tmp_path / 'irc.db'}"),
+                     run_reaper=False)
+    return TestClient(app)
+
+
+def test_ui_serves_only_its_files_with_a_strict_policy(ui_client):
+    page = ui_client.get("/ui")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    csp = page.headers["content-security-policy"]
+    for directive in ("default-src 'self'", "script-src 'self'", "img-src 'self' blob: data:", "object-src 'none'"):
+        assert directive in csp
+    assert "unsafe-inline" not in csp and "unsafe-eval" not in csp
+    assert page.headers["x-content-type-options"] == "nosniff"
+    # No inline script or style: everything the page runs comes from /ui/static/.
+    assert not re.search(r"<script(?![^>]*\bsrc=)", page.text)
+    assert "<style" not in page.text and " style=" not in page.text
+    for name, media in (("app.js", "text/javascript"), ("style.css", "text/css")):
+        r = ui_client.get(f"/ui/static/{name}")
+        assert r.status_code == 200 and r.headers["content-type"].startswith(media), name
+        assert r.headers["content-security-policy"] == csp
+    for name in ("index.html", "ui.py", "..%2Fapi%2Froutes%2Fui.py", "%2e%2e", "app.js%00", ".env"):
+        assert ui_client.get(f"/ui/static/{name}").status_code == 404, name
+    assert ui_client.get("/ui/static/../deps.py").status_code == 404
+    assert ui_client.get("/ui/", follow_redirects=False).headers["location"] == "/ui"
+    # Pages, not API operations: the OpenAPI document (and so schemathesis) does not see them.
+    assert not [p for p in ui_client.get("/openapi.json").json()["paths"] if p.startswith("/ui")]
+
+
+# ---------------------------------------------------------------- the browser
+
+def _chromium():
+    """(chromium, chromedriver) or a skip (a failure under IRC_REQUIRE_SERVICES=1)."""
+    missing = []
+    try:
+        import selenium  # noqa: F401
+    except ImportError:
+        missing.append("the selenium package (pip install -e '.[dev]')")
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    driver = shutil.which("chromedriver")
+    if not browser:
+        missing.append("chromium (apt-get install chromium)")
+    if not driver:
+        missing.append("chromedriver (apt-get install chromium-driver)")
+    if missing:
+        message = "browser test needs " + ", ".join(missing)
+        if REQUIRE_SERVICES:
+            pytest.fail(message + "; IRC_REQUIRE_SERVICES=1 makes this a failure")
+        pytest.skip(message)
+    return browser, driver
+
+
+@pytest.fixture
+def served(tmp_path):
+    """A real `irc serve` (API + worker) on a free port, and a lab key for it."""
+    port = free_port()
+    env = {**os.environ, "IRC_HOME": str(tmp_path / "var"), "IRC_PORT": str(port), "IRC_TORCH_THREADS": "1",
+           "OMP_NUM_THREADS": "1", "IRC_REAPER_INTERVAL_SECONDS": "0.5"}
+    env.pop("IRC_DATABASE_URL", None), env.pop("IRC_BROKER_URL", None)
+    log = tmp_path / "serve.log"
+    with open(log, "wb") as out:
+        server = subprocess.Popen([IRC, "serve"], env=env, stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 90
+        while "Uvicorn running" not in log.read_text():
+            assert server.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
+            time.sleep(0.2)
+        keys = subprocess.run([IRC, "keys", "create", "--lab", "ui-lab"], env=env, capture_output=True, text=True,
+                              timeout=60, cwd=tmp_path)
+        assert keys.returncode == 0, keys.stderr
+        yield f"http://127.0.0.1:{port}", keys.stdout.strip().splitlines()[-1], log
+    finally:
+        server.send_signal(signal.SIGTERM)
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+
+
+@pytest.fixture
+def browser():
+    chromium, chromedriver = _chromium()
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    options = webdriver.ChromeOptions()
+    options.binary_location = chromium
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                "--force-device-scale-factor=1", "--hide-scrollbars", "--lang=en-GB",
+                f"--window-size={WINDOW[0]},{WINDOW[1]}"):
+        options.add_argument(arg)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    driver = webdriver.Chrome(service=Service(chromedriver), options=options)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def check_screenshot(png: bytes, name: str, size: tuple[int, int]) -> Path:
+    """A valid PNG of `size` that shows something (not one flat colour), saved under SHOTS."""
+    from PIL import Image, ImageStat
+    assert png[:8] == b"\x89PNG\r\n\x1a\n", f"{name}: not a PNG"
+    image = Image.open(io.BytesIO(png))
+    image.load()
+    assert image.format == "PNG" and image.size == size, (name, image.size, size)
+    gray = image.convert("L")
+    assert ImageStat.Stat(gray).stddev[0] > 12, f"{name}: looks blank"
+    colours = image.convert("RGB").getcolors(maxcolors=1 << 20)
+    assert colours is None or len(colours) > 64, f"{name}: only {len(colours)} colours"
+    SHOTS.mkdir(exist_ok=True)
+    path = SHOTS / name
+    path.write_bytes(png)
+    return path
+
+
+def viewport_screenshot(driver, name: str) -> Path:
+    size = tuple(driver.execute_script("return [innerWidth * devicePixelRatio, innerHeight * devicePixelRatio]"))
+    return check_screenshot(driver.get_screenshot_as_png(), name, size)
+
+
+def page_screenshot(driver, name: str, max_height: int = 4000) -> Path:
+    """The whole page (up to max_height CSS pixels), through the DevTools protocol."""
+    import base64
+    width, height = driver.execute_script(
+        "return [document.documentElement.clientWidth, document.documentElement.scrollHeight]")
+    height = min(height, max_height)
+    shot = driver.execute_cdp_cmd("Page.captureScreenshot", {
+        "format": "png", "captureBeyondViewport": True,
+        "clip": {"x": 0, "y": 0, "width": width, "height": height, "scale": 1}})
+    return check_screenshot(base64.b64decode(shot["data"]), name, (width, height))
+
+
+@pytest.mark.browser
+def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
+    from selenium.common.exceptions import NoSuchElementException, StaleElementReferenceException
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    base, key, log = served
+    d = browser
+
+    def wait(predicate, timeout=30, what="the page"):
+        try:
+            # The lists re-render while a fit runs: an element found a moment ago may be gone.
+            return WebDriverWait(d, timeout, poll_frequency=0.1, ignored_exceptions=(
+                NoSuchElementException, StaleElementReferenceException)).until(lambda _: predicate())
+        except Exception as e:
+            raise AssertionError(f"timed out waiting for {what}: {type(e).__name__}\n"
+                                 f"page: {d.find_element(By.TAG_NAME, 'main').text[:2000]}\n"
+                                 f"log: {log.read_text()[-2000:]}") from None
+
+    def js(script, *args):
+        return d.execute_script(script, *args)
+
+    # Key entry: a wrong key is refused on the page; the right one is kept in sessionStorage only.
+    d.get(base + "/ui")
+    field = wait(lambda: d.find_element(By.ID, "api-key"), what="the key form")
+    assert d.find_element(By.CSS_SELECTOR, "label[for=api-key]").text == "API key"
+    field.send_keys("irc_0000000000000000_not-a-key")
+    d.find_element(By.CSS_SELECTOR, "#key-form button[type=submit]").click()
+    wait(lambda: "did not accept" in d.find_element(By.ID, "key-error").text, what="the refusal")
+    assert js("return sessionStorage.getItem('irc.apiKey')") is None
+    field.clear()
+    field.send_keys(key)
+    d.find_element(By.CSS_SELECTOR, "#key-form button[type=submit]").click()
+    wait(lambda: "No datasets yet" in d.find_element(By.ID, "datasets").text, what="the empty list")
+    assert js("return sessionStorage.getItem('irc.apiKey')") == key and key not in d.current_url
+    assert js("return localStorage.length") == 0 and key not in js("return document.cookie")
+
+    # Upload through the form.
+    csv = tmp_path / "mouse7.csv"
+    csv.write_bytes(simulated_csv)
+    form = d.find_element(By.CSS_SELECTOR, "#upload-form")
+    form.find_element(By.XPATH, "..").find_element(By.TAG_NAME, "summary").click()
+    d.find_element(By.ID, "upload-file").send_keys(str(csv))
+    d.find_element(By.ID, "upload-name").send_keys("mouse 7")
+    d.find_element(By.CSS_SELECTOR, "#upload-form button[type=submit]").click()
+    wait(lambda: d.find_elements(By.CSS_SELECTOR, "#datasets-table tbody tr"), what="the uploaded dataset")
+    assert "mouse 7" in d.find_element(By.ID, "datasets-table").text
+
+    with httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=30) as api:
+        dataset = api.get("/v1/datasets").json()["items"][0]
+        assert dataset["name"] == "mouse 7"
+        r = api.post("/v1/fits", json={"dataset": dataset["id"], "options": FIT_OPTIONS})
+        assert r.status_code == 202, r.text
+        fit_id = r.json()["id"]
+
+        # The list (a reload keeps the key: it is the same tab's session) shows the dataset and its fit.
+        d.refresh()
+        fit_link = f"a[href='#/fits/{fit_id}']"
+        wait(lambda: d.find_element(By.CSS_SELECTOR, fit_link), what="the fit in the list")
+
+        def listed():
+            row = d.find_element(By.CSS_SELECTOR, f"tr[data-dataset='{dataset['id']}']")
+            return ([c.text for c in row.find_elements(By.TAG_NAME, "td")][:2],
+                    row.find_element(By.CSS_SELECTOR, f"{fit_link} .badge").text)
+        cells, status = wait(listed, what="the dataset row")
+        assert cells == [str(dataset["n_trials"]), str(dataset["n_steps"])], cells
+        assert status in ("queued", "running")
+        viewport_screenshot(d, "ui-list.png")
+
+        # Open the fit while it is queued or running: progress updates in place, polled about once a second.
+        wait(lambda: d.find_element(By.CSS_SELECTOR, fit_link).click() or True, what="the click on the fit")
+        wait(lambda: d.find_element(By.ID, "fit").get_attribute("data-fit") == fit_id, what="the fit view")
+        js("window.__calls = []; const f = window.fetch;"
+           "window.fetch = (u, o) => { window.__calls.push(String(u)); return f(u, o); };")
+        article = d.find_element(By.ID, "fit")
+
+        def iteration() -> int:
+            try:
+                found = d.find_elements(By.ID, "fit-iteration")
+                return int(found[0].text) if found and found[0].text.isdigit() else 0
+            except StaleElementReferenceException:  # replaced by the next poll as we read it
+                return iteration()
+        wait(lambda: article.get_attribute("data-status") == "running" and iteration() >= 1, 120, "the fit to run")
+        first = iteration()
+        wait(lambda: iteration() > first, 60, "the iteration to advance")
+        assert article.get_attribute("data-status") in ("running", "succeeded")
+        if article.get_attribute("data-status") == "running":
+            assert d.find_element(By.CSS_SELECTOR, "#fit-state .badge").text == "running"
+            current = wait(lambda: (len(d.find_elements(By.CSS_SELECTOR, "#theta-current tbody tr")),
+                                    d.find_element(By.ID, "theta-current").text,
+                                    d.find_element(By.ID, "fit-progress").text), what="the current θ")
+            assert current[0] == 9 and "m/s" in current[1] and "EM iteration" in current[2], current
+            viewport_screenshot(d, "ui-running.png")
+        else:  # pragma: no cover - a machine fast enough to finish between two reads
+            pytest.fail("the fit finished before its running state could be captured")
+
+        # Finished: estimates with intervals and units, the report's figures from blob: URLs.
+        wait(lambda: article.get_attribute("data-status") == "succeeded", 150, "the fit to succeed")
+        job = api.get(f"/v1/fits/{fit_id}").json()
+        rows = wait(lambda: d.find_elements(By.CSS_SELECTOR, "#estimates tbody tr"), what="the estimates")
+        assert len(rows) == len(job["result"]["estimates"]) == 9
+        estimates = d.find_element(By.ID, "estimates").text
+        assert "gain_v" in estimates and "m/s" in estimates and "[" in estimates
+        stats = d.find_element(By.ID, "fit-stats").text
+        assert "σ_a" in stats and job["result"]["log_likelihood_se"] > 0 and "(Monte Carlo)" in stats
+        wait(lambda: js("return [...document.querySelectorAll('#figures img')]"
+                        ".filter(i => i.complete && i.naturalWidth > 0 && i.src.startsWith('blob:')).length")
+             == len(job["result"]["report"]["figures"]) >= 1, 30, "the report figures")
+        page_screenshot(d, "ui-report.png")
+        # Polling stopped once the fit finished.
+        polls = js(f"return window.__calls.filter(u => u === '/v1/fits/{fit_id}').length")
+        assert polls >= 2
+        time.sleep(2.5)
+        assert js(f"return window.__calls.filter(u => u === '/v1/fits/{fit_id}').length") == polls
+
+        # The full HTML report, in a sandboxed frame with its own stylesheet adopted.
+        d.find_element(By.ID, "open-report").click()
+        frame = wait(lambda: d.find_element(By.ID, "report-frame"), what="the report frame")
+        wait(lambda: js("const doc = arguments[0].contentDocument; return !!doc && doc.readyState === 'complete' "
+                        "&& doc.images.length > 0 && [...doc.images].every(i => i.naturalWidth > 0) "
+                        "&& doc.adoptedStyleSheets.length === 1 && doc.adoptedStyleSheets[0].cssRules.length > 0",
+                        frame), what="the styled report")
+
+        # Start a fit with default options from the list, then cancel it from its page.
+        d.get(base + "/ui#/datasets")
+        wait(lambda: d.find_element(By.CSS_SELECTOR, f"tr[data-dataset='{dataset['id']}'] button.start-fit"),
+             what="the start button").click()
+        wait(lambda: (d.find_elements(By.ID, "fit") and d.find_element(By.ID, "fit").get_attribute("data-fit") != fit_id
+                      and d.find_elements(By.ID, "cancel-fit")), what="the new fit")
+        second = d.find_element(By.ID, "fit").get_attribute("data-fit")
+        defaults = api.get(f"/v1/fits/{second}").json()["options"]
+        assert (defaults["particles"], defaults["optimizer"], defaults["starts"]) == (16, "scoring", 3)
+        d.find_element(By.ID, "cancel-fit").click()
+        wait(lambda: d.find_element(By.ID, "fit").get_attribute("data-status") == "cancelled", 60, "the cancel")
+
+    # No policy violation along the way (an inline style or script would be one), and signing out forgets the key.
+    violations = [e["message"] for e in d.get_log("browser") if "Content Security Policy" in e["message"]]
+    assert not violations, violations
+    d.find_element(By.ID, "sign-out").click()
+    wait(lambda: d.find_elements(By.ID, "api-key"), what="the key form again")
+    assert js("return sessionStorage.getItem('irc.apiKey')") is None

@@ -1,0 +1,133 @@
+"""Fits through a real Celery worker process: embedded (SQLite + filesystem broker) and production
+(PostgreSQL + Redis); cancellation; a worker killed mid-fit (the job finishes exactly once)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from tests.helpers.api import new_key, upload
+from tests.helpers.processes import FAST, Worker, wait_for
+
+pytestmark = pytest.mark.integration  # real worker processes
+
+def _fit_once(service, settings, worker, tmp_path, simulated_csv, options=FAST):
+    key = new_key(settings, "lab-w")
+    ds = upload(service, key, simulated_csv).json()
+    worker(settings)
+    r = service.post("/v1/fits", json={"dataset": ds["id"], "options": options}, headers={"X-API-Key": key})
+    assert r.status_code == 202, r.text
+    job = wait_for(service, key, r.json()["id"], lambda j: j["status"] in ("succeeded", "failed"),
+                   log=tmp_path / "worker.log")
+    assert job["status"] == "succeeded", job["error"]
+    result = job["result"]
+    assert set(result["estimates"]) == {"gain_v", "gain_w", "proc_noise_v", "proc_noise_w", "obs_noise_v",
+                                        "obs_noise_w", "goal_radius", "action_cost_v", "action_cost_w"}
+    # 3 EM iterations, then the refinement's steps where the intervals' score puts θ̂ off the maximum
+    if options["refine_iterations"]:
+        steps = result["refinement"]["steps"]  # 3 iterations of 8 particles leave it far off
+        assert steps >= 1
+        assert job["progress"]["phase"] == "refine" and job["progress"]["step"] == steps
+    else:
+        steps = 0
+        assert result["refinement"] is None and job["progress"]["phase"] == "em"
+    assert result["iterations"] == 3 + steps and len(result["trace"]) == 3 + steps
+    assert [e["phase"] for e in result["trace"]] == ["em"] * 3 + ["refine"] * steps
+    assert result["ensemble"] == {"name": "firefly", "version": 1, "sha256": job["ensemble"]["sha256"]}
+    assert job["progress"]["stage"] == "em" and job["progress"]["iteration"] == 3 + steps
+    assert job["attempts"] == 1
+    assert (settings.resolved_artifact_dir / "fits" / job["id"] / "result.json").is_file()
+    # Lists carry the result without what grows with iterations and trials.
+    item = next(i for i in service.get("/v1/fits", headers={"X-API-Key": key}).json()["items"] if i["id"] == job["id"])
+    assert "trace" not in item["result"] and item["result"]["estimates"] == result["estimates"]
+    return job
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # embedded: SQLite + filesystem broker
+def test_fit_runs_in_a_real_worker_embedded(service, settings, worker, tmp_path, simulated_csv):
+    _fit_once(service, settings, worker, tmp_path, simulated_csv, {**FAST, "refine_iterations": 3})
+
+
+@pytest.fixture
+def redis_settings(settings, redis_url):
+    return settings.model_copy(update={"broker_url": redis_url})
+
+
+@pytest.mark.parametrize("database_url", ["postgresql"], indirect=True)  # production: PostgreSQL + Redis
+def test_fit_runs_in_a_real_worker_with_postgres_and_redis(redis_settings, worker, tmp_path, simulated_csv):
+    from fastapi.testclient import TestClient
+
+    from app.cli import setup_database
+    from app.main import create_app
+    setup_database(redis_settings)
+    with TestClient(create_app(redis_settings, run_reaper=False)) as client:
+        assert client.get("/readyz").json()["checks"] == {"database": "ok", "broker": "ok"}
+        first = _fit_once(client, redis_settings, worker, tmp_path, simulated_csv)
+        # Same dataset, ensemble version, options and seed: the same numbers, bit for bit.
+        key = new_key(redis_settings, "lab-w")
+        again = client.post("/v1/fits", json={"dataset": first["dataset"], "options": FAST},
+                            headers={"X-API-Key": key})
+        assert again.status_code == 202
+        second = wait_for(client, key, again.json()["id"], lambda j: j["status"] == "succeeded")
+        assert second["result"]["estimates"] == first["result"]["estimates"]
+        assert second["result"]["log_likelihood"] == first["result"]["log_likelihood"]
+
+
+def test_running_fit_can_be_cancelled(service, settings, worker, tmp_path, simulated_csv):
+    key = new_key(settings, "lab-c")
+    ds = upload(service, key, simulated_csv).json()
+    worker()
+    fit = service.post("/v1/fits", json={"dataset": ds["id"], "options": {**FAST, "max_iterations": 200,
+                                                                         "uncertainty": False}},
+                       headers={"X-API-Key": key}).json()
+    wait_for(service, key, fit["id"], lambda j: (j["progress"] or {}).get("iteration", 0) >= 1,
+             log=tmp_path / "worker.log")
+    assert service.post(f"/v1/fits/{fit['id']}/cancel", headers={"X-API-Key": key}).json()["cancel_requested"]
+    job = wait_for(service, key, fit["id"], lambda j: j["status"] != "running", timeout=60)
+    assert job["status"] == "cancelled" and job["result"] is None and job["progress"]["iteration"] < 200
+
+
+@pytest.mark.fault
+def test_worker_killed_mid_fit_the_job_completes_exactly_once(tmp_path, settings, worker, simulated_csv):
+    from fastapi.testclient import TestClient
+
+    from app.cli import setup_database
+    from app.main import create_app
+    short = settings.model_copy(update={"lease_seconds": 4.0, "heartbeat_seconds": 1.0,
+                                        "reaper_interval_seconds": 0.5})
+    setup_database(short)
+    key = new_key(short, "lab-k")
+    with TestClient(create_app(short, run_reaper=True)) as client:  # the API's reaper requeues
+        ds = upload(client, key, simulated_csv).json()
+        first = Worker(short, tmp_path / "worker.log")
+        try:
+            fit = client.post("/v1/fits", json={"dataset": ds["id"], "options": {**FAST, "max_iterations": 6}},
+                              headers={"X-API-Key": key}).json()
+            wait_for(client, key, fit["id"], lambda j: (j["progress"] or {}).get("iteration", 0) >= 1,
+                     log=tmp_path / "worker.log")
+        finally:
+            first.kill()
+        second = Worker(short, tmp_path / "worker.log")
+        try:
+            job = wait_for(client, key, fit["id"], lambda j: j["status"] in ("succeeded", "failed"),
+                           log=tmp_path / "worker.log")
+        finally:
+            second.stop()
+    assert job["status"] == "succeeded" and job["attempts"] == 2
+    from sqlalchemy import func, select
+
+    from app.db.orm import Job
+    from app.db.session import session_factory
+    with session_factory(short.resolved_database_url)() as session:
+        assert session.scalar(select(func.count()).select_from(Job)) == 1
+
+
+def test_worker_threads_default_to_the_cores_shared_among_its_processes(monkeypatch):
+    from app.core.settings import Settings
+    monkeypatch.delenv("IRC_TORCH_THREADS", raising=False)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(8)))
+    assert Settings().resolved_torch_threads == 8
+    assert Settings(worker_concurrency=3).resolved_torch_threads == 2
+    assert Settings(worker_concurrency=16).resolved_torch_threads == 1
+    assert Settings(torch_threads=3, worker_concurrency=2).resolved_torch_threads == 3
