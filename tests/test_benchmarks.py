@@ -34,18 +34,22 @@ def test_likelihood_benchmark_quick_reports_both_sizes():
 
 def test_recovery_benchmark_quick_reports_every_parameter():
     report = _last_json(["benchmarks.recovery", "--quick", "--agents", "1", "--threads", "1"])
-    for condition in ("self", "other"):
+    assert report["fitting_ensemble"]["networks"] == 4 and report["heldout_networks"]
+    assert not set(report["fitting_ensemble"]["seeds"]) & {h["seed"] for h in report["heldout_networks"]}
+    for condition in ("self", "heldout-network"):
         per = report[condition]["per_parameter"]
         assert len(per) == 9 and all(0 <= v["coverage_90"] <= 1 for v in per.values())
         assert report[condition]["fits_done"] == 1 and report[condition]["wall_s_per_fit"] > 0
-    assert 0 <= report["other"]["fits"][0]["policy_disagreement"]["steps_over_2_sigma_a"] <= 1
-    assert "policy_disagreement" not in report["self"]["fits"][0]
+    fit = report["heldout-network"]["fits"][0]
+    assert 0 <= fit["policy_disagreement"]["steps_over_2_sigma_a"] <= 1 and fit["simulator"].startswith("held-out seed")
+    assert fit["between_network"]["members"] == 4 and set(fit["motor_noise"]) == {"action_v", "action_w"}
+    assert report["self"]["fits"][0]["simulator"].startswith("member seed")
 
 
 def test_policy_disagreement_is_zero_for_one_ensemble_and_not_for_two():
     from benchmarks import recovery
     from models.agent.bundle import load_bundle
-    shipped, other = load_bundle("default"), load_bundle(recovery.OTHER)
+    shipped, other = load_bundle("default"), load_bundle(recovery.HELDOUT[0])
     theta = shipped.spec.theta_centre()
     same = recovery.policy_disagreement(shipped, shipped, theta, 10, 0, 0.05)
     assert same["median_abs_difference"] == {"linear": 0.0, "angular": 0.0} and same["steps_over_2_sigma_a"] == 0
@@ -101,16 +105,18 @@ def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
 
     def fake_fit(ensemble, data, options):
         fitted.append((options.seed, data.actions.clone()))
-        return SimpleNamespace(theta=centre, sigma_a=0.05, intervals={}, std_errors={}, monte_carlo_errors={},
-                               off_maximum_errors={},
+        return SimpleNamespace(theta=centre, sigma_a=0.05, motor_noise={"action_v": 0.05, "action_w": 0.05},
+                               intervals={}, std_errors={}, monte_carlo_errors={}, off_maximum_errors={},
+                               between_network=None, goodness_of_fit=None, warnings=[],
                                iterations=1, converged=True, log_likelihood=0.0, sensory_check=None, trace=[],
                                timing={}, score_at_estimate={}, refinement=None)
 
     monkeypatch.setattr(recovery, "fit", fake_fit)
-    whole = recovery.run_condition(ens, ens, ens.spec, 3, 4, FitOptions(), 7, 0.05)
+    members = [ens.member(k) for k in range(ens.size)]
+    whole = recovery.run_condition(ens, members, ens.spec, 3, 4, FitOptions(), 7, 0.05)
     everyone = list(fitted)
     fitted.clear()
-    part = recovery.run_condition(ens, ens, ens.spec, 3, 4, FitOptions(), 7, 0.05, only=range(2, 4))
+    part = recovery.run_condition(ens, members, ens.spec, 3, 4, FitOptions(), 7, 0.05, only=range(2, 4))
     assert [f["agent"] for f in part["fits"]] == [2, 3] and [f["truth"] for f in part["fits"]] == \
         [f["truth"] for f in whole["fits"][1:]]
     assert [s for s, _ in fitted] == [7001, 7002]

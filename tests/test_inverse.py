@@ -26,7 +26,7 @@ from models.inference.particle_filter import boosted_particle_filter, particle_f
 from models.inference.policy import PolicyModel, action_log_prob, policy_mean
 from models.data.trials import Trials, from_rollout
 
-ENS = load_bundle("default")
+ENS = load_bundle("single")  # the one-network mechanics; the ensemble's have tests of their own
 SPEC = ENS.spec
 MODEL = PolicyModel(SPEC, ENS.actor, SPEC.world.dt)
 

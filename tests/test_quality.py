@@ -42,11 +42,18 @@ def test_best_reference_slows_down_when_moving_is_expensive():
 
 @pytest.fixture(scope="module")
 def shipped():
+    """The single network the service shipped first (firefly:1), trained in the rig's world."""
+    return load_bundle("single")
+
+
+@pytest.fixture(scope="module")
+def default():
+    """The default ensemble: four networks of one recipe, trained under θ."""
     return load_bundle("default")
 
 
 def test_shipped_ensemble_is_small_and_passes_its_quality_checks(shipped):
-    size = sum(f.stat().st_size for f in shipped_path("default").iterdir())
+    size = sum(f.stat().st_size for f in shipped_path("single").iterdir())
     assert size < 1_000_000
     metrics = shipped.manifest["metrics"]
     assert metrics["passed"], metrics["checks"]
@@ -54,6 +61,25 @@ def test_shipped_ensemble_is_small_and_passes_its_quality_checks(shipped):
     assert centre["ensemble"]["success_rate"] >= 0.8
     assert centre["ensemble"]["mean_return"] >= centre["reference"]["mean_return"]
     assert metrics["training"]["wall_s"] < 30 * 60
+
+
+def test_the_default_is_four_networks_of_one_recipe_trained_under_theta(default):
+    """Four members with distinct seeds, each passing its performance checks, the set passing its
+    own; trained in the world of θ with the data's motor noise, so it serves rigs across the θ box;
+    small enough to ship; and its mean policy's stored performance is reproduced from the weights."""
+    from models.task.env import THETA_WORLD
+    manifest = default.manifest
+    assert default.size == 4 and len({m["seed"] for m in manifest["members"]}) == 4
+    assert manifest["training"]["world"] == "theta" and manifest["training"]["motor_noise"] == 0.05
+    assert manifest["metrics"]["passed"], manifest["metrics"]["checks"]
+    assert all(m["metrics"]["checks"]["return_prior_vs_reference"] for m in manifest["members"])
+    assert manifest["world_support"]["gain_v"] == [1.0, 3.0]
+    assert sum(f.stat().st_size for f in shipped_path("default").iterdir()) < 1_000_000
+    again = performance(default.spec, default.actor, seed=manifest["seed"], world=THETA_WORLD, motor_noise=0.05)
+    stored = manifest["metrics"]["performance"]
+    for where in ("centre", "prior"):
+        for key in ("success_rate", "mean_return"):
+            assert again[where]["ensemble"][key] == pytest.approx(stored[where]["ensemble"][key], rel=1e-4, abs=1e-6)
 
 
 def test_shipped_metrics_are_reproduced_from_the_bundle(shipped):
