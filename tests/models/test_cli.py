@@ -1,5 +1,7 @@
-"""The `irc` command line of the science core (models/cli.py), as a process: simulate, train, demo and
-fit; errors are one line. That `irc fit` refuses what an upload refuses: tests/models/test_cli_refusals.py."""
+"""The `irc` command line of the science core (models/cli.py), as a process: simulate, train (one
+network, or K members), demo and fit (a world within the ensemble's world support; the ensemble's
+fields in its text output); errors are one line. That `irc fit` refuses what an upload refuses:
+tests/models/test_cli_refusals.py."""
 
 import csv
 import json
@@ -46,6 +48,27 @@ def test_cli_errors_are_one_line(tmp_path, args, message):
     assert not (tmp_path / "x.csv").exists()
 
 
+def test_cli_train_members_writes_one_ensemble_bundle_with_the_sets_checks(tmp_path):
+    out = tmp_path / "ens"
+    proc = _irc("train", "--config", "quick", "--updates", "200", "--members", "2", "--workers", "2", "--seed", "3",
+                "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    ens = load_bundle(out)
+    assert ens.size == 2 and ens.manifest["format"] == "irc-ensemble/2"
+    assert [m["seed"] for m in ens.manifest["members"]] == ens.manifest["training"]["seeds"] == [3, 4]
+    assert "member 1/2 trained" in proc.stderr and "member 2/2 trained" in proc.stderr
+    assert "member 0 (seed 3): 200 updates" in proc.stderr and "member 1 (seed 4)" in proc.stderr
+    assert "checks: every_member_performs=" in proc.stderr and "bundle of 2 members written" in proc.stderr
+    assert not (tmp_path / "ens.members").exists()  # the members' own bundles and checkpoints are gone
+
+
+@pytest.mark.parametrize("args,message", [(["--members", "0"], "--members must be 1 to 16"),
+                                          (["--members", "2", "--workers", "0"], "--workers must be at least 1")])
+def test_cli_train_refuses_bad_members(tmp_path, args, message):
+    proc = _irc("train", "--config", "quick", "--out", str(tmp_path / "x"), *args)
+    assert proc.returncode == 2 and message in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+
+
 def test_cli_train_quick_writes_a_loadable_bundle_with_metrics(tmp_path):
     out = tmp_path / "ens"
     proc = _irc("train", "--config", "quick", "--updates", "1200", "--out", str(out), "--seed", "1", "--threads", "1")
@@ -88,11 +111,41 @@ def test_cli_fit_prints_named_estimates_as_json(small_csv):
 @pytest.mark.parametrize("extra,message", [
     (["--fix", "gain_v"], "--fix expects name=value"),
     (["--fix", "gain=1"], "unknown θ component 'gain'"),
-    (["--world", '{"gain_v": 3.0}'], "trained for world gain_v=2"),
+    # the default was trained under θ: any gain in the θ box, not beyond
+    (["--world", '{"gain_v": 3.5}'], "world gain_v=3.5 is outside what the ensemble was trained for [1, 3]"),
+    (["--world", '{"proc_noise_w": 1.2}'], "world proc_noise_w=1.2 is outside"),
+    (["--world", '{"dt": 0.05}'], "the ensemble works at 0.1 s"),
+    # the single network was trained in one rig
+    (["--ensemble", "single", "--world", '{"gain_v": 1.6}'], "trained for world gain_v=2"),
 ])
 def test_cli_fit_refuses_bad_options(small_csv, extra, message):
     proc = _irc("fit", str(small_csv), "--max-iterations", "1", *extra)
     assert proc.returncode == 2 and message in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+
+
+def test_cli_fit_takes_a_rig_within_the_world_support_and_prints_the_ensembles_fields(tmp_path):
+    """G_v = 1.6 m/s lies in the θ box the default was trained under; the text output has the motor
+    noise per channel, the between-network share per parameter and the goodness of fit."""
+    path = tmp_path / "rig.csv"
+    simulate_dataset(ENSEMBLE, {"gain_v": 1.4}, {"gain_v": 1.6}, trials=16, seed=5).write_csv(path)
+    proc = _irc("fit", str(path), "--world", '{"gain_v": 1.6}', "--particles", "8", "--max-iterations", "2",
+                "--optimizer", "adam", "--starts", "1", "--threads", "1")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = proc.stdout
+    assert "sigma_v = " in out and "sigma_w = " in out and "sigma_a = " in out
+    assert "between networks" in out and "goodness of fit: z = " in out
+    gain_v = next(line for line in out.splitlines() if line.strip().startswith("gain_v ="))
+    assert gain_v.rstrip().endswith("%")  # its between-network share
+
+
+def test_cli_fit_text_reads_results_without_the_ensembles_fields():
+    """An older result (or one network without intervals) prints without them."""
+    from models.cli import fit_text
+    out = fit_text({"estimates": {"gain_v": 1.5, "gain_w": 1.2}, "intervals_90": {"gain_v": [1.4, 1.6]},
+                    "fixed": {"gain_w": 1.2}, "sigma_a": 0.05, "log_likelihood": -12.5, "aic": 29.0, "bic": 31.0,
+                    "iterations": 3, "converged": True, "warnings": ["w"]})
+    assert "gain_v = 1.5" in out and "(fixed)" in out and "sigma_a = 0.05" in out and "warning: w" in out
+    assert "sigma_v" not in out and "between networks" not in out and "goodness of fit" not in out
 
 
 def test_cli_fit_refuses_a_dataset_at_another_time_step(small_csv, tmp_path):

@@ -1,5 +1,6 @@
 """The agent's beliefs per time step under θ̂, averaged over the posterior of its observations."""
 
+import pytest
 import torch
 
 from models.agent.bundle import load_bundle
@@ -8,6 +9,8 @@ from models.inference.policy import PolicyModel
 from models.task.env import rollout, sample_starts
 from models.data.trials import from_rollout
 
+
+pytestmark = pytest.mark.integration  # whole fits, filters or trainings: minutes, not seconds
 
 
 def test_beliefs_follow_the_agent_and_their_spread_shrinks_with_trustworthy_observations():

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 # Three rounds of allocating, touching and freeing 30 blocks of 4 MiB (the filter's activations
 # are of that size); prints the page faults of the last round. "plain" pins glibc's default

@@ -9,6 +9,8 @@ from models.task.env import rollout, sample_starts
 from models.agent.quality import behaviour, best_reference, performance, sensitivity
 from models.task.spec import default_spec
 
+pytestmark = pytest.mark.integration  # whole fits, filters or trainings: minutes, not seconds
+
 SPEC = default_spec()
 
 

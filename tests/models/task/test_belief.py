@@ -12,7 +12,7 @@ from scipy.stats import chi2
 from models.task import belief as B
 from models.task.spec import default_spec
 
-GOLDEN = Path(__file__).parent / "data" / "firefly_ekf_v1.json"
+GOLDEN = Path(__file__).resolve().parents[2] / "data" / "firefly_ekf_v1.json"
 SPEC = default_spec()
 
 

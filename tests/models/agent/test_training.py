@@ -12,6 +12,8 @@ from models.agent.networks import Actor
 from models.task.spec import default_spec
 from models.agent.td3 import TrainProgress, checkpoint_counters, preset, td3_target, train
 
+pytestmark = pytest.mark.integration  # whole fits, filters or trainings: minutes, not seconds
+
 SPEC = default_spec()
 
 

@@ -8,6 +8,8 @@ import sys
 import pytest
 import torch
 
+pytestmark = pytest.mark.integration  # whole fits, filters or trainings: minutes, not seconds
+
 
 def test_training_benchmark_quick_shows_learning():
     proc = subprocess.run([sys.executable, "-m", "benchmarks.training", "--quick", "--threads", "1"],

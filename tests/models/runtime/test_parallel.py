@@ -13,7 +13,9 @@ from models.inference.likelihood import backward_in_chunks, draw_chunks, standar
 from models.inference.particle_filter import (boosted_particle_filter, observation_jacobian, particle_filter,
                                               sharded_particle_filter)
 from models.inference.policy import policy_mean
-from tests.test_inverse import ENS, MODEL, SPEC, simulate
+from tests.models.inference.common import ENS, MODEL, SPEC, simulate
+
+pytestmark = pytest.mark.integration  # whole fits, filters or trainings: minutes, not seconds
 
 
 @contextmanager
