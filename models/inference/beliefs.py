@@ -13,6 +13,8 @@ the predicted mean action and the recorded action's residual from it.
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 import torch
 
@@ -35,7 +37,7 @@ BELIEF_COLUMNS = (
 @torch.no_grad()
 def posterior_beliefs(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor,
                       particles: int = 128, generator: torch.Generator | None = None, boost: int = 4,
-                      progress=None) -> dict[str, np.ndarray]:
+                      progress: Callable[[int, int], None] | None = None) -> dict[str, np.ndarray]:
     """The belief table (BELIEF_COLUMNS, one row per trial and recorded step) at θ (D,) and σ_a.
 
     particles: the filter's (the trials it loses are filtered again with boost × as many, as the

@@ -26,6 +26,7 @@ def simulate_like(ensemble: Ensemble, trials: Trials, theta: torch.Tensor, motor
     sigma = torch.as_tensor(motor_noise, dtype=start.dtype).reshape(-1).expand(2)
     out = rollout(ensemble.spec, model_policy(ensemble.actor, sigma, generator),
                   theta.expand(trials.n, -1).clone().to(start.dtype), start, generator, record=True)
+    assert out.states is not None and out.actions is not None  # recorded (record=True)
     return from_rollout(out.states, out.actions, out.steps, out.stopped, trials.ids)
 
 
@@ -74,7 +75,9 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
-def _bootstrap_in_processes(ensemble, trials, result, replicates, options, workers, done, should_cancel) -> None:
+def _bootstrap_in_processes(ensemble: Ensemble, trials: Trials, result: FitResult, replicates: int,
+                            options: FitOptions, workers: int, done: Callable[[int, dict], None],
+                            should_cancel: Callable[[], bool] | None) -> None:
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     import multiprocessing
 

@@ -19,6 +19,7 @@ def warn_off_maximum(result: FitResult) -> None:
     (statistic 89–218, steps 7–13 SE; the other 16 at most 18 and 3.4, and 85 % of their intervals
     held)."""
     at, refined = result.score_at_estimate, result.refinement
+    assert at is not None  # set by laplace, which comes first
     name = off_maximum(at)
     if name is not None:
         steps = at["newton_step_over_se"]

@@ -6,17 +6,19 @@ from __future__ import annotations
 
 import math
 import time
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import torch
 
 from models.runtime import parallel
+from models.data.trials import Trials
 from models.inference.likelihood import (CHUNK_ROWS, backward_in_chunks, draw_chunks, prior_observations,
                                          standardised_noise)
 from models.inference.options import FitCancelled, FitOptions
 from models.inference.parameters import Parameters, motor_fields
 from models.inference.particle_filter import ParticleResult, sharded_particle_filter
 from models.inference.filtering import log_marginal_variance
+from models.inference.policy import PolicyModel
 
 
 class Run(NamedTuple):
@@ -27,16 +29,18 @@ class Run(NamedTuple):
     monte_carlo_cov: torch.Tensor | None  # (F+1, F+1) of the returned estimate, where known
 
 
-def em(model, trials, params: Parameters, options: FitOptions, gen, max_iterations, progress, should_cancel,
-        start_index, first_iteration: int = 1, phase: str = "em", stop_when_calm: bool = True) -> Run:
+def em(model: PolicyModel, trials: Trials, params: Parameters, options: FitOptions, gen: torch.Generator,
+       max_iterations: int, progress: Callable[[dict], None] | None, should_cancel: Callable[[], bool] | None,
+       start_index: int | None, first_iteration: int = 1, phase: str = "em", stop_when_calm: bool = True) -> Run:
     """EM from params (moved in place) on trials, with the threads to itself: em_runs of one run."""
     return em_runs(model, trials, [params], options, [gen], max_iterations, progress, should_cancel,
                     [start_index], first_iteration, [phase], [stop_when_calm])[0]
 
 
-def em_runs(model, trials, runs: list[Parameters], options: FitOptions, gens: list[torch.Generator],
-             max_iterations, progress, should_cancel, start_indices: list[int | None], first_iteration: int = 1,
-             phases: list[str] | None = None, stop_when_calm: list[bool] | None = None) -> list[Run]:
+def em_runs(model: PolicyModel, trials: Trials, runs: list[Parameters], options: FitOptions,
+            gens: list[torch.Generator], max_iterations: int, progress: Callable[[dict], None] | None,
+            should_cancel: Callable[[], bool] | None, start_indices: list[int | None], first_iteration: int = 1,
+            phases: list[str] | None = None, stop_when_calm: list[bool] | None = None) -> list[Run]:
     """EM from each of runs (moved in place) on the same trials, each run as it would go alone (its
     own generator, Adam, trace and stop) but their M-steps in one batch: θ and σ_a a row per trial.
     stop_when_calm (default all True): per run, whether it stops once converged (see Tuning.tol)
@@ -56,6 +60,8 @@ def em_runs(model, trials, runs: list[Parameters], options: FitOptions, gens: li
     opts = [torch.optim.Adam([p.z, p.log_sigma], lr=options.tuning.lr) for p in runs]
     mcem = options.estimator == "mcem"
     non_centred = mcem and options.tuning.latent == "noise"
+    particles = options.particles
+    assert particles is not None  # resolved options (see FitOptions.resolved)
     n = trials.n
     tol = options.tuning.tol * n
     traces: list[list[dict]] = [[] for _ in runs]
@@ -63,7 +69,8 @@ def em_runs(model, trials, runs: list[Parameters], options: FitOptions, gens: li
     calm = [0] * len(runs)
     ll = [-math.inf] * len(runs)
     converged = [False] * len(runs)
-    batch_trials, batch_of = None, None
+    batch_trials: Trials | None = None
+    batch_of: list[int] | None = None
     for it in range(1, max_iterations + 1):
         active = [r for r in range(len(runs)) if not (converged[r] and stop_when_calm[r])]
         if not active:
@@ -76,19 +83,22 @@ def em_runs(model, trials, runs: list[Parameters], options: FitOptions, gens: li
 
         def e_step(k: int) -> tuple[ParticleResult, torch.Tensor]:
             r = active[k]
-            pf = sharded_particle_filter(model, trials, thetas[k], sigmas[k], options.particles, gens[r],
+            pf = sharded_particle_filter(model, trials, thetas[k], sigmas[k], particles, gens[r],
                                          options.proposal)
             if not mcem:
-                return pf, prior_observations(model, trials, thetas[k], options.particles, gens[r])
+                return pf, prior_observations(model, trials, thetas[k], particles, gens[r])
             return pf, standardised_noise(model, trials, thetas[k], pf.obs) if non_centred else pf.obs
 
         steps = parallel.map(e_step, range(len(active)))
         if batch_of != active:  # the runs' trials one after the other (each run's draws are its own)
             batch_trials = trials if len(active) == 1 else trials.subset(torch.arange(n).repeat(len(active)))
             batch_of = active
+        assert batch_trials is not None  # set on the first iteration (batch_of None)
         # The M-step's draws are fixed: their tree is built once.
         chunks = draw_chunks(batch_trials, torch.cat([obs for _, obs in steps]),
-                             em_chunk_rows(batch_trials.n, options.particles))
+                             em_chunk_rows(batch_trials.n, particles))
+        theta_fn: Callable[[], torch.Tensor]
+        sigma_fn: Callable[[], torch.Tensor]
         if len(active) == 1:
             theta_fn, sigma_fn = runs[active[0]].theta, runs[active[0]].sigma
         else:
@@ -112,9 +122,10 @@ def em_runs(model, trials, runs: list[Parameters], options: FitOptions, gens: li
                      "log_likelihood": ll[r], "theta": model.spec.theta_dict(thetas[k]),
                      **motor_fields(sigmas[k]), "start": start_indices[r],
                      "ess_min": float(pf.ess[trials.mask].min()), "seconds": seconds}
-            if last[r] is not None:
-                gain = ll[r] - last[r][0]
-                se = math.sqrt(noise + last[r][1])  # the two estimates are independent
+            previous = last[r]
+            if previous is not None:
+                gain = ll[r] - previous[0]
+                se = math.sqrt(noise + previous[1])  # the two estimates are independent
                 entry["gain"], entry["gain_se"] = gain, se
                 # Calm: no gain beyond the noise, and no loss far beyond it either (a fixed number of
                 # Adam steps can overshoot: after a switch to another sensory hypothesis one M-step

@@ -9,10 +9,11 @@ from models.runtime import parallel
 from models.data.trials import Trials
 from models.inference.options import FitOptions
 from models.inference.particle_filter import ParticleResult, sharded_particle_filter
+from models.inference.policy import PolicyModel
 
 
-def run_filter(model, trials: Trials, theta: torch.Tensor, sigma: torch.Tensor, particles: int, gen,
-            options: FitOptions, shard_trials: int | None = None) -> ParticleResult:
+def run_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma: torch.Tensor, particles: int,
+               gen: torch.Generator | None, options: FitOptions, shard_trials: int | None = None) -> ParticleResult:
     """The filter of scoring, the intervals and the final log-likelihood: `particles`, and
     options.tuning.boost × as many on the trials it loses. (EM and the sensory check, which look for the
     basin, keep the plain filter: at EM's 16 or 32 particles the floor would boost most trials.)
@@ -21,8 +22,8 @@ def run_filter(model, trials: Trials, theta: torch.Tensor, sigma: torch.Tensor, 
                                    options.tuning.boost_below, shard_trials)
 
 
-def run_filters(model, trials: Trials, points: list[tuple[torch.Tensor, torch.Tensor]], particles: int, gen,
-             options: FitOptions) -> list[ParticleResult]:
+def run_filters(model: PolicyModel, trials: Trials, points: list[tuple[torch.Tensor, torch.Tensor]], particles: int,
+                gen: torch.Generator | None, options: FitOptions) -> list[ParticleResult]:
     """run_filter at each (θ, σ_a) of points, the filters side by side over parallel.map's threads:
     each filter is one piece on all the trials, with its own generator (seeded from gen), so the
     results do not depend on the threads. Scoring, the sensory check's comparison and the intervals
@@ -49,7 +50,7 @@ def paired_variance(a: torch.Tensor, b: torch.Tensor) -> float:
     return 0.5 * float(((a.double() - b.double()) ** 2).sum())
 
 
-def log_marginal_variance(pf, trials: Trials) -> float:
+def log_marginal_variance(pf: ParticleResult, trials: Trials) -> float:
     """Monte Carlo variance of the summed log-marginal estimate, from the filter's own weights.
 
     With resampling at every row, the mean weight at row t has relative variance (L/ESS_t − 1)/L,

@@ -37,6 +37,7 @@ def simulate_model(model: PolicyModel, trials: Trials, params: Parameters, gener
     theta = params.theta().detach().to(start.dtype).expand(trials.n, -1).clone()
     policy = model_policy(model.actor, params.sigma().detach(), generator)
     out = rollout(model.spec, policy, theta, start, generator, record=True)
+    assert out.states is not None and out.actions is not None  # recorded (record=True)
     return from_rollout(out.states, out.actions, out.steps, out.stopped, trials.ids)
 
 

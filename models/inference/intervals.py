@@ -4,7 +4,7 @@ from the centred cross-product information (see docs/design/laplace-intervals.md
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import torch
 
@@ -12,6 +12,7 @@ from models.data.trials import Trials
 from models.inference.filtering import paired_variance, run_filters
 from models.inference.options import Z90, FitOptions
 from models.inference.parameters import MOTOR_CHANNELS, Parameters
+from models.inference.policy import PolicyModel
 from models.inference.result import FitResult
 from models.agent.ensemble import ActorEnsemble, spread_factor
 from models.runtime import parallel
@@ -36,8 +37,8 @@ class Filtered(NamedTuple):
         return paired_variance(self.per_trial, self.second)
 
 
-def uncertainty_scores(model, trials: Trials, params: Parameters, particles: int, gen,
-                        options: FitOptions) -> Filtered:
+def uncertainty_scores(model: PolicyModel, trials: Trials, params: Parameters, particles: int,
+                       gen: torch.Generator | None, options: FitOptions) -> Filtered:
     """Two independent filters of `particles` at the current parameters: their per-trial
     log-likelihoods and per-trial scores (see laplace), run over chunks of trials so that memory
     stays bounded whatever the number of trials."""
@@ -67,7 +68,7 @@ def between_network_cov(members: torch.Tensor, info_inv: torch.Tensor) -> torch.
     return spread_factor(k) * centred.T @ centred / (k - 1)
 
 
-def member_scores(model, params: Parameters, at: Filtered) -> torch.Tensor | None:
+def member_scores(model: PolicyModel, params: Parameters, at: Filtered) -> torch.Tensor | None:
     """(K, F+1) float64: each member's marginal score at θ̂, summed over the trials, on the first
     filter's draws: the score of the data under member k's action with the ensemble's spread (see
     docs/design/between-network.md). None for a one-network model."""
@@ -76,12 +77,13 @@ def member_scores(model, params: Parameters, at: Filtered) -> torch.Tensor | Non
 
     def one(k: int) -> torch.Tensor:
         view = model._replace(member=k)
-        return sum(trial_scores(view, sub, params, obs).sum(0) for _, sub, obs in at.draws)
+        # at.draws holds at least one chunk: a tensor, not sum's start 0
+        return cast(torch.Tensor, sum(trial_scores(view, sub, params, obs).sum(0) for _, sub, obs in at.draws))
 
     return torch.stack(parallel.map(one, range(model.actor.size)))
 
 
-def laplace(model, params: Parameters, scores: tuple[torch.Tensor, torch.Tensor],
+def laplace(model: PolicyModel, params: Parameters, scores: tuple[torch.Tensor, torch.Tensor],
             result: FitResult, monte_carlo_cov: torch.Tensor | None = None,
             members: torch.Tensor | None = None) -> None:
     """90 % intervals from the observed information, estimated from per-trial scores s_n (Fisher

@@ -18,7 +18,7 @@ See docs/design/prefix-tree.md and docs/design/latent-noise.md.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Callable, Iterator, NamedTuple, cast
 
 import torch
 
@@ -152,7 +152,7 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
         if sum(len(r.trial) for r in pending) >= ACTOR_ROWS:
             flush()
     flush()
-    out = torch.stack(terms, -1)
+    out = torch.stack(cast(list[torch.Tensor], terms), -1)  # flush filled in every None
     if not per_step:
         out = out.sum(-1)
     return out[torch.argsort(order)]
@@ -174,7 +174,7 @@ CHUNK_ROWS = 8192
 
 
 def trial_chunks(trials: Trials, obs: torch.Tensor, order: torch.Tensor | None = None,
-                 chunk_rows: int = CHUNK_ROWS):
+                 chunk_rows: int = CHUNK_ROWS) -> Iterator[tuple[torch.Tensor, Trials, torch.Tensor]]:
     """(trial indices, those trials without padding columns, their draws) in chunks of about
     chunk_rows trials × particles, taking the trials in `order` (default: as given)."""
     order = torch.arange(trials.n) if order is None else order
@@ -187,7 +187,8 @@ class DrawChunk(NamedTuple):
     trials: Trials  # a chunk of the trials, without padding columns
     obs: torch.Tensor  # their draws (n, L, T+1, 2)
     tree: PrefixTree  # the draws' prefix tree
-    index: torch.Tensor  # (n,) long: the chunk's trials among all of them
+    # The field shadows tuple.index, which mypy reports as an incompatible override (python/mypy#4507).
+    index: torch.Tensor  # type: ignore[assignment]  # (n,) long: the chunk's trials among all of them
 
 
 def draw_chunks(trials: Trials, obs: torch.Tensor, chunk_rows: int = CHUNK_ROWS) -> list[DrawChunk]:
@@ -231,7 +232,7 @@ def backward_in_chunks(model: PolicyModel, chunks: list[DrawChunk], theta_fn: Ca
 
     def summed(i: int, x: torch.Tensor, own: bool) -> torch.Tensor:
         if not own:
-            return scale * torch.stack([p[i] for p in parts]).sum(0)
+            return scale * torch.stack([cast(torch.Tensor, p[i]) for p in parts]).sum(0)  # i: 1 or 2, a gradient
         g = torch.zeros_like(x)
         for chunk, p in zip(chunks, parts):
             g[chunk.index] = p[i]  # each trial is in one chunk
@@ -240,7 +241,7 @@ def backward_in_chunks(model: PolicyModel, chunks: list[DrawChunk], theta_fn: Ca
     ends = [(x, summed(i, x, own)) for i, x, own in ((1, theta, per_trial[0]), (2, sigma, per_trial[1]))
             if x.requires_grad]
     if ends:
-        torch.autograd.backward(*zip(*ends))
+        torch.autograd.backward(*cast("tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]", zip(*ends)))
     return sum(p[0] for p in parts)
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields, replace
-from typing import Mapping
+from typing import Any, Mapping, cast
 
 Z90 = 1.6448536269514722  # standard normal quantile of 0.95: two-sided 90 % intervals
 
@@ -146,7 +146,7 @@ class FitOptions:
     tuning: Tuning = field(default_factory=lambda: Tuning())
 
     @classmethod
-    def of(cls, **values) -> FitOptions:
+    def of(cls, **values: Any) -> FitOptions:
         """FitOptions from flat keyword values, Tuning's fields among them routed to the tuning."""
         return cls().replaced(**values)
 
@@ -155,7 +155,7 @@ class FitOptions:
         out = {f.name: getattr(self, f.name) for f in fields(FitOptions) if f.name != "tuning"}
         return {**out, **{f.name: getattr(self.tuning, f.name) for f in fields(Tuning)}}
 
-    def replaced(self, **values) -> FitOptions:
+    def replaced(self, **values: Any) -> FitOptions:
         """These options with the named fields (FitOptions' or Tuning's) replaced; unknown names raise."""
         own = {f.name for f in fields(FitOptions)} - {"tuning"}
         tuned = {f.name for f in fields(Tuning)}
@@ -208,8 +208,12 @@ def trials_factor(n_trials: int) -> float:
 
 
 def scoring_particle_count(options: FitOptions, n_trials: int) -> int:
-    return options.tuning.scoring_particles or round(SCORING_FACTOR * options.particles * trials_factor(n_trials))
+    # options.particles: set where it is read (resolved options, see FitOptions.resolved)
+    return options.tuning.scoring_particles or round(SCORING_FACTOR * cast(int, options.particles)
+                                                     * trials_factor(n_trials))
 
 
 def uncertainty_particle_count(options: FitOptions, n_trials: int) -> int:
-    return options.tuning.uncertainty_particles or min(round(UNCERTAINTY_FACTOR * options.particles * trials_factor(n_trials)), 2048)
+    # options.particles: set where it is read (resolved options, see FitOptions.resolved)
+    return options.tuning.uncertainty_particles or min(round(UNCERTAINTY_FACTOR * cast(int, options.particles)
+                                                             * trials_factor(n_trials)), 2048)

@@ -10,6 +10,8 @@ from typing import Mapping, Sequence
 
 import torch
 
+from models.task.spec import TaskSpec
+
 MOTOR_CHANNELS = 2  # σ_a per action channel: the fit scale's last two entries
 MOTOR_NAMES = ("log sigma_v", "log sigma_w")
 
@@ -24,8 +26,8 @@ def motor_fields(sigma: torch.Tensor) -> dict:
 class Parameters:
     """Free θ components as unconstrained z, fixed ones held; σ_a as log σ_a."""
 
-    def __init__(self, spec, fixed: Mapping[str, float], start: torch.Tensor,
-                 sigma_a: float | Sequence[float] | torch.Tensor, dtype):
+    def __init__(self, spec: TaskSpec, fixed: Mapping[str, float], start: torch.Tensor,
+                 sigma_a: float | Sequence[float] | torch.Tensor, dtype: torch.dtype) -> None:
         self.spec = spec
         for name in fixed:
             spec.index(name)  # unknown names raise

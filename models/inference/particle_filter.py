@@ -44,7 +44,7 @@ def systematic_resample(log_w: torch.Tensor, generator: torch.Generator | None) 
 def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, parents: torch.Tensor, prev_action: torch.Tensor,
                          t: int, theta_unit: torch.Tensor, params: B.AgentParams, obs_mean: torch.Tensor,
                          obs_std: torch.Tensor, action: torch.Tensor, sigma: torch.Tensor,
-                         prior_model: PolicyModel | None = None):
+                         prior_model: PolicyModel | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Gaussian approximation of p(o_t | s_t, a_t, b_{t-1}) ∝ O(o_t | s_t) π(a_t | b_t(o_t)).
 
     The actor's output is linearised in o_t around the prior mean o*: μ(o) ≈ μ* + J (o − o*), μ* per
@@ -207,7 +207,7 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
         noise = torch.randn((m, L, 2), generator=generator, dtype=dtype, device=device)
         if proposal == "prior":
             obs = obs_mean + obs_std * noise
-            log_correction = 0.0
+            log_correction: float | torch.Tensor = 0.0
         else:
             q_mean, q_chol = _linearised_proposal(model, belief, parents[:m], prev_action, t, th, p_t, obs_mean,
                                                   obs_std, action, sg, prior_model)
@@ -281,7 +281,8 @@ def boosted_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Ten
     return ParticleResult(log_marginal, obs, ess, particles)
 
 
-def _trial_parameters(theta: torch.Tensor, sigma_a: torch.Tensor, idx: torch.Tensor, n: int):
+def _trial_parameters(theta: torch.Tensor, sigma_a: torch.Tensor, idx: torch.Tensor,
+                      n: int) -> tuple[torch.Tensor, torch.Tensor]:
     """θ (D,) or (N, D) and σ_a (see motor_noise_per_trial) for the trials idx of n (shared ones as
     they are)."""
     return (theta[idx] if theta.dim() == 2 and theta.shape[0] == n else theta,

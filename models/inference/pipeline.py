@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
-from typing import Callable, Mapping, NamedTuple
+from typing import Any, Callable, Mapping, NamedTuple
 
 import torch
 
@@ -40,6 +40,7 @@ from models.inference.refine import refine
 from models.inference.result import FitResult
 from models.inference.scoring import scoring
 from models.inference.sensory import sensory_check
+from models.task.spec import TaskSpec
 
 
 def check_trials(ensemble: Ensemble, trials: Trials) -> None:
@@ -97,7 +98,7 @@ class FitState:
     start_filter: ParticleResult | None = None
     timing: Mapping[str, float] = field(default_factory=dict)  # wall seconds per phase
 
-    def advanced(self, entries: list[dict], seconds_key: str, seconds: float, **changes) -> FitState:
+    def advanced(self, entries: list[dict], seconds_key: str, seconds: float, **changes: Any) -> FitState:
         """This state with entries appended to the trace and the phase's seconds recorded."""
         return replace(self, iterations=self.iterations + len(entries), trace=self.trace + tuple(entries),
                        timing={**self.timing, seconds_key: seconds}, **changes)
@@ -129,13 +130,15 @@ def validated(options: FitOptions, ensemble: Ensemble, trials: Trials) -> FitOpt
         raise ValueError("the prior-samples estimator has no posterior draws to score; use optimizer='adam'")
     if options.tuning.latent not in ("noise", "observations"):
         raise ValueError(f"unknown latent {options.tuning.latent!r}; use 'noise' or 'observations'")
+    assert options.particles is not None  # resolved() sets it
     if options.particles < 2:
         raise ValueError("particles must be at least 2")
     check_trials(ensemble, trials)
     return options
 
 
-def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, should_cancel, dt) -> FitResult:
+def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress: Callable[[dict], None] | None,
+         should_cancel: Callable[[], bool] | None, dt: float | None) -> FitResult:
     """The phases in order: starts → EM → sensory check → scoring → uncertainty → result."""
     options = validated(options, ensemble, trials)
     retain_freed_memory()  # the filter and the likelihood reallocate the same buffers all fit long
@@ -172,7 +175,7 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress, shou
     return result
 
 
-def start_points(spec, options: FitOptions, gen: torch.Generator, dtype) -> list[torch.Tensor]:
+def start_points(spec: TaskSpec, options: FitOptions, gen: torch.Generator, dtype: torch.dtype) -> list[torch.Tensor]:
     """The given θ or the prior centre, and for multi-start a Latin hypercube over the prior box (it
     spans every component's range, which a few plain prior draws often do not)."""
     starts = [spec.theta_vector(options.start, dtype)]
@@ -207,6 +210,7 @@ def run_em(ctx: FitContext, state: FitState) -> FitState:
     the basin robustly (see docs/design/basin-search.md)."""
     t = time.monotonic()
     params = state.params.copy()
+    assert ctx.options.max_iterations is not None  # resolved options (see validated)
     run = em(ctx.model, ctx.em_trials, params, ctx.options, ctx.gen, ctx.options.max_iterations, ctx.progress,
              ctx.should_cancel, start_index=None)
     return replace(state, params=params, iterations=run.iterations, trace=state.trace + tuple(run.trace), run=run,
@@ -218,10 +222,11 @@ def check_sensory_hypotheses(ctx: FitContext, state: FitState) -> tuple[FitState
     docs/design/sensory-check.md); the state goes on from the one kept."""
     t = time.monotonic()
     params = state.params.copy()
+    assert state.run is not None  # run_em's, which comes first
     check, entries, chosen, chosen_run, start_filter = sensory_check(
         ctx.model, ctx.em_trials if ctx.approach else ctx.trials, ctx.em_trials, ctx.start_trials, params, state.run,
         ctx.options, ctx.gen, ctx.progress, ctx.should_cancel, state.iterations + 1)
-    changes = {"params": params, "start_filter": start_filter}
+    changes: dict[str, Parameters | Run | ParticleResult | None] = {"params": params, "start_filter": start_filter}
     if chosen is not None:  # another hypothesis (or the estimate after more EM) to go on from
         changes = {"params": chosen, "run": chosen_run, "start_filter": start_filter}
     return state.advanced(entries, "sensory_check_s", time.monotonic() - t, **changes), check
@@ -269,6 +274,7 @@ def assemble_result(ctx: FitContext, state: FitState, uncertainty: Uncertainty |
         per_trial = uncertainty.at_estimate.per_trial
         log_likelihood_se = math.sqrt(uncertainty.at_estimate.variance())
     else:
+        assert options.particles is not None  # resolved options (see validated)
         final_particles = (scoring_particle_count(options, trials.n) if options.optimizer == "scoring"
                            else options.particles)
         per_trial = run_filter(ctx.model, trials, params.theta().detach(), params.sigma().detach(), final_particles,
@@ -278,6 +284,8 @@ def assemble_result(ctx: FitContext, state: FitState, uncertainty: Uncertainty |
     k = len(params.free_idx) + MOTOR_CHANNELS
     n_obs = int(trials.mask.sum())
     total = float(per_trial.sum())
+    # Set by then: the optimizer's last run (EM's or scoring's), and the optimizer by resolved().
+    assert state.run is not None and options.optimizer is not None
     result = FitResult(
         theta=spec.theta_dict(theta), **motor_fields(params.sigma()), log_likelihood=total,
         log_likelihood_se=log_likelihood_se, aic=2 * k - 2 * total, bic=k * math.log(n_obs) - 2 * total,
@@ -292,6 +300,7 @@ def assemble_result(ctx: FitContext, state: FitState, uncertainty: Uncertainty |
         landing = state.run.monte_carlo_cov if uncertainty.landing_cov is None else uncertainty.landing_cov
         laplace(ctx.model, params, uncertainty.at_estimate.scores, result, landing,
                 members=member_scores(ctx.model, params, uncertainty.at_estimate))
+        assert result.score_at_estimate is not None  # set by laplace
         result.score_at_estimate["particles"] = uncertainty.particles
         warn_off_maximum(result)
         warn_between_networks(result)

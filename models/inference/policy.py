@@ -107,7 +107,8 @@ def by_length(trials: Trials) -> tuple[torch.Tensor, list[int]]:
     return order, running
 
 
-def sorted_parameters(model: PolicyModel, theta: torch.Tensor, sigma_a: torch.Tensor, order: torch.Tensor):
+def sorted_parameters(model: PolicyModel, theta: torch.Tensor, sigma_a: torch.Tensor,
+                      order: torch.Tensor) -> tuple[torch.Tensor, B.AgentParams, torch.Tensor]:
     """σ_a in the trials' running order, shaped (N or 1, 1, 1); the filter's parameters and θ in the
     unit box (the actor's input), each (N or 1, 1, ·) in the same order."""
     n = len(order)
@@ -121,7 +122,7 @@ def sorted_parameters(model: PolicyModel, theta: torch.Tensor, sigma_a: torch.Te
     return sigma, params, model.spec.theta_to_unit(theta)
 
 
-def policy_log_prob(model: PolicyModel, belief: B.PoseBelief, t: int, theta_unit: torch.Tensor,
+def policy_log_prob(model: PolicyModel, belief: B.PoseBelief, t: int | torch.Tensor, theta_unit: torch.Tensor,
                     action: torch.Tensor, sigma: torch.Tensor, grouped: bool = False) -> torch.Tensor:
     """ln π(a_t | b_t; θ) for a belief batch (…); theta_unit (θ through the prior box) broadcastable.
     grouped: the batch is (m, L) with each trial's L particles close together (see policy_moments)."""
@@ -143,7 +144,7 @@ def action_scale(sigma: torch.Tensor, spread: torch.Tensor | None) -> torch.Tens
 GROUPED_PARTICLES = 64
 
 
-def policy_moments(model: PolicyModel, belief: B.PoseBelief, t: int, theta_unit: torch.Tensor,
+def policy_moments(model: PolicyModel, belief: B.PoseBelief, t: int | torch.Tensor, theta_unit: torch.Tensor,
                    grouped: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The policy's mean action (..., 2) at a belief batch, and with an ensemble the variance of
     another network's action around it (..., 2) (None for one network). With `model.member` set,
@@ -175,6 +176,6 @@ def first_rows(belief: B.PoseBelief, n: int) -> B.PoseBelief:
 
 
 
-def rows_of(x, index: torch.Tensor):
+def rows_of(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """Per-trial values (N or 1, ...) for the rows whose trials are `index` (shared ones as they are)."""
     return x if x.shape[0] == 1 else x[index]

@@ -5,20 +5,23 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Callable
 
 import torch
 
 from models.data.trials import Trials
-from models.inference.intervals import uncertainty_scores
+from models.inference.intervals import Filtered, uncertainty_scores
 from models.inference.options import FitCancelled, FitOptions
 from models.inference.parameters import Parameters, motor_fields
+from models.inference.policy import PolicyModel
 from models.inference.scores import (centred_information, denoised_information, parameter_names, score_at_estimate,
                                      score_statistic)
 from models.inference.scoring import count_unsaturated, scoring_step
 
 
-def refine(model, trials: Trials, params: Parameters, options: FitOptions, gen, particles: int, progress,
-            should_cancel, first_iteration: int):
+def refine(model: PolicyModel, trials: Trials, params: Parameters, options: FitOptions, gen: torch.Generator | None,
+           particles: int, progress: Callable[[dict], None] | None, should_cancel: Callable[[], bool] | None,
+           first_iteration: int) -> tuple[Filtered, dict | None, list[dict], torch.Tensor | None]:
     """The intervals' scores at θ̂, after scoring steps on them where they say θ̂ is clearly not
     the maximum (off_maximum).
 
@@ -42,8 +45,10 @@ def refine(model, trials: Trials, params: Parameters, options: FitOptions, gen, 
     cap = options.tuning.max_step * (hi - lo)
     unsaturated = count_unsaturated(trials)
     trace: list[dict] = []
-    record, landing_cov = None, None
-    kept = None  # the last point kept: (φ, its filters, its score, the landing cov)
+    record: dict | None = None
+    landing_cov: torch.Tensor | None = None
+    # the last point kept: (φ, its filters, its score, the landing cov)
+    kept: tuple[torch.Tensor, Filtered, dict, torch.Tensor | None] | None = None
     length = 1.0  # of the next step, as a fraction of scoring's
     for step_index in range(options.refine_iterations + 1):
         try:  # the score at θ̂ as the intervals will report it (laplace)
@@ -63,6 +68,7 @@ def refine(model, trials: Trials, params: Parameters, options: FitOptions, gen, 
                     and max(abs(x) for x in at["newton_step_over_se"].values()) < 2):
                 record["reached"] = True
                 break
+            assert kept is not None  # set by the step that came before (record is set)
             before = kept[1]
             if float(here.per_trial.sum()) < float(before.per_trial.sum()) - 2 * math.sqrt(here.variance()
                                                                                           + before.variance()):

@@ -13,9 +13,10 @@ from models.data.trials import Trials
 from models.inference.likelihood import complete_log_likelihood, standardised_noise, trial_chunks
 from models.inference.parameters import MOTOR_CHANNELS, MOTOR_NAMES, Parameters
 from models.inference.particle_filter import ParticleResult
+from models.inference.policy import PolicyModel
 
 
-def trial_scores(model, trials: Trials, params: Parameters, obs: torch.Tensor) -> torch.Tensor:
+def trial_scores(model: PolicyModel, trials: Trials, params: Parameters, obs: torch.Tensor) -> torch.Tensor:
     """Per-trial scores (N, F+2) float64 at the current parameters: the mean over the posterior
     draws obs of ∇ complete-data log-likelihood with respect to φ (the fit scale: free θ, ln θ for
     log-uniform components, and ln σ_a per action channel). The draws enter as standardised noise (see
@@ -26,7 +27,8 @@ def trial_scores(model, trials: Trials, params: Parameters, obs: torch.Tensor) -
     phi_hat = params.phi()[:-MOTOR_CHANNELS].to(theta_hat.dtype)
     eps = standardised_noise(model, trials, theta_hat, obs)
 
-    def chunk_scores(chunk) -> torch.Tensor:  # (m, F+1) for a chunk's m trials
+    # (m, F+1) for a chunk's m trials
+    def chunk_scores(chunk: tuple[torch.Tensor, Trials, torch.Tensor]) -> torch.Tensor:
         idx, sub, sub_eps = chunk
         m = len(idx)
         with torch.enable_grad():
@@ -41,19 +43,19 @@ def trial_scores(model, trials: Trials, params: Parameters, obs: torch.Tensor) -
     return torch.cat(parallel.map(chunk_scores, trial_chunks(trials, eps))).double()
 
 
-def paired_scores(model, trials: Trials, params: Parameters, pfs: list[ParticleResult], lines: int,
+def paired_scores(model: PolicyModel, trials: Trials, params: Parameters, pfs: list[ParticleResult], lines: int,
                    gen: torch.Generator) -> list[torch.Tensor]:
     """trial_scores on each filter's draws (at most `lines` of them a trial, see score_draws), side by
     side (each filter's chunks in turn on its thread)."""
     return scores_on(model, trials, params, [score_draws(pf.obs, lines, gen) for pf in pfs])
 
 
-def scores_on(model, trials: Trials, params: Parameters, draws: list[torch.Tensor]) -> list[torch.Tensor]:
+def scores_on(model: PolicyModel, trials: Trials, params: Parameters, draws: list[torch.Tensor]) -> list[torch.Tensor]:
     """trial_scores on each set of draws, side by side."""
     return parallel.map(lambda obs: trial_scores(model, trials, params, obs), draws)
 
 
-def score_draws(obs: torch.Tensor, lines: int, gen: torch.Generator) -> torch.Tensor:
+def score_draws(obs: torch.Tensor, lines: int, gen: torch.Generator | None) -> torch.Tensor:
     """`lines` of each trial's lines of a filter's draws obs (N, L, T+1, 2) (all of them where lines
     is 0 or at least L): lines ⌊(v + j) L / lines⌋ for j < lines, v uniform per trial, every
     (L / lines)-th from a random offset where that divides. The lines are the filter's last
@@ -69,7 +71,8 @@ def score_draws(obs: torch.Tensor, lines: int, gen: torch.Generator) -> torch.Te
     return torch.gather(obs, 1, keep[:, :, None, None].expand(-1, -1, *obs.shape[2:]))
 
 
-def score_statistic(s1: torch.Tensor, s2: torch.Tensor, info_inv: torch.Tensor):
+def score_statistic(s1: torch.Tensor, s2: torch.Tensor,
+                    info_inv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float, float]:
     """From per-trial scores (N, P) on two independent sets of draws and an inverse information
     (P, P): the gradient g = Σ of the mean scores, the Monte Carlo covariance C of g, H⁻¹C, the score
     statistic gᵀH⁻¹g − tr(H⁻¹C) (~0 at the maximum) and its own Monte Carlo sd there, √(2 tr((H⁻¹C)²))."""

@@ -6,22 +6,24 @@ from __future__ import annotations
 import math
 import statistics
 import time
+from typing import Callable
 
 import torch
 
 from models.data.trials import Trials
 from models.inference.em import Run
 from models.inference.filtering import paired_variance, run_filter, run_filters
-from models.inference.policy import SATURATION
+from models.inference.policy import SATURATION, PolicyModel
 from models.inference.options import FitCancelled, FitOptions, scoring_particle_count
 from models.inference.parameters import MOTOR_CHANNELS, Parameters, motor_fields
 from models.inference.particle_filter import ParticleResult
 from models.inference.scores import denoised_information, paired_scores, score_statistic
 
 
-def scoring(model, trials: Trials, params: Parameters, options: FitOptions, gen, max_iterations, progress,
-             should_cancel, start_index, first_iteration: int = 1, first_filter: ParticleResult | None = None,
-             approach: bool = False, first_step: int = 1) -> Run:
+def scoring(model: PolicyModel, trials: Trials, params: Parameters, options: FitOptions, gen: torch.Generator,
+            max_iterations: int, progress: Callable[[dict], None] | None, should_cancel: Callable[[], bool] | None,
+            start_index: int | None, first_iteration: int = 1, first_filter: ParticleResult | None = None,
+            approach: bool = False, first_step: int = 1) -> Run:
     """Fisher scoring on the marginal log-likelihood ℓ(φ) = Σ_n ln p(a_n | s_n; φ).
 
     Each iteration: the particle filter at φ_k gives ℓ̂(φ_k) and posterior draws; the per-trial

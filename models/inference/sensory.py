@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import itertools
 import math
+from typing import Callable
+
+import torch
 
 from models.runtime import parallel
 from models.data.trials import Trials
@@ -12,14 +15,16 @@ from models.inference.em import Run, em, em_runs
 from models.inference.filtering import log_marginal_variance, run_filters
 from models.inference.options import FitOptions, scoring_particle_count
 from models.inference.parameters import Parameters
-from models.inference.particle_filter import sharded_particle_filter
+from models.inference.particle_filter import ParticleResult, sharded_particle_filter
+from models.inference.policy import PolicyModel
+from models.task.spec import TaskSpec
 
 
 OBS_NOISE = ("obs_noise_v", "obs_noise_w")
 TWIN_UNIT = 0.75  # the other hypotheses start three quarters of the way out in their half of the range
 
 
-def sensory_twins(spec, params: Parameters, options: FitOptions) -> list[Parameters]:
+def sensory_twins(spec: TaskSpec, params: Parameters, options: FitOptions) -> list[Parameters]:
     """The current estimate with the free observation-noise components moved into every other
     combination of halves of their prior ranges (unit coordinates ±0.75), everything else as
     estimated: with both free, the three regimes (low, high), (high, low), (high, high) around an
@@ -39,8 +44,11 @@ def sensory_twins(spec, params: Parameters, options: FitOptions) -> list[Paramet
     return twins
 
 
-def sensory_check(model, comparison_trials: Trials, em_trials: Trials, subset: Trials, params: Parameters,
-                   estimate_run: Run, options: FitOptions, gen, progress, should_cancel, first_iteration: int):
+def sensory_check(model: PolicyModel, comparison_trials: Trials, em_trials: Trials, subset: Trials,
+                  params: Parameters, estimate_run: Run, options: FitOptions, gen: torch.Generator,
+                  progress: Callable[[dict], None] | None, should_cancel: Callable[[], bool] | None,
+                  first_iteration: int) -> tuple[dict | None, list[dict], Parameters | None, Run | None,
+                                                 ParticleResult | None]:
     """Try the other hypotheses about the agent's trust in its observations; keep the best.
 
     Behaviour can often be explained two ways: the agent trusts its observations (low observation
@@ -90,12 +98,14 @@ def sensory_check(model, comparison_trials: Trials, em_trials: Trials, subset: T
                       should_cancel, [None] * len(twins), phases=["sensory check"] * len(twins))
 
     def end_filter(j: int) -> float:  # each hypothesis's marginal log-likelihood on EM's trials
+        assert options.particles is not None  # resolved options (see FitOptions.resolved)
         pf = sharded_particle_filter(model, em_trials, twins[j].theta().detach(), twins[j].sigma().detach(),
                                      options.particles, run_gens[j], options.proposal)
         return float(pf.log_marginal.sum())
 
     ends = parallel.map(end_filter, range(len(twins)))
-    trace, tried = [], []
+    trace: list[dict] = []
+    tried: list[dict] = []
 
     def number_on(entries: list[dict]) -> None:
         """Side-by-side runs' entries: numbered on from the fit's trace, then reported."""
@@ -113,6 +123,7 @@ def sensory_check(model, comparison_trials: Trials, em_trials: Trials, subset: T
                       "log_likelihood": ends[j]})
     best = max(range(len(twins)), key=lambda j: tried[j]["log_likelihood"])
     ours_run = None
+    assert options.max_iterations is not None  # resolved options (see FitOptions.resolved)
     if estimate_run.converged:  # the hypothesis's run alone, numbered and reported as it goes
         run = em(model, em_trials, twins[best], options, gen, options.max_iterations, progress, should_cancel,
                   start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check",
