@@ -41,6 +41,7 @@ nav:
   - Getting started: getting-started.md
   - Data contract: data-contract.md
   - API: api.md
+  - Python client: client.md
   - Science:
       - The task: science/task.md
       - The agent's belief: science/belief.md

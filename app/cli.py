@@ -1,9 +1,16 @@
 """`irc`: the science commands of models/ plus the service's: serve, worker, migrate, keys.
 
-  irc serve                       embedded service: migrate, register the shipped ensemble, API + worker
+  irc serve                       embedded service: migrate, register the shipped ensembles, API + worker
   irc worker [--queues fit,train] a Celery worker (production: PostgreSQL + Redis)
-  irc migrate                     apply database migrations and register the shipped ensemble
+  irc migrate                     apply database migrations and register the shipped ensembles
   irc keys create --lab NAME      a new API key for a lab (printed once, on the last line)
+
+and the client's, which talk to a running service over HTTP (app/client/commands.py, docs/client.md):
+
+  irc upload FILE [--meta JSON]   upload trials; prints the dataset id
+  irc fit-remote DATASET --wait   start a fit on the service, follow it, print its result
+  irc result FIT [--json]         a fit's result as a table (or JSON)
+  irc report FIT --out FILE       download a fit's HTML report
 """
 
 from __future__ import annotations
@@ -23,15 +30,19 @@ if TYPE_CHECKING:
     from app.core.settings import Settings
 
 
-def setup_database(settings: Settings) -> None:
+def setup_database(settings: Settings) -> str:
+    """Migrate and register the shipped ensembles. Returns what is registered, in words."""
     from app.db.migrate import upgrade
     from app.db.session import session_factory
-    from app.services.registry import register_shipped
+    from app.services.registry import DEFAULT_ALIAS, SHIPPED_NAME, register_shipped, resolve
     from app.storage.store import LocalStore
 
     upgrade(settings.resolved_database_url)
     with session_factory(settings.resolved_database_url)() as session:
-        register_shipped(session, LocalStore(settings.resolved_artifact_dir))
+        rows = register_shipped(session, LocalStore(settings.resolved_artifact_dir))
+        default = resolve(session, f"{SHIPPED_NAME}@{DEFAULT_ALIAS}", ready_only=False).row.version
+    shipped = ", ".join(f"{r.name}:{r.version}" for r in rows)
+    return f"shipped {shipped} registered; {SHIPPED_NAME}@{DEFAULT_ALIAS} is {SHIPPED_NAME}:{default}"
 
 
 def _redact(url: str) -> str:
@@ -44,8 +55,8 @@ def _redact(url: str) -> str:
 def cmd_migrate(args: argparse.Namespace) -> int:
     from app.core.settings import get_settings
     settings = get_settings()
-    setup_database(settings)
-    print(f"database at {_redact(settings.resolved_database_url)} is up to date; firefly:1 (alias default) registered")
+    registered = setup_database(settings)
+    print(f"database at {_redact(settings.resolved_database_url)} is up to date; {registered}")
     return 0
 
 
@@ -180,7 +191,7 @@ def extend(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--concurrency", type=int, default=None)
     p.set_defaults(func=cmd_worker)
 
-    p = sub.add_parser("migrate", help="apply database migrations; register the shipped ensemble")
+    p = sub.add_parser("migrate", help="apply database migrations; register the shipped ensembles")
     p.set_defaults(func=cmd_migrate)
 
     p = sub.add_parser("keys", help="API keys")
@@ -189,6 +200,9 @@ def extend(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     k.add_argument("--lab", required=True)
     k.add_argument("--admin", action="store_true", help="an admin key (admin routes)")
     k.set_defaults(func=cmd_keys)
+
+    from app.client.commands import add_commands
+    add_commands(sub)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,6 +1,7 @@
 """`irc`: the command line of IRC Lab Service.
 
   irc train --config default|quick --out DIR     train an ensemble, run its quality checks, write a bundle
+            [--members K --workers W]            K networks of one recipe (seeds --seed, +1, …), W at a time
   irc simulate --ensemble default --theta JSON   write a simulated dataset (tidy CSV)
   irc fit FILE --ensemble default --json         fit θ to a dataset by Monte Carlo EM
   irc demo                                       load the shipped ensemble and summarise its behaviour
@@ -21,7 +22,7 @@ import torch
 
 from models.agent.bundle import BundleError, load_bundle
 from models.agent.td3 import PRESETS, TrainProgress, preset
-from models.agent.training import run_training
+from models.agent.training import run_training, train_ensemble
 from models.data.simulate import parse_world, simulate_dataset
 from models.data.trials import Trials
 from models.task.spec import TaskSpec, default_spec
@@ -64,7 +65,14 @@ def _progress_printer(stream=sys.stderr):
     return callback, close
 
 
+MAX_MEMBERS = 16
+
+
 def cmd_train(args) -> int:
+    if not 1 <= args.members <= MAX_MEMBERS:
+        raise CliError(f"--members must be 1 to {MAX_MEMBERS}")
+    if args.workers < 1:
+        raise CliError("--workers must be at least 1")
     overrides = {"seed": args.seed, "device": args.device}
     if args.threads is not None:
         overrides["threads"] = args.threads
@@ -77,6 +85,8 @@ def cmd_train(args) -> int:
     cfg = preset(args.config, **overrides)
     spec = default_spec()
     out = Path(args.out)
+    if args.members > 1:
+        return _train_members(args, spec, cfg, out)
     checkpoint = out.with_name(out.name + ".checkpoint")
     callback, close = _progress_printer()
     t0 = time.monotonic()
@@ -96,6 +106,54 @@ def cmd_train(args) -> int:
     print(f"bundle written to {out} (sha256 {run.manifest['weights_sha256'][:12]}…) "
           f"in {time.monotonic() - t0:.0f} s", file=sys.stderr)
     return 0
+
+
+def _train_members(args, spec: TaskSpec, cfg, out: Path) -> int:
+    """K members of one recipe with seeds --seed, --seed + 1, …, --workers at a time (one torch
+    thread each), each resuming from its checkpoint beside OUT, then assembled into one bundle."""
+    seeds = [args.seed + k for k in range(args.members)]
+    workers = min(args.workers, args.members)
+    t0 = time.monotonic()
+    print(f"training {args.members} members of the {args.config} recipe (seeds {seeds[0]}–{seeds[-1]}), "
+          f"{workers} at a time in processes of one thread; checkpoints under {out.name}.members/", file=sys.stderr)
+
+    def on_member(done: int, of: int) -> None:
+        print(f"member {done}/{of} trained ({time.monotonic() - t0:.0f} s)"
+              + ("; assembling the ensemble and running the set's checks…" if done == of else ""),
+              file=sys.stderr, flush=True)
+
+    manifest = train_ensemble(spec, cfg, seeds, out, workers=workers, name=args.name,
+                              quick_quality=args.config == "quick", on_member=on_member)
+    print(_members_summary(manifest), file=sys.stderr)
+    print(_quality_summary(manifest["metrics"]), file=sys.stderr)
+    print(f"bundle of {len(manifest['members'])} members written to {out} (set sha256 "
+          f"{manifest['weights_sha256'][:12]}…) in {time.monotonic() - t0:.0f} s; the set's checks "
+          f"{'passed' if manifest['metrics']['passed'] else 'FAILED'}", file=sys.stderr)
+    return 0
+
+
+def _members_summary(manifest: dict) -> str:
+    """One line per member (its seed, training, performance over the prior, own checks), and how far
+    the members disagree."""
+    lines = []
+    for k, m in enumerate(manifest["members"]):
+        metrics, training = m.get("metrics") or {}, m.get("training") or {}
+        prior = (metrics.get("performance") or {}).get("prior", {})
+        e, r = prior.get("ensemble", {}), prior.get("reference", {})
+        wall = training.get("wall_s")
+        lines.append(f"member {k} (seed {m.get('seed')}): {training.get('updates', '?')} updates"
+                     + (f" in {wall:.0f} s" if isinstance(wall, (int, float)) else "")
+                     + (f", over the prior success {e['success_rate']:.1%}, return {e['mean_return']:.3f} "
+                        f"(best reference {r['mean_return']:.3f})" if e and r else "")
+                     + f"; checks {'pass' if metrics.get('passed') else 'FAIL'}")
+    agreement = manifest["metrics"].get("agreement") or {}
+    for channel in ("action_v", "action_w"):
+        a = agreement.get(channel)
+        if a:
+            lines.append(f"agreement on {channel}: median sd between members {a['median_sd']:.3g}, "
+                         f"{a['share_above_twice_motor_noise']:.0%} of steps beyond 2 × the motor noise")
+    lines.append("the set (the members' mean action as one policy):")
+    return "\n".join(lines)
 
 
 def _quality_summary(metrics: dict) -> str:
@@ -180,6 +238,29 @@ def _read_trials(path: Path, spec: TaskSpec, world: dict) -> Trials:
         raise CliError(f"{path}: {e}") from None
 
 
+WORLD_KEYS = ("gain_v", "gain_w", "proc_noise_v", "proc_noise_w")
+
+
+def _check_world_support(ensemble, world) -> None:
+    """Refuse a world the ensemble was not trained for, as the service does: its Δt, and every gain
+    and process noise within the manifest's world support (the θ box for an ensemble trained under
+    θ; the one rig for one trained in its rig)."""
+    support = ensemble.manifest.get("world_support") or {}
+    dt = float(ensemble.manifest.get("dt", ensemble.spec.world.dt))
+    if abs(world.dt - dt) > 1e-6 * dt:
+        raise CliError(f"the dataset's world dt={world.dt:g} s; the ensemble works at {dt:g} s")
+    for key in WORLD_KEYS:
+        value = float(getattr(world, key))
+        lo, hi = support.get(key, (getattr(ensemble.spec.world, key),) * 2)
+        if lo - 1e-9 <= value <= hi + 1e-9:
+            continue
+        if abs(hi - lo) <= 1e-12:
+            raise CliError(f"the ensemble was trained for world {key}={lo:g}; this dataset's world has {value:g}: "
+                           f"train an ensemble for that world")
+        raise CliError(f"the dataset's world {key}={value:g} is outside what the ensemble was trained for "
+                       f"[{lo:g}, {hi:g}]: train an ensemble for that world")
+
+
 def cmd_fit(args) -> int:
     from models.inference import FitOptions, fit, parametric_bootstrap
 
@@ -189,11 +270,7 @@ def cmd_fit(args) -> int:
     ensemble = load_bundle(args.ensemble)
     spec = ensemble.spec
     world_overrides = _json_arg(args.world, "world")
-    world = parse_world(spec.world, world_overrides)
-    for key in ("gain_v", "gain_w", "proc_noise_v", "proc_noise_w"):
-        if abs(getattr(world, key) - getattr(spec.world, key)) > 1e-9:
-            raise CliError(f"the ensemble was trained for world {key}={getattr(spec.world, key):g}; "
-                           f"this dataset's world has {getattr(world, key):g}: train an ensemble for that world")
+    _check_world_support(ensemble, parse_world(spec.world, world_overrides))
     trials = _read_trials(path, spec, world_overrides)
     if args.optimizer == "scoring" and args.estimator == "prior-samples":
         raise CliError("the prior-samples estimator has no posterior draws to score; use --optimizer adam")
@@ -224,17 +301,60 @@ def cmd_fit(args) -> int:
     if args.json:
         print(json.dumps(out))
     else:
-        for name, value in result.theta.items():
-            ci = result.intervals.get(name)
-            tail = f"  90% [{ci[0]:.4g}, {ci[1]:.4g}]" if ci else "  (fixed)" if name in result.fixed else ""
-            print(f"{name:>14} = {value:.4g}{tail}")
-        se = f" ± {result.log_likelihood_se:.1f} (Monte Carlo)" if result.log_likelihood_se is not None else ""
-        print(f"{'sigma_a':>14} = {result.sigma_a:.4g}\nlog-likelihood {result.log_likelihood:.2f}{se}, "
-              f"AIC {result.aic:.1f}, BIC {result.bic:.1f}, {result.iterations} iterations, "
-              f"{'converged' if result.converged else 'NOT converged'}")
-        for w in result.warnings:
-            print(f"warning: {w}")
+        print(fit_text(out))
     return 0
+
+
+def fit_text(out: dict) -> str:
+    """The result (FitResult.to_json's dict) as `irc fit` prints it: θ̂ with 90 % intervals (and, for
+    an ensemble of several networks, the share of each interval's variance that comes from their
+    disagreement), the motor noise per channel, the log-likelihood, the goodness of fit, the
+    warnings. A result without the newer fields (one network, an older fit) prints without them."""
+    between = out.get("between_network") or {}
+    share = between.get("share") or {}
+    intervals, fixed = out.get("intervals_90") or {}, out.get("fixed") or {}
+    lines = []
+    if share:
+        lines.append(f"{'':>14}   {'θ̂':<10}  {'90% interval':<24}  between networks")
+    for name, value in out["estimates"].items():
+        ci = intervals.get(name)
+        tail = f"  90% [{_g(ci[0])}, {_g(ci[1])}]" if ci else "  (fixed)" if name in fixed else ""
+        if share.get(name) is not None:
+            tail = f"{tail:<26}  {share[name]:.0%}"
+        lines.append(f"{name:>14} = {_g(value):<10}{tail}")
+    motor = out.get("motor_noise") or {}
+    if motor:
+        lines.append(f"{'sigma_v':>14} = {_g(motor.get('action_v'))}  (motor noise, forward)")
+        lines.append(f"{'sigma_w':>14} = {_g(motor.get('action_w'))}  (motor noise, angular)")
+    lines.append(f"{'sigma_a':>14} = {_g(out.get('sigma_a'))}" + ("  (their root mean square)" if motor else ""))
+    se = out.get("log_likelihood_se")
+    mc = f" ± {se:.1f} (Monte Carlo)" if se is not None else ""
+    lines.append(f"log-likelihood {out['log_likelihood']:.2f}{mc}, AIC {out['aic']:.1f}, BIC {out['bic']:.1f}, "
+                 f"{out['iterations']} iterations, {'converged' if out.get('converged') else 'NOT converged'}")
+    if share:
+        lines.append(f"between networks: the fit ran with {between.get('members')} networks; their disagreement's "
+                     f"share of each interval's variance is in the last column")
+    gof = out.get("goodness_of_fit") or {}
+    if gof.get("z") is not None:
+        lines.append(f"goodness of fit: z = {gof['z']:.2f} (ln p̂ {gof['log_likelihood']:.1f} against "
+                     f"{gof['expected']:.1f} ± {gof['sd']:.1f} for data simulated at θ̂); "
+                     f"{gof.get('trials_below', 0)} trials below −3 sd{_worst(gof)}")
+    for edge in gof.get("at_box_edge") or []:
+        lines.append(f"at the box edge: {edge['name']} = {_g(edge['value'])} on the {edge['edge']} edge of "
+                     f"[{_g(edge['box'][0])}, {_g(edge['box'][1])}]")
+    lines.extend(f"warning: {w}" for w in out.get("warnings") or [])
+    return "\n".join(lines)
+
+
+def _g(value) -> str:
+    return "–" if value is None else f"{value:.4g}"
+
+
+def _worst(gof: dict) -> str:
+    worst = gof.get("worst_trials") or []
+    if not worst:
+        return ""
+    return " (worst: " + ", ".join(f"trial {t['trial']} z = {t['z']:.1f}" for t in worst) + ")"
 
 
 def build_parser(extend=None) -> argparse.ArgumentParser:
@@ -254,6 +374,11 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--max-minutes", type=float, default=None, help="stop training after this wall time")
     p.add_argument("--updates", type=int, default=None,
                    help="TD3 updates in all (default: the config's; the warm start comes before them)")
+    p.add_argument("--members", type=int, default=1, metavar="K",
+                   help="train K networks of the recipe with seeds --seed, --seed + 1, … and write one ensemble "
+                        "bundle of them (default 1: one network)")
+    p.add_argument("--workers", type=int, default=2, metavar="W",
+                   help="with --members: train W members at a time, each in a process of one torch thread")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("simulate", help="simulate an agent and write a tidy CSV dataset")

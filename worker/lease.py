@@ -85,8 +85,12 @@ def renew(sessions: sessionmaker[Session], lease: JobLease, job_id: str, lease_s
         raise LeaseLost(job_id)
 
 
-def write_progress(sessions: sessionmaker[Session], lease: JobLease, job_id: str, progress: dict[str, object]) -> None:
-    """The job's progress on its row, fenced by the lease; LeaseLost if it is gone."""
+def write_progress(sessions: sessionmaker[Session], lease: JobLease, job_id: str, progress: dict[str, object],
+                   parent_id: str | None = None) -> None:
+    """The job's progress on its row, fenced by the lease; LeaseLost if it is gone. A child's
+    (`parent_id`) is rolled up into its parent's row too."""
     with sessions() as session:
         if not job_rows.write_progress(session, job_id, lease.owner, progress):
             raise LeaseLost(job_id)
+        if parent_id is not None:
+            job_rows.write_rolled_up(session, parent_id)

@@ -1,8 +1,11 @@
-"""Tasks `irc.fit` and `irc.train`: claim the job row, heartbeat its lease, run, write the result.
+"""Tasks `irc.fit`, `irc.train` and `irc.train_member`: claim the job row, heartbeat its lease,
+run, write the result.
 
 A duplicate delivery (the row is already claimed or finished) exits at once; a task that lost its
 lease stops writing (every write is fenced by the lease owner); cancellation is checked between
-EM iterations (fits) and between vector steps (trainings).
+EM iterations (fits) and between vector steps (trainings). After a child job (an ensemble
+training's member) its parent is brought up to date (a failure fails it) and, once every child
+has succeeded, its doorbell rung: the parent's own run is the join.
 """
 
 from __future__ import annotations
@@ -12,9 +15,10 @@ import traceback
 from typing import Any, Callable
 
 from celery.exceptions import SoftTimeLimitExceeded
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.core.broker import FIT_TASK, TRAIN_TASK
+from app.core.broker import FIT_TASK, TRAIN_MEMBER_TASK, TRAIN_TASK, enqueue
 from app.core.settings import get_settings
 from app.db.orm import Job
 from app.db.session import session_factory
@@ -41,12 +45,22 @@ def run_job(job_id: str, body: JobBody) -> str:
     with sessions() as session:
         job = job_rows.claim(session, job_id, owner, cfg.lease_seconds)
     if job is None:
-        log.info("job %s: not claimable (duplicate delivery, finished or cancelled); skipping", job_id)
+        log.info("job %s: not claimable (duplicate delivery, finished, cancelled or waiting for its children); "
+                 "skipping", job_id)
+        settle_parent_of(sessions, job_id)  # a redelivered child whose finish was not followed up
         return "skipped"
+    outcome = _run_claimed(job, body, sessions, store, owner, cfg.lease_seconds, cfg.heartbeat_seconds)
+    settle_parent_of(sessions, job_id)
+    return outcome
+
+
+def _run_claimed(job: Job, body: JobBody, sessions: sessionmaker[Session], store: LocalStore, owner: str,
+                 lease_seconds: float, heartbeat_seconds: float) -> str:
+    job_id = job.id
     log.info("job %s: claimed by %s (attempt %d)", job_id, owner, job.attempts)
     status, result, error = "failed", None, None
     try:
-        with Lease(sessions, job_id, owner, cfg.heartbeat_seconds, cfg.lease_seconds) as lease:
+        with Lease(sessions, job_id, owner, heartbeat_seconds, lease_seconds) as lease:
             if job.cancel_requested:
                 raise CancelledBeforeStart(job_id)
             result = body(job, lease, sessions, store)
@@ -70,6 +84,30 @@ def run_job(job_id: str, body: JobBody) -> str:
     return status
 
 
+def settle_parent_of(sessions: sessionmaker[Session], job_id: str) -> None:
+    """If the job is a child: its parent brought up to date with its children (app.services.jobs.
+    settle_family), and rung when every child has succeeded. A lost ring is rung again by the reaper."""
+    try:
+        with sessions() as session:
+            parent_id = session.scalar(select(Job.parent_id).where(Job.id == job_id))
+            if parent_id is None or not job_rows.settle_family(session, parent_id):
+                return
+            kind = session.scalar(select(Job.kind).where(Job.id == parent_id))
+            if kind is None or not job_rows.mark_rung(session, parent_id):
+                return
+        try:
+            enqueue(app, kind, parent_id)
+            log.info("job %s: the last child succeeded; parent %s rung", job_id, parent_id)
+        except Exception as e:  # broker down: the reaper rings it
+            log.warning("could not ring parent %s (%s); the reaper will", parent_id, e)
+            with sessions() as session:
+                session.execute(update(Job).where(Job.id == parent_id, Job.lease_owner.is_(None))
+                                .values(enqueued_at=None))
+                session.commit()
+    except Exception:  # the database blinked: the reaper settles the parent on its next round
+        log.exception("job %s: could not settle its parent", job_id)
+
+
 def _cancellations() -> tuple[type[Exception], ...]:
     # Imported when first needed: the Celery parent process never loads torch, its children do.
     from models.agent.training import TrainingCancelled
@@ -87,7 +125,18 @@ def fit_task(job_id: str) -> str:
 @app.task(name=TRAIN_TASK, acks_late=True, reject_on_worker_lost=True,
           soft_time_limit=settings.train_soft_time_limit_s, time_limit=settings.train_soft_time_limit_s + 120)
 def train_task(job_id: str) -> str:
+    """A training: one network, or the join of an ensemble training's members."""
     from worker.train import after_training, run_train
     outcome = run_job(job_id, run_train)
+    after_training(job_id)
+    return outcome
+
+
+@app.task(name=TRAIN_MEMBER_TASK, acks_late=True, reject_on_worker_lost=True,
+          soft_time_limit=settings.train_soft_time_limit_s, time_limit=settings.train_soft_time_limit_s + 120)
+def train_member_task(job_id: str) -> str:
+    """One member of an ensemble training (a child job)."""
+    from worker.train import after_training, run_member
+    outcome = run_job(job_id, run_member)
     after_training(job_id)
     return outcome

@@ -10,8 +10,9 @@ from celery import Celery
 
 from app.core.settings import Settings
 
-FIT_TASK, TRAIN_TASK = "irc.fit", "irc.train"
-QUEUES = {FIT_TASK: "fit", TRAIN_TASK: "train"}
+FIT_TASK, TRAIN_TASK, TRAIN_MEMBER_TASK = "irc.fit", "irc.train", "irc.train_member"
+QUEUES = {FIT_TASK: "fit", TRAIN_TASK: "train", TRAIN_MEMBER_TASK: "train"}
+TASKS = {"fit": FIT_TASK, "train": TRAIN_TASK, "train-member": TRAIN_MEMBER_TASK}  # a job's kind → its task
 
 
 def make_celery(settings: Settings) -> Celery:
@@ -47,5 +48,5 @@ def make_celery(settings: Settings) -> Celery:
 
 
 def enqueue(celery: Celery, kind: str, job_id: str) -> None:
-    name = FIT_TASK if kind == "fit" else TRAIN_TASK
+    name = TASKS[kind]
     celery.send_task(name, args=[job_id], queue=QUEUES[name], retry=False)

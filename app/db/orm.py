@@ -87,10 +87,14 @@ class Dataset(Base):
 
 
 class Job(Base):
-    """A fit or a training. The row is the truth; the broker only rings the doorbell."""
+    """A fit or a training, or a child of one (a member of an ensemble training). The row is the
+    truth; the broker only rings the doorbell. A job with children (parent_id pointing at it) runs
+    only once every child has succeeded (app/services/jobs.py)."""
     __tablename__ = "jobs"
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
-    kind: Mapped[str] = mapped_column(String(16))  # "fit" | "train"
+    kind: Mapped[str] = mapped_column(String(16))  # "fit" | "train" | "train-member"
+    parent_id: Mapped[str | None] = mapped_column(ForeignKey("jobs.id", name="fk_jobs_parent_id_jobs"), index=True,
+                                                  default=None)
     lab_id: Mapped[str] = mapped_column(ForeignKey("labs.id"), index=True)
     dataset_id: Mapped[str | None] = mapped_column(ForeignKey("datasets.id"), index=True)
     ensemble_name: Mapped[str | None] = mapped_column(String(100))

@@ -45,13 +45,15 @@ class Datasets:
 
 
 class Jobs:
-    """Jobs of one kind ("fit" or "train") of the lab."""
+    """Jobs of one kind ("fit" or "train") of the lab: the resources, never a job's children (their
+    parent shows them in its progress)."""
 
     def __init__(self, session: Session, lab_id: str, kind: str):
         self.session, self.lab_id, self.kind = session, lab_id, kind
 
     def _live(self) -> Select[Job]:
-        return select(Job).where(Job.lab_id == self.lab_id, Job.kind == self.kind, Job.deleted_at.is_(None))
+        return select(Job).where(Job.lab_id == self.lab_id, Job.kind == self.kind, Job.deleted_at.is_(None),
+                                 Job.parent_id.is_(None))
 
     def get(self, job_id: str) -> Job:
         if not is_id(job_id):

@@ -51,6 +51,44 @@ class FitBootstrap(ResultPart):
     workers: int | None = None
 
 
+class FitBetweenNetwork(ResultPart):
+    """With an ensemble of several networks: the part of each free parameter's uncertainty that lies
+    between them (already in the intervals); null for one network."""
+    members: int | None = Field(None, description="the networks the fit ran with")
+    errors: dict[str, Number] | None = Field(None, description="the sd between the networks, in the fit scale")
+    share: dict[str, Number] | None = Field(None, description="their share of the interval's variance (0–1)")
+
+
+class FitWorstTrial(ResultPart):
+    trial: int | str | None = None
+    z: Number = None
+    log_likelihood: Number = None
+    rows: int | None = None
+
+
+class FitBoxEdge(ResultPart):
+    name: str | None = None
+    edge: str | None = Field(None, description="lower or upper")
+    value: Number = None
+    box: Interval | None = None
+
+
+class FitGoodnessOfFit(ResultPart):
+    """The data's log-likelihood against that of data simulated at θ̂ with the dataset's starts
+    (docs/design/goodness-of-fit.md), and the estimates on an edge of the prior box."""
+    log_likelihood: Number = None
+    expected: Number = Field(None, description="what data simulated at θ̂ give")
+    difference: Number = None
+    sd: Number = None
+    z: Number = Field(None, description="below −3: the model explains these data worse than its own behaviour")
+    per_row: dict[str, Number] | None = None
+    replicates: int | None = None
+    particles: int | None = None
+    trials_below: int | None = Field(None, description="trials more than 3 sd below")
+    worst_trials: list[FitWorstTrial] | None = None
+    at_box_edge: list[FitBoxEdge] | None = None
+
+
 class FitReport(ResultPart):
     """Where the fit's report is (the worker builds it after the fit), or why it could not be built
     (`error`); null when the fit asked for none."""
@@ -93,8 +131,9 @@ class FitResultOut(ResultPart):
     sensory_check: dict[str, Any] | None = None
     score_at_estimate: dict[str, Any] | None = None
     refinement: dict[str, Any] | None = None
-    between_network: dict[str, Any] | None = Field(None, description="the uncertainty between the ensemble's networks")
-    goodness_of_fit: dict[str, Any] | None = None
+    between_network: FitBetweenNetwork | None = Field(None, description="the uncertainty between the ensemble's "
+                                                                        "networks")
+    goodness_of_fit: FitGoodnessOfFit | None = None
     timing: dict[str, Number] | None = Field(None, description="wall seconds by phase")
     trace: list[dict[str, Any]] | None = Field(None, description="one entry per iteration of every phase")
     per_trial_log_likelihood: list[Number] | None = None

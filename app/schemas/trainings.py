@@ -65,11 +65,15 @@ class WorldIn(BaseModel):
     proc_noise_w: float | None = Field(None, ge=0, le=10)
 
 
+MAX_MEMBERS = 16
+
+
 class TrainingCreate(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
-        {"name": "firefly", "preset": "quick"},
+        {"name": "firefly", "preset": "quick", "members": 2},
         {"name": "firefly", "preset": "default", "overrides": {"total_updates": 50000}, "seed": 3,
-         "prior": {"goal_radius": [0.4, 0.8]}, "parent_version": 1}]})
+         "prior": {"goal_radius": [0.4, 0.8]}, "parent_version": 1},
+        {"name": "firefly", "preset": "quick", "members": 1}]})
 
     name: EnsembleName = "firefly"
     preset: Literal["quick", "default"] = "default"
@@ -77,14 +81,20 @@ class TrainingCreate(BaseModel):
     prior: dict[str, tuple[Finite, Finite]] | None = Field(
         None, description="θ component → [low, high]: replaces that component's prior box")
     world: WorldIn | None = None
-    seed: int = Field(0, ge=0, le=2**31 - 1)
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="the first member's; member k trains with seed + k")
     parent_version: int | None = Field(None, ge=1, le=2**31 - 1,
-                                       description="fine-tune this version's actor (same name)")
+                                       description="fine-tune this version's actor (same name); member k starts "
+                                                   "from the parent's member k (modulo its size)")
+    members: int = Field(4, ge=1, le=MAX_MEMBERS,
+                         description="networks of this recipe, trained in parallel as child jobs with seeds seed, "
+                                     "seed + 1, …, then joined into one ensemble version (format irc-ensemble/2); "
+                                     "1 trains one network (format irc-ensemble/1)")
 
 
 class TrainingOut(JobFields):
-    """A training job: status, progress (updates, episodes, return, success, ETA) and, once it has
-    succeeded, what was registered."""
+    """A training job: status, progress (updates, episodes, return, success, ETA; for K members their
+    sums, `members_done` of `members_total`, and each member's own progress in `members`) and, once
+    it has succeeded, what was registered."""
     kind: Literal["train"]
     result: dict[str, Any] | None
 

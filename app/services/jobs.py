@@ -1,22 +1,35 @@
 """Job rows as the source of truth: claim, heartbeat, progress, finish, cancel, reap; submitting
 new jobs (the broker is rung only after their rows committed); the fields every job shows; job
-metrics read from the rows.
+metrics read from the rows; parents and their children.
 
 Every transition is one conditional UPDATE, so two workers (or a worker and the reaper) never
 both win: a claim succeeds only on a queued job or a running one whose lease expired; every later
 write is fenced by the lease owner, so a worker that lost its lease cannot overwrite the result.
+
+A job may have children (rows whose parent_id is its id: the members of an ensemble training,
+and next a fit's bootstrap replicates and recovery checks). The children run in parallel, each
+a job like any other (claimed, leased, retried after a worker's death up to its attempts). The
+parent is the resource a user polls and the only one the API shows. It turns running when its
+first child is claimed; its progress is its children's rolled up (`roll_up`: counts, sums, each
+child's own progress); a cancel of the parent cancels its children; a child that fails (its error
+is final, or the reaper gave up on it) fails the parent with its error and cancels its siblings
+(`settle_family`). The parent itself runs, claimed and leased like any job, only once every child
+has succeeded: its own body is the join (for a training: assemble the members and register the
+version). The last child to succeed rings its doorbell, and the reaper rings it again if that
+ring was lost.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import logging
+from dataclasses import dataclass
 from typing import Any, Callable, Iterator
 
 from celery import Celery
 from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily, Metric
-from sqlalchemy import CursorResult, Executable, and_, func, or_, select, update
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy import ColumnElement, CursorResult, Executable, and_, func, or_, select, update
+from sqlalchemy.orm import Session, aliased, sessionmaker
 
 from app.core.broker import enqueue
 from app.db.orm import Job, utcnow
@@ -34,16 +47,39 @@ def _changed(session: Session, statement: Executable) -> int:
     return result.rowcount
 
 
+_Child = aliased(Job, name="child")
+
+
+def _children_pending() -> ColumnElement[bool]:
+    """The job (Job) has a child that has not succeeded: it cannot run yet (or never will)."""
+    return select(_Child.id).where(_Child.parent_id == Job.id, _Child.status != "succeeded").exists()
+
+
+def _runnable(now: dt.datetime) -> ColumnElement[bool]:
+    """What a worker may claim: a queued job, a running one whose lease expired (its worker died) or
+    a parent running on its children's behalf (no lease of its own yet); never one with a child that
+    has not succeeded."""
+    return and_(Job.deleted_at.is_(None), Job.attempts < Job.max_attempts,
+                or_(Job.status == "queued", and_(Job.status == "running", Job.lease_expires_at < now),
+                    and_(Job.status == "running", Job.lease_owner.is_(None))),
+                ~_children_pending())
+
+
 # -- the worker's side: claim, heartbeat, progress, finish -----------------------------------------
 
 def claim(session: Session, job_id: str, owner: str, lease_seconds: float) -> Job | None:
+    """Take the job (see _runnable) under a lease. A child's claim turns its queued parent running."""
     now = utcnow()
     stmt = (update(Job)
-            .where(Job.id == job_id, Job.deleted_at.is_(None), Job.attempts < Job.max_attempts,
-                   or_(Job.status == "queued", and_(Job.status == "running", Job.lease_expires_at < now)))
+            .where(Job.id == job_id, _runnable(now))
             .values(status="running", lease_owner=owner, lease_expires_at=now + dt.timedelta(seconds=lease_seconds),
                     attempts=Job.attempts + 1, started_at=func.coalesce(Job.started_at, now), updated_at=now))
     won = _changed(session, stmt) == 1
+    if won:
+        parent_id = session.scalar(select(Job.parent_id).where(Job.id == job_id))
+        if parent_id is not None:
+            session.execute(update(Job).where(Job.id == parent_id, Job.status == "queued")
+                            .values(status="running", started_at=func.coalesce(Job.started_at, now), updated_at=now))
     session.commit()
     return session.get(Job, job_id, populate_existing=True) if won else None
 
@@ -82,7 +118,8 @@ def finish(session: Session, job_id: str, owner: str, status: str, result: dict[
 def submit(session: Session, celery: Celery, jobs: list[Job], request: IdempotentRequest,
            answer_of: Callable[[], Answer]) -> Answer:
     """Commit the job rows with the idempotency record of their answer (`answer_of()`, built once
-    the rows are flushed), then ring the broker for each."""
+    the rows are flushed), then ring the broker for each that can run now: a parent among them
+    waits for its children (their last one rings it)."""
     now = utcnow()
     for job in jobs:
         job.enqueued_at = now
@@ -91,8 +128,10 @@ def submit(session: Session, celery: Celery, jobs: list[Job], request: Idempoten
     answer = answer_of()
     remember(session, request, answer)
     session.commit()
+    parents = {job.parent_id for job in jobs if job.parent_id is not None}
     for job in jobs:
-        _ring(session, celery, job)
+        if job.id not in parents:
+            _ring(session, celery, job)
     return answer
 
 
@@ -106,16 +145,22 @@ def _ring(session: Session, celery: Celery, job: Job) -> None:
 
 
 def cancel(session: Session, job: Job) -> Job:
-    """Queued: cancelled at once. Running: the worker sees the flag between EM iterations."""
-    now = utcnow()
-    session.execute(update(Job).where(Job.id == job.id, Job.status == "queued")
-                    .values(status="cancelled", cancel_requested=True, finished_at=now, updated_at=now))
-    session.execute(update(Job).where(Job.id == job.id, Job.status == "running")
-                    .values(cancel_requested=True, updated_at=now))
+    """Queued: cancelled at once. Running: the worker sees the flag between EM iterations. With the
+    job its children: a parent running on its children's behalf is cancelled once they stopped."""
+    _cancel_where(session, or_(Job.id == job.id, Job.parent_id == job.id))
     session.commit()
+    settle_family(session, job.id)
     refreshed = session.get(Job, job.id, populate_existing=True)
     assert refreshed is not None  # rows are never removed, only marked deleted
     return refreshed
+
+
+def _cancel_where(session: Session, which: ColumnElement[bool]) -> None:
+    now = utcnow()
+    session.execute(update(Job).where(which, Job.status == "queued")
+                    .values(status="cancelled", cancel_requested=True, finished_at=now, updated_at=now))
+    session.execute(update(Job).where(which, Job.status == "running")
+                    .values(cancel_requested=True, updated_at=now))
 
 
 def job_fields(job: Job, base: str) -> dict[str, Any]:
@@ -135,22 +180,22 @@ def job_fields(job: Job, base: str) -> dict[str, Any]:
 
 def reap(session: Session, ring: Callable[[str, str], None], requeue_after_seconds: float) -> dict[str, int]:
     """Requeue running jobs whose lease expired (their worker died), fail those past the attempts cap,
-    and ring again for queued jobs nobody claimed (a lost broker message). Safe to run anywhere, often.
-    `ring(kind, job_id)` rings the broker."""
+    and ring again for jobs nobody claimed (a lost broker message): queued ones, and parents whose
+    children have all succeeded. Then bring every parent up to date with its children
+    (settle_parents). Safe to run anywhere, often. `ring(kind, job_id)` rings the broker."""
     now = utcnow()
     counts = {"requeued": 0, "failed": 0, "reenqueued": 0}
     to_ring = _requeue_expired(session, now, counts)
     stale = now - dt.timedelta(seconds=requeue_after_seconds)
-    for job_id, kind in session.execute(select(Job.id, Job.kind).where(
-            Job.status == "queued", Job.deleted_at.is_(None),
-            or_(Job.enqueued_at.is_(None), Job.enqueued_at < stale))).all():
-        rc = _changed(session, update(Job).where(Job.id == job_id, Job.status == "queued",
-                                                 or_(Job.enqueued_at.is_(None), Job.enqueued_at < stale))
-                      .values(enqueued_at=now))
+    unclaimed = and_(_runnable(now), Job.lease_owner.is_(None),
+                     or_(Job.enqueued_at.is_(None), Job.enqueued_at < stale))
+    for job_id, kind in session.execute(select(Job.id, Job.kind).where(unclaimed)).all():
+        rc = _changed(session, update(Job).where(Job.id == job_id, unclaimed).values(enqueued_at=now))
         if rc:
             counts["reenqueued"] += 1
             to_ring.append((kind, job_id))
     session.commit()
+    counts["parents_settled"] = settle_parents(session)
     for kind, job_id in to_ring:  # after commit: the row says queued before the doorbell rings
         try:
             ring(kind, job_id)
@@ -178,6 +223,149 @@ def _requeue_expired(session: Session, now: dt.datetime, counts: dict[str, int])
             counts["requeued"] += 1
             to_ring.append((kind, job_id))
     return to_ring
+
+
+# -- parents and children --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Rollup:
+    """How a parent shows its children of one kind: under `label` (the list of children, and
+    `<label>_total`, `<label>_done`, `<label>_running`), ordered by their options' `index`, each with
+    the options named in `options` and its own progress; the progress fields in `sums` added up
+    over the children and those in `maxima` the largest of them; `stage` while children run."""
+    label: str
+    index: str
+    options: tuple[str, ...] = ()
+    sums: tuple[str, ...] = ()
+    maxima: tuple[str, ...] = ("eta_s",)
+    stage: str = "running"
+    stage_done: str = "joining"
+
+
+ROLLUPS: dict[str, Rollup] = {
+    # The members of an ensemble training (app/services/trainings.py, worker/train.py).
+    "train-member": Rollup("members", "member", options=("member", "seed"),
+                           sums=("updates", "total_updates", "episodes", "env_steps"),
+                           stage="training", stage_done="assembling"),
+}
+_DEFAULT_ROLLUP = Rollup("children", "index")
+
+
+def children(session: Session, parent_id: str) -> list[Job]:
+    """The parent's children in their order (their rollup's index, then creation)."""
+    rows = list(session.scalars(select(Job).where(Job.parent_id == parent_id)
+                                .order_by(Job.created_at, Job.id).execution_options(populate_existing=True)))
+    rollup = ROLLUPS.get(rows[0].kind, _DEFAULT_ROLLUP) if rows else _DEFAULT_ROLLUP
+    return sorted(rows, key=lambda j: (j.options or {}).get(rollup.index, 0))
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def roll_up(rows: list[Job]) -> dict[str, Any]:
+    """The parent's progress from its children's rows (see Rollup)."""
+    rollup = ROLLUPS.get(rows[0].kind, _DEFAULT_ROLLUP) if rows else _DEFAULT_ROLLUP
+    items = []
+    for c in rows:
+        own = {k: v for k, v in (c.progress or {}).items() if k not in ("updated_at", "attempt")}
+        item: dict[str, Any] = {k: (c.options or {}).get(k) for k in rollup.options}
+        item.update({"job": c.id, "status": c.status, "attempts": c.attempts, **own})
+        if c.error:
+            item["error"] = c.error
+        items.append(item)
+    statuses = [c.status for c in rows]
+    done = statuses.count("succeeded")
+    out: dict[str, Any] = {"stage": rollup.stage_done if rows and done == len(rows) else rollup.stage,
+                           f"{rollup.label}_total": len(rows), f"{rollup.label}_done": done,
+                           f"{rollup.label}_running": statuses.count("running")}
+    for key in rollup.sums:
+        values = [i[key] for i in items if _number(i.get(key))]
+        out[key] = sum(values) if values else None
+    for key in rollup.maxima:
+        values = [i[key] for i in items if _number(i.get(key)) and i["status"] != "succeeded"]
+        out[key] = max(values) if values else None
+    out[rollup.label] = items
+    return out
+
+
+def write_rolled_up(session: Session, parent_id: str) -> bool:
+    """The parent's progress rolled up from its children, written while no lease holds the parent
+    (once its join runs, the join writes its own). Returns whether it was written."""
+    rows = children(session, parent_id)
+    if not rows:
+        return False
+    now = utcnow()
+    progress = {**roll_up(rows), "updated_at": now.isoformat()}
+    rc = _changed(session, update(Job).where(Job.id == parent_id, Job.status.in_(("queued", "running")),
+                                             Job.lease_owner.is_(None)).values(progress=progress))
+    session.commit()
+    return rc == 1
+
+
+def settle_family(session: Session, parent_id: str) -> bool:
+    """Bring a parent up to date with its children (nothing happens to a job without any): its
+    progress rolled up; a failed child fails it with that child's error (the first in order) and
+    cancels the other children; once its children all stopped after a cancel (of the parent, or
+    of one of them) it is cancelled. Only a parent that no worker holds is changed: a running join
+    settles itself. Returns True when every child has succeeded and the parent waits to be run."""
+    rows = children(session, parent_id)
+    if not rows:
+        return False
+    parent = session.get(Job, parent_id, populate_existing=True)
+    assert parent is not None
+    free = (Job.id == parent_id, Job.status.in_(("queued", "running")), Job.lease_owner.is_(None))
+    if parent.status in TERMINAL or parent.lease_owner is not None:
+        return False
+    rollup = ROLLUPS.get(rows[0].kind, _DEFAULT_ROLLUP)
+    now = utcnow()
+    failed = [c for c in rows if c.status == "failed"]
+    stopped = all(c.status in TERMINAL for c in rows)
+    if failed:
+        child = failed[0]
+        error = dict(child.error or {"title": "Failed", "detail": "a child job failed"})
+        index = (child.options or {}).get(rollup.index)
+        what = rollup.label[:-1] if rollup.label.endswith("s") else rollup.label
+        error["detail"] = f"{what} {index} failed: {error.get('detail') or error.get('title')}"
+        error["child"] = child.id
+        won = _changed(session, update(Job).where(*free).values(
+            status="failed", error=error, finished_at=now, updated_at=now,
+            progress={**roll_up(rows), "updated_at": now.isoformat()}))
+        if won:
+            _cancel_where(session, and_(Job.parent_id == parent_id, Job.id != child.id))
+        session.commit()
+        return False
+    if stopped and (parent.cancel_requested or any(c.status == "cancelled" for c in rows)):
+        _changed(session, update(Job).where(*free).values(
+            status="cancelled", cancel_requested=True, finished_at=now, updated_at=now,
+            progress={**roll_up(rows), "updated_at": now.isoformat()}))
+        session.commit()
+        return False
+    write_rolled_up(session, parent_id)
+    return all(c.status == "succeeded" for c in rows) and not parent.cancel_requested
+
+
+def settle_parents(session: Session) -> int:
+    """settle_family for every parent that is not finished. Returns how many it finished (failed or
+    cancelled)."""
+    parent = aliased(Job, name="parent")
+    ids = session.scalars(select(Job.parent_id).distinct().join(parent, parent.id == Job.parent_id)
+                          .where(parent.status.in_(("queued", "running")), parent.lease_owner.is_(None))).all()
+    finished = 0
+    for parent_id in ids:
+        assert parent_id is not None
+        settle_family(session, parent_id)
+        finished += session.scalar(select(Job.status).where(Job.id == parent_id)) in TERMINAL
+    return finished
+
+
+def mark_rung(session: Session, job_id: str) -> bool:
+    """Record that the job's doorbell rings now, if it is still unclaimed (so the reaper does not ring
+    it again at once). Returns whether it was."""
+    rc = _changed(session, update(Job).where(Job.id == job_id, Job.status.in_(("queued", "running")),
+                                             Job.lease_owner.is_(None)).values(enqueued_at=utcnow()))
+    session.commit()
+    return rc == 1
 
 
 # -- metrics ---------------------------------------------------------------------------------------

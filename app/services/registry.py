@@ -1,13 +1,15 @@
-"""The ensemble registry: immutable versions, movable aliases, the shipped ensemble as firefly:1;
-resolving a reference, checking a dataset against a version, loading a bundle (sha256-checked).
-Its write side for trainings is app/services/trainings.py."""
+"""The ensemble registry: immutable versions, movable aliases, the shipped ensembles (firefly:1 the
+single network, firefly:2 the default of K networks); resolving a reference, checking a dataset
+against a version, loading a bundle (every network sha256-checked). Its write side for trainings is
+app/services/trainings.py."""
 
 from __future__ import annotations
 
 import datetime as dt
 import re
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, Sequence
 
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
@@ -18,7 +20,7 @@ from app.db.orm import AliasAudit, EnsembleAlias, EnsembleVersion, Job, utcnow
 from app.schemas.ensembles import AliasOut, EnsembleOut, EnsembleVersionOut
 from app.storage.keys import bundle_key
 from app.storage.store import LocalStore
-from models.agent.bundle import BundleError, Ensemble, load_bundle, read_manifest, shipped_path
+from models.agent.bundle import MANIFEST, BundleError, Ensemble, load_bundle, read_manifest, shipped_path
 from models.task.spec import TaskSpec
 
 SHIPPED_NAME = "firefly"
@@ -26,34 +28,85 @@ DEFAULT_ALIAS = "default"
 _REF = re.compile(r"^(?P<name>[a-z][a-z0-9-]{0,99})(?:@(?P<alias>[a-z][a-z0-9-]{0,99})|:(?P<version>[0-9]{1,9}))?$")
 
 
-def register_shipped(session: Session, store: LocalStore) -> EnsembleVersion:
-    """Register the package's ensemble as firefly:1 with alias `default`, once (idempotent)."""
-    existing = version(session, SHIPPED_NAME, 1)
+# The shipped bundles in the order a fresh deployment numbers them: firefly:1 the single network the
+# service started with, firefly:2 the default ensemble of K networks (models.agent.bundle.SHIPPED).
+SHIPPED_ORDER = ("single", "default")
+
+
+def shipped_sources() -> list[Path]:
+    """The shipped bundles present in the package, in SHIPPED_ORDER."""
+    return [path for path in (shipped_path(name) for name in SHIPPED_ORDER) if (path / MANIFEST).is_file()]
+
+
+def register_shipped(session: Session, store: LocalStore,
+                     sources: Sequence[Path] | None = None) -> list[EnsembleVersion]:
+    """Register the package's ensembles (`sources`, default shipped_sources()) as versions of
+    firefly, idempotently: a bundle already registered (the same weights_sha256) is left as it is,
+    a new one becomes the next version. The alias `default` is created at the first one registered;
+    a newly registered one whose quality checks passed moves it, if it still points at a shipped
+    version (an admin's choice of a trained version is kept). Every move has its audit row. Returns
+    the shipped versions' rows, in order."""
+    rows = []
+    for source in (shipped_sources() if sources is None else sources):
+        for _ in range(5):  # two processes starting at once: the loser's insert retries
+            try:
+                rows.append(_register_one(session, store, Path(source)))
+                break
+            except IntegrityError:
+                session.rollback()
+        else:
+            raise RuntimeError(f"could not register the shipped ensemble {source}")
+    return rows
+
+
+def _register_one(session: Session, store: LocalStore, source: Path) -> EnsembleVersion:
+    manifest = read_manifest(source)
+    sha = manifest["weights_sha256"]
+    existing = session.scalar(select(EnsembleVersion).where(EnsembleVersion.name == SHIPPED_NAME,
+                                                            EnsembleVersion.sha256 == sha)
+                              .order_by(EnsembleVersion.version))
     if existing is not None:
         return existing
-    source = shipped_path("default")
-    manifest = read_manifest(source)
-    key = bundle_key(SHIPPED_NAME, 1)
-    if not store.exists(key + "/manifest.json"):
-        store.copy_tree(source, key)
+    number = int(session.scalar(select(func.coalesce(func.max(EnsembleVersion.version), 0))
+                                .where(EnsembleVersion.name == SHIPPED_NAME)) or 0) + 1
+    key = bundle_key(SHIPPED_NAME, number)
+    if _stored_sha(store, key) != sha:
+        if store.exists(key):  # left by an earlier start that died before its row committed
+            store.delete_prefix(key)
+        try:
+            store.copy_tree(source, key)
+        except OSError:  # another process starting now copied it first
+            if _stored_sha(store, key) != sha:
+                raise
     task = f'{manifest["task"]["name"]}/{manifest["task"]["version"]}'
-    row = EnsembleVersion(name=SHIPPED_NAME, version=1, task=task, status="ready", sha256=manifest["weights_sha256"],
-                          manifest=manifest,
-                          metrics=manifest.get("metrics"), training_config=manifest.get("training"),
+    passed = bool(manifest["metrics"]["passed"])
+    row = EnsembleVersion(name=SHIPPED_NAME, version=number, task=task, status="ready", sha256=sha,
+                          manifest=manifest, metrics=manifest.get("metrics"), training_config=manifest.get("training"),
                           seed=manifest.get("seed"), code_version=manifest.get("code_version"), location=key,
-                          passed_quality=bool(manifest["metrics"]["passed"]), created_by="shipped")
+                          passed_quality=passed, created_by="shipped")
     session.add(row)
-    session.add(EnsembleAlias(name=SHIPPED_NAME, alias=DEFAULT_ALIAS, version=1))
-    session.add(AliasAudit(name=SHIPPED_NAME, alias=DEFAULT_ALIAS, from_version=None, to_version=1,
-                           actor="shipped"))
-    try:
-        session.commit()
-    except IntegrityError:  # another process registered it first
-        session.rollback()
-        registered = version(session, SHIPPED_NAME, 1)
-        assert registered is not None
-        return registered
+    session.flush()  # a concurrent start that took the number: IntegrityError here, and the caller retries
+    alias = session.scalar(select(EnsembleAlias).where(EnsembleAlias.name == SHIPPED_NAME,
+                                                       EnsembleAlias.alias == DEFAULT_ALIAS))
+    if alias is None:
+        session.add(EnsembleAlias(name=SHIPPED_NAME, alias=DEFAULT_ALIAS, version=number))
+        session.add(AliasAudit(name=SHIPPED_NAME, alias=DEFAULT_ALIAS, from_version=None, to_version=number,
+                               forced=not passed, actor="shipped"))
+    elif passed:
+        current = version(session, SHIPPED_NAME, alias.version)
+        if current is not None and current.created_by == "shipped":
+            session.add(AliasAudit(name=SHIPPED_NAME, alias=DEFAULT_ALIAS, from_version=alias.version,
+                                   to_version=number, forced=False, actor="shipped"))
+            alias.version, alias.updated_at = number, utcnow()
+    session.commit()
     return row
+
+
+def _stored_sha(store: LocalStore, key: str) -> str | None:
+    try:
+        return str(read_manifest(store.path(key))["weights_sha256"]) if store.exists(key) else None
+    except (BundleError, KeyError):
+        return None
 
 
 # -- reading ---------------------------------------------------------------------------------------
@@ -150,6 +203,12 @@ def load_ensemble(store: LocalStore, location: str | None, sha256: str | None) -
     if ens.sha256 != sha256:
         raise BundleError(f"bundle at {location} has weights {ens.sha256[:12]}…, the registry says {sha256[:12]}…")
     return ens
+
+
+def load_stored_bundle(store: LocalStore, key: str) -> Ensemble:
+    """A bundle in the artifact store that is not (yet) a registered version, such as a trained
+    member of an ensemble training: load_bundle checks its weights against its own manifest."""
+    return load_bundle(store.path(key))
 
 
 def spec_of(row: EnsembleVersion) -> TaskSpec:

@@ -19,7 +19,7 @@ from app.storage import keys
 from app.storage.store import LocalStore
 
 # The figures of a report (models.report.FIGURES; repeated here so the API starts without matplotlib).
-FIGURES = ("estimates", "convergence", "surface", "examples", "ppc", "identifiability")
+FIGURES = ("estimates", "model_check", "convergence", "surface", "examples", "ppc", "identifiability")
 SURFACE_N = (3, 25)
 # On-demand surfaces are computed inside the request: bound the work (grid points × trials) to
 # about the cost of an 11×11 grid on 100 trials (~50 s on one core); fewer trials on finer grids.
@@ -38,7 +38,13 @@ def report_figure(session: Session, store: LocalStore, lab_id: str, fit_id: str,
     if name not in FIGURES:
         raise Problem(404, "Not found", f"no figure {name!r}; the report's figures are {', '.join(FIGURES)}",
                       slug="not-found")
-    return _stored(store, _ready(job), f"{name}.png")
+    job = _ready(job)
+    figure, page = keys.report_key(job.id, f"{name}.png"), keys.report_key(job.id, "report.html")
+    if not store.exists(figure) and store.exists(page):
+        # model_check is drawn only for a fit with a between-network share or a goodness of fit
+        raise Problem(404, "Not found", f"this fit's report has no {name} figure; its figures are listed in the "
+                      "result's report.figures", slug="not-found")
+    return _stored(store, job, f"{name}.png")
 
 
 def _fit(session: Session, lab_id: str, fit_id: str) -> Job:

@@ -1,10 +1,16 @@
-"""Trainings (admin): a new version of an ensemble trained by a job on queue `train`.
+"""Trainings (admin): a new version of an ensemble trained by jobs on queue `train`.
 
 Training jobs are jobs of kind "train" with the same shape and statuses as fits. Like every job
 they belong to the caller's lab: an admin sees the trainings started with keys of their own lab.
 The registry they feed (versions, aliases) is global. A request reserves the next version as
 `training` together with its job; the worker registers it `ready` (fenced by its lease), and a
 training that ends badly leaves it `failed` (settle_trainings).
+
+A training of K ≥ 2 members is one parent job (kind "train", the resource) with K child jobs
+(kind "train-member", one network each, seeds seed, seed + 1, …) that run in parallel on any
+workers of the queue; the parent's own run is the join: once every member has succeeded it
+assembles them into one bundle with the set's checks and registers the version
+(app/services/jobs.py has the parent/child machinery, worker/train.py the bodies).
 """
 
 from __future__ import annotations
@@ -30,6 +36,8 @@ from models.agent.td3 import config_to_dict, preset
 from models.agent.training import SpecError, build_spec
 
 CREATE_ENDPOINT = "POST /v1/admin/ensembles"
+MEMBER_KIND = "train-member"
+MAX_SEED = 2**31 - 1
 
 
 def training_out(job: Job) -> TrainingOut:
@@ -39,23 +47,31 @@ def training_out(job: Job) -> TrainingOut:
 
 def create(session: Session, celery: Celery, body: TrainingCreate, lab_id: str, key_id: str, max_attempts: int,
            idempotency_key: str | None) -> Answer:
-    """Reserve the next version of body.name as `training` with its job; queue the job."""
-    request = IdempotentRequest(lab_id, CREATE_ENDPOINT, idempotency_key,
-                                hashlib.sha256(body.model_dump_json().encode()).hexdigest())
+    """Reserve the next version of body.name as `training` with its job (and, for K ≥ 2 members,
+    the members' child jobs); queue the job, or the members."""
+    # members left out when 1: a one-network request hashes as it did before the field existed.
+    dumped = body.model_dump_json(exclude={"members"} if body.members == 1 else None)
+    request = IdempotentRequest(lab_id, CREATE_ENDPOINT, idempotency_key, hashlib.sha256(dumped.encode()).hexdigest())
     replayed = replay(session, request)
     if replayed is not None:
         return replayed
+    if body.seed + body.members - 1 > MAX_SEED:
+        raise Problem(422, "Invalid training request", f"seed {body.seed} + {body.members} members passes the "
+                      f"largest seed {MAX_SEED}", slug="invalid-training-request", field="seed")
     try:
         spec = build_spec(body.world.model_dump(exclude_none=True) if body.world else None, body.prior)
     except SpecError as e:
         raise Problem(422, "Invalid training request", str(e), slug="invalid-training-request", field=e.field) from None
     parent = _parent(session, body)
     config = _training_config(body, parent)
-    options = {"preset": body.preset, "overrides": body.overrides.model_dump(exclude_none=True),
-               "prior": body.prior, "world": body.world.model_dump(exclude_none=True) if body.world else None,
-               "seed": body.seed, "parent_version": body.parent_version,
-               # Resolved now, so a change of presets or defaults while the job waits changes nothing.
-               "config": config, "task": spec.to_dict()}
+    options: dict[str, Any] = {
+        "preset": body.preset, "overrides": body.overrides.model_dump(exclude_none=True), "prior": body.prior,
+        "world": body.world.model_dump(exclude_none=True) if body.world else None, "seed": body.seed,
+        "parent_version": body.parent_version, "members": body.members,
+        # Resolved now, so a change of presets or defaults while the job waits changes nothing.
+        "config": config, "task": spec.to_dict()}
+    if body.members > 1:
+        options["seeds"] = [body.seed + k for k in range(body.members)]
 
     def make_job(number: int) -> Job:
         return Job(id=new_id(), kind="train", lab_id=lab_id, ensemble_name=body.name, ensemble_version=number,
@@ -64,11 +80,28 @@ def create(session: Session, celery: Celery, body: TrainingCreate, lab_id: str, 
     job, _ = reserve_version(session, body.name, f"{spec.name}/{spec.version}", make_job,
                              training_config=config, seed=body.seed, parent_version=body.parent_version,
                              created_by=key_id)
+    members = [member_job(job, k, max_attempts) for k in range(body.members)] if body.members > 1 else []
+    if members:
+        job.progress = job_rows.roll_up(members)
 
     def answer() -> Answer:
         out = training_out(job)
         return Answer(202, json.loads(out.model_dump_json()), out.links["self"])
-    return job_rows.submit(session, celery, [job], request, answer)
+    return job_rows.submit(session, celery, [job, *members], request, answer)
+
+
+def member_job(parent: Job, k: int, max_attempts: int) -> Job:
+    """Member k of an ensemble training: one network of the parent's recipe, with seed + k."""
+    options = parent.options
+    seed = options["seed"] + k
+    return Job(id=new_id(), kind=MEMBER_KIND, parent_id=parent.id, lab_id=parent.lab_id,
+               ensemble_name=parent.ensemble_name, ensemble_version=parent.ensemble_version,
+               ensemble_ref=parent.ensemble_ref, status="queued", attempts=0, max_attempts=max_attempts,
+               cancel_requested=False,
+               options={"member": k, "seed": seed, "preset": options["preset"],
+                        "parent_version": options["parent_version"], "config": {**options["config"], "seed": seed},
+                        "task": options["task"]},
+               progress={"stage": "queued", "updates": 0, "total_updates": options["config"]["total_updates"]})
 
 
 def _parent(session: Session, body: TrainingCreate) -> EnsembleVersion | None:
@@ -98,20 +131,28 @@ def _training_config(body: TrainingCreate, parent: EnsembleVersion | None) -> di
 
 
 def page(session: Session, lab_id: str, limit: int, offset: int, status: str | None) -> TrainingList:
-    settle_trainings(session)
+    settle(session)
     rows, total = Jobs(session, lab_id, "train").page(limit, offset, status=status)
     return TrainingList(items=[training_out(r) for r in rows], total=total, limit=limit, offset=offset)
 
 
 def get(session: Session, lab_id: str, training_id: str) -> TrainingOut:
-    settle_trainings(session)
+    settle(session)
     return training_out(Jobs(session, lab_id, "train").get(training_id))
 
 
 def cancel(session: Session, lab_id: str, training_id: str) -> TrainingOut:
+    """The training and its members: queued ones at once, running ones at their next step."""
     job = job_rows.cancel(session, Jobs(session, lab_id, "train").get(training_id))
     settle_trainings(session)
-    return training_out(job)
+    return training_out(session.get(Job, job.id, populate_existing=True) or job)
+
+
+def settle(session: Session) -> None:
+    """Parents up to date with their members (a member's failure fails its training), then the
+    versions of trainings that ended badly failed."""
+    job_rows.settle_parents(session)
+    settle_trainings(session)
 
 
 # -- the version a training reserves, registers or fails -------------------------------------------

@@ -5,6 +5,8 @@ input), in one place for the API and the worker alike:
     fits/<id>/result.json, fits/<id>/report/<name>           a fit's result and report (worker/fit.py)
     fits/<id>/surface/<x>.<y>.<n>.{png,json}                 likelihood surfaces, cached
     ensembles/<name>/<version>[.checkpoint]                  a registered bundle, a training's checkpoint
+    ensembles/<name>/<version>.members/<k>[.checkpoint]      member k of an ensemble training: its bundle
+                                                             and checkpoint, until the version is registered
 """
 
 from __future__ import annotations
@@ -50,3 +52,18 @@ def bundle_key(name: str, version: int) -> str:
 def checkpoint_key(name: str, version: int) -> str:
     """Where the training of name:version keeps its checkpoint, so a redelivered job resumes."""
     return f"ensembles/{name}/{version}.checkpoint"
+
+
+def members_prefix(name: str, version: int) -> str:
+    """Where the members of the training of name:version are kept until it is registered."""
+    return f"ensembles/{name}/{version}.members"
+
+
+def member_bundle_key(name: str, version: int, member: int) -> str:
+    """Member `member`'s one-network bundle, once trained (a redelivered member finds it and is done)."""
+    return f"{members_prefix(name, version)}/{int(member)}"
+
+
+def member_checkpoint_key(name: str, version: int, member: int) -> str:
+    """Member `member`'s checkpoint, so that its redelivered job resumes."""
+    return f"{members_prefix(name, version)}/{int(member)}.checkpoint"

@@ -20,6 +20,7 @@ const FIGURE_TITLES = {
   examples: "Example trials: recorded and believed paths",
   ppc: "Posterior predictive check",
   identifiability: "Correlation of the estimates",
+  model_check: "Between networks and goodness of fit",
 };
 
 const main = document.getElementById("main");
@@ -549,6 +550,9 @@ async function renderOutcome(fit, outcome, info, mine) {
   const units = r.units || {};
   const fixed = r.fixed || {};
   const intervals = r.intervals_90 || {};
+  // With an ensemble of several networks: the share of each interval's variance between them.
+  const share = (r.between_network && r.between_network.share) || null;
+  const percent = (v) => (typeof v === "number" && Number.isFinite(v) ? `${Math.round(100 * v)} %` : "–");
   const rows = Object.entries(r.estimates || {}).map(([name, value]) => {
     const interval = intervals[name];
     return h("tr", { dataset: { parameter: name } },
@@ -556,25 +560,32 @@ async function renderOutcome(fit, outcome, info, mine) {
       h("td", { class: "num" }, fmt(value)),
       h("td", { class: "num" }, name in fixed ? h("span", { class: "muted" }, "fixed")
         : interval ? `[${fmt(interval[0])}, ${fmt(interval[1])}]` : "–"),
+      share ? h("td", { class: "num", dataset: { between: name } }, name in share ? percent(share[name]) : "–") : null,
       h("td", {}, units[name] || info[name]?.unit || ""),
       h("td", { class: "muted" }, info[name]?.description || ""));
   });
+  const headers = ["Parameter", "θ̂", "90 % interval", ...(share ? ["Between networks"] : []), "Unit", "Meaning"];
   const stat = (term, value) => [h("dt", {}, term), h("dd", {}, value)];
+  const motor = r.motor_noise || null;
+  const gof = r.goodness_of_fit || {};
   const warnings = r.warnings || [];
   const report = r.report;
   const figures = h("div", { class: "figures", id: "figures" });
   const children = [
     h("section", { class: "card", "aria-labelledby": "estimates-h" },
       h("h2", { id: "estimates-h" }, "Estimates"),
-      table("θ̂ with 90 % intervals (Laplace)", ["Parameter", "θ̂", "90 % interval", "Unit", "Meaning"], rows,
-        { id: "estimates", class: "params" }),
+      table("θ̂ with 90 % intervals (Laplace)" + (share ? `; the share of each interval's variance that lies `
+        + `between the ensemble's ${r.between_network.members} networks` : ""), headers, rows,
+        { id: "estimates", class: share ? "params with-between" : "params" }),
       h("dl", { class: "meta compact", id: "fit-stats" },
         ...stat("σ_a (motor noise)", fmt(r.sigma_a)),
+        ...(motor ? stat("σ_v / σ_w (per channel)", `${fmt(motor.action_v)} / ${fmt(motor.action_w)}`) : []),
         ...stat("Log-likelihood", r.log_likelihood_se == null ? fmt(r.log_likelihood, 6)
           : `${fmt(r.log_likelihood, 6)} ± ${fmt(r.log_likelihood_se, 2)} (Monte Carlo)`),
         ...stat("AIC / BIC", `${fmt(r.aic, 6)} / ${fmt(r.bic, 6)}`),
         ...stat("EM iterations", `${r.iterations}${r.converged ? " (converged)" : " (not converged)"}`),
-        ...stat("Trials", r.n_trials))),
+        ...stat("Trials", r.n_trials)),
+      goodnessOfFit(gof)),
     h("section", { class: "card", "aria-labelledby": "warnings-h" },
       h("h2", { id: "warnings-h" }, "Warnings"),
       warnings.length
@@ -612,6 +623,26 @@ async function renderOutcome(fit, outcome, info, mine) {
       figure.replaceChildren(notice("error", `${title}: ${e.message}`));
     }
   }));
+}
+
+/** The goodness of fit (the data's log-likelihood against that of data simulated at θ̂ with the
+ * same starts) and its worst trials, or nothing for a result without it. */
+function goodnessOfFit(gof) {
+  if (typeof gof.z !== "number") return null;
+  const worst = gof.worst_trials || [];
+  return h("div", { id: "goodness-of-fit", class: "gof" },
+    h("p", {}, h("strong", {}, "Goodness of fit: "),
+      `z = ${fmt(gof.z, 3)} (ln p̂ ${fmt(gof.log_likelihood, 6)} against ${fmt(gof.expected, 6)} ± ${fmt(gof.sd, 3)} `
+      + `for data simulated at θ̂ with the same starts); ${gof.trials_below ?? 0} trials below −3 sd.`),
+    worst.length
+      ? table("The worst trials", ["Trial", "z", "Log-likelihood", "Rows"],
+        worst.map((t) => h("tr", {},
+          h("th", { scope: "row", class: "mono" }, String(t.trial)),
+          h("td", { class: "num" }, fmt(t.z, 3)),
+          h("td", { class: "num" }, fmt(t.log_likelihood, 5)),
+          h("td", { class: "num" }, t.rows))),
+        { id: "worst-trials" })
+      : null);
 }
 
 /** The report's HTML in a sandboxed srcdoc frame (no scripts run there). The frame inherits this

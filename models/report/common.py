@@ -15,7 +15,8 @@ from matplotlib.figure import Figure
 from models.inference import FitResult
 from models.task.spec import TaskSpec
 
-FIGURES = ("estimates", "convergence", "surface", "examples", "ppc", "identifiability")
+# model_check only where the fit has a between-network share or a goodness of fit (see model_check.py).
+FIGURES = ("estimates", "model_check", "convergence", "surface", "examples", "ppc", "identifiability")
 SURFACE_PARTICLES = 8  # particles per trial and grid point: the surface's scale dwarfs the estimator's noise
 SURFACE_MAX_TRIALS = 200  # a deterministic, evenly spaced subset beyond this
 SURFACE_MAX_ROWS = 32_768  # trial × grid point × particle rows per particle-filter call (memory bound)
@@ -39,6 +40,9 @@ class FitView:
     warnings: list[str]
     trace: list[dict]
     proposal: str = "linearised"
+    motor_noise: dict[str, float] | None = None  # σ per action channel (action_v, action_w)
+    between_network: dict | None = None  # members, errors, share (an ensemble of several networks)
+    goodness_of_fit: dict | None = None  # the data against data simulated at θ̂; at_box_edge
 
     @classmethod
     def of(cls, result: FitResult | Mapping, proposal: str | None = None) -> "FitView":
@@ -54,7 +58,9 @@ class FitView:
                    laplace={k: tuple(v) for k, v in (d.get("intervals_90") or {}).items()},
                    bootstrap={k: tuple(v) for k, v in boot.items()} if boot else None,
                    correlation=d.get("correlation"), warnings=list(d.get("warnings") or []),
-                   trace=list(d.get("trace") or []), proposal=proposal or "linearised")
+                   trace=list(d.get("trace") or []), proposal=proposal or "linearised",
+                   motor_noise=d.get("motor_noise"), between_network=d.get("between_network"),
+                   goodness_of_fit=d.get("goodness_of_fit"))
 
     def theta_vector(self, spec: TaskSpec) -> torch.Tensor:
         return spec.theta_vector(self.theta)

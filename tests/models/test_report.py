@@ -15,7 +15,9 @@ import torch
 pytestmark = pytest.mark.integration  # a whole fit, then its report
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-FIGURES = ("estimates", "convergence", "surface", "examples", "ppc", "identifiability")
+# model_check: the default ensemble has several networks (a between-network share) and the fit computed
+# intervals (a goodness of fit)
+FIGURES = ("estimates", "model_check", "convergence", "surface", "examples", "ppc", "identifiability")
 TRUTH = {"gain_v": 1.6, "goal_radius": 0.5}  # conftest's `simulated` dataset
 
 
@@ -106,3 +108,36 @@ def test_html_is_self_contained(report):
     text = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", html)
     assert "http" not in text and "<link" not in text and "<script" not in text
     assert "gain_v" in html and "KS D" in html
+
+
+def test_report_shows_the_between_network_share_and_the_goodness_of_fit(report, fitted):
+    _, _, result = fitted
+    d = report.data
+    check = d["model_check"]
+    assert check["between_network"]["members"] == result.between_network["members"] >= 2
+    shares = {n: p["share"] for n, p in check["between_network"]["parameters"].items()}
+    assert shares == pytest.approx(result.between_network["share"]) and set(shares) == set(result.free)
+    assert all(0.0 <= v <= 1.0 for v in shares.values())
+    g = check["goodness_of_fit"]
+    assert g["z"] == pytest.approx(result.goodness_of_fit["z"]) and g["sd"] > 0
+    assert check["motor_noise"] == pytest.approx(result.motor_noise) == d["meta"]["motor_noise"]
+    html = report.html()
+    assert "<th>between networks</th>" in html and "Goodness of fit" in html and "σ_v" in html
+    assert html.count("%</td>") >= len(result.free)  # the share per free parameter
+
+
+def test_report_of_a_result_without_the_new_fields(fitted):
+    """An older fit (or one without intervals): no model_check section, the page still renders."""
+    from models.report import build_report
+    ens, trials, result = fitted
+    old = {k: v for k, v in result.to_json().items() if k not in ("motor_noise", "between_network", "goodness_of_fit")}
+    rep = build_report(ens.member(0), trials, old, seed=2, surface=None, examples=1)
+    assert "model_check" not in rep.figures and "model_check" not in rep.data
+    assert rep.data["meta"]["motor_noise"] is None and rep.data["meta"]["networks"] == 1
+    html = rep.html()
+    assert "between networks" not in html and "Goodness of fit" not in html and "σ_a" in html
+    # Only a goodness of fit (one network with intervals): the section without the share.
+    only = {**old, "goodness_of_fit": result.goodness_of_fit}
+    rep = build_report(ens.member(0), trials, only, seed=2, surface=None, examples=1)
+    assert rep.data["model_check"]["between_network"] is None and rep.data["model_check"]["goodness_of_fit"]
+    assert "model_check" in rep.figures and "Goodness of fit" in rep.html()

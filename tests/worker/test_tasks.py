@@ -7,7 +7,8 @@ import os
 
 import pytest
 
-from tests.helpers.api import new_key, upload
+from tests.app.shipped import DEFAULT_ALIAS
+from tests.helpers.api import new_key, to_csv, upload
 from tests.helpers.processes import FAST, Worker, wait_for
 
 pytestmark = pytest.mark.integration  # real worker processes
@@ -34,7 +35,7 @@ def _fit_once(service, settings, worker, tmp_path, simulated_csv, options=FAST):
         assert result["refinement"] is None and job["progress"]["phase"] == "em"
     assert result["iterations"] == 3 + steps and len(result["trace"]) == 3 + steps
     assert [e["phase"] for e in result["trace"]] == ["em"] * 3 + ["refine"] * steps
-    assert result["ensemble"] == {"name": "firefly", "version": 1, "sha256": job["ensemble"]["sha256"]}
+    assert result["ensemble"] == {"name": "firefly", "version": DEFAULT_ALIAS, "sha256": job["ensemble"]["sha256"]}
     assert job["progress"]["stage"] == "em" and job["progress"]["iteration"] == 3 + steps
     assert job["attempts"] == 1
     assert (settings.resolved_artifact_dir / "fits" / job["id"] / "result.json").is_file()
@@ -72,6 +73,30 @@ def test_fit_runs_in_a_real_worker_with_postgres_and_redis(redis_settings, worke
         second = wait_for(client, key, again.json()["id"], lambda j: j["status"] == "succeeded")
         assert second["result"]["estimates"] == first["result"]["estimates"]
         assert second["result"]["log_likelihood"] == first["result"]["log_likelihood"]
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_a_rig_at_another_gain_is_fitted_by_the_default_ensemble(service, settings, worker, tmp_path):
+    """G_v = 1.6 m/s, inside the θ box the default was trained under: uploaded with its world, fitted
+    end to end in a real worker, with the ensemble's fields in the result."""
+    from models.agent.bundle import load_bundle
+    from models.data.simulate import simulate_dataset
+    key = new_key(settings, "lab-g")
+    data = simulate_dataset(load_bundle("default"), theta={"gain_v": 1.4}, world={"gain_v": 1.6}, trials=16, seed=4)
+    ds = upload(service, key, to_csv(data.columns), metadata={"world": {"gain_v": 1.6}})
+    assert ds.status_code == 201, ds.text
+    assert ds.json()["world"]["gain_v"] == 1.6
+    worker()
+    r = service.post("/v1/fits", json={"dataset": ds.json()["id"], "options": FAST}, headers={"X-API-Key": key})
+    assert r.status_code == 202, r.text
+    job = wait_for(service, key, r.json()["id"], lambda j: j["status"] in ("succeeded", "failed"),
+                   log=tmp_path / "worker.log")
+    assert job["status"] == "succeeded", job["error"]
+    result = job["result"]
+    assert result["ensemble"]["version"] == DEFAULT_ALIAS and result["n_trials"] == 16
+    assert set(result["motor_noise"]) == {"action_v", "action_w"}
+    assert result["between_network"]["members"] >= 2 and set(result["between_network"]["share"]) == set(result["free"])
+    assert result["goodness_of_fit"]["z"] is not None
 
 
 def test_running_fit_can_be_cancelled(service, settings, worker, tmp_path, simulated_csv):

@@ -10,7 +10,8 @@ from tests.helpers.api import assert_problem, new_key, upload
 from tests.helpers.processes import Worker, wait_for
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-FIGURES = ("estimates", "convergence", "surface", "examples", "ppc", "identifiability")
+# model_check: the default ensemble has several networks, so the fit has a between-network share
+FIGURES = ("estimates", "model_check", "convergence", "surface", "examples", "ppc", "identifiability")
 
 pytestmark = pytest.mark.integration  # a real worker process
 
@@ -53,10 +54,18 @@ def test_report_endpoints_through_the_real_worker(service, settings, tmp_path, s
     se = data.json()["meta"]["log_likelihood_se"]  # the result's, in the page's header beside ln p̂
     assert se == job["result"]["log_likelihood_se"] > 0 and " ± " in page.text.split("</p>")[0]
     assert np.asarray(data.json()["surface"]["log_likelihood"]).shape == (11, 11)
+    check = data.json()["model_check"]
+    assert set(check["between_network"]["parameters"]) == set(job["result"]["between_network"]["share"])
+    assert check["goodness_of_fit"]["z"] == job["result"]["goodness_of_fit"]["z"]
+    assert "between networks" in page.text and "Goodness of fit" in page.text and "σ_v" in page.text
     for name in FIGURES:
         img = service.get(f"{base}/report/{name}.png", headers=h)
         assert img.status_code == 200 and img.headers["content-type"] == "image/png" and _is_png(img.content)
     assert_problem(service.get(f"{base}/report/secrets.png", headers=h), 404)
+    # A report without the figure (a one-network fit without intervals has none): 404 naming it.
+    (settings.resolved_artifact_dir / "fits" / fit_id / "report" / "model_check.png").unlink()
+    missing = assert_problem(service.get(f"{base}/report/model_check.png", headers=h), 404, "not-found")
+    assert "no model_check figure" in missing["detail"]
 
     # The report's own surface was cached by the worker; another pair is computed once, then served.
     assert service.get(base + "/surface", headers=h).headers["x-cache"] == "hit"

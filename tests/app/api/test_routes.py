@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from tests.app.shipped import DEFAULT, DEFAULT_ALIAS, DEFAULT_MANIFEST, SINGLE, SINGLE_MANIFEST
 from tests.helpers.api import assert_problem, to_csv, upload
 
 
@@ -100,8 +101,8 @@ def test_fit_is_queued_with_location_and_the_resolved_ensemble(service, lab_key,
     assert r.status_code == 202, r.text
     job = r.json()
     assert r.headers["location"] == f"/v1/fits/{job['id']}"
-    assert job["status"] == "queued" and job["ensemble"]["name"] == "firefly" and job["ensemble"]["version"] == 1
-    assert len(job["ensemble"]["sha256"]) == 64
+    assert job["status"] == "queued" and job["ensemble"]["name"] == "firefly"
+    assert job["ensemble"]["version"] == DEFAULT_ALIAS and len(job["ensemble"]["sha256"]) == 64
     listed = service.get(f"/v1/fits?dataset={ds['id']}&status=queued", headers={"X-API-Key": lab_key}).json()
     assert [j["id"] for j in listed["items"]] == [job["id"]]
     cancelled = service.post(f"/v1/fits/{job['id']}/cancel", headers={"X-API-Key": lab_key}).json()
@@ -187,13 +188,21 @@ def test_pagination(service, lab_key, simulated):
 
 
 def test_ensembles_registry_read_side(service, lab_key):
+    """The shipped ensembles: firefly:1 the single network, firefly:2 the default of K networks (the
+    registry's sha256 is the set's digest), firefly@default at 2 since its checks passed."""
     key = {"X-API-Key": lab_key}
-    assert service.get("/v1/ensembles", headers=key).json() == [{"name": "firefly", "versions": 1,
-                                                                  "aliases": {"default": 1}}]
+    assert service.get("/v1/ensembles", headers=key).json() == [{"name": "firefly", "versions": 2,
+                                                                  "aliases": {"default": DEFAULT_ALIAS}}]
     alias = service.get("/v1/ensembles/firefly@default", headers=key).json()
-    assert alias["version"] == 1 and alias["aliases"] == ["default"]
-    full = service.get("/v1/ensembles/firefly/versions/1", headers=key).json()
-    assert full["metrics"]["passed"] is True and full["manifest"]["weights_sha256"] == full["sha256"]
+    assert alias["version"] == DEFAULT_ALIAS and alias["aliases"] == ["default"]
+    single = service.get(f"/v1/ensembles/firefly/versions/{SINGLE}", headers=key).json()
+    assert single["manifest"]["format"] == "irc-ensemble/1" and single["created_by"] == "shipped"
+    assert single["sha256"] == single["manifest"]["weights_sha256"] == SINGLE_MANIFEST["weights_sha256"]
+    full = service.get(f"/v1/ensembles/firefly/versions/{DEFAULT}", headers=key).json()
+    assert full["manifest"]["format"] == "irc-ensemble/2" and len(full["manifest"]["members"]) >= 2
+    assert full["sha256"] == full["manifest"]["weights_sha256"] == DEFAULT_MANIFEST["weights_sha256"]
+    assert full["passed_quality"] is full["metrics"]["passed"] is DEFAULT_MANIFEST["metrics"]["passed"]
+    assert full["manifest"]["world_support"]["gain_v"] == [1.0, 3.0]  # trained under θ: the θ box
     assert_problem(service.get("/v1/ensembles/nope/versions", headers=key), 404)
 
 
@@ -221,13 +230,46 @@ def test_openapi_has_clean_operation_ids(service):
             "list_fits", "cancel_fit", "list_ensembles", "healthz", "readyz"} <= ids
 
 
-def test_fit_refuses_an_ensemble_not_trained_for_the_dataset_world(service, lab_key):
+def _rig(gain_v: float, trials: int = 6):
     from models.agent.bundle import load_bundle
     from models.data.simulate import simulate_dataset
-    slow_rig = simulate_dataset(load_bundle("default"), world={"gain_v": 1.0}, trials=6, seed=2).columns
-    ds = upload(service, lab_key, to_csv(slow_rig), metadata={"world": {"gain_v": 1.0}})
+    return simulate_dataset(load_bundle("default"), world={"gain_v": gain_v}, trials=trials, seed=2).columns
+
+
+def test_a_rig_within_the_default_world_support_is_accepted(service, lab_key):
+    """The default was trained under θ: it serves every world whose gains lie in the θ box."""
+    ds = upload(service, lab_key, to_csv(_rig(1.6)), metadata={"world": {"gain_v": 1.6}})
     assert ds.status_code == 201, ds.text
-    assert ds.json()["world"]["gain_v"] == 1.0
-    body = assert_problem(service.post("/v1/fits", json={"dataset": ds.json()["id"]},
+    r = service.post("/v1/fits", json={"dataset": ds.json()["id"]}, headers={"X-API-Key": lab_key})
+    assert r.status_code == 202, r.text
+    assert r.json()["ensemble"]["version"] == DEFAULT_ALIAS
+
+
+@pytest.mark.parametrize("gain_v, ensemble, support", [
+    (3.5, "firefly@default", "[1, 3]"),  # beyond the θ box
+    (1.6, f"firefly:{SINGLE}", "[2, 2]"),  # the single network was trained in one rig
+])
+def test_fit_refuses_an_ensemble_not_trained_for_the_dataset_world(service, lab_key, gain_v, ensemble, support):
+    ds = upload(service, lab_key, to_csv(_rig(gain_v)), metadata={"world": {"gain_v": gain_v}})
+    assert ds.status_code == 201, ds.text
+    assert ds.json()["world"]["gain_v"] == gain_v
+    body = assert_problem(service.post("/v1/fits", json={"dataset": ds.json()["id"], "ensemble": ensemble},
                                        headers={"X-API-Key": lab_key}), 422, "ensemble-mismatch")
     assert body["field"] == "world.gain_v" and "train an ensemble for that world" in body["detail"]
+    assert f"gain_v={gain_v:g}" in body["detail"] and support in body["detail"]
+
+
+def test_fit_refuses_an_ensemble_at_another_time_step(service, settings, lab_key, simulated_csv):
+    """A version trained at Δt = 0.05 s is refused for the 0.1 s dataset, naming the field."""
+    from app.db.orm import EnsembleVersion
+    from app.db.session import session_factory
+    manifest = {**DEFAULT_MANIFEST, "dt": 0.05, "world_support": {**DEFAULT_MANIFEST["world_support"], "dt": 0.05}}
+    with session_factory(settings.resolved_database_url)() as session:
+        session.add(EnsembleVersion(name="firefly", version=7, task="firefly/1", status="ready", sha256="0" * 64,
+                                    manifest=manifest, metrics=manifest["metrics"], location="ensembles/firefly/7",
+                                    passed_quality=True, created_by="test"))
+        session.commit()
+    ds = upload(service, lab_key, simulated_csv).json()
+    body = assert_problem(service.post("/v1/fits", json={"dataset": ds["id"], "ensemble": "firefly:7"},
+                                       headers={"X-API-Key": lab_key}), 422, "ensemble-mismatch")
+    assert body["field"] == "dt" and "0.05" in body["detail"]

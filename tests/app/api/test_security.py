@@ -215,7 +215,7 @@ def test_bundle_sha256_is_checked_at_load(tmp_path):
     from app.storage.store import LocalStore
     from models.agent.bundle import BundleError, read_manifest, shipped_path
     store = LocalStore(tmp_path / "store")
-    store.copy_tree(shipped_path("default"), "ensembles/firefly/1")
+    store.copy_tree(shipped_path("single"), "ensembles/firefly/1")
     folder = store.path("ensembles/firefly/1")
     sha = read_manifest(folder)["weights_sha256"]
     assert load_ensemble(store, "ensembles/firefly/1", sha).sha256 == sha
@@ -234,6 +234,33 @@ def test_bundle_sha256_is_checked_at_load(tmp_path):
     with pytest.raises(BundleError):
         load_ensemble(store, "ensembles/firefly/1", sha)
     shutil.rmtree(folder)
+
+
+def test_every_member_of_an_ensemble_bundle_is_checked_at_load(tmp_path):
+    """The registry's sha256 of a K-network version is the set's digest; a member altered or missing
+    refuses the whole bundle."""
+    from app.services.registry import load_ensemble
+    from app.storage.store import LocalStore
+    from models.agent.bundle import BundleError, read_manifest, shipped_path
+    store = LocalStore(tmp_path / "store")
+    store.copy_tree(shipped_path("default"), "ensembles/firefly/2")
+    folder = store.path("ensembles/firefly/2")
+    manifest = read_manifest(folder)
+    sha, members = manifest["weights_sha256"], [m["weights"] for m in manifest["members"]]
+    assert len(members) >= 2 and sha not in {m["weights_sha256"] for m in manifest["members"]}
+    assert load_ensemble(store, "ensembles/firefly/2", sha).size == len(members)
+    last = folder / members[-1]
+    original = last.read_bytes()
+    data = bytearray(original)
+    data[-1] ^= 0x01
+    last.write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="member"):
+        load_ensemble(store, "ensembles/firefly/2", sha)
+    last.unlink()
+    with pytest.raises(BundleError, match="missing"):
+        load_ensemble(store, "ensembles/firefly/2", sha)
+    last.write_bytes(original)
+    assert load_ensemble(store, "ensembles/firefly/2", sha).sha256 == sha
 
 
 @SQLITE

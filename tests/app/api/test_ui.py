@@ -25,6 +25,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from tests.app.shipped import DEFAULT, DEFAULT_ALIAS
 from tests.conftest import REQUIRE_SERVICES
 from tests.helpers.api import free_port
 from tests.helpers.processes import IRC
@@ -282,6 +283,19 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
         assert "gain_v" in estimates and "m/s" in estimates and "[" in estimates
         stats = d.find_element(By.ID, "fit-stats").text
         assert "σ_a" in stats and job["result"]["log_likelihood_se"] > 0 and "(Monte Carlo)" in stats
+        # The ensemble's fields: the motor noise per channel, the between-network share per parameter
+        # (the default has several networks), the goodness of fit.
+        motor = job["result"]["motor_noise"]
+        assert "σ_v / σ_w" in stats and stats.count("/") >= 2 and motor["action_v"] > 0
+        share = (job["result"].get("between_network") or {}).get("share") or {}
+        assert bool(share) == (DEFAULT_ALIAS == DEFAULT)
+        cells = {c.get_attribute("data-between"): c.text
+                 for c in d.find_elements(By.CSS_SELECTOR, "#estimates td[data-between]")}
+        assert set(cells) == (set(job["result"]["estimates"]) if share else set())
+        assert all(cells[n].endswith("%") for n in share)
+        assert cells.get("gain_v", "–") == (f"{round(100 * share['gain_v'])} %" if "gain_v" in share else "–")
+        gof = d.find_element(By.ID, "goodness-of-fit").text
+        assert "Goodness of fit" in gof and "z = " in gof and job["result"]["goodness_of_fit"]["z"] is not None
         wait(lambda: js("return [...document.querySelectorAll('#figures img')]"
                         ".filter(i => i.complete && i.naturalWidth > 0 && i.src.startsWith('blob:')).length")
              == len(job["result"]["report"]["figures"]) >= 1, 30, "the report figures")

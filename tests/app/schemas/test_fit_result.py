@@ -52,3 +52,20 @@ def test_a_fit_resource_has_the_result_schema():
     fields = schema["$defs"]["FitResultOut"]
     assert fields["additionalProperties"] is True
     assert {"estimates", "intervals_90", "sigma_a", "log_likelihood", "report"} <= set(fields["properties"])
+
+
+def test_the_ensembles_fields_round_trip_as_stored():
+    stored = {"motor_noise": {"action_v": 0.06, "action_w": 0.04},
+              "between_network": {"members": 4, "errors": {"gain_v": 0.1}, "share": {"gain_v": 0.9}},
+              "goodness_of_fit": {"log_likelihood": 794.4, "expected": 646.1, "difference": 148.3, "sd": 33.0,
+                                  "z": 4.5, "per_row": {"simulated_mean": 1.2, "simulated_variance": 0.3},
+                                  "replicates": 2, "particles": 128, "trials_below": 1,
+                                  "worst_trials": [{"trial": 7, "z": -3.4, "log_likelihood": 2.0, "rows": 12},
+                                                   {"trial": "m1-3", "z": -3.1, "log_likelihood": 2.5, "rows": 9}],
+                                  "at_box_edge": [{"name": "gain_v", "edge": "upper", "value": 3.0,
+                                                   "box": [1.0, 3.0]}]}}
+    assert FitResultOut.model_validate(stored).model_dump(mode="json") == stored
+    assert FitResultOut.model_validate({"between_network": None}).model_dump() == {"between_network": None}
+    schema = FitOut.model_json_schema(mode="serialization")["$defs"]
+    assert {"members", "errors", "share"} <= set(schema["FitBetweenNetwork"]["properties"])
+    assert {"z", "worst_trials", "at_box_edge"} <= set(schema["FitGoodnessOfFit"]["properties"])
