@@ -8,7 +8,7 @@ from typing import AsyncIterator, Protocol
 
 from fastapi import FastAPI
 
-from app.api.routes import admin, datasets, ensembles, fits, health, reports, ui
+from app.api.routes import admin, comparisons, datasets, ensembles, fits, health, reports, ui
 from app.core import problems
 from app.core.broker import make_celery
 from app.core.limits import BodySizeLimit, RateLimit
@@ -69,7 +69,7 @@ def create_app(settings: Settings | None = None, run_reaper: bool = True,
     app.state.metrics = Metrics(JobCollector(app.state.sessions))
     app.state.ingest = IngestPool(settings.ingest_processes, settings.ingest_nice)
     problems.install(app)
-    for router in (datasets.router, fits.router, ensembles.router, admin.router, health.router):
+    for router in (datasets.router, fits.router, comparisons.router, ensembles.router, admin.router, health.router):
         app.include_router(router)
     app.include_router(reports.router)  # fit reports: HTML, JSON, figures, surfaces
     app.include_router(ui.router)  # the results page at /ui (static files, not in the OpenAPI)

@@ -414,8 +414,8 @@ class Client:
     def compare(self, fits: Iterable[FitRef], level: float | None = None, timeout: float | None = None) -> Comparison:
         """Which of two fits of one dataset explains it better: the likelihood-ratio test when one
         fit fixes what the other fits, Vuong's test otherwise, each saying whether the Monte Carlo
-        error decides (POST /v1/comparisons; a 202 is polled like the beliefs). Needs a server
-        with that route (docs/client.md); `side_by_side` works with every server."""
+        error decides (POST /v1/comparisons; a 202 is polled like the beliefs). `side_by_side`
+        only puts fits next to each other."""
         ids = [_fit_id(f) for f in fits]
         body: dict[str, Any] = {"fits": ids}
         if level is not None:
