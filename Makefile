@@ -22,8 +22,7 @@ run: setup
 	$(VENV)/bin/irc serve
 
 # The shape of the code, enforced: lint (pyproject's [tool.ruff]), the import contracts between
-# packages and layers ([tool.importlinter]), and the types of app/ ([tool.mypy]; `mypy` alone also
-# reports models/inference's, which do not pass yet).
+# packages and layers ([tool.importlinter]), and the types of app/ and models/inference ([tool.mypy]).
 lint: setup
 	$(VENV)/bin/ruff check .
 
@@ -31,7 +30,7 @@ imports: setup
 	$(VENV)/bin/lint-imports
 
 typecheck: setup
-	$(VENV)/bin/mypy app
+	$(VENV)/bin/mypy
 
 # The quick tests: in-process, SQLite at most (tests/conftest.py marks them `unit`), spread test by
 # test over the two cores (none waits on a process of its own, so files need not stay together).

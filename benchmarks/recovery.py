@@ -344,6 +344,10 @@ def main(argv=None) -> dict:
             report["heldout-network"] = run_condition(ens, heldout, spec, agents, trials, options, args.seed + 1,
                                                       args.action_noise, only, names)
         if "reproducibility" in conditions:
+            if not (Path(args.second_fitter) / "manifest.json").exists():
+                parser.error(f"reproducibility needs a second ensemble of the fitter's recipe from disjoint seeds: "
+                             f"{args.second_fitter} has none (train one with `irc train --config default --members 4 "
+                             f"--seed 201 --workers 2 --out {args.second_fitter}`)")
             second = load_bundle(args.second_fitter)
             if set(_seeds(second)) & set(_seeds(ens)):
                 parser.error("the second fitter shares seeds with the fitter")
