@@ -18,5 +18,6 @@ app.conf.update(include=["worker.tasks"])
 def _configure_pool_process(**_: object) -> None:
     # One torch thread count per worker process, chosen by settings: a fit uses that many threads.
     import torch
+
     torch.set_num_threads(settings.resolved_torch_threads)
     os.nice(settings.worker_nice)

@@ -1,6 +1,11 @@
-"""The fit job: dataset + registered ensemble + options → MCEM fit (+ bootstrap) → result, then the
-fit report (models/report/) stored under `fits/<id>/report/`. A report that cannot be built does
-not fail the fit: the result says why in `warnings` and `report.error`."""
+"""The fit job: dataset + registered ensemble + options → MCEM fit (+ bootstrap) → result. The row
+is finished as succeeded with the result first (its report `pending`); then, in the same task, the
+fit report (models/report/) is built and stored under `fits/<id>/report/`, and the result's
+`report` entry says `ready` (its links) or `failed` (`error`, with a warning). A report that cannot
+be built does not fail the fit. Why the same task, and what happens when the worker dies while it
+builds the report: worker.lease.Followed and app.services.reports.
+
+Progress (`FitProgress`): each phase with its own counter and cap, `{"phase", "step", "steps"}`."""
 
 from __future__ import annotations
 
@@ -14,13 +19,14 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.db.orm import Dataset, Job
 from app.ingest.canonical import load_canonical, subject_rows
+from app.services import reports
 from app.services.registry import load_ensemble, version_of_fit
 from app.storage import keys
 from app.storage.store import LocalStore
 from models.agent.bundle import Ensemble
 from models.data.trials import Trials, from_columns
 from models.inference.result import json_safe
-from worker.lease import JobLease, LeaseLost, write_progress
+from worker.lease import Followed, JobLease, LeaseLost, ReportLease, write_progress
 
 log = logging.getLogger("irc.worker")
 # The report's likelihood surface: the two gains on an 11 × 11 grid (few particles, ≤ 200 trials).
@@ -31,48 +37,219 @@ REPORT_SURFACE_N = 11
 def fit_options(options: dict[str, Any]) -> Any:
     """The job's stored options (app.schemas.fits.FitOptionsIn, resolved) as models.inference.FitOptions."""
     from models.inference import FitOptions
-    return FitOptions(particles=options["particles"], estimator=options["estimator"], proposal=options["proposal"],
-                      optimizer=options.get("optimizer"),
-                      max_iterations=options["max_iterations"], fixed=dict(options["fixed"]),
-                      start=options.get("start"), starts=options["starts"], seed=options["seed"],
-                      uncertainty=options["uncertainty"],
-                      refine_iterations=options.get("refine_iterations", FitOptions.refine_iterations)).resolved()
+
+    return FitOptions(
+        particles=options["particles"],
+        estimator=options["estimator"],
+        proposal=options["proposal"],
+        optimizer=options.get("optimizer"),
+        max_iterations=options["max_iterations"],
+        fixed=dict(options["fixed"]),
+        start=options.get("start"),
+        starts=options["starts"],
+        seed=options["seed"],
+        uncertainty=options["uncertainty"],
+        refine_iterations=options.get("refine_iterations", FitOptions.refine_iterations),
+    ).resolved()
 
 
-def run_fit(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: LocalStore) -> dict[str, Any]:
-    from models.inference import FitCancelled
-
+def run_fit(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: LocalStore) -> dict[str, Any] | Followed:
+    """The fit; its result, followed by its report unless the options say `"report": false`."""
     ensemble, trials = _inputs(job, sessions, store)
     options = fit_options(job.options)
-    last: dict[str, Any] = {}
-
-    def report(progress: dict[str, Any]) -> None:
-        write_progress(sessions, lease, job.id, json_safe(progress))
-        last.clear()
-        last.update(progress)
-
-    out = _fit(job, ensemble, trials, options, lease, report)
-
-    def on_section(name: str) -> None:
-        if lease.should_stop():
-            raise FitCancelled("fit cancelled")
-        report({**{k: v for k, v in last.items() if k != "updated_at"}, "stage": "report", "section": name})
-
+    progress = FitProgress(options, lambda p: write_progress(sessions, lease, job.id, json_safe(p)))
+    out = _fit(job, ensemble, trials, options, lease, progress)
     if not job.options.get("report", True):
         out["report"] = None  # not asked for; the surface endpoint still computes on demand
-    else:
+        store.put(keys.fit_result_key(job.id), json.dumps(out, indent=1).encode())
+        return out
+    out["report"] = {"state": "pending"}
+    store.put(keys.fit_result_key(job.id), json.dumps(out, indent=1).encode())
+
+    def after(lease_seconds: float, heartbeat_seconds: float) -> None:
+        build_fit_report(
+            job,
+            ensemble,
+            trials,
+            out,
+            options,
+            sessions,
+            store,
+            lease.owner,
+            progress,
+            lease_seconds,
+            heartbeat_seconds,
+        )
+
+    return Followed(out, after)
+
+
+def build_fit_report(
+    job: Job,
+    ensemble: Ensemble,
+    trials: Trials,
+    out: dict[str, Any],
+    options: Any,
+    sessions: sessionmaker[Session],
+    store: LocalStore,
+    owner: str,
+    progress: FitProgress,
+    lease_seconds: float,
+    heartbeat_seconds: float,
+) -> str:
+    """Build and store the report of the succeeded fit whose row this worker still holds (see
+    app.services.reports), and record it: `ready` or `failed`. Returns the state written, or
+    "lost" when the lease was gone (the reaper had failed the report: nothing more is written)."""
+    result = dict(out)
+    with ReportLease(sessions, job.id, owner, heartbeat_seconds, lease_seconds) as report_lease:
+
+        def on_section(name: str) -> None:
+            report_lease.should_stop()  # LeaseLost once the reaper has failed the report
+            with sessions() as session:
+                if not reports.write_report_progress(session, job.id, owner, json_safe(progress.report(name))):
+                    raise LeaseLost(job.id)
+
         try:
-            out["report"] = store_report(job, ensemble, trials, out, store, options, on_section)
-        except (LeaseLost, FitCancelled):
-            raise
+            result["report"] = {
+                "state": "ready",
+                **store_report(job, ensemble, trials, out, store, options, on_section),
+            }
+        except LeaseLost:
+            log.warning("job %s: the report's lease was lost; its report is not recorded", job.id)
+            store.delete_prefix(keys.report_prefix(job.id))
+            return "lost"
         except Exception as e:  # the fit stands without its report
             log.exception("job %s: the fit report failed", job.id)
             store.delete_prefix(keys.report_prefix(job.id))
             why = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
-            out["warnings"] = [*out.get("warnings", []), f"the fit report could not be built ({why})"]
-            out["report"] = {"error": why}
-    store.put(keys.fit_result_key(job.id), json.dumps(out, indent=1).encode())
-    return out
+            result["warnings"] = [*out.get("warnings", []), f"the fit report could not be built ({why})"]
+            result["report"] = {"state": "failed", "error": why}
+    store.put(keys.fit_result_key(job.id), json.dumps(result, indent=1).encode())
+    with sessions() as session:
+        if not reports.finish_report(session, job.id, owner, result):
+            log.warning("job %s: the report's lease had moved on; its state is not recorded", job.id)
+            return "lost"
+    return str(result["report"]["state"])
+
+
+class FitProgress:
+    """The fit's progress as its row shows it: the phase (`em`, `sensory check`, `scoring`,
+    `intervals`, `goodness of fit`, `bootstrap`, `report`), its `step` and its cap `steps`, so that
+    step ≤ steps always holds, with the phase's numbers (log-likelihood, θ, σ_a, …). An EM run's
+    steps are its iterations (the multi-start's short runs: `start_iterations` each; the main run
+    and a sensory hypothesis's continued run: `max_iterations`; the sensory check's short runs:
+    `sensory_check_iterations`); scoring's steps count on over its approach, up to
+    `scoring_iterations`; the intervals' are the refinement's steps (up to `refine_iterations`);
+    the report's its sections. `iteration` (the fit's trace entries so far, across every phase),
+    `max_iterations`, `scoring_iterations`, `refine_iterations` and `stage` stay for older clients."""
+
+    def __init__(self, options: Any, write: Callable[[dict[str, Any]], None]):
+        self.options, self._write = options, write
+        self.last: dict[str, Any] = {}
+        self._run: tuple[Any, ...] | None = None  # the EM run the last entry came from
+        self._run_steps = 0
+        self._sections = 0
+
+    def write(self, progress: dict[str, Any]) -> None:
+        self._write(progress)
+        self.last = dict(progress)
+
+    def _caps(self) -> dict[str, Any]:
+        o = self.options
+        return {
+            "max_iterations": o.max_iterations,
+            "refine_iterations": o.refine_iterations,
+            "scoring_iterations": o.tuning.scoring_iterations,
+            "starts": o.starts,
+        }
+
+    def phase_of(self, e: dict[str, Any]) -> tuple[str, int, int]:
+        """(phase, step, steps) of a trace entry of models.inference.fit."""
+        o, phase = self.options, e["phase"]
+        if phase == "scoring":
+            return "scoring", int(e["step"]), o.tuning.scoring_iterations
+        if phase == "refine":
+            return "intervals", int(e["step"]), o.refine_iterations
+        # EM's runs (and the sensory check's) come one after the other: count each run's entries.
+        run = (phase, e.get("start"), e.get("hypothesis"), e.get("continued"))
+        self._run_steps = self._run_steps + 1 if run == self._run else 1
+        self._run = run
+        if phase == "em" and e.get("start") is not None:
+            cap = o.tuning.start_iterations
+        elif phase == "sensory check" and "hypothesis" in e and not e.get("continued"):
+            cap = o.tuning.sensory_check_iterations
+        else:  # EM's run, or a hypothesis's continued one (reported before it is marked continued)
+            cap = o.max_iterations
+        return phase, self._run_steps, cap
+
+    def iteration(self, e: dict[str, Any]) -> None:
+        phase, step, steps = self.phase_of(e)
+        self.write(
+            {
+                "stage": "em",
+                "phase": phase,
+                "step": step,
+                "steps": steps,
+                "iteration": e["iteration"],
+                "trials": e.get("trials"),
+                "approach": bool(e.get("approach")),
+                "start": e["start"],
+                **self._caps(),
+                "log_likelihood": e["log_likelihood"],
+                "theta": e["theta"],
+                "sigma_a": e["sigma_a"],
+            }
+        )
+
+    def begin(self, e: dict[str, Any]) -> None:
+        """A phase without trace entries begins (models.inference.fit's on_phase): the numbers so far."""
+        kept = {
+            k: v
+            for k, v in self.last.items()
+            if k in ("iteration", "log_likelihood", "theta", "sigma_a", "trials", "start")
+        }
+        self.write(
+            {
+                "stage": "em",
+                **kept,
+                "phase": e["phase"],
+                "step": e["step"],
+                "steps": e["steps"],
+                "approach": False,
+                **self._caps(),
+            }
+        )
+
+    def bootstrap(self, replicate: int, of: int, result: Any) -> None:
+        self.write(
+            {
+                "stage": "bootstrap",
+                "phase": "bootstrap",
+                "step": replicate,
+                "steps": of,
+                "replicate": replicate,
+                "of": of,
+                "theta": result.theta,
+                "log_likelihood": result.log_likelihood,
+            }
+        )
+
+    def report(self, section: str) -> dict[str, Any]:
+        """The report's progress as it reaches `section` (written by the caller: the row is finished)."""
+        self._sections += 1
+        steps = max(len(reports.FIGURES), self._sections)  # its sections are its figures
+        kept = {
+            k: v for k, v in self.last.items() if k not in ("updated_at", "phase", "step", "steps", "stage", "section")
+        }
+        self.last = {
+            **kept,
+            "stage": "report",
+            "phase": "report",
+            "step": self._sections,
+            "steps": steps,
+            "section": section,
+        }
+        return self.last
 
 
 def _inputs(job: Job, sessions: sessionmaker[Session], store: LocalStore) -> tuple[Ensemble, Trials]:
@@ -86,45 +263,63 @@ def _inputs(job: Job, sessions: sessionmaker[Session], store: LocalStore) -> tup
     return ensemble, from_columns(subject_rows(columns, job.options.get("subject")))
 
 
-def _fit(job: Job, ensemble: Ensemble, trials: Trials, options: Any, lease: JobLease,
-         report: Callable[[dict[str, Any]], None]) -> dict[str, Any]:
+def _fit(
+    job: Job, ensemble: Ensemble, trials: Trials, options: Any, lease: JobLease, progress: FitProgress
+) -> dict[str, Any]:
     """The fit (and its bootstrap), reporting progress by phase; its result as the API serves it."""
     from models.inference import fit, parametric_bootstrap
 
-    def on_iteration(e: dict[str, Any]) -> None:
-        report({"stage": "em", "phase": e["phase"], "iteration": e["iteration"],
-                "max_iterations": options.max_iterations, "step": e.get("step"), "trials": e.get("trials"),
-                "approach": bool(e.get("approach")),
-                "refine_iterations": options.refine_iterations,
-                "scoring_iterations": options.tuning.scoring_iterations,
-                "start": e["start"], "starts": options.starts, "log_likelihood": e["log_likelihood"],
-                "theta": e["theta"], "sigma_a": e["sigma_a"]})
-
-    report({"stage": "starting", "n_trials": trials.n})
+    progress.write({"stage": "starting", "n_trials": trials.n})
     torch.manual_seed(options.seed)
-    result = fit(ensemble, trials, options, progress=on_iteration, should_cancel=lease.should_stop)
+    result = fit(
+        ensemble, trials, options, progress=progress.iteration, should_cancel=lease.should_stop, on_phase=progress.begin
+    )
     replicates = job.options.get("bootstrap", 0)
     if replicates:
         result.bootstrap = parametric_bootstrap(
-            ensemble, trials, result, replicates, options, should_cancel=lease.should_stop,
-            progress=lambda e: report({"stage": "bootstrap", "replicate": e["bootstrap_replicate"], "of": e["of"],
-                                       "theta": result.theta, "log_likelihood": result.log_likelihood}))
+            ensemble,
+            trials,
+            result,
+            replicates,
+            options,
+            should_cancel=lease.should_stop,
+            progress=lambda e: progress.bootstrap(e["bootstrap_replicate"], e["of"], result),
+        )
     out: dict[str, Any] = result.to_json(
-        n_trials=trials.n, units={c.name: c.unit for c in ensemble.spec.theta}, subject=job.options.get("subject"),
-        ensemble={"name": job.ensemble_name, "version": job.ensemble_version, "sha256": job.ensemble_sha256})
+        n_trials=trials.n,
+        units={c.name: c.unit for c in ensemble.spec.theta},
+        subject=job.options.get("subject"),
+        ensemble={"name": job.ensemble_name, "version": job.ensemble_version, "sha256": job.ensemble_sha256},
+    )
     return out
 
 
-def store_report(job: Job, ensemble: Ensemble, trials: Trials, result: dict[str, Any], store: LocalStore,
-                 options: Any, on_section: Callable[[str], None]) -> dict[str, Any]:
+def store_report(
+    job: Job,
+    ensemble: Ensemble,
+    trials: Trials,
+    result: dict[str, Any],
+    store: LocalStore,
+    options: Any,
+    on_section: Callable[[str], None],
+) -> dict[str, Any]:
     """Build the report from the result dict and store its HTML, JSON and figures (and its surface in
     the surface endpoint's cache). Returns the result's `report` entry."""
     from models.report import build_report
+
     t0 = time.monotonic()
     names = ensemble.spec.theta_names
     surface = REPORT_SURFACE if all(n in names for n in REPORT_SURFACE) else None
-    rep = build_report(ensemble, trials, result, seed=options.seed, surface=surface, surface_n=REPORT_SURFACE_N,
-                       proposal=options.proposal, progress=on_section)
+    rep = build_report(
+        ensemble,
+        trials,
+        result,
+        seed=options.seed,
+        surface=surface,
+        surface_n=REPORT_SURFACE_N,
+        proposal=options.proposal,
+        progress=on_section,
+    )
     base = f"/v1/fits/{job.id}"
     rep.title = f"Fit report: fit {job.id}, dataset {job.dataset_id}"
     for name, png in rep.figures.items():
@@ -133,10 +328,16 @@ def store_report(job: Job, ensemble: Ensemble, trials: Trials, result: dict[str,
     store.put(keys.report_key(job.id, "report.html"), rep.html().encode())
     if surface is not None:
         x, y = surface
-        store.put(keys.surface_key(job.id, x, y, REPORT_SURFACE_N, "json"),
-                  json.dumps(rep.data["surface"], allow_nan=False).encode())
+        store.put(
+            keys.surface_key(job.id, x, y, REPORT_SURFACE_N, "json"),
+            json.dumps(rep.data["surface"], allow_nan=False).encode(),
+        )
         store.put(keys.surface_key(job.id, x, y, REPORT_SURFACE_N, "png"), rep.figures["surface"])
-    return {"html": f"{base}/report", "json": f"{base}/report.json",
-            "figures": {name: f"{base}/report/{name}.png" for name in rep.figures},
-            "surface": f"{base}/surface", "timing_s": rep.data["meta"]["timing_s"],
-            "wall_s": time.monotonic() - t0}
+    return {
+        "html": f"{base}/report",
+        "json": f"{base}/report.json",
+        "figures": {name: f"{base}/report/{name}.png" for name in rep.figures},
+        "surface": f"{base}/surface",
+        "timing_s": rep.data["meta"]["timing_s"],
+        "wall_s": time.monotonic() - t0,
+    }

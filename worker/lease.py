@@ -9,8 +9,9 @@ import os
 import socket
 import threading
 import uuid
+from dataclasses import dataclass
 from types import TracebackType
-from typing import Protocol
+from typing import Any, Callable, Protocol
 
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -25,9 +26,27 @@ class LeaseLost(Exception):
 
 class JobLease(Protocol):
     """What a job's code sees of its lease."""
+
     owner: str
 
     def should_stop(self) -> bool: ...
+
+
+@dataclass(frozen=True)
+class Followed:
+    """A body's result with work that comes after it: a fit's report. The row is finished as
+    succeeded with the result first (keeping its lease, app.services.reports.finish_with_report),
+    then `after(lease_seconds, heartbeat_seconds)` runs in the same task and records its own
+    outcome on the row.
+
+    Why in the same task and not a task (or job) of its own: the report needs the fit's ensemble
+    and trials, which this process has loaded already; a separate task would load them again and
+    would need its own delivery, retries and lost-message handling, for a step whose failure must
+    never touch the fit. A worker that dies here leaves the report pending under an expiring lease:
+    the reaper fails it (and every reader sees it failed once the lease expired)."""
+
+    result: dict[str, Any]
+    after: Callable[[float, float], None]
 
 
 def new_owner() -> str:
@@ -39,8 +58,9 @@ class Lease:
     """Renews the job's lease every `heartbeat_seconds` from a thread (for `lease_seconds` each
     time); records a cancel request and a lost lease for `should_stop`."""
 
-    def __init__(self, sessions: sessionmaker[Session], job_id: str, owner: str, heartbeat_seconds: float,
-                 lease_seconds: float):
+    def __init__(
+        self, sessions: sessionmaker[Session], job_id: str, owner: str, heartbeat_seconds: float, lease_seconds: float
+    ):
         self.sessions, self.job_id, self.owner = sessions, job_id, owner
         self.heartbeat_seconds, self.lease_seconds = heartbeat_seconds, lease_seconds
         self.cancelled = threading.Event()
@@ -52,8 +72,9 @@ class Lease:
         self._thread.start()
         return self
 
-    def __exit__(self, kind: type[BaseException] | None, value: BaseException | None,
-                 traceback: TracebackType | None) -> None:
+    def __exit__(
+        self, kind: type[BaseException] | None, value: BaseException | None, traceback: TracebackType | None
+    ) -> None:
         self._stop.set()
         self._thread.join(timeout=5)
 
@@ -61,7 +82,7 @@ class Lease:
         while not self._stop.wait(self.heartbeat_seconds):
             try:
                 with self.sessions() as session:
-                    owner, cancel = job_rows.heartbeat(session, self.job_id, self.owner, self.lease_seconds)
+                    owner, cancel = self._beat(session)
             except Exception as e:  # database blip: the lease has slack for a few missed beats
                 log.warning("heartbeat for %s failed: %s", self.job_id, e)
                 continue
@@ -70,11 +91,25 @@ class Lease:
             if cancel:
                 self.cancelled.set()
 
+    def _beat(self, session: Session) -> tuple[bool, bool]:
+        """One renewal: (still the owner, cancel requested)."""
+        return job_rows.heartbeat(session, self.job_id, self.owner, self.lease_seconds)
+
     def should_stop(self) -> bool:
         """True once the job was asked to cancel; LeaseLost once the lease is gone."""
         if self.lost.is_set():
             raise LeaseLost(self.job_id)
         return self.cancelled.is_set()
+
+
+class ReportLease(Lease):
+    """The lease a succeeded fit's row keeps while its worker builds the report (app.services.reports):
+    renewed the same way; a cancel no longer applies (the fit is done)."""
+
+    def _beat(self, session: Session) -> tuple[bool, bool]:
+        from app.services import reports
+
+        return reports.renew_report_lease(session, self.job_id, self.owner, self.lease_seconds), False
 
 
 def renew(sessions: sessionmaker[Session], lease: JobLease, job_id: str, lease_seconds: float) -> None:
@@ -85,8 +120,13 @@ def renew(sessions: sessionmaker[Session], lease: JobLease, job_id: str, lease_s
         raise LeaseLost(job_id)
 
 
-def write_progress(sessions: sessionmaker[Session], lease: JobLease, job_id: str, progress: dict[str, object],
-                   parent_id: str | None = None) -> None:
+def write_progress(
+    sessions: sessionmaker[Session],
+    lease: JobLease,
+    job_id: str,
+    progress: dict[str, object],
+    parent_id: str | None = None,
+) -> None:
     """The job's progress on its row, fenced by the lease; LeaseLost if it is gone. A child's
     (`parent_id`) is rolled up into its parent's row too."""
     with sessions() as session:

@@ -1,5 +1,5 @@
 """Tasks `irc.fit`, `irc.train` and `irc.train_member`: claim the job row, heartbeat its lease,
-run, write the result.
+run, write the result (and then, for a fit, build its report: see `Followed`).
 
 A duplicate delivery (the row is already claimed or finished) exits at once; a task that lost its
 lease stops writing (every write is fenced by the lease owner); cancellation is checked between
@@ -23,13 +23,14 @@ from app.core.settings import get_settings
 from app.db.orm import Job
 from app.db.session import session_factory
 from app.services import jobs as job_rows
+from app.services import reports
 from app.storage.store import LocalStore
 from worker.celery_app import app, settings
-from worker.lease import JobLease, Lease, LeaseLost, new_owner
+from worker.lease import Followed, JobLease, Lease, LeaseLost, new_owner
 
 log = logging.getLogger("irc.worker")
 
-JobBody = Callable[[Job, JobLease, sessionmaker[Session], LocalStore], dict[str, Any]]
+JobBody = Callable[[Job, JobLease, sessionmaker[Session], LocalStore], "dict[str, Any] | Followed"]
 
 
 class CancelledBeforeStart(Exception):
@@ -45,8 +46,10 @@ def run_job(job_id: str, body: JobBody) -> str:
     with sessions() as session:
         job = job_rows.claim(session, job_id, owner, cfg.lease_seconds)
     if job is None:
-        log.info("job %s: not claimable (duplicate delivery, finished, cancelled or waiting for its children); "
-                 "skipping", job_id)
+        log.info(
+            "job %s: not claimable (duplicate delivery, finished, cancelled or waiting for its children); skipping",
+            job_id,
+        )
         settle_parent_of(sessions, job_id)  # a redelivered child whose finish was not followed up
         return "skipped"
     outcome = _run_claimed(job, body, sessions, store, owner, cfg.lease_seconds, cfg.heartbeat_seconds)
@@ -54,16 +57,28 @@ def run_job(job_id: str, body: JobBody) -> str:
     return outcome
 
 
-def _run_claimed(job: Job, body: JobBody, sessions: sessionmaker[Session], store: LocalStore, owner: str,
-                 lease_seconds: float, heartbeat_seconds: float) -> str:
+def _run_claimed(
+    job: Job,
+    body: JobBody,
+    sessions: sessionmaker[Session],
+    store: LocalStore,
+    owner: str,
+    lease_seconds: float,
+    heartbeat_seconds: float,
+) -> str:
     job_id = job.id
     log.info("job %s: claimed by %s (attempt %d)", job_id, owner, job.attempts)
     status, result, error = "failed", None, None
+    followed: Followed | None = None
     try:
         with Lease(sessions, job_id, owner, heartbeat_seconds, lease_seconds) as lease:
             if job.cancel_requested:
                 raise CancelledBeforeStart(job_id)
-            result = body(job, lease, sessions, store)
+            out = body(job, lease, sessions, store)
+            if isinstance(out, Followed):
+                followed, result = out, out.result
+            else:
+                result = out
             status = "succeeded"
     except LeaseLost:
         log.warning("job %s: lease lost to another worker; stopping without writing", job_id)
@@ -77,10 +92,19 @@ def _run_claimed(job: Job, body: JobBody, sessions: sessionmaker[Session], store
             log.error("job %s failed:\n%s", job_id, traceback.format_exc())
             error = {"title": type(e).__name__, "detail": str(e) or type(e).__name__}
     with sessions() as session:
-        written = job_rows.finish(session, job_id, owner, status, result=result, error=error)
+        if followed is not None and status == "succeeded":
+            assert result is not None
+            written = reports.finish_with_report(session, job_id, owner, result, lease_seconds)
+        else:
+            written = job_rows.finish(session, job_id, owner, status, result=result, error=error)
     if not written:
         log.warning("job %s: finished as %s but the lease had moved on; result not written", job_id, status)
         return "lease-lost"
+    if followed is not None and status == "succeeded":
+        try:
+            followed.after(lease_seconds, heartbeat_seconds)
+        except Exception:  # the job stands (the follow-up records its own failures; the reaper the rest)
+            log.exception("job %s: the work after its result failed", job_id)
     return status
 
 
@@ -101,8 +125,9 @@ def settle_parent_of(sessions: sessionmaker[Session], job_id: str) -> None:
         except Exception as e:  # broker down: the reaper rings it
             log.warning("could not ring parent %s (%s); the reaper will", parent_id, e)
             with sessions() as session:
-                session.execute(update(Job).where(Job.id == parent_id, Job.lease_owner.is_(None))
-                                .values(enqueued_at=None))
+                session.execute(
+                    update(Job).where(Job.id == parent_id, Job.lease_owner.is_(None)).values(enqueued_at=None)
+                )
                 session.commit()
     except Exception:  # the database blinked: the reaper settles the parent on its next round
         log.exception("job %s: could not settle its parent", job_id)
@@ -112,31 +137,50 @@ def _cancellations() -> tuple[type[Exception], ...]:
     # Imported when first needed: the Celery parent process never loads torch, its children do.
     from models.agent.training import TrainingCancelled
     from models.inference import FitCancelled
+
     return CancelledBeforeStart, FitCancelled, TrainingCancelled
 
 
-@app.task(name=FIT_TASK, acks_late=True, reject_on_worker_lost=True,
-          soft_time_limit=settings.fit_soft_time_limit_s, time_limit=settings.fit_soft_time_limit_s + 120)
+@app.task(
+    name=FIT_TASK,
+    acks_late=True,
+    reject_on_worker_lost=True,
+    soft_time_limit=settings.fit_soft_time_limit_s,
+    time_limit=settings.fit_soft_time_limit_s + 120,
+)
 def fit_task(job_id: str) -> str:
     from worker.fit import run_fit
+
     return run_job(job_id, run_fit)
 
 
-@app.task(name=TRAIN_TASK, acks_late=True, reject_on_worker_lost=True,
-          soft_time_limit=settings.train_soft_time_limit_s, time_limit=settings.train_soft_time_limit_s + 120)
+@app.task(
+    name=TRAIN_TASK,
+    acks_late=True,
+    reject_on_worker_lost=True,
+    soft_time_limit=settings.train_soft_time_limit_s,
+    time_limit=settings.train_soft_time_limit_s + 120,
+)
 def train_task(job_id: str) -> str:
     """A training: one network, or the join of an ensemble training's members."""
     from worker.train import after_training, run_train
+
     outcome = run_job(job_id, run_train)
     after_training(job_id)
     return outcome
 
 
-@app.task(name=TRAIN_MEMBER_TASK, acks_late=True, reject_on_worker_lost=True,
-          soft_time_limit=settings.train_soft_time_limit_s, time_limit=settings.train_soft_time_limit_s + 120)
+@app.task(
+    name=TRAIN_MEMBER_TASK,
+    acks_late=True,
+    reject_on_worker_lost=True,
+    soft_time_limit=settings.train_soft_time_limit_s,
+    time_limit=settings.train_soft_time_limit_s + 120,
+)
 def train_member_task(job_id: str) -> str:
     """One member of an ensemble training (a child job)."""
     from worker.train import after_training, run_member
+
     outcome = run_job(job_id, run_member)
     after_training(job_id)
     return outcome

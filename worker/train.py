@@ -40,12 +40,23 @@ PROGRESS_INTERVAL_S = 1.0  # the trainer reports every vector step; the row need
 class Progress:
     """The training's progress on its job row, written at most once per interval."""
 
-    def __init__(self, sessions: sessionmaker[Session], job: Job, lease: JobLease, resumed_from: int | None,
-                 interval: float = PROGRESS_INTERVAL_S, **initial: Any):
+    def __init__(
+        self,
+        sessions: sessionmaker[Session],
+        job: Job,
+        lease: JobLease,
+        resumed_from: int | None,
+        interval: float = PROGRESS_INTERVAL_S,
+        **initial: Any,
+    ):
         self.sessions, self.job_id, self.lease, self.interval = sessions, job.id, lease, interval
         self.parent_id = job.parent_id  # a member's progress is rolled up into its training's
-        self.state: dict[str, Any] = {"stage": "starting", "attempt": job.attempts, "resumed_from": resumed_from,
-                                      **initial}
+        self.state: dict[str, Any] = {
+            "stage": "starting",
+            "attempt": job.attempts,
+            "resumed_from": resumed_from,
+            **initial,
+        }
         self.last = float("-inf")
 
     def write(self, force: bool = False, **changes: Any) -> None:
@@ -57,11 +68,20 @@ class Progress:
         write_progress(self.sessions, self.lease, self.job_id, json_safe(self.state), parent_id=self.parent_id)
 
     def training(self, p: Any) -> None:
-        self.write(stage="training", updates=p.updates, total_updates=p.total_updates, episodes=p.episodes,
-                   env_steps=p.env_steps, mean_return=p.mean_return, success_rate=p.success_rate,
-                   eval_return=p.eval_return, best_eval_return=p.best_eval_return, elapsed_s=round(p.elapsed_s, 1),
-                   eta_s=None if p.eta_s is None else round(p.eta_s, 1),
-                   force=p.updates >= p.total_updates)
+        self.write(
+            stage="training",
+            updates=p.updates,
+            total_updates=p.total_updates,
+            episodes=p.episodes,
+            env_steps=p.env_steps,
+            mean_return=p.mean_return,
+            success_rate=p.success_rate,
+            eval_return=p.eval_return,
+            best_eval_return=p.best_eval_return,
+            elapsed_s=round(p.elapsed_s, 1),
+            eta_s=None if p.eta_s is None else round(p.eta_s, 1),
+            force=p.updates >= p.total_updates,
+        )
 
     def stage(self, name: str, result: Any = None) -> None:
         self.write(force=True, stage=name, eta_s=None)
@@ -74,17 +94,31 @@ def training_result(row: EnsembleVersion) -> dict[str, Any]:
     """The job's result: what was registered. For K members, with each member's seed, sha256, checks
     and training, and their training summed (wall_s: the longest member's; they ran in parallel)."""
     training = (row.metrics or {}).get("training", {})
-    out = {"ensemble": {"name": row.name, "version": row.version, "sha256": row.sha256, "location": row.location,
-                        "parent_version": row.parent_version},
-           "passed_quality": row.passed_quality, "checks": (row.metrics or {}).get("checks"),
-           "training": {k: training.get(k) for k in TRAINING_FIELDS}}
+    out = {
+        "ensemble": {
+            "name": row.name,
+            "version": row.version,
+            "sha256": row.sha256,
+            "location": row.location,
+            "parent_version": row.parent_version,
+        },
+        "passed_quality": row.passed_quality,
+        "checks": (row.metrics or {}).get("checks"),
+        "training": {k: training.get(k) for k in TRAINING_FIELDS},
+    }
     members = (row.manifest or {}).get("members")
     if members:
-        out["members"] = [{"member": k, "seed": m.get("seed"), "sha256": m.get("weights_sha256"),
-                           "passed_quality": (m.get("metrics") or {}).get("passed"),
-                           "checks": (m.get("metrics") or {}).get("checks"),
-                           "training": {f: (m.get("training") or {}).get(f) for f in TRAINING_FIELDS}}
-                          for k, m in enumerate(members)]
+        out["members"] = [
+            {
+                "member": k,
+                "seed": m.get("seed"),
+                "sha256": m.get("weights_sha256"),
+                "passed_quality": (m.get("metrics") or {}).get("passed"),
+                "checks": (m.get("metrics") or {}).get("checks"),
+                "training": {f: (m.get("training") or {}).get(f) for f in TRAINING_FIELDS},
+            }
+            for k, m in enumerate(members)
+        ]
         records = [m["training"] for m in out["members"]]
         out["training"] = {f: _total(f, [r[f] for r in records]) for f in TRAINING_FIELDS}
     return out
@@ -97,8 +131,9 @@ def _total(field: str, values: list[Any]) -> Any:
     return max(numbers) if field == "wall_s" else sum(numbers)
 
 
-def _publish(store: LocalStore, bundle_dir: Path, key: str, sessions: sessionmaker[Session], job: Job,
-             lease: JobLease) -> None:
+def _publish(
+    store: LocalStore, bundle_dir: Path, key: str, sessions: sessionmaker[Session], job: Job, lease: JobLease
+) -> None:
     """Copy the bundle into the store at the version's key, while this worker still holds the lease
     (a worker that lost it may be finishing a stale run and must not touch the folder)."""
     renew(sessions, lease, job.id, get_settings().lease_seconds)
@@ -119,8 +154,9 @@ def _reserved(sessions: sessionmaker[Session], version_job_id: str) -> EnsembleV
     return row
 
 
-def _fine_tune(store: LocalStore, sessions: sessionmaker[Session], name: str, options: dict[str, Any],
-               member: int) -> tuple[Any, dict | None]:
+def _fine_tune(
+    store: LocalStore, sessions: sessionmaker[Session], name: str, options: dict[str, Any], member: int
+) -> tuple[Any, dict | None]:
     """The network to start from (the parent version's member `member`, modulo its size; its only
     network for one) and the lineage to record, or (None, None)."""
     if options.get("parent_version") is None:
@@ -158,9 +194,19 @@ def run_train(job: Job, lease: JobLease, sessions: sessionmaker[Session], store:
     progress.stage("starting")
     key = bundle_key(name, number)
     with tempfile.TemporaryDirectory(prefix="irc-train-") as scratch:
-        run = run_training(spec, cfg, Path(scratch) / "bundle", checkpoint, name=name,
-                           quick_quality=options["preset"] == "quick", callback=progress.training,
-                           should_stop=lease.should_stop, on_stage=progress.stage, parent=parent, lineage=lineage)
+        run = run_training(
+            spec,
+            cfg,
+            Path(scratch) / "bundle",
+            checkpoint,
+            name=name,
+            quick_quality=options["preset"] == "quick",
+            callback=progress.training,
+            should_stop=lease.should_stop,
+            on_stage=progress.stage,
+            parent=parent,
+            lineage=lineage,
+        )
         if lease.should_stop():  # cancelled during the quality checks: register nothing
             raise TrainingCancelled("training cancelled before its version was registered")
         progress.stage("publishing")
@@ -171,16 +217,26 @@ def run_train(job: Job, lease: JobLease, sessions: sessionmaker[Session], store:
     return training_result(row)
 
 
-def _register(job: Job, lease: JobLease, sessions: sessionmaker[Session], manifest: dict[str, Any], *, seed: int,
-              location: str) -> EnsembleVersion:
+def _register(
+    job: Job, lease: JobLease, sessions: sessionmaker[Session], manifest: dict[str, Any], *, seed: int, location: str
+) -> EnsembleVersion:
     """The reserved version `ready` with the bundle's manifest, fenced by the job's lease."""
     options = job.options
     with sessions() as session:
         registered = register_trained(
-            session, job.id, lease.owner, sha256=manifest["weights_sha256"], manifest=json_safe(manifest),
-            metrics=json_safe(manifest["metrics"]), training_config=options["config"], seed=seed,
-            parent_version=options.get("parent_version"), code_version=manifest["code_version"],
-            passed_quality=bool(manifest["metrics"]["passed"]), location=location)
+            session,
+            job.id,
+            lease.owner,
+            sha256=manifest["weights_sha256"],
+            manifest=json_safe(manifest),
+            metrics=json_safe(manifest["metrics"]),
+            training_config=options["config"],
+            seed=seed,
+            parent_version=options.get("parent_version"),
+            code_version=manifest["code_version"],
+            passed_quality=bool(manifest["metrics"]["passed"]),
+            location=location,
+        )
         if not registered:
             raise LeaseLost(job.id)
         row = version_of_job(session, job.id)
@@ -190,13 +246,21 @@ def _register(job: Job, lease: JobLease, sessions: sessionmaker[Session], manife
 
 # -- an ensemble training: its members (child jobs), and their join ----------------------------------
 
+
 def member_result(manifest: dict[str, Any], key: str, member: int, reused: bool) -> dict[str, Any]:
     """A member job's result: its bundle (where, sha256), checks and training."""
     metrics = manifest.get("metrics") or {}
     training = metrics.get("training") or {}
-    return {"member": member, "seed": manifest.get("seed"), "bundle": key, "sha256": manifest["weights_sha256"],
-            "passed_quality": metrics.get("passed"), "checks": metrics.get("checks"),
-            "training": {k: training.get(k) for k in TRAINING_FIELDS}, "reused": reused}
+    return {
+        "member": member,
+        "seed": manifest.get("seed"),
+        "bundle": key,
+        "sha256": manifest["weights_sha256"],
+        "passed_quality": metrics.get("passed"),
+        "checks": metrics.get("checks"),
+        "training": {k: training.get(k) for k in TRAINING_FIELDS},
+        "reused": reused,
+    }
 
 
 def run_member(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: LocalStore) -> dict[str, Any]:
@@ -221,13 +285,31 @@ def run_member(job: Job, lease: JobLease, sessions: sessionmaker[Session], store
     parent, lineage = _fine_tune(store, sessions, name, options, member)
     checkpoint = store.path(member_checkpoint_key(name, number, member))
     resumed_from = resume_point(checkpoint)
-    progress = Progress(sessions, job, lease, resumed_from, member=member, seed=cfg.seed, updates=resumed_from or 0,
-                        total_updates=cfg.total_updates)
+    progress = Progress(
+        sessions,
+        job,
+        lease,
+        resumed_from,
+        member=member,
+        seed=cfg.seed,
+        updates=resumed_from or 0,
+        total_updates=cfg.total_updates,
+    )
     progress.stage("starting")
     with tempfile.TemporaryDirectory(prefix="irc-member-") as scratch:
-        run = run_training(spec, cfg, Path(scratch) / "bundle", checkpoint, name=name,
-                           quick_quality=options["preset"] == "quick", callback=progress.training,
-                           should_stop=lease.should_stop, on_stage=progress.stage, parent=parent, lineage=lineage)
+        run = run_training(
+            spec,
+            cfg,
+            Path(scratch) / "bundle",
+            checkpoint,
+            name=name,
+            quick_quality=options["preset"] == "quick",
+            callback=progress.training,
+            should_stop=lease.should_stop,
+            on_stage=progress.stage,
+            parent=parent,
+            lineage=lineage,
+        )
         if lease.should_stop():
             raise TrainingCancelled(f"member {member} cancelled after its training")
         progress.stage("publishing")
@@ -237,8 +319,9 @@ def run_member(job: Job, lease: JobLease, sessions: sessionmaker[Session], store
     return member_result(run.manifest, key, member, reused=False)
 
 
-def run_join(job: Job, members: list[Job], lease: JobLease, sessions: sessionmaker[Session],
-             store: LocalStore) -> dict[str, Any]:
+def run_join(
+    job: Job, members: list[Job], lease: JobLease, sessions: sessionmaker[Session], store: LocalStore
+) -> dict[str, Any]:
     """The training of K members, once every member has succeeded: their bundles (each sha256-checked,
     and against what its job recorded) assembled into one bundle with the set's checks, stored and
     registered."""
@@ -261,8 +344,10 @@ def run_join(job: Job, members: list[Job], lease: JobLease, sessions: sessionmak
         bundle = load_stored_bundle(store, key)  # refused if a weights file does not match its manifest
         recorded = (m.result or {}).get("sha256")
         if recorded is not None and bundle.sha256 != recorded:
-            raise RuntimeError(f"member {m.options['member']}'s stored bundle has weights {bundle.sha256[:12]}…, "
-                               f"its job recorded {recorded[:12]}…")
+            raise RuntimeError(
+                f"member {m.options['member']}'s stored bundle has weights {bundle.sha256[:12]}…, "
+                f"its job recorded {recorded[:12]}…"
+            )
         bundles.append(bundle)
     if lease.should_stop():
         raise TrainingCancelled("training cancelled before its members were assembled")
@@ -273,8 +358,9 @@ def run_join(job: Job, members: list[Job], lease: JobLease, sessions: sessionmak
         parent.pop("member", None)
         extra = {"lineage": {"parent": parent, "warm_start": "actor"}}
     with tempfile.TemporaryDirectory(prefix="irc-join-") as scratch:
-        manifest = assemble_ensemble(bundles, Path(scratch) / "bundle", name=name,
-                                     quick_quality=options["preset"] == "quick", extra=extra)
+        manifest = assemble_ensemble(
+            bundles, Path(scratch) / "bundle", name=name, quick_quality=options["preset"] == "quick", extra=extra
+        )
         if lease.should_stop():  # cancelled during the set's checks: register nothing
             raise TrainingCancelled("training cancelled before its version was registered")
         stage("publishing")
@@ -295,8 +381,12 @@ def after_training(job_id: str) -> None:
         job = session.get(Job, job_id)
         training = session.get(Job, job.parent_id) if job is not None and job.parent_id else job
         members = job_rows.children(session, training.id) if training is not None else []
-    if training is None or training.status not in job_rows.TERMINAL or not training.ensemble_name \
-            or not training.ensemble_version:
+    if (
+        training is None
+        or training.status not in job_rows.TERMINAL
+        or not training.ensemble_name
+        or not training.ensemble_version
+    ):
         return
     if any(m.status not in job_rows.TERMINAL for m in members):
         return  # a member still stopping: the last one to stop cleans up

@@ -11,5 +11,20 @@ from app.client.errors import ClientError, FitFailed, NotReady, ProblemError, Se
 from app.client.progress import FitBar
 from app.client.results import Comparison, Dataset, Fit, FitGroup, FitResult, SideBySide
 
-__all__ = ["DEFAULT_URL", "Client", "ClientError", "Comparison", "Dataset", "Fit", "FitBar", "FitFailed", "FitGroup",
-           "FitResult", "NotReady", "ProblemError", "ServerUnreachable", "SideBySide", "WaitTimeout"]
+__all__ = [
+    "DEFAULT_URL",
+    "Client",
+    "ClientError",
+    "Comparison",
+    "Dataset",
+    "Fit",
+    "FitBar",
+    "FitFailed",
+    "FitGroup",
+    "FitResult",
+    "NotReady",
+    "ProblemError",
+    "ServerUnreachable",
+    "SideBySide",
+    "WaitTimeout",
+]

@@ -34,8 +34,13 @@ DEFAULT_URL = "http://127.0.0.1:8000"
 DEFAULT_ENSEMBLE = "firefly@default"
 USER_AGENT = "irc-lab-client/1"
 # Upload content types by file name (the server also sniffs the content, and the two must agree).
-CONTENT_TYPES = {".csv": "text/csv", ".parquet": "application/vnd.apache.parquet",
-                 ".pq": "application/vnd.apache.parquet", ".json": "application/json", ".nwb": "application/x-nwb"}
+CONTENT_TYPES = {
+    ".csv": "text/csv",
+    ".parquet": "application/vnd.apache.parquet",
+    ".pq": "application/vnd.apache.parquet",
+    ".json": "application/json",
+    ".nwb": "application/x-nwb",
+}
 RETRY_STATUSES = frozenset({429, 503})
 REDIRECTS = frozenset({301, 302, 303, 307, 308})  # followed by hand where a route may redirect (see _follow)
 MAX_REDIRECTS = 10
@@ -70,8 +75,15 @@ def _retry_after(response: httpx.Response, default: float) -> float:
 def _newer_route(e: ProblemError, route: str) -> ProblemError:
     """A 404 for a route this server does not have (not for a fit it does not have), said so."""
     if e.status == 404 and (e.detail or "").startswith("no route matches"):
-        return ProblemError(e.status, e.title, f"{e.detail}: this server predates {route} (see docs/client.md)",
-                            e.type, e.instance, e.extra, e.headers)
+        return ProblemError(
+            e.status,
+            e.title,
+            f"{e.detail}: this server predates {route} (see docs/client.md)",
+            e.type,
+            e.instance,
+            e.extra,
+            e.headers,
+        )
     return e
 
 
@@ -95,9 +107,18 @@ class Client:
     `max_poll_interval`. `transport` is httpx's (tests pass an httpx.MockTransport or an ASGI app's).
     """
 
-    def __init__(self, url: str | None = None, key: str | None = None, *, timeout: float = 60.0,
-                 retries: int = 3, poll_interval: float = 0.5, max_poll_interval: float = 5.0,
-                 transport: httpx.BaseTransport | None = None, sleep: Callable[[float], None] = time.sleep):
+    def __init__(
+        self,
+        url: str | None = None,
+        key: str | None = None,
+        *,
+        timeout: float = 60.0,
+        retries: int = 3,
+        poll_interval: float = 0.5,
+        max_poll_interval: float = 5.0,
+        transport: httpx.BaseTransport | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+    ):
         self.url = (url or os.environ.get("IRC_URL") or DEFAULT_URL).rstrip("/")
         self.key = key if key is not None else os.environ.get("IRC_API_KEY")
         self.retries, self.poll_interval, self.max_poll_interval = retries, poll_interval, max_poll_interval
@@ -105,8 +126,9 @@ class Client:
         headers = {"User-Agent": USER_AGENT, "Accept": "application/json, application/problem+json"}
         if self.key:
             headers["X-API-Key"] = self.key
-        self._http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout, transport=transport,
-                                  follow_redirects=False)
+        self._http = httpx.Client(
+            base_url=self.url, headers=headers, timeout=timeout, transport=transport, follow_redirects=False
+        )
 
     def __repr__(self) -> str:
         return f"Client({self.url!r}, key={'set' if self.key else 'not set'})"
@@ -129,8 +151,10 @@ class Client:
         if not target.is_relative_url:
             base = httpx.URL(self.url)
             if (target.scheme, target.host, target.port) != (base.scheme, base.host, base.port):
-                raise ClientError(f"the server pointed to another origin ({target.scheme}://{target.host}); "
-                                  "not following it with your key")
+                raise ClientError(
+                    f"the server pointed to another origin ({target.scheme}://{target.host}); "
+                    "not following it with your key"
+                )
         return url
 
     def request(self, method: str, path: str, *, ok: Iterable[int] = (), **kwargs: Any) -> httpx.Response:
@@ -142,16 +166,18 @@ class Client:
             try:
                 response = self._http.request(method, path, **kwargs)
             except httpx.TimeoutException as e:
-                raise ServerUnreachable(f"{self.url} did not answer {method} {path} in time "
-                                        f"({type(e).__name__})") from None
+                raise ServerUnreachable(
+                    f"{self.url} did not answer {method} {path} in time ({type(e).__name__})"
+                ) from None
             except httpx.TransportError as e:
                 why = str(e) or type(e).__name__
-                raise ServerUnreachable(f"cannot reach {self.url} ({why}); is the server running? "
-                                        "(`irc serve` or `make run`)") from None
+                raise ServerUnreachable(
+                    f"cannot reach {self.url} ({why}); is the server running? (`irc serve` or `make run`)"
+                ) from None
             if response.is_success or response.status_code in ok:
                 return response
             if retryable and response.status_code in RETRY_STATUSES and attempt < self.retries:
-                self._sleep(_retry_after(response, 1.0 * 2 ** attempt))
+                self._sleep(_retry_after(response, 1.0 * 2**attempt))
                 continue
             raise ProblemError.from_response(response)
         raise AssertionError("unreachable")  # the loop returns or raises
@@ -161,8 +187,10 @@ class Client:
         try:
             return response.json()
         except ValueError:
-            raise ClientError(f"{method} {path}: the server's answer is not JSON "
-                              f"({response.headers.get('content-type', 'no content type')})") from None
+            raise ClientError(
+                f"{method} {path}: the server's answer is not JSON "
+                f"({response.headers.get('content-type', 'no content type')})"
+            ) from None
 
     def _target(self, response: httpx.Response, location: str) -> str:
         """A Location the server sent, resolved against the request; on this client's origin only."""
@@ -180,8 +208,9 @@ class Client:
                 redirects += 1
                 if redirects > MAX_REDIRECTS:
                     raise ClientError(f"{what}: more than {MAX_REDIRECTS} redirects")
-                response = self.request("GET", self._target(response, response.headers["location"]),
-                                        ok={202} | REDIRECTS)
+                response = self.request(
+                    "GET", self._target(response, response.headers["location"]), ok={202} | REDIRECTS
+                )
                 continue
             pending = response.status_code == 202
             if not pending and "json" in response.headers.get("content-type", ""):
@@ -209,8 +238,14 @@ class Client:
 
     # -- datasets ----------------------------------------------------------------------------------
 
-    def upload(self, file: str | os.PathLike[str] | bytes, metadata: Mapping[str, Any] | str | None = None, *,
-               filename: str | None = None, idempotency_key: str | None = None) -> Dataset:
+    def upload(
+        self,
+        file: str | os.PathLike[str] | bytes,
+        metadata: Mapping[str, Any] | str | None = None,
+        *,
+        filename: str | None = None,
+        idempotency_key: str | None = None,
+    ) -> Dataset:
         """Upload trials (CSV, Parquet, JSON or NWB; docs/data-contract.md). `metadata` declares
         units, Δt, world, column names, filters (a dict, or its JSON text). The same content
         uploaded before gives the existing dataset (`created` False)."""
@@ -228,8 +263,9 @@ class Client:
         if metadata is not None:
             data = {"metadata": metadata if isinstance(metadata, str) else json.dumps(dict(metadata))}
         headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
-        response = self.request("POST", "/v1/datasets", files={"file": (name, content, ctype)}, data=data,
-                                headers=headers)
+        response = self.request(
+            "POST", "/v1/datasets", files={"file": (name, content, ctype)}, data=data, headers=headers
+        )
         dataset = Dataset.from_json(response.json())
         dataset.created = response.status_code == 201
         return dataset
@@ -247,36 +283,58 @@ class Client:
 
     # -- fits --------------------------------------------------------------------------------------
 
-    def _fit_body(self, dataset: DatasetRef, ensemble: str, options: Mapping[str, Any],
-                  per_subject: bool) -> dict[str, Any]:
+    def _fit_body(
+        self, dataset: DatasetRef, ensemble: str, options: Mapping[str, Any], per_subject: bool
+    ) -> dict[str, Any]:
         body: dict[str, Any] = {"dataset": _dataset_id(dataset), "ensemble": ensemble, "options": dict(options)}
         if per_subject:
             body["per_subject"] = True
         return body
 
-    def fit(self, dataset: DatasetRef, *, ensemble: str = DEFAULT_ENSEMBLE, idempotency_key: str | None = None,
-            **options: Any) -> Fit:
+    def fit(
+        self,
+        dataset: DatasetRef,
+        *,
+        ensemble: str = DEFAULT_ENSEMBLE,
+        idempotency_key: str | None = None,
+        **options: Any,
+    ) -> Fit:
         """Start a fit of a dataset (queued; `wait` for it). Options as docs/api.md lists them:
         fixed={...}, start={...}, starts, particles, max_iterations, optimizer, estimator, proposal,
         refine_iterations, uncertainty, bootstrap, seed, report. The server validates them and
         answers 422 (a ProblemError naming the `field`) for one it refuses."""
-        response = self.request("POST", "/v1/fits", json=self._fit_body(dataset, ensemble, options, False),
-                                headers={"Idempotency-Key": idempotency_key or uuid.uuid4().hex})
+        response = self.request(
+            "POST",
+            "/v1/fits",
+            json=self._fit_body(dataset, ensemble, options, False),
+            headers={"Idempotency-Key": idempotency_key or uuid.uuid4().hex},
+        )
         return Fit.from_json(response.json())
 
-    def fit_per_subject(self, dataset: DatasetRef, *, ensemble: str = DEFAULT_ENSEMBLE,
-                        idempotency_key: str | None = None, **options: Any) -> FitGroup:
+    def fit_per_subject(
+        self,
+        dataset: DatasetRef,
+        *,
+        ensemble: str = DEFAULT_ENSEMBLE,
+        idempotency_key: str | None = None,
+        **options: Any,
+    ) -> FitGroup:
         """One fit per subject of the dataset (its `subject` column), as a group."""
-        response = self.request("POST", "/v1/fits", json=self._fit_body(dataset, ensemble, options, True),
-                                headers={"Idempotency-Key": idempotency_key or uuid.uuid4().hex})
+        response = self.request(
+            "POST",
+            "/v1/fits",
+            json=self._fit_body(dataset, ensemble, options, True),
+            headers={"Idempotency-Key": idempotency_key or uuid.uuid4().hex},
+        )
         return FitGroup.from_json(response.json())
 
     def get_fit(self, fit: FitRef) -> Fit:
         """The fit as it is now: status, progress and (once succeeded) the full result."""
         return Fit.from_json(self._json("GET", f"/v1/fits/{_fit_id(fit)}"))
 
-    def fits(self, dataset: DatasetRef | None = None, status: str | None = None, limit: int = 50,
-             offset: int = 0) -> list[Fit]:
+    def fits(
+        self, dataset: DatasetRef | None = None, status: str | None = None, limit: int = 50, offset: int = 0
+    ) -> list[Fit]:
         """Your lab's fits, newest first (one page; their results lack the trace and per-trial values)."""
         params: dict[str, Any] = {"limit": limit, "offset": offset}
         if dataset is not None:
@@ -289,10 +347,18 @@ class Client:
         """Cancel a fit: a queued one at once, a running one between iterations."""
         return Fit.from_json(self._json("POST", f"/v1/fits/{_fit_id(fit)}/cancel"))
 
-    def wait(self, fit: FitRef, progress: bool | FitBar = False, timeout: float | None = None,
-             tolerate_unreachable: int = 5) -> Fit:
+    def wait(
+        self,
+        fit: FitRef,
+        progress: bool | FitBar = False,
+        timeout: float | None = None,
+        tolerate_unreachable: int = 5,
+        report: bool = True,
+    ) -> Fit:
         """Poll the fit until it has finished (backoff from `poll_interval` to `max_poll_interval`)
-        and return it succeeded. progress=True shows a tqdm bar on stderr fed by the fit's progress.
+        and return it succeeded; with report=True (the default) until its report, built after the
+        fit has succeeded, is no longer pending too (`fit.report`: ready, failed, skipped).
+        progress=True shows a tqdm bar on stderr fed by the fit's progress.
         Raises FitFailed when it failed or was cancelled, WaitTimeout past `timeout` seconds, and
         ServerUnreachable after `tolerate_unreachable` polls in a row got no answer (a server
         restarting for a moment does not end the wait)."""
@@ -317,7 +383,7 @@ class Client:
                     current = latest
                     if bar is not None:
                         bar.update(current)
-                    if current.done:
+                    if current.done and not (report and current.succeeded and current.report == "pending"):
                         break
                 if deadline is not None and time.monotonic() >= deadline:
                     raise WaitTimeout(current or Fit(id=fit_id), timeout or 0.0)
@@ -390,6 +456,7 @@ class Client:
         if format is None:
             try:
                 import pyarrow  # noqa: F401
+
                 format = "parquet"
             except ImportError:
                 format = "csv"
@@ -421,8 +488,13 @@ class Client:
         if level is not None:
             body["level"] = level
         try:
-            response = self.request("POST", "/v1/comparisons", json=body, ok={202} | REDIRECTS,
-                                    headers={"Idempotency-Key": uuid.uuid4().hex})
+            response = self.request(
+                "POST",
+                "/v1/comparisons",
+                json=body,
+                ok={202} | REDIRECTS,
+                headers={"Idempotency-Key": uuid.uuid4().hex},
+            )
         except ProblemError as e:
             raise _newer_route(e, "POST /v1/comparisons") from None
         response = self._follow(response, f"the comparison of {', '.join(ids)}", timeout)

@@ -45,7 +45,7 @@ def _json_object(text: str | None, flag: str) -> dict[str, Any]:
     except json.JSONDecodeError as e:
         raise UsageError(f"{flag} is not valid JSON ({e.msg} at position {e.pos})") from None
     if not isinstance(value, dict):
-        raise UsageError(f"{flag} must be a JSON object, e.g. '{{\"name\": \"mouse 7\"}}'")
+        raise UsageError(f'{flag} must be a JSON object, e.g. \'{{"name": "mouse 7"}}\'')
     return value
 
 
@@ -83,6 +83,7 @@ def _fit_heading(fit: Fit) -> str:
 
 # -- the commands ----------------------------------------------------------------------------------
 
+
 def cmd_upload(args: argparse.Namespace) -> int:
     metadata = _json_object(args.meta, "--meta") if args.meta is not None else None
     with _client(args) as client:
@@ -91,8 +92,11 @@ def cmd_upload(args: argparse.Namespace) -> int:
         print(json.dumps(dataset.raw, indent=1))
     else:
         seen = "new" if dataset.created else "the same content was uploaded before"
-        _say(f"dataset {dataset.id} ({seen}): {dataset.n_trials} trials, {dataset.n_steps} steps, "
-             f"Δt {dataset.dt:g} s" if dataset.dt is not None else f"dataset {dataset.id} ({seen})")
+        _say(
+            f"dataset {dataset.id} ({seen}): {dataset.n_trials} trials, {dataset.n_steps} steps, Δt {dataset.dt:g} s"
+            if dataset.dt is not None
+            else f"dataset {dataset.id} ({seen})"
+        )
         print(dataset.id)
     return 0
 
@@ -117,8 +121,7 @@ def cmd_fit_remote(args: argparse.Namespace) -> int:
     with _client(args) as client:
         fit = client.fit(args.dataset, ensemble=args.ensemble, **options)
         if not args.wait:
-            _say(f"fit {fit.id} {fit.status}; follow it with `irc result {fit.id}` "
-                 f"(or start it with --wait)")
+            _say(f"fit {fit.id} {fit.status}; follow it with `irc result {fit.id}` (or start it with --wait)")
             print(fit.id)
             return 0
         _say(f"fit {fit.id} {fit.status}; waiting for it (Ctrl-C stops waiting, not the fit)")
@@ -165,12 +168,14 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def _guarded(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
     """Every ClientError as one line on stderr and exit status 2."""
+
     def run(args: argparse.Namespace) -> int:
         try:
             return func(args)
         except ClientError as e:
             print(f"irc: error: {e}", file=sys.stderr, flush=True)
             return EXIT_ERROR
+
     run.__name__ = run.__qualname__ = func.__name__
     run.__doc__ = func.__doc__
     return run
@@ -183,22 +188,35 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     group.add_argument("--url", default=None, help=f"the service (default: $IRC_URL, else {DEFAULT_URL})")
     group.add_argument("--key", default=None, help="your lab's API key (default: $IRC_API_KEY)")
 
-    p = sub.add_parser("upload", parents=[server], help="upload a dataset to the service; prints its id",
-                       description="Upload trials (CSV, Parquet, JSON or NWB; docs/data-contract.md). Prints the "
-                                   "dataset id on stdout (the existing one when the same content was uploaded "
-                                   "before).")
+    p = sub.add_parser(
+        "upload",
+        parents=[server],
+        help="upload a dataset to the service; prints its id",
+        description="Upload trials (CSV, Parquet, JSON or NWB; docs/data-contract.md). Prints the "
+        "dataset id on stdout (the existing one when the same content was uploaded "
+        "before).",
+    )
     p.add_argument("file", help="the trials file")
-    p.add_argument("--meta", metavar="JSON", default=None,
-                   help="the upload's metadata: units, dt, world, columns, filters (JSON text, or @FILE)")
+    p.add_argument(
+        "--meta",
+        metavar="JSON",
+        default=None,
+        help="the upload's metadata: units, dt, world, columns, filters (JSON text, or @FILE)",
+    )
     p.add_argument("--json", action="store_true", help="print the dataset as JSON")
     p.set_defaults(func=_guarded(cmd_upload))
 
-    p = sub.add_parser("fit-remote", parents=[server], help="start a fit on the service (irc fit fits locally)",
-                       description="Start a fit of an uploaded dataset on the service. Prints the fit id; with "
-                                   "--wait follows it with a progress bar on stderr and prints the result.")
+    p = sub.add_parser(
+        "fit-remote",
+        parents=[server],
+        help="start a fit on the service (irc fit fits locally)",
+        description="Start a fit of an uploaded dataset on the service. Prints the fit id; with "
+        "--wait follows it with a progress bar on stderr and prints the result.",
+    )
     p.add_argument("dataset", help="the dataset id (irc upload prints it)")
-    p.add_argument("--ensemble", default=DEFAULT_ENSEMBLE, help=f"name@alias or name:version "
-                                                                f"(default {DEFAULT_ENSEMBLE})")
+    p.add_argument(
+        "--ensemble", default=DEFAULT_ENSEMBLE, help=f"name@alias or name:version (default {DEFAULT_ENSEMBLE})"
+    )
     p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a θ component fixed (repeatable)")
     p.add_argument("--starts", type=int, default=None, help="multi-start: this many starts (server default 3)")
     p.add_argument("--particles", type=int, default=None, help="EM's particles")
@@ -207,17 +225,25 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--bootstrap", type=int, default=None, metavar="B", help="parametric-bootstrap replicates")
     p.add_argument("--no-report", action="store_true", help="do not build the fit report")
-    p.add_argument("--options", metavar="JSON", default=None,
-                   help="any other options as a JSON object (docs/api.md); the flags above win")
+    p.add_argument(
+        "--options",
+        metavar="JSON",
+        default=None,
+        help="any other options as a JSON object (docs/api.md); the flags above win",
+    )
     p.add_argument("--wait", action="store_true", help="wait for the fit and print its result")
     p.add_argument("--timeout", type=float, default=None, help="with --wait: give up after this many seconds")
     p.add_argument("--quiet", action="store_true", help="with --wait: no progress bar")
     p.add_argument("--json", action="store_true", help="with --wait: print the result as JSON")
     p.set_defaults(func=_guarded(cmd_fit_remote))
 
-    p = sub.add_parser("result", parents=[server], help="a fit's result from the service",
-                       description="A fit's result: θ̂ with 90 % intervals (and the share of the uncertainty "
-                                   "between the ensemble's networks), σ_a, the log-likelihood and the warnings.")
+    p = sub.add_parser(
+        "result",
+        parents=[server],
+        help="a fit's result from the service",
+        description="A fit's result: θ̂ with 90 % intervals (and the share of the uncertainty "
+        "between the ensemble's networks), σ_a, the log-likelihood and the warnings.",
+    )
     p.add_argument("fit", help="the fit id")
     p.add_argument("--json", action="store_true", help="the result as JSON (as GET /v1/fits/{id} has it)")
     p.set_defaults(func=_guarded(cmd_result))

@@ -39,9 +39,16 @@ class ServerUnreachable(ClientError):
 class ProblemError(ClientError):
     """A non-2xx answer, as its RFC 9457 problem. `str(e)` is "<title>: <detail>"."""
 
-    def __init__(self, status: int, title: str, detail: str | None = None, type: str = "about:blank",
-                 instance: str | None = None, extra: dict[str, Any] | None = None,
-                 headers: dict[str, str] | None = None):
+    def __init__(
+        self,
+        status: int,
+        title: str,
+        detail: str | None = None,
+        type: str = "about:blank",
+        instance: str | None = None,
+        extra: dict[str, Any] | None = None,
+        headers: dict[str, str] | None = None,
+    ):
         self.status, self.title, self.detail = status, title, detail
         self.type, self.instance = type, instance
         self.extra: dict[str, Any] = dict(extra or {})  # extension members: field, row, column, errors, …
@@ -76,9 +83,15 @@ class ProblemError(ClientError):
         if isinstance(body, dict) and isinstance(body.get("title"), str):
             extra = {k: v for k, v in body.items() if k not in PROBLEM_MEMBERS}
             detail = body.get("detail")
-            return cls(int(body.get("status") or response.status_code), body["title"],
-                       None if detail is None else str(detail), str(body.get("type") or "about:blank"),
-                       body.get("instance"), extra, headers)
+            return cls(
+                int(body.get("status") or response.status_code),
+                body["title"],
+                None if detail is None else str(detail),
+                str(body.get("type") or "about:blank"),
+                body.get("instance"),
+                extra,
+                headers,
+            )
         detail = None
         if isinstance(body, dict) and "detail" in body:  # FastAPI's default error body
             detail = str(body["detail"])
@@ -88,8 +101,7 @@ class ProblemError(ClientError):
         return cls(response.status_code, title, detail, headers=headers)
 
     def __reduce__(self) -> Any:  # picklable with its members (exceptions pickle their args only)
-        return (type(self), (self.status, self.title, self.detail, self.type, self.instance, self.extra,
-                             self.headers))
+        return (type(self), (self.status, self.title, self.detail, self.type, self.instance, self.extra, self.headers))
 
 
 class FitFailed(ClientError):
@@ -112,8 +124,10 @@ class NotReady(ClientError):
 
     def __init__(self, fit: Fit):
         self.fit = fit
-        super().__init__(f"fit {fit.id} is {fit.status} ({fit.describe_progress()}): no result yet; "
-                         "wait for it (Client.wait, or `irc fit-remote --wait`)")
+        super().__init__(
+            f"fit {fit.id} is {fit.status} ({fit.describe_progress()}): no result yet; "
+            "wait for it (Client.wait, or `irc fit-remote --wait`)"
+        )
 
 
 class WaitTimeout(ClientError, TimeoutError):

@@ -1,13 +1,14 @@
 """The progress bar of `Client.wait`: a tqdm bar fed by the fit's `progress` as the worker writes it.
 
-The worker's progress (worker/fit.py) has a `stage`: `starting` (with `n_trials`), `em` (each
-iteration of every phase: `phase` is "em", "sensory check", "scoring" or "refine", `iteration`
-counts on across them after the multi-start's short runs, which carry `start`/`starts`; with
-`max_iterations`, `scoring_iterations`, `refine_iterations`, `log_likelihood`, `theta`, `sigma_a`),
-`bootstrap` (`replicate` of `of`) and `report` (`section`). The bar counts iterations against the
-caps the fit's options give (EM's, scoring's and the refinement's: an upper bound, so a fit that
-converges early jumps to the end), then the bootstrap's replicates on a bar of their own.
-Off a terminal, or without tqdm installed, it writes a line whenever the description changes.
+The worker's progress (worker/fit.py FitProgress) has a `phase` ("em", "sensory check", "scoring",
+"intervals", "goodness of fit", "bootstrap", "report") with its own `step` of `steps` (that phase's
+cap: EM iteration i of its run's cap, scoring step j of its cap, …), `stage` (`starting` with
+`n_trials`, `em`, `bootstrap`, `report` with `section`), `start`/`starts` for the multi-start's
+short runs, and `log_likelihood`, `theta`, `sigma_a`. The bar shows the phase: step j of m, a
+bar per phase; the bootstrap's replicates on a bar of their own. A server from before the phases
+had their own counters (no `steps`): the bar counts `iteration` against the caps the fit's options
+give (EM's, scoring's and the refinement's: an upper bound). Off a terminal, or without tqdm
+installed, it writes a line whenever the description changes.
 """
 
 from __future__ import annotations
@@ -57,9 +58,16 @@ def bar_state(fit: Fit) -> BarState:
         return BarState("fit", "queued", 0, total)
     if stage == "starting" or not stage:
         return BarState("fit", "starting", 0, total)
+    start, starts = p.get("start"), p.get("starts")
+    steps = _int(p.get("steps"))
+    if steps and "step" in p:  # the phase's own counter and cap
+        phase = str(p.get("phase") or stage)
+        label = f"{phase} (start {start + 1}/{starts})" if isinstance(start, int) and starts else phase
+        if stage == "report":
+            label = f"report: {p.get('section', '…')}"
+        return BarState("fit", label, _int(p.get("step")), steps, postfix)
     if stage == "report":
         return BarState("fit", f"report: {p.get('section', '…')}", total or _int(p.get("iteration")), total, postfix)
-    start, starts = p.get("start"), p.get("starts")
     iteration = _int(p.get("iteration"))
     if isinstance(start, int) and starts:
         # The multi-start's short runs number their iterations from 1 each: not yet on the bar.
@@ -83,6 +91,7 @@ class FitBar:
         if use_tqdm:
             try:
                 from tqdm import tqdm
+
                 self._tqdm = tqdm
             except ImportError:  # the client needs only httpx: then plain lines
                 self._tqdm = None
@@ -97,8 +106,14 @@ class FitBar:
             return
         if self._bar is None or state.kind != self._kind:
             self._close_bar()
-            self._bar = self._tqdm(total=state.total, desc=state.label, unit="it" if state.kind == "fit" else "rep",
-                                   file=self.file, dynamic_ncols=True, leave=True)
+            self._bar = self._tqdm(
+                total=state.total,
+                desc=state.label,
+                unit="it" if state.kind == "fit" else "rep",
+                file=self.file,
+                dynamic_ncols=True,
+                leave=True,
+            )
             self._kind = state.kind
         bar = self._bar
         if state.total is not None and state.n > state.total:

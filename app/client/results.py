@@ -162,9 +162,16 @@ class Fit(Resource):
     started_at: datetime | None = None
     finished_at: datetime | None = None
     links: dict[str, str] = field(default_factory=dict)
+    # The report's state once the fit has succeeded: pending, ready, failed (report_error), skipped.
+    report: str | None = None
+    report_error: str | None = None
 
-    _CONVERT = {"result": lambda v: FitResult.from_json(v) if isinstance(v, dict) else None,
-                "created_at": _time, "started_at": _time, "finished_at": _time}
+    _CONVERT = {
+        "result": lambda v: FitResult.from_json(v) if isinstance(v, dict) else None,
+        "created_at": _time,
+        "started_at": _time,
+        "finished_at": _time,
+    }
 
     @property
     def done(self) -> bool:
@@ -175,7 +182,8 @@ class Fit(Resource):
         return self.status == "succeeded"
 
     def describe_progress(self) -> str:
-        """Where the fit is, in a few words: "em iteration 3/10", "bootstrap 2/20", "report: ppc"."""
+        """Where the fit is, in a few words: "em: step 3 of 10", "scoring: step 2 of 20",
+        "bootstrap: step 2 of 20", "report: ppc (step 6 of 7)"."""
         return describe_progress(self.status, self.progress, self.options)
 
 
@@ -230,6 +238,7 @@ class Comparison(Resource):
 
 # -- how results read as text ---------------------------------------------------------------------
 
+
 def _g(value: Any, digits: int = 4) -> str:
     return "—" if not isinstance(value, (int, float)) else f"{value:.{digits}g}"
 
@@ -254,8 +263,10 @@ def format_result(result: FitResult) -> str:
             row += (f"{share[name]:.0%}" if name in share else "",)
         rows.append(row)
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    lines = ["  ".join(c.ljust(w) if i != 1 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))).rstrip()
-             for r in rows]
+    lines = [
+        "  ".join(c.ljust(w) if i != 1 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))).rstrip()
+        for r in rows
+    ]
     if result.motor_noise:
         noise = ", ".join(f"{k} {_g(v, 3)}" for k, v in result.motor_noise.items())
         lines.append(f"motor noise σ_a {_g(result.sigma_a)} ({noise})")
@@ -277,6 +288,11 @@ def format_result(result: FitResult) -> str:
     return "\n".join(lines)
 
 
+def _steps(p: dict[str, Any]) -> bool:
+    """Whether the progress has its phase's step and cap (`step` of `steps`)."""
+    return all(isinstance(p.get(k), int) and not isinstance(p.get(k), bool) for k in ("step", "steps"))
+
+
 def describe_progress(status: str, progress: dict[str, Any] | None, options: dict[str, Any] | None = None) -> str:
     p = progress or {}
     stage = p.get("stage")
@@ -290,8 +306,17 @@ def describe_progress(status: str, progress: dict[str, Any] | None, options: dic
     if stage == "bootstrap":
         return f"bootstrap {p.get('replicate', '?')}/{p.get('of', '?')}"
     if stage == "report":
-        return f"report: {p.get('section', '…')}"
-    if stage == "em" or "iteration" in p:
+        return f"report: {p.get('section', '…')}" + (f" (step {p['step']} of {p['steps']})" if _steps(p) else "")
+    if _steps(p):  # each phase with its own counter and cap (worker/fit.py FitProgress)
+        phase = str(p.get("phase") or stage)
+        start, starts = p.get("start"), p.get("starts")
+        where = f"{phase} (start {start + 1}/{starts})" if isinstance(start, int) and starts else phase
+        text = f"{where}: step {p['step']} of {p['steps']}"
+        ll = p.get("log_likelihood")
+        if isinstance(ll, (int, float)):
+            text += f", log-likelihood {ll:.1f}"
+        return text
+    if stage == "em" or "iteration" in p:  # a server from before the phases had their own counters
         phase = p.get("phase") or "em"
         start, starts = p.get("start"), p.get("starts")
         where = f"start {start + 1}/{starts}" if isinstance(start, int) and starts else phase

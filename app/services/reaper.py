@@ -1,6 +1,7 @@
 """The reaper: a background thread of the API that requeues jobs whose worker died, rings again
-for queued jobs nobody claimed, settles trainings that ended badly, and now and then removes
-artifact folders whose row never committed."""
+for queued jobs nobody claimed, settles trainings that ended badly, fails the fit reports whose
+worker died while building them (app.services.reports.reap_reports: the fit stays succeeded), and
+now and then removes artifact folders whose row never committed."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from typing import Any
 from app.core.broker import enqueue
 from app.services.cleanup import sweep_orphans
 from app.services.jobs import reap
+from app.services.reports import reap_reports
 from app.services.trainings import settle_trainings
 
 log = logging.getLogger("irc.api")
@@ -36,15 +38,16 @@ class Reaper:
     def round(self) -> dict[str, int]:
         state = self.state
         with state.sessions() as session:
-            counts = reap(session, lambda kind, job_id: enqueue(state.celery, kind, job_id),
-                          state.settings.requeue_after_seconds)
+            counts = reap(
+                session, lambda kind, job_id: enqueue(state.celery, kind, job_id), state.settings.requeue_after_seconds
+            )
             # A training the reaper gave up on (or any that ended badly) stops showing as
             # `training` now, not at the next admin request.
             counts["trainings_settled"] = settle_trainings(session)
+            counts["reports_failed"] = reap_reports(session)
             if time.monotonic() - self.last_sweep > state.settings.orphan_sweep_seconds:
                 self.last_sweep = time.monotonic()
-                counts["orphans_removed"] = len(sweep_orphans(session, state.store,
-                                                              state.settings.orphan_age_seconds))
+                counts["orphans_removed"] = len(sweep_orphans(session, state.store, state.settings.orphan_age_seconds))
         if any(counts.values()):
             log.info("reaper: %s", counts)
         return counts

@@ -238,7 +238,9 @@ async function loadAll(path) {
 
 function fitLink(fit) {
   const progress = fit.progress || {};
-  const iteration = fit.status === "running" && progress.iteration ? ` · ${progress.iteration}/${progress.max_iterations}` : "";
+  const step = Number.isInteger(progress.step) && Number.isInteger(progress.steps)
+    ? ` · ${PHASES[progress.phase] || progress.phase} ${progress.step}/${progress.steps}` : "";
+  const iteration = fit.status === "running" ? step : fit.report === "pending" ? " · report being built…" : "";
   return h("a", { href: `#/fits/${fit.id}`, class: "fit-link", "aria-label": `fit ${short(fit.id)}, ${fit.status}` },
     badge(fit.status), h("span", { class: "mono" }, short(fit.id)), iteration);
 }
@@ -256,7 +258,7 @@ async function datasetsView(mine) {
   async function refresh() {
     const [datasets, fits] = await Promise.all([loadAll("/v1/datasets"), loadAll("/v1/fits")]);
     if (mine !== generation) return false;
-    const active = fits.some((f) => ACTIVE.has(f.status));
+    const active = fits.some((f) => ACTIVE.has(f.status) || f.report === "pending");
     // Re-render only on a change, so a refresh does not take the keyboard focus away for nothing.
     const signature = JSON.stringify([datasets.map((d) => d.id), fits.map((f) => [f.id, f.status, f.progress?.iteration])]);
     if (signature === shown) return active;
@@ -366,26 +368,35 @@ function startFitButton(dataset, status) {
 
 // ---------------------------------------------------------------- fits
 
+// Each phase of a fit reports its own step and cap (worker/fit.py FitProgress).
+const PHASES = { em: "EM", "sensory check": "Sensory check", scoring: "Scoring", intervals: "Intervals",
+                 "goodness of fit": "Goodness of fit", bootstrap: "Bootstrap", report: "Report" };
+
+/** "Scoring: step 3 of 20", or null for a progress without its phase's step and cap. */
+function phaseStep(p) {
+  if (!Number.isInteger(p.step) || !Number.isInteger(p.steps)) return null;
+  const start = p.phase === "em" && Number.isInteger(p.start) && p.starts > 1 ? ` (start ${p.start + 1} of ${p.starts})` : "";
+  return `${PHASES[p.phase] || p.phase || p.stage}${start}: step ${p.step} of ${p.steps}`;
+}
+
 function progressText(fit) {
   const p = fit.progress || {};
   if (fit.status === "queued") return "waiting for a worker";
   if (fit.status !== "running") return fit.status === "succeeded" && fit.result ? `${fit.result.iterations} EM iterations` : "";
-  if (p.stage === "em" && p.phase === "refine") {
-    return `refining the estimate: step ${p.step} of at most ${p.refine_iterations}`;
+  const step = phaseStep(p);
+  if (step) {
+    const what = {
+      em: "searching for the basin by EM", "sensory check": "checking the other sensory hypotheses by EM",
+      // The approach climbs on EM's subset of the trials first (models.inference Tuning.scoring_approach).
+      scoring: `scoring to the maximum${p.approach ? ` (on EM's ${p.trials} trials first)` : ""}`,
+      intervals: "the intervals at θ̂ (refining the estimate where their score says so)",
+      "goodness of fit": "the goodness of fit (data simulated at θ̂)", bootstrap: "the parametric bootstrap",
+      report: `building the report (${p.section})`,
+    }[p.phase];
+    return what ? `${what}; ${step}` : step;
   }
-  if (p.stage === "em" && p.phase === "scoring") {
-    // The approach climbs on EM's subset of the trials first (models.inference Tuning.scoring_approach).
-    const on = p.approach ? ` (on EM's ${p.trials} trials first)` : "";
-    return `scoring to the maximum${on}: step ${p.step} of at most ${p.scoring_iterations}`;
-  }
-  if (p.stage === "em" && p.phase === "sensory check") {
-    // Its runs come after the first EM run's max_iterations, each with a cap of its own.
-    return `checking the other sensory hypotheses: EM iteration ${p.iteration}`;
-  }
-  if (p.stage === "em") {
-    const phase = p.phase && p.phase !== "em" ? ` (${p.phase})` : "";
-    return `EM iteration ${p.iteration} of ${p.max_iterations}${phase}`;
-  }
+  // A progress written before the phases had their own counters.
+  if (p.stage === "em") return `${p.phase || "em"} iteration ${p.iteration}`;
   if (p.stage === "bootstrap") return `bootstrap ${p.replicate} of ${p.of}`;
   if (p.stage === "report") return `building the report (${p.section})`;
   return "starting";
@@ -410,7 +421,7 @@ async function fitsView(mine) {
           h("td", {}, when(f.created_at)),
           h("td", {}, when(f.finished_at)))),
         { id: "fits-table" }));
-    return fits.some((f) => ACTIVE.has(f.status));
+    return fits.some((f) => ACTIVE.has(f.status) || f.report === "pending");
   });
 }
 
@@ -429,7 +440,7 @@ async function fitView(id, mine) {
   show(`Fit ${short(id)}`, root);
 
   let datasetName = null;
-  let shownFinal = false;
+  let shownFinal = null;  // the report state the outcome was rendered with
   let failures = 0;
   while (mine === generation) {
     let fit;
@@ -456,11 +467,15 @@ async function fitView(id, mine) {
     renderProgress(fit, progress, info);
     progress.hidden = fit.status === "succeeded";  // the estimates below say it all
     if (!ACTIVE.has(fit.status)) {
-      if (!shownFinal) {
-        shownFinal = true;
+      // A succeeded fit's report is built after it: "being built…" until it is ready or failed.
+      const report = fit.report || "none";
+      if (shownFinal !== report) {
+        shownFinal = report;
         await renderOutcome(fit, outcome, info, mine);
+      } else if (report === "pending") {
+        renderReportPending(fit);
       }
-      return;
+      if (report !== "pending") return;
     }
     await sleep(POLL_MS);
   }
@@ -483,7 +498,7 @@ function renderState(fit, state, summary, mine) {
   }
   state.replaceChildren(...children);
   const text = { queued: "Queued: waiting for a worker.", running: `Running: ${progressText(fit)}.`,
-                 succeeded: "Succeeded.", failed: "Failed.", cancelled: "Cancelled." }[fit.status] || fit.status;
+                 succeeded: fit.report === "pending" ? "Succeeded; its report is being built." : "Succeeded.", failed: "Failed.", cancelled: "Cancelled." }[fit.status] || fit.status;
   if (summary.textContent !== text) summary.textContent = text;
 }
 
@@ -510,17 +525,19 @@ function renderProgress(fit, section, info) {
     section.replaceChildren(...children);
     return;
   }
-  const iteration = p.iteration || 0;
-  const max = p.max_iterations || fit.options?.max_iterations || 0;
+  const iteration = p.iteration || 0;  // the fit's iterations so far, every phase's
+  // The phase's own step of its own cap (older progress: the iteration of EM's cap).
+  const hasStep = Number.isInteger(p.step) && Number.isInteger(p.steps);
+  const step = hasStep ? p.step : iteration;
+  const max = hasStep ? p.steps : p.max_iterations || fit.options?.max_iterations || 0;
+  const start = p.phase === "em" && Number.isInteger(p.start) && p.starts > 1 ? ` (start ${p.start + 1} of ${p.starts})` : "";
   children.push(
     h("div", { class: "progress-line" },
-      h("label", { for: "em-progress" }, "EM iteration ",
-        h("strong", { id: "fit-iteration" }, String(iteration)),
-        p.phase === "refine" ? ` (refinement step ${p.step} of at most ${p.refine_iterations})`
-          : p.phase === "scoring" ? ` (scoring step ${p.step} of at most ${p.scoring_iterations})`
-          : p.phase === "sensory check" ? " (sensory check)" : ` of ${max}`,
-        p.starts > 1 ? ` (start ${p.start + 1} of ${p.starts})` : ""),
-      h("progress", { id: "em-progress", max: String(max || 1), value: String(Math.min(iteration, max || 1)) })),
+      h("label", { for: "em-progress" }, `${PHASES[p.phase] || p.phase || "EM"}${start}: step `,
+        h("strong", { id: "fit-step" }, String(step)), ` of ${max}`,
+        h("span", { class: "muted" }, " · iteration ", h("span", { id: "fit-iteration" }, String(iteration)),
+          " of the fit")),
+      h("progress", { id: "em-progress", max: String(max || 1), value: String(Math.min(step, max || 1)) })),
     h("dl", { class: "meta compact" },
       h("dt", {}, "Stage"), h("dd", { id: "fit-stage" }, progressText(fit) || p.stage || "–"),
       h("dt", {}, "Log-likelihood"), h("dd", { id: "fit-loglik" }, fmt(p.log_likelihood, 6)),
@@ -592,7 +609,15 @@ async function renderOutcome(fit, outcome, info, mine) {
         ? h("ul", { class: "warnings", id: "warnings" }, warnings.map((w) => h("li", {}, w)))
         : h("p", { class: "muted", id: "warnings" }, "None.")),
   ];
-  if (report && report.figures) {
+  const state = fit.report || (report && report.figures ? "ready" : report && report.error ? "failed" : "skipped");
+  if (state === "pending") {
+    children.push(h("section", { class: "card", id: "report-section", "aria-labelledby": "report-h" },
+      h("h2", { id: "report-h" }, "Report"),
+      h("p", { class: "notice info", role: "status", id: "report-pending" }, reportPendingText(fit))));
+  } else if (state === "failed") {
+    children.push(notice("error", `The report could not be built: ${fit.report_error || (report && report.error)
+      || "no reason recorded"}`));
+  } else if (state === "ready" && report && report.figures) {
     const full = h("div", { id: "full-report" });
     const open = h("button", { type: "button", class: "secondary", id: "open-report",
                                onclick: () => showFullReport(fit.id, full, open, mine) }, "Show the full report");
@@ -600,11 +625,10 @@ async function renderOutcome(fit, outcome, info, mine) {
       h("div", { class: "title-row" }, h("h2", { id: "report-h" }, "Report"), open),
       figures, full));
   } else {
-    children.push(notice("info", report && report.error ? `No report: ${report.error}`
-      : "No report for this fit (started with \"report\": false)."));
+    children.push(notice("info", "No report for this fit (started with \"report\": false)."));
   }
   outcome.replaceChildren(...children);
-  if (!report || !report.figures) return;
+  if (state !== "ready" || !report || !report.figures) return;
   await Promise.all(Object.entries(report.figures).map(async ([name, path]) => {
     const title = FIGURE_TITLES[name] || name;
     const img = h("img", { alt: title });
@@ -623,6 +647,19 @@ async function renderOutcome(fit, outcome, info, mine) {
       figure.replaceChildren(notice("error", `${title}: ${e.message}`));
     }
   }));
+}
+
+/** "Report being built…", with its section while the worker writes it. */
+function reportPendingText(fit) {
+  const p = fit.progress || {};
+  return p.phase === "report" && p.section
+    ? `Report being built… (${p.section}: step ${p.step} of ${p.steps})` : "Report being built…";
+}
+
+function renderReportPending(fit) {
+  const pending = document.getElementById("report-pending");
+  const text = reportPendingText(fit);
+  if (pending && pending.textContent !== text) pending.textContent = text;
 }
 
 /** The goodness of fit (the data's log-likelihood against that of data simulated at θ̂ with the

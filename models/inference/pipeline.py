@@ -23,14 +23,12 @@ from typing import Any, Callable, Mapping, NamedTuple
 
 import torch
 
-from models.runtime.allocator import retain_freed_memory
 from models.agent.bundle import Ensemble
-from models.runtime import parallel
 from models.data.trials import Trials
 from models.inference.diagnostics import warn_between_networks, warn_not_converged, warn_off_maximum
-from models.inference.goodness import box_edges, goodness_of_fit, goodness_warnings
 from models.inference.em import Run, em, em_runs
 from models.inference.filtering import run_filter
+from models.inference.goodness import box_edges, goodness_of_fit, goodness_warnings
 from models.inference.intervals import Filtered, laplace, member_scores
 from models.inference.options import FitOptions, scoring_particle_count, uncertainty_particle_count
 from models.inference.parameters import MOTOR_CHANNELS, Parameters, motor_fields
@@ -40,6 +38,8 @@ from models.inference.refine import refine
 from models.inference.result import FitResult
 from models.inference.scoring import scoring
 from models.inference.sensory import sensory_check
+from models.runtime import parallel
+from models.runtime.allocator import retain_freed_memory
 from models.task.spec import TaskSpec
 
 
@@ -52,16 +52,25 @@ def check_trials(ensemble: Ensemble, trials: Trials) -> None:
         raise ValueError("actions must lie within [-1, 1]")
 
 
-def fit(ensemble: Ensemble, trials: Trials, options: FitOptions = FitOptions(),
-        progress: Callable[[dict], None] | None = None, should_cancel: Callable[[], bool] | None = None,
-        dt: float | None = None) -> FitResult:
+def fit(
+    ensemble: Ensemble,
+    trials: Trials,
+    options: FitOptions = FitOptions(),
+    progress: Callable[[dict], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+    dt: float | None = None,
+    on_phase: Callable[[dict], None] | None = None,
+) -> FitResult:
     """Maximum-likelihood θ (and σ_a) for the recorded trials, by MCEM from one or several starts.
 
     It uses as many CPU threads as torch has (torch.set_num_threads), for its filters' shards and
     its gradients' chunks (see models.runtime.parallel); the result does not depend on how many. progress
-    and should_cancel are called from the calling thread only."""
+    (each trace entry, as it is made) and should_cancel are called from the calling thread only, and so
+    is on_phase: `{"phase": "intervals" | "goodness of fit", "step": 0, "steps": m}` as those phases
+    begin, which make no trace entries of their own before they end (the intervals' refinement steps
+    come through progress as phase "refine", up to refine_iterations)."""
     with parallel.threads(torch.get_num_threads()):
-        return _fit(ensemble, trials, options, progress, should_cancel, dt)
+        return _fit(ensemble, trials, options, progress, should_cancel, dt, on_phase)
 
 
 @dataclass(frozen=True)
@@ -77,12 +86,15 @@ class FitContext:
     gen: torch.Generator
     progress: Callable[[dict], None] | None
     should_cancel: Callable[[], bool] | None
+    on_phase: Callable[[dict], None] | None = None  # see fit
 
     @property
     def approach(self) -> bool:
         """Whether scoring climbs on EM's trials first (see FitOptions.scoring_approach)."""
         o = self.options
-        return searches(o) and o.optimizer == "scoring" and o.tuning.scoring_approach and self.em_trials.n < self.trials.n
+        return (
+            searches(o) and o.optimizer == "scoring" and o.tuning.scoring_approach and self.em_trials.n < self.trials.n
+        )
 
 
 @dataclass(frozen=True)
@@ -100,8 +112,13 @@ class FitState:
 
     def advanced(self, entries: list[dict], seconds_key: str, seconds: float, **changes: Any) -> FitState:
         """This state with entries appended to the trace and the phase's seconds recorded."""
-        return replace(self, iterations=self.iterations + len(entries), trace=self.trace + tuple(entries),
-                       timing={**self.timing, seconds_key: seconds}, **changes)
+        return replace(
+            self,
+            iterations=self.iterations + len(entries),
+            trace=self.trace + tuple(entries),
+            timing={**self.timing, seconds_key: seconds},
+            **changes,
+        )
 
 
 class Uncertainty(NamedTuple):
@@ -137,8 +154,15 @@ def validated(options: FitOptions, ensemble: Ensemble, trials: Trials) -> FitOpt
     return options
 
 
-def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress: Callable[[dict], None] | None,
-         should_cancel: Callable[[], bool] | None, dt: float | None) -> FitResult:
+def _fit(
+    ensemble: Ensemble,
+    trials: Trials,
+    options: FitOptions,
+    progress: Callable[[dict], None] | None,
+    should_cancel: Callable[[], bool] | None,
+    dt: float | None,
+    on_phase: Callable[[dict], None] | None = None,
+) -> FitResult:
     """The phases in order: starts → EM → sensory check → scoring → uncertainty → result."""
     options = validated(options, ensemble, trials)
     retain_freed_memory()  # the filter and the likelihood reallocate the same buffers all fit long
@@ -150,11 +174,21 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress: Call
     starts = start_points(spec, options, gen, trials.states.dtype)
     # The basin search's subsets: the first trials of one random order (drawn only where one is taken).
     scoring_fit = options.optimizer == "scoring"
-    sizes = ([options.tuning.start_trials] if len(starts) > 1 else []) + ([options.tuning.em_trials] if scoring_fit else [])
+    sizes = ([options.tuning.start_trials] if len(starts) > 1 else []) + (
+        [options.tuning.em_trials] if scoring_fit else []
+    )
     order = torch.randperm(trials.n, generator=gen) if any(trials.n > k > 0 for k in sizes) else None
-    ctx = FitContext(model, trials, first_trials(trials, order, options.tuning.em_trials) if scoring_fit else trials,
-                     first_trials(trials, order, options.tuning.start_trials) if len(starts) > 1 else trials,
-                     options, gen, progress, should_cancel)
+    ctx = FitContext(
+        model,
+        trials,
+        first_trials(trials, order, options.tuning.em_trials) if scoring_fit else trials,
+        first_trials(trials, order, options.tuning.start_trials) if len(starts) > 1 else trials,
+        options,
+        gen,
+        progress,
+        should_cancel,
+        on_phase,
+    )
     state = search_starts(ctx, starts, t0)
     check = None
     if searches(options):
@@ -167,6 +201,7 @@ def _fit(ensemble: Ensemble, trials: Trials, options: FitOptions, progress: Call
     t1 = time.monotonic()
     uncertainty = None
     if options.uncertainty and bool(state.params.free_idx):
+        _phase(ctx, "intervals", options.refine_iterations)
         state, uncertainty = estimate_uncertainty(ctx, state)
     result = assemble_result(ctx, state, uncertainty, check, t_fit)
     if uncertainty is not None:
@@ -195,8 +230,17 @@ def search_starts(ctx: FitContext, starts: list[torch.Tensor], t0: float) -> Fit
     start_params = [Parameters(spec, options.fixed, s, options.tuning.sigma_a_start, dtype) for s in starts]
     if len(starts) == 1:
         return FitState(start_params[0])
-    short_runs = em_runs(ctx.model, ctx.start_trials, start_params, options, parallel.generators(ctx.gen, len(starts)),
-                         options.tuning.start_iterations, None, ctx.should_cancel, list(range(len(starts))))
+    short_runs = em_runs(
+        ctx.model,
+        ctx.start_trials,
+        start_params,
+        options,
+        parallel.generators(ctx.gen, len(starts)),
+        options.tuning.start_iterations,
+        None,
+        ctx.should_cancel,
+        list(range(len(starts))),
+    )
     entries = [e for run in short_runs for e in run.trace]  # each numbered from 1, as its start says
     for e in entries:
         _report(ctx, e)
@@ -211,10 +255,25 @@ def run_em(ctx: FitContext, state: FitState) -> FitState:
     t = time.monotonic()
     params = state.params.copy()
     assert ctx.options.max_iterations is not None  # resolved options (see validated)
-    run = em(ctx.model, ctx.em_trials, params, ctx.options, ctx.gen, ctx.options.max_iterations, ctx.progress,
-             ctx.should_cancel, start_index=None)
-    return replace(state, params=params, iterations=run.iterations, trace=state.trace + tuple(run.trace), run=run,
-                   timing={**state.timing, "em_s": time.monotonic() - t})
+    run = em(
+        ctx.model,
+        ctx.em_trials,
+        params,
+        ctx.options,
+        ctx.gen,
+        ctx.options.max_iterations,
+        ctx.progress,
+        ctx.should_cancel,
+        start_index=None,
+    )
+    return replace(
+        state,
+        params=params,
+        iterations=run.iterations,
+        trace=state.trace + tuple(run.trace),
+        run=run,
+        timing={**state.timing, "em_s": time.monotonic() - t},
+    )
 
 
 def check_sensory_hypotheses(ctx: FitContext, state: FitState) -> tuple[FitState, dict | None]:
@@ -224,8 +283,18 @@ def check_sensory_hypotheses(ctx: FitContext, state: FitState) -> tuple[FitState
     params = state.params.copy()
     assert state.run is not None  # run_em's, which comes first
     check, entries, chosen, chosen_run, start_filter = sensory_check(
-        ctx.model, ctx.em_trials if ctx.approach else ctx.trials, ctx.em_trials, ctx.start_trials, params, state.run,
-        ctx.options, ctx.gen, ctx.progress, ctx.should_cancel, state.iterations + 1)
+        ctx.model,
+        ctx.em_trials if ctx.approach else ctx.trials,
+        ctx.em_trials,
+        ctx.start_trials,
+        params,
+        state.run,
+        ctx.options,
+        ctx.gen,
+        ctx.progress,
+        ctx.should_cancel,
+        state.iterations + 1,
+    )
     changes: dict[str, Parameters | Run | ParticleResult | None] = {"params": params, "start_filter": start_filter}
     if chosen is not None:  # another hypothesis (or the estimate after more EM) to go on from
         changes = {"params": chosen, "run": chosen_run, "start_filter": start_filter}
@@ -240,15 +309,37 @@ def climb_by_scoring(ctx: FitContext, state: FitState) -> FitState:
     t = time.monotonic()
     steps, start_filter = 0, state.start_filter
     if ctx.approach:  # the sensory check's filter (start_filter) ran on EM's trials too
-        climb = scoring(ctx.model, ctx.em_trials, params, options, ctx.gen, options.tuning.scoring_iterations // 2,
-                        ctx.progress, ctx.should_cancel, start_index=None, first_iteration=state.iterations + 1,
-                        first_filter=start_filter, approach=True)
+        climb = scoring(
+            ctx.model,
+            ctx.em_trials,
+            params,
+            options,
+            ctx.gen,
+            options.tuning.scoring_iterations // 2,
+            ctx.progress,
+            ctx.should_cancel,
+            start_index=None,
+            first_iteration=state.iterations + 1,
+            first_filter=start_filter,
+            approach=True,
+        )
         state = state.advanced(climb.trace, "approach_s", time.monotonic() - t)
         steps, start_filter = climb.iterations, None  # the filter was at the approach's start
         t = time.monotonic()
-    run = scoring(ctx.model, ctx.trials, params, options, ctx.gen, options.tuning.scoring_iterations - steps, ctx.progress,
-                  ctx.should_cancel, start_index=None, first_iteration=state.iterations + 1, first_filter=start_filter,
-                  first_step=steps + 1)
+    run = scoring(
+        ctx.model,
+        ctx.trials,
+        params,
+        options,
+        ctx.gen,
+        options.tuning.scoring_iterations - steps,
+        ctx.progress,
+        ctx.should_cancel,
+        start_index=None,
+        first_iteration=state.iterations + 1,
+        first_filter=start_filter,
+        first_step=steps + 1,
+    )
     return state.advanced(run.trace, "scoring_s", time.monotonic() - t, params=params, run=run, start_filter=None)
 
 
@@ -258,15 +349,25 @@ def estimate_uncertainty(ctx: FitContext, state: FitState) -> tuple[FitState, Un
     params = state.params.copy()
     particles = uncertainty_particle_count(ctx.options, ctx.trials.n)
     at_estimate, refinement, entries, landing_cov = refine(
-        ctx.model, ctx.trials, params, ctx.options, ctx.gen, particles, ctx.progress, ctx.should_cancel,
-        state.iterations + 1)
-    state = replace(state, params=params, iterations=state.iterations + len(entries),
-                    trace=state.trace + tuple(entries))
+        ctx.model,
+        ctx.trials,
+        params,
+        ctx.options,
+        ctx.gen,
+        particles,
+        ctx.progress,
+        ctx.should_cancel,
+        state.iterations + 1,
+    )
+    state = replace(
+        state, params=params, iterations=state.iterations + len(entries), trace=state.trace + tuple(entries)
+    )
     return state, Uncertainty(at_estimate, refinement, landing_cov, particles)
 
 
-def assemble_result(ctx: FitContext, state: FitState, uncertainty: Uncertainty | None, check: dict | None,
-                    t_fit: float) -> FitResult:
+def assemble_result(
+    ctx: FitContext, state: FitState, uncertainty: Uncertainty | None, check: dict | None, t_fit: float
+) -> FitResult:
     """The result at the final state: θ̂, the log-likelihood (the intervals' first filter, or a filter
     of scoring's particles without intervals), information criteria, intervals and warnings."""
     spec, options, params, trials = ctx.model.spec, ctx.options, state.params, ctx.trials
@@ -275,10 +376,12 @@ def assemble_result(ctx: FitContext, state: FitState, uncertainty: Uncertainty |
         log_likelihood_se = math.sqrt(uncertainty.at_estimate.variance())
     else:
         assert options.particles is not None  # resolved options (see validated)
-        final_particles = (scoring_particle_count(options, trials.n) if options.optimizer == "scoring"
-                           else options.particles)
-        per_trial = run_filter(ctx.model, trials, params.theta().detach(), params.sigma().detach(), final_particles,
-                               ctx.gen, options).log_marginal
+        final_particles = (
+            scoring_particle_count(options, trials.n) if options.optimizer == "scoring" else options.particles
+        )
+        per_trial = run_filter(
+            ctx.model, trials, params.theta().detach(), params.sigma().detach(), final_particles, ctx.gen, options
+        ).log_marginal
         log_likelihood_se = None
     theta = params.theta().detach()
     k = len(params.free_idx) + MOTOR_CHANNELS
@@ -287,26 +390,44 @@ def assemble_result(ctx: FitContext, state: FitState, uncertainty: Uncertainty |
     # Set by then: the optimizer's last run (EM's or scoring's), and the optimizer by resolved().
     assert state.run is not None and options.optimizer is not None
     result = FitResult(
-        theta=spec.theta_dict(theta), **motor_fields(params.sigma()), log_likelihood=total,
-        log_likelihood_se=log_likelihood_se, aic=2 * k - 2 * total, bic=k * math.log(n_obs) - 2 * total,
-        n_parameters=k, iterations=state.iterations, converged=state.run.converged, trace=list(state.trace),
-        per_trial_log_likelihood=per_trial.tolist(), timing={**state.timing, "fit_s": t_fit},
+        theta=spec.theta_dict(theta),
+        **motor_fields(params.sigma()),
+        log_likelihood=total,
+        log_likelihood_se=log_likelihood_se,
+        aic=2 * k - 2 * total,
+        bic=k * math.log(n_obs) - 2 * total,
+        n_parameters=k,
+        iterations=state.iterations,
+        converged=state.run.converged,
+        trace=list(state.trace),
+        per_trial_log_likelihood=per_trial.tolist(),
+        timing={**state.timing, "fit_s": t_fit},
         free=[spec.theta_names[i] for i in params.free_idx],
-        fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx}, sensory_check=check,
-        refinement=None if uncertainty is None else uncertainty.refinement)
+        fixed={spec.theta_names[i]: float(theta[i]) for i in params.fixed_idx},
+        sensory_check=check,
+        refinement=None if uncertainty is None else uncertainty.refinement,
+    )
     warn_not_converged(result, options.optimizer, state.run)
     if uncertainty is not None:
         # A refined θ̂ is one Newton landing: its Monte Carlo error replaces the optimizer's.
         landing = state.run.monte_carlo_cov if uncertainty.landing_cov is None else uncertainty.landing_cov
-        laplace(ctx.model, params, uncertainty.at_estimate.scores, result, landing,
-                members=member_scores(ctx.model, params, uncertainty.at_estimate))
+        laplace(
+            ctx.model,
+            params,
+            uncertainty.at_estimate.scores,
+            result,
+            landing,
+            members=member_scores(ctx.model, params, uncertainty.at_estimate),
+        )
         assert result.score_at_estimate is not None  # set by laplace
         result.score_at_estimate["particles"] = uncertainty.particles
         warn_off_maximum(result)
         warn_between_networks(result)
         if options.tuning.goodness_replicates > 0:
-            result.goodness_of_fit = goodness_of_fit(ctx.model, trials, params, per_trial, uncertainty.particles,
-                                                     options, ctx.gen)
+            _phase(ctx, "goodness of fit", 1)
+            result.goodness_of_fit = goodness_of_fit(
+                ctx.model, trials, params, per_trial, uncertainty.particles, options, ctx.gen
+            )
     edges = box_edges(params)
     if result.goodness_of_fit is not None or edges:
         result.goodness_of_fit = {**(result.goodness_of_fit or {}), "at_box_edge": edges}
@@ -317,6 +438,12 @@ def assemble_result(ctx: FitContext, state: FitState, uncertainty: Uncertainty |
 def _report(ctx: FitContext, entry: dict) -> None:
     if ctx.progress is not None:
         ctx.progress(entry)
+
+
+def _phase(ctx: FitContext, phase: str, steps: int) -> None:
+    """A phase without trace entries of its own begins (see fit's on_phase)."""
+    if ctx.on_phase is not None:
+        ctx.on_phase({"phase": phase, "step": 0, "steps": steps})
 
 
 def first_trials(trials: Trials, order: torch.Tensor | None, n: int) -> Trials:

@@ -25,9 +25,21 @@ def test_report_endpoints_through_the_real_worker(service, settings, tmp_path, s
     key = new_key(settings, "lab-r")
     h = {"X-API-Key": key}
     ds = upload(service, key, simulated_csv).json()
-    r = service.post("/v1/fits", json={"dataset": ds["id"], "options": {"particles": 8, "max_iterations": 1,
-                                                                        "seed": 5, "refine_iterations": 0,
-                                                                        "optimizer": "adam", "starts": 1}}, headers=h)
+    r = service.post(
+        "/v1/fits",
+        json={
+            "dataset": ds["id"],
+            "options": {
+                "particles": 8,
+                "max_iterations": 1,
+                "seed": 5,
+                "refine_iterations": 0,
+                "optimizer": "adam",
+                "starts": 1,
+            },
+        },
+        headers=h,
+    )
     assert r.status_code == 202, r.text
     fit_id = r.json()["id"]
     base = f"/v1/fits/{fit_id}"
@@ -36,12 +48,20 @@ def test_report_endpoints_through_the_real_worker(service, settings, tmp_path, s
         assert_problem(service.get(base + path, headers=h), 409, "report-not-ready")
     worker = Worker(settings, tmp_path / "worker.log")
     try:
-        job = wait_for(service, key, fit_id, lambda j: j["status"] in ("succeeded", "failed"),
-                       log=tmp_path / "worker.log")
+        # The fit succeeds with its result first, its report built after (pending meanwhile).
+        job = wait_for(
+            service,
+            key,
+            fit_id,
+            lambda j: j["status"] == "failed" or (j["status"] == "succeeded" and j["report"] != "pending"),
+            log=tmp_path / "worker.log",
+        )
     finally:
         worker.stop()
     assert job["status"] == "succeeded", job["error"]
+    assert job["report"] == "ready" and job["report_error"] is None
     assert job["progress"]["stage"] == "report" and job["progress"]["section"] == "identifiability"
+    assert job["progress"]["phase"] == "report" and job["progress"]["step"] <= job["progress"]["steps"]
     assert job["result"]["report"]["html"] == base + "/report", job["result"]["report"]
     assert set(job["result"]["report"]["figures"]) == set(FIGURES)
 
@@ -83,8 +103,13 @@ def test_report_endpoints_through_the_real_worker(service, settings, tmp_path, s
     assert again.headers["x-cache"] == "hit" and _is_png(again.content)
     assert service.get(base + "/surface" + query + "&format=json", headers=h).json() == s
 
-    for bad, field in (("?x=nope", "x"), ("?x=gain_v&y=gain_v", "y"), ("?n=2", "n"), ("?n=42", "n"),
-                       ("?y=../../etc", "y")):
+    for bad, field in (
+        ("?x=nope", "x"),
+        ("?x=gain_v&y=gain_v", "y"),
+        ("?n=2", "n"),
+        ("?n=42", "n"),
+        ("?y=../../etc", "y"),
+    ):
         body = assert_problem(service.get(base + "/surface" + bad, headers=h), 422, "invalid-surface")
         assert body["field"] == field
     assert_problem(service.get(base + "/surface?n=abc", headers=h), 422)

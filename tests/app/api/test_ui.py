@@ -30,16 +30,26 @@ from tests.conftest import REQUIRE_SERVICES
 from tests.helpers.api import free_port
 from tests.helpers.processes import IRC
 
-SHOTS = (Path(__file__).parents[2] / "screenshots" if os.environ.get("IRC_UPDATE_SCREENSHOTS") == "1"
-         else Path(tempfile.mkdtemp(prefix="irc-ui-shots-")))
+SHOTS = (
+    Path(__file__).parents[2] / "screenshots"
+    if os.environ.get("IRC_UPDATE_SCREENSHOTS") == "1"
+    else Path(tempfile.mkdtemp(prefix="irc-ui-shots-"))
+)
 WINDOW = (1280, 1000)
 # Long enough to watch it run (a few seconds of EM), short enough for the suite.
-FIT_OPTIONS = {"particles": 8, "max_iterations": 8, "seed": 1, "report": True, "refine_iterations": 0,
-               "optimizer": "adam",
-               "starts": 1}
+FIT_OPTIONS = {
+    "particles": 8,
+    "max_iterations": 8,
+    "seed": 1,
+    "report": True,
+    "refine_iterations": 0,
+    "optimizer": "adam",
+    "starts": 1,
+}
 
 
 # ---------------------------------------------------------------- the routes, without a browser
+
 
 @pytest.fixture
 def ui_client(tmp_path):
@@ -47,8 +57,10 @@ def ui_client(tmp_path):
 
     from app.core.settings import Settings
     from app.main import create_app
-    app = create_app(Settings(home=tmp_path / "home", database_url=f"sqlite:///{tmp_path / 'irc.db'}"),
-                     run_reaper=False)
+
+    app = create_app(
+        Settings(home=tmp_path / "home", database_url=f"sqlite:///{tmp_path / 'irc.db'}"), run_reaper=False
+    )
     return TestClient(app)
 
 
@@ -77,6 +89,7 @@ def test_ui_serves_only_its_files_with_a_strict_policy(ui_client):
 
 # ---------------------------------------------------------------- the browser
 
+
 def _chromium():
     """(chromium, chromedriver) or a skip (a failure under IRC_REQUIRE_SERVICES=1)."""
     missing = []
@@ -102,8 +115,14 @@ def _chromium():
 def served(tmp_path):
     """A real `irc serve` (API + worker) on a free port, and a lab key for it."""
     port = free_port()
-    env = {**os.environ, "IRC_HOME": str(tmp_path / "var"), "IRC_PORT": str(port), "IRC_TORCH_THREADS": "1",
-           "OMP_NUM_THREADS": "1", "IRC_REAPER_INTERVAL_SECONDS": "0.5"}
+    env = {
+        **os.environ,
+        "IRC_HOME": str(tmp_path / "var"),
+        "IRC_PORT": str(port),
+        "IRC_TORCH_THREADS": "1",
+        "OMP_NUM_THREADS": "1",
+        "IRC_REAPER_INTERVAL_SECONDS": "0.5",
+    }
     env.pop("IRC_DATABASE_URL", None), env.pop("IRC_BROKER_URL", None)
     log = tmp_path / "serve.log"
     with open(log, "wb") as out:
@@ -113,8 +132,14 @@ def served(tmp_path):
         while "Uvicorn running" not in log.read_text():
             assert server.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
             time.sleep(0.2)
-        keys = subprocess.run([IRC, "keys", "create", "--lab", "ui-lab"], env=env, capture_output=True, text=True,
-                              timeout=60, cwd=tmp_path)
+        keys = subprocess.run(
+            [IRC, "keys", "create", "--lab", "ui-lab"],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=tmp_path,
+        )
         assert keys.returncode == 0, keys.stderr
         yield f"http://127.0.0.1:{port}", keys.stdout.strip().splitlines()[-1], log
     finally:
@@ -130,11 +155,19 @@ def browser():
     chromium, chromedriver = _chromium()
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
+
     options = webdriver.ChromeOptions()
     options.binary_location = chromium
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                "--force-device-scale-factor=1", "--hide-scrollbars", "--lang=en-GB",
-                f"--window-size={WINDOW[0]},{WINDOW[1]}"):
+    for arg in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--force-device-scale-factor=1",
+        "--hide-scrollbars",
+        "--lang=en-GB",
+        f"--window-size={WINDOW[0]},{WINDOW[1]}",
+    ):
         options.add_argument(arg)
     options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     driver = webdriver.Chrome(service=Service(chromedriver), options=options)
@@ -147,6 +180,7 @@ def browser():
 def check_screenshot(png: bytes, name: str, size: tuple[int, int]) -> Path:
     """A valid PNG of `size` that shows something (not one flat colour), saved under SHOTS."""
     from PIL import Image, ImageStat
+
     assert png[:8] == b"\x89PNG\r\n\x1a\n", f"{name}: not a PNG"
     image = Image.open(io.BytesIO(png))
     image.load()
@@ -169,12 +203,19 @@ def viewport_screenshot(driver, name: str) -> Path:
 def page_screenshot(driver, name: str, max_height: int = 4000) -> Path:
     """The whole page (up to max_height CSS pixels), through the DevTools protocol."""
     import base64
+
     width, height = driver.execute_script(
-        "return [document.documentElement.clientWidth, document.documentElement.scrollHeight]")
+        "return [document.documentElement.clientWidth, document.documentElement.scrollHeight]"
+    )
     height = min(height, max_height)
-    shot = driver.execute_cdp_cmd("Page.captureScreenshot", {
-        "format": "png", "captureBeyondViewport": True,
-        "clip": {"x": 0, "y": 0, "width": width, "height": height, "scale": 1}})
+    shot = driver.execute_cdp_cmd(
+        "Page.captureScreenshot",
+        {
+            "format": "png",
+            "captureBeyondViewport": True,
+            "clip": {"x": 0, "y": 0, "width": width, "height": height, "scale": 1},
+        },
+    )
     return check_screenshot(base64.b64decode(shot["data"]), name, (width, height))
 
 
@@ -190,12 +231,18 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
     def wait(predicate, timeout=30, what="the page"):
         try:
             # The lists re-render while a fit runs: an element found a moment ago may be gone.
-            return WebDriverWait(d, timeout, poll_frequency=0.1, ignored_exceptions=(
-                NoSuchElementException, StaleElementReferenceException)).until(lambda _: predicate())
+            return WebDriverWait(
+                d,
+                timeout,
+                poll_frequency=0.1,
+                ignored_exceptions=(NoSuchElementException, StaleElementReferenceException),
+            ).until(lambda _: predicate())
         except Exception as e:
-            raise AssertionError(f"timed out waiting for {what}: {type(e).__name__}\n"
-                                 f"page: {d.find_element(By.TAG_NAME, 'main').text[:2000]}\n"
-                                 f"log: {log.read_text()[-2000:]}") from None
+            raise AssertionError(
+                f"timed out waiting for {what}: {type(e).__name__}\n"
+                f"page: {d.find_element(By.TAG_NAME, 'main').text[:2000]}\n"
+                f"log: {log.read_text()[-2000:]}"
+            ) from None
 
     def js(script, *args):
         return d.execute_script(script, *args)
@@ -240,8 +287,11 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
 
         def listed():
             row = d.find_element(By.CSS_SELECTOR, f"tr[data-dataset='{dataset['id']}']")
-            return ([c.text for c in row.find_elements(By.TAG_NAME, "td")][:2],
-                    row.find_element(By.CSS_SELECTOR, f"{fit_link} .badge").text)
+            return (
+                [c.text for c in row.find_elements(By.TAG_NAME, "td")][:2],
+                row.find_element(By.CSS_SELECTOR, f"{fit_link} .badge").text,
+            )
+
         cells, status = wait(listed, what="the dataset row")
         assert cells == [str(dataset["n_trials"]), str(dataset["n_steps"])], cells
         assert status in ("queued", "running")
@@ -250,8 +300,10 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
         # Open the fit while it is queued or running: progress updates in place, polled about once a second.
         wait(lambda: d.find_element(By.CSS_SELECTOR, fit_link).click() or True, what="the click on the fit")
         wait(lambda: d.find_element(By.ID, "fit").get_attribute("data-fit") == fit_id, what="the fit view")
-        js("window.__calls = []; const f = window.fetch;"
-           "window.fetch = (u, o) => { window.__calls.push(String(u)); return f(u, o); };")
+        js(
+            "window.__calls = []; const f = window.fetch;"
+            "window.fetch = (u, o) => { window.__calls.push(String(u)); return f(u, o); };"
+        )
         article = d.find_element(By.ID, "fit")
 
         def iteration() -> int:
@@ -260,23 +312,37 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
                 return int(found[0].text) if found and found[0].text.isdigit() else 0
             except StaleElementReferenceException:  # replaced by the next poll as we read it
                 return iteration()
+
         wait(lambda: article.get_attribute("data-status") == "running" and iteration() >= 1, 120, "the fit to run")
         first = iteration()
         wait(lambda: iteration() > first, 60, "the iteration to advance")
         assert article.get_attribute("data-status") in ("running", "succeeded")
         if article.get_attribute("data-status") == "running":
             assert d.find_element(By.CSS_SELECTOR, "#fit-state .badge").text == "running"
-            current = wait(lambda: (len(d.find_elements(By.CSS_SELECTOR, "#theta-current tbody tr")),
-                                    d.find_element(By.ID, "theta-current").text,
-                                    d.find_element(By.ID, "fit-progress").text), what="the current θ")
-            assert current[0] == 9 and "m/s" in current[1] and "EM iteration" in current[2], current
+            current = wait(
+                lambda: (
+                    len(d.find_elements(By.CSS_SELECTOR, "#theta-current tbody tr")),
+                    d.find_element(By.ID, "theta-current").text,
+                    d.find_element(By.ID, "fit-progress").text,
+                ),
+                what="the current θ",
+            )
+            assert current[0] == 9 and "m/s" in current[1] and "EM: step" in current[2], current
+            step = int(d.find_element(By.ID, "fit-step").text)
+            assert 1 <= step <= FIT_OPTIONS["max_iterations"]  # EM's own step of its own cap
             viewport_screenshot(d, "ui-running.png")
         else:  # pragma: no cover - a machine fast enough to finish between two reads
             pytest.fail("the fit finished before its running state could be captured")
 
         # Finished: estimates with intervals and units, the report's figures from blob: URLs.
         wait(lambda: article.get_attribute("data-status") == "succeeded", 150, "the fit to succeed")
-        job = api.get(f"/v1/fits/{fit_id}").json()
+        # The result comes first; the report after it ("being built…" meanwhile), then its figures.
+        job = wait(
+            lambda: (lambda j: j if j["report"] != "pending" else None)(api.get(f"/v1/fits/{fit_id}").json()),
+            120,
+            "the report",
+        )
+        assert job["report"] == "ready" and job["result"]["report"]["state"] == "ready", job["report_error"]
         rows = wait(lambda: d.find_elements(By.CSS_SELECTOR, "#estimates tbody tr"), what="the estimates")
         assert len(rows) == len(job["result"]["estimates"]) == 9
         estimates = d.find_element(By.ID, "estimates").text
@@ -289,18 +355,29 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
         assert "σ_v / σ_w" in stats and stats.count("/") >= 2 and motor["action_v"] > 0
         share = (job["result"].get("between_network") or {}).get("share") or {}
         assert bool(share) == (DEFAULT_ALIAS == DEFAULT)
-        cells = {c.get_attribute("data-between"): c.text
-                 for c in d.find_elements(By.CSS_SELECTOR, "#estimates td[data-between]")}
+        cells = {
+            c.get_attribute("data-between"): c.text
+            for c in d.find_elements(By.CSS_SELECTOR, "#estimates td[data-between]")
+        }
         assert set(cells) == (set(job["result"]["estimates"]) if share else set())
         assert all(cells[n].endswith("%") for n in share)
         assert cells.get("gain_v", "–") == (f"{round(100 * share['gain_v'])} %" if "gain_v" in share else "–")
         gof = d.find_element(By.ID, "goodness-of-fit").text
         assert "Goodness of fit" in gof and "z = " in gof and job["result"]["goodness_of_fit"]["z"] is not None
-        wait(lambda: js("return [...document.querySelectorAll('#figures img')]"
-                        ".filter(i => i.complete && i.naturalWidth > 0 && i.src.startsWith('blob:')).length")
-             == len(job["result"]["report"]["figures"]) >= 1, 30, "the report figures")
+        wait(
+            lambda: (
+                js(
+                    "return [...document.querySelectorAll('#figures img')]"
+                    ".filter(i => i.complete && i.naturalWidth > 0 && i.src.startsWith('blob:')).length"
+                )
+                == len(job["result"]["report"]["figures"])
+                >= 1
+            ),
+            30,
+            "the report figures",
+        )
         page_screenshot(d, "ui-report.png")
-        # Polling stopped once the fit finished.
+        # Polling stopped once the fit finished and its report was built.
         polls = js(f"return window.__calls.filter(u => u === '/v1/fits/{fit_id}').length")
         assert polls >= 2
         time.sleep(2.5)
@@ -309,17 +386,30 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
         # The full HTML report, in a sandboxed frame with its own stylesheet adopted.
         d.find_element(By.ID, "open-report").click()
         frame = wait(lambda: d.find_element(By.ID, "report-frame"), what="the report frame")
-        wait(lambda: js("const doc = arguments[0].contentDocument; return !!doc && doc.readyState === 'complete' "
-                        "&& doc.images.length > 0 && [...doc.images].every(i => i.naturalWidth > 0) "
-                        "&& doc.adoptedStyleSheets.length === 1 && doc.adoptedStyleSheets[0].cssRules.length > 0",
-                        frame), what="the styled report")
+        wait(
+            lambda: js(
+                "const doc = arguments[0].contentDocument; return !!doc && doc.readyState === 'complete' "
+                "&& doc.images.length > 0 && [...doc.images].every(i => i.naturalWidth > 0) "
+                "&& doc.adoptedStyleSheets.length === 1 && doc.adoptedStyleSheets[0].cssRules.length > 0",
+                frame,
+            ),
+            what="the styled report",
+        )
 
         # Start a fit with default options from the list, then cancel it from its page.
         d.get(base + "/ui#/datasets")
-        wait(lambda: d.find_element(By.CSS_SELECTOR, f"tr[data-dataset='{dataset['id']}'] button.start-fit"),
-             what="the start button").click()
-        wait(lambda: (d.find_elements(By.ID, "fit") and d.find_element(By.ID, "fit").get_attribute("data-fit") != fit_id
-                      and d.find_elements(By.ID, "cancel-fit")), what="the new fit")
+        wait(
+            lambda: d.find_element(By.CSS_SELECTOR, f"tr[data-dataset='{dataset['id']}'] button.start-fit"),
+            what="the start button",
+        ).click()
+        wait(
+            lambda: (
+                d.find_elements(By.ID, "fit")
+                and d.find_element(By.ID, "fit").get_attribute("data-fit") != fit_id
+                and d.find_elements(By.ID, "cancel-fit")
+            ),
+            what="the new fit",
+        )
         second = d.find_element(By.ID, "fit").get_attribute("data-fit")
         defaults = api.get(f"/v1/fits/{second}").json()["options"]
         assert (defaults["particles"], defaults["optimizer"], defaults["starts"]) == (16, "scoring", 3)
