@@ -36,6 +36,7 @@ class ResultPart(BaseModel):
 
 class FitEnsemble(ResultPart):
     """The registered ensemble version the fit ran with."""
+
     name: str | None = None
     version: int | None = None
     sha256: str | None = None
@@ -43,6 +44,7 @@ class FitEnsemble(ResultPart):
 
 class FitBootstrap(ResultPart):
     """The parametric bootstrap (options.bootstrap replicates), by free parameter."""
+
     replicates: int | None = None
     intervals: dict[str, Interval] | None = Field(None, description="90 % bootstrap intervals")
     std: dict[str, Number] | None = None
@@ -54,9 +56,15 @@ class FitBootstrap(ResultPart):
 class FitBetweenNetwork(ResultPart):
     """With an ensemble of several networks: the part of each free parameter's uncertainty that lies
     between them (already in the intervals); null for one network."""
+
     members: int | None = Field(None, description="the networks the fit ran with")
     errors: dict[str, Number] | None = Field(None, description="the sd between the networks, in the fit scale")
     share: dict[str, Number] | None = Field(None, description="their share of the interval's variance (0–1)")
+    degrees_of_freedom: dict[str, Number] | None = Field(
+        None,
+        description="Rubin's degrees of freedom of each interval's t quantile: K − 1 where the networks' "
+        "spread dominates, large where the data's does",
+    )
 
 
 class FitWorstTrial(ResultPart):
@@ -76,6 +84,7 @@ class FitBoxEdge(ResultPart):
 class FitGoodnessOfFit(ResultPart):
     """The data's log-likelihood against that of data simulated at θ̂ with the dataset's starts
     (docs/design/goodness-of-fit.md), and the estimates on an edge of the prior box."""
+
     log_likelihood: Number = None
     expected: Number = Field(None, description="what data simulated at θ̂ give")
     difference: Number = None
@@ -92,6 +101,7 @@ class FitGoodnessOfFit(ResultPart):
 class FitReport(ResultPart):
     """Where the fit's report is (the worker builds it after the fit), or why it could not be built
     (`error`); null when the fit asked for none."""
+
     html: str | None = None
     json_: str | None = Field(None, alias="json")
     figures: dict[str, str] | None = None
@@ -131,8 +141,9 @@ class FitResultOut(ResultPart):
     sensory_check: dict[str, Any] | None = None
     score_at_estimate: dict[str, Any] | None = None
     refinement: dict[str, Any] | None = None
-    between_network: FitBetweenNetwork | None = Field(None, description="the uncertainty between the ensemble's "
-                                                                        "networks")
+    between_network: FitBetweenNetwork | None = Field(
+        None, description="the uncertainty between the ensemble's networks"
+    )
     goodness_of_fit: FitGoodnessOfFit | None = None
     timing: dict[str, Number] | None = Field(None, description="wall seconds by phase")
     trace: list[dict[str, Any]] | None = Field(None, description="one entry per iteration of every phase")

@@ -8,23 +8,29 @@ from typing import NamedTuple, cast
 
 import torch
 
+from models.agent.ensemble import ActorEnsemble, spread_factor
 from models.data.trials import Trials
 from models.inference.filtering import paired_variance, run_filters
 from models.inference.options import Z90, FitOptions
 from models.inference.parameters import MOTOR_CHANNELS, Parameters
 from models.inference.policy import PolicyModel
 from models.inference.result import FitResult
-from models.agent.ensemble import ActorEnsemble, spread_factor
+from models.inference.scores import (
+    centred_information,
+    parameter_names,
+    score_at_estimate,
+    score_draws,
+    scores_on,
+    trial_scores,
+)
 from models.runtime import parallel
-from models.inference.scores import (centred_information, parameter_names, score_at_estimate, score_draws, scores_on,
-                                     trial_scores)
-
 
 UNCERTAINTY_ROWS = 500 * 512  # trials × particles per filter of the uncertainty: bounded memory
 
 
 class Filtered(NamedTuple):
     """The intervals' two independent filters at one point (see uncertainty_scores)."""
+
     per_trial: torch.Tensor  # (N,) the first filter's log-likelihoods
     second: torch.Tensor  # (N,) the second's
     scores: tuple[torch.Tensor, torch.Tensor]  # (N, F+1) each: the two filters' per-trial scores
@@ -37,8 +43,14 @@ class Filtered(NamedTuple):
         return paired_variance(self.per_trial, self.second)
 
 
-def uncertainty_scores(model: PolicyModel, trials: Trials, params: Parameters, particles: int,
-                       gen: torch.Generator | None, options: FitOptions) -> Filtered:
+def uncertainty_scores(
+    model: PolicyModel,
+    trials: Trials,
+    params: Parameters,
+    particles: int,
+    gen: torch.Generator | None,
+    options: FitOptions,
+) -> Filtered:
     """Two independent filters of `particles` at the current parameters: their per-trial
     log-likelihoods and per-trial scores (see laplace), run over chunks of trials so that memory
     stays bounded whatever the number of trials."""
@@ -68,6 +80,40 @@ def between_network_cov(members: torch.Tensor, info_inv: torch.Tensor) -> torch.
     return spread_factor(k) * centred.T @ centred / (k - 1)
 
 
+def student_t_quantile(p: float, df: float) -> float:
+    """The p-quantile (p > 0.5) of Student's t with `df` degrees of freedom: bisection on its CDF,
+    integrated by Simpson's rule in float64 (accurate to about 1e-9 for df ≥ 1; the normal
+    quantile beyond df = 1e6). Why not scipy: one quantile does not justify the dependency."""
+    if df > 1e6:
+        return float(torch.special.ndtri(torch.tensor(p, dtype=torch.float64)))
+    log_norm = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+
+    def upper_tail_from(x: float) -> float:  # P(0 < T < x), by Simpson on 4096 intervals
+        grid = torch.linspace(0.0, x, 4097, dtype=torch.float64)
+        density = torch.exp(log_norm - (df + 1) / 2 * torch.log1p(grid**2 / df))
+        weights = torch.ones(4097, dtype=torch.float64)
+        weights[1:-1:2], weights[2:-1:2] = 4.0, 2.0
+        return float((weights * density).sum()) * x / (3 * 4096)
+
+    lo, hi = 0.0, 1.0
+    while 0.5 + upper_tail_from(hi) < p:
+        lo, hi = hi, 2 * hi
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if 0.5 + upper_tail_from(mid) < p else (lo, mid)
+    return (lo + hi) / 2
+
+
+def rubin_degrees_of_freedom(within: torch.Tensor, between: torch.Tensor, members: int) -> torch.Tensor:
+    """Rubin's degrees of freedom per parameter, ν = (K − 1)(1 + 1/r)² with r = between / within
+    (`between` already carries the (1 + 1/K) factor): the t distribution the interval's pivot
+    follows when its variance is estimated in part from only K networks (Rubin 1987, Multiple
+    Imputation for Nonresponse in Surveys, eq. 3.1.6). ν → ∞ as the between part vanishes; ν → K − 1
+    when it dominates (see docs/design/between-network.md)."""
+    ratio = between.double() / within.double().clamp_min(1e-300)
+    return (members - 1) * (1 + 1 / ratio.clamp_min(1e-12)) ** 2
+
+
 def member_scores(model: PolicyModel, params: Parameters, at: Filtered) -> torch.Tensor | None:
     """(K, F+1) float64: each member's marginal score at θ̂, summed over the trials, on the first
     filter's draws: the score of the data under member k's action with the ensemble's spread (see
@@ -83,11 +129,19 @@ def member_scores(model: PolicyModel, params: Parameters, at: Filtered) -> torch
     return torch.stack(parallel.map(one, range(model.actor.size)))
 
 
-def laplace(model: PolicyModel, params: Parameters, scores: tuple[torch.Tensor, torch.Tensor],
-            result: FitResult, monte_carlo_cov: torch.Tensor | None = None,
-            members: torch.Tensor | None = None) -> None:
+def laplace(
+    model: PolicyModel,
+    params: Parameters,
+    scores: tuple[torch.Tensor, torch.Tensor],
+    result: FitResult,
+    monte_carlo_cov: torch.Tensor | None = None,
+    members: torch.Tensor | None = None,
+) -> None:
     """90 % intervals from the observed information, estimated from per-trial scores s_n (Fisher
-    identity: the marginal score is the posterior mean of the complete-data score).
+    identity: the marginal score is the posterior mean of the complete-data score). With K networks
+    (`members`: their scores at θ̂) the between-network covariance is added and each interval takes
+    the t quantile of Rubin's degrees of freedom instead of the normal one (see
+    rubin_degrees_of_freedom).
 
     The plain estimate Σ_n s_n s_nᵀ is biased upwards twice over, which made intervals too narrow:
     the Monte Carlo noise of each ŝ_n adds its variance, and away from the exact maximum the mean
@@ -107,7 +161,8 @@ def laplace(model: PolicyModel, params: Parameters, scores: tuple[torch.Tensor, 
     Why: scoring's information is bounded below by 0.3 of the scores' plain outer product
     (denoised_information), and along the direction where the Monte Carlo share is largest
     (mostly obs_noise_w and proc_noise_w) its own eigenvalue was 0.015–0.17 at a simulated agent's
-    θ (its sampling sd 0.14–0.2, so not to be trusted lower): scoring moves about a fifth of the way to the maximum per step along it, the
+    θ (its sampling sd 0.14–0.2, so not to be trusted lower): scoring moves about a fifth of the way
+    to the maximum per step along it, the
     statistic weighs what is left there by the same fifth, and fits land short of the maximum
     where the landings' Monte Carlo error does not say so. On seed 7's 20 agents of
     benchmarks.recovery (the same scores): 153 of 180 intervals held against 146, obs_noise_w 16
@@ -120,8 +175,10 @@ def laplace(model: PolicyModel, params: Parameters, scores: tuple[torch.Tensor, 
     s1, s2 = scores
     info, noise_free = centred_information(s1, s2)
     if not noise_free:
-        result.warnings.append("the information estimate is dominated by Monte Carlo noise (too few trials or "
-                               "particles); intervals may be too narrow")
+        result.warnings.append(
+            "the information estimate is dominated by Monte Carlo noise (too few trials or "
+            "particles); intervals may be too narrow"
+        )
     names = parameter_names(params)
     try:
         cov = torch.linalg.inv(info)
@@ -131,32 +188,40 @@ def laplace(model: PolicyModel, params: Parameters, scores: tuple[torch.Tensor, 
     info_inv = cov
     at = result.score_at_estimate = score_at_estimate(s1, s2, cov, names)
     if monte_carlo_cov is not None:
-        result.monte_carlo_errors = {spec.theta_names[i]: float(monte_carlo_cov[j, j].clamp_min(0).sqrt())
-                                     for j, i in enumerate(free)}
+        result.monte_carlo_errors = {
+            spec.theta_names[i]: float(monte_carlo_cov[j, j].clamp_min(0).sqrt()) for j, i in enumerate(free)
+        }
         cov = cov + monte_carlo_cov
-    off = torch.tensor([max(at["newton_step"][n] ** 2 - at["newton_step_sd"][n] ** 2, 0.0) for n in names],
-                       dtype=cov.dtype)  # (F+1,) b_j²: see the docstring
+    off = torch.tensor(
+        [max(at["newton_step"][n] ** 2 - at["newton_step_sd"][n] ** 2, 0.0) for n in names], dtype=cov.dtype
+    )  # (F+1,) b_j²: see the docstring
     result.off_maximum_errors = {spec.theta_names[i]: math.sqrt(float(off[j])) for j, i in enumerate(free)}
     cov = cov + torch.diag(off)
+    quantile = [Z90] * len(free)
     if members is not None:
         between = between_network_cov(members, info_inv)
+        within = cov.diagonal().clone()
         cov = cov + between
         share = between.diagonal() / cov.diagonal().clamp_min(1e-300)
+        df = rubin_degrees_of_freedom(within, between.diagonal().clamp_min(0), members.shape[0])
+        quantile = [student_t_quantile(0.95, float(df[j])) for j in range(len(free))]
         result.between_network = {
             "members": members.shape[0],
             "errors": {spec.theta_names[i]: float(between[j, j].clamp_min(0).sqrt()) for j, i in enumerate(free)},
-            "share": {spec.theta_names[i]: float(share[j]) for j, i in enumerate(free)}}
+            "share": {spec.theta_names[i]: float(share[j]) for j, i in enumerate(free)},
+            "degrees_of_freedom": {spec.theta_names[i]: float(df[j]) for j, i in enumerate(free)},
+        }
     se = cov.diagonal().clamp_min(0).sqrt()
     d = se.clamp_min(1e-300)
     corr = cov / d.unsqueeze(0) / d.unsqueeze(1)
     for j, i in enumerate(free):
         c = spec.theta[i]
-        lo, hi = float(phi_hat[j] - Z90 * se[j]), float(phi_hat[j] + Z90 * se[j])
+        lo, hi = float(phi_hat[j] - quantile[j] * se[j]), float(phi_hat[j] + quantile[j] * se[j])
         if c.log:
             lo, hi = math.exp(lo), math.exp(hi)
         result.intervals[c.name] = (max(lo, c.low), min(hi, c.high))
         result.std_errors[c.name] = float(se[j])
-    result.correlation = corr[:len(free), :len(free)].tolist()
+    result.correlation = corr[: len(free), : len(free)].tolist()
     # Identifiability: near-singular directions of the correlation-normalised information matrix.
     scale = info.diagonal().clamp_min(1e-300).sqrt()
     norm_info = info / scale.unsqueeze(0) / scale.unsqueeze(1)
@@ -164,7 +229,12 @@ def laplace(model: PolicyModel, params: Parameters, scores: tuple[torch.Tensor, 
     for k in range(len(evals)):
         if float(evals[k]) < 1e-3 * float(evals[-1]):
             v = evecs[:, k]
-            parts = [f"{v[j]:+.2f}·{names[j]}" for j in torch.argsort(v.abs(), descending=True)[:3].tolist()
-                     if abs(float(v[j])) > 0.2]
-            result.warnings.append(f"weakly identified direction (relative information {float(evals[k]) / float(evals[-1]):.1e}): "
-                                   + " ".join(parts))
+            parts = [
+                f"{v[j]:+.2f}·{names[j]}"
+                for j in torch.argsort(v.abs(), descending=True)[:3].tolist()
+                if abs(float(v[j])) > 0.2
+            ]
+            result.warnings.append(
+                f"weakly identified direction (relative information {float(evals[k]) / float(evals[-1]):.1e}): "
+                + " ".join(parts)
+            )

@@ -1,14 +1,12 @@
 """The intervals: the log-likelihood's Monte Carlo error, off-maximum variance, chunked uncertainty."""
 
-
 import math
 from types import SimpleNamespace
 
 import pytest
 import torch
 
-from models.inference import FitOptions, FitResult
-from models.inference import (filtering, intervals)
+from models.inference import FitOptions, FitResult, filtering, intervals
 from models.inference.intervals import laplace
 from models.inference.parameters import Parameters
 from models.inference.scores import trial_scores
@@ -52,10 +50,23 @@ def test_intervals_widen_by_the_distance_to_the_maximum_their_scores_see_beyond_
 
     def intervals_at(offset: float) -> FitResult:
         shifted = signal + torch.tensor([offset, 0.0, 0.0, 0.0], dtype=torch.float64)  # a gradient in gain_v
-        result = FitResult(theta={}, sigma_a=0.1, motor_noise={"action_v": 0.1, "action_w": 0.1}, log_likelihood=0.0,
-                           log_likelihood_se=None, aic=0.0, bic=0.0, n_parameters=4,
-                           iterations=1, converged=True, trace=[], per_trial_log_likelihood=[], timing={},
-                           free=list(free), fixed=fixed)
+        result = FitResult(
+            theta={},
+            sigma_a=0.1,
+            motor_noise={"action_v": 0.1, "action_w": 0.1},
+            log_likelihood=0.0,
+            log_likelihood_se=None,
+            aic=0.0,
+            bic=0.0,
+            n_parameters=4,
+            iterations=1,
+            converged=True,
+            trace=[],
+            per_trial_log_likelihood=[],
+            timing={},
+            free=list(free),
+            fixed=fixed,
+        )
         laplace(model, params, (shifted + noise[0], shifted + noise[1]), result)
         return result
 
@@ -64,16 +75,19 @@ def test_intervals_widen_by_the_distance_to_the_maximum_their_scores_see_beyond_
         at = result.score_at_estimate
         for name in free:
             delta, sd = at["newton_step"][name], at["newton_step_sd"][name]
-            assert result.off_maximum_errors[name] == pytest.approx(math.sqrt(max(delta ** 2 - sd ** 2, 0.0)))
+            assert result.off_maximum_errors[name] == pytest.approx(math.sqrt(max(delta**2 - sd**2, 0.0)))
     step = off.score_at_estimate["newton_step"]["gain_v"]
     assert step > 5 * off.score_at_estimate["newton_step_sd"]["gain_v"]
     assert step > 5 * at_maximum.std_errors["gain_v"]
     lo, hi = off.intervals["gain_v"]
     assert lo < centre["gain_v"] + step < hi  # the maximum the scores point at
     for name in free:
-        assert off.std_errors[name] ** 2 == pytest.approx(at_maximum.std_errors[name] ** 2
-                                                          - at_maximum.off_maximum_errors[name] ** 2
-                                                          + off.off_maximum_errors[name] ** 2, rel=1e-6)
+        assert off.std_errors[name] ** 2 == pytest.approx(
+            at_maximum.std_errors[name] ** 2
+            - at_maximum.off_maximum_errors[name] ** 2
+            + off.off_maximum_errors[name] ** 2,
+            rel=1e-6,
+        )
         bare = math.sqrt(at_maximum.std_errors[name] ** 2 - at_maximum.off_maximum_errors[name] ** 2)
         assert at_maximum.std_errors[name] < 1.05 * bare
 
@@ -95,4 +109,40 @@ def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
         assert torch.equal(filtered.second[list(idx)], second.log_marginal)
         assert torch.allclose(s2[list(idx)], trial_scores(MODEL, sub, params, second.obs))
     difference = (filtered.per_trial - filtered.second).double()
-    assert filtered.variance() == pytest.approx(0.5 * float((difference ** 2).sum())) and filtered.variance() > 0
+    assert filtered.variance() == pytest.approx(0.5 * float((difference**2).sum())) and filtered.variance() > 0
+
+
+@pytest.mark.parametrize("df", [1.0, 3.0, 7.5, 30.0, 1e3, 1e8])
+def test_student_t_quantile_matches_scipy(df):
+    from scipy import stats
+
+    from models.inference.intervals import student_t_quantile
+
+    assert student_t_quantile(0.95, df) == pytest.approx(stats.t.ppf(0.95, df), rel=1e-7)
+
+
+def test_rubin_degrees_of_freedom_run_from_k_minus_1_to_the_normal():
+    """Where the networks' spread dominates, the interval's pivot is a t with K − 1 degrees of
+    freedom (its variance rests on K draws); where the data's does, it is normal."""
+    from models.inference.intervals import rubin_degrees_of_freedom
+
+    within = torch.tensor([1.0, 1.0, 1.0], dtype=torch.float64)
+    between = torch.tensor([1e-9, 1.0, 1e6], dtype=torch.float64)
+    df = rubin_degrees_of_freedom(within, between, members=4)
+    assert df[0] > 1e15 and df[1] == pytest.approx(3 * 4) and df[2] == pytest.approx(3.0, rel=1e-5)
+
+
+def test_between_network_covariance_is_the_spread_of_the_members_newton_steps():
+    """(1 + 1/K) × the sample covariance of H⁻¹ S_k (Rubin's rules for another network)."""
+    from models.inference.intervals import between_network_cov
+
+    gen = torch.Generator().manual_seed(0)
+    scores = torch.randn(4, 3, generator=gen, dtype=torch.float64)
+    info_inv = torch.diag(torch.tensor([0.5, 2.0, 1.0], dtype=torch.float64))
+    steps = scores @ info_inv
+    expected = (1 + 1 / 4) * torch.cov(steps.T)
+    assert torch.allclose(between_network_cov(scores, info_inv), expected)
+    # The same scores for every member: no spread between networks.
+    assert torch.allclose(
+        between_network_cov(scores[:1].expand(4, -1), info_inv), torch.zeros(3, 3, dtype=torch.float64)
+    )
