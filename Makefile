@@ -25,6 +25,7 @@ run: setup
 # packages and layers ([tool.importlinter]), and the types of app/ and models/inference ([tool.mypy]).
 lint: setup
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 imports: setup
 	$(VENV)/bin/lint-imports

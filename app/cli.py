@@ -54,6 +54,7 @@ def _redact(url: str) -> str:
 
 def cmd_migrate(args: argparse.Namespace) -> int:
     from app.core.settings import get_settings
+
     settings = get_settings()
     registered = setup_database(settings)
     print(f"database at {_redact(settings.resolved_database_url)} is up to date; {registered}")
@@ -64,6 +65,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
     from app.core.settings import get_settings
     from app.db.session import session_factory
     from app.services.keys import create_key
+
     settings = get_settings()
     setup_database(settings)
     name = args.lab.strip()
@@ -71,20 +73,40 @@ def cmd_keys(args: argparse.Namespace) -> int:
         raise science_cli.CliError("--lab must be 1–200 printable characters")
     with session_factory(settings.resolved_database_url)() as session:
         key = create_key(session, name, admin=args.admin)
-    print(f"new {'admin ' if args.admin else ''}key for lab {name!r} (shown once; only its hash is stored):",
-          file=sys.stderr)
+    print(
+        f"new {'admin ' if args.admin else ''}key for lab {name!r} (shown once; only its hash is stored):",
+        file=sys.stderr,
+    )
     print(key)
     return 0
 
 
 def worker_command(settings: Settings, queues: str, concurrency: int | None = None, name: str = "worker") -> list[str]:
-    return [sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", queues,
-            "-c", str(concurrency or settings.worker_concurrency), "--pool", "prefork", "-n", f"{name}@%h",
-            "--loglevel", "INFO", "--without-gossip", "--without-mingle"]
+    return [
+        sys.executable,
+        "-m",
+        "celery",
+        "-A",
+        "worker.celery_app",
+        "worker",
+        "-Q",
+        queues,
+        "-c",
+        str(concurrency or settings.worker_concurrency),
+        "--pool",
+        "prefork",
+        "-n",
+        f"{name}@%h",
+        "--loglevel",
+        "INFO",
+        "--without-gossip",
+        "--without-mingle",
+    ]
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
     from app.core.settings import get_settings
+
     settings = get_settings()
     os.execv(sys.executable, worker_command(settings, args.queues, args.concurrency))
 
@@ -101,8 +123,9 @@ class WorkerSupervisor:
         self.thread = threading.Thread(target=self._run, name="irc-worker-supervisor", daemon=True)
 
     def _spawn(self) -> subprocess.Popen[bytes]:
-        self.proc = subprocess.Popen(worker_command(self.settings, "fit,train", name="embedded"),
-                                     start_new_session=True)
+        self.proc = subprocess.Popen(
+            worker_command(self.settings, "fit,train", name="embedded"), start_new_session=True
+        )
         print(f"irc serve: worker started (pid {self.proc.pid})", file=sys.stderr, flush=True)
         return self.proc
 
@@ -126,8 +149,12 @@ class WorkerSupervisor:
             now = time.monotonic()
             self.deaths = [t for t in self.deaths if now - t < self.window_s] + [now]
             if len(self.deaths) > self.max_restarts:
-                print(f"irc serve: the worker died {len(self.deaths)} times in {self.window_s:.0f} s "
-                      f"(last exit {code}); stopping the server", file=sys.stderr, flush=True)
+                print(
+                    f"irc serve: the worker died {len(self.deaths)} times in {self.window_s:.0f} s "
+                    f"(last exit {code}); stopping the server",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 os.kill(os.getpid(), signal.SIGTERM)
                 return
             print(f"irc serve: worker exited ({code}); restarting", file=sys.stderr, flush=True)
@@ -152,9 +179,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     from app.core.settings import get_settings
     from app.main import create_app
+
     if args.workers > 1 and not args.no_worker:
-        raise science_cli.CliError("--workers > 1 runs API processes only: add --no-worker and run "
-                                   "`irc worker` for the jobs")
+        raise science_cli.CliError(
+            "--workers > 1 runs API processes only: add --no-worker and run `irc worker` for the jobs"
+        )
     if args.workers < 1:
         raise science_cli.CliError("--workers must be at least 1")
     settings = get_settings()
@@ -162,17 +191,19 @@ def cmd_serve(args: argparse.Namespace) -> int:
     companions = () if args.no_worker else (WorkerSupervisor(settings),)
     host, port = args.host or settings.host, args.port or settings.port
     mode = "embedded (SQLite, filesystem broker, local artifacts)" if settings.embedded else "production"
-    print(f"IRC Lab Service, {mode}\n"
-          f"  database  {_redact(settings.resolved_database_url)}\n  artifacts {settings.resolved_artifact_dir}\n"
-          f"  results   http://{host}:{port}/ui  (the results page: paste your key)\n"
-          f"  API       http://{host}:{port}/docs  (OpenAPI at /openapi.json)\n"
-          f"  next      create a key: .venv/bin/irc keys create --lab mylab\n"
-          f"            then upload trials: curl -H 'X-API-Key: KEY' -F file=@trials.csv http://{host}:{port}/v1/datasets",
-          file=sys.stderr, flush=True)
+    print(
+        f"IRC Lab Service, {mode}\n"
+        f"  database  {_redact(settings.resolved_database_url)}\n  artifacts {settings.resolved_artifact_dir}\n"
+        f"  results   http://{host}:{port}/ui  (the results page: paste your key)\n"
+        f"  API       http://{host}:{port}/docs  (OpenAPI at /openapi.json)\n"
+        f"  next      create a key: .venv/bin/irc keys create --lab mylab\n"
+        f"            then upload trials: curl -H 'X-API-Key: KEY' -F file=@trials.csv http://{host}:{port}/v1/datasets",
+        file=sys.stderr,
+        flush=True,
+    )
     if args.workers > 1:
         # Several API processes: a slow request (an upload being validated) no longer stalls the others.
-        uvicorn.run("app.main:create_app", factory=True, host=host, port=port, log_level="info",
-                    workers=args.workers)
+        uvicorn.run("app.main:create_app", factory=True, host=host, port=port, log_level="info", workers=args.workers)
         return 0
     uvicorn.run(create_app(settings, companions=companions), host=host, port=port, log_level="info")
     return 0
@@ -202,6 +233,7 @@ def extend(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     k.set_defaults(func=cmd_keys)
 
     from app.client.commands import add_commands
+
     add_commands(sub)
 
 
@@ -210,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
         return science_cli.main(argv, extend=extend)
     except Exception as e:  # e.g. the database is unreachable: one line, not a traceback
         from sqlalchemy.exc import SQLAlchemyError
+
         if isinstance(e, SQLAlchemyError):
             print(f"irc: error: database: {str(e).splitlines()[0]}", file=sys.stderr)
             return 2

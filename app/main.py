@@ -35,8 +35,9 @@ class Companion(Protocol):
     def stop(self) -> None: ...
 
 
-def create_app(settings: Settings | None = None, run_reaper: bool = True,
-               companions: tuple[Companion, ...] = ()) -> FastAPI:
+def create_app(
+    settings: Settings | None = None, run_reaper: bool = True, companions: tuple[Companion, ...] = ()
+) -> FastAPI:
     """`companions`: objects with start()/stop() that live as long as the app (the embedded worker
     supervisor); stopped in the lifespan, before the server re-raises a termination signal."""
     settings = settings or get_settings()

@@ -18,9 +18,9 @@ import time
 import torch
 
 from models.agent.bundle import load_bundle
+from models.data.trials import Trials
 from models.inference import FitOptions, fit, simulate_like
 from models.inference.compare import compare_fits
-from models.data.trials import Trials
 from models.task.env import sample_starts
 
 
@@ -29,8 +29,12 @@ def replicate(ens, r: int, trials: int, free: list[str], extra: str, options: Fi
     gen = torch.Generator().manual_seed(10_007 + r)
     theta = spec.sample_theta((), gen)
     start = sample_starts(spec, trials, gen)
-    shell = Trials(start.unsqueeze(1), torch.zeros((trials, 1, 2)), torch.ones((trials, 1), dtype=torch.bool),
-                   list(range(1, trials + 1)))
+    shell = Trials(
+        start.unsqueeze(1),
+        torch.zeros((trials, 1, 2)),
+        torch.ones((trials, 1), dtype=torch.bool),
+        list(range(1, trials + 1)),
+    )
     data = simulate_like(ens, shell, theta, 0.05, gen)
     truth = spec.theta_dict(theta)
     held = {k: v for k, v in truth.items() if k not in free}
@@ -38,8 +42,13 @@ def replicate(ens, r: int, trials: int, free: list[str], extra: str, options: Fi
     big = fit(ens, data, options.replaced(fixed={k: v for k, v in held.items() if k != extra}, seed=r))
     context = {"n_trials": data.n, "ensemble": {"sha256": ens.sha256}}
     out = compare_fits(small.to_json(**context), big.to_json(**context))
-    return {"replicate": r, "statistic": out["test"]["statistic"], "p_value": out["test"]["p_value"],
-            "rejects": out["test"]["rejects_smaller"], "decided_by_noise": out["test"]["decided_by_monte_carlo_error"]}
+    return {
+        "replicate": r,
+        "statistic": out["test"]["statistic"],
+        "p_value": out["test"]["p_value"],
+        "rejects": out["test"]["rejects_smaller"],
+        "decided_by_noise": out["test"]["decided_by_monte_carlo_error"],
+    }
 
 
 def main(argv=None) -> dict:
@@ -56,9 +65,14 @@ def main(argv=None) -> dict:
     replicates = args.replicates or (2 if args.quick else 40)
     trials = args.trials or (20 if args.quick else 150)
     free = [x for x in args.free.split(",") if x]
-    options = FitOptions.of(starts=1, particles=8 if args.quick else 16, max_iterations=2 if args.quick else None,
-                            scoring_particles=32 if args.quick else None,
-                            uncertainty_particles=32 if args.quick else None, goodness_replicates=0)
+    options = FitOptions.of(
+        starts=1,
+        particles=8 if args.quick else 16,
+        max_iterations=2 if args.quick else None,
+        scoring_particles=32 if args.quick else None,
+        uncertainty_particles=32 if args.quick else None,
+        goodness_replicates=0,
+    )
     ens = load_bundle("default")
     t0 = time.monotonic()
     rows = []
@@ -68,10 +82,18 @@ def main(argv=None) -> dict:
     p = torch.tensor(sorted(x["p_value"] for x in rows), dtype=torch.float64)
     n = len(p)
     ks = float(torch.max(torch.maximum(torch.arange(1, n + 1) / n - p, p - torch.arange(n) / n)))
-    report = {"benchmark": "comparison", "replicates": n, "trials": trials, "free": free, "extra": args.extra,
-              "false_positive_rate": sum(x["rejects"] for x in rows) / n, "level": 0.05,
-              "ks_distance_to_uniform": ks, "decided_by_monte_carlo_error": sum(x["decided_by_noise"] for x in rows),
-              "wall_s": time.monotonic() - t0}
+    report = {
+        "benchmark": "comparison",
+        "replicates": n,
+        "trials": trials,
+        "free": free,
+        "extra": args.extra,
+        "false_positive_rate": sum(x["rejects"] for x in rows) / n,
+        "level": 0.05,
+        "ks_distance_to_uniform": ks,
+        "decided_by_monte_carlo_error": sum(x["decided_by_noise"] for x in rows),
+        "wall_s": time.monotonic() - t0,
+    }
     print(json.dumps(report))
     return report
 

@@ -33,8 +33,19 @@ def main(argv=None) -> dict:
         torch.set_num_threads(args.threads)
     trials = args.trials or (30 if args.quick else 500)
     rounds = args.rounds or (1 if args.quick else 2)
-    options = (FitOptions.of(starts=1, particles=8, max_iterations=1, scoring_iterations=1, scoring_particles=16,
-                             uncertainty_particles=16, goodness_replicates=1) if args.quick else FitOptions())
+    options = (
+        FitOptions.of(
+            starts=1,
+            particles=8,
+            max_iterations=1,
+            scoring_iterations=1,
+            scoring_particles=16,
+            uncertainty_particles=16,
+            goodness_replicates=1,
+        )
+        if args.quick
+        else FitOptions()
+    )
     fitters = {"ensemble": load_bundle("default"), "single": load_bundle("single")}
     simulator = load_bundle(HELDOUT[0])
     spec = fitters["ensemble"].spec
@@ -49,12 +60,22 @@ def main(argv=None) -> dict:
             res = fit(fitters[name], data, options.replaced(seed=args.seed))
             walls[name].append(time.monotonic() - t0)
             phases[name].append({k: round(v, 1) for k, v in res.timing.items()})
-            print(json.dumps({"round": r, "fitter": name, "wall_s": walls[name][-1], "timing": phases[name][-1]}),
-                  flush=True)
+            print(
+                json.dumps({"round": r, "fitter": name, "wall_s": walls[name][-1], "timing": phases[name][-1]}),
+                flush=True,
+            )
     median = {name: statistics.median(w) for name, w in walls.items()}
-    report = {"benchmark": "fit_speed", "trials": trials, "rounds": rounds, "threads": torch.get_num_threads(),
-              "networks": {name: f.size for name, f in fitters.items()}, "wall_s": walls, "median_wall_s": median,
-              "ratio": median["ensemble"] / median["single"], "timing": phases}
+    report = {
+        "benchmark": "fit_speed",
+        "trials": trials,
+        "rounds": rounds,
+        "threads": torch.get_num_threads(),
+        "networks": {name: f.size for name, f in fitters.items()},
+        "wall_s": walls,
+        "median_wall_s": median,
+        "ratio": median["ensemble"] / median["single"],
+        "timing": phases,
+    }
     print(json.dumps(report))
     return report
 

@@ -28,14 +28,19 @@ import time
 import torch
 
 from benchmarks.recovery import agent_trials as simulated_trials
-from models.runtime.allocator import retain_freed_memory
 from models.agent.bundle import load_bundle
-from models.runtime import parallel
-from models.inference.likelihood import (backward_in_chunks, distinct_prefixes, draw_chunks, prior_observations,
-                                         standardised_noise)
+from models.data.trials import Trials
+from models.inference.likelihood import (
+    backward_in_chunks,
+    distinct_prefixes,
+    draw_chunks,
+    prior_observations,
+    standardised_noise,
+)
 from models.inference.particle_filter import sharded_particle_filter
 from models.inference.policy import PolicyModel
-from models.data.trials import Trials
+from models.runtime import parallel
+from models.runtime.allocator import retain_freed_memory
 
 SIZES = ((500, 15, 50), (100, 15, 10))
 
@@ -47,11 +52,15 @@ def agent_trials(ensemble, theta: torch.Tensor, n: int, T: int, sigma_a: float, 
     have = 0
     while have < n:
         batch = simulated_trials(ensemble, theta, 2 * n, seed + len(kept), sigma_a)
-        long_enough = torch.nonzero(batch.lengths >= T).squeeze(1)[:n - have]
+        long_enough = torch.nonzero(batch.lengths >= T).squeeze(1)[: n - have]
         kept.append(batch.subset(long_enough))
         have += len(long_enough)
-    return Trials(torch.cat([k.states[:, :T] for k in kept]), torch.cat([k.actions[:, :T] for k in kept]),
-                  torch.ones((n, T), dtype=torch.bool), list(range(n)))
+    return Trials(
+        torch.cat([k.states[:, :T] for k in kept]),
+        torch.cat([k.actions[:, :T] for k in kept]),
+        torch.ones((n, T), dtype=torch.bool),
+        list(range(n)),
+    )
 
 
 def _step_seconds(model: PolicyModel, trials: Trials, eps: torch.Tensor, repeats: int) -> tuple[float, float]:
@@ -84,11 +93,18 @@ def time_size(ensemble, model: PolicyModel, n: int, T: int, L: int, repeats: int
     prior = standardised_noise(model, trials, theta, prior_observations(model, trials, theta, L, gen))
     step_s, tree_s = _step_seconds(model, trials, posterior, repeats)
     distinct_s, _ = _step_seconds(model, trials, prior, repeats)
-    return {"N": n, "T": T, "L": L, "seconds_per_step": round(step_s, 4),
-            "particle_steps_per_s": round(n * T * L / step_s), "prefix_tree_s": round(tree_s, 4),
-            "seconds_per_step_distinct_draws": round(distinct_s, 4),
-            "distinct_prefix_fraction": round(_distinct_fraction(pf.obs), 3),
-            "particle_filter_s": round(pf_s, 4), "particle_filter_steps_per_s": round(n * T * L / pf_s)}
+    return {
+        "N": n,
+        "T": T,
+        "L": L,
+        "seconds_per_step": round(step_s, 4),
+        "particle_steps_per_s": round(n * T * L / step_s),
+        "prefix_tree_s": round(tree_s, 4),
+        "seconds_per_step_distinct_draws": round(distinct_s, 4),
+        "distinct_prefix_fraction": round(_distinct_fraction(pf.obs), 3),
+        "particle_filter_s": round(pf_s, 4),
+        "particle_filter_steps_per_s": round(n * T * L / pf_s),
+    }
 
 
 def _distinct_fraction(draws: torch.Tensor) -> float:
@@ -119,10 +135,14 @@ def main(argv=None) -> dict:
     threads = torch.get_num_threads()
     with parallel.threads(threads):  # as fit spreads its work
         results = [time_size(ens, model, n, T, L, repeats, gen) for n, T, L in SIZES]
-    report = {"benchmark": "likelihood", "threads": threads,
-              "actor_hidden": ens.manifest["architecture"]["actor"]["hidden"],
-              "sizes": results, "paper_size_seconds_per_step": results[0]["seconds_per_step"],
-              "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+    report = {
+        "benchmark": "likelihood",
+        "threads": threads,
+        "actor_hidden": ens.manifest["architecture"]["actor"]["hidden"],
+        "sizes": results,
+        "paper_size_seconds_per_step": results[0]["seconds_per_step"],
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+    }
     print(json.dumps(report))
     return report
 

@@ -33,9 +33,9 @@ from pathlib import Path
 import torch
 
 from models.agent.bundle import load_bundle
+from models.data.trials import Trials
 from models.inference import FitOptions, Tuning, fit, simulate_like
 from models.task.env import rollout, sample_starts
-from models.data.trials import Trials
 
 DATA = Path(__file__).parent / "data"
 OTHER = DATA / "firefly-seed1"
@@ -46,8 +46,9 @@ SECOND = DATA / "firefly-disjoint"
 def agent_trials(ensemble, theta: torch.Tensor, n: int, seed: int, action_noise: float) -> Trials:
     gen = torch.Generator().manual_seed(seed)
     start = sample_starts(ensemble.spec, n, gen)
-    shell = Trials(start.unsqueeze(1), torch.zeros((n, 1, 2)), torch.ones((n, 1), dtype=torch.bool),
-                   list(range(1, n + 1)))
+    shell = Trials(
+        start.unsqueeze(1), torch.zeros((n, 1, 2)), torch.ones((n, 1), dtype=torch.bool), list(range(1, n + 1))
+    )
     return simulate_like(ensemble, shell, theta, action_noise, gen)
 
 
@@ -68,8 +69,11 @@ def policy_disagreement(fitter, simulator, theta: torch.Tensor, n: int, seed: in
     gen = torch.Generator().manual_seed(seed)
     rollout(simulator.spec, policy, theta.expand(n, -1).clone(), sample_starts(simulator.spec, n, gen), gen)
     d = torch.cat(differences)  # (steps, 2): |Δ linear|, |Δ angular|
-    return {"median_abs_difference": dict(zip(("linear", "angular"), d.median(0).values.tolist())),
-            "steps_over_2_sigma_a": float((d.max(-1).values > 2 * action_noise).double().mean()), "steps": len(d)}
+    return {
+        "median_abs_difference": dict(zip(("linear", "angular"), d.median(0).values.tolist())),
+        "steps_over_2_sigma_a": float((d.max(-1).values > 2 * action_noise).double().mean()),
+        "steps": len(d),
+    }
 
 
 def _phases(trace: list[dict], timing: dict) -> dict:
@@ -80,8 +84,7 @@ def _phases(trace: list[dict], timing: dict) -> dict:
     sensory check's; scoring's approach on EM's trials is "approach"."""
     out: dict[str, dict] = {}
     for entry in trace:
-        name = ("starts" if entry.get("start") is not None else "approach" if entry.get("approach")
-                else entry["phase"])
+        name = "starts" if entry.get("start") is not None else "approach" if entry.get("approach") else entry["phase"]
         phase = out.setdefault(name, {"iterations": 0, "seconds": 0.0})
         phase["iterations"] += 1
         phase["seconds"] += entry.get("seconds", 0.0)
@@ -93,8 +96,18 @@ def _phases(trace: list[dict], timing: dict) -> dict:
 def _scoring_steps(trace: list[dict]) -> list[dict]:
     """Scoring's iterations, one record each: how the score statistic (squared standard errors to
     the maximum) came down, what each iteration gained and cost, and the filters' worst ESS."""
-    keys = ("score_statistic", "score_statistic_sd", "score_noise", "log_likelihood", "gain", "gain_se", "ess_min",
-            "gained_beyond_reach", "noise_spiked", "seconds")
+    keys = (
+        "score_statistic",
+        "score_statistic_sd",
+        "score_noise",
+        "log_likelihood",
+        "gain",
+        "gain_se",
+        "ess_min",
+        "gained_beyond_reach",
+        "noise_spiked",
+        "seconds",
+    )
     return [{k: e[k] for k in keys if k in e} for e in trace if e.get("phase") == "scoring"]
 
 
@@ -108,20 +121,46 @@ def _pearson(x: torch.Tensor, y: torch.Tensor) -> float | None:
 
 
 def _record(k: int, trials: int, spec, theta: torch.Tensor, res, wall: float, simulator: str) -> dict:
-    return {"agent": k + 1, "trials": trials, "simulator": simulator, "truth": spec.theta_dict(theta),
-            "estimate": res.theta, "sigma_a": res.sigma_a, "motor_noise": res.motor_noise, "intervals": res.intervals,
-            "std_errors": res.std_errors, "monte_carlo_errors": res.monte_carlo_errors,
-            "off_maximum_errors": res.off_maximum_errors, "between_network": res.between_network,
-            "goodness_z": (res.goodness_of_fit or {}).get("z"), "warnings": res.warnings,
-            "iterations": res.iterations, "converged": res.converged, "wall_s": wall,
-            "log_likelihood": res.log_likelihood, "sensory_check": res.sensory_check,
-            "phases": _phases(res.trace, res.timing), "timing": res.timing,
-            "score_at_estimate": res.score_at_estimate, "refinement": res.refinement,
-            "scoring_steps": _scoring_steps(res.trace)}
+    return {
+        "agent": k + 1,
+        "trials": trials,
+        "simulator": simulator,
+        "truth": spec.theta_dict(theta),
+        "estimate": res.theta,
+        "sigma_a": res.sigma_a,
+        "motor_noise": res.motor_noise,
+        "intervals": res.intervals,
+        "std_errors": res.std_errors,
+        "monte_carlo_errors": res.monte_carlo_errors,
+        "off_maximum_errors": res.off_maximum_errors,
+        "between_network": res.between_network,
+        "goodness_z": (res.goodness_of_fit or {}).get("z"),
+        "warnings": res.warnings,
+        "iterations": res.iterations,
+        "converged": res.converged,
+        "wall_s": wall,
+        "log_likelihood": res.log_likelihood,
+        "sensory_check": res.sensory_check,
+        "phases": _phases(res.trace, res.timing),
+        "timing": res.timing,
+        "score_at_estimate": res.score_at_estimate,
+        "refinement": res.refinement,
+        "scoring_steps": _scoring_steps(res.trace),
+    }
 
 
-def run_condition(fitters, simulators, spec, agents: int, trials: int, options: FitOptions, seed: int,
-                  action_noise: float, only: range | None = None, names: list[str] | None = None) -> dict:
+def run_condition(
+    fitters,
+    simulators,
+    spec,
+    agents: int,
+    trials: int,
+    options: FitOptions,
+    seed: int,
+    action_noise: float,
+    only: range | None = None,
+    names: list[str] | None = None,
+) -> dict:
     """Agent k's data from simulators[k mod len] (one-network bundles), fitted by each of fitters
     (one, or two for reproducibility). only: fit just these agents (numbered from 1) of the K; the
     others' θ are still drawn, so agent k is the same agent in every slice of the run."""
@@ -140,8 +179,9 @@ def run_condition(fitters, simulators, spec, agents: int, trials: int, options: 
             res = fit(fitter, data, options.replaced(seed=seed * 1000 + k))
             runs[j].append(_record(k, trials, spec, theta, res, time.monotonic() - t0, label))
             if simulator.actor is not fitter.actor:
-                runs[j][-1]["policy_disagreement"] = policy_disagreement(fitter, simulator, theta, min(trials, 200),
-                                                                         seed * 1000 + k, action_noise)
+                runs[j][-1]["policy_disagreement"] = policy_disagreement(
+                    fitter, simulator, theta, min(trials, 200), seed * 1000 + k, action_noise
+                )
             runs[j][-1]["fitter"] = j
             # One JSON line per fit on stderr: a long run that is stopped early can still be summarised
             # (--summarise FILE).
@@ -195,8 +235,13 @@ def summarise(spec, fits: list[dict]) -> dict:
     """Per-parameter error, correlation and coverage over fits (dicts with truth, estimate, intervals)."""
     true = torch.tensor([[f["truth"][n] for n in spec.theta_names] for f in fits], dtype=torch.float64)
     est = torch.tensor([[f["estimate"][n] for n in spec.theta_names] for f in fits], dtype=torch.float64)
-    covered = [[n in f["intervals"] and f["intervals"][n][0] <= f["truth"][n] <= f["intervals"][n][1]
-                for n in spec.theta_names] for f in fits]
+    covered = [
+        [
+            n in f["intervals"] and f["intervals"][n][0] <= f["truth"][n] <= f["intervals"][n][1]
+            for n in spec.theta_names
+        ]
+        for f in fits
+    ]
     walls = [f["wall_s"] for f in fits]
     low, high = spec.theta_bounds(torch.float64)
     rel = (est - true).abs() / true.abs().clamp_min(1e-12)
@@ -206,19 +251,27 @@ def summarise(spec, fits: list[dict]) -> dict:
     per = {}
     for i, name in enumerate(spec.theta_names):
         z, rel_se = _standard_errors(spec.theta[i], fits)
-        per[name] = {"median_relative_error": float(rel[:, i].median()),
-                     "median_error_over_prior_width": float(width[:, i].median()),
-                     "pearson_r": _pearson(true[:, i], est[:, i]), "coverage_90": float(cov[:, i].mean()),
-                     # the same over the fits that converged (a capped fit can be far from its maximum)
-                     "coverage_90_converged": float(cov[done, i].mean()) if bool(done.any()) else None,
-                     # about 0.67 when the standard errors are right
-                     "median_abs_z": _median(z),
-                     # what the information allows: a miss with a large one is a flat direction
-                     "median_relative_std_error": _median(rel_se)}
-    return {"fits_done": len(fits), "per_parameter": per, "wall_s_per_fit": sum(walls) / len(walls),
-            "wall_s_max": max(walls), "converged": sum(f["converged"] for f in fits),
-            "sensory_check_switched": sum(bool((f.get("sensory_check") or {}).get("switched")) for f in fits),
-            "fits": fits}
+        per[name] = {
+            "median_relative_error": float(rel[:, i].median()),
+            "median_error_over_prior_width": float(width[:, i].median()),
+            "pearson_r": _pearson(true[:, i], est[:, i]),
+            "coverage_90": float(cov[:, i].mean()),
+            # the same over the fits that converged (a capped fit can be far from its maximum)
+            "coverage_90_converged": float(cov[done, i].mean()) if bool(done.any()) else None,
+            # about 0.67 when the standard errors are right
+            "median_abs_z": _median(z),
+            # what the information allows: a miss with a large one is a flat direction
+            "median_relative_std_error": _median(rel_se),
+        }
+    return {
+        "fits_done": len(fits),
+        "per_parameter": per,
+        "wall_s_per_fit": sum(walls) / len(walls),
+        "wall_s_max": max(walls),
+        "converged": sum(f["converged"] for f in fits),
+        "sensory_check_switched": sum(bool((f.get("sensory_check") or {}).get("switched")) for f in fits),
+        "fits": fits,
+    }
 
 
 _OPTION_TYPES = {"int": (int,), "float": (int, float), "str": (str,), "bool": (bool,), "None": (type(None),)}
@@ -228,8 +281,11 @@ def fit_option(text: str) -> tuple[str, object]:
     """NAME=VALUE for --set: a FitOptions field (not fixed or start) and a JSON value of its type
     (64, 0.5, true, null, or a bare word for a string field). ValueError names what is wrong."""
     name, eq, raw = text.partition("=")
-    fields = {f.name: f for f in dataclasses.fields(FitOptions) + dataclasses.fields(Tuning)
-              if f.name not in ("fixed", "start", "tuning")}
+    fields = {
+        f.name: f
+        for f in dataclasses.fields(FitOptions) + dataclasses.fields(Tuning)
+        if f.name not in ("fixed", "start", "tuning")
+    }
     if not eq or name not in fields:
         raise ValueError(f"expected NAME=VALUE with NAME one of {', '.join(fields)}; got {text!r}")
     try:
@@ -256,33 +312,64 @@ def main(argv=None) -> dict:
     parser.add_argument("--trials", type=int, default=None)
     parser.add_argument("--particles", type=int, default=None)
     parser.add_argument("--curve", default=None, help="comma-separated N for the error-vs-N curve, or none")
-    parser.add_argument("--conditions", default="self,heldout-network",
-                        help="which to run, comma-separated: self, heldout-network, reproducibility, other; or none "
-                             "(the error-vs-N curve only); run them as separate processes to use two cores")
+    parser.add_argument(
+        "--conditions",
+        default="self,heldout-network",
+        help="which to run, comma-separated: self, heldout-network, reproducibility, other; or none "
+        "(the error-vs-N curve only); run them as separate processes to use two cores",
+    )
     parser.add_argument("--fitter", default="default", help="the fitting ensemble: a shipped name or a bundle folder")
-    parser.add_argument("--heldout", default=",".join(HELDOUT),
-                        help="comma-separated bundle folders of networks in no fitting ensemble (heldout-network)")
-    parser.add_argument("--second-fitter", default=str(SECOND),
-                        help="an ensemble from seeds disjoint from the fitter's (reproducibility)")
+    parser.add_argument(
+        "--heldout",
+        default=",".join(HELDOUT),
+        help="comma-separated bundle folders of networks in no fitting ensemble (heldout-network)",
+    )
+    parser.add_argument(
+        "--second-fitter",
+        default=str(SECOND),
+        help="an ensemble from seeds disjoint from the fitter's (reproducibility)",
+    )
     parser.add_argument("--other-ensemble", default=str(OTHER))
     parser.add_argument("--action-noise", type=float, default=0.05)
-    parser.add_argument("--optimizer", choices=("adam", "scoring"), default=None,
-                        help="the fit's optimizer (default: the fit's own default, scoring; adam under --quick)")
-    parser.add_argument("--only", metavar="A-B", default=None,
-                        help="fit only agents A to B of the K (the same agents as in the whole run): run "
-                             "slices as separate processes to use more cores, then --summarise their stderr")
+    parser.add_argument(
+        "--optimizer",
+        choices=("adam", "scoring"),
+        default=None,
+        help="the fit's optimizer (default: the fit's own default, scoring; adam under --quick)",
+    )
+    parser.add_argument(
+        "--only",
+        metavar="A-B",
+        default=None,
+        help="fit only agents A to B of the K (the same agents as in the whole run): run "
+        "slices as separate processes to use more cores, then --summarise their stderr",
+    )
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="overrides",
-                        help="override a FitOptions field (repeatable), e.g. --set scoring_particles=64: to "
-                             "measure what a setting buys in time and calibration")
-    parser.add_argument("--summarise", metavar="FILE", default=None,
-                        help="summarise the per-fit JSON lines a run wrote on stderr, instead of running")
+    parser.add_argument(
+        "--set",
+        metavar="NAME=VALUE",
+        action="append",
+        default=[],
+        dest="overrides",
+        help="override a FitOptions field (repeatable), e.g. --set scoring_particles=64: to "
+        "measure what a setting buys in time and calibration",
+    )
+    parser.add_argument(
+        "--summarise",
+        metavar="FILE",
+        default=None,
+        help="summarise the per-fit JSON lines a run wrote on stderr, instead of running",
+    )
     args = parser.parse_args(argv)
     if args.summarise:
         lines = [json.loads(x) for x in Path(args.summarise).read_text().splitlines() if x.startswith("{")]
         first = [x for x in lines if x.get("fitter", 0) == 0]
-        report = {"benchmark": "recovery", "summary_of": args.summarise, **summarise(load_bundle(args.fitter).spec, first)}
+        report = {
+            "benchmark": "recovery",
+            "summary_of": args.summarise,
+            **summarise(load_bundle(args.fitter).spec, first),
+        }
         second = [x for x in lines if x.get("fitter") == 1]
         if second:
             report["reproducibility"] = reproducibility(load_bundle(args.fitter).spec, first, second)
@@ -310,66 +397,101 @@ def main(argv=None) -> dict:
         overrides = dict(fit_option(x) for x in args.overrides)
     except ValueError as e:
         parser.error(f"--set: {e}")
-    # The defaults a lab gets (FitOptions, the API's and `irc fit`'s), less what --set overrides. --quick checks the machinery
+    # The defaults a lab gets (FitOptions, the API's and `irc fit`'s), less what --set overrides.
+    # --quick checks the machinery
     # in under a minute: one start, few particles and iterations, and adam unless told otherwise.
     if quick:
-        options = FitOptions.of(optimizer=args.optimizer or "adam", particles=args.particles or 12, max_iterations=4,
-                                m_steps=5, lr=0.08, starts=1)
+        options = FitOptions.of(
+            optimizer=args.optimizer or "adam",
+            particles=args.particles or 12,
+            max_iterations=4,
+            m_steps=5,
+            lr=0.08,
+            starts=1,
+        )
     else:
         options = FitOptions(optimizer=args.optimizer, particles=args.particles)
     options = options.replaced(**overrides).resolved()
     ens = load_bundle(args.fitter)
     spec = ens.spec
     members = [ens.member(k) for k in range(ens.size)]
-    report = {"benchmark": "recovery", "quick": quick, "threads": torch.get_num_threads(),
-              "fitting_ensemble": {"ref": args.fitter, "sha256": ens.sha256[:12], "networks": ens.size,
-                                   "seeds": _seeds(ens)},
-              "options": {k: v for k, v in options.flat().items() if k not in ("fixed", "start")}}
+    report = {
+        "benchmark": "recovery",
+        "quick": quick,
+        "threads": torch.get_num_threads(),
+        "fitting_ensemble": {"ref": args.fitter, "sha256": ens.sha256[:12], "networks": ens.size, "seeds": _seeds(ens)},
+        "options": {k: v for k, v in options.flat().items() if k not in ("fixed", "start")},
+    }
     t0 = time.monotonic()
     if "self" in conditions:
-        report["self"] = run_condition(ens, members, spec, agents, trials, options, args.seed, args.action_noise, only,
-                                       names=[f"member seed {s}" for s in _seeds(ens)])
+        report["self"] = run_condition(
+            ens,
+            members,
+            spec,
+            agents,
+            trials,
+            options,
+            args.seed,
+            args.action_noise,
+            only,
+            names=[f"member seed {s}" for s in _seeds(ens)],
+        )
     heldout_paths = [p for p in args.heldout.split(",") if p]
     if conditions & {"heldout-network", "reproducibility"}:
         if not heldout_paths:
             parser.error("heldout-network and reproducibility need --heldout bundles")
         heldout = [load_bundle(p) for p in heldout_paths]
-        report["heldout_networks"] = [{"path": p, "seed": h.manifest["seed"], "sha256": h.sha256[:12]}
-                                      for p, h in zip(heldout_paths, heldout)]
+        report["heldout_networks"] = [
+            {"path": p, "seed": h.manifest["seed"], "sha256": h.sha256[:12]} for p, h in zip(heldout_paths, heldout)
+        ]
         overlap = set(_seeds(ens)) & {h.manifest["seed"] for h in heldout}
         if overlap:
             parser.error(f"held-out networks share seeds {sorted(overlap)} with the fitter")
         names = [f"held-out seed {h.manifest['seed']}" for h in heldout]
         if "heldout-network" in conditions:
-            report["heldout-network"] = run_condition(ens, heldout, spec, agents, trials, options, args.seed + 1,
-                                                      args.action_noise, only, names)
+            report["heldout-network"] = run_condition(
+                ens, heldout, spec, agents, trials, options, args.seed + 1, args.action_noise, only, names
+            )
         if "reproducibility" in conditions:
             if not (Path(args.second_fitter) / "manifest.json").exists():
-                parser.error(f"reproducibility needs a second ensemble of the fitter's recipe from disjoint seeds: "
-                             f"{args.second_fitter} has none (train one with `irc train --config default --members 4 "
-                             f"--seed 201 --workers 2 --out {args.second_fitter}`)")
+                parser.error(
+                    f"reproducibility needs a second ensemble of the fitter's recipe from disjoint seeds: "
+                    f"{args.second_fitter} has none (train one with `irc train --config default --members 4 "
+                    f"--seed 201 --workers 2 --out {args.second_fitter}`)"
+                )
             second = load_bundle(args.second_fitter)
             if set(_seeds(second)) & set(_seeds(ens)):
                 parser.error("the second fitter shares seeds with the fitter")
             report["second_fitter"] = {"ref": args.second_fitter, "sha256": second.sha256[:12], "seeds": _seeds(second)}
-            report["reproducibility"] = run_condition([ens, second], heldout, spec, agents, trials, options,
-                                                      args.seed + 1, args.action_noise, only, names)
+            report["reproducibility"] = run_condition(
+                [ens, second], heldout, spec, agents, trials, options, args.seed + 1, args.action_noise, only, names
+            )
     other_path = Path(args.other_ensemble)
     if "other" not in conditions:
         pass
     elif (other_path / "manifest.json").exists():
         other = load_bundle(other_path)
-        report["other_ensemble"] = {"path": str(other_path), "sha256": other.sha256[:12], "seed": other.manifest["seed"]}
-        report["other"] = run_condition(ens, [other], spec, agents, trials, options, args.seed + 1, args.action_noise,
-                                        only)
+        report["other_ensemble"] = {
+            "path": str(other_path),
+            "sha256": other.sha256[:12],
+            "seed": other.manifest["seed"],
+        }
+        report["other"] = run_condition(
+            ens, [other], spec, agents, trials, options, args.seed + 1, args.action_noise, only
+        )
     else:
         report["other_ensemble"] = None
         report["other_missing"] = f"no bundle at {other_path}"
     report["error_vs_n"] = []
     for n in curve:
         r = run_condition(ens, members, spec, max(3, agents // 4), n, options, args.seed + 2, args.action_noise)
-        report["error_vs_n"].append({"trials": n, "median_relative_error": {
-            k: v["median_relative_error"] for k, v in r["per_parameter"].items()}, "wall_s_per_fit": r["wall_s_per_fit"]})
+        report["error_vs_n"].append(
+            {
+                "trials": n,
+                "median_relative_error": {k: v["median_relative_error"] for k, v in r["per_parameter"].items()},
+                "wall_s_per_fit": r["wall_s_per_fit"],
+            }
+        )
     report["wall_s"] = time.monotonic() - t0
     print(json.dumps(report))
     return report

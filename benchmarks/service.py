@@ -64,6 +64,7 @@ def _csv(columns: dict) -> bytes:
 def _datasets(n_small: int, small_trials: int = 20):
     from models.agent.bundle import load_bundle
     from models.data.simulate import simulate_dataset
+
     ens = load_bundle("default")
     small = [_csv(simulate_dataset(ens, trials=small_trials, seed=100 + k).columns) for k in range(n_small)]
     big = _csv(simulate_dataset(ens, trials=500, seed=7).columns)
@@ -74,8 +75,13 @@ def _quantiles(xs: list[float]) -> dict:
     if not xs:
         return {"n": 0}
     a = np.asarray(xs) * 1000
-    return {"n": len(xs), "p50_ms": float(np.percentile(a, 50)), "p95_ms": float(np.percentile(a, 95)),
-            "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+    return {
+        "n": len(xs),
+        "p50_ms": float(np.percentile(a, 50)),
+        "p95_ms": float(np.percentile(a, 95)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "max_ms": float(a.max()),
+    }
 
 
 class Stack:
@@ -87,22 +93,44 @@ class Stack:
         with self.admin.connect() as c:
             c.execute(text(f'CREATE DATABASE "{self.db}"'))
         import redis
+
         redis.Redis.from_url(REDIS).flushdb()
         self.port = _free_port()
-        self.env = {**os.environ, "IRC_HOME": str(home), "IRC_DATABASE_URL": POSTGRES.rsplit("/", 1)[0] + "/" + self.db,
-                    "IRC_BROKER_URL": REDIS, "IRC_PORT": str(self.port), "OMP_NUM_THREADS": "1",
-                    "IRC_RATE_LIMIT_PER_MINUTE": "1000000", "IRC_RATE_LIMIT_BURST": "100000"}
+        self.env = {
+            **os.environ,
+            "IRC_HOME": str(home),
+            "IRC_DATABASE_URL": POSTGRES.rsplit("/", 1)[0] + "/" + self.db,
+            "IRC_BROKER_URL": REDIS,
+            "IRC_PORT": str(self.port),
+            "OMP_NUM_THREADS": "1",
+            "IRC_RATE_LIMIT_PER_MINUTE": "1000000",
+            "IRC_RATE_LIMIT_BURST": "100000",
+        }
         subprocess.run([IRC, "migrate"], env=self.env, check=True, capture_output=True)
-        out = subprocess.run([IRC, "keys", "create", "--lab", "bench"], env=self.env, check=True,
-                             capture_output=True, text=True)
+        out = subprocess.run(
+            [IRC, "keys", "create", "--lab", "bench"], env=self.env, check=True, capture_output=True, text=True
+        )
         self.key = out.stdout.strip().splitlines()[-1]
         self.log = open(home / "stack.log", "wb")
-        self.procs = [subprocess.Popen([IRC, "serve", "--no-worker", "--workers", str(api_processes)], env=self.env,
-                                       stdout=self.log,
-                                       stderr=subprocess.STDOUT, start_new_session=True)]
+        self.procs = [
+            subprocess.Popen(
+                [IRC, "serve", "--no-worker", "--workers", str(api_processes)],
+                env=self.env,
+                stdout=self.log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        ]
         for k in range(2):
-            self.procs.append(subprocess.Popen([IRC, "worker", "--concurrency", "1"], env=self.env, stdout=self.log,
-                                               stderr=subprocess.STDOUT, start_new_session=True))
+            self.procs.append(
+                subprocess.Popen(
+                    [IRC, "worker", "--concurrency", "1"],
+                    env=self.env,
+                    stdout=self.log,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                )
+            )
         self.base = f"http://127.0.0.1:{self.port}"
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
@@ -130,8 +158,16 @@ class Stack:
             c.execute(text(f'DROP DATABASE IF EXISTS "{self.db}" WITH (FORCE)'))
 
 
-async def _load(stack: Stack, clients: int, seconds: float, interval: float, dataset_id: str, long_fits: list[str],
-                uploads: list[bytes], lockstep: bool = False) -> tuple[dict, int, dict, int, list[str]]:
+async def _load(
+    stack: Stack,
+    clients: int,
+    seconds: float,
+    interval: float,
+    dataset_id: str,
+    long_fits: list[str],
+    uploads: list[bytes],
+    lockstep: bool = False,
+) -> tuple[dict, int, dict, int, list[str]]:
     headers = {"X-API-Key": stack.key}
     latencies: dict[str, list[float]] = {}
     errors = 0
@@ -142,6 +178,7 @@ async def _load(stack: Stack, clients: int, seconds: float, interval: float, dat
     limits = httpx.Limits(max_connections=clients + 4, max_keepalive_connections=clients + 4)
 
     async with httpx.AsyncClient(base_url=stack.base, headers=headers, timeout=30, limits=limits) as client:
+
         async def call(name, method, url, **kw):
             nonlocal errors, requests
             t0 = time.perf_counter()
@@ -158,10 +195,14 @@ async def _load(stack: Stack, clients: int, seconds: float, interval: float, dat
             return r
 
         async def poller(i: int):
-            endpoints = [("GET /v1/fits/{id}", lambda: f"/v1/fits/{long_fits[i % len(long_fits)]}")] if long_fits else []
-            endpoints += [("GET /v1/fits", lambda: "/v1/fits?limit=20"),
-                          ("GET /v1/datasets", lambda: "/v1/datasets?limit=20"),
-                          ("GET /v1/datasets/{id}", lambda: f"/v1/datasets/{dataset_id}")]
+            endpoints = (
+                [("GET /v1/fits/{id}", lambda: f"/v1/fits/{long_fits[i % len(long_fits)]}")] if long_fits else []
+            )
+            endpoints += [
+                ("GET /v1/fits", lambda: "/v1/fits?limit=20"),
+                ("GET /v1/datasets", lambda: "/v1/datasets?limit=20"),
+                ("GET /v1/datasets/{id}", lambda: f"/v1/datasets/{dataset_id}"),
+            ]
             k = i
             think = random.Random(i)  # the same draws every run
             if interval and not lockstep:
@@ -177,12 +218,19 @@ async def _load(stack: Stack, clients: int, seconds: float, interval: float, dat
             for content in uploads:
                 if time.monotonic() >= stop:
                     break
-                r = await call("POST /v1/datasets", "POST", "/v1/datasets",
-                               files={"file": ("sim.csv", content, "text/csv")})
+                r = await call(
+                    "POST /v1/datasets", "POST", "/v1/datasets", files={"file": ("sim.csv", content, "text/csv")}
+                )
                 if r is not None and r.status_code in (200, 201):
-                    f = await call("POST /v1/fits", "POST", "/v1/fits", json={
-                        "dataset": r.json()["id"], "options": {"particles": 8, "max_iterations": 2,
-                                                               "uncertainty": False}})
+                    f = await call(
+                        "POST /v1/fits",
+                        "POST",
+                        "/v1/fits",
+                        json={
+                            "dataset": r.json()["id"],
+                            "options": {"particles": 8, "max_iterations": 2, "uncertainty": False},
+                        },
+                    )
                     if f is not None and f.status_code == 202:
                         small_fits.append(f.json()["id"])
                 await asyncio.sleep(seconds / (len(uploads) + 1))
@@ -197,8 +245,9 @@ def main(argv=None) -> int:
     parser.add_argument("--clients", type=int, default=None)
     parser.add_argument("--seconds", type=float, default=None)
     parser.add_argument("--interval", type=float, default=0.5, help="mean think time per client between requests (s)")
-    parser.add_argument("--lockstep", action="store_true",
-                        help="all clients start at once and think exactly --interval (a burst test)")
+    parser.add_argument(
+        "--lockstep", action="store_true", help="all clients start at once and think exactly --interval (a burst test)"
+    )
     parser.add_argument("--upload-trials", type=int, default=20, help="trials of each upload during the load")
     parser.add_argument("--api-processes", type=int, default=2, help="uvicorn worker processes of the API")
     parser.add_argument("--long-fits", type=int, default=2, help="fits kept running during the load (0: a control)")
@@ -209,12 +258,23 @@ def main(argv=None) -> int:
     small, big = _datasets(3 if args.quick else 6, args.upload_trials)
     home = Path(tempfile.mkdtemp(prefix="irc-bench-"))
     stack = Stack(home, args.api_processes)
-    report: dict = {"benchmark": "service", "quick": args.quick, "clients": clients, "seconds": seconds,
-                    "interval_s": args.interval, "lockstep": args.lockstep, "upload_trials": args.upload_trials,
-                    "api_processes": args.api_processes, "long_fits": args.long_fits,
-                    "workers": 2, "database": "postgresql", "broker": "redis",
-                    # IRC_INGEST_PROCESSES=0 in the environment measures uploads checked inline
-                    "ingest_processes": Settings().ingest_processes, "load_average_before": load_before}
+    report: dict = {
+        "benchmark": "service",
+        "quick": args.quick,
+        "clients": clients,
+        "seconds": seconds,
+        "interval_s": args.interval,
+        "lockstep": args.lockstep,
+        "upload_trials": args.upload_trials,
+        "api_processes": args.api_processes,
+        "long_fits": args.long_fits,
+        "workers": 2,
+        "database": "postgresql",
+        "broker": "redis",
+        # IRC_INGEST_PROCESSES=0 in the environment measures uploads checked inline
+        "ingest_processes": Settings().ingest_processes,
+        "load_average_before": load_before,
+    }
     try:
         headers = {"X-API-Key": stack.key}
         with httpx.Client(base_url=stack.base, headers=headers, timeout=60) as client:
@@ -224,17 +284,26 @@ def main(argv=None) -> int:
             report["upload_500_trials_status"] = r.status_code
             report["upload_500_trials_bytes"] = len(big)
             dataset_id = r.json()["id"]
-            long_fits = [client.post("/v1/fits", json={"dataset": dataset_id, "options": {
-                "max_iterations": 500, "seed": s, "uncertainty": False, "report": False}}).json()["id"]
-                for s in range(args.long_fits)]
+            long_fits = [
+                client.post(
+                    "/v1/fits",
+                    json={
+                        "dataset": dataset_id,
+                        "options": {"max_iterations": 500, "seed": s, "uncertainty": False, "report": False},
+                    },
+                ).json()["id"]
+                for s in range(args.long_fits)
+            ]
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline and not all(
-                    client.get(f"/v1/fits/{f}").json()["status"] == "running" for f in long_fits):
+                client.get(f"/v1/fits/{f}").json()["status"] == "running" for f in long_fits
+            ):
                 time.sleep(0.5)
             report["long_fits_running"] = [client.get(f"/v1/fits/{f}").json()["status"] for f in long_fits]
         t_load = time.perf_counter()
         latencies, errors, error_kinds, requests, small_fits = asyncio.run(
-            _load(stack, clients, seconds, args.interval, dataset_id, long_fits, small, args.lockstep))
+            _load(stack, clients, seconds, args.interval, dataset_id, long_fits, small, args.lockstep)
+        )
         wall = time.perf_counter() - t_load
         with httpx.Client(base_url=stack.base, headers=headers, timeout=60) as client:
             for f in long_fits:  # free the workers for the small fits
@@ -247,18 +316,27 @@ def main(argv=None) -> int:
                     break
                 time.sleep(1)
         gets = [x for name, xs in latencies.items() if name.startswith("GET") for x in xs]
-        report.update({
-            "requests": requests, "errors": errors, "error_kinds": error_kinds, "throughput_rps": requests / wall,
-            "latency": {name: _quantiles(xs) for name, xs in sorted(latencies.items())},
-            "get_p99_ms": _quantiles(gets).get("p99_ms"), "get_p50_ms": _quantiles(gets).get("p50_ms"),
-            "jobs_submitted_during_load": len(small_fits),
-            "jobs_completed": sum(s == "succeeded" for s in statuses.values()),
-            "jobs_lost": sum(s not in ("succeeded", "failed", "cancelled") for s in statuses.values()),
-            "jobs_failed": sum(s == "failed" for s in statuses.values()),
-        })
-        report["targets"] = {"get_p99_le_100ms": (report["get_p99_ms"] or 1e9) <= 100, "zero_errors": errors == 0,
-                             "zero_lost_jobs": report["jobs_lost"] == 0,
-                             "upload_500_le_1s": report["upload_500_trials_s"] <= 1.0}
+        report.update(
+            {
+                "requests": requests,
+                "errors": errors,
+                "error_kinds": error_kinds,
+                "throughput_rps": requests / wall,
+                "latency": {name: _quantiles(xs) for name, xs in sorted(latencies.items())},
+                "get_p99_ms": _quantiles(gets).get("p99_ms"),
+                "get_p50_ms": _quantiles(gets).get("p50_ms"),
+                "jobs_submitted_during_load": len(small_fits),
+                "jobs_completed": sum(s == "succeeded" for s in statuses.values()),
+                "jobs_lost": sum(s not in ("succeeded", "failed", "cancelled") for s in statuses.values()),
+                "jobs_failed": sum(s == "failed" for s in statuses.values()),
+            }
+        )
+        report["targets"] = {
+            "get_p99_le_100ms": (report["get_p99_ms"] or 1e9) <= 100,
+            "zero_errors": errors == 0,
+            "zero_lost_jobs": report["jobs_lost"] == 0,
+            "upload_500_le_1s": report["upload_500_trials_s"] <= 1.0,
+        }
     finally:
         stack.close()
     print(json.dumps(report, allow_nan=False))

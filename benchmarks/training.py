@@ -16,11 +16,11 @@ import time
 import torch
 
 from models.agent.bundle import save_bundle
-from models.task.features import feature_dim
 from models.agent.networks import Actor
 from models.agent.quality import quality_checks
-from models.task.spec import default_spec
 from models.agent.td3 import EvalSet, config_to_dict, preset, train
+from models.task.features import feature_dim
+from models.task.spec import default_spec
 
 
 def main(argv=None) -> dict:
@@ -42,12 +42,19 @@ def main(argv=None) -> dict:
     train_s = time.monotonic() - t0
     trained_return, trained_success = eval_set.evaluate(result.actor)
     report = {
-        "benchmark": "training", "preset": "quick" if args.quick else "default", "seed": cfg.seed,
-        "device": str(device), "threads": torch.get_num_threads(),
-        "wall_s": round(train_s, 1), "env_steps": result.env_steps, "updates": result.updates,
+        "benchmark": "training",
+        "preset": "quick" if args.quick else "default",
+        "seed": cfg.seed,
+        "device": str(device),
+        "threads": torch.get_num_threads(),
+        "wall_s": round(train_s, 1),
+        "env_steps": result.env_steps,
+        "updates": result.updates,
         "episodes": result.episodes,
-        "untrained_return": untrained_return, "trained_return": trained_return,
-        "untrained_success": untrained_success, "trained_success": trained_success,
+        "untrained_return": untrained_return,
+        "trained_return": trained_return,
+        "untrained_success": untrained_success,
+        "trained_success": trained_success,
         "learning_happened": trained_return > untrained_return,
         # Evaluations during training (model selection set): the warm start, then TD3.
         "warm_start_eval_return": result.history[0]["eval_return"] if result.history else None,
@@ -58,18 +65,33 @@ def main(argv=None) -> dict:
         t1 = time.monotonic()
         metrics = quality_checks(spec, result.actor.cpu(), seed=cfg.seed)
         perf = metrics["performance"]
-        report.update({
-            "quality_s": round(time.monotonic() - t1, 1),
-            "centre": perf["centre"], "prior": {k: v for k, v in perf["prior"].items()},
-            "visible_components": [k for k, v in metrics["sensitivity"].items() if v["visible"]],
-            "checks": metrics["checks"], "passed": metrics["passed"],
-        })
+        report.update(
+            {
+                "quality_s": round(time.monotonic() - t1, 1),
+                "centre": perf["centre"],
+                "prior": {k: v for k, v in perf["prior"].items()},
+                "visible_components": [k for k, v in metrics["sensitivity"].items() if v["visible"]],
+                "checks": metrics["checks"],
+                "passed": metrics["passed"],
+            }
+        )
         if args.out:
-            metrics["training"] = {"wall_s": result.wall_s, "updates": result.updates,
-                                   "env_steps": result.env_steps, "episodes": result.episodes,
-                                   "history": result.history}
-            save_bundle(args.out, spec, result.actor, name="firefly", training=config_to_dict(cfg),
-                        seed=cfg.seed, metrics=metrics)
+            metrics["training"] = {
+                "wall_s": result.wall_s,
+                "updates": result.updates,
+                "env_steps": result.env_steps,
+                "episodes": result.episodes,
+                "history": result.history,
+            }
+            save_bundle(
+                args.out,
+                spec,
+                result.actor,
+                name="firefly",
+                training=config_to_dict(cfg),
+                seed=cfg.seed,
+                metrics=metrics,
+            )
     print(json.dumps(report))
     return report
 

@@ -46,22 +46,32 @@ def _json_arg(text: str | None, what: str) -> dict:
 
 def _progress_printer(stream=sys.stderr):
     from tqdm import tqdm
+
     bar: dict[str, tqdm] = {}
 
     def callback(p: TrainProgress) -> None:
         if "bar" not in bar:
             # Off a terminal (logs, CI) one line every half minute instead of a redrawn bar.
-            bar["bar"] = tqdm(total=p.total_updates, unit="upd", file=stream, dynamic_ncols=True,
-                              initial=p.updates, mininterval=0.5 if stream.isatty() else 30.0)
+            bar["bar"] = tqdm(
+                total=p.total_updates,
+                unit="upd",
+                file=stream,
+                dynamic_ncols=True,
+                initial=p.updates,
+                mininterval=0.5 if stream.isatty() else 30.0,
+            )
         b = bar["bar"]
         b.update(p.updates - b.n)
-        b.set_postfix_str(f"episodes={p.episodes} return={p.mean_return:.2f} success={p.success_rate:.0%} "
-                          f"eval={p.eval_return if p.eval_return is None else round(p.eval_return, 2)}",
-                          refresh=False)
+        b.set_postfix_str(
+            f"episodes={p.episodes} return={p.mean_return:.2f} success={p.success_rate:.0%} "
+            f"eval={p.eval_return if p.eval_return is None else round(p.eval_return, 2)}",
+            refresh=False,
+        )
 
     def close() -> None:
         if "bar" in bar:
             bar["bar"].close()
+
     return callback, close
 
 
@@ -94,17 +104,30 @@ def cmd_train(args) -> int:
     def on_stage(stage: str, result) -> None:
         if stage == "quality":
             close()
-            print(f"trained {result.updates} updates, {result.env_steps} env steps in {result.wall_s:.0f} s; "
-                  f"running quality checks…", file=sys.stderr)
+            print(
+                f"trained {result.updates} updates, {result.env_steps} env steps in {result.wall_s:.0f} s; "
+                f"running quality checks…",
+                file=sys.stderr,
+            )
 
     try:
-        run = run_training(spec, cfg, out, checkpoint, name=args.name, quick_quality=args.config == "quick",
-                           callback=callback, on_stage=on_stage)
+        run = run_training(
+            spec,
+            cfg,
+            out,
+            checkpoint,
+            name=args.name,
+            quick_quality=args.config == "quick",
+            callback=callback,
+            on_stage=on_stage,
+        )
     finally:
         close()
     print(_quality_summary(run.metrics), file=sys.stderr)
-    print(f"bundle written to {out} (sha256 {run.manifest['weights_sha256'][:12]}…) "
-          f"in {time.monotonic() - t0:.0f} s", file=sys.stderr)
+    print(
+        f"bundle written to {out} (sha256 {run.manifest['weights_sha256'][:12]}…) in {time.monotonic() - t0:.0f} s",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -114,21 +137,38 @@ def _train_members(args, spec: TaskSpec, cfg, out: Path) -> int:
     seeds = [args.seed + k for k in range(args.members)]
     workers = min(args.workers, args.members)
     t0 = time.monotonic()
-    print(f"training {args.members} members of the {args.config} recipe (seeds {seeds[0]}–{seeds[-1]}), "
-          f"{workers} at a time in processes of one thread; checkpoints under {out.name}.members/", file=sys.stderr)
+    print(
+        f"training {args.members} members of the {args.config} recipe (seeds {seeds[0]}–{seeds[-1]}), "
+        f"{workers} at a time in processes of one thread; checkpoints under {out.name}.members/",
+        file=sys.stderr,
+    )
 
     def on_member(done: int, of: int) -> None:
-        print(f"member {done}/{of} trained ({time.monotonic() - t0:.0f} s)"
-              + ("; assembling the ensemble and running the set's checks…" if done == of else ""),
-              file=sys.stderr, flush=True)
+        print(
+            f"member {done}/{of} trained ({time.monotonic() - t0:.0f} s)"
+            + ("; assembling the ensemble and running the set's checks…" if done == of else ""),
+            file=sys.stderr,
+            flush=True,
+        )
 
-    manifest = train_ensemble(spec, cfg, seeds, out, workers=workers, name=args.name,
-                              quick_quality=args.config == "quick", on_member=on_member)
+    manifest = train_ensemble(
+        spec,
+        cfg,
+        seeds,
+        out,
+        workers=workers,
+        name=args.name,
+        quick_quality=args.config == "quick",
+        on_member=on_member,
+    )
     print(_members_summary(manifest), file=sys.stderr)
     print(_quality_summary(manifest["metrics"]), file=sys.stderr)
-    print(f"bundle of {len(manifest['members'])} members written to {out} (set sha256 "
-          f"{manifest['weights_sha256'][:12]}…) in {time.monotonic() - t0:.0f} s; the set's checks "
-          f"{'passed' if manifest['metrics']['passed'] else 'FAILED'}", file=sys.stderr)
+    print(
+        f"bundle of {len(manifest['members'])} members written to {out} (set sha256 "
+        f"{manifest['weights_sha256'][:12]}…) in {time.monotonic() - t0:.0f} s; the set's checks "
+        f"{'passed' if manifest['metrics']['passed'] else 'FAILED'}",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -141,17 +181,25 @@ def _members_summary(manifest: dict) -> str:
         prior = (metrics.get("performance") or {}).get("prior", {})
         e, r = prior.get("ensemble", {}), prior.get("reference", {})
         wall = training.get("wall_s")
-        lines.append(f"member {k} (seed {m.get('seed')}): {training.get('updates', '?')} updates"
-                     + (f" in {wall:.0f} s" if isinstance(wall, (int, float)) else "")
-                     + (f", over the prior success {e['success_rate']:.1%}, return {e['mean_return']:.3f} "
-                        f"(best reference {r['mean_return']:.3f})" if e and r else "")
-                     + f"; checks {'pass' if metrics.get('passed') else 'FAIL'}")
+        lines.append(
+            f"member {k} (seed {m.get('seed')}): {training.get('updates', '?')} updates"
+            + (f" in {wall:.0f} s" if isinstance(wall, (int, float)) else "")
+            + (
+                f", over the prior success {e['success_rate']:.1%}, return {e['mean_return']:.3f} "
+                f"(best reference {r['mean_return']:.3f})"
+                if e and r
+                else ""
+            )
+            + f"; checks {'pass' if metrics.get('passed') else 'FAIL'}"
+        )
     agreement = manifest["metrics"].get("agreement") or {}
     for channel in ("action_v", "action_w"):
         a = agreement.get(channel)
         if a:
-            lines.append(f"agreement on {channel}: median sd between members {a['median_sd']:.3g}, "
-                         f"{a['share_above_twice_motor_noise']:.0%} of steps beyond 2 × the motor noise")
+            lines.append(
+                f"agreement on {channel}: median sd between members {a['median_sd']:.3g}, "
+                f"{a['share_above_twice_motor_noise']:.0%} of steps beyond 2 × the motor noise"
+            )
     lines.append("the set (the members' mean action as one policy):")
     return "\n".join(lines)
 
@@ -160,8 +208,10 @@ def _quality_summary(metrics: dict) -> str:
     lines = []
     for where in ("centre", "prior"):
         e, r = metrics["performance"][where]["ensemble"], metrics["performance"][where]["reference"]
-        lines.append(f"{where:>6}: success {e['success_rate']:.1%}, stop error {e['stop_error_m']:.3f} m, "
-                     f"return {e['mean_return']:.3f} (best reference {r['mean_return']:.3f})")
+        lines.append(
+            f"{where:>6}: success {e['success_rate']:.1%}, stop error {e['stop_error_m']:.3f} m, "
+            f"return {e['mean_return']:.3f} (best reference {r['mean_return']:.3f})"
+        )
     visible = [k for k, v in metrics["sensitivity"].items() if v["visible"]]
     lines.append(f"components with a visible effect: {len(visible)}/{len(metrics['sensitivity'])}")
     lines.append("checks: " + ", ".join(f"{k}={'pass' if v else 'FAIL'}" for k, v in metrics["checks"].items()))
@@ -172,12 +222,13 @@ def cmd_simulate(args) -> int:
     ensemble = load_bundle(args.ensemble)
     theta = _json_arg(args.theta, "theta")
     world = _json_arg(args.world, "world")
-    data = simulate_dataset(ensemble, theta, world, trials=args.trials, seed=args.seed,
-                            action_noise=args.action_noise)
+    data = simulate_dataset(ensemble, theta, world, trials=args.trials, seed=args.seed, action_noise=args.action_noise)
     data.write_csv(Path(args.out))
-    print(f"wrote {len(data.columns['trial'])} rows of {data.n_trials} trials to {args.out}; "
-          f"{data.stopped.mean():.0%} stopped, median stop distance {np.median(data.stop_distance):.2f} m",
-          file=sys.stderr)
+    print(
+        f"wrote {len(data.columns['trial'])} rows of {data.n_trials} trials to {args.out}; "
+        f"{data.stopped.mean():.0%} stopped, median stop distance {np.median(data.stop_distance):.2f} m",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -186,27 +237,36 @@ def cmd_demo(args) -> int:
     ensemble = load_bundle(args.ensemble)
     spec = ensemble.spec
     m = ensemble.manifest
-    print(f"ensemble {m['name']} (weights sha256 {ensemble.sha256[:12]}…), task {spec.name} v{spec.version}, "
-          f"Δt={spec.world.dt:g} s, world gains {spec.world.gain_v:g} m/s, {spec.world.gain_w:.3g} rad/s")
+    print(
+        f"ensemble {m['name']} (weights sha256 {ensemble.sha256[:12]}…), task {spec.name} v{spec.version}, "
+        f"Δt={spec.world.dt:g} s, world gains {spec.world.gain_v:g} m/s, {spec.world.gain_w:.3g} rad/s"
+    )
     print(f"θ components: {', '.join(f'{c.name} [{c.low:g}, {c.high:g}] {c.unit}' for c in spec.theta)}")
-    cases = [("at the prior centre (believed gains = world)", {}),
-             ("believing a 30% lower forward gain", {"gain_v": 0.7 * spec.world.gain_v}),
-             ("with a wider goal radius", {"goal_radius": spec.theta[spec.index('goal_radius')].high}),
-             ("with a high forward action cost", {"action_cost_v": spec.theta[spec.index('action_cost_v')].high})]
+    cases = [
+        ("at the prior centre (believed gains = world)", {}),
+        ("believing a 30% lower forward gain", {"gain_v": 0.7 * spec.world.gain_v}),
+        ("with a wider goal radius", {"goal_radius": spec.theta[spec.index("goal_radius")].high}),
+        ("with a high forward action cost", {"action_cost_v": spec.theta[spec.index("action_cost_v")].high}),
+    ]
     print(f"\nsimulated {args.trials} trials per agent, motor noise {args.action_noise}:")
     print(f"{'agent':<48} {'stopped':>8} {'in radius':>9} {'stop err':>9} {'progress':>9} {'duration':>9} {'speed':>7}")
     for label, theta in cases:
-        data = simulate_dataset(ensemble, theta, None, trials=args.trials, seed=args.seed,
-                                action_noise=args.action_noise)
+        data = simulate_dataset(
+            ensemble, theta, None, trials=args.trials, seed=args.seed, action_noise=args.action_noise
+        )
         b = data.behaviour
         in_radius = data.stopped & (data.stop_distance <= data.theta["goal_radius"])
-        print(f"{label:<48} {data.stopped.mean():>8.0%} {in_radius.mean():>9.0%} "
-              f"{b['stop_distance'].mean():>8.2f}m {b['overshoot'].mean():>9.2f} "
-              f"{b['duration'].mean():>8.2f}s {b['speed'].mean():>5.2f}m/s")
+        print(
+            f"{label:<48} {data.stopped.mean():>8.0%} {in_radius.mean():>9.0%} "
+            f"{b['stop_distance'].mean():>8.2f}m {b['overshoot'].mean():>9.2f} "
+            f"{b['duration'].mean():>8.2f}s {b['speed'].mean():>5.2f}m/s"
+        )
     checks = m.get("metrics", {}).get("checks", {})
     if checks:
-        print("\nquality checks of this ensemble: "
-              + ", ".join(f"{k}={'pass' if v else 'FAIL'}" for k, v in checks.items()))
+        print(
+            "\nquality checks of this ensemble: "
+            + ", ".join(f"{k}={'pass' if v else 'FAIL'}" for k, v in checks.items())
+        )
     print("\nnext: `irc simulate --help` writes a dataset; `irc train --config quick --out DIR` trains one.")
     return 0
 
@@ -232,6 +292,7 @@ def _read_trials(path: Path, spec: TaskSpec, world: dict) -> Trials:
     from models.data.declaration import Declaration
     from models.data.reading import read_csv_file
     from models.data.validation import prepare
+
     try:
         return prepare(read_csv_file(path), Declaration(world=world), spec).trials
     except DataContractError as e:
@@ -255,10 +316,14 @@ def _check_world_support(ensemble, world) -> None:
         if lo - 1e-9 <= value <= hi + 1e-9:
             continue
         if abs(hi - lo) <= 1e-12:
-            raise CliError(f"the ensemble was trained for world {key}={lo:g}; this dataset's world has {value:g}: "
-                           f"train an ensemble for that world")
-        raise CliError(f"the dataset's world {key}={value:g} is outside what the ensemble was trained for "
-                       f"[{lo:g}, {hi:g}]: train an ensemble for that world")
+            raise CliError(
+                f"the ensemble was trained for world {key}={lo:g}; this dataset's world has {value:g}: "
+                f"train an ensemble for that world"
+            )
+        raise CliError(
+            f"the dataset's world {key}={value:g} is outside what the ensemble was trained for "
+            f"[{lo:g}, {hi:g}]: train an ensemble for that world"
+        )
 
 
 def cmd_fit(args) -> int:
@@ -274,9 +339,16 @@ def cmd_fit(args) -> int:
     trials = _read_trials(path, spec, world_overrides)
     if args.optimizer == "scoring" and args.estimator == "prior-samples":
         raise CliError("the prior-samples estimator has no posterior draws to score; use --optimizer adam")
-    options = FitOptions(particles=args.particles, estimator=args.estimator, proposal=args.proposal,
-                         optimizer=args.optimizer, fixed=_fixed_args(args.fix),
-                         starts=args.starts, seed=args.seed, max_iterations=args.max_iterations).resolved()
+    options = FitOptions(
+        particles=args.particles,
+        estimator=args.estimator,
+        proposal=args.proposal,
+        optimizer=args.optimizer,
+        fixed=_fixed_args(args.fix),
+        starts=args.starts,
+        seed=args.seed,
+        max_iterations=args.max_iterations,
+    ).resolved()
     if args.threads:
         torch.set_num_threads(args.threads)
     spec.check_theta(spec.theta_vector(options.fixed))  # unknown or out-of-box values: refuse now
@@ -286,18 +358,35 @@ def cmd_fit(args) -> int:
         where = "" if e["start"] is None else f" (start {e['start'] + 1}/{options.starts})"
         if e.get("phase", "em") != "em":
             where += f" ({e['phase']})"
-        print(f"iteration {e['iteration']}{where}: log-likelihood {e['log_likelihood']:.1f}, {shown}, "
-              f"sigma_a={e['sigma_a']:.3g}", file=sys.stderr, flush=True)
+        print(
+            f"iteration {e['iteration']}{where}: log-likelihood {e['log_likelihood']:.1f}, {shown}, "
+            f"sigma_a={e['sigma_a']:.3g}",
+            file=sys.stderr,
+            flush=True,
+        )
 
-    print(f"fitting {trials.n} trials ({int(trials.mask.sum())} rows) with {ensemble.manifest['name']} "
-          f"(sha256 {ensemble.sha256[:12]}…), {options.particles} particles", file=sys.stderr)
+    print(
+        f"fitting {trials.n} trials ({int(trials.mask.sum())} rows) with {ensemble.manifest['name']} "
+        f"(sha256 {ensemble.sha256[:12]}…), {options.particles} particles",
+        file=sys.stderr,
+    )
     result = fit(ensemble, trials, options, progress=progress)
     if args.bootstrap:
         result.bootstrap = parametric_bootstrap(
-            ensemble, trials, result, args.bootstrap, options, workers=args.bootstrap_workers,
-            progress=lambda e: print(f"bootstrap {e['bootstrap_replicate']}/{e['of']}", file=sys.stderr))
-    out = result.to_json(dataset=str(path), n_trials=trials.n, units={c.name: c.unit for c in spec.theta},
-                         ensemble={"name": ensemble.manifest["name"], "sha256": ensemble.sha256})
+            ensemble,
+            trials,
+            result,
+            args.bootstrap,
+            options,
+            workers=args.bootstrap_workers,
+            progress=lambda e: print(f"bootstrap {e['bootstrap_replicate']}/{e['of']}", file=sys.stderr),
+        )
+    out = result.to_json(
+        dataset=str(path),
+        n_trials=trials.n,
+        units={c.name: c.unit for c in spec.theta},
+        ensemble={"name": ensemble.manifest["name"], "sha256": ensemble.sha256},
+    )
     if args.json:
         print(json.dumps(out))
     else:
@@ -329,19 +418,27 @@ def fit_text(out: dict) -> str:
     lines.append(f"{'sigma_a':>14} = {_g(out.get('sigma_a'))}" + ("  (their root mean square)" if motor else ""))
     se = out.get("log_likelihood_se")
     mc = f" ± {se:.1f} (Monte Carlo)" if se is not None else ""
-    lines.append(f"log-likelihood {out['log_likelihood']:.2f}{mc}, AIC {out['aic']:.1f}, BIC {out['bic']:.1f}, "
-                 f"{out['iterations']} iterations, {'converged' if out.get('converged') else 'NOT converged'}")
+    lines.append(
+        f"log-likelihood {out['log_likelihood']:.2f}{mc}, AIC {out['aic']:.1f}, BIC {out['bic']:.1f}, "
+        f"{out['iterations']} iterations, {'converged' if out.get('converged') else 'NOT converged'}"
+    )
     if share:
-        lines.append(f"between networks: the fit ran with {between.get('members')} networks; their disagreement's "
-                     f"share of each interval's variance is in the last column")
+        lines.append(
+            f"between networks: the fit ran with {between.get('members')} networks; their disagreement's "
+            f"share of each interval's variance is in the last column"
+        )
     gof = out.get("goodness_of_fit") or {}
     if gof.get("z") is not None:
-        lines.append(f"goodness of fit: z = {gof['z']:.2f} (ln p̂ {gof['log_likelihood']:.1f} against "
-                     f"{gof['expected']:.1f} ± {gof['sd']:.1f} for data simulated at θ̂); "
-                     f"{gof.get('trials_below', 0)} trials below −3 sd{_worst(gof)}")
+        lines.append(
+            f"goodness of fit: z = {gof['z']:.2f} (ln p̂ {gof['log_likelihood']:.1f} against "
+            f"{gof['expected']:.1f} ± {gof['sd']:.1f} for data simulated at θ̂); "
+            f"{gof.get('trials_below', 0)} trials below −3 sd{_worst(gof)}"
+        )
     for edge in gof.get("at_box_edge") or []:
-        lines.append(f"at the box edge: {edge['name']} = {_g(edge['value'])} on the {edge['edge']} edge of "
-                     f"[{_g(edge['box'][0])}, {_g(edge['box'][1])}]")
+        lines.append(
+            f"at the box edge: {edge['name']} = {_g(edge['value'])} on the {edge['edge']} edge of "
+            f"[{_g(edge['box'][0])}, {_g(edge['box'][1])}]"
+        )
     lines.extend(f"warning: {w}" for w in out.get("warnings") or [])
     return "\n".join(lines)
 
@@ -360,8 +457,10 @@ def _worst(gof: dict) -> str:
 def build_parser(extend=None) -> argparse.ArgumentParser:
     """`extend(subparsers)` lets the service add its commands (serve, keys, …) without models/ knowing them."""
     from models.inference import EM_ITERATIONS, PARTICLES_HELP, FitOptions
-    parser = argparse.ArgumentParser(prog="irc", description="IRC Lab Service: inverse rational control "
-                                     "for the catching-fireflies task.")
+
+    parser = argparse.ArgumentParser(
+        prog="irc", description="IRC Lab Service: inverse rational control for the catching-fireflies task."
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("train", help="train a θ-conditioned ensemble and write a bundle")
@@ -372,13 +471,27 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--max-minutes", type=float, default=None, help="stop training after this wall time")
-    p.add_argument("--updates", type=int, default=None,
-                   help="TD3 updates in all (default: the config's; the warm start comes before them)")
-    p.add_argument("--members", type=int, default=1, metavar="K",
-                   help="train K networks of the recipe with seeds --seed, --seed + 1, … and write one ensemble "
-                        "bundle of them (default 1: one network)")
-    p.add_argument("--workers", type=int, default=2, metavar="W",
-                   help="with --members: train W members at a time, each in a process of one torch thread")
+    p.add_argument(
+        "--updates",
+        type=int,
+        default=None,
+        help="TD3 updates in all (default: the config's; the warm start comes before them)",
+    )
+    p.add_argument(
+        "--members",
+        type=int,
+        default=1,
+        metavar="K",
+        help="train K networks of the recipe with seeds --seed, --seed + 1, … and write one ensemble "
+        "bundle of them (default 1: one network)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        metavar="W",
+        help="with --members: train W members at a time, each in a process of one torch thread",
+    )
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("simulate", help="simulate an agent and write a tidy CSV dataset")
@@ -397,20 +510,41 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--world", help="JSON object of world parameters (default: the ensemble's world)")
     p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a θ component fixed (repeatable)")
     p.add_argument("--particles", type=int, default=None, help=PARTICLES_HELP)
-    p.add_argument("--proposal", choices=("linearised", "prior"), default="linearised",
-                   help="particle proposal for the agent's observations")
-    p.add_argument("--starts", type=int, default=FitOptions.starts,
-                   help=f"multi-start: best of this many starts (default {FitOptions.starts})")
-    p.add_argument("--max-iterations", type=int, default=None,
-                   help=f"each EM run's cap (default: {EM_ITERATIONS['scoring']} under scoring, "
-                        f"{EM_ITERATIONS['adam']} under adam)")
+    p.add_argument(
+        "--proposal",
+        choices=("linearised", "prior"),
+        default="linearised",
+        help="particle proposal for the agent's observations",
+    )
+    p.add_argument(
+        "--starts",
+        type=int,
+        default=FitOptions.starts,
+        help=f"multi-start: best of this many starts (default {FitOptions.starts})",
+    )
+    p.add_argument(
+        "--max-iterations",
+        type=int,
+        default=None,
+        help=f"each EM run's cap (default: {EM_ITERATIONS['scoring']} under scoring, "
+        f"{EM_ITERATIONS['adam']} under adam)",
+    )
     p.add_argument("--estimator", choices=("mcem", "prior-samples"), default="mcem")
-    p.add_argument("--optimizer", choices=("scoring", "adam"), default=None,
-                   help="scoring (default, mcem only): EM, then Fisher scoring on the marginal likelihood to its "
-                        "maximum; adam (the default for prior-samples): the classical EM M-step alone")
+    p.add_argument(
+        "--optimizer",
+        choices=("scoring", "adam"),
+        default=None,
+        help="scoring (default, mcem only): EM, then Fisher scoring on the marginal likelihood to its "
+        "maximum; adam (the default for prior-samples): the classical EM M-step alone",
+    )
     p.add_argument("--bootstrap", type=int, default=0, metavar="B", help="parametric-bootstrap replicates")
-    p.add_argument("--bootstrap-workers", type=int, default=1, metavar="W",
-                   help="run the replicates in W processes (one torch thread each)")
+    p.add_argument(
+        "--bootstrap-workers",
+        type=int,
+        default=1,
+        metavar="W",
+        help="run the replicates in W processes (one torch thread each)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")

@@ -52,6 +52,7 @@ def _unavailable(what: str, error: Exception):
 def postgres_url():
     """A fresh database on the machine's PostgreSQL for this test session, dropped afterwards."""
     from sqlalchemy import create_engine, text
+
     name = f"irc_test_{uuid.uuid4().hex[:10]}"
     admin = create_engine(POSTGRES_ADMIN_URL, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3})
     try:
@@ -62,6 +63,7 @@ def postgres_url():
     base, _ = POSTGRES_ADMIN_URL.rsplit("/", 1)
     yield f"{base}/{name}"
     from app.db.session import engine_for
+
     engine_for(f"{base}/{name}").dispose()
     with admin.connect() as conn:
         conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
@@ -71,6 +73,7 @@ def postgres_url():
 @pytest.fixture(scope="session")
 def redis_url():
     import redis
+
     try:
         client = redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2)
         client.ping()
@@ -89,6 +92,7 @@ def sqlite_template(tmp_path_factory):
     from app.cli import setup_database
     from app.core.settings import Settings
     from app.db.session import engine_for
+
     root = tmp_path_factory.mktemp("template")
     url = f"sqlite:///{root / 'irc.db'}"
     setup_database(Settings(home=root / "home", database_url=url))
@@ -110,18 +114,30 @@ def database_url(request, tmp_path):
 
     from app.db.migrate import upgrade
     from app.db.session import engine_for
+
     upgrade(url)
     with engine_for(url).begin() as conn:
-        conn.execute(text("TRUNCATE ensemble_alias_audit, ensemble_aliases, ensemble_versions, idempotency_keys, "
-                          "jobs, datasets, api_keys, labs CASCADE"))
+        conn.execute(
+            text(
+                "TRUNCATE ensemble_alias_audit, ensemble_aliases, ensemble_versions, idempotency_keys, "
+                "jobs, datasets, api_keys, labs CASCADE"
+            )
+        )
     return url
 
 
 @pytest.fixture
 def settings(tmp_path, database_url):
     from app.core.settings import Settings
-    return Settings(home=tmp_path / "home", database_url=database_url, lease_seconds=30, heartbeat_seconds=1,
-                    reaper_interval_seconds=0.5, requeue_after_seconds=60)
+
+    return Settings(
+        home=tmp_path / "home",
+        database_url=database_url,
+        lease_seconds=30,
+        heartbeat_seconds=1,
+        reaper_interval_seconds=0.5,
+        requeue_after_seconds=60,
+    )
 
 
 @pytest.fixture
@@ -131,6 +147,7 @@ def service(settings):
 
     from app.cli import setup_database
     from app.main import create_app
+
     setup_database(settings)
     app = create_app(settings, run_reaper=False)
     with TestClient(app) as client:
@@ -152,6 +169,7 @@ def simulated():
     """A small simulated dataset (θ ≠ φ) from the shipped ensemble, as tidy columns."""
     from models.agent.bundle import load_bundle
     from models.data.simulate import simulate_dataset
+
     data = simulate_dataset(load_bundle("default"), theta={"gain_v": 1.6, "goal_radius": 0.5}, trials=24, seed=3)
     return data.columns
 
@@ -181,6 +199,7 @@ def worker(settings, tmp_path):
         w = Worker(for_settings or settings, tmp_path / "worker.log")
         workers.append(w)
         return w
+
     yield start
     for w in workers:
         w.stop()
@@ -193,6 +212,7 @@ def pytest_collection_modifyitems(config, items):
         params = getattr(getattr(item, "callspec", None), "params", {})
         if params.get("database_url") == "postgresql" or SERVICE_FIXTURES & set(item.fixturenames):
             item.add_marker(pytest.mark.integration)
-        if (not any(item.get_closest_marker(kind) for kind in KINDS)
-                and any(Path(item.path).is_relative_to(d) for d in UNIT_BY_DEFAULT)):
+        if not any(item.get_closest_marker(kind) for kind in KINDS) and any(
+            Path(item.path).is_relative_to(d) for d in UNIT_BY_DEFAULT
+        ):
             item.add_marker(pytest.mark.unit)

@@ -33,9 +33,24 @@ def test_site_builds_strict(tmp_path):
     if importlib.util.find_spec("mkdocs") is None:
         pytest.skip("mkdocs is not installed (pip install -e '.[dev]')")
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}  # material's banner on stderr, not a problem
-    run = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--config-file",
-                          str(ROOT / "mkdocs.yml"), "--site-dir", str(tmp_path / "site")],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mkdocs",
+            "build",
+            "--strict",
+            "--config-file",
+            str(ROOT / "mkdocs.yml"),
+            "--site-dir",
+            str(tmp_path / "site"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
     assert run.returncode == 0, f"mkdocs build --strict failed ({run.returncode}):\n{run.stderr}\n{run.stdout}"
 
 
@@ -52,7 +67,9 @@ def test_cited_pages_exist():
 def test_reference_pattern():
     """The pattern finds citations in prose and not parts of other paths."""
     assert DOC_REFERENCE.findall("See docs/design/prefix-tree.md and docs/design/latent-noise.md.") == [
-        "design/prefix-tree.md", "design/latent-noise.md"]
+        "design/prefix-tree.md",
+        "design/latent-noise.md",
+    ]
     assert DOC_REFERENCE.findall("(docs/index.md#top)") == ["index.md"]
     assert DOC_REFERENCE.findall("mkdocs/x.md site/docs/y.md https://h/docs/z.md") == []
 
@@ -62,7 +79,9 @@ def test_no_citations_outside_the_repository():
     for paths, needles in ((_code_files(), ("DESIGN §",)), (_doc_pages(), OUTSIDE_CITATIONS)):
         for path in paths:
             for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-                offending.extend(f"{path.relative_to(ROOT)}:{lineno}: {needle!r}" for needle in needles
-                                 if needle in line)
-    assert not offending, ("cite the documentation site (docs/…), not the design notes outside the repository:\n"
-                           + "\n".join(offending))
+                offending.extend(
+                    f"{path.relative_to(ROOT)}:{lineno}: {needle!r}" for needle in needles if needle in line
+                )
+    assert not offending, (
+        "cite the documentation site (docs/…), not the design notes outside the repository:\n" + "\n".join(offending)
+    )

@@ -50,11 +50,28 @@ def test_no_known_vulnerabilities(tmp_path):
     if problem:
         _unavailable(f"the vulnerability service (PyPI's JSON API) is unreachable: {problem}")
     report = tmp_path / "audit.json"
-    run = subprocess.run([str(PIP_AUDIT), "--strict", "--progress-spinner", "off", "--skip-editable",
-                          "--format", "json", "--output", str(report)], capture_output=True, text=True, timeout=600)
+    run = subprocess.run(
+        [
+            str(PIP_AUDIT),
+            "--strict",
+            "--progress-spinner",
+            "off",
+            "--skip-editable",
+            "--format",
+            "json",
+            "--output",
+            str(report),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     data = json.loads(report.read_text()) if report.exists() and report.stat().st_size else {}
-    found = [f"{d['name']} {d.get('version')}: {v['id']} (fixed in {', '.join(v.get('fix_versions') or []) or '—'})"
-             for d in data.get("dependencies", []) for v in d.get("vulns", [])]
+    found = [
+        f"{d['name']} {d.get('version')}: {v['id']} (fixed in {', '.join(v.get('fix_versions') or []) or '—'})"
+        for d in data.get("dependencies", [])
+        for v in d.get("vulns", [])
+    ]
     assert not found, "known vulnerabilities:\n" + "\n".join(found)
     # --strict: a distribution that could not be audited is a failure too (stderr names it).
     assert run.returncode == 0, f"pip-audit exited {run.returncode}:\n{run.stderr[-4000:]}"

@@ -51,12 +51,15 @@ class Caller:
     is_admin: bool
 
 
-def get_caller(session: Annotated[Session, Depends(get_session)],
-               x_api_key: Annotated[str | None, Header(description="your lab's API key")] = None) -> Caller:
+def get_caller(
+    session: Annotated[Session, Depends(get_session)],
+    x_api_key: Annotated[str | None, Header(description="your lab's API key")] = None,
+) -> Caller:
     unauthorized = {"WWW-Authenticate": "X-API-Key"}
     if not x_api_key:
-        raise Problem(401, "Unauthorized", "send your API key in the X-API-Key header", slug="unauthorized",
-                      headers=unauthorized)
+        raise Problem(
+            401, "Unauthorized", "send your API key in the X-API-Key header", slug="unauthorized", headers=unauthorized
+        )
     key = authenticate(session, x_api_key)
     if key is None:
         raise Problem(401, "Unauthorized", "the API key is not valid", slug="unauthorized", headers=unauthorized)
@@ -80,9 +83,13 @@ Limit = Annotated[int, Query(ge=1, le=200)]
 Offset = Annotated[int, Query(ge=0, le=1_000_000_000)]
 
 # The schema states what app.services.idempotency accepts (checked there, so a bad key gets its clear 400).
-IdempotencyKey = Annotated[str | None, Header(
-    description="makes the POST safe to retry: the same key with the same request gets the first answer again",
-    json_schema_extra={"minLength": 1, "maxLength": 200, "pattern": "^[ -~]+$"})]
+IdempotencyKey = Annotated[
+    str | None,
+    Header(
+        description="makes the POST safe to retry: the same key with the same request gets the first answer again",
+        json_schema_extra={"minLength": 1, "maxLength": 200, "pattern": "^[ -~]+$"},
+    ),
+]
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 SessionDep = Annotated[Session, Depends(get_session)]

@@ -22,9 +22,13 @@ def make_celery(settings: Settings) -> Celery:
         folder = settings.broker_folder
         for sub in ("queue", "processed", "control"):
             (folder / sub).mkdir(parents=True, exist_ok=True)
-        transport_options = {"data_folder_in": str(folder / "queue"), "data_folder_out": str(folder / "queue"),
-                             "processed_folder": str(folder / "processed"), "store_processed": False,
-                             "control_folder": str(folder / "control")}
+        transport_options = {
+            "data_folder_in": str(folder / "queue"),
+            "data_folder_out": str(folder / "queue"),
+            "processed_folder": str(folder / "processed"),
+            "store_processed": False,
+            "control_folder": str(folder / "control"),
+        }
     else:
         # Unacked messages come back after this long; leases and the reaper do the fast recovery.
         transport_options = {"visibility_timeout": 4 * 3600}
@@ -42,7 +46,8 @@ def make_celery(settings: Settings) -> Celery:
         worker_max_memory_per_child=settings.worker_max_memory_mb * 1024,
         worker_concurrency=settings.worker_concurrency,
         worker_hijack_root_logger=False,
-        task_serializer="json", accept_content=["json"],  # never pickle
+        task_serializer="json",
+        accept_content=["json"],  # never pickle
     )
     return celery
 

@@ -71,11 +71,25 @@ class BodySizeLimit:
 
     @staticmethod
     async def _refuse(send: Send, limit: int) -> None:
-        body = json.dumps({"type": TYPE_BASE + "content-too-large", "title": "Content too large", "status": 413,
-                           "detail": f"the request body is over the limit of {limit} bytes"}).encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", MEDIA_TYPE.encode()), (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})
+        body = json.dumps(
+            {
+                "type": TYPE_BASE + "content-too-large",
+                "title": "Content too large",
+                "status": 413,
+                "detail": f"the request body is over the limit of {limit} bytes",
+            }
+        ).encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", MEDIA_TYPE.encode()),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
 
@@ -95,8 +109,14 @@ class RateLimit:
 
     EXEMPT = UNLIMITED_PATHS
 
-    def __init__(self, app: ASGIApp, per_minute: int, burst: int, max_buckets: int = 100_000,
-                 clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        app: ASGIApp,
+        per_minute: int,
+        burst: int,
+        max_buckets: int = 100_000,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.app, self.per_minute, self.burst = app, per_minute, burst
         self.rate = per_minute / 60.0  # tokens a second
         self.max_buckets, self.clock = max_buckets, clock
@@ -132,12 +152,26 @@ class RateLimit:
         if wait == 0.0:
             return await self.app(scope, receive, send)
         retry = max(1, math.ceil(wait))
-        body = json.dumps({"type": TYPE_BASE + "rate-limited", "title": "Too many requests", "status": 429,
-                           "detail": f"over the limit of {self.per_minute} requests a minute (bursts of "
-                                     f"{self.burst}) for this {'API key' if who.startswith(b'key:') else 'client'}; "
-                                     f"retry in {retry} s",
-                           "instance": scope["path"]}).encode()
-        await send({"type": "http.response.start", "status": 429,
-                    "headers": [(b"content-type", MEDIA_TYPE.encode()), (b"content-length", str(len(body)).encode()),
-                                (b"retry-after", str(retry).encode())]})
+        body = json.dumps(
+            {
+                "type": TYPE_BASE + "rate-limited",
+                "title": "Too many requests",
+                "status": 429,
+                "detail": f"over the limit of {self.per_minute} requests a minute (bursts of "
+                f"{self.burst}) for this {'API key' if who.startswith(b'key:') else 'client'}; "
+                f"retry in {retry} s",
+                "instance": scope["path"],
+            }
+        ).encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 429,
+                "headers": [
+                    (b"content-type", MEDIA_TYPE.encode()),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"retry-after", str(retry).encode()),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})

@@ -15,9 +15,13 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 class Metrics:
     def __init__(self, *collectors: Collector):
         self.registry = CollectorRegistry()
-        self.latency = Histogram("irc_http_request_duration_seconds", "HTTP request latency",
-                                 ["method", "route", "status"], registry=self.registry,
-                                 buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10))
+        self.latency = Histogram(
+            "irc_http_request_duration_seconds",
+            "HTTP request latency",
+            ["method", "route", "status"],
+            registry=self.registry,
+            buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10),
+        )
         for collector in collectors:
             self.registry.register(collector)
 
@@ -46,5 +50,6 @@ class RequestMetrics:
         finally:
             route: Any = scope.get("route")
             # The route template, not the raw path: ids must not explode the label space.
-            self.metrics.latency.labels(scope["method"], getattr(route, "path", "unmatched"),
-                                        str(status)).observe(time.perf_counter() - t0)
+            self.metrics.latency.labels(scope["method"], getattr(route, "path", "unmatched"), str(status)).observe(
+                time.perf_counter() - t0
+            )

@@ -18,8 +18,15 @@ TYPE_BASE = "https://irc-lab.example/problems/"
 
 
 class Problem(Exception):
-    def __init__(self, status: int, title: str, detail: str | None = None, slug: str | None = None,
-                 headers: dict[str, str] | None = None, **extra: Any):
+    def __init__(
+        self,
+        status: int,
+        title: str,
+        detail: str | None = None,
+        slug: str | None = None,
+        headers: dict[str, str] | None = None,
+        **extra: Any,
+    ):
         super().__init__(detail or title)
         self.status, self.title, self.detail = status, title, detail
         self.slug = slug or title.lower().replace(" ", "-")
@@ -27,11 +34,20 @@ class Problem(Exception):
         self.extra = extra
 
 
-def problem_response(status: int, title: str, detail: str | None = None, slug: str | None = None,
-                     instance: str | None = None, headers: dict[str, str] | None = None,
-                     **extra: Any) -> JSONResponse:
-    body: dict[str, Any] = {"type": TYPE_BASE + (slug or title.lower().replace(" ", "-")), "title": title,
-                            "status": status}
+def problem_response(
+    status: int,
+    title: str,
+    detail: str | None = None,
+    slug: str | None = None,
+    instance: str | None = None,
+    headers: dict[str, str] | None = None,
+    **extra: Any,
+) -> JSONResponse:
+    body: dict[str, Any] = {
+        "type": TYPE_BASE + (slug or title.lower().replace(" ", "-")),
+        "title": title,
+        "status": status,
+    }
     if detail:
         body["detail"] = detail
     if instance:
@@ -50,17 +66,29 @@ def _location(loc: Sequence[Any]) -> str:
 
 # The shape of every error body (RFC 9457), as the OpenAPI document states it.
 PROBLEM_SCHEMA: dict[str, Any] = {
-    "title": "Problem", "type": "object", "required": ["type", "title", "status"],
-    "properties": {"type": {"type": "string"}, "title": {"type": "string"}, "status": {"type": "integer"},
-                   "detail": {"type": "string"}, "instance": {"type": "string"}},
+    "title": "Problem",
+    "type": "object",
+    "required": ["type", "title", "status"],
+    "properties": {
+        "type": {"type": "string"},
+        "title": {"type": "string"},
+        "status": {"type": "integer"},
+        "detail": {"type": "string"},
+        "instance": {"type": "string"},
+    },
     "additionalProperties": True,  # extension members: row, column, field, errors, …
 }
-_DESCRIPTIONS = {400: "The request cannot be read (body, multipart form or a header)",
-                 401: "No API key, or not a valid one", 403: "An admin key is needed",
-                 404: "No such resource (or another lab's)", 409: "Conflict with the resource's state",
-                 413: "The body is over the size limit",
-                 422: "Invalid input; the detail names the field, row or column",
-                 429: "Over the request rate; see Retry-After", 503: "A dependency is down; retry later"}
+_DESCRIPTIONS = {
+    400: "The request cannot be read (body, multipart form or a header)",
+    401: "No API key, or not a valid one",
+    403: "An admin key is needed",
+    404: "No such resource (or another lab's)",
+    409: "Conflict with the resource's state",
+    413: "The body is over the size limit",
+    422: "Invalid input; the detail names the field, row or column",
+    429: "Over the request rate; see Retry-After",
+    503: "A dependency is down; retry later",
+}
 UNLIMITED_PATHS = frozenset({"/healthz", "/readyz", "/metrics"})  # no rate limit (app.core.limits.RateLimit)
 # The `responses` entry of a route that answers problems (the shape is filled in by `_document`).
 PROBLEM_RESPONSE: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
@@ -88,8 +116,9 @@ def _document(schema: dict[str, Any]) -> dict[str, Any]:
                 entry.setdefault("description", _DESCRIPTIONS.get(code, "Error"))
                 entry["content"] = {MEDIA_TYPE: ref}
             if "429" in responses:
-                responses["429"]["headers"] = {"Retry-After": {"description": "seconds until a request is accepted",
-                                                               "schema": {"type": "integer"}}}
+                responses["429"]["headers"] = {
+                    "Retry-After": {"description": "seconds until a request is accepted", "schema": {"type": "integer"}}
+                }
     text = json.dumps(schema)
     for unused in ("HTTPValidationError", "ValidationError"):
         if f'"#/components/schemas/{unused}"' not in text:
@@ -109,20 +138,23 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(Problem)
     async def _problem(request: Request, exc: Problem) -> JSONResponse:
-        return problem_response(exc.status, exc.title, exc.detail, exc.slug, request.url.path, exc.headers,
-                                **exc.extra)
+        return problem_response(exc.status, exc.title, exc.detail, exc.slug, request.url.path, exc.headers, **exc.extra)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = [{"field": _location(e.get("loc", ())), "message": e.get("msg", "invalid")}
-                  for e in exc.errors()]
+        errors = [{"field": _location(e.get("loc", ())), "message": e.get("msg", "invalid")} for e in exc.errors()]
         detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors[:5])
         return problem_response(422, "Invalid request", detail, "invalid-request", request.url.path, errors=errors)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        titles = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 413: "Content too large",
-                  401: "Unauthorized"}
+        titles = {
+            400: "Bad request",
+            404: "Not found",
+            405: "Method not allowed",
+            413: "Content too large",
+            401: "Unauthorized",
+        }
         title = titles.get(exc.status_code, "HTTP error")
         detail = str(exc.detail) if exc.detail else None
         # The framework's own words, made to say what is wrong.
@@ -131,32 +163,54 @@ def install(app: FastAPI) -> None:
                 "Not Found": f"no route matches {request.url.path}",
                 "Method Not Allowed": f"{request.method} is not allowed on {request.url.path}",
                 "There was an error parsing the body": "the body could not be read as JSON (not UTF-8, nested too "
-                                                       "deeply, or a number with too many digits)",
+                "deeply, or a number with too many digits)",
             }.get(detail, detail)
-        return problem_response(exc.status_code, title, detail, instance=request.url.path,
-                                headers=getattr(exc, "headers", None))
+        return problem_response(
+            exc.status_code, title, detail, instance=request.url.path, headers=getattr(exc, "headers", None)
+        )
 
     @app.exception_handler(OperationalError)
     @app.exception_handler(PoolTimeout)
     async def _database_down(request: Request, exc: Exception) -> JSONResponse:
-        return problem_response(503, "Service unavailable", "the database is unreachable; retry shortly",
-                                "database-unavailable", request.url.path, headers={"Retry-After": "5"})
+        return problem_response(
+            503,
+            "Service unavailable",
+            "the database is unreachable; retry shortly",
+            "database-unavailable",
+            request.url.path,
+            headers={"Retry-After": "5"},
+        )
 
     @app.exception_handler(DBAPIError)
     async def _database_error(request: Request, exc: DBAPIError) -> JSONResponse:
         if exc.connection_invalidated:
-            return problem_response(503, "Service unavailable", "the database connection was lost; retry shortly",
-                                    "database-unavailable", request.url.path, headers={"Retry-After": "5"})
+            return problem_response(
+                503,
+                "Service unavailable",
+                "the database connection was lost; retry shortly",
+                "database-unavailable",
+                request.url.path,
+                headers={"Retry-After": "5"},
+            )
         if isinstance(exc, DataError):
             # Routes check what they take from the request; this is the backstop for a value the
             # database cannot even compare (a NUL character in PostgreSQL text, a number past bigint).
-            return problem_response(422, "Invalid request", "a value in the request is out of range or contains "
-                                    "a character the database cannot store (e.g. NUL)", "invalid-request",
-                                    request.url.path)
+            return problem_response(
+                422,
+                "Invalid request",
+                "a value in the request is out of range or contains a character the database cannot store (e.g. NUL)",
+                "invalid-request",
+                request.url.path,
+            )
         raise exc
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         logging.getLogger("irc").exception("unhandled error on %s", request.url.path)
-        return problem_response(500, "Internal error", "an unexpected error occurred; it has been logged",
-                                "internal-error", request.url.path)
+        return problem_response(
+            500,
+            "Internal error",
+            "an unexpected error occurred; it has been logged",
+            "internal-error",
+            request.url.path,
+        )

@@ -30,6 +30,7 @@ def utcnow() -> dt.datetime:
 
 class UTCDateTime(TypeDecorator[dt.datetime]):
     """Aware UTC datetimes on every backend (SQLite keeps no zone; we store naive UTC, return aware)."""
+
     impl = DateTime
     cache_ok = True
 
@@ -81,8 +82,14 @@ class Dataset(Base):
     deleted_at: Mapped[datetime | None] = mapped_column(default=None)
     __table_args__ = (
         # One live dataset per content per lab: a re-upload returns it (and a race cannot make two).
-        Index("uq_datasets_live_content", "lab_id", "content_hash", unique=True,
-              sqlite_where=text("deleted_at IS NULL"), postgresql_where=text("deleted_at IS NULL")),
+        Index(
+            "uq_datasets_live_content",
+            "lab_id",
+            "content_hash",
+            unique=True,
+            sqlite_where=text("deleted_at IS NULL"),
+            postgresql_where=text("deleted_at IS NULL"),
+        ),
     )
 
 
@@ -90,11 +97,13 @@ class Job(Base):
     """A fit or a training, or a child of one (a member of an ensemble training). The row is the
     truth; the broker only rings the doorbell. A job with children (parent_id pointing at it) runs
     only once every child has succeeded (app/services/jobs.py)."""
+
     __tablename__ = "jobs"
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
     kind: Mapped[str] = mapped_column(String(16))  # "fit" | "train" | "train-member"
-    parent_id: Mapped[str | None] = mapped_column(ForeignKey("jobs.id", name="fk_jobs_parent_id_jobs"), index=True,
-                                                  default=None)
+    parent_id: Mapped[str | None] = mapped_column(
+        ForeignKey("jobs.id", name="fk_jobs_parent_id_jobs"), index=True, default=None
+    )
     lab_id: Mapped[str] = mapped_column(ForeignKey("labs.id"), index=True)
     dataset_id: Mapped[str | None] = mapped_column(ForeignKey("datasets.id"), index=True)
     ensemble_name: Mapped[str | None] = mapped_column(String(100))
@@ -122,6 +131,7 @@ class Job(Base):
 
 class IdempotencyRecord(Base):
     """A POST answered under an Idempotency-Key: a retry with the same key gets the same answer."""
+
     __tablename__ = "idempotency_keys"
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     lab_id: Mapped[str] = mapped_column(ForeignKey("labs.id"))
@@ -137,6 +147,7 @@ class IdempotencyRecord(Base):
 
 class EnsembleVersion(Base):
     """An immutable registered ensemble version."""
+
     __tablename__ = "ensemble_versions"
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
     name: Mapped[str] = mapped_column(String(100))

@@ -33,14 +33,16 @@ class Datasets:
 
     def page(self, limit: int, offset: int) -> tuple[list[Dataset], int]:
         total = self.session.scalar(select(func.count()).select_from(self._live().subquery()))
-        rows = self.session.scalars(self._live().order_by(Dataset.created_at.desc(), Dataset.id)
-                                    .limit(limit).offset(offset)).all()
+        rows = self.session.scalars(
+            self._live().order_by(Dataset.created_at.desc(), Dataset.id).limit(limit).offset(offset)
+        ).all()
         return list(rows), int(total or 0)
 
     def soft_delete(self, dataset: Dataset, now: dt.datetime) -> None:
         """The dataset and every job of it soft-deleted, in the session's transaction."""
-        self.session.execute(update(Job).where(Job.dataset_id == dataset.id, Job.lab_id == self.lab_id)
-                             .values(deleted_at=now))
+        self.session.execute(
+            update(Job).where(Job.dataset_id == dataset.id, Job.lab_id == self.lab_id).values(deleted_at=now)
+        )
         self.session.execute(update(Dataset).where(Dataset.id == dataset.id).values(deleted_at=now))
 
 
@@ -52,8 +54,9 @@ class Jobs:
         self.session, self.lab_id, self.kind = session, lab_id, kind
 
     def _live(self) -> Select[Job]:
-        return select(Job).where(Job.lab_id == self.lab_id, Job.kind == self.kind, Job.deleted_at.is_(None),
-                                 Job.parent_id.is_(None))
+        return select(Job).where(
+            Job.lab_id == self.lab_id, Job.kind == self.kind, Job.deleted_at.is_(None), Job.parent_id.is_(None)
+        )
 
     def get(self, job_id: str) -> Job:
         if not is_id(job_id):
@@ -63,8 +66,9 @@ class Jobs:
             raise not_found(self.kind)
         return row
 
-    def page(self, limit: int, offset: int, dataset: str | None = None,
-             status: str | None = None) -> tuple[list[Job], int]:
+    def page(
+        self, limit: int, offset: int, dataset: str | None = None, status: str | None = None
+    ) -> tuple[list[Job], int]:
         q = self._live()
         if dataset is not None:
             q = q.where(Job.dataset_id == dataset)
@@ -80,5 +84,8 @@ class Jobs:
 
     def in_group(self, group: str) -> list[Job]:
         """The fits of one per-subject request (options.group), oldest first."""
-        return list(self.session.scalars(self._live().where(Job.options["group"].as_string() == group)
-                                         .order_by(Job.created_at, Job.id)))
+        return list(
+            self.session.scalars(
+                self._live().where(Job.options["group"].as_string() == group).order_by(Job.created_at, Job.id)
+            )
+        )

@@ -25,8 +25,9 @@ def make_engine(url: str) -> Engine:
 
         return engine
     # pool_pre_ping: a restarted PostgreSQL costs one failed request, not a pool of dead connections.
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20, pool_timeout=5,
-                         connect_args={"connect_timeout": 3})
+    return create_engine(
+        url, pool_pre_ping=True, pool_size=10, max_overflow=20, pool_timeout=5, connect_args={"connect_timeout": 3}
+    )
 
 
 @lru_cache(maxsize=8)

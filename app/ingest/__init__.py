@@ -21,6 +21,19 @@ from app.ingest.pipeline import Ingested, ingest, prepare
 from models.data.contract import DataContractError
 from models.data.validation import PreparedDataset
 
-__all__ = ["DataContractError", "DatasetMetadata", "Ingested", "PreparedDataset", "TrialFiltersIn", "canonical_csv",
-           "content_hash", "detect_format", "ingest", "load_canonical", "parse_metadata", "prepare", "read_table",
-           "subject_rows"]
+__all__ = [
+    "DataContractError",
+    "DatasetMetadata",
+    "Ingested",
+    "PreparedDataset",
+    "TrialFiltersIn",
+    "canonical_csv",
+    "content_hash",
+    "detect_format",
+    "ingest",
+    "load_canonical",
+    "parse_metadata",
+    "prepare",
+    "read_table",
+    "subject_rows",
+]

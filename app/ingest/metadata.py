@@ -80,10 +80,13 @@ class TrialFiltersIn(BaseModel):
 
     def filters(self) -> TrialFilters:
         """The filters as models.data applies them."""
-        return TrialFilters(duration_s=self.duration_s, min_target_distance=self.min_target_distance,
-                            rewarded_only=self.rewarded_only,
-                            conditions=None if self.conditions is None else tuple(str(c) for c in self.conditions),
-                            last_fraction_of_session=self.last_fraction_of_session)
+        return TrialFilters(
+            duration_s=self.duration_s,
+            min_target_distance=self.min_target_distance,
+            rewarded_only=self.rewarded_only,
+            conditions=None if self.conditions is None else tuple(str(c) for c in self.conditions),
+            last_fraction_of_session=self.last_fraction_of_session,
+        )
 
 
 class DatasetMetadata(BaseModel):
@@ -122,8 +125,10 @@ class DatasetMetadata(BaseModel):
         if value[:1] in _FORMULA_START:
             # A spreadsheet opening an export would evaluate it (CSV/formula injection). Names are
             # only ever stored as data, but refusing them is simpler than neutralising every export.
-            raise ValueError(f"must not start with {value[0]!r}: a name starting with one of "
-                             f"{' '.join(_FORMULA_START)} would be run as a formula by spreadsheets")
+            raise ValueError(
+                f"must not start with {value[0]!r}: a name starting with one of "
+                f"{' '.join(_FORMULA_START)} would be run as a formula by spreadsheets"
+            )
         return value or None
 
     @field_validator("dt")
@@ -162,8 +167,10 @@ class DatasetMetadata(BaseModel):
                 continue
             if ours not in KNOWN:
                 hint = f" (did you mean {ours.strip().lower()}?)" if ours.strip().lower() in KNOWN else ""
-                raise ValueError(f"{quoted(theirs)} is mapped to {quoted(ours)}, which is not one of our "
-                                 f"columns{hint}; known: {', '.join(KNOWN)}")
+                raise ValueError(
+                    f"{quoted(theirs)} is mapped to {quoted(ours)}, which is not one of our "
+                    f"columns{hint}; known: {', '.join(KNOWN)}"
+                )
             if ours in mapped_from:
                 raise ValueError(f"{quoted(mapped_from[ours])} and {quoted(theirs)} are both mapped to {ours}")
             mapped_from[ours] = theirs
@@ -189,10 +196,17 @@ class DatasetMetadata(BaseModel):
 
     def declaration(self) -> Declaration:
         """The metadata as models.data's validation reads it."""
-        return Declaration(length_unit=self.length_unit, angle_unit=self.angle_unit, time_unit=self.time_unit,
-                           dt=self.dt, world=self.world, columns=self.columns, resample=self.resample,
-                           position_tolerance=self.position_tolerance,
-                           filters=self.filters.filters() if self.filters is not None else TrialFilters())
+        return Declaration(
+            length_unit=self.length_unit,
+            angle_unit=self.angle_unit,
+            time_unit=self.time_unit,
+            dt=self.dt,
+            world=self.world,
+            columns=self.columns,
+            resample=self.resample,
+            position_tolerance=self.position_tolerance,
+            filters=self.filters.filters() if self.filters is not None else TrialFilters(),
+        )
 
 
 def parse_metadata(raw: Mapping[str, Any] | str | bytes | None) -> DatasetMetadata:

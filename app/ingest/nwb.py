@@ -37,8 +37,10 @@ def read_nwb(content: bytes, max_rows: int, mapping: Mapping[str, str | None]) -
         import h5py
         from pynwb import NWBHDF5IO
     except ImportError:
-        raise DataContractError("NWB uploads need the optional extra: pip install 'irc-lab-service[nwb]'; or send "
-                                "CSV, Parquet or JSON", code="unsupported-format") from None
+        raise DataContractError(
+            "NWB uploads need the optional extra: pip install 'irc-lab-service[nwb]'; or send CSV, Parquet or JSON",
+            code="unsupported-format",
+        ) from None
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # pynwb warns about cached namespaces and the like
@@ -47,8 +49,9 @@ def read_nwb(content: bytes, max_rows: int, mapping: Mapping[str, str | None]) -
     except DataContractError:
         raise
     except Exception as e:  # h5py, hdmf and pynwb raise many types for files they cannot read
-        raise DataContractError(f"not a readable NWB file ({type(e).__name__}: {e})"[:500],
-                                code="unreadable-file") from None
+        raise DataContractError(
+            f"not a readable NWB file ({type(e).__name__}: {e})"[:500], code="unreadable-file"
+        ) from None
 
 
 def _nwb_columns(nwb: Any, max_rows: int, mapping: Mapping[str, str | None]) -> Columns:
@@ -104,34 +107,49 @@ def _behaviour(found: dict[tuple[str, str], Any], max_rows: int) -> tuple[dict[s
     """Our numeric columns (all but t) per sample, and the samples' shared time stamps."""
     position = _one(found, ("Position",), NWB_POSITION, alone_ok=True)
     if position is None:
-        raise DataContractError(f"the NWB file has no Position with a SpatialSeries ({NWB_POSITION!r}) for x and y",
-                                column="x", code="missing-column")
+        raise DataContractError(
+            f"the NWB file has no Position with a SpatialSeries ({NWB_POSITION!r}) for x and y",
+            column="x",
+            code="missing-column",
+        )
     series = {"x": (position, 0), "y": (position, 1)}
-    heading = _one(found, ("CompassDirection",), NWB_HEADING, alone_ok=True) or _one(found, _SERIES_KINDS,
-                                                                                     NWB_HEADING)
+    heading = _one(found, ("CompassDirection",), NWB_HEADING, alone_ok=True) or _one(found, _SERIES_KINDS, NWB_HEADING)
     if heading is None:
-        raise DataContractError(f"the NWB file has no heading: a CompassDirection SpatialSeries or a TimeSeries "
-                                f"named {NWB_HEADING!r}", column="heading", code="missing-column")
+        raise DataContractError(
+            f"the NWB file has no heading: a CompassDirection SpatialSeries or a TimeSeries named {NWB_HEADING!r}",
+            column="heading",
+            code="missing-column",
+        )
     series["heading"] = (heading, 0)
     for pair, names in NWB_PAIRS.items():
         both = _one(found, _SERIES_KINDS, pair)
         for k, name in enumerate(names):
             alone = _one(found, _SERIES_KINDS, name)
             if both is None and alone is None:
-                raise DataContractError(f"the NWB file has no {name}: a BehavioralTimeSeries TimeSeries {pair!r} "
-                                        f"({', '.join(names)}) or {name!r}", column=name, code="missing-column")
+                raise DataContractError(
+                    f"the NWB file has no {name}: a BehavioralTimeSeries TimeSeries {pair!r} "
+                    f"({', '.join(names)}) or {name!r}",
+                    column=name,
+                    code="missing-column",
+                )
             series[name] = (both, k) if both is not None else (alone, 0)
     stamps = np.asarray(position.get_timestamps(), dtype=np.float64)
     out: dict[str, np.ndarray] = {}
     for name, (s, k) in series.items():
         if s is not position and not np.array_equal(np.asarray(s.get_timestamps(), dtype=np.float64), stamps):
-            raise DataContractError(f"the NWB series {s.name!r} has other time stamps than {position.name!r}; the "
-                                    "behavioural series must share one set of time stamps", column=name,
-                                    code="unreadable-file")
+            raise DataContractError(
+                f"the NWB series {s.name!r} has other time stamps than {position.name!r}; the "
+                "behavioural series must share one set of time stamps",
+                column=name,
+                code="unreadable-file",
+            )
         data = _values(s, k + 1, max_rows)
         if data.shape[0] != len(stamps):
-            raise DataContractError(f"the NWB series {s.name!r} has {data.shape[0]} samples for {len(stamps)} time "
-                                    "stamps", column=name, code="ragged-row")
+            raise DataContractError(
+                f"the NWB series {s.name!r} has {data.shape[0]} samples for {len(stamps)} time stamps",
+                column=name,
+                code="ragged-row",
+            )
         out[name] = data[:, k]
     return out, stamps
 
@@ -145,26 +163,35 @@ def _values(series: Any, width: int, max_rows: int) -> np.ndarray:
     if data.ndim == 1:
         data = data[:, None]
     if data.ndim != 2 or data.shape[1] < width:
-        raise DataContractError(f"the NWB series {series.name!r} has shape {data.shape}; expected {width} column(s)",
-                                code="unreadable-file")
+        raise DataContractError(
+            f"the NWB series {series.name!r} has shape {data.shape}; expected {width} column(s)", code="unreadable-file"
+        )
     return data
 
 
-def _trials_table(nwb: Any, mapping: Mapping[str, str | None]) -> tuple[dict[str, np.ndarray], np.ndarray,
-                                                                      np.ndarray, np.ndarray]:
+def _trials_table(
+    nwb: Any, mapping: Mapping[str, str | None]
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
     """The trials table's columns of ours (by the mapping), its start and stop times, and its ids."""
     trials = nwb.trials
     if trials is None or len(trials) == 0:
-        raise DataContractError("the NWB file has no trials table (start_time, stop_time, target_x, target_y)",
-                                column="trial", code="missing-column")
+        raise DataContractError(
+            "the NWB file has no trials table (start_time, stop_time, target_x, target_y)",
+            column="trial",
+            code="missing-column",
+        )
     start, stop = np.asarray(trials["start_time"][:], float), np.asarray(trials["stop_time"][:], float)
     ids = np.asarray(trials.id[:])
     absent = [theirs for theirs in mapping if theirs not in trials.colnames]
     if absent:
-        raise DataContractError(f"metadata.columns maps {', '.join(quoted(n) for n in absent[:10])}, but the NWB "
-                                f"trials table has no such column; its columns are "
-                                f"{', '.join(map(quoted, trials.colnames))}", column=absent[0][:100],
-                                field="columns", code="missing-column")
+        raise DataContractError(
+            f"metadata.columns maps {', '.join(quoted(n) for n in absent[:10])}, but the NWB "
+            f"trials table has no such column; its columns are "
+            f"{', '.join(map(quoted, trials.colnames))}",
+            column=absent[0][:100],
+            field="columns",
+            code="missing-column",
+        )
     table = {}
     for name in trials.colnames:
         ours = mapping.get(name, name)
@@ -175,6 +202,10 @@ def _trials_table(nwb: Any, mapping: Mapping[str, str | None]) -> tuple[dict[str
             table[ours] = cells
     missing = [c for c in ("target_x", "target_y") if c not in table]
     if missing:
-        raise DataContractError(f"the NWB trials table lacks the column(s) {', '.join(missing)} (map a column of "
-                                "yours to them with metadata.columns)", column=missing[0], code="missing-column")
+        raise DataContractError(
+            f"the NWB trials table lacks the column(s) {', '.join(missing)} (map a column of "
+            "yours to them with metadata.columns)",
+            column=missing[0],
+            code="missing-column",
+        )
     return table, start, stop, ids

@@ -30,6 +30,7 @@ class IngestUnavailable(RuntimeError):
 def _init(nice: int, api_pid: int) -> None:
     os.nice(nice)  # the API's own requests win the CPU over an upload being checked
     import torch
+
     torch.set_num_threads(1)  # uploads are parallel across processes; no intra-op pool per process
     threading.Thread(target=_exit_with, args=(api_pid,), daemon=True, name="irc-ingest-watchdog").start()
 
@@ -105,6 +106,7 @@ class IngestPool:
     def _current(self) -> ProcessPoolExecutor:
         with self._lock:
             if self._executor is None:
-                self._executor = ProcessPoolExecutor(self.processes, mp_context=_context(), initializer=_init,
-                                                     initargs=(self.nice, os.getpid()))
+                self._executor = ProcessPoolExecutor(
+                    self.processes, mp_context=_context(), initializer=_init, initargs=(self.nice, os.getpid())
+                )
             return self._executor

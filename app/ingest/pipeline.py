@@ -32,11 +32,18 @@ def prepare(columns: Mapping[str, Any], metadata: DatasetMetadata, spec: TaskSpe
     return validation.prepare(columns, metadata.declaration(), spec)
 
 
-def ingest(content: bytes, filename: str | None, content_type: str | None, max_rows: int,
-           metadata: DatasetMetadata, spec: TaskSpec) -> Ingested:
+def ingest(
+    content: bytes,
+    filename: str | None,
+    content_type: str | None,
+    max_rows: int,
+    metadata: DatasetMetadata,
+    spec: TaskSpec,
+) -> Ingested:
     """An upload read, validated against `spec`, converted and hashed."""
     columns = read_table(content, filename, content_type, max_rows=max_rows, columns=metadata.columns)
     prepared = prepare(columns, metadata, spec)
     canonical = canonical_csv(prepared)
-    return Ingested(content_hash(prepared, canonical=canonical), canonical, prepared.dt, prepared.world,
-                    prepared.summary)
+    return Ingested(
+        content_hash(prepared, canonical=canonical), canonical, prepared.dt, prepared.world, prepared.summary
+    )

@@ -20,12 +20,26 @@ def dataset_problem(e: DataContractError) -> Problem:
 def metadata_problem(e: ValidationError) -> Problem:
     """422 naming each field of the metadata form field that is wrong (at most five in the detail)."""
     errors: list[dict[str, Any]] = [
-        {"field": "metadata." + ".".join(str(p) for p in err["loc"]) if err["loc"] else "metadata",
-         "message": err["msg"].removeprefix("Value error, ")} for err in e.errors()]
-    return Problem(422, "Invalid metadata", "; ".join(f"{x['field']}: {x['message']}" for x in errors[:5]),
-                   slug="invalid-metadata", errors=errors)
+        {
+            "field": "metadata." + ".".join(str(p) for p in err["loc"]) if err["loc"] else "metadata",
+            "message": err["msg"].removeprefix("Value error, "),
+        }
+        for err in e.errors()
+    ]
+    return Problem(
+        422,
+        "Invalid metadata",
+        "; ".join(f"{x['field']}: {x['message']}" for x in errors[:5]),
+        slug="invalid-metadata",
+        errors=errors,
+    )
 
 
 def unavailable_problem(e: IngestUnavailable) -> Problem:
-    return Problem(503, "Service unavailable", f"{e}; nothing was stored, retry shortly", slug="ingest-unavailable",
-                   headers={"Retry-After": "1"})
+    return Problem(
+        503,
+        "Service unavailable",
+        f"{e}; nothing was stored, retry shortly",
+        slug="ingest-unavailable",
+        headers={"Retry-After": "1"},
+    )

@@ -26,6 +26,7 @@ class EnsembleRef(BaseModel):
 class JobFields(BaseModel):
     """What every job (a fit or a training) shows. FitOut and TrainingOut narrow `kind` and type
     `result` (a field redeclared in a subclass keeps its place, so the JSON keeps this order)."""
+
     id: str
     kind: Literal["fit", "train"]
     status: JobStatus

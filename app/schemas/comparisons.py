@@ -18,11 +18,18 @@ Which = Literal["a", "b"]
 
 
 class ComparisonCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
-        {"fits": ["9f2c4b0a1d3e4f5a8b7c6d5e4f3a2b1c", "0a1b2c3d4e5f46a7b8c9d0e1f2a3b4c5"], "level": 0.05}]})
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"fits": ["9f2c4b0a1d3e4f5a8b7c6d5e4f3a2b1c", "0a1b2c3d4e5f46a7b8c9d0e1f2a3b4c5"], "level": 0.05}
+            ]
+        },
+    )
 
-    fits: list[FitId] = Field(min_length=2, max_length=2, description="two succeeded fits of the same dataset: "
-                              "`a` and `b` in the answer")
+    fits: list[FitId] = Field(
+        min_length=2, max_length=2, description="two succeeded fits of the same dataset: `a` and `b` in the answer"
+    )
     level: float = Field(0.05, gt=0, lt=1, description="the test's significance level")
 
     @field_validator("fits")
@@ -35,6 +42,7 @@ class ComparisonCreate(BaseModel):
 
 class LikelihoodRatioTest(BaseModel):
     """2 (ℓ_bigger − ℓ_smaller) against χ² with `df` degrees of freedom (nested fits)."""
+
     test: Literal["likelihood-ratio"]
     statistic: Number
     df: int
@@ -49,6 +57,7 @@ class LikelihoodRatioTest(BaseModel):
 class VuongTest(BaseModel):
     """Vuong's z on the per-trial log-likelihoods with the Schwarz correction (non-nested fits):
     positive favours `a`."""
+
     test: Literal["vuong"]
     statistic: Number
     p_value: Number = Field(description="two-sided")
@@ -61,16 +70,40 @@ class VuongTest(BaseModel):
 
 
 class ComparisonOut(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{
-        "fits": ["9f2c4b0a1d3e4f5a8b7c6d5e4f3a2b1c", "0a1b2c3d4e5f46a7b8c9d0e1f2a3b4c5"],
-        "dataset": "5f0c1e2d3c4b4a59687766554433221a", "level": 0.05,
-        "log_likelihood_difference": 6.2, "monte_carlo_se": 0.35, "aic_difference": -10.4, "bic_difference": -6.1,
-        "nested": True, "smaller": "b", "better": "a",
-        "test": {"test": "likelihood-ratio", "statistic": 12.4, "df": 1, "p_value": 0.00043, "monte_carlo_se": 0.71,
-                 "p_value_range": [0.0002, 0.00092], "level": 0.05, "rejects_smaller": True,
-                 "decided_by_monte_carlo_error": False},
-        "links": {"a": "/v1/fits/9f2c4b0a1d3e4f5a8b7c6d5e4f3a2b1c", "b": "/v1/fits/0a1b2c3d4e5f46a7b8c9d0e1f2a3b4c5",
-                  "dataset": "/v1/datasets/5f0c1e2d3c4b4a59687766554433221a"}}]})
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "fits": ["9f2c4b0a1d3e4f5a8b7c6d5e4f3a2b1c", "0a1b2c3d4e5f46a7b8c9d0e1f2a3b4c5"],
+                    "dataset": "5f0c1e2d3c4b4a59687766554433221a",
+                    "level": 0.05,
+                    "log_likelihood_difference": 6.2,
+                    "monte_carlo_se": 0.35,
+                    "aic_difference": -10.4,
+                    "bic_difference": -6.1,
+                    "nested": True,
+                    "smaller": "b",
+                    "better": "a",
+                    "test": {
+                        "test": "likelihood-ratio",
+                        "statistic": 12.4,
+                        "df": 1,
+                        "p_value": 0.00043,
+                        "monte_carlo_se": 0.71,
+                        "p_value_range": [0.0002, 0.00092],
+                        "level": 0.05,
+                        "rejects_smaller": True,
+                        "decided_by_monte_carlo_error": False,
+                    },
+                    "links": {
+                        "a": "/v1/fits/9f2c4b0a1d3e4f5a8b7c6d5e4f3a2b1c",
+                        "b": "/v1/fits/0a1b2c3d4e5f46a7b8c9d0e1f2a3b4c5",
+                        "dataset": "/v1/datasets/5f0c1e2d3c4b4a59687766554433221a",
+                    },
+                }
+            ]
+        }
+    )
 
     fits: tuple[str, str] = Field(description="`a` and `b`, as named")
     dataset: str
@@ -81,7 +114,9 @@ class ComparisonOut(BaseModel):
     bic_difference: Number = Field(description="BIC_a − BIC_b (negative favours a)")
     nested: bool = Field(description="one fit fixes components the other fits, with the same ensemble")
     smaller: Which | None = Field(None, description="the nested fit with fewer free components")
-    better: Literal["a", "b", "neither"] = Field(description="nested: the bigger fit where the test rejects the "
-                                                 "smaller, else the smaller; Vuong: neither within the level")
+    better: Literal["a", "b", "neither"] = Field(
+        description="nested: the bigger fit where the test rejects the "
+        "smaller, else the smaller; Vuong: neither within the level"
+    )
     test: LikelihoodRatioTest | VuongTest = Field(discriminator="test")
     links: dict[str, str]

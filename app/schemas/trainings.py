@@ -16,6 +16,7 @@ Hidden = Annotated[list[Annotated[int, Field(ge=8, le=1024)]], Field(min_length=
 class TrainOverridesIn(BaseModel):
     """Hyper-parameters of models.agent.td3.TrainConfig an admin may set; everything else comes from the
     preset. The discount is the task's; device and threads are the worker's."""
+
     model_config = ConfigDict(extra="forbid")
 
     n_envs: int | None = Field(None, ge=1, le=4096, description="vectorised environments")
@@ -56,6 +57,7 @@ class TrainOverridesIn(BaseModel):
 
 class WorldIn(BaseModel):
     """World φ the ensemble is trained for (unset fields: the default rig)."""
+
     model_config = ConfigDict(extra="forbid")
 
     dt: float | None = Field(None, gt=0, le=1, description="s")
@@ -69,32 +71,54 @@ MAX_MEMBERS = 16
 
 
 class TrainingCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
-        {"name": "firefly", "preset": "quick", "members": 2},
-        {"name": "firefly", "preset": "default", "overrides": {"total_updates": 50000}, "seed": 3,
-         "prior": {"goal_radius": [0.4, 0.8]}, "parent_version": 1},
-        {"name": "firefly", "preset": "quick", "members": 1}]})
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"name": "firefly", "preset": "quick", "members": 2},
+                {
+                    "name": "firefly",
+                    "preset": "default",
+                    "overrides": {"total_updates": 50000},
+                    "seed": 3,
+                    "prior": {"goal_radius": [0.4, 0.8]},
+                    "parent_version": 1,
+                },
+                {"name": "firefly", "preset": "quick", "members": 1},
+            ]
+        },
+    )
 
     name: EnsembleName = "firefly"
     preset: Literal["quick", "default"] = "default"
     overrides: TrainOverridesIn = Field(default_factory=TrainOverridesIn)
     prior: dict[str, tuple[Finite, Finite]] | None = Field(
-        None, description="θ component → [low, high]: replaces that component's prior box")
+        None, description="θ component → [low, high]: replaces that component's prior box"
+    )
     world: WorldIn | None = None
     seed: int = Field(0, ge=0, le=2**31 - 1, description="the first member's; member k trains with seed + k")
-    parent_version: int | None = Field(None, ge=1, le=2**31 - 1,
-                                       description="fine-tune this version's actor (same name); member k starts "
-                                                   "from the parent's member k (modulo its size)")
-    members: int = Field(4, ge=1, le=MAX_MEMBERS,
-                         description="networks of this recipe, trained in parallel as child jobs with seeds seed, "
-                                     "seed + 1, …, then joined into one ensemble version (format irc-ensemble/2); "
-                                     "1 trains one network (format irc-ensemble/1)")
+    parent_version: int | None = Field(
+        None,
+        ge=1,
+        le=2**31 - 1,
+        description="fine-tune this version's actor (same name); member k starts "
+        "from the parent's member k (modulo its size)",
+    )
+    members: int = Field(
+        4,
+        ge=1,
+        le=MAX_MEMBERS,
+        description="networks of this recipe, trained in parallel as child jobs with seeds seed, "
+        "seed + 1, …, then joined into one ensemble version (format irc-ensemble/2); "
+        "1 trains one network (format irc-ensemble/1)",
+    )
 
 
 class TrainingOut(JobFields):
     """A training job: status, progress (updates, episodes, return, success, ETA; for K members their
     sums, `members_done` of `members_total`, and each member's own progress in `members`) and, once
     it has succeeded, what was registered."""
+
     kind: Literal["train"]
     result: dict[str, Any] | None
 

@@ -26,15 +26,27 @@ def create(session: Session, lab_id: str, body: ComparisonCreate) -> ComparisonO
     jobs = [repo.get(fit_id) for fit_id in body.fits]  # another lab's id, or a made-up one: 404
     for job in jobs:
         if job.status != "succeeded" or not job.result:
-            raise Problem(409, "Fit not succeeded", f"fit {job.id} is {job.status}; only succeeded fits can be "
-                          "compared", slug="fit-not-succeeded", fit=job.id, fit_status=job.status)
+            raise Problem(
+                409,
+                "Fit not succeeded",
+                f"fit {job.id} is {job.status}; only succeeded fits can be compared",
+                slug="fit-not-succeeded",
+                fit=job.id,
+                fit_status=job.status,
+            )
     a, b = jobs
     if a.dataset_id != b.dataset_id:
-        raise _not_comparable(f"fit {a.id} is of dataset {a.dataset_id} and fit {b.id} of dataset {b.dataset_id}: "
-                              "compare fits of the same dataset", "fits")
+        raise _not_comparable(
+            f"fit {a.id} is of dataset {a.dataset_id} and fit {b.id} of dataset {b.dataset_id}: "
+            "compare fits of the same dataset",
+            "fits",
+        )
     if a.options.get("subject") != b.options.get("subject"):
-        raise _not_comparable(f"fit {a.id} is of subject {a.options.get('subject')!r} and fit {b.id} of subject "
-                              f"{b.options.get('subject')!r}: compare fits of the same trials", "fits")
+        raise _not_comparable(
+            f"fit {a.id} is of subject {a.options.get('subject')!r} and fit {b.id} of subject "
+            f"{b.options.get('subject')!r}: compare fits of the same trials",
+            "fits",
+        )
     for i, job in enumerate(jobs):
         _check_result(job, f"fits.{i}")
     try:
@@ -43,8 +55,9 @@ def create(session: Session, lab_id: str, body: ComparisonCreate) -> ComparisonO
         raise _not_comparable(str(e), e.field) from None
     assert a.dataset_id is not None  # a fit is always of a dataset
     links = {"a": f"/v1/fits/{a.id}", "b": f"/v1/fits/{b.id}", "dataset": f"/v1/datasets/{a.dataset_id}"}
-    return ComparisonOut.model_validate({**_finite(out), "fits": (a.id, b.id), "dataset": a.dataset_id,
-                                         "level": body.level, "links": links})
+    return ComparisonOut.model_validate(
+        {**_finite(out), "fits": (a.id, b.id), "dataset": a.dataset_id, "level": body.level, "links": links}
+    )
 
 
 def _not_comparable(detail: str, field: str) -> Problem:
@@ -58,8 +71,11 @@ def _check_result(job: Job, field: str) -> None:
     if not missing and (not isinstance(per_trial, list) or any(v is None for v in per_trial)):
         missing = ["per_trial_log_likelihood"]  # a trial's log-likelihood was not finite
     if missing:
-        raise _not_comparable(f"fit {job.id}'s result has no finite {', '.join(missing)} (a fit by an older "
-                              "worker, or one whose likelihood was not finite); fit it again to compare it", field)
+        raise _not_comparable(
+            f"fit {job.id}'s result has no finite {', '.join(missing)} (a fit by an older "
+            "worker, or one whose likelihood was not finite); fit it again to compare it",
+            field,
+        )
 
 
 def _finite(value: Any) -> Any:

@@ -32,6 +32,7 @@ CREATE_ENDPOINT = "POST /v1/datasets"
 @dataclass(frozen=True)
 class Upload:
     """An upload as the endpoint received it."""
+
     content: bytes
     filename: str | None
     content_type: str | None
@@ -39,10 +40,19 @@ class Upload:
 
 
 def dataset_out(row: Dataset) -> DatasetOut:
-    return DatasetOut(id=row.id, name=row.name, filename=row.filename, content_hash=row.content_hash,
-                      n_trials=row.n_trials, n_steps=row.n_steps, dt=row.dt, world=row.world, summary=row.summary,
-                      created_at=row.created_at, links={"self": f"/v1/datasets/{row.id}",
-                                                        "fits": f"/v1/fits?dataset={row.id}"})
+    return DatasetOut(
+        id=row.id,
+        name=row.name,
+        filename=row.filename,
+        content_hash=row.content_hash,
+        n_trials=row.n_trials,
+        n_steps=row.n_steps,
+        dt=row.dt,
+        world=row.world,
+        summary=row.summary,
+        created_at=row.created_at,
+        links={"self": f"/v1/datasets/{row.id}", "fits": f"/v1/fits?dataset={row.id}"},
+    )
 
 
 def _label(filename: str | None) -> str | None:
@@ -54,13 +64,24 @@ def _label(filename: str | None) -> str | None:
     return name or None
 
 
-def create(session: Session, store: LocalStore, pool: IngestPool, upload: Upload, lab_id: str, max_rows: int,
-           idempotency_key: str | None) -> Answer:
+def create(
+    session: Session,
+    store: LocalStore,
+    pool: IngestPool,
+    upload: Upload,
+    lab_id: str,
+    max_rows: int,
+    idempotency_key: str | None,
+) -> Answer:
     """201 with the new dataset, or 200 with the lab's dataset of the same content. The files are
     stored before the row commits: a crash in between leaves only an orphan folder (cleanup)."""
     meta = metadata_from_form(upload.metadata)
-    request = IdempotentRequest(lab_id, CREATE_ENDPOINT, idempotency_key, hashlib.sha256(
-        upload.content + b"\0" + (upload.metadata or "").encode()).hexdigest())
+    request = IdempotentRequest(
+        lab_id,
+        CREATE_ENDPOINT,
+        idempotency_key,
+        hashlib.sha256(upload.content + b"\0" + (upload.metadata or "").encode()).hexdigest(),
+    )
     replayed = replay(session, request)
     if replayed is not None:
         return replayed
@@ -76,10 +97,19 @@ def create(session: Session, store: LocalStore, pool: IngestPool, upload: Upload
     existing = repo.by_content(ingested.digest)
     if existing is not None:
         return _existing(existing)
-    row = Dataset(id=new_id(), lab_id=lab_id, name=meta.name, filename=_label(upload.filename),
-                  content_hash=ingested.digest, n_trials=ingested.summary["n_trials"],
-                  n_steps=ingested.summary["n_steps"], dt=ingested.dt, world=ingested.world,
-                  declared=json.loads(meta.model_dump_json()), summary=ingested.summary)
+    row = Dataset(
+        id=new_id(),
+        lab_id=lab_id,
+        name=meta.name,
+        filename=_label(upload.filename),
+        content_hash=ingested.digest,
+        n_trials=ingested.summary["n_trials"],
+        n_steps=ingested.summary["n_steps"],
+        dt=ingested.dt,
+        world=ingested.world,
+        declared=json.loads(meta.model_dump_json()),
+        summary=ingested.summary,
+    )
     store.put(keys.dataset_canonical_key(row.id), ingested.canonical)
     store.put(keys.dataset_upload_key(row.id), upload.content)
     session.add(row)

@@ -20,6 +20,7 @@ MAX_KEY = 200
 @dataclass(frozen=True)
 class Answer:
     """What a POST answered: the route sends it as JSON with its status and Location."""
+
     status_code: int
     body: dict[str, Any]
     location: str | None = None
@@ -28,6 +29,7 @@ class Answer:
 @dataclass(frozen=True)
 class IdempotentRequest:
     """Who asked what: the key is scoped by lab and endpoint, and bound to the request's hash."""
+
     lab_id: str
     endpoint: str
     key: str | None
@@ -40,22 +42,42 @@ def replay(session: Session, request: IdempotentRequest) -> Answer | None:
     if key is None:
         return None
     if not key or len(key) > MAX_KEY or not key.isprintable():
-        raise Problem(400, "Invalid Idempotency-Key", f"the key must be 1–{MAX_KEY} printable characters",
-                      slug="invalid-idempotency-key")
-    row = session.scalar(select(IdempotencyRecord).where(IdempotencyRecord.lab_id == request.lab_id,
-                                                         IdempotencyRecord.endpoint == request.endpoint,
-                                                         IdempotencyRecord.key == key))
+        raise Problem(
+            400,
+            "Invalid Idempotency-Key",
+            f"the key must be 1–{MAX_KEY} printable characters",
+            slug="invalid-idempotency-key",
+        )
+    row = session.scalar(
+        select(IdempotencyRecord).where(
+            IdempotencyRecord.lab_id == request.lab_id,
+            IdempotencyRecord.endpoint == request.endpoint,
+            IdempotencyRecord.key == key,
+        )
+    )
     if row is None:
         return None
     if row.request_sha256 != request.request_sha256:
-        raise Problem(422, "Idempotency-Key reused", "this Idempotency-Key was used with a different request",
-                      slug="idempotency-key-reused")
+        raise Problem(
+            422,
+            "Idempotency-Key reused",
+            "this Idempotency-Key was used with a different request",
+            slug="idempotency-key-reused",
+        )
     return Answer(row.status_code, row.body, row.location)
 
 
 def remember(session: Session, request: IdempotentRequest, answer: Answer) -> None:
     """Added to the same transaction as the resource it answers for."""
     if request.key is not None:
-        session.add(IdempotencyRecord(lab_id=request.lab_id, endpoint=request.endpoint, key=request.key,
-                                      request_sha256=request.request_sha256, status_code=answer.status_code,
-                                      body=answer.body, location=answer.location))
+        session.add(
+            IdempotencyRecord(
+                lab_id=request.lab_id,
+                endpoint=request.endpoint,
+                key=request.key,
+                request_sha256=request.request_sha256,
+                status_code=answer.status_code,
+                body=answer.body,
+                location=answer.location,
+            )
+        )

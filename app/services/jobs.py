@@ -59,27 +59,45 @@ def _runnable(now: dt.datetime) -> ColumnElement[bool]:
     """What a worker may claim: a queued job, a running one whose lease expired (its worker died) or
     a parent running on its children's behalf (no lease of its own yet); never one with a child that
     has not succeeded."""
-    return and_(Job.deleted_at.is_(None), Job.attempts < Job.max_attempts,
-                or_(Job.status == "queued", and_(Job.status == "running", Job.lease_expires_at < now),
-                    and_(Job.status == "running", Job.lease_owner.is_(None))),
-                ~_children_pending())
+    return and_(
+        Job.deleted_at.is_(None),
+        Job.attempts < Job.max_attempts,
+        or_(
+            Job.status == "queued",
+            and_(Job.status == "running", Job.lease_expires_at < now),
+            and_(Job.status == "running", Job.lease_owner.is_(None)),
+        ),
+        ~_children_pending(),
+    )
 
 
 # -- the worker's side: claim, heartbeat, progress, finish -----------------------------------------
 
+
 def claim(session: Session, job_id: str, owner: str, lease_seconds: float) -> Job | None:
     """Take the job (see _runnable) under a lease. A child's claim turns its queued parent running."""
     now = utcnow()
-    stmt = (update(Job)
-            .where(Job.id == job_id, _runnable(now))
-            .values(status="running", lease_owner=owner, lease_expires_at=now + dt.timedelta(seconds=lease_seconds),
-                    attempts=Job.attempts + 1, started_at=func.coalesce(Job.started_at, now), updated_at=now))
+    stmt = (
+        update(Job)
+        .where(Job.id == job_id, _runnable(now))
+        .values(
+            status="running",
+            lease_owner=owner,
+            lease_expires_at=now + dt.timedelta(seconds=lease_seconds),
+            attempts=Job.attempts + 1,
+            started_at=func.coalesce(Job.started_at, now),
+            updated_at=now,
+        )
+    )
     won = _changed(session, stmt) == 1
     if won:
         parent_id = session.scalar(select(Job.parent_id).where(Job.id == job_id))
         if parent_id is not None:
-            session.execute(update(Job).where(Job.id == parent_id, Job.status == "queued")
-                            .values(status="running", started_at=func.coalesce(Job.started_at, now), updated_at=now))
+            session.execute(
+                update(Job)
+                .where(Job.id == parent_id, Job.status == "queued")
+                .values(status="running", started_at=func.coalesce(Job.started_at, now), updated_at=now)
+            )
     session.commit()
     return session.get(Job, job_id, populate_existing=True) if won else None
 
@@ -87,8 +105,12 @@ def claim(session: Session, job_id: str, owner: str, lease_seconds: float) -> Jo
 def heartbeat(session: Session, job_id: str, owner: str, lease_seconds: float) -> tuple[bool, bool]:
     """Extend the lease. Returns (still the owner, cancel requested)."""
     now = utcnow()
-    rc = _changed(session, update(Job).where(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
-                  .values(lease_expires_at=now + dt.timedelta(seconds=lease_seconds)))
+    rc = _changed(
+        session,
+        update(Job)
+        .where(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
+        .values(lease_expires_at=now + dt.timedelta(seconds=lease_seconds)),
+    )
     session.commit()
     cancel = bool(session.scalar(select(Job.cancel_requested).where(Job.id == job_id)))
     return rc == 1, cancel
@@ -96,27 +118,42 @@ def heartbeat(session: Session, job_id: str, owner: str, lease_seconds: float) -
 
 def write_progress(session: Session, job_id: str, owner: str, progress: dict[str, Any]) -> bool:
     now = utcnow()
-    rc = _changed(session, update(Job).where(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
-                  .values(progress={**progress, "updated_at": now.isoformat()}, updated_at=now))
+    rc = _changed(
+        session,
+        update(Job)
+        .where(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
+        .values(progress={**progress, "updated_at": now.isoformat()}, updated_at=now),
+    )
     session.commit()
     return rc == 1
 
 
-def finish(session: Session, job_id: str, owner: str, status: str, result: dict[str, Any] | None = None,
-           error: dict[str, Any] | None = None) -> bool:
+def finish(
+    session: Session,
+    job_id: str,
+    owner: str,
+    status: str,
+    result: dict[str, Any] | None = None,
+    error: dict[str, Any] | None = None,
+) -> bool:
     assert status in TERMINAL
     now = utcnow()
-    rc = _changed(session, update(Job).where(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
-                  .values(status=status, result=result, error=error, finished_at=now, updated_at=now,
-                          lease_expires_at=None))
+    rc = _changed(
+        session,
+        update(Job)
+        .where(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
+        .values(status=status, result=result, error=error, finished_at=now, updated_at=now, lease_expires_at=None),
+    )
     session.commit()
     return rc == 1
 
 
 # -- the API's side: submit, cancel, what a job shows ----------------------------------------------
 
-def submit(session: Session, celery: Celery, jobs: list[Job], request: IdempotentRequest,
-           answer_of: Callable[[], Answer]) -> Answer:
+
+def submit(
+    session: Session, celery: Celery, jobs: list[Job], request: IdempotentRequest, answer_of: Callable[[], Answer]
+) -> Answer:
     """Commit the job rows with the idempotency record of their answer (`answer_of()`, built once
     the rows are flushed), then ring the broker for each that can run now: a parent among them
     waits for its children (their last one rings it)."""
@@ -157,10 +194,12 @@ def cancel(session: Session, job: Job) -> Job:
 
 def _cancel_where(session: Session, which: ColumnElement[bool]) -> None:
     now = utcnow()
-    session.execute(update(Job).where(which, Job.status == "queued")
-                    .values(status="cancelled", cancel_requested=True, finished_at=now, updated_at=now))
-    session.execute(update(Job).where(which, Job.status == "running")
-                    .values(cancel_requested=True, updated_at=now))
+    session.execute(
+        update(Job)
+        .where(which, Job.status == "queued")
+        .values(status="cancelled", cancel_requested=True, finished_at=now, updated_at=now)
+    )
+    session.execute(update(Job).where(which, Job.status == "running").values(cancel_requested=True, updated_at=now))
 
 
 def job_fields(job: Job, base: str) -> dict[str, Any]:
@@ -168,15 +207,31 @@ def job_fields(job: Job, base: str) -> dict[str, Any]:
     links = {"self": base, "cancel": base + "/cancel"}
     if job.dataset_id:
         links["dataset"] = f"/v1/datasets/{job.dataset_id}"
-    return {"id": job.id, "kind": job.kind, "status": job.status, "dataset": job.dataset_id,
-            "ensemble": {"ref": job.ensemble_ref, "name": job.ensemble_name, "version": job.ensemble_version,
-                         "sha256": job.ensemble_sha256},
-            "options": job.options, "attempts": job.attempts, "cancel_requested": job.cancel_requested,
-            "progress": job.progress, "error": job.error, "created_at": job.created_at,
-            "started_at": job.started_at, "finished_at": job.finished_at, "links": links}
+    return {
+        "id": job.id,
+        "kind": job.kind,
+        "status": job.status,
+        "dataset": job.dataset_id,
+        "ensemble": {
+            "ref": job.ensemble_ref,
+            "name": job.ensemble_name,
+            "version": job.ensemble_version,
+            "sha256": job.ensemble_sha256,
+        },
+        "options": job.options,
+        "attempts": job.attempts,
+        "cancel_requested": job.cancel_requested,
+        "progress": job.progress,
+        "error": job.error,
+        "created_at": job.created_at,
+        "started_at": job.started_at,
+        "finished_at": job.finished_at,
+        "links": links,
+    }
 
 
 # -- the reaper's round ----------------------------------------------------------------------------
+
 
 def reap(session: Session, ring: Callable[[str, str], None], requeue_after_seconds: float) -> dict[str, int]:
     """Requeue running jobs whose lease expired (their worker died), fail those past the attempts cap,
@@ -187,8 +242,7 @@ def reap(session: Session, ring: Callable[[str, str], None], requeue_after_secon
     counts = {"requeued": 0, "failed": 0, "reenqueued": 0}
     to_ring = _requeue_expired(session, now, counts)
     stale = now - dt.timedelta(seconds=requeue_after_seconds)
-    unclaimed = and_(_runnable(now), Job.lease_owner.is_(None),
-                     or_(Job.enqueued_at.is_(None), Job.enqueued_at < stale))
+    unclaimed = and_(_runnable(now), Job.lease_owner.is_(None), or_(Job.enqueued_at.is_(None), Job.enqueued_at < stale))
     for job_id, kind in session.execute(select(Job.id, Job.kind).where(unclaimed)).all():
         rc = _changed(session, update(Job).where(Job.id == job_id, unclaimed).values(enqueued_at=now))
         if rc:
@@ -207,19 +261,39 @@ def reap(session: Session, ring: Callable[[str, str], None], requeue_after_secon
 def _requeue_expired(session: Session, now: dt.datetime, counts: dict[str, int]) -> list[tuple[str, str]]:
     """Running jobs whose lease expired: queued again, or failed past their attempts cap. Returns
     the (kind, id) of those to ring for."""
-    expired = session.execute(select(Job.id, Job.kind, Job.attempts, Job.max_attempts)
-                              .where(Job.status == "running", Job.lease_expires_at < now)).all()
+    expired = session.execute(
+        select(Job.id, Job.kind, Job.attempts, Job.max_attempts).where(
+            Job.status == "running", Job.lease_expires_at < now
+        )
+    ).all()
     to_ring: list[tuple[str, str]] = []
     for job_id, kind, attempts, max_attempts in expired:
         still_expired = and_(Job.id == job_id, Job.status == "running", Job.lease_expires_at < now)
         if attempts >= max_attempts:
-            error = {"title": "Worker lost", "detail": f"the worker running this job stopped {attempts} times "
-                     f"without finishing (lease expired); giving up after {max_attempts} attempts"}
-            counts["failed"] += _changed(session, update(Job).where(still_expired).values(
-                status="failed", error=error, finished_at=now, updated_at=now, lease_owner=None,
-                lease_expires_at=None))
-        elif _changed(session, update(Job).where(still_expired).values(
-                status="queued", lease_owner=None, lease_expires_at=None, enqueued_at=now, updated_at=now)):
+            error = {
+                "title": "Worker lost",
+                "detail": f"the worker running this job stopped {attempts} times "
+                f"without finishing (lease expired); giving up after {max_attempts} attempts",
+            }
+            counts["failed"] += _changed(
+                session,
+                update(Job)
+                .where(still_expired)
+                .values(
+                    status="failed",
+                    error=error,
+                    finished_at=now,
+                    updated_at=now,
+                    lease_owner=None,
+                    lease_expires_at=None,
+                ),
+            )
+        elif _changed(
+            session,
+            update(Job)
+            .where(still_expired)
+            .values(status="queued", lease_owner=None, lease_expires_at=None, enqueued_at=now, updated_at=now),
+        ):
             counts["requeued"] += 1
             to_ring.append((kind, job_id))
     return to_ring
@@ -227,12 +301,14 @@ def _requeue_expired(session: Session, now: dt.datetime, counts: dict[str, int])
 
 # -- parents and children --------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Rollup:
     """How a parent shows its children of one kind: under `label` (the list of children, and
     `<label>_total`, `<label>_done`, `<label>_running`), ordered by their options' `index`, each with
     the options named in `options` and its own progress; the progress fields in `sums` added up
     over the children and those in `maxima` the largest of them; `stage` while children run."""
+
     label: str
     index: str
     options: tuple[str, ...] = ()
@@ -244,17 +320,28 @@ class Rollup:
 
 ROLLUPS: dict[str, Rollup] = {
     # The members of an ensemble training (app/services/trainings.py, worker/train.py).
-    "train-member": Rollup("members", "member", options=("member", "seed"),
-                           sums=("updates", "total_updates", "episodes", "env_steps"),
-                           stage="training", stage_done="assembling"),
+    "train-member": Rollup(
+        "members",
+        "member",
+        options=("member", "seed"),
+        sums=("updates", "total_updates", "episodes", "env_steps"),
+        stage="training",
+        stage_done="assembling",
+    ),
 }
 _DEFAULT_ROLLUP = Rollup("children", "index")
 
 
 def children(session: Session, parent_id: str) -> list[Job]:
     """The parent's children in their order (their rollup's index, then creation)."""
-    rows = list(session.scalars(select(Job).where(Job.parent_id == parent_id)
-                                .order_by(Job.created_at, Job.id).execution_options(populate_existing=True)))
+    rows = list(
+        session.scalars(
+            select(Job)
+            .where(Job.parent_id == parent_id)
+            .order_by(Job.created_at, Job.id)
+            .execution_options(populate_existing=True)
+        )
+    )
     rollup = ROLLUPS.get(rows[0].kind, _DEFAULT_ROLLUP) if rows else _DEFAULT_ROLLUP
     return sorted(rows, key=lambda j: (j.options or {}).get(rollup.index, 0))
 
@@ -276,9 +363,12 @@ def roll_up(rows: list[Job]) -> dict[str, Any]:
         items.append(item)
     statuses = [c.status for c in rows]
     done = statuses.count("succeeded")
-    out: dict[str, Any] = {"stage": rollup.stage_done if rows and done == len(rows) else rollup.stage,
-                           f"{rollup.label}_total": len(rows), f"{rollup.label}_done": done,
-                           f"{rollup.label}_running": statuses.count("running")}
+    out: dict[str, Any] = {
+        "stage": rollup.stage_done if rows and done == len(rows) else rollup.stage,
+        f"{rollup.label}_total": len(rows),
+        f"{rollup.label}_done": done,
+        f"{rollup.label}_running": statuses.count("running"),
+    }
     for key in rollup.sums:
         values = [i[key] for i in items if _number(i.get(key))]
         out[key] = sum(values) if values else None
@@ -297,8 +387,12 @@ def write_rolled_up(session: Session, parent_id: str) -> bool:
         return False
     now = utcnow()
     progress = {**roll_up(rows), "updated_at": now.isoformat()}
-    rc = _changed(session, update(Job).where(Job.id == parent_id, Job.status.in_(("queued", "running")),
-                                             Job.lease_owner.is_(None)).values(progress=progress))
+    rc = _changed(
+        session,
+        update(Job)
+        .where(Job.id == parent_id, Job.status.in_(("queued", "running")), Job.lease_owner.is_(None))
+        .values(progress=progress),
+    )
     session.commit()
     return rc == 1
 
@@ -328,17 +422,35 @@ def settle_family(session: Session, parent_id: str) -> bool:
         what = rollup.label[:-1] if rollup.label.endswith("s") else rollup.label
         error["detail"] = f"{what} {index} failed: {error.get('detail') or error.get('title')}"
         error["child"] = child.id
-        won = _changed(session, update(Job).where(*free).values(
-            status="failed", error=error, finished_at=now, updated_at=now,
-            progress={**roll_up(rows), "updated_at": now.isoformat()}))
+        won = _changed(
+            session,
+            update(Job)
+            .where(*free)
+            .values(
+                status="failed",
+                error=error,
+                finished_at=now,
+                updated_at=now,
+                progress={**roll_up(rows), "updated_at": now.isoformat()},
+            ),
+        )
         if won:
             _cancel_where(session, and_(Job.parent_id == parent_id, Job.id != child.id))
         session.commit()
         return False
     if stopped and (parent.cancel_requested or any(c.status == "cancelled" for c in rows)):
-        _changed(session, update(Job).where(*free).values(
-            status="cancelled", cancel_requested=True, finished_at=now, updated_at=now,
-            progress={**roll_up(rows), "updated_at": now.isoformat()}))
+        _changed(
+            session,
+            update(Job)
+            .where(*free)
+            .values(
+                status="cancelled",
+                cancel_requested=True,
+                finished_at=now,
+                updated_at=now,
+                progress={**roll_up(rows), "updated_at": now.isoformat()},
+            ),
+        )
         session.commit()
         return False
     write_rolled_up(session, parent_id)
@@ -349,8 +461,12 @@ def settle_parents(session: Session) -> int:
     """settle_family for every parent that is not finished. Returns how many it finished (failed or
     cancelled)."""
     parent = aliased(Job, name="parent")
-    ids = session.scalars(select(Job.parent_id).distinct().join(parent, parent.id == Job.parent_id)
-                          .where(parent.status.in_(("queued", "running")), parent.lease_owner.is_(None))).all()
+    ids = session.scalars(
+        select(Job.parent_id)
+        .distinct()
+        .join(parent, parent.id == Job.parent_id)
+        .where(parent.status.in_(("queued", "running")), parent.lease_owner.is_(None))
+    ).all()
     finished = 0
     for parent_id in ids:
         assert parent_id is not None
@@ -362,13 +478,18 @@ def settle_parents(session: Session) -> int:
 def mark_rung(session: Session, job_id: str) -> bool:
     """Record that the job's doorbell rings now, if it is still unclaimed (so the reaper does not ring
     it again at once). Returns whether it was."""
-    rc = _changed(session, update(Job).where(Job.id == job_id, Job.status.in_(("queued", "running")),
-                                             Job.lease_owner.is_(None)).values(enqueued_at=utcnow()))
+    rc = _changed(
+        session,
+        update(Job)
+        .where(Job.id == job_id, Job.status.in_(("queued", "running")), Job.lease_owner.is_(None))
+        .values(enqueued_at=utcnow()),
+    )
     session.commit()
     return rc == 1
 
 
 # -- metrics ---------------------------------------------------------------------------------------
+
 
 class JobCollector:
     """Prometheus families read from the rows at scrape time, so they are right whichever process
@@ -379,16 +500,21 @@ class JobCollector:
 
     def collect(self) -> Iterator[Metric]:
         jobs = GaugeMetricFamily("irc_jobs", "Jobs by kind and status", labels=["kind", "status"])
-        durations = HistogramMetricFamily("irc_job_duration_seconds", "Wall time of finished jobs (started → "
-                                          "finished)", labels=["kind"])
+        durations = HistogramMetricFamily(
+            "irc_job_duration_seconds", "Wall time of finished jobs (started → finished)", labels=["kind"]
+        )
         try:
             with self.sessions() as session:
-                for kind, status, n in session.execute(select(Job.kind, Job.status, func.count())
-                                                       .group_by(Job.kind, Job.status)).all():
+                for kind, status, n in session.execute(
+                    select(Job.kind, Job.status, func.count()).group_by(Job.kind, Job.status)
+                ).all():
                     jobs.add_metric([kind, status], n)
-                rows = session.execute(select(Job.kind, Job.started_at, Job.finished_at)
-                                       .where(Job.status == "succeeded", Job.started_at.is_not(None))
-                                       .order_by(Job.finished_at.desc()).limit(10_000)).all()
+                rows = session.execute(
+                    select(Job.kind, Job.started_at, Job.finished_at)
+                    .where(Job.status == "succeeded", Job.started_at.is_not(None))
+                    .order_by(Job.finished_at.desc())
+                    .limit(10_000)
+                ).all()
         except Exception:  # database down: metrics still answer, without these families
             return
         for kind in sorted({r[0] for r in rows}):

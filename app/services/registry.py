@@ -38,8 +38,9 @@ def shipped_sources() -> list[Path]:
     return [path for path in (shipped_path(name) for name in SHIPPED_ORDER) if (path / MANIFEST).is_file()]
 
 
-def register_shipped(session: Session, store: LocalStore,
-                     sources: Sequence[Path] | None = None) -> list[EnsembleVersion]:
+def register_shipped(
+    session: Session, store: LocalStore, sources: Sequence[Path] | None = None
+) -> list[EnsembleVersion]:
     """Register the package's ensembles (`sources`, default shipped_sources()) as versions of
     firefly, idempotently: a bundle already registered (the same weights_sha256) is left as it is,
     a new one becomes the next version. The alias `default` is created at the first one registered;
@@ -47,7 +48,7 @@ def register_shipped(session: Session, store: LocalStore,
     version (an admin's choice of a trained version is kept). Every move has its audit row. Returns
     the shipped versions' rows, in order."""
     rows = []
-    for source in (shipped_sources() if sources is None else sources):
+    for source in shipped_sources() if sources is None else sources:
         for _ in range(5):  # two processes starting at once: the loser's insert retries
             try:
                 rows.append(_register_one(session, store, Path(source)))
@@ -62,13 +63,22 @@ def register_shipped(session: Session, store: LocalStore,
 def _register_one(session: Session, store: LocalStore, source: Path) -> EnsembleVersion:
     manifest = read_manifest(source)
     sha = manifest["weights_sha256"]
-    existing = session.scalar(select(EnsembleVersion).where(EnsembleVersion.name == SHIPPED_NAME,
-                                                            EnsembleVersion.sha256 == sha)
-                              .order_by(EnsembleVersion.version))
+    existing = session.scalar(
+        select(EnsembleVersion)
+        .where(EnsembleVersion.name == SHIPPED_NAME, EnsembleVersion.sha256 == sha)
+        .order_by(EnsembleVersion.version)
+    )
     if existing is not None:
         return existing
-    number = int(session.scalar(select(func.coalesce(func.max(EnsembleVersion.version), 0))
-                                .where(EnsembleVersion.name == SHIPPED_NAME)) or 0) + 1
+    number = (
+        int(
+            session.scalar(
+                select(func.coalesce(func.max(EnsembleVersion.version), 0)).where(EnsembleVersion.name == SHIPPED_NAME)
+            )
+            or 0
+        )
+        + 1
+    )
     key = bundle_key(SHIPPED_NAME, number)
     if _stored_sha(store, key) != sha:
         if store.exists(key):  # left by an earlier start that died before its row committed
@@ -78,25 +88,53 @@ def _register_one(session: Session, store: LocalStore, source: Path) -> Ensemble
         except OSError:  # another process starting now copied it first
             if _stored_sha(store, key) != sha:
                 raise
-    task = f'{manifest["task"]["name"]}/{manifest["task"]["version"]}'
+    task = f"{manifest['task']['name']}/{manifest['task']['version']}"
     passed = bool(manifest["metrics"]["passed"])
-    row = EnsembleVersion(name=SHIPPED_NAME, version=number, task=task, status="ready", sha256=sha,
-                          manifest=manifest, metrics=manifest.get("metrics"), training_config=manifest.get("training"),
-                          seed=manifest.get("seed"), code_version=manifest.get("code_version"), location=key,
-                          passed_quality=passed, created_by="shipped")
+    row = EnsembleVersion(
+        name=SHIPPED_NAME,
+        version=number,
+        task=task,
+        status="ready",
+        sha256=sha,
+        manifest=manifest,
+        metrics=manifest.get("metrics"),
+        training_config=manifest.get("training"),
+        seed=manifest.get("seed"),
+        code_version=manifest.get("code_version"),
+        location=key,
+        passed_quality=passed,
+        created_by="shipped",
+    )
     session.add(row)
     session.flush()  # a concurrent start that took the number: IntegrityError here, and the caller retries
-    alias = session.scalar(select(EnsembleAlias).where(EnsembleAlias.name == SHIPPED_NAME,
-                                                       EnsembleAlias.alias == DEFAULT_ALIAS))
+    alias = session.scalar(
+        select(EnsembleAlias).where(EnsembleAlias.name == SHIPPED_NAME, EnsembleAlias.alias == DEFAULT_ALIAS)
+    )
     if alias is None:
         session.add(EnsembleAlias(name=SHIPPED_NAME, alias=DEFAULT_ALIAS, version=number))
-        session.add(AliasAudit(name=SHIPPED_NAME, alias=DEFAULT_ALIAS, from_version=None, to_version=number,
-                               forced=not passed, actor="shipped"))
+        session.add(
+            AliasAudit(
+                name=SHIPPED_NAME,
+                alias=DEFAULT_ALIAS,
+                from_version=None,
+                to_version=number,
+                forced=not passed,
+                actor="shipped",
+            )
+        )
     elif passed:
         current = version(session, SHIPPED_NAME, alias.version)
         if current is not None and current.created_by == "shipped":
-            session.add(AliasAudit(name=SHIPPED_NAME, alias=DEFAULT_ALIAS, from_version=alias.version,
-                                   to_version=number, forced=False, actor="shipped"))
+            session.add(
+                AliasAudit(
+                    name=SHIPPED_NAME,
+                    alias=DEFAULT_ALIAS,
+                    from_version=alias.version,
+                    to_version=number,
+                    forced=False,
+                    actor="shipped",
+                )
+            )
             alias.version, alias.updated_at = number, utcnow()
     session.commit()
     return row
@@ -111,9 +149,11 @@ def _stored_sha(store: LocalStore, key: str) -> str | None:
 
 # -- reading ---------------------------------------------------------------------------------------
 
+
 def version(session: Session, name: str, number: int) -> EnsembleVersion | None:
-    return session.scalar(select(EnsembleVersion).where(EnsembleVersion.name == name,
-                                                        EnsembleVersion.version == number))
+    return session.scalar(
+        select(EnsembleVersion).where(EnsembleVersion.name == name, EnsembleVersion.version == number)
+    )
 
 
 def unknown_version(name: str, number: int, **extra: Any) -> Problem:
@@ -130,8 +170,12 @@ def resolve(session: Session, ref: str, ready_only: bool = True) -> Resolved:
     """name@alias (the alias `default` when only a name is given) or name:version → its row."""
     m = _REF.match(ref or "")
     if not m:
-        raise Problem(422, "Invalid ensemble reference", f"{ref!r}: use name@alias (e.g. firefly@default) or "
-                      "name:version (e.g. firefly:1)", slug="invalid-ensemble-ref")
+        raise Problem(
+            422,
+            "Invalid ensemble reference",
+            f"{ref!r}: use name@alias (e.g. firefly@default) or name:version (e.g. firefly:1)",
+            slug="invalid-ensemble-ref",
+        )
     name = m["name"]
     if m["version"] is not None:
         number = int(m["version"])
@@ -158,30 +202,45 @@ def version_of_fit(session: Session, job: Job) -> EnsembleVersion:
 
 
 def version_out(session: Session, row: EnsembleVersion, full: bool = False) -> EnsembleVersionOut:
-    aliases = session.scalars(select(EnsembleAlias.alias).where(EnsembleAlias.name == row.name,
-                                                                EnsembleAlias.version == row.version)).all()
-    return EnsembleVersionOut(name=row.name, version=row.version, task=row.task, status=row.status, sha256=row.sha256,
-                              passed_quality=row.passed_quality, seed=row.seed, parent_version=row.parent_version,
-                              code_version=row.code_version, created_by=row.created_by, created_at=row.created_at,
-                              aliases=sorted(aliases), metrics=row.metrics if full else None,
-                              manifest=row.manifest if full else None)
+    aliases = session.scalars(
+        select(EnsembleAlias.alias).where(EnsembleAlias.name == row.name, EnsembleAlias.version == row.version)
+    ).all()
+    return EnsembleVersionOut(
+        name=row.name,
+        version=row.version,
+        task=row.task,
+        status=row.status,
+        sha256=row.sha256,
+        passed_quality=row.passed_quality,
+        seed=row.seed,
+        parent_version=row.parent_version,
+        code_version=row.code_version,
+        created_by=row.created_by,
+        created_at=row.created_at,
+        aliases=sorted(aliases),
+        metrics=row.metrics if full else None,
+        manifest=row.manifest if full else None,
+    )
 
 
 def list_ensembles(session: Session) -> list[EnsembleOut]:
     """Every ensemble name with its number of versions and its aliases."""
-    counts = session.execute(select(EnsembleVersion.name, func.count()).group_by(EnsembleVersion.name)
-                             .order_by(EnsembleVersion.name)).all()
+    counts = session.execute(
+        select(EnsembleVersion.name, func.count()).group_by(EnsembleVersion.name).order_by(EnsembleVersion.name)
+    ).all()
     out = []
     for name, n in counts:
-        aliases = session.execute(select(EnsembleAlias.alias, EnsembleAlias.version)
-                                  .where(EnsembleAlias.name == name)).all()
+        aliases = session.execute(
+            select(EnsembleAlias.alias, EnsembleAlias.version).where(EnsembleAlias.name == name)
+        ).all()
         out.append(EnsembleOut(name=name, versions=n, aliases={a: v for a, v in aliases}))
     return out
 
 
 def list_versions(session: Session, name: str) -> list[EnsembleVersionOut]:
-    rows = session.scalars(select(EnsembleVersion).where(EnsembleVersion.name == name)
-                           .order_by(EnsembleVersion.version)).all()
+    rows = session.scalars(
+        select(EnsembleVersion).where(EnsembleVersion.name == name).order_by(EnsembleVersion.version)
+    ).all()
     if not rows:
         raise Problem(404, "Unknown ensemble", f"no ensemble named {name!r}", slug="unknown-ensemble")
     return [version_out(session, r) for r in rows]
@@ -227,21 +286,31 @@ def check_compatible(row: EnsembleVersion, dataset_dt: float, world: dict[str, f
     assert manifest is not None
     ref = f"{row.name}:{row.version}"
     if abs(dataset_dt - manifest["dt"]) > 1e-6 * manifest["dt"]:
-        raise Problem(422, "Ensemble does not match the dataset", f"the dataset's Δt is {dataset_dt:g} s; {ref} "
-                      f"works at {manifest['dt']:g} s", slug="ensemble-mismatch", field="dt")
+        raise Problem(
+            422,
+            "Ensemble does not match the dataset",
+            f"the dataset's Δt is {dataset_dt:g} s; {ref} works at {manifest['dt']:g} s",
+            slug="ensemble-mismatch",
+            field="dt",
+        )
     for key, support in manifest["world_support"].items():
         if key == "dt" or key not in world:
             continue
         lo, hi = support
         value = float(world[key])
         if not (lo - 1e-9 <= value <= hi + 1e-9):
-            raise Problem(422, "Ensemble does not match the dataset",
-                          f"the dataset's world {key}={value:g} is outside what {ref} was trained for "
-                          f"[{lo:g}, {hi:g}]: train an ensemble for that world", slug="ensemble-mismatch",
-                          field=f"world.{key}")
+            raise Problem(
+                422,
+                "Ensemble does not match the dataset",
+                f"the dataset's world {key}={value:g} is outside what {ref} was trained for "
+                f"[{lo:g}, {hi:g}]: train an ensemble for that world",
+                slug="ensemble-mismatch",
+                field=f"world.{key}",
+            )
 
 
 # -- aliases ---------------------------------------------------------------------------------------
+
 
 def move_alias(session: Session, name: str, alias: str, number: int, force: bool, actor: str) -> AliasOut:
     """Point name@alias at a ready version (creating the alias if new), with an audit row. A version
@@ -250,32 +319,64 @@ def move_alias(session: Session, name: str, alias: str, number: int, force: bool
     if row is None:
         raise unknown_version(name, number)
     if row.status != "ready":
-        raise Problem(409, "Ensemble not ready", f"{name}:{number} is {row.status}; an alias points only at a "
-                      "ready version", slug="ensemble-not-ready")
+        raise Problem(
+            409,
+            "Ensemble not ready",
+            f"{name}:{number} is {row.status}; an alias points only at a ready version",
+            slug="ensemble-not-ready",
+        )
     failed_quality = row.passed_quality is not True
     if failed_quality and not force:
-        raise Problem(409, "Quality checks failed", f"{name}:{number} did not pass its quality checks; send "
-                      '"force": true to point the alias at it anyway', slug="quality-checks-failed",
-                      checks=(row.metrics or {}).get("checks"))
-    current = session.scalar(select(EnsembleAlias).where(EnsembleAlias.name == name, EnsembleAlias.alias == alias)
-                             .with_for_update())
+        raise Problem(
+            409,
+            "Quality checks failed",
+            f'{name}:{number} did not pass its quality checks; send "force": true to point the alias at it anyway',
+            slug="quality-checks-failed",
+            checks=(row.metrics or {}).get("checks"),
+        )
+    current = session.scalar(
+        select(EnsembleAlias).where(EnsembleAlias.name == name, EnsembleAlias.alias == alias).with_for_update()
+    )
     previous = current.version if current is not None else None
     now: dt.datetime = utcnow()
     if current is not None and previous == number:  # nothing moves, so nothing to audit
         session.rollback()
-        return AliasOut(name=name, alias=alias, version=number, previous_version=previous, forced=False,
-                        moved=False, actor=actor, at=current.updated_at)
+        return AliasOut(
+            name=name,
+            alias=alias,
+            version=number,
+            previous_version=previous,
+            forced=False,
+            moved=False,
+            actor=actor,
+            at=current.updated_at,
+        )
     if current is None:
         session.add(EnsembleAlias(name=name, alias=alias, version=number, updated_at=now))
     else:
         current.version, current.updated_at = number, now
-    session.add(AliasAudit(name=name, alias=alias, from_version=previous, to_version=number,
-                           forced=failed_quality, actor=actor, at=now))
+    session.add(
+        AliasAudit(
+            name=name, alias=alias, from_version=previous, to_version=number, forced=failed_quality, actor=actor, at=now
+        )
+    )
     try:
         session.commit()
     except IntegrityError:  # another admin created the same alias at the same moment
         session.rollback()
-        raise Problem(409, "Alias changed concurrently", f"{name}@{alias} was changed by another request; retry",
-                      slug="alias-conflict") from None
-    return AliasOut(name=name, alias=alias, version=number, previous_version=previous, forced=failed_quality,
-                    moved=True, actor=actor, at=now)
+        raise Problem(
+            409,
+            "Alias changed concurrently",
+            f"{name}@{alias} was changed by another request; retry",
+            slug="alias-conflict",
+        ) from None
+    return AliasOut(
+        name=name,
+        alias=alias,
+        version=number,
+        previous_version=previous,
+        forced=failed_quality,
+        moved=True,
+        actor=actor,
+        at=now,
+    )

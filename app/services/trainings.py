@@ -45,8 +45,15 @@ def training_out(job: Job) -> TrainingOut:
     return TrainingOut(**fields, result=job.result)
 
 
-def create(session: Session, celery: Celery, body: TrainingCreate, lab_id: str, key_id: str, max_attempts: int,
-           idempotency_key: str | None) -> Answer:
+def create(
+    session: Session,
+    celery: Celery,
+    body: TrainingCreate,
+    lab_id: str,
+    key_id: str,
+    max_attempts: int,
+    idempotency_key: str | None,
+) -> Answer:
     """Reserve the next version of body.name as `training` with its job (and, for K ≥ 2 members,
     the members' child jobs); queue the job, or the members."""
     # members left out when 1: a one-network request hashes as it did before the field existed.
@@ -56,8 +63,13 @@ def create(session: Session, celery: Celery, body: TrainingCreate, lab_id: str, 
     if replayed is not None:
         return replayed
     if body.seed + body.members - 1 > MAX_SEED:
-        raise Problem(422, "Invalid training request", f"seed {body.seed} + {body.members} members passes the "
-                      f"largest seed {MAX_SEED}", slug="invalid-training-request", field="seed")
+        raise Problem(
+            422,
+            "Invalid training request",
+            f"seed {body.seed} + {body.members} members passes the largest seed {MAX_SEED}",
+            slug="invalid-training-request",
+            field="seed",
+        )
     try:
         spec = build_spec(body.world.model_dump(exclude_none=True) if body.world else None, body.prior)
     except SpecError as e:
@@ -65,21 +77,42 @@ def create(session: Session, celery: Celery, body: TrainingCreate, lab_id: str, 
     parent = _parent(session, body)
     config = _training_config(body, parent)
     options: dict[str, Any] = {
-        "preset": body.preset, "overrides": body.overrides.model_dump(exclude_none=True), "prior": body.prior,
-        "world": body.world.model_dump(exclude_none=True) if body.world else None, "seed": body.seed,
-        "parent_version": body.parent_version, "members": body.members,
+        "preset": body.preset,
+        "overrides": body.overrides.model_dump(exclude_none=True),
+        "prior": body.prior,
+        "world": body.world.model_dump(exclude_none=True) if body.world else None,
+        "seed": body.seed,
+        "parent_version": body.parent_version,
+        "members": body.members,
         # Resolved now, so a change of presets or defaults while the job waits changes nothing.
-        "config": config, "task": spec.to_dict()}
+        "config": config,
+        "task": spec.to_dict(),
+    }
     if body.members > 1:
         options["seeds"] = [body.seed + k for k in range(body.members)]
 
     def make_job(number: int) -> Job:
-        return Job(id=new_id(), kind="train", lab_id=lab_id, ensemble_name=body.name, ensemble_version=number,
-                   ensemble_ref=f"{body.name}:{number}", options=options, max_attempts=max_attempts)
+        return Job(
+            id=new_id(),
+            kind="train",
+            lab_id=lab_id,
+            ensemble_name=body.name,
+            ensemble_version=number,
+            ensemble_ref=f"{body.name}:{number}",
+            options=options,
+            max_attempts=max_attempts,
+        )
 
-    job, _ = reserve_version(session, body.name, f"{spec.name}/{spec.version}", make_job,
-                             training_config=config, seed=body.seed, parent_version=body.parent_version,
-                             created_by=key_id)
+    job, _ = reserve_version(
+        session,
+        body.name,
+        f"{spec.name}/{spec.version}",
+        make_job,
+        training_config=config,
+        seed=body.seed,
+        parent_version=body.parent_version,
+        created_by=key_id,
+    )
     members = [member_job(job, k, max_attempts) for k in range(body.members)] if body.members > 1 else []
     if members:
         job.progress = job_rows.roll_up(members)
@@ -87,6 +120,7 @@ def create(session: Session, celery: Celery, body: TrainingCreate, lab_id: str, 
     def answer() -> Answer:
         out = training_out(job)
         return Answer(202, json.loads(out.model_dump_json()), out.links["self"])
+
     return job_rows.submit(session, celery, [job, *members], request, answer)
 
 
@@ -94,14 +128,28 @@ def member_job(parent: Job, k: int, max_attempts: int) -> Job:
     """Member k of an ensemble training: one network of the parent's recipe, with seed + k."""
     options = parent.options
     seed = options["seed"] + k
-    return Job(id=new_id(), kind=MEMBER_KIND, parent_id=parent.id, lab_id=parent.lab_id,
-               ensemble_name=parent.ensemble_name, ensemble_version=parent.ensemble_version,
-               ensemble_ref=parent.ensemble_ref, status="queued", attempts=0, max_attempts=max_attempts,
-               cancel_requested=False,
-               options={"member": k, "seed": seed, "preset": options["preset"],
-                        "parent_version": options["parent_version"], "config": {**options["config"], "seed": seed},
-                        "task": options["task"]},
-               progress={"stage": "queued", "updates": 0, "total_updates": options["config"]["total_updates"]})
+    return Job(
+        id=new_id(),
+        kind=MEMBER_KIND,
+        parent_id=parent.id,
+        lab_id=parent.lab_id,
+        ensemble_name=parent.ensemble_name,
+        ensemble_version=parent.ensemble_version,
+        ensemble_ref=parent.ensemble_ref,
+        status="queued",
+        attempts=0,
+        max_attempts=max_attempts,
+        cancel_requested=False,
+        options={
+            "member": k,
+            "seed": seed,
+            "preset": options["preset"],
+            "parent_version": options["parent_version"],
+            "config": {**options["config"], "seed": seed},
+            "task": options["task"],
+        },
+        progress={"stage": "queued", "updates": 0, "total_updates": options["config"]["total_updates"]},
+    )
 
 
 def _parent(session: Session, body: TrainingCreate) -> EnsembleVersion | None:
@@ -109,11 +157,21 @@ def _parent(session: Session, body: TrainingCreate) -> EnsembleVersion | None:
         return None
     row = version(session, body.name, body.parent_version)
     if row is None:
-        raise Problem(404, "Unknown ensemble", f"no ensemble version {body.name}:{body.parent_version} to "
-                      "fine-tune from", slug="unknown-ensemble", field="parent_version")
+        raise Problem(
+            404,
+            "Unknown ensemble",
+            f"no ensemble version {body.name}:{body.parent_version} to fine-tune from",
+            slug="unknown-ensemble",
+            field="parent_version",
+        )
     if row.status != "ready":
-        raise Problem(409, "Ensemble not ready", f"{body.name}:{body.parent_version} is {row.status}",
-                      slug="ensemble-not-ready", field="parent_version")
+        raise Problem(
+            409,
+            "Ensemble not ready",
+            f"{body.name}:{body.parent_version} is {row.status}",
+            slug="ensemble-not-ready",
+            field="parent_version",
+        )
     return row
 
 
@@ -124,9 +182,14 @@ def _training_config(body: TrainingCreate, parent: EnsembleVersion | None) -> di
         assert parent.manifest is not None
         hidden = tuple(parent.manifest["architecture"]["actor"]["hidden"])
         if overrides.setdefault("actor_hidden", hidden) != hidden:
-            raise Problem(422, "Invalid training request", f"overrides.actor_hidden {list(overrides['actor_hidden'])} "
-                          f"differs from the parent's {list(hidden)}; fine-tuning keeps the parent's architecture",
-                          slug="invalid-training-request", field="overrides.actor_hidden")
+            raise Problem(
+                422,
+                "Invalid training request",
+                f"overrides.actor_hidden {list(overrides['actor_hidden'])} "
+                f"differs from the parent's {list(hidden)}; fine-tuning keeps the parent's architecture",
+                slug="invalid-training-request",
+                field="overrides.actor_hidden",
+            )
     return config_to_dict(preset(body.preset, seed=body.seed, **overrides))
 
 
@@ -157,13 +220,22 @@ def settle(session: Session) -> None:
 
 # -- the version a training reserves, registers or fails -------------------------------------------
 
+
 def next_version(session: Session, name: str) -> int:
-    return int(session.scalar(select(func.coalesce(func.max(EnsembleVersion.version), 0))
-                              .where(EnsembleVersion.name == name)) or 0) + 1
+    return (
+        int(
+            session.scalar(
+                select(func.coalesce(func.max(EnsembleVersion.version), 0)).where(EnsembleVersion.name == name)
+            )
+            or 0
+        )
+        + 1
+    )
 
 
-def reserve_version(session: Session, name: str, task: str, make_job: Callable[[int], Job],
-                    **fields: Any) -> tuple[Job, EnsembleVersion]:
+def reserve_version(
+    session: Session, name: str, task: str, make_job: Callable[[int], Job], **fields: Any
+) -> tuple[Job, EnsembleVersion]:
     """Reserve the next version number of `name`: a row in status `training`, linked to the job
     `make_job(version)` builds, both flushed in the session's transaction (the caller commits them
     together). Two requests racing for one number: the loser's insert violates the unique
@@ -180,8 +252,9 @@ def reserve_version(session: Session, name: str, task: str, make_job: Callable[[
             return job, row
         except IntegrityError:
             session.rollback()
-    raise Problem(409, "Version conflict", f"could not reserve a version number for {name!r}; retry",
-                  slug="version-conflict")
+    raise Problem(
+        409, "Version conflict", f"could not reserve a version number for {name!r}; retry", slug="version-conflict"
+    )
 
 
 def version_of_job(session: Session, job_id: str) -> EnsembleVersion | None:
@@ -193,10 +266,13 @@ def register_trained(session: Session, job_id: str, lease_owner: str, **values: 
     under this lease owner: a worker that lost its lease registers nothing. Returns whether it did."""
     held = (Job.id == job_id, Job.lease_owner == lease_owner, Job.status == "running")
     session.execute(select(Job.id).where(*held).with_for_update())  # PostgreSQL: the reaper waits for us
-    result = session.execute(update(EnsembleVersion)
-                             .where(EnsembleVersion.job_id == job_id, EnsembleVersion.status == "training",
-                                    select(Job.id).where(*held).exists())
-                             .values(status="ready", **values))
+    result = session.execute(
+        update(EnsembleVersion)
+        .where(
+            EnsembleVersion.job_id == job_id, EnsembleVersion.status == "training", select(Job.id).where(*held).exists()
+        )
+        .values(status="ready", **values)
+    )
     assert isinstance(result, CursorResult)
     session.commit()
     return result.rowcount == 1
@@ -206,17 +282,19 @@ def settle_trainings(session: Session) -> int:
     """Versions still `training` whose job ended without success become `failed`, with the reason
     in their metrics. Covers every way a training ends badly: an error or a cancel in the worker,
     a cancel while queued, the reaper giving up on a job whose workers kept dying."""
-    rows = session.execute(select(EnsembleVersion.id, EnsembleVersion.job_id, Job.status, Job.error)
-                           .join(Job, Job.id == EnsembleVersion.job_id)
-                           .where(EnsembleVersion.status == "training", Job.status.in_(("failed", "cancelled")))
-                           ).all()
+    rows = session.execute(
+        select(EnsembleVersion.id, EnsembleVersion.job_id, Job.status, Job.error)
+        .join(Job, Job.id == EnsembleVersion.job_id)
+        .where(EnsembleVersion.status == "training", Job.status.in_(("failed", "cancelled")))
+    ).all()
     for version_id, job_id, status, error in rows:
-        detail = (error or {}).get("detail") or ("the training job was cancelled" if status == "cancelled"
-                                                 else "the training job failed")
-        session.execute(update(EnsembleVersion).where(EnsembleVersion.id == version_id,
-                                                      EnsembleVersion.status == "training")
-                        .values(status="failed", metrics={"failure": {"reason": status, "detail": detail,
-                                                                      "job": job_id}}))
+        detail = (error or {}).get("detail") or (
+            "the training job was cancelled" if status == "cancelled" else "the training job failed"
+        )
+        session.execute(
+            update(EnsembleVersion)
+            .where(EnsembleVersion.id == version_id, EnsembleVersion.status == "training")
+            .values(status="failed", metrics={"failure": {"reason": status, "detail": detail, "job": job_id}})
+        )
     session.commit()
     return len(rows)
-

@@ -21,9 +21,9 @@ import shutil
 import subprocess
 import tempfile
 from dataclasses import dataclass
-from typing import Callable
 from importlib import resources
 from pathlib import Path
+from typing import Callable
 
 import torch
 from safetensors.torch import load_file, save_file
@@ -84,15 +84,25 @@ def world_support(spec: TaskSpec) -> dict:
     the θ box (the world enters the inverse only through the recorded states, the policy does not
     depend on it; beyond the box the agent would see velocities it never met in training)."""
     box = {c.name: (c.low, c.high) for c in spec.theta}
-    return {"dt": spec.world.dt, "gain_v": list(box["gain_v"]), "gain_w": list(box["gain_w"]),
-            "proc_noise_v": [0.0, box["proc_noise_v"][1]], "proc_noise_w": [0.0, box["proc_noise_w"][1]]}
+    return {
+        "dt": spec.world.dt,
+        "gain_v": list(box["gain_v"]),
+        "gain_w": list(box["gain_w"]),
+        "proc_noise_v": [0.0, box["proc_noise_v"][1]],
+        "proc_noise_w": [0.0, box["proc_noise_w"][1]],
+    }
 
 
 def rig_support(spec: TaskSpec) -> dict:
     """The worlds a policy trained in the spec's own rig serves: that rig only."""
     w = spec.world
-    return {"dt": w.dt, "gain_v": [w.gain_v, w.gain_v], "gain_w": [w.gain_w, w.gain_w],
-            "proc_noise_v": [w.proc_noise_v, w.proc_noise_v], "proc_noise_w": [w.proc_noise_w, w.proc_noise_w]}
+    return {
+        "dt": w.dt,
+        "gain_v": [w.gain_v, w.gain_v],
+        "gain_w": [w.gain_w, w.gain_w],
+        "proc_noise_v": [w.proc_noise_v, w.proc_noise_v],
+        "proc_noise_w": [w.proc_noise_w, w.proc_noise_w],
+    }
 
 
 def sha256_file(path: Path) -> str:
@@ -107,15 +117,18 @@ def code_version() -> str:
     """The project's git commit when run from a checkout, else the installed package version."""
     here = Path(__file__).resolve().parent
     try:
-        out = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=here, capture_output=True,
-                             text=True, timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "--short=12", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5
+        )
         if out.returncode == 0 and out.stdout.strip():
-            dirty = subprocess.run(["git", "status", "--porcelain", "--", "."], cwd=here,
-                                   capture_output=True, text=True, timeout=5).stdout.strip()
+            dirty = subprocess.run(
+                ["git", "status", "--porcelain", "--", "."], cwd=here, capture_output=True, text=True, timeout=5
+            ).stdout.strip()
             return out.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         pass
     from importlib.metadata import PackageNotFoundError, version
+
     try:
         return "irc-lab-service " + version("irc-lab-service")
     except PackageNotFoundError:
@@ -127,22 +140,35 @@ def _support(spec: TaskSpec, training: dict) -> dict:
 
 
 def _architecture(spec: TaskSpec, actor: Actor) -> dict:
-    return {"actor": {"type": "gated-mlp", "feature_dim": feature_dim(spec), "hidden": list(actor_hidden(actor)),
-                      "activation": "relu", "output": "tanh(move) * sigmoid(gate)"}}
+    return {
+        "actor": {
+            "type": "gated-mlp",
+            "feature_dim": feature_dim(spec),
+            "hidden": list(actor_hidden(actor)),
+            "activation": "relu",
+            "output": "tanh(move) * sigmoid(gate)",
+        }
+    }
 
 
 def _features(spec: TaskSpec) -> dict:
-    return {"version": FEATURES_VERSION, "belief_features": BELIEF_FEATURES,
-            "log_var_range": list(spec.feature_log_var_range), "distance_scale": spec.target_distance[1],
-            "max_steps": spec.max_steps, "theta": "mapped to [-1, 1] through the prior box"}
+    return {
+        "version": FEATURES_VERSION,
+        "belief_features": BELIEF_FEATURES,
+        "log_var_range": list(spec.feature_log_var_range),
+        "distance_scale": spec.target_distance[1],
+        "max_steps": spec.max_steps,
+        "theta": "mapped to [-1, 1] through the prior box",
+    }
 
 
 def _actor_tensors(actor: Actor) -> dict[str, torch.Tensor]:
     return {f"actor.{k}": v.detach().cpu().contiguous() for k, v in actor.state_dict().items()}
 
 
-def _write_bundle(out_dir: Path, weights: dict[str, dict[str, torch.Tensor]], fmt: str,
-                  manifest_of: Callable[[dict[str, str]], dict]) -> dict:
+def _write_bundle(
+    out_dir: Path, weights: dict[str, dict[str, torch.Tensor]], fmt: str, manifest_of: Callable[[dict[str, str]], dict]
+) -> dict:
     """Write weights files (name → tensors) and the manifest `manifest_of(sha256 per file)` atomically:
     into a temporary sibling folder, then renamed into place. Returns the manifest."""
     out_dir = Path(out_dir)
@@ -172,8 +198,16 @@ def _common_manifest(spec: TaskSpec, actor: Actor, fmt: str, name: str, training
         "format": fmt,
         "name": name,
         "task": spec.to_dict(),
-        "theta": [{"name": c.name, "unit": c.unit, "low": c.low, "high": c.high,
-                   "scale": "log-uniform" if c.log else "uniform"} for c in spec.theta],
+        "theta": [
+            {
+                "name": c.name,
+                "unit": c.unit,
+                "low": c.low,
+                "high": c.high,
+                "scale": "log-uniform" if c.log else "uniform",
+            }
+            for c in spec.theta
+        ],
         "dt": spec.world.dt,
         "world_support": _support(spec, training),
         "architecture": _architecture(spec, actor),
@@ -182,14 +216,30 @@ def _common_manifest(spec: TaskSpec, actor: Actor, fmt: str, name: str, training
     }
 
 
-def save_bundle(out_dir: Path, spec: TaskSpec, actor: Actor, *, name: str, training: dict, seed: int,
-                metrics: dict, extra: dict | None = None) -> dict:
+def save_bundle(
+    out_dir: Path,
+    spec: TaskSpec,
+    actor: Actor,
+    *,
+    name: str,
+    training: dict,
+    seed: int,
+    metrics: dict,
+    extra: dict | None = None,
+) -> dict:
     """Write a one-network bundle (format 1). Returns the manifest."""
+
     def manifest_of(digests: dict[str, str]) -> dict:
-        return {**_common_manifest(spec, actor, BUNDLE_FORMAT, name, training), "seed": seed,
-                "code_version": code_version(),
-                "created_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-                "metrics": metrics, "weights_sha256": digests[WEIGHTS], **(extra or {})}
+        return {
+            **_common_manifest(spec, actor, BUNDLE_FORMAT, name, training),
+            "seed": seed,
+            "code_version": code_version(),
+            "created_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "metrics": metrics,
+            "weights_sha256": digests[WEIGHTS],
+            **(extra or {}),
+        }
+
     return _write_bundle(out_dir, {WEIGHTS: _actor_tensors(actor)}, BUNDLE_FORMAT, manifest_of)
 
 
@@ -212,8 +262,16 @@ class Member:
     training: dict  # its training record (wall time, updates, …)
 
 
-def save_members_bundle(out_dir: Path, spec: TaskSpec, members: list[Member], *, name: str, training: dict,
-                        metrics: dict, extra: dict | None = None) -> dict:
+def save_members_bundle(
+    out_dir: Path,
+    spec: TaskSpec,
+    members: list[Member],
+    *,
+    name: str,
+    training: dict,
+    metrics: dict,
+    extra: dict | None = None,
+) -> dict:
     """Write a bundle of K ≥ 2 networks of one recipe (format 2): `training` is the shared config
     (its seed field is the first member's), `metrics` the set's checks. Returns the manifest."""
     if len(members) < 2:
@@ -224,12 +282,26 @@ def save_members_bundle(out_dir: Path, spec: TaskSpec, members: list[Member], *,
 
     def manifest_of(digests: dict[str, str]) -> dict:
         files = [member_file(k) for k in range(len(members))]
-        return {**_common_manifest(spec, members[0].actor, MEMBERS_FORMAT, name, training),
-                "members": [{"weights": f, "weights_sha256": digests[f], "seed": m.seed, "metrics": m.metrics,
-                             "training": m.training} for f, m in zip(files, members)],
-                "seed": members[0].seed, "code_version": code_version(),
-                "created_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-                "metrics": metrics, "weights_sha256": set_digest([digests[f] for f in files]), **(extra or {})}
+        return {
+            **_common_manifest(spec, members[0].actor, MEMBERS_FORMAT, name, training),
+            "members": [
+                {
+                    "weights": f,
+                    "weights_sha256": digests[f],
+                    "seed": m.seed,
+                    "metrics": m.metrics,
+                    "training": m.training,
+                }
+                for f, m in zip(files, members)
+            ],
+            "seed": members[0].seed,
+            "code_version": code_version(),
+            "created_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "metrics": metrics,
+            "weights_sha256": set_digest([digests[f] for f in files]),
+            **(extra or {}),
+        }
+
     weights = {member_file(k): _actor_tensors(m.actor) for k, m in enumerate(members)}
     return _write_bundle(out_dir, weights, MEMBERS_FORMAT, manifest_of)
 
@@ -285,17 +357,20 @@ def weight_files(manifest: dict) -> list[str]:
 def _checked_digests(path: Path, manifest: dict) -> list[str]:
     """Every weights file's sha256, checked against the manifest's (and the set's digest)."""
     files = weight_files(manifest)
-    expected = ([m.get("weights_sha256") for m in manifest["members"]] if manifest["format"] == MEMBERS_FORMAT
-                else [manifest.get("weights_sha256")])
+    expected = (
+        [m.get("weights_sha256") for m in manifest["members"]]
+        if manifest["format"] == MEMBERS_FORMAT
+        else [manifest.get("weights_sha256")]
+    )
     actual = [sha256_file(path / f) for f in files]
     for k, (file, a, e) in enumerate(zip(files, actual, expected)):
         if a != e:
             who = "weights" if manifest["format"] == BUNDLE_FORMAT else f"member {k}'s weights ({file})"
-            raise BundleError(f"{path}: {who} sha256 {a[:12]}… does not match the manifest's {str(e)[:12]}…; "
-                              f"refusing to load")
+            raise BundleError(
+                f"{path}: {who} sha256 {a[:12]}… does not match the manifest's {str(e)[:12]}…; refusing to load"
+            )
     if manifest["format"] == MEMBERS_FORMAT and set_digest(actual) != manifest.get("weights_sha256"):
-        raise BundleError(f"{path}: the members' digest does not match the manifest's weights_sha256; "
-                          f"refusing to load")
+        raise BundleError(f"{path}: the members' digest does not match the manifest's weights_sha256; refusing to load")
     return actual
 
 
@@ -312,7 +387,7 @@ def load_bundle(ref: str | Path = "default", device: str | torch.device = "cpu")
     for file in weight_files(manifest):
         actor = Actor(arch["feature_dim"], tuple(arch["hidden"]))
         tensors = load_file(str(path / file))
-        actor.load_state_dict({k[len("actor."):]: v for k, v in tensors.items() if k.startswith("actor.")})
+        actor.load_state_dict({k[len("actor.") :]: v for k, v in tensors.items() if k.startswith("actor.")})
         actor.to(device).eval()
         for p in actor.parameters():
             p.requires_grad_(False)

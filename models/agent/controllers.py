@@ -30,8 +30,9 @@ class ScriptedController:
         a_w = (self.turn_gain * bearing / (params.gain_w * dt)).clamp(-1.0, 1.0)
         creep = 1.5 * spec.stop_threshold
         # Land on the believed target rather than overshoot it: the last step is shortened.
-        a_v = torch.minimum(torch.as_tensor(self.speed, dtype=distance.dtype, device=distance.device),
-                            distance / (params.gain_v * dt))
+        a_v = torch.minimum(
+            torch.as_tensor(self.speed, dtype=distance.dtype, device=distance.device), distance / (params.gain_v * dt)
+        )
         a_v = torch.where(bearing.abs() < self.drive_bearing, a_v, torch.zeros_like(a_v))
         a_v = a_v.clamp_min(creep)  # never stop by accident while moving
         stop = distance < self.stop_distance
@@ -41,7 +42,9 @@ class ScriptedController:
 
 def reference_grid() -> list[ScriptedController]:
     """The family searched for the best reference: speeds × stop distances × turn gains."""
-    return [ScriptedController(speed=u, stop_distance=m, turn_gain=k)
-            for u in (0.4, 0.55, 0.7, 0.85, 1.0)
-            for m in (0.03, 0.1, 0.2, 0.3)
-            for k in (0.5, 1.0)]
+    return [
+        ScriptedController(speed=u, stop_distance=m, turn_gain=k)
+        for u in (0.4, 0.55, 0.7, 0.85, 1.0)
+        for m in (0.03, 0.1, 0.2, 0.3)
+        for k in (0.5, 1.0)
+    ]

@@ -69,11 +69,13 @@ def action_moments(stacked: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return mean, stacked.var(0, correction=1) * spread_factor(k)
 
 
-def model_policy(actor: Actor | ActorEnsemble, motor_noise: torch.Tensor,
-                 generator: torch.Generator | None = None) -> Policy:
+def model_policy(
+    actor: Actor | ActorEnsemble, motor_noise: torch.Tensor, generator: torch.Generator | None = None
+) -> Policy:
     """The inverse's own model of the agent as a policy to simulate with: the mean action plus a
     Gaussian of std σ_a per channel (motor_noise (2,)), and with an ensemble the members' spread
     added to its variance (see action_moments): what the likelihood says an agent does."""
+
     def policy(env: FireflyEnv) -> torch.Tensor:
         features = env.features()
         if isinstance(actor, ActorEnsemble):
@@ -83,4 +85,5 @@ def model_policy(actor: Actor | ActorEnsemble, motor_noise: torch.Tensor,
             mean = actor(features)
             std = motor_noise.to(mean.dtype).expand_as(mean)
         return mean + std * torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+
     return policy

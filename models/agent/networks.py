@@ -68,8 +68,9 @@ class Actor(nn.Module):
         move, gate_logit = self.parts(features)
         return move * torch.sigmoid(gate_logit).unsqueeze(-1)
 
-    def forward_split(self, belief_part: torch.Tensor, theta_unit: torch.Tensor,
-                      chunk_rows: int = FORWARD_ROWS) -> torch.Tensor:
+    def forward_split(
+        self, belief_part: torch.Tensor, theta_unit: torch.Tensor, chunk_rows: int = FORWARD_ROWS
+    ) -> torch.Tensor:
         """forward(cat(belief_part, theta_unit)) without building the concatenation.
 
         θ is the same for every particle and time step of a trial, so its share of the first
@@ -91,12 +92,13 @@ class Actor(nn.Module):
         flat = belief_part.reshape(-1, k)
         out = torch.empty((flat.shape[0], self.net[-1].out_features - 1), dtype=flat.dtype, device=flat.device)
         for i in range(0, flat.shape[0], chunk_rows):
-            out[i:i + chunk_rows] = self._after_first(_affine(flat[i:i + chunk_rows], weight, bias))
+            out[i : i + chunk_rows] = self._after_first(_affine(flat[i : i + chunk_rows], weight, bias))
         return out.reshape(*rows, -1)
 
     @torch.no_grad()
-    def forward_grouped(self, belief_part: torch.Tensor, theta_unit: torch.Tensor,
-                        chunk_rows: int = FORWARD_ROWS) -> torch.Tensor:
+    def forward_grouped(
+        self, belief_part: torch.Tensor, theta_unit: torch.Tensor, chunk_rows: int = FORWARD_ROWS
+    ) -> torch.Tensor:
         """forward_split(belief_part (G, R, k), theta_unit) for groups of R rows that lie close
         together (the particle filter's: a trial's particles at one step), without gradients; the
         same function, rounded differently.
@@ -117,11 +119,12 @@ class Actor(nn.Module):
         groups, rows, k = belief_part.shape
         w1, w2 = first.weight[:, :k], second.weight  # (H, k), (H2, H)
         bias = self._theta_bias(theta_unit, k).reshape(-1, 1, w1.shape[0]).expand(groups, 1, -1)  # (G, 1, H)
-        out = torch.empty((groups, rows, self.net[-1].out_features - 1), dtype=belief_part.dtype,
-                          device=belief_part.device)
+        out = torch.empty(
+            (groups, rows, self.net[-1].out_features - 1), dtype=belief_part.dtype, device=belief_part.device
+        )
         step = max(1, chunk_rows // rows)
         for i in range(0, groups, step):
-            x, c = belief_part[i:i + step], bias[i:i + step]  # (g, R, k), (g, 1, H)
+            x, c = belief_part[i : i + step], bias[i : i + step]  # (g, R, k), (g, 1, H)
             u = torch.matmul(x, w1.T).add_(c)  # the first layer's output before ReLU, (g, R, H)
             low, high = u.amin(1), u.amax(1)  # (g, H) each (aminmax over this dim is 10× slower)
             always = low > 0  # ReLU is the identity on these units, for every row of the group
@@ -136,9 +139,10 @@ class Actor(nn.Module):
                 z[h] = _linear(second, u[h].relu_())
                 light = (~heavy).nonzero().squeeze(1)
                 if len(light):
-                    z[light] = self._folded_second(x[light], u[light], c[light], always[light], mixed[light],
-                                                   int(count[light].max()))
-            out[i:i + step] = self._after(z, 3)
+                    z[light] = self._folded_second(
+                        x[light], u[light], c[light], always[light], mixed[light], int(count[light].max())
+                    )
+            out[i : i + step] = self._after(z, 3)
         return out
 
     def _theta_bias(self, theta_unit: torch.Tensor, k: int) -> torch.Tensor:
@@ -147,8 +151,9 @@ class Actor(nn.Module):
         first = self.net[0]
         return theta_unit @ first.weight[:, k:].T + first.bias
 
-    def _folded_second(self, x: torch.Tensor, u: torch.Tensor, c: torch.Tensor, always: torch.Tensor,
-                       mixed: torch.Tensor, width: int) -> torch.Tensor:
+    def _folded_second(
+        self, x: torch.Tensor, u: torch.Tensor, c: torch.Tensor, always: torch.Tensor, mixed: torch.Tensor, width: int
+    ) -> torch.Tensor:
         """The second layer's output before ReLU, (g, R, H2), from the rows x (g, R, k), the first
         layer's pre-activations u (g, R, H) and bias c (g, 1, H), folding the always-positive units
         (always (g, H)) into one matrix per group and taking the mixed units (mixed (g, H), at most
@@ -161,7 +166,9 @@ class Actor(nn.Module):
         # W₂ D [W₁ | c] for every group in one product (hidden × g(k + 1) columns).
         on = always.to(x.dtype).unsqueeze(-1)  # (g, H, 1)
         folded_in = torch.cat((on * w1, on * c.transpose(1, 2)), -1)  # (g, H, k + 1)
-        fold = (w2 @ folded_in.transpose(0, 1).reshape(hidden, -1)).view(-1, g, k + 1).permute(1, 2, 0)  # (g, k + 1, H2)
+        fold = (
+            (w2 @ folded_in.transpose(0, 1).reshape(hidden, -1)).view(-1, g, k + 1).permute(1, 2, 0)
+        )  # (g, k + 1, H2)
         fold[:, k] += b2
         # The mixed units first (a stable sort keeps the order fixed); past a group's own count the
         # selection is zeroed, so the padding adds exact zeros.
@@ -207,8 +214,9 @@ class Actor(nn.Module):
                     gram = layer.weight @ (x.T @ x) @ layer.weight.T  # Σ z zᵀ of the outputs z = W x
                     q = torch.linalg.eigh(gram.double())[1][:, -rank:].to(x.dtype)  # (width, rank): the top ones
                     # skip_init: the weights are set next (and the global generator stays untouched)
-                    down = nn.utils.skip_init(nn.Linear, layer.in_features, rank, bias=False, dtype=x.dtype,
-                                              device=x.device)
+                    down = nn.utils.skip_init(
+                        nn.Linear, layer.in_features, rank, bias=False, dtype=x.dtype, device=x.device
+                    )
                     up = nn.utils.skip_init(nn.Linear, rank, layer.out_features, dtype=x.dtype, device=x.device)
                     down.weight.copy_(q.T @ layer.weight)
                     up.weight.copy_(q)

@@ -60,8 +60,14 @@ def stop_probability(action: torch.Tensor, radius: float, sigma: float, radii: i
     return (density * area).sum(-1).clamp(0.0, 1.0)
 
 
-def expected_return(spec: TaskSpec, actor: Actor, theta: torch.Tensor, start: torch.Tensor, cfg: PolishConfig,
-                    generator: torch.Generator) -> torch.Tensor:
+def expected_return(
+    spec: TaskSpec,
+    actor: Actor,
+    theta: torch.Tensor,
+    start: torch.Tensor,
+    cfg: PolishConfig,
+    generator: torch.Generator,
+) -> torch.Tensor:
     """(n,) each episode's expected discounted subjective return under the relaxed stop, differentiable
     in the actor's parameters. The world moves by θ (the agent's own model), the executed action is
     clip(a + ε) when the agent goes on."""
@@ -79,7 +85,7 @@ def expected_return(spec: TaskSpec, actor: Actor, theta: torch.Tensor, start: to
         q = stop_probability(action, spec.stop_threshold, sigma, cfg.disc_radii, cfg.disc_angles)
         if t == spec.max_steps:
             q = torch.zeros_like(q)  # the step limit ends the episode without a stop reward
-        cost = cost_v * (action[:, 0] ** 2 + sigma ** 2) + cost_w * (action[:, 1] ** 2 + sigma ** 2)
+        cost = cost_v * (action[:, 0] ** 2 + sigma**2) + cost_w * (action[:, 1] ** 2 + sigma**2)
         total = total + discount * alive * (-cost + q * B.stop_reward(belief, radius, spec.reward_peak))
         alive = alive * (1.0 - q)
         if t == spec.max_steps:
@@ -87,28 +93,36 @@ def expected_return(spec: TaskSpec, actor: Actor, theta: torch.Tensor, start: to
         noise = torch.randn((n, 2), generator=generator, dtype=start.dtype)
         executed = (action + sigma * noise).clamp(-1.0, 1.0)
         eta = torch.randn((n, 2), generator=generator, dtype=start.dtype) * torch.stack(
-            (params.proc_noise_v, params.proc_noise_w), -1)
+            (params.proc_noise_v, params.proc_noise_w), -1
+        )
         state = B.transition(state, executed, params.gain_v, params.gain_w, spec.world.dt, eta)
         obs_std = torch.stack((params.obs_noise_v, params.obs_noise_w), -1)
-        obs = state[:, B.V:B.W + 1] + obs_std * torch.randn((n, 2), generator=generator, dtype=start.dtype)
+        obs = state[:, B.V : B.W + 1] + obs_std * torch.randn((n, 2), generator=generator, dtype=start.dtype)
         belief = B.predict_update(belief, executed, obs, params, spec.world.dt)
         discount *= spec.gamma
     return total
 
 
-def polish(spec: TaskSpec, actor: Actor, cfg: PolishConfig = PolishConfig(), seed: int = 0,
-           evaluate: Callable[[Actor], float] | None = None,
-           callback: Callable[[dict], None] | None = None) -> tuple[Actor, list[dict]]:
+def polish(
+    spec: TaskSpec,
+    actor: Actor,
+    cfg: PolishConfig = PolishConfig(),
+    seed: int = 0,
+    evaluate: Callable[[Actor], float] | None = None,
+    callback: Callable[[dict], None] | None = None,
+) -> tuple[Actor, list[dict]]:
     """Adam on −E[return] from the given actor; the actor kept is the best by `evaluate` (default: the
     mean subjective return of a fixed set of episodes in the real, discrete task under θ with the
     motor noise), checked every eval_every steps. Returns (that actor, the evaluations)."""
     from models.agent.td3 import EvalSet
+
     gen = torch.Generator().manual_seed(seed + 31)
     if evaluate is None:
         eval_set = EvalSet(spec, cfg.eval_episodes, seed, "cpu", THETA_WORLD, cfg.motor_noise)
 
         def evaluate(a: Actor) -> float:
             return eval_set.evaluate(a)[0]
+
     work = copy.deepcopy(actor).train()
     for p in work.parameters():
         p.requires_grad_(True)
@@ -127,8 +141,14 @@ def polish(spec: TaskSpec, actor: Actor, cfg: PolishConfig = PolishConfig(), see
         if it % cfg.eval_every == 0 or it == cfg.iterations:
             with torch.no_grad():
                 score = evaluate(work)
-            history.append({"iteration": it, "relaxed_return": float(value), "eval_return": score,
-                            "elapsed_s": time.monotonic() - t0})
+            history.append(
+                {
+                    "iteration": it,
+                    "relaxed_return": float(value),
+                    "eval_return": score,
+                    "elapsed_s": time.monotonic() - t0,
+                }
+            )
             if score > best_value:
                 best_value, best = score, copy.deepcopy(work)
             if callback is not None:

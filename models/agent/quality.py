@@ -17,12 +17,12 @@ from dataclasses import dataclass
 
 import torch
 
-from models.task import belief as B
 from models.agent.controllers import ScriptedController, reference_grid
 from models.agent.ensemble import ActorEnsemble
+from models.agent.networks import Actor
+from models.task import belief as B
 from models.task.env import Dynamics, FireflyEnv, Policy, Rollout, actor_policy, rollout, sample_starts
 from models.task.features import belief_features
-from models.agent.networks import Actor
 from models.task.spec import TaskSpec
 
 BEHAVIOUR = ("stop_distance", "overshoot", "duration", "speed")
@@ -38,8 +38,10 @@ class QualityTargets:
 
 def theta_input_policy(actor: Actor, theta_input: torch.Tensor) -> Policy:
     """The actor told θ_input while its belief runs under the environment's θ."""
+
     def policy(env: FireflyEnv) -> torch.Tensor:
         return actor(belief_features(env.belief, env.steps, theta_input, env.spec))
+
     return policy
 
 
@@ -49,8 +51,7 @@ def behaviour(out: Rollout, dt: float) -> dict[str, torch.Tensor]:
     rows = torch.arange(out.states.shape[0], device=steps.device).unsqueeze(-1)  # (T+1, 1)
     moving = (rows >= 1) & (rows <= out.steps)  # rows holding a velocity the agent drove with
     speed = (out.states[..., 3].abs() * moving).sum(0) / moving.sum(0).clamp_min(1)
-    return {"stop_distance": out.stop_distance(), "overshoot": out.progress(),
-            "duration": steps * dt, "speed": speed}
+    return {"stop_distance": out.stop_distance(), "overshoot": out.progress(), "duration": steps * dt, "speed": speed}
 
 
 def value_at_target(out: Rollout, spec: TaskSpec) -> torch.Tensor:
@@ -65,12 +66,20 @@ def value_at_target(out: Rollout, spec: TaskSpec) -> torch.Tensor:
 def _tile_controllers(grid: list[ScriptedController], n: int, device) -> ScriptedController:
     def col(attr):
         return torch.tensor([getattr(c, attr) for c in grid], device=device).repeat_interleave(n)
+
     return ScriptedController(speed=col("speed"), stop_distance=col("stop_distance"), turn_gain=col("turn_gain"))
 
 
-def best_reference(spec: TaskSpec, theta: torch.Tensor, start: torch.Tensor, group: torch.Tensor,
-                   seed: int, record: bool = False, world: Dynamics | None = None,
-                   motor_noise: float = 0.0) -> tuple[Rollout, torch.Tensor]:
+def best_reference(
+    spec: TaskSpec,
+    theta: torch.Tensor,
+    start: torch.Tensor,
+    group: torch.Tensor,
+    seed: int,
+    record: bool = False,
+    world: Dynamics | None = None,
+    motor_noise: float = 0.0,
+) -> tuple[Rollout, torch.Tensor]:
     """Rollout of the best grid controller per θ group, on the given starts.
 
     theta (n, D), start (n, 5), group (n,) integer ids of episodes that share θ. All grid
@@ -81,26 +90,44 @@ def best_reference(spec: TaskSpec, theta: torch.Tensor, start: torch.Tensor, gro
     grid = reference_grid()
     G, n = len(grid), start.shape[0]
     gen = torch.Generator(device=start.device).manual_seed(seed)
-    out = rollout(spec, _tile_controllers(grid, n, start.device), theta.repeat(G, 1), start.repeat(G, 1),
-                  gen, record=record, world=world, action_noise=motor_noise)
+    out = rollout(
+        spec,
+        _tile_controllers(grid, n, start.device),
+        theta.repeat(G, 1),
+        start.repeat(G, 1),
+        gen,
+        record=record,
+        world=world,
+        action_noise=motor_noise,
+    )
     returns = out.returns.view(G, n)
     n_groups = int(group.max()) + 1
     sums = torch.zeros((G, n_groups), dtype=returns.dtype, device=returns.device)
     sums.index_add_(1, group, returns)
     best = sums.argmax(0)  # (n_groups,)
     pick = best[group] * n + torch.arange(n, device=start.device)  # flat index into the G·n batch
-    sel = Rollout(out.returns[pick], out.steps[pick], out.stopped[pick], out.final_state[pick], start, theta,
-                  out.states[:, pick] if record else None, out.actions[:, pick] if record else None)
+    sel = Rollout(
+        out.returns[pick],
+        out.steps[pick],
+        out.stopped[pick],
+        out.final_state[pick],
+        start,
+        theta,
+        out.states[:, pick] if record else None,
+        out.actions[:, pick] if record else None,
+    )
     return sel, best
 
 
 def _summary(out: Rollout, spec: TaskSpec) -> dict:
     radius = out.theta[:, spec.index("goal_radius")]
-    return {"success_rate": float(out.success(radius).float().mean()),
-            "stop_rate": float(out.stopped.float().mean()),
-            "stop_error_m": float(out.stop_distance().mean()),
-            "mean_return": float(out.returns.mean()),
-            "mean_steps": float(out.steps.float().mean())}
+    return {
+        "success_rate": float(out.success(radius).float().mean()),
+        "stop_rate": float(out.stopped.float().mean()),
+        "stop_error_m": float(out.stop_distance().mean()),
+        "mean_return": float(out.returns.mean()),
+        "mean_steps": float(out.steps.float().mean()),
+    }
 
 
 def _config(c: ScriptedController) -> dict:
@@ -108,8 +135,16 @@ def _config(c: ScriptedController) -> dict:
 
 
 @torch.no_grad()
-def performance(spec: TaskSpec, actor: Actor | ActorEnsemble, seed: int = 0, n_centre: int = 1024, n_thetas: int = 128,
-                starts_per_theta: int = 16, world: Dynamics | None = None, motor_noise: float = 0.0) -> dict:
+def performance(
+    spec: TaskSpec,
+    actor: Actor | ActorEnsemble,
+    seed: int = 0,
+    n_centre: int = 1024,
+    n_thetas: int = 128,
+    starts_per_theta: int = 16,
+    world: Dynamics | None = None,
+    motor_noise: float = 0.0,
+) -> dict:
     """Ensemble vs best scripted reference at the prior centre (θ = φ) and over the prior, both in
     `world` with `motor_noise` (the conditions the agent is to be rational in)."""
     device = next(actor.parameters()).device
@@ -117,15 +152,26 @@ def performance(spec: TaskSpec, actor: Actor | ActorEnsemble, seed: int = 0, n_c
     grid = reference_grid()
     result = {}
     cases = {
-        "centre": (spec.theta_at_world().to(device).expand(n_centre, -1).clone(),
-                   torch.zeros(n_centre, dtype=torch.long, device=device)),
-        "prior": (spec.sample_theta((n_thetas,), gen, device=device).repeat_interleave(starts_per_theta, 0),
-                  torch.arange(n_thetas, device=device).repeat_interleave(starts_per_theta)),
+        "centre": (
+            spec.theta_at_world().to(device).expand(n_centre, -1).clone(),
+            torch.zeros(n_centre, dtype=torch.long, device=device),
+        ),
+        "prior": (
+            spec.sample_theta((n_thetas,), gen, device=device).repeat_interleave(starts_per_theta, 0),
+            torch.arange(n_thetas, device=device).repeat_interleave(starts_per_theta),
+        ),
     }
     for name, (theta, group) in cases.items():
         start = sample_starts(spec, theta.shape[0], gen, device=device)
-        ens = rollout(spec, actor_policy(actor), theta, start, torch.Generator(device=device).manual_seed(seed + 1),
-                      world=world, action_noise=motor_noise)
+        ens = rollout(
+            spec,
+            actor_policy(actor),
+            theta,
+            start,
+            torch.Generator(device=device).manual_seed(seed + 1),
+            world=world,
+            action_noise=motor_noise,
+        )
         ref, best = best_reference(spec, theta, start, group, seed + 2, world=world, motor_noise=motor_noise)
         entry = {"ensemble": _summary(ens, spec), "reference": _summary(ref, spec)}
         if name == "centre":
@@ -146,7 +192,9 @@ def _linspace_prior(c, k: int) -> list[float]:
 
 
 @torch.no_grad()
-def sensitivity(spec: TaskSpec, actor: Actor | ActorEnsemble, seed: int = 0, points: int = 5, n_starts: int = 256) -> dict:
+def sensitivity(
+    spec: TaskSpec, actor: Actor | ActorEnsemble, seed: int = 0, points: int = 5, n_starts: int = 256
+) -> dict:
     """Behaviour as each θ component sweeps its prior (others at the centre, world fixed).
 
     Per component: the sweep values; mean behaviour of the ensemble, of the ensemble with only its
@@ -170,8 +218,17 @@ def sensitivity(spec: TaskSpec, actor: Actor | ActorEnsemble, seed: int = 0, poi
         full = behaviour(full_out, dt)
         stake = value_at_target(full_out, spec).view(points, n_starts).mean(1)
         roll_gen = torch.Generator(device=device).manual_seed(seed + 13)
-        only = behaviour(rollout(spec, theta_input_policy(actor, theta), centre.repeat(points * n_starts, 1),
-                                 starts, roll_gen, record=True), dt)
+        only = behaviour(
+            rollout(
+                spec,
+                theta_input_policy(actor, theta),
+                centre.repeat(points * n_starts, 1),
+                starts,
+                roll_gen,
+                record=True,
+            ),
+            dt,
+        )
         group = torch.arange(points, device=device).repeat_interleave(n_starts)
         ref_out, _ = best_reference(spec, theta, starts, group, seed + 17, record=True)
         ref = behaviour(ref_out, dt)
@@ -186,8 +243,9 @@ def sensitivity(spec: TaskSpec, actor: Actor | ActorEnsemble, seed: int = 0, poi
         # agent no reason to act differently: report how much is at stake.
         entry["value_at_target"] = stake.tolist()
         entry["value_at_target_relative_change"] = float((stake[-1] - stake[0]) / stake.mean())
-        entry["inconsequential"] = (not entry["visible"]
-                                    and abs(entry["value_at_target_relative_change"]) < INCONSEQUENTIAL)
+        entry["inconsequential"] = (
+            not entry["visible"] and abs(entry["value_at_target_relative_change"]) < INCONSEQUENTIAL
+        )
         agree = {}
         for m in BEHAVIOUR:
             ref_eff = entry["reference_effect"][m]
@@ -206,14 +264,21 @@ def _paired_effect(x: torch.Tensor) -> dict:
     return {"delta": delta, "z": delta / float(se) if float(se) > 0 else (0.0 if delta == 0 else math.inf)}
 
 
-def quality_checks(spec: TaskSpec, actor: Actor, seed: int = 0, quick: bool = False,
-                   targets: QualityTargets = QualityTargets(), world: Dynamics | None = None,
-                   motor_noise: float = 0.0) -> dict:
+def quality_checks(
+    spec: TaskSpec,
+    actor: Actor,
+    seed: int = 0,
+    quick: bool = False,
+    targets: QualityTargets = QualityTargets(),
+    world: Dynamics | None = None,
+    motor_noise: float = 0.0,
+) -> dict:
     """Performance against the references (in the training world, with its motor noise), the
     behaviour-sensitivity table (in the rig, noise-free) and pass/fail flags against the targets."""
     if quick:
-        perf = performance(spec, actor, seed, n_centre=128, n_thetas=16, starts_per_theta=8, world=world,
-                           motor_noise=motor_noise)
+        perf = performance(
+            spec, actor, seed, n_centre=128, n_thetas=16, starts_per_theta=8, world=world, motor_noise=motor_noise
+        )
         sens = sensitivity(spec, actor, seed, points=3, n_starts=32)
     else:
         perf = performance(spec, actor, seed, world=world, motor_noise=motor_noise)
@@ -226,14 +291,27 @@ def quality_checks(spec: TaskSpec, actor: Actor, seed: int = 0, quick: bool = Fa
         >= (1 - targets.max_return_shortfall_prior) * p["reference"]["mean_return"],
         "every_component_visible": all(e["visible"] for e in sens.values()),
     }
-    return {"performance": perf, "sensitivity": sens, "checks": checks, "passed": all(checks.values()),
-            "targets": {"min_success_centre": targets.min_success_centre,
-                        "max_return_shortfall_prior": targets.max_return_shortfall_prior}}
+    return {
+        "performance": perf,
+        "sensitivity": sens,
+        "checks": checks,
+        "passed": all(checks.values()),
+        "targets": {
+            "min_success_centre": targets.min_success_centre,
+            "max_return_shortfall_prior": targets.max_return_shortfall_prior,
+        },
+    }
 
 
 @torch.no_grad()
-def agreement(spec: TaskSpec, ensemble: ActorEnsemble, seed: int = 0, n: int = 512, world: Dynamics | None = None,
-              motor_noise: float = 0.0) -> dict:
+def agreement(
+    spec: TaskSpec,
+    ensemble: ActorEnsemble,
+    seed: int = 0,
+    n: int = 512,
+    world: Dynamics | None = None,
+    motor_noise: float = 0.0,
+) -> dict:
     """How far the members' actions lie apart where the ensemble's mean policy goes: at every step
     of n episodes over the prior, each channel's members' standard deviation (median and 90th
     percentile), and the share of steps where it exceeds twice the motor noise (there a recorded
@@ -241,8 +319,16 @@ def agreement(spec: TaskSpec, ensemble: ActorEnsemble, seed: int = 0, n: int = 5
     device = next(ensemble.parameters()).device
     gen = torch.Generator(device=device).manual_seed(seed + 23)
     theta = spec.sample_theta((n,), gen, device=device)
-    out = rollout(spec, actor_policy(ensemble), theta, sample_starts(spec, n, gen, device=device), gen, world=world,
-                  action_noise=motor_noise, record_beliefs=True)
+    out = rollout(
+        spec,
+        actor_policy(ensemble),
+        theta,
+        sample_starts(spec, n, gen, device=device),
+        gen,
+        world=world,
+        action_noise=motor_noise,
+        record_beliefs=True,
+    )
     sds = []
     for t, b in enumerate(out.beliefs):
         alive = out.steps >= t
@@ -261,9 +347,16 @@ def agreement(spec: TaskSpec, ensemble: ActorEnsemble, seed: int = 0, n: int = 5
     return {"members": ensemble.size, "steps": int(sd.shape[0]), "motor_noise": motor_noise, **out_stats}
 
 
-def ensemble_checks(spec: TaskSpec, ensemble: ActorEnsemble, member_metrics: list[dict], seed: int = 0,
-                    quick: bool = False, targets: QualityTargets = QualityTargets(), world: Dynamics | None = None,
-                    motor_noise: float = 0.0) -> dict:
+def ensemble_checks(
+    spec: TaskSpec,
+    ensemble: ActorEnsemble,
+    member_metrics: list[dict],
+    seed: int = 0,
+    quick: bool = False,
+    targets: QualityTargets = QualityTargets(),
+    world: Dynamics | None = None,
+    motor_noise: float = 0.0,
+) -> dict:
     """The set's checks. Each member must reach the target success and match or beat the references
     on return (its own checks of those); the members' mean action, as a policy, must do the same and
     show every θ component in its behaviour (a single member may miss a component's z ≥ 3 by
@@ -275,17 +368,24 @@ def ensemble_checks(spec: TaskSpec, ensemble: ActorEnsemble, member_metrics: lis
     c, p = perf["centre"], perf["prior"]
     performing = ("success_centre", "return_centre_vs_reference", "return_prior_vs_reference")
     checks = {
-        "every_member_performs": all(all(m.get("checks", {}).get(k, False) for k in performing)
-                                     for m in member_metrics),
+        "every_member_performs": all(
+            all(m.get("checks", {}).get(k, False) for k in performing) for m in member_metrics
+        ),
         "mean_policy_success_centre": c["ensemble"]["success_rate"] >= targets.min_success_centre,
         "mean_policy_return_centre_vs_reference": c["ensemble"]["mean_return"] >= c["reference"]["mean_return"],
         "mean_policy_return_prior_vs_reference": p["ensemble"]["mean_return"]
         >= (1 - targets.max_return_shortfall_prior) * p["reference"]["mean_return"],
         "every_component_visible": all(e["visible"] for e in sens.values()),
     }
-    return {"performance": perf, "sensitivity": sens,
-            "agreement": agreement(spec, ensemble, seed, 128 if quick else 512, world, motor_noise),
-            "checks": checks, "passed": all(checks.values()),
-            "members_passed": [bool(m.get("passed")) for m in member_metrics],
-            "targets": {"min_success_centre": targets.min_success_centre,
-                        "max_return_shortfall_prior": targets.max_return_shortfall_prior}}
+    return {
+        "performance": perf,
+        "sensitivity": sens,
+        "agreement": agreement(spec, ensemble, seed, 128 if quick else 512, world, motor_noise),
+        "checks": checks,
+        "passed": all(checks.values()),
+        "members_passed": [bool(m.get("passed")) for m in member_metrics],
+        "targets": {
+            "min_success_centre": targets.min_success_centre,
+            "max_return_shortfall_prior": targets.max_return_shortfall_prior,
+        },
+    }

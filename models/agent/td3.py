@@ -32,9 +32,9 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from models.agent.controllers import ScriptedController
+from models.agent.networks import Actor, Critic
 from models.task.env import THETA_WORLD, Dynamics, FireflyEnv, actor_policy, rollout, sample_starts
 from models.task.features import feature_dim
-from models.agent.networks import Actor, Critic
 from models.task.spec import TaskSpec
 
 
@@ -90,10 +90,22 @@ class TrainConfig:
 
 PRESETS: dict[str, TrainConfig] = {
     "default": TrainConfig(),
-    "quick": TrainConfig(n_envs=64, total_updates=3_000, updates_per_step=2, batch_size=128,
-                         actor_hidden=(64, 64), critic_hidden=(64, 64), replay_size=100_000,
-                         guide_decay_updates=2_000, bc_updates=3_000, critic_warmup_updates=1_000,
-                         learning_starts=10, eval_every=500, eval_episodes=128, checkpoint_every=500),
+    "quick": TrainConfig(
+        n_envs=64,
+        total_updates=3_000,
+        updates_per_step=2,
+        batch_size=128,
+        actor_hidden=(64, 64),
+        critic_hidden=(64, 64),
+        replay_size=100_000,
+        guide_decay_updates=2_000,
+        bc_updates=3_000,
+        critic_warmup_updates=1_000,
+        learning_starts=10,
+        eval_every=500,
+        eval_episodes=128,
+        checkpoint_every=500,
+    ),
 }
 
 
@@ -157,15 +169,15 @@ class ReplayBuffer:
 def _random_guides(n: int, gen: torch.Generator, device) -> ScriptedController:
     """Noisy scripted drivers: random speed, random stop distance, random turn gain per episode."""
     u = torch.rand((n, 3), generator=gen, device=device)
-    return ScriptedController(speed=0.4 + 0.6 * u[:, 0], stop_distance=0.4 * u[:, 1],
-                              turn_gain=0.5 + 0.5 * u[:, 2])
+    return ScriptedController(speed=0.4 + 0.6 * u[:, 0], stop_distance=0.4 * u[:, 1], turn_gain=0.5 + 0.5 * u[:, 2])
 
 
 class EvalSet:
     """Fixed starts, θ draws from the prior and noise for model selection, in the training world."""
 
-    def __init__(self, spec: TaskSpec, n: int, seed: int, device, world: Dynamics | None = None,
-                 motor_noise: float = 0.0):
+    def __init__(
+        self, spec: TaskSpec, n: int, seed: int, device, world: Dynamics | None = None, motor_noise: float = 0.0
+    ):
         gen = torch.Generator(device=device).manual_seed(seed + 7919)
         self.spec, self.seed, self.device = spec, seed, device
         self.world, self.motor_noise = world, motor_noise
@@ -174,8 +186,9 @@ class EvalSet:
 
     def evaluate(self, actor: Actor) -> tuple[float, float]:
         gen = torch.Generator(device=self.device).manual_seed(self.seed + 104729)
-        out = rollout(self.spec, actor_policy(actor), self.theta, self.start, gen, world=self.world,
-                      action_noise=self.motor_noise)
+        out = rollout(
+            self.spec, actor_policy(actor), self.theta, self.start, gen, world=self.world, action_noise=self.motor_noise
+        )
         radius = self.theta[:, self.spec.index("goal_radius")]
         return float(out.returns.mean()), float(out.success(radius).float().mean())
 
@@ -195,8 +208,9 @@ def _behaviour_clone(actor: Actor, spec: TaskSpec, cfg: TrainConfig, gen: torch.
         theta = spec.sample_theta((n,), gen, device=device)
         start = sample_starts(spec, n, gen, device=device)
         driver = _random_guides(n, gen, device) if round_ == 0 else actor_policy(actor)
-        out = rollout(spec, driver, theta, start, gen, world=world, action_noise=max(0.1, cfg.motor_noise),
-                      record_beliefs=True)
+        out = rollout(
+            spec, driver, theta, start, gen, world=world, action_noise=max(0.1, cfg.motor_noise), record_beliefs=True
+        )
         for t, b in enumerate(out.beliefs):
             alive = out.steps >= t  # rows at or before each episode's end
             label_env.belief, label_env.theta = b, theta
@@ -228,14 +242,16 @@ def executed_action(intended: torch.Tensor, motor_noise: float, gen: torch.Gener
     return (intended + noise).clamp(-1.0, 1.0)
 
 
-def td3_target(reward: torch.Tensor, done: torch.Tensor, q1_next: torch.Tensor, q2_next: torch.Tensor,
-               gamma: float) -> torch.Tensor:
+def td3_target(
+    reward: torch.Tensor, done: torch.Tensor, q1_next: torch.Tensor, q2_next: torch.Tensor, gamma: float
+) -> torch.Tensor:
     """Clipped double-Q target; a terminal (stop or step limit) bootstraps nothing: the next
     episode has another θ and another start."""
     return reward + gamma * (1.0 - done) * torch.min(q1_next, q2_next)
 
 
 # -- checkpoints -------------------------------------------------------------------------------
+
 
 def _flatten_optimizer(prefix: str, opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
     out = {}
@@ -256,13 +272,21 @@ def _restore_optimizer(prefix: str, opt: torch.optim.Optimizer, tensors: dict[st
     opt.load_state_dict(sd)
 
 
-def save_checkpoint(path: Path, nets: dict[str, torch.nn.Module], opts: dict[str, torch.optim.Optimizer],
-                    counters: dict, gen: torch.Generator) -> None:
+def save_checkpoint(
+    path: Path,
+    nets: dict[str, torch.nn.Module],
+    opts: dict[str, torch.optim.Optimizer],
+    counters: dict,
+    gen: torch.Generator,
+) -> None:
     """Weights, optimiser moments and RNG state as safetensors with the counters in its metadata:
     one file renamed into place, so a kill at any moment leaves the previous or the new checkpoint."""
     path.mkdir(parents=True, exist_ok=True)
-    tensors = {f"{name}.{k}": v.detach().clone().contiguous()
-               for name, net in nets.items() for k, v in net.state_dict().items()}
+    tensors = {
+        f"{name}.{k}": v.detach().clone().contiguous()
+        for name, net in nets.items()
+        for k, v in net.state_dict().items()
+    }
     for name, opt in opts.items():
         tensors.update(_flatten_optimizer(f"opt_{name}", opt))
     tensors["rng_state"] = gen.get_state().clone()
@@ -280,14 +304,15 @@ def checkpoint_counters(path: Path) -> dict | None:
         return json.loads(f.metadata()["counters"])
 
 
-def load_checkpoint(path: Path, nets: dict[str, torch.nn.Module], opts: dict[str, torch.optim.Optimizer],
-                    gen: torch.Generator, device) -> dict | None:
+def load_checkpoint(
+    path: Path, nets: dict[str, torch.nn.Module], opts: dict[str, torch.optim.Optimizer], gen: torch.Generator, device
+) -> dict | None:
     counters = checkpoint_counters(path)
     if counters is None:
         return None
     tensors = load_file(str(path / "checkpoint.safetensors"), device=str(device))
     for name, net in nets.items():
-        net.load_state_dict({k[len(name) + 1:]: v for k, v in tensors.items() if k.startswith(name + ".")})
+        net.load_state_dict({k[len(name) + 1 :]: v for k, v in tensors.items() if k.startswith(name + ".")})
     for name, opt in opts.items():
         _restore_optimizer(f"opt_{name}", opt, tensors)
     gen.set_state(tensors["rng_state"].cpu())
@@ -296,10 +321,15 @@ def load_checkpoint(path: Path, nets: dict[str, torch.nn.Module], opts: dict[str
 
 # -- training ----------------------------------------------------------------------------------
 
-def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
-          callback: Callable[[TrainProgress], None] | None = None,
-          should_stop: Callable[[], bool] | None = None,
-          init_actor: dict[str, torch.Tensor] | None = None) -> TrainResult:
+
+def train(
+    spec: TaskSpec,
+    cfg: TrainConfig,
+    checkpoint_dir: Path | None = None,
+    callback: Callable[[TrainProgress], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    init_actor: dict[str, torch.Tensor] | None = None,
+) -> TrainResult:
     """Train an actor/critic pair over the whole prior box. Resumes from checkpoint_dir if present.
 
     `init_actor` (a state dict of an Actor with cfg.actor_hidden) fine-tunes an existing actor: it
@@ -318,13 +348,17 @@ def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
     critic, critic_target = (Critic(fdim, cfg.critic_hidden).to(device) for _ in range(2))
     actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr)
-    nets = {"actor": actor, "critic": critic, "actor_target": actor_target,
-            "critic_target": critic_target, "best_actor": best_actor}
+    nets = {
+        "actor": actor,
+        "critic": critic,
+        "actor_target": actor_target,
+        "critic_target": critic_target,
+        "best_actor": best_actor,
+    }
     opts = {"actor": actor_opt, "critic": critic_opt}
 
     t_start = time.monotonic()  # the warm start counts as training time
-    counters = {"updates": 0, "env_steps": 0, "episodes": 0, "best_eval_return": None,
-                "history": [], "wall_s": 0.0}
+    counters = {"updates": 0, "env_steps": 0, "episodes": 0, "best_eval_return": None, "history": [], "wall_s": 0.0}
     resumed = load_checkpoint(checkpoint_dir, nets, opts, gen, device) if checkpoint_dir else None
     if resumed is not None:
         counters = resumed
@@ -371,8 +405,9 @@ def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
     def td3_update(step_actor: bool) -> None:
         obs, act, rew, next_obs, done = replay.sample(cfg.batch_size, gen)
         with torch.no_grad():
-            smooth = (cfg.target_noise * torch.randn(act.shape, generator=gen, device=device)
-                      ).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
+            smooth = (cfg.target_noise * torch.randn(act.shape, generator=gen, device=device)).clamp(
+                -cfg.target_noise_clip, cfg.target_noise_clip
+            )
             next_act = (actor_target(next_obs) + smooth).clamp(-1.0, 1.0)
             y = td3_target(rew, done, *critic_target(next_obs, next_act), gamma=gamma)
         q1, q2 = critic(obs, act)
@@ -438,7 +473,8 @@ def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
             guides = ScriptedController(
                 speed=torch.where(done, fresh.speed, guides.speed),
                 stop_distance=torch.where(done, fresh.stop_distance, guides.stop_distance),
-                turn_gain=torch.where(done, fresh.turn_gain, guides.turn_gain))
+                turn_gain=torch.where(done, fresh.turn_gain, guides.turn_gain),
+            )
 
         # -- learn --
         if vector_steps < cfg.learning_starts:
@@ -455,20 +491,35 @@ def train(spec: TaskSpec, cfg: TrainConfig, checkpoint_dir: Path | None = None,
         if callback is not None:
             elapsed = time.monotonic() - t_start
             rate = counters["updates"] / max(elapsed, 1e-9)
-            callback(TrainProgress(
-                updates=counters["updates"], total_updates=cfg.total_updates,
-                env_steps=counters["env_steps"], episodes=counters["episodes"],
-                mean_return=sum(recent_returns) / len(recent_returns) if recent_returns else float("nan"),
-                success_rate=sum(recent_success) / len(recent_success) if recent_success else float("nan"),
-                eval_return=last_eval, best_eval_return=counters["best_eval_return"], elapsed_s=elapsed,
-                eta_s=(cfg.total_updates - counters["updates"]) / rate if rate > 0 else None))
+            callback(
+                TrainProgress(
+                    updates=counters["updates"],
+                    total_updates=cfg.total_updates,
+                    env_steps=counters["env_steps"],
+                    episodes=counters["episodes"],
+                    mean_return=sum(recent_returns) / len(recent_returns) if recent_returns else float("nan"),
+                    success_rate=sum(recent_success) / len(recent_success) if recent_success else float("nan"),
+                    eval_return=last_eval,
+                    best_eval_return=counters["best_eval_return"],
+                    elapsed_s=elapsed,
+                    eta_s=(cfg.total_updates - counters["updates"]) / rate if rate > 0 else None,
+                )
+            )
 
     evaluate_and_keep_best()
     counters["wall_s"] = time.monotonic() - t_start
     if checkpoint_dir is not None:
         save_checkpoint(checkpoint_dir, nets, opts, counters, gen)
-    return TrainResult(best_actor, critic, cfg, counters["updates"], counters["env_steps"],
-                       counters["episodes"], counters["wall_s"], counters["history"])
+    return TrainResult(
+        best_actor,
+        critic,
+        cfg,
+        counters["updates"],
+        counters["env_steps"],
+        counters["episodes"],
+        counters["wall_s"],
+        counters["history"],
+    )
 
 
 def config_to_dict(cfg: TrainConfig) -> dict:
@@ -479,4 +530,3 @@ def config_from_dict(d: dict) -> TrainConfig:
     d = dict(d)
     d["actor_hidden"], d["critic_hidden"] = tuple(d["actor_hidden"]), tuple(d["critic_hidden"])
     return TrainConfig(**d)
-

@@ -18,11 +18,11 @@ from typing import Callable, Mapping, Sequence
 import torch
 
 from models.agent.bundle import Ensemble, actor_hidden, save_bundle
-from models.task.features import feature_dim
 from models.agent.quality import quality_checks
-from models.data.simulate import parse_world
-from models.task.spec import TaskSpec, World, default_spec
 from models.agent.td3 import TrainConfig, TrainProgress, TrainResult, checkpoint_counters, config_to_dict, train
+from models.data.simulate import parse_world
+from models.task.features import feature_dim
+from models.task.spec import TaskSpec, World, default_spec
 
 
 class TrainingCancelled(Exception):
@@ -48,8 +48,9 @@ class TrainingRun:
         return self.manifest["metrics"]
 
 
-def build_spec(world: Mapping[str, float] | None = None,
-               prior: Mapping[str, Sequence[float]] | None = None) -> TaskSpec:
+def build_spec(
+    world: Mapping[str, float] | None = None, prior: Mapping[str, Sequence[float]] | None = None
+) -> TaskSpec:
     """The default task for a world φ (gain priors scale with the world's gains), with some θ prior
     boxes replaced. A component whose default box excludes 0 (gains, noises, goal radius) must stay
     positive, the others (costs) non-negative."""
@@ -72,10 +73,14 @@ def build_spec(world: Mapping[str, float] | None = None,
         if not low < high:
             raise SpecError(f"{name}: the prior box needs low < high, got [{low:g}, {high:g}]", field)
         if low < 0 or (positive and low <= 0):
-            raise SpecError(f"{name}: the prior box must be {'positive' if positive else 'non-negative'}, "
-                            f"got [{low:g}, {high:g}]", field)
-    theta = tuple(dataclasses.replace(c, low=float(prior[c.name][0]), high=float(prior[c.name][1]))
-                  if c.name in prior else c for c in spec.theta)
+            raise SpecError(
+                f"{name}: the prior box must be {'positive' if positive else 'non-negative'}, got [{low:g}, {high:g}]",
+                field,
+            )
+    theta = tuple(
+        dataclasses.replace(c, low=float(prior[c.name][0]), high=float(prior[c.name][1])) if c.name in prior else c
+        for c in spec.theta
+    )
     return dataclasses.replace(spec, theta=theta)
 
 
@@ -93,20 +98,32 @@ def resume_point(checkpoint_dir: Path | None) -> int | None:
 def check_parent(parent: Ensemble, spec: TaskSpec, cfg: TrainConfig) -> None:
     """A parent can seed the new actor only if the networks have the same shape."""
     if feature_dim(parent.spec) != feature_dim(spec):
-        raise ValueError(f"the parent ensemble's feature layout ({feature_dim(parent.spec)} inputs) differs from "
-                         f"this task's ({feature_dim(spec)})")
+        raise ValueError(
+            f"the parent ensemble's feature layout ({feature_dim(parent.spec)} inputs) differs from "
+            f"this task's ({feature_dim(spec)})"
+        )
     hidden = actor_hidden(parent.actor)
     if tuple(cfg.actor_hidden) != hidden:
-        raise ValueError(f"actor_hidden {list(cfg.actor_hidden)} differs from the parent's {list(hidden)}; "
-                         f"fine-tuning keeps the parent's architecture")
+        raise ValueError(
+            f"actor_hidden {list(cfg.actor_hidden)} differs from the parent's {list(hidden)}; "
+            f"fine-tuning keeps the parent's architecture"
+        )
 
 
-def run_training(spec: TaskSpec, cfg: TrainConfig, out_dir: Path, checkpoint_dir: Path | None = None, *,
-                 name: str = "firefly", quick_quality: bool = False,
-                 callback: Callable[[TrainProgress], None] | None = None,
-                 should_stop: Callable[[], bool] | None = None,
-                 on_stage: Callable[[str, TrainResult], None] | None = None,
-                 parent: Ensemble | None = None, lineage: dict | None = None) -> TrainingRun:
+def run_training(
+    spec: TaskSpec,
+    cfg: TrainConfig,
+    out_dir: Path,
+    checkpoint_dir: Path | None = None,
+    *,
+    name: str = "firefly",
+    quick_quality: bool = False,
+    callback: Callable[[TrainProgress], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    on_stage: Callable[[str, TrainResult], None] | None = None,
+    parent: Ensemble | None = None,
+    lineage: dict | None = None,
+) -> TrainingRun:
     """Train (resuming from checkpoint_dir when it holds a checkpoint), run the quality checks and
     write the bundle to out_dir. `parent` fine-tunes its actor (bundles keep no critic, so the
     critic starts fresh); `lineage` is recorded in the manifest. `on_stage("quality" | "saving",
@@ -123,24 +140,46 @@ def run_training(spec: TaskSpec, cfg: TrainConfig, out_dir: Path, checkpoint_dir
         return stopped
 
     init_actor = {k: v.detach().clone() for k, v in parent.actor.state_dict().items()} if parent else None
-    result = train(spec, cfg, checkpoint_dir=checkpoint_dir, callback=callback, should_stop=stop,
-                   init_actor=init_actor)
+    result = train(spec, cfg, checkpoint_dir=checkpoint_dir, callback=callback, should_stop=stop, init_actor=init_actor)
     if stopped:
         raise TrainingCancelled(f"training cancelled after {result.updates} updates")
     if on_stage is not None:
         on_stage("quality", result)
-    metrics = quality_checks(spec, result.actor.cpu(), seed=cfg.seed, quick=quick_quality,
-                             world=cfg.dynamics(spec), motor_noise=cfg.motor_noise)
-    metrics["training"] = {"wall_s": result.wall_s, "updates": result.updates, "env_steps": result.env_steps,
-                           "episodes": result.episodes, "history": result.history,
-                           "device": str(cfg.resolved_device()), "threads": torch.get_num_threads(),
-                           "resumed_from_updates": resumed_from}
+    metrics = quality_checks(
+        spec,
+        result.actor.cpu(),
+        seed=cfg.seed,
+        quick=quick_quality,
+        world=cfg.dynamics(spec),
+        motor_noise=cfg.motor_noise,
+    )
+    metrics["training"] = {
+        "wall_s": result.wall_s,
+        "updates": result.updates,
+        "env_steps": result.env_steps,
+        "episodes": result.episodes,
+        "history": result.history,
+        "device": str(cfg.resolved_device()),
+        "threads": torch.get_num_threads(),
+        "resumed_from_updates": resumed_from,
+    }
     if on_stage is not None:
         on_stage("saving", result)
-    extra = {"lineage": {**(lineage or {}), "warm_start": "actor" if parent is not None else None}} \
-        if parent is not None or lineage else None
-    manifest = save_bundle(Path(out_dir), spec, result.actor, name=name, training=config_to_dict(cfg),
-                           seed=cfg.seed, metrics=metrics, extra=extra)
+    extra = (
+        {"lineage": {**(lineage or {}), "warm_start": "actor" if parent is not None else None}}
+        if parent is not None or lineage
+        else None
+    )
+    manifest = save_bundle(
+        Path(out_dir),
+        spec,
+        result.actor,
+        name=name,
+        training=config_to_dict(cfg),
+        seed=cfg.seed,
+        metrics=metrics,
+        extra=extra,
+    )
     return TrainingRun(manifest, result, resumed_from)
 
 
@@ -161,8 +200,14 @@ def same_recipe(configs: Sequence[Mapping]) -> None:
         raise ValueError(f"the members repeat a seed: {seeds}")
 
 
-def assemble_ensemble(members: Sequence[Ensemble], out_dir: Path, *, name: str = "firefly", quick_quality: bool = False,
-                      extra: dict | None = None) -> dict:
+def assemble_ensemble(
+    members: Sequence[Ensemble],
+    out_dir: Path,
+    *,
+    name: str = "firefly",
+    quick_quality: bool = False,
+    extra: dict | None = None,
+) -> dict:
     """One ensemble bundle (format 2) from K ≥ 2 one-network bundles of one recipe and task, with the
     set's checks (models.agent.quality.ensemble_checks) beside each member's own. Returns the manifest."""
     from models.agent.bundle import Member, save_members_bundle
@@ -178,11 +223,25 @@ def assemble_ensemble(members: Sequence[Ensemble], out_dir: Path, *, name: str =
     same_recipe([m.manifest["training"] for m in members])
     spec = members[0].spec
     cfg = config_from_dict(members[0].manifest["training"])
-    parts = [Member(m.actor, int(m.manifest["seed"]), {k: v for k, v in m.manifest["metrics"].items() if k != "training"},
-                    m.manifest["metrics"].get("training", {})) for m in members]
+    parts = [
+        Member(
+            m.actor,
+            int(m.manifest["seed"]),
+            {k: v for k, v in m.manifest["metrics"].items() if k != "training"},
+            m.manifest["metrics"].get("training", {}),
+        )
+        for m in members
+    ]
     network = ActorEnsemble([m.actor for m in members])
-    metrics = ensemble_checks(spec, network, [p.metrics for p in parts], seed=parts[0].seed, quick=quick_quality,
-                              world=cfg.dynamics(spec), motor_noise=cfg.motor_noise)
+    metrics = ensemble_checks(
+        spec,
+        network,
+        [p.metrics for p in parts],
+        seed=parts[0].seed,
+        quick=quick_quality,
+        world=cfg.dynamics(spec),
+        motor_noise=cfg.motor_noise,
+    )
     training = {k: v for k, v in members[0].manifest["training"].items() if k not in RUN_FIELDS}
     training["seeds"] = [p.seed for p in parts]
     return save_members_bundle(Path(out_dir), spec, parts, name=name, training=training, metrics=metrics, extra=extra)
@@ -191,21 +250,35 @@ def assemble_ensemble(members: Sequence[Ensemble], out_dir: Path, *, name: str =
 def _train_member(spec_dict: dict, cfg_dict: dict, out_dir: str, checkpoint_dir: str, quick_quality: bool) -> str:
     """One member in a process of its own (one torch thread): the bundle folder it wrote."""
     from models.agent.td3 import config_from_dict
+
     torch.set_num_threads(1)
-    run_training(TaskSpec.from_dict(spec_dict), config_from_dict(cfg_dict), Path(out_dir), Path(checkpoint_dir),
-                 quick_quality=quick_quality)
+    run_training(
+        TaskSpec.from_dict(spec_dict),
+        config_from_dict(cfg_dict),
+        Path(out_dir),
+        Path(checkpoint_dir),
+        quick_quality=quick_quality,
+    )
     return out_dir
 
 
-def train_ensemble(spec: TaskSpec, cfg: TrainConfig, seeds: Sequence[int], out_dir: Path, *, workers: int = 2,
-                   name: str = "firefly", quick_quality: bool = False,
-                   on_member: Callable[[int, int], None] | None = None) -> dict:
+def train_ensemble(
+    spec: TaskSpec,
+    cfg: TrainConfig,
+    seeds: Sequence[int],
+    out_dir: Path,
+    *,
+    workers: int = 2,
+    name: str = "firefly",
+    quick_quality: bool = False,
+    on_member: Callable[[int, int], None] | None = None,
+) -> dict:
     """Train one member per seed with one recipe, `workers` at a time in processes of one thread each
     (two one-thread processes do about 1.4 × the work of one two-thread process), each resuming from
     its checkpoint beside out_dir, then assemble them. on_member(done, of) after each. Returns the
     manifest."""
-    from concurrent.futures import ProcessPoolExecutor, as_completed
     import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
 
     if len(seeds) < 2:
         raise ValueError("an ensemble needs at least 2 seeds")
@@ -214,8 +287,17 @@ def train_ensemble(spec: TaskSpec, cfg: TrainConfig, seeds: Sequence[int], out_d
     jobs = {s: (str(work / f"seed-{s}"), str(work / f"seed-{s}.checkpoint")) for s in seeds}
     pool = ProcessPoolExecutor(max_workers=max(1, workers), mp_context=multiprocessing.get_context("spawn"))
     try:
-        futures = [pool.submit(_train_member, spec.to_dict(), config_to_dict(dataclasses.replace(cfg, seed=s, threads=1)),
-                               bundle, checkpoint, quick_quality) for s, (bundle, checkpoint) in jobs.items()]
+        futures = [
+            pool.submit(
+                _train_member,
+                spec.to_dict(),
+                config_to_dict(dataclasses.replace(cfg, seed=s, threads=1)),
+                bundle,
+                checkpoint,
+                quick_quality,
+            )
+            for s, (bundle, checkpoint) in jobs.items()
+        ]
         for done, future in enumerate(as_completed(futures), start=1):
             future.result()
             if on_member is not None:
@@ -223,8 +305,11 @@ def train_ensemble(spec: TaskSpec, cfg: TrainConfig, seeds: Sequence[int], out_d
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
     from models.agent.bundle import load_bundle
-    manifest = assemble_ensemble([load_bundle(jobs[s][0]) for s in seeds], out_dir, name=name,
-                                 quick_quality=quick_quality)
+
+    manifest = assemble_ensemble(
+        [load_bundle(jobs[s][0]) for s in seeds], out_dir, name=name, quick_quality=quick_quality
+    )
     import shutil
+
     shutil.rmtree(work, ignore_errors=True)
     return manifest

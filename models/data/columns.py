@@ -42,35 +42,52 @@ def check_names(names: list[str], mapping: Mapping[str, str | None] | None = Non
             duplicated.append(name)
         seen.add(name)
     if duplicated:
-        raise DataContractError(f"the column {quoted(duplicated[0])} appears more than once", column=duplicated[0],
-                                code="duplicate-column")
+        raise DataContractError(
+            f"the column {quoted(duplicated[0])} appears more than once", column=duplicated[0], code="duplicate-column"
+        )
     mapping = mapping or {}
     absent = [theirs for theirs in mapping if theirs not in seen]
     if absent:
-        listed = ", ".join(quoted(n) for n in absent[:10]) + (f" and {len(absent) - 10} more" if len(absent) > 10
-                                                             else "")
-        raise DataContractError(f"metadata.columns maps {listed}, but the file has no such column; its columns are "
-                                f"{', '.join(quoted(n) for n in names[:30])}{' …' if len(names) > 30 else ''}",
-                                column=absent[0][:100], field="columns", code="missing-column")
+        listed = ", ".join(quoted(n) for n in absent[:10]) + (
+            f" and {len(absent) - 10} more" if len(absent) > 10 else ""
+        )
+        raise DataContractError(
+            f"metadata.columns maps {listed}, but the file has no such column; its columns are "
+            f"{', '.join(quoted(n) for n in names[:30])}{' …' if len(names) > 30 else ''}",
+            column=absent[0][:100],
+            field="columns",
+            code="missing-column",
+        )
     ours = [mapping.get(name, name) for name in names]
     for name, mapped in zip(names, ours):
         if mapped is not None and mapped != name and mapped in seen and mapping.get(mapped, mapped) == mapped:
-            raise DataContractError(f"metadata.columns maps {quoted(name)} to {mapped}, and the file has a column "
-                                    f"{mapped} too; drop one of them (map it to null)", column=name[:100],
-                                    field="columns", code="duplicate-column")
+            raise DataContractError(
+                f"metadata.columns maps {quoted(name)} to {mapped}, and the file has a column "
+                f"{mapped} too; drop one of them (map it to null)",
+                column=name[:100],
+                field="columns",
+                code="duplicate-column",
+            )
     kept = {n for n in ours if n is not None}
     unknown = [theirs for theirs, n in zip(names, ours) if n is not None and n not in KNOWN]
     if unknown:
-        hints = [f"{quoted(n)} (did you mean {n.strip().lower()}?)" if n.strip().lower() in KNOWN else quoted(n)
-                 for n in unknown[:10]]
+        hints = [
+            f"{quoted(n)} (did you mean {n.strip().lower()}?)" if n.strip().lower() in KNOWN else quoted(n)
+            for n in unknown[:10]
+        ]
         more = f" and {len(unknown) - 10} more" if len(unknown) > 10 else ""
-        raise DataContractError(f"unknown column(s) {', '.join(hints)}{more}; known: {', '.join(KNOWN)}; map a "
-                                'column of yours to one of ours with metadata.columns ({"their_name": "x"}), or drop '
-                                'it ({"their_name": null})', column=unknown[0][:100], code="unknown-column")
+        raise DataContractError(
+            f"unknown column(s) {', '.join(hints)}{more}; known: {', '.join(KNOWN)}; map a "
+            'column of yours to one of ours with metadata.columns ({"their_name": "x"}), or drop '
+            'it ({"their_name": null})',
+            column=unknown[0][:100],
+            code="unknown-column",
+        )
     missing = [c for c in REQUIRED if c not in kept]
     if missing:
-        raise DataContractError(f"missing required column(s) {', '.join(missing)}", column=missing[0],
-                                code="missing-column")
+        raise DataContractError(
+            f"missing required column(s) {', '.join(missing)}", column=missing[0], code="missing-column"
+        )
     return ours
 
 
@@ -108,8 +125,11 @@ def _floats(values: Any, column: str, rows: np.ndarray) -> np.ndarray:
     for i, v in enumerate(values):
         number = _one_float(v)
         if number is None:
-            what = ("empty cell; a number is required" if v is None or (isinstance(v, str) and not v.strip())
-                    else f"{shown(v)} is not a number")
+            what = (
+                "empty cell; a number is required"
+                if v is None or (isinstance(v, str) and not v.strip())
+                else f"{shown(v)} is not a number"
+            )
             raise DataContractError(what, row=rows[i], column=column, code="not-a-number")
         out[i] = number
     return out
@@ -148,8 +168,9 @@ def trial_ids(values: Any, rows: np.ndarray) -> np.ndarray:
             texts.append(str(v))
         else:
             what = "empty trial id" if v is None or isinstance(v, str) else f"{shown(v)} is not a trial id"
-            raise DataContractError(f"{what}; trial ids are integers or text", row=rows[i], column="trial",
-                                    code="invalid-value")
+            raise DataContractError(
+                f"{what}; trial ids are integers or text", row=rows[i], column="trial", code="invalid-value"
+            )
     if all(INT_TEXT.fullmatch(t) for t in set(texts)):
         return np.array(texts, dtype=np.int64)
     return np.array(texts, dtype=object)  # object, not a fixed-width str array: one long id won't blow it up
@@ -178,8 +199,9 @@ def _bools(values: Any, rows: np.ndarray) -> np.ndarray:
     if bad is not None:
         v = values[bad]
         what = "empty cell" if v is None or (isinstance(v, str) and not v.strip()) else quoted(str(v))
-        raise DataContractError(f"{what} is not a boolean; use true/false or 1/0", row=rows[bad], column="rewarded",
-                                code="invalid-value")
+        raise DataContractError(
+            f"{what} is not a boolean; use true/false or 1/0", row=rows[bad], column="rewarded", code="invalid-value"
+        )
     return np.array(out, dtype=bool)
 
 
@@ -194,11 +216,14 @@ def _texts(values: Any, column: str, rows: np.ndarray) -> np.ndarray:
         elif isinstance(v, bool) or _is_number(v):
             out.append(str(v))
         else:
-            raise DataContractError(f"a nested value ({type(v).__name__}) where text is expected", row=rows[i],
-                                    column=column, code="invalid-value")
+            raise DataContractError(
+                f"a nested value ({type(v).__name__}) where text is expected",
+                row=rows[i],
+                column=column,
+                code="invalid-value",
+            )
     bad = next((s for s in set(out) if CONTROL.search(s) or "\n" in s), None)
     if bad is not None:
         i = out.index(bad)
-        raise DataContractError("text contains control characters", row=rows[i], column=column,
-                                code="invalid-value")
+        raise DataContractError("text contains control characters", row=rows[i], column=column, code="invalid-value")
     return np.array(out, dtype=object)

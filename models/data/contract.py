@@ -50,8 +50,15 @@ class DataContractError(ValueError):
     and column (`row 17, column v: expected …`); `code` is the problem type the service answers
     with (docs/data-contract.md lists them)."""
 
-    def __init__(self, detail: str, *, row: int | None = None, column: str | None = None,
-                 field: str | None = None, code: str = "invalid-data"):
+    def __init__(
+        self,
+        detail: str,
+        *,
+        row: int | None = None,
+        column: str | None = None,
+        field: str | None = None,
+        code: str = "invalid-data",
+    ):
         self.detail = " ".join(str(detail).split())  # one line, whatever the cause quoted
         self.row = None if row is None else int(row)
         self.column, self.field, self.code = column, field, code
@@ -62,8 +69,7 @@ class DataContractError(ValueError):
 
     def to_dict(self) -> dict[str, Any]:
         """The fields a problem-details body needs."""
-        return {"code": self.code, "detail": str(self), "row": self.row, "column": self.column,
-                "field": self.field}
+        return {"code": self.code, "detail": str(self), "row": self.row, "column": self.column, "field": self.field}
 
 
 def quoted(text: str, limit: int = 40) -> str:

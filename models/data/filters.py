@@ -16,8 +16,15 @@ import numpy as np
 from models.data.contract import DataContractError
 from models.task.spec import TaskSpec
 
-FILTER_ORDER = ("too_short", "too_long", "duration", "min_target_distance", "rewarded_only", "conditions",
-                "last_fraction_of_session")
+FILTER_ORDER = (
+    "too_short",
+    "too_long",
+    "duration",
+    "min_target_distance",
+    "rewarded_only",
+    "conditions",
+    "last_fraction_of_session",
+)
 
 
 @dataclass(frozen=True)
@@ -47,8 +54,9 @@ class TrialFilters:
         return out
 
 
-def exclusions(col: Mapping[str, np.ndarray], counts: np.ndarray, starts: np.ndarray, spec: TaskSpec,
-               filters: TrialFilters) -> tuple[np.ndarray, dict[str, int]]:
+def exclusions(
+    col: Mapping[str, np.ndarray], counts: np.ndarray, starts: np.ndarray, spec: TaskSpec, filters: TrialFilters
+) -> tuple[np.ndarray, dict[str, int]]:
     """Which trials are kept (a mask over trials), and how many each test excluded. `col` holds the
     SI columns grouped by trial; trial i has rows starts[i] .. starts[i] + counts[i] - 1."""
     first, last = starts, starts + counts - 1
@@ -62,8 +70,12 @@ def exclusions(col: Mapping[str, np.ndarray], counts: np.ndarray, starts: np.nda
         fails["min_target_distance"] = distance < filters.min_target_distance - 1e-12
     for name, column in (("rewarded_only", "rewarded"), ("conditions", "condition")):
         if getattr(filters, name) and column not in col:
-            raise DataContractError(f"the filter {name} needs a {column} column, which the upload lacks",
-                                    column=column, field=f"filters.{name}", code="missing-column")
+            raise DataContractError(
+                f"the filter {name} needs a {column} column, which the upload lacks",
+                column=column,
+                field=f"filters.{name}",
+                code="missing-column",
+            )
     if filters.rewarded_only:
         fails["rewarded_only"] = ~np.logical_or.reduceat(col["rewarded"], starts)
     if filters.conditions is not None:

@@ -39,8 +39,11 @@ class GroupedRows:
 
     def earliest(self, checks: list[tuple[str, np.ndarray]]) -> tuple[str, int] | None:
         """Of several (column, row mask) checks, the earliest offending row in the file (ties: list order)."""
-        hits = [(self.rows[i], k, column, i) for k, (column, bad) in enumerate(checks)
-                if (i := self.first_row(bad)) is not None]
+        hits = [
+            (self.rows[i], k, column, i)
+            for k, (column, bad) in enumerate(checks)
+            if (i := self.first_row(bad)) is not None
+        ]
         if not hits:
             return None
         _, _, column, i = min(hits)

@@ -24,13 +24,15 @@ def decode_utf8(content: bytes) -> str:
     try:
         return content.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        line = content[:e.start].count(b"\n") + 1
-        raise DataContractError(f"line {line}: the file is not valid UTF-8 text (byte {e.start})",
-                                code="unreadable-file") from None
+        line = content[: e.start].count(b"\n") + 1
+        raise DataContractError(
+            f"line {line}: the file is not valid UTF-8 text (byte {e.start})", code="unreadable-file"
+        ) from None
 
 
-def read_csv_records(content: bytes, max_rows: int,
-                     mapping: Mapping[str, str | None]) -> tuple[dict[str, Any], np.ndarray]:
+def read_csv_records(
+    content: bytes, max_rows: int, mapping: Mapping[str, str | None]
+) -> tuple[dict[str, Any], np.ndarray]:
     """A CSV's raw text columns under our names (`mapping`: theirs → ours, None drops one), and the
     file line of each record. Blank lines are skipped; a quoted cell may span lines."""
     reader = csv.reader(io.StringIO(decode_utf8(content), newline=""))
@@ -46,8 +48,9 @@ def read_csv_records(content: bytes, max_rows: int,
             if not rec or (len(rec) == 1 and not rec[0].strip()):
                 continue  # blank line
             if len(rec) != len(header):
-                raise DataContractError(f"{len(rec)} fields where the header has {len(header)}", row=start,
-                                        code="ragged-row")
+                raise DataContractError(
+                    f"{len(rec)} fields where the header has {len(header)}", row=start, code="ragged-row"
+                )
             records.append(rec)
             lines.append(start)
             if len(records) > max_rows:
@@ -56,8 +59,7 @@ def read_csv_records(content: bytes, max_rows: int,
         raise DataContractError(f"line {reader.line_num}: not readable as CSV ({e})", code="unreadable-file") from None
     ours = check_names(header, mapping)  # before transposing: duplicated names would silently merge
     columns = list(zip(*records)) if records else [()] * len(header)
-    return ({name: c for name, c in zip(ours, columns) if name is not None},
-            np.asarray(lines, dtype=np.int64))
+    return ({name: c for name, c in zip(ours, columns) if name is not None}, np.asarray(lines, dtype=np.int64))
 
 
 def check_not_empty(content: bytes) -> None:

@@ -61,12 +61,19 @@ class ResampleCheck:
             raise DataContractError(message, row=row, column=column, code="resample-mismatch")
         rates = self.rate[keep & np.isfinite(self.rate)]
         worst = {name: float(d[keep].max()) for name, d in self.deviation.items()}
-        return {"method": method, "target_dt": self.dt,
-                "source_rate_hz": ({"min": float(rates.min()), "median": float(np.median(rates)),
-                                    "max": float(rates.max())} if rates.size else None),
-                "position_tolerance_m": position_tolerance,
-                "max_position_deviation_m": worst["position"], "max_heading_deviation_rad": worst["heading"],
-                "max_velocity_deviation": {"v": worst["v"], "w": worst["w"]}}
+        return {
+            "method": method,
+            "target_dt": self.dt,
+            "source_rate_hz": (
+                {"min": float(rates.min()), "median": float(np.median(rates)), "max": float(rates.max())}
+                if rates.size
+                else None
+            ),
+            "position_tolerance_m": position_tolerance,
+            "max_position_deviation_m": worst["position"],
+            "max_heading_deviation_rad": worst["heading"],
+            "max_velocity_deviation": {"v": worst["v"], "w": worst["w"]},
+        }
 
 
 @dataclass
@@ -79,13 +86,15 @@ class _Resampled:
     rewarded: np.ndarray | None
 
 
-def resample(rows: GroupedRows, world: World, starts: np.ndarray,
-             counts: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, ResampleCheck]:
+def resample(
+    rows: GroupedRows, world: World, starts: np.ndarray, counts: np.ndarray
+) -> tuple[dict[str, np.ndarray], np.ndarray, ResampleCheck]:
     """Every trial resampled (see the module's docstring). Returns the new columns (grouped by
     trial, SI, in the upload's column order), the new row counts, and the checks' results."""
     check = ResampleCheck(len(counts), world.dt)
-    trials = [_resample_trial(rows, world, i, s, n, check)
-              for i, (s, n) in enumerate(zip(starts.tolist(), counts.tolist()))]
+    trials = [
+        _resample_trial(rows, world, i, s, n, check) for i, (s, n) in enumerate(zip(starts.tolist(), counts.tolist()))
+    ]
     index = np.concatenate([r.source for r in trials])
     out = {k: np.concatenate([r.numeric[k] for r in trials]) for k in NUMERIC}
     for k, v in rows.col.items():
@@ -106,7 +115,7 @@ def _resample_trial(rows: GroupedRows, world: World, i: int, s: int, n: int, che
         check.rate[i] = 1.0 / float(np.median(np.diff(t)))
     if K == 0:  # shorter than one step: one row, counted as too short
         flags = np.array([bool(c["rewarded"][sl].any())]) if "rewarded" in c else None
-        return _Resampled({k: c[k][s:s + 1] for k in NUMERIC}, np.array([s]), flags)
+        return _Resampled({k: c[k][s : s + 1] for k in NUMERIC}, np.array([s]), flags)
     tau = t[0] + dt * np.arange(K + 1)
     linear = rows.declared.resample == "linear"
     actions, velocities = {}, {}
@@ -117,7 +126,7 @@ def _resample_trial(rows: GroupedRows, world: World, i: int, s: int, n: int, che
     heading, x, y = _reintegrate(rows, world, i, s, n, tau, v, w, check)
     numeric = {"t": tau, "x": x, "y": y, "heading": heading, "v": v, "w": w}
     for comp in ("v", "w"):
-        numeric[f"action_{comp}"] = np.concatenate((actions[comp], c[f"action_{comp}"][s + n - 1:s + n]))
+        numeric[f"action_{comp}"] = np.concatenate((actions[comp], c[f"action_{comp}"][s + n - 1 : s + n]))
     for name in ("target_x", "target_y"):
         numeric[name] = np.full(K + 1, c[name][s])
     held = np.clip(np.searchsorted(t, tau, side="right") - 1, 0, n - 1)
@@ -130,26 +139,35 @@ def _resample_trial(rows: GroupedRows, world: World, i: int, s: int, n: int, che
     return _Resampled(numeric, s + held, flags)
 
 
-def _step_velocity(rows: GroupedRows, world: World, comp: str, i: int, s: int, n: int, tau: np.ndarray,
-                   linear: bool, check: ResampleCheck) -> tuple[np.ndarray, np.ndarray]:
+def _step_velocity(
+    rows: GroupedRows,
+    world: World,
+    comp: str,
+    i: int,
+    s: int,
+    n: int,
+    tau: np.ndarray,
+    linear: bool,
+    check: ResampleCheck,
+) -> tuple[np.ndarray, np.ndarray]:
     """For component `comp` ("v" or "w") of trial i: the mean action over each new step, and the
     velocity after it (the world's, or the recorded one with world noise), checked against the
     recording."""
     c, dt = rows.col, world.dt
     gain = {"v": world.gain_v, "w": world.gain_w}[comp]
     noise = {"v": world.proc_noise_v, "w": world.proc_noise_w}[comp]
-    t = c["t"][s:s + n]
+    t = c["t"][s : s + n]
     K = len(tau) - 1
-    action, recorded = c[f"action_{comp}"][s:s + n], c[comp][s:s + n]
+    action, recorded = c[f"action_{comp}"][s : s + n], c[comp][s : s + n]
     a = np.diff(_integral(t, action if linear else action[:-1], tau, linear)) / dt
     measured = np.diff(_integral(t, recorded if linear else recorded[1:], tau, linear)) / dt
     model = gain * a
     # The joystick's largest change between two samples within the step or a step next to it.
     change = np.zeros(K)
-    np.maximum.at(change, np.clip(np.floor((t[:-1] - t[0]) / dt + 1e-9).astype(np.int64), 0, K - 1),
-                  np.abs(np.diff(action)))
-    change = np.maximum(change, np.maximum(np.concatenate(([0.0], change[:-1])),
-                                           np.concatenate((change[1:], [0.0]))))
+    np.maximum.at(
+        change, np.clip(np.floor((t[:-1] - t[0]) / dt + 1e-9).astype(np.int64), 0, K - 1), np.abs(np.diff(action))
+    )
+    change = np.maximum(change, np.maximum(np.concatenate(([0.0], change[:-1])), np.concatenate((change[1:], [0.0]))))
     tol = VELOCITY_ABS_TOL + VELOCITY_REL_TOL * np.abs(model) + NOISE_SIGMAS * noise + gain * change
     if linear:  # the first recorded velocity is the state before the first action: its frame
         tol[0] += abs(recorded[1] - recorded[0]) * min(1.0, (t[1] - t[0]) / dt)  # may ramp to it
@@ -158,17 +176,35 @@ def _step_velocity(rows: GroupedRows, world: World, comp: str, i: int, s: int, n
     check.deviation[comp][i] = float(error.max())
     if error[k] > tol[k]:
         j = s + min(int(np.searchsorted(t, tau[k + 1], side="left")), n - 1)
-        why = (f"the world's gain_{comp} {gain:g} {'m/s' if comp == 'v' else 'rad/s'} × the mean "
-               f"action_{comp} {a[k]:.4g} over the step from t = {rows.show(tau[k], 't')} gives "
-               f"{rows.show(model[k], comp)}, but the recorded {comp} averages {rows.show(measured[k], comp)} "
-               f"over it; tolerance {rows.show(tol[k], comp)}")
-        check.failures.append((i, rows.rows[s], rows.rows[j], comp, f"resampling trial {rows.trial(s)}: {why}; "
-                               "check the declared world and units"))
+        why = (
+            f"the world's gain_{comp} {gain:g} {'m/s' if comp == 'v' else 'rad/s'} × the mean "
+            f"action_{comp} {a[k]:.4g} over the step from t = {rows.show(tau[k], 't')} gives "
+            f"{rows.show(model[k], comp)}, but the recorded {comp} averages {rows.show(measured[k], comp)} "
+            f"over it; tolerance {rows.show(tol[k], comp)}"
+        )
+        check.failures.append(
+            (
+                i,
+                rows.rows[s],
+                rows.rows[j],
+                comp,
+                f"resampling trial {rows.trial(s)}: {why}; check the declared world and units",
+            )
+        )
     return a, (model if noise == 0 else measured)
 
 
-def _reintegrate(rows: GroupedRows, world: World, i: int, s: int, n: int, tau: np.ndarray, v: np.ndarray,
-                 w: np.ndarray, check: ResampleCheck) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _reintegrate(
+    rows: GroupedRows,
+    world: World,
+    i: int,
+    s: int,
+    n: int,
+    tau: np.ndarray,
+    v: np.ndarray,
+    w: np.ndarray,
+    check: ResampleCheck,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Heading and position of trial i re-integrated by the world from its first row, checked
     against the recorded path at the new times. Returns heading, x, y."""
     c, dt, tolerance = rows.col, world.dt, rows.declared.position_tolerance
@@ -188,13 +224,20 @@ def _reintegrate(rows: GroupedRows, world: World, i: int, s: int, n: int, tau: n
     check.deviation["heading"][i] = float(np.abs(heading - np.interp(tau, t, h_rec)).max())
     if deviation[k] > tolerance:
         j = s + min(int(np.searchsorted(t, tau[k], side="left")), n - 1)
-        check.failures.append((i, rows.rows[s], rows.rows[j], "x" if abs(dx[k]) >= abs(dy[k]) else "y",
-                               f"resampled trial {rows.trial(s)} leaves its recorded path by up to "
-                               f"{deviation[k]:.3g} m (at t = {rows.show(tau[k], 't')}): its positions, re-integrated "
-                               f"by the world (Δt = {dt:g} s, gain_v {world.gain_v:g} m/s, gain_w "
-                               f"{world.gain_w:g} rad/s) from its first row, must stay within position_tolerance = "
-                               f"{tolerance:g} m of the recorded ones; check the declared world and units, or "
-                               "declare a larger position_tolerance"))
+        check.failures.append(
+            (
+                i,
+                rows.rows[s],
+                rows.rows[j],
+                "x" if abs(dx[k]) >= abs(dy[k]) else "y",
+                f"resampled trial {rows.trial(s)} leaves its recorded path by up to "
+                f"{deviation[k]:.3g} m (at t = {rows.show(tau[k], 't')}): its positions, re-integrated "
+                f"by the world (Δt = {dt:g} s, gain_v {world.gain_v:g} m/s, gain_w "
+                f"{world.gain_w:g} rad/s) from its first row, must stay within position_tolerance = "
+                f"{tolerance:g} m of the recorded ones; check the declared world and units, or "
+                "declare a larger position_tolerance",
+            )
+        )
     return heading, x, y
 
 

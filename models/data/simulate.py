@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 from models.agent.bundle import Ensemble
-from models.task.env import rollout, sample_starts
 from models.agent.quality import behaviour
+from models.task.env import rollout, sample_starts
 from models.task.spec import World
 
 COLUMNS = ("trial", "t", "x", "y", "heading", "v", "w", "action_v", "action_w", "target_x", "target_y")
@@ -73,14 +73,21 @@ def parse_world(base: World, values: Mapping[str, float] | None) -> World:
 
 
 @torch.no_grad()
-def simulate_dataset(ensemble: Ensemble, theta: Mapping[str, float] | None = None,
-                     world: Mapping[str, float] | World | None = None, trials: int = 100, seed: int = 0,
-                     action_noise: float = 0.05) -> SimulatedDataset:
+def simulate_dataset(
+    ensemble: Ensemble,
+    theta: Mapping[str, float] | None = None,
+    world: Mapping[str, float] | World | None = None,
+    trials: int = 100,
+    seed: int = 0,
+    action_noise: float = 0.05,
+) -> SimulatedDataset:
     spec = ensemble.spec
     world = world if isinstance(world, World) else parse_world(spec.world, world)
     if abs(world.dt - spec.world.dt) > 1e-12:
-        raise ValueError(f"world dt={world.dt:g} s differs from the ensemble's Δt={spec.world.dt:g} s; "
-                         f"the ensemble was trained at that step")
+        raise ValueError(
+            f"world dt={world.dt:g} s differs from the ensemble's Δt={spec.world.dt:g} s; "
+            f"the ensemble was trained at that step"
+        )
     if trials < 1:
         raise ValueError("trials must be at least 1")
     if not 0 <= action_noise <= 1:
@@ -89,8 +96,16 @@ def simulate_dataset(ensemble: Ensemble, theta: Mapping[str, float] | None = Non
     spec.check_theta(theta_vec)
     gen = torch.Generator().manual_seed(seed)
     start = sample_starts(spec, trials, gen)
-    out = rollout(spec, ensemble.policy(), theta_vec.expand(trials, -1).clone(), start, gen, world=world,
-                  action_noise=action_noise, record=True)
+    out = rollout(
+        spec,
+        ensemble.policy(),
+        theta_vec.expand(trials, -1).clone(),
+        start,
+        gen,
+        world=world,
+        action_noise=action_noise,
+        record=True,
+    )
     # Rows per trial: moves made plus the final (stop) row; a trial cut by the step limit has no stop row.
     n_rows = torch.where(out.stopped, out.steps + 1, out.steps).clamp_max(out.actions.shape[0])
     target_lab = -start[:, :2]  # the agent starts at the lab origin
@@ -104,12 +119,27 @@ def simulate_dataset(ensemble: Ensemble, theta: Mapping[str, float] | None = Non
     actions = out.actions.numpy()[step_col, trial_col - 1]  # (rows, 2)
     targets = target_lab.numpy()[trial_col - 1]
     columns = {
-        "trial": trial_col, "t": step_col * world.dt,
-        "x": states[:, 0] + targets[:, 0], "y": states[:, 1] + targets[:, 1],
-        "heading": states[:, 2], "v": states[:, 3], "w": states[:, 4],
-        "action_v": actions[:, 0], "action_w": actions[:, 1],
-        "target_x": targets[:, 0], "target_y": targets[:, 1],
+        "trial": trial_col,
+        "t": step_col * world.dt,
+        "x": states[:, 0] + targets[:, 0],
+        "y": states[:, 1] + targets[:, 1],
+        "heading": states[:, 2],
+        "v": states[:, 3],
+        "w": states[:, 4],
+        "action_v": actions[:, 0],
+        "action_w": actions[:, 1],
+        "target_x": targets[:, 0],
+        "target_y": targets[:, 1],
     }
-    return SimulatedDataset(columns, spec.theta_dict(theta_vec), world, world.dt, action_noise, seed,
-                            out.stopped.numpy(), out.stop_distance().numpy(), out.returns.numpy(),
-                            {k: v.numpy() for k, v in behaviour(out, world.dt).items()})
+    return SimulatedDataset(
+        columns,
+        spec.theta_dict(theta_vec),
+        world,
+        world.dt,
+        action_noise,
+        seed,
+        out.stopped.numpy(),
+        out.stop_distance().numpy(),
+        out.returns.numpy(),
+        {k: v.numpy() for k, v in behaviour(out, world.dt).items()},
+    )

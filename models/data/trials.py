@@ -34,8 +34,12 @@ class Trials:
         return self.mask.sum(1)
 
     def to(self, dtype=None, device=None) -> "Trials":
-        return Trials(self.states.to(device=device, dtype=dtype), self.actions.to(device=device, dtype=dtype),
-                      self.mask.to(device=device), self.ids)
+        return Trials(
+            self.states.to(device=device, dtype=dtype),
+            self.actions.to(device=device, dtype=dtype),
+            self.mask.to(device=device),
+            self.ids,
+        )
 
     def trimmed(self) -> "Trials":
         """The same trials without the padding columns past the longest one."""
@@ -72,8 +76,9 @@ def from_columns(columns: Mapping[str, np.ndarray], dtype=torch.float32) -> Tria
         actions[i, :k, 0] = col["action_v"][rows]
         actions[i, :k, 1] = col["action_w"][rows]
         mask[i, :k] = True
-    return Trials(torch.tensor(states, dtype=dtype), torch.tensor(actions, dtype=dtype), torch.tensor(mask),
-                  ids.tolist())
+    return Trials(
+        torch.tensor(states, dtype=dtype), torch.tensor(actions, dtype=dtype), torch.tensor(mask), ids.tolist()
+    )
 
 
 def read_csv(path: Path) -> dict[str, np.ndarray]:
@@ -121,8 +126,9 @@ def infer_dt(columns: Mapping[str, np.ndarray]) -> float:
     return float(np.median(steps))
 
 
-def from_rollout(states: torch.Tensor, actions: torch.Tensor, steps: torch.Tensor, stopped: torch.Tensor,
-                 ids: list | None = None) -> Trials:
+def from_rollout(
+    states: torch.Tensor, actions: torch.Tensor, steps: torch.Tensor, stopped: torch.Tensor, ids: list | None = None
+) -> Trials:
     """Recorded rollout rows (T+1, n, 5) and (T+1, n, 2) → Trials: a stopped trial keeps its stop row,
     one cut by the step limit ends with its last move."""
     n_rows = torch.where(stopped, steps + 1, steps).clamp(1, states.shape[0])

@@ -37,6 +37,13 @@ def user_unit(column: str, declared: Declaration) -> tuple[float, str]:
     angle = 1.0 / RADIANS_PER[declared.angle_unit]
     time = PER_SECOND[declared.time_unit]
     lu, au = declared.length_unit, declared.angle_unit
-    return {"x": (length, lu), "y": (length, lu), "target_x": (length, lu), "target_y": (length, lu),
-            "v": (length, f"{lu}/s"), "heading": (angle, au), "w": (angle, f"{au}/s"),
-            "t": (time, declared.time_unit)}.get(column, (1.0, ""))
+    return {
+        "x": (length, lu),
+        "y": (length, lu),
+        "target_x": (length, lu),
+        "target_y": (length, lu),
+        "v": (length, f"{lu}/s"),
+        "heading": (angle, au),
+        "w": (angle, f"{au}/s"),
+        "t": (time, declared.time_unit),
+    }.get(column, (1.0, ""))

@@ -98,8 +98,9 @@ def prepare(columns: Mapping[str, Any], declared: Declaration, spec: TaskSpec) -
     keep_trial, excluded = exclusions(col, counts, starts, spec, declared.filters)
     # A resampled trial that fails its checks is an error if it is kept: the checks are about the
     # trials fitted (a trial past the step limit drifts further, and is not used anyway).
-    resampled = (check.report(keep_trial, declared.resample, declared.position_tolerance) if resampling
-                 else {"method": "none"})
+    resampled = (
+        check.report(keep_trial, declared.resample, declared.position_tolerance) if resampling else {"method": "none"}
+    )
     if not keep_trial.any():
         _refuse_all_excluded(len(ids), excluded, spec)
     keep = keep_trial[codes]
@@ -110,15 +111,17 @@ def prepare(columns: Mapping[str, Any], declared: Declaration, spec: TaskSpec) -
     summary = _summary(out, trials, ids, len(rows), excluded, world_dict, declared)
     summary["resampling"] = resampled
     summary["filters"] = declared.filters.declared()
-    return PreparedDataset(out, trials, world.dt, world_dict, summary, resample=declared.resample,
-                           filters=declared.filters.declared())
+    return PreparedDataset(
+        out, trials, world.dt, world_dict, summary, resample=declared.resample, filters=declared.filters.declared()
+    )
 
 
 def _refuse_all_excluded(n_trials: int, excluded: dict[str, int], spec: TaskSpec) -> None:
     reasons = ", ".join(f"{k.replace('_', ' ')}: {v}" for k, v in excluded.items() if v)
     structural = excluded["too_short"] + excluded["too_long"]
-    why = ([f"trials need 2 to {spec.max_steps + 1} rows"] if structural else []) + \
-        (["loosen the filters"] if sum(excluded.values()) > structural else [])
+    why = ([f"trials need 2 to {spec.max_steps + 1} rows"] if structural else []) + (
+        ["loosen the filters"] if sum(excluded.values()) > structural else []
+    )
     raise DataContractError(f"all {n_trials} trials were excluded ({reasons}); {'; '.join(why)}", code="empty")
 
 
@@ -162,8 +165,13 @@ def _check_magnitudes(col: Mapping[str, np.ndarray], rows: np.ndarray, declared:
     if hits:
         row, _, c, i = min(hits)
         factor, unit = user_unit(c, declared)
-        raise DataContractError(f"{col[c][i] * factor:.6g} {unit} is beyond ±{MAX_ABS[c] * factor:g} {unit}, larger "
-                                "than any rig; check the units", row=row, column=c, code="out-of-range")
+        raise DataContractError(
+            f"{col[c][i] * factor:.6g} {unit} is beyond ±{MAX_ABS[c] * factor:g} {unit}, larger "
+            "than any rig; check the units",
+            row=row,
+            column=c,
+            code="out-of-range",
+        )
 
 
 def _check_monotone(grouped: GroupedRows) -> None:
@@ -177,9 +185,11 @@ def _check_monotone(grouped: GroupedRows) -> None:
         else:
             # Apart by less than 6 digits show (0.3 after 0.1 + 0.2): show them all.
             exact = grouped.show(t[i], "t") == grouped.show(t[i - 1], "t")
-            what = (f"time {grouped.show(t[i], 't', exact)} is before the previous row's "
-                    f"{grouped.show(t[i - 1], 't', exact)} in trial {grouped.trial(i)}; time must increase "
-                    "within a trial")
+            what = (
+                f"time {grouped.show(t[i], 't', exact)} is before the previous row's "
+                f"{grouped.show(t[i - 1], 't', exact)} in trial {grouped.trial(i)}; time must increase "
+                "within a trial"
+            )
         raise DataContractError(what, row=grouped.rows[i], column="t", code="non-monotone-time")
 
 
@@ -197,16 +207,24 @@ def _check_time(grouped: GroupedRows, spec: TaskSpec) -> float:
         raise DataContractError("no trial has two or more rows, so no trial can be used", code="empty")
     i = grouped.first_step(same & (np.abs(steps - dt) > DT_STEP_REL_TOL * dt))
     if i is not None:
-        raise DataContractError(f"the time step from the previous row is {grouped.show(steps[i - 1], 't')}, not "
-                                f"Δt = {grouped.show(dt, 't')} ({source}) within 1 %; for trials sampled "
-                                'irregularly, declare "resample": "hold" (or "linear") in the metadata',
-                                row=grouped.rows[i], column="t", code="dt-mismatch")
+        raise DataContractError(
+            f"the time step from the previous row is {grouped.show(steps[i - 1], 't')}, not "
+            f"Δt = {grouped.show(dt, 't')} ({source}) within 1 %; for trials sampled "
+            'irregularly, declare "resample": "hold" (or "linear") in the metadata',
+            row=grouped.rows[i],
+            column="t",
+            code="dt-mismatch",
+        )
     expected = spec.world.dt
     if abs(dt - expected) > DT_ENSEMBLE_REL_TOL * expected:
         hint = "" if declared_dt is not None else "; if the time stamps jitter, declare dt in the metadata"
-        raise DataContractError(f"Δt = {dt:.6g} s ({source}) differs from the ensemble's Δt = {expected:g} s; "
-                                'declare "resample": "hold" (or "linear") in the metadata to resample each trial '
-                                f"to the ensemble's step{hint}", field="dt", code="dt-mismatch")
+        raise DataContractError(
+            f"Δt = {dt:.6g} s ({source}) differs from the ensemble's Δt = {expected:g} s; "
+            'declare "resample": "hold" (or "linear") in the metadata to resample each trial '
+            f"to the ensemble's step{hint}",
+            field="dt",
+            code="dt-mismatch",
+        )
     return float(expected)
 
 
@@ -215,9 +233,12 @@ def _check_resample_time(grouped: GroupedRows, spec: TaskSpec) -> float:
     _check_monotone(grouped)
     expected, declared_dt = spec.world.dt, grouped.declared.dt
     if declared_dt is not None and abs(declared_dt - expected) > DT_ENSEMBLE_REL_TOL * expected:
-        raise DataContractError(f"resampling is to the ensemble's Δt = {expected:g} s, but dt = {declared_dt:.6g} s "
-                                "was declared; leave dt out (each trial's own time stamps are used)", field="dt",
-                                code="dt-mismatch")
+        raise DataContractError(
+            f"resampling is to the ensemble's Δt = {expected:g} s, but dt = {declared_dt:.6g} s "
+            "was declared; leave dt out (each trial's own time stamps are used)",
+            field="dt",
+            code="dt-mismatch",
+        )
     return float(expected)
 
 
@@ -225,22 +246,32 @@ def _check_trial_identity(grouped: GroupedRows) -> None:
     """subject and session are the same on every row of a trial: a trial id used again under another
     subject or session would otherwise merge two trials into one."""
     col = grouped.col
-    hit = grouped.earliest([(c, np.concatenate(([False], grouped.same & (col[c][1:] != col[c][:-1]))))
-                            for c in ("subject", "session") if c in col])
+    hit = grouped.earliest(
+        [
+            (c, np.concatenate(([False], grouped.same & (col[c][1:] != col[c][:-1]))))
+            for c in ("subject", "session")
+            if c in col
+        ]
+    )
     if hit:
         c, i = hit
-        raise DataContractError(f"trial {grouped.trial(i)} has rows of {c} {quoted(col[c][i - 1])} and "
-                                f"{quoted(col[c][i])}; trial ids must be unique in a dataset (number the trials of "
-                                "each subject and session apart, e.g. m2-17)", row=grouped.rows[i], column=c,
-                                code="trial-id-reused")
+        raise DataContractError(
+            f"trial {grouped.trial(i)} has rows of {c} {quoted(col[c][i - 1])} and "
+            f"{quoted(col[c][i])}; trial ids must be unique in a dataset (number the trials of "
+            "each subject and session apart, e.g. m2-17)",
+            row=grouped.rows[i],
+            column=c,
+            code="trial-id-reused",
+        )
 
 
 def _check_actions(grouped: GroupedRows) -> None:
     hit = grouped.earliest([(c, np.abs(grouped.col[c]) > 1.0 + ACTION_TOL) for c in ACTION_COLUMNS])
     if hit:
         c, i = hit
-        raise DataContractError(f"{grouped.col[c][i]:.6g} is outside [-1, 1]", row=grouped.rows[i], column=c,
-                                code="action-out-of-range")
+        raise DataContractError(
+            f"{grouped.col[c][i]:.6g} is outside [-1, 1]", row=grouped.rows[i], column=c, code="action-out-of-range"
+        )
     for c in ACTION_COLUMNS:  # values within the tolerance are rounding: bring them inside
         grouped.col[c] = np.clip(grouped.col[c], -1.0, 1.0)
 
@@ -263,9 +294,13 @@ def _check_targets(grouped: GroupedRows) -> None:
     if hit:
         c, i = hit
         previous, here = grouped.show(grouped.col[c][i - 1], c), grouped.show(grouped.col[c][i], c)
-        raise DataContractError(f"the target moved within trial {grouped.trial(i)}: {previous} on the previous row, "
-                                f"{here} here; it must stay put in a trial", row=grouped.rows[i], column=c,
-                                code="target-moved")
+        raise DataContractError(
+            f"the target moved within trial {grouped.trial(i)}: {previous} on the previous row, "
+            f"{here} here; it must stay put in a trial",
+            row=grouped.rows[i],
+            column=c,
+            code="target-moved",
+        )
 
 
 def _wrap(angle: np.ndarray) -> np.ndarray:
@@ -313,14 +348,19 @@ def _check_kinematics(grouped: GroupedRows, world: World) -> None:
         "x": "previous x + v·cos(heading)·Δt",
         "y": "previous y + v·sin(heading)·Δt",
     }[name]
-    raise DataContractError(f"expected {grouped.show(float(exp), name)} (= {why}), found "
-                            f"{grouped.show(float(found), name)}; tolerance {grouped.show(float(tol), name)}; check "
-                            "the declared world and units", row=grouped.rows[i], column=name,
-                            code="kinematics-mismatch")
+    raise DataContractError(
+        f"expected {grouped.show(float(exp), name)} (= {why}), found "
+        f"{grouped.show(float(found), name)}; tolerance {grouped.show(float(tol), name)}; check "
+        "the declared world and units",
+        row=grouped.rows[i],
+        column=name,
+        code="kinematics-mismatch",
+    )
 
 
-def _unwrap_heading(col: Mapping[str, np.ndarray], same: np.ndarray, starts: np.ndarray, counts: np.ndarray,
-                    dt: float) -> np.ndarray:
+def _unwrap_heading(
+    col: Mapping[str, np.ndarray], same: np.ndarray, starts: np.ndarray, counts: np.ndarray, dt: float
+) -> np.ndarray:
     """Undo ±2π wrapping so that h' = h + w' Δt holds literally; unchanged (bit for bit) if unwrapped."""
     h, w = col["heading"], col["w"]
     turns = np.where(same, np.round((np.diff(h) - w[1:] * dt) / (2 * np.pi)), 0.0)
@@ -347,8 +387,15 @@ def round_significant(x: np.ndarray) -> np.ndarray:
     return np.where(up, digits / power, digits * power) + 0.0  # + 0.0 turns -0.0 into 0.0
 
 
-def _summary(out: dict[str, np.ndarray], trials: Trials, ids: np.ndarray, n_rows: int,
-             excluded: dict[str, int], world: dict[str, float], declared: Declaration) -> dict[str, Any]:
+def _summary(
+    out: dict[str, np.ndarray],
+    trials: Trials,
+    ids: np.ndarray,
+    n_rows: int,
+    excluded: dict[str, int],
+    world: dict[str, float],
+    declared: Declaration,
+) -> dict[str, Any]:
     t, trial = out["t"], out["trial"]
     first = np.flatnonzero(np.concatenate(([True], trial[1:] != trial[:-1])))
     last = np.concatenate((first[1:] - 1, [len(t) - 1]))
@@ -362,8 +409,11 @@ def _summary(out: dict[str, np.ndarray], trials: Trials, ids: np.ndarray, n_rows
         "dt": world["dt"],
         "units": {"length": declared.length_unit, "angle": declared.angle_unit, "time": declared.time_unit},
         "world": world,
-        "duration_s": {"min": float(duration.min()), "median": float(np.median(duration)),
-                       "max": float(duration.max())},
+        "duration_s": {
+            "min": float(duration.min()),
+            "median": float(np.median(duration)),
+            "max": float(duration.max()),
+        },
         "columns": list(out),
     }
     if "subject" in out:

@@ -13,5 +13,15 @@ from models.inference.options import EM_ITERATIONS, PARTICLES, PARTICLES_HELP, F
 from models.inference.pipeline import fit
 from models.inference.result import FitResult
 
-__all__ = ["EM_ITERATIONS", "PARTICLES", "PARTICLES_HELP", "FitCancelled", "FitOptions", "FitResult", "Tuning", "fit",
-           "parametric_bootstrap", "simulate_like"]
+__all__ = [
+    "EM_ITERATIONS",
+    "PARTICLES",
+    "PARTICLES_HELP",
+    "FitCancelled",
+    "FitOptions",
+    "FitResult",
+    "Tuning",
+    "fit",
+    "parametric_bootstrap",
+    "simulate_like",
+]

@@ -26,18 +26,44 @@ from models.task.features import wrap_angle
 
 # Columns of the table, in order (SI units, angles in rad; positions relative to the target).
 BELIEF_COLUMNS = (
-    "trial", "step", "believed_px", "believed_py", "believed_heading", "believed_v", "believed_w",
-    "var_px", "var_py", "cov_pxpy", "var_heading", "var_v", "var_w",
-    "believed_distance", "believed_bearing",
-    "spread_px", "spread_py", "spread_heading", "spread_v", "spread_w",
-    "predicted_action_v", "predicted_action_w", "residual_action_v", "residual_action_w",
+    "trial",
+    "step",
+    "believed_px",
+    "believed_py",
+    "believed_heading",
+    "believed_v",
+    "believed_w",
+    "var_px",
+    "var_py",
+    "cov_pxpy",
+    "var_heading",
+    "var_v",
+    "var_w",
+    "believed_distance",
+    "believed_bearing",
+    "spread_px",
+    "spread_py",
+    "spread_heading",
+    "spread_v",
+    "spread_w",
+    "predicted_action_v",
+    "predicted_action_w",
+    "residual_action_v",
+    "residual_action_w",
 )
 
 
 @torch.no_grad()
-def posterior_beliefs(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor,
-                      particles: int = 128, generator: torch.Generator | None = None, boost: int = 4,
-                      progress: Callable[[int, int], None] | None = None) -> dict[str, np.ndarray]:
+def posterior_beliefs(
+    model: PolicyModel,
+    trials: Trials,
+    theta: torch.Tensor,
+    sigma_a: torch.Tensor,
+    particles: int = 128,
+    generator: torch.Generator | None = None,
+    boost: int = 4,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, np.ndarray]:
     """The belief table (BELIEF_COLUMNS, one row per trial and recorded step) at θ (D,) and σ_a.
 
     particles: the filter's (the trials it loses are filtered again with boost × as many, as the
@@ -52,8 +78,9 @@ def posterior_beliefs(model: PolicyModel, trials: Trials, theta: torch.Tensor, s
     rows: list[dict[str, torch.Tensor]] = []
     for t in range(T1):
         if t > 0:
-            belief = B.predict_update_pose(belief, trials.actions[:, t - 1].unsqueeze(1), obs[:, :, t], params,
-                                           model.dt)
+            belief = B.predict_update_pose(
+                belief, trials.actions[:, t - 1].unsqueeze(1), obs[:, :, t], params, model.dt
+            )
         predicted = policy_mean(model, belief, t, theta_unit)  # (N, L, 2)
         rows.append(_summarise(belief, predicted, trials.actions[:, t]))
         if progress is not None:
@@ -81,15 +108,27 @@ def _summarise(belief: B.PoseBelief, predicted: torch.Tensor, action: torch.Tens
     bearing = wrap_angle(torch.atan2(-py, -px) - mean[..., B.H])
     predicted_mean = predicted.mean(1)
     return {
-        "believed_px": centre[:, B.PX], "believed_py": centre[:, B.PY], "believed_heading": heading,
-        "believed_v": centre[:, B.V], "believed_w": centre[:, B.W],
+        "believed_px": centre[:, B.PX],
+        "believed_py": centre[:, B.PY],
+        "believed_heading": heading,
+        "believed_v": centre[:, B.V],
+        "believed_w": centre[:, B.W],
         # The agent's own uncertainty, averaged over the draws (xx, xy, xh, yy, yh, hh; v, w).
-        "var_px": pose[..., 0].mean(1), "var_py": pose[..., 3].mean(1), "cov_pxpy": pose[..., 1].mean(1),
-        "var_heading": pose[..., 5].mean(1), "var_v": vel[..., 0].mean(1), "var_w": vel[..., 1].mean(1),
-        "believed_distance": distance.mean(1), "believed_bearing": _circular_mean(bearing),
-        "spread_px": spread[:, B.PX], "spread_py": spread[:, B.PY], "spread_heading": spread_heading,
-        "spread_v": spread[:, B.V], "spread_w": spread[:, B.W],
-        "predicted_action_v": predicted_mean[:, 0], "predicted_action_w": predicted_mean[:, 1],
+        "var_px": pose[..., 0].mean(1),
+        "var_py": pose[..., 3].mean(1),
+        "cov_pxpy": pose[..., 1].mean(1),
+        "var_heading": pose[..., 5].mean(1),
+        "var_v": vel[..., 0].mean(1),
+        "var_w": vel[..., 1].mean(1),
+        "believed_distance": distance.mean(1),
+        "believed_bearing": _circular_mean(bearing),
+        "spread_px": spread[:, B.PX],
+        "spread_py": spread[:, B.PY],
+        "spread_heading": spread_heading,
+        "spread_v": spread[:, B.V],
+        "spread_w": spread[:, B.W],
+        "predicted_action_v": predicted_mean[:, 0],
+        "predicted_action_w": predicted_mean[:, 1],
         "residual_action_v": action[:, 0] - predicted_mean[:, 0],
         "residual_action_w": action[:, 1] - predicted_mean[:, 1],
     }

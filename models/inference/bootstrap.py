@@ -14,25 +14,44 @@ from models.inference.pipeline import fit
 from models.inference.result import FitResult
 
 
-def simulate_like(ensemble: Ensemble, trials: Trials, theta: torch.Tensor, motor_noise: float | Sequence[float],
-                  generator: torch.Generator) -> Trials:
+def simulate_like(
+    ensemble: Ensemble,
+    trials: Trials,
+    theta: torch.Tensor,
+    motor_noise: float | Sequence[float],
+    generator: torch.Generator,
+) -> Trials:
     """New trials from θ with the recorded trials' starts (and so their targets), by the inverse's
     own model of the agent (models.agent.ensemble.model_policy): motor noise σ_a (one std, or one
     per action channel), with an ensemble's spread added."""
     from models.agent.ensemble import model_policy
     from models.data.trials import from_rollout
     from models.task.env import rollout
+
     start = trials.states[:, 0].clone()
     sigma = torch.as_tensor(motor_noise, dtype=start.dtype).reshape(-1).expand(2)
-    out = rollout(ensemble.spec, model_policy(ensemble.actor, sigma, generator),
-                  theta.expand(trials.n, -1).clone().to(start.dtype), start, generator, record=True)
+    out = rollout(
+        ensemble.spec,
+        model_policy(ensemble.actor, sigma, generator),
+        theta.expand(trials.n, -1).clone().to(start.dtype),
+        start,
+        generator,
+        record=True,
+    )
     assert out.states is not None and out.actions is not None  # recorded (record=True)
     return from_rollout(out.states, out.actions, out.steps, out.stopped, trials.ids)
 
 
-def parametric_bootstrap(ensemble: Ensemble, trials: Trials, result: FitResult, replicates: int,
-                         options: FitOptions = FitOptions(), progress: Callable[[dict], None] | None = None,
-                         should_cancel: Callable[[], bool] | None = None, workers: int = 1) -> dict:
+def parametric_bootstrap(
+    ensemble: Ensemble,
+    trials: Trials,
+    result: FitResult,
+    replicates: int,
+    options: FitOptions = FitOptions(),
+    progress: Callable[[dict], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+    workers: int = 1,
+) -> dict:
     """Simulate from θ̂ with the same starts, refit from θ̂, B times: 90 % percentile intervals.
 
     The refits start at θ̂ (the question is the estimator's spread, not its search) with the same
@@ -61,32 +80,42 @@ def parametric_bootstrap(ensemble: Ensemble, trials: Trials, result: FitResult, 
             done(b, bootstrap_replicate(ensemble, trials, result, b, options))
     else:
         _bootstrap_in_processes(ensemble, trials, result, replicates, options, workers, done, should_cancel)
-    est = torch.tensor([[estimates[b][name] for name in result.free] for b in range(replicates)],
-                       dtype=torch.float64)
+    est = torch.tensor([[estimates[b][name] for name in result.free] for b in range(replicates)], dtype=torch.float64)
     lo = torch.quantile(est, 0.05, dim=0)
     hi = torch.quantile(est, 0.95, dim=0)
-    return {"replicates": replicates, "intervals": {n: (float(lo[j]), float(hi[j])) for j, n in enumerate(result.free)},
-            "std": {n: float(est[:, j].std()) for j, n in enumerate(result.free)},
-            "bias": {n: float(est[:, j].mean() - theta_hat[spec.index(n)]) for j, n in enumerate(result.free)},
-            "wall_s": time.monotonic() - t0, "workers": workers}
+    return {
+        "replicates": replicates,
+        "intervals": {n: (float(lo[j]), float(hi[j])) for j, n in enumerate(result.free)},
+        "std": {n: float(est[:, j].std()) for j, n in enumerate(result.free)},
+        "bias": {n: float(est[:, j].mean() - theta_hat[spec.index(n)]) for j, n in enumerate(result.free)},
+        "wall_s": time.monotonic() - t0,
+        "workers": workers,
+    }
 
 
 def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
-def _bootstrap_in_processes(ensemble: Ensemble, trials: Trials, result: FitResult, replicates: int,
-                            options: FitOptions, workers: int, done: Callable[[int, dict], None],
-                            should_cancel: Callable[[], bool] | None) -> None:
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+def _bootstrap_in_processes(
+    ensemble: Ensemble,
+    trials: Trials,
+    result: FitResult,
+    replicates: int,
+    options: FitOptions,
+    workers: int,
+    done: Callable[[int, dict], None],
+    should_cancel: Callable[[], bool] | None,
+) -> None:
     import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     # spawn: a fresh interpreter per worker (forking a process that holds torch threads is unsafe).
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_one_thread)
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread
+    )
     try:
-        pending = {pool.submit(bootstrap_replicate, ensemble, trials, result, b, options): b
-                   for b in range(replicates)}
+        pending = {pool.submit(bootstrap_replicate, ensemble, trials, result, b, options): b for b in range(replicates)}
         while pending:
             finished, _ = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
             for future in finished:
@@ -103,13 +132,24 @@ def bootstrap_replicate(ensemble: Ensemble, trials: Trials, result: FitResult, b
     gen = torch.Generator().manual_seed(options.seed * 100_003 + b + 1)
     motor = (result.motor_noise["action_v"], result.motor_noise["action_w"])
     sim = simulate_like(ensemble, trials, spec.theta_vector(result.theta), motor, gen)
-    refit = fit(ensemble, sim, options.replaced(start=result.theta, starts=1, fixed=result.fixed, uncertainty=False,
-                                                seed=options.seed * 100_003 + b + 1, sigma_a_start=motor))
+    refit = fit(
+        ensemble,
+        sim,
+        options.replaced(
+            start=result.theta,
+            starts=1,
+            fixed=result.fixed,
+            uncertainty=False,
+            seed=options.seed * 100_003 + b + 1,
+            sigma_a_start=motor,
+        ),
+    )
     return refit.theta
 
 
-def recovery_replicate(ensemble: Ensemble, trials: Trials, result: FitResult, b: int,
-                       options: FitOptions = FitOptions()) -> dict:
+def recovery_replicate(
+    ensemble: Ensemble, trials: Trials, result: FitResult, b: int, options: FitOptions = FitOptions()
+) -> dict:
     """One replicate of the design check: trials simulated at θ̂ with the dataset's own starts (and
     so its trial count and target layout), fitted as a lab's fit is (from random starts, with
     intervals). Returns its estimates and 90 % intervals."""
@@ -119,8 +159,11 @@ def recovery_replicate(ensemble: Ensemble, trials: Trials, result: FitResult, b:
     motor = (result.motor_noise["action_v"], result.motor_noise["action_w"])
     sim = simulate_like(ensemble, trials, spec.theta_vector(result.theta), motor, gen)
     refit = fit(ensemble, sim, options.replaced(fixed=result.fixed, seed=seed))
-    return {"estimates": refit.theta, "intervals": {k: list(v) for k, v in refit.intervals.items()},
-            "converged": refit.converged}
+    return {
+        "estimates": refit.theta,
+        "intervals": {k: list(v) for k, v in refit.intervals.items()},
+        "converged": refit.converged,
+    }
 
 
 def summarise_recovery(truth: dict[str, float], free: list[str], replicates: list[dict]) -> dict:
@@ -130,13 +173,23 @@ def summarise_recovery(truth: dict[str, float], free: list[str], replicates: lis
     per = {}
     for name in free:
         est = torch.tensor([r["estimates"][name] for r in replicates], dtype=torch.float64)
-        held = [r["intervals"][name][0] <= truth[name] <= r["intervals"][name][1]
-                for r in replicates if name in r["intervals"]]
+        held = [
+            r["intervals"][name][0] <= truth[name] <= r["intervals"][name][1]
+            for r in replicates
+            if name in r["intervals"]
+        ]
         bias = float(est.mean() - truth[name])
         spread = float(est.std()) if len(est) > 1 else 0.0
-        per[name] = {"truth": truth[name], "bias": bias, "spread": spread,
-                     "relative_bias": bias / abs(truth[name]) if truth[name] else None,
-                     "relative_spread": spread / abs(truth[name]) if truth[name] else None,
-                     "coverage_90": sum(held) / len(held) if held else None}
-    return {"replicates": len(replicates), "converged": sum(bool(r["converged"]) for r in replicates),
-            "per_parameter": per}
+        per[name] = {
+            "truth": truth[name],
+            "bias": bias,
+            "spread": spread,
+            "relative_bias": bias / abs(truth[name]) if truth[name] else None,
+            "relative_spread": spread / abs(truth[name]) if truth[name] else None,
+            "coverage_90": sum(held) / len(held) if held else None,
+        }
+    return {
+        "replicates": len(replicates),
+        "converged": sum(bool(r["converged"]) for r in replicates),
+        "per_parameter": per,
+    }

@@ -32,8 +32,9 @@ def chi2_sf(x: float, df: int) -> float:
     """P(χ²_df > x)."""
     if x <= 0:
         return 1.0
-    return float(torch.special.gammaincc(torch.tensor(df / 2, dtype=torch.float64),
-                                         torch.tensor(x / 2, dtype=torch.float64)))
+    return float(
+        torch.special.gammaincc(torch.tensor(df / 2, dtype=torch.float64), torch.tensor(x / 2, dtype=torch.float64))
+    )
 
 
 def normal_sf(z: float) -> float:
@@ -67,9 +68,17 @@ def likelihood_ratio(small: Mapping, big: Mapping, level: float = 0.05) -> dict:
     # Within two Monte Carlo standard errors, would the verdict change?
     p_low, p_high = chi2_sf(statistic + 2 * mc, df), chi2_sf(statistic - 2 * mc, df)
     decided_by_noise = (p_low < level) != (p_high < level)
-    return {"test": "likelihood-ratio", "statistic": statistic, "df": df, "p_value": p,
-            "monte_carlo_se": mc, "p_value_range": [p_low, p_high], "level": level,
-            "rejects_smaller": rejects, "decided_by_monte_carlo_error": decided_by_noise}
+    return {
+        "test": "likelihood-ratio",
+        "statistic": statistic,
+        "df": df,
+        "p_value": p,
+        "monte_carlo_se": mc,
+        "p_value_range": [p_low, p_high],
+        "level": level,
+        "rejects_smaller": rejects,
+        "decided_by_monte_carlo_error": decided_by_noise,
+    }
 
 
 def vuong(a: Mapping, b: Mapping, level: float = 0.05) -> dict:
@@ -89,10 +98,18 @@ def vuong(a: Mapping, b: Mapping, level: float = 0.05) -> dict:
     p = 2.0 * normal_sf(abs(z))
     z_low, z_high = z - 2 * mc, z + 2 * mc
     crit = -_normal_quantile(level / 2)
-    verdict = (lambda x: "a" if x > crit else "b" if x < -crit else "neither")
-    return {"test": "vuong", "statistic": z, "p_value": p, "monte_carlo_se": mc, "level": level,
-            "trials": n, "correction": correction, "better": verdict(z),
-            "decided_by_monte_carlo_error": verdict(z_low) != verdict(z_high)}
+    verdict = lambda x: "a" if x > crit else "b" if x < -crit else "neither"
+    return {
+        "test": "vuong",
+        "statistic": z,
+        "p_value": p,
+        "monte_carlo_se": mc,
+        "level": level,
+        "trials": n,
+        "correction": correction,
+        "better": verdict(z),
+        "decided_by_monte_carlo_error": verdict(z_low) != verdict(z_high),
+    }
 
 
 def _normal_quantile(p: float) -> float:
@@ -102,13 +119,17 @@ def _normal_quantile(p: float) -> float:
 def compare_fits(a: Mapping, b: Mapping, level: float = 0.05) -> dict:
     """Which of two fits of one dataset explains it better, and by how much (see the module)."""
     if a.get("n_trials") != b.get("n_trials") or len(a["per_trial_log_likelihood"]) != len(
-            b["per_trial_log_likelihood"]):
+        b["per_trial_log_likelihood"]
+    ):
         raise NotComparable("the fits have different trials: compare fits of the same dataset", "fits")
     pair = nested(a, b)
     difference = a["log_likelihood"] - b["log_likelihood"]
-    out = {"log_likelihood_difference": difference,
-           "monte_carlo_se": math.hypot(a.get("log_likelihood_se") or 0.0, b.get("log_likelihood_se") or 0.0),
-           "aic_difference": a["aic"] - b["aic"], "bic_difference": a["bic"] - b["bic"]}
+    out = {
+        "log_likelihood_difference": difference,
+        "monte_carlo_se": math.hypot(a.get("log_likelihood_se") or 0.0, b.get("log_likelihood_se") or 0.0),
+        "aic_difference": a["aic"] - b["aic"],
+        "bic_difference": a["bic"] - b["bic"],
+    }
     if pair is not None:
         small, big = pair
         test = likelihood_ratio(small, big, level)

@@ -28,8 +28,9 @@ MAX_FOLDS = 20
 def fold_of(n_trials: int, folds: int, seed: int) -> torch.Tensor:
     """(N,) each trial's fold, 0..folds−1, as even as a seeded shuffle makes them."""
     if not 2 <= folds <= min(MAX_FOLDS, n_trials):
-        raise ValueError(f"folds must be between 2 and {min(MAX_FOLDS, n_trials)} (the trials, at most "
-                         f"{MAX_FOLDS}), got {folds}")
+        raise ValueError(
+            f"folds must be between 2 and {min(MAX_FOLDS, n_trials)} (the trials, at most {MAX_FOLDS}), got {folds}"
+        )
     order = torch.randperm(n_trials, generator=torch.Generator().manual_seed(seed))
     out = torch.empty(n_trials, dtype=torch.long)
     out[order] = torch.arange(n_trials) % folds
@@ -53,17 +54,29 @@ def cv_fold(ensemble: Ensemble, trials: Trials, options: FitOptions, folds: int,
     particles = uncertainty_particle_count(options.resolved(), trials.n)
     first, second = run_filters(model, test, [(theta, sigma)] * 2, particles, gen, options.resolved())
     per_trial = 0.5 * (first.log_marginal.double() + second.log_marginal.double())
-    return {"fold": j, "folds": folds, "trials": [test.ids[i] for i in range(test.n)],
-            "per_trial_log_likelihood": per_trial.tolist(), "log_likelihood": float(per_trial.sum()),
-            # the mean of two filters: half one filter's variance
-            "monte_carlo_variance": 0.5 * paired_variance(first.log_marginal, second.log_marginal),
-            "theta": result.theta, "fitted_trials": int(train.numel())}
+    return {
+        "fold": j,
+        "folds": folds,
+        "trials": [test.ids[i] for i in range(test.n)],
+        "per_trial_log_likelihood": per_trial.tolist(),
+        "log_likelihood": float(per_trial.sum()),
+        # the mean of two filters: half one filter's variance
+        "monte_carlo_variance": 0.5 * paired_variance(first.log_marginal, second.log_marginal),
+        "theta": result.theta,
+        "fitted_trials": int(train.numel()),
+    }
 
 
 def summarise_folds(folds: list[dict]) -> dict:
     """The cross-validated log-likelihood over all folds: the sum, its Monte Carlo error, per fold."""
     total = sum(f["log_likelihood"] for f in folds)
     variance = sum(f["monte_carlo_variance"] for f in folds)
-    return {"folds": len(folds), "log_likelihood": total, "monte_carlo_se": math.sqrt(variance),
-            "per_fold": [{"fold": f["fold"], "log_likelihood": f["log_likelihood"], "trials": len(f["trials"])}
-                         for f in sorted(folds, key=lambda f: f["fold"])]}
+    return {
+        "folds": len(folds),
+        "log_likelihood": total,
+        "monte_carlo_se": math.sqrt(variance),
+        "per_fold": [
+            {"fold": f["fold"], "log_likelihood": f["log_likelihood"], "trials": len(f["trials"])}
+            for f in sorted(folds, key=lambda f: f["fold"])
+        ],
+    }

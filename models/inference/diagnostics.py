@@ -7,7 +7,6 @@ from models.inference.em import Run
 from models.inference.refine import off_maximum
 from models.inference.result import FitResult
 
-
 REFIT_ADVICE = "refit with more iterations or particles, or check them with the parametric bootstrap"
 
 
@@ -26,14 +25,16 @@ def warn_off_maximum(result: FitResult) -> None:
         result.warnings.append(
             f"the estimate is not at the maximum of the likelihood as {at['particles']} particles estimate it "
             f"(score statistic {at['score_statistic']:.0f} ± {at['score_statistic_sd']:.0f}, a Newton step of "
-            f"{steps[name]:+.1f} standard errors in {name}): its intervals are not to be trusted; {REFIT_ADVICE}")
+            f"{steps[name]:+.1f} standard errors in {name}): its intervals are not to be trusted; {REFIT_ADVICE}"
+        )
     elif refined is not None and not refined["reached"]:
         # Below the threshold that started the refinement is not at the maximum: on a simulated
         # agent the statistic went 74 → 35 in 3 steps and 2 of its 9 intervals held.
         result.warnings.append(
             f"the estimate was refined in {refined['steps']} steps on {at['particles']} particles but did not "
             f"reach the maximum (score statistic {refined['score_statistic'][0]:.0f} → {at['score_statistic']:.0f} "
-            f"± {at['score_statistic_sd']:.0f}): its intervals are not to be trusted; {REFIT_ADVICE}")
+            f"± {at['score_statistic_sd']:.0f}): its intervals are not to be trusted; {REFIT_ADVICE}"
+        )
 
 
 # The share of a component's variance between networks above which the fit warns.
@@ -51,7 +52,8 @@ def warn_between_networks(result: FitResult) -> None:
         shown = ", ".join(f"{n} ({between['share'][n]:.0%})" for n in names)
         result.warnings.append(
             f"most of the uncertainty of {shown} lies between the ensemble's {between['members']} networks, not in "
-            f"the data: rational agents of this task family differ there, so more trials will not narrow it")
+            f"the data: rational agents of this task family differ there, so more trials will not narrow it"
+        )
 
 
 def warn_not_converged(result: FitResult, optimizer: str, run: Run) -> None:
@@ -65,10 +67,15 @@ def warn_not_converged(result: FitResult, optimizer: str, run: Run) -> None:
     cap = f"{run.iterations} iteration{'' if run.iterations == 1 else 's'}"
     if optimizer == "scoring":
         last = run.trace[-1] if run.trace else {}
-        where = (f" (last score statistic {last['score_statistic']:.0f} ± {last['score_statistic_sd']:.0f})"
-                 if "score_statistic" in last else "")
+        where = (
+            f" (last score statistic {last['score_statistic']:.0f} ± {last['score_statistic_sd']:.0f})"
+            if "score_statistic" in last
+            else ""
+        )
         how = f"scoring stopped at its cap of {cap} without landing on the maximum{where}"
     else:
         how = f"EM stopped at its cap of {cap} still gaining beyond its Monte Carlo noise"
-    result.warnings.append(f"the fit did not converge: {how}; the estimate may be off the maximum and its intervals "
-                           f"are not to be trusted; {REFIT_ADVICE}")
+    result.warnings.append(
+        f"the fit did not converge: {how}; the estimate may be off the maximum and its intervals "
+        f"are not to be trusted; {REFIT_ADVICE}"
+    )

@@ -10,15 +10,20 @@ from typing import Callable, NamedTuple
 
 import torch
 
-from models.runtime import parallel
 from models.data.trials import Trials
-from models.inference.likelihood import (CHUNK_ROWS, backward_in_chunks, draw_chunks, prior_observations,
-                                         standardised_noise)
+from models.inference.filtering import log_marginal_variance
+from models.inference.likelihood import (
+    CHUNK_ROWS,
+    backward_in_chunks,
+    draw_chunks,
+    prior_observations,
+    standardised_noise,
+)
 from models.inference.options import FitCancelled, FitOptions
 from models.inference.parameters import Parameters, motor_fields
 from models.inference.particle_filter import ParticleResult, sharded_particle_filter
-from models.inference.filtering import log_marginal_variance
 from models.inference.policy import PolicyModel
+from models.runtime import parallel
 
 
 class Run(NamedTuple):
@@ -29,18 +34,51 @@ class Run(NamedTuple):
     monte_carlo_cov: torch.Tensor | None  # (F+1, F+1) of the returned estimate, where known
 
 
-def em(model: PolicyModel, trials: Trials, params: Parameters, options: FitOptions, gen: torch.Generator,
-       max_iterations: int, progress: Callable[[dict], None] | None, should_cancel: Callable[[], bool] | None,
-       start_index: int | None, first_iteration: int = 1, phase: str = "em", stop_when_calm: bool = True) -> Run:
+def em(
+    model: PolicyModel,
+    trials: Trials,
+    params: Parameters,
+    options: FitOptions,
+    gen: torch.Generator,
+    max_iterations: int,
+    progress: Callable[[dict], None] | None,
+    should_cancel: Callable[[], bool] | None,
+    start_index: int | None,
+    first_iteration: int = 1,
+    phase: str = "em",
+    stop_when_calm: bool = True,
+) -> Run:
     """EM from params (moved in place) on trials, with the threads to itself: em_runs of one run."""
-    return em_runs(model, trials, [params], options, [gen], max_iterations, progress, should_cancel,
-                    [start_index], first_iteration, [phase], [stop_when_calm])[0]
+    return em_runs(
+        model,
+        trials,
+        [params],
+        options,
+        [gen],
+        max_iterations,
+        progress,
+        should_cancel,
+        [start_index],
+        first_iteration,
+        [phase],
+        [stop_when_calm],
+    )[0]
 
 
-def em_runs(model: PolicyModel, trials: Trials, runs: list[Parameters], options: FitOptions,
-            gens: list[torch.Generator], max_iterations: int, progress: Callable[[dict], None] | None,
-            should_cancel: Callable[[], bool] | None, start_indices: list[int | None], first_iteration: int = 1,
-            phases: list[str] | None = None, stop_when_calm: list[bool] | None = None) -> list[Run]:
+def em_runs(
+    model: PolicyModel,
+    trials: Trials,
+    runs: list[Parameters],
+    options: FitOptions,
+    gens: list[torch.Generator],
+    max_iterations: int,
+    progress: Callable[[dict], None] | None,
+    should_cancel: Callable[[], bool] | None,
+    start_indices: list[int | None],
+    first_iteration: int = 1,
+    phases: list[str] | None = None,
+    stop_when_calm: list[bool] | None = None,
+) -> list[Run]:
     """EM from each of runs (moved in place) on the same trials, each run as it would go alone (its
     own generator, Adam, trace and stop) but their M-steps in one batch: θ and σ_a a row per trial.
     stop_when_calm (default all True): per run, whether it stops once converged (see Tuning.tol)
@@ -83,8 +121,7 @@ def em_runs(model: PolicyModel, trials: Trials, runs: list[Parameters], options:
 
         def e_step(k: int) -> tuple[ParticleResult, torch.Tensor]:
             r = active[k]
-            pf = sharded_particle_filter(model, trials, thetas[k], sigmas[k], particles, gens[r],
-                                         options.proposal)
+            pf = sharded_particle_filter(model, trials, thetas[k], sigmas[k], particles, gens[r], options.proposal)
             if not mcem:
                 return pf, prior_observations(model, trials, thetas[k], particles, gens[r])
             return pf, standardised_noise(model, trials, thetas[k], pf.obs) if non_centred else pf.obs
@@ -95,18 +132,21 @@ def em_runs(model: PolicyModel, trials: Trials, runs: list[Parameters], options:
             batch_of = active
         assert batch_trials is not None  # set on the first iteration (batch_of None)
         # The M-step's draws are fixed: their tree is built once.
-        chunks = draw_chunks(batch_trials, torch.cat([obs for _, obs in steps]),
-                             em_chunk_rows(batch_trials.n, particles))
+        chunks = draw_chunks(
+            batch_trials, torch.cat([obs for _, obs in steps]), em_chunk_rows(batch_trials.n, particles)
+        )
         theta_fn: Callable[[], torch.Tensor]
         sigma_fn: Callable[[], torch.Tensor]
         if len(active) == 1:
             theta_fn, sigma_fn = runs[active[0]].theta, runs[active[0]].sigma
         else:
+
             def theta_fn() -> torch.Tensor:  # (R·n, D)
                 return torch.cat([runs[r].theta().expand(n, -1) for r in active])
 
             def sigma_fn() -> torch.Tensor:  # (R·n, 2)
                 return torch.cat([runs[r].sigma().expand(n, -1) for r in active])
+
         for _ in range(options.tuning.m_steps):
             for r in active:
                 opts[r].zero_grad(set_to_none=True)
@@ -118,10 +158,17 @@ def em_runs(model: PolicyModel, trials: Trials, runs: list[Parameters], options:
             pf = steps[k][0]
             ll[r] = float(pf.log_marginal.sum())
             noise = log_marginal_variance(pf, trials)
-            entry = {"iteration": first_iteration + it - 1, "phase": phases[r], "trials": n,
-                     "log_likelihood": ll[r], "theta": model.spec.theta_dict(thetas[k]),
-                     **motor_fields(sigmas[k]), "start": start_indices[r],
-                     "ess_min": float(pf.ess[trials.mask].min()), "seconds": seconds}
+            entry = {
+                "iteration": first_iteration + it - 1,
+                "phase": phases[r],
+                "trials": n,
+                "log_likelihood": ll[r],
+                "theta": model.spec.theta_dict(thetas[k]),
+                **motor_fields(sigmas[k]),
+                "start": start_indices[r],
+                "ess_min": float(pf.ess[trials.mask].min()),
+                "seconds": seconds,
+            }
             previous = last[r]
             if previous is not None:
                 gain = ll[r] - previous[0]

@@ -5,25 +5,49 @@ from __future__ import annotations
 
 import torch
 
-from models.runtime import parallel
 from models.data.trials import Trials
 from models.inference.options import FitOptions
 from models.inference.particle_filter import ParticleResult, sharded_particle_filter
 from models.inference.policy import PolicyModel
+from models.runtime import parallel
 
 
-def run_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma: torch.Tensor, particles: int,
-               gen: torch.Generator | None, options: FitOptions, shard_trials: int | None = None) -> ParticleResult:
+def run_filter(
+    model: PolicyModel,
+    trials: Trials,
+    theta: torch.Tensor,
+    sigma: torch.Tensor,
+    particles: int,
+    gen: torch.Generator | None,
+    options: FitOptions,
+    shard_trials: int | None = None,
+) -> ParticleResult:
     """The filter of scoring, the intervals and the final log-likelihood: `particles`, and
     options.tuning.boost × as many on the trials it loses. (EM and the sensory check, which look for the
     basin, keep the plain filter: at EM's 16 or 32 particles the floor would boost most trials.)
     shard_trials: as sharded_particle_filter's."""
-    return sharded_particle_filter(model, trials, theta, sigma, particles, gen, options.proposal, options.tuning.boost,
-                                   options.tuning.boost_below, shard_trials)
+    return sharded_particle_filter(
+        model,
+        trials,
+        theta,
+        sigma,
+        particles,
+        gen,
+        options.proposal,
+        options.tuning.boost,
+        options.tuning.boost_below,
+        shard_trials,
+    )
 
 
-def run_filters(model: PolicyModel, trials: Trials, points: list[tuple[torch.Tensor, torch.Tensor]], particles: int,
-                gen: torch.Generator | None, options: FitOptions) -> list[ParticleResult]:
+def run_filters(
+    model: PolicyModel,
+    trials: Trials,
+    points: list[tuple[torch.Tensor, torch.Tensor]],
+    particles: int,
+    gen: torch.Generator | None,
+    options: FitOptions,
+) -> list[ParticleResult]:
     """run_filter at each (θ, σ_a) of points, the filters side by side over parallel.map's threads:
     each filter is one piece on all the trials, with its own generator (seeded from gen), so the
     results do not depend on the threads. Scoring, the sensory check's comparison and the intervals
@@ -32,8 +56,10 @@ def run_filters(model: PolicyModel, trials: Trials, points: list[tuple[torch.Ten
     thread and its 4 shards 5.4–6.8 s, and two filters side by side 6.6–7.7 s on two threads against
     8.2–9.1 s for the two sharded filters one after the other."""
     gens = parallel.generators(gen, len(points))
-    return parallel.map(lambda k: run_filter(model, trials, *points[k], particles, gens[k], options,
-                                          shard_trials=trials.n), range(len(points)))
+    return parallel.map(
+        lambda k: run_filter(model, trials, *points[k], particles, gens[k], options, shard_trials=trials.n),
+        range(len(points)),
+    )
 
 
 def paired_variance(a: torch.Tensor, b: torch.Tensor) -> float:

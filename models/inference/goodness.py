@@ -41,8 +41,15 @@ def simulate_model(model: PolicyModel, trials: Trials, params: Parameters, gener
     return from_rollout(out.states, out.actions, out.steps, out.stopped, trials.ids)
 
 
-def goodness_of_fit(model: PolicyModel, trials: Trials, params: Parameters, data_per_trial: torch.Tensor,
-                    particles: int, options: FitOptions, gen: torch.Generator) -> dict:
+def goodness_of_fit(
+    model: PolicyModel,
+    trials: Trials,
+    params: Parameters,
+    data_per_trial: torch.Tensor,
+    particles: int,
+    options: FitOptions,
+    gen: torch.Generator,
+) -> dict:
     """The data's per-trial log-likelihoods (N,) at θ̂ (from a filter of `particles`) against those
     of R replicates simulated at θ̂ with the same starts, filtered alike.
 
@@ -55,8 +62,16 @@ def goodness_of_fit(model: PolicyModel, trials: Trials, params: Parameters, data
 
     def replicate(r: int) -> tuple[torch.Tensor, torch.Tensor]:
         sim = simulate_model(model, trials, params, gens[r])
-        pf = run_filter(model, sim, params.theta().detach(), params.sigma().detach(), particles, gens[r], options,
-                        shard_trials=sim.n)
+        pf = run_filter(
+            model,
+            sim,
+            params.theta().detach(),
+            params.sigma().detach(),
+            particles,
+            gens[r],
+            options,
+            shard_trials=sim.n,
+        )
         return pf.log_marginal.double(), sim.lengths.double()
 
     sims = parallel.map(replicate, range(replicates))
@@ -73,12 +88,20 @@ def goodness_of_fit(model: PolicyModel, trials: Trials, params: Parameters, data
     worst = torch.argsort(z_trial)[:WORST_TRIALS]
     ids = trials.ids if trials.ids is not None else list(range(1, trials.n + 1))
     return {
-        "log_likelihood": total, "expected": expected, "difference": total - expected, "sd": sd,
-        "z": (total - expected) / sd, "per_row": {"simulated_mean": per_row, "simulated_variance": per_row_var},
-        "replicates": replicates, "particles": particles,
+        "log_likelihood": total,
+        "expected": expected,
+        "difference": total - expected,
+        "sd": sd,
+        "z": (total - expected) / sd,
+        "per_row": {"simulated_mean": per_row, "simulated_variance": per_row_var},
+        "replicates": replicates,
+        "particles": particles,
         "trials_below": int((z_trial < -MISFIT_Z).sum()),
-        "worst_trials": [{"trial": _plain(ids[i]), "z": float(z_trial[i]), "log_likelihood": float(data_ll[i]),
-                          "rows": int(rows[i])} for i in worst.tolist() if float(z_trial[i]) < -MISFIT_Z],
+        "worst_trials": [
+            {"trial": _plain(ids[i]), "z": float(z_trial[i]), "log_likelihood": float(data_ll[i]), "rows": int(rows[i])}
+            for i in worst.tolist()
+            if float(z_trial[i]) < -MISFIT_Z
+        ],
     }
 
 
@@ -92,8 +115,14 @@ def box_edges(params: Parameters) -> list[dict]:
         u = float(unit[i])
         if abs(u) > EDGE_UNIT:
             c = spec.theta[i]
-            out.append({"name": c.name, "edge": "upper" if u > 0 else "lower", "value": float(theta[i]),
-                        "box": [c.low, c.high]})
+            out.append(
+                {
+                    "name": c.name,
+                    "edge": "upper" if u > 0 else "lower",
+                    "value": float(theta[i]),
+                    "box": [c.low, c.high],
+                }
+            )
     return out
 
 
@@ -102,16 +131,20 @@ def goodness_warnings(report: dict | None, edges: list[dict]) -> list[str]:
     out = []
     if report is not None and report["z"] < -MISFIT_Z:
         named = ", ".join(str(t["trial"]) for t in report["worst_trials"])
-        out.append(f"the model explains these data worse than its own simulated behaviour: ln p̂ is "
-                   f"{-report['difference']:.0f} below what data simulated at θ̂ with the same starts would give "
-                   f"({report['z']:.1f} sd); {report['trials_below']} trials lie below −{MISFIT_Z:g} sd"
-                   + (f" (worst: {named})" if named else "")
-                   + "; the intervals assume the model is right: check those trials, the data's units and world, "
-                     "or whether this task family describes the animal")
+        out.append(
+            f"the model explains these data worse than its own simulated behaviour: ln p̂ is "
+            f"{-report['difference']:.0f} below what data simulated at θ̂ with the same starts would give "
+            f"({report['z']:.1f} sd); {report['trials_below']} trials lie below −{MISFIT_Z:g} sd"
+            + (f" (worst: {named})" if named else "")
+            + "; the intervals assume the model is right: check those trials, the data's units and world, "
+            "or whether this task family describes the animal"
+        )
     for e in edges:
-        out.append(f"{e['name']} = {e['value']:.4g} sits on the {e['edge']} edge of the prior box "
-                   f"[{e['box'][0]:g}, {e['box'][1]:g}]: the likelihood may be highest outside the ensemble's "
-                   f"training support, and its interval is cut at the edge")
+        out.append(
+            f"{e['name']} = {e['value']:.4g} sits on the {e['edge']} edge of the prior box "
+            f"[{e['box'][0]:g}, {e['box'][1]:g}]: the likelihood may be highest outside the ensemble's "
+            f"training support, and its interval is cut at the edge"
+        )
     return out
 
 

@@ -22,11 +22,22 @@ from typing import Callable, Iterator, NamedTuple, cast
 
 import torch
 
-from models.task import belief as B
-from models.runtime import parallel
 from models.data.trials import Trials
-from models.inference.policy import (PolicyModel, by_length, initial_pose, observation_log_prob, observation_std, observation_std_per_trial,
-                                     policy_log_prob, rows_of, sigma_per_trial, sorted_parameters)
+from models.inference.policy import (
+    PolicyModel,
+    by_length,
+    initial_pose,
+    observation_log_prob,
+    observation_std,
+    observation_std_per_trial,
+    policy_log_prob,
+    rows_of,
+    sigma_per_trial,
+    sorted_parameters,
+)
+from models.runtime import parallel
+from models.task import belief as B
+
 
 def distinct_prefixes(node: torch.Tensor, value: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Distinct (parent node, o_t) pairs: node (m, L) each draw's node at t−1, value (m, L, 2) its o_t.
@@ -43,7 +54,6 @@ def distinct_prefixes(node: torch.Tensor, value: torch.Tensor) -> tuple[torch.Te
     first = torch.full((int(inverse.max()) + 1,), m * L, dtype=torch.long, device=node.device)
     first = first.scatter_reduce(0, inverse, torch.arange(m * L, device=node.device), "amin")
     return first, inverse.view(m, L)
-
 
 
 class PrefixTree(NamedTuple):
@@ -77,6 +87,7 @@ def prefix_tree(trials: Trials, obs: torch.Tensor) -> PrefixTree:
 
 class _PendingRow(NamedTuple):
     """A row t of complete_log_likelihood whose nodes' beliefs wait for the actor."""
+
     t: int
     running: int  # trials still running at t
     trial: torch.Tensor  # (R,) each node's trial
@@ -87,13 +98,21 @@ class _PendingRow(NamedTuple):
     params: B.AgentParams  # each (R or 1, 1)
 
 
-def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor,
-                            obs: torch.Tensor, per_step: bool = False, noise: bool = False,
-                            tree: PrefixTree | None = None) -> torch.Tensor:
+def complete_log_likelihood(
+    model: PolicyModel,
+    trials: Trials,
+    theta: torch.Tensor,
+    sigma_a: torch.Tensor,
+    obs: torch.Tensor,
+    per_step: bool = False,
+    noise: bool = False,
+    tree: PrefixTree | None = None,
+) -> torch.Tensor:
     """Σ_t ln O(o_t|s_t;θ) + ln π(a_t|b_t;θ) per trial and observation sequence.
 
     obs (N, L, T+1, 2): obs[:, :, t] is o_t (index 0 unused: b_0 comes from the initial state).
-    theta (D,) or (N, D); sigma_a () or (2,) shared, (N,) or (N, 2) per trial. Returns (N, L), or (N, L, T+1) per row with per_step
+    theta (D,) or (N, D); sigma_a () or (2,) shared, (N,) or (N, 2) per trial. Returns (N, L), or
+    (N, L, T+1) per row with per_step
     (zero on padding rows).
 
     noise: obs holds the standardised observation noise ε_t (see standardised_noise) and
@@ -116,7 +135,8 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
     sigma, params, theta_unit = sorted_parameters(model, theta, sigma_a, order)
     belief = initial_pose(states, model.spec)  # one node per trial: (N, 1, ·)
     terms: list[torch.Tensor | None] = [
-        policy_log_prob(model, belief, 0, theta_unit, actions[:, 0].unsqueeze(1), sigma).expand(n, L)]
+        policy_log_prob(model, belief, 0, theta_unit, actions[:, 0].unsqueeze(1), sigma).expand(n, L)
+    ]
     pending: list[_PendingRow] = []
 
     def flush() -> None:
@@ -127,8 +147,14 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
         steps = torch.cat([torch.full((len(r.trial), 1), r.t, dtype=torch.long, device=obs.device) for r in pending])
         trial = torch.cat([r.trial for r in pending])
         beliefs = B.PoseBelief(*(torch.cat(parts) for parts in zip(*(r.belief for r in pending))))
-        term = policy_log_prob(model, beliefs, steps, rows_of(theta_unit, trial),
-                                actions[trial, steps[:, 0]].unsqueeze(1), rows_of(sigma, trial))  # (R, 1)
+        term = policy_log_prob(
+            model,
+            beliefs,
+            steps,
+            rows_of(theta_unit, trial),
+            actions[trial, steps[:, 0]].unsqueeze(1),
+            rows_of(sigma, trial),
+        )  # (R, 1)
         for r, row_term in zip(pending, term.split([len(r.trial) for r in pending])):
             if not noise:
                 row_term = row_term + observation_log_prob(r.o_t, r.state, r.params)
@@ -145,9 +171,10 @@ def complete_log_likelihood(model: PolicyModel, trials: Trials, theta: torch.Ten
         o_t = obs[:n_t, :, t].reshape(-1, 1, 2)[first]  # (R, 1, 2)
         state = states[trial, t].unsqueeze(1)  # (R, 1, 5)
         if noise:
-            o_t = state[..., B.V:B.W + 1] + observation_std(p_t) * o_t
-        belief = B.predict_update_pose(B.PoseBelief(*(x[parent] for x in belief)),
-                                       actions[trial, t - 1].unsqueeze(1), o_t, p_t, model.dt)
+            o_t = state[..., B.V : B.W + 1] + observation_std(p_t) * o_t
+        belief = B.predict_update_pose(
+            B.PoseBelief(*(x[parent] for x in belief)), actions[trial, t - 1].unsqueeze(1), o_t, p_t, model.dt
+        )
         pending.append(_PendingRow(t, n_t, trial, node, belief, o_t, state, p_t))
         if sum(len(r.trial) for r in pending) >= ACTOR_ROWS:
             flush()
@@ -173,14 +200,15 @@ ACTOR_ROWS = 2048
 CHUNK_ROWS = 8192
 
 
-def trial_chunks(trials: Trials, obs: torch.Tensor, order: torch.Tensor | None = None,
-                 chunk_rows: int = CHUNK_ROWS) -> Iterator[tuple[torch.Tensor, Trials, torch.Tensor]]:
+def trial_chunks(
+    trials: Trials, obs: torch.Tensor, order: torch.Tensor | None = None, chunk_rows: int = CHUNK_ROWS
+) -> Iterator[tuple[torch.Tensor, Trials, torch.Tensor]]:
     """(trial indices, those trials without padding columns, their draws) in chunks of about
     chunk_rows trials × particles, taking the trials in `order` (default: as given)."""
     order = torch.arange(trials.n) if order is None else order
     for idx in torch.split(order, max(1, chunk_rows // obs.shape[1])):
         sub = trials.subset(idx).trimmed()
-        yield idx, sub, obs[idx, :, :sub.mask.shape[1]]
+        yield idx, sub, obs[idx, :, : sub.mask.shape[1]]
 
 
 class DrawChunk(NamedTuple):
@@ -196,12 +224,19 @@ def draw_chunks(trials: Trials, obs: torch.Tensor, chunk_rows: int = CHUNK_ROWS)
     similar length together (so the shrinking batch still pays off), each with its prefix tree:
     what backward_in_chunks runs on, built once for all of an M-step's gradient evaluations."""
     order = torch.argsort(trials.lengths, descending=True, stable=True)
-    return parallel.map(lambda c: DrawChunk(c[1], c[2], prefix_tree(c[1], c[2]), c[0]),
-                        trial_chunks(trials, obs, order, chunk_rows))
+    return parallel.map(
+        lambda c: DrawChunk(c[1], c[2], prefix_tree(c[1], c[2]), c[0]), trial_chunks(trials, obs, order, chunk_rows)
+    )
 
 
-def backward_in_chunks(model: PolicyModel, chunks: list[DrawChunk], theta_fn: Callable[[], torch.Tensor],
-                       sigma_fn: Callable[[], torch.Tensor], scale: float, noise: bool = False) -> float:
+def backward_in_chunks(
+    model: PolicyModel,
+    chunks: list[DrawChunk],
+    theta_fn: Callable[[], torch.Tensor],
+    sigma_fn: Callable[[], torch.Tensor],
+    scale: float,
+    noise: bool = False,
+) -> float:
     """Backpropagate scale · Σ_n mean_l complete_log_likelihood chunk by chunk over trials
     (chunks from draw_chunks).
 
@@ -222,7 +257,11 @@ def backward_in_chunks(model: PolicyModel, chunks: list[DrawChunk], theta_fn: Ca
     def chunk_gradient(chunk: DrawChunk) -> tuple[float, torch.Tensor, torch.Tensor]:
         with torch.enable_grad():
             th, sg = rows(theta, per_trial[0], chunk), rows(sigma, per_trial[1], chunk)
-            q = complete_log_likelihood(model, chunk.trials, th, sg, chunk.obs, noise=noise, tree=chunk.tree).mean(1).sum()
+            q = (
+                complete_log_likelihood(model, chunk.trials, th, sg, chunk.obs, noise=noise, tree=chunk.tree)
+                .mean(1)
+                .sum()
+            )
             g_theta, g_sigma = torch.autograd.grad(q, (th, sg))
         return float(q.detach()), g_theta, g_sigma
 
@@ -238,26 +277,27 @@ def backward_in_chunks(model: PolicyModel, chunks: list[DrawChunk], theta_fn: Ca
             g[chunk.index] = p[i]  # each trial is in one chunk
         return scale * g
 
-    ends = [(x, summed(i, x, own)) for i, x, own in ((1, theta, per_trial[0]), (2, sigma, per_trial[1]))
-            if x.requires_grad]
+    ends = [
+        (x, summed(i, x, own)) for i, x, own in ((1, theta, per_trial[0]), (2, sigma, per_trial[1])) if x.requires_grad
+    ]
     if ends:
         torch.autograd.backward(*cast("tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]", zip(*ends)))
     return sum(p[0] for p in parts)
 
 
-
-def prior_observations(model: PolicyModel, trials: Trials, theta: torch.Tensor, L: int,
-                       generator: torch.Generator | None = None) -> torch.Tensor:
+def prior_observations(
+    model: PolicyModel, trials: Trials, theta: torch.Tensor, L: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """o_t ~ O(o_t | s_t; θ) independently (the published estimator's samples): (N, L, T+1, 2)."""
     n, T1 = trials.mask.shape
     std = observation_std_per_trial(model, theta, n)
     noise = torch.randn((n, L, T1, 2), generator=generator, dtype=trials.states.dtype, device=trials.states.device)
-    return trials.states[:, :, B.V:B.W + 1].unsqueeze(1) + std * noise
+    return trials.states[:, :, B.V : B.W + 1].unsqueeze(1) + std * noise
 
 
 def standardised_noise(model: PolicyModel, trials: Trials, theta: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
     """ε = (o − (v, w)) / σ_obs(θ) for draws obs (N, L, T+1, 2) made at θ (D,) or (N, D): the
     draws in the form complete_log_likelihood(..., noise=True) takes (zero on padding rows)."""
     std = observation_std_per_trial(model, theta, trials.n)
-    eps = (obs - trials.states[:, :, B.V:B.W + 1].unsqueeze(1)) / std
+    eps = (obs - trials.states[:, :, B.V : B.W + 1].unsqueeze(1)) / std
     return eps * trials.mask[:, None, :, None]

@@ -191,8 +191,10 @@ PARTICLES = {"scoring": 16, "adam": 32}
 # Scoring's and the intervals' particles per EM particle (Tuning.scoring_particles and
 # uncertainty_particles None), before the √(N/500) growth past REFERENCE_TRIALS.
 SCORING_FACTOR, UNCERTAINTY_FACTOR = 8, 16
-PARTICLES_HELP = (f"EM's particles (default: {PARTICLES['scoring']} under scoring, whose own filters take "
-                  f"{SCORING_FACTOR} × and the intervals' {UNCERTAINTY_FACTOR} ×; {PARTICLES['adam']} under adam)")
+PARTICLES_HELP = (
+    f"EM's particles (default: {PARTICLES['scoring']} under scoring, whose own filters take "
+    f"{SCORING_FACTOR} × and the intervals' {UNCERTAINTY_FACTOR} ×; {PARTICLES['adam']} under adam)"
+)
 
 
 # The draws' O(1/L) bias per trial adds up over the N trials (O(N/L) in the summed score) while the
@@ -209,11 +211,13 @@ def trials_factor(n_trials: int) -> float:
 
 def scoring_particle_count(options: FitOptions, n_trials: int) -> int:
     # options.particles: set where it is read (resolved options, see FitOptions.resolved)
-    return options.tuning.scoring_particles or round(SCORING_FACTOR * cast(int, options.particles)
-                                                     * trials_factor(n_trials))
+    return options.tuning.scoring_particles or round(
+        SCORING_FACTOR * cast(int, options.particles) * trials_factor(n_trials)
+    )
 
 
 def uncertainty_particle_count(options: FitOptions, n_trials: int) -> int:
     # options.particles: set where it is read (resolved options, see FitOptions.resolved)
-    return options.tuning.uncertainty_particles or min(round(UNCERTAINTY_FACTOR * cast(int, options.particles)
-                                                             * trials_factor(n_trials)), 2048)
+    return options.tuning.uncertainty_particles or min(
+        round(UNCERTAINTY_FACTOR * cast(int, options.particles) * trials_factor(n_trials)), 2048
+    )

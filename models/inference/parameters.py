@@ -26,8 +26,14 @@ def motor_fields(sigma: torch.Tensor) -> dict:
 class Parameters:
     """Free θ components as unconstrained z, fixed ones held; σ_a as log σ_a."""
 
-    def __init__(self, spec: TaskSpec, fixed: Mapping[str, float], start: torch.Tensor,
-                 sigma_a: float | Sequence[float] | torch.Tensor, dtype: torch.dtype) -> None:
+    def __init__(
+        self,
+        spec: TaskSpec,
+        fixed: Mapping[str, float],
+        start: torch.Tensor,
+        sigma_a: float | Sequence[float] | torch.Tensor,
+        dtype: torch.dtype,
+    ) -> None:
         self.spec = spec
         for name in fixed:
             spec.index(name)  # unknown names raise
@@ -88,8 +94,9 @@ class Parameters:
     def set_phi(self, phi: torch.Tensor) -> None:
         """Move to φ (clipped just inside the box, where tanh is still invertible)."""
         with torch.no_grad():
-            theta = self.base.double().index_put((torch.tensor(self.free_idx, dtype=torch.long),),
-                                                 self.free_theta(phi[:-MOTOR_CHANNELS]))
+            theta = self.base.double().index_put(
+                (torch.tensor(self.free_idx, dtype=torch.long),), self.free_theta(phi[:-MOTOR_CHANNELS])
+            )
             unit = self.spec.theta_to_unit(theta)[self.free_idx].clamp(-0.999, 0.999)
             self.z.copy_(torch.atanh(unit).to(self.z.dtype))
             self.log_sigma.copy_(phi[-MOTOR_CHANNELS:].to(self.log_sigma.dtype))

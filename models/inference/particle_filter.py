@@ -15,13 +15,26 @@ from typing import Callable, NamedTuple
 
 import torch
 
-from models.task import belief as B
-from models.runtime import parallel
-from models.task.features import belief_part
 from models.data.trials import Trials
-from models.inference.policy import (LOG_2PI, PolicyModel, action_scale, by_length, first_rows, initial_pose,
-                                     observation_std, policy_log_prob, policy_mean, policy_moments, rows_of,
-                                     sigma_per_trial, sorted_parameters)
+from models.inference.policy import (
+    LOG_2PI,
+    PolicyModel,
+    action_scale,
+    by_length,
+    first_rows,
+    initial_pose,
+    observation_std,
+    policy_log_prob,
+    policy_mean,
+    policy_moments,
+    rows_of,
+    sigma_per_trial,
+    sorted_parameters,
+)
+from models.runtime import parallel
+from models.task import belief as B
+from models.task.features import belief_part
+
 
 class ParticleResult(NamedTuple):
     log_marginal: torch.Tensor  # (N,) estimate of ln p(a_{0:T} | s_{0:T}; θ) per trial
@@ -36,15 +49,27 @@ def systematic_resample(log_w: torch.Tensor, generator: torch.Generator | None) 
     w = torch.softmax(log_w, -1)
     cdf = torch.cumsum(w, -1)
     cdf[:, -1] = 1.0
-    u = (torch.rand((n, 1), generator=generator, dtype=w.dtype, device=w.device)
-         + torch.arange(L, dtype=w.dtype, device=w.device)) / L
+    u = (
+        torch.rand((n, 1), generator=generator, dtype=w.dtype, device=w.device)
+        + torch.arange(L, dtype=w.dtype, device=w.device)
+    ) / L
     return torch.searchsorted(cdf, u).clamp_max(L - 1)
 
 
-def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, parents: torch.Tensor, prev_action: torch.Tensor,
-                         t: int, theta_unit: torch.Tensor, params: B.AgentParams, obs_mean: torch.Tensor,
-                         obs_std: torch.Tensor, action: torch.Tensor, sigma: torch.Tensor,
-                         prior_model: PolicyModel | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def _linearised_proposal(
+    model: PolicyModel,
+    belief: B.PoseBelief,
+    parents: torch.Tensor,
+    prev_action: torch.Tensor,
+    t: int,
+    theta_unit: torch.Tensor,
+    params: B.AgentParams,
+    obs_mean: torch.Tensor,
+    obs_std: torch.Tensor,
+    action: torch.Tensor,
+    sigma: torch.Tensor,
+    prior_model: PolicyModel | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Gaussian approximation of p(o_t | s_t, a_t, b_{t-1}) ∝ O(o_t | s_t) π(a_t | b_t(o_t)).
 
     The actor's output is linearised in o_t around the prior mean o*: μ(o) ≈ μ* + J (o − o*), μ* per
@@ -61,31 +86,41 @@ def _linearised_proposal(model: PolicyModel, belief: B.PoseBelief, parents: torc
     ancestor: on simulated agents 76–83 % of the particles, and one per trial at t = 1. prior_model:
     the model μ* is taken from (default: model; see _proposal_model), J is always the actor's.
     """
-    mu = distinct_prior_action(prior_model or model, belief, parents, prev_action, t, theta_unit, params,
-                                obs_mean[:, :1])
+    mu = distinct_prior_action(
+        prior_model or model, belief, parents, prev_action, t, theta_unit, params, obs_mean[:, :1]
+    )
     # One Jacobian per trial, at the particles' mean belief: m rows instead of m × L (the slope
     # varies little across a trial's particles; the weights stay exact anyway).
     centre = B.PoseBelief(*(x.mean(1, keepdim=True).expand(-1, 3, -1) for x in belief))  # (m, 3, ·)
     spreads = []
 
     def act(o: torch.Tensor) -> torch.Tensor:
-        mean, spread = policy_moments(model, B.predict_update_pose(centre, prev_action, o, params, model.dt), t,
-                                      theta_unit)
+        mean, spread = policy_moments(
+            model, B.predict_update_pose(centre, prev_action, o, params, model.dt), t, theta_unit
+        )
         spreads.append(spread)
         return mean
 
     J = observation_jacobian(act, obs_mean[:, :1])
     scale = action_scale(sigma, None if spreads[0] is None else spreads[0][:, :1])  # (m or 1, 1, 1 or 2)
-    weight = (scale ** -2).unsqueeze(-1)  # S⁻¹ per action channel, against J's rows
-    prec = torch.diag_embed(obs_std ** -2).expand_as(J) + J.transpose(-1, -2) @ (weight * J)
+    weight = (scale**-2).unsqueeze(-1)  # S⁻¹ per action channel, against J's rows
+    prec = torch.diag_embed(obs_std**-2).expand_as(J) + J.transpose(-1, -2) @ (weight * J)
     cov = torch.linalg.inv(prec)
     resid = (action - mu).unsqueeze(-1)
     mean = obs_mean + (cov @ J.transpose(-1, -2) @ (weight * resid)).squeeze(-1)
     return mean, torch.linalg.cholesky(B.symmetrise(cov))
 
 
-def distinct_prior_action(model: PolicyModel, belief: B.PoseBelief, parents: torch.Tensor, prev_action: torch.Tensor,
-                           t: int, theta_unit: torch.Tensor, params: B.AgentParams, obs: torch.Tensor) -> torch.Tensor:
+def distinct_prior_action(
+    model: PolicyModel,
+    belief: B.PoseBelief,
+    parents: torch.Tensor,
+    prev_action: torch.Tensor,
+    t: int,
+    theta_unit: torch.Tensor,
+    params: B.AgentParams,
+    obs: torch.Tensor,
+) -> torch.Tensor:
     """μ* (m, L, 2): the actor at b_t(o) from each particle's belief (m, L, ·), one row per distinct
     parent (parents (m, L), sorted per trial); obs (m, 1, 2) and the per-trial inputs as the filter's."""
     m, L = parents.shape
@@ -112,8 +147,14 @@ PROPOSAL_RANK = 32
 PROPOSAL_MIN_ROWS = 512
 
 
-def _proposal_model(model: PolicyModel, states: torch.Tensor, actions: torch.Tensor, running: list[int],
-                    params: B.AgentParams, theta_unit: torch.Tensor) -> PolicyModel:
+def _proposal_model(
+    model: PolicyModel,
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    running: list[int],
+    params: B.AgentParams,
+    theta_unit: torch.Tensor,
+) -> PolicyModel:
     """The model with the actor projected (Actor.projected) on the beliefs along each trial with o_t
     the recorded velocities: the prior-mean observation the proposal's μ* is taken at, from every
     particle's belief, which spreads around this one. For μ* only: the proposal may be anything
@@ -129,8 +170,13 @@ def _proposal_model(model: PolicyModel, states: torch.Tensor, actions: torch.Ten
         if m == 0:
             break
         p_t = B.AgentParams(*(x[:m] for x in params))
-        belief = B.predict_update_pose(first_rows(belief, m), actions[:m, t - 1].unsqueeze(1),
-                                       states[:m, t, B.V:B.W + 1].unsqueeze(1), p_t, model.dt)
+        belief = B.predict_update_pose(
+            first_rows(belief, m),
+            actions[:m, t - 1].unsqueeze(1),
+            states[:m, t, B.V : B.W + 1].unsqueeze(1),
+            p_t,
+            model.dt,
+        )
         parts.append(belief_part(belief, t, model.spec)[:, 0])
         thetas.append(theta_unit[:m, 0] if theta_unit.shape[0] > 1 else theta_unit[0])
     theta_rows = torch.cat(thetas) if theta_unit.shape[0] > 1 else theta_unit[0]
@@ -162,8 +208,15 @@ def _gaussian_log_prob_chol(x: torch.Tensor, mean: torch.Tensor, chol: torch.Ten
 
 
 @torch.no_grad()
-def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor, L: int,
-                    generator: torch.Generator | None = None, proposal: str = "linearised") -> ParticleResult:
+def particle_filter(
+    model: PolicyModel,
+    trials: Trials,
+    theta: torch.Tensor,
+    sigma_a: torch.Tensor,
+    L: int,
+    generator: torch.Generator | None = None,
+    proposal: str = "linearised",
+) -> ParticleResult:
     """Particle filter over the agent's observations, weighted by its action likelihood.
 
     proposal "linearised" (default): o_t from a Gaussian fitted to O(o_t | s_t) π(a_t | b_t(o_t))
@@ -171,7 +224,8 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
     o_t ~ O(o_t | s_t; θ) (the recorded s_t gives the true velocities) weighted by π(a_t | b_t).
     Systematic resampling at every row; the L final particles' ancestral lines are the posterior
     draws. The product of mean weights estimates the marginal likelihood. theta (D,) or (N, D),
-    sigma_a () or (2,) shared, (N,) or (N, 2) per trial. Trials run longest first, so finished ones drop out of the batch.
+    sigma_a () or (2,) shared, (N,) or (N, 2) per trial. Trials run longest first, so finished ones
+    drop out of the batch.
     """
     if proposal not in ("linearised", "prior"):
         raise ValueError(f"unknown proposal {proposal!r}")
@@ -191,8 +245,9 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
     log_marginal += policy_log_prob(model, belief, 0, theta_unit, actions[:, 0].unsqueeze(1), sigma)[:, 0]
     belief = B.PoseBelief(*(x.expand(n, L, x.shape[-1]) for x in belief))
     parents = torch.zeros((n, L), dtype=torch.long, device=device)  # each particle's resampled ancestor
-    prior_model = (_proposal_model(model, states, actions, running, params, theta_unit)
-                   if proposal == "linearised" else model)
+    prior_model = (
+        _proposal_model(model, states, actions, running, params, theta_unit) if proposal == "linearised" else model
+    )
     for t in range(1, T1):
         m = running[t]
         if m == 0:
@@ -203,14 +258,15 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
         belief = first_rows(belief, m)
         action = actions[:m, t].unsqueeze(1).expand(m, L, 2)
         prev_action = actions[:m, t - 1].unsqueeze(1)
-        obs_mean = states[:m, t, B.V:B.W + 1].unsqueeze(1).expand(m, L, 2).contiguous()
+        obs_mean = states[:m, t, B.V : B.W + 1].unsqueeze(1).expand(m, L, 2).contiguous()
         noise = torch.randn((m, L, 2), generator=generator, dtype=dtype, device=device)
         if proposal == "prior":
             obs = obs_mean + obs_std * noise
             log_correction: float | torch.Tensor = 0.0
         else:
-            q_mean, q_chol = _linearised_proposal(model, belief, parents[:m], prev_action, t, th, p_t, obs_mean,
-                                                  obs_std, action, sg, prior_model)
+            q_mean, q_chol = _linearised_proposal(
+                model, belief, parents[:m], prev_action, t, th, p_t, obs_mean, obs_std, action, sg, prior_model
+            )
             obs = q_mean + (q_chol @ noise.unsqueeze(-1)).squeeze(-1)
             z = (obs - obs_mean) / obs_std
             log_prior = (-0.5 * z * z - torch.log(obs_std) - 0.5 * LOG_2PI).sum(-1)
@@ -233,13 +289,22 @@ def particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sig
         k = torch.gather(ancestors[t], 1, k)
         draws[:, :, t] = torch.gather(obs_hist[t], 1, k.unsqueeze(-1).expand(n, L, 2))
     inverse = torch.argsort(order)
-    return ParticleResult(log_marginal[inverse], draws[inverse], ess[inverse],
-                          torch.full((n,), L, dtype=torch.long, device=device))
+    return ParticleResult(
+        log_marginal[inverse], draws[inverse], ess[inverse], torch.full((n,), L, dtype=torch.long, device=device)
+    )
 
 
-def boosted_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor, L: int,
-                            generator: torch.Generator | None = None, proposal: str = "linearised",
-                            boost: int = 1, below: float = 13.0) -> ParticleResult:
+def boosted_particle_filter(
+    model: PolicyModel,
+    trials: Trials,
+    theta: torch.Tensor,
+    sigma_a: torch.Tensor,
+    L: int,
+    generator: torch.Generator | None = None,
+    proposal: str = "linearised",
+    boost: int = 1,
+    below: float = 13.0,
+) -> ParticleResult:
     """particle_filter with L particles, run again with boost × L on the trials where some row's
     effective sample size fell below `below` particles; their draws are L of the larger filter's
     lines.
@@ -281,12 +346,15 @@ def boosted_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Ten
     return ParticleResult(log_marginal, obs, ess, particles)
 
 
-def _trial_parameters(theta: torch.Tensor, sigma_a: torch.Tensor, idx: torch.Tensor,
-                      n: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _trial_parameters(
+    theta: torch.Tensor, sigma_a: torch.Tensor, idx: torch.Tensor, n: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """θ (D,) or (N, D) and σ_a (see motor_noise_per_trial) for the trials idx of n (shared ones as
     they are)."""
-    return (theta[idx] if theta.dim() == 2 and theta.shape[0] == n else theta,
-            sigma_a[idx] if sigma_per_trial(sigma_a, n) else sigma_a)
+    return (
+        theta[idx] if theta.dim() == 2 and theta.shape[0] == n else theta,
+        sigma_a[idx] if sigma_per_trial(sigma_a, n) else sigma_a,
+    )
 
 
 # Trials per shard of sharded_particle_filter: 4 shards of 500 trials, enough to keep two threads
@@ -294,9 +362,18 @@ def _trial_parameters(theta: torch.Tensor, sigma_a: torch.Tensor, idx: torch.Ten
 SHARD_TRIALS = 125
 
 
-def sharded_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Tensor, sigma_a: torch.Tensor, L: int,
-                            generator: torch.Generator | None = None, proposal: str = "linearised",
-                            boost: int = 1, below: float = 13.0, shard_trials: int | None = None) -> ParticleResult:
+def sharded_particle_filter(
+    model: PolicyModel,
+    trials: Trials,
+    theta: torch.Tensor,
+    sigma_a: torch.Tensor,
+    L: int,
+    generator: torch.Generator | None = None,
+    proposal: str = "linearised",
+    boost: int = 1,
+    below: float = 13.0,
+    shard_trials: int | None = None,
+) -> ParticleResult:
     """boosted_particle_filter (boost 1: particle_filter) on n // shard_trials shards of the trials,
     over parallel.map's threads; the same ParticleResult, in the trials' order.
 
@@ -316,8 +393,9 @@ def sharded_particle_filter(model: PolicyModel, trials: Trials, theta: torch.Ten
 
     def run(k: int) -> ParticleResult:
         theta_rows, sigma_rows = _trial_parameters(theta, sigma_a, groups[k], n)
-        return boosted_particle_filter(model, trials.subset(groups[k]).trimmed(), theta_rows, sigma_rows, L,
-                                       shard_gens[k], proposal, boost, below)
+        return boosted_particle_filter(
+            model, trials.subset(groups[k]).trimmed(), theta_rows, sigma_rows, L, shard_gens[k], proposal, boost, below
+        )
 
     results = parallel.map(run, range(shards))
     T1 = trials.mask.shape[1]

@@ -19,12 +19,12 @@ from typing import NamedTuple
 
 import torch
 
-from models.task import belief as B
-from models.task.features import belief_part
 from models.agent.ensemble import ActorEnsemble, action_moments
 from models.agent.networks import Actor
-from models.task.spec import TaskSpec
 from models.data.trials import Trials
+from models.task import belief as B
+from models.task.features import belief_part
+from models.task.spec import TaskSpec
 
 SATURATION = 1.0 - 1e-4  # |a| at or beyond this counts as a saturated (censored) joystick
 LOG_2PI = math.log(2 * math.pi)
@@ -64,14 +64,14 @@ def observation_std_per_trial(model: PolicyModel, theta: torch.Tensor, n: int) -
 
 def observation_log_prob(obs: torch.Tensor, state: torch.Tensor, params: B.AgentParams) -> torch.Tensor:
     std = observation_std(params)
-    z = (obs - state[..., B.V:B.W + 1]) / std
+    z = (obs - state[..., B.V : B.W + 1]) / std
     return (-0.5 * z * z - torch.log(std) - 0.5 * LOG_2PI).sum(-1)
 
 
 def per_trial(x: torch.Tensor, n: int, trailing: int) -> torch.Tensor:
     """θ (D,) or (N, D) → (N or 1, 1, D): broadcastable over (trials, particles) and sliceable by the
     running trials."""
-    x = x.reshape(-1, *x.shape[x.dim() - trailing:]) if trailing else x.reshape(-1)
+    x = x.reshape(-1, *x.shape[x.dim() - trailing :]) if trailing else x.reshape(-1)
     if x.shape[0] not in (1, n):
         raise ValueError(f"expected 1 or {n} rows, got {x.shape[0]}")
     return x.unsqueeze(1) if trailing else x.view(-1, 1, 1)
@@ -107,8 +107,9 @@ def by_length(trials: Trials) -> tuple[torch.Tensor, list[int]]:
     return order, running
 
 
-def sorted_parameters(model: PolicyModel, theta: torch.Tensor, sigma_a: torch.Tensor,
-                      order: torch.Tensor) -> tuple[torch.Tensor, B.AgentParams, torch.Tensor]:
+def sorted_parameters(
+    model: PolicyModel, theta: torch.Tensor, sigma_a: torch.Tensor, order: torch.Tensor
+) -> tuple[torch.Tensor, B.AgentParams, torch.Tensor]:
     """σ_a in the trials' running order, shaped (N or 1, 1, 1); the filter's parameters and θ in the
     unit box (the actor's input), each (N or 1, 1, ·) in the same order."""
     n = len(order)
@@ -122,8 +123,15 @@ def sorted_parameters(model: PolicyModel, theta: torch.Tensor, sigma_a: torch.Te
     return sigma, params, model.spec.theta_to_unit(theta)
 
 
-def policy_log_prob(model: PolicyModel, belief: B.PoseBelief, t: int | torch.Tensor, theta_unit: torch.Tensor,
-                    action: torch.Tensor, sigma: torch.Tensor, grouped: bool = False) -> torch.Tensor:
+def policy_log_prob(
+    model: PolicyModel,
+    belief: B.PoseBelief,
+    t: int | torch.Tensor,
+    theta_unit: torch.Tensor,
+    action: torch.Tensor,
+    sigma: torch.Tensor,
+    grouped: bool = False,
+) -> torch.Tensor:
     """ln π(a_t | b_t; θ) for a belief batch (…); theta_unit (θ through the prior box) broadcastable.
     grouped: the batch is (m, L) with each trial's L particles close together (see policy_moments)."""
     mean, spread = policy_moments(model, belief, t, theta_unit, grouped)
@@ -144,8 +152,9 @@ def action_scale(sigma: torch.Tensor, spread: torch.Tensor | None) -> torch.Tens
 GROUPED_PARTICLES = 64
 
 
-def policy_moments(model: PolicyModel, belief: B.PoseBelief, t: int | torch.Tensor, theta_unit: torch.Tensor,
-                   grouped: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+def policy_moments(
+    model: PolicyModel, belief: B.PoseBelief, t: int | torch.Tensor, theta_unit: torch.Tensor, grouped: bool = False
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The policy's mean action (..., 2) at a belief batch, and with an ensemble the variance of
     another network's action around it (..., 2) (None for one network). With `model.member` set,
     the mean is that member's."""
@@ -160,8 +169,9 @@ def policy_moments(model: PolicyModel, belief: B.PoseBelief, t: int | torch.Tens
     return (mean if model.member is None else out[model.member]), spread
 
 
-def policy_mean(model: PolicyModel, belief: B.PoseBelief, t: int, theta_unit: torch.Tensor,
-                grouped: bool = False) -> torch.Tensor:
+def policy_mean(
+    model: PolicyModel, belief: B.PoseBelief, t: int, theta_unit: torch.Tensor, grouped: bool = False
+) -> torch.Tensor:
     """The policy's mean action (..., 2) (see policy_moments)."""
     return policy_moments(model, belief, t, theta_unit, grouped)[0]
 
@@ -173,7 +183,6 @@ def initial_pose(states: torch.Tensor, spec: TaskSpec) -> B.PoseBelief:
 
 def first_rows(belief: B.PoseBelief, n: int) -> B.PoseBelief:
     return B.PoseBelief(belief.mean[:n], belief.pose[:n], belief.vel[:n])
-
 
 
 def rows_of(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:

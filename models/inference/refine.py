@@ -14,14 +14,27 @@ from models.inference.intervals import Filtered, uncertainty_scores
 from models.inference.options import FitCancelled, FitOptions
 from models.inference.parameters import Parameters, motor_fields
 from models.inference.policy import PolicyModel
-from models.inference.scores import (centred_information, denoised_information, parameter_names, score_at_estimate,
-                                     score_statistic)
+from models.inference.scores import (
+    centred_information,
+    denoised_information,
+    parameter_names,
+    score_at_estimate,
+    score_statistic,
+)
 from models.inference.scoring import count_unsaturated, scoring_step
 
 
-def refine(model: PolicyModel, trials: Trials, params: Parameters, options: FitOptions, gen: torch.Generator | None,
-           particles: int, progress: Callable[[dict], None] | None, should_cancel: Callable[[], bool] | None,
-           first_iteration: int) -> tuple[Filtered, dict | None, list[dict], torch.Tensor | None]:
+def refine(
+    model: PolicyModel,
+    trials: Trials,
+    params: Parameters,
+    options: FitOptions,
+    gen: torch.Generator | None,
+    particles: int,
+    progress: Callable[[dict], None] | None,
+    should_cancel: Callable[[], bool] | None,
+    first_iteration: int,
+) -> tuple[Filtered, dict | None, list[dict], torch.Tensor | None]:
     """The intervals' scores at θ̂, after scoring steps on them where they say θ̂ is clearly not
     the maximum (off_maximum).
 
@@ -58,20 +71,29 @@ def refine(model: PolicyModel, trials: Trials, params: Parameters, options: FitO
         if record is None:
             if options.refine_iterations == 0 or off_maximum(at) is None:
                 break
-            record = {"from": model.spec.theta_dict(params.theta().detach()), "particles": particles,
-                      "score_statistic": [at["score_statistic"]], "log_likelihood": [float(here.per_trial.sum())],
-                      "steps": 0, "undone": 0, "reached": False}
+            record = {
+                "from": model.spec.theta_dict(params.theta().detach()),
+                "particles": particles,
+                "score_statistic": [at["score_statistic"]],
+                "log_likelihood": [float(here.per_trial.sum())],
+                "steps": 0,
+                "undone": 0,
+                "reached": False,
+            }
         else:
             record["score_statistic"].append(at["score_statistic"])
             record["log_likelihood"].append(float(here.per_trial.sum()))
-            if (at["score_statistic"] < len(names) + 2 * at["score_statistic_sd"]
-                    and max(abs(x) for x in at["newton_step_over_se"].values()) < 2):
+            if (
+                at["score_statistic"] < len(names) + 2 * at["score_statistic_sd"]
+                and max(abs(x) for x in at["newton_step_over_se"].values()) < 2
+            ):
                 record["reached"] = True
                 break
             assert kept is not None  # set by the step that came before (record is set)
             before = kept[1]
-            if float(here.per_trial.sum()) < float(before.per_trial.sum()) - 2 * math.sqrt(here.variance()
-                                                                                          + before.variance()):
+            if float(here.per_trial.sum()) < float(before.per_trial.sum()) - 2 * math.sqrt(
+                here.variance() + before.variance()
+            ):
                 phi, here, at, landing_cov = kept
                 params.set_phi(phi)
                 record["undone"] += 1
@@ -93,11 +115,18 @@ def refine(model: PolicyModel, trials: Trials, params: Parameters, options: FitO
         landing_cov = spread @ info_inv
         here = uncertainty_scores(model, trials, params, particles, gen, options)
         record["steps"] += 1
-        entry = {"iteration": first_iteration + len(trace), "phase": "refine", "step": record["steps"],
-                 "trials": trials.n, "log_likelihood": float(here.per_trial.sum()),
-                 "theta": model.spec.theta_dict(params.theta().detach()),
-                 **motor_fields(params.sigma()), "start": None, "particles": particles,
-                 "seconds": time.monotonic() - t_it}
+        entry = {
+            "iteration": first_iteration + len(trace),
+            "phase": "refine",
+            "step": record["steps"],
+            "trials": trials.n,
+            "log_likelihood": float(here.per_trial.sum()),
+            "theta": model.spec.theta_dict(params.theta().detach()),
+            **motor_fields(params.sigma()),
+            "start": None,
+            "particles": particles,
+            "seconds": time.monotonic() - t_it,
+        }
         trace.append(entry)
         if progress is not None:
             progress(entry)

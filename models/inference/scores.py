@@ -8,12 +8,12 @@ import math
 
 import torch
 
-from models.runtime import parallel
 from models.data.trials import Trials
 from models.inference.likelihood import complete_log_likelihood, standardised_noise, trial_chunks
 from models.inference.parameters import MOTOR_CHANNELS, MOTOR_NAMES, Parameters
 from models.inference.particle_filter import ParticleResult
 from models.inference.policy import PolicyModel
+from models.runtime import parallel
 
 
 def trial_scores(model: PolicyModel, trials: Trials, params: Parameters, obs: torch.Tensor) -> torch.Tensor:
@@ -43,8 +43,9 @@ def trial_scores(model: PolicyModel, trials: Trials, params: Parameters, obs: to
     return torch.cat(parallel.map(chunk_scores, trial_chunks(trials, eps))).double()
 
 
-def paired_scores(model: PolicyModel, trials: Trials, params: Parameters, pfs: list[ParticleResult], lines: int,
-                   gen: torch.Generator) -> list[torch.Tensor]:
+def paired_scores(
+    model: PolicyModel, trials: Trials, params: Parameters, pfs: list[ParticleResult], lines: int, gen: torch.Generator
+) -> list[torch.Tensor]:
     """trial_scores on each filter's draws (at most `lines` of them a trial, see score_draws), side by
     side (each filter's chunks in turn on its thread)."""
     return scores_on(model, trials, params, [score_draws(pf.obs, lines, gen) for pf in pfs])
@@ -71,8 +72,9 @@ def score_draws(obs: torch.Tensor, lines: int, gen: torch.Generator | None) -> t
     return torch.gather(obs, 1, keep[:, :, None, None].expand(-1, -1, *obs.shape[2:]))
 
 
-def score_statistic(s1: torch.Tensor, s2: torch.Tensor,
-                    info_inv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float, float]:
+def score_statistic(
+    s1: torch.Tensor, s2: torch.Tensor, info_inv: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float, float]:
     """From per-trial scores (N, P) on two independent sets of draws and an inverse information
     (P, P): the gradient g = Σ of the mean scores, the Monte Carlo covariance C of g, H⁻¹C, the score
     statistic gᵀH⁻¹g − tr(H⁻¹C) (~0 at the maximum) and its own Monte Carlo sd there, √(2 tr((H⁻¹C)²))."""
@@ -132,6 +134,10 @@ def score_at_estimate(s1: torch.Tensor, s2: torch.Tensor, cov: torch.Tensor, nam
     step = cov @ g
     step_sd = (cov @ noise_g @ cov).diagonal().clamp_min(0).sqrt()
     se = cov.diagonal().clamp_min(1e-300).sqrt()
-    return {"score_statistic": statistic, "score_statistic_sd": statistic_sd,
-            "newton_step": dict(zip(names, step.tolist())), "newton_step_sd": dict(zip(names, step_sd.tolist())),
-            "newton_step_over_se": dict(zip(names, (step / se).tolist()))}
+    return {
+        "score_statistic": statistic,
+        "score_statistic_sd": statistic_sd,
+        "newton_step": dict(zip(names, step.tolist())),
+        "newton_step_sd": dict(zip(names, step_sd.tolist())),
+        "newton_step_over_se": dict(zip(names, (step / se).tolist())),
+    }

@@ -13,17 +13,28 @@ import torch
 from models.data.trials import Trials
 from models.inference.em import Run
 from models.inference.filtering import paired_variance, run_filter, run_filters
-from models.inference.policy import SATURATION, PolicyModel
 from models.inference.options import FitCancelled, FitOptions, scoring_particle_count
 from models.inference.parameters import MOTOR_CHANNELS, Parameters, motor_fields
 from models.inference.particle_filter import ParticleResult
+from models.inference.policy import SATURATION, PolicyModel
 from models.inference.scores import denoised_information, paired_scores, score_statistic
 
 
-def scoring(model: PolicyModel, trials: Trials, params: Parameters, options: FitOptions, gen: torch.Generator,
-            max_iterations: int, progress: Callable[[dict], None] | None, should_cancel: Callable[[], bool] | None,
-            start_index: int | None, first_iteration: int = 1, first_filter: ParticleResult | None = None,
-            approach: bool = False, first_step: int = 1) -> Run:
+def scoring(
+    model: PolicyModel,
+    trials: Trials,
+    params: Parameters,
+    options: FitOptions,
+    gen: torch.Generator,
+    max_iterations: int,
+    progress: Callable[[dict], None] | None,
+    should_cancel: Callable[[], bool] | None,
+    start_index: int | None,
+    first_iteration: int = 1,
+    first_filter: ParticleResult | None = None,
+    approach: bool = False,
+    first_step: int = 1,
+) -> Run:
     """Fisher scoring on the marginal log-likelihood ℓ(φ) = Σ_n ln p(a_n | s_n; φ).
 
     Each iteration: the particle filter at φ_k gives ℓ̂(φ_k) and posterior draws; the per-trial
@@ -116,13 +127,23 @@ def scoring(model: PolicyModel, trials: Trials, params: Parameters, options: Fit
         new = scoring_step(phi, g, info, cap, (lo, hi), unsaturated)
         # score_noise: tr(H⁻¹C), what the statistic subtracts for the noise in g; it is also the
         # expected statistic one Newton step on (where the landing's own error H⁻¹CH⁻¹ puts it).
-        entry = {"iteration": first_iteration + it - 1, "phase": "scoring", "step": first_step + it - 1,
-                 "trials": trials.n, "log_likelihood": ll, "theta": model.spec.theta_dict(theta),
-                 **motor_fields(sigma), "start": start_index,
-                 "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs),
-                 "score_statistic": statistic, "score_statistic_sd": statistic_sd,
-                 "score_noise": float(spread.trace()), "particles": particles, "seconds": time.monotonic() - t_it,
-                 **({"approach": True} if approach else {})}
+        entry = {
+            "iteration": first_iteration + it - 1,
+            "phase": "scoring",
+            "step": first_step + it - 1,
+            "trials": trials.n,
+            "log_likelihood": ll,
+            "theta": model.spec.theta_dict(theta),
+            **motor_fields(sigma),
+            "start": start_index,
+            "ess_min": min(float(pf.ess[trials.mask].min()) for pf in pfs),
+            "score_statistic": statistic,
+            "score_statistic_sd": statistic_sd,
+            "score_noise": float(spread.trace()),
+            "particles": particles,
+            "seconds": time.monotonic() - t_it,
+            **({"approach": True} if approach else {}),
+        }
         if previous is not None:
             entry["gain"], entry["gain_se"] = ll - previous[0], math.sqrt(noise + previous[1])
         within_reach = is_within_reach(statistic, statistic_sd, landing_noise)
@@ -182,7 +203,7 @@ def is_within_reach(statistic: float, statistic_sd: float, landing: tuple[float,
     if landing is None:
         return statistic < 1.0 + 2.0 * statistic_sd
     landing_noise, landing_sd = landing
-    return statistic < 1.0 + landing_noise + 2.0 * math.sqrt(statistic_sd ** 2 + landing_sd ** 2)
+    return statistic < 1.0 + landing_noise + 2.0 * math.sqrt(statistic_sd**2 + landing_sd**2)
 
 
 def gained_beyond_reach(entry: dict, last_statistic: float, last_sd: float) -> bool:
@@ -202,7 +223,7 @@ def gained_beyond_reach(entry: dict, last_statistic: float, last_sd: float) -> b
     own filters lose trials at every iterate, and it ended where it had."""
     if "gain" not in entry:
         return False
-    return entry["gain"] - 0.5 * last_statistic > 2.0 * math.sqrt(entry["gain_se"] ** 2 + 0.25 * last_sd ** 2)
+    return entry["gain"] - 0.5 * last_statistic > 2.0 * math.sqrt(entry["gain_se"] ** 2 + 0.25 * last_sd**2)
 
 
 # How many times the median of a scoring run's statistic sds an iterate's may be and still land.
@@ -230,8 +251,14 @@ def count_unsaturated(trials: Trials) -> torch.Tensor:
     return ((trials.actions.abs() < SATURATION) & trials.mask.unsqueeze(-1)).sum((0, 1))
 
 
-def scoring_step(phi: torch.Tensor, g: torch.Tensor, info: torch.Tensor, cap: torch.Tensor,
-                  box: tuple[torch.Tensor, torch.Tensor], unsaturated: torch.Tensor) -> torch.Tensor:
+def scoring_step(
+    phi: torch.Tensor,
+    g: torch.Tensor,
+    info: torch.Tensor,
+    cap: torch.Tensor,
+    box: tuple[torch.Tensor, torch.Tensor],
+    unsaturated: torch.Tensor,
+) -> torch.Tensor:
     """One step of scoring from φ (F+2,) with score g and information (F+2, F+2): Newton in θ,
     each coordinate capped at cap and the result kept in the box; the EM update for ln σ_a per
     action channel (unsaturated (2,): each channel's unsaturated actions)."""

@@ -9,7 +9,6 @@ from typing import Callable
 
 import torch
 
-from models.runtime import parallel
 from models.data.trials import Trials
 from models.inference.em import Run, em, em_runs
 from models.inference.filtering import log_marginal_variance, run_filters
@@ -17,8 +16,8 @@ from models.inference.options import FitOptions, scoring_particle_count
 from models.inference.parameters import Parameters
 from models.inference.particle_filter import ParticleResult, sharded_particle_filter
 from models.inference.policy import PolicyModel
+from models.runtime import parallel
 from models.task.spec import TaskSpec
-
 
 OBS_NOISE = ("obs_noise_v", "obs_noise_w")
 TWIN_UNIT = 0.75  # the other hypotheses start three quarters of the way out in their half of the range
@@ -39,16 +38,23 @@ def sensory_twins(spec: TaskSpec, params: Parameters, options: FitOptions) -> li
         u = unit.clone()
         for i, high in zip(moved, halves):
             u[i] = TWIN_UNIT if high else -TWIN_UNIT
-        twins.append(Parameters(spec, options.fixed, spec.theta_from_unit(u), params.sigma().detach(),
-                                 u.dtype))
+        twins.append(Parameters(spec, options.fixed, spec.theta_from_unit(u), params.sigma().detach(), u.dtype))
     return twins
 
 
-def sensory_check(model: PolicyModel, comparison_trials: Trials, em_trials: Trials, subset: Trials,
-                  params: Parameters, estimate_run: Run, options: FitOptions, gen: torch.Generator,
-                  progress: Callable[[dict], None] | None, should_cancel: Callable[[], bool] | None,
-                  first_iteration: int) -> tuple[dict | None, list[dict], Parameters | None, Run | None,
-                                                 ParticleResult | None]:
+def sensory_check(
+    model: PolicyModel,
+    comparison_trials: Trials,
+    em_trials: Trials,
+    subset: Trials,
+    params: Parameters,
+    estimate_run: Run,
+    options: FitOptions,
+    gen: torch.Generator,
+    progress: Callable[[dict], None] | None,
+    should_cancel: Callable[[], bool] | None,
+    first_iteration: int,
+) -> tuple[dict | None, list[dict], Parameters | None, Run | None, ParticleResult | None]:
     """Try the other hypotheses about the agent's trust in its observations; keep the best.
 
     Behaviour can often be explained two ways: the agent trusts its observations (low observation
@@ -94,13 +100,30 @@ def sensory_check(model: PolicyModel, comparison_trials: Trials, em_trials: Tria
 
     starts = [spec.theta_dict(twin.theta().detach()) for twin in twins]
     run_gens = parallel.generators(gen, len(twins))
-    shorts = em_runs(model, subset, twins, options, run_gens, options.tuning.sensory_check_iterations, None,
-                      should_cancel, [None] * len(twins), phases=["sensory check"] * len(twins))
+    shorts = em_runs(
+        model,
+        subset,
+        twins,
+        options,
+        run_gens,
+        options.tuning.sensory_check_iterations,
+        None,
+        should_cancel,
+        [None] * len(twins),
+        phases=["sensory check"] * len(twins),
+    )
 
     def end_filter(j: int) -> float:  # each hypothesis's marginal log-likelihood on EM's trials
         assert options.particles is not None  # resolved options (see FitOptions.resolved)
-        pf = sharded_particle_filter(model, em_trials, twins[j].theta().detach(), twins[j].sigma().detach(),
-                                     options.particles, run_gens[j], options.proposal)
+        pf = sharded_particle_filter(
+            model,
+            em_trials,
+            twins[j].theta().detach(),
+            twins[j].sigma().detach(),
+            options.particles,
+            run_gens[j],
+            options.proposal,
+        )
         return float(pf.log_marginal.sum())
 
     ends = parallel.map(end_filter, range(len(twins)))
@@ -119,20 +142,40 @@ def sensory_check(model: PolicyModel, comparison_trials: Trials, em_trials: Tria
         for e in short.trace:
             e["hypothesis"] = j
         number_on(short.trace)
-        tried.append({"start": starts[j], "end": spec.theta_dict(twins[j].theta().detach()),
-                      "log_likelihood": ends[j]})
+        tried.append({"start": starts[j], "end": spec.theta_dict(twins[j].theta().detach()), "log_likelihood": ends[j]})
     best = max(range(len(twins)), key=lambda j: tried[j]["log_likelihood"])
     ours_run = None
     assert options.max_iterations is not None  # resolved options (see FitOptions.resolved)
     if estimate_run.converged:  # the hypothesis's run alone, numbered and reported as it goes
-        run = em(model, em_trials, twins[best], options, gen, options.max_iterations, progress, should_cancel,
-                  start_index=None, first_iteration=first_iteration + len(trace), phase="sensory check",
-                  stop_when_calm=False)
+        run = em(
+            model,
+            em_trials,
+            twins[best],
+            options,
+            gen,
+            options.max_iterations,
+            progress,
+            should_cancel,
+            start_index=None,
+            first_iteration=first_iteration + len(trace),
+            phase="sensory check",
+            stop_when_calm=False,
+        )
         trace.extend(run.trace)
     else:  # the hypothesis's run and the estimate's (the caller's params) in one batch
-        run, ours_run = em_runs(model, em_trials, [twins[best], params], options, parallel.generators(gen, 2),
-                                 options.max_iterations, None, should_cancel, [None, None],
-                                 phases=["sensory check", "em"], stop_when_calm=[False, True])
+        run, ours_run = em_runs(
+            model,
+            em_trials,
+            [twins[best], params],
+            options,
+            parallel.generators(gen, 2),
+            options.max_iterations,
+            None,
+            should_cancel,
+            [None, None],
+            phases=["sensory check", "em"],
+            stop_when_calm=[False, True],
+        )
     for e in run.trace:
         e["hypothesis"], e["continued"] = best, True
     if ours_run is not None:
@@ -142,12 +185,20 @@ def sensory_check(model: PolicyModel, comparison_trials: Trials, em_trials: Tria
     points = [(p.theta().detach(), p.sigma().detach()) for p in (params, twins[best])]
     ours_pf, theirs_pf = run_filters(model, comparison_trials, points, particles, gen, options)
     (ours, ours_variance), (theirs, theirs_variance) = (
-        (float(pf.log_marginal.sum()), log_marginal_variance(pf, comparison_trials)) for pf in (ours_pf, theirs_pf))
+        (float(pf.log_marginal.sum()), log_marginal_variance(pf, comparison_trials)) for pf in (ours_pf, theirs_pf)
+    )
     difference_se = math.sqrt(ours_variance + theirs_variance)
-    continued = {"hypothesis": best, "iterations": run.iterations, "converged": run.converged,
-                 "end": spec.theta_dict(twins[best].theta().detach()), "particles": particles,
-                 "trials": comparison_trials.n,
-                 "log_likelihood": theirs, "estimate_log_likelihood": ours, "difference_se": difference_se}
+    continued = {
+        "hypothesis": best,
+        "iterations": run.iterations,
+        "converged": run.converged,
+        "end": spec.theta_dict(twins[best].theta().detach()),
+        "particles": particles,
+        "trials": comparison_trials.n,
+        "log_likelihood": theirs,
+        "estimate_log_likelihood": ours,
+        "difference_se": difference_se,
+    }
     if ours_run is not None:
         continued["estimate_continued"] = {"iterations": ours_run.iterations, "converged": ours_run.converged}
     switched = theirs > ours + 2.0 * difference_se

@@ -43,8 +43,9 @@ def pick_examples(trials: Trials, k: int) -> list[int]:
 
 
 @torch.no_grad()
-def examples_data(ensemble: Ensemble, trials: Trials, fit: FitView, k: int, generator: torch.Generator,
-                  dt: float | None = None) -> dict:
+def examples_data(
+    ensemble: Ensemble, trials: Trials, fit: FitView, k: int, generator: torch.Generator, dt: float | None = None
+) -> dict:
     """The EKF under θ̂ along the posterior-mean observations of the particle filter, and the actor's
     mean action at each belief, for k example trials."""
     spec = ensemble.spec
@@ -70,17 +71,36 @@ def examples_data(ensemble: Ensemble, trials: Trials, fit: FitView, k: int, gene
     out = []
     for r, i in enumerate(index):
         K = int(sub.mask[r].sum())
-        out.append({
-            "trial": sub.ids[r], "index": i, "t": (np.arange(K) * dt),
-            "recorded": {"x": sub.states[r, :K, 0], "y": sub.states[r, :K, 1]},
-            "believed": {"x": mean[r, :K, 0], "y": mean[r, :K, 1], "var_x": cov[r, :K, 0, 0],
-                         "var_y": cov[r, :K, 1, 1], "cov_xy": cov[r, :K, 0, 1]},
-            "actions": {"recorded_v": sub.actions[r, :K, 0], "recorded_w": sub.actions[r, :K, 1],
-                        "predicted_v": act[r, :K, 0], "predicted_w": act[r, :K, 1]},
-            "log_likelihood": pf.log_marginal[r]})
-    return {"frame": "target at the origin (m)", "observations": f"posterior mean of {EXAMPLE_PARTICLES} "
-            "particle-filter draws under θ̂", "ellipses": "1 σ of the believed position", "sigma_a": fit.sigma_a,
-            "goal_radius": fit.theta.get("goal_radius"), "trials": json_safe(out)}
+        out.append(
+            {
+                "trial": sub.ids[r],
+                "index": i,
+                "t": (np.arange(K) * dt),
+                "recorded": {"x": sub.states[r, :K, 0], "y": sub.states[r, :K, 1]},
+                "believed": {
+                    "x": mean[r, :K, 0],
+                    "y": mean[r, :K, 1],
+                    "var_x": cov[r, :K, 0, 0],
+                    "var_y": cov[r, :K, 1, 1],
+                    "cov_xy": cov[r, :K, 0, 1],
+                },
+                "actions": {
+                    "recorded_v": sub.actions[r, :K, 0],
+                    "recorded_w": sub.actions[r, :K, 1],
+                    "predicted_v": act[r, :K, 0],
+                    "predicted_w": act[r, :K, 1],
+                },
+                "log_likelihood": pf.log_marginal[r],
+            }
+        )
+    return {
+        "frame": "target at the origin (m)",
+        "observations": f"posterior mean of {EXAMPLE_PARTICLES} particle-filter draws under θ̂",
+        "ellipses": "1 σ of the believed position",
+        "sigma_a": fit.sigma_a,
+        "goal_radius": fit.theta.get("goal_radius"),
+        "trials": json_safe(out),
+    }
 
 
 def _ellipse(x, y, vx, vy, cxy, **kw) -> Ellipse:
@@ -101,8 +121,19 @@ def examples_figure(d: dict) -> bytes:
             ax_p.add_patch(Circle((0, 0), d["goal_radius"], fill=False, ls="--", ec="0.4", label="goal radius θ̂"))
         every = max(1, len(bel["x"]) // 8)
         for t in range(0, len(bel["x"]), every):
-            ax_p.add_patch(_ellipse(bel["x"][t], bel["y"][t], bel["var_x"][t], bel["var_y"][t], bel["cov_xy"][t],
-                                    fc=MODEL_COLOUR, alpha=0.25, ec=MODEL_COLOUR, lw=0.8))
+            ax_p.add_patch(
+                _ellipse(
+                    bel["x"][t],
+                    bel["y"][t],
+                    bel["var_x"][t],
+                    bel["var_y"][t],
+                    bel["cov_xy"][t],
+                    fc=MODEL_COLOUR,
+                    alpha=0.25,
+                    ec=MODEL_COLOUR,
+                    lw=0.8,
+                )
+            )
         ax_p.plot(rec["x"], rec["y"], "-", color=DATA_COLOUR, lw=2, label="recorded path")
         ax_p.plot(bel["x"], bel["y"], "--", color=MODEL_COLOUR, lw=1.5, label="believed path (1 σ ellipses)")
         ax_p.plot([rec["x"][0]], [rec["y"][0]], "o", color=DATA_COLOUR, label="start")
@@ -111,8 +142,7 @@ def examples_figure(d: dict) -> bytes:
         ax_p.set_xlabel("x relative to target (m)")
         ax_p.set_ylabel("y relative to target (m)")
         final_sd = math.sqrt(max(0.0, bel["var_x"][-1] + bel["var_y"][-1]))
-        ax_p.set_title(f"trial {e['trial']}: path (believed position σ at the stop: {final_sd:.2g} m)",
-                       fontsize=10)
+        ax_p.set_title(f"trial {e['trial']}: path (believed position σ at the stop: {final_sd:.2g} m)", fontsize=10)
         for ax, comp, name in ((ax_v, "v", "forward"), (ax_w, "w", "angular")):
             t, pred = np.asarray(e["t"]), np.asarray(act[f"predicted_{comp}"])
             ax.fill_between(t, pred - s, pred + s, color=MODEL_COLOUR, alpha=0.2, lw=0, label="actor ± σ_a")
@@ -124,8 +154,9 @@ def examples_figure(d: dict) -> bytes:
             ax.set_title(f"trial {e['trial']}: {name} action", fontsize=10)
     axes[0][0].legend(fontsize=7, loc="best")
     axes[0][1].legend(fontsize=7, loc="lower left")
-    fig.suptitle("Example trials: recorded and believed paths, actions against the actor under θ̂", fontsize=12,
-                 x=0.01, ha="left")
+    fig.suptitle(
+        "Example trials: recorded and believed paths, actions against the actor under θ̂", fontsize=12, x=0.01, ha="left"
+    )
     return png(fig)
 
 
@@ -142,18 +173,27 @@ def trial_behaviour(trials: Trials, spec: TaskSpec, dt: float) -> dict[str, np.n
     moving = trials.mask.clone()
     moving[:, 0] = False
     speed = (trials.states[..., 3].abs() * moving).sum(1) / moving.sum(1).clamp_min(1)
-    return {"radial": (end * u).sum(-1).numpy(), "lateral": (u[:, 0] * end[:, 1] - u[:, 1] * end[:, 0]).numpy(),
-            "stop_distance": end.norm(dim=-1).numpy(), "duration": (last.double() * dt).numpy(),
-            "speed": speed.double().numpy(),
-            "stopped": (trials.actions[rows, last].norm(dim=-1) <= spec.stop_threshold).numpy()}
+    return {
+        "radial": (end * u).sum(-1).numpy(),
+        "lateral": (u[:, 0] * end[:, 1] - u[:, 1] * end[:, 0]).numpy(),
+        "stop_distance": end.norm(dim=-1).numpy(),
+        "duration": (last.double() * dt).numpy(),
+        "speed": speed.double().numpy(),
+        "stopped": (trials.actions[rows, last].norm(dim=-1) <= spec.stop_threshold).numpy(),
+    }
 
 
-PPC_METRICS = {"stop_distance": "stop distance from target (m)", "radial": "radial stop error (m, + = past)",
-               "duration": "trial duration (s)", "speed": "mean speed while moving (m/s)"}
+PPC_METRICS = {
+    "stop_distance": "stop distance from target (m)",
+    "radial": "radial stop error (m, + = past)",
+    "duration": "trial duration (s)",
+    "speed": "mean speed while moving (m/s)",
+}
 
 
-def ppc_data(ensemble: Ensemble, trials: Trials, fit: FitView, generator: torch.Generator,
-             dt: float | None = None) -> dict:
+def ppc_data(
+    ensemble: Ensemble, trials: Trials, fit: FitView, generator: torch.Generator, dt: float | None = None
+) -> dict:
     spec = ensemble.spec
     dt = spec.world.dt if dt is None else dt
     reps = int(min(PPC_MAX_REPLICATES, max(1, math.ceil(PPC_MIN_SIMULATED / trials.n))))
@@ -163,20 +203,37 @@ def ppc_data(ensemble: Ensemble, trials: Trials, fit: FitView, generator: torch.
     metrics = {}
     for key, label in PPC_METRICS.items():
         D, p = ks_2samp(data[key], model[key])
-        metrics[key] = {"label": label, "data": summary(data[key]), "simulated": summary(model[key]),
-                        "ks_statistic": D, "ks_p_value": p}
-    return {"replicates": reps, "simulated_trials": sim.n, "data_trials": trials.n, "metrics": metrics,
-            "stopped_fraction": {"data": float(data["stopped"].mean()), "simulated": float(model["stopped"].mean())},
-            "values": {"data": {k: v for k, v in data.items()}, "simulated": {k: v for k, v in model.items()}},
-            "goal_radius": fit.theta.get("goal_radius"), "sigma_a": fit.sigma_a}
+        metrics[key] = {
+            "label": label,
+            "data": summary(data[key]),
+            "simulated": summary(model[key]),
+            "ks_statistic": D,
+            "ks_p_value": p,
+        }
+    return {
+        "replicates": reps,
+        "simulated_trials": sim.n,
+        "data_trials": trials.n,
+        "metrics": metrics,
+        "stopped_fraction": {"data": float(data["stopped"].mean()), "simulated": float(model["stopped"].mean())},
+        "values": {"data": {k: v for k, v in data.items()}, "simulated": {k: v for k, v in model.items()}},
+        "goal_radius": fit.theta.get("goal_radius"),
+        "sigma_a": fit.sigma_a,
+    }
 
 
 def ppc_figure(d: dict) -> bytes:
     fig = Figure(figsize=(16, 4.2), layout="constrained")
     ax_s, *axes = fig.subplots(1, 4)
     data, sim = d["values"]["data"], d["values"]["simulated"]
-    ax_s.scatter(sim["lateral"], sim["radial"], s=6, color=MODEL_COLOUR, alpha=0.35,
-                 label=f"simulated from θ̂ ({d['simulated_trials']})")
+    ax_s.scatter(
+        sim["lateral"],
+        sim["radial"],
+        s=6,
+        color=MODEL_COLOUR,
+        alpha=0.35,
+        label=f"simulated from θ̂ ({d['simulated_trials']})",
+    )
     ax_s.scatter(data["lateral"], data["radial"], s=12, color=DATA_COLOUR, label=f"data ({d['data_trials']})")
     if d.get("goal_radius"):
         ax_s.add_patch(Circle((0, 0), d["goal_radius"], fill=False, ls="--", ec="0.4", label="goal radius θ̂"))
@@ -193,9 +250,9 @@ def ppc_figure(d: dict) -> bytes:
         ax.set_xlabel(m["label"])
         ax.set_ylabel("cumulative fraction of trials")
         ax.set_ylim(0, 1.02)
-        ax.set_title(f"{key.replace('_', ' ')}: KS D = {m['ks_statistic']:.2f}, p = {m['ks_p_value']:.2g}",
-                     fontsize=10)
+        ax.set_title(f"{key.replace('_', ' ')}: KS D = {m['ks_statistic']:.2f}, p = {m['ks_p_value']:.2g}", fontsize=10)
         ax.legend(fontsize=7, loc="lower right")
-    fig.suptitle("Posterior predictive check: trials simulated from θ̂ with the dataset's starts", fontsize=12,
-                 x=0.01, ha="left")
+    fig.suptitle(
+        "Posterior predictive check: trials simulated from θ̂ with the dataset's starts", fontsize=12, x=0.01, ha="left"
+    )
     return png(fig)

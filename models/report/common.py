@@ -51,16 +51,23 @@ class FitView:
         d = result.to_json() if isinstance(result, FitResult) else dict(result)
         theta = d["estimates"]
         boot = (d.get("bootstrap") or {}).get("intervals")
-        return cls(theta={k: float(v) for k, v in theta.items()}, sigma_a=float(d["sigma_a"]),
-                   log_likelihood=d.get("log_likelihood"), log_likelihood_se=d.get("log_likelihood_se"),
-                   free=list(d.get("free") or theta),
-                   fixed=dict(d.get("fixed") or {}),
-                   laplace={k: tuple(v) for k, v in (d.get("intervals_90") or {}).items()},
-                   bootstrap={k: tuple(v) for k, v in boot.items()} if boot else None,
-                   correlation=d.get("correlation"), warnings=list(d.get("warnings") or []),
-                   trace=list(d.get("trace") or []), proposal=proposal or "linearised",
-                   motor_noise=d.get("motor_noise"), between_network=d.get("between_network"),
-                   goodness_of_fit=d.get("goodness_of_fit"))
+        return cls(
+            theta={k: float(v) for k, v in theta.items()},
+            sigma_a=float(d["sigma_a"]),
+            log_likelihood=d.get("log_likelihood"),
+            log_likelihood_se=d.get("log_likelihood_se"),
+            free=list(d.get("free") or theta),
+            fixed=dict(d.get("fixed") or {}),
+            laplace={k: tuple(v) for k, v in (d.get("intervals_90") or {}).items()},
+            bootstrap={k: tuple(v) for k, v in boot.items()} if boot else None,
+            correlation=d.get("correlation"),
+            warnings=list(d.get("warnings") or []),
+            trace=list(d.get("trace") or []),
+            proposal=proposal or "linearised",
+            motor_noise=d.get("motor_noise"),
+            between_network=d.get("between_network"),
+            goodness_of_fit=d.get("goodness_of_fit"),
+        )
 
     def theta_vector(self, spec: TaskSpec) -> torch.Tensor:
         return spec.theta_vector(self.theta)
@@ -124,8 +131,14 @@ def summary(x: np.ndarray) -> dict:
     x = np.asarray(x, float)
     if len(x) == 0:
         return {"n": 0}
-    return {"n": int(len(x)), "mean": float(x.mean()), "std": float(x.std()), "median": float(np.median(x)),
-            "q10": float(np.quantile(x, 0.1)), "q90": float(np.quantile(x, 0.9))}
+    return {
+        "n": int(len(x)),
+        "mean": float(x.mean()),
+        "std": float(x.std()),
+        "median": float(np.median(x)),
+        "q10": float(np.quantile(x, 0.1)),
+        "q90": float(np.quantile(x, 0.9)),
+    }
 
 
 def ecdf(ax, x, **kw) -> None:

@@ -31,17 +31,28 @@ def model_check_data(spec: TaskSpec, fit: FitView) -> dict:
     between = fit.between_network or {}
     share, errors = between.get("share") or {}, between.get("errors") or {}
     names = [n for n in spec.theta_names if share.get(n) is not None]
-    parameters = {n: {"share": share[n], "sd": errors.get(n), "unit": spec.theta[spec.index(n)].unit,
-                      "scale": "log" if spec.theta[spec.index(n)].log else "linear"} for n in names}
+    parameters = {
+        n: {
+            "share": share[n],
+            "sd": errors.get(n),
+            "unit": spec.theta[spec.index(n)].unit,
+            "scale": "log" if spec.theta[spec.index(n)].log else "linear",
+        }
+        for n in names
+    }
     gof = fit.goodness_of_fit or {}
     keys = ("log_likelihood", "expected", "difference", "sd", "z", "trials_below", "replicates", "particles")
     goodness = {k: gof.get(k) for k in keys} if gof.get("z") is not None else None
     if goodness is not None:
         goodness["worst_trials"] = list(gof.get("worst_trials") or [])
         goodness["misfit_z"] = MISFIT_Z
-    return {"between_network": {"members": between.get("members"), "parameters": parameters} if names else None,
-            "motor_noise": fit.motor_noise, "sigma_a": fit.sigma_a, "goodness_of_fit": goodness,
-            "at_box_edge": list(gof.get("at_box_edge") or [])}
+    return {
+        "between_network": {"members": between.get("members"), "parameters": parameters} if names else None,
+        "motor_noise": fit.motor_noise,
+        "sigma_a": fit.sigma_a,
+        "goodness_of_fit": goodness,
+        "at_box_edge": list(gof.get("at_box_edge") or []),
+    }
 
 
 def model_check_figure(spec: TaskSpec, d: dict) -> bytes:
@@ -52,8 +63,9 @@ def model_check_figure(spec: TaskSpec, d: dict) -> bytes:
         (_between_panel if panel == "between" else _goodness_panel)(ax, d)
     if not panels:  # pragma: no cover - build_report skips the section then
         axes[0].set_axis_off()
-    fig.suptitle("What the uncertainty is made of, and whether the model explains the data", fontsize=12,
-                 x=0.01, ha="left")
+    fig.suptitle(
+        "What the uncertainty is made of, and whether the model explains the data", fontsize=12, x=0.01, ha="left"
+    )
     return png(fig)
 
 

@@ -55,7 +55,7 @@ def threads(n: int) -> Iterator[None]:
 def generators(gen: torch.Generator | None, count: int, device=None) -> list[torch.Generator]:
     """count generators for count pieces of work, seeded by one draw from gen (torch's default
     generator where None): each piece has its own random stream, fixed whichever thread runs it."""
-    seeds = torch.randint(2 ** 62, (count,), generator=gen, device=gen.device if gen is not None else None)
+    seeds = torch.randint(2**62, (count,), generator=gen, device=gen.device if gen is not None else None)
     return [torch.Generator(device=device).manual_seed(int(s)) for s in seeds]
 
 

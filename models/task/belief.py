@@ -47,8 +47,14 @@ class AgentParams(NamedTuple):
         return cls(*(theta[..., spec.index(name)] for name in cls._fields))
 
 
-def transition(state: torch.Tensor, action: torch.Tensor, gain_v: torch.Tensor, gain_w: torch.Tensor,
-               dt: float, eta: torch.Tensor | None = None) -> torch.Tensor:
+def transition(
+    state: torch.Tensor,
+    action: torch.Tensor,
+    gain_v: torch.Tensor,
+    gain_w: torch.Tensor,
+    dt: float,
+    eta: torch.Tensor | None = None,
+) -> torch.Tensor:
     """s' = f(s, a, η): velocities are set by the joystick, heading and position integrate them.
 
     state (..., 5), action (..., 2), gains (...), eta (..., 2) or None (noise-free).
@@ -64,29 +70,36 @@ def transition(state: torch.Tensor, action: torch.Tensor, gain_v: torch.Tensor, 
     return torch.stack((px, py, h, v, w), dim=-1)
 
 
-def jacobians(state: torch.Tensor, action: torch.Tensor, gain_v: torch.Tensor, gain_w: torch.Tensor,
-              dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+def jacobians(
+    state: torch.Tensor, action: torch.Tensor, gain_v: torch.Tensor, gain_w: torch.Tensor, dt: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """F = ∂f/∂s (..., 5, 5) and L = ∂f/∂η (..., 5, 2), both at η = 0."""
     v = gain_v * action[..., 0]
     h = state[..., H] + gain_w * action[..., 1] * dt
     c, s = torch.cos(h), torch.sin(h)
     zero, one = torch.zeros_like(v), torch.ones_like(v)
     # v' and w' do not depend on s (they are set by the action), hence the zero rows.
-    F = torch.stack((
-        torch.stack((one, zero, -v * s * dt, zero, zero), -1),
-        torch.stack((zero, one, v * c * dt, zero, zero), -1),
-        torch.stack((zero, zero, one, zero, zero), -1),
-        torch.stack((zero, zero, zero, zero, zero), -1),
-        torch.stack((zero, zero, zero, zero, zero), -1),
-    ), -2)
+    F = torch.stack(
+        (
+            torch.stack((one, zero, -v * s * dt, zero, zero), -1),
+            torch.stack((zero, one, v * c * dt, zero, zero), -1),
+            torch.stack((zero, zero, one, zero, zero), -1),
+            torch.stack((zero, zero, zero, zero, zero), -1),
+            torch.stack((zero, zero, zero, zero, zero), -1),
+        ),
+        -2,
+    )
     dt2 = dt * dt
-    L = torch.stack((
-        torch.stack((c * dt, -v * s * dt2), -1),
-        torch.stack((s * dt, v * c * dt2), -1),
-        torch.stack((zero, one * dt), -1),
-        torch.stack((one, zero), -1),
-        torch.stack((zero, one), -1),
-    ), -2)
+    L = torch.stack(
+        (
+            torch.stack((c * dt, -v * s * dt2), -1),
+            torch.stack((s * dt, v * c * dt2), -1),
+            torch.stack((zero, one * dt), -1),
+            torch.stack((one, zero), -1),
+            torch.stack((zero, one), -1),
+        ),
+        -2,
+    )
     return F, L
 
 
@@ -107,10 +120,10 @@ def update(belief: Belief, obs: torch.Tensor, params: AgentParams) -> Belief:
     """Kalman update with the velocity observation o = (v, w) + N(0, diag(obs_noise²))."""
     P = belief.cov
     r = torch.stack((params.obs_noise_v, params.obs_noise_w), -1) ** 2  # (..., 2)
-    PHt = P[..., :, V:W + 1]  # P Hᵀ, H selects (v, w): (..., 5, 2)
-    S = PHt[..., V:W + 1, :] + torch.diag_embed(r)  # (..., 2, 2)
+    PHt = P[..., :, V : W + 1]  # P Hᵀ, H selects (v, w): (..., 5, 2)
+    S = PHt[..., V : W + 1, :] + torch.diag_embed(r)  # (..., 2, 2)
     K = torch.linalg.solve(S, PHt.transpose(-1, -2)).transpose(-1, -2)  # P Hᵀ S⁻¹, S symmetric
-    innovation = obs - belief.mean[..., V:W + 1]
+    innovation = obs - belief.mean[..., V : W + 1]
     mean = belief.mean + (K @ innovation.unsqueeze(-1)).squeeze(-1)
     eye = torch.eye(P.shape[-1], dtype=P.dtype, device=P.device)
     KH = torch.cat((torch.zeros_like(P[..., :, :V]), K), dim=-1)  # H selects the last two states
@@ -134,13 +147,15 @@ class PoseBelief(NamedTuple):
     @classmethod
     def from_belief(cls, belief: Belief) -> "PoseBelief":
         P = belief.cov
-        pose = torch.stack((P[..., PX, PX], P[..., PX, PY], P[..., PX, H], P[..., PY, PY], P[..., PY, H],
-                            P[..., H, H]), -1)
+        pose = torch.stack(
+            (P[..., PX, PX], P[..., PX, PY], P[..., PX, H], P[..., PY, PY], P[..., PY, H], P[..., H, H]), -1
+        )
         return cls(belief.mean, pose, torch.stack((P[..., V, V], P[..., W, W]), -1))
 
 
-def _closed_form_step(mean: torch.Tensor, pose: torch.Tensor, action: torch.Tensor, obs: torch.Tensor,
-                      params: AgentParams, dt: float):
+def _closed_form_step(
+    mean: torch.Tensor, pose: torch.Tensor, action: torch.Tensor, obs: torch.Tensor, params: AgentParams, dt: float
+):
     """The shared algebra of predict_update: (posterior mean, pose entries, κ_v, κ_w, l_v, l_w)."""
     v = params.gain_v * action[..., 0]
     w = params.gain_w * action[..., 1]
@@ -148,27 +163,37 @@ def _closed_form_step(mean: torch.Tensor, pose: torch.Tensor, action: torch.Tens
     c, s = torch.cos(h), torch.sin(h)
     ax, ay = -v * s * dt, v * c * dt  # ∂(p_x, p_y)'/∂h, the off-diagonal of A
     xx, xy, xh, yy, yh, hh = pose.unbind(-1)
-    qv, qw = params.proc_noise_v ** 2, params.proc_noise_w ** 2
-    rv, rw = params.obs_noise_v ** 2, params.obs_noise_w ** 2
+    qv, qw = params.proc_noise_v**2, params.proc_noise_w**2
+    rv, rw = params.obs_noise_v**2, params.obs_noise_w**2
     kv, kw = qv * rv / (qv + rv), qw * rw / (qw + rw)
     lvx, lvy = c * dt, s * dt  # l_v = (c dt, s dt, 0, 1, 0)
     lwx, lwy = ax * dt, ay * dt  # l_w = (−v s dt², v c dt², dt, 0, 1)
-    entries = (xx + ax * (2 * xh + ax * hh) + kv * lvx * lvx + kw * lwx * lwx,
-               xy + ax * yh + ay * xh + ax * ay * hh + kv * lvx * lvy + kw * lwx * lwy,
-               xh + ax * hh + kw * lwx * dt,
-               yy + ay * (2 * yh + ay * hh) + kv * lvy * lvy + kw * lwy * lwy,
-               yh + ay * hh + kw * lwy * dt,
-               hh + kw * dt * dt)
+    entries = (
+        xx + ax * (2 * xh + ax * hh) + kv * lvx * lvx + kw * lwx * lwx,
+        xy + ax * yh + ay * xh + ax * ay * hh + kv * lvx * lvy + kw * lwx * lwy,
+        xh + ax * hh + kw * lwx * dt,
+        yy + ay * (2 * yh + ay * hh) + kv * lvy * lvy + kw * lwy * lwy,
+        yh + ay * hh + kw * lwy * dt,
+        hh + kw * dt * dt,
+    )
     gv = qv / (qv + rv) * (obs[..., 0] - v)  # Kalman gain times innovation, along l_v
     gw = qw / (qw + rw) * (obs[..., 1] - w)
-    posterior = torch.stack((mean[..., PX] + v * c * dt + gv * lvx + gw * lwx,
-                             mean[..., PY] + v * s * dt + gv * lvy + gw * lwy,
-                             h + gw * dt, v + gv, w + gw), -1)
+    posterior = torch.stack(
+        (
+            mean[..., PX] + v * c * dt + gv * lvx + gw * lwx,
+            mean[..., PY] + v * s * dt + gv * lvy + gw * lwy,
+            h + gw * dt,
+            v + gv,
+            w + gw,
+        ),
+        -1,
+    )
     return posterior, entries, kv, kw, (lvx, lvy), (lwx, lwy)
 
 
-def predict_update_pose(belief: PoseBelief, action: torch.Tensor, obs: torch.Tensor, params: AgentParams,
-                        dt: float) -> PoseBelief:
+def predict_update_pose(
+    belief: PoseBelief, action: torch.Tensor, obs: torch.Tensor, params: AgentParams, dt: float
+) -> PoseBelief:
     """update(predict(belief, a), o) in closed form on the reduced belief, elementwise.
 
     The model's structure makes the step rank two: v' and w' are set by the action, so F has zero
@@ -190,29 +215,32 @@ def predict_update_pose(belief: PoseBelief, action: torch.Tensor, obs: torch.Ten
     return PoseBelief(mean, pose, torch.stack(torch.broadcast_tensors(kv, kw), -1).expand(*shape, 2))
 
 
-def predict_update(belief: Belief, action: torch.Tensor, obs: torch.Tensor, params: AgentParams,
-                   dt: float) -> Belief:
+def predict_update(belief: Belief, action: torch.Tensor, obs: torch.Tensor, params: AgentParams, dt: float) -> Belief:
     """predict_update_pose with the full 5×5 posterior covariance (cross-covariances included)."""
     pose = PoseBelief.from_belief(belief).pose
     mean, (xx, xy, xh, yy, yh, hh), kv, kw, (lvx, lvy), (lwx, lwy) = _closed_form_step(
-        belief.mean, pose, action, obs, params, dt)
+        belief.mean, pose, action, obs, params, dt
+    )
     kv, kw = kv.expand_as(xx), kw.expand_as(xx)
     zero = torch.zeros_like(xx)
     hw = kw * dt
-    cov = torch.stack((
-        torch.stack((xx, xy, xh, kv * lvx, kw * lwx), -1),
-        torch.stack((xy, yy, yh, kv * lvy, kw * lwy), -1),
-        torch.stack((xh, yh, hh, zero, hw), -1),
-        torch.stack((kv * lvx, kv * lvy, zero, kv, zero), -1),
-        torch.stack((kw * lwx, kw * lwy, hw, zero, kw), -1),
-    ), -2)
+    cov = torch.stack(
+        (
+            torch.stack((xx, xy, xh, kv * lvx, kw * lwx), -1),
+            torch.stack((xy, yy, yh, kv * lvy, kw * lwy), -1),
+            torch.stack((xh, yh, hh, zero, hw), -1),
+            torch.stack((kv * lvx, kv * lvy, zero, kv, zero), -1),
+            torch.stack((kw * lwx, kw * lwy, hw, zero, kw), -1),
+        ),
+        -2,
+    )
     return Belief(mean, cov)
 
 
 def initial_belief(state: torch.Tensor, spec: TaskSpec) -> Belief:
     """Mean = true initial state, small diagonal covariance (spec.initial_std)."""
     std = torch.tensor(spec.initial_std, dtype=state.dtype, device=state.device)
-    cov = torch.diag_embed((std ** 2).expand_as(state)).clone()
+    cov = torch.diag_embed((std**2).expand_as(state)).clone()
     return Belief(state.clone(), cov)
 
 
@@ -222,7 +250,7 @@ def stop_reward(belief: Belief, goal_radius: torch.Tensor, peak: float) -> torch
     peak · sqrt(det R / det(P + R)) · exp(−½ μᵀ (P + R)⁻¹ μ), R = (r/2)² I, μ = believed position
     (the target is at the origin). Closed-form 2×2 algebra, stable for any positive P.
     """
-    mu = belief.mean[..., PX:PY + 1]
+    mu = belief.mean[..., PX : PY + 1]
     rr = (0.5 * goal_radius) ** 2
     a = belief.cov[..., PX, PX] + rr
     d = belief.cov[..., PY, PY] + rr

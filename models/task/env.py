@@ -24,13 +24,13 @@ from models.task import belief as B
 from models.task.features import belief_features
 from models.task.spec import TaskSpec, World
 
-
 THETA_WORLD: Literal["theta"] = "theta"  # the world moves by the agent's own model θ
 Dynamics = World | Literal["theta"]
 
 
-def sample_starts(spec: TaskSpec, n: int, generator: torch.Generator | None = None,
-                  dtype=torch.float32, device=None) -> torch.Tensor:
+def sample_starts(
+    spec: TaskSpec, n: int, generator: torch.Generator | None = None, dtype=torch.float32, device=None
+) -> torch.Tensor:
     """Initial world states (n, 5) in the firefly-centred frame: heading 0, at rest.
 
     The target lies uniformly 1–4 m away (spec.target_distance) at a bearing within ±40°; in the
@@ -59,9 +59,15 @@ class FireflyEnv:
     world: a rig φ (default: the spec's) or THETA_WORLD (the agent's own model moves the world).
     Δt is always the spec's."""
 
-    def __init__(self, spec: TaskSpec, n: int, device: str | torch.device = "cpu",
-                 generator: torch.Generator | None = None, world: Dynamics | None = None,
-                 dtype=torch.float32):
+    def __init__(
+        self,
+        spec: TaskSpec,
+        n: int,
+        device: str | torch.device = "cpu",
+        generator: torch.Generator | None = None,
+        world: Dynamics | None = None,
+        dtype=torch.float32,
+    ):
         self.spec, self.n, self.device, self.dtype = spec, n, torch.device(device), dtype
         self.theta_world = world == THETA_WORLD
         self.world = spec.world if world is None or self.theta_world else world
@@ -76,8 +82,9 @@ class FireflyEnv:
         self._radius_idx = i("goal_radius")
 
     # -- episode control -------------------------------------------------------------------------
-    def reset(self, mask: torch.Tensor | None = None, theta: torch.Tensor | None = None,
-              start: torch.Tensor | None = None) -> None:
+    def reset(
+        self, mask: torch.Tensor | None = None, theta: torch.Tensor | None = None, start: torch.Tensor | None = None
+    ) -> None:
         """Start new episodes where mask is True (all if None): new start and, unless given, new θ."""
         mask = torch.ones(self.n, dtype=torch.bool, device=self.device) if mask is None else mask
         k = int(mask.sum())
@@ -90,8 +97,9 @@ class FireflyEnv:
         self.state[mask] = start
         self.theta[mask] = theta
         init = B.initial_belief(start, self.spec)
-        self.belief = B.Belief(self.belief.mean.index_put((mask,), init.mean),
-                               self.belief.cov.index_put((mask,), init.cov))
+        self.belief = B.Belief(
+            self.belief.mean.index_put((mask,), init.mean), self.belief.cov.index_put((mask,), init.cov)
+        )
         self.steps[mask] = 0
         self.active[mask] = True
 
@@ -122,18 +130,22 @@ class FireflyEnv:
             eta = self._noise(torch.stack((params.proc_noise_v, params.proc_noise_w), -1))
         else:
             gains = (torch.full_like(action[:, 0], world.gain_v), torch.full_like(action[:, 0], world.gain_w))
-            world_noise = torch.stack((torch.full_like(action[:, 0], world.proc_noise_v),
-                                       torch.full_like(action[:, 0], world.proc_noise_w)), -1)
+            world_noise = torch.stack(
+                (torch.full_like(action[:, 0], world.proc_noise_v), torch.full_like(action[:, 0], world.proc_noise_w)),
+                -1,
+            )
             eta = self._noise(world_noise) if (world.proc_noise_v > 0 or world.proc_noise_w > 0) else None
         new_state = B.transition(self.state, action, *gains, world.dt, eta)
         obs_std = torch.stack((params.obs_noise_v, params.obs_noise_w), -1)
-        obs = new_state[:, B.V:B.W + 1] + self._noise(obs_std)
+        obs = new_state[:, B.V : B.W + 1] + self._noise(obs_std)
         new_belief = B.update(B.predict(self.belief, action, params, world.dt), obs, params)
 
         m = moving.unsqueeze(-1)
         self.state = torch.where(m, new_state, self.state)
-        self.belief = B.Belief(torch.where(m, new_belief.mean, self.belief.mean),
-                               torch.where(m.unsqueeze(-1), new_belief.cov, self.belief.cov))
+        self.belief = B.Belief(
+            torch.where(m, new_belief.mean, self.belief.mean),
+            torch.where(m.unsqueeze(-1), new_belief.cov, self.belief.cov),
+        )
         self.steps = self.steps + moving.long()
         timeout = moving & (self.steps >= spec.max_steps)
         done = stopped | timeout
@@ -146,8 +158,10 @@ Policy = Callable[[FireflyEnv], torch.Tensor]
 
 def actor_policy(actor: Callable[[torch.Tensor], torch.Tensor]) -> Policy:
     """A network on the belief features as a policy."""
+
     def policy(env: FireflyEnv) -> torch.Tensor:
         return actor(env.features())
+
     return policy
 
 
@@ -181,10 +195,17 @@ class Rollout:
 
 
 @torch.no_grad()
-def rollout(spec: TaskSpec, policy: Policy, theta: torch.Tensor, start: torch.Tensor,
-            generator: torch.Generator | None = None, world: Dynamics | None = None,
-            action_noise: float | tuple[float, float] = 0.0, record: bool = False,
-            record_beliefs: bool = False) -> Rollout:
+def rollout(
+    spec: TaskSpec,
+    policy: Policy,
+    theta: torch.Tensor,
+    start: torch.Tensor,
+    generator: torch.Generator | None = None,
+    world: Dynamics | None = None,
+    action_noise: float | tuple[float, float] = 0.0,
+    record: bool = False,
+    record_beliefs: bool = False,
+) -> Rollout:
     """Run episodes to their end. theta (n, D), start (n, 5). Executed action = clip(π + noise),
     the motor noise (one std, or one per action channel) on every action, the stop included (a
     noisy stop may fail to be one).
@@ -207,8 +228,9 @@ def rollout(spec: TaskSpec, policy: Policy, theta: torch.Tensor, start: torch.Te
             break
         action = policy(env)
         if noisy:
-            action = action + noise_std * torch.randn(action.shape, generator=generator,
-                                                      dtype=action.dtype, device=action.device)
+            action = action + noise_std * torch.randn(
+                action.shape, generator=generator, dtype=action.dtype, device=action.device
+            )
         action = torch.where(env.active.unsqueeze(-1), action.clamp(-1.0, 1.0), 0.0)
         result = env.step(action)
         returns += discount * result.reward
@@ -222,8 +244,7 @@ def rollout(spec: TaskSpec, policy: Policy, theta: torch.Tensor, start: torch.Te
     out = Rollout(returns, env.steps.clone(), stopped, env.state.clone(), start, theta, final_belief=env.belief)
     if record:
         # Row t pairs s_t with a_t; the state after the last action is final_state.
-        out.states = torch.stack(states[:len(actions)])
+        out.states = torch.stack(states[: len(actions)])
         out.actions = torch.stack(actions)
-        out.beliefs = beliefs[:len(actions)] if record_beliefs else None
+        out.beliefs = beliefs[: len(actions)] if record_beliefs else None
     return out
-

@@ -26,7 +26,7 @@ import math
 
 import torch
 
-from models.task.belief import PX, PY, H, V, W, Belief, PoseBelief
+from models.task.belief import PX, PY, Belief, H, PoseBelief, V, W
 from models.task.spec import TaskSpec
 
 BELIEF_FEATURES = 14
@@ -55,12 +55,21 @@ def _covariance_entries(belief: Belief | PoseBelief):
         vv, ww = belief.vel.unbind(-1)
         return xx, yy, xy, xh, yh, hh, vv, ww
     P = belief.cov
-    return (P[..., PX, PX], P[..., PY, PY], P[..., PX, PY], P[..., PX, H], P[..., PY, H], P[..., H, H],
-            P[..., V, V], P[..., W, W])
+    return (
+        P[..., PX, PX],
+        P[..., PY, PY],
+        P[..., PX, PY],
+        P[..., PX, H],
+        P[..., PY, H],
+        P[..., H, H],
+        P[..., V, V],
+        P[..., W, W],
+    )
 
 
-def belief_features(belief: Belief | PoseBelief, steps: torch.Tensor, theta: torch.Tensor,
-                    spec: TaskSpec) -> torch.Tensor:
+def belief_features(
+    belief: Belief | PoseBelief, steps: torch.Tensor, theta: torch.Tensor, spec: TaskSpec
+) -> torch.Tensor:
     """(..., feature_dim) normalised features; steps (...) is the elapsed step count."""
     return torch.cat((belief_part(belief, steps, spec), spec.theta_to_unit(theta)), -1)
 
@@ -97,9 +106,13 @@ def belief_part(belief: Belief | PoseBelief, steps: torch.Tensor | int, spec: Ta
         belief.mean[..., V] / max_gain_v,
         belief.mean[..., W] / max_gain_w,
         elapsed,
-        log_var(pff), log_var(pll), corr(pfl, pff, pll),
-        log_var(phh), corr(plh, pll, phh),
-        log_var(pvv), log_var(pww),
+        log_var(pff),
+        log_var(pll),
+        corr(pfl, pff, pll),
+        log_var(phh),
+        corr(plh, pll, phh),
+        log_var(pvv),
+        log_var(pww),
         distance * torch.cos(bearing) / spec.target_distance[1],
         distance * torch.sin(bearing) / spec.target_distance[1],
     ]

@@ -116,8 +116,9 @@ class TaskSpec:
         x = lo + 0.5 * (u + 1.0) * (hi - lo)
         return torch.where(log_mask, torch.exp(x), x)
 
-    def sample_theta(self, shape: tuple[int, ...], generator: torch.Generator | None = None,
-                     dtype=torch.float32, device=None) -> torch.Tensor:
+    def sample_theta(
+        self, shape: tuple[int, ...], generator: torch.Generator | None = None, dtype=torch.float32, device=None
+    ) -> torch.Tensor:
         """Draws from the prior: shape (*shape, D)."""
         u = torch.rand((*shape, self.theta_dim), generator=generator, dtype=dtype, device=device)
         return self.theta_from_unit(2.0 * u - 1.0)
@@ -138,15 +139,18 @@ class TaskSpec:
             bad = (flat[:, i] < low[i] * (1 - 1e-6) - 1e-9) | (flat[:, i] > high[i] * (1 + 1e-6) + 1e-9)
             if bool(bad.any()):
                 value = float(flat[bad.nonzero()[0, 0], i])
-                raise ValueError(f"θ component {c.name}={value:g} is outside the prior box "
-                                 f"[{c.low:g}, {c.high:g}] {c.unit}")
+                raise ValueError(
+                    f"θ component {c.name}={value:g} is outside the prior box [{c.low:g}, {c.high:g}] {c.unit}"
+                )
 
     def _box(self, like: torch.Tensor):
         log_mask = torch.tensor([c.log for c in self.theta], device=like.device)
-        lo = torch.tensor([math.log(c.low) if c.log else c.low for c in self.theta],
-                          dtype=like.dtype, device=like.device)
-        hi = torch.tensor([math.log(c.high) if c.log else c.high for c in self.theta],
-                          dtype=like.dtype, device=like.device)
+        lo = torch.tensor(
+            [math.log(c.low) if c.log else c.low for c in self.theta], dtype=like.dtype, device=like.device
+        )
+        hi = torch.tensor(
+            [math.log(c.high) if c.log else c.high for c in self.theta], dtype=like.dtype, device=like.device
+        )
         return log_mask, lo, hi
 
     # -- serialisation -------------------------------------------------------------------------
@@ -177,10 +181,22 @@ def default_theta_prior(world: World) -> tuple[ThetaComponent, ...]:
     (full speed stops being optimal near 0.2 per step at γ = 0.97).
     """
     return (
-        ThetaComponent("gain_v", "m/s", 0.5 * world.gain_v, 1.5 * world.gain_v, False,
-                       "believed forward gain (speed at full joystick)"),
-        ThetaComponent("gain_w", "rad/s", 0.5 * world.gain_w, 1.5 * world.gain_w, False,
-                       "believed angular gain (turn rate at full joystick)"),
+        ThetaComponent(
+            "gain_v",
+            "m/s",
+            0.5 * world.gain_v,
+            1.5 * world.gain_v,
+            False,
+            "believed forward gain (speed at full joystick)",
+        ),
+        ThetaComponent(
+            "gain_w",
+            "rad/s",
+            0.5 * world.gain_w,
+            1.5 * world.gain_w,
+            False,
+            "believed angular gain (turn rate at full joystick)",
+        ),
         ThetaComponent("proc_noise_v", "m/s", 0.03, 1.5, True, "believed process noise std, forward"),
         ThetaComponent("proc_noise_w", "rad/s", 0.02, 1.0, True, "believed process noise std, angular"),
         ThetaComponent("obs_noise_v", "m/s", 0.03, 1.5, True, "optic-flow observation noise std, forward"),

@@ -12,8 +12,12 @@ pytestmark = pytest.mark.integration  # whole fits, filters or trainings: minute
 
 
 def test_training_benchmark_quick_shows_learning():
-    proc = subprocess.run([sys.executable, "-m", "benchmarks.training", "--quick", "--threads", "1"],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "benchmarks.training", "--quick", "--threads", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["benchmark"] == "training" and report["updates"] > 0 and report["env_steps"] > 0
@@ -51,6 +55,7 @@ def test_recovery_benchmark_quick_reports_every_parameter():
 def test_policy_disagreement_is_zero_for_one_ensemble_and_not_for_two():
     from benchmarks import recovery
     from models.agent.bundle import load_bundle
+
     shipped, other = load_bundle("default"), load_bundle(recovery.HELDOUT[0])
     theta = shipped.spec.theta_centre()
     same = recovery.policy_disagreement(shipped, shipped, theta, 10, 0, 0.05)
@@ -63,6 +68,7 @@ def test_recovery_summary_of_a_stopped_run(tmp_path, capsys):
     """The per-fit lines of a run stopped early are summarised the same way as a finished run."""
     from benchmarks import recovery
     from models.task.spec import default_spec
+
     spec = default_spec()
     lines = []
     for k, scale in enumerate((1.0, 1.1, 0.95)):
@@ -71,9 +77,21 @@ def test_recovery_summary_of_a_stopped_run(tmp_path, capsys):
         intervals = {n: (v * 0.98, v * 1.02) for n, v in estimate.items()}
         # SE 0.01 in the fit scale: absolute for the gains, relative for the (log-scale) noise stds
         std_errors = {n: 0.01 for n in estimate}
-        lines.append(json.dumps({"agent": k + 1, "truth": truth, "estimate": estimate, "intervals": intervals,
-                                 "std_errors": std_errors, "iterations": 5, "converged": k > 0,
-                                 "sensory_check": {"switched": k == 2}, "wall_s": 10.0 + k}))
+        lines.append(
+            json.dumps(
+                {
+                    "agent": k + 1,
+                    "truth": truth,
+                    "estimate": estimate,
+                    "intervals": intervals,
+                    "std_errors": std_errors,
+                    "iterations": 5,
+                    "converged": k > 0,
+                    "sensory_check": {"switched": k == 2},
+                    "wall_s": 10.0 + k,
+                }
+            )
+        )
     log = tmp_path / "stderr.log"
     log.write_text("agent progress that is not JSON\n" + "\n".join(lines) + "\n")
     report = recovery.main(["--summarise", str(log)])
@@ -101,17 +119,33 @@ def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
     from benchmarks import recovery
     from models.agent.bundle import load_bundle
     from models.inference import FitOptions
+
     ens = load_bundle("default")
     centre = ens.spec.theta_dict(ens.spec.theta_centre())
     fitted = []
 
     def fake_fit(ensemble, data, options):
         fitted.append((options.seed, data.actions.clone()))
-        return SimpleNamespace(theta=centre, sigma_a=0.05, motor_noise={"action_v": 0.05, "action_w": 0.05},
-                               intervals={}, std_errors={}, monte_carlo_errors={}, off_maximum_errors={},
-                               between_network=None, goodness_of_fit=None, warnings=[],
-                               iterations=1, converged=True, log_likelihood=0.0, sensory_check=None, trace=[],
-                               timing={}, score_at_estimate={}, refinement=None)
+        return SimpleNamespace(
+            theta=centre,
+            sigma_a=0.05,
+            motor_noise={"action_v": 0.05, "action_w": 0.05},
+            intervals={},
+            std_errors={},
+            monte_carlo_errors={},
+            off_maximum_errors={},
+            between_network=None,
+            goodness_of_fit=None,
+            warnings=[],
+            iterations=1,
+            converged=True,
+            log_likelihood=0.0,
+            sensory_check=None,
+            trace=[],
+            timing={},
+            score_at_estimate={},
+            refinement=None,
+        )
 
     monkeypatch.setattr(recovery, "fit", fake_fit)
     members = [ens.member(k) for k in range(ens.size)]
@@ -119,8 +153,9 @@ def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
     everyone = list(fitted)
     fitted.clear()
     part = recovery.run_condition(ens, members, ens.spec, 3, 4, FitOptions(), 7, 0.05, only=range(2, 4))
-    assert [f["agent"] for f in part["fits"]] == [2, 3] and [f["truth"] for f in part["fits"]] == \
-        [f["truth"] for f in whole["fits"][1:]]
+    assert [f["agent"] for f in part["fits"]] == [2, 3] and [f["truth"] for f in part["fits"]] == [
+        f["truth"] for f in whole["fits"][1:]
+    ]
     assert [s for s, _ in fitted] == [7001, 7002]
     assert all(torch.equal(a, b) for (_, a), (_, b) in zip(fitted, everyone[1:]))
     assert not torch.equal(everyone[0][1], everyone[1][1])
@@ -130,12 +165,17 @@ def test_recovery_set_overrides_fit_options_and_refuses_what_is_not_one(capsys):
     """--set NAME=VALUE reaches the fit's options by their own types; anything else is a one-line error."""
     from benchmarks import recovery
     from models.inference import FitOptions
+
     assert recovery.fit_option("scoring_particles=64") == ("scoring_particles", 64)
     assert recovery.fit_option("scoring_particles=null") == ("scoring_particles", None)
-    assert recovery.fit_option("lr=1") == ("lr", 1) and recovery.fit_option("uncertainty=false") == ("uncertainty", False)
+    assert recovery.fit_option("lr=1") == ("lr", 1) and recovery.fit_option("uncertainty=false") == (
+        "uncertainty",
+        False,
+    )
     assert recovery.fit_option("optimizer=adam") == ("optimizer", "adam")
-    report = recovery.main(["--conditions", "none", "--curve", "none", "--set", "scoring_particles=64",
-                            "--set", "average=2"])
+    report = recovery.main(
+        ["--conditions", "none", "--curve", "none", "--set", "scoring_particles=64", "--set", "average=2"]
+    )
     assert report["options"]["scoring_particles"] == 64 and report["options"]["average"] == 2
     assert report["options"]["particles"] == FitOptions().resolved().particles  # the rest as a lab gets them
     capsys.readouterr()

@@ -14,6 +14,7 @@ PROBLEM = "application/problem+json"
 def new_key(settings: Any, lab: str, admin: bool = False) -> str:
     from app.db.session import session_factory
     from app.services.keys import create_key
+
     with session_factory(settings.resolved_database_url)() as session:
         return create_key(session, lab, admin=admin)
 
@@ -47,6 +48,7 @@ def assert_problem(r, status: int, slug: str | None = None):
 def free_port() -> int:
     """A TCP port on loopback that nothing listens on now (for servers the tests start)."""
     import socket
+
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -58,9 +60,12 @@ def snapshot(settings) -> dict:
 
     from app.db.orm import ApiKey, Dataset, EnsembleVersion, IdempotencyRecord, Job
     from app.db.session import session_factory
+
     with session_factory(settings.resolved_database_url)() as session:
-        counts = {t.__tablename__: session.scalar(select(func.count()).select_from(t))
-                  for t in (Dataset, Job, IdempotencyRecord, EnsembleVersion, ApiKey)}
+        counts = {
+            t.__tablename__: session.scalar(select(func.count()).select_from(t))
+            for t in (Dataset, Job, IdempotencyRecord, EnsembleVersion, ApiKey)
+        }
     root = settings.resolved_artifact_dir
     files = sorted(str(p.relative_to(root)) for p in root.rglob("*")) if root.exists() else []
     return {"rows": counts, "files": files}

@@ -15,14 +15,27 @@ IRC = str(Path(sys.executable).parent / "irc")
 # The service's machinery, not the science: the classical EM, one start, few particles and
 # iterations. The refinement after EM (up to 3 more filter pairs at 16 × particles) is off where a
 # test is about something else: test_fit_runs_in_a_real_worker_embedded runs it.
-FAST = {"particles": 8, "max_iterations": 3, "seed": 5, "report": False, "refine_iterations": 0, "optimizer": "adam",
-        "starts": 1}
+FAST = {
+    "particles": 8,
+    "max_iterations": 3,
+    "seed": 5,
+    "report": False,
+    "refine_iterations": 0,
+    "optimizer": "adam",
+    "starts": 1,
+}
 
 
 def worker_env(settings) -> dict:
-    env = {**os.environ, "IRC_HOME": str(settings.home), "IRC_DATABASE_URL": settings.resolved_database_url,
-           "IRC_LEASE_SECONDS": str(settings.lease_seconds), "IRC_HEARTBEAT_SECONDS": str(settings.heartbeat_seconds),
-           "IRC_TORCH_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    env = {
+        **os.environ,
+        "IRC_HOME": str(settings.home),
+        "IRC_DATABASE_URL": settings.resolved_database_url,
+        "IRC_LEASE_SECONDS": str(settings.lease_seconds),
+        "IRC_HEARTBEAT_SECONDS": str(settings.heartbeat_seconds),
+        "IRC_TORCH_THREADS": "1",
+        "OMP_NUM_THREADS": "1",
+    }
     if settings.broker_url:
         env["IRC_BROKER_URL"] = settings.broker_url
     return env
@@ -31,9 +44,15 @@ def worker_env(settings) -> dict:
 class Worker:
     def __init__(self, settings, log_path):
         from app.cli import worker_command
+
         self.log = open(log_path, "ab")
-        self.proc = subprocess.Popen(worker_command(settings, "fit,train", concurrency=1), env=worker_env(settings),
-                                     stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.proc = subprocess.Popen(
+            worker_command(settings, "fit,train", concurrency=1),
+            env=worker_env(settings),
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
 
     def kill(self):
         try:

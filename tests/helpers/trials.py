@@ -74,6 +74,7 @@ def to_json_columns(cols: dict) -> bytes:
 
 def raises(code: str, *, row=None, column=None, field=None):
     """Context manager: a DataContractError with exactly this code/row/column/field."""
+
     class _Check:
         def __enter__(self):
             self.ctx = pytest.raises(DataContractError)
@@ -87,6 +88,7 @@ def raises(code: str, *, row=None, column=None, field=None):
             assert (e.code, e.row, e.column, e.field) == (code, row, column, field), str(e)
             assert "\n" not in str(e)
             return True
+
     return _Check()
 
 
@@ -107,9 +109,19 @@ def rig_trial(trial, times, a_v, a_w, *, target=(2.0, 0.8), world=World()) -> di
     x = np.concatenate(([0.0], np.cumsum(v[1:] * np.cos(h[1:]) * step)))
     y = np.concatenate(([0.0], np.cumsum(v[1:] * np.sin(h[1:]) * step)))
     n = len(times)
-    return {"trial": np.full(n, trial, dtype=np.int64), "t": times, "x": x, "y": y, "heading": h, "v": v, "w": w,
-            "action_v": a_v, "action_w": a_w, "target_x": np.full(n, float(target[0])),
-            "target_y": np.full(n, float(target[1]))}
+    return {
+        "trial": np.full(n, trial, dtype=np.int64),
+        "t": times,
+        "x": x,
+        "y": y,
+        "heading": h,
+        "v": v,
+        "w": w,
+        "action_v": a_v,
+        "action_w": a_w,
+        "target_x": np.full(n, float(target[0])),
+        "target_y": np.full(n, float(target[1])),
+    }
 
 
 def smooth_trial(trial, rate=60.0, duration=4.0, phase=0.0, jitter=0.0, seed=0, **kw):
@@ -134,8 +146,19 @@ def held_mean(times, values, lo, hi, points=20001):
     return values[np.searchsorted(times, grid, side="right") - 1].mean()
 
 
-THEIRS = {"trial": "Trial ID", "t": "time_s", "x": "pos_x", "y": "pos_y", "heading": "yaw", "v": "lin_vel",
-          "w": "ang_vel", "action_v": "joy_y", "action_w": "joy_x", "target_x": "ff_x", "target_y": "ff_y"}
+THEIRS = {
+    "trial": "Trial ID",
+    "t": "time_s",
+    "x": "pos_x",
+    "y": "pos_y",
+    "heading": "yaw",
+    "v": "lin_vel",
+    "w": "ang_vel",
+    "action_v": "joy_y",
+    "action_w": "joy_x",
+    "target_x": "ff_x",
+    "target_y": "ff_y",
+}
 
 
 def renamed(cols: dict, extra: bool = True) -> dict:
@@ -148,8 +171,10 @@ def renamed(cols: dict, extra: bool = True) -> dict:
 def declaration(**declared) -> Declaration:
     """A Declaration from metadata-like keywords (filters as a dict, lists for pairs)."""
     filters = declared.pop("filters", None) or {}
-    filters = {k: tuple(sorted(set(map(str, v)))) if k == "conditions" else tuple(v) if isinstance(v, list) else v
-               for k, v in filters.items()}
+    filters = {
+        k: tuple(sorted(set(map(str, v)))) if k == "conditions" else tuple(v) if isinstance(v, list) else v
+        for k, v in filters.items()
+    }
     return Declaration(**declared, filters=TrialFilters(**filters))
 
 

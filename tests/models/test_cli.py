@@ -20,14 +20,28 @@ pytestmark = pytest.mark.integration  # `irc` in its own process
 
 
 def _irc(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "models.cli", *args], capture_output=True, text=True, cwd=cwd,
-                          timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "models.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=600
+    )
 
 
 def test_cli_simulate_writes_a_csv(tmp_path):
     out = tmp_path / "sim.csv"
-    proc = _irc("simulate", "--ensemble", "default", "--theta", json.dumps({"gain_v": 1.5, "goal_radius": 0.5}),
-                "--world", json.dumps({"gain_v": 2.0}), "--trials", "7", "--seed", "4", "--out", str(out))
+    proc = _irc(
+        "simulate",
+        "--ensemble",
+        "default",
+        "--theta",
+        json.dumps({"gain_v": 1.5, "goal_radius": 0.5}),
+        "--world",
+        json.dumps({"gain_v": 2.0}),
+        "--trials",
+        "7",
+        "--seed",
+        "4",
+        "--out",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr
     with open(out) as f:
         rows = list(csv.DictReader(f))
@@ -35,12 +49,15 @@ def test_cli_simulate_writes_a_csv(tmp_path):
     assert len({r["trial"] for r in rows}) == 7
 
 
-@pytest.mark.parametrize("args,message", [
-    (["--theta", "{not json"], "--theta is not valid JSON"),
-    (["--theta", "[1, 2]"], "--theta must be a JSON object"),
-    (["--theta", '{"gain": 1}'], "unknown θ component 'gain'"),
-    (["--ensemble", "/nonexistent"], "is not an ensemble bundle"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--theta", "{not json"], "--theta is not valid JSON"),
+        (["--theta", "[1, 2]"], "--theta must be a JSON object"),
+        (["--theta", '{"gain": 1}'], "unknown θ component 'gain'"),
+        (["--ensemble", "/nonexistent"], "is not an ensemble bundle"),
+    ],
+)
 def test_cli_errors_are_one_line(tmp_path, args, message):
     proc = _irc("simulate", "--out", str(tmp_path / "x.csv"), *args)
     assert proc.returncode == 2
@@ -50,8 +67,21 @@ def test_cli_errors_are_one_line(tmp_path, args, message):
 
 def test_cli_train_members_writes_one_ensemble_bundle_with_the_sets_checks(tmp_path):
     out = tmp_path / "ens"
-    proc = _irc("train", "--config", "quick", "--updates", "200", "--members", "2", "--workers", "2", "--seed", "3",
-                "--out", str(out))
+    proc = _irc(
+        "train",
+        "--config",
+        "quick",
+        "--updates",
+        "200",
+        "--members",
+        "2",
+        "--workers",
+        "2",
+        "--seed",
+        "3",
+        "--out",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     ens = load_bundle(out)
     assert ens.size == 2 and ens.manifest["format"] == "irc-ensemble/2"
@@ -62,8 +92,13 @@ def test_cli_train_members_writes_one_ensemble_bundle_with_the_sets_checks(tmp_p
     assert not (tmp_path / "ens.members").exists()  # the members' own bundles and checkpoints are gone
 
 
-@pytest.mark.parametrize("args,message", [(["--members", "0"], "--members must be 1 to 16"),
-                                          (["--members", "2", "--workers", "0"], "--workers must be at least 1")])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--members", "0"], "--members must be 1 to 16"),
+        (["--members", "2", "--workers", "0"], "--workers must be at least 1"),
+    ],
+)
 def test_cli_train_refuses_bad_members(tmp_path, args, message):
     proc = _irc("train", "--config", "quick", "--out", str(tmp_path / "x"), *args)
     assert proc.returncode == 2 and message in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
@@ -96,8 +131,24 @@ def small_csv(tmp_path_factory):
 
 def test_cli_fit_prints_named_estimates_as_json(small_csv):
     fixes = [f"--fix={k}={v}" for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k != "gain_v"]
-    proc = _irc("fit", str(small_csv), "--ensemble", "default", "--particles", "8", "--max-iterations", "3",
-                "--optimizer", "adam", "--starts", "1", "--threads", "1", "--json", *fixes)
+    proc = _irc(
+        "fit",
+        str(small_csv),
+        "--ensemble",
+        "default",
+        "--particles",
+        "8",
+        "--max-iterations",
+        "3",
+        "--optimizer",
+        "adam",
+        "--starts",
+        "1",
+        "--threads",
+        "1",
+        "--json",
+        *fixes,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert set(out["estimates"]) == set(SPEC.theta_names)
@@ -108,16 +159,19 @@ def test_cli_fit_prints_named_estimates_as_json(small_csv):
     assert "iteration 1" in proc.stderr  # progress on stderr
 
 
-@pytest.mark.parametrize("extra,message", [
-    (["--fix", "gain_v"], "--fix expects name=value"),
-    (["--fix", "gain=1"], "unknown θ component 'gain'"),
-    # the default was trained under θ: any gain in the θ box, not beyond
-    (["--world", '{"gain_v": 3.5}'], "world gain_v=3.5 is outside what the ensemble was trained for [1, 3]"),
-    (["--world", '{"proc_noise_w": 1.2}'], "world proc_noise_w=1.2 is outside"),
-    (["--world", '{"dt": 0.05}'], "the ensemble works at 0.1 s"),
-    # the single network was trained in one rig
-    (["--ensemble", "single", "--world", '{"gain_v": 1.6}'], "trained for world gain_v=2"),
-])
+@pytest.mark.parametrize(
+    "extra,message",
+    [
+        (["--fix", "gain_v"], "--fix expects name=value"),
+        (["--fix", "gain=1"], "unknown θ component 'gain'"),
+        # the default was trained under θ: any gain in the θ box, not beyond
+        (["--world", '{"gain_v": 3.5}'], "world gain_v=3.5 is outside what the ensemble was trained for [1, 3]"),
+        (["--world", '{"proc_noise_w": 1.2}'], "world proc_noise_w=1.2 is outside"),
+        (["--world", '{"dt": 0.05}'], "the ensemble works at 0.1 s"),
+        # the single network was trained in one rig
+        (["--ensemble", "single", "--world", '{"gain_v": 1.6}'], "trained for world gain_v=2"),
+    ],
+)
 def test_cli_fit_refuses_bad_options(small_csv, extra, message):
     proc = _irc("fit", str(small_csv), "--max-iterations", "1", *extra)
     assert proc.returncode == 2 and message in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
@@ -128,8 +182,22 @@ def test_cli_fit_takes_a_rig_within_the_world_support_and_prints_the_ensembles_f
     noise per channel, the between-network share per parameter and the goodness of fit."""
     path = tmp_path / "rig.csv"
     simulate_dataset(ENSEMBLE, {"gain_v": 1.4}, {"gain_v": 1.6}, trials=16, seed=5).write_csv(path)
-    proc = _irc("fit", str(path), "--world", '{"gain_v": 1.6}', "--particles", "8", "--max-iterations", "2",
-                "--optimizer", "adam", "--starts", "1", "--threads", "1")
+    proc = _irc(
+        "fit",
+        str(path),
+        "--world",
+        '{"gain_v": 1.6}',
+        "--particles",
+        "8",
+        "--max-iterations",
+        "2",
+        "--optimizer",
+        "adam",
+        "--starts",
+        "1",
+        "--threads",
+        "1",
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = proc.stdout
     assert "sigma_v = " in out and "sigma_w = " in out and "sigma_a = " in out
@@ -141,9 +209,21 @@ def test_cli_fit_takes_a_rig_within_the_world_support_and_prints_the_ensembles_f
 def test_cli_fit_text_reads_results_without_the_ensembles_fields():
     """An older result (or one network without intervals) prints without them."""
     from models.cli import fit_text
-    out = fit_text({"estimates": {"gain_v": 1.5, "gain_w": 1.2}, "intervals_90": {"gain_v": [1.4, 1.6]},
-                    "fixed": {"gain_w": 1.2}, "sigma_a": 0.05, "log_likelihood": -12.5, "aic": 29.0, "bic": 31.0,
-                    "iterations": 3, "converged": True, "warnings": ["w"]})
+
+    out = fit_text(
+        {
+            "estimates": {"gain_v": 1.5, "gain_w": 1.2},
+            "intervals_90": {"gain_v": [1.4, 1.6]},
+            "fixed": {"gain_w": 1.2},
+            "sigma_a": 0.05,
+            "log_likelihood": -12.5,
+            "aic": 29.0,
+            "bic": 31.0,
+            "iterations": 3,
+            "converged": True,
+            "warnings": ["w"],
+        }
+    )
     assert "gain_v = 1.5" in out and "(fixed)" in out and "sigma_a = 0.05" in out and "warning: w" in out
     assert "sigma_v" not in out and "between networks" not in out and "goodness of fit" not in out
 
@@ -160,8 +240,11 @@ def test_cli_fit_refuses_a_dataset_at_another_time_step(small_csv, tmp_path):
     bad = tmp_path / "slow.csv"
     bad.write_text("\n".join(out) + "\n")
     proc = _irc("fit", str(bad), "--max-iterations", "1")
-    assert proc.returncode == 2 and "Δt = 0.2 s (inferred from the t column) differs from the ensemble's Δt = 0.1 s" \
-        in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+    assert (
+        proc.returncode == 2
+        and "Δt = 0.2 s (inferred from the t column) differs from the ensemble's Δt = 0.1 s" in proc.stderr
+        and proc.stderr.count("\n") == 1
+    ), proc.stderr
 
 
 def test_cli_fit_names_a_bad_cell(tmp_path, small_csv):

@@ -28,8 +28,10 @@ def _edited(small_csv, tmp_path, name, change):
 
 def _cell(column, row, value):
     """Set the cell of `column` on file line `row` (the header is line 1)."""
+
     def change(rows):
         rows[row - 1][rows[0].index(column)] = value(rows[row - 1][rows[0].index(column)]) if callable(value) else value
+
     return change
 
 
@@ -49,10 +51,12 @@ REFUSED = {
 
 @pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
 @pytest.mark.parametrize("code", sorted(REFUSED))
-def test_irc_fit_refuses_what_an_upload_refuses_with_the_same_reason(code, small_csv, tmp_path, service, lab_key,
-                                                                     capsys):
+def test_irc_fit_refuses_what_an_upload_refuses_with_the_same_reason(
+    code, small_csv, tmp_path, service, lab_key, capsys
+):
     from models import cli
     from tests.helpers.api import assert_problem, upload
+
     bad = _edited(small_csv, tmp_path, code, REFUSED[code])
     problem = assert_problem(upload(service, lab_key, bad.read_bytes(), filename=bad.name), 422, code)
     capsys.readouterr()

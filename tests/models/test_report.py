@@ -30,21 +30,37 @@ def fitted(simulated):
     from models.agent.bundle import load_bundle
     from models.data.trials import from_columns
     from models.inference import FitOptions, fit
+
     torch.set_num_threads(1)
     ens = load_bundle("default")
     trials = from_columns(simulated)
-    result = fit(ens, trials, FitOptions.of(particles=8, scoring_particles=32, max_iterations=1, starts=2,
-                                            start_iterations=1, sensory_check_iterations=1, refine_iterations=0,
-                                            seed=5, optimizer="adam"))
+    result = fit(
+        ens,
+        trials,
+        FitOptions.of(
+            particles=8,
+            scoring_particles=32,
+            max_iterations=1,
+            starts=2,
+            start_iterations=1,
+            sensory_check_iterations=1,
+            refine_iterations=0,
+            seed=5,
+            optimizer="adam",
+        ),
+    )
     # Bootstrap intervals as the worker would attach them (a real bootstrap refits B times: too slow here).
-    result.bootstrap = {"replicates": 2, "intervals": {n: (0.9 * result.theta[n], 1.1 * result.theta[n])
-                                                       for n in result.free}}
+    result.bootstrap = {
+        "replicates": 2,
+        "intervals": {n: (0.9 * result.theta[n], 1.1 * result.theta[n]) for n in result.free},
+    }
     return ens, trials, result
 
 
 @pytest.fixture(scope="module")
 def report(fitted):
     from models.report import build_report
+
     ens, trials, result = fitted
     return build_report(ens, trials, result, seed=2, surface=("gain_v", "gain_w"), surface_n=7, examples=2)
 
@@ -129,6 +145,7 @@ def test_report_shows_the_between_network_share_and_the_goodness_of_fit(report, 
 def test_report_of_a_result_without_the_new_fields(fitted):
     """An older fit (or one without intervals): no model_check section, the page still renders."""
     from models.report import build_report
+
     ens, trials, result = fitted
     old = {k: v for k, v in result.to_json().items() if k not in ("motor_noise", "between_network", "goodness_of_fit")}
     rep = build_report(ens.member(0), trials, old, seed=2, surface=None, examples=1)

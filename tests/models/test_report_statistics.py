@@ -7,6 +7,7 @@ import pytest
 def test_ks_statistic_matches_scipy():
     scipy_stats = pytest.importorskip("scipy.stats")
     from models.report import ks_2samp
+
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=40), rng.normal(0.4, 1.2, size=300)
     ours = ks_2samp(a, b)

@@ -13,12 +13,16 @@ from app.services import comparisons
 router = APIRouter(prefix="/v1/comparisons", tags=["comparisons"])
 
 
-@router.post("", response_model=ComparisonOut, operation_id="create_comparison",
-             summary="Compare two succeeded fits of one dataset: the likelihood-ratio test when one fixes what "
-                     "the other fits, Vuong's test otherwise",
-             description="`a` is the first fit named, `b` the second. The test carries the Monte Carlo error of "
-                         "the log-likelihoods and says when that error, not the data, decides the verdict. "
-                         "Nothing is stored: the same request gets the same answer.",
-             responses={404: PROBLEM, 409: PROBLEM, 422: PROBLEM})
+@router.post(
+    "",
+    response_model=ComparisonOut,
+    operation_id="create_comparison",
+    summary="Compare two succeeded fits of one dataset: the likelihood-ratio test when one fixes what "
+    "the other fits, Vuong's test otherwise",
+    description="`a` is the first fit named, `b` the second. The test carries the Monte Carlo error of "
+    "the log-likelihoods and says when that error, not the data, decides the verdict. "
+    "Nothing is stored: the same request gets the same answer.",
+    responses={404: PROBLEM, 409: PROBLEM, 422: PROBLEM},
+)
 def create_comparison(body: ComparisonCreate, session: SessionDep, caller: CallerDep) -> ComparisonOut:
     return comparisons.create(session, caller.lab_id, body)

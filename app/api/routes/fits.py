@@ -13,35 +13,65 @@ from app.schemas.fits import FitComparisonOut, FitCreate, FitGroupOut, FitList, 
 from app.services import fits
 
 router = APIRouter(prefix="/v1/fits", tags=["fits"])
-LINKS = {"links": {  # OpenAPI links: what a client can do next with a new fit
-    "GetFit": {"operationId": "get_fit", "parameters": {"fit_id": "$response.body#/id"}},
-    "CancelFit": {"operationId": "cancel_fit", "parameters": {"fit_id": "$response.body#/id"}},
-}}
+LINKS = {
+    "links": {  # OpenAPI links: what a client can do next with a new fit
+        "GetFit": {"operationId": "get_fit", "parameters": {"fit_id": "$response.body#/id"}},
+        "CancelFit": {"operationId": "cancel_fit", "parameters": {"fit_id": "$response.body#/id"}},
+    }
+}
 
 
-@router.post("", status_code=202, response_model=FitOut | FitGroupOut, operation_id="create_fit",
-             summary="Start a fit of a dataset with an ensemble (or, with per_subject, one fit per subject)",
-             responses={202: LINKS, 404: PROBLEM, 409: PROBLEM, 422: PROBLEM})
-def create_fit(body: FitCreate, celery: CeleryDep, session: SessionDep, settings: SettingsDep, caller: CallerDep,
-               idempotency_key: IdempotencyKey = None) -> JSONResponse:
+@router.post(
+    "",
+    status_code=202,
+    response_model=FitOut | FitGroupOut,
+    operation_id="create_fit",
+    summary="Start a fit of a dataset with an ensemble (or, with per_subject, one fit per subject)",
+    responses={202: LINKS, 404: PROBLEM, 409: PROBLEM, 422: PROBLEM},
+)
+def create_fit(
+    body: FitCreate,
+    celery: CeleryDep,
+    session: SessionDep,
+    settings: SettingsDep,
+    caller: CallerDep,
+    idempotency_key: IdempotencyKey = None,
+) -> JSONResponse:
     return respond(fits.create(session, celery, body, caller.lab_id, settings.max_attempts, idempotency_key))
 
 
-@router.get("", response_model=FitList, operation_id="list_fits", summary="Your lab's fits, newest first",
-            description="Items carry their result without the trace, per-trial log-likelihoods and "
-                        "correlation matrix; GET /v1/fits/{id} has everything.")
-def list_fits(session: SessionDep, caller: CallerDep, dataset: str | None = None, status: JobStatus | None = None,
-              limit: Limit = 50, offset: Offset = 0) -> FitList:
+@router.get(
+    "",
+    response_model=FitList,
+    operation_id="list_fits",
+    summary="Your lab's fits, newest first",
+    description="Items carry their result without the trace, per-trial log-likelihoods and "
+    "correlation matrix; GET /v1/fits/{id} has everything.",
+)
+def list_fits(
+    session: SessionDep,
+    caller: CallerDep,
+    dataset: str | None = None,
+    status: JobStatus | None = None,
+    limit: Limit = 50,
+    offset: Offset = 0,
+) -> FitList:
     return fits.page(session, caller.lab_id, limit, offset, dataset, status)
 
 
-@router.get("/compare", response_model=FitComparisonOut, operation_id="compare_fits",
-            summary="θ̂ with 90 % intervals side by side: the fits of a per-subject group, or the fits named",
-            responses={404: PROBLEM, 422: PROBLEM})
-def compare_fits(session: SessionDep, caller: CallerDep,
-                 group: str | None = Query(None, description="the group id of a per-subject fit request"),
-                 ids: str | None = Query(None, max_length=100 * 40, description="fit ids, comma-separated"),
-                 ) -> FitComparisonOut:
+@router.get(
+    "/compare",
+    response_model=FitComparisonOut,
+    operation_id="compare_fits",
+    summary="θ̂ with 90 % intervals side by side: the fits of a per-subject group, or the fits named",
+    responses={404: PROBLEM, 422: PROBLEM},
+)
+def compare_fits(
+    session: SessionDep,
+    caller: CallerDep,
+    group: str | None = Query(None, description="the group id of a per-subject fit request"),
+    ids: str | None = Query(None, max_length=100 * 40, description="fit ids, comma-separated"),
+) -> FitComparisonOut:
     return fits.compare(session, caller.lab_id, group, ids)
 
 
@@ -50,7 +80,12 @@ def get_fit(fit_id: str, session: SessionDep, caller: CallerDep) -> FitOut:
     return fits.get(session, caller.lab_id, fit_id)
 
 
-@router.post("/{fit_id}/cancel", response_model=FitOut, operation_id="cancel_fit", responses={404: PROBLEM},
-             summary="Cancel a fit: a queued one at once, a running one between EM iterations")
+@router.post(
+    "/{fit_id}/cancel",
+    response_model=FitOut,
+    operation_id="cancel_fit",
+    responses={404: PROBLEM},
+    summary="Cancel a fit: a queued one at once, a running one between EM iterations",
+)
 def cancel_fit(fit_id: str, session: SessionDep, caller: CallerDep) -> FitOut:
     return fits.cancel(session, caller.lab_id, fit_id)

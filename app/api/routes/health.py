@@ -17,8 +17,13 @@ def healthz() -> Health:
     return Health(status="ok")
 
 
-@router.get("/readyz", response_model=Health, operation_id="readyz", summary="Database and broker reachable",
-            responses={503: {"content": {"application/problem+json": {}}}})
+@router.get(
+    "/readyz",
+    response_model=Health,
+    operation_id="readyz",
+    summary="Database and broker reachable",
+    responses={503: {"content": {"application/problem+json": {}}}},
+)
 def readyz(request: Request) -> Health | Response:
     state = request.app.state
     checks = {"database": check_database(state.sessions), "broker": check_broker(state.celery)}

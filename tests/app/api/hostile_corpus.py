@@ -21,12 +21,22 @@ def hostile_settings(tmp_path, database_url):
     """conftest's settings with a smaller upload limit (so 413 is cheap to reach) and a rate limit
     the corpus never reaches."""
     from app.core.settings import Settings
-    return Settings(home=tmp_path / "home", database_url=database_url, lease_seconds=30, heartbeat_seconds=1,
-                    reaper_interval_seconds=0.5, requeue_after_seconds=60, max_upload_bytes=UPLOAD_LIMIT,
-                    rate_limit_per_minute=100_000, rate_limit_burst=10_000)
+
+    return Settings(
+        home=tmp_path / "home",
+        database_url=database_url,
+        lease_seconds=30,
+        heartbeat_seconds=1,
+        reaper_interval_seconds=0.5,
+        requeue_after_seconds=60,
+        max_upload_bytes=UPLOAD_LIMIT,
+        rate_limit_per_minute=100_000,
+        rate_limit_burst=10_000,
+    )
 
 
 # -- building bad bodies -----------------------------------------------------------------------
+
 
 @dataclass
 class Ctx:
@@ -51,17 +61,20 @@ def join(rows: list[list[str]]) -> bytes:
 
 def edit(*cells: tuple[int, str, Callable[[str], str] | str]):
     """CSV content with cells changed: (file row, column, new text or f(old text))."""
+
     def build(ctx: Ctx) -> bytes:
         rows = lines(ctx)
         for row, column, value in cells:
             j = rows[0].index(column)
             rows[row - 1][j] = value(rows[row - 1][j]) if callable(value) else value
         return join(rows)
+
     return build
 
 
 def edit_trial(trial: str, **values: str):
     """Every row of one trial gets these texts in these columns."""
+
     def build(ctx: Ctx) -> bytes:
         rows = lines(ctx)
         for column, value in values.items():
@@ -70,12 +83,14 @@ def edit_trial(trial: str, **values: str):
                 if r[0] == trial:
                     r[j] = value
         return join(rows)
+
     return build
 
 
 def columns_csv(change: Callable[[dict], dict]):
     def build(ctx: Ctx) -> bytes:
         return to_csv(change({k: np.array(v) for k, v in ctx.columns.items()}))
+
     return build
 
 
@@ -128,6 +143,7 @@ def json_rows(change: Callable[[list[dict]], object] | None = None, n: int | Non
     def build(ctx: Ctx) -> bytes:
         rows = records(ctx, n)
         return json.dumps(change(rows) if change else rows).encode()
+
     return build
 
 
@@ -135,12 +151,14 @@ def set_row(i: int, **values):
     def change(rows):
         rows[i].update(values)
         return rows
+
     return change
 
 
 def parquet(ctx: Ctx, change: Callable | None = None) -> bytes:
     import pyarrow as pa
     import pyarrow.parquet as pq
+
     table = pa.table({k: np.asarray(v) for k, v in ctx.columns.items()})
     if change:
         table = change(table)
@@ -155,6 +173,7 @@ def parquet_with(change):
 
 def x_as_timestamps(table):
     import pyarrow as pa
+
     i = table.column_names.index("x")
     stamps = pa.array(np.arange(table.num_rows).astype("datetime64[s]"))
     return table.set_column(i, "x", stamps)
@@ -168,6 +187,7 @@ def parquet_name_not_utf8(ctx: Ctx) -> bytes:
     """A Parquet file whose footer names a column in bytes that are not UTF-8."""
     import pyarrow as pa
     import pyarrow.parquet as pq
+
     out = io.BytesIO()
     pq.write_table(pa.table({k: np.asarray(v) for k, v in ctx.columns.items()}), out, store_schema=False)
     return out.getvalue().replace(b"target_y", b"target\xc3\x28")
@@ -175,15 +195,19 @@ def parquet_name_not_utf8(ctx: Ctx) -> bytes:
 
 # -- sending ---------------------------------------------------------------------------------
 
+
 def up(content, filename="trials.csv", ctype="text/csv", metadata=None, **headers):
     """An upload; `content` is bytes or f(ctx) → bytes; `metadata` a dict (sent as JSON) or raw text."""
+
     def send(ctx: Ctx):
         body = content(ctx) if callable(content) else content
         data = None
         if metadata is not None:
             data = {"metadata": metadata if isinstance(metadata, str) else json.dumps(metadata)}
-        return ctx.client.post("/v1/datasets", files={"file": (filename, body, ctype)}, data=data,
-                               headers={**ctx.headers, **headers})
+        return ctx.client.post(
+            "/v1/datasets", files={"file": (filename, body, ctype)}, data=data, headers={**ctx.headers, **headers}
+        )
+
     return send
 
 
@@ -198,16 +222,20 @@ def raw(method: str, path: str, content=None, ctype: str | None = None, key=True
             h["Content-Type"] = ctype
         body = content(ctx) if callable(content) else content
         return ctx.client.request(method, path, content=body, headers=h)
+
     return send
 
 
 def fit(body, **headers):
     """POST /v1/fits; "$DATASET" anywhere in the body becomes the uploaded dataset's id."""
+
     def send(ctx: Ctx):
         b = body(ctx) if callable(body) else body
         text = json.dumps(b).replace('"$DATASET"', json.dumps(ctx.dataset))
-        return ctx.client.post("/v1/fits", content=text.encode(),
-                               headers={**ctx.headers, "Content-Type": "application/json", **headers})
+        return ctx.client.post(
+            "/v1/fits", content=text.encode(), headers={**ctx.headers, "Content-Type": "application/json", **headers}
+        )
+
     return send
 
 
@@ -219,12 +247,14 @@ def with_key(key: str | bytes | Callable[[Ctx], str], path="/v1/datasets"):
     def send(ctx: Ctx):
         value = key(ctx) if callable(key) else key
         return ctx.client.get(path, headers={"X-API-Key": value})
+
     return send
 
 
 def form(data: dict | None = None, files: dict | None = None):
     def send(ctx: Ctx):
         return ctx.client.post("/v1/datasets", data=data, files=files, headers=ctx.headers)
+
     return send
 
 
@@ -233,7 +263,9 @@ def streamed(path, chunks: int, chunk: bytes, ctype):
         def body():  # no Content-Length: the limit must bite while the body streams
             for _ in range(chunks):
                 yield chunk
+
         return ctx.client.post(path, content=body(), headers={**ctx.headers, "Content-Type": ctype})
+
     return send
 
 
@@ -262,327 +294,891 @@ CORPUS = [
     # -- values ---------------------------------------------------------------------------
     Bad("nan-cell", up(edit((5, "x", "nan"))), 422, ("row 5", "column x", "not a finite number"), "not-finite"),
     Bad("inf-cell", up(edit((6, "v", "inf"))), 422, ("row 6", "column v", "not a finite number"), "not-finite"),
-    Bad("minus-inf-action", up(edit((4, "action_w", "-inf"))), 422, ("row 4", "column action_w", "not a finite"),
-        "not-finite"),
-    Bad("overflowing-literal", up(edit((5, "y", "1e999"))), 422, ("row 5", "column y", "not a finite"),
-        "not-finite"),
-    Bad("nan-in-json", up(json_rows(set_row(3, heading=float("nan"))), "t.json", "application/json"), 422,
-        ("row 4", "column heading", "not a finite"), "not-finite"),
-    Bad("text-in-number", up(edit((5, "x", "abc"))), 422, ("row 5", "column x", "'abc' is not a number"),
-        "not-a-number"),
+    Bad(
+        "minus-inf-action",
+        up(edit((4, "action_w", "-inf"))),
+        422,
+        ("row 4", "column action_w", "not a finite"),
+        "not-finite",
+    ),
+    Bad("overflowing-literal", up(edit((5, "y", "1e999"))), 422, ("row 5", "column y", "not a finite"), "not-finite"),
+    Bad(
+        "nan-in-json",
+        up(json_rows(set_row(3, heading=float("nan"))), "t.json", "application/json"),
+        422,
+        ("row 4", "column heading", "not a finite"),
+        "not-finite",
+    ),
+    Bad(
+        "text-in-number", up(edit((5, "x", "abc"))), 422, ("row 5", "column x", "'abc' is not a number"), "not-a-number"
+    ),
     Bad("empty-cell", up(edit((7, "y", ""))), 422, ("row 7", "column y", "empty cell"), "not-a-number"),
-    Bad("bool-in-number-json", up(json_rows(set_row(2, x=True)), "t.json", "application/json"), 422,
-        ("row 3", "column x", "true is not a number"), "not-a-number"),
-    Bad("object-in-number-json", up(json_rows(set_row(2, v={"$gt": 0})), "t.json", "application/json"), 422,
-        ("row 3", "column v", "is not a number"), "not-a-number"),
-    Bad("nested-in-text-json", up(json_rows(lambda rows: [{**r, "condition": [1, [2]]} for r in rows]),
-                                  "t.json", "application/json"), 422,
-        ("row 1", "column condition", "nested value"), "invalid-value"),
-    Bad("fractional-trial-id-json", up(json_rows(set_row(0, trial=1.5)), "t.json", "application/json"), 422,
-        ("row 1", "column trial", "1.5 is not a trial id"), "invalid-value"),
-    Bad("bad-boolean", up(add_column("rewarded", "maybe")), 422, ("column rewarded", "not a boolean"),
-        "invalid-value"),
-    Bad("control-char-in-text", up(add_column("subject", "m\x017")), 422, ("column subject", "control characters"),
-        "invalid-value"),
-    Bad("huge-value-one-cell", up(edit((5, "x", "1e300"))), 422, ("row 5", "column x", "beyond ±1000 m"),
-        "out-of-range"),
+    Bad(
+        "bool-in-number-json",
+        up(json_rows(set_row(2, x=True)), "t.json", "application/json"),
+        422,
+        ("row 3", "column x", "true is not a number"),
+        "not-a-number",
+    ),
+    Bad(
+        "object-in-number-json",
+        up(json_rows(set_row(2, v={"$gt": 0})), "t.json", "application/json"),
+        422,
+        ("row 3", "column v", "is not a number"),
+        "not-a-number",
+    ),
+    Bad(
+        "nested-in-text-json",
+        up(json_rows(lambda rows: [{**r, "condition": [1, [2]]} for r in rows]), "t.json", "application/json"),
+        422,
+        ("row 1", "column condition", "nested value"),
+        "invalid-value",
+    ),
+    Bad(
+        "fractional-trial-id-json",
+        up(json_rows(set_row(0, trial=1.5)), "t.json", "application/json"),
+        422,
+        ("row 1", "column trial", "1.5 is not a trial id"),
+        "invalid-value",
+    ),
+    Bad("bad-boolean", up(add_column("rewarded", "maybe")), 422, ("column rewarded", "not a boolean"), "invalid-value"),
+    Bad(
+        "control-char-in-text",
+        up(add_column("subject", "m\x017")),
+        422,
+        ("column subject", "control characters"),
+        "invalid-value",
+    ),
+    Bad(
+        "huge-value-one-cell", up(edit((5, "x", "1e300"))), 422, ("row 5", "column x", "beyond ±1000 m"), "out-of-range"
+    ),
     # A whole trial far away is self-consistent: only a bound on magnitudes catches it.
-    Bad("huge-values-whole-trial", up(edit_trial("2", x="1e300", target_x="1e300")), 422,
-        ("row 13", "column x", "beyond"), "out-of-range"),
+    Bad(
+        "huge-values-whole-trial",
+        up(edit_trial("2", x="1e300", target_x="1e300")),
+        422,
+        ("row 13", "column x", "beyond"),
+        "out-of-range",
+    ),
     Bad("huge-time", up(edit_trial("1", t="1e300")), 422, ("row 2", "column t", "beyond"), "out-of-range"),
     Bad("five-thousand-digit-number-csv", up(edit((5, "x", BIG_INT))), 422, ("row 5", "column x"), "not-finite"),
-    Bad("five-thousand-digit-number-json",
-        up(lambda ctx: b'[{"trial": ' + BIG_INT.encode() + b'}]', "t.json", "application/json"), 422,
-        ("more than", "digits"), "unreadable-file"),
+    Bad(
+        "five-thousand-digit-number-json",
+        up(lambda ctx: b'[{"trial": ' + BIG_INT.encode() + b"}]", "t.json", "application/json"),
+        422,
+        ("more than", "digits"),
+        "unreadable-file",
+    ),
     # -- columns --------------------------------------------------------------------------
     Bad("missing-column", up(drop("y")), 422, ("missing required column(s) y",), "missing-column"),
-    Bad("missing-columns", up(drop("target_x", "target_y", "w")), 422, ("w, target_x, target_y",),
-        "missing-column"),
+    Bad("missing-columns", up(drop("target_x", "target_y", "w")), 422, ("w, target_x, target_y",), "missing-column"),
     Bad("extra-column", up(add_column("speed", 1.0)), 422, ("unknown column(s) 'speed'",), "unknown-column"),
-    Bad("wrong-case-column", up(lambda ctx: ctx.csv.replace(b"heading", b"Heading", 1)), 422,
-        ("'Heading' (did you mean heading?)",), "unknown-column"),
-    Bad("duplicated-column", up(lambda ctx: ctx.csv.replace(b"target_y", b"x", 1)), 422,
-        ("column 'x' appears more than once",), "duplicate-column"),
-    Bad("ragged-row", up(lambda ctx: join([r if i != 4 else r[:-2] for i, r in enumerate(lines(ctx))])), 422,
-        ("row 5", "9 fields where the header has 11"), "ragged-row"),
+    Bad(
+        "wrong-case-column",
+        up(lambda ctx: ctx.csv.replace(b"heading", b"Heading", 1)),
+        422,
+        ("'Heading' (did you mean heading?)",),
+        "unknown-column",
+    ),
+    Bad(
+        "duplicated-column",
+        up(lambda ctx: ctx.csv.replace(b"target_y", b"x", 1)),
+        422,
+        ("column 'x' appears more than once",),
+        "duplicate-column",
+    ),
+    Bad(
+        "ragged-row",
+        up(lambda ctx: join([r if i != 4 else r[:-2] for i, r in enumerate(lines(ctx))])),
+        422,
+        ("row 5", "9 fields where the header has 11"),
+        "ragged-row",
+    ),
     # -- time -----------------------------------------------------------------------------
-    Bad("non-monotone-time", up(edit((5, "t", "0.4"), (6, "t", "0.3"))), 422,
-        ("row 6", "column t", "time must increase"), "non-monotone-time"),
-    Bad("duplicated-time", up(lambda ctx: join([r if i != 5 else [r[0], lines(ctx)[4][1]] + r[2:]
-                                                for i, r in enumerate(lines(ctx))])), 422,
-        ("row 6", "column t", "repeats the previous row"), "non-monotone-time"),
+    Bad(
+        "non-monotone-time",
+        up(edit((5, "t", "0.4"), (6, "t", "0.3"))),
+        422,
+        ("row 6", "column t", "time must increase"),
+        "non-monotone-time",
+    ),
+    Bad(
+        "duplicated-time",
+        up(lambda ctx: join([r if i != 5 else [r[0], lines(ctx)[4][1]] + r[2:] for i, r in enumerate(lines(ctx))])),
+        422,
+        ("row 6", "column t", "repeats the previous row"),
+        "non-monotone-time",
+    ),
     # 0.3 after the simulator's 0.1 + 0.2 = 0.30000000000000004: the message must show the difference.
-    Bad("time-back-by-a-rounding", up(edit((6, "t", "0.3"))), 422,
-        ("row 6", "time 0.3 s is before the previous row's 0.30000000000000004 s"), "non-monotone-time"),
-    Bad("dt-mismatch-one-step", up(edit((6, "t", "0.45"))), 422, ("row 6", "column t", "time step"),
-        "dt-mismatch"),
+    Bad(
+        "time-back-by-a-rounding",
+        up(edit((6, "t", "0.3"))),
+        422,
+        ("row 6", "time 0.3 s is before the previous row's 0.30000000000000004 s"),
+        "non-monotone-time",
+    ),
+    Bad("dt-mismatch-one-step", up(edit((6, "t", "0.45"))), 422, ("row 6", "column t", "time step"), "dt-mismatch"),
     Bad("dt-declared-mismatch", good_csv({"dt": 0.2}), 422, ("Δt = 0.2 s (declared)",), "dt-mismatch"),
     Bad("dt-not-the-ensembles", up(shift("t", 2.0)), 422, ("differs from the ensemble's Δt",), "dt-mismatch"),
-    Bad("time-unit-wrong", good_csv({"time_unit": "ms"}), 422, ("differs from the ensemble's Δt",),
-        "dt-mismatch"),
+    Bad("time-unit-wrong", good_csv({"time_unit": "ms"}), 422, ("differs from the ensemble's Δt",), "dt-mismatch"),
     # -- actions and kinematics -------------------------------------------------------------
-    Bad("action-over-one", up(edit((5, "action_v", "1.7"))), 422, ("row 5", "column action_v", "outside [-1, 1]"),
-        "action-out-of-range"),
-    Bad("action-under-minus-one", up(edit((8, "action_w", "-3"))), 422,
-        ("row 8", "column action_w", "-3 is outside [-1, 1]"), "action-out-of-range"),
-    Bad("world-gain-inconsistent", good_csv({"world": {"gain_v": 3.0}}), 422,
-        ("column v", "world gain_v 3 m/s"), "kinematics-mismatch"),
-    Bad("units-inconsistent", good_csv({"length_unit": "cm"}), 422, ("check the declared world and units",),
-        "kinematics-mismatch"),
-    Bad("position-jump", up(edit((5, "x", lambda s: repr(float(s) + 0.5)))), 422,
-        ("row 5", "column x", "previous x + v·cos(heading)·Δt"), "kinematics-mismatch"),
-    Bad("heading-jump", up(edit((6, "heading", lambda s: repr(float(s) + 1.0)))), 422,
-        ("row 6", "column heading"), "kinematics-mismatch"),
-    Bad("target-moved", up(edit((7, "target_x", lambda s: repr(float(s) + 1.0)))), 422,
-        ("row 7", "column target_x", "target moved within trial 1"), "target-moved"),
+    Bad(
+        "action-over-one",
+        up(edit((5, "action_v", "1.7"))),
+        422,
+        ("row 5", "column action_v", "outside [-1, 1]"),
+        "action-out-of-range",
+    ),
+    Bad(
+        "action-under-minus-one",
+        up(edit((8, "action_w", "-3"))),
+        422,
+        ("row 8", "column action_w", "-3 is outside [-1, 1]"),
+        "action-out-of-range",
+    ),
+    Bad(
+        "world-gain-inconsistent",
+        good_csv({"world": {"gain_v": 3.0}}),
+        422,
+        ("column v", "world gain_v 3 m/s"),
+        "kinematics-mismatch",
+    ),
+    Bad(
+        "units-inconsistent",
+        good_csv({"length_unit": "cm"}),
+        422,
+        ("check the declared world and units",),
+        "kinematics-mismatch",
+    ),
+    Bad(
+        "position-jump",
+        up(edit((5, "x", lambda s: repr(float(s) + 0.5)))),
+        422,
+        ("row 5", "column x", "previous x + v·cos(heading)·Δt"),
+        "kinematics-mismatch",
+    ),
+    Bad(
+        "heading-jump",
+        up(edit((6, "heading", lambda s: repr(float(s) + 1.0)))),
+        422,
+        ("row 6", "column heading"),
+        "kinematics-mismatch",
+    ),
+    Bad(
+        "target-moved",
+        up(edit((7, "target_x", lambda s: repr(float(s) + 1.0)))),
+        422,
+        ("row 7", "column target_x", "target moved within trial 1"),
+        "target-moved",
+    ),
     # -- empty and degenerate ---------------------------------------------------------------
     Bad("empty-file", up(b""), 422, ("the file is empty",), "empty"),
     Bad("whitespace-file", up(b" \n\n  \n"), 422, ("the file is empty",), "empty"),
     Bad("header-only", up(HEADER.encode() + b"\n"), 422, ("no data rows",), "empty"),
     Bad("every-trial-one-row", up(first_rows), 422, ("no trial has two or more rows",), "empty"),
-    Bad("every-trial-too-long", up(standing_still(70)), 422, ("all 1 trials were excluded (too long: 1)",),
-        "empty"),
+    Bad("every-trial-too-long", up(standing_still(70)), 422, ("all 1 trials were excluded (too long: 1)",), "empty"),
     # 1,000,000 one-row trials (27 MB): every trial too short, found in a couple of seconds.
-    Bad("million-tiny-trials", up(lambda ctx: million_tiny_trials()), 422, ("no trial has two or more rows",),
-        "empty", max_seconds=15),
+    Bad(
+        "million-tiny-trials",
+        up(lambda ctx: million_tiny_trials()),
+        422,
+        ("no trial has two or more rows",),
+        "empty",
+        max_seconds=15,
+    ),
     Bad("json-empty-list", up(b"[]", "t.json", "application/json"), 422, ("no data rows",), "empty"),
     # -- encodings and formats ----------------------------------------------------------------
-    Bad("malformed-utf8-cell", up(lambda ctx: ctx.csv.replace(b"\n", b",\xff\xfe\n").replace(
-        HEADER.encode() + b",\xff\xfe", HEADER.encode() + b",subject", 1)), 422,
-        ("line 2", "not valid UTF-8"), "unreadable-file"),
-    Bad("malformed-utf8-header", up(lambda ctx: b"tri\xc3\x28l" + ctx.csv[5:]), 422,
-        ("line 1", "not valid UTF-8"), "unreadable-file"),
-    Bad("utf16-file", up(lambda ctx: ctx.csv.decode().encode("utf-16")), 422, ("not valid UTF-8",),
-        "unreadable-file"),
-    Bad("zip-disguised-as-csv", up(b"PK\x03\x04\x14\x00\x08\x00\x08\x00\xa4\x8b\xf1\x56\x00"), 422,
-        ("not valid UTF-8",), "unreadable-file"),
-    Bad("content-type-image", up(lambda ctx: ctx.csv, "trials.png", "image/png"), 422,
-        ("content type 'image/png' is not supported",), "unsupported-format"),
-    Bad("content-type-html", up(b"<html><script>alert(1)</script></html>", "x.html", "text/html"), 422,
-        ("content type 'text/html' is not supported",), "unsupported-format"),
-    Bad("type-contradicts-extension", up(lambda ctx: ctx.csv, "trials.parquet", "text/csv"), 422,
-        ("content type says csv but the file name 'trials.parquet' says parquet",), "unsupported-format"),
-    Bad("parquet-declared-csv-sent", up(lambda ctx: ctx.csv, "t.parquet", "application/vnd.apache.parquet"), 422,
-        ("declared parquet but its content is not Parquet",), "unsupported-format"),
-    Bad("csv-declared-parquet-sent", up(parquet, "t.csv", "text/csv"), 422,
-        ("declared csv but its content is Parquet",), "unsupported-format"),
-    Bad("truncated-parquet", up(lambda ctx: parquet(ctx)[: len(parquet(ctx)) // 2], "t.parquet",
-                                "application/octet-stream"), 422, ("not a readable Parquet file",),
-        "unreadable-file"),
-    Bad("parquet-magic-only", up(b"PAR1" + b"\x00" * 64 + b"PAR1", "t.parquet", "application/octet-stream"), 422,
-        ("not a readable Parquet file",), "unreadable-file"),
-    Bad("parquet-timestamp-column", up(parquet_with(x_as_timestamps), "t.parquet", "application/vnd.apache.parquet"),
-        422, ("column x", "has Parquet type timestamp"), "not-a-number"),
-    Bad("parquet-column-name-not-utf8", up(parquet_name_not_utf8, "t.parquet", "application/vnd.apache.parquet"),
-        422, ("not a readable Parquet file", "UnicodeDecodeError"), "unreadable-file"),
-    Bad("parquet-missing-column", up(parquet_with(without_y), "t.parquet", "application/vnd.apache.parquet"), 422,
-        ("missing required column(s) y",), "missing-column"),
-    Bad("unknown-extension", up(lambda ctx: ctx.csv, "trials.xlsx", "application/octet-stream"), 422,
-        ("cannot tell the format of this file name 'trials.xlsx'",), "unsupported-format"),
+    Bad(
+        "malformed-utf8-cell",
+        up(
+            lambda ctx: ctx.csv.replace(b"\n", b",\xff\xfe\n").replace(
+                HEADER.encode() + b",\xff\xfe", HEADER.encode() + b",subject", 1
+            )
+        ),
+        422,
+        ("line 2", "not valid UTF-8"),
+        "unreadable-file",
+    ),
+    Bad(
+        "malformed-utf8-header",
+        up(lambda ctx: b"tri\xc3\x28l" + ctx.csv[5:]),
+        422,
+        ("line 1", "not valid UTF-8"),
+        "unreadable-file",
+    ),
+    Bad("utf16-file", up(lambda ctx: ctx.csv.decode().encode("utf-16")), 422, ("not valid UTF-8",), "unreadable-file"),
+    Bad(
+        "zip-disguised-as-csv",
+        up(b"PK\x03\x04\x14\x00\x08\x00\x08\x00\xa4\x8b\xf1\x56\x00"),
+        422,
+        ("not valid UTF-8",),
+        "unreadable-file",
+    ),
+    Bad(
+        "content-type-image",
+        up(lambda ctx: ctx.csv, "trials.png", "image/png"),
+        422,
+        ("content type 'image/png' is not supported",),
+        "unsupported-format",
+    ),
+    Bad(
+        "content-type-html",
+        up(b"<html><script>alert(1)</script></html>", "x.html", "text/html"),
+        422,
+        ("content type 'text/html' is not supported",),
+        "unsupported-format",
+    ),
+    Bad(
+        "type-contradicts-extension",
+        up(lambda ctx: ctx.csv, "trials.parquet", "text/csv"),
+        422,
+        ("content type says csv but the file name 'trials.parquet' says parquet",),
+        "unsupported-format",
+    ),
+    Bad(
+        "parquet-declared-csv-sent",
+        up(lambda ctx: ctx.csv, "t.parquet", "application/vnd.apache.parquet"),
+        422,
+        ("declared parquet but its content is not Parquet",),
+        "unsupported-format",
+    ),
+    Bad(
+        "csv-declared-parquet-sent",
+        up(parquet, "t.csv", "text/csv"),
+        422,
+        ("declared csv but its content is Parquet",),
+        "unsupported-format",
+    ),
+    Bad(
+        "truncated-parquet",
+        up(lambda ctx: parquet(ctx)[: len(parquet(ctx)) // 2], "t.parquet", "application/octet-stream"),
+        422,
+        ("not a readable Parquet file",),
+        "unreadable-file",
+    ),
+    Bad(
+        "parquet-magic-only",
+        up(b"PAR1" + b"\x00" * 64 + b"PAR1", "t.parquet", "application/octet-stream"),
+        422,
+        ("not a readable Parquet file",),
+        "unreadable-file",
+    ),
+    Bad(
+        "parquet-timestamp-column",
+        up(parquet_with(x_as_timestamps), "t.parquet", "application/vnd.apache.parquet"),
+        422,
+        ("column x", "has Parquet type timestamp"),
+        "not-a-number",
+    ),
+    Bad(
+        "parquet-column-name-not-utf8",
+        up(parquet_name_not_utf8, "t.parquet", "application/vnd.apache.parquet"),
+        422,
+        ("not a readable Parquet file", "UnicodeDecodeError"),
+        "unreadable-file",
+    ),
+    Bad(
+        "parquet-missing-column",
+        up(parquet_with(without_y), "t.parquet", "application/vnd.apache.parquet"),
+        422,
+        ("missing required column(s) y",),
+        "missing-column",
+    ),
+    Bad(
+        "unknown-extension",
+        up(lambda ctx: ctx.csv, "trials.xlsx", "application/octet-stream"),
+        422,
+        ("cannot tell the format of this file name 'trials.xlsx'",),
+        "unsupported-format",
+    ),
     # -- JSON shapes and bombs ----------------------------------------------------------------
-    Bad("json-nesting-bomb-arrays", up(b"[" * DEEP, "t.json", "application/json"), 422, ("nested too deeply",),
-        "unreadable-file"),
-    Bad("json-nesting-bomb-objects", up(b'{"a":' * DEEP, "t.json", "application/json"), 422,
-        ("nested too deeply",), "unreadable-file"),
+    Bad(
+        "json-nesting-bomb-arrays",
+        up(b"[" * DEEP, "t.json", "application/json"),
+        422,
+        ("nested too deeply",),
+        "unreadable-file",
+    ),
+    Bad(
+        "json-nesting-bomb-objects",
+        up(b'{"a":' * DEEP, "t.json", "application/json"),
+        422,
+        ("nested too deeply",),
+        "unreadable-file",
+    ),
     Bad("json-scalar", up(b"42", "t.json", "application/json"), 422, ("found a int",), "unreadable-file"),
-    Bad("json-truncated", up(b'{"trial": [1,', "t.json", "application/json"), 422, ("not valid JSON at line 1",),
-        "unreadable-file"),
-    Bad("json-rows-not-objects", up(b"[[1, 2, 3]]", "t.json", "application/json"), 422,
-        ("row 1", "expected an object of column values, found a list"), "unreadable-file"),
-    Bad("json-ragged-rows", up(json_rows(lambda rows: rows[:3] + [{k: v for k, v in rows[3].items() if k != "x"}]),
-                               "t.json", "application/json"), 422, ("row 4", "lacks the column(s) x"),
-        "missing-column"),
-    Bad("json-column-not-array", up(lambda ctx: json.dumps({k: 1 for k in ctx.columns}).encode(), "t.json",
-                                    "application/json"), 422, ("column trial", "expected an array of values"),
-        "unreadable-file"),
-    Bad("json-columns-ragged", up(lambda ctx: json.dumps({k: [0.0] * (3 if k == "x" else 4) for k in ctx.columns})
-                                  .encode(), "t.json", "application/json"), 422,
-        ("column x", "3 values where column trial has 4"), "ragged-row"),
+    Bad(
+        "json-truncated",
+        up(b'{"trial": [1,', "t.json", "application/json"),
+        422,
+        ("not valid JSON at line 1",),
+        "unreadable-file",
+    ),
+    Bad(
+        "json-rows-not-objects",
+        up(b"[[1, 2, 3]]", "t.json", "application/json"),
+        422,
+        ("row 1", "expected an object of column values, found a list"),
+        "unreadable-file",
+    ),
+    Bad(
+        "json-ragged-rows",
+        up(
+            json_rows(lambda rows: rows[:3] + [{k: v for k, v in rows[3].items() if k != "x"}]),
+            "t.json",
+            "application/json",
+        ),
+        422,
+        ("row 4", "lacks the column(s) x"),
+        "missing-column",
+    ),
+    Bad(
+        "json-column-not-array",
+        up(lambda ctx: json.dumps({k: 1 for k in ctx.columns}).encode(), "t.json", "application/json"),
+        422,
+        ("column trial", "expected an array of values"),
+        "unreadable-file",
+    ),
+    Bad(
+        "json-columns-ragged",
+        up(
+            lambda ctx: json.dumps({k: [0.0] * (3 if k == "x" else 4) for k in ctx.columns}).encode(),
+            "t.json",
+            "application/json",
+        ),
+        422,
+        ("column x", "3 values where column trial has 4"),
+        "ragged-row",
+    ),
     # -- metadata -------------------------------------------------------------------------------
     Bad("metadata-not-json", good_csv("{not json"), 422, ("metadata", "Invalid JSON"), "invalid-metadata"),
     Bad("metadata-a-list", good_csv("[1]"), 422, ("metadata: Input should be an object",), "invalid-metadata"),
     Bad("metadata-unknown-field", good_csv({"colour": "red"}), 422, ("metadata.colour",), "invalid-metadata"),
     Bad("metadata-bad-unit", good_csv({"angle_unit": "grad"}), 422, ("metadata.angle_unit",), "invalid-metadata"),
-    Bad("metadata-negative-dt", good_csv({"dt": -0.1}), 422, ("metadata.dt", "finite number of seconds > 0"),
-        "invalid-metadata"),
+    Bad(
+        "metadata-negative-dt",
+        good_csv({"dt": -0.1}),
+        422,
+        ("metadata.dt", "finite number of seconds > 0"),
+        "invalid-metadata",
+    ),
     Bad("metadata-nan-dt", good_csv('{"dt": NaN}'), 422, ("metadata.dt",), "invalid-metadata"),
     Bad("metadata-text-dt", good_csv({"dt": "fast"}), 422, ("metadata.dt",), "invalid-metadata"),
-    Bad("metadata-unknown-world", good_csv({"world": {"gravity": 9.8}}), 422, ("unknown world parameter(s) gravity",),
-        "invalid-metadata"),
-    Bad("metadata-world-text", good_csv({"world": {"gain_v": "2"}}), 422, ("metadata.world.gain_v",),
-        "invalid-metadata"),
-    Bad("metadata-world-negative", good_csv({"world": {"proc_noise_v": -1.0}}), 422,
-        ("proc_noise_v must be a finite non-negative number",), "invalid-metadata"),
-    Bad("metadata-dt-contradiction", good_csv({"dt": 0.1, "world": {"dt": 0.2}}), 422,
-        ("world.dt = 0.2 s contradicts dt = 0.1 s",), "invalid-metadata"),
-    Bad("metadata-nesting-bomb", good_csv('{"world": ' + META_DEEP + "}"), 422, ("recursion limit",),
-        "invalid-metadata"),
-    Bad("metadata-huge-number", good_csv('{"dt": ' + BIG_INT + "}"), 422, ("metadata", "number out of range"),
-        "invalid-metadata"),
-    Bad("metadata-oversized-field", good_csv('{"name": "' + "a" * (1100 * 1024) + '"}'), 400,
-        ("exceeded maximum size",), "bad-request"),
-    Bad("name-too-long", good_csv({"name": "m" * 201}), 422, ("metadata.name", "at most 200 characters"),
-        "invalid-metadata"),
-    Bad("name-control-character", good_csv({"name": "mouse\x007"}), 422, ("metadata.name", "control characters"),
-        "invalid-metadata"),
+    Bad(
+        "metadata-unknown-world",
+        good_csv({"world": {"gravity": 9.8}}),
+        422,
+        ("unknown world parameter(s) gravity",),
+        "invalid-metadata",
+    ),
+    Bad(
+        "metadata-world-text", good_csv({"world": {"gain_v": "2"}}), 422, ("metadata.world.gain_v",), "invalid-metadata"
+    ),
+    Bad(
+        "metadata-world-negative",
+        good_csv({"world": {"proc_noise_v": -1.0}}),
+        422,
+        ("proc_noise_v must be a finite non-negative number",),
+        "invalid-metadata",
+    ),
+    Bad(
+        "metadata-dt-contradiction",
+        good_csv({"dt": 0.1, "world": {"dt": 0.2}}),
+        422,
+        ("world.dt = 0.2 s contradicts dt = 0.1 s",),
+        "invalid-metadata",
+    ),
+    Bad(
+        "metadata-nesting-bomb", good_csv('{"world": ' + META_DEEP + "}"), 422, ("recursion limit",), "invalid-metadata"
+    ),
+    Bad(
+        "metadata-huge-number",
+        good_csv('{"dt": ' + BIG_INT + "}"),
+        422,
+        ("metadata", "number out of range"),
+        "invalid-metadata",
+    ),
+    Bad(
+        "metadata-oversized-field",
+        good_csv('{"name": "' + "a" * (1100 * 1024) + '"}'),
+        400,
+        ("exceeded maximum size",),
+        "bad-request",
+    ),
+    Bad(
+        "name-too-long",
+        good_csv({"name": "m" * 201}),
+        422,
+        ("metadata.name", "at most 200 characters"),
+        "invalid-metadata",
+    ),
+    Bad(
+        "name-control-character",
+        good_csv({"name": "mouse\x007"}),
+        422,
+        ("metadata.name", "control characters"),
+        "invalid-metadata",
+    ),
     # Formula injection: a dataset name that a spreadsheet would run if the name were ever exported.
-    Bad("name-formula-equals", good_csv({"name": "=cmd|' /C calc'!A0"}), 422,
-        ("metadata.name", "must not start with '='", "formula"), "invalid-metadata"),
-    Bad("name-formula-plus", good_csv({"name": "+SUM(1,2)"}), 422, ("metadata.name", "must not start with '+'"),
-        "invalid-metadata"),
-    Bad("name-formula-minus", good_csv({"name": "-2+3+cmd|' /C calc'!A0"}), 422,
-        ("metadata.name", "must not start with '-'"), "invalid-metadata"),
-    Bad("name-formula-at", good_csv({"name": "@SUM(1+1)*cmd|' /C calc'!A0"}), 422,
-        ("metadata.name", "must not start with '@'"), "invalid-metadata"),
-    Bad("name-formula-after-spaces", good_csv({"name": "   =HYPERLINK(\"http://x\")"}), 422,
-        ("metadata.name", "must not start with '='"), "invalid-metadata"),
-    Bad("name-leading-tab", good_csv({"name": "\t=1+1"}), 422, ("metadata.name", "control characters"),
-        "invalid-metadata"),
-    Bad("name-leading-cr", good_csv({"name": "\r=1+1"}), 422, ("metadata.name", "control characters"),
-        "invalid-metadata"),
+    Bad(
+        "name-formula-equals",
+        good_csv({"name": "=cmd|' /C calc'!A0"}),
+        422,
+        ("metadata.name", "must not start with '='", "formula"),
+        "invalid-metadata",
+    ),
+    Bad(
+        "name-formula-plus",
+        good_csv({"name": "+SUM(1,2)"}),
+        422,
+        ("metadata.name", "must not start with '+'"),
+        "invalid-metadata",
+    ),
+    Bad(
+        "name-formula-minus",
+        good_csv({"name": "-2+3+cmd|' /C calc'!A0"}),
+        422,
+        ("metadata.name", "must not start with '-'"),
+        "invalid-metadata",
+    ),
+    Bad(
+        "name-formula-at",
+        good_csv({"name": "@SUM(1+1)*cmd|' /C calc'!A0"}),
+        422,
+        ("metadata.name", "must not start with '@'"),
+        "invalid-metadata",
+    ),
+    Bad(
+        "name-formula-after-spaces",
+        good_csv({"name": '   =HYPERLINK("http://x")'}),
+        422,
+        ("metadata.name", "must not start with '='"),
+        "invalid-metadata",
+    ),
+    Bad(
+        "name-leading-tab",
+        good_csv({"name": "\t=1+1"}),
+        422,
+        ("metadata.name", "control characters"),
+        "invalid-metadata",
+    ),
+    Bad(
+        "name-leading-cr",
+        good_csv({"name": "\r=1+1"}),
+        422,
+        ("metadata.name", "control characters"),
+        "invalid-metadata",
+    ),
     # -- the form itself ----------------------------------------------------------------------------
     Bad("no-file-field", form(data={"metadata": "{}"}), 422, ("file: Field required",), "invalid-request"),
     Bad("file-as-text-field", form(data={"file": HEADER}), 422, ("file",), "invalid-request"),
-    Bad("json-body-instead-of-form", raw("POST", "/v1/datasets", b"{}", "application/json"), 422,
-        ("file: Field required",), "invalid-request"),
-    Bad("urlencoded-body", raw("POST", "/v1/datasets", b"file=trial%2Ct", "application/x-www-form-urlencoded"), 422,
-        ("file",), "invalid-request"),
-    Bad("broken-multipart", raw("POST", "/v1/datasets", b"garbage", "multipart/form-data; boundary=zz"), 400,
-        ("Invalid multipart data",), "bad-request"),
-    Bad("multipart-without-boundary", raw("POST", "/v1/datasets", b"garbage", "multipart/form-data"), 400,
-        ("Missing boundary",), "bad-request"),
-    Bad("too-many-form-fields", form(data={f"f{i}": "x" for i in range(1001)}), 400, ("Too many fields",),
-        "bad-request"),
+    Bad(
+        "json-body-instead-of-form",
+        raw("POST", "/v1/datasets", b"{}", "application/json"),
+        422,
+        ("file: Field required",),
+        "invalid-request",
+    ),
+    Bad(
+        "urlencoded-body",
+        raw("POST", "/v1/datasets", b"file=trial%2Ct", "application/x-www-form-urlencoded"),
+        422,
+        ("file",),
+        "invalid-request",
+    ),
+    Bad(
+        "broken-multipart",
+        raw("POST", "/v1/datasets", b"garbage", "multipart/form-data; boundary=zz"),
+        400,
+        ("Invalid multipart data",),
+        "bad-request",
+    ),
+    Bad(
+        "multipart-without-boundary",
+        raw("POST", "/v1/datasets", b"garbage", "multipart/form-data"),
+        400,
+        ("Missing boundary",),
+        "bad-request",
+    ),
+    Bad(
+        "too-many-form-fields", form(data={f"f{i}": "x" for i in range(1001)}), 400, ("Too many fields",), "bad-request"
+    ),
     # -- path-like file names (the name is only ever a label, but these can't be read either) -------
-    Bad("traversal-file-name", up(lambda ctx: ctx.csv, "../../etc/passwd", "application/octet-stream"), 422,
-        ("cannot tell the format of this upload",), "unsupported-format"),
-    Bad("windows-path-file-name", up(lambda ctx: ctx.csv, "..\\..\\boot.ini", "application/octet-stream"), 422,
-        ("cannot tell the format", "boot.ini"), "unsupported-format"),
-    Bad("absolute-exe-file-name", up(lambda ctx: ctx.csv, "/usr/bin/evil.exe", "application/x-msdownload"), 422,
-        ("content type 'application/x-msdownload' is not supported",), "unsupported-format"),
+    Bad(
+        "traversal-file-name",
+        up(lambda ctx: ctx.csv, "../../etc/passwd", "application/octet-stream"),
+        422,
+        ("cannot tell the format of this upload",),
+        "unsupported-format",
+    ),
+    Bad(
+        "windows-path-file-name",
+        up(lambda ctx: ctx.csv, "..\\..\\boot.ini", "application/octet-stream"),
+        422,
+        ("cannot tell the format", "boot.ini"),
+        "unsupported-format",
+    ),
+    Bad(
+        "absolute-exe-file-name",
+        up(lambda ctx: ctx.csv, "/usr/bin/evil.exe", "application/x-msdownload"),
+        422,
+        ("content type 'application/x-msdownload' is not supported",),
+        "unsupported-format",
+    ),
     # -- oversized bodies -----------------------------------------------------------------------------
-    Bad("upload-declared-too-large", up(lambda ctx: b"0" * (UPLOAD_LIMIT + 1)), 413, ("over the limit",),
-        "content-too-large"),
-    Bad("upload-streamed-too-large", streamed("/v1/datasets", 33, b"x" * 2**20, "multipart/form-data; boundary=zz"),
-        413, ("over the limit",), "content-too-large"),
-    Bad("fit-body-too-large", fit({"dataset": "x", "pad": "a" * (2**20 + 1)}), 413, ("over the limit",),
-        "content-too-large"),
-    Bad("fit-body-streamed-too-large", streamed("/v1/fits", 20, b"[" * 100_000, "application/json"), 413,
-        ("over the limit",), "content-too-large"),
+    Bad(
+        "upload-declared-too-large",
+        up(lambda ctx: b"0" * (UPLOAD_LIMIT + 1)),
+        413,
+        ("over the limit",),
+        "content-too-large",
+    ),
+    Bad(
+        "upload-streamed-too-large",
+        streamed("/v1/datasets", 33, b"x" * 2**20, "multipart/form-data; boundary=zz"),
+        413,
+        ("over the limit",),
+        "content-too-large",
+    ),
+    Bad(
+        "fit-body-too-large",
+        fit({"dataset": "x", "pad": "a" * (2**20 + 1)}),
+        413,
+        ("over the limit",),
+        "content-too-large",
+    ),
+    Bad(
+        "fit-body-streamed-too-large",
+        streamed("/v1/fits", 20, b"[" * 100_000, "application/json"),
+        413,
+        ("over the limit",),
+        "content-too-large",
+    ),
     # -- fit requests ------------------------------------------------------------------------------
-    Bad("fit-not-json", raw("POST", "/v1/fits", b"{", "application/json"), 422, ("JSON decode error",),
-        "invalid-request"),
-    Bad("fit-no-body", raw("POST", "/v1/fits", None, "application/json"), 422, ("body: Field required",),
-        "invalid-request"),
+    Bad(
+        "fit-not-json",
+        raw("POST", "/v1/fits", b"{", "application/json"),
+        422,
+        ("JSON decode error",),
+        "invalid-request",
+    ),
+    Bad(
+        "fit-no-body",
+        raw("POST", "/v1/fits", None, "application/json"),
+        422,
+        ("body: Field required",),
+        "invalid-request",
+    ),
     Bad("fit-array-body", fit([]), 422, ("valid dictionary",), "invalid-request"),
-    Bad("fit-text-plain", raw("POST", "/v1/fits", b'{"dataset": "x"}', "text/plain"), 422, ("valid dictionary",),
-        "invalid-request"),
-    Bad("fit-json-nesting-bomb", raw("POST", "/v1/fits", b"[" * DEEP, "application/json"), 400,
-        ("could not be read as JSON",), "bad-request"),
-    Bad("fit-five-thousand-digit-number", raw("POST", "/v1/fits", b'{"dataset": ' + BIG_INT.encode() + b"}",
-                                              "application/json"), 400, ("could not be read as JSON",),
-        "bad-request"),
+    Bad(
+        "fit-text-plain",
+        raw("POST", "/v1/fits", b'{"dataset": "x"}', "text/plain"),
+        422,
+        ("valid dictionary",),
+        "invalid-request",
+    ),
+    Bad(
+        "fit-json-nesting-bomb",
+        raw("POST", "/v1/fits", b"[" * DEEP, "application/json"),
+        400,
+        ("could not be read as JSON",),
+        "bad-request",
+    ),
+    Bad(
+        "fit-five-thousand-digit-number",
+        raw("POST", "/v1/fits", b'{"dataset": ' + BIG_INT.encode() + b"}", "application/json"),
+        400,
+        ("could not be read as JSON",),
+        "bad-request",
+    ),
     Bad("fit-missing-dataset", fit({}), 422, ("dataset: Field required",), "invalid-request"),
-    Bad("fit-empty-dataset", fit({"dataset": ""}), 422, ("dataset: String should have at least 1 character",),
-        "invalid-request"),
-    Bad("fit-long-dataset", fit({"dataset": "a" * 65}), 422, ("dataset: String should have at most 64",),
-        "invalid-request"),
-    Bad("fit-dataset-a-number", fit({"dataset": 5}), 422, ("dataset: Input should be a valid string",),
-        "invalid-request"),
-    Bad("fit-unknown-dataset", fit({"dataset": "0" * 32}), 422, ("no dataset '" + "0" * 32 + "' in your lab",),
-        "unknown-dataset"),
-    Bad("fit-traversal-dataset", fit({"dataset": "../../etc/passwd"}), 422, ("no dataset '../../etc/passwd'",),
-        "unknown-dataset"),
+    Bad(
+        "fit-empty-dataset",
+        fit({"dataset": ""}),
+        422,
+        ("dataset: String should have at least 1 character",),
+        "invalid-request",
+    ),
+    Bad(
+        "fit-long-dataset",
+        fit({"dataset": "a" * 65}),
+        422,
+        ("dataset: String should have at most 64",),
+        "invalid-request",
+    ),
+    Bad(
+        "fit-dataset-a-number",
+        fit({"dataset": 5}),
+        422,
+        ("dataset: Input should be a valid string",),
+        "invalid-request",
+    ),
+    Bad(
+        "fit-unknown-dataset",
+        fit({"dataset": "0" * 32}),
+        422,
+        ("no dataset '" + "0" * 32 + "' in your lab",),
+        "unknown-dataset",
+    ),
+    Bad(
+        "fit-traversal-dataset",
+        fit({"dataset": "../../etc/passwd"}),
+        422,
+        ("no dataset '../../etc/passwd'",),
+        "unknown-dataset",
+    ),
     Bad("fit-nul-dataset", fit({"dataset": "\x00"}), 422, ("no dataset '\\x00' in your lab",), "unknown-dataset"),
-    Bad("fit-extra-field", fit({"dataset": "$DATASET", "priority": 1}), 422,
-        ("priority: Extra inputs are not permitted",), "invalid-request", needs_dataset=True),
-    Bad("fit-options-not-object", fit({"dataset": "$DATASET", "options": 5}), 422, ("options",), "invalid-request",
-        needs_dataset=True),
-    Bad("fit-particles-text", fit({"dataset": "$DATASET", "options": {"particles": "many"}}), 422,
-        ("options.particles",), "invalid-request", needs_dataset=True),
-    Bad("fit-particles-huge", fit({"dataset": "$DATASET", "options": {"particles": 10**30}}), 422,
-        ("options.particles", "less than or equal to 512"), "invalid-request", needs_dataset=True),
-    Bad("fit-seed-negative", fit({"dataset": "$DATASET", "options": {"seed": -1}}), 422, ("options.seed",),
-        "invalid-request", needs_dataset=True),
-    Bad("fit-bootstrap-one", fit({"dataset": "$DATASET", "options": {"bootstrap": 1}}), 422,
-        ("bootstrap needs 0 or at least 2",), "invalid-request", needs_dataset=True),
-    Bad("fit-estimator-unknown", fit({"dataset": "$DATASET", "options": {"estimator": "magic"}}), 422,
-        ("options.estimator",), "invalid-request", needs_dataset=True),
-    Bad("fit-scoring-prior-samples", fit({"dataset": "$DATASET", "options": {"estimator": "prior-samples",
-                                                                            "optimizer": "scoring"}}), 422,
-        ("no posterior draws to score",), "invalid-request", needs_dataset=True),
-    Bad("fit-fixed-nan", raw("POST", "/v1/fits", lambda ctx: ('{"dataset": "%s", "options": {"fixed": {"gain_v": '
-                                                             'NaN}}}' % ctx.dataset).encode(), "application/json"),
-        422, ("options.fixed.gain_v=nan is outside the ensemble's prior box",), needs_dataset=True),
-    Bad("fit-fixed-infinity", raw("POST", "/v1/fits", lambda ctx: ('{"dataset": "%s", "options": {"start": '
-                                                                  '{"goal_radius": -Infinity}}}' % ctx.dataset)
-                                  .encode(), "application/json"), 422,
-        ("options.start.goal_radius=-inf is outside",), "invalid-fit-options", needs_dataset=True),
-    Bad("fit-fixed-huge", fit({"dataset": "$DATASET", "options": {"fixed": {"gain_w": 1e308}}}), 422,
-        ("options.fixed.gain_w=1e+308 is outside",), "invalid-fit-options", needs_dataset=True),
-    Bad("fit-unknown-theta", fit({"dataset": "$DATASET", "options": {"fixed": {"__class__": 1.0}}}), 422,
-        ("unknown parameter '__class__'",), "invalid-fit-options", needs_dataset=True),
-    Bad("fit-ensemble-traversal", fit({"dataset": "$DATASET", "ensemble": "../../etc/passwd"}), 422,
-        ("'../../etc/passwd': use name@alias",), "invalid-ensemble-ref", needs_dataset=True),
-    Bad("fit-ensemble-unknown", fit({"dataset": "$DATASET", "ensemble": "nope@default"}), 404,
-        ("no ensemble alias nope@default",), "unknown-ensemble", needs_dataset=True),
-    Bad("fit-ensemble-version-unknown", fit({"dataset": "$DATASET", "ensemble": "firefly:999999999"}), 404,
-        ("no ensemble version firefly:999999999",), "unknown-ensemble", needs_dataset=True),
+    Bad(
+        "fit-extra-field",
+        fit({"dataset": "$DATASET", "priority": 1}),
+        422,
+        ("priority: Extra inputs are not permitted",),
+        "invalid-request",
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-options-not-object",
+        fit({"dataset": "$DATASET", "options": 5}),
+        422,
+        ("options",),
+        "invalid-request",
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-particles-text",
+        fit({"dataset": "$DATASET", "options": {"particles": "many"}}),
+        422,
+        ("options.particles",),
+        "invalid-request",
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-particles-huge",
+        fit({"dataset": "$DATASET", "options": {"particles": 10**30}}),
+        422,
+        ("options.particles", "less than or equal to 512"),
+        "invalid-request",
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-seed-negative",
+        fit({"dataset": "$DATASET", "options": {"seed": -1}}),
+        422,
+        ("options.seed",),
+        "invalid-request",
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-bootstrap-one",
+        fit({"dataset": "$DATASET", "options": {"bootstrap": 1}}),
+        422,
+        ("bootstrap needs 0 or at least 2",),
+        "invalid-request",
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-estimator-unknown",
+        fit({"dataset": "$DATASET", "options": {"estimator": "magic"}}),
+        422,
+        ("options.estimator",),
+        "invalid-request",
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-scoring-prior-samples",
+        fit({"dataset": "$DATASET", "options": {"estimator": "prior-samples", "optimizer": "scoring"}}),
+        422,
+        ("no posterior draws to score",),
+        "invalid-request",
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-fixed-nan",
+        raw(
+            "POST",
+            "/v1/fits",
+            lambda ctx: ('{"dataset": "%s", "options": {"fixed": {"gain_v": NaN}}}' % ctx.dataset).encode(),
+            "application/json",
+        ),
+        422,
+        ("options.fixed.gain_v=nan is outside the ensemble's prior box",),
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-fixed-infinity",
+        raw(
+            "POST",
+            "/v1/fits",
+            lambda ctx: ('{"dataset": "%s", "options": {"start": {"goal_radius": -Infinity}}}' % ctx.dataset).encode(),
+            "application/json",
+        ),
+        422,
+        ("options.start.goal_radius=-inf is outside",),
+        "invalid-fit-options",
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-fixed-huge",
+        fit({"dataset": "$DATASET", "options": {"fixed": {"gain_w": 1e308}}}),
+        422,
+        ("options.fixed.gain_w=1e+308 is outside",),
+        "invalid-fit-options",
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-unknown-theta",
+        fit({"dataset": "$DATASET", "options": {"fixed": {"__class__": 1.0}}}),
+        422,
+        ("unknown parameter '__class__'",),
+        "invalid-fit-options",
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-ensemble-traversal",
+        fit({"dataset": "$DATASET", "ensemble": "../../etc/passwd"}),
+        422,
+        ("'../../etc/passwd': use name@alias",),
+        "invalid-ensemble-ref",
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-ensemble-unknown",
+        fit({"dataset": "$DATASET", "ensemble": "nope@default"}),
+        404,
+        ("no ensemble alias nope@default",),
+        "unknown-ensemble",
+        needs_dataset=True,
+    ),
+    Bad(
+        "fit-ensemble-version-unknown",
+        fit({"dataset": "$DATASET", "ensemble": "firefly:999999999"}),
+        404,
+        ("no ensemble version firefly:999999999",),
+        "unknown-ensemble",
+        needs_dataset=True,
+    ),
     # -- query parameters -------------------------------------------------------------------------
     Bad("limit-zero", get("/v1/datasets?limit=0"), 422, ("query.limit",), "invalid-request"),
-    Bad("limit-too-big", get("/v1/datasets?limit=201"), 422, ("query.limit", "less than or equal to 200"),
-        "invalid-request"),
+    Bad(
+        "limit-too-big",
+        get("/v1/datasets?limit=201"),
+        422,
+        ("query.limit", "less than or equal to 200"),
+        "invalid-request",
+    ),
     Bad("limit-text", get("/v1/datasets?limit=all"), 422, ("query.limit", "valid integer"), "invalid-request"),
     Bad("limit-float", get("/v1/fits?limit=1e3"), 422, ("query.limit",), "invalid-request"),
     Bad("offset-negative", get("/v1/datasets?offset=-1"), 422, ("query.offset",), "invalid-request"),
-    Bad("offset-past-int64", get("/v1/datasets?offset=100000000000000000000"), 422,
-        ("query.offset", "less than or equal to 1000000000"), "invalid-request"),
-    Bad("fits-offset-past-int64", get("/v1/fits?offset=99999999999999999999999"), 422, ("query.offset",),
-        "invalid-request"),
+    Bad(
+        "offset-past-int64",
+        get("/v1/datasets?offset=100000000000000000000"),
+        422,
+        ("query.offset", "less than or equal to 1000000000"),
+        "invalid-request",
+    ),
+    Bad(
+        "fits-offset-past-int64",
+        get("/v1/fits?offset=99999999999999999999999"),
+        422,
+        ("query.offset",),
+        "invalid-request",
+    ),
     Bad("fits-status-unknown", get("/v1/fits?status=exploded"), 422, ("query.status",), "invalid-request"),
     # -- headers -----------------------------------------------------------------------------------------
     Bad("no-api-key", get("/v1/datasets", key=False), 401, ("X-API-Key",), "unauthorized"),
     Bad("garbage-api-key", with_key("hello"), 401, ("the API key is not valid",), "unauthorized"),
     Bad("unknown-key-id", with_key("irc_0123456789abcdef_" + "s" * 43), 401, ("not valid",), "unauthorized"),
-    Bad("wrong-secret", with_key(lambda ctx: "_".join(ctx.key.split("_", 2)[:2]) + "_" + "s" * 43), 401, ("not valid",),
-        "unauthorized"),
+    Bad(
+        "wrong-secret",
+        with_key(lambda ctx: "_".join(ctx.key.split("_", 2)[:2]) + "_" + "s" * 43),
+        401,
+        ("not valid",),
+        "unauthorized",
+    ),
     Bad("nul-in-api-key", with_key("irc_0123456789abcd\x00e_secret"), 401, ("not valid",), "unauthorized"),
     Bad("sql-in-api-key", with_key("irc_' OR 1=1 --_x"), 401, ("not valid",), "unauthorized"),
     Bad("huge-api-key", with_key("irc_" + "a" * 16 + "_" + "x" * 8000), 401, ("not valid",), "unauthorized"),
     Bad("latin1-api-key", with_key("irc_é_x".encode("latin-1")), 401, ("not valid",), "unauthorized"),
-    Bad("idempotency-key-too-long", fit({"dataset": "x"}, **{"Idempotency-Key": "k" * 201}), 400,
-        ("1–200 printable characters",), "invalid-idempotency-key"),
-    Bad("idempotency-key-empty", fit({"dataset": "x"}, **{"Idempotency-Key": ""}), 400,
-        ("1–200 printable characters",), "invalid-idempotency-key"),
-    Bad("idempotency-key-control", fit({"dataset": "x"}, **{"Idempotency-Key": "a\x7fb"}), 400,
-        ("printable",), "invalid-idempotency-key"),
-    Bad("idempotency-key-upload-too-long", good_csv(**{"Idempotency-Key": "k" * 300}), 400, ("printable",),
-        "invalid-idempotency-key"),
-    Bad("idempotency-key-reused",
+    Bad(
+        "idempotency-key-too-long",
+        fit({"dataset": "x"}, **{"Idempotency-Key": "k" * 201}),
+        400,
+        ("1–200 printable characters",),
+        "invalid-idempotency-key",
+    ),
+    Bad(
+        "idempotency-key-empty",
+        fit({"dataset": "x"}, **{"Idempotency-Key": ""}),
+        400,
+        ("1–200 printable characters",),
+        "invalid-idempotency-key",
+    ),
+    Bad(
+        "idempotency-key-control",
+        fit({"dataset": "x"}, **{"Idempotency-Key": "a\x7fb"}),
+        400,
+        ("printable",),
+        "invalid-idempotency-key",
+    ),
+    Bad(
+        "idempotency-key-upload-too-long",
+        good_csv(**{"Idempotency-Key": "k" * 300}),
+        400,
+        ("printable",),
+        "invalid-idempotency-key",
+    ),
+    Bad(
+        "idempotency-key-reused",
         fit({"dataset": "$DATASET", "options": {"seed": 9}}, **{"Idempotency-Key": "retry-7"}),
-        422, ("used with a different request",), "idempotency-key-reused", needs_dataset=True,
-        setup=_reuse_idempotency_key),
+        422,
+        ("used with a different request",),
+        "idempotency-key-reused",
+        needs_dataset=True,
+        setup=_reuse_idempotency_key,
+    ),
     # -- paths -------------------------------------------------------------------------------------------
-    Bad("dataset-id-traversal", get("/v1/datasets/..%2F..%2Fetc%2Fpasswd"), 404, ("no route matches",),
-        "not-found"),
+    Bad("dataset-id-traversal", get("/v1/datasets/..%2F..%2Fetc%2Fpasswd"), 404, ("no route matches",), "not-found"),
     Bad("dataset-id-dots", get("/v1/datasets/%2e%2e"), 404, ("no dataset with that id",), "not-found"),
-    Bad("dataset-id-very-long", get("/v1/datasets/" + "a" * 10_000), 404, ("no dataset with that id",),
-        "not-found"),
+    Bad("dataset-id-very-long", get("/v1/datasets/" + "a" * 10_000), 404, ("no dataset with that id",), "not-found"),
     Bad("dataset-id-nul", get("/v1/datasets/%00"), 404, ("no dataset with that id",), "not-found"),
-    Bad("delete-dataset-backslashes", raw("DELETE", "/v1/datasets/..%5C..%5Cwindows"), 404,
-        ("no dataset with that id",), "not-found"),
+    Bad(
+        "delete-dataset-backslashes",
+        raw("DELETE", "/v1/datasets/..%5C..%5Cwindows"),
+        404,
+        ("no dataset with that id",),
+        "not-found",
+    ),
     Bad("fit-id-very-long", get("/v1/fits/" + "f" * 10_000), 404, ("no fit with that id",), "not-found"),
     Bad("cancel-fit-id-nul", raw("POST", "/v1/fits/%00/cancel"), 404, ("no fit with that id",), "not-found"),
-    Bad("ensemble-version-past-int32", get("/v1/ensembles/firefly/versions/99999999999999999999"), 422,
-        ("path.version", "less than or equal to 2147483647"), "invalid-request"),
+    Bad(
+        "ensemble-version-past-int32",
+        get("/v1/ensembles/firefly/versions/99999999999999999999"),
+        422,
+        ("path.version", "less than or equal to 2147483647"),
+        "invalid-request",
+    ),
     Bad("ensemble-ref-traversal", get("/v1/ensembles/..%2F..%2Fetc"), 404, ("no route matches",), "not-found"),
     Bad("ensemble-ref-nul", get("/v1/ensembles/a%00"), 422, ("use name@alias",), "invalid-ensemble-ref"),
-    Bad("method-not-allowed", raw("PUT", "/v1/datasets", b"{}", "application/json"), 405,
-        ("PUT is not allowed on /v1/datasets",), "method-not-allowed"),
+    Bad(
+        "method-not-allowed",
+        raw("PUT", "/v1/datasets", b"{}", "application/json"),
+        405,
+        ("PUT is not allowed on /v1/datasets",),
+        "method-not-allowed",
+    ),
     Bad("unknown-route", get("/v1/../../etc/passwd"), 404, ("no route matches",), "not-found"),
 ]
 
 # The handful that also run on PostgreSQL: where its stricter types and text reach further.
-ON_POSTGRES = {"dataset-id-nul", "cancel-fit-id-nul", "fit-nul-dataset", "nul-in-api-key", "offset-past-int64",
-               "ensemble-version-past-int32", "idempotency-key-reused", "nan-cell", "name-formula-equals",
-               "dataset-id-very-long"}
+ON_POSTGRES = {
+    "dataset-id-nul",
+    "cancel-fit-id-nul",
+    "fit-nul-dataset",
+    "nul-in-api-key",
+    "offset-past-int64",
+    "ensemble-version-past-int32",
+    "idempotency-key-reused",
+    "nan-cell",
+    "name-formula-equals",
+    "dataset-id-very-long",
+}

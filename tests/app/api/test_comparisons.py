@@ -18,26 +18,50 @@ SHA_SINGLE = "1" * 64
 N_OBS = 24 * 40  # the masked time steps of the trials (BIC's n)
 
 
-THETA = {"gain_v": 1.62, "gain_w": 1.55, "proc_noise_v": 0.2, "proc_noise_w": 0.2, "obs_noise_v": 0.31,
-         "obs_noise_w": 0.3, "goal_radius": 0.48, "action_cost_v": 0.1, "action_cost_w": 0.1}
+THETA = {
+    "gain_v": 1.62,
+    "gain_w": 1.55,
+    "proc_noise_v": 0.2,
+    "proc_noise_w": 0.2,
+    "obs_noise_v": 0.31,
+    "obs_noise_w": 0.3,
+    "goal_radius": 0.48,
+    "action_cost_v": 0.1,
+    "action_cost_w": 0.1,
+}
 
 
-def _result(fixed: dict[str, float], per_trial: list[float], se: float = 0.25, sha: str = SHA_DEFAULT,
-            version: int = 2) -> dict:
+def _result(
+    fixed: dict[str, float], per_trial: list[float], se: float = 0.25, sha: str = SHA_DEFAULT, version: int = 2
+) -> dict:
     """A result shaped like the worker's (FitResult.to_json with the worker's context): every θ
     component not fixed is free."""
     theta = {**THETA, **fixed}
     free = [name for name in THETA if name not in fixed]
     k = len(free) + 2  # the free components and the two motor-noise channels
     total = math.fsum(per_trial)
-    return {"estimates": theta, "intervals_90": {name: [theta[name] * 0.9, theta[name] * 1.1] for name in free},
-            "std_errors": {name: 0.05 for name in free}, "sigma_a": 0.05,
-            "motor_noise": {"action_v": 0.05, "action_w": 0.05}, "log_likelihood": total, "log_likelihood_se": se,
-            "aic": 2 * k - 2 * total, "bic": k * math.log(N_OBS) - 2 * total, "n_parameters": k,
-            "iterations": 12, "converged": True, "free": free, "fixed": fixed, "warnings": [], "trace": [],
-            "per_trial_log_likelihood": per_trial, "n_trials": len(per_trial),
-            "units": {"gain_v": "m/s", "goal_radius": "m"},
-            "ensemble": {"name": "firefly", "version": version, "sha256": sha}}
+    return {
+        "estimates": theta,
+        "intervals_90": {name: [theta[name] * 0.9, theta[name] * 1.1] for name in free},
+        "std_errors": {name: 0.05 for name in free},
+        "sigma_a": 0.05,
+        "motor_noise": {"action_v": 0.05, "action_w": 0.05},
+        "log_likelihood": total,
+        "log_likelihood_se": se,
+        "aic": 2 * k - 2 * total,
+        "bic": k * math.log(N_OBS) - 2 * total,
+        "n_parameters": k,
+        "iterations": 12,
+        "converged": True,
+        "free": free,
+        "fixed": fixed,
+        "warnings": [],
+        "trace": [],
+        "per_trial_log_likelihood": per_trial,
+        "n_trials": len(per_trial),
+        "units": {"gain_v": "m/s", "goal_radius": "m"},
+        "ensemble": {"name": "firefly", "version": version, "sha256": sha},
+    }
 
 
 def _per_trial(seed: int, n: int = 24) -> list[float]:
@@ -55,6 +79,7 @@ def _finish(settings, fit_id: str, result: dict) -> None:
     """Mark a fit succeeded with the result given, as the worker would."""
     from app.db.orm import Job
     from app.db.session import session_factory
+
     with session_factory(settings.resolved_database_url)() as session:
         job = session.get(Job, fit_id)
         job.status = "succeeded"
@@ -155,19 +180,24 @@ def test_non_nested_fits_get_vuongs_test(service, settings, lab_key, dataset):
 
     # Another ensemble makes even fits with the same fixed set non-nested.
     c = _fit(service, lab_key, dataset, fixed={"obs_noise_v": 0.2, "goal_radius": 0.5, "gain_w": 1.5})
-    _finish(settings, c, _result({"obs_noise_v": 0.2, "goal_radius": 0.5, "gain_w": 1.5}, _per_trial(9),
-                                 sha=SHA_SINGLE, version=1))
+    _finish(
+        settings,
+        c,
+        _result({"obs_noise_v": 0.2, "goal_radius": 0.5, "gain_w": 1.5}, _per_trial(9), sha=SHA_SINGLE, version=1),
+    )
     other_ensemble = _compare(service, lab_key, [b, c]).json()
     assert other_ensemble["nested"] is False and other_ensemble["test"]["test"] == "vuong"
 
 
 def test_the_client_reads_the_comparison(service, lab_key, nested):
     from app.client import Client, Comparison
+
     a, b, _ = nested
 
     def forward(request: httpx.Request) -> httpx.Response:
         r = service.request(request.method, request.url.path, content=request.content, headers=request.headers)
         return httpx.Response(r.status_code, headers=r.headers, content=r.content)
+
     with Client("http://irc.test", lab_key, transport=httpx.MockTransport(forward)) as client:
         comparison = client.compare([a, b], level=0.01)
     assert isinstance(comparison, Comparison) and comparison.fits == [a, b] and comparison.nested
@@ -175,14 +205,13 @@ def test_the_client_reads_the_comparison(service, lab_key, nested):
     assert comparison.decided_by_monte_carlo_error is False and comparison.extra["dataset"]
 
 
-def test_another_labs_fit_answers_404_like_a_made_up_id(service, settings, lab_key, other_key, nested,
-                                                        simulated_csv):
+def test_another_labs_fit_answers_404_like_a_made_up_id(service, settings, lab_key, other_key, nested, simulated_csv):
     from app.core.ids import new_id
+
     a, b, _ = nested
     theirs = assert_problem(_compare(service, other_key, [a, b]), 404, "not-found")
     made_up = assert_problem(_compare(service, other_key, [new_id(), new_id()]), 404, "not-found")
-    assert {k: v for k, v in theirs.items() if k != "instance"} == \
-        {k: v for k, v in made_up.items() if k != "instance"}
+    assert {k: v for k, v in theirs.items() if k != "instance"} == {k: v for k, v in made_up.items() if k != "instance"}
     assert theirs["detail"] == "no fit with that id"
     # Lab B's own fit with lab A's: still 404, and lab A cannot reach lab B's fit either.
     ds_b = upload(service, other_key, simulated_csv).json()["id"]
@@ -200,6 +229,7 @@ def test_an_unfinished_fit_answers_409(service, settings, lab_key, nested, datas
     assert body["fit"] == queued and body["fit_status"] == "queued" and queued in body["detail"]
     from app.db.orm import Job
     from app.db.session import session_factory
+
     with session_factory(settings.resolved_database_url)() as session:
         session.get(Job, queued).status = "failed"
         session.commit()
@@ -214,8 +244,9 @@ def test_fits_of_other_data_answer_422_naming_the_field(service, settings, lab_k
     assert body["field"] == "fits" and "same dataset" in body["detail"] and two_subjects["id"] in body["detail"]
 
     # Two subjects of one dataset: the same dataset, not the same trials.
-    group = service.post("/v1/fits", json={"dataset": two_subjects["id"], "per_subject": True},
-                         headers={"X-API-Key": lab_key}).json()
+    group = service.post(
+        "/v1/fits", json={"dataset": two_subjects["id"], "per_subject": True}, headers={"X-API-Key": lab_key}
+    ).json()
     m1, m2 = (f["id"] for f in group["fits"])
     for fit_id in (m1, m2):
         _finish(settings, fit_id, _result({}, _per_trial(6, n=12)))
@@ -237,14 +268,17 @@ def test_fits_of_other_data_answer_422_naming_the_field(service, settings, lab_k
     assert body["field"] == "fits.1" and "per_trial_log_likelihood" in body["detail"]
 
 
-@pytest.mark.parametrize("request_body, field", [
-    ({"fits": ["SAME", "SAME"]}, "fits"),
-    ({"fits": ["A"]}, "fits"),
-    ({"fits": ["A", "B", "C"]}, "fits"),
-    ({"fits": ["A", "B"], "level": 0}, "level"),
-    ({"fits": ["A", "B"], "level": 1.5}, "level"),
-    ({"fits": ["A", "B"], "extra": 1}, "extra"),
-])
+@pytest.mark.parametrize(
+    "request_body, field",
+    [
+        ({"fits": ["SAME", "SAME"]}, "fits"),
+        ({"fits": ["A"]}, "fits"),
+        ({"fits": ["A", "B", "C"]}, "fits"),
+        ({"fits": ["A", "B"], "level": 0}, "level"),
+        ({"fits": ["A", "B"], "level": 1.5}, "level"),
+        ({"fits": ["A", "B"], "extra": 1}, "extra"),
+    ],
+)
 def test_not_two_different_fits_answers_422(service, lab_key, nested, request_body, field):
     a, b, _ = nested
     ids = {"SAME": a, "A": a, "B": b, "C": a[::-1]}

@@ -59,8 +59,9 @@ def test_bad_input_is_a_4xx_problem_that_changes_nothing(case, service, lab_key,
 
 
 @POSTGRES
-@pytest.mark.parametrize("case", [c for c in CORPUS if c.id in ON_POSTGRES],
-                         ids=[c.id for c in CORPUS if c.id in ON_POSTGRES])
+@pytest.mark.parametrize(
+    "case", [c for c in CORPUS if c.id in ON_POSTGRES], ids=[c.id for c in CORPUS if c.id in ON_POSTGRES]
+)
 def test_bad_input_on_postgresql(case, service, lab_key, settings, simulated, simulated_csv):
     run_case(case, service, lab_key, settings, simulated, simulated_csv)
 

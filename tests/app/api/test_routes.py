@@ -23,8 +23,9 @@ def test_upload_summarises_and_stores_before_201(service, lab_key, simulated_csv
 def test_same_content_twice_returns_the_existing_dataset(service, lab_key, simulated, simulated_csv):
     first = upload(service, lab_key, simulated_csv)
     # The same trials in centimetres are the same content.
-    in_cm = {k: (v.astype(float) * 100 if k in ("x", "y", "v", "target_x", "target_y") else v)
-             for k, v in simulated.items()}
+    in_cm = {
+        k: (v.astype(float) * 100 if k in ("x", "y", "v", "target_x", "target_y") else v) for k, v in simulated.items()
+    }
     again = upload(service, lab_key, to_csv(in_cm), metadata={"length_unit": "cm"})
     assert first.status_code == 201 and again.status_code == 200
     assert again.json()["id"] == first.json()["id"]
@@ -42,8 +43,9 @@ def test_bad_upload_names_row_and_column_and_keeps_nothing(service, lab_key, sim
     body = assert_problem(r, 422)
     assert body["row"] == 6 and body["column"] == "action_v" and "1.7" in body["detail"]
     assert service.get("/v1/datasets", headers={"X-API-Key": lab_key}).json()["total"] == 0
-    assert not (settings.resolved_artifact_dir / "datasets").exists() or \
-        not any((settings.resolved_artifact_dir / "datasets").iterdir())
+    assert not (settings.resolved_artifact_dir / "datasets").exists() or not any(
+        (settings.resolved_artifact_dir / "datasets").iterdir()
+    )
 
 
 def test_invalid_metadata_is_a_problem(service, lab_key, simulated_csv):
@@ -55,13 +57,19 @@ def test_upload_over_the_size_limit_is_413_while_streaming(settings, tmp_path, l
     from fastapi.testclient import TestClient
 
     from app.main import create_app
+
     small = settings.model_copy(update={"max_upload_bytes": 10_000})
     with TestClient(create_app(small, run_reaper=False)) as client:
+
         def chunks():  # no Content-Length: the limit must bite while the body streams
             for _ in range(100):
                 yield b"x" * 1000
-        r = client.post("/v1/datasets", content=chunks(),
-                        headers={"X-API-Key": lab_key, "Content-Type": "multipart/form-data; boundary=zz"})
+
+        r = client.post(
+            "/v1/datasets",
+            content=chunks(),
+            headers={"X-API-Key": lab_key, "Content-Type": "multipart/form-data; boundary=zz"},
+        )
         assert_problem(r, 413, "content-too-large")
         r = upload(client, lab_key, simulated_csv)  # declared length over the limit
         assert_problem(r, 413)
@@ -87,6 +95,7 @@ def test_keys_are_stored_hashed(service, settings, lab_key):
 
     from app.db.orm import ApiKey
     from app.db.session import session_factory
+
     with session_factory(settings.resolved_database_url)() as session:
         stored = session.scalars(select(ApiKey)).all()
     secret = lab_key.split("_", 2)[2]
@@ -95,9 +104,15 @@ def test_keys_are_stored_hashed(service, settings, lab_key):
 
 def test_fit_is_queued_with_location_and_the_resolved_ensemble(service, lab_key, simulated_csv):
     ds = upload(service, lab_key, simulated_csv).json()
-    r = service.post("/v1/fits", json={"dataset": ds["id"], "ensemble": "firefly@default",
-                                       "options": {"fixed": {"action_cost_w": 0.05}, "max_iterations": 5}},
-                     headers={"X-API-Key": lab_key})
+    r = service.post(
+        "/v1/fits",
+        json={
+            "dataset": ds["id"],
+            "ensemble": "firefly@default",
+            "options": {"fixed": {"action_cost_w": 0.05}, "max_iterations": 5},
+        },
+        headers={"X-API-Key": lab_key},
+    )
     assert r.status_code == 202, r.text
     job = r.json()
     assert r.headers["location"] == f"/v1/fits/{job['id']}"
@@ -117,35 +132,54 @@ def test_fit_defaults_are_the_measured_configuration_and_are_stored_as_run(servi
     headers = {"X-API-Key": lab_key}
     plain = service.post("/v1/fits", json={"dataset": ds["id"]}, headers=headers).json()["options"]
     assert (plain["optimizer"], plain["max_iterations"], plain["starts"], plain["particles"]) == ("scoring", 10, 3, 16)
-    published = service.post("/v1/fits", json={"dataset": ds["id"], "options": {"estimator": "prior-samples"}},
-                             headers=headers).json()["options"]
+    published = service.post(
+        "/v1/fits", json={"dataset": ds["id"], "options": {"estimator": "prior-samples"}}, headers=headers
+    ).json()["options"]
     assert (published["optimizer"], published["max_iterations"], published["particles"]) == ("adam", 40, 32)
-    told = service.post("/v1/fits", json={"dataset": ds["id"], "options": {"optimizer": "adam", "max_iterations": 7}},
-                        headers=headers).json()["options"]
+    told = service.post(
+        "/v1/fits", json={"dataset": ds["id"], "options": {"optimizer": "adam", "max_iterations": 7}}, headers=headers
+    ).json()["options"]
     assert (told["optimizer"], told["max_iterations"]) == ("adam", 7)
 
 
-@pytest.mark.parametrize("options, field", [
-    ({"fixed": {"gain_v": 9.0}}, "options.fixed.gain_v"),
-    ({"fixed": {"no_such": 1.0}}, "options.fixed.no_such"),
-    ({"start": {"goal_radius": 0.01}}, "options.start.goal_radius"),
-])
+@pytest.mark.parametrize(
+    "options, field",
+    [
+        ({"fixed": {"gain_v": 9.0}}, "options.fixed.gain_v"),
+        ({"fixed": {"no_such": 1.0}}, "options.fixed.no_such"),
+        ({"start": {"goal_radius": 0.01}}, "options.start.goal_radius"),
+    ],
+)
 def test_fit_options_outside_the_prior_box_are_refused(service, lab_key, simulated_csv, options, field):
     ds = upload(service, lab_key, simulated_csv).json()
-    body = assert_problem(service.post("/v1/fits", json={"dataset": ds["id"], "options": options},
-                                       headers={"X-API-Key": lab_key}), 422, "invalid-fit-options")
+    body = assert_problem(
+        service.post("/v1/fits", json={"dataset": ds["id"], "options": options}, headers={"X-API-Key": lab_key}),
+        422,
+        "invalid-fit-options",
+    )
     assert body["field"] == field
 
 
 def test_fit_request_validation_names_the_field(service, lab_key, simulated_csv):
     ds = upload(service, lab_key, simulated_csv).json()
-    body = assert_problem(service.post("/v1/fits", json={"dataset": ds["id"], "options": {"particles": 1}},
-                                       headers={"X-API-Key": lab_key}), 422, "invalid-request")
+    body = assert_problem(
+        service.post(
+            "/v1/fits", json={"dataset": ds["id"], "options": {"particles": 1}}, headers={"X-API-Key": lab_key}
+        ),
+        422,
+        "invalid-request",
+    )
     assert body["errors"][0]["field"] == "options.particles"
-    assert_problem(service.post("/v1/fits", json={"dataset": ds["id"], "ensemble": "firefly:99"},
-                                headers={"X-API-Key": lab_key}), 404, "unknown-ensemble")
-    assert_problem(service.post("/v1/fits", json={"dataset": ds["id"], "ensemble": "../etc"},
-                                headers={"X-API-Key": lab_key}), 422, "invalid-ensemble-ref")
+    assert_problem(
+        service.post("/v1/fits", json={"dataset": ds["id"], "ensemble": "firefly:99"}, headers={"X-API-Key": lab_key}),
+        404,
+        "unknown-ensemble",
+    )
+    assert_problem(
+        service.post("/v1/fits", json={"dataset": ds["id"], "ensemble": "../etc"}, headers={"X-API-Key": lab_key}),
+        422,
+        "invalid-ensemble-ref",
+    )
 
 
 def test_idempotency_key_makes_retries_safe(service, lab_key, simulated_csv):
@@ -156,8 +190,11 @@ def test_idempotency_key_makes_retries_safe(service, lab_key, simulated_csv):
     assert first.status_code == second.status_code == 202
     assert first.json()["id"] == second.json()["id"] and second.headers["location"] == first.headers["location"]
     assert service.get("/v1/fits", headers={"X-API-Key": lab_key}).json()["total"] == 1
-    assert_problem(service.post("/v1/fits", json={"dataset": ds["id"], "options": {"seed": 2}}, headers=headers),
-                   422, "idempotency-key-reused")
+    assert_problem(
+        service.post("/v1/fits", json={"dataset": ds["id"], "options": {"seed": 2}}, headers=headers),
+        422,
+        "idempotency-key-reused",
+    )
 
 
 def test_delete_is_soft_and_takes_the_fits(service, lab_key, simulated_csv, settings):
@@ -169,6 +206,7 @@ def test_delete_is_soft_and_takes_the_fits(service, lab_key, simulated_csv, sett
     assert_problem(service.get(f"/v1/fits/{fit['id']}", headers=key), 404)
     from app.db.orm import Job
     from app.db.session import session_factory
+
     with session_factory(settings.resolved_database_url)() as session:
         assert session.get(Job, fit["id"]).status == "cancelled"
     # Uploading the same content again makes a new dataset.
@@ -191,8 +229,9 @@ def test_ensembles_registry_read_side(service, lab_key):
     """The shipped ensembles: firefly:1 the single network, firefly:2 the default of K networks (the
     registry's sha256 is the set's digest), firefly@default at 2 since its checks passed."""
     key = {"X-API-Key": lab_key}
-    assert service.get("/v1/ensembles", headers=key).json() == [{"name": "firefly", "versions": 2,
-                                                                  "aliases": {"default": DEFAULT_ALIAS}}]
+    assert service.get("/v1/ensembles", headers=key).json() == [
+        {"name": "firefly", "versions": 2, "aliases": {"default": DEFAULT_ALIAS}}
+    ]
     alias = service.get("/v1/ensembles/firefly@default", headers=key).json()
     assert alias["version"] == DEFAULT_ALIAS and alias["aliases"] == ["default"]
     single = service.get(f"/v1/ensembles/firefly/versions/{SINGLE}", headers=key).json()
@@ -226,13 +265,25 @@ def test_every_error_is_problem_json(service, lab_key):
 def test_openapi_has_clean_operation_ids(service):
     spec = service.get("/openapi.json").json()
     ids = {op["operationId"] for path in spec["paths"].values() for op in path.values()}
-    assert {"create_dataset", "list_datasets", "get_dataset", "delete_dataset", "create_fit", "get_fit",
-            "list_fits", "cancel_fit", "list_ensembles", "healthz", "readyz"} <= ids
+    assert {
+        "create_dataset",
+        "list_datasets",
+        "get_dataset",
+        "delete_dataset",
+        "create_fit",
+        "get_fit",
+        "list_fits",
+        "cancel_fit",
+        "list_ensembles",
+        "healthz",
+        "readyz",
+    } <= ids
 
 
 def _rig(gain_v: float, trials: int = 6):
     from models.agent.bundle import load_bundle
     from models.data.simulate import simulate_dataset
+
     return simulate_dataset(load_bundle("default"), world={"gain_v": gain_v}, trials=trials, seed=2).columns
 
 
@@ -245,16 +296,24 @@ def test_a_rig_within_the_default_world_support_is_accepted(service, lab_key):
     assert r.json()["ensemble"]["version"] == DEFAULT_ALIAS
 
 
-@pytest.mark.parametrize("gain_v, ensemble, support", [
-    (3.5, "firefly@default", "[1, 3]"),  # beyond the θ box
-    (1.6, f"firefly:{SINGLE}", "[2, 2]"),  # the single network was trained in one rig
-])
+@pytest.mark.parametrize(
+    "gain_v, ensemble, support",
+    [
+        (3.5, "firefly@default", "[1, 3]"),  # beyond the θ box
+        (1.6, f"firefly:{SINGLE}", "[2, 2]"),  # the single network was trained in one rig
+    ],
+)
 def test_fit_refuses_an_ensemble_not_trained_for_the_dataset_world(service, lab_key, gain_v, ensemble, support):
     ds = upload(service, lab_key, to_csv(_rig(gain_v)), metadata={"world": {"gain_v": gain_v}})
     assert ds.status_code == 201, ds.text
     assert ds.json()["world"]["gain_v"] == gain_v
-    body = assert_problem(service.post("/v1/fits", json={"dataset": ds.json()["id"], "ensemble": ensemble},
-                                       headers={"X-API-Key": lab_key}), 422, "ensemble-mismatch")
+    body = assert_problem(
+        service.post(
+            "/v1/fits", json={"dataset": ds.json()["id"], "ensemble": ensemble}, headers={"X-API-Key": lab_key}
+        ),
+        422,
+        "ensemble-mismatch",
+    )
     assert body["field"] == "world.gain_v" and "train an ensemble for that world" in body["detail"]
     assert f"gain_v={gain_v:g}" in body["detail"] and support in body["detail"]
 
@@ -263,13 +322,28 @@ def test_fit_refuses_an_ensemble_at_another_time_step(service, settings, lab_key
     """A version trained at Δt = 0.05 s is refused for the 0.1 s dataset, naming the field."""
     from app.db.orm import EnsembleVersion
     from app.db.session import session_factory
+
     manifest = {**DEFAULT_MANIFEST, "dt": 0.05, "world_support": {**DEFAULT_MANIFEST["world_support"], "dt": 0.05}}
     with session_factory(settings.resolved_database_url)() as session:
-        session.add(EnsembleVersion(name="firefly", version=7, task="firefly/1", status="ready", sha256="0" * 64,
-                                    manifest=manifest, metrics=manifest["metrics"], location="ensembles/firefly/7",
-                                    passed_quality=True, created_by="test"))
+        session.add(
+            EnsembleVersion(
+                name="firefly",
+                version=7,
+                task="firefly/1",
+                status="ready",
+                sha256="0" * 64,
+                manifest=manifest,
+                metrics=manifest["metrics"],
+                location="ensembles/firefly/7",
+                passed_quality=True,
+                created_by="test",
+            )
+        )
         session.commit()
     ds = upload(service, lab_key, simulated_csv).json()
-    body = assert_problem(service.post("/v1/fits", json={"dataset": ds["id"], "ensemble": "firefly:7"},
-                                       headers={"X-API-Key": lab_key}), 422, "ensemble-mismatch")
+    body = assert_problem(
+        service.post("/v1/fits", json={"dataset": ds["id"], "ensemble": "firefly:7"}, headers={"X-API-Key": lab_key}),
+        422,
+        "ensemble-mismatch",
+    )
     assert body["field"] == "dt" and "0.05" in body["detail"]

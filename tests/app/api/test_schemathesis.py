@@ -38,16 +38,33 @@ def live_server(tmp_path):
         pytest.skip("schemathesis is not installed (pip install -e '.[dev]')")
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("IRC_")}
-    env.update(IRC_HOME=str(tmp_path / "home"), IRC_PORT=str(port), IRC_TORCH_THREADS="1", OMP_NUM_THREADS="1",
-               # The fuzzer is one client sending as fast as it can: not what the rate limit is for.
-               IRC_RATE_LIMIT_PER_MINUTE="10000000", IRC_RATE_LIMIT_BURST="1000000")
-    made = subprocess.run([str(BIN / "irc"), "keys", "create", "--lab", "fuzz"], env=env, capture_output=True,
-                          text=True, timeout=120, check=True)
+    env.update(
+        IRC_HOME=str(tmp_path / "home"),
+        IRC_PORT=str(port),
+        IRC_TORCH_THREADS="1",
+        OMP_NUM_THREADS="1",
+        # The fuzzer is one client sending as fast as it can: not what the rate limit is for.
+        IRC_RATE_LIMIT_PER_MINUTE="10000000",
+        IRC_RATE_LIMIT_BURST="1000000",
+    )
+    made = subprocess.run(
+        [str(BIN / "irc"), "keys", "create", "--lab", "fuzz"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
     key = made.stdout.strip().splitlines()[-1]
     log_path = tmp_path / "server.log"
     with open(log_path, "wb") as log:
-        server = subprocess.Popen([str(BIN / "irc"), "serve", "--no-worker"], env=env, stdout=log,
-                                  stderr=subprocess.STDOUT, start_new_session=True)
+        server = subprocess.Popen(
+            [str(BIN / "irc"), "serve", "--no-worker"],
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 60
@@ -74,10 +91,30 @@ def live_server(tmp_path):
 def test_schemathesis_finds_no_server_error_and_no_schema_violation(live_server, tmp_path):
     base, key, log_path = live_server
     report = tmp_path / "report.json"
-    command = [str(BIN / "schemathesis"), "run", f"{base}/openapi.json", "--header", f"X-API-Key: {key}",
-               "--checks", CHECKS, "--max-examples", str(EXAMPLES), "--seed", str(SEED), "--workers", "1",
-               "--request-timeout", "30", "--report", "json", "--report-json-path", str(report),
-               "--no-color", "--warnings", "off"]
+    command = [
+        str(BIN / "schemathesis"),
+        "run",
+        f"{base}/openapi.json",
+        "--header",
+        f"X-API-Key: {key}",
+        "--checks",
+        CHECKS,
+        "--max-examples",
+        str(EXAMPLES),
+        "--seed",
+        str(SEED),
+        "--workers",
+        "1",
+        "--request-timeout",
+        "30",
+        "--report",
+        "json",
+        "--report-json-path",
+        str(report),
+        "--no-color",
+        "--warnings",
+        "off",
+    ]
     env = {**os.environ, "SCHEMATHESIS_HOOKS": str(HOOKS), "OMP_NUM_THREADS": "1"}
     start = time.monotonic()
     run = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
@@ -85,10 +122,13 @@ def test_schemathesis_finds_no_server_error_and_no_schema_violation(live_server,
     assert report.exists(), f"no report (exit {run.returncode}):\n{run.stdout[-4000:]}\n{run.stderr[-2000:]}"
     result = json.loads(report.read_text())
     ops, cases = result["operations"], result["test_cases"]
-    print(f"schemathesis: {ops['tested']}/{ops['selected']} operations, {cases['generated']} test cases, "
-          f"{cases['with_failures']} with failures, {len(result['errors'])} errors, {took:.0f} s")
-    failures = "\n".join(f"{f['code']} {f['title']} ×{f['count']} in {', '.join(f['operations'])}"
-                         for f in result["failures"])
+    print(
+        f"schemathesis: {ops['tested']}/{ops['selected']} operations, {cases['generated']} test cases, "
+        f"{cases['with_failures']} with failures, {len(result['errors'])} errors, {took:.0f} s"
+    )
+    failures = "\n".join(
+        f"{f['code']} {f['title']} ×{f['count']} in {', '.join(f['operations'])}" for f in result["failures"]
+    )
     # The summary names them; the CLI's own output has each failing request as a curl line.
     assert not result["failures"], f"schemathesis failures:\n{failures}\n{run.stdout[-8000:]}"
     assert not result["errors"], f"schemathesis errors:\n{json.dumps(result['errors'], indent=1)[:4000]}"

@@ -28,11 +28,13 @@ def settings(tmp_path, database_url):
 
 # -- request rate --------------------------------------------------------------------------------
 
+
 @SQLITE
 def test_rate_limit_per_key_answers_429_with_retry_after(settings, lab_key, other_key):
     from fastapi.testclient import TestClient
 
     from app.main import create_app
+
     limited = settings.model_copy(update={"rate_limit_per_minute": 60, "rate_limit_burst": 3})
     with TestClient(create_app(limited, run_reaper=False)) as client:
         key = {"X-API-Key": lab_key}
@@ -51,6 +53,7 @@ def test_rate_limit_per_key_answers_429_with_retry_after(settings, lab_key, othe
 
 def test_rate_limit_bucket_refills_and_stays_bounded():
     from app.core.limits import RateLimit
+
     now = [0.0]
     limiter = RateLimit(None, per_minute=60, burst=2, max_buckets=3, clock=lambda: now[0])
     assert [limiter.take(b"a") for _ in range(2)] == [0.0, 0.0]
@@ -68,9 +71,11 @@ def test_rate_limit_bucket_refills_and_stays_bounded():
 
 # -- security ------------------------------------------------------------------------------------
 
+
 @SQLITE
 def test_unknown_key_id_and_wrong_secret_look_the_same(service, lab_key, monkeypatch):
     import app.core.security as security
+
     compared = []
     real = security.hmac.compare_digest
     monkeypatch.setattr(security.hmac, "compare_digest", lambda a, b: compared.append(1) or real(a, b))
@@ -95,6 +100,7 @@ def test_another_labs_ids_answer_404_on_every_route(service, settings, lab_key, 
     from app.core.ids import new_id
     from app.db.orm import Job
     from app.db.session import session_factory
+
     ds = upload(service, lab_key, simulated_csv).json()["id"]
     fit = service.post("/v1/fits", json={"dataset": ds}, headers={"X-API-Key": lab_key}).json()["id"]
     with session_factory(settings.resolved_database_url)() as session:  # a training of lab A (admin work)
@@ -120,15 +126,22 @@ def test_another_labs_ids_answer_404_on_every_route(service, settings, lab_key, 
         r = service.request(method, theirs, headers={"X-API-Key": other})
         r_made_up = service.request(method, made_up, headers={"X-API-Key": other})
         assert r.status_code == 404 and r.headers["content-type"].startswith(PROBLEM), f"{method} {theirs}: {r.text}"
-        assert {k: v for k, v in r.json().items() if k != "instance"} == \
-            {k: v for k, v in r_made_up.json().items() if k != "instance"}
+        assert {k: v for k, v in r.json().items() if k != "instance"} == {
+            k: v for k, v in r_made_up.json().items() if k != "instance"
+        }
         checked.append(f"{method} {path}")
-    assert {"GET /v1/datasets/{dataset_id}", "DELETE /v1/datasets/{dataset_id}", "GET /v1/fits/{fit_id}",
-            "POST /v1/fits/{fit_id}/cancel"} <= set(checked)
+    assert {
+        "GET /v1/datasets/{dataset_id}",
+        "DELETE /v1/datasets/{dataset_id}",
+        "GET /v1/fits/{fit_id}",
+        "POST /v1/fits/{fit_id}/cancel",
+    } <= set(checked)
     other_h = {"X-API-Key": other}
     assert service.get(f"/v1/fits?dataset={ds}", headers=other_h).json()["total"] == 0
-    assert service.post("/v1/fits", json={"dataset": ds}, headers=other_h).json()["detail"] == \
-        f"no dataset {ds!r} in your lab"
+    assert (
+        service.post("/v1/fits", json={"dataset": ds}, headers=other_h).json()["detail"]
+        == f"no dataset {ds!r} in your lab"
+    )
     # Lab A's things are untouched by all that.
     mine = {"X-API-Key": lab_key}
     assert service.get(f"/v1/datasets/{ds}", headers=mine).status_code == 200
@@ -148,10 +161,13 @@ def test_admin_routes_refuse_lab_keys(service, lab_key):
         assert r.json()["detail"] == "this route needs an admin key"
 
 
-@pytest.mark.parametrize("key", ["../x", "/abs", "a//b", "a/../b", "a/./b", "", ".", "..", "a\\b", "x\x00",
-                                 "datasets/", "~/x", "a/b/../../../etc"])
+@pytest.mark.parametrize(
+    "key",
+    ["../x", "/abs", "a//b", "a/../b", "a/./b", "", ".", "..", "a\\b", "x\x00", "datasets/", "~/x", "a/b/../../../etc"],
+)
 def test_store_keys_refuse_traversal(tmp_path, key):
     from app.storage.store import LocalStore
+
     store = LocalStore(tmp_path / "store")
     with pytest.raises(ValueError, match="invalid artifact key"):
         store._path(key)
@@ -188,12 +204,17 @@ def test_nothing_unpickles(tmp_path):
                 names = [node.module.split(".")[0]]
             if forbidden_modules & set(names):
                 offenders.append(f"{path.relative_to(ROOT)}:{node.lineno} imports {names}")
-            if isinstance(node, ast.Attribute) and node.attr == "load" and \
-                    isinstance(node.value, ast.Name) and node.value.id == "torch":
+            if (
+                isinstance(node, ast.Attribute)
+                and node.attr == "load"
+                and isinstance(node.value, ast.Name)
+                and node.value.id == "torch"
+            ):
                 offenders.append(f"{path.relative_to(ROOT)}:{node.lineno} calls torch.load")
     assert not offenders, offenders
     from app.core.broker import make_celery
     from app.core.settings import Settings
+
     conf = make_celery(Settings(home=tmp_path)).conf
     assert list(conf.accept_content) == ["json"] and conf.task_serializer == "json"
     assert conf.result_serializer in (None, "json")
@@ -202,11 +223,13 @@ def test_nothing_unpickles(tmp_path):
 def test_bundles_load_only_through_the_checked_loader():
     """The service and the worker load bundles only with app.services.registry.load_ensemble, which checks the
     weights against the manifest's sha256 and that against the registry's (next test)."""
-    callers = [f"{path.relative_to(ROOT)}:{node.lineno}"
-               for path in sorted(p for d in ("app", "worker") for p in (ROOT / d).rglob("*.py"))
-               for node in ast.walk(ast.parse(path.read_text()))
-               if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None))
-               in ("load_bundle", "load_file")]
+    callers = [
+        f"{path.relative_to(ROOT)}:{node.lineno}"
+        for path in sorted(p for d in ("app", "worker") for p in (ROOT / d).rglob("*.py"))
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, ast.Call)
+        and getattr(node.func, "id", getattr(node.func, "attr", None)) in ("load_bundle", "load_file")
+    ]
     assert callers and all(c.startswith("app/services/registry.py:") for c in callers), callers
 
 
@@ -214,6 +237,7 @@ def test_bundle_sha256_is_checked_at_load(tmp_path):
     from app.services.registry import load_ensemble
     from app.storage.store import LocalStore
     from models.agent.bundle import BundleError, read_manifest, shipped_path
+
     store = LocalStore(tmp_path / "store")
     store.copy_tree(shipped_path("single"), "ensembles/firefly/1")
     folder = store.path("ensembles/firefly/1")
@@ -242,6 +266,7 @@ def test_every_member_of_an_ensemble_bundle_is_checked_at_load(tmp_path):
     from app.services.registry import load_ensemble
     from app.storage.store import LocalStore
     from models.agent.bundle import BundleError, read_manifest, shipped_path
+
     store = LocalStore(tmp_path / "store")
     store.copy_tree(shipped_path("default"), "ensembles/firefly/2")
     folder = store.path("ensembles/firefly/2")

@@ -24,8 +24,20 @@ pytestmark = pytest.mark.integration  # a real server process with its worker
 ROOT = Path(__file__).resolve().parents[3]
 # The service's machinery, not the science: few particles, one EM iteration, no refinement.
 CHEAP = {"particles": 8, "max_iterations": 1, "seed": 5, "refine_iterations": 0, "optimizer": "adam", "starts": 1}
-CHEAP_FLAGS = ["--particles", "8", "--max-iterations", "1", "--seed", "6", "--optimizer", "adam", "--starts", "1",
-               "--options", '{"refine_iterations": 0}']
+CHEAP_FLAGS = [
+    "--particles",
+    "8",
+    "--max-iterations",
+    "1",
+    "--seed",
+    "6",
+    "--optimizer",
+    "adam",
+    "--starts",
+    "1",
+    "--options",
+    '{"refine_iterations": 0}',
+]
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +45,15 @@ def server(tmp_path_factory):
     """`irc serve` on a free port with a fresh home, and a lab key: (url, key, env for `irc` commands)."""
     home = tmp_path_factory.mktemp("client-server")
     port = free_port()
-    env = {**os.environ, "IRC_HOME": str(home / "var"), "IRC_PORT": str(port), "IRC_TORCH_THREADS": "1",
-           "OMP_NUM_THREADS": "1", "IRC_LEASE_SECONDS": "30", "IRC_HEARTBEAT_SECONDS": "1"}
+    env = {
+        **os.environ,
+        "IRC_HOME": str(home / "var"),
+        "IRC_PORT": str(port),
+        "IRC_TORCH_THREADS": "1",
+        "OMP_NUM_THREADS": "1",
+        "IRC_LEASE_SECONDS": "30",
+        "IRC_HEARTBEAT_SECONDS": "1",
+    }
     for name in ("IRC_DATABASE_URL", "IRC_BROKER_URL", "IRC_URL", "IRC_API_KEY"):
         env.pop(name, None)
     log = home / "serve.log"
@@ -43,8 +62,14 @@ def server(tmp_path_factory):
     try:
         until(lambda: "Uvicorn running" in log.read_text() or proc.poll() is not None, 120, "the server", log)
         assert proc.poll() is None, log.read_text()[-3000:]
-        keys = subprocess.run([IRC, "keys", "create", "--lab", "client-lab"], env=env, capture_output=True,
-                              text=True, timeout=120, cwd=home)
+        keys = subprocess.run(
+            [IRC, "keys", "create", "--lab", "client-lab"],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=home,
+        )
         assert keys.returncode == 0, keys.stderr
         url, key = f"http://127.0.0.1:{port}", keys.stdout.strip().splitlines()[-1]
         yield url, key, {**env, "IRC_URL": url, "IRC_API_KEY": key}, log
@@ -151,7 +176,8 @@ def test_the_commands_upload_fit_wait_result_and_report(server, fitted, trials_f
     assert report.stdout.strip() == str(out) and "<html" in out.read_text().lower()
     none = irc(server, "report", fit_id, "--out", str(tmp_path / "none.html"))
     assert none.returncode == 2 and none.stderr.strip().splitlines() == [
-        "irc: error: Report unavailable: this fit has no report"]
+        "irc: error: Report unavailable: this fit has no report"
+    ]
     assert not (tmp_path / "none.html").exists()
 
 
@@ -204,8 +230,9 @@ def test_a_wrong_key_is_401(server):
 def test_the_example_script_runs_against_the_server(server, tmp_path, capsys):
     url, key, _, _ = server
     example = runpy.run_path(str(ROOT / "docs" / "examples" / "fit_a_dataset.py"), run_name="example")
-    result = example["main"](url, key, trials=12, report_path=str(tmp_path / "example.html"),
-                             **{**CHEAP, "seed": 7, "report": False})
+    result = example["main"](
+        url, key, trials=12, report_path=str(tmp_path / "example.html"), **{**CHEAP, "seed": 7, "report": False}
+    )
     out = capsys.readouterr().out
     assert "dataset " in out and "gain_v" in out and "simulated with gain_v = 1.4" in out
     assert result.n_trials == 12 and result.estimates["gain_v"] is not None

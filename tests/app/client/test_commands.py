@@ -33,23 +33,51 @@ def _parse(*argv: str) -> argparse.Namespace:
 
 
 def test_fit_remote_flags_become_the_fit_options():
-    args = _parse("fit-remote", "d1", "--fix", "action_cost_w=0.05", "--fix", "gain_w = 1.5", "--starts", "1",
-                  "--particles", "8", "--max-iterations", "2", "--optimizer", "adam", "--seed", "4",
-                  "--no-report", "--options", '{"refine_iterations": 0, "particles": 99, "fixed": {"gain_v": 2}}')
-    assert fit_options(args) == {"refine_iterations": 0, "particles": 8, "starts": 1, "max_iterations": 2,
-                                 "optimizer": "adam", "seed": 4, "report": False,
-                                 "fixed": {"gain_v": 2, "action_cost_w": 0.05, "gain_w": 1.5}}
+    args = _parse(
+        "fit-remote",
+        "d1",
+        "--fix",
+        "action_cost_w=0.05",
+        "--fix",
+        "gain_w = 1.5",
+        "--starts",
+        "1",
+        "--particles",
+        "8",
+        "--max-iterations",
+        "2",
+        "--optimizer",
+        "adam",
+        "--seed",
+        "4",
+        "--no-report",
+        "--options",
+        '{"refine_iterations": 0, "particles": 99, "fixed": {"gain_v": 2}}',
+    )
+    assert fit_options(args) == {
+        "refine_iterations": 0,
+        "particles": 8,
+        "starts": 1,
+        "max_iterations": 2,
+        "optimizer": "adam",
+        "seed": 4,
+        "report": False,
+        "fixed": {"gain_v": 2, "action_cost_w": 0.05, "gain_w": 1.5},
+    }
     assert fit_options(_parse("fit-remote", "d1")) == {}  # the server's defaults
     assert _parse("fit-remote", "d1").ensemble == "firefly@default"
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["fit-remote", "d1", "--fix", "gain_v"], "--fix expects NAME=VALUE, got 'gain_v'"),
-    (["fit-remote", "d1", "--fix", "gain_v=fast"], "--fix expects NAME=VALUE"),
-    (["fit-remote", "d1", "--options", "{nope"], "--options is not valid JSON"),
-    (["upload", "x.csv", "--meta", "[1, 2]"], "--meta must be a JSON object"),
-    (["upload", "x.csv", "--meta", "@/nonexistent/meta.json"], "--meta @/nonexistent/meta.json"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["fit-remote", "d1", "--fix", "gain_v"], "--fix expects NAME=VALUE, got 'gain_v'"),
+        (["fit-remote", "d1", "--fix", "gain_v=fast"], "--fix expects NAME=VALUE"),
+        (["fit-remote", "d1", "--options", "{nope"], "--options is not valid JSON"),
+        (["upload", "x.csv", "--meta", "[1, 2]"], "--meta must be a JSON object"),
+        (["upload", "x.csv", "--meta", "@/nonexistent/meta.json"], "--meta @/nonexistent/meta.json"),
+    ],
+)
 def test_bad_flags_are_one_line_and_exit_2(capsys, argv, message):
     assert main([*argv, "--key", "k", "--url", f"http://127.0.0.1:{free_port()}"]) == 2
     assert message in _one_error_line(capsys)
@@ -78,6 +106,7 @@ def test_upload_of_a_missing_file_is_one_line(capsys, tmp_path):
 
 def test_the_local_commands_are_unchanged():
     from models.cli import build_parser
+
     parser = build_parser()
     fit = parser.parse_args(["fit", "x.csv", "--json", "--fix", "gain_v=1", "--particles", "8"])
     assert fit.command == "fit" and fit.json and fit.fix == ["gain_v=1"]

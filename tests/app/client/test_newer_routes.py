@@ -27,6 +27,7 @@ def _csv() -> bytes:
 def _parquet() -> bytes:
     pa = pytest.importorskip("pyarrow")
     import pyarrow.parquet as pq
+
     table = pa.table({name: [row[i] for row in ROWS] for i, name in enumerate(COLUMNS)})
     out = io.BytesIO()
     pq.write_table(table, out)
@@ -40,9 +41,16 @@ def computing(location: str, retry_after: str | None = None) -> httpx.Response:
 
 def test_beliefs_polls_the_202_until_the_csv_is_there():
     url = "/v1/fits/f1/beliefs?format=csv"
-    stub = Stub({("GET", "/v1/fits/f1/beliefs"): [
-        computing(url, retry_after="2"), computing(url), computing(url),
-        httpx.Response(200, content=_csv(), headers={"content-type": "text/csv; charset=utf-8"})]})
+    stub = Stub(
+        {
+            ("GET", "/v1/fits/f1/beliefs"): [
+                computing(url, retry_after="2"),
+                computing(url),
+                computing(url),
+                httpx.Response(200, content=_csv(), headers={"content-type": "text/csv; charset=utf-8"}),
+            ]
+        }
+    )
     with stub.client(poll_interval=0.5) as client:
         table = client.beliefs(Fit(id="f1"), format="csv")
     assert isinstance(table, pd.DataFrame) and list(table.columns) == COLUMNS
@@ -53,28 +61,45 @@ def test_beliefs_polls_the_202_until_the_csv_is_there():
 
 
 def test_beliefs_follows_a_location_elsewhere_and_a_redirect_to_parquet():
-    stub = Stub({("GET", "/v1/fits/f1/beliefs"): computing("/v1/jobs/b7"),
-                 ("GET", "/v1/jobs/b7"): [ok({"id": "b7", "status": "queued"}),
-                                          ok({"id": "b7", "status": "running"}),
-                                          httpx.Response(303, headers={"location": "/v1/artifacts/b7.parquet"})],
-                 ("GET", "/v1/artifacts/b7.parquet"): httpx.Response(
-                     200, content=_parquet(), headers={"content-type": "application/vnd.apache.parquet"})})
+    stub = Stub(
+        {
+            ("GET", "/v1/fits/f1/beliefs"): computing("/v1/jobs/b7"),
+            ("GET", "/v1/jobs/b7"): [
+                ok({"id": "b7", "status": "queued"}),
+                ok({"id": "b7", "status": "running"}),
+                httpx.Response(303, headers={"location": "/v1/artifacts/b7.parquet"}),
+            ],
+            ("GET", "/v1/artifacts/b7.parquet"): httpx.Response(
+                200, content=_parquet(), headers={"content-type": "application/vnd.apache.parquet"}
+            ),
+        }
+    )
     with stub.client() as client:
         table = client.beliefs("f1")  # parquet by default (pyarrow is installed)
     assert stub.requests[0].url.params["format"] == "parquet"
-    assert stub.paths() == ["/v1/fits/f1/beliefs?format=parquet", "/v1/jobs/b7", "/v1/jobs/b7", "/v1/jobs/b7",
-                            "/v1/artifacts/b7.parquet"]
+    assert stub.paths() == [
+        "/v1/fits/f1/beliefs?format=parquet",
+        "/v1/jobs/b7",
+        "/v1/jobs/b7",
+        "/v1/jobs/b7",
+        "/v1/artifacts/b7.parquet",
+    ]
     assert list(table.columns) == COLUMNS and table.shape == (3, len(COLUMNS))
     assert table["residual_action_v"].tolist() == [0.02, -0.01, 0.0]
 
 
 def test_beliefs_that_fail_time_out_or_point_elsewhere_are_errors():
     failed = ok({"status": "failed", "error": {"title": "ValueError", "detail": "no trials"}})
-    stub = Stub({("GET", "/v1/fits/f1/beliefs"): computing("/v1/jobs/b1"), ("GET", "/v1/jobs/b1"): failed,
-                 ("GET", "/v1/fits/f2/beliefs"): computing("/v1/fits/f2/beliefs?format=csv", retry_after="10"),
-                 ("GET", "/v1/fits/f3/beliefs"): computing("https://elsewhere.example/steal"),
-                 ("GET", "/v1/fits/f5/beliefs"): httpx.Response(303, headers={"location": "http://irc.test:81/x"}),
-                 ("GET", "/v1/fits/f4/beliefs"): problem(409, "Fit not succeeded", "the fit is running")})
+    stub = Stub(
+        {
+            ("GET", "/v1/fits/f1/beliefs"): computing("/v1/jobs/b1"),
+            ("GET", "/v1/jobs/b1"): failed,
+            ("GET", "/v1/fits/f2/beliefs"): computing("/v1/fits/f2/beliefs?format=csv", retry_after="10"),
+            ("GET", "/v1/fits/f3/beliefs"): computing("https://elsewhere.example/steal"),
+            ("GET", "/v1/fits/f5/beliefs"): httpx.Response(303, headers={"location": "http://irc.test:81/x"}),
+            ("GET", "/v1/fits/f4/beliefs"): problem(409, "Fit not succeeded", "the fit is running"),
+        }
+    )
     with stub.client() as client:
         with pytest.raises(ClientError, match="the beliefs of fit f1 failed: ValueError: no trials"):
             client.beliefs("f1", format="csv")
@@ -104,11 +129,26 @@ def test_a_server_without_the_route_says_it_predates_it():
     assert str(caught.value) == "Not found: no fit with that id"
 
 
-COMPARISON = {"id": "c1", "fits": ["a", "b"], "log_likelihood_difference": 12.5, "monte_carlo_se": 1.1,
-              "aic_difference": -23.0, "bic_difference": -19.0, "nested": True, "smaller": "b", "better": "a",
-              "test": {"test": "likelihood-ratio", "statistic": 25.0, "df": 1, "p_value": 5.7e-7,
-                       "decided_by_monte_carlo_error": False}, "links": {"self": "/v1/comparisons/c1"},
-              "level": 0.05}
+COMPARISON = {
+    "id": "c1",
+    "fits": ["a", "b"],
+    "log_likelihood_difference": 12.5,
+    "monte_carlo_se": 1.1,
+    "aic_difference": -23.0,
+    "bic_difference": -19.0,
+    "nested": True,
+    "smaller": "b",
+    "better": "a",
+    "test": {
+        "test": "likelihood-ratio",
+        "statistic": 25.0,
+        "df": 1,
+        "p_value": 5.7e-7,
+        "decided_by_monte_carlo_error": False,
+    },
+    "links": {"self": "/v1/comparisons/c1"},
+    "level": 0.05,
+}
 
 
 def test_compare_posts_the_fits_and_types_the_comparison():
@@ -122,13 +162,18 @@ def test_compare_posts_the_fits_and_types_the_comparison():
 
 
 def test_compare_polls_a_comparison_that_is_computed_later():
-    stub = Stub({("POST", "/v1/comparisons"): computing("/v1/comparisons/c1"),
-                 ("GET", "/v1/comparisons/c1"): [ok({"id": "c1", "status": "running"}), ok(COMPARISON)]})
+    stub = Stub(
+        {
+            ("POST", "/v1/comparisons"): computing("/v1/comparisons/c1"),
+            ("GET", "/v1/comparisons/c1"): [ok({"id": "c1", "status": "running"}), ok(COMPARISON)],
+        }
+    )
     with stub.client() as client:
         comparison = client.compare(["a", "b"])
     assert comparison.id == "c1" and stub.paths("GET") == ["/v1/comparisons/c1", "/v1/comparisons/c1"]
-    refused = problem(422, "Not comparable", "the fits have different trials: compare fits of the same dataset",
-                      field="fits")
+    refused = problem(
+        422, "Not comparable", "the fits have different trials: compare fits of the same dataset", field="fits"
+    )
     with Stub({("POST", "/v1/comparisons"): refused}).client() as client, pytest.raises(ProblemError) as caught:
         client.compare(["a", "c"])
     assert caught.value.field == "fits"

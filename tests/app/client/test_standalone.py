@@ -15,9 +15,31 @@ import pytest
 pytestmark = pytest.mark.integration  # a Python process of its own
 
 ROOT = Path(__file__).resolve().parents[3]
-BLOCKED = ("torch", "numpy", "fastapi", "starlette", "pydantic", "sqlalchemy", "celery", "kombu", "uvicorn",
-           "matplotlib", "pyarrow", "pandas", "tqdm", "models", "worker", "app.core", "app.services", "app.db",
-           "app.schemas", "app.api", "app.main", "app.ingest", "app.storage")
+BLOCKED = (
+    "torch",
+    "numpy",
+    "fastapi",
+    "starlette",
+    "pydantic",
+    "sqlalchemy",
+    "celery",
+    "kombu",
+    "uvicorn",
+    "matplotlib",
+    "pyarrow",
+    "pandas",
+    "tqdm",
+    "models",
+    "worker",
+    "app.core",
+    "app.services",
+    "app.db",
+    "app.schemas",
+    "app.api",
+    "app.main",
+    "app.ingest",
+    "app.storage",
+)
 
 PROGRAM = f"""
 import sys
@@ -52,5 +74,6 @@ def test_the_client_imports_nothing_of_the_service():
     assert lines[0].split() == ["gain_v", "1.5", "[1.2,", "1.8]"]
     assert lines[1] == "fit f1: starting on 3 trials"
     assert lines[2] == "ClientError Client.beliefs returns a pandas DataFrame: pip install pandas"
-    assert lines[3] == str(["app", "app.client", "app.client.client", "app.client.errors", "app.client.progress",
-                            "app.client.results"])
+    assert lines[3] == str(
+        ["app", "app.client", "app.client.client", "app.client.errors", "app.client.progress", "app.client.results"]
+    )

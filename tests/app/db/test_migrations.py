@@ -17,12 +17,14 @@ def _differences(url: str) -> list:
 
     from app.db.orm import Base
     from app.db.session import engine_for
+
     with engine_for(url).connect() as conn:
         return compare_metadata(MigrationContext.configure(conn), Base.metadata)
 
 
 def _columns(url: str) -> set[str]:
     from app.db.session import engine_for
+
     return {c["name"] for c in inspect(engine_for(url)).get_columns("jobs")}
 
 
@@ -39,6 +41,7 @@ def test_head_matches_the_orm_and_0002_is_reversible(url):
     from app.db.migrate import alembic_config, upgrade
     from app.db.orm import Job, Lab
     from app.db.session import engine_for, session_factory
+
     upgrade(url)
     assert _differences(url) == []
     assert "parent_id" in _columns(url)
@@ -50,8 +53,16 @@ def test_head_matches_the_orm_and_0002_is_reversible(url):
         done = Job(id=new_id(), kind="train", lab_id=lab.id, options={}, status="succeeded")
         session.add_all([parent, done])
         session.flush()
-        child = Job(id=new_id(), kind="train-member", lab_id=lab.id, options={}, status="running",
-                    parent_id=parent.id, lease_owner="w", max_attempts=3)
+        child = Job(
+            id=new_id(),
+            kind="train-member",
+            lab_id=lab.id,
+            options={},
+            status="running",
+            parent_id=parent.id,
+            lease_owner="w",
+            max_attempts=3,
+        )
         session.add(child)
         session.commit()
         ids = (parent.id, child.id, done.id)

@@ -62,11 +62,13 @@ def digest(spec, content, filename="data.csv", content_type=None, **metadata) ->
 def test_csv_parquet_json_give_the_same_hash_and_trials(spec, base):
     prepared, md = ingest(spec, to_csv(base), "a.csv", "text/csv")
     expected = I.content_hash(prepared)
-    for content, name, ctype in [(to_parquet(base), "a.parquet", "application/vnd.apache.parquet"),
-                                 (to_parquet(base), "a.parquet", "application/octet-stream"),
-                                 (to_parquet(base), None, None),  # by the PAR1 magic bytes
-                                 (to_json_records(base), "a.json", "application/json"),
-                                 (to_json_columns(base), "b.json", None)]:
+    for content, name, ctype in [
+        (to_parquet(base), "a.parquet", "application/vnd.apache.parquet"),
+        (to_parquet(base), "a.parquet", "application/octet-stream"),
+        (to_parquet(base), None, None),  # by the PAR1 magic bytes
+        (to_json_records(base), "a.json", "application/json"),
+        (to_json_columns(base), "b.json", None),
+    ]:
         other, _ = ingest(spec, content, name, ctype)
         assert I.content_hash(other) == expected, (name, ctype)
         assert torch.equal(other.trials.states, prepared.trials.states)
@@ -79,14 +81,12 @@ def test_csv_parquet_json_give_the_same_hash_and_trials(spec, base):
     assert digest(spec, to_csv(base), world={"proc_noise_v": 0.1}) != expected
 
 
-
 def test_spreadsheet_csv_dialect_reads_alike(spec, base):
     expected = digest(spec, to_csv(base))
     windows = b"\xef\xbb\xbf" + to_csv(base).replace(b"\n", b"\r\n") + b"\r\n\r\n"  # BOM, CRLF, blank tail
     assert digest(spec, windows) == expected
     spaced = to_csv(base).replace(b",", b", ")  # padded cells (and header names)
     assert digest(spec, spaced) == expected
-
 
 
 def test_cm_deg_ms_give_the_same_hash_as_m_rad_s(spec, base):
@@ -106,7 +106,6 @@ def test_cm_deg_ms_give_the_same_hash_as_m_rad_s(spec, base):
     assert digest(spec, to_csv(deg), angle_unit="deg") == digest(spec, to_csv(rad))
 
 
-
 def test_canonical_round_trip_equals_prepared_trials(spec, base):
     lab = dict(base)
     lab["subject"] = np.where(base["trial"] % 2 == 0, "m1", "m,2")  # a comma needs quoting
@@ -115,7 +114,7 @@ def test_canonical_round_trip_equals_prepared_trials(spec, base):
     content = I.canonical_csv(prepared)
     assert content == I.canonical_csv(prepared) and content.startswith(b"trial,t,x,y,heading,v,w,")
     back = I.load_canonical(content)
-    assert list(back) == list(KNOWN[:len(REQUIRED)]) + ["subject", "rewarded"]
+    assert list(back) == list(KNOWN[: len(REQUIRED)]) + ["subject", "rewarded"]
     trials = from_columns(back)
     for name in ("states", "actions", "mask"):
         assert torch.equal(getattr(trials, name), getattr(prepared.trials, name)), name
@@ -129,7 +128,6 @@ def test_canonical_round_trip_equals_prepared_trials(spec, base):
     assert prepared.summary["subjects"] == ["m,2", "m1"]
 
 
-
 def test_not_finite_in_json_and_parquet_rows_are_record_indices(spec, lab):
     i = first_index_within(lab)
     lab["x"][i] = np.nan
@@ -137,7 +135,6 @@ def test_not_finite_in_json_and_parquet_rows_are_record_indices(spec, lab):
         ingest(spec, to_parquet(lab), "a.parquet")
     with raises("not-finite", row=i + 1, column="x"):
         ingest(spec, to_json_records(lab), "a.json")  # json.dumps writes NaN
-
 
 
 def test_row_numbers_are_file_lines_despite_blank_lines(spec, lab):
@@ -148,7 +145,6 @@ def test_row_numbers_are_file_lines_despite_blank_lines(spec, lab):
     content = b"\n".join(lines[:2] + [b""] + lines[2:])  # a blank line after the first data row
     with raises("not-a-number", row=i + 3, column="heading"):
         ingest(spec, content)
-
 
 
 def test_unreadable_files(spec, lab):
@@ -163,7 +159,6 @@ def test_unreadable_files(spec, lab):
         ingest(spec, parquet[: len(parquet) // 2], "a.parquet")
     with raises("unreadable-file"):
         ingest(spec, parquet[:-12] + b"\0" * 8 + parquet[-4:], "a.parquet")  # corrupt footer
-
 
 
 def test_json_shapes(spec, lab):
@@ -188,7 +183,6 @@ def test_json_shapes(spec, lab):
         ingest(spec, json.dumps(columns).encode(), "a.json")
 
 
-
 def test_empty_uploads(spec, lab):
     for content in (b"", b"  \n\n", ",".join(lab).encode() + b"\n"):
         with raises("empty"):
@@ -197,7 +191,6 @@ def test_empty_uploads(spec, lab):
         ingest(spec, b"[]", "a.json")
     with raises("empty"):
         ingest(spec, to_parquet({k: v[:0] for k, v in lab.items()}), "a.parquet")
-
 
 
 def test_formats_refused(spec, lab):
@@ -214,14 +207,16 @@ def test_formats_refused(spec, lab):
     assert ingest(spec, to_csv(lab), None, "text/csv; charset=utf-8")[0].trials.n > 0
 
 
-
 def test_row_limit(lab):
-    for content, name in ((to_csv(lab), "a.csv"), (to_parquet(lab), "a.parquet"), (to_json_records(lab), "a.json"),
-                          (to_json_columns(lab), "a.json")):
+    for content, name in (
+        (to_csv(lab), "a.csv"),
+        (to_parquet(lab), "a.parquet"),
+        (to_json_records(lab), "a.json"),
+        (to_json_columns(lab), "a.json"),
+    ):
         with raises("too-many-rows"):
             I.read_table(content, name, None, max_rows=10)
     assert len(I.read_table(to_csv(lab), "a.csv", None, max_rows=len(lab["t"]))["t"]) == len(lab["t"])
-
 
 
 def test_ragged_csv_row(spec, lab):
@@ -229,7 +224,6 @@ def test_ragged_csv_row(spec, lab):
     lines[5] += b",1"
     with raises("ragged-row", row=6):
         ingest(spec, b"\n".join(lines))
-
 
 
 def test_parquet_column_names_are_the_contracts(spec, lab):

@@ -51,11 +51,18 @@ def test_metadata_validation():
     assert I.parse_metadata(None) == I.DatasetMetadata()
     md = I.parse_metadata('{"name": "  mouse 3  ", "length_unit": "cm", "world": {"gain_v": 150, "dt": 0.1}}')
     assert md.name == "mouse 3" and md.dt == 0.1 and md.world == {"gain_v": 150.0}
-    for raw, where in [({"world": {"gain_q": 1.0}}, "world"), ({"world": {"gain_v": 0}}, "world"),
-                       ({"world": {"gain_v": "2"}}, "world.gain_v"), ({"dt": -0.1}, "dt"),
-                       ({"dt": float("nan")}, "dt"), ({"length_unit": "km"}, "length_unit"),
-                       ({"colour": "red"}, "colour"), ({"name": "a\x00b"}, "name"), ({"name": "x" * 201}, "name"),
-                       ({"dt": 0.1, "world": {"dt": 0.2}}, None)]:
+    for raw, where in [
+        ({"world": {"gain_q": 1.0}}, "world"),
+        ({"world": {"gain_v": 0}}, "world"),
+        ({"world": {"gain_v": "2"}}, "world.gain_v"),
+        ({"dt": -0.1}, "dt"),
+        ({"dt": float("nan")}, "dt"),
+        ({"length_unit": "km"}, "length_unit"),
+        ({"colour": "red"}, "colour"),
+        ({"name": "a\x00b"}, "name"),
+        ({"name": "x" * 201}, "name"),
+        ({"dt": 0.1, "world": {"dt": 0.2}}, None),
+    ]:
         with raises("bad-metadata", field=where):
             I.parse_metadata(raw)
 
@@ -76,8 +83,11 @@ def test_column_mapping_reads_the_labs_names_and_hashes_alike(spec, write, filen
 
 def test_column_mapping_is_validated(spec):
     lab = synthetic_trial(1, 12)
-    cases = [({"speed": "velocity"}, "not one of our columns"), ({"a": "x", "b": "x"}, "both mapped to x"),
-             ({"a": "Heading"}, "did you mean heading?")]
+    cases = [
+        ({"speed": "velocity"}, "not one of our columns"),
+        ({"a": "x", "b": "x"}, "both mapped to x"),
+        ({"a": "Heading"}, "did you mean heading?"),
+    ]
     for mapping, says in cases:
         with raises("bad-metadata", field="columns") as info:
             I.parse_metadata({"columns": mapping})
@@ -113,8 +123,11 @@ def test_resampling_metadata(spec):
     with raises("dt-mismatch", field="dt"):
         ingest(spec, to_csv(rig(1)), resample="hold", dt=1 / 60)  # a declared dt is the target's
     assert ingest(spec, to_csv(rig(1)), resample="hold", dt=0.1)[0].trials.n == 1
-    for raw, where in [({"resample": "cubic"}, "resample"), ({"position_tolerance": 0}, "position_tolerance"),
-                       ({"position_tolerance": "1"}, "position_tolerance")]:
+    for raw, where in [
+        ({"resample": "cubic"}, "resample"),
+        ({"position_tolerance": 0}, "position_tolerance"),
+        ({"position_tolerance": "1"}, "position_tolerance"),
+    ]:
         with raises("bad-metadata", field=where):
             I.parse_metadata(raw)
     # A trial shorter than one new step is one row: too short.
@@ -124,13 +137,17 @@ def test_resampling_metadata(spec):
 
 
 def test_filter_metadata_is_validated():
-    for raw, where in [({"duration_s": [2, 1]}, "filters.duration_s"), ({"duration_s": [1]}, "filters.duration_s"),
-                       ({"min_target_distance": -1}, "filters.min_target_distance"),
-                       ({"rewarded_only": "yes"}, "filters.rewarded_only"), ({"conditions": []}, "filters.conditions"),
-                       ({"conditions": [True]}, "filters.conditions"),
-                       ({"last_fraction_of_session": 0}, "filters.last_fraction_of_session"),
-                       ({"last_fraction_of_session": 1.5}, "filters.last_fraction_of_session"),
-                       ({"shortest": 3}, "filters.shortest")]:
+    for raw, where in [
+        ({"duration_s": [2, 1]}, "filters.duration_s"),
+        ({"duration_s": [1]}, "filters.duration_s"),
+        ({"min_target_distance": -1}, "filters.min_target_distance"),
+        ({"rewarded_only": "yes"}, "filters.rewarded_only"),
+        ({"conditions": []}, "filters.conditions"),
+        ({"conditions": [True]}, "filters.conditions"),
+        ({"last_fraction_of_session": 0}, "filters.last_fraction_of_session"),
+        ({"last_fraction_of_session": 1.5}, "filters.last_fraction_of_session"),
+        ({"shortest": 3}, "filters.shortest"),
+    ]:
         with pytest.raises(I.DataContractError) as info:
             I.parse_metadata({"filters": raw})
         assert info.value.code == "bad-metadata" and info.value.field.startswith(where), (raw, str(info.value))
@@ -164,11 +181,15 @@ def test_upload_maps_resamples_and_filters(service, lab_key):
     other = upload(service, lab_key, to_csv(renamed(lab)), metadata={**metadata, "filters": None})
     assert other.status_code == 201 and other.json()["n_trials"] == 4
     # Problems name the column and the field.
-    bad = assert_problem(upload(service, lab_key, to_csv(renamed(lab)),
-                                metadata={**metadata, "columns": {"pos_z": "x"}}), 422, "missing-column")
+    bad = assert_problem(
+        upload(service, lab_key, to_csv(renamed(lab)), metadata={**metadata, "columns": {"pos_z": "x"}}),
+        422,
+        "missing-column",
+    )
     assert bad["column"] == "pos_z" and bad["field"] == "columns" and "pos_z" in bad["detail"]
-    bad = assert_problem(upload(service, lab_key, to_csv(lab), metadata={"columns": {"a": "speed"}}), 422,
-                         "invalid-metadata")
+    bad = assert_problem(
+        upload(service, lab_key, to_csv(lab), metadata={"columns": {"a": "speed"}}), 422, "invalid-metadata"
+    )
     assert bad["errors"][0]["field"] == "metadata.columns"
     bad = assert_problem(upload(service, lab_key, to_csv(lab)), 422, "dt-mismatch")
     assert "resample" in bad["detail"]

@@ -40,27 +40,49 @@ def _pynwb():
 def nwb_file(path, trials: list[dict], *, joystick_as_pair=True, subject="monkey-b", session="s7") -> bytes:
     """An NWB file as a lab writes one: behaviour series on one session clock, a trials table."""
     import datetime as dt
+
     pynwb = _pynwb()
     from pynwb.behavior import BehavioralTimeSeries, CompassDirection, Position, SpatialSeries
     from pynwb.file import Subject
+
     offsets = np.cumsum([0.0] + [float(p["t"][-1]) + 1.0 for p in trials[:-1]])  # a second between trials
     t = np.concatenate([p["t"] + o for p, o in zip(trials, offsets)])
     col = {k: np.concatenate([p[k] for p in trials]) for k in trials[0]}
-    nwb = pynwb.NWBFile(session_description="catching fireflies", identifier="firefly-test",
-                        session_start_time=dt.datetime(2024, 5, 1, tzinfo=dt.timezone.utc), session_id=session,
-                        subject=Subject(subject_id=subject, species="Macaca mulatta"))
+    nwb = pynwb.NWBFile(
+        session_description="catching fireflies",
+        identifier="firefly-test",
+        session_start_time=dt.datetime(2024, 5, 1, tzinfo=dt.timezone.utc),
+        session_id=session,
+        subject=Subject(subject_id=subject, species="Macaca mulatta"),
+    )
     behaviour = nwb.create_processing_module("behavior", "joystick navigation")
-    behaviour.add(Position(spatial_series=SpatialSeries(
-        name="position", data=np.c_[col["x"], col["y"]] * 100, timestamps=t, reference_frame="arena", unit="cm",
-        conversion=0.01)))  # stored in cm, converted to metres by NWB's conversion
-    behaviour.add(CompassDirection(spatial_series=SpatialSeries(
-        name="heading", data=col["heading"], timestamps=t, reference_frame="arena", unit="radians")))
+    behaviour.add(
+        Position(
+            spatial_series=SpatialSeries(
+                name="position",
+                data=np.c_[col["x"], col["y"]] * 100,
+                timestamps=t,
+                reference_frame="arena",
+                unit="cm",
+                conversion=0.01,
+            )
+        )
+    )  # stored in cm, converted to metres by NWB's conversion
+    behaviour.add(
+        CompassDirection(
+            spatial_series=SpatialSeries(
+                name="heading", data=col["heading"], timestamps=t, reference_frame="arena", unit="radians"
+            )
+        )
+    )
     series = BehavioralTimeSeries(name="BehavioralTimeSeries")
-    series.add_timeseries(pynwb.TimeSeries(name="velocity", data=np.c_[col["v"], col["w"]], timestamps=t,
-                                           unit="m/s, rad/s"))
+    series.add_timeseries(
+        pynwb.TimeSeries(name="velocity", data=np.c_[col["v"], col["w"]], timestamps=t, unit="m/s, rad/s")
+    )
     if joystick_as_pair:
-        series.add_timeseries(pynwb.TimeSeries(name="joystick", data=np.c_[col["action_v"], col["action_w"]],
-                                               timestamps=t, unit="1"))
+        series.add_timeseries(
+            pynwb.TimeSeries(name="joystick", data=np.c_[col["action_v"], col["action_w"]], timestamps=t, unit="1")
+        )
     else:
         for name in ("action_v", "action_w"):
             series.add_timeseries(pynwb.TimeSeries(name=name, data=col[name], timestamps=t, unit="1"))
@@ -70,8 +92,14 @@ def nwb_file(path, trials: list[dict], *, joystick_as_pair=True, subject="monkey
     nwb.add_trial_column("rewarded", "reward delivered")
     nwb.add_trial_column("density", "firefly density (ignored)")
     for k, (p, o) in enumerate(zip(trials, offsets)):
-        nwb.add_trial(start_time=o, stop_time=o + float(p["t"][-1]), ff_x=float(p["target_x"][0]),
-                      ff_y=float(p["target_y"][0]), rewarded=k % 2 == 0, density=0.1)
+        nwb.add_trial(
+            start_time=o,
+            stop_time=o + float(p["t"][-1]),
+            ff_x=float(p["target_x"][0]),
+            ff_y=float(p["target_y"][0]),
+            rewarded=k % 2 == 0,
+            density=0.1,
+        )
     with pynwb.NWBHDF5IO(str(path), "w") as io_:
         io_.write(nwb)
     return path.read_bytes()
@@ -85,9 +113,12 @@ def test_nwb_upload_is_read_resampled_and_filtered(service, lab_key, tmp_path):
     _pynwb()
     parts = [smooth_trial(k + 1, duration=3.0, phase=k) for k in range(3)]
     content = nwb_file(tmp_path / "session.nwb", parts)
-    r = service.post("/v1/datasets", files={"file": ("session.nwb", content, "application/octet-stream")},
-                     data={"metadata": json.dumps({**NWB_METADATA, "filters": {"rewarded_only": True}})},
-                     headers={"X-API-Key": lab_key})
+    r = service.post(
+        "/v1/datasets",
+        files={"file": ("session.nwb", content, "application/octet-stream")},
+        data={"metadata": json.dumps({**NWB_METADATA, "filters": {"rewarded_only": True}})},
+        headers={"X-API-Key": lab_key},
+    )
     assert r.status_code == 201, r.text
     body = r.json()
     s = body["summary"]
@@ -99,10 +130,16 @@ def test_nwb_upload_is_read_resampled_and_filtered(service, lab_key, tmp_path):
     csv_parts = []
     for k, (p, o) in enumerate(zip(parts, offsets)):
         rows = len(p["t"])
-        csv_parts.append(dict(p, trial=np.full(rows, k), t=p["t"] + o,
-                              subject=np.array(["monkey-b"] * rows, dtype=object),
-                              session=np.array(["s7"] * rows, dtype=object),
-                              rewarded=np.full(rows, k % 2 == 0)))
+        csv_parts.append(
+            dict(
+                p,
+                trial=np.full(rows, k),
+                t=p["t"] + o,
+                subject=np.array(["monkey-b"] * rows, dtype=object),
+                session=np.array(["s7"] * rows, dtype=object),
+                rewarded=np.full(rows, k % 2 == 0),
+            )
+        )
     cols = concat(*csv_parts)
     cols["x"], cols["y"] = cols["x"] * 100 * 0.01, cols["y"] * 100 * 0.01  # as NWB's conversion computes them
     again = upload(service, lab_key, to_csv(cols), metadata={"resample": "hold", "filters": {"rewarded_only": True}})

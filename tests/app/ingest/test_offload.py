@@ -36,13 +36,17 @@ def stall(content: bytes, *args):
     time.sleep(60)
 
 
-@pytest.mark.parametrize("error", [
-    dict(detail="not a number:\n 'x'", row=7, column="v", field="metadata.world", code="not-finite"),
-    dict(detail="the file is empty", code="empty"),
-    dict(detail="no rows", row=0),
-])
+@pytest.mark.parametrize(
+    "error",
+    [
+        dict(detail="not a number:\n 'x'", row=7, column="v", field="metadata.world", code="not-finite"),
+        dict(detail="the file is empty", code="empty"),
+        dict(detail="no rows", row=0),
+    ],
+)
 def test_ingest_error_pickles_with_its_fields(error):
     from app.ingest import DataContractError
+
     e = DataContractError(error.pop("detail"), **error)
     back = pickle.loads(pickle.dumps(e))
     assert type(back) is DataContractError and str(back) == str(e) and back.detail == e.detail
@@ -53,10 +57,16 @@ def test_pool_answers_exactly_as_inline(simulated_csv):
     from app.ingest import DataContractError, DatasetMetadata, ingest
     from app.ingest.offload import IngestPool
     from models.agent.bundle import load_bundle
+
     spec = load_bundle("default").spec
     bad = simulated_csv.replace(b"\n1,", b"\n1,nan-ish,", 1)
-    cases = [(simulated_csv, DatasetMetadata(name="m")), (simulated_csv, DatasetMetadata(length_unit="cm")),
-             (bad, DatasetMetadata()), (b"trial,t\n1,0\n", DatasetMetadata()), (b"", DatasetMetadata())]
+    cases = [
+        (simulated_csv, DatasetMetadata(name="m")),
+        (simulated_csv, DatasetMetadata(length_unit="cm")),
+        (bad, DatasetMetadata()),
+        (b"trial,t\n1,0\n", DatasetMetadata()),
+        (b"", DatasetMetadata()),
+    ]
     inline, pool = IngestPool(0), IngestPool(1, nice=5)
     pool.start()
     try:
@@ -77,10 +87,11 @@ def test_pool_answers_exactly_as_inline(simulated_csv):
 
 @SQLITE
 @pytest.mark.fault
-def test_a_pool_process_killed_mid_upload_answers_503_and_the_next_upload_works(service, lab_key, settings,
-                                                                                 simulated_csv, tmp_path,
-                                                                                 monkeypatch):
+def test_a_pool_process_killed_mid_upload_answers_503_and_the_next_upload_works(
+    service, lab_key, settings, simulated_csv, tmp_path, monkeypatch
+):
     from app.services import datasets
+
     pool = service.app.state.ingest
     before = snapshot(settings)
     started = tmp_path / "started"
@@ -89,6 +100,7 @@ def test_a_pool_process_killed_mid_upload_answers_503_and_the_next_upload_works(
         if _until(started.exists, 20):
             time.sleep(0.1)
             os.kill(int(started.read_text()), signal.SIGKILL)
+
     killer = threading.Thread(target=kill_when_started)
     killer.start()
     monkeypatch.setattr(datasets, "ingest", stall)
@@ -110,6 +122,7 @@ def test_inline_when_zero_and_no_process_outlives_the_app(settings, simulated_cs
     from fastapi.testclient import TestClient
 
     from app.main import create_app
+
     inline = settings.model_copy(update={"ingest_processes": 0})
     with TestClient(create_app(inline, run_reaper=False)) as client:
         assert client.app.state.ingest.pids() == []
@@ -137,8 +150,9 @@ if __name__ == "__main__":
 def test_pool_processes_exit_when_the_api_process_dies(tmp_path):
     script = tmp_path / "api.py"
     script.write_text(API_STANDIN)
-    api = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
-                           cwd=Path(__file__).parents[1])
+    api = subprocess.Popen(
+        [sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=Path(__file__).parents[1]
+    )
     try:
         pids = [int(p) for p in api.stdout.readline().split()]
         assert pids and all(_alive(p) for p in pids)

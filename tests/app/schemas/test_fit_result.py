@@ -11,8 +11,12 @@ from app.schemas.fits import FitOut
 from models.inference.result import FitResult
 
 # What the worker adds to FitResult.to_json (worker/fit.py), and what `irc fit --json` adds.
-WORKER_CONTEXT = {"n_trials": 12, "units": {"gain_v": "m/s"}, "subject": "m1",
-                  "ensemble": {"name": "firefly", "version": 1, "sha256": "ab" * 32}}
+WORKER_CONTEXT = {
+    "n_trials": 12,
+    "units": {"gain_v": "m/s"},
+    "subject": "m1",
+    "ensemble": {"name": "firefly", "version": 1, "sha256": "ab" * 32},
+}
 CLI_CONTEXT = {"dataset": "sim.csv", "n_trials": 12, "units": {}, "ensemble": {"name": "firefly", "sha256": "ab"}}
 
 
@@ -28,15 +32,25 @@ def test_every_key_the_result_emits_is_declared():
 
 
 def test_a_result_serialises_to_exactly_its_keys_and_keeps_unknown_ones():
-    stored = {"n_trials": 12, "estimates": {"gain_v": 1.6, "goal_radius": None}, "intervals_90": {"gain_v": [1.5, 1.7]},
-              "sigma_a": 0.05, "warnings": [], "report": {"html": "/v1/fits/x/report", "json": "/v1/fits/x/report.json",
-                                                          "figures": {"ppc": "/v1/fits/x/report/ppc.png"}},
-              "bootstrap": {"replicates": 2, "intervals": {"gain_v": [1.4, 1.8]}, "a_newer_key": 1},
-              "a_key_of_a_newer_worker": {"any": ["shape"]}}
+    stored = {
+        "n_trials": 12,
+        "estimates": {"gain_v": 1.6, "goal_radius": None},
+        "intervals_90": {"gain_v": [1.5, 1.7]},
+        "sigma_a": 0.05,
+        "warnings": [],
+        "report": {
+            "html": "/v1/fits/x/report",
+            "json": "/v1/fits/x/report.json",
+            "figures": {"ppc": "/v1/fits/x/report/ppc.png"},
+        },
+        "bootstrap": {"replicates": 2, "intervals": {"gain_v": [1.4, 1.8]}, "a_newer_key": 1},
+        "a_key_of_a_newer_worker": {"any": ["shape"]},
+    }
     out = FitResultOut.model_validate(stored).model_dump(mode="json")
     assert out == stored  # no key added (no nulls), none lost, values as stored
     assert FitResultOut.model_validate({"report": {"error": "RuntimeError: x"}}).model_dump() == {
-        "report": {"error": "RuntimeError: x"}}
+        "report": {"error": "RuntimeError: x"}
+    }
     assert FitResultOut.model_validate({"report": None}).model_dump() == {"report": None}
 
 
@@ -55,15 +69,26 @@ def test_a_fit_resource_has_the_result_schema():
 
 
 def test_the_ensembles_fields_round_trip_as_stored():
-    stored = {"motor_noise": {"action_v": 0.06, "action_w": 0.04},
-              "between_network": {"members": 4, "errors": {"gain_v": 0.1}, "share": {"gain_v": 0.9}},
-              "goodness_of_fit": {"log_likelihood": 794.4, "expected": 646.1, "difference": 148.3, "sd": 33.0,
-                                  "z": 4.5, "per_row": {"simulated_mean": 1.2, "simulated_variance": 0.3},
-                                  "replicates": 2, "particles": 128, "trials_below": 1,
-                                  "worst_trials": [{"trial": 7, "z": -3.4, "log_likelihood": 2.0, "rows": 12},
-                                                   {"trial": "m1-3", "z": -3.1, "log_likelihood": 2.5, "rows": 9}],
-                                  "at_box_edge": [{"name": "gain_v", "edge": "upper", "value": 3.0,
-                                                   "box": [1.0, 3.0]}]}}
+    stored = {
+        "motor_noise": {"action_v": 0.06, "action_w": 0.04},
+        "between_network": {"members": 4, "errors": {"gain_v": 0.1}, "share": {"gain_v": 0.9}},
+        "goodness_of_fit": {
+            "log_likelihood": 794.4,
+            "expected": 646.1,
+            "difference": 148.3,
+            "sd": 33.0,
+            "z": 4.5,
+            "per_row": {"simulated_mean": 1.2, "simulated_variance": 0.3},
+            "replicates": 2,
+            "particles": 128,
+            "trials_below": 1,
+            "worst_trials": [
+                {"trial": 7, "z": -3.4, "log_likelihood": 2.0, "rows": 12},
+                {"trial": "m1-3", "z": -3.1, "log_likelihood": 2.5, "rows": 9},
+            ],
+            "at_box_edge": [{"name": "gain_v", "edge": "upper", "value": 3.0, "box": [1.0, 3.0]}],
+        },
+    }
     assert FitResultOut.model_validate(stored).model_dump(mode="json") == stored
     assert FitResultOut.model_validate({"between_network": None}).model_dump() == {"between_network": None}
     schema = FitOut.model_json_schema(mode="serialization")["$defs"]

@@ -31,6 +31,7 @@ class Bell:
 def sessions(settings):
     from app.db.migrate import upgrade
     from app.db.session import session_factory
+
     upgrade(settings.resolved_database_url)
     return session_factory(settings.resolved_database_url)
 
@@ -42,13 +43,30 @@ def family(sessions, k=2, max_attempts=3):
         lab = Lab(name=f"lab-{new_id()[:6]}")
         session.add(lab)
         session.commit()
-        parent = Job(id=new_id(), kind="train", lab_id=lab.id, options={"members": k}, max_attempts=max_attempts,
-                     ensemble_name="firefly", ensemble_version=9)
-        children = [Job(id=new_id(), kind="train-member", parent_id=parent.id, lab_id=lab.id,
-                        options={"member": i, "seed": 10 + i}, max_attempts=max_attempts,
-                        progress={"stage": "queued", "updates": 0, "total_updates": 100}) for i in range(k)]
-        job_rows.submit(session, bell, [parent, *children], IdempotentRequest(lab.id, "test", None, "x"),
-                        lambda: Answer(202, {}))
+        parent = Job(
+            id=new_id(),
+            kind="train",
+            lab_id=lab.id,
+            options={"members": k},
+            max_attempts=max_attempts,
+            ensemble_name="firefly",
+            ensemble_version=9,
+        )
+        children = [
+            Job(
+                id=new_id(),
+                kind="train-member",
+                parent_id=parent.id,
+                lab_id=lab.id,
+                options={"member": i, "seed": 10 + i},
+                max_attempts=max_attempts,
+                progress={"stage": "queued", "updates": 0, "total_updates": 100},
+            )
+            for i in range(k)
+        ]
+        job_rows.submit(
+            session, bell, [parent, *children], IdempotentRequest(lab.id, "test", None, "x"), lambda: Answer(202, {})
+        )
         return parent.id, [c.id for c in children], bell, lab.id
 
 
@@ -66,15 +84,18 @@ def test_a_parent_waits_for_its_children_and_is_rung_when_the_last_succeeds(sess
     p = row(sessions, parent)
     assert p.status == "running" and p.started_at is not None and p.lease_owner is None and p.attempts == 0
     with sessions() as session:
-        assert job_rows.write_progress(session, a, "w1", {"stage": "training", "updates": 40, "total_updates": 100,
-                                                          "eta_s": 12.0})
+        assert job_rows.write_progress(
+            session, a, "w1", {"stage": "training", "updates": 40, "total_updates": 100, "eta_s": 12.0}
+        )
         assert job_rows.write_rolled_up(session, parent)
     progress = row(sessions, parent).progress
     assert progress["stage"] == "training" and progress["members_total"] == 2 and progress["members_done"] == 0
     assert progress["members_running"] == 1 and progress["updates"] == 40 and progress["total_updates"] == 200
     assert progress["eta_s"] == 12.0
     assert [(m["member"], m["seed"], m["job"], m["status"], m.get("updates")) for m in progress["members"]] == [
-        (0, 10, a, "running", 40), (1, 11, b, "queued", 0)]
+        (0, 10, a, "running", 40),
+        (1, 11, b, "queued", 0),
+    ]
     with sessions() as session:
         assert job_rows.finish(session, a, "w1", "succeeded", result={"ok": 1})
         assert job_rows.settle_family(session, parent) is False  # b has not run
@@ -170,6 +191,7 @@ def test_a_child_whose_worker_died_is_requeued_and_its_parent_keeps_waiting(sess
 def test_children_are_not_resources(sessions):
     from app.core.problems import Problem
     from app.db.repositories import Jobs
+
     parent, children, _, lab = family(sessions)
     with sessions() as session:
         rows, total = Jobs(session, lab, "train").page(50, 0)

@@ -35,6 +35,7 @@ def workers(tmp_path):
         for _ in range(n):
             started.append(Worker(settings, tmp_path / "worker.log"))
         return started[-n:]
+
     yield start
     for w in started:
         w.stop()
@@ -42,9 +43,11 @@ def workers(tmp_path):
 
 def member_rows(settings, parent_id):
     from app.db.orm import Job
+
     with sessions(settings)() as session:
-        return sorted(session.scalars(select(Job).where(Job.parent_id == parent_id)).all(),
-                      key=lambda j: j.options["member"])
+        return sorted(
+            session.scalars(select(Job).where(Job.parent_id == parent_id)).all(), key=lambda j: j.options["member"]
+        )
 
 
 def wait_until(predicate, timeout, what, log):
@@ -58,6 +61,7 @@ def wait_until(predicate, timeout, what, log):
 
 # -- cheap: the request ----------------------------------------------------------------------------
 
+
 def test_a_training_of_k_members_is_one_parent_and_k_children(service, settings, admin_key):
     admin = {"X-API-Key": admin_key}
     r = train(service, admin_key, {"name": "firefly", "preset": "quick", "seed": 11, "overrides": SMALL})
@@ -69,7 +73,8 @@ def test_a_training_of_k_members_is_one_parent_and_k_children(service, settings,
     assert (progress["members_total"], progress["members_done"], progress["stage"]) == (4, 0, "training")
     assert progress["updates"] == 0 and progress["total_updates"] == 4 * SMALL["total_updates"]
     assert [(m["member"], m["seed"], m["status"]) for m in progress["members"]] == [
-        (k, 11 + k, "queued") for k in range(4)]
+        (k, 11 + k, "queued") for k in range(4)
+    ]
     members = member_rows(settings, job["id"])
     assert [m.kind for m in members] == ["train-member"] * 4
     assert [m.options["config"]["seed"] for m in members] == [11, 12, 13, 14]
@@ -89,12 +94,15 @@ def test_a_training_of_k_members_is_one_parent_and_k_children(service, settings,
     assert service.get(f"/v1/ensembles/firefly/versions/{NEXT}", headers=admin).json()["status"] == "failed"
 
 
-@pytest.mark.parametrize("body, field", [
-    ({"members": 0}, "members"),
-    ({"members": 17}, "members"),
-    ({"members": "four"}, "members"),
-    ({"members": 4, "seed": 2**31 - 2}, "seed"),  # member 3's seed would pass the largest
-])
+@pytest.mark.parametrize(
+    "body, field",
+    [
+        ({"members": 0}, "members"),
+        ({"members": 17}, "members"),
+        ({"members": "four"}, "members"),
+        ({"members": 4, "seed": 2**31 - 2}, "seed"),  # member 3's seed would pass the largest
+    ],
+)
 def test_members_are_validated(service, admin_key, body, field):
     problem = assert_problem(train(service, admin_key, {"name": "firefly", "preset": "quick", **body}), 422)
     assert field in [e["field"] for e in problem.get("errors", [])] + [problem.get("field")], problem
@@ -108,6 +116,7 @@ def test_a_member_whose_bundle_is_stored_is_not_trained_again(service, settings,
     from app.storage.store import LocalStore
     from models.agent.bundle import shipped_path
     from worker.train import run_member
+
     job = train(service, admin_key, {"name": "firefly", "preset": "quick", "members": 2, "overrides": SMALL}).json()
     store = LocalStore(settings.resolved_artifact_dir)
     key = member_bundle_key("firefly", NEXT, 0)
@@ -118,6 +127,7 @@ def test_a_member_whose_bundle_is_stored_is_not_trained_again(service, settings,
 
         def should_stop(self):
             raise AssertionError("a stored member must not train")
+
     t0 = time.monotonic()
     result = run_member(member_rows(settings, job["id"])[0], Lease(), sessions(settings), store)
     assert time.monotonic() - t0 < 5
@@ -127,22 +137,33 @@ def test_a_member_whose_bundle_is_stored_is_not_trained_again(service, settings,
 
 # -- real worker processes (SQLite + the filesystem broker) ----------------------------------------
 
+
 @SQLITE
 @pytest.mark.integration  # real workers
-def test_quick_training_of_two_members_registers_an_ensemble_version(service, settings, admin_key, lab_key,
-                                                                     workers, tmp_path):
+def test_quick_training_of_two_members_registers_an_ensemble_version(
+    service, settings, admin_key, lab_key, workers, tmp_path
+):
     from app.services.registry import load_ensemble
     from app.storage.keys import members_prefix
     from app.storage.store import LocalStore
+
     admin, lab = {"X-API-Key": admin_key}, {"X-API-Key": lab_key}
     log = tmp_path / "worker.log"
     workers(settings, n=2)  # two workers: the members train side by side
     t0 = time.monotonic()
-    job = train(service, admin_key, {"name": "firefly", "preset": "quick", "seed": 5, "members": 2,
-                                     "overrides": SMALL}).json()
+    job = train(
+        service, admin_key, {"name": "firefly", "preset": "quick", "seed": 5, "members": 2, "overrides": SMALL}
+    ).json()
     seen: list[dict] = []
-    done = wait_training(service, admin_key, job["id"], lambda j: j["status"] not in ("queued", "running"),
-                         timeout=300, log=log, seen=seen)
+    done = wait_training(
+        service,
+        admin_key,
+        job["id"],
+        lambda j: j["status"] not in ("queued", "running"),
+        timeout=300,
+        log=log,
+        seen=seen,
+    )
     print(f"two quick members and their join through two workers: {time.monotonic() - t0:.1f} s")
     assert done["status"] == "succeeded", done["error"]
     assert done["attempts"] == 1 and done["progress"]["stage"] == "registered"
@@ -184,13 +205,26 @@ def test_quick_training_of_two_members_registers_an_ensemble_version(service, se
 @pytest.mark.integration  # real workers
 def test_cancelling_a_running_training_stops_both_members(service, settings, admin_key, workers, tmp_path):
     from app.storage.keys import members_prefix
+
     admin = {"X-API-Key": admin_key}
     log = tmp_path / "worker.log"
     workers(settings, n=2)
-    job = train(service, admin_key, {"name": "firefly", "preset": "quick", "members": 2,
-                                     "overrides": {**SMALL, "total_updates": 50_000}}).json()
-    wait_training(service, admin_key, job["id"], lambda j: j["progress"]["members_running"] == 2
-                  and all((m.get("updates") or 0) >= 100 for m in j["progress"]["members"]), timeout=180, log=log)
+    job = train(
+        service,
+        admin_key,
+        {"name": "firefly", "preset": "quick", "members": 2, "overrides": {**SMALL, "total_updates": 50_000}},
+    ).json()
+    wait_training(
+        service,
+        admin_key,
+        job["id"],
+        lambda j: (
+            j["progress"]["members_running"] == 2
+            and all((m.get("updates") or 0) >= 100 for m in j["progress"]["members"])
+        ),
+        timeout=180,
+        log=log,
+    )
     assert service.post(f"/v1/admin/trainings/{job['id']}/cancel", headers=admin).json()["cancel_requested"]
     done = wait_training(service, admin_key, job["id"], lambda j: j["status"] != "running", timeout=90, log=log)
     assert done["status"] == "cancelled" and done["result"] is None
@@ -208,18 +242,24 @@ def test_cancelling_a_running_training_stops_both_members(service, settings, adm
 def test_a_members_failure_fails_the_training_with_its_error(service, settings, admin_key, workers, tmp_path):
     from app.db.orm import Job
     from app.storage.keys import members_prefix
+
     admin = {"X-API-Key": admin_key}
     log = tmp_path / "worker.log"
-    job = train(service, admin_key, {"name": "firefly", "preset": "quick", "members": 2,
-                                     "overrides": {**SMALL, "total_updates": 50_000}}).json()
+    job = train(
+        service,
+        admin_key,
+        {"name": "firefly", "preset": "quick", "members": 2, "overrides": {**SMALL, "total_updates": 50_000}},
+    ).json()
     broken = member_rows(settings, job["id"])[1]
     with sessions(settings)() as session:  # member 1 cannot build its task: it fails on its first step
-        session.execute(update(Job).where(Job.id == broken.id).values(
-            options={**broken.options, "task": {"theta": "not a task"}}))
+        session.execute(
+            update(Job).where(Job.id == broken.id).values(options={**broken.options, "task": {"theta": "not a task"}})
+        )
         session.commit()
     workers(settings, n=2)
-    done = wait_training(service, admin_key, job["id"], lambda j: j["status"] not in ("queued", "running"),
-                         timeout=180, log=log)
+    done = wait_training(
+        service, admin_key, job["id"], lambda j: j["status"] not in ("queued", "running"), timeout=180, log=log
+    )
     assert done["status"] == "failed" and done["result"] is None
     assert done["error"]["child"] == broken.id and done["error"]["detail"].startswith("member 1 failed: ")
     members = member_rows(settings, job["id"])
@@ -241,21 +281,25 @@ def test_a_member_whose_worker_was_killed_resumes_from_its_checkpoint(settings, 
     from app.cli import setup_database
     from app.main import create_app
     from app.storage.keys import member_checkpoint_key
-    short = settings.model_copy(update={"lease_seconds": 4.0, "heartbeat_seconds": 1.0,
-                                        "reaper_interval_seconds": 0.5})
+
+    short = settings.model_copy(update={"lease_seconds": 4.0, "heartbeat_seconds": 1.0, "reaper_interval_seconds": 0.5})
     setup_database(short)
     key = new_key(short, "lab-admin", admin=True)
     checkpoint = short.resolved_artifact_dir / member_checkpoint_key("firefly", NEXT, 0) / "checkpoint.safetensors"
     log = tmp_path / "worker.log"
     with TestClient(create_app(short, run_reaper=True)) as client:  # the API's reaper requeues
         (first,) = workers(short)
-        job = train(client, key, {"name": "firefly", "preset": "quick", "members": 2,
-                                  "overrides": {**SMALL, "total_updates": 1200}}).json()
+        job = train(
+            client,
+            key,
+            {"name": "firefly", "preset": "quick", "members": 2, "overrides": {**SMALL, "total_updates": 1200}},
+        ).json()
         wait_until(checkpoint.exists, 180, "member 0's first checkpoint", log)
         first.kill()
         workers(short)
-        done = wait_training(client, key, job["id"], lambda j: j["status"] not in ("queued", "running"),
-                             timeout=400, log=log)
+        done = wait_training(
+            client, key, job["id"], lambda j: j["status"] not in ("queued", "running"), timeout=400, log=log
+        )
     assert done["status"] == "succeeded", done["error"]
     members = member_rows(short, job["id"])
     killed = next(m for m in members if m.attempts == 2)
@@ -273,11 +317,13 @@ def test_a_fine_tune_of_an_ensemble_starts_each_member_from_the_parents_member(s
     from models.agent.bundle import load_bundle, shipped_path
     from tests.app.shipped import DEFAULT, DEFAULT_MANIFEST
     from worker.train import _fine_tune
+
     size = len(DEFAULT_MANIFEST["members"])
     store = LocalStore(settings.resolved_artifact_dir)
     network, lineage = _fine_tune(store, sessions(settings), "firefly", {"parent_version": DEFAULT}, size + 1)
-    assert lineage == {"parent": {"name": "firefly", "version": DEFAULT, "sha256": DEFAULT_MANIFEST["weights_sha256"],
-                                  "member": 1}}
+    assert lineage == {
+        "parent": {"name": "firefly", "version": DEFAULT, "sha256": DEFAULT_MANIFEST["weights_sha256"], "member": 1}
+    }
     x = torch.randn(4, network.actor.net[0].in_features)
     assert torch.equal(network.actor(x), load_bundle(shipped_path("default")).member(1).actor(x))
     assert _fine_tune(store, sessions(settings), "firefly", {"parent_version": None}, 0) == (None, None)

@@ -12,12 +12,21 @@ def _finish(settings, fit_id: str, theta: dict, low: float):
     """Mark a fit succeeded with a result shaped like the worker's."""
     from app.db.orm import Job
     from app.db.session import session_factory
+
     with session_factory(settings.resolved_database_url)() as session:
         job = session.get(Job, fit_id)
         job.status = "succeeded"
-        job.result = {"estimates": theta, "intervals_90": {k: [v - low, v + low] for k, v in theta.items()},
-                      "fixed": {}, "sigma_a": 0.05, "log_likelihood": -12.5, "n_trials": 12, "converged": True,
-                      "units": {"gain_v": "m/s", "goal_radius": "m"}, "subject": job.options["subject"]}
+        job.result = {
+            "estimates": theta,
+            "intervals_90": {k: [v - low, v + low] for k, v in theta.items()},
+            "fixed": {},
+            "sigma_a": 0.05,
+            "log_likelihood": -12.5,
+            "n_trials": 12,
+            "converged": True,
+            "units": {"gain_v": "m/s", "goal_radius": "m"},
+            "subject": job.options["subject"],
+        }
         session.commit()
 
 
@@ -55,10 +64,12 @@ def test_per_subject_fits_in_one_request_and_their_comparison(service, settings,
     # Lab-scoped: another lab gets what a made-up id gets.
     other = {"X-API-Key": other_key}
     from app.core.ids import new_id
+
     for url in (group["links"]["compare"], f"/v1/fits/compare?ids={ids[0]}"):
         theirs = assert_problem(service.get(url, headers=other), 404)
-        made_up = assert_problem(service.get(url.replace(ids[0], new_id()).replace(group["group"], new_id()),
-                                             headers=key), 404)
+        made_up = assert_problem(
+            service.get(url.replace(ids[0], new_id()).replace(group["group"], new_id()), headers=key), 404
+        )
         assert theirs["detail"] == made_up["detail"]
     assert_problem(service.get("/v1/fits/compare", headers=key), 422)
     assert_problem(service.get("/v1/fits/compare?group=x&ids=y", headers=key), 422)
@@ -67,6 +78,9 @@ def test_per_subject_fits_in_one_request_and_their_comparison(service, settings,
 @pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
 def test_per_subject_needs_subjects(service, lab_key, simulated_csv):
     ds = upload(service, lab_key, simulated_csv).json()
-    body = assert_problem(service.post("/v1/fits", json={"dataset": ds["id"], "per_subject": True},
-                                       headers={"X-API-Key": lab_key}), 422, "invalid-fit-options")
+    body = assert_problem(
+        service.post("/v1/fits", json={"dataset": ds["id"], "per_subject": True}, headers={"X-API-Key": lab_key}),
+        422,
+        "invalid-fit-options",
+    )
     assert body["field"] == "per_subject" and "subject column" in body["detail"]

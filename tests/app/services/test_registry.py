@@ -25,8 +25,15 @@ from tests.helpers.processes import Worker
 
 # A training small enough for a test (a few seconds of updates on one core), still the full path:
 # warm start, TD3 updates, evaluations, checkpoints, quality checks, bundle.
-SMALL = {"n_envs": 32, "total_updates": 400, "bc_updates": 300, "critic_warmup_updates": 100, "eval_every": 100,
-         "eval_episodes": 64, "checkpoint_every": 100}
+SMALL = {
+    "n_envs": 32,
+    "total_updates": 400,
+    "bc_updates": 300,
+    "critic_warmup_updates": 100,
+    "eval_every": 100,
+    "eval_episodes": 64,
+    "checkpoint_every": 100,
+}
 SQLITE = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
 
 
@@ -43,6 +50,7 @@ def workers(tmp_path):
         w = Worker(settings, tmp_path / "worker.log")
         started.append(w)
         return w
+
     yield start
     for w in started:
         w.stop()
@@ -50,6 +58,7 @@ def workers(tmp_path):
 
 def sessions(settings):
     from app.db.session import session_factory
+
     return session_factory(settings.resolved_database_url)
 
 
@@ -68,8 +77,10 @@ def wait_training(client, key, job_id, predicate, timeout=180, log=None, seen: l
             return job
         time.sleep(0.25)
     text = log.read_text()[-3000:] if log is not None and log.exists() else ""
-    raise AssertionError(f"training {job_id} never reached the state; last: {job['status']} {job.get('progress')} "
-                         f"{job.get('error')}\n{text}")
+    raise AssertionError(
+        f"training {job_id} never reached the state; last: {job['status']} {job.get('progress')} "
+        f"{job.get('error')}\n{text}"
+    )
 
 
 def register_copy_of_shipped(settings, version: int, shipped: str = "single", **fields) -> None:
@@ -78,12 +89,22 @@ def register_copy_of_shipped(settings, version: int, shipped: str = "single", **
     from app.storage.keys import bundle_key
     from app.storage.store import LocalStore
     from models.agent.bundle import read_manifest, shipped_path
+
     manifest = read_manifest(shipped_path(shipped))
     key = bundle_key("firefly", version)
     LocalStore(settings.resolved_artifact_dir).copy_tree(shipped_path(shipped), key)
-    values = dict(name="firefly", version=version, task="firefly/1", status="ready", sha256=manifest["weights_sha256"],
-                  manifest=manifest, metrics=manifest["metrics"], location=key, passed_quality=True,
-                  created_by="test")
+    values = dict(
+        name="firefly",
+        version=version,
+        task="firefly/1",
+        status="ready",
+        sha256=manifest["weights_sha256"],
+        manifest=manifest,
+        metrics=manifest["metrics"],
+        location=key,
+        passed_quality=True,
+        created_by="test",
+    )
     with sessions(settings)() as session:
         session.add(EnsembleVersion(**{**values, **fields}))
         session.commit()
@@ -91,38 +112,49 @@ def register_copy_of_shipped(settings, version: int, shipped: str = "single", **
 
 def audit_rows(settings, alias="default"):
     from app.db.orm import AliasAudit
+
     with sessions(settings)() as session:
         return session.scalars(select(AliasAudit).where(AliasAudit.alias == alias).order_by(AliasAudit.id)).all()
 
 
 # -- cheap: both databases ----------------------------------------------------------------------
 
+
 def test_admin_routes_refuse_lab_keys(service, lab_key, admin_key):
-    routes = [("post", "/v1/admin/ensembles", {"name": "firefly", "preset": "quick"}),
-              ("get", "/v1/admin/trainings", None),
-              ("get", "/v1/admin/trainings/0123456789abcdef0123456789abcdef", None),
-              ("post", "/v1/admin/trainings/0123456789abcdef0123456789abcdef/cancel", None),
-              ("post", "/v1/admin/ensembles/firefly/aliases/default", {"version": 1})]
+    routes = [
+        ("post", "/v1/admin/ensembles", {"name": "firefly", "preset": "quick"}),
+        ("get", "/v1/admin/trainings", None),
+        ("get", "/v1/admin/trainings/0123456789abcdef0123456789abcdef", None),
+        ("post", "/v1/admin/trainings/0123456789abcdef0123456789abcdef/cancel", None),
+        ("post", "/v1/admin/ensembles/firefly/aliases/default", {"version": 1}),
+    ]
     for method, path, body in routes:
         kwargs = {"json": body} if body is not None else {}
         assert_problem(getattr(service, method)(path, **kwargs), 401)
         assert_problem(getattr(service, method)(path, headers={"X-API-Key": lab_key}, **kwargs), 403, "forbidden")
     # Nothing was created by the refused calls, and the admin key passes the same gate.
     assert service.get("/v1/admin/trainings", headers={"X-API-Key": admin_key}).json()["total"] == 0
-    assert service.get("/v1/ensembles/firefly@default", headers={"X-API-Key": lab_key}).json()["version"] == \
-        DEFAULT_ALIAS
+    assert (
+        service.get("/v1/ensembles/firefly@default", headers={"X-API-Key": lab_key}).json()["version"] == DEFAULT_ALIAS
+    )
 
 
 # -- the shipped ensembles ------------------------------------------------------------------------
 
+
 def _registry(settings):
     from app.db.orm import AliasAudit, EnsembleAlias, EnsembleVersion
+
     with sessions(settings)() as session:
-        versions = [(v.version, v.sha256, v.created_by, v.location) for v in
-                    session.scalars(select(EnsembleVersion).order_by(EnsembleVersion.version))]
+        versions = [
+            (v.version, v.sha256, v.created_by, v.location)
+            for v in session.scalars(select(EnsembleVersion).order_by(EnsembleVersion.version))
+        ]
         aliases = {a.alias: a.version for a in session.scalars(select(EnsembleAlias))}
-        audit = [(a.from_version, a.to_version, a.forced, a.actor) for a in
-                 session.scalars(select(AliasAudit).order_by(AliasAudit.id))]
+        audit = [
+            (a.from_version, a.to_version, a.forced, a.actor)
+            for a in session.scalars(select(AliasAudit).order_by(AliasAudit.id))
+        ]
     return versions, aliases, audit
 
 
@@ -132,9 +164,12 @@ def test_first_start_registers_the_single_network_and_the_default_ensemble(servi
     from app.cli import setup_database
     from app.services.registry import load_ensemble
     from app.storage.store import LocalStore
+
     versions, aliases, audit = _registry(settings)
-    assert [(v, sha, by) for v, sha, by, _ in versions] == [(SINGLE, SINGLE_MANIFEST["weights_sha256"], "shipped"),
-                                                            (DEFAULT, DEFAULT_MANIFEST["weights_sha256"], "shipped")]
+    assert [(v, sha, by) for v, sha, by, _ in versions] == [
+        (SINGLE, SINGLE_MANIFEST["weights_sha256"], "shipped"),
+        (DEFAULT, DEFAULT_MANIFEST["weights_sha256"], "shipped"),
+    ]
     assert aliases == {"default": DEFAULT_ALIAS}
     moved = [(SINGLE, DEFAULT, False, "shipped")] if DEFAULT_ALIAS == DEFAULT else []
     assert audit == [(None, SINGLE, False, "shipped"), *moved]
@@ -149,16 +184,26 @@ def _fresh(settings, tmp_path, name):
     """A database migrated but with nothing registered, and its store."""
     from app.db.migrate import upgrade
     from app.storage.store import LocalStore
+
     if settings.resolved_database_url.startswith("sqlite"):
-        s = settings.model_copy(update={"database_url": f"sqlite:///{tmp_path / (name + '.db')}",
-                                        "artifact_dir": tmp_path / f"{name}-artifacts"})
+        s = settings.model_copy(
+            update={
+                "database_url": f"sqlite:///{tmp_path / (name + '.db')}",
+                "artifact_dir": tmp_path / f"{name}-artifacts",
+            }
+        )
     else:  # the session's PostgreSQL database, emptied
         from sqlalchemy import text
 
         from app.db.session import engine_for
+
         with engine_for(settings.resolved_database_url).begin() as conn:
-            conn.execute(text("TRUNCATE ensemble_alias_audit, ensemble_aliases, ensemble_versions, idempotency_keys, "
-                              "jobs, datasets, api_keys, labs CASCADE"))
+            conn.execute(
+                text(
+                    "TRUNCATE ensemble_alias_audit, ensemble_aliases, ensemble_versions, idempotency_keys, "
+                    "jobs, datasets, api_keys, labs CASCADE"
+                )
+            )
         s = settings.model_copy(update={"artifact_dir": tmp_path / f"{name}-artifacts"})
     upgrade(s.resolved_database_url)
     return s, LocalStore(s.resolved_artifact_dir)
@@ -170,6 +215,7 @@ def _failing_copy(tmp_path):
     import shutil
 
     from models.agent.bundle import shipped_path
+
     folder = tmp_path / "failing-default"
     shutil.copytree(shipped_path("default"), folder)
     manifest = json.loads((folder / "manifest.json").read_text())
@@ -184,6 +230,7 @@ def test_an_existing_deployment_keeps_firefly_1_and_gets_the_default_next(settin
     default that failed its checks is registered without moving the alias."""
     from app.services.registry import register_shipped
     from models.agent.bundle import shipped_path
+
     for passed in (True, False):
         s, store = _fresh(settings, tmp_path, f"old-{passed}")
         with sessions(s)() as session:  # what the old service registered on its first start
@@ -203,6 +250,7 @@ def test_an_existing_deployment_keeps_firefly_1_and_gets_the_default_next(settin
 def test_the_shipped_default_does_not_take_an_alias_an_admin_moved(settings, tmp_path):
     from app.services import registry
     from models.agent.bundle import shipped_path
+
     s, store = _fresh(settings, tmp_path, "moved")
     with sessions(s)() as session:
         registry.register_shipped(session, store, [shipped_path("single")])
@@ -217,6 +265,7 @@ def test_the_shipped_default_does_not_take_an_alias_an_admin_moved(settings, tmp
 def test_a_fresh_deployment_whose_default_failed_its_checks_points_at_the_single_network(settings, tmp_path):
     from app.services.registry import register_shipped
     from models.agent.bundle import shipped_path
+
     s, store = _fresh(settings, tmp_path, "failing")
     with sessions(s)() as session:
         register_shipped(session, store, [shipped_path("single"), _failing_copy(tmp_path)])
@@ -225,20 +274,23 @@ def test_a_fresh_deployment_whose_default_failed_its_checks_points_at_the_single
     assert audit == [(None, 1, False, "shipped")]
 
 
-@pytest.mark.parametrize("body, status, field", [
-    ({"preset": "huge"}, 422, "preset"),
-    ({"overrides": {"total_updates": 0}}, 422, "overrides.total_updates"),
-    ({"overrides": {"gamma": 0.5}}, 422, "overrides.gamma"),  # the discount belongs to the task
-    ({"overrides": {"actor_hidden": [4096]}}, 422, "overrides.actor_hidden.0"),
-    ({"prior": {"gain_v": [2.0, 1.0]}}, 422, "prior.gain_v"),
-    ({"prior": {"obs_noise_v": [0.0, 1.0]}}, 422, "prior.obs_noise_v"),  # log-uniform: must stay positive
-    ({"prior": {"no_such": [0.0, 1.0]}}, 422, "prior.no_such"),
-    ({"world": {"dt": 0}}, 422, "world.dt"),
-    ({"world": {"friction": 1.0}}, 422, "world.friction"),
-    ({"name": "Not A Name"}, 422, "name"),
-    ({"parent_version": 99}, 404, "parent_version"),
-    ({"parent_version": 1, "overrides": {"actor_hidden": [64, 64]}}, 422, "overrides.actor_hidden"),
-])
+@pytest.mark.parametrize(
+    "body, status, field",
+    [
+        ({"preset": "huge"}, 422, "preset"),
+        ({"overrides": {"total_updates": 0}}, 422, "overrides.total_updates"),
+        ({"overrides": {"gamma": 0.5}}, 422, "overrides.gamma"),  # the discount belongs to the task
+        ({"overrides": {"actor_hidden": [4096]}}, 422, "overrides.actor_hidden.0"),
+        ({"prior": {"gain_v": [2.0, 1.0]}}, 422, "prior.gain_v"),
+        ({"prior": {"obs_noise_v": [0.0, 1.0]}}, 422, "prior.obs_noise_v"),  # log-uniform: must stay positive
+        ({"prior": {"no_such": [0.0, 1.0]}}, 422, "prior.no_such"),
+        ({"world": {"dt": 0}}, 422, "world.dt"),
+        ({"world": {"friction": 1.0}}, 422, "world.friction"),
+        ({"name": "Not A Name"}, 422, "name"),
+        ({"parent_version": 99}, 404, "parent_version"),
+        ({"parent_version": 1, "overrides": {"actor_hidden": [64, 64]}}, 422, "overrides.actor_hidden"),
+    ],
+)
 def test_training_requests_are_validated(service, admin_key, body, status, field):
     problem = assert_problem(train(service, admin_key, {"name": "firefly", **body}), status)
     fields = [e["field"] for e in problem.get("errors", [])] + [problem.get("field")]
@@ -249,16 +301,25 @@ def test_training_requests_are_validated(service, admin_key, body, status, field
 def test_overrides_are_real_train_config_fields():
     from app.schemas.trainings import TrainOverridesIn
     from models.agent.td3 import PRESETS, TrainConfig
+
     assert set(TrainOverridesIn.model_fields) <= {f.name for f in dataclasses.fields(TrainConfig)}
     assert {"gamma", "seed", "device", "threads"}.isdisjoint(TrainOverridesIn.model_fields)
     from app.schemas.trainings import TrainingCreate
+
     assert set(TrainingCreate.model_fields["preset"].annotation.__args__) == set(PRESETS)
 
 
 def test_training_reserves_the_next_version_with_its_job(service, settings, admin_key, lab_key):
     admin = {"X-API-Key": admin_key}
-    body = {"name": "firefly", "preset": "quick", "overrides": {"total_updates": 500}, "seed": 7,
-            "prior": {"goal_radius": [0.4, 0.9]}, "world": {"gain_v": 2.5}, "members": 1}
+    body = {
+        "name": "firefly",
+        "preset": "quick",
+        "overrides": {"total_updates": 500},
+        "seed": 7,
+        "prior": {"goal_radius": [0.4, 0.9]},
+        "world": {"gain_v": 2.5},
+        "members": 1,
+    }
     r = train(service, admin_key, body, **{"Idempotency-Key": "t-1"})
     assert r.status_code == 202, r.text
     job = r.json()
@@ -279,6 +340,7 @@ def test_training_reserves_the_next_version_with_its_job(service, settings, admi
     assert [(v["version"], v["status"]) for v in versions] == [(1, "ready"), (2, "ready"), (NEXT, "training")]
     assert versions[-1]["seed"] == 7 and versions[-1]["created_by"] == admin_key.split("_")[1]
     from app.db.orm import EnsembleVersion, Job
+
     with sessions(settings)() as session:
         row = session.scalar(select(EnsembleVersion).where(EnsembleVersion.version == NEXT))
         assert row.job_id == job["id"] and row.training_config == config
@@ -312,9 +374,16 @@ def test_alias_moves_only_when_asked_with_an_audit_row(service, settings, admin_
     assert service.get("/v1/ensembles/firefly@default", headers=lab).json()["version"] == DEFAULT_ALIAS
     moved = service.post(url, json={"version": good}, headers=admin)
     assert moved.status_code == 200, moved.text
-    assert moved.json() | {"at": None} == {"name": "firefly", "alias": "default", "version": good,
-                                           "previous_version": DEFAULT_ALIAS, "forced": False, "moved": True,
-                                           "actor": admin_key.split("_")[1], "at": None}
+    assert moved.json() | {"at": None} == {
+        "name": "firefly",
+        "alias": "default",
+        "version": good,
+        "previous_version": DEFAULT_ALIAS,
+        "forced": False,
+        "moved": True,
+        "actor": admin_key.split("_")[1],
+        "at": None,
+    }
     assert service.get("/v1/ensembles/firefly@default", headers=lab).json()["version"] == good
     # A version that failed its quality checks: refused, unless forced (and the audit says so).
     refused = assert_problem(service.post(url, json={"version": bad}, headers=admin), 409, "quality-checks-failed")
@@ -323,8 +392,7 @@ def test_alias_moves_only_when_asked_with_an_audit_row(service, settings, admin_
     assert service.post(url, json={"version": bad, "force": True}, headers=admin).json()["forced"] is True
     assert_problem(service.post(url, json={"version": busy}, headers=admin), 409, "ensemble-not-ready")
     assert_problem(service.post(url, json={"version": 99}, headers=admin), 404, "unknown-ensemble")
-    assert_problem(service.post("/v1/admin/ensembles/firefly/aliases/Bad!", json={"version": good}, headers=admin),
-                   422)
+    assert_problem(service.post("/v1/admin/ensembles/firefly/aliases/Bad!", json={"version": good}, headers=admin), 422)
     # Moving to where it already points changes nothing and audits nothing.
     same = service.post(url, json={"version": bad, "force": True}, headers=admin).json()
     assert same["moved"] is False and same["version"] == bad
@@ -332,32 +400,50 @@ def test_alias_moves_only_when_asked_with_an_audit_row(service, settings, admin_
     key_id = admin_key.split("_")[1]
     assert trail == shipped_trail + [(DEFAULT_ALIAS, good, False, key_id), (good, bad, True, key_id)]
     # A new alias is created by the same call; versions themselves never change.
-    assert service.post("/v1/admin/ensembles/firefly/aliases/candidate", json={"version": good},
-                        headers=admin).json()["previous_version"] is None
+    assert (
+        service.post("/v1/admin/ensembles/firefly/aliases/candidate", json={"version": good}, headers=admin).json()[
+            "previous_version"
+        ]
+        is None
+    )
     assert service.get("/v1/ensembles/firefly@candidate", headers=lab).json()["version"] == good
     assert service.get("/v1/ensembles", headers=lab).json()[0]["aliases"] == {"default": bad, "candidate": good}
 
 
 # -- models: the shared training path -------------------------------------------------------------
 
+
 @pytest.mark.integration  # a training
 def test_fine_tuning_starts_from_the_parent_actor(tmp_path):
     from models.agent.bundle import load_bundle
     from models.agent.td3 import preset
     from models.agent.training import run_training
+
     parent = load_bundle("single")
     # The actor moves only after the critic warm-up, so with fewer updates than that the new
     # bundle's actor is the parent's exactly: proof that it started there and skipped the
     # behaviour-cloning warm start (which would have changed it).
-    cfg = preset("quick", **{**SMALL, "total_updates": 20, "critic_warmup_updates": 1000, "eval_every": 1000},
-                 actor_hidden=(256, 256), seed=4)
-    run = run_training(parent.spec, cfg, tmp_path / "child", quick_quality=True, parent=parent,
-                       lineage={"parent": {"name": "firefly", "version": 1, "sha256": parent.sha256}})
+    cfg = preset(
+        "quick",
+        **{**SMALL, "total_updates": 20, "critic_warmup_updates": 1000, "eval_every": 1000},
+        actor_hidden=(256, 256),
+        seed=4,
+    )
+    run = run_training(
+        parent.spec,
+        cfg,
+        tmp_path / "child",
+        quick_quality=True,
+        parent=parent,
+        lineage={"parent": {"name": "firefly", "version": 1, "sha256": parent.sha256}},
+    )
     child = load_bundle(tmp_path / "child")
     x = torch.randn(16, child.actor.net[0].in_features)
     assert torch.equal(child.actor(x), parent.actor(x))
-    assert child.manifest["lineage"] == {"parent": {"name": "firefly", "version": 1, "sha256": parent.sha256},
-                                         "warm_start": "actor"}
+    assert child.manifest["lineage"] == {
+        "parent": {"name": "firefly", "version": 1, "sha256": parent.sha256},
+        "warm_start": "actor",
+    }
     assert run.metrics["training"]["updates"] == 20 and run.resumed_from is None
     with pytest.raises(ValueError, match="differs from the parent"):
         run_training(parent.spec, dataclasses.replace(cfg, actor_hidden=(64, 64)), tmp_path / "x", parent=parent)
@@ -365,20 +451,30 @@ def test_fine_tuning_starts_from_the_parent_actor(tmp_path):
 
 # -- real worker processes (SQLite + the filesystem broker) ----------------------------------------
 
+
 @SQLITE
 @pytest.mark.integration  # a real worker
-def test_quick_training_through_a_real_worker_registers_a_new_version(service, settings, admin_key, lab_key,
-                                                                      workers, tmp_path):
+def test_quick_training_through_a_real_worker_registers_a_new_version(
+    service, settings, admin_key, lab_key, workers, tmp_path
+):
     from app.storage.keys import bundle_key, checkpoint_key
     from models.agent.bundle import load_bundle
+
     admin, lab = {"X-API-Key": admin_key}, {"X-API-Key": lab_key}
     workers(settings)
     t0 = time.monotonic()
-    job = train(service, admin_key, {"name": "firefly", "preset": "quick", "seed": 1, "overrides": SMALL,
-                                     "members": 1}).json()
+    job = train(
+        service, admin_key, {"name": "firefly", "preset": "quick", "seed": 1, "overrides": SMALL, "members": 1}
+    ).json()
     seen: list[dict] = []
-    done = wait_training(service, admin_key, job["id"], lambda j: j["status"] not in ("queued", "running"),
-                         log=tmp_path / "worker.log", seen=seen)
+    done = wait_training(
+        service,
+        admin_key,
+        job["id"],
+        lambda j: j["status"] not in ("queued", "running"),
+        log=tmp_path / "worker.log",
+        seen=seen,
+    )
     print(f"quick training through the worker: {time.monotonic() - t0:.1f} s")
     assert done["status"] == "succeeded", done["error"]
     assert done["attempts"] == 1 and done["progress"]["stage"] == "registered"
@@ -419,13 +515,17 @@ def test_the_reaper_settles_a_training_whose_job_ended_without_success(settings)
     from app.cli import setup_database
     from app.db.orm import EnsembleVersion, Job
     from app.main import create_app
+
     setup_database(settings)
     key = new_key(settings, "lab-admin", admin=True)
     with TestClient(create_app(settings, run_reaper=True)) as client:  # no worker: the job stays queued
         job = train(client, key, {"name": "firefly", "preset": "quick", "members": 1}).json()
         with sessions(settings)() as session:  # what the reaper does past the attempts cap
-            session.execute(update(Job).where(Job.id == job["id"]).values(
-                status="failed", error={"title": "WorkerLost", "detail": "the worker died on every attempt"}))
+            session.execute(
+                update(Job)
+                .where(Job.id == job["id"])
+                .values(status="failed", error={"title": "WorkerLost", "detail": "the worker died on every attempt"})
+            )
             session.commit()
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:
@@ -435,8 +535,11 @@ def test_the_reaper_settles_a_training_whose_job_ended_without_success(settings)
                 break
             time.sleep(0.2)
     assert version.status == "failed"
-    assert version.metrics["failure"] == {"reason": "failed", "detail": "the worker died on every attempt",
-                                          "job": job["id"]}
+    assert version.metrics["failure"] == {
+        "reason": "failed",
+        "detail": "the worker died on every attempt",
+        "job": job["id"],
+    }
 
 
 @SQLITE
@@ -448,23 +551,32 @@ def test_training_worker_killed_mid_job_resumes_from_its_checkpoint(settings, wo
     from app.cli import setup_database
     from app.main import create_app
     from app.storage.keys import checkpoint_key
-    short = settings.model_copy(update={"lease_seconds": 4.0, "heartbeat_seconds": 1.0,
-                                        "reaper_interval_seconds": 0.5})
+
+    short = settings.model_copy(update={"lease_seconds": 4.0, "heartbeat_seconds": 1.0, "reaper_interval_seconds": 0.5})
     setup_database(short)
     key = new_key(short, "lab-admin", admin=True)
     checkpoint = short.resolved_artifact_dir / checkpoint_key("firefly", NEXT) / "checkpoint.safetensors"
     log = tmp_path / "worker.log"
     with TestClient(create_app(short, run_reaper=True)) as client:  # the API's reaper requeues
         first = workers(short)
-        job = train(client, key, {"name": "firefly", "preset": "quick", "members": 1,
-                                  "overrides": {**SMALL, "total_updates": 1500}}).json()
-        wait_training(client, key, job["id"], lambda j: (j["progress"] or {}).get("updates", 0) >= 300
-                      and checkpoint.exists(), log=log)
+        job = train(
+            client,
+            key,
+            {"name": "firefly", "preset": "quick", "members": 1, "overrides": {**SMALL, "total_updates": 1500}},
+        ).json()
+        wait_training(
+            client,
+            key,
+            job["id"],
+            lambda j: (j["progress"] or {}).get("updates", 0) >= 300 and checkpoint.exists(),
+            log=log,
+        )
         first.kill()
         seen: list[dict] = []
         workers(short)
-        done = wait_training(client, key, job["id"], lambda j: j["status"] not in ("queued", "running"), log=log,
-                             seen=seen)
+        done = wait_training(
+            client, key, job["id"], lambda j: j["status"] not in ("queued", "running"), log=log, seen=seen
+        )
     assert done["status"] == "succeeded" and done["attempts"] == 2, done["error"]
     second = [j["progress"] for j in seen if (j["progress"] or {}).get("attempt") == 2]
     resumed_from = second[-1]["resumed_from"]
@@ -480,6 +592,7 @@ def test_training_worker_killed_mid_job_resumes_from_its_checkpoint(settings, wo
 @pytest.mark.integration  # a real worker
 def test_a_tampered_bundle_is_refused_at_load(service, settings, lab_key, workers, tmp_path, simulated_csv):
     from app.storage.keys import bundle_key
+
     register_copy_of_shipped(settings, NEXT)
     weights = settings.resolved_artifact_dir / bundle_key("firefly", NEXT) / "weights.safetensors"
     data = bytearray(weights.read_bytes())
@@ -487,14 +600,21 @@ def test_a_tampered_bundle_is_refused_at_load(service, settings, lab_key, worker
     weights.write_bytes(bytes(data))
     ds = upload(service, lab_key, simulated_csv).json()
     workers(settings)
-    r = service.post("/v1/fits", json={"dataset": ds["id"], "ensemble": f"firefly:{NEXT}",
-                                       "options": {"particles": 8, "max_iterations": 2, "refine_iterations": 0,
-                                                   "optimizer": "adam", "starts": 1}},
-                     headers={"X-API-Key": lab_key})
+    r = service.post(
+        "/v1/fits",
+        json={
+            "dataset": ds["id"],
+            "ensemble": f"firefly:{NEXT}",
+            "options": {"particles": 8, "max_iterations": 2, "refine_iterations": 0, "optimizer": "adam", "starts": 1},
+        },
+        headers={"X-API-Key": lab_key},
+    )
     assert r.status_code == 202, r.text
     deadline = time.monotonic() + 120
     while (fit := service.get(f"/v1/fits/{r.json()['id']}", headers={"X-API-Key": lab_key}).json())["status"] in (
-            "queued", "running") and time.monotonic() < deadline:
+        "queued",
+        "running",
+    ) and time.monotonic() < deadline:
         time.sleep(0.25)
     assert fit["status"] == "failed" and fit["result"] is None
     assert fit["error"]["title"] == "BundleError" and "sha256" in fit["error"]["detail"], fit["error"]
@@ -505,12 +625,21 @@ def test_a_tampered_bundle_is_refused_at_load(service, settings, lab_key, worker
 @pytest.mark.integration  # a real worker
 def test_running_training_can_be_cancelled_and_its_version_fails(service, settings, admin_key, workers, tmp_path):
     from app.storage.keys import checkpoint_key
+
     admin = {"X-API-Key": admin_key}
     workers(settings)
-    job = train(service, admin_key, {"name": "firefly", "preset": "quick", "members": 1,
-                                     "overrides": {**SMALL, "total_updates": 50_000}}).json()
-    wait_training(service, admin_key, job["id"], lambda j: (j["progress"] or {}).get("updates", 0) >= 100,
-                  log=tmp_path / "worker.log")
+    job = train(
+        service,
+        admin_key,
+        {"name": "firefly", "preset": "quick", "members": 1, "overrides": {**SMALL, "total_updates": 50_000}},
+    ).json()
+    wait_training(
+        service,
+        admin_key,
+        job["id"],
+        lambda j: (j["progress"] or {}).get("updates", 0) >= 100,
+        log=tmp_path / "worker.log",
+    )
     assert service.post(f"/v1/admin/trainings/{job['id']}/cancel", headers=admin).json()["cancel_requested"]
     done = wait_training(service, admin_key, job["id"], lambda j: j["status"] != "running", timeout=60)
     assert done["status"] == "cancelled" and done["result"] is None and done["progress"]["updates"] < 50_000
@@ -530,6 +659,7 @@ def test_a_worker_that_lost_its_lease_registers_nothing(service, settings, admin
     from app.db.orm import EnsembleVersion
     from app.services import jobs as job_rows
     from app.services.trainings import register_trained
+
     job = train(service, admin_key, {"name": "firefly", "preset": "quick", "members": 1}).json()
     with sessions(settings)() as session:
         assert job_rows.claim(session, job["id"], "worker-a", lease_seconds=30) is not None
@@ -543,6 +673,7 @@ def test_a_version_number_taken_meanwhile_is_retried_with_the_next(service, sett
     """Two requests racing for a number: the loser's insert violates (name, version) and retries."""
     from app.db.orm import EnsembleVersion, Job, Lab, new_id
     from app.services import trainings
+
     # "the other request" took 2 (the shipped default here) after this one read the maximum
     answers = iter([2, 3])
     monkeypatch.setattr(trainings, "next_version", lambda session, name: next(answers))
@@ -551,9 +682,13 @@ def test_a_version_number_taken_meanwhile_is_retried_with_the_next(service, sett
         session.add(lab)
         session.commit()
         job, row = trainings.reserve_version(
-            session, "firefly", "firefly/1",
-            lambda v: Job(id=new_id(), kind="train", lab_id=lab.id, options={}, ensemble_name="firefly",
-                          ensemble_version=v))
+            session,
+            "firefly",
+            "firefly/1",
+            lambda v: Job(
+                id=new_id(), kind="train", lab_id=lab.id, options={}, ensemble_name="firefly", ensemble_version=v
+            ),
+        )
         session.commit()
         assert row.version == job.ensemble_version == 3 and row.job_id == job.id and row.status == "training"
         assert session.scalar(select(EnsembleVersion.status).where(EnsembleVersion.version == 2)) == "ready"

@@ -82,22 +82,27 @@ def test_the_models_policy_adds_the_members_spread_to_the_motor_noise():
     ens = ActorEnsemble(_actors(3, seed=4))
     n = 6000
     env = FireflyEnv(SPEC, n)
-    env.reset(theta=SPEC.theta_centre().expand(n, -1).clone(), start=torch.zeros((n, 5)) + torch.tensor(
-        [-2.0, 0.3, 0.0, 0.0, 0.0]))
+    env.reset(
+        theta=SPEC.theta_centre().expand(n, -1).clone(),
+        start=torch.zeros((n, 5)) + torch.tensor([-2.0, 0.3, 0.0, 0.0, 0.0]),
+    )
     sigma = torch.tensor([0.02, 0.1])
     actions = model_policy(ens, sigma, torch.Generator().manual_seed(5))(env)
     mean, spread = action_moments(ens.members_forward(env.features()))
-    expected_std = torch.sqrt(sigma ** 2 + spread[0])
+    expected_std = torch.sqrt(sigma**2 + spread[0])
     assert torch.allclose(actions.std(0), expected_std, rtol=0.05)
     assert torch.allclose(actions.mean(0), mean[0], atol=3 * float(expected_std.max()) / math.sqrt(n))
 
 
 def _write_members(tmp_path, k=3):
-    members = [Member(a, seed, {"passed": True, "checks": {}}, {"wall_s": 1.0})
-               for seed, a in enumerate(_actors(k, seed=6), start=11)]
+    members = [
+        Member(a, seed, {"passed": True, "checks": {}}, {"wall_s": 1.0})
+        for seed, a in enumerate(_actors(k, seed=6), start=11)
+    ]
     training = {"world": "theta", "motor_noise": 0.05, "seeds": [m.seed for m in members]}
-    manifest = save_members_bundle(tmp_path / "ens", SPEC, members, name="firefly", training=training,
-                                   metrics={"passed": True})
+    manifest = save_members_bundle(
+        tmp_path / "ens", SPEC, members, name="firefly", training=training, metrics={"passed": True}
+    )
     return manifest, members
 
 
@@ -152,18 +157,26 @@ def test_members_of_one_recipe_assemble_with_the_sets_checks(tmp_path):
     mean policy and report how far the members disagree; bundles of two recipes do not join."""
     from models.agent.bundle import save_bundle
     from models.agent.td3 import config_to_dict
+
     bundles = []
     for seed, actor in zip((1, 2), _actors(2, seed=9)):
         training = config_to_dict(preset("quick", seed=seed))
-        metrics = {"passed": True, "checks": {"success_centre": True, "return_centre_vs_reference": True,
-                                              "return_prior_vs_reference": True}, "training": {"wall_s": 1.0}}
+        metrics = {
+            "passed": True,
+            "checks": {"success_centre": True, "return_centre_vs_reference": True, "return_prior_vs_reference": True},
+            "training": {"wall_s": 1.0},
+        }
         save_bundle(tmp_path / f"m{seed}", SPEC, actor, name="firefly", training=training, seed=seed, metrics=metrics)
         bundles.append(load_bundle(tmp_path / f"m{seed}"))
     manifest = assemble_ensemble(bundles, tmp_path / "ens", quick_quality=True)
     metrics = manifest["metrics"]
-    assert set(metrics["checks"]) == {"every_member_performs", "mean_policy_success_centre",
-                                      "mean_policy_return_centre_vs_reference", "mean_policy_return_prior_vs_reference",
-                                      "every_component_visible"}
+    assert set(metrics["checks"]) == {
+        "every_member_performs",
+        "mean_policy_success_centre",
+        "mean_policy_return_centre_vs_reference",
+        "mean_policy_return_prior_vs_reference",
+        "every_component_visible",
+    }
     assert metrics["checks"]["every_member_performs"] and metrics["passed"] == all(metrics["checks"].values())
     assert metrics["agreement"]["members"] == 2 and metrics["agreement"]["action_w"]["median_sd"] > 0
     assert manifest["training"]["seeds"] == [1, 2] and "seed" not in manifest["training"]

@@ -5,8 +5,8 @@ import torch
 
 from models.agent.bundle import load_bundle, shipped_path
 from models.agent.controllers import ScriptedController, reference_grid
-from models.task.env import rollout, sample_starts
 from models.agent.quality import behaviour, best_reference, performance, sensitivity
+from models.task.env import rollout, sample_starts
 from models.task.spec import default_spec
 
 pytestmark = pytest.mark.integration  # whole fits, filters or trainings: minutes, not seconds
@@ -18,8 +18,9 @@ def test_scripted_controller_catches_fireflies_when_theta_equals_phi():
     gen = torch.Generator().manual_seed(0)
     n = 256
     theta = SPEC.theta_at_world().expand(n, -1).clone()
-    out = rollout(SPEC, ScriptedController(speed=1.0, stop_distance=0.1), theta, sample_starts(SPEC, n, gen), gen,
-                  record=True)
+    out = rollout(
+        SPEC, ScriptedController(speed=1.0, stop_distance=0.1), theta, sample_starts(SPEC, n, gen), gen, record=True
+    )
     assert out.success(theta[:, SPEC.index("goal_radius")]).float().mean() > 0.95
     assert out.returns.mean() > 0
     stats = behaviour(out, SPEC.world.dt)
@@ -70,6 +71,7 @@ def test_the_default_is_four_networks_of_one_recipe_trained_under_theta(default)
     own; trained in the world of θ with the data's motor noise, so it serves rigs across the θ box;
     small enough to ship; and its mean policy's stored performance is reproduced from the weights."""
     from models.task.env import THETA_WORLD
+
     manifest = default.manifest
     assert default.size == 4 and len({m["seed"] for m in manifest["members"]}) == 4
     assert manifest["training"]["world"] == "theta" and manifest["training"]["motor_noise"] == 0.05

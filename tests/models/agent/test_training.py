@@ -7,10 +7,10 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from models.agent.bundle import BundleError, load_bundle, save_bundle
-from models.task.features import feature_dim
 from models.agent.networks import Actor
-from models.task.spec import default_spec
 from models.agent.td3 import TrainProgress, checkpoint_counters, preset, td3_target, train
+from models.task.features import feature_dim
+from models.task.spec import default_spec
 
 pytestmark = pytest.mark.integration  # whole fits, filters or trainings: minutes, not seconds
 
@@ -34,16 +34,30 @@ def test_stop_actions_of_the_gated_actor_are_reachable():
     assert bool((a.abs() <= 1).all())
 
 
-TINY = dict(n_envs=32, total_updates=120, updates_per_step=2, batch_size=32, actor_hidden=(32, 32), critic_hidden=(32, 32), replay_size=10_000,
-            bc_updates=30, critic_warmup_updates=20, learning_starts=2, eval_every=40, eval_episodes=32,
-            checkpoint_every=40, guide_decay_updates=100)
+TINY = dict(
+    n_envs=32,
+    total_updates=120,
+    updates_per_step=2,
+    batch_size=32,
+    actor_hidden=(32, 32),
+    critic_hidden=(32, 32),
+    replay_size=10_000,
+    bc_updates=30,
+    critic_warmup_updates=20,
+    learning_starts=2,
+    eval_every=40,
+    eval_episodes=32,
+    checkpoint_every=40,
+    guide_decay_updates=100,
+)
 
 
 def test_training_reports_progress_and_resumes_from_its_checkpoint(tmp_path):
     seen: list[TrainProgress] = []
     cfg = preset("quick", **TINY)
-    first = train(SPEC, cfg.__class__(**{**cfg.__dict__, "total_updates": 80}), checkpoint_dir=tmp_path,
-                  callback=seen.append)
+    first = train(
+        SPEC, cfg.__class__(**{**cfg.__dict__, "total_updates": 80}), checkpoint_dir=tmp_path, callback=seen.append
+    )
     assert first.updates == 80 and seen and seen[-1].updates == 80
     assert (tmp_path / "checkpoint.safetensors").exists()
     assert checkpoint_counters(tmp_path)["updates"] == 80
@@ -70,8 +84,9 @@ def test_training_stops_when_asked():
 
 def _bundle(tmp_path, actor=None):
     actor = actor or Actor(feature_dim(SPEC), (16, 16))
-    return save_bundle(tmp_path / "b", SPEC, actor, name="firefly", training={"preset": "test"}, seed=3,
-                       metrics={"note": "unit test"}), actor
+    return save_bundle(
+        tmp_path / "b", SPEC, actor, name="firefly", training={"preset": "test"}, seed=3, metrics={"note": "unit test"}
+    ), actor
 
 
 def test_bundle_round_trip_gives_the_same_actions(tmp_path):
@@ -81,8 +96,19 @@ def test_bundle_round_trip_gives_the_same_actions(tmp_path):
     assert torch.equal(ens.actor(x), actor(x).detach())
     assert ens.spec == SPEC and ens.sha256 == manifest["weights_sha256"]
     on_disk = json.loads((tmp_path / "b" / "manifest.json").read_text())
-    for key in ("task", "theta", "dt", "world_support", "architecture", "features", "training", "seed",
-                "code_version", "metrics", "weights_sha256"):
+    for key in (
+        "task",
+        "theta",
+        "dt",
+        "world_support",
+        "architecture",
+        "features",
+        "training",
+        "seed",
+        "code_version",
+        "metrics",
+        "weights_sha256",
+    ):
         assert key in on_disk
     assert [t["name"] for t in on_disk["theta"]] == list(SPEC.theta_names)
 

@@ -20,8 +20,13 @@ def sessions():
     return two_sessions()
 
 
-ALL_FILTERS = {"duration_s": [0.5, 2.0], "min_target_distance": 1.0, "rewarded_only": True,
-               "conditions": ["light"], "last_fraction_of_session": 0.5}
+ALL_FILTERS = {
+    "duration_s": [0.5, 2.0],
+    "min_target_distance": 1.0,
+    "rewarded_only": True,
+    "conditions": ["light"],
+    "last_fraction_of_session": 0.5,
+}
 
 
 def test_filters_count_what_each_removed_in_their_order(spec, sessions):
@@ -30,8 +35,15 @@ def test_filters_count_what_each_removed_in_their_order(spec, sessions):
     # s1 (1-6): last half = 4, 5, 6; s2 (7-10): last half = 9, 10. Each trial is counted once, under
     # the first test it fails: 7 too short; 1 (0.7 s) fine on duration, 2 too long for it; 3 near
     # its target; 4, 9 unrewarded; 1, 5 dark; 8 before the last half of s2.
-    assert s["excluded"] == {"too_short": 1, "too_long": 0, "duration": 1, "min_target_distance": 1,
-                             "rewarded_only": 2, "conditions": 2, "last_fraction_of_session": 1}
+    assert s["excluded"] == {
+        "too_short": 1,
+        "too_long": 0,
+        "duration": 1,
+        "min_target_distance": 1,
+        "rewarded_only": 2,
+        "conditions": 2,
+        "last_fraction_of_session": 1,
+    }
     assert prepared.trials.ids == [6, 10] and s["n_trials"] == 2 and s["n_trials_uploaded"] == 10
     assert sum(s["excluded"].values()) == s["n_trials_uploaded"] - s["n_trials"]
     assert s["filters"] == ALL_FILTERS

@@ -58,8 +58,12 @@ def test_hold_resamples_a_60_hz_rig_to_the_ensembles_step(spec):
     again = prepare(prepared.columns, Declaration(), spec)
     assert again.trials.n == 4
     # The same trials in cm, deg and ms are the same trials (the content hash: tests/app/ingest).
-    cm = dict(lab, **{k: lab[k] * 100 for k in LENGTH_COLUMNS}, **{k: np.rad2deg(lab[k]) for k in ANGLE_COLUMNS},
-              t=lab["t"] * 1000)
+    cm = dict(
+        lab,
+        **{k: lab[k] * 100 for k in LENGTH_COLUMNS},
+        **{k: np.rad2deg(lab[k]) for k in ANGLE_COLUMNS},
+        t=lab["t"] * 1000,
+    )
     in_cm, _ = ingest(spec, to_csv(cm), resample="hold", length_unit="cm", angle_unit="deg", time_unit="ms")
     assert all(np.array_equal(in_cm.columns[k], prepared.columns[k]) for k in prepared.columns)
 
@@ -88,9 +92,19 @@ def test_linear_resamples_continuously_recorded_signals(spec):
     a_v = 0.5 + 0.3 * np.sin(times)
     g = spec.world.gain_v
     x = g * (0.5 * times + 0.3 * (1 - np.cos(times)))  # ∫ G_v a dt, a straight path
-    lab = {"trial": np.ones(len(times), dtype=np.int64), "t": times, "x": x, "y": 0 * x, "heading": 0 * x,
-           "v": g * a_v, "w": 0 * x, "action_v": a_v, "action_w": 0 * x, "target_x": 0 * x + 3.0,
-           "target_y": 0 * x + 0.5}
+    lab = {
+        "trial": np.ones(len(times), dtype=np.int64),
+        "t": times,
+        "x": x,
+        "y": 0 * x,
+        "heading": 0 * x,
+        "v": g * a_v,
+        "w": 0 * x,
+        "action_v": a_v,
+        "action_w": 0 * x,
+        "target_x": 0 * x + 3.0,
+        "target_y": 0 * x + 0.5,
+    }
     prepared, _ = ingest(spec, to_csv(lab), resample="linear")
     r = prepared.summary["resampling"]
     assert r["method"] == "linear" and r["max_position_deviation_m"] < 1e-3

@@ -49,7 +49,7 @@ def test_an_agent_believing_a_lower_gain_travels_farther():
         c = d.columns
         ends = [rows[-1] for rows in _per_trial(c)]
         tx, ty = c["target_x"][ends], c["target_y"][ends]
-        return np.mean((c["x"][ends] * tx + c["y"][ends] * ty) / (tx ** 2 + ty ** 2))
+        return np.mean((c["x"][ends] * tx + c["y"][ends] * ty) / (tx**2 + ty**2))
 
     assert progress(slow) > progress(true) + 0.15
 

@@ -55,7 +55,6 @@ def test_trial_ids_kept_as_given(spec, base):
     assert trial_ids(["1", "b", 3], rows).tolist() == ["1", "b", "3"]
 
 
-
 def test_summary_counts_excluded_trials(spec, base):
     world = spec.world
     short = synthetic_trial(1001, 1, world=world)
@@ -65,8 +64,15 @@ def test_summary_counts_excluded_trials(spec, base):
     prepared, _ = ingest(spec, to_csv(lab))
     s = prepared.summary
     n_base = len(np.unique(base["trial"]))
-    assert s["excluded"] == {"too_short": 1, "too_long": 1, "duration": 0, "min_target_distance": 0,
-                             "rewarded_only": 0, "conditions": 0, "last_fraction_of_session": 0}
+    assert s["excluded"] == {
+        "too_short": 1,
+        "too_long": 1,
+        "duration": 0,
+        "min_target_distance": 0,
+        "rewarded_only": 0,
+        "conditions": 0,
+        "last_fraction_of_session": 0,
+    }
     assert list(s["excluded"]) == list(FILTER_ORDER)
     assert s["filters"] == {} and s["resampling"] == {"method": "none"}
     assert s["n_trials_uploaded"] == n_base + 3 and s["n_trials"] == n_base + 1 == prepared.trials.n
@@ -80,7 +86,6 @@ def test_summary_counts_excluded_trials(spec, base):
     json.dumps(s)  # the service stores it as JSON
 
 
-
 def test_every_trial_excluded_is_empty(spec):
     lab = concat(synthetic_trial(1, 1), synthetic_trial(2, 1))
     with raises("empty"):
@@ -89,11 +94,10 @@ def test_every_trial_excluded_is_empty(spec):
         ingest(spec, to_csv(synthetic_trial(1, spec.max_steps + 5)))
 
 
-
 def test_wrapped_heading_is_accepted_and_unwrapped(spec, base):
     lab = dict(base, heading=np.angle(np.exp(1j * (base["heading"] + 3.0))) - 3.0)  # wrapped, shifted
     i = first_index_within(lab)
-    lab["heading"][i:i + 2] += 2 * np.pi
+    lab["heading"][i : i + 2] += 2 * np.pi
     prepared, _ = ingest(spec, to_csv(lab))
     reference, _ = ingest(spec, to_csv(base))
     h, h0 = prepared.columns["heading"], reference.columns["heading"]
@@ -101,7 +105,6 @@ def test_wrapped_heading_is_accepted_and_unwrapped(spec, base):
     turns = (h - h0) / (2 * np.pi)
     assert np.allclose(turns, np.round(turns), atol=1e-9)
     assert np.allclose(np.diff(turns)[np.diff(base["trial"]) == 0], 0, atol=1e-9)
-
 
 
 def test_world_noise_widens_the_velocity_check(spec):
@@ -112,16 +115,16 @@ def test_world_noise_widens_the_velocity_check(spec):
     assert prepared.world["proc_noise_v"] == 0.05
 
 
-
-@pytest.mark.parametrize("column,value,code", [("x", "nan", "not-finite"), ("v", "inf", "not-finite"),
-                                               ("y", "abc", "not-a-number"), ("w", "", "not-a-number")])
+@pytest.mark.parametrize(
+    "column,value,code",
+    [("x", "nan", "not-finite"), ("v", "inf", "not-finite"), ("y", "abc", "not-a-number"), ("w", "", "not-a-number")],
+)
 def test_bad_cell_named_by_row_and_column(spec, lab, column, value, code):
     i = first_index_within(lab)
     lab[column] = lab[column].astype(object)
     lab[column][i] = value
     with raises(code, row=i + 2, column=column):  # CSV rows are file lines; the header is line 1
         ingest(spec, to_csv(lab))
-
 
 
 def test_missing_and_unknown_columns(spec, lab):
@@ -132,7 +135,6 @@ def test_missing_and_unknown_columns(spec, lab):
     assert "speed" in str(info.value)
     with raises("unknown-column", column="Trial"):
         ingest(spec, to_csv({("Trial" if k == "trial" else k): v for k, v in lab.items()}))
-
 
 
 def test_time_must_increase_within_a_trial(spec, lab):
@@ -148,7 +150,6 @@ def test_time_must_increase_within_a_trial(spec, lab):
         ingest(spec, to_csv(backwards))
 
 
-
 def test_time_step_must_be_the_declared_dt(spec, lab):
     i = first_index_within(lab)
     jitter = dict(lab, t=lab["t"].copy())
@@ -160,13 +161,11 @@ def test_time_step_must_be_the_declared_dt(spec, lab):
         ingest(spec, to_csv(lab), dt=0.05)
 
 
-
 def test_dt_must_be_the_ensembles(spec, lab):
     slow = dict(lab, t=lab["t"] * 2)
     with raises("dt-mismatch", field="dt") as info:
         ingest(spec, to_csv(slow))
     assert "0.2" in str(info.value) and "0.1" in str(info.value)
-
 
 
 def test_action_out_of_range(spec, lab):
@@ -179,7 +178,6 @@ def test_action_out_of_range(spec, lab):
     lab["v"][i + 1] = spec.world.gain_v * 1.0
     prepared, _ = ingest(spec, to_csv(lab))
     assert prepared.columns["action_v"].max() == 1.0
-
 
 
 def test_kinematics_inconsistent_with_declared_gain(spec, lab):
@@ -195,13 +193,11 @@ def test_kinematics_inconsistent_with_declared_gain(spec, lab):
     assert "cm/s" in str(info.value)
 
 
-
 def test_kinematics_position_jump(spec, lab):
     i = first_index_within(lab)
     lab["x"][i] += 0.05
     with raises("kinematics-mismatch", row=i + 2, column="x"):
         ingest(spec, to_csv(lab))
-
 
 
 def test_target_must_stay_put(spec, lab):
@@ -211,12 +207,10 @@ def test_target_must_stay_put(spec, lab):
         ingest(spec, to_csv(lab))
 
 
-
 def test_optional_columns_are_validated(spec, lab):
     lab["rewarded"] = np.array(["yes"] + ["1"] * (len(lab["t"]) - 1), dtype=object)
     with raises("invalid-value", row=2, column="rewarded"):
         ingest(spec, to_csv(lab))
-
 
 
 def test_declared_world_is_applied(spec, lab):

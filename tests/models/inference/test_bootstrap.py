@@ -1,7 +1,5 @@
 """The parametric bootstrap."""
 
-
-
 import pytest
 import torch
 

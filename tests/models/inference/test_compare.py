@@ -9,16 +9,23 @@ from scipy import stats
 from models.inference.compare import NotComparable, chi2_sf, compare_fits, likelihood_ratio, normal_sf, vuong
 
 
-
 def _fit(free, ll, per_trial=None, se=1.0, sha="e1", n_trials=100):
     if per_trial is None:  # about ll / n each, varied, summing to ll
         wave = [math.sin(1.7 * i + ll) for i in range(n_trials)]
         mean_wave = sum(wave) / n_trials
         per_trial = [ll / n_trials + 0.3 * (w - mean_wave) for w in wave]
     k = len(free) + 2
-    return {"free": list(free), "log_likelihood": ll, "log_likelihood_se": se, "n_parameters": k,
-            "per_trial_log_likelihood": list(per_trial), "aic": 2 * k - 2 * ll, "bic": k * math.log(1000) - 2 * ll,
-            "ensemble": {"sha256": sha}, "n_trials": len(per_trial)}
+    return {
+        "free": list(free),
+        "log_likelihood": ll,
+        "log_likelihood_se": se,
+        "n_parameters": k,
+        "per_trial_log_likelihood": list(per_trial),
+        "aic": 2 * k - 2 * ll,
+        "bic": k * math.log(1000) - 2 * ll,
+        "ensemble": {"sha256": sha},
+        "n_trials": len(per_trial),
+    }
 
 
 def test_tail_probabilities_match_scipy():
@@ -54,8 +61,9 @@ def test_non_nested_fits_get_vuongs_test():
     a = _fit(["gain_v"], float(base.sum() + 0.1 * n), (base + 0.1).tolist(), se=0.5, n_trials=n)
     b = _fit(["goal_radius"], float((base + noise).sum()), (base + noise).tolist(), se=0.5, n_trials=n, sha="e2")
     out = vuong(a, b)
-    d = (torch.tensor(a["per_trial_log_likelihood"], dtype=torch.float64)
-         - torch.tensor(b["per_trial_log_likelihood"], dtype=torch.float64))
+    d = torch.tensor(a["per_trial_log_likelihood"], dtype=torch.float64) - torch.tensor(
+        b["per_trial_log_likelihood"], dtype=torch.float64
+    )
     z = float(d.sum()) / (math.sqrt(n) * float(d.std()))  # equal parameter counts: no correction
     assert out["statistic"] == pytest.approx(z, rel=1e-6) and out["p_value"] == pytest.approx(2 * stats.norm.sf(abs(z)))
     assert out["better"] == ("a" if z > 1.96 else "b" if z < -1.96 else "neither")

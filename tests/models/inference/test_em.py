@@ -1,14 +1,13 @@
 """Monte Carlo EM: batched runs, the latent noise held fixed."""
 
-
 import copy
 import math
 
 import pytest
 import torch
 
+from models.inference import em as em_phase
 from models.inference import fit
-from models.inference import (em as em_phase)
 from models.inference.parameters import Parameters
 from models.inference.policy import PolicyModel
 from tests.models.inference.common import ENS, SPEC, _quick, simulate
@@ -53,8 +52,9 @@ def test_em_runs_batch_their_m_steps_and_each_moves_as_it_would_alone(monkeypatc
         assert one.trace[-1]["log_likelihood"] == pytest.approx(two.trace[-1]["log_likelihood"], rel=1e-9)
     batch = [params(0), params(1)]
     chunk_counts.clear()
-    runs = em_phase.em_runs(model, trials, batch, options, [torch.Generator().manual_seed(8 + k) for k in range(2)], 4,
-                            None, None, [0, 1])
+    runs = em_phase.em_runs(
+        model, trials, batch, options, [torch.Generator().manual_seed(8 + k) for k in range(2)], 4, None, None, [0, 1]
+    )
     for k, run in enumerate(runs):
         own, own_end = alone[2 * k + 1]
         assert (run.iterations, run.converged) == (own.iterations, own.converged)
@@ -75,8 +75,10 @@ def test_em_holding_the_noise_fixed_escapes_the_trusted_model_mode():
     trials = simulate(true, 30, seed=14)
     centre = SPEC.theta_dict(SPEC.theta_centre())  # gain_v 2.0, obs_noise_v 0.21
     fixed = {k: v for k, v in centre.items() if k not in true}
-    fits = {latent: fit(ENS, trials, _quick(fixed=fixed, seed=6, latent=latent, uncertainty=False)).theta
-            for latent in ("noise", "observations")}
+    fits = {
+        latent: fit(ENS, trials, _quick(fixed=fixed, seed=6, latent=latent, uncertainty=False)).theta
+        for latent in ("noise", "observations")
+    }
     noise_error = {k: abs(math.log(f["obs_noise_v"] / 0.05)) for k, f in fits.items()}
     gain_error = {k: abs(f["gain_v"] - 2.6) for k, f in fits.items()}
     assert noise_error["noise"] < 0.5 * noise_error["observations"], fits

@@ -28,12 +28,24 @@ def test_the_ensemble_covers_a_heldout_network_better_than_one_network():
     theta = spec.sample_theta((), torch.Generator().manual_seed(SEED))
     gen = torch.Generator().manual_seed(SEED)
     start = sample_starts(spec, TRIALS, gen)
-    shell = Trials(start.unsqueeze(1), torch.zeros((TRIALS, 1, 2)), torch.ones((TRIALS, 1), dtype=torch.bool),
-                   list(range(1, TRIALS + 1)))
+    shell = Trials(
+        start.unsqueeze(1),
+        torch.zeros((TRIALS, 1, 2)),
+        torch.ones((TRIALS, 1), dtype=torch.bool),
+        list(range(1, TRIALS + 1)),
+    )
     data = simulate_like(simulator, shell, theta, 0.05, gen)
     truth = spec.theta_dict(theta)
-    options = FitOptions.of(starts=1, particles=8, max_iterations=4, scoring_iterations=4, scoring_particles=32,
-                            uncertainty_particles=64, goodness_replicates=1, seed=SEED)
+    options = FitOptions.of(
+        starts=1,
+        particles=8,
+        max_iterations=4,
+        scoring_iterations=4,
+        scoring_particles=32,
+        uncertainty_particles=64,
+        goodness_replicates=1,
+        seed=SEED,
+    )
     single = fit(load_bundle("single"), data, options)
     ensemble = fit(load_bundle("default"), data, options)
     held_single, held_ensemble = _held(single, truth), _held(ensemble, truth)

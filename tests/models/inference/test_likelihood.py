@@ -1,6 +1,5 @@
 """The complete-data likelihood: scores, draws as noise, prefix trees, actor passes, chunked gradients."""
 
-
 import copy
 import math
 
@@ -8,13 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from models.inference import (likelihood)
-from models.inference.parameters import Parameters
-from models.inference.scores import score_draws, trial_scores
 import models.agent.networks as networks
+from models.inference import likelihood
 from models.inference.likelihood import backward_in_chunks, complete_log_likelihood, draw_chunks, standardised_noise
+from models.inference.parameters import Parameters
 from models.inference.particle_filter import particle_filter
 from models.inference.policy import PolicyModel
+from models.inference.scores import score_draws, trial_scores
 from tests.models.inference.common import ENS, MODEL, SPEC, _two_row_case, simulate
 
 pytestmark = pytest.mark.integration  # whole fits, filters or trainings: minutes, not seconds
@@ -37,14 +36,18 @@ def test_posterior_draws_give_the_exact_marginal_score():
     params = Parameters(SPEC, {}, theta, float(sigma), torch.float64)
     # d/dφ (ln θ for log-uniform components, then ln σ_a) on all the draws, and on every 8th line
     # (score_lines), which estimates the same
-    scores = [trial_scores(model, trials, params, obs)[0]
-              for obs in (pf.obs, score_draws(pf.obs, 2500, torch.Generator().manual_seed(5)))]
+    scores = [
+        trial_scores(model, trials, params, obs)[0]
+        for obs in (pf.obs, score_draws(pf.obs, 2500, torch.Generator().manual_seed(5)))
+    ]
     h = 1e-4
     for name in ("gain_v", "proc_noise_v", "obs_noise_v", "obs_noise_w", "goal_radius"):
         i = SPEC.index(name)
         step = torch.zeros_like(theta)
         step[i] = h
-        up, down = (theta * torch.exp(step), theta * torch.exp(-step)) if SPEC.theta[i].log else (theta + step, theta - step)
+        up, down = (
+            (theta * torch.exp(step), theta * torch.exp(-step)) if SPEC.theta[i].log else (theta + step, theta - step)
+        )
         numeric = (exact(up, sigma) - exact(down, sigma)) / (2 * h)
         for score in scores:
             assert float(score[i]) == pytest.approx(numeric, rel=0.03, abs=0.01), name
@@ -179,8 +182,9 @@ def test_draws_sharing_their_history_score_as_if_each_were_evaluated_alone():
         outputs = []
         for parts in ([obs], list(obs.split(1, dim=1))):
             th = theta.clone().requires_grad_(True)
-            per_step = torch.cat([complete_log_likelihood(model, trials, th, sigma, o, per_step=True, noise=noise)
-                                  for o in parts], 1)
+            per_step = torch.cat(
+                [complete_log_likelihood(model, trials, th, sigma, o, per_step=True, noise=noise) for o in parts], 1
+            )
             per_step.sum().backward()
             outputs.append((per_step.detach(), th.grad))
         (together, g_together), (alone, g_alone) = outputs
@@ -200,14 +204,14 @@ def test_actor_passes_over_many_rows_equal_one_pass_per_row(monkeypatch):
     obs = particle_filter(model, trials, theta, sigma, 8, torch.Generator().manual_seed(5)).obs
     per_trial = theta.expand(trials.n, -1) * torch.linspace(0.95, 1.05, trials.n, dtype=d).unsqueeze(1)
     outputs = {}
-    for rows in (1, 40, 10 ** 9):  # a pass per row, a few rows per pass, all rows in one pass
+    for rows in (1, 40, 10**9):  # a pass per row, a few rows per pass, all rows in one pass
         monkeypatch.setattr(likelihood, "ACTOR_ROWS", rows)
         th = per_trial.clone().requires_grad_(True)
         sg = sigma.clone().requires_grad_(True)
         per_step = complete_log_likelihood(model, trials, th, sg, obs, per_step=True)
         torch.autograd.backward(per_step.sum())
         outputs[rows] = (per_step.detach(), th.grad, sg.grad)
-    for rows in (40, 10 ** 9):
+    for rows in (40, 10**9):
         for a, b in zip(outputs[1], outputs[rows]):
             assert torch.allclose(a, b, rtol=1e-10, atol=1e-10)
     assert bool((outputs[1][0][trials.mask.unsqueeze(1).expand_as(outputs[1][0])] != 0).all())
@@ -220,8 +224,9 @@ def test_chunked_backward_on_prebuilt_trees_equals_one_backward_of_the_whole_sum
     model = PolicyModel(SPEC, copy.deepcopy(ENS.actor).double(), SPEC.world.dt)
     trials = simulate({"obs_noise_v": 0.3}, 9, seed=22).to(dtype=d)
     theta, sigma, L = SPEC.theta_vector({"obs_noise_v": 0.3}, dtype=d), torch.tensor(0.05, dtype=d), 8
-    eps = standardised_noise(model, trials, theta, particle_filter(model, trials, theta, sigma, L,
-                                                                   torch.Generator().manual_seed(4)).obs)
+    eps = standardised_noise(
+        model, trials, theta, particle_filter(model, trials, theta, sigma, L, torch.Generator().manual_seed(4)).obs
+    )
     chunks = draw_chunks(trials, eps, chunk_rows=3 * L)
     assert len(chunks) == 3 and sorted(sum((c.trials.ids for c in chunks), [])) == sorted(trials.ids)
     th = theta.clone().requires_grad_(True)

@@ -1,16 +1,15 @@
 """The particle filter: resampling, proposals, the exact marginal, boosting."""
 
-
 import math
 
 import pytest
 import torch
 
-from models.task import belief as B
-from models.task.features import belief_part
-from models.inference import (particle_filter as pf_module)
+from models.inference import particle_filter as pf_module
 from models.inference.particle_filter import boosted_particle_filter, particle_filter, systematic_resample
 from models.inference.policy import policy_mean
+from models.task import belief as B
+from models.task.features import belief_part
 from tests.models.inference.common import ENS, MODEL, SPEC, _two_row_case, simulate
 
 
@@ -36,8 +35,10 @@ def test_particle_filter_marginal_matches_exact_integration(proposal, monkeypatc
 def test_linearised_proposal_keeps_more_effective_particles():
     trials = simulate({"gain_v": 1.6}, 20, seed=9)
     theta, sigma = SPEC.theta_vector({"gain_v": 1.6}), torch.tensor(0.05)
-    ess = {p: particle_filter(MODEL, trials, theta, sigma, 32, torch.Generator().manual_seed(1), p).ess[trials.mask]
-           for p in ("prior", "linearised")}
+    ess = {
+        p: particle_filter(MODEL, trials, theta, sigma, 32, torch.Generator().manual_seed(1), p).ess[trials.mask]
+        for p in ("prior", "linearised")
+    }
     assert float(ess["linearised"].mean()) > float(ess["prior"].mean())
 
 
@@ -54,12 +55,16 @@ def test_projected_actor_acts_as_the_actor_on_beliefs_around_its_rows():
     def beliefs(particles: int, noisy: bool):
         """belief_part rows along every trial for `particles` observation sequences each."""
         n = trials.n
-        belief = B.PoseBelief(*(x.expand(n, particles, x.shape[-1]) for x in
-                                B.PoseBelief.from_belief(B.initial_belief(trials.states[:, 0].unsqueeze(1), SPEC))))
+        belief = B.PoseBelief(
+            *(
+                x.expand(n, particles, x.shape[-1])
+                for x in B.PoseBelief.from_belief(B.initial_belief(trials.states[:, 0].unsqueeze(1), SPEC))
+            )
+        )
         std = torch.stack((params.obs_noise_v, params.obs_noise_w), -1)
         rows = []
         for t in range(1, trials.mask.shape[1]):
-            o = trials.states[:, t, B.V:B.W + 1].unsqueeze(1).expand(n, particles, 2)
+            o = trials.states[:, t, B.V : B.W + 1].unsqueeze(1).expand(n, particles, 2)
             if noisy:
                 o = o + std * torch.randn((n, particles, 2), generator=gen)
             belief = B.predict_update_pose(belief, trials.actions[:, t - 1].unsqueeze(1), o, params, MODEL.dt)
@@ -83,8 +88,9 @@ def test_projected_proposal_keeps_the_effective_particles(monkeypatch):
     ess, default = {}, pf_module.PROPOSAL_RANK
     for rank in (0, default):
         monkeypatch.setattr(pf_module, "PROPOSAL_RANK", rank)
-        ess[rank] = float(particle_filter(MODEL, trials, theta, sigma, 32, torch.Generator().manual_seed(1)
-                                          ).ess[trials.mask].mean())
+        ess[rank] = float(
+            particle_filter(MODEL, trials, theta, sigma, 32, torch.Generator().manual_seed(1)).ess[trials.mask].mean()
+        )
     assert ess[default] > 0.97 * ess[0]
 
 
@@ -98,19 +104,25 @@ def test_proposal_mean_action_is_computed_once_per_distinct_ancestor(monkeypatch
     start = B.PoseBelief.from_belief(B.initial_belief(trials.states[:, 0].unsqueeze(1), SPEC))
     prev_action = trials.actions[:, 0].unsqueeze(1)
     spread = torch.randn((3, 4, 2), generator=torch.Generator().manual_seed(0)) * 0.1
-    before = B.predict_update_pose(B.PoseBelief(*(x.expand(3, 4, -1) for x in start)), prev_action,
-                                   trials.states[:, 1, B.V:B.W + 1].unsqueeze(1) + spread, params, MODEL.dt)
+    before = B.predict_update_pose(
+        B.PoseBelief(*(x.expand(3, 4, -1) for x in start)),
+        prev_action,
+        trials.states[:, 1, B.V : B.W + 1].unsqueeze(1) + spread,
+        params,
+        MODEL.dt,
+    )
     parents = torch.tensor([[0, 0, 2, 3], [1, 1, 1, 1], [0, 2, 2, 2]])
     belief = B.PoseBelief(*(torch.gather(x, 1, parents.unsqueeze(-1).expand(-1, -1, x.shape[-1])) for x in before))
-    obs = trials.states[:, 2, B.V:B.W + 1].unsqueeze(1)  # (3, 1, 2)
+    obs = trials.states[:, 2, B.V : B.W + 1].unsqueeze(1)  # (3, 1, 2)
     rows = []
     forward_split = MODEL.actor.forward_split
     monkeypatch.setattr(MODEL.actor, "forward_split", lambda b, u: rows.append(b.shape[:-1]) or forward_split(b, u))
     mu = pf_module.distinct_prior_action(MODEL, belief, parents, prev_action, 2, unit, params, obs)
     assert rows == [(6, 1)]
     monkeypatch.undo()
-    expected = policy_mean(MODEL, B.predict_update_pose(belief, prev_action, obs.expand(3, 4, 2), params, MODEL.dt),
-                            2, unit)
+    expected = policy_mean(
+        MODEL, B.predict_update_pose(belief, prev_action, obs.expand(3, 4, 2), params, MODEL.dt), 2, unit
+    )
     assert mu.shape == (3, 4, 2) and torch.allclose(mu, expected, atol=1e-6)
 
 
@@ -120,8 +132,9 @@ def test_boosted_filter_refilters_the_trials_it_loses_with_more_particles():
     plain = particle_filter(MODEL, trials, theta, sigma, L, torch.Generator().manual_seed(1))
     min_ess = plain.ess.masked_fill(~trials.mask, math.inf).amin(1)
     below = float(min_ess.quantile(0.2))  # the worst fifth of the trials count as lost
-    boosted = boosted_particle_filter(MODEL, trials, theta, sigma, L, torch.Generator().manual_seed(1), boost=8,
-                                      below=below)
+    boosted = boosted_particle_filter(
+        MODEL, trials, theta, sigma, L, torch.Generator().manual_seed(1), boost=8, below=below
+    )
     hard = min_ess < below
     assert 0 < int(hard.sum()) < trials.n  # some trials lost, not all: otherwise this tests nothing
     assert boosted.particles.tolist() == [8 * L if h else L for h in hard.tolist()]
@@ -135,4 +148,5 @@ def test_boosted_filter_refilters_the_trials_it_loses_with_more_particles():
     lost = trials.subset(torch.nonzero(hard).squeeze(1)).trimmed()
     reference = particle_filter(MODEL, lost, theta, sigma, 512, torch.Generator().manual_seed(2)).log_marginal
     assert float((reference - boosted.log_marginal[hard]).abs().sum()) < 0.5 * float(
-        (reference - plain.log_marginal[hard]).abs().sum())
+        (reference - plain.log_marginal[hard]).abs().sum()
+    )

@@ -1,13 +1,11 @@
 """A whole fit: recovery, refusals, warnings, cancellation."""
 
-
 import copy
 import math
 
 import pytest
 
-from models.inference import FitCancelled, FitOptions, fit
-from models.inference import (diagnostics)
+from models.inference import FitCancelled, FitOptions, diagnostics, fit
 from models.inference.em import Run
 from tests.models.inference.common import ENS, SPEC, _quick, simulate
 
@@ -60,11 +58,14 @@ def test_a_fit_that_stops_at_its_cap_says_so_in_its_warnings():
     whose refinement reached the maximum do not."""
     trials = simulate({"gain_v": 1.5}, 20, seed=8)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k != "gain_v"}
-    scoring = fit(ENS, trials, _quick(fixed=fixed, optimizer="scoring", max_iterations=1, scoring_iterations=1,
-                                      uncertainty=False))
+    scoring = fit(
+        ENS, trials, _quick(fixed=fixed, optimizer="scoring", max_iterations=1, scoring_iterations=1, uncertainty=False)
+    )
     em = fit(ENS, trials, _quick(fixed=fixed, max_iterations=1, uncertainty=False))
-    for res, how in ((scoring, "scoring stopped at its cap of 1 iteration without landing on the maximum (last "
-                                "score statistic"), (em, "EM stopped at its cap of 1 iteration still gaining")):
+    for res, how in (
+        (scoring, "scoring stopped at its cap of 1 iteration without landing on the maximum (last score statistic"),
+        (em, "EM stopped at its cap of 1 iteration still gaining"),
+    ):
         notes = [w for w in res.warnings if w.startswith("the fit did not converge")]
         assert not res.converged and len(notes) == 1 and how in notes[0], res.warnings
     for converged, refinement in ((True, None), (False, {"reached": True})):

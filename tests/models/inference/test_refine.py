@@ -1,12 +1,11 @@
 """Refinement on the intervals' filters."""
 
-
 import math
 
 import torch
 
-from models.inference import FitOptions
-from models.inference import (intervals, refine as refine_phase)
+from models.inference import FitOptions, intervals
+from models.inference import refine as refine_phase
 from models.inference.parameters import Parameters
 from tests.models.inference.common import MODEL, SPEC, simulate
 
@@ -20,8 +19,13 @@ def _quadratic_scores(monkeypatch, curvature: float = 1.0):
     n = 200
     trials = simulate({}, 20, seed=21)  # only its actions are read (σ_a's EM update)
     centre = SPEC.theta_dict(SPEC.theta_centre())
-    params = Parameters(SPEC, {k: v for k, v in centre.items() if k not in ("gain_v", "obs_noise_w")},
-                         SPEC.theta_centre(), 0.05, torch.float32)
+    params = Parameters(
+        SPEC,
+        {k: v for k, v in centre.items() if k not in ("gain_v", "obs_noise_w")},
+        SPEC.theta_centre(),
+        0.05,
+        torch.float32,
+    )
     target = params.phi()
     gen = torch.Generator().manual_seed(0)
     u = torch.randn(n, 4, generator=gen, dtype=torch.float64)  # gain_v, obs_noise_w, ln σ_v, ln σ_w
@@ -50,8 +54,9 @@ def test_refinement_steps_to_the_maximum_the_intervals_scores_point_at(monkeypat
     params.set_phi(target + torch.tensor([8.0, 0.0, 0.0, 0.0], dtype=torch.float64) * se)
     start = SPEC.theta_dict(params.theta().detach())
     seen = []
-    final, record, trace, landing_cov = refine_phase.refine(MODEL, trials, params, FitOptions(), None, 256,
-                                                        seen.append, None, first_iteration=5)
+    final, record, trace, landing_cov = refine_phase.refine(
+        MODEL, trials, params, FitOptions(), None, 256, seen.append, None, first_iteration=5
+    )
     assert record["from"] == start and record["particles"] == 256 and record["reached"]
     assert 1 <= record["steps"] <= 3
     assert len(record["score_statistic"]) == len(record["log_likelihood"]) == record["steps"] + 1
@@ -72,8 +77,9 @@ def test_refinement_undoes_a_step_that_lands_further_off_and_shortens_the_next(m
     is undone, and the half-length steps after it close in on φ*."""
     trials, params, target, se, _ = _quadratic_scores(monkeypatch, curvature=3.0)
     params.set_phi(target + torch.tensor([2.0, 0.0, 0.0, 0.0], dtype=torch.float64) * se)  # steps inside the cap
-    _, record, trace, _ = refine_phase.refine(MODEL, trials, params, FitOptions(refine_iterations=6), None, 256,
-                                          None, None, 1)
+    _, record, trace, _ = refine_phase.refine(
+        MODEL, trials, params, FitOptions(refine_iterations=6), None, 256, None, None, 1
+    )
     assert record["undone"] == 1 and trace[0]["undone"] and not any(e.get("undone") for e in trace[1:])
     assert record["log_likelihood"][1] < record["log_likelihood"][0] - 2  # the overshoot
     assert record["reached"] and ((params.phi() - target).abs() < 2 * se).all()

@@ -1,14 +1,13 @@
 """Fisher scoring: its filters, landing rules, approach and particle budget."""
 
-
 import math
 
 import pytest
 import torch
 
-from models.inference import FitOptions, fit
-from models.inference import (filtering, options as fit_options,
-                              scoring as scoring_phase)
+from models.inference import FitOptions, filtering, fit
+from models.inference import options as fit_options
+from models.inference import scoring as scoring_phase
 from models.inference.parameters import Parameters
 from models.inference.scores import score_statistic
 from tests.models.inference.common import ENS, MODEL, SPEC, _quick, simulate
@@ -36,8 +35,9 @@ def test_scoring_continues_em_and_reports_its_monte_carlo_error():
     # averaged landings, a fraction of a standard error per parameter, which the statistic's own sd
     # does not count), and from an estimate left far off (one EM iteration from gain_v 2.5) large,
     # with a Newton step back towards the truth.
-    far = fit(ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=1, start={**centre, "gain_v": 2.5},
-                                  refine_iterations=0))
+    far = fit(
+        ENS, trials, _quick(fixed=fixed, seed=6, max_iterations=1, start={**centre, "gain_v": 2.5}, refine_iterations=0)
+    )
     near, off = res.score_at_estimate, far.score_at_estimate
     assert res.refinement is None and far.refinement is None  # at its maximum; refinement off
     assert set(near["newton_step"]) == {"gain_v", "obs_noise_w", "log sigma_v", "log sigma_w"}
@@ -81,15 +81,19 @@ def test_scoring_takes_the_filter_at_its_start_as_its_first(monkeypatch):
     monkeypatch.setattr(filtering, "run_filter", spy)
     params = Parameters(SPEC, fixed, SPEC.theta_vector(true), 0.05, torch.float32)
     options = _quick(fixed=fixed, seed=6, optimizer="scoring")
-    given = own(MODEL, trials, params.theta().detach(), params.sigma().detach(), 64, torch.Generator().manual_seed(8),
-                options)
-    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 2, None, None, None,
-                           first_filter=given)
+    given = own(
+        MODEL, trials, params.theta().detach(), params.sigma().detach(), 64, torch.Generator().manual_seed(8), options
+    )
+    run = scoring_phase.scoring(
+        MODEL, trials, params, options, torch.Generator().manual_seed(9), 2, None, None, None, first_filter=given
+    )
     assert run.iterations == 2 and len(calls) == 3
     assert run.trace[0]["log_likelihood"] == pytest.approx(
-        0.5 * float(given.log_marginal.sum() + calls[0].log_marginal.sum()))
+        0.5 * float(given.log_marginal.sum() + calls[0].log_marginal.sum())
+    )
     assert run.trace[1]["log_likelihood"] == pytest.approx(
-        0.5 * float(calls[1].log_marginal.sum() + calls[2].log_marginal.sum()))
+        0.5 * float(calls[1].log_marginal.sum() + calls[2].log_marginal.sum())
+    )
 
 
 def _scripted_scoring(monkeypatch, reach: list[bool], sds: list[float] | None = None):
@@ -152,8 +156,9 @@ def test_an_iterate_one_noisy_newton_step_from_the_maximum_is_within_reach():
     info_inv = torch.linalg.inv(info)
 
     def iterate(delta):  # statistic, sd and tr(H⁻¹C) at φ* + δ, from two noisy score sets
-        pair = [u - (info @ delta) / n + noise * torch.randn((n, p), generator=gen, dtype=torch.float64)
-                for _ in range(2)]
+        pair = [
+            u - (info @ delta) / n + noise * torch.randn((n, p), generator=gen, dtype=torch.float64) for _ in range(2)
+        ]
         g, _, spread, statistic, sd = score_statistic(*pair, info_inv)
         return g, statistic, sd, float(spread.trace())
 
@@ -198,8 +203,9 @@ def test_scoring_allows_for_a_landings_noise_only_right_after_it(monkeypatch):
     noise = [(e["score_noise"], e["score_statistic_sd"]) for e in run.trace]
     assert asked == [None, None, noise[1], None, noise[3]]
     asked.clear()
-    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None,
-                           approach=True)
+    run = scoring_phase.scoring(
+        MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None, approach=True
+    )
     assert asked == [None] * run.iterations
 
 
@@ -253,8 +259,19 @@ def test_scoring_approach_stops_at_its_first_iterate_within_reach_or_stalled(mon
     reach = [False, False, True, True, True]
     trials, params, options, steps = _scripted_scoring(monkeypatch, reach)
     _climbing_filters(monkeypatch)
-    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(9), 5, None, None, None,
-                           approach=True, first_step=4)
+    run = scoring_phase.scoring(
+        MODEL,
+        trials,
+        params,
+        options,
+        torch.Generator().manual_seed(9),
+        5,
+        None,
+        None,
+        None,
+        approach=True,
+        first_step=4,
+    )
     assert run.converged and run.iterations == 3 and run.monte_carlo_cov is None
     assert [e["step"] for e in run.trace] == [4, 5, 6] and all(e["approach"] for e in run.trace)
     assert torch.allclose(params.phi(), steps[2].double(), atol=1e-5)  # the third iterate's step, not a mean
@@ -263,8 +280,9 @@ def test_scoring_approach_stops_at_its_first_iterate_within_reach_or_stalled(mon
     reach[:] = [False] * 5
     monkeypatch.setattr(scoring_phase, "paired_variance", lambda a, b: 1e12)
     steps.clear()
-    run = scoring_phase.scoring(MODEL, trials, params, options, torch.Generator().manual_seed(10), 5, None, None, None,
-                           approach=True)
+    run = scoring_phase.scoring(
+        MODEL, trials, params, options, torch.Generator().manual_seed(10), 5, None, None, None, approach=True
+    )
     assert not run.converged and run.iterations == 2 and run.trace[-1]["gain_se"] == pytest.approx(1e6)
     assert torch.allclose(params.phi(), steps[1].double(), atol=1e-5)
 
@@ -277,18 +295,34 @@ def test_scoring_climbs_on_em_trials_first_then_on_all_of_them():
     true = {"gain_v": 1.5, "obs_noise_w": 0.3}
     trials = simulate(true, 30, seed=14)
     fixed = {k: v for k, v in SPEC.theta_dict(SPEC.theta_centre()).items() if k not in true}
-    options = _quick(fixed=fixed, seed=6, max_iterations=4, optimizer="scoring", em_trials=12, uncertainty=False,
-                     starts=2, start_trials=12, start_iterations=1, sensory_check_iterations=1)
+    options = _quick(
+        fixed=fixed,
+        seed=6,
+        max_iterations=4,
+        optimizer="scoring",
+        em_trials=12,
+        uncertainty=False,
+        starts=2,
+        start_trials=12,
+        start_iterations=1,
+        sensory_check_iterations=1,
+    )
     res = fit(ENS, trials, options)
     assert res.sensory_check["continued"]["trials"] == 12
     scoring = [e for e in res.trace if e["phase"] == "scoring"]
     approach = [e for e in scoring if e.get("approach")]
-    assert approach and scoring[:len(approach)] == approach and len(approach) <= options.tuning.scoring_iterations // 2
-    assert {e["trials"] for e in approach} == {12} and {e["trials"] for e in scoring[len(approach):]} == {30}
+    assert approach and scoring[: len(approach)] == approach and len(approach) <= options.tuning.scoring_iterations // 2
+    assert {e["trials"] for e in approach} == {12} and {e["trials"] for e in scoring[len(approach) :]} == {30}
     # It stops at the first iterate within reach (no landings in it; not where the statistic's noise
     # spiked), or the first that stalls, or at its cap.
-    stops = [(scoring_phase.is_within_reach(e["score_statistic"], e["score_statistic_sd"], None) and not e.get("noise_spiked"))
-             or e.get("gain", math.inf) < 2 * e.get("gain_se", 0) for e in approach]
+    stops = [
+        (
+            scoring_phase.is_within_reach(e["score_statistic"], e["score_statistic_sd"], None)
+            and not e.get("noise_spiked")
+        )
+        or e.get("gain", math.inf) < 2 * e.get("gain_se", 0)
+        for e in approach
+    ]
     assert not any(stops[:-1]) and (stops[-1] or len(approach) == options.tuning.scoring_iterations // 2)
     assert [e["step"] for e in scoring] == list(range(1, len(scoring) + 1))
     assert len(scoring) <= options.tuning.scoring_iterations and res.timing["approach_s"] > 0
@@ -306,8 +340,14 @@ def test_scoring_and_interval_particles_grow_like_the_root_of_the_trials_past_50
     assert o.particles == 16
     assert fit_options.scoring_particle_count(o, 60) == fit_options.scoring_particle_count(o, 500) == 128
     assert fit_options.scoring_particle_count(o, 2000) == 256 and fit_options.uncertainty_particle_count(o, 2000) == 512
-    assert fit_options.uncertainty_particle_count(o, 500) == 256 and fit_options.uncertainty_particle_count(o, 10**6) == 2048
+    assert (
+        fit_options.uncertainty_particle_count(o, 500) == 256
+        and fit_options.uncertainty_particle_count(o, 10**6) == 2048
+    )
     adam = FitOptions(optimizer="adam").resolved()  # the classical fit keeps its 32
     assert adam.particles == 32 and fit_options.uncertainty_particle_count(adam, 500) == 512
     set_counts = FitOptions.of(scoring_particles=64, uncertainty_particles=300)
-    assert fit_options.scoring_particle_count(set_counts, 2000) == 64 and fit_options.uncertainty_particle_count(set_counts, 2000) == 300
+    assert (
+        fit_options.scoring_particle_count(set_counts, 2000) == 64
+        and fit_options.uncertainty_particle_count(set_counts, 2000) == 300
+    )

@@ -5,14 +5,19 @@ from contextlib import contextmanager
 
 import pytest
 import torch
-from models.task import belief as B
-from models.runtime import parallel
+
 from models.inference import FitOptions, fit
 from models.inference import particle_filter as pf_module
 from models.inference.likelihood import backward_in_chunks, draw_chunks, standardised_noise
-from models.inference.particle_filter import (boosted_particle_filter, observation_jacobian, particle_filter,
-                                              sharded_particle_filter)
+from models.inference.particle_filter import (
+    boosted_particle_filter,
+    observation_jacobian,
+    particle_filter,
+    sharded_particle_filter,
+)
 from models.inference.policy import policy_mean
+from models.runtime import parallel
+from models.task import belief as B
 from tests.models.inference.common import ENS, MODEL, SPEC, simulate
 
 pytestmark = pytest.mark.integration  # whole fits, filters or trainings: minutes, not seconds
@@ -61,7 +66,7 @@ def test_the_proposal_jacobian_equals_forward_mode_differentiation():
     params = B.AgentParams.from_theta(SPEC, theta.view(1, 1, -1))
     belief = B.PoseBelief.from_belief(B.initial_belief(trials.states[:, 0].unsqueeze(1), SPEC))
     prev_action = trials.actions[:, 0].unsqueeze(1)
-    obs = trials.states[:, 1, B.V:B.W + 1].unsqueeze(1) + 0.05  # (m, 1, 2)
+    obs = trials.states[:, 1, B.V : B.W + 1].unsqueeze(1) + 0.05  # (m, 1, 2)
     unit = SPEC.theta_to_unit(theta).view(1, 1, -1)
 
     def act(o):
@@ -71,7 +76,7 @@ def test_the_proposal_jacobian_equals_forward_mode_differentiation():
     J = observation_jacobian(act, obs)  # (m, 1, 2, 2)
     assert J.shape == (6, 1, 2, 2)
     for i in range(6):
-        row = lambda o: act(torch.cat((obs[:i], o.view(1, 1, 2), obs[i + 1:]))).reshape(6, 2)[i]  # noqa: E731
+        row = lambda o: act(torch.cat((obs[:i], o.view(1, 1, 2), obs[i + 1 :]))).reshape(6, 2)[i]  # noqa: E731
         expected = torch.func.jacfwd(row)(obs[i, 0])
         # the difference's truncation and float32 rounding: about 1e-3 of the largest entries
         assert torch.allclose(J[i, 0], expected, rtol=1e-2, atol=1e-3 * float(expected.abs().max()))
@@ -83,8 +88,9 @@ def test_sharded_filter_is_each_shards_own_filter_and_the_same_in_any_number_of_
     theta, sigma = SPEC.theta_vector({"obs_noise_v": 0.4}), torch.tensor(0.05)
 
     def run():
-        return sharded_particle_filter(MODEL, trials, theta, sigma, 8, torch.Generator().manual_seed(5), boost=4,
-                                       below=6.0, shard_trials=5)
+        return sharded_particle_filter(
+            MODEL, trials, theta, sigma, 8, torch.Generator().manual_seed(5), boost=4, below=6.0, shard_trials=5
+        )
 
     alone = run()
     with parallel.threads(2):
@@ -93,13 +99,21 @@ def test_sharded_filter_is_each_shards_own_filter_and_the_same_in_any_number_of_
         assert torch.equal(a, b)
     # 4 shards (23 // 5): every 4th trial by length, each filtered on its own seed from the generator.
     gen = torch.Generator().manual_seed(5)
-    seeds = torch.randint(2 ** 62, (4,), generator=gen)
+    seeds = torch.randint(2**62, (4,), generator=gen)
     by_length = torch.argsort(trials.lengths, descending=True, stable=True)
     assert bool((alone.particles > 8).any())  # some trials were boosted, in some shard
     for k in range(4):
         idx = by_length[k::4]
-        own = boosted_particle_filter(MODEL, trials.subset(idx).trimmed(), theta, sigma, 8,
-                                      torch.Generator().manual_seed(int(seeds[k])), boost=4, below=6.0)
+        own = boosted_particle_filter(
+            MODEL,
+            trials.subset(idx).trimmed(),
+            theta,
+            sigma,
+            8,
+            torch.Generator().manual_seed(int(seeds[k])),
+            boost=4,
+            below=6.0,
+        )
         t1 = own.ess.shape[1]
         assert torch.equal(alone.log_marginal[idx], own.log_marginal)
         assert torch.equal(alone.obs[idx, :, :t1], own.obs) and not alone.obs[idx, :, t1:].any()
@@ -138,15 +152,28 @@ def test_a_fit_on_two_threads_is_the_fit_on_one(monkeypatch):
     trials = simulate({"gain_v": 1.4}, 24, seed=12)
     centre = SPEC.theta_dict(SPEC.theta_centre())
     fixed = {k: v for k, v in centre.items() if k not in ("gain_v", "goal_radius", "obs_noise_v")}
-    options = FitOptions.of(particles=8, max_iterations=2, m_steps=2, scoring_iterations=1, scoring_particles=32,
-                         starts=2, start_iterations=1, start_trials=12, sensory_check_iterations=1, fixed=fixed,
-                         uncertainty_particles=16, refine_iterations=0, seed=3)
+    options = FitOptions.of(
+        particles=8,
+        max_iterations=2,
+        m_steps=2,
+        scoring_iterations=1,
+        scoring_particles=32,
+        starts=2,
+        start_iterations=1,
+        start_trials=12,
+        sensory_check_iterations=1,
+        fixed=fixed,
+        uncertainty_particles=16,
+        refine_iterations=0,
+        seed=3,
+    )
     results, reported = [], []
     for n in (1, 2):
         with torch_threads(n):
             reported.append([])
-            results.append(fit(ENS, trials, options,
-                               progress=lambda e: reported[-1].append((threading.get_ident(), e))))
+            results.append(
+                fit(ENS, trials, options, progress=lambda e: reported[-1].append((threading.get_ident(), e)))
+            )
             assert torch.get_num_threads() == n
     one, two = results
     phases = [e["phase"] if e.get("start") is None else f"start {e['start']}" for e in one.trace]
@@ -159,5 +186,6 @@ def test_a_fit_on_two_threads_is_the_fit_on_one(monkeypatch):
     assert one.std_errors == two.std_errors and one.sensory_check == two.sensory_check
     for calls, result in zip(reported, results):
         assert {caller for caller, _ in calls} == {threading.get_ident()}
-        assert [(e["phase"], e["iteration"], e["start"]) for _, e in calls] == \
-            [(e["phase"], e["iteration"], e["start"]) for e in result.trace]
+        assert [(e["phase"], e["iteration"], e["start"]) for _, e in calls] == [
+            (e["phase"], e["iteration"], e["start"]) for e in result.trace
+        ]

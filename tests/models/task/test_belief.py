@@ -52,8 +52,10 @@ def test_golden_batched_equals_one_by_one():
     d = torch.float64
     theta = torch.stack([SPEC.theta_vector(c["theta"], dtype=d) for c in cases]).view(4, 6, -1)
     params = B.AgentParams.from_theta(SPEC, theta)
-    belief = B.Belief(torch.tensor([c["mean"] for c in cases], dtype=d).view(4, 6, 5),
-                      torch.tensor([c["cov"] for c in cases], dtype=d).view(4, 6, 5, 5))
+    belief = B.Belief(
+        torch.tensor([c["mean"] for c in cases], dtype=d).view(4, 6, 5),
+        torch.tensor([c["cov"] for c in cases], dtype=d).view(4, 6, 5, 5),
+    )
     action = torch.tensor([c["action"] for c in cases], dtype=d).view(4, 6, 2)
     obs = torch.tensor([c["observation"] for c in cases], dtype=d).view(4, 6, 2)
     post = B.update(B.predict(belief, action, params, 0.1), obs, params)
@@ -67,8 +69,13 @@ def test_closed_form_step_reproduces_golden_vectors(dtype, tol):
     for case in _golden_cases():
         params = B.AgentParams.from_theta(SPEC, SPEC.theta_vector(case["theta"], dtype=dtype))
         belief = B.Belief(torch.tensor(case["mean"], dtype=dtype), torch.tensor(case["cov"], dtype=dtype))
-        post = B.predict_update(belief, torch.tensor(case["action"], dtype=dtype),
-                                torch.tensor(case["observation"], dtype=dtype), params, case["dt"])
+        post = B.predict_update(
+            belief,
+            torch.tensor(case["action"], dtype=dtype),
+            torch.tensor(case["observation"], dtype=dtype),
+            params,
+            case["dt"],
+        )
         assert _rel_err(post.mean, case["expected"]["mean"]) < tol
         assert _rel_err(post.cov, case["expected"]["cov"]) < tol
 
@@ -81,7 +88,7 @@ def test_closed_form_step_tracks_general_filter_over_many_steps():
     general = fast = B.initial_belief(torch.zeros((64, 5), dtype=d), SPEC)
     for _ in range(200):
         action = torch.rand((64, 2), generator=gen, dtype=d) * 2 - 1
-        obs = general.mean[:, B.V:B.W + 1] + torch.randn((64, 2), generator=gen, dtype=d) * 0.3
+        obs = general.mean[:, B.V : B.W + 1] + torch.randn((64, 2), generator=gen, dtype=d) * 0.3
         general = B.update(B.predict(general, action, params, 0.1), obs, params)
         fast = B.predict_update(fast, action, obs, params, 0.1)
     assert torch.allclose(fast.mean, general.mean, rtol=1e-9, atol=1e-12)
@@ -99,7 +106,8 @@ def test_jacobians_equal_autograd():
         F, L = B.jacobians(s, a, gv, gw, 0.1)
         F_auto = torch.autograd.functional.jacobian(lambda x: B.transition(x, a, gv, gw, 0.1), s)
         L_auto = torch.autograd.functional.jacobian(
-            lambda e: B.transition(s, a, gv, gw, 0.1, e), torch.zeros(2, dtype=d))
+            lambda e: B.transition(s, a, gv, gw, 0.1, e), torch.zeros(2, dtype=d)
+        )
         assert torch.allclose(F, F_auto, atol=1e-12)
         assert torch.allclose(L, L_auto, atol=1e-12)
 
@@ -113,7 +121,7 @@ def test_velocity_noise_enters_position_covariance_and_observations_update_posit
     # Path integration: forward-velocity noise spreads into position, correlated with v.
     assert pred.cov[B.PX, B.PX] > 100 * belief.cov[B.PX, B.PX]
     assert abs(float(pred.cov[B.PX, B.V])) > 1e-3
-    expected_obs = pred.mean[B.V:B.W + 1]
+    expected_obs = pred.mean[B.V : B.W + 1]
     faster = B.update(pred, expected_obs + torch.tensor([0.4, 0.0], dtype=d), params)
     same = B.update(pred, expected_obs, params)
     # A higher observed speed moves the believed position forward along the heading ...
@@ -141,7 +149,7 @@ def _nees(noise: dict, runs: int, steps: int, seed: int) -> torch.Tensor:
         action = torch.rand((runs, 2), generator=gen, dtype=d) * 2 - 1
         eta = q * torch.randn((runs, 2), generator=gen, dtype=d)
         state = B.transition(state, action, params.gain_v, params.gain_w, 0.1, eta)
-        obs = state[:, B.V:B.W + 1] + r * torch.randn((runs, 2), generator=gen, dtype=d)
+        obs = state[:, B.V : B.W + 1] + r * torch.randn((runs, 2), generator=gen, dtype=d)
         belief = B.update(B.predict(belief, action, params, 0.1), obs, params)
         err = (state - belief.mean).unsqueeze(-1)
         nees.append((err.transpose(-1, -2) @ torch.linalg.solve(belief.cov, err)).squeeze())
@@ -151,8 +159,7 @@ def _nees(noise: dict, runs: int, steps: int, seed: int) -> torch.Tensor:
 def test_filter_is_consistent_when_theta_equals_phi():
     """NEES averaged over runs lies within its 99% chi-square band at every step."""
     runs = 4000
-    nees = _nees({"proc_noise_v": 0.3, "obs_noise_v": 0.2, "proc_noise_w": 0.03, "obs_noise_w": 0.03},
-                 runs, 20, seed=1)
+    nees = _nees({"proc_noise_v": 0.3, "obs_noise_v": 0.2, "proc_noise_w": 0.03, "obs_noise_w": 0.03}, runs, 20, seed=1)
     lo, hi = chi2.ppf(0.005, 5 * runs) / runs, chi2.ppf(0.995, 5 * runs) / runs
     per_step = nees.mean(1)
     assert bool(((per_step >= lo) & (per_step <= hi)).all()), per_step
@@ -161,8 +168,7 @@ def test_filter_is_consistent_when_theta_equals_phi():
 def test_filter_linearisation_error_stays_small_at_high_noise():
     """With large speed noise and heading uncertainty together the EKF's first-order treatment of
     their product makes it slightly overconfident (measured: ~2% excess NEES); bound it."""
-    nees = _nees({"proc_noise_v": 0.3, "obs_noise_v": 0.2, "proc_noise_w": 0.1, "obs_noise_w": 0.1},
-                 4000, 20, seed=1)
+    nees = _nees({"proc_noise_v": 0.3, "obs_noise_v": 0.2, "proc_noise_w": 0.1, "obs_noise_w": 0.1}, 4000, 20, seed=1)
     assert 4.8 < float(nees.mean()) < 5.0 * 1.05
 
 
@@ -183,7 +189,7 @@ def test_covariance_stays_symmetric_positive_definite_float32(step):
     belief = B.initial_belief(torch.zeros((n, 5)), SPEC)
     for t in range(steps):
         action = torch.rand((n, 2), generator=gen) * 2 - 1
-        obs = belief.mean[:, B.V:B.W + 1] + torch.randn((n, 2), generator=gen) * 0.5
+        obs = belief.mean[:, B.V : B.W + 1] + torch.randn((n, 2), generator=gen) * 0.5
         belief = step(belief, action, obs, params, 0.1)
         P = belief.cov
         assert torch.equal(P, P.transpose(-1, -2))

@@ -15,6 +15,7 @@ SPEC = default_spec()
 
 def test_spec_round_trips_through_json_dict():
     import json
+
     again = TaskSpec.from_dict(json.loads(json.dumps(SPEC.to_dict())))
     assert again == SPEC
 
@@ -23,8 +24,17 @@ def test_default_world_is_the_monkey_rig():
     w = SPEC.world
     assert (w.dt, w.gain_v, w.gain_w) == (0.1, 2.0, pytest.approx(math.radians(90)))
     assert SPEC.target_distance == (1.0, 4.0) and SPEC.target_angle == pytest.approx(math.radians(40))
-    assert SPEC.theta_names == ("gain_v", "gain_w", "proc_noise_v", "proc_noise_w", "obs_noise_v",
-                                "obs_noise_w", "goal_radius", "action_cost_v", "action_cost_w")
+    assert SPEC.theta_names == (
+        "gain_v",
+        "gain_w",
+        "proc_noise_v",
+        "proc_noise_w",
+        "obs_noise_v",
+        "obs_noise_w",
+        "goal_radius",
+        "action_cost_v",
+        "action_cost_w",
+    )
     # Gains are scaled around the world's, noises log-uniform.
     assert SPEC.theta[0].low == 0.5 * w.gain_v and SPEC.theta[0].high == 1.5 * w.gain_v
     assert [c.log for c in SPEC.theta] == [False, False, True, True, True, True, False, False, False]
@@ -38,8 +48,9 @@ def test_theta_unit_mapping_inverts_and_prior_draws_stay_in_the_box():
     assert torch.allclose(SPEC.theta_from_unit(u), theta, rtol=1e-12)
     SPEC.check_theta(theta)
     # The prior centre maps to 0, the log-uniform components at their geometric mean.
-    assert torch.allclose(SPEC.theta_to_unit(SPEC.theta_centre(torch.float64)), torch.zeros(9, dtype=torch.float64),
-                          atol=1e-12)
+    assert torch.allclose(
+        SPEC.theta_to_unit(SPEC.theta_centre(torch.float64)), torch.zeros(9, dtype=torch.float64), atol=1e-12
+    )
 
 
 def test_stratified_draws_put_one_draw_in_every_stratum_of_every_component():
@@ -63,8 +74,14 @@ def test_features_are_normalised_across_the_prior():
     gen = torch.Generator().manual_seed(1)
     n = 4096
     theta = SPEC.sample_theta((n,), gen)
-    out = rollout(SPEC, lambda env: torch.rand((env.n, 2), generator=gen) * 2 - 1, theta,
-                  sample_starts(SPEC, n, gen), gen, record_beliefs=True)
+    out = rollout(
+        SPEC,
+        lambda env: torch.rand((env.n, 2), generator=gen) * 2 - 1,
+        theta,
+        sample_starts(SPEC, n, gen),
+        gen,
+        record_beliefs=True,
+    )
     feats = torch.cat([belief_features(b, torch.full((n,), t), theta, SPEC) for t, b in enumerate(out.beliefs)])
     assert feats.shape[-1] == feature_dim(SPEC)
     assert torch.isfinite(feats).all()
@@ -99,7 +116,7 @@ def test_stop_ends_the_episode_with_the_stop_reward_and_costs_are_charged():
     action = torch.tensor([[0.05, 0.05], [1.0, 0.5]])
     result = env.step(action)
     assert result.stopped.tolist() == [True, False] and result.done.tolist() == [True, False]
-    assert float(result.reward[0]) == pytest.approx(float(expected_bonus[0]) - 0.2 * 0.05 ** 2 - 0.1 * 0.05 ** 2)
+    assert float(result.reward[0]) == pytest.approx(float(expected_bonus[0]) - 0.2 * 0.05**2 - 0.1 * 0.05**2)
     assert float(result.reward[1]) == pytest.approx(-(0.2 + 0.1 * 0.25))
     assert env.steps.tolist() == [0, 1]
     # A finished episode no longer moves nor earns anything.
