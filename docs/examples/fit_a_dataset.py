@@ -33,8 +33,13 @@ def simulate(path: Path, trials: int = 100, seed: int = 1) -> Path:
     return path
 
 
-def main(url: str | None = None, key: str | None = None, trials: int = 100,
-         report_path: str | None = "fit-report.html", **options: Any) -> FitResult:
+def main(
+    url: str | None = None,
+    key: str | None = None,
+    trials: int = 100,
+    report_path: str | None = "fit-report.html",
+    **options: Any,
+) -> FitResult:
     """url and key default to $IRC_URL and $IRC_API_KEY; `options` are the fit's (docs/api.md)."""
     with tempfile.TemporaryDirectory() as tmp, Client(url, key) as client:
         csv = simulate(Path(tmp) / "simulated-agent.csv", trials)
