@@ -166,7 +166,7 @@ def laplace(
     statistic weighs what is left there by the same fifth, and fits land short of the maximum
     where the landings' Monte Carlo error does not say so. On seed 7's 20 agents of
     benchmarks.recovery (the same scores): 153 of 180 intervals held against 146, obs_noise_w 16
-    of 20 against 12, the median interval 0–5 % wider (the README's fourteenth machine). (Moving
+    of 20 against 12, the median interval 0–5 % wider (docs/design/laplace-intervals.md). (Moving
     θ̂ by the step instead adds its noise, a median 0.4–0.5 standard errors in those components at
     256 particles and up to 2.4, to every fit.)"""
     spec = model.spec

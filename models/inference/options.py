@@ -95,8 +95,8 @@ class Tuning:
     # after the approach's 3–10, against 6–7 without, 239 against 294 s in all (with the stall stop,
     # agent 6's 10 approach iterations would have been 3), 40 against 35 of 45 intervals held. Seed
     # 7's 20 agents with it: mean 137 s per fit, median 111 s, 147 of 180 held (without it, on the
-    # README's tenth machine: 153 s, 120 s, 149). Agent 13 ended 65 below its maximum with it,
-    # where the score statistic understated the distance (see the README's eleventh machine).
+    # same machine: 153 s, 120 s, 149; docs/history/measurements.md). Agent 13 ended 65 below its maximum with it,
+    # where the score statistic understated the distance (see docs/design/scoring.md).
     scoring_approach: bool = True
     # Multi-start only: after EM, short EM runs (on the starts' subset) from the other hypotheses
     # about how far the agent trusts its observations (see sensory_check); 0 turns it off.
@@ -130,7 +130,7 @@ class FitOptions:
     # the time and scoring's 70 %; with these defaults (benchmarks.recovery, seed 7, N = 500, see
     # PARTICLES) 144–158 of 180 on its 20 agents (80–88 %; 19 or 20 converged). The price: 8 ×
     # EM's particles in scoring, and a fit of 500 trials takes 1–4 minutes on two threads (70–254 s,
-    # mean 127 s, median 120 s, on the seventh machine of the README; see score_lines).
+    # mean 127 s, median 120 s, on 2 AMD EPYC cores; see score_lines).
     optimizer: str | None = None
     # Scoring steps on the intervals' filters where their score says θ̂ is clearly not the maximum
     # (see refine); 0 turns it off.

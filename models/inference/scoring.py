@@ -196,7 +196,7 @@ def is_within_reach(statistic: float, statistic_sd: float, landing: tuple[float,
     5.0 with sds of 0.9, 3.8 and 1.3 after floors of 1.1, 4.4 and 2.7), which cost 2, 4 and 2 more
     iterations on all the trials; with the allowance 38 iterations on all the trials against 46 and
     72 of 81 intervals held against 74 (seed 7's 20 agents: mean 116 s per fit, 146 of 180 held, see
-    the README's twelfth machine). The first landing keeps the bare test: with the allowance
+    docs/history/measurements.md). The first landing keeps the bare test: with the allowance
     everywhere (the statistic's sd is 4–7 on 500 trials at 128 particles, so it was 10–20) scoring
     and the approach stopped from iterates still far out (agent 7 landed from a statistic of 14.6),
     and agents 1–9 held 67 of 81 intervals."""
@@ -219,7 +219,7 @@ def gained_beyond_reach(entry: dict, last_statistic: float, last_sd: float) -> b
     reach after a landing), and scoring stopped there, about 70 below the maximum, holding 2 of 9
     intervals. The gains are measured by the filters' marginal likelihoods, which do not depend on
     that curvature. On seed 7's 20 agents 6 fits then ended 5–22 higher in log-likelihood, for 112
-    scoring iterations on all the trials against 93 (the README's thirteenth machine); agent 13's
+    scoring iterations on all the trials against 93 (docs/history/measurements.md); agent 13's
     own filters lose trials at every iterate, and it ended where it had."""
     if "gain" not in entry:
         return False
