@@ -52,6 +52,9 @@ class Lab(Base):
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
     name: Mapped[str] = mapped_column(String(200), unique=True)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    # An admin's overrides of the quota settings for this lab ({"max_active_jobs": 50, ...}); a
+    # quota not named here takes its setting (app/core/settings.py).
+    quotas: Mapped[dict | None] = mapped_column(JSON, default=None)
 
 
 class ApiKey(Base):
@@ -63,6 +66,10 @@ class ApiKey(Base):
     is_admin: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     revoked_at: Mapped[dt.datetime | None] = mapped_column(default=None)
+    # A rotated key stays valid until expires_at (a grace period for the lab to switch), then is refused.
+    expires_at: Mapped[dt.datetime | None] = mapped_column(default=None)
+    replaced_by: Mapped[str | None] = mapped_column(String(32), default=None)  # key_id of its rotation
+    last_used_at: Mapped[dt.datetime | None] = mapped_column(default=None)
 
 
 class Dataset(Base):
@@ -189,3 +196,17 @@ class AliasAudit(Base):
     forced: Mapped[bool] = mapped_column(Boolean, default=False)
     actor: Mapped[str | None] = mapped_column(String(200))
     at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class AuditEvent(Base):
+    """One operator-visible event (a key created, rotated or revoked; data purged; a quota changed).
+    It names who and what, never the data itself."""
+
+    __tablename__ = "audit_events"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
+    action: Mapped[str] = mapped_column(String(64))  # e.g. "key.create", "key.revoke", "dataset.purge"
+    actor: Mapped[str | None] = mapped_column(String(200))  # a key id, or "cli" for the operator's shell
+    lab_id: Mapped[str | None] = mapped_column(String(32), index=True)  # the lab the subject belongs to
+    subject: Mapped[str | None] = mapped_column(String(200))  # the key id, dataset id, fit id, ...
+    detail: Mapped[dict | None] = mapped_column(JSON, default=None)

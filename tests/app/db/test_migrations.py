@@ -1,7 +1,7 @@
 """The Alembic migrations (migrations/versions/) on SQLite and PostgreSQL: head matches the ORM
 (app/db/orm.py) exactly, and 0002 (jobs.parent_id, a job's children) is reversible: down to 0001
 keeps every row (a family still in flight ends failed, since a service without children could
-neither run nor join it) and up again restores the column."""
+neither run nor join it) and up again restores the column; 0003 (operations) is reversible too."""
 
 from __future__ import annotations
 
@@ -79,3 +79,36 @@ def test_head_matches_the_orm_and_0002_is_reversible(url):
     assert "parent_id" in _columns(url) and _differences(url) == []
     with session_factory(url)() as session:
         assert session.scalar(select(Job.status).where(Job.id == ids[2])) == "succeeded"
+
+
+def test_0003_is_reversible_and_keys_survive_it(url):
+    """Down to 0002 drops the audit table, the quota overrides and the keys' rotation columns, and
+    keeps every key; up again restores the columns empty."""
+    from alembic import command
+
+    from app.db.migrate import alembic_config, upgrade
+    from app.db.orm import ApiKey, AuditEvent, Lab
+    from app.db.session import engine_for, session_factory
+
+    upgrade(url)
+    with session_factory(url)() as session:
+        lab = Lab(name=f"lab-{new_id()[:6]}", quotas={"max_active_jobs": 3})
+        session.add(lab)
+        session.flush()
+        key = ApiKey(key_id=new_id(), secret_sha256="0" * 64, lab_id=lab.id, replaced_by="k2")
+        session.add_all([key, AuditEvent(action="key.create", actor="cli", lab_id=lab.id, subject=key.key_id)])
+        session.commit()
+        key_id = key.key_id
+    engine_for(url).dispose()
+    command.downgrade(alembic_config(url), "0002")
+    inspector = inspect(engine_for(url))
+    assert "audit_events" not in inspector.get_table_names()
+    key_columns = {c["name"] for c in inspector.get_columns("api_keys")}
+    assert key_columns.isdisjoint({"expires_at", "replaced_by", "last_used_at"})
+    with engine_for(url).connect() as conn:
+        assert conn.execute(text("SELECT count(*) FROM api_keys WHERE key_id = :k"), {"k": key_id}).scalar() == 1
+    engine_for(url).dispose()
+    upgrade(url)
+    assert _differences(url) == []
+    with session_factory(url)() as session:
+        assert session.scalar(select(ApiKey.replaced_by).where(ApiKey.key_id == key_id)) is None
