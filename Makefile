@@ -22,7 +22,7 @@ run: setup
 	$(VENV)/bin/irc serve
 
 # The shape of the code, enforced: lint (pyproject's [tool.ruff]), the import contracts between
-# packages and layers ([tool.importlinter]), and the types of app/ and models/inference ([tool.mypy]).
+# packages and layers ([tool.importlinter]), and the types of app/, worker/ and models/inference ([tool.mypy]).
 lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .

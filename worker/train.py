@@ -94,7 +94,7 @@ def training_result(row: EnsembleVersion) -> dict[str, Any]:
     """The job's result: what was registered. For K members, with each member's seed, sha256, checks
     and training, and their training summed (wall_s: the longest member's; they ran in parallel)."""
     training = (row.metrics or {}).get("training", {})
-    out = {
+    out: dict[str, Any] = {
         "ensemble": {
             "name": row.name,
             "version": row.version,
@@ -172,33 +172,35 @@ def _fine_tune(
     return parent.member(member % parent.size), lineage
 
 
-def run_train(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: LocalStore) -> dict[str, Any]:
-    """A training job: one network trained here, or (with members) the join of its members."""
-    with sessions() as session:
-        members = job_rows.children(session, job.id)
-    if members:
-        return run_join(job, members, lease, sessions, store)
+def _train_one(
+    job: Job,
+    lease: JobLease,
+    sessions: sessionmaker[Session],
+    store: LocalStore,
+    progress: Progress,
+    *,
+    member: int,
+    key: str,
+    checkpoint: str,
+) -> dict[str, Any]:
+    """Train one network of the job's recipe (resuming from the store's `checkpoint` if there is one)
+    and publish its bundle at `key` under the lease; returns the bundle's manifest. The caller drops
+    the checkpoint once nothing will resume from it."""
     from models.agent.td3 import config_from_dict
-    from models.agent.training import TrainingCancelled, resume_point, run_training
+    from models.agent.training import TrainingCancelled, run_training
     from models.task.spec import TaskSpec
 
-    name, number, options = job.ensemble_name, job.ensemble_version, job.options
-    assert name is not None and number is not None  # a training reserves its version when it is created
-    row = _reserved(sessions, job.id)
-    if row.status == "ready":
-        return training_result(row)
+    name, options = job.ensemble_name, job.options
+    assert name is not None
     spec, cfg = TaskSpec.from_dict(options["task"]), config_from_dict(options["config"])
-    parent, lineage = _fine_tune(store, sessions, name, options, 0)
-    checkpoint = store.path(checkpoint_key(name, number))
-    progress = Progress(sessions, job, lease, resume_point(checkpoint))
+    parent, lineage = _fine_tune(store, sessions, name, options, member)
     progress.stage("starting")
-    key = bundle_key(name, number)
     with tempfile.TemporaryDirectory(prefix="irc-train-") as scratch:
         run = run_training(
             spec,
             cfg,
             Path(scratch) / "bundle",
-            checkpoint,
+            store.path(checkpoint),
             name=name,
             quick_quality=options["preset"] == "quick",
             callback=progress.training,
@@ -207,12 +209,33 @@ def run_train(job: Job, lease: JobLease, sessions: sessionmaker[Session], store:
             parent=parent,
             lineage=lineage,
         )
-        if lease.should_stop():  # cancelled during the quality checks: register nothing
-            raise TrainingCancelled("training cancelled before its version was registered")
+        if lease.should_stop():  # cancelled during the quality checks: publish and register nothing
+            raise TrainingCancelled(f"training of {name} cancelled before its network was published")
         progress.stage("publishing")
         _publish(store, Path(scratch) / "bundle", key, sessions, job, lease)
-    row = _register(job, lease, sessions, run.manifest, seed=cfg.seed, location=key)
-    store.delete_prefix(checkpoint_key(name, number))  # registered: nothing will resume from it
+    return run.manifest
+
+
+def run_train(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: LocalStore) -> dict[str, Any]:
+    """A training job: one network trained here, or (with members) the join of its members."""
+    with sessions() as session:
+        members = job_rows.children(session, job.id)
+    if members:
+        return run_join(job, members, lease, sessions, store)
+    from models.agent.td3 import config_from_dict
+    from models.agent.training import resume_point
+
+    name, number, options = job.ensemble_name, job.ensemble_version, job.options
+    assert name is not None and number is not None  # a training reserves its version when it is created
+    row = _reserved(sessions, job.id)
+    if row.status == "ready":
+        return training_result(row)
+    checkpoint = checkpoint_key(name, number)
+    progress = Progress(sessions, job, lease, resume_point(store.path(checkpoint)))
+    key = bundle_key(name, number)
+    manifest = _train_one(job, lease, sessions, store, progress, member=0, key=key, checkpoint=checkpoint)
+    row = _register(job, lease, sessions, manifest, seed=config_from_dict(options["config"]).seed, location=key)
+    store.delete_prefix(checkpoint)  # registered: nothing will resume from it
     progress.stage("registered")
     return training_result(row)
 
@@ -267,8 +290,7 @@ def run_member(job: Job, lease: JobLease, sessions: sessionmaker[Session], store
     """Member k of an ensemble training: one network of the training's recipe with its own seed,
     into a member bundle in the store (a member whose bundle is there already is done)."""
     from models.agent.td3 import config_from_dict
-    from models.agent.training import TrainingCancelled, resume_point, run_training
-    from models.task.spec import TaskSpec
+    from models.agent.training import resume_point
 
     name, number, options = job.ensemble_name, job.ensemble_version, job.options
     assert name is not None and number is not None and job.parent_id is not None
@@ -281,10 +303,8 @@ def run_member(job: Job, lease: JobLease, sessions: sessionmaker[Session], store
         return member_result(json.loads(store.get(stored)), key, member, reused=True)
     if row.status == "ready":
         raise RuntimeError(f"{name}:{number} is registered already; member {member} has nothing to do")
-    spec, cfg = TaskSpec.from_dict(options["task"]), config_from_dict(options["config"])
-    parent, lineage = _fine_tune(store, sessions, name, options, member)
-    checkpoint = store.path(member_checkpoint_key(name, number, member))
-    resumed_from = resume_point(checkpoint)
+    checkpoint = member_checkpoint_key(name, number, member)
+    resumed_from, cfg = resume_point(store.path(checkpoint)), config_from_dict(options["config"])
     progress = Progress(
         sessions,
         job,
@@ -295,28 +315,10 @@ def run_member(job: Job, lease: JobLease, sessions: sessionmaker[Session], store
         updates=resumed_from or 0,
         total_updates=cfg.total_updates,
     )
-    progress.stage("starting")
-    with tempfile.TemporaryDirectory(prefix="irc-member-") as scratch:
-        run = run_training(
-            spec,
-            cfg,
-            Path(scratch) / "bundle",
-            checkpoint,
-            name=name,
-            quick_quality=options["preset"] == "quick",
-            callback=progress.training,
-            should_stop=lease.should_stop,
-            on_stage=progress.stage,
-            parent=parent,
-            lineage=lineage,
-        )
-        if lease.should_stop():
-            raise TrainingCancelled(f"member {member} cancelled after its training")
-        progress.stage("publishing")
-        _publish(store, Path(scratch) / "bundle", key, sessions, job, lease)
-    store.delete_prefix(member_checkpoint_key(name, number, member))  # its bundle is stored: nothing resumes
+    manifest = _train_one(job, lease, sessions, store, progress, member=member, key=key, checkpoint=checkpoint)
+    store.delete_prefix(checkpoint)  # its bundle is stored: nothing resumes from it
     progress.stage("trained")
-    return member_result(run.manifest, key, member, reused=False)
+    return member_result(manifest, key, member, reused=False)
 
 
 def run_join(
