@@ -217,8 +217,8 @@ def laplace(
     for j, i in enumerate(free):
         c = spec.theta[i]
         lo, hi = float(phi_hat[j] - quantile[j] * se[j]), float(phi_hat[j] + quantile[j] * se[j])
-        if c.log:
-            lo, hi = math.exp(lo), math.exp(hi)
+        if c.log:  # clipped to the box before exp: a barely identified noise can have se ≫ 700
+            lo, hi = math.exp(max(lo, math.log(c.low))), math.exp(min(hi, math.log(c.high)))
         result.intervals[c.name] = (max(lo, c.low), min(hi, c.high))
         result.std_errors[c.name] = float(se[j])
     result.correlation = corr[: len(free), : len(free)].tolist()

@@ -92,6 +92,43 @@ def test_intervals_widen_by_the_distance_to_the_maximum_their_scores_see_beyond_
         assert at_maximum.std_errors[name] < 1.05 * bare
 
 
+def test_an_unidentified_log_component_gets_the_whole_box_not_an_overflow():
+    """Scores that barely see obs_noise_w (a standard error of thousands in ln θ) give it the prior
+    box as its interval; exponentiating the unclipped bounds overflowed (OverflowError)."""
+    centre = SPEC.theta_dict(SPEC.theta_centre())
+    free = ("gain_v", "obs_noise_w")
+    fixed = {k: v for k, v in centre.items() if k not in free}
+    params = Parameters(SPEC, fixed, SPEC.theta_centre(torch.float64), 0.1, torch.float64)
+    gen = torch.Generator().manual_seed(5)
+    n = 200
+    signal = torch.randn((n, 4), generator=gen, dtype=torch.float64)
+    signal[:, 1] *= 1e-5  # obs_noise_w: almost no information
+    signal = signal - signal.mean(0)
+    result = FitResult(
+        theta={},
+        sigma_a=0.1,
+        motor_noise={"action_v": 0.1, "action_w": 0.1},
+        log_likelihood=0.0,
+        log_likelihood_se=None,
+        aic=0.0,
+        bic=0.0,
+        n_parameters=4,
+        iterations=1,
+        converged=True,
+        trace=[],
+        per_trial_log_likelihood=[],
+        timing={},
+        free=list(free),
+        fixed=fixed,
+    )
+    laplace(SimpleNamespace(spec=SPEC), params, (signal, signal.clone()), result)
+    component = SPEC.theta[SPEC.index("obs_noise_w")]
+    assert result.std_errors["obs_noise_w"] > 1000
+    assert result.intervals["obs_noise_w"] == pytest.approx((component.low, component.high))
+    lo, hi = result.intervals["gain_v"]
+    assert lo < centre["gain_v"] < hi
+
+
 def test_uncertainty_runs_over_chunks_of_trials_in_their_order(monkeypatch):
     trials = simulate({}, 12, seed=21)
     params = Parameters(SPEC, {}, SPEC.theta_centre(), 0.05, trials.states.dtype)
