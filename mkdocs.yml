@@ -48,9 +48,13 @@ nav:
       - The ensemble: science/ensemble.md
       - The inverse: science/inverse.md
       - Intervals and warnings: science/intervals.md
+      - Exports (ArviZ, Parquet): science/exports.md
   - Operations:
       - Deployment: operations/deployment.md
       - Settings: operations/settings.md
+      - API keys and audit: operations/keys.md
+      - Quotas: operations/quotas.md
+      - Data deletion: operations/data-deletion.md
       - Scaling: operations/scaling.md
       - Backups: operations/backups.md
   - Design:

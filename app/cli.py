@@ -4,6 +4,11 @@
   irc worker [--queues fit,train] a Celery worker (production: PostgreSQL + Redis)
   irc migrate                     apply database migrations and register the shipped ensembles
   irc keys create --lab NAME      a new API key for a lab (printed once, on the last line)
+  irc keys list [--lab NAME]      the keys (status, expiry, last use; never a secret)
+  irc keys rotate KEY_ID          a new key (last line); the old one valid for a grace period
+  irc keys revoke KEY_ID          refused from the next request on
+  irc backup --out DIR            the database and the artifact store into a new folder (docs/operations/backups.md)
+  irc restore DIR [--force]       a backup into the configured (empty) database and artifact folder
 
 and the client's, which talk to a running service over HTTP (app/client/commands.py, docs/client.md):
 
@@ -16,6 +21,7 @@ and the client's, which talk to a running service over HTTP (app/client/commands
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import os
 import signal
 import subprocess
@@ -27,6 +33,8 @@ from typing import TYPE_CHECKING
 from models import cli as science_cli
 
 if TYPE_CHECKING:
+    from sqlalchemy.orm import Session
+
     from app.core.settings import Settings
 
 
@@ -61,23 +69,153 @@ def cmd_migrate(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_keys(args: argparse.Namespace) -> int:
+def _rows(rows: dict[str, int]) -> str:
+    return ", ".join(f"{table} {n}" for table, n in sorted(rows.items())) or "no tables"
+
+
+def cmd_backup(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from app.core.settings import get_settings
+    from app.services.backup import BackupError, backup
+
+    settings = get_settings()
+    try:
+        manifest = backup(settings, Path(args.out))
+    except BackupError as e:
+        raise science_cli.CliError(str(e)) from None
+    db, store = manifest["database"], manifest["artifacts"]
+    print(f"backed up to {Path(args.out).resolve()}")
+    print(f"  database  {db['kind']} at revision {manifest['alembic_revision']}: {_rows(manifest['rows'])}")
+    print(f"  artifacts {store['files']} files, {store['bytes']} bytes ({store['hard_linked']} hard-linked)")
+    for line in manifest["missing"]:  # the live service lacks them too: not the backup's doing
+        print(f"irc: warning: {line}", file=sys.stderr)
+    return 0
+
+
+def cmd_restore(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from app.core.settings import get_settings
+    from app.services.backup import BackupError, restore
+
+    settings = get_settings()
+    try:
+        done = restore(settings, Path(args.dir), force=args.force)
+    except BackupError as e:
+        raise science_cli.CliError(str(e)) from None
+    print(f"restored {Path(args.dir).resolve()}")
+    print(f"  database  {done.kind} at {_redact(settings.resolved_database_url)}: {_rows(done.rows)}")
+    print(f"            revision {done.revision}, migrated to {done.migrated_to}")
+    print(f"  artifacts {done.files} files, {done.bytes} bytes at {settings.resolved_artifact_dir}")
+    for missing in done.missing:
+        print(f"irc: error: missing artifact {missing}", file=sys.stderr)
+    if done.missing:
+        raise science_cli.CliError(f"{len(done.missing)} artifact(s) that rows point at are missing (listed above)")
+    print("  every dataset, fit and ready ensemble version has its artifacts")
+    return 0
+
+
+def _key_command(args: argparse.Namespace) -> int:
+    """`irc keys …`: migrate (as `irc migrate` does), then run the subcommand in one session. A
+    service's problem (an unknown key, a revoked one) is the CLI's one-line error."""
+    from app.core.problems import Problem
     from app.core.settings import get_settings
     from app.db.session import session_factory
-    from app.services.keys import create_key
 
     settings = get_settings()
     setup_database(settings)
+    with session_factory(settings.resolved_database_url)() as session:
+        try:
+            return int(args.keys_func(args, session, settings))
+        except Problem as e:
+            raise science_cli.CliError(e.detail or e.title) from None
+
+
+def cmd_keys(args: argparse.Namespace, session: Session, settings: Settings) -> int:
+    from app.services.keys import create_key
+
     name = args.lab.strip()
     if not name or len(name) > 200 or not name.isprintable():
         raise science_cli.CliError("--lab must be 1–200 printable characters")
-    with session_factory(settings.resolved_database_url)() as session:
-        key = create_key(session, name, admin=args.admin)
+    key = create_key(session, name, admin=args.admin, actor="cli")
     print(
         f"new {'admin ' if args.admin else ''}key for lab {name!r} (shown once; only its hash is stored):",
         file=sys.stderr,
     )
     print(key)
+    return 0
+
+
+def _when(t: dt.datetime | None) -> str:
+    return t.strftime("%Y-%m-%d %H:%M") if t is not None else "-"
+
+
+def cmd_keys_list(args: argparse.Namespace, session: Session, settings: Settings) -> int:
+    from app.services.keys import list_keys
+
+    keys = list_keys(session, args.lab)
+    if args.json:
+        print(keys.model_dump_json(indent=2))
+        return 0
+    rows = [("KEY ID", "LAB", "ADMIN", "STATUS", "CREATED", "LAST USED", "EXPIRES", "REPLACED BY")]
+    for k in keys.items:
+        rows.append(
+            (
+                k.key_id,
+                k.lab,
+                "yes" if k.admin else "no",
+                k.status,
+                _when(k.created_at),
+                _when(k.last_used_at),
+                _when(k.expires_at),
+                k.replaced_by or "-",
+            )
+        )
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip())
+    print(f"{len(keys.items)} key(s), times in UTC", file=sys.stderr)
+    return 0
+
+
+def cmd_keys_revoke(args: argparse.Namespace, session: Session, settings: Settings) -> int:
+    from app.services.keys import revoke
+
+    key = revoke(session, args.key_id, actor="cli")
+    print(f"revoked key {key.key_id} of lab {key.lab!r}; it is refused from the next request on")
+    return 0
+
+
+_GRACE_UNITS = {"s": 1, "m": 60, "h": 3600, "d": 86400}
+
+
+def parse_grace(text: str) -> int:
+    """`--grace`: seconds, or a number with a unit (90s, 30m, 1h, 2d), within the setting's bounds."""
+    from app.core.settings import MAX_KEY_ROTATION_GRACE_SECONDS
+
+    t = text.strip().lower()
+    unit = _GRACE_UNITS.get(t[-1:], None) if t else None
+    number = t[:-1] if unit is not None else t
+    if not number.isdigit():
+        raise science_cli.CliError(f"--grace {text!r}: use seconds, or a number with s, m, h or d (e.g. 1h)")
+    seconds = int(number) * (unit or 1)
+    if seconds > MAX_KEY_ROTATION_GRACE_SECONDS:
+        raise science_cli.CliError(f"--grace {text!r} is over the longest grace, {MAX_KEY_ROTATION_GRACE_SECONDS} s")
+    return seconds
+
+
+def cmd_keys_rotate(args: argparse.Namespace, session: Session, settings: Settings) -> int:
+    from app.services.keys import rotate
+
+    grace = parse_grace(args.grace) if args.grace is not None else settings.key_rotation_grace_seconds
+    new = rotate(session, args.key_id, actor="cli", grace=dt.timedelta(seconds=grace))
+    print(
+        f"new {'admin ' if new.admin else ''}key {new.key_id} for lab {new.lab!r} (shown once; only its hash is "
+        f"stored); {new.replaces.key_id} stays valid until {_when(new.replaces.expires_at)} UTC:",
+        file=sys.stderr,
+    )
+    print(new.key)
     return 0
 
 
@@ -225,12 +363,34 @@ def extend(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("migrate", help="apply database migrations; register the shipped ensembles")
     p.set_defaults(func=cmd_migrate)
 
+    p = sub.add_parser("backup", help="back up the database and the artifact store (the service may run)")
+    p.add_argument("--out", required=True, metavar="DIR", help="a new (or empty) folder")
+    p.set_defaults(func=cmd_backup)
+
+    p = sub.add_parser("restore", help="restore a backup into the configured database and artifact folder")
+    p.add_argument("dir", metavar="DIR", help="a folder written by irc backup")
+    p.add_argument("--force", action="store_true", help="replace a database or artifact folder that is not empty")
+    p.set_defaults(func=cmd_restore)
+
     p = sub.add_parser("keys", help="API keys")
     keys = p.add_subparsers(dest="keys_command", required=True)
     k = keys.add_parser("create", help="create a key for a lab (printed once, on the last line)")
     k.add_argument("--lab", required=True)
     k.add_argument("--admin", action="store_true", help="an admin key (admin routes)")
-    k.set_defaults(func=cmd_keys)
+    k.set_defaults(func=_key_command, keys_func=cmd_keys)
+    k = keys.add_parser("list", help="the keys: lab, status, expiry, rotation, last use (never a secret)")
+    k.add_argument("--lab", default=None, help="only this lab's")
+    k.add_argument("--json", action="store_true", help="as JSON")
+    k.set_defaults(func=_key_command, keys_func=cmd_keys_list)
+    k = keys.add_parser("revoke", help="revoke a key: refused from the next request on")
+    k.add_argument("key_id", metavar="KEY_ID")
+    k.set_defaults(func=_key_command, keys_func=cmd_keys_revoke)
+    k = keys.add_parser("rotate", help="a new key for the same lab (last line); the old one valid for a grace period")
+    k.add_argument("key_id", metavar="KEY_ID")
+    k.add_argument(
+        "--grace", default=None, help="how long the old key stays valid: seconds, or 30m, 1h, 2d (default a day)"
+    )
+    k.set_defaults(func=_key_command, keys_func=cmd_keys_rotate)
 
     from app.client.commands import add_commands
 

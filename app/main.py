@@ -8,7 +8,21 @@ from typing import AsyncIterator, Protocol
 
 from fastapi import FastAPI
 
-from app.api.routes import admin, comparisons, datasets, ensembles, fits, health, reports, ui
+from app.api.routes import (
+    admin,
+    beliefs,
+    comparisons,
+    datasets,
+    ensembles,
+    exports,
+    fits,
+    health,
+    keys,
+    quotas,
+    recoveries,
+    reports,
+    ui,
+)
 from app.core import problems
 from app.core.broker import make_celery
 from app.core.limits import BodySizeLimit, RateLimit
@@ -72,7 +86,12 @@ def create_app(
     problems.install(app)
     for router in (datasets.router, fits.router, comparisons.router, ensembles.router, admin.router, health.router):
         app.include_router(router)
+    app.include_router(keys.router)  # admins: API keys and the audit trail
+    app.include_router(quotas.router)  # a lab's quotas and use; admins set them per lab
     app.include_router(reports.router)  # fit reports: HTML, JSON, figures, surfaces
+    app.include_router(beliefs.router)  # a fit's beliefs per time step, computed by a job and cached
+    app.include_router(exports.router)  # a fit as ArviZ InferenceData (netCDF) and its per-trial table (Parquet)
+    app.include_router(recoveries.router)  # recovery checks of a fit's design: replicates as child jobs
     app.include_router(ui.router)  # the results page at /ui (static files, not in the OpenAPI)
     app.add_middleware(RequestMetrics, metrics=app.state.metrics)
     app.add_middleware(BodySizeLimit, upload_bytes=settings.max_upload_bytes, other_bytes=settings.max_request_bytes)

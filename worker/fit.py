@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.db.orm import Dataset, Job
 from app.ingest.canonical import load_canonical, subject_rows
-from app.services import reports
+from app.services import purge, reports
 from app.services.registry import load_ensemble, version_of_fit
 from app.storage import keys
 from app.storage.store import LocalStore
@@ -55,7 +55,7 @@ def fit_options(options: dict[str, Any]) -> Any:
 
 def run_fit(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: LocalStore) -> dict[str, Any] | Followed:
     """The fit; its result, followed by its report unless the options say `"report": false`."""
-    ensemble, trials = _inputs(job, sessions, store)
+    ensemble, trials = fit_inputs(job, sessions, store)
     options = fit_options(job.options)
     progress = FitProgress(options, lambda p: write_progress(sessions, lease, job.id, json_safe(p)))
     out = _fit(job, ensemble, trials, options, lease, progress)
@@ -117,6 +117,7 @@ def build_fit_report(
         except LeaseLost:
             log.warning("job %s: the report's lease was lost; its report is not recorded", job.id)
             store.delete_prefix(keys.report_prefix(job.id))
+            _discard_if_purged(job, sessions, store)
             return "lost"
         except Exception as e:  # the fit stands without its report
             log.exception("job %s: the fit report failed", job.id)
@@ -128,8 +129,16 @@ def build_fit_report(
     with sessions() as session:
         if not reports.finish_report(session, job.id, owner, result):
             log.warning("job %s: the report's lease had moved on; its state is not recorded", job.id)
+            purge.discard_if_purged(session, store, job.id)  # purged meanwhile: what it wrote goes too
             return "lost"
     return str(result["report"]["state"])
+
+
+def _discard_if_purged(job: Job, sessions: sessionmaker[Session], store: LocalStore) -> None:
+    """The fit's folder removed if its row was purged while this worker still wrote into it."""
+    with sessions() as session:
+        if purge.discard_if_purged(session, store, job.id):
+            log.warning("job %s: the fit was purged while its report was built; its files are removed", job.id)
 
 
 class FitProgress:
@@ -252,12 +261,14 @@ class FitProgress:
         return self.last
 
 
-def _inputs(job: Job, sessions: sessionmaker[Session], store: LocalStore) -> tuple[Ensemble, Trials]:
-    """The fit's ensemble (sha256-checked) and its trials (a per-subject fit: its subject's)."""
+def fit_inputs(job: Job, sessions: sessionmaker[Session], store: LocalStore) -> tuple[Ensemble, Trials]:
+    """The fit's ensemble (sha256-checked) and its trials (a per-subject fit: its subject's); the
+    beliefs job (worker/beliefs.py) loads a fit's the same way."""
     with sessions() as session:
         dataset = session.get(Dataset, job.dataset_id)
         ens_row = version_of_fit(session, job)
-    assert dataset is not None  # a fit's dataset row stays (deleting it is soft)
+    # A dataset is deleted softly, or purged only once no job of it holds a worker (app.services.purge).
+    assert dataset is not None
     ensemble = load_ensemble(store, ens_row.location, job.ensemble_sha256)
     columns = load_canonical(store.get(keys.dataset_canonical_key(dataset.id)))
     return ensemble, from_columns(subject_rows(columns, job.options.get("subject")))

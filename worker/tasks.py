@@ -1,11 +1,13 @@
-"""Tasks `irc.fit`, `irc.train` and `irc.train_member`: claim the job row, heartbeat its lease,
-run, write the result (and then, for a fit, build its report: see `Followed`).
+"""Tasks `irc.fit`, `irc.train`, `irc.train_member`, `irc.beliefs`, `irc.recovery_replicate` and
+`irc.recovery`: claim the job row, heartbeat its lease, run, write the result (and then, for a
+fit, build its report: see `Followed`).
 
 A duplicate delivery (the row is already claimed or finished) exits at once; a task that lost its
 lease stops writing (every write is fenced by the lease owner); cancellation is checked between
 EM iterations (fits) and between vector steps (trainings). After a child job (an ensemble
-training's member) its parent is brought up to date (a failure fails it) and, once every child
-has succeeded, its doorbell rung: the parent's own run is the join.
+training's member, a recovery check's replicate) its parent is brought up to date (a failure
+fails it) and, once every child has succeeded, its doorbell rung: the parent's own run is the
+join.
 """
 
 from __future__ import annotations
@@ -18,12 +20,20 @@ from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.core.broker import FIT_TASK, TRAIN_MEMBER_TASK, TRAIN_TASK, enqueue
+from app.core.broker import (
+    BELIEFS_TASK,
+    FIT_TASK,
+    RECOVERY_REPLICATE_TASK,
+    RECOVERY_TASK,
+    TRAIN_MEMBER_TASK,
+    TRAIN_TASK,
+    enqueue,
+)
 from app.core.settings import get_settings
 from app.db.orm import Job
 from app.db.session import session_factory
 from app.services import jobs as job_rows
-from app.services import reports
+from app.services import purge, quotas, reports
 from app.storage.store import LocalStore
 from worker.celery_app import app, settings
 from worker.lease import Followed, JobLease, Lease, LeaseLost, new_owner
@@ -43,17 +53,20 @@ def run_job(job_id: str, body: JobBody) -> str:
     sessions = session_factory(cfg.resolved_database_url)
     store = LocalStore(cfg.resolved_artifact_dir)
     owner = new_owner()
+    rules = quotas.policy(cfg)
     with sessions() as session:
-        job = job_rows.claim(session, job_id, owner, cfg.lease_seconds)
+        job = job_rows.claim(session, job_id, owner, cfg.lease_seconds, rules)  # the fair share applies
     if job is None:
         log.info(
-            "job %s: not claimable (duplicate delivery, finished, cancelled or waiting for its children); skipping",
+            "job %s: not claimable (duplicate delivery, finished, cancelled, waiting for its children "
+            "or for its lab's share of the workers); skipping",
             job_id,
         )
         settle_parent_of(sessions, job_id)  # a redelivered child whose finish was not followed up
         return "skipped"
     outcome = _run_claimed(job, body, sessions, store, owner, cfg.lease_seconds, cfg.heartbeat_seconds)
     settle_parent_of(sessions, job_id)
+    ring_waiting(sessions, rules)
     return outcome
 
 
@@ -82,6 +95,7 @@ def _run_claimed(
             status = "succeeded"
     except LeaseLost:
         log.warning("job %s: lease lost to another worker; stopping without writing", job_id)
+        discard_if_purged(sessions, store, job)
         return "lease-lost"
     except SoftTimeLimitExceeded:
         error = {"title": "Time limit", "detail": "the job ran past its time limit"}
@@ -99,6 +113,7 @@ def _run_claimed(
             written = job_rows.finish(session, job_id, owner, status, result=result, error=error)
     if not written:
         log.warning("job %s: finished as %s but the lease had moved on; result not written", job_id, status)
+        discard_if_purged(sessions, store, job)
         return "lease-lost"
     if followed is not None and status == "succeeded":
         try:
@@ -106,6 +121,30 @@ def _run_claimed(
         except Exception:  # the job stands (the follow-up records its own failures; the reaper the rest)
             log.exception("job %s: the work after its result failed", job_id)
     return status
+
+
+def discard_if_purged(sessions: sessionmaker[Session], store: LocalStore, job: Job) -> None:
+    """After a write this worker could not record: if the job (or the fit it wrote for, a beliefs
+    job's `fit_id`) was purged meanwhile, remove what it wrote under the fit's folder, so that a
+    purge stays a purge (app.services.purge). The orphan sweep is the backstop if this fails."""
+    owners = [job.id, *([str(job.options["fit_id"])] if (job.options or {}).get("fit_id") else [])]
+    try:
+        with sessions() as session:
+            for owner in owners:
+                if purge.discard_if_purged(session, store, owner):
+                    log.warning("job %s: %s was purged while the job ran; its files are removed", job.id, owner)
+    except Exception:  # the database blinked: the orphan sweep removes the folder later
+        log.exception("job %s: could not check whether it was purged", job.id)
+
+
+def ring_waiting(sessions: sessionmaker[Session], rules: quotas.Policy) -> None:
+    """This worker's place is free: ring the jobs the fair share kept waiting that may run now
+    (app.services.jobs.ring_waiting); the reaper does the same each round if this fails."""
+    try:
+        with sessions() as session:
+            job_rows.ring_waiting(session, lambda kind, job_id: enqueue(app, kind, job_id), rules)
+    except Exception:
+        log.exception("could not ring the jobs waiting for a place")
 
 
 def settle_parent_of(sessions: sessionmaker[Session], job_id: str) -> None:
@@ -137,8 +176,9 @@ def _cancellations() -> tuple[type[Exception], ...]:
     # Imported when first needed: the Celery parent process never loads torch, its children do.
     from models.agent.training import TrainingCancelled
     from models.inference import FitCancelled
+    from worker.beliefs import BeliefsCancelled
 
-    return CancelledBeforeStart, FitCancelled, TrainingCancelled
+    return CancelledBeforeStart, FitCancelled, TrainingCancelled, BeliefsCancelled
 
 
 @app.task(
@@ -152,6 +192,48 @@ def fit_task(job_id: str) -> str:
     from worker.fit import run_fit
 
     return run_job(job_id, run_fit)
+
+
+@app.task(
+    name=BELIEFS_TASK,
+    acks_late=True,
+    reject_on_worker_lost=True,
+    soft_time_limit=settings.fit_soft_time_limit_s,
+    time_limit=settings.fit_soft_time_limit_s + 120,
+)
+def beliefs_task(job_id: str) -> str:
+    """A succeeded fit's belief table (worker/beliefs.py)."""
+    from worker.beliefs import run_beliefs
+
+    return run_job(job_id, run_beliefs)
+
+
+@app.task(
+    name=RECOVERY_REPLICATE_TASK,
+    acks_late=True,
+    reject_on_worker_lost=True,
+    soft_time_limit=settings.fit_soft_time_limit_s,
+    time_limit=settings.fit_soft_time_limit_s + 120,
+)
+def recovery_replicate_task(job_id: str) -> str:
+    """One replicate of a recovery check (a child job; worker/recovery.py)."""
+    from worker.recovery import run_replicate
+
+    return run_job(job_id, run_replicate)
+
+
+@app.task(
+    name=RECOVERY_TASK,
+    acks_late=True,
+    reject_on_worker_lost=True,
+    soft_time_limit=settings.fit_soft_time_limit_s,
+    time_limit=settings.fit_soft_time_limit_s + 120,
+)
+def recovery_task(job_id: str) -> str:
+    """A recovery check's join, once every replicate has been fitted (worker/recovery.py)."""
+    from worker.recovery import run_recovery
+
+    return run_job(job_id, run_recovery)
 
 
 @app.task(

@@ -9,7 +9,7 @@ app/client/commands.py.
 from app.client.client import DEFAULT_URL, Client
 from app.client.errors import ClientError, FitFailed, NotReady, ProblemError, ServerUnreachable, WaitTimeout
 from app.client.progress import FitBar
-from app.client.results import Comparison, Dataset, Fit, FitGroup, FitResult, SideBySide
+from app.client.results import Comparison, Dataset, Fit, FitGroup, FitResult, Recovery, SideBySide
 
 __all__ = [
     "DEFAULT_URL",
@@ -24,6 +24,7 @@ __all__ = [
     "FitResult",
     "NotReady",
     "ProblemError",
+    "Recovery",
     "ServerUnreachable",
     "SideBySide",
     "WaitTimeout",

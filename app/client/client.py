@@ -25,7 +25,7 @@ import httpx
 
 from app.client.errors import ClientError, FitFailed, NotReady, ProblemError, ServerUnreachable, WaitTimeout
 from app.client.progress import FitBar
-from app.client.results import Comparison, Dataset, Fit, FitGroup, FitResult, SideBySide
+from app.client.results import Comparison, Dataset, Fit, FitGroup, FitResult, Recovery, SideBySide
 
 if TYPE_CHECKING:
     import pandas  # type: ignore[import-untyped]  # no type information (no py.typed)
@@ -46,6 +46,7 @@ REDIRECTS = frozenset({301, 302, 303, 307, 308})  # followed by hand where a rou
 MAX_REDIRECTS = 10
 MAX_RETRY_AFTER_S = 30.0
 PARQUET_MAGIC = b"PAR1"
+NETCDF4_MAGIC = b"\x89HDF\r\n\x1a\n"  # a netCDF-4 file is an HDF5 file
 
 FitRef = Fit | str
 DatasetRef = Dataset | str
@@ -442,13 +443,23 @@ class Client:
             out[name] = _write_atomically(Path(folder) / f"{name}.png", png.content)
         return out
 
-    # -- routes of a newer server: beliefs and comparisons -----------------------------------------
+    # -- beliefs and comparisons (an older server answers 404: _newer_route) ----------------------
 
-    def beliefs(self, fit: FitRef, format: str | None = None, timeout: float | None = None) -> pandas.DataFrame:
+    def beliefs(
+        self,
+        fit: FitRef,
+        format: str | None = None,
+        timeout: float | None = None,
+        trials: Iterable[int | str] | None = None,
+        retry: bool = False,
+    ) -> pandas.DataFrame:
         """The agent's beliefs per trial and time step under θ̂ (a pandas DataFrame; needs pandas, and
-        pyarrow for Parquet). `format`: "parquet" (the default where pyarrow is installed) or "csv".
+        pyarrow for Parquet). `format`: "parquet" (the default where pyarrow is installed) or "csv";
+        `trials`: the ids of the trials wanted (default: every trial of the fit).
         The server computes the table on first request: it answers 202 with a Location to poll,
-        then 200 with the table. Needs a server with GET /v1/fits/{id}/beliefs (docs/client.md)."""
+        then 200 with the table. A computation that failed is a ProblemError (500) until a call
+        with `retry=True` starts it again. Needs a server with GET /v1/fits/{id}/beliefs
+        (docs/client.md)."""
         try:
             import pandas as pd
         except ImportError:
@@ -464,6 +475,10 @@ class Client:
             raise ClientError(f"format must be 'parquet' or 'csv', not {format!r}")
         path = f"/v1/fits/{_fit_id(fit)}/beliefs"
         params = {"format": format}
+        if trials is not None:
+            params["trials"] = ",".join(str(t) for t in trials)
+        if retry:
+            params["retry"] = "true"
         accept = {"Accept": "application/vnd.apache.parquet" if format == "parquet" else "text/csv"}
         try:
             response = self.request("GET", path, params=params, ok={202} | REDIRECTS, headers=accept)
@@ -477,6 +492,60 @@ class Client:
         if "csv" in ctype or (format == "csv" and "json" not in ctype and "html" not in ctype):
             return pd.read_csv(io.BytesIO(content))
         raise ClientError(f"the beliefs of fit {_fit_id(fit)}: expected {format}, got {ctype or 'no content type'}")
+
+    # -- exports: the formats a lab's own tools read ----------------------------------------------
+
+    def inference_data(self, fit: FitRef, path: str | os.PathLike[str] | None = None) -> Any:
+        """The fit as ArviZ InferenceData (GET /v1/fits/{id}/inference-data: netCDF). With `path`:
+        the file written there, its path returned (needs nothing but httpx); without: the
+        InferenceData itself, loaded into memory (needs arviz). What its groups hold (a maximum
+        likelihood fit is not a posterior): docs/science/exports.md."""
+        if path is None:
+            try:
+                import arviz  # noqa: F401
+            except ImportError:
+                raise ClientError(
+                    "Client.inference_data without a path returns arviz.InferenceData: pip install arviz "
+                    "(or pass a path to write the netCDF file)"
+                ) from None
+        content = self._export(fit, "inference-data", "application/x-netcdf")
+        if content[: len(NETCDF4_MAGIC)] != NETCDF4_MAGIC:
+            raise ClientError(f"the inference data of fit {_fit_id(fit)}: the server's answer is not netCDF-4")
+        if path is not None:
+            return _write_atomically(Path(path), content)
+        import tempfile
+
+        import arviz as az
+
+        with tempfile.TemporaryDirectory(prefix="irc-idata-") as folder:
+            file = _write_atomically(Path(folder) / "inference-data.nc", content)
+            idata = az.from_netcdf(str(file))
+            idata.load()  # read every group before the file goes (from_netcdf reads lazily)
+            if hasattr(idata, "close"):
+                idata.close()
+        return idata
+
+    def trials_table(self, fit: FitRef) -> pandas.DataFrame:
+        """The fit's per-trial table (GET /v1/fits/{id}/trials.parquet) as a pandas DataFrame: trial,
+        log_likelihood, steps and, where the fit has a goodness of fit, expected_log_likelihood, z
+        and misfit. Needs pandas and pyarrow."""
+        try:
+            import pandas as pd
+            import pyarrow  # noqa: F401
+        except ImportError:
+            raise ClientError("Client.trials_table returns a pandas DataFrame: pip install pandas pyarrow") from None
+        content = self._export(fit, "trials.parquet", "application/vnd.apache.parquet")
+        if content[:4] != PARQUET_MAGIC:
+            raise ClientError(f"the trials table of fit {_fit_id(fit)}: the server's answer is not Parquet")
+        return pd.read_parquet(io.BytesIO(content))
+
+    def _export(self, fit: FitRef, name: str, media_type: str) -> bytes:
+        route = f"GET /v1/fits/{{id}}/{name}"
+        try:
+            response = self.request("GET", f"/v1/fits/{_fit_id(fit)}/{name}", headers={"Accept": media_type})
+        except ProblemError as e:
+            raise _newer_route(e, route) from None
+        return response.content
 
     def compare(self, fits: Iterable[FitRef], level: float | None = None, timeout: float | None = None) -> Comparison:
         """Which of two fits of one dataset explains it better: the likelihood-ratio test when one
@@ -502,6 +571,40 @@ class Client:
             return Comparison.from_json(response.json())
         except (ValueError, TypeError):
             raise ClientError("the comparison's answer is not a JSON object") from None
+
+    def recovery(self, fit: FitRef, replicates: int = 20, wait: bool = True, timeout: float | None = None) -> Recovery:
+        """Can this design identify θ? The server simulates the fitted agent at θ̂ with the dataset's
+        own trials `replicates` times and fits each as its own job (POST /v1/fits/{id}/recovery);
+        with wait=True this polls until every replicate is fitted (as long as `replicates` fits,
+        spread over the workers) and returns the check with its bias, spread and coverage per
+        parameter. A check that failed or was cancelled raises ClientError with the server's reason;
+        wait=False returns the queued check (poll it with get_recovery)."""
+        try:
+            response = self.request(
+                "POST",
+                f"/v1/fits/{_fit_id(fit)}/recovery",
+                json={"replicates": replicates},
+                ok={202},
+                headers={"Idempotency-Key": uuid.uuid4().hex},
+            )
+        except ProblemError as e:
+            raise _newer_route(e, "POST /v1/fits/{id}/recovery") from None
+        if wait:
+            response = self._follow(response, f"the recovery check of fit {_fit_id(fit)}", timeout)
+        try:
+            return Recovery.from_json(response.json())
+        except (ValueError, TypeError):
+            raise ClientError("the recovery check's answer is not a JSON object") from None
+
+    def get_recovery(self, recovery: Recovery | str) -> Recovery:
+        recovery_id = recovery.id if isinstance(recovery, Recovery) else str(recovery)
+        return Recovery.from_json(self._json("GET", f"/v1/recoveries/{recovery_id}"))
+
+    def recovery_plot(self, recovery: Recovery | str, path: str | os.PathLike[str]) -> Path:
+        """The check's figure (PNG) written to `path`."""
+        recovery_id = recovery.id if isinstance(recovery, Recovery) else str(recovery)
+        response = self.request("GET", f"/v1/recoveries/{recovery_id}/plot")
+        return _write_atomically(Path(path), response.content)
 
     def side_by_side(self, fits: Iterable[FitRef] | None = None, group: str | None = None) -> SideBySide:
         """θ̂, 90 % intervals, σ_a and log-likelihoods of several fits side by side: the fits named,

@@ -236,6 +236,33 @@ class Comparison(Resource):
         return value if isinstance(value, bool) else None
 
 
+@dataclass
+class Recovery(Resource):
+    """A recovery check of a fit ("can this design identify θ?", POST /v1/fits/{id}/recovery): its
+    replicates' progress and, once every replicate is fitted, per parameter the bias, spread and
+    coverage of the 90 % intervals (`per_parameter`) and each replicate's fit (`fits`)."""
+
+    id: str = ""
+    status: str = "queued"
+    fit: str = ""
+    progress: dict[str, Any] | None = None
+    result: dict[str, Any] | None = None
+    error: dict[str, Any] | None = None
+    links: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def per_parameter(self) -> dict[str, dict[str, Any]]:
+        return dict((self.result or {}).get("per_parameter") or {})
+
+    def table(self) -> str:
+        """Per parameter: truth (θ̂), bias, spread and intervals held, as aligned text."""
+        rows = [f"{'parameter':<16}{'θ̂':>10}{'bias':>11}{'spread':>10}  held"]
+        for name, p in self.per_parameter.items():
+            held = f"{p.get('held')}/{p.get('intervals')}"
+            rows.append(f"{name:<16}{_g(p.get('truth')):>10}{_g(p.get('bias')):>11}{_g(p.get('spread')):>10}  {held}")
+        return "\n".join(rows)
+
+
 # -- how results read as text ---------------------------------------------------------------------
 
 

@@ -11,8 +11,26 @@ from celery import Celery
 from app.core.settings import Settings
 
 FIT_TASK, TRAIN_TASK, TRAIN_MEMBER_TASK = "irc.fit", "irc.train", "irc.train_member"
-QUEUES = {FIT_TASK: "fit", TRAIN_TASK: "train", TRAIN_MEMBER_TASK: "train"}
-TASKS = {"fit": FIT_TASK, "train": TRAIN_TASK, "train-member": TRAIN_MEMBER_TASK}  # a job's kind → its task
+BELIEFS_TASK = "irc.beliefs"  # a fit's belief table: on the fits' queue, so every fit worker runs it
+# A recovery check of a fit: its replicates (fits of simulated data) and their join, on the fits' queue.
+RECOVERY_TASK, RECOVERY_REPLICATE_TASK = "irc.recovery", "irc.recovery_replicate"
+QUEUES = {
+    FIT_TASK: "fit",
+    TRAIN_TASK: "train",
+    TRAIN_MEMBER_TASK: "train",
+    BELIEFS_TASK: "fit",
+    RECOVERY_TASK: "fit",
+    RECOVERY_REPLICATE_TASK: "fit",
+}
+# a job's kind → its task
+TASKS = {
+    "fit": FIT_TASK,
+    "train": TRAIN_TASK,
+    "train-member": TRAIN_MEMBER_TASK,
+    "beliefs": BELIEFS_TASK,
+    "recovery": RECOVERY_TASK,
+    "recovery-rep": RECOVERY_REPLICATE_TASK,
+}
 
 
 def make_celery(settings: Settings) -> Celery:

@@ -88,6 +88,7 @@ _DESCRIPTIONS = {
     422: "Invalid input; the detail names the field, row or column",
     429: "Over the request rate; see Retry-After",
     503: "A dependency is down; retry later",
+    507: "Over the lab's stored-bytes quota",
 }
 UNLIMITED_PATHS = frozenset({"/healthz", "/readyz", "/metrics"})  # no rate limit (app.core.limits.RateLimit)
 # The `responses` entry of a route that answers problems (the shape is filled in by `_document`).

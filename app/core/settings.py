@@ -9,6 +9,9 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+# The longest grace a rotation may give the old key: beyond a month it is no longer a switch-over.
+MAX_KEY_ROTATION_GRACE_SECONDS = 30 * 24 * 3600
+
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="IRC_", extra="ignore")
@@ -27,6 +30,11 @@ class Settings(BaseSettings):
     max_upload_rows: int = Field(2_000_000, gt=0)
     rate_limit_per_minute: int = Field(600, gt=0)  # per API key (keyless: per client IP), per API process
     rate_limit_burst: int = Field(100, gt=0)
+    # A rotated key stays valid this long beside its replacement, so a lab can switch every script
+    # and notebook without an outage; a day covers a lab that reads its mail once a day
+    # (docs/operations/keys.md). A leaked key is revoked, not rotated. `irc keys rotate --grace`
+    # and the admin route's grace_seconds override it per rotation, within the same bounds.
+    key_rotation_grace_seconds: int = Field(24 * 3600, ge=0, le=MAX_KEY_ROTATION_GRACE_SECONDS)
     # Uploads are read and checked (CPU-bound, holding the GIL) in this many processes per API
     # process, so that the API's other requests do not queue behind them; 0 checks them inline, in
     # the request's thread (as a notebook would). At `ingest_nice` lower CPU priority than the API.
@@ -43,8 +51,20 @@ class Settings(BaseSettings):
     requeue_after_seconds: float = Field(120.0, gt=0)  # a queued job nobody claimed gets its doorbell rung again
     orphan_sweep_seconds: float = Field(600.0, gt=0)  # how often the reaper looks for orphan artifacts
     orphan_age_seconds: float = Field(3600.0, ge=0)  # older than any upload in flight
+    # Quotas per lab (app/services/quotas.py, docs/operations/quotas.md); an admin overrides them
+    # per lab (PUT /v1/admin/labs/{lab}/quotas). Active: the lab's queued + running jobs (a
+    # per-subject request of 100 subjects is 100); over it a submission gets 429. Running: the jobs
+    # of the lab holding a worker while another lab's work waits (the fair share). Stored: bytes
+    # of the lab's datasets and fits in the artifact store; an upload past it gets 507.
+    quota_active_jobs: int = Field(200, ge=0)
+    quota_running_jobs: int = Field(4, ge=0)
+    quota_stored_bytes: int = Field(20 * 2**30, ge=0)
+    quota_retry_after_seconds: int = Field(60, ge=1)  # the Retry-After of a 429 over the active-jobs quota
     fit_soft_time_limit_s: int = 6 * 3600
     train_soft_time_limit_s: int = 48 * 3600
+    # The particle filter's particles per trial for a fit's belief table (app/services/beliefs.py):
+    # the posterior draws each step's belief and its spread are averaged over.
+    beliefs_particles: int = Field(128, ge=2, le=4096)
     # Per worker process; None: the machine's cores shared among its worker_concurrency processes. A
     # fit spreads its filters' shards and gradients' chunks over them (models.runtime.parallel): on a 2-core
     # machine a 500-trial fit took 391–741 s on two threads, 10–29 minutes on one beside another fit.

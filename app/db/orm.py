@@ -107,7 +107,7 @@ class Job(Base):
 
     __tablename__ = "jobs"
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
-    kind: Mapped[str] = mapped_column(String(16))  # "fit" | "train" | "train-member"
+    kind: Mapped[str] = mapped_column(String(16))  # fit, train, train-member, beliefs, recovery, recovery-rep
     parent_id: Mapped[str | None] = mapped_column(
         ForeignKey("jobs.id", name="fk_jobs_parent_id_jobs"), index=True, default=None
     )

@@ -24,11 +24,11 @@ class EnsembleRef(BaseModel):
 
 
 class JobFields(BaseModel):
-    """What every job (a fit or a training) shows. FitOut and TrainingOut narrow `kind` and type
+    """What every job (a fit, a training or a recovery check) shows. FitOut and TrainingOut narrow `kind` and type
     `result` (a field redeclared in a subclass keeps its place, so the JSON keeps this order)."""
 
     id: str
-    kind: Literal["fit", "train"]
+    kind: Literal["fit", "train", "recovery"]
     status: JobStatus
     dataset: str | None
     ensemble: EnsembleRef

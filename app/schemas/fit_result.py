@@ -51,6 +51,11 @@ class FitBootstrap(ResultPart):
     bias: dict[str, Number] | None = None
     wall_s: Number = None
     workers: int | None = None
+    draws: dict[str, dict[str, list[Number]]] | None = Field(
+        None,
+        description="the refits themselves, in replicate order: `theta` (free parameter → B estimates) and "
+        "`motor_noise` (channel → B estimates); left out of list items",
+    )
 
 
 class FitBetweenNetwork(ResultPart):

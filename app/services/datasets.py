@@ -20,6 +20,7 @@ from app.ingest.pipeline import ingest
 from app.ingest.problems import dataset_problem, unavailable_problem
 from app.schemas.datasets import DatasetList, DatasetOut
 from app.services import jobs as job_rows
+from app.services import quotas
 from app.services.idempotency import Answer, IdempotentRequest, remember, replay
 from app.services.registry import default_spec_of_registry
 from app.storage import keys
@@ -72,9 +73,11 @@ def create(
     lab_id: str,
     max_rows: int,
     idempotency_key: str | None,
+    rules: quotas.Policy,
 ) -> Answer:
-    """201 with the new dataset, or 200 with the lab's dataset of the same content. The files are
-    stored before the row commits: a crash in between leaves only an orphan folder (cleanup)."""
+    """201 with the new dataset, or 200 with the lab's dataset of the same content; 507 when its
+    files would take the lab past its stored-bytes quota. The files are stored before the row
+    commits: a crash in between leaves only an orphan folder (cleanup)."""
     meta = metadata_from_form(upload.metadata)
     request = IdempotentRequest(
         lab_id,
@@ -97,6 +100,7 @@ def create(
     existing = repo.by_content(ingested.digest)
     if existing is not None:
         return _existing(existing)
+    quotas.check_stored(session, store, lab_id, rules, len(ingested.canonical) + len(upload.content))
     row = Dataset(
         id=new_id(),
         lab_id=lab_id,

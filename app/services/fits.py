@@ -1,5 +1,6 @@
 """Fits: start one, or one per subject of a dataset as a group; read them, list them, cancel them,
-and put several side by side (a group, or the fits named)."""
+delete them (softly; a purge is app/services/purge.py), and put several side by side (a group,
+or the fits named)."""
 
 from __future__ import annotations
 
@@ -8,11 +9,12 @@ import json
 from typing import Any
 
 from celery import Celery
+from sqlalchemy import or_, update
 from sqlalchemy.orm import Session
 
 from app.core.ids import is_id, new_id
 from app.core.problems import Problem, not_found
-from app.db.orm import Dataset, Job
+from app.db.orm import Dataset, Job, utcnow
 from app.db.repositories import Datasets, Jobs
 from app.schemas.fit_result import FitResultOut
 from app.schemas.fits import (
@@ -25,6 +27,7 @@ from app.schemas.fits import (
     ParameterEstimate,
 )
 from app.services import jobs as job_rows
+from app.services import quotas
 from app.services.idempotency import Answer, IdempotentRequest, replay
 from app.services.registry import check_compatible, resolve, spec_of
 from app.services.reports import report_state
@@ -41,6 +44,8 @@ def fit_out(job: Job, listing: bool = False) -> FitOut:
     result = job.result
     if listing and result is not None:
         result = {k: v for k, v in result.items() if k not in LIST_OMITS}
+        if isinstance(result.get("bootstrap"), dict):  # its draws grow with the replicates too
+            result["bootstrap"] = {k: v for k, v in result["bootstrap"].items() if k != "draws"}
     fields = job_rows.job_fields(job, f"/v1/fits/{job.id}")
     state, error = report_state(job)
     return FitOut(
@@ -52,9 +57,16 @@ def fit_out(job: Job, listing: bool = False) -> FitOut:
 
 
 def create(
-    session: Session, celery: Celery, body: FitCreate, lab_id: str, max_attempts: int, idempotency_key: str | None
+    session: Session,
+    celery: Celery,
+    body: FitCreate,
+    lab_id: str,
+    max_attempts: int,
+    idempotency_key: str | None,
+    rules: quotas.Policy,
 ) -> Answer:
-    """Queue a fit of a dataset of the lab (or, with per_subject, one per subject, as a group)."""
+    """Queue a fit of a dataset of the lab (or, with per_subject, one per subject, as a group);
+    429 past the lab's active-jobs quota (each fit of a group counts)."""
     # per_subject left out when false: the same request hashes as it did before the field existed.
     dumped = body.model_dump_json(exclude=None if body.per_subject else {"per_subject"})
     request = IdempotentRequest(lab_id, CREATE_ENDPOINT, idempotency_key, hashlib.sha256(dumped.encode()).hexdigest())
@@ -94,7 +106,7 @@ def create(
             out = fit_out(job)
             return Answer(202, json.loads(out.model_dump_json()), out.links["self"])
 
-        return job_rows.submit(session, celery, [job], request, one)
+        return job_rows.submit(session, celery, [job], request, one, rules)
     subjects = _subjects(dataset)
     group = new_id()
     jobs = [make_job(subject=subject, group=group) for subject in subjects]
@@ -110,7 +122,7 @@ def create(
         )
         return Answer(202, json.loads(out.model_dump_json()), compare)
 
-    return job_rows.submit(session, celery, jobs, request, grouped)
+    return job_rows.submit(session, celery, jobs, request, grouped, rules)
 
 
 def _subjects(dataset: Dataset) -> list[str]:
@@ -169,6 +181,20 @@ def get(session: Session, lab_id: str, fit_id: str) -> FitOut:
 
 def cancel(session: Session, lab_id: str, fit_id: str) -> FitOut:
     return fit_out(job_rows.cancel(session, Jobs(session, lab_id, "fit").get(fit_id)))
+
+
+def delete(session: Session, lab_id: str, fit_id: str) -> None:
+    """Soft: the fit and its child jobs disappear (a queued fit is cancelled, a running one asked
+    to stop); its files stay until a purge (app/services/purge.py)."""
+    job = Jobs(session, lab_id, "fit").get(fit_id)
+    if job.status not in job_rows.TERMINAL:
+        job_rows.cancel(session, job)
+    session.execute(
+        update(Job)
+        .where(or_(Job.id == job.id, Job.parent_id == job.id), Job.lab_id == lab_id)
+        .values(deleted_at=utcnow())
+    )
+    session.commit()
 
 
 # -- side by side ----------------------------------------------------------------------------------

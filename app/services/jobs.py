@@ -7,7 +7,7 @@ both win: a claim succeeds only on a queued job or a running one whose lease exp
 write is fenced by the lease owner, so a worker that lost its lease cannot overwrite the result.
 
 A job may have children (rows whose parent_id is its id: the members of an ensemble training,
-and next a fit's bootstrap replicates and recovery checks). The children run in parallel, each
+the replicates of a fit's recovery check). The children run in parallel, each
 a job like any other (claimed, leased, retried after a worker's death up to its attempts). The
 parent is the resource a user polls and the only one the API shows. It turns running when its
 first child is claimed; its progress is its children's rolled up (`roll_up`: counts, sums, each
@@ -24,7 +24,7 @@ from __future__ import annotations
 import datetime as dt
 import logging
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 from celery import Celery
 from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily, Metric
@@ -33,6 +33,7 @@ from sqlalchemy.orm import Session, aliased, sessionmaker
 
 from app.core.broker import enqueue
 from app.db.orm import Job, utcnow
+from app.services import quotas
 from app.services.idempotency import Answer, IdempotentRequest, remember
 
 log = logging.getLogger("irc.jobs")
@@ -74,12 +75,28 @@ def _runnable(now: dt.datetime) -> ColumnElement[bool]:
 # -- the worker's side: claim, heartbeat, progress, finish -----------------------------------------
 
 
-def claim(session: Session, job_id: str, owner: str, lease_seconds: float) -> Job | None:
-    """Take the job (see _runnable) under a lease. A child's claim turns its queued parent running."""
+def claim(
+    session: Session, job_id: str, owner: str, lease_seconds: float, rules: quotas.Policy | None = None
+) -> Job | None:
+    """Take the job (see _runnable) under a lease. A child's claim turns its queued parent running.
+
+    With `rules` (the worker always passes them) the fair share applies: while another lab under
+    its own running quota has work waiting, a lab at its running quota gets no further worker;
+    the job stays queued (not failed, no attempt spent) with its doorbell marked unrung, and is
+    rung again when a place frees (ring_waiting, and the reaper). The count is taken in the claim's
+    own UPDATE, after the lab's row is locked on PostgreSQL, so two workers cannot both take the
+    last place."""
     now = utcnow()
+    share: list[ColumnElement[bool]] = []
+    if rules is not None:
+        lab_id = session.scalar(select(Job.lab_id).where(Job.id == job_id))
+        limit = running_limits(session, [lab_id], rules, now).get(lab_id) if lab_id is not None else None
+        if lab_id is not None and limit is not None:
+            quotas.lock_lab(session, lab_id)
+            share.append(quotas.running_count_of(lab_id, now) < limit)
     stmt = (
         update(Job)
-        .where(Job.id == job_id, _runnable(now))
+        .where(Job.id == job_id, _runnable(now), *share)
         .values(
             status="running",
             lease_owner=owner,
@@ -90,6 +107,14 @@ def claim(session: Session, job_id: str, owner: str, lease_seconds: float) -> Jo
         )
     )
     won = _changed(session, stmt) == 1
+    if not won and share:
+        # Runnable but for the share: wait unrung (enqueued_at NULL), as after a lost ring.
+        deferred = _changed(
+            session,
+            update(Job).where(Job.id == job_id, _runnable(now), Job.lease_owner.is_(None)).values(enqueued_at=None),
+        )
+        if deferred:
+            log.info("job %s: its lab is at its running quota while other labs wait; it stays queued", job_id)
     if won:
         parent_id = session.scalar(select(Job.parent_id).where(Job.id == job_id))
         if parent_id is not None:
@@ -152,16 +177,28 @@ def finish(
 
 
 def submit(
-    session: Session, celery: Celery, jobs: list[Job], request: IdempotentRequest, answer_of: Callable[[], Answer]
+    session: Session,
+    celery: Celery,
+    jobs: list[Job],
+    request: IdempotentRequest,
+    answer_of: Callable[[], Answer],
+    rules: quotas.Policy | None = None,
 ) -> Answer:
     """Commit the job rows with the idempotency record of their answer (`answer_of()`, built once
     the rows are flushed), then ring the broker for each that can run now: a parent among them
-    waits for its children (their last one rings it)."""
+    waits for its children (their last one rings it). With `rules` (every API route passes them)
+    the lab's active-jobs quota is checked with the rows flushed: 429, and nothing kept, past it."""
     now = utcnow()
     for job in jobs:
         job.enqueued_at = now
         session.add(job)
     session.flush()
+    if rules is not None and jobs:
+        try:
+            quotas.check_active(session, jobs[0].lab_id, rules, sum(1 for j in jobs if j.parent_id is None))
+        except BaseException:
+            session.rollback()
+            raise
     answer = answer_of()
     remember(session, request, answer)
     session.commit()
@@ -190,6 +227,12 @@ def cancel(session: Session, job: Job) -> Job:
     refreshed = session.get(Job, job.id, populate_existing=True)
     assert refreshed is not None  # rows are never removed, only marked deleted
     return refreshed
+
+
+def cancel_where(session: Session, which: ColumnElement[bool]) -> None:
+    """Cancel the jobs matched, in the session's transaction (the caller commits): queued ones at
+    once, running ones by their flag."""
+    _cancel_where(session, which)
 
 
 def _cancel_where(session: Session, which: ColumnElement[bool]) -> None:
@@ -233,17 +276,27 @@ def job_fields(job: Job, base: str) -> dict[str, Any]:
 # -- the reaper's round ----------------------------------------------------------------------------
 
 
-def reap(session: Session, ring: Callable[[str, str], None], requeue_after_seconds: float) -> dict[str, int]:
+def reap(
+    session: Session,
+    ring: Callable[[str, str], None],
+    requeue_after_seconds: float,
+    rules: quotas.Policy | None = None,
+) -> dict[str, int]:
     """Requeue running jobs whose lease expired (their worker died), fail those past the attempts cap,
-    and ring again for jobs nobody claimed (a lost broker message): queued ones, and parents whose
-    children have all succeeded. Then bring every parent up to date with its children
+    and ring again for jobs nobody claimed (a lost broker message, or a job the fair share kept
+    waiting): queued ones, and parents whose children have all succeeded; with `rules`, only as
+    many of a lab's as the share lets run now (within_share), so that waiting jobs are not rung
+    round after round for nothing. Then bring every parent up to date with its children
     (settle_parents). Safe to run anywhere, often. `ring(kind, job_id)` rings the broker."""
     now = utcnow()
     counts = {"requeued": 0, "failed": 0, "reenqueued": 0}
     to_ring = _requeue_expired(session, now, counts)
     stale = now - dt.timedelta(seconds=requeue_after_seconds)
     unclaimed = and_(_runnable(now), Job.lease_owner.is_(None), or_(Job.enqueued_at.is_(None), Job.enqueued_at < stale))
-    for job_id, kind in session.execute(select(Job.id, Job.kind).where(unclaimed)).all():
+    candidates = _oldest_first(session, unclaimed)
+    if rules is not None:
+        candidates = within_share(session, candidates, rules, now)
+    for job_id, kind, _ in candidates:
         rc = _changed(session, update(Job).where(Job.id == job_id, unclaimed).values(enqueued_at=now))
         if rc:
             counts["reenqueued"] += 1
@@ -256,6 +309,75 @@ def reap(session: Session, ring: Callable[[str, str], None], requeue_after_secon
         except Exception as e:  # broker down: the next round rings again
             log.warning("could not enqueue %s %s: %s", kind, job_id, e)
     return counts
+
+
+# -- the fair share (app/services/quotas.py) -------------------------------------------------------
+
+
+def running_limits(
+    session: Session, lab_ids: Iterable[str], rules: quotas.Policy, now: dt.datetime
+) -> dict[str, int | None]:
+    """For each lab, the most jobs it may hold workers with now: its running quota while another
+    lab, under its own running quota, has work waiting (a job _runnable now); else None, no limit
+    (with nobody else waiting an idle worker serves whoever has work)."""
+    ids = set(lab_ids)
+    waiting = set(session.scalars(select(Job.lab_id).distinct().where(_runnable(now))).all())
+    labs = ids | waiting
+    running = quotas.running_by_lab(session, labs, now)
+    limits = quotas.limits_by_lab(session, labs, rules.defaults)
+
+    def limit(lab_id: str) -> int:
+        return (limits.get(lab_id) or rules.defaults).max_running_jobs
+
+    open_labs = {lab_id for lab_id in waiting if running.get(lab_id, 0) < limit(lab_id)}
+    return {lab_id: limit(lab_id) if open_labs - {lab_id} else None for lab_id in ids}
+
+
+def _oldest_first(session: Session, which: ColumnElement[bool]) -> list[tuple[str, str, str]]:
+    """(id, kind, lab) of the jobs, oldest first."""
+    rows = session.execute(select(Job.id, Job.kind, Job.lab_id).where(which).order_by(Job.created_at, Job.id)).all()
+    return [(job_id, kind, lab_id) for job_id, kind, lab_id in rows]
+
+
+def within_share(
+    session: Session, candidates: list[tuple[str, str, str]], rules: quotas.Policy, now: dt.datetime
+) -> list[tuple[str, str, str]]:
+    """Of the (id, kind, lab) candidates to ring, oldest first, those the fair share lets run now:
+    of a lab with a running limit, as many as its free places; of any other, all."""
+    labs = {lab_id for _, _, lab_id in candidates}
+    limits = running_limits(session, labs, rules, now)
+    running = quotas.running_by_lab(session, labs, now)
+    kept = []
+    for job_id, kind, lab_id in candidates:
+        limit = limits.get(lab_id)
+        if limit is None or running.get(lab_id, 0) < limit:
+            kept.append((job_id, kind, lab_id))
+            running[lab_id] = running.get(lab_id, 0) + 1
+    return kept
+
+
+def ring_waiting(session: Session, ring: Callable[[str, str], None], rules: quotas.Policy) -> int:
+    """Ring the jobs waiting unrung (kept waiting by the fair share, or whose ring was lost) that
+    may run now (within_share). A worker calls it after each job, when its place frees; the
+    reaper does the same each round. Returns how many were rung."""
+    now = utcnow()
+    unrung = and_(_runnable(now), Job.lease_owner.is_(None), Job.enqueued_at.is_(None))
+    candidates = _oldest_first(session, unrung)
+    if not candidates:
+        return 0
+    to_ring = []
+    for job_id, kind, _ in within_share(session, candidates, rules, now):
+        if _changed(session, update(Job).where(Job.id == job_id, unrung).values(enqueued_at=now)):
+            to_ring.append((kind, job_id))
+    session.commit()
+    for kind, job_id in to_ring:  # after commit, as in reap
+        try:
+            ring(kind, job_id)
+        except Exception as e:  # broker down: unrung again, for the reaper
+            log.warning("could not enqueue %s %s: %s", kind, job_id, e)
+            session.execute(update(Job).where(Job.id == job_id, Job.lease_owner.is_(None)).values(enqueued_at=None))
+            session.commit()
+    return len(to_ring)
 
 
 def _requeue_expired(session: Session, now: dt.datetime, counts: dict[str, int]) -> list[tuple[str, str]]:
@@ -327,6 +449,10 @@ ROLLUPS: dict[str, Rollup] = {
         sums=("updates", "total_updates", "episodes", "env_steps"),
         stage="training",
         stage_done="assembling",
+    ),
+    # The replicates of a fit's recovery check (app/services/recoveries.py, worker/recovery.py).
+    "recovery-rep": Rollup(
+        "replicates", "replicate", options=("replicate",), stage="fitting", stage_done="summarising"
     ),
 }
 _DEFAULT_ROLLUP = Rollup("children", "index")

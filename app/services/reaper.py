@@ -1,7 +1,8 @@
 """The reaper: a background thread of the API that requeues jobs whose worker died, rings again
-for queued jobs nobody claimed, settles trainings that ended badly, fails the fit reports whose
-worker died while building them (app.services.reports.reap_reports: the fit stays succeeded), and
-now and then removes artifact folders whose row never committed."""
+for queued jobs nobody claimed (and those the fair share kept waiting, as places free), settles
+trainings that ended badly, fails the fit reports whose worker died while building them
+(app.services.reports.reap_reports: the fit stays succeeded), and now and then removes artifact
+folders whose row never committed (or that a worker wrote after a purge)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import time
 from typing import Any
 
 from app.core.broker import enqueue
+from app.services import quotas
 from app.services.cleanup import sweep_orphans
 from app.services.jobs import reap
 from app.services.reports import reap_reports
@@ -39,7 +41,10 @@ class Reaper:
         state = self.state
         with state.sessions() as session:
             counts = reap(
-                session, lambda kind, job_id: enqueue(state.celery, kind, job_id), state.settings.requeue_after_seconds
+                session,
+                lambda kind, job_id: enqueue(state.celery, kind, job_id),
+                state.settings.requeue_after_seconds,
+                quotas.policy(state.settings),  # jobs the fair share kept waiting are rung as places free
             )
             # A training the reaper gave up on (or any that ended badly) stops showing as
             # `training` now, not at the next admin request.

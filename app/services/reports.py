@@ -22,7 +22,7 @@ from typing import Any
 from sqlalchemy import CursorResult, Executable, select, update
 from sqlalchemy.orm import Session
 
-from app.core.problems import Problem
+from app.core.problems import Problem, not_found
 from app.db.orm import Job, utcnow
 from app.db.repositories import Jobs
 from app.ingest.canonical import load_canonical, subject_rows
@@ -253,6 +253,10 @@ def surface(session: Session, store: LocalStore, lab_id: str, fit_id: str, x: st
         data, png = compute_surface(session, store, job, x, y, n)
         store.put(json_key, json.dumps(data, allow_nan=False).encode())
         store.put(png_key, png)
+        if session.scalar(select(Job.id).where(Job.id == job.id)) is None:
+            # purged while this request computed (app.services.purge): what it wrote goes too
+            store.delete_prefix(keys.fit_prefix(job.id))
+            raise not_found("fit")
     return Surface(store.get(json_key if fmt == "json" else png_key), cached)
 
 

@@ -30,6 +30,7 @@ from app.db.orm import EnsembleVersion, Job
 from app.db.repositories import Jobs
 from app.schemas.trainings import TrainingCreate, TrainingList, TrainingOut
 from app.services import jobs as job_rows
+from app.services import quotas
 from app.services.idempotency import Answer, IdempotentRequest, replay
 from app.services.registry import version
 from models.agent.td3 import config_to_dict, preset
@@ -53,9 +54,11 @@ def create(
     key_id: str,
     max_attempts: int,
     idempotency_key: str | None,
+    rules: quotas.Policy,
 ) -> Answer:
     """Reserve the next version of body.name as `training` with its job (and, for K ≥ 2 members,
-    the members' child jobs); queue the job, or the members."""
+    the members' child jobs); queue the job, or the members. Past the lab's active-jobs quota: 429,
+    and the version is not reserved (the same transaction)."""
     # members left out when 1: a one-network request hashes as it did before the field existed.
     dumped = body.model_dump_json(exclude={"members"} if body.members == 1 else None)
     request = IdempotentRequest(lab_id, CREATE_ENDPOINT, idempotency_key, hashlib.sha256(dumped.encode()).hexdigest())
@@ -121,7 +124,7 @@ def create(
         out = training_out(job)
         return Answer(202, json.loads(out.model_dump_json()), out.links["self"])
 
-    return job_rows.submit(session, celery, [job, *members], request, answer)
+    return job_rows.submit(session, celery, [job, *members], request, answer, rules)
 
 
 def member_job(parent: Job, k: int, max_attempts: int) -> Job:

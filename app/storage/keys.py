@@ -4,6 +4,9 @@ input), in one place for the API and the worker alike:
     datasets/<id>/canonical.csv, datasets/<id>/upload        a dataset (app/services/datasets.py)
     fits/<id>/result.json, fits/<id>/report/<name>           a fit's result and report (worker/fit.py)
     fits/<id>/surface/<x>.<y>.<n>.{png,json}                 likelihood surfaces, cached
+    fits/<id>/beliefs.{parquet,nwb}                          the agent's beliefs per step (worker/beliefs.py)
+    fits/<id>/exports/{inference-data.nc,trials.parquet}     a fit's exports, cached (app/services/exports.py)
+    fits/<id>/recoveries/<job id>/plot.png                   a recovery check of the fit (worker/recovery.py)
     ensembles/<name>/<version>[.checkpoint]                  a registered bundle, a training's checkpoint
     ensembles/<name>/<version>.members/<k>[.checkpoint]      member k of an ensemble training: its bundle
                                                              and checkpoint, until the version is registered
@@ -28,8 +31,14 @@ def dataset_upload_key(dataset_id: str) -> str:
     return f"{dataset_prefix(dataset_id)}/upload"
 
 
+def fit_prefix(fit_id: str) -> str:
+    """Everything derived from a fit (its result, report, surfaces, beliefs) lives under this
+    folder: a purge removes it whole (app/services/purge.py)."""
+    return f"{FITS}/{fit_id}"
+
+
 def fit_result_key(fit_id: str) -> str:
-    return f"{FITS}/{fit_id}/result.json"
+    return f"{fit_prefix(fit_id)}/result.json"
 
 
 def report_prefix(fit_id: str) -> str:
@@ -43,6 +52,24 @@ def report_key(fit_id: str, name: str) -> str:
 
 def surface_key(fit_id: str, x: str, y: str, n: int, ext: str) -> str:
     return f"{FITS}/{fit_id}/surface/{x}.{y}.{n}.{ext}"
+
+
+def beliefs_key(fit_id: str, ext: str) -> str:
+    """The fit's belief table: `parquet` (the table every format is served from) or `nwb` (the
+    dataset's NWB upload with the table added, for a dataset uploaded as NWB)."""
+    assert ext in ("parquet", "nwb")
+    return f"{FITS}/{fit_id}/beliefs.{ext}"
+
+
+EXPORTS = ("inference-data.nc", "trials.parquet")
+
+
+def export_key(fit_id: str, name: str) -> str:
+    """A fit's export, computed from its result on first request: `inference-data.nc` (ArviZ
+    InferenceData as netCDF) or `trials.parquet` (the per-trial table). Under the fit's folder,
+    so a purge removes it with the rest."""
+    assert name in EXPORTS
+    return f"{FITS}/{fit_id}/exports/{name}"
 
 
 def bundle_key(name: str, version: int) -> str:
@@ -67,3 +94,9 @@ def member_bundle_key(name: str, version: int, member: int) -> str:
 def member_checkpoint_key(name: str, version: int, member: int) -> str:
     """Member `member`'s checkpoint, so that its redelivered job resumes."""
     return f"{members_prefix(name, version)}/{int(member)}.checkpoint"
+
+
+def recovery_plot_key(fit_id: str, recovery_id: str) -> str:
+    """The figure of a recovery check of the fit: under the fit's folder, so a purge of the fit
+    removes it with the rest."""
+    return f"{FITS}/{fit_id}/recoveries/{recovery_id}/plot.png"

@@ -72,6 +72,34 @@ class LocalStore:
             shutil.rmtree(staging, ignore_errors=True)
             raise
 
+    def keys_under(self, prefix: str) -> list[str]:
+        """Every key stored under a folder key (or the key itself if it is a file), sorted; files
+        still being written (.tmp-*) included: they are on disk."""
+        path = self._path(prefix)
+        if path.is_file():
+            return [prefix]
+        if not path.is_dir():
+            return []
+        return sorted(str(p.relative_to(self.root)) for p in path.rglob("*") if p.is_file())
+
+    def size_under(self, prefix: str) -> int:
+        """Bytes on disk under a folder key (or of the key itself): what a quota counts."""
+        path = self._path(prefix)
+        if path.is_file():
+            return path.stat().st_size
+        if not path.is_dir():
+            return 0
+        total = 0
+        stack = [path]
+        while stack:  # os.scandir: one system call per folder, the sizes from its entries
+            with os.scandir(stack.pop()) as entries:
+                for entry in entries:
+                    if entry.is_dir(follow_symlinks=False):
+                        stack.append(Path(entry.path))
+                    elif entry.is_file(follow_symlinks=False):
+                        total += entry.stat(follow_symlinks=False).st_size
+        return total
+
     def list_prefix(self, prefix: str) -> list[str]:
         base = self._path(prefix)
         if not base.is_dir():

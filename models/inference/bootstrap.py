@@ -58,6 +58,10 @@ def parametric_bootstrap(
     fixed components; each replicate has its own seed, so replicates can run anywhere in any order
     and the result does not depend on `workers` (processes, one torch thread each; 1: in this one,
     over its torch threads as fit spreads them, which gives the same bits).
+
+    Returns the intervals, std and bias of the free components, and the refits themselves as
+    `draws`: `theta` (free component → B estimates) and `motor_noise` (channel → B estimates), in
+    replicate order (what models.inference.inference_data exports as draws).
     """
     spec = ensemble.spec
     if replicates < 2:
@@ -80,7 +84,9 @@ def parametric_bootstrap(
             done(b, bootstrap_replicate(ensemble, trials, result, b, options))
     else:
         _bootstrap_in_processes(ensemble, trials, result, replicates, options, workers, done, should_cancel)
-    est = torch.tensor([[estimates[b][name] for name in result.free] for b in range(replicates)], dtype=torch.float64)
+    est = torch.tensor(
+        [[estimates[b]["theta"][name] for name in result.free] for b in range(replicates)], dtype=torch.float64
+    )
     lo = torch.quantile(est, 0.05, dim=0)
     hi = torch.quantile(est, 0.95, dim=0)
     return {
@@ -90,6 +96,12 @@ def parametric_bootstrap(
         "bias": {n: float(est[:, j].mean() - theta_hat[spec.index(n)]) for j, n in enumerate(result.free)},
         "wall_s": time.monotonic() - t0,
         "workers": workers,
+        "draws": {
+            "theta": {n: est[:, j].tolist() for j, n in enumerate(result.free)},
+            "motor_noise": {
+                c: [float(estimates[b]["motor_noise"][c]) for b in range(replicates)] for c in result.motor_noise
+            },
+        },
     }
 
 
@@ -127,7 +139,8 @@ def _bootstrap_in_processes(
 
 
 def bootstrap_replicate(ensemble: Ensemble, trials: Trials, result: FitResult, b: int, options: FitOptions) -> dict:
-    """One replicate: simulate from θ̂, refit from θ̂. Returns the refitted θ (named)."""
+    """One replicate: simulate from θ̂, refit from θ̂. Returns the refit's θ and motor noise, named:
+    {"theta": {component: value}, "motor_noise": {channel: std}}."""
     spec = ensemble.spec
     gen = torch.Generator().manual_seed(options.seed * 100_003 + b + 1)
     motor = (result.motor_noise["action_v"], result.motor_noise["action_w"])
@@ -144,32 +157,74 @@ def bootstrap_replicate(ensemble: Ensemble, trials: Trials, result: FitResult, b
             sigma_a_start=motor,
         ),
     )
-    return refit.theta
+    return {"theta": refit.theta, "motor_noise": refit.motor_noise}
 
 
 def recovery_replicate(
-    ensemble: Ensemble, trials: Trials, result: FitResult, b: int, options: FitOptions = FitOptions()
+    ensemble: Ensemble,
+    trials: Trials,
+    fitted: dict,
+    replicate: int,
+    options: FitOptions = FitOptions(),
+    progress: Callable[[dict], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+    on_phase: Callable[[dict], None] | None = None,
 ) -> dict:
-    """One replicate of the design check: trials simulated at θ̂ with the dataset's own starts (and
-    so its trial count and target layout), fitted as a lab's fit is (from random starts, with
-    intervals). Returns its estimates and 90 % intervals."""
+    """One replicate of the design check "can this design identify θ?": trials simulated at the
+    fit's θ̂ and motor noise with the dataset's own starts (so its trial count, target layout and
+    world), fitted as the lab's fit was (its options, from its starts, with intervals) but with the
+    replicate's own seed, so replicates can run anywhere in any order.
+
+    Parameters:
+        ensemble: the fit's ensemble.
+        trials: the fit's trials (only their starts and ids are used).
+        fitted: the fit's result as the API serves it (`estimates`, `motor_noise`, `fixed`).
+        replicate: the replicate's number b (its seed is derived from the options' seed and b).
+        options: the lab's fit options.
+        progress, should_cancel, on_phase: passed to models.inference.fit.
+
+    Returns {"replicate", "seed", "estimates", "intervals", "converged", "wall_s"}.
+
+    Example:
+        rows = [recovery_replicate(ens, trials, result_json, b, options) for b in range(20)]
+        summary = summarise_recovery(result_json["estimates"], result_json["free"], rows)
+    """
+    t0 = time.monotonic()
     spec = ensemble.spec
-    seed = options.seed * 100_003 + 50_000 + b
+    seed = options.seed * 100_003 + 50_000 + replicate
     gen = torch.Generator().manual_seed(seed)
-    motor = (result.motor_noise["action_v"], result.motor_noise["action_w"])
-    sim = simulate_like(ensemble, trials, spec.theta_vector(result.theta), motor, gen)
-    refit = fit(ensemble, sim, options.replaced(fixed=result.fixed, seed=seed))
+    motor = (float(fitted["motor_noise"]["action_v"]), float(fitted["motor_noise"]["action_w"]))
+    truth = {k: float(v) for k, v in fitted["estimates"].items()}
+    sim = simulate_like(ensemble, trials, spec.theta_vector(truth), motor, gen)
+    fixed = {k: float(v) for k, v in (fitted.get("fixed") or {}).items()}
+    refit = fit(
+        ensemble,
+        sim,
+        options.replaced(fixed=fixed, seed=seed),
+        progress=progress,
+        should_cancel=should_cancel,
+        on_phase=on_phase,
+    )
     return {
+        "replicate": replicate,
+        "seed": seed,
         "estimates": refit.theta,
         "intervals": {k: list(v) for k, v in refit.intervals.items()},
         "converged": refit.converged,
+        "wall_s": round(time.monotonic() - t0, 2),
     }
 
 
 def summarise_recovery(truth: dict[str, float], free: list[str], replicates: list[dict]) -> dict:
     """Can this design identify θ? Over the replicates fitted at the truth θ̂: per free component the
-    bias and spread of the estimates (also relative to the truth) and how often the 90 % interval
-    held the truth."""
+    bias and spread of the estimates (also relative to the truth), their median absolute error, and
+    how often the 90 % interval held the truth, with its binomial standard error (17 of 20 is a
+    noisy figure: ± 8 %).
+
+    Example:
+        summarise_recovery({"gain_v": 0.4}, ["gain_v"], [{"estimates": {"gain_v": 0.41},
+            "intervals": {"gain_v": [0.38, 0.44]}, "converged": True}])
+    """
     per = {}
     for name in free:
         est = torch.tensor([r["estimates"][name] for r in replicates], dtype=torch.float64)
@@ -180,13 +235,18 @@ def summarise_recovery(truth: dict[str, float], free: list[str], replicates: lis
         ]
         bias = float(est.mean() - truth[name])
         spread = float(est.std()) if len(est) > 1 else 0.0
+        coverage = sum(held) / len(held) if held else None
         per[name] = {
             "truth": truth[name],
             "bias": bias,
             "spread": spread,
+            "median_abs_error": float((est - truth[name]).abs().median()),
             "relative_bias": bias / abs(truth[name]) if truth[name] else None,
             "relative_spread": spread / abs(truth[name]) if truth[name] else None,
-            "coverage_90": sum(held) / len(held) if held else None,
+            "coverage_90": coverage,
+            "coverage_90_se": (coverage * (1 - coverage) / len(held)) ** 0.5 if coverage is not None else None,
+            "held": sum(held),
+            "intervals": len(held),
         }
     return {
         "replicates": len(replicates),

@@ -84,7 +84,7 @@ def goodness_of_fit(
     expected = float(rows.sum()) * per_row
     total = float(data_ll.sum())
     sd = math.sqrt(max(per_row_var, 1e-300) * float(rows.sum()) * (1.0 + float(rows.sum() / sim_rows.sum())))
-    z_trial = (data_ll - rows * per_row) / (per_row_var * rows).clamp_min(1e-300).sqrt()
+    z_trial = trial_z(data_ll, rows, per_row, per_row_var)
     worst = torch.argsort(z_trial)[:WORST_TRIALS]
     ids = trials.ids if trials.ids is not None else list(range(1, trials.n + 1))
     return {
@@ -103,6 +103,13 @@ def goodness_of_fit(
             if float(z_trial[i]) < -MISFIT_Z
         ],
     }
+
+
+def trial_z(log_likelihood: torch.Tensor, rows: torch.Tensor, per_row: float, per_row_var: float) -> torch.Tensor:
+    """Each trial's z_n = (ℓ_n − T_n m̄) / √(v̂ T_n): its log-likelihood ℓ_n against what the model's
+    own behaviour gives for as many rows T_n (m̄, v̂: goodness_of_fit's `per_row` simulated mean and
+    variance). Below −MISFIT_Z a trial is among the worst."""
+    return (log_likelihood - rows * per_row) / (per_row_var * rows).clamp_min(1e-300).sqrt()
 
 
 def box_edges(params: Parameters) -> list[dict]:

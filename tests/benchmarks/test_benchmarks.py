@@ -185,3 +185,10 @@ def test_recovery_set_overrides_fit_options_and_refuses_what_is_not_one(capsys):
         assert exit_.value.code == 2
         message = capsys.readouterr().err.strip().splitlines()[-1]
         assert message.startswith("python -m benchmarks.recovery: error: --set:") and repr(bad) in message
+
+
+def test_beliefs_benchmark_quick_reports_the_table():
+    report = _last_json(["benchmarks.beliefs", "--quick", "--particles", "16"])
+    assert report["benchmark"] == "beliefs" and report["trials"] == 30 and report["threads"] == 1
+    assert report["rows"] > report["trials"] and report["wall_s"] > 0 and report["particles"] == 16
+    assert len(report["chunk_done_s"]) == -(-30 // report["chunk_trials"])

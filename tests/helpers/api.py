@@ -58,13 +58,13 @@ def snapshot(settings) -> dict:
     """Row counts of what a request could write, and every file in the artifact store."""
     from sqlalchemy import func, select
 
-    from app.db.orm import ApiKey, Dataset, EnsembleVersion, IdempotencyRecord, Job
+    from app.db.orm import ApiKey, AuditEvent, Dataset, EnsembleVersion, IdempotencyRecord, Job
     from app.db.session import session_factory
 
     with session_factory(settings.resolved_database_url)() as session:
         counts = {
             t.__tablename__: session.scalar(select(func.count()).select_from(t))
-            for t in (Dataset, Job, IdempotencyRecord, EnsembleVersion, ApiKey)
+            for t in (Dataset, Job, IdempotencyRecord, EnsembleVersion, ApiKey, AuditEvent)
         }
     root = settings.resolved_artifact_dir
     files = sorted(str(p.relative_to(root)) for p in root.rglob("*")) if root.exists() else []

@@ -13,7 +13,7 @@ from app.core.problems import PROBLEM_RESPONSE as PROBLEM
 from app.schemas.common import JobStatus
 from app.schemas.ensembles import AliasMove, AliasOut
 from app.schemas.trainings import TrainingCreate, TrainingList, TrainingOut
-from app.services import registry, trainings
+from app.services import quotas, registry, trainings
 
 router = APIRouter(prefix="/v1/admin", tags=["admin"])
 NAME = r"^[a-z][a-z0-9-]{0,99}$"
@@ -36,7 +36,16 @@ def create_training(
     idempotency_key: Annotated[str | None, Header()] = None,
 ) -> JSONResponse:
     return respond(
-        trainings.create(session, celery, body, admin.lab_id, admin.key_id, settings.max_attempts, idempotency_key)
+        trainings.create(
+            session,
+            celery,
+            body,
+            admin.lab_id,
+            admin.key_id,
+            settings.max_attempts,
+            idempotency_key,
+            quotas.policy(settings),
+        )
     )
 
 

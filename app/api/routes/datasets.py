@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, Response, UploadFile
+from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from fastapi.responses import JSONResponse
 
 from app.api.deps import (
@@ -20,7 +20,7 @@ from app.api.deps import (
 )
 from app.core.problems import PROBLEM_RESPONSE as PROBLEM
 from app.schemas.datasets import DatasetList, DatasetOut
-from app.services import datasets
+from app.services import datasets, purge, quotas
 
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
 # OpenAPI links: what a client (or a stateful fuzzer) can do next with a new dataset.
@@ -58,6 +58,7 @@ METADATA_HELP = (
         413: PROBLEM,
         422: PROBLEM,
         503: PROBLEM,
+        507: PROBLEM,
     },
     openapi_extra={
         "requestBody": {
@@ -81,7 +82,16 @@ def create_dataset(
 ) -> JSONResponse:
     upload = datasets.Upload(file.file.read(), file.filename, file.content_type, metadata)
     return respond(
-        datasets.create(session, store, pool, upload, caller.lab_id, settings.max_upload_rows, idempotency_key)
+        datasets.create(
+            session,
+            store,
+            pool,
+            upload,
+            caller.lab_id,
+            settings.max_upload_rows,
+            idempotency_key,
+            quotas.policy(settings),
+        )
     )
 
 
@@ -97,13 +107,31 @@ def get_dataset(dataset_id: str, session: SessionDep, caller: CallerDep) -> Data
     return datasets.get(session, caller.lab_id, dataset_id)
 
 
+PURGE_HELP = (
+    "true: delete for good, with its fits, their files and the records naming them (audited); a "
+    "job of it that still holds a worker is cancelled and the answer is 409 with Retry-After: send "
+    "the request again. Works on a dataset deleted softly before. false (the default): soft delete"
+)
+
+
 @router.delete(
     "/{dataset_id}",
     status_code=204,
     operation_id="delete_dataset",
-    responses={404: PROBLEM},
-    summary="Delete a dataset and its fits (queued fits are cancelled, running ones asked to stop)",
+    responses={404: PROBLEM, 409: PROBLEM},
+    summary="Delete a dataset and its fits (queued fits are cancelled, running ones asked to stop); "
+    "with purge=true for good",
 )
-def delete_dataset(dataset_id: str, session: SessionDep, caller: CallerDep) -> Response:
-    datasets.delete(session, caller.lab_id, dataset_id)
+def delete_dataset(
+    dataset_id: str,
+    session: SessionDep,
+    store: StoreDep,
+    settings: SettingsDep,
+    caller: CallerDep,
+    purge_: Annotated[bool, Query(alias="purge", description=PURGE_HELP)] = False,
+) -> Response:
+    if purge_:
+        purge.purge_dataset(session, store, caller.lab_id, dataset_id, caller.key_id, settings.heartbeat_seconds)
+    else:
+        datasets.delete(session, caller.lab_id, dataset_id)
     return Response(status_code=204)

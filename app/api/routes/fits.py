@@ -3,14 +3,26 @@ them, compare them, cancel them."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Query
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Response
 from fastapi.responses import JSONResponse
 
-from app.api.deps import CallerDep, CeleryDep, IdempotencyKey, Limit, Offset, SessionDep, SettingsDep, respond
+from app.api.deps import (
+    CallerDep,
+    CeleryDep,
+    IdempotencyKey,
+    Limit,
+    Offset,
+    SessionDep,
+    SettingsDep,
+    StoreDep,
+    respond,
+)
 from app.core.problems import PROBLEM_RESPONSE as PROBLEM
 from app.schemas.common import JobStatus
 from app.schemas.fits import FitComparisonOut, FitCreate, FitGroupOut, FitList, FitOut
-from app.services import fits
+from app.services import fits, purge, quotas
 
 router = APIRouter(prefix="/v1/fits", tags=["fits"])
 LINKS = {
@@ -37,7 +49,11 @@ def create_fit(
     caller: CallerDep,
     idempotency_key: IdempotencyKey = None,
 ) -> JSONResponse:
-    return respond(fits.create(session, celery, body, caller.lab_id, settings.max_attempts, idempotency_key))
+    return respond(
+        fits.create(
+            session, celery, body, caller.lab_id, settings.max_attempts, idempotency_key, quotas.policy(settings)
+        )
+    )
 
 
 @router.get(
@@ -89,3 +105,33 @@ def get_fit(fit_id: str, session: SessionDep, caller: CallerDep) -> FitOut:
 )
 def cancel_fit(fit_id: str, session: SessionDep, caller: CallerDep) -> FitOut:
     return fits.cancel(session, caller.lab_id, fit_id)
+
+
+PURGE_HELP = (
+    "true: delete for good, with its child jobs, the jobs derived from it (its beliefs), every file "
+    "under its folder (result, report, surfaces, beliefs) and the records naming it (audited); while "
+    "a job of it holds a worker it is cancelled and the answer is 409 with Retry-After: send the "
+    "request again. Works on a fit deleted softly before. false (the default): soft delete"
+)
+
+
+@router.delete(
+    "/{fit_id}",
+    status_code=204,
+    operation_id="delete_fit",
+    responses={404: PROBLEM, 409: PROBLEM},
+    summary="Delete a fit (a queued one is cancelled, a running one asked to stop); with purge=true for good",
+)
+def delete_fit(
+    fit_id: str,
+    session: SessionDep,
+    store: StoreDep,
+    settings: SettingsDep,
+    caller: CallerDep,
+    purge_: Annotated[bool, Query(alias="purge", description=PURGE_HELP)] = False,
+) -> Response:
+    if purge_:
+        purge.purge_fit(session, store, caller.lab_id, fit_id, caller.key_id, settings.heartbeat_seconds)
+    else:
+        fits.delete(session, caller.lab_id, fit_id)
+    return Response(status_code=204)

@@ -45,6 +45,8 @@ class Ctx:
     columns: dict  # the simulated dataset (24 trials; trial 1 is file rows 2–12)
     csv: bytes
     dataset: str | None = None  # id of an uploaded dataset, for cases that need one
+    fit: str | None = None  # id of a fit of that dataset, for cases that need one (their setup makes it)
+    other_key: str | None = None  # the lab's key, for cases that act as an admin (their setup sets it)
 
     @property
     def headers(self):
@@ -281,9 +283,109 @@ class Bad:
     max_seconds: float = 10.0  # for the answer
 
 
+def _as_admin(ctx: Ctx):
+    """Send as an admin (the lab's key kept in ctx.other_key); the key is made before the snapshot."""
+    from app.services.keys import create_key
+
+    with ctx.client.app.state.sessions() as session:
+        ctx.other_key, ctx.key = ctx.key, create_key(session, "hostile-admin", admin=True)
+
+
+def _as_admin_with_revoked_lab_key(ctx: Ctx):
+    from app.services.keys import revoke
+
+    _as_admin(ctx)
+    with ctx.client.app.state.sessions() as session:
+        revoke(session, ctx.other_key.split("_", 2)[1], actor="cli")
+
+
+def _lab_key_path(action: str):
+    """POST /v1/admin/keys/<the lab's key id>/<action>."""
+
+    def send(ctx: Ctx):
+        key_id = ctx.other_key.split("_", 2)[1]
+        return ctx.client.post(f"/v1/admin/keys/{key_id}/{action}", headers=ctx.headers)
+
+    return send
+
+
 def _reuse_idempotency_key(ctx: Ctx):
     r = fit({"dataset": "$DATASET"}, **{"Idempotency-Key": "retry-7"})(ctx)
     assert r.status_code == 202, r.text
+
+
+def _fit_of_dataset(ctx: Ctx, succeeded: bool = True):
+    """A fit of ctx.dataset (made before the snapshot), marked succeeded with a result as the
+    worker writes one unless `succeeded` is false (then it stays queued)."""
+    from app.db.orm import Job
+
+    r = fit({"dataset": "$DATASET"})(ctx)
+    assert r.status_code == 202, r.text
+    ctx.fit = r.json()["id"]
+    if succeeded:
+        with ctx.client.app.state.sessions() as session:
+            job = session.get(Job, ctx.fit)
+            job.status = "succeeded"
+            job.result = {"estimates": {"gain_v": 1.6}, "sigma_a": 0.05, "dataset": job.dataset_id}
+            session.commit()
+
+
+def _queued_fit(ctx: Ctx):
+    _fit_of_dataset(ctx, succeeded=False)
+
+
+def beliefs(query: str):
+    """GET /v1/fits/<ctx.fit>/beliefs<query>."""
+
+    def send(ctx: Ctx):
+        return ctx.client.get(f"/v1/fits/{ctx.fit}/beliefs{query}", headers=ctx.headers)
+
+    return send
+
+
+def export(route: str):
+    """GET /v1/fits/<ctx.fit>/<route> (an export: inference-data or trials.parquet)."""
+
+    def send(ctx: Ctx):
+        return ctx.client.get(f"/v1/fits/{ctx.fit}/{route}", headers=ctx.headers)
+
+    return send
+
+
+def recovery(body: bytes):
+    """POST /v1/fits/<ctx.fit>/recovery with this raw JSON body."""
+
+    def send(ctx: Ctx):
+        return ctx.client.post(
+            f"/v1/fits/{ctx.fit}/recovery",
+            content=body,
+            headers={**ctx.headers, "Content-Type": "application/json"},
+        )
+
+    return send
+
+
+def _running_fit(ctx: Ctx):
+    """A fit of ctx.dataset claimed by a worker (running, its lease live): a purge must wait."""
+    from app.services import jobs as job_rows
+
+    _fit_of_dataset(ctx, succeeded=False)
+    with ctx.client.app.state.sessions() as session:
+        assert job_rows.claim(session, ctx.fit, "hostile-worker", 300) is not None
+
+
+def delete(path: str):
+    """DELETE of a path in which $DATASET and $FIT are ctx's dataset and fit."""
+
+    def send(ctx: Ctx):
+        filled = path.replace("$DATASET", ctx.dataset or "").replace("$FIT", ctx.fit or "")
+        return ctx.client.delete(filled, headers=ctx.headers)
+
+    return send
+
+
+def put_quotas(lab: str, body: bytes):
+    return raw("PUT", f"/v1/admin/labs/{lab}/quotas", body, "application/json")
 
 
 DEEP = 100_000
@@ -1167,10 +1269,424 @@ CORPUS = [
         "method-not-allowed",
     ),
     Bad("unknown-route", get("/v1/../../etc/passwd"), 404, ("no route matches",), "not-found"),
+    # -- a fit's beliefs: the query, checked before anything is computed ------------------------------
+    *(
+        Bad(f"beliefs-{name}", beliefs(query), 422, says, slug, needs_dataset=True, setup=_fit_of_dataset)
+        for name, query, says, slug in (
+            ("format-unknown", "?format=xlsx", ("query.format",), "invalid-request"),
+            ("retry-not-a-bool", "?retry=maybe", ("query.retry",), "invalid-request"),
+            ("trials-empty-item", "?trials=1,,2", ("without empty items",), "invalid-beliefs-request"),
+            ("trials-empty", "?trials=", ("without empty items",), "invalid-beliefs-request"),
+            ("trials-nul", "?trials=1,%00", ("printable",), "invalid-beliefs-request"),
+            ("trial-id-very-long", "?trials=" + "7" * 101, ("1–100 printable",), "invalid-beliefs-request"),
+            ("trials-too-many", "?trials=" + ",".join(["1"] * 1001), ("at most 1000",), "invalid-beliefs-request"),
+            ("trials-too-long", "?trials=" + "1" * 8001, ("query.trials", "at most 8000"), "invalid-request"),
+            ("trial-unknown", "?trials=1,9999", ("no trial 9999",), "invalid-beliefs-request"),
+            ("trial-traversal", "?trials=..%2F..%2Fetc", ("no trial ../../etc",), "invalid-beliefs-request"),
+            ("nwb-not-offered", "?format=nwb", ("nwb not offered",), "invalid-beliefs-request"),
+        )
+    ),
+    Bad(
+        "beliefs-fit-not-succeeded",
+        beliefs("?format=csv"),
+        409,
+        ("the fit is queued",),
+        "fit-not-succeeded",
+        needs_dataset=True,
+        setup=_queued_fit,
+    ),
+    Bad("beliefs-fit-id-nul", get("/v1/fits/%00/beliefs"), 404, ("no fit with that id",), "not-found"),
+    # -- a fit's exports (inference data, trials table): the id, the fit's state, what its result has --
+    *(
+        case
+        for route in ("inference-data", "trials.parquet")
+        for case in (
+            Bad(f"{route}-fit-id-nul", get(f"/v1/fits/%00/{route}"), 404, ("no fit with that id",), "not-found"),
+            Bad(f"{route}-fit-id-dots", get(f"/v1/fits/%2e%2e/{route}"), 404, ("no fit with that id",), "not-found"),
+            Bad(
+                f"{route}-fit-id-unknown",
+                get(f"/v1/fits/{'0' * 32}/{route}"),
+                404,
+                ("no fit with that id",),
+                "not-found",
+            ),
+            Bad(
+                f"{route}-fit-id-very-long",
+                get(f"/v1/fits/{'f' * 10_000}/{route}"),
+                404,
+                ("no fit with that id",),
+                "not-found",
+            ),
+            Bad(
+                f"{route}-fit-id-traversal",
+                get(f"/v1/fits/..%2F..%2Fdatasets/{route}"),
+                404,
+                ("no route matches",),
+                "not-found",
+            ),
+            Bad(
+                f"{route}-fit-not-succeeded",
+                export(route),
+                409,
+                ("the fit is queued",),
+                "fit-not-succeeded",
+                needs_dataset=True,
+                setup=_queued_fit,
+            ),
+            Bad(
+                f"{route}-nothing-to-export",  # a result without per-trial log-likelihoods
+                export(route),
+                404,
+                ("no per-trial log-likelihoods",),
+                "export-unavailable",
+                needs_dataset=True,
+                setup=_fit_of_dataset,
+            ),
+        )
+    ),
+    # -- a recovery check of a fit: the replicates bounded, the fit succeeded -------------------------
+    *(
+        Bad(f"recovery-{name}", recovery(body), 422, says, slug, needs_dataset=True, setup=_fit_of_dataset)
+        for name, body, says, slug in (
+            ("one-replicate", b'{"replicates": 1}', ("replicates", "greater than or equal to 2"), "invalid-request"),
+            ("too-many", b'{"replicates": 101}', ("replicates", "less than or equal to 100"), "invalid-request"),
+            ("replicates-huge", b'{"replicates": 1e308}', ("replicates",), "invalid-request"),
+            ("replicates-text", b'{"replicates": "many"}', ("replicates",), "invalid-request"),
+            ("replicates-null", b'{"replicates": null}', ("replicates",), "invalid-request"),
+            ("unknown-field", b'{"replicates": 2, "seed": 1}', ("seed", "Extra inputs are not permitted"), None),
+            ("not-json", b'{"replicates": ', ("JSON",), None),
+            ("a-list", b"[20]", ("object",), None),
+        )
+    ),
+    Bad(
+        "recovery-fit-not-succeeded",
+        recovery(b'{"replicates": 2}'),
+        409,
+        ("the fit is queued",),
+        "fit-not-succeeded",
+        needs_dataset=True,
+        setup=_queued_fit,
+    ),
+    Bad("recovery-fit-id-nul", raw("POST", "/v1/fits/%00/recovery"), 404, ("no fit with that id",), "not-found"),
+    Bad("recovery-id-traversal", get("/v1/recoveries/..%2F..%2Fetc"), 404, (), None),
+    Bad("recovery-id-very-long", get("/v1/recoveries/" + "r" * 10_000), 404, ("no recovery with",), "not-found"),
+    Bad("recovery-plot-unknown", get("/v1/recoveries/" + "0" * 32 + "/plot"), 404, ("no recovery",), "not-found"),
+    Bad("recovery-cancel-unknown", raw("POST", "/v1/recoveries/%00/cancel"), 404, ("no recovery",), "not-found"),
+    Bad("recoveries-limit-zero", get("/v1/recoveries?limit=0"), 422, ("query.limit",), "invalid-request"),
+    Bad("recoveries-status-unknown", get("/v1/recoveries?status=lost"), 422, ("query.status",), "invalid-request"),
+    # -- admin: keys and the audit trail ---------------------------------------------------------------
+    Bad("admin-keys-lab-key", get("/v1/admin/keys"), 403, ("needs an admin key",), "forbidden"),
+    Bad(
+        "admin-create-key-lab-key",
+        raw("POST", "/v1/admin/keys", b'{"lab": "mine", "admin": true}', "application/json"),
+        403,
+        ("needs an admin key",),
+        "forbidden",
+    ),
+    Bad("admin-revoke-lab-key", raw("POST", "/v1/admin/keys/0123456789abcdef/revoke"), 403, ("admin",), "forbidden"),
+    Bad("admin-audit-no-key", get("/v1/admin/audit", key=False), 401, ("X-API-Key",), "unauthorized"),
+    Bad(
+        "admin-revoke-unknown",
+        raw("POST", "/v1/admin/keys/0123456789abcdef/revoke"),
+        404,
+        ("no API key '0123456789abcdef'",),
+        "not-found",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-revoke-nul",
+        raw("POST", "/v1/admin/keys/%00/revoke"),
+        404,
+        ("no API key",),
+        "not-found",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-rotate-very-long-id",
+        raw("POST", "/v1/admin/keys/" + "f" * 10_000 + "/rotate"),
+        404,
+        ("no API key",),
+        "not-found",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-revoke-twice",
+        _lab_key_path("revoke"),
+        409,
+        ("already revoked",),
+        "key-revoked",
+        setup=_as_admin_with_revoked_lab_key,
+    ),
+    Bad(
+        "admin-rotate-revoked",
+        _lab_key_path("rotate"),
+        409,
+        ("is revoked",),
+        "key-revoked",
+        setup=_as_admin_with_revoked_lab_key,
+    ),
+    Bad(
+        "admin-rotate-grace-negative",
+        raw("POST", "/v1/admin/keys/0123456789abcdef/rotate", b'{"grace_seconds": -1}', "application/json"),
+        422,
+        ("grace_seconds", "greater than or equal to 0"),
+        "invalid-request",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-rotate-grace-past-int64",
+        raw(
+            "POST",
+            "/v1/admin/keys/0123456789abcdef/rotate",
+            b'{"grace_seconds": 1' + b"0" * 30 + b"}",
+            "application/json",
+        ),
+        422,
+        ("grace_seconds",),
+        "invalid-request",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-rotate-grace-text",
+        raw("POST", "/v1/admin/keys/0123456789abcdef/rotate", b'{"grace_seconds": "1h"}', "application/json"),
+        422,
+        ("grace_seconds",),
+        "invalid-request",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-rotate-unknown-field",
+        raw("POST", "/v1/admin/keys/0123456789abcdef/rotate", b'{"secret": "mine"}', "application/json"),
+        422,
+        ("secret",),
+        "invalid-request",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-create-key-no-lab",
+        raw("POST", "/v1/admin/keys", b"{}", "application/json"),
+        422,
+        ("lab",),
+        "invalid-request",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-create-key-blank-lab",
+        raw("POST", "/v1/admin/keys", b'{"lab": "   "}', "application/json"),
+        422,
+        ("1–200 printable characters",),
+        "invalid-request",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-create-key-nul-lab",
+        raw("POST", "/v1/admin/keys", b'{"lab": "a\\u0000b"}', "application/json"),
+        422,
+        ("1–200 printable characters",),
+        "invalid-request",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-create-key-long-lab",
+        raw("POST", "/v1/admin/keys", ('{"lab": "%s"}' % ("l" * 201)).encode(), "application/json"),
+        422,
+        ("lab", "at most 200 characters"),
+        "invalid-request",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-create-key-admin-text",
+        raw("POST", "/v1/admin/keys", b'{"lab": "x", "admin": "sure"}', "application/json"),
+        422,
+        ("admin",),
+        "invalid-request",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-create-key-not-json",
+        raw("POST", "/v1/admin/keys", b"lab=x", "application/json"),
+        422,
+        ("JSON decode error",),
+        "invalid-request",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-keys-lab-nul",
+        get("/v1/admin/keys?lab=%00"),
+        404,
+        ("no lab named",),
+        "not-found",
+        setup=_as_admin,
+    ),
+    Bad("admin-keys-lab-empty", get("/v1/admin/keys?lab="), 422, ("query.lab",), "invalid-request", setup=_as_admin),
+    Bad(
+        "admin-audit-action-nul",
+        get("/v1/admin/audit?action=key%00"),
+        422,
+        ("query.action",),
+        "invalid-request",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-audit-unknown-lab",
+        get("/v1/admin/audit?lab=nobody"),
+        404,
+        ("no lab named 'nobody'",),
+        "not-found",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-audit-offset-past-int64",
+        get("/v1/admin/audit?offset=99999999999999999999"),
+        422,
+        ("query.offset",),
+        "invalid-request",
+        setup=_as_admin,
+    ),
+    # -- purge (DELETE …?purge=true) -----------------------------------------------------------------
+    Bad(
+        "purge-not-a-bool",
+        delete("/v1/datasets/$DATASET?purge=soon"),
+        422,
+        ("query.purge",),
+        "invalid-request",
+        needs_dataset=True,
+    ),
+    Bad(
+        "purge-fit-not-a-bool",
+        delete("/v1/fits/$FIT?purge=2"),
+        422,
+        ("query.purge",),
+        "invalid-request",
+        needs_dataset=True,
+        setup=_queued_fit,
+    ),
+    Bad(
+        "purge-dataset-unknown",
+        delete("/v1/datasets/0123456789abcdef0123456789abcdef?purge=true"),
+        404,
+        ("no dataset with that id",),
+        "not-found",
+    ),
+    Bad("purge-dataset-nul", delete("/v1/datasets/%00?purge=true"), 404, ("no dataset with that id",), "not-found"),
+    Bad("purge-dataset-dots", delete("/v1/datasets/%2e%2e?purge=true"), 404, ("no dataset with that id",), "not-found"),
+    Bad(
+        "purge-dataset-traversal",
+        delete("/v1/datasets/..%2F..%2Fartifacts?purge=true"),
+        404,
+        ("no route matches",),
+        "not-found",
+    ),
+    Bad("purge-fit-very-long", delete("/v1/fits/" + "f" * 10_000 + "?purge=true"), 404, ("no fit",), "not-found"),
+    Bad("purge-fit-nul", delete("/v1/fits/%00?purge=true"), 404, ("no fit with that id",), "not-found"),
+    Bad(
+        "purge-dataset-as-fit",
+        delete("/v1/fits/$DATASET?purge=true"),
+        404,
+        ("no fit with that id",),
+        "not-found",
+        needs_dataset=True,
+    ),
+    Bad(
+        "purge-running-fit-waits",
+        delete("/v1/datasets/$DATASET?purge=true"),
+        409,
+        ("still hold a worker", "send the same request again"),
+        "purge-waits",
+        needs_dataset=True,
+        setup=_running_fit,
+    ),
+    Bad(
+        "purge-running-fit-itself-waits",
+        delete("/v1/fits/$FIT?purge=true"),
+        409,
+        ("still hold a worker",),
+        "purge-waits",
+        needs_dataset=True,
+        setup=_running_fit,
+    ),
+    # -- quotas ---------------------------------------------------------------------------------------
+    Bad("quotas-no-key", raw("GET", "/v1/quotas", key=False), 401, ("X-API-Key",), "unauthorized"),
+    Bad("admin-quotas-lab-key", get("/v1/admin/labs/lab-a/quotas"), 403, ("needs an admin key",), "forbidden"),
+    Bad(
+        "admin-set-quotas-lab-key",
+        put_quotas("lab-a", b'{"max_active_jobs": 1000000}'),
+        403,
+        ("needs an admin key",),
+        "forbidden",
+    ),
+    Bad(
+        "admin-quotas-unknown-lab",
+        get("/v1/admin/labs/nobody/quotas"),
+        404,
+        ("no lab named 'nobody'",),
+        "not-found",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-quotas-lab-nul",
+        get("/v1/admin/labs/lab%00a/quotas"),
+        404,
+        ("no lab with that name or id",),
+        "not-found",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-quotas-lab-very-long",
+        get("/v1/admin/labs/" + "l" * 10_000 + "/quotas"),
+        404,
+        ("no lab with that name or id",),
+        "not-found",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-quotas-lab-traversal",
+        get("/v1/admin/labs/..%2F..%2Fkeys/quotas"),
+        404,
+        ("no route matches",),
+        "not-found",
+        setup=_as_admin,
+    ),
+    Bad(
+        "admin-set-quotas-unknown-lab",
+        put_quotas("nobody", b"{}"),
+        404,
+        ("no lab named 'nobody'",),
+        "not-found",
+        setup=_as_admin,
+    ),
+    *(
+        Bad(f"admin-set-quotas-{name}", put_quotas("lab-a", body), 422, says, slug, setup=_as_admin)
+        for name, body, says, slug in (
+            ("negative", b'{"max_active_jobs": -1}', ("max_active_jobs", "greater than or equal to 0"), None),
+            ("past-bound", b'{"max_stored_bytes": 1152921504606846976}', ("max_stored_bytes", "less than"), None),
+            ("text", b'{"max_running_jobs": "many"}', ("max_running_jobs", "valid integer"), None),
+            ("numeric-text", b'{"max_running_jobs": "3"}', ("max_running_jobs", "valid integer"), None),
+            ("bool", b'{"max_running_jobs": true}', ("max_running_jobs", "valid integer"), None),
+            ("float", b'{"max_active_jobs": 2.5}', ("max_active_jobs", "valid integer"), None),
+            ("unknown-quota", b'{"max_jobs": 3}', ("max_jobs", "Extra inputs"), None),
+            ("not-an-object", b"[1, 2]", ("body",), None),
+            ("nul-key", b'{"max_active_jobs\\u0000": 1}', ("Extra inputs",), None),
+        )
+    ),
+    Bad(
+        "admin-set-quotas-five-thousand-digits",
+        put_quotas("lab-a", b'{"max_active_jobs": ' + BIG_INT.encode() + b"}"),
+        400,
+        ("could not be read as JSON", "too many digits"),
+        setup=_as_admin,
+    ),
 ]
 
 # The handful that also run on PostgreSQL: where its stricter types and text reach further.
 ON_POSTGRES = {
+    "purge-dataset-nul",
+    "purge-running-fit-waits",
+    "admin-quotas-lab-nul",
+    "admin-set-quotas-past-bound",
+    "beliefs-trials-nul",
+    "inference-data-fit-id-nul",
+    "trials.parquet-fit-id-unknown",
     "dataset-id-nul",
     "cancel-fit-id-nul",
     "fit-nul-dataset",
@@ -1181,4 +1697,9 @@ ON_POSTGRES = {
     "nan-cell",
     "name-formula-equals",
     "dataset-id-very-long",
+    "admin-revoke-nul",
+    "admin-create-key-nul-lab",
+    "admin-keys-lab-nul",
+    "admin-audit-action-nul",
+    "admin-revoke-twice",
 }

@@ -105,11 +105,14 @@ def test_another_labs_ids_answer_404_on_every_route(service, settings, lab_key, 
     fit = service.post("/v1/fits", json={"dataset": ds}, headers={"X-API-Key": lab_key}).json()["id"]
     with session_factory(settings.resolved_database_url)() as session:  # a training of lab A (admin work)
         lab_a = session.get(Job, fit).lab_id
-        training = new_id()
+        training, recovery = new_id(), new_id()
         session.add(Job(id=training, kind="train", lab_id=lab_a, options={}, ensemble_name="firefly"))
+        session.add(Job(id=recovery, kind="recovery", lab_id=lab_a, dataset_id=ds, options={"fit_id": fit}))
         session.commit()
-    owned = {"dataset_id": ds, "fit_id": fit, "training_id": training}
-    global_names = {"ref", "name", "version", "alias"}  # the ensemble registry is shared by all labs
+    owned = {"dataset_id": ds, "fit_id": fit, "training_id": training, "recovery_id": recovery}
+    # The ensemble registry is shared by all labs; keys and labs are the operator's, whichever lab
+    # the admin key belongs to (docs/operations/keys.md).
+    global_names = {"ref", "name", "version", "alias", "key_id", "lab"}
     within = {"name": "estimates"}  # a part of a lab's resource (a report figure)
     other = new_key(settings, "lab-b", admin=True)  # an admin of another lab: admin routes are in reach too
     checked = []
@@ -135,6 +138,8 @@ def test_another_labs_ids_answer_404_on_every_route(service, settings, lab_key, 
         "DELETE /v1/datasets/{dataset_id}",
         "GET /v1/fits/{fit_id}",
         "POST /v1/fits/{fit_id}/cancel",
+        "GET /v1/recoveries/{recovery_id}",
+        "POST /v1/fits/{fit_id}/recovery",
     } <= set(checked)
     other_h = {"X-API-Key": other}
     assert service.get(f"/v1/fits?dataset={ds}", headers=other_h).json()["total"] == 0

@@ -145,6 +145,46 @@ def test_report_and_figures_through_the_client(server, fitted, tmp_path):
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in figures)
 
 
+def test_beliefs_through_the_client(server, fitted):
+    """The server's worker computes the table on the first request (the client polls its 202),
+    then serves it from its store: one row per recorded step, in either format."""
+    pytest.importorskip("pandas")
+    url, key, _, log = server
+    dataset, fit, _, _ = fitted
+    with Client(url, key, max_poll_interval=1.0) as client:
+        try:
+            table = client.beliefs(fit, timeout=300)
+        except Exception:
+            print(log.read_text()[-3000:])
+            raise
+        text = client.beliefs(fit, format="csv")
+    assert len(table) == dataset.n_steps and table["trial"].nunique() == dataset.n_trials
+    assert list(text.columns) == list(table.columns) and "residual_action_v" in table.columns
+    assert text["believed_px"].round(9).tolist() == table["believed_px"].round(9).tolist()
+
+
+def test_a_recovery_check_through_the_client(server, fitted, tmp_path):
+    """Two replicates simulated at θ̂ with the dataset's trials, each fitted by the server's worker as
+    its own job with the fit's options, then joined: bias, spread and coverage per free parameter,
+    and the figure."""
+    url, key, _, log = server
+    _, fit, done, _ = fitted
+    with Client(url, key, max_poll_interval=1.0) as client:
+        try:
+            check = client.recovery(fit, replicates=2, timeout=600)
+        except Exception:
+            print(log.read_text()[-3000:])
+            raise
+        plot = client.recovery_plot(check, tmp_path / "recovery.png")
+    assert check.status == "succeeded" and check.fit == fit.id
+    assert done.result is not None
+    assert set(check.per_parameter) == set(done.result.free)
+    assert all(p["truth"] == pytest.approx(done.result.estimates[name]) for name, p in check.per_parameter.items())
+    assert check.result is not None and [f["replicate"] for f in check.result["fits"]] == [0, 1]
+    assert check.progress is not None and check.progress["replicates_done"] == 2
+    assert "gain_v" in check.table() and plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_the_commands_upload_fit_wait_result_and_report(server, fitted, trials_file, tmp_path):
     dataset, reported, _, _ = fitted
     up = irc(server, "upload", str(trials_file), "--meta", '{"name": "simulated agent"}')
