@@ -5,7 +5,8 @@
 //   #/datasets (default)   datasets with their fits, upload, start a fit with default options
 //   #/fits                 every fit with its status
 //   #/fits/<id>            one fit: progress polled every second while queued or running, then
-//                          the estimates, warnings and the report's figures
+//                          the estimates, warnings and the report's figures; once succeeded, a
+//                          comparison with another fit of its dataset and recovery checks of its design
 // Everything shown is built with DOM calls and textContent (nothing from the API becomes markup),
 // and images the API serves behind the key are fetched with it and shown from blob: URLs.
 
@@ -111,6 +112,7 @@ async function api(path, { method = "GET", body, as = "json", headers = {} } = {
       const problem = await response.json().catch(() => ({}));
       throw new ApiError(response.status, problem);
     }
+    if (as === "response") return response;  // the caller reads its status, headers and body
     if (as === "blob") return response.blob();
     if (as === "text") return response.text();
     return response.json();
@@ -434,9 +436,10 @@ async function fitView(id, mine) {
   const meta = h("dl", { id: "fit-meta", class: "meta" });
   const progress = h("section", { id: "fit-progress", class: "card", "aria-labelledby": "progress-h" });
   const outcome = h("div", { id: "fit-outcome" });
+  const tools = h("div", { id: "fit-tools" });  // comparison and recovery check: kept across the outcome's re-renders
   const root = h("article", { id: "fit", dataset: { fit: id } },
     h("p", { class: "crumbs" }, h("a", { href: "#/fits" }, "← All fits")),
-    heading, state, summary, meta, progress, outcome);
+    heading, state, summary, meta, progress, outcome, tools);
   show(`Fit ${short(id)}`, root);
 
   let datasetName = null;
@@ -466,6 +469,9 @@ async function fitView(id, mine) {
     renderMeta(fit, meta, datasetName);
     renderProgress(fit, progress, info);
     progress.hidden = fit.status === "succeeded";  // the estimates below say it all
+    if (fit.status === "succeeded" && !tools.hasChildNodes()) {
+      tools.append(compareSection(fit, mine), recoverySection(fit, info, mine));
+    }
     if (!ACTIVE.has(fit.status)) {
       // A succeeded fit's report is built after it: "being built…" until it is ready or failed.
       const report = fit.report || "none";
@@ -680,6 +686,363 @@ function goodnessOfFit(gof) {
           h("td", { class: "num" }, t.rows))),
         { id: "worst-trials" })
       : null);
+}
+
+// ---------------------------------------------------------------- comparison and recovery check
+
+const FOLLOW_MAX_MS = 10000;  // the longest wait between two polls of a 202's Location
+
+/** A fresh Idempotency-Key (crypto.randomUUID needs a secure context; getRandomValues does not). */
+function idempotencyKey() {
+  return [...crypto.getRandomValues(new Uint8Array(16))].map((b) => b.toString(16).padStart(2, "0")).join("");
+}
+
+/** "Title: detail" of a problem (RFC 9457), or the error's message. */
+function problemText(e) {
+  const p = (e instanceof ApiError && e.problem) || {};
+  if (p.title && p.detail) return `${p.title}: ${p.detail}`;
+  return p.title || e.message;
+}
+
+/** POST a JSON body with an Idempotency-Key (api()'s retries after a 429 send the same one)
+ * and, like the client's _follow (app/client/client.py), poll a 202's Location (this origin
+ * only: the key goes with it) until the answer is final; a body still `queued`/`running` counts
+ * as not ready. Null once the view has changed. */
+async function postAndFollow(path, body, what, mine) {
+  let response = await api(path, {
+    method: "POST", as: "response", body: JSON.stringify(body),
+    headers: { "Content-Type": "application/json", "Idempotency-Key": idempotencyKey() },
+  });
+  let target = null;
+  let interval = POLL_MS;
+  for (;;) {
+    let answer = null;
+    if (response.status !== 202) {
+      answer = await response.json();
+      if (!["queued", "running"].includes(answer?.status)) {
+        if (["failed", "cancelled"].includes(answer?.status)) {
+          throw new ApiError(500, { title: `${capital(what)} ${answer.status}`, detail: answer.error?.detail || "" });
+        }
+        return answer;
+      }
+    }
+    const location = response.headers.get("Location");
+    if (location) {
+      const url = new URL(location, window.location.href);
+      if (url.origin !== window.location.origin) throw new Error(`the service pointed elsewhere (${url.origin})`);
+      target = url.pathname + url.search;
+    }
+    if (!target) throw new Error("the service answered 202 without a Location to poll");
+    const retry = Number(response.headers.get("Retry-After"));
+    await sleep(Number.isFinite(retry) && retry > 0 ? 1000 * Math.min(30, retry) : interval);
+    if (mine !== generation) return null;
+    interval = Math.min(interval * 1.5, FOLLOW_MAX_MS);
+    response = await api(target, { as: "response" });
+  }
+}
+
+/** What a fit fixes, in a few words, to tell the fits of one dataset apart in the list. */
+function fitLabel(f) {
+  const fixed = Object.keys(f.result?.fixed || f.options?.fixed || {});
+  return `${short(f.id)} · ${f.ensemble.name} v${f.ensemble.version} · `
+    + `${fixed.length ? `fixes ${fixed.join(", ")}` : "all free"}`
+    + `${f.options?.subject ? ` · subject ${f.options.subject}` : ""}${f.finished_at ? ` · ${when(f.finished_at)}` : ""}`;
+}
+
+/** "Compare with…": the lab's other succeeded fits of this dataset; the chosen one is compared with
+ * this fit (POST /v1/comparisons, this fit as `a`). */
+function compareSection(fit, mine) {
+  const select = h("select", { id: "compare-with", name: "compare-with" });
+  const submit = h("button", { type: "submit", class: "secondary", id: "compare-submit", disabled: true }, "Compare");
+  const out = h("div", { id: "comparison", "aria-live": "polite" });
+  const controls = h("div", { class: "inline-form" }, h("p", { class: "muted" }, "Loading the other fits…"));
+  const form = h("form", { id: "compare-form", onsubmit: async (event) => {
+    event.preventDefault();
+    if (!select.value) return;
+    const other = select.value;
+    submit.disabled = true;
+    out.replaceChildren(notice("info", "Comparing…"));
+    try {
+      const c = await postAndFollow("/v1/comparisons", { fits: [fit.id, other] }, "the comparison", mine);
+      if (c === null || mine !== generation) return;
+      out.replaceChildren(comparisonView(c, fit.id, other));
+    } catch (e) {
+      if (mine === generation && !(e instanceof ApiError && e.status === 401)) {
+        out.replaceChildren(notice("error", problemText(e)));
+      }
+    } finally {
+      submit.disabled = false;
+    }
+  } }, controls);
+  loadAll(`/v1/fits?dataset=${encodeURIComponent(fit.dataset)}&status=succeeded`).then((fits) => {
+    if (mine !== generation) return;
+    const others = fits.filter((f) => f.id !== fit.id && f.status === "succeeded");
+    if (!others.length) {
+      controls.replaceChildren(h("p", { class: "muted", id: "compare-none" },
+        "No other succeeded fit of this dataset to compare with: fit it again (say with a component fixed) first."));
+      return;
+    }
+    select.replaceChildren(h("option", { value: "" }, "Choose a fit…"),
+      ...others.map((f) => h("option", { value: f.id }, fitLabel(f))));
+    select.addEventListener("change", () => { submit.disabled = !select.value; });
+    controls.replaceChildren(h("div", { class: "field" }, h("label", { for: "compare-with" }, "Compare this fit with"), select),
+      h("div", { class: "field actions" }, submit));
+  }).catch((e) => {
+    if (mine === generation && !(e instanceof ApiError && e.status === 401)) {
+      controls.replaceChildren(notice("error", `The other fits could not be listed: ${problemText(e)}`));
+    }
+  });
+  return h("section", { class: "card", id: "compare-section", "aria-labelledby": "compare-h" },
+    h("h2", { id: "compare-h" }, "Compare with…"),
+    h("p", { class: "help" }, "Which of two fits of this dataset explains it better: the likelihood-ratio test when "
+      + "one fixes what the other fits (nested), Vuong's test otherwise. Computed from the stored results."),
+    form, out);
+}
+
+/** The verdict, by how much, and the test. The API's differences are a − b (this fit − the other). */
+function comparisonView(c, thisId, otherId) {
+  const t = c.test || {};
+  const name = { a: `this fit (${short(thisId)})`, b: `fit ${short(otherId)}` };
+  const percent = `${fmt(100 * c.level, 3)} %`;
+  let verdict;
+  if (c.better === "neither") {
+    verdict = `Neither fit explains the data significantly better at the ${percent} level.`;
+  } else if (c.nested && c.better === c.smaller) {
+    verdict = `${capital(name[c.better])} is better: the other's extra free components do not explain the data `
+      + `significantly better at the ${percent} level.`;
+  } else {
+    verdict = `${capital(name[c.better])} explains the data better.`;
+  }
+  // "By how much", said from the better fit's side (or this fit's, when neither is).
+  const sign = c.better === "b" ? -1 : 1;
+  const signed = (v) => (typeof v === "number" ? sign * v : v);
+  const side = c.better === "b" ? `ℓ(${short(otherId)}) − ℓ(${short(thisId)})` : `ℓ(${short(thisId)}) − ℓ(${short(otherId)})`;
+  const by = `By ${side} = ${fmt(signed(c.log_likelihood_difference), 4)} ± ${fmt(c.monte_carlo_se, 2)} `
+    + `(Monte Carlo se); ΔAIC ${fmt(signed(c.aic_difference), 4)}, ΔBIC ${fmt(signed(c.bic_difference), 4)} `
+    + "(negative favours it).";
+  const lr = t.test === "likelihood-ratio";
+  const range = Array.isArray(t.p_value_range) ? ` (${fmt(t.p_value_range[0], 3)} to ${fmt(t.p_value_range[1], 3)} `
+    + "within ± 2 Monte Carlo se)" : "";
+  const stat = (term, value, id) => [h("dt", {}, term), h("dd", id ? { id } : {}, value)];
+  return h("div", { class: "comparison", dataset: { better: c.better, test: t.test } },
+    h("p", { class: "verdict", id: "comparison-verdict" }, h("strong", {}, verdict), " ", by),
+    t.decided_by_monte_carlo_error
+      ? h("p", { class: "notice warning", role: "status", id: "comparison-mc" },
+        h("strong", {}, "The Monte Carlo error decides this verdict: "),
+        "it changes within 2 Monte Carlo standard errors of the log-likelihoods, so the data alone do not settle it. "
+        + "Fit both again with more particles before relying on it.")
+      : null,
+    h("dl", { class: "meta compact", id: "comparison-test" },
+      ...stat("Test", lr ? `likelihood-ratio (nested: ${name[c.smaller] || "one"} fixes components the other fits)`
+        : "Vuong (not nested; Schwarz-corrected)", "comparison-test-name"),
+      ...stat(lr ? "Statistic 2 Δℓ" : "Statistic z", `${fmt(t.statistic, 4)} ± ${fmt(t.monte_carlo_se, 2)}`),
+      ...(lr ? stat("df", String(t.df)) : stat("Trials", String(t.trials))),
+      ...stat(lr ? "p value" : "p value (two-sided)", `${fmt(t.p_value, 3)}${range}`),
+      ...stat("Δ log-likelihood (this − other)", `${fmt(c.log_likelihood_difference, 4)} ± ${fmt(c.monte_carlo_se, 2)}`),
+      ...stat("ΔAIC / ΔBIC (this − other)", `${fmt(c.aic_difference, 4)} / ${fmt(c.bic_difference, 4)}`)));
+}
+
+const capital = (text) => text.charAt(0).toUpperCase() + text.slice(1);
+
+/** "Check this design": simulate at θ̂ with the dataset's own trials and fit each replicate
+ * (POST /v1/fits/{id}/recovery); its progress, then bias, spread and interval coverage per
+ * parameter and the figure. This fit's earlier checks are listed (the API filters by dataset). */
+function recoverySection(fit, info, mine) {
+  const replicates = h("input", { id: "recovery-replicates", name: "replicates", type: "number", min: "2",
+                                  max: "100", step: "1", value: "20", required: true, inputmode: "numeric" });
+  const submit = h("button", { type: "submit", class: "secondary", id: "start-recovery" }, "Check this design");
+  const status = h("div", { "aria-live": "polite" });
+  const list = h("div", { id: "recoveries" }, h("p", { class: "muted" }, "Loading this fit's checks…"));
+  const detail = h("div", { id: "recovery-detail" });
+  let checks = [];
+  let watching = 0;  // the check shown; an older watch stops itself
+  let listed = null;  // what the list shows: re-rendered only on a change, so a poll keeps the focus
+
+  function open(check) {
+    const me = ++watching;
+    watchRecovery(check, detail, info, () => mine === generation && me === watching, (latest) => {
+      checks = checks.map((c) => (c.id === latest.id ? latest : c));
+      renderList();
+    });
+  }
+
+  function renderList() {
+    const signature = JSON.stringify(checks.map((c) => [c.id, c.status]));
+    if (signature === listed) return;
+    listed = signature;
+    if (!checks.length) {
+      list.replaceChildren(h("p", { class: "muted" }, "No checks of this fit yet."));
+      return;
+    }
+    list.replaceChildren(h("ul", { class: "fit-list", id: "recovery-list" }, checks.map((c) => h("li", {},
+      h("button", { type: "button", class: "link-like", dataset: { recovery: c.id },
+                    "aria-label": `recovery check ${short(c.id)}, ${c.status}`, onclick: () => open(c) },
+        badge(c.status), h("span", { class: "mono" }, short(c.id)),
+        ` · ${c.progress?.replicates_total ?? c.options?.replicates ?? "?"} replicates · ${when(c.created_at)}`)))));
+  }
+
+  const form = h("form", { id: "recovery-form", class: "inline-form", onsubmit: async (event) => {
+    event.preventDefault();
+    const n = Number(replicates.value);
+    if (!Number.isInteger(n) || n < 2 || n > 100) {
+      status.replaceChildren(notice("error", "Replicates: a whole number from 2 to 100."));
+      return;
+    }
+    submit.disabled = true;
+    status.replaceChildren();
+    try {
+      const check = await api(`/v1/fits/${fit.id}/recovery`, {
+        method: "POST", body: JSON.stringify({ replicates: n }),
+        headers: { "Content-Type": "application/json", "Idempotency-Key": idempotencyKey() },
+      });
+      if (mine !== generation) return;
+      checks = [check, ...checks.filter((c) => c.id !== check.id)];
+      renderList();
+      open(check);
+    } catch (e) {
+      if (mine === generation && !(e instanceof ApiError && e.status === 401)) {
+        status.replaceChildren(notice("error", `Check refused: ${problemText(e)}`));
+      }
+    } finally {
+      submit.disabled = false;
+    }
+  } },
+  h("div", { class: "field" }, h("label", { for: "recovery-replicates" }, "Replicates (2–100)"), replicates),
+  h("div", { class: "field actions" }, submit));
+
+  loadAll(`/v1/recoveries?dataset=${encodeURIComponent(fit.dataset)}`).then((all) => {
+    if (mine !== generation) return;
+    const known = new Set(checks.map((c) => c.id));  // one started meanwhile stays first
+    checks = [...checks, ...all.filter((c) => c.fit === fit.id && !known.has(c.id))];
+    renderList();
+    if (checks.length && !detail.hasChildNodes()) open(checks[0]);
+  }).catch((e) => {
+    if (mine === generation && !(e instanceof ApiError && e.status === 401)) {
+      list.replaceChildren(notice("error", `This fit's checks could not be listed: ${problemText(e)}`));
+    }
+  });
+
+  return h("section", { class: "card", id: "recovery-section", "aria-labelledby": "recovery-h" },
+    h("h2", { id: "recovery-h" }, "Check this design"),
+    h("p", { class: "help" }, "Can these trials identify θ? The service simulates the fitted agent at θ̂ with this "
+      + "dataset's own trials and fits each simulated dataset as this fit was fitted (each replicate is as long as "
+      + "this fit). A small spread and about 90 % of the intervals holding θ̂ say the design pins a parameter down."),
+    form, status, h("h3", {}, "Checks of this fit"), list, detail);
+}
+
+/** Show one check, polled while it runs (with a cancel button), then its table and figure. */
+async function watchRecovery(check, container, info, current, changed) {
+  const root = h("div", { id: "recovery", class: "recovery", dataset: { recovery: check.id, status: check.status } });
+  const head = h("div", { class: "state-row" });
+  const body = h("div", {});
+  root.append(h("h3", {}, "Check ", h("span", { class: "mono" }, short(check.id))), head, body);
+  container.replaceChildren(root);
+  let shownStatus = null;
+  let failures = 0;
+  for (;;) {
+    root.dataset.status = check.status;
+    renderRecoveryHead(check, head, current);
+    if (ACTIVE.has(check.status)) {
+      body.replaceChildren(recoveryProgress(check));
+    } else if (shownStatus !== check.status) {
+      shownStatus = check.status;
+      await renderRecoveryOutcome(check, body, info, current);
+      return;
+    }
+    await sleep(POLL_MS);
+    if (!current()) return;
+    try {
+      check = await api(`/v1/recoveries/${check.id}`);
+      failures = 0;
+    } catch (e) {
+      if (!current() || (e instanceof ApiError && e.status < 500)) {
+        if (current() && !(e instanceof ApiError && e.status === 401)) body.replaceChildren(notice("error", problemText(e)));
+        return;
+      }
+      failures += 1;  // the service is restarting: keep trying, slower
+      await sleep(Math.min(10000, POLL_MS * 2 ** failures));
+      continue;
+    }
+    if (!current()) return;
+    changed(check);
+  }
+}
+
+function renderRecoveryHead(check, head, current) {
+  const children = [badge(check.status)];
+  if (ACTIVE.has(check.status)) {
+    const cancel = h("button", { type: "button", class: "secondary", id: "cancel-recovery",
+                                 disabled: check.cancel_requested, onclick: async () => {
+      cancel.disabled = true;
+      try {
+        await api(check.links?.cancel || `/v1/recoveries/${check.id}/cancel`, { method: "POST" });
+      } catch (e) {
+        if (current() && !(e instanceof ApiError && e.status === 401)) {
+          head.append(notice("error", `Cancel refused: ${problemText(e)}`));
+        }
+      }
+    } }, check.cancel_requested ? "Cancelling…" : "Cancel check");
+    children.push(cancel);
+  }
+  head.replaceChildren(...children);
+}
+
+function recoveryProgress(check) {
+  const p = check.progress || {};
+  const total = p.replicates_total ?? check.options?.replicates ?? 0;
+  const done = p.replicates_done ?? 0;
+  const running = p.replicates_running ?? 0;
+  const line = check.status === "queued" && !done && !running
+    ? `Queued: replicate ${done} of ${total} fitted; waiting for the workers.`
+    : done === total && total > 0
+      ? `Replicate ${done} of ${total} fitted; summarising…`
+      : `Replicate ${done} of ${total} fitted${running ? `, ${running} running` : ""}.`;
+  return h("div", { class: "progress-line" },
+    h("label", { for: "recovery-bar", id: "recovery-progress" }, line),
+    h("progress", { id: "recovery-bar", max: String(total || 1), value: String(Math.min(done, total || 1)) }));
+}
+
+async function renderRecoveryOutcome(check, body, info, current) {
+  if (check.status === "failed") {
+    body.replaceChildren(notice("error", "The check failed: ", check.error?.detail || check.error?.title || "no reason recorded"));
+    return;
+  }
+  if (check.status === "cancelled") {
+    body.replaceChildren(notice("info", "The check was cancelled."));
+    return;
+  }
+  const r = check.result || {};
+  const pct = (v) => (typeof v === "number" ? `${Math.round(100 * v)} %` : "–");
+  const rows = Object.entries(r.per_parameter || {}).map(([name, p]) => h("tr", { dataset: { parameter: name } },
+    h("th", { scope: "row", class: "mono" }, name),
+    h("td", { class: "num" }, fmt(p.truth)),
+    h("td", { class: "num" }, fmt(p.bias)),
+    h("td", { class: "num" }, fmt(p.spread)),
+    h("td", { class: "num", dataset: { held: name } }, `${p.held}/${p.intervals}`,
+      h("span", { class: "muted" }, ` (${pct(p.coverage_90)})`)),
+    h("td", {}, info[name]?.unit || "")));
+  const title = "Each replicate's estimate and 90 % interval against θ̂";
+  const img = h("img", { alt: title });
+  const link = h("a", { class: "figure-link" }, img);
+  const figure = h("figure", { class: "figure wide", id: "recovery-figure" }, link, h("figcaption", {}, title));
+  body.replaceChildren(
+    h("p", {}, `${r.replicates} replicates simulated at θ̂, ${r.converged} of them converged.`),
+    table("Per parameter: θ̂ simulated at, the replicates' bias and spread, and how many of their 90 % intervals "
+      + "held θ̂", ["Parameter", "θ̂", "Bias", "Spread", "Intervals held", "Unit"], rows,
+    { id: "recovery-table", class: "params" }),
+    figure);
+  if (!check.links?.plot) return;
+  try {
+    const url = blobUrl(await api(check.links.plot, { as: "blob" }));
+    if (!current()) return;
+    img.src = url;
+    link.href = url;
+    link.target = "_blank";
+    link.rel = "noopener";
+    link.setAttribute("aria-label", `${title} (opens the image)`);
+  } catch (e) {
+    if (current()) figure.replaceChildren(notice("error", `The figure could not be loaded: ${problemText(e)}`));
+  }
 }
 
 /** The report's HTML in a sandboxed srcdoc frame (no scripts run there). The frame inherits this

@@ -1,10 +1,12 @@
 """The results page at /ui, end to end: a real `irc serve` (API + embedded worker) and headless
 Chromium driven by Selenium. A lab enters its key, uploads trials, sees the list, watches a fit's
-progress update live and reads the finished fit's estimates and report figures.
+progress update live and reads the finished fit's estimates and report figures. A second test,
+against a server without its worker (jobs finished by hand), compares a fit with the others of its
+dataset and follows a recovery check of its design to its table and figure.
 
-Screenshots of the three key states (ui-list.png, ui-running.png, ui-report.png) are checked to be
-valid PNGs of the expected size and not blank, and written to a temporary folder; with
-IRC_UPDATE_SCREENSHOTS=1 they replace the reference copies kept in tests/screenshots/.
+Screenshots of the key states (ui-list.png, ui-running.png, ui-report.png, ui-compare-recovery.png)
+are checked to be valid PNGs of the expected size and not blank, and written to a temporary folder;
+with IRC_UPDATE_SCREENSHOTS=1 they replace the reference copies kept in tests/screenshots/.
 
 Needs Debian's chromium and chromium-driver and the selenium package: without them the browser
 test skips, unless IRC_REQUIRE_SERVICES=1 (as in .ci/run), which makes it a failure.
@@ -114,6 +116,17 @@ def _chromium():
 @pytest.fixture
 def served(tmp_path):
     """A real `irc serve` (API + worker) on a free port, and a lab key for it."""
+    yield from _serve(tmp_path)
+
+
+@pytest.fixture
+def served_api_only(tmp_path):
+    """`irc serve --no-worker`: jobs stay queued until the test finishes them by hand."""
+    yield from _serve(tmp_path, "--no-worker")
+
+
+def _serve(tmp_path, *args: str):
+    """(base URL, lab key, log) of a real `irc serve` with its home under tmp_path/var."""
     port = free_port()
     env = {
         **os.environ,
@@ -126,7 +139,7 @@ def served(tmp_path):
     env.pop("IRC_DATABASE_URL", None), env.pop("IRC_BROKER_URL", None)
     log = tmp_path / "serve.log"
     with open(log, "wb") as out:
-        server = subprocess.Popen([IRC, "serve"], env=env, stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path)
+        server = subprocess.Popen([IRC, "serve", *args], env=env, stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path)
     try:
         deadline = time.monotonic() + 90
         while "Uvicorn running" not in log.read_text():
@@ -219,14 +232,12 @@ def page_screenshot(driver, name: str, max_height: int = 4000) -> Path:
     return check_screenshot(base64.b64decode(shot["data"]), name, (width, height))
 
 
-@pytest.mark.browser
-def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
+def waiter(d, log: Path):
+    """wait(predicate, timeout, what): the predicate's first truthy answer, polled every 0.1 s; on a
+    timeout an AssertionError with the page's text and the server's log."""
     from selenium.common.exceptions import NoSuchElementException, StaleElementReferenceException
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
-
-    base, key, log = served
-    d = browser
 
     def wait(predicate, timeout=30, what="the page"):
         try:
@@ -243,6 +254,18 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
                 f"page: {d.find_element(By.TAG_NAME, 'main').text[:2000]}\n"
                 f"log: {log.read_text()[-2000:]}"
             ) from None
+
+    return wait
+
+
+@pytest.mark.browser
+def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
+    from selenium.common.exceptions import StaleElementReferenceException
+    from selenium.webdriver.common.by import By
+
+    base, key, log = served
+    d = browser
+    wait = waiter(d, log)
 
     def js(script, *args):
         return d.execute_script(script, *args)
@@ -318,7 +341,8 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
         wait(lambda: iteration() > first, 60, "the iteration to advance")
         assert article.get_attribute("data-status") in ("running", "succeeded")
         if article.get_attribute("data-status") == "running":
-            assert d.find_element(By.CSS_SELECTOR, "#fit-state .badge").text == "running"
+            # Read through wait(): each poll replaces these elements, possibly as they are read.
+            assert wait(lambda: d.find_element(By.CSS_SELECTOR, "#fit-state .badge").text) == "running"
             current = wait(
                 lambda: (
                     len(d.find_elements(By.CSS_SELECTOR, "#theta-current tbody tr")),
@@ -328,7 +352,7 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
                 what="the current θ",
             )
             assert current[0] == 9 and "m/s" in current[1] and "EM: step" in current[2], current
-            step = int(d.find_element(By.ID, "fit-step").text)
+            step = int(wait(lambda: d.find_element(By.ID, "fit-step").text, what="the step"))
             assert 1 <= step <= FIT_OPTIONS["max_iterations"]  # EM's own step of its own cap
             viewport_screenshot(d, "ui-running.png")
         else:  # pragma: no cover - a machine fast enough to finish between two reads
@@ -343,6 +367,8 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
             "the report",
         )
         assert job["report"] == "ready" and job["result"]["report"]["state"] == "ready", job["report_error"]
+        # The page sees it at its next poll and renders the outcome again: read that one, not the last.
+        wait(lambda: d.find_elements(By.ID, "open-report"), what="the ready report on the page")
         rows = wait(lambda: d.find_elements(By.CSS_SELECTOR, "#estimates tbody tr"), what="the estimates")
         assert len(rows) == len(job["result"]["estimates"]) == 9
         estimates = d.find_element(By.ID, "estimates").text
@@ -413,7 +439,7 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
         second = d.find_element(By.ID, "fit").get_attribute("data-fit")
         defaults = api.get(f"/v1/fits/{second}").json()["options"]
         assert (defaults["particles"], defaults["optimizer"], defaults["starts"]) == (16, "scoring", 3)
-        d.find_element(By.ID, "cancel-fit").click()
+        wait(lambda: d.find_element(By.ID, "cancel-fit").click() or True, what="the click on cancel")
         wait(lambda: d.find_element(By.ID, "fit").get_attribute("data-status") == "cancelled", 60, "the cancel")
 
     # No policy violation along the way (an inline style or script would be one), and signing out forgets the key.
@@ -422,3 +448,207 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
     d.find_element(By.ID, "sign-out").click()
     wait(lambda: d.find_elements(By.ID, "api-key"), what="the key form again")
     assert js("return sessionStorage.getItem('irc.apiKey')") is None
+
+
+def _replicate(b: int, fit_result: dict) -> dict:
+    """Replicate b's result as worker.recovery.run_replicate returns it (as in test_recoveries'
+    _replicate_result): estimates off θ̂ by b − 0.5 tenths of it, intervals ± 10 % of the estimate,
+    so replicates 0 and 1 hold θ̂ and 2 does not."""
+    free = fit_result["free"]
+    estimates = {k: v * (1 + (b - 0.5) / 10) if k in free else v for k, v in fit_result["estimates"].items()}
+    intervals = {k: [estimates[k] * 0.9, estimates[k] * 1.1] for k in free}
+    return {"replicate": b, "seed": 1000 + b, "estimates": estimates, "intervals": intervals, "converged": b != 2}
+
+
+@pytest.mark.browser
+def test_a_fit_page_compares_it_and_checks_its_design(browser, served_api_only, tmp_path, simulated_csv):
+    """With no worker, fits are marked succeeded by hand and a recovery check's replicates are
+    finished by hand and joined here: the page compares two fits (the verdict, by how much, the
+    test, a problem as its title and detail) and follows a check to its table and figure."""
+    import math
+
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import Select
+    from sqlalchemy import select
+
+    from app.core.settings import Settings
+    from app.db.orm import Job
+    from app.db.session import session_factory
+    from app.services.jobs import settle_family
+    from tests.app.api.test_comparisons import _finish, _per_trial, _result
+    from tests.helpers.api import upload
+    from tests.helpers.jobs import run_here
+    from worker.recovery import run_recovery
+
+    base, key, log = served_api_only
+    d = browser
+    wait = waiter(d, log)
+    home = (tmp_path / "var").resolve()  # the server's (see _serve)
+    settings = Settings(home=home, database_url=f"sqlite:///{home / 'irc.db'}", artifact_dir=home / "artifacts")
+    sessions = session_factory(settings.resolved_database_url)
+
+    def js(script, *args):
+        return d.execute_script(script, *args)
+
+    with httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=30) as api:
+        r = upload(api, key, simulated_csv)
+        assert r.status_code == 201, r.text
+        dataset = r.json()["id"]
+
+        def fit(result: dict | None, **options) -> str:
+            r = api.post("/v1/fits", json={"dataset": dataset, "options": options})
+            assert r.status_code == 202, r.text
+            if result is not None:  # one at a time: queued fits count against the active-jobs quota
+                _finish(settings, r.json()["id"], result)
+            return r.json()["id"]
+
+        # a: every component free; b: obs_noise_v fixed, worse on every trial (nested, decisively);
+        # close: the same, within the Monte Carlo error; old: no per-trial log-likelihoods (422).
+        small = _per_trial(1)
+        big = [v + 0.4 + 0.2 * math.sin(i) for i, v in enumerate(small)]
+        a = fit(_result({}, big))
+        b = fit(_result({"obs_noise_v": 0.2}, small), fixed={"obs_noise_v": 0.2})
+        close = fit(
+            _result({"obs_noise_v": 0.2}, [v - 1.95 / len(big) for v in big], se=0.5), fixed={"obs_noise_v": 0.2}
+        )
+        old = fit({k: v for k, v in _result({}, _per_trial(5)).items() if k != "per_trial_log_likelihood"})
+        queued = fit(None)  # not succeeded: not offered
+        other_check = api.post(f"/v1/fits/{b}/recovery", json={"replicates": 2})  # b's: not listed on a's page
+        assert other_check.status_code == 202, other_check.text
+        expected = api.post("/v1/comparisons", json={"fits": [a, b]}).json()
+
+        d.get(base + "/ui")
+        wait(lambda: d.find_element(By.ID, "api-key"), what="the key form")
+        js("sessionStorage.setItem('irc.apiKey', arguments[0])", key)
+        d.get(base + f"/ui#/fits/{a}")
+        wait(lambda: d.find_element(By.ID, "fit").get_attribute("data-status") == "succeeded", what="fit a")
+
+        # Compare with…: the other succeeded fits of the dataset, not this one nor the queued one.
+        choices = wait(
+            lambda: [o.get_attribute("value") for o in d.find_elements(By.CSS_SELECTOR, "#compare-with option")][1:],
+            what="the fits to compare with",
+        )
+        assert sorted(choices) == sorted([b, close, old]) and a not in choices and queued not in choices
+
+        def compare(other: str, what: str):
+            Select(d.find_element(By.ID, "compare-with")).select_by_value(other)
+            d.find_element(By.ID, "compare-submit").click()
+            return wait(
+                lambda: (lambda c: c if c.get_attribute("data-test") else None)(
+                    d.find_element(By.CSS_SELECTOR, "#comparison .comparison")
+                ),
+                what=what,
+            )
+
+        # The service answers at once (200); one that answers 202 is followed to its Location, polled
+        # until final: played here by the page's fetch, the final answer the service's own.
+        js(
+            "const real = window.fetch; window.__follow = {polls: 0};"
+            "window.fetch = (u, o = {}) => {"
+            "  if (String(u) === '/v1/comparisons' && o.method === 'POST') {"
+            "    Object.assign(window.__follow, {key: o.headers['Idempotency-Key'], body: o.body, headers: o.headers});"
+            "    return Promise.resolve(new Response(JSON.stringify({status: 'queued'}), {status: 202,"
+            "      headers: {'Location': '/v1/comparisons/pending', 'Content-Type': 'application/json'}}));"
+            "  }"
+            "  if (String(u) === '/v1/comparisons/pending') {"
+            "    const f = window.__follow;"
+            "    if (++f.polls < 2) return Promise.resolve(new Response(JSON.stringify({status: 'running'}),"
+            "      {status: 200, headers: {'Content-Type': 'application/json'}}));"
+            "    window.fetch = real;"
+            "    return real('/v1/comparisons', {method: 'POST', body: f.body, headers: f.headers});"
+            "  }"
+            "  return real(u, o);"
+            "};"
+        )
+        shown = compare(b, "the comparison with b")
+        follow = js("return window.__follow")
+        assert follow["polls"] == 2 and re.fullmatch(r"[0-9a-f]{32}", follow["key"]), follow
+        assert shown.get_attribute("data-better") == expected["better"] == "a"
+        assert shown.get_attribute("data-test") == expected["test"]["test"] == "likelihood-ratio"
+        verdict = d.find_element(By.ID, "comparison-verdict").text
+        assert verdict.startswith(f"This fit ({a[:8]}) explains the data better")
+        assert f"ℓ({a[:8]}) − ℓ({b[:8]}) = {expected['log_likelihood_difference']:.4g} ± " in verdict
+        assert f"ΔAIC {expected['aic_difference']:.4g}, ΔBIC {expected['bic_difference']:.4g}" in verdict
+        test = d.find_element(By.ID, "comparison-test").text
+        assert "likelihood-ratio (nested" in test and f"{expected['test']['statistic']:.4g} ± " in test
+        assert re.search(r"df\s+1\b", test) and "p value" in test
+        assert not d.find_elements(By.ID, "comparison-mc")  # the data decide this one
+
+        compare(close, "the comparison with close")
+        wait(lambda: "Monte Carlo error decides" in d.find_element(By.ID, "comparison-mc").text, what="the note")
+        assert d.find_element(By.CSS_SELECTOR, "#comparison .comparison").get_attribute("data-better") == "a"
+
+        Select(d.find_element(By.ID, "compare-with")).select_by_value(old)
+        d.find_element(By.ID, "compare-submit").click()
+        problem = wait(lambda: d.find_element(By.CSS_SELECTOR, "#comparison .notice.error"), what="the problem").text
+        assert problem.startswith("Not comparable: ") and "has no finite per_trial_log_likelihood" in problem
+
+        # Check this design: none of a's yet (b's is filtered out); start one of 3 replicates.
+        wait(lambda: "No checks of this fit yet" in d.find_element(By.ID, "recoveries").text, what="no checks")
+        replicates = d.find_element(By.ID, "recovery-replicates")
+        assert replicates.get_attribute("value") == "20"
+        assert (replicates.get_attribute("min"), replicates.get_attribute("max")) == ("2", "100")
+        replicates.clear()
+        replicates.send_keys("3")
+        d.find_element(By.ID, "start-recovery").click()
+        check = wait(lambda: d.find_element(By.ID, "recovery").get_attribute("data-recovery"), what="the check")
+        checks = "#recovery-list button"  # the list of this fit's checks
+        assert wait(lambda: "replicate 0 of 3 fitted" in d.find_element(By.ID, "recovery-progress").text.lower())
+        assert d.find_elements(By.ID, "cancel-recovery")
+        listed = wait(lambda: [e.get_attribute("data-recovery") for e in d.find_elements(By.CSS_SELECTOR, checks)])
+        assert listed == [check] and api.get(f"/v1/recoveries/{check}").json()["fit"] == a
+
+        with sessions() as session:
+            rows = session.scalars(select(Job).where(Job.parent_id == check)).all()
+            replicas = sorted(rows, key=lambda j: j.options["replicate"])
+            fit_result = session.get(Job, a).result
+            assert len(replicas) == 3 and fit_result is not None
+            replicas[0].status, replicas[0].result = "succeeded", _replicate(0, fit_result)
+            session.commit()
+            settle_family(session, check)
+        wait(
+            lambda: "replicate 1 of 3 fitted" in d.find_element(By.ID, "recovery-progress").text.lower(), what="1 of 3"
+        )
+        with sessions() as session:
+            for job in session.scalars(select(Job).where(Job.parent_id == check)).all():
+                if job.status != "succeeded":
+                    job.status, job.result = "succeeded", _replicate(job.options["replicate"], fit_result)
+            session.commit()
+            settle_family(session, check)
+        assert run_here(settings, check, run_recovery) == "succeeded"
+
+        wait(lambda: d.find_element(By.ID, "recovery").get_attribute("data-status") == "succeeded", what="the join")
+        done = api.get(f"/v1/recoveries/{check}").json()["result"]["per_parameter"]
+        rows = wait(lambda: d.find_elements(By.CSS_SELECTOR, "#recovery-table tbody tr"), what="the table")
+        assert [r.get_attribute("data-parameter") for r in rows] == list(done) and len(done) == len(fit_result["free"])
+        held = {
+            c.get_attribute("data-held"): c.text
+            for c in d.find_elements(By.CSS_SELECTOR, "#recovery-table td[data-held]")
+        }
+        assert held == {name: "2/3 (67 %)" for name in done}
+        gain = d.find_element(By.CSS_SELECTOR, "#recovery-table tr[data-parameter=gain_v]").text
+        assert f"{done['gain_v']['bias']:.4g}" in gain and f"{done['gain_v']['spread']:.4g}" in gain
+        wait(
+            lambda: js(
+                "const i = document.querySelector('#recovery-figure img');"
+                "return !!i && i.complete && i.naturalWidth > 0 && i.src.startsWith('blob:')"
+            ),
+            what="the recovery figure",
+        )
+        assert not d.find_elements(By.ID, "cancel-recovery")
+        page_screenshot(d, "ui-compare-recovery.png")
+
+        # A second check, cancelled from the page while it waits for the workers.
+        replicates.clear()
+        replicates.send_keys("2")
+        d.find_element(By.ID, "start-recovery").click()
+        wait(lambda: d.find_element(By.ID, "recovery").get_attribute("data-recovery") != check, what="the second check")
+        second = d.find_element(By.ID, "recovery").get_attribute("data-recovery")
+        wait(lambda: d.find_element(By.ID, "cancel-recovery"), what="its cancel button").click()
+        wait(lambda: d.find_element(By.ID, "recovery").get_attribute("data-status") == "cancelled", what="the cancel")
+        assert api.get(f"/v1/recoveries/{second}").json()["status"] == "cancelled"
+        listed = wait(lambda: [e.get_attribute("data-recovery") for e in d.find_elements(By.CSS_SELECTOR, checks)])
+        assert listed == [second, check]
+
+    violations = [e["message"] for e in d.get_log("browser") if "Content Security Policy" in e["message"]]
+    assert not violations, violations
