@@ -248,9 +248,18 @@ def assemble_ensemble(
 
 
 def _train_member(spec_dict: dict, cfg_dict: dict, out_dir: str, checkpoint_dir: str, quick_quality: bool) -> str:
-    """One member in a process of its own (one torch thread): the bundle folder it wrote."""
+    """One member in a process of its own (one torch thread): the bundle folder it wrote. A member
+    whose bundle an earlier run wrote whole (it loads, sha256-checked) is done: a run stopped after
+    some members finished resumes with the others only."""
+    from models.agent.bundle import BundleError, load_bundle
     from models.agent.td3 import config_from_dict
 
+    if (Path(out_dir) / "manifest.json").exists():
+        try:
+            load_bundle(out_dir)
+            return out_dir
+        except BundleError:  # damaged or half-written: trained again, from its checkpoint
+            pass
     torch.set_num_threads(1)
     run_training(
         TaskSpec.from_dict(spec_dict),

@@ -186,3 +186,27 @@ def test_members_of_one_recipe_assemble_with_the_sets_checks(tmp_path):
     save_bundle(tmp_path / "m3", SPEC, _actors(1)[0], name="firefly", training=other, seed=3, metrics={"passed": True})
     with pytest.raises(ValueError, match="total_updates"):
         assemble_ensemble([bundles[0], load_bundle(tmp_path / "m3")], tmp_path / "bad")
+
+
+def test_a_member_whose_bundle_is_whole_is_not_trained_again(tmp_path, monkeypatch):
+    """train_ensemble's member process: a bundle an earlier, stopped run wrote whole is kept (a
+    rerun trains only the members still missing); a damaged one is trained again."""
+    import shutil
+
+    from models.agent import training
+    from models.agent.bundle import shipped_path
+    from models.agent.td3 import config_to_dict
+
+    trained = []
+    monkeypatch.setattr(training, "run_training", lambda *a, **k: trained.append(a[2]))
+    whole = tmp_path / "seed-1"
+    shutil.copytree(shipped_path("single"), whole)
+    assert training._train_member({}, {}, str(whole), str(tmp_path / "seed-1.checkpoint"), True) == str(whole)
+    assert trained == []
+    damaged = tmp_path / "seed-2"
+    shutil.copytree(shipped_path("single"), damaged)
+    weights = damaged / "weights.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-8] + b"\0" * 8)
+    spec, cfg = load_bundle("single").spec, preset("quick", seed=2)
+    training._train_member(spec.to_dict(), config_to_dict(cfg), str(damaged), str(tmp_path / "c"), True)
+    assert trained == [damaged]  # its checkpoint, if any, is where it resumes from
