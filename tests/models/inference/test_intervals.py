@@ -32,6 +32,27 @@ def test_the_log_likelihoods_monte_carlo_error_is_that_of_independent_filters():
     assert 0.55 < (sum(paired) / len(paired)) / empirical < 1.8
 
 
+def _empty_result(free: tuple[str, ...], fixed: dict[str, float]) -> FitResult:
+    """A result for laplace to fill in: two free components and the two motor-noise channels."""
+    return FitResult(
+        theta={},
+        sigma_a=0.1,
+        motor_noise={"action_v": 0.1, "action_w": 0.1},
+        log_likelihood=0.0,
+        log_likelihood_se=None,
+        aic=0.0,
+        bic=0.0,
+        n_parameters=4,
+        iterations=1,
+        converged=True,
+        trace=[],
+        per_trial_log_likelihood=[],
+        timing={},
+        free=list(free),
+        fixed=fixed,
+    )
+
+
 def test_intervals_widen_by_the_distance_to_the_maximum_their_scores_see_beyond_their_noise():
     """laplace: where the intervals' scores put the maximum further from θ̂ than their Monte Carlo
     noise explains (Newton step δ, its sd σ), b² = δ² − σ² joins each variance, so the interval
@@ -50,23 +71,7 @@ def test_intervals_widen_by_the_distance_to_the_maximum_their_scores_see_beyond_
 
     def intervals_at(offset: float) -> FitResult:
         shifted = signal + torch.tensor([offset, 0.0, 0.0, 0.0], dtype=torch.float64)  # a gradient in gain_v
-        result = FitResult(
-            theta={},
-            sigma_a=0.1,
-            motor_noise={"action_v": 0.1, "action_w": 0.1},
-            log_likelihood=0.0,
-            log_likelihood_se=None,
-            aic=0.0,
-            bic=0.0,
-            n_parameters=4,
-            iterations=1,
-            converged=True,
-            trace=[],
-            per_trial_log_likelihood=[],
-            timing={},
-            free=list(free),
-            fixed=fixed,
-        )
+        result = _empty_result(free, fixed)
         laplace(model, params, (shifted + noise[0], shifted + noise[1]), result)
         return result
 
@@ -104,23 +109,7 @@ def test_an_unidentified_log_component_gets_the_whole_box_not_an_overflow():
     signal = torch.randn((n, 4), generator=gen, dtype=torch.float64)
     signal[:, 1] *= 1e-5  # obs_noise_w: almost no information
     signal = signal - signal.mean(0)
-    result = FitResult(
-        theta={},
-        sigma_a=0.1,
-        motor_noise={"action_v": 0.1, "action_w": 0.1},
-        log_likelihood=0.0,
-        log_likelihood_se=None,
-        aic=0.0,
-        bic=0.0,
-        n_parameters=4,
-        iterations=1,
-        converged=True,
-        trace=[],
-        per_trial_log_likelihood=[],
-        timing={},
-        free=list(free),
-        fixed=fixed,
-    )
+    result = _empty_result(free, fixed)
     laplace(SimpleNamespace(spec=SPEC), params, (signal, signal.clone()), result)
     component = SPEC.theta[SPEC.index("obs_noise_w")]
     assert result.std_errors["obs_noise_w"] > 1000
