@@ -181,26 +181,26 @@ def _cancellations() -> tuple[type[Exception], ...]:
     return CancelledBeforeStart, FitCancelled, TrainingCancelled, BeliefsCancelled
 
 
-@app.task(
-    name=FIT_TASK,
-    acks_late=True,
-    reject_on_worker_lost=True,
-    soft_time_limit=settings.fit_soft_time_limit_s,
-    time_limit=settings.fit_soft_time_limit_s + 120,
-)
+def job_task(name: str, soft_limit_s: float) -> Callable[[Callable[[str], str]], Any]:
+    """A Celery task over a job row: acknowledged when it ends (a dead worker's message comes
+    back), its soft time limit raising SoftTimeLimitExceeded and a hard one two minutes later."""
+    return app.task(
+        name=name,
+        acks_late=True,
+        reject_on_worker_lost=True,
+        soft_time_limit=soft_limit_s,
+        time_limit=soft_limit_s + 120,
+    )
+
+
+@job_task(FIT_TASK, settings.fit_soft_time_limit_s)
 def fit_task(job_id: str) -> str:
     from worker.fit import run_fit
 
     return run_job(job_id, run_fit)
 
 
-@app.task(
-    name=BELIEFS_TASK,
-    acks_late=True,
-    reject_on_worker_lost=True,
-    soft_time_limit=settings.fit_soft_time_limit_s,
-    time_limit=settings.fit_soft_time_limit_s + 120,
-)
+@job_task(BELIEFS_TASK, settings.fit_soft_time_limit_s)
 def beliefs_task(job_id: str) -> str:
     """A succeeded fit's belief table (worker/beliefs.py)."""
     from worker.beliefs import run_beliefs
@@ -208,13 +208,7 @@ def beliefs_task(job_id: str) -> str:
     return run_job(job_id, run_beliefs)
 
 
-@app.task(
-    name=RECOVERY_REPLICATE_TASK,
-    acks_late=True,
-    reject_on_worker_lost=True,
-    soft_time_limit=settings.fit_soft_time_limit_s,
-    time_limit=settings.fit_soft_time_limit_s + 120,
-)
+@job_task(RECOVERY_REPLICATE_TASK, settings.fit_soft_time_limit_s)
 def recovery_replicate_task(job_id: str) -> str:
     """One replicate of a recovery check (a child job; worker/recovery.py)."""
     from worker.recovery import run_replicate
@@ -222,13 +216,7 @@ def recovery_replicate_task(job_id: str) -> str:
     return run_job(job_id, run_replicate)
 
 
-@app.task(
-    name=RECOVERY_TASK,
-    acks_late=True,
-    reject_on_worker_lost=True,
-    soft_time_limit=settings.fit_soft_time_limit_s,
-    time_limit=settings.fit_soft_time_limit_s + 120,
-)
+@job_task(RECOVERY_TASK, settings.fit_soft_time_limit_s)
 def recovery_task(job_id: str) -> str:
     """A recovery check's join, once every replicate has been fitted (worker/recovery.py)."""
     from worker.recovery import run_recovery
@@ -236,13 +224,7 @@ def recovery_task(job_id: str) -> str:
     return run_job(job_id, run_recovery)
 
 
-@app.task(
-    name=TRAIN_TASK,
-    acks_late=True,
-    reject_on_worker_lost=True,
-    soft_time_limit=settings.train_soft_time_limit_s,
-    time_limit=settings.train_soft_time_limit_s + 120,
-)
+@job_task(TRAIN_TASK, settings.train_soft_time_limit_s)
 def train_task(job_id: str) -> str:
     """A training: one network, or the join of an ensemble training's members."""
     from worker.train import after_training, run_train
@@ -252,13 +234,7 @@ def train_task(job_id: str) -> str:
     return outcome
 
 
-@app.task(
-    name=TRAIN_MEMBER_TASK,
-    acks_late=True,
-    reject_on_worker_lost=True,
-    soft_time_limit=settings.train_soft_time_limit_s,
-    time_limit=settings.train_soft_time_limit_s + 120,
-)
+@job_task(TRAIN_MEMBER_TASK, settings.train_soft_time_limit_s)
 def train_member_task(job_id: str) -> str:
     """One member of an ensemble training (a child job)."""
     from worker.train import after_training, run_member
