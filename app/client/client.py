@@ -46,7 +46,10 @@ REDIRECTS = frozenset({301, 302, 303, 307, 308})  # followed by hand where a rou
 MAX_REDIRECTS = 10
 MAX_RETRY_AFTER_S = 30.0
 PARQUET_MAGIC = b"PAR1"
-NETCDF4_MAGIC = b"\x89HDF\r\n\x1a\n"  # a netCDF-4 file is an HDF5 file
+HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"  # the signature of an HDF5 file (netCDF-4 and NWB are HDF5)
+NETCDF4_MAGIC = HDF5_MAGIC
+# The beliefs' formats and the media types asked for (NWB: for a dataset uploaded as NWB only).
+BELIEF_FORMATS = {"csv": "text/csv", "parquet": "application/vnd.apache.parquet", "nwb": "application/x-nwb"}
 
 FitRef = Fit | str
 DatasetRef = Dataset | str
@@ -197,10 +200,17 @@ class Client:
         """A Location the server sent, resolved against the request; on this client's origin only."""
         return self._same_origin(str(response.request.url.join(location)))
 
-    def _follow(self, response: httpx.Response, what: str, timeout: float | None) -> httpx.Response:
+    def _follow(
+        self,
+        response: httpx.Response,
+        what: str,
+        timeout: float | None,
+        progress: Callable[[dict[str, Any]], None] | None = None,
+    ) -> httpx.Response:
         """Poll an answer of 202 (computing: poll its Location, else the same URL) until it is
         final, following redirects on the way (on this origin only: the key goes with them). A JSON
-        status on the way (`queued`/`running`) counts as not ready; `failed` or `cancelled` raises."""
+        status on the way (`queued`/`running`) counts as not ready; `failed` or `cancelled` raises.
+        `progress` is called with each answer that is not ready yet (its JSON object; {} without)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         interval, redirects = self.poll_interval, 0
         location = str(response.request.url)
@@ -214,11 +224,13 @@ class Client:
                 )
                 continue
             pending = response.status_code == 202
-            if not pending and "json" in response.headers.get("content-type", ""):
+            body: Any = None
+            if "json" in response.headers.get("content-type", ""):
                 try:
                     body = response.json()
                 except ValueError:
                     body = None
+            if not pending:
                 status = body.get("status") if isinstance(body, dict) else None
                 if status in ("queued", "running"):
                     pending = True
@@ -228,6 +240,8 @@ class Client:
                     raise ClientError(f"{what} {status}" + (f": {why}" if why else ""))
             if not pending:
                 return response
+            if progress is not None:
+                progress(body if isinstance(body, dict) else {})
             if "location" in response.headers:
                 location = self._target(response, response.headers["location"])
             wait = _retry_after(response, interval) if "retry-after" in response.headers else interval
@@ -281,6 +295,29 @@ class Client:
 
     def delete_dataset(self, dataset: DatasetRef) -> None:
         self.request("DELETE", f"/v1/datasets/{_dataset_id(dataset)}")
+
+    def purge_dataset(self, dataset: DatasetRef, timeout: float | None = 120.0) -> None:
+        """Delete the dataset for good (DELETE /v1/datasets/{id}?purge=true): its rows, every fit and
+        job of it, their files and the records naming them (audited; docs/operations/data-deletion.md).
+        Works on a dataset deleted softly before. While a job of it holds a worker the server
+        cancels it and answers 409 with Retry-After; the request is sent again until the jobs have
+        stopped, for at most `timeout` seconds (None: no limit)."""
+        self._purge(f"/v1/datasets/{_dataset_id(dataset)}", f"dataset {_dataset_id(dataset)}", timeout)
+
+    def _purge(self, path: str, what: str, timeout: float | None) -> None:
+        """DELETE `path`?purge=true, sent again after each 409 with Retry-After (a job of it held a
+        worker: the server has cancelled it) until it is done or `timeout` seconds have passed."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            response = self.request("DELETE", path, params={"purge": "true"}, ok={409})
+            if response.status_code != 409:
+                return
+            if "retry-after" not in response.headers:
+                raise ProblemError.from_response(response)  # a 409 that waiting does not end
+            wait = _retry_after(response, 1.0)
+            if deadline is not None and time.monotonic() + wait > deadline:
+                raise ClientError(f"{what} not purged after {timeout:g} s: {ProblemError.from_response(response)}")
+            self._sleep(wait)
 
     # -- fits --------------------------------------------------------------------------------------
 
@@ -347,6 +384,13 @@ class Client:
     def cancel(self, fit: FitRef) -> Fit:
         """Cancel a fit: a queued one at once, a running one between iterations."""
         return Fit.from_json(self._json("POST", f"/v1/fits/{_fit_id(fit)}/cancel"))
+
+    def purge_fit(self, fit: FitRef, timeout: float | None = 120.0) -> None:
+        """Delete the fit for good (DELETE /v1/fits/{id}?purge=true): its row, its child jobs, the
+        jobs derived from it (its beliefs, its recovery checks), every file under its folder and the
+        records naming them (audited); its dataset and other fits stay. Waits out a 409 as
+        `purge_dataset` does."""
+        self._purge(f"/v1/fits/{_fit_id(fit)}", f"fit {_fit_id(fit)}", timeout)
 
     def wait(
         self,
@@ -473,18 +517,7 @@ class Client:
                 format = "csv"
         if format not in ("parquet", "csv"):
             raise ClientError(f"format must be 'parquet' or 'csv', not {format!r}")
-        path = f"/v1/fits/{_fit_id(fit)}/beliefs"
-        params = {"format": format}
-        if trials is not None:
-            params["trials"] = ",".join(str(t) for t in trials)
-        if retry:
-            params["retry"] = "true"
-        accept = {"Accept": "application/vnd.apache.parquet" if format == "parquet" else "text/csv"}
-        try:
-            response = self.request("GET", path, params=params, ok={202} | REDIRECTS, headers=accept)
-        except ProblemError as e:
-            raise _newer_route(e, "GET /v1/fits/{id}/beliefs") from None
-        response = self._follow(response, f"the beliefs of fit {_fit_id(fit)}", timeout)
+        response = self._beliefs(fit, format, timeout, trials, retry, None)
         content = response.content
         if content[:4] == PARQUET_MAGIC:
             return pd.read_parquet(io.BytesIO(content))
@@ -492,6 +525,57 @@ class Client:
         if "csv" in ctype or (format == "csv" and "json" not in ctype and "html" not in ctype):
             return pd.read_csv(io.BytesIO(content))
         raise ClientError(f"the beliefs of fit {_fit_id(fit)}: expected {format}, got {ctype or 'no content type'}")
+
+    def beliefs_file(
+        self,
+        fit: FitRef,
+        path: str | os.PathLike[str],
+        format: str = "csv",
+        timeout: float | None = None,
+        trials: Iterable[int | str] | None = None,
+        retry: bool = False,
+        progress: Callable[[dict[str, Any]], None] | None = None,
+    ) -> Path:
+        """The beliefs table as the server sends it, written to `path` (needs nothing but httpx):
+        `format` "csv", "parquet" or "nwb" (a dataset uploaded as NWB only: the upload with the
+        table added). Waits for the computation like `beliefs`; `progress` is called with each
+        answer that is not ready yet (`status` and the job's `progress`). Returns the path."""
+        if format not in BELIEF_FORMATS:
+            raise ClientError(f"format must be one of {', '.join(BELIEF_FORMATS)}, not {format!r}")
+        response = self._beliefs(fit, format, timeout, trials, retry, progress)
+        content, ctype = response.content, response.headers.get("content-type", "")
+        fine = {
+            "parquet": content[:4] == PARQUET_MAGIC,
+            "nwb": content[: len(HDF5_MAGIC)] == HDF5_MAGIC,
+            "csv": "csv" in ctype or not any(t in ctype for t in ("json", "html", "parquet")),
+        }[format]
+        if not fine:
+            raise ClientError(f"the beliefs of fit {_fit_id(fit)}: expected {format}, got {ctype or 'no content type'}")
+        return _write_atomically(Path(path), content)
+
+    def _beliefs(
+        self,
+        fit: FitRef,
+        format: str,
+        timeout: float | None,
+        trials: Iterable[int | str] | None,
+        retry: bool,
+        progress: Callable[[dict[str, Any]], None] | None,
+    ) -> httpx.Response:
+        """GET /v1/fits/{id}/beliefs, its 202s followed to the table's answer."""
+        params = {"format": format}
+        if trials is not None:
+            params["trials"] = ",".join(str(t) for t in trials)
+        if retry:
+            params["retry"] = "true"
+        accept = {"Accept": BELIEF_FORMATS[format]}
+        try:
+            response = self.request(
+                "GET", f"/v1/fits/{_fit_id(fit)}/beliefs", params=params, ok={202} | REDIRECTS, headers=accept
+            )
+        except ProblemError as e:
+            raise _newer_route(e, "GET /v1/fits/{id}/beliefs") from None
+        return self._follow(response, f"the beliefs of fit {_fit_id(fit)}", timeout, progress)
 
     # -- exports: the formats a lab's own tools read ----------------------------------------------
 
@@ -534,10 +618,18 @@ class Client:
             import pyarrow  # noqa: F401
         except ImportError:
             raise ClientError("Client.trials_table returns a pandas DataFrame: pip install pandas pyarrow") from None
+        return pd.read_parquet(io.BytesIO(self._trials_parquet(fit)))
+
+    def trials_file(self, fit: FitRef, path: str | os.PathLike[str]) -> Path:
+        """The fit's per-trial table (GET /v1/fits/{id}/trials.parquet) written to `path` as the
+        server sends it, Parquet (needs nothing but httpx). Returns the path."""
+        return _write_atomically(Path(path), self._trials_parquet(fit))
+
+    def _trials_parquet(self, fit: FitRef) -> bytes:
         content = self._export(fit, "trials.parquet", "application/vnd.apache.parquet")
         if content[:4] != PARQUET_MAGIC:
             raise ClientError(f"the trials table of fit {_fit_id(fit)}: the server's answer is not Parquet")
-        return pd.read_parquet(io.BytesIO(content))
+        return content
 
     def _export(self, fit: FitRef, name: str, media_type: str) -> bytes:
         route = f"GET /v1/fits/{{id}}/{name}"
@@ -572,13 +664,22 @@ class Client:
         except (ValueError, TypeError):
             raise ClientError("the comparison's answer is not a JSON object") from None
 
-    def recovery(self, fit: FitRef, replicates: int = 20, wait: bool = True, timeout: float | None = None) -> Recovery:
+    def recovery(
+        self,
+        fit: FitRef,
+        replicates: int = 20,
+        wait: bool = True,
+        timeout: float | None = None,
+        progress: Callable[[Recovery], None] | None = None,
+    ) -> Recovery:
         """Can this design identify θ? The server simulates the fitted agent at θ̂ with the dataset's
         own trials `replicates` times and fits each as its own job (POST /v1/fits/{id}/recovery);
         with wait=True this polls until every replicate is fitted (as long as `replicates` fits,
         spread over the workers) and returns the check with its bias, spread and coverage per
         parameter. A check that failed or was cancelled raises ClientError with the server's reason;
-        wait=False returns the queued check (poll it with get_recovery)."""
+        wait=False returns the queued check (poll it with get_recovery). While waiting, `progress`
+        is called with the check each time it is found unfinished (its own `progress` counts
+        `replicates_done` of `replicates_total`)."""
         try:
             response = self.request(
                 "POST",
@@ -590,7 +691,14 @@ class Client:
         except ProblemError as e:
             raise _newer_route(e, "POST /v1/fits/{id}/recovery") from None
         if wait:
-            response = self._follow(response, f"the recovery check of fit {_fit_id(fit)}", timeout)
+            seen: Callable[[dict[str, Any]], None] | None = None
+            if progress is not None:
+                report = progress
+
+                def seen(body: dict[str, Any]) -> None:
+                    report(Recovery.from_json(body))
+
+            response = self._follow(response, f"the recovery check of fit {_fit_id(fit)}", timeout, seen)
         try:
             return Recovery.from_json(response.json())
         except (ValueError, TypeError):

@@ -5,6 +5,16 @@
                                                       (with --wait: follows it, prints the result)
   irc result FIT [--json]                             the result as a table (or its JSON)
   irc report FIT --out FILE [--figures]               download the HTML report (and its PNGs)
+  irc beliefs FIT --out FILE [--format F]             download the per-trial beliefs: csv, parquet
+                                                      or nwb (follows their computation)
+  irc export FIT --out FILE [--what W]                the fit as ArviZ InferenceData (netCDF), or
+                                                      --what trials: the per-trial table (Parquet)
+  irc compare FIT FIT [FIT...] [--json]               which fit explains the data better: a verdict
+                                                      per pair (likelihood-ratio or Vuong test)
+  irc recovery FIT [--replicates B] [--plot FILE]     can this design identify θ? a recovery check:
+               [--json] [--no-wait]                   bias, spread and coverage per parameter
+  irc purge dataset|fit ID --yes                      delete for good (without --yes: says what it
+                                                      would remove, and removes nothing)
 
 Each takes --url (default $IRC_URL, else http://127.0.0.1:8000) and --key (default $IRC_API_KEY).
 Errors are one line on stderr, `irc: error: <title>: <detail>` for the server's problems, with exit
@@ -17,14 +27,18 @@ import argparse
 import json
 import os
 import sys
+from itertools import combinations
+from pathlib import Path
 from typing import Any, Callable
 
-from app.client.client import DEFAULT_ENSEMBLE, DEFAULT_URL, Client
-from app.client.errors import ClientError, FitFailed
-from app.client.results import Fit
+from app.client.client import BELIEF_FORMATS, DEFAULT_ENSEMBLE, DEFAULT_URL, Client
+from app.client.errors import ClientError, FitFailed, ProblemError
+from app.client.results import Comparison, Fit, Recovery, _g
 
 EXIT_ERROR = 2
 EXIT_INTERRUPTED = 130
+# `irc beliefs --out FILE`: the format FILE's suffix names, where --format is not given.
+SUFFIX_FORMATS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet", ".nwb": "nwb"}
 
 
 class UsageError(ClientError):
@@ -166,6 +180,223 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+class ProgressLines:
+    """A line on stderr whenever the description of a job being waited for changes."""
+
+    def __init__(self, what: str, describe: Callable[[Any], str]):
+        self.what, self.describe, self.last = what, describe, ""
+
+    def __call__(self, state: Any) -> None:
+        line = f"{self.what}: {self.describe(state)}"
+        if line != self.last:
+            _say(line)
+            self.last = line
+
+
+def _beliefs_state(body: dict[str, Any]) -> str:
+    status = str(body.get("status") or "computing")
+    p = body.get("progress") or {}
+    if p.get("phase") == "nwb":
+        return f"{status}, writing the NWB file"
+    if isinstance(p.get("trials"), int) and isinstance(p.get("trials_done"), int):
+        return f"{status}, {p['trials_done']} of {p['trials']} trials"
+    return status
+
+
+def cmd_beliefs(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    format = args.format or SUFFIX_FORMATS.get(out.suffix.lower(), "csv")
+    with _client(args) as client:
+        progress = None if args.quiet else ProgressLines(f"beliefs of fit {args.fit}", _beliefs_state)
+        try:
+            path = client.beliefs_file(args.fit, out, format=format, timeout=args.timeout, progress=progress)
+        except KeyboardInterrupt:
+            _say(f"irc: stopped waiting; the beliefs of fit {args.fit} are still computed (run this again)")
+            return EXIT_INTERRUPTED
+    print(path)
+    _say(f"wrote the beliefs of fit {args.fit} ({format}, {path.stat().st_size} bytes)")
+    return 0
+
+
+EXPORTS = {"inference-data": "the InferenceData (netCDF)", "trials": "the per-trial table (Parquet)"}
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        if args.what == "trials":
+            path = client.trials_file(args.fit, args.out)
+        else:
+            path = client.inference_data(args.fit, args.out)
+    print(path)
+    _say(f"wrote {EXPORTS[args.what]} of fit {args.fit}")
+    return 0
+
+
+def _verdict(c: Comparison, a: str, b: str) -> str:
+    name = {"a": a, "b": b}
+    if c.better in name:
+        verdict = f"{name[c.better]} explains the data better"
+    else:
+        verdict = "neither explains the data better"
+    if c.nested and c.smaller in name:
+        smaller = name[c.smaller]
+        rejected = bool(c.test.get("rejects_smaller"))
+        verdict += f" ({smaller} is nested: {'rejected' if rejected else 'not rejected'})"
+    if c.decided_by_monte_carlo_error:
+        verdict += "; the Monte Carlo error decides: refit with more particles"
+    return verdict
+
+
+def comparison_table(fits: list[str], comparisons: list[tuple[int, int, Comparison]]) -> str:
+    """The fits by number, then a row per pair: test, statistic, p-value, ℓ_a − ℓ_b with its Monte
+    Carlo error, ΔAIC, ΔBIC and the verdict."""
+    lines = [f"fit {i + 1}: {fit}" for i, fit in enumerate(fits)]
+    rows = [("fits", "test", "statistic", "p-value", "Δ log-lik (± MC se)", "Δ AIC", "Δ BIC", "verdict")]
+    for i, j, c in comparisons:
+        a, b = f"fit {i + 1}", f"fit {j + 1}"
+        test = str(c.test.get("test") or "?")
+        if test == "likelihood-ratio" and isinstance(c.test.get("df"), int):
+            test += f" (df {c.test['df']})"
+        diff = f"{_g(c.log_likelihood_difference)} ± {_g(c.monte_carlo_se, 2)}"
+        rows.append(
+            (
+                f"{i + 1} vs {j + 1}",
+                test,
+                _g(c.test.get("statistic")),
+                _g(c.test.get("p_value"), 3),
+                diff,
+                _g(c.aic_difference),
+                _g(c.bic_difference),
+                _verdict(c, a, b),
+            )
+        )
+    widths = [max(len(r[k]) for r in rows) for k in range(len(rows[0]))]
+    lines.append("")
+    lines += ["  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in rows]
+    return "\n".join(lines)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    fits = list(args.fits)
+    if len(fits) < 2:
+        raise UsageError("compare needs two fits or more")
+    if len(set(fits)) != len(fits):
+        raise UsageError("name each fit once")
+    comparisons = []
+    with _client(args) as client:
+        for i, j in combinations(range(len(fits)), 2):
+            try:
+                comparisons.append((i, j, client.compare([fits[i], fits[j]], level=args.level)))
+            except ProblemError as e:
+                if len(fits) == 2:
+                    raise
+                raise ClientError(f"comparing {fits[i]} with {fits[j]}: {e}") from None
+    if args.json:
+        print(json.dumps([c.raw for _, _, c in comparisons]))
+    else:
+        print(comparison_table(fits, comparisons))
+    return 0
+
+
+def _recovery_state(check: Recovery) -> str:
+    p = check.progress or {}
+    done, total = p.get("replicates_done"), p.get("replicates_total")
+    counted = f", {done} of {total} replicates fitted" if isinstance(done, int) and isinstance(total, int) else ""
+    stage = p.get("stage")
+    return f"{check.status}" + (f" ({stage})" if stage and check.status == "running" else "") + counted
+
+
+def cmd_recovery(args: argparse.Namespace) -> int:
+    if args.no_wait and args.plot:
+        raise UsageError("--plot needs the finished check: leave out --no-wait")
+    with _client(args) as client:
+        if args.no_wait:
+            check = client.recovery(args.fit, replicates=args.replicates, wait=False)
+            _say(
+                f"recovery check {check.id} of fit {check.fit or args.fit} {check.status} "
+                f"({args.replicates} replicates); follow it at GET /v1/recoveries/{check.id}"
+            )
+            print(json.dumps(check.raw) if args.json else check.id)
+            return 0
+        seen: list[Recovery] = []
+        shown = ProgressLines(f"recovery check of fit {args.fit}", _recovery_state)
+
+        def progress(check: Recovery) -> None:
+            seen.append(check)
+            if not args.quiet:
+                shown(check)
+
+        try:
+            check = client.recovery(args.fit, replicates=args.replicates, timeout=args.timeout, progress=progress)
+        except KeyboardInterrupt:
+            if seen and seen[-1].id:
+                url = f"/v1/recoveries/{seen[-1].id}"
+                _say(f"irc: stopped waiting; check {seen[-1].id} goes on (GET {url}; POST {url}/cancel stops it)")
+            else:
+                _say("irc: stopped waiting; the check goes on (GET /v1/recoveries lists your checks)")
+            return EXIT_INTERRUPTED
+        plot = client.recovery_plot(check, args.plot) if args.plot else None
+    result = check.result or {}
+    _say(
+        f"recovery check {check.id} of fit {check.fit}: {check.status}, "
+        f"{result.get('converged', '?')} of {result.get('replicates', '?')} replicates converged"
+        + (f"; the figure is {plot}" if plot is not None else "")
+    )
+    print(json.dumps(check.raw) if args.json else check.table())
+    return 0
+
+
+def _all_fits(client: Client, dataset: str) -> list[Fit]:
+    fits: list[Fit] = []
+    while True:
+        page = client.fits(dataset=dataset, limit=200, offset=len(fits))
+        fits += page
+        if len(page) < 200:
+            return fits
+
+
+def _what_goes(client: Client, kind: str, id: str) -> str:
+    """What a purge of this dataset or fit removes, in words (from what the lab can read of it)."""
+    try:
+        if kind == "dataset":
+            dataset = client.dataset(id)
+            fits = _all_fits(client, id)
+            about = ", ".join(
+                part for part in (f"{dataset.name!r}" if dataset.name else "", f"{dataset.n_trials} trials") if part
+            )
+            listed = f"its {len(fits)} fit{'s' if len(fits) != 1 else ''}"
+            return (
+                f"dataset {id} ({about}) with {listed} and every job of them, their files (upload, "
+                "results, reports, beliefs, exports) and the records naming them"
+            )
+        fit = client.get_fit(id)
+        return (
+            f"fit {id} ({fit.status}, of dataset {fit.dataset}) with its child jobs, the jobs derived "
+            "from it (beliefs, recovery checks), its files (result, report, beliefs, exports) and the "
+            "records naming them; the dataset and its other fits stay"
+        )
+    except ProblemError as e:
+        if e.status != 404:
+            raise
+        return (
+            f"{kind} {id} if your lab has it (one deleted softly before is no longer listed: the purge "
+            "still removes it) and everything derived from it"
+        )
+
+
+def cmd_purge(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        what = _what_goes(client, args.kind, args.id)
+        if not args.yes:
+            raise UsageError(f"not purged (no --yes): it would remove for good {what}. Run again with --yes to do it")
+        if args.kind == "dataset":
+            client.purge_dataset(args.id)
+        else:
+            client.purge_fit(args.id)
+    _say(f"purged {what}")
+    return 0
+
+
 def _guarded(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
     """Every ClientError as one line on stderr and exit status 2."""
 
@@ -182,7 +413,8 @@ def _guarded(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Na
 
 
 def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Register upload, fit-remote, result and report on `irc`'s subparsers."""
+    """Register upload, fit-remote, result, report, beliefs, export, compare, recovery and purge on
+    `irc`'s subparsers."""
     server = argparse.ArgumentParser(add_help=False)
     group = server.add_argument_group("server")
     group.add_argument("--url", default=None, help=f"the service (default: $IRC_URL, else {DEFAULT_URL})")
@@ -253,3 +485,82 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument("--out", required=True, metavar="FILE", help="the HTML file to write")
     p.add_argument("--figures", action="store_true", help="the figures too, as PNGs in FILE's stem + _figures/")
     p.set_defaults(func=_guarded(cmd_report))
+
+    p = sub.add_parser(
+        "beliefs",
+        parents=[server],
+        help="download a fit's per-trial beliefs from the service",
+        description="The agent's beliefs per trial and time step under the fit's θ̂ (columns: "
+        "docs/science/belief.md), written to FILE as the server sends them. The server computes the "
+        "table on the first request; this follows the computation, with a line on stderr as it goes.",
+    )
+    p.add_argument("fit", help="the fit id")
+    p.add_argument("--out", required=True, metavar="FILE", help="the file to write")
+    p.add_argument(
+        "--format",
+        choices=tuple(BELIEF_FORMATS),
+        default=None,
+        help="csv, parquet, or nwb (a dataset uploaded as NWB only: the upload with the table added); "
+        "default: from FILE's suffix, else csv",
+    )
+    p.add_argument("--timeout", type=float, default=None, help="give up waiting after this many seconds")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_guarded(cmd_beliefs))
+
+    p = sub.add_parser(
+        "export",
+        parents=[server],
+        help="download a fit in the formats a lab's own tools read",
+        description="The fit as ArviZ InferenceData in one netCDF-4 file (arviz.from_netcdf; what its "
+        "groups hold: docs/science/exports.md), or with --what trials its per-trial table as Parquet.",
+    )
+    p.add_argument("fit", help="the fit id")
+    p.add_argument("--out", required=True, metavar="FILE", help="the file to write")
+    p.add_argument(
+        "--what", choices=tuple(EXPORTS), default="inference-data", help="what to export (default inference-data)"
+    )
+    p.set_defaults(func=_guarded(cmd_export))
+
+    p = sub.add_parser(
+        "compare",
+        parents=[server],
+        help="which of several fits of one dataset explains it better",
+        description="Compare succeeded fits of one dataset, each pair by the likelihood-ratio test when "
+        "one fixes what the other fits, Vuong's test otherwise, and print a verdict per pair that says "
+        "when the Monte Carlo error decides it.",
+    )
+    p.add_argument("fits", nargs="+", metavar="FIT", help="two or more fit ids")
+    p.add_argument("--level", type=float, default=None, help="the tests' significance level (server default 0.05)")
+    p.add_argument("--json", action="store_true", help="the comparisons as a JSON list, one per pair")
+    p.set_defaults(func=_guarded(cmd_compare))
+
+    p = sub.add_parser(
+        "recovery",
+        parents=[server],
+        help="a recovery check of a fit's design: can it identify θ?",
+        description="The server simulates the fitted agent at θ̂ with the dataset's own trials B times "
+        "and fits each replicate as its own job (each as long as the fit itself); then per parameter "
+        "the bias, the spread and how many 90 % intervals held θ̂. Follows the check with a line on "
+        "stderr as replicates finish (Ctrl-C stops waiting, not the check).",
+    )
+    p.add_argument("fit", help="the fit id")
+    p.add_argument("--replicates", type=int, default=20, metavar="B", help="simulated datasets (default 20)")
+    p.add_argument("--plot", metavar="FILE", default=None, help="write the check's figure (PNG) to FILE")
+    p.add_argument("--json", action="store_true", help="print the check as JSON")
+    p.add_argument("--no-wait", action="store_true", help="start the check and print its id")
+    p.add_argument("--timeout", type=float, default=None, help="give up waiting after this many seconds")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_guarded(cmd_recovery))
+
+    p = sub.add_parser(
+        "purge",
+        parents=[server],
+        help="delete a dataset or a fit for good",
+        description="Delete a dataset (with its fits) or a fit for good: rows, files and the records "
+        "naming them (audited; docs/operations/data-deletion.md). Without --yes it says what it would "
+        "remove and removes nothing. A job of it that holds a worker is cancelled first.",
+    )
+    p.add_argument("kind", choices=("dataset", "fit"), help="what ID names")
+    p.add_argument("id", metavar="ID", help="the dataset's or fit's id")
+    p.add_argument("--yes", action="store_true", help="do it")
+    p.set_defaults(func=_guarded(cmd_purge))
