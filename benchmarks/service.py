@@ -45,6 +45,8 @@ from app.core.settings import Settings
 IRC = str(Path(sys.executable).parent / "irc")
 POSTGRES = os.environ.get("IRC_TEST_POSTGRES_URL", "postgresql+psycopg://127.0.0.1:5432/test")
 REDIS = os.environ.get("IRC_TEST_REDIS_URL", "redis://127.0.0.1:6379/14")
+# The small fits submitted during the load: a few particles and iterations, so that they finish.
+SMALL_FIT_OPTIONS = {"particles": 8, "max_iterations": 2, "uncertainty": False}
 
 
 def _free_port() -> int:
@@ -61,13 +63,21 @@ def _csv(columns: dict) -> bytes:
     return ("\n".join(rows) + "\n").encode()
 
 
-def _datasets(n_small: int, small_trials: int = 20):
+def _small_datasets(n_small: int, small_trials: int = 20) -> list[bytes]:
+    """n_small CSV uploads of the shipped ensemble's agent, seeds 100, 101, …"""
     from models.agent.bundle import load_bundle
     from models.data.simulate import simulate_dataset
 
     ens = load_bundle("default")
-    small = [_csv(simulate_dataset(ens, trials=small_trials, seed=100 + k).columns) for k in range(n_small)]
-    big = _csv(simulate_dataset(ens, trials=500, seed=7).columns)
+    return [_csv(simulate_dataset(ens, trials=small_trials, seed=100 + k).columns) for k in range(n_small)]
+
+
+def _datasets(n_small: int, small_trials: int = 20):
+    from models.agent.bundle import load_bundle
+    from models.data.simulate import simulate_dataset
+
+    small = _small_datasets(n_small, small_trials)
+    big = _csv(simulate_dataset(load_bundle("default"), trials=500, seed=7).columns)
     return small, big
 
 
@@ -107,10 +117,7 @@ class Stack:
             "IRC_RATE_LIMIT_BURST": "100000",
         }
         subprocess.run([IRC, "migrate"], env=self.env, check=True, capture_output=True)
-        out = subprocess.run(
-            [IRC, "keys", "create", "--lab", "bench"], env=self.env, check=True, capture_output=True, text=True
-        )
-        self.key = out.stdout.strip().splitlines()[-1]
+        self.key = self.new_key()
         self.log = open(home / "stack.log", "wb")
         self.procs = [
             subprocess.Popen(
@@ -141,6 +148,12 @@ class Stack:
                 pass
             time.sleep(0.3)
         raise RuntimeError("the API did not become ready")
+
+    def new_key(self, admin: bool = False) -> str:
+        """A new key of the lab "bench" (`irc keys create`), an admin key with `admin`."""
+        command = [IRC, "keys", "create", "--lab", "bench", *(["--admin"] if admin else [])]
+        out = subprocess.run(command, env=self.env, check=True, capture_output=True, text=True)
+        return out.stdout.strip().splitlines()[-1]
 
     def close(self):
         for p in self.procs:
@@ -226,10 +239,7 @@ async def _load(
                         "POST /v1/fits",
                         "POST",
                         "/v1/fits",
-                        json={
-                            "dataset": r.json()["id"],
-                            "options": {"particles": 8, "max_iterations": 2, "uncertainty": False},
-                        },
+                        json={"dataset": r.json()["id"], "options": SMALL_FIT_OPTIONS},
                     )
                     if f is not None and f.status_code == 202:
                         small_fits.append(f.json()["id"])

@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -192,3 +193,49 @@ def test_beliefs_benchmark_quick_reports_the_table():
     assert report["benchmark"] == "beliefs" and report["trials"] == 30 and report["threads"] == 1
     assert report["rows"] > report["trials"] and report["wall_s"] > 0 and report["particles"] == 16
     assert len(report["chunk_done_s"]) == -(-30 // report["chunk_trials"])
+
+
+def test_soak_windows_and_the_rss_baseline():
+    from benchmarks.soak import baseline_window, window_edges
+
+    assert window_edges(30, 5) == [0, 5, 10, 15, 20, 25, 30] and baseline_window(window_edges(30, 5)) == 2
+    assert window_edges(1, 0.4) == [0, 0.4, 0.8, 1] and baseline_window(window_edges(1, 0.4)) == 0
+    assert baseline_window(window_edges(12, 5)) == 2  # [10, 12): the last window holds minute 10
+
+
+def test_soak_of_a_minute_finishes_every_job(postgres_url, redis_url):
+    """A minute of traffic on PostgreSQL + Redis (the fixtures: a skip without them, a failure under
+    IRC_REQUIRE_SERVICES=1), without the training (minutes of the suite's time): a row per window,
+    every submitted fit ended, none lost or run twice. Latency and memory growth are measured, not
+    asserted (a minute is warm-up)."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "benchmarks.soak", "--minutes", "1", "--window", "0.25", "--max-pending", "2"]
+        + ["--no-training"],
+        capture_output=True,
+        text=True,
+        timeout=1200,
+        env={**os.environ, "IRC_TEST_REDIS_URL": redis_url},  # this test process's own Redis database
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["benchmark"] == "soak" and report["rss_baseline_window"] == 0
+    assert [(w["from_min"], w["to_min"]) for w in report["windows"]] == [(0, 0.25), (0.25, 0.5), (0.5, 0.75), (0.75, 1)]
+    for w in report["windows"]:
+        assert w["requests"] > 0 and w["get"]["n"] > 0 and w["get"]["p99_ms"] >= w["get"]["p50_ms"] > 0
+        assert set(w["rss"]) == {"api", "worker-1", "worker-2"}
+        assert all(v["max_mib"] >= v["end_mib"] > 0 for v in w["rss"].values())
+        # with their children: the API's two uvicorn workers, each worker's prefork child
+        assert w["rss"]["api"]["processes"] >= 3 and w["rss"]["worker-1"]["processes"] >= 2
+    jobs = report["jobs"]
+    assert jobs["by_kind"]["fit"]["submitted"] >= 1 and "train" not in jobs["by_kind"]
+    assert jobs["finished"] == jobs["succeeded"] == jobs["submitted"], report["failed_jobs"]
+    assert (jobs["lost"], jobs["duplicated"], jobs["unexpected"], report["lost_jobs"]) == (0, 0, 0, [])
+    assert report["5xx"] == 0 and report["errors"] == 0, report["error_kinds"]
+    assert report["targets"]["zero_lost_or_duplicated_jobs"] is True and report["targets"]["zero_5xx"] is True
+    assert set(report["targets"]) == {
+        "zero_lost_or_duplicated_jobs",
+        "zero_5xx",
+        "get_p99_le_100ms_every_window",
+        "rss_growth_le_10pct",
+    }
+    assert set(report["rss_growth"]) == {"api", "worker-1", "worker-2"}
