@@ -1,14 +1,14 @@
-# Production shape on one host: PostgreSQL + Redis, the API, two workers, a shared artifact volume.
+# Production shape on one host: PostgreSQL + Redis, the API, two workers. The artifacts live in
+# PostgreSQL (IRC_STORE=postgres): the containers share no volume, as API and workers on different
+# hosts would not (docs/operations/deployment.md); each keeps its cache of bundles under /data.
 #   docker compose up --build      then: docker compose exec api irc keys create --lab mylab
 x-irc: &irc
   build: .
   environment:
     IRC_DATABASE_URL: postgresql+psycopg://irc:irc@postgres:5432/irc
     IRC_BROKER_URL: redis://redis:6379/0
-    IRC_ARTIFACT_DIR: /data/artifacts
+    IRC_STORE: postgres
     IRC_TORCH_THREADS: "1"
-  volumes:
-    - artifacts:/data
   depends_on:
     postgres: {condition: service_healthy}
     redis: {condition: service_healthy}
@@ -30,8 +30,7 @@ services:
     command: ["irc", "migrate"]
     environment:
       IRC_DATABASE_URL: postgresql+psycopg://irc:irc@postgres:5432/irc
-      IRC_ARTIFACT_DIR: /data/artifacts
-    volumes: [artifacts:/data]
+      IRC_STORE: postgres
     depends_on:
       postgres: {condition: service_healthy}
   api:
@@ -48,4 +47,3 @@ services:
 volumes:
   pgdata:
   redisdata:
-  artifacts:

@@ -38,16 +38,31 @@ if TYPE_CHECKING:
     from app.core.settings import Settings
 
 
+def load_settings() -> Settings:
+    """The settings (IRC_…) of the service commands; a refused one is one line, not a traceback."""
+    from pydantic import ValidationError
+
+    from app.core.settings import get_settings
+
+    try:
+        return get_settings()
+    except ValidationError as e:
+        first = e.errors()[0]
+        why = str(first["msg"]).removeprefix("Value error, ")
+        field = "IRC_" + "_".join(str(part) for part in first["loc"]).upper() if first["loc"] else ""
+        raise science_cli.CliError(f"settings: {field + ': ' if field else ''}{why}") from None
+
+
 def setup_database(settings: Settings) -> str:
     """Migrate and register the shipped ensembles. Returns what is registered, in words."""
     from app.db.migrate import upgrade
     from app.db.session import session_factory
     from app.services.registry import DEFAULT_ALIAS, SHIPPED_NAME, register_shipped, resolve
-    from app.storage.store import LocalStore
+    from app.services.stores import open_store
 
     upgrade(settings.resolved_database_url)
     with session_factory(settings.resolved_database_url)() as session:
-        rows = register_shipped(session, LocalStore(settings.resolved_artifact_dir))
+        rows = register_shipped(session, open_store(settings))
         default = resolve(session, f"{SHIPPED_NAME}@{DEFAULT_ALIAS}", ready_only=False).row.version
     shipped = ", ".join(f"{r.name}:{r.version}" for r in rows)
     return f"shipped {shipped} registered; {SHIPPED_NAME}@{DEFAULT_ALIAS} is {SHIPPED_NAME}:{default}"
@@ -61,9 +76,7 @@ def _redact(url: str) -> str:
 
 
 def cmd_migrate(args: argparse.Namespace) -> int:
-    from app.core.settings import get_settings
-
-    settings = get_settings()
+    settings = load_settings()
     registered = setup_database(settings)
     print(f"database at {_redact(settings.resolved_database_url)} is up to date; {registered}")
     return 0
@@ -76,10 +89,9 @@ def _rows(rows: dict[str, int]) -> str:
 def cmd_backup(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from app.core.settings import get_settings
     from app.services.backup import BackupError, backup
 
-    settings = get_settings()
+    settings = load_settings()
     try:
         manifest = backup(settings, Path(args.out))
     except BackupError as e:
@@ -87,7 +99,11 @@ def cmd_backup(args: argparse.Namespace) -> int:
     db, store = manifest["database"], manifest["artifacts"]
     print(f"backed up to {Path(args.out).resolve()}")
     print(f"  database  {db['kind']} at revision {manifest['alembic_revision']}: {_rows(manifest['rows'])}")
-    print(f"  artifacts {store['files']} files, {store['bytes']} bytes ({store['hard_linked']} hard-linked)")
+    if "in_database" in store:  # IRC_STORE=postgres: the artifacts are rows of the dump
+        in_db = store["in_database"]
+        print(f"  artifacts in the database dump: {in_db['keys']} keys, {in_db['bytes']} bytes")
+    else:
+        print(f"  artifacts {store['files']} files, {store['bytes']} bytes ({store['hard_linked']} hard-linked)")
     for line in manifest["missing"]:  # the live service lacks them too: not the backup's doing
         print(f"irc: warning: {line}", file=sys.stderr)
     return 0
@@ -96,10 +112,9 @@ def cmd_backup(args: argparse.Namespace) -> int:
 def cmd_restore(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from app.core.settings import get_settings
     from app.services.backup import BackupError, restore
 
-    settings = get_settings()
+    settings = load_settings()
     try:
         done = restore(settings, Path(args.dir), force=args.force)
     except BackupError as e:
@@ -107,7 +122,10 @@ def cmd_restore(args: argparse.Namespace) -> int:
     print(f"restored {Path(args.dir).resolve()}")
     print(f"  database  {done.kind} at {_redact(settings.resolved_database_url)}: {_rows(done.rows)}")
     print(f"            revision {done.revision}, migrated to {done.migrated_to}")
-    print(f"  artifacts {done.files} files, {done.bytes} bytes at {settings.resolved_artifact_dir}")
+    if settings.store == "postgres":
+        print(f"  artifacts {done.files} keys, {done.bytes} bytes in the database (IRC_STORE=postgres)")
+    else:
+        print(f"  artifacts {done.files} files, {done.bytes} bytes at {settings.resolved_artifact_dir}")
     for missing in done.missing:
         print(f"irc: error: missing artifact {missing}", file=sys.stderr)
     if done.missing:
@@ -120,10 +138,9 @@ def _key_command(args: argparse.Namespace) -> int:
     """`irc keys …`: migrate (as `irc migrate` does), then run the subcommand in one session. A
     service's problem (an unknown key, a revoked one) is the CLI's one-line error."""
     from app.core.problems import Problem
-    from app.core.settings import get_settings
     from app.db.session import session_factory
 
-    settings = get_settings()
+    settings = load_settings()
     setup_database(settings)
     with session_factory(settings.resolved_database_url)() as session:
         try:
@@ -243,9 +260,7 @@ def worker_command(settings: Settings, queues: str, concurrency: int | None = No
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
-    from app.core.settings import get_settings
-
-    settings = get_settings()
+    settings = load_settings()
     os.execv(sys.executable, worker_command(settings, args.queues, args.concurrency))
 
 
@@ -315,7 +330,6 @@ class WorkerSupervisor:
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from app.core.settings import get_settings
     from app.main import create_app
 
     if args.workers > 1 and not args.no_worker:
@@ -324,14 +338,19 @@ def cmd_serve(args: argparse.Namespace) -> int:
         )
     if args.workers < 1:
         raise science_cli.CliError("--workers must be at least 1")
-    settings = get_settings()
+    settings = load_settings()
     setup_database(settings)
     companions = () if args.no_worker else (WorkerSupervisor(settings),)
     host, port = args.host or settings.host, args.port or settings.port
     mode = "embedded (SQLite, filesystem broker, local artifacts)" if settings.embedded else "production"
+    artifacts = (
+        f"in the database (IRC_STORE=postgres; cache {settings.resolved_store_cache_dir})"
+        if settings.store == "postgres"
+        else str(settings.resolved_artifact_dir)
+    )
     print(
         f"IRC Lab Service, {mode}\n"
-        f"  database  {_redact(settings.resolved_database_url)}\n  artifacts {settings.resolved_artifact_dir}\n"
+        f"  database  {_redact(settings.resolved_database_url)}\n  artifacts {artifacts}\n"
         f"  results   http://{host}:{port}/ui  (the results page: paste your key)\n"
         f"  API       http://{host}:{port}/docs  (OpenAPI at /openapi.json)\n"
         f"  next      create a key: .venv/bin/irc keys create --lab mylab\n"

@@ -32,7 +32,7 @@ from app.db.session import session_factory
 from app.ingest.offload import IngestPool
 from app.services.jobs import JobCollector
 from app.services.reaper import Reaper
-from app.storage.store import LocalStore
+from app.services.stores import open_store
 
 DESCRIPTION = """Inverse Rational Control for behavioural labs: upload trials of an animal in the
 catching-fireflies task, fit the internal model (believed gains, noises, goal radius, action costs)
@@ -79,7 +79,7 @@ def create_app(
     app = FastAPI(title="IRC Lab Service", version="1", description=DESCRIPTION, lifespan=lifespan)
     app.state.settings = settings
     app.state.sessions = session_factory(settings.resolved_database_url)
-    app.state.store = LocalStore(settings.resolved_artifact_dir)
+    app.state.store = open_store(settings)  # IRC_STORE: the artifact folder, or the database
     app.state.celery = make_celery(settings)
     app.state.metrics = Metrics(JobCollector(app.state.sessions))
     app.state.ingest = IngestPool(settings.ingest_processes, settings.ingest_nice)

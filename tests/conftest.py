@@ -120,7 +120,7 @@ def database_url(request, tmp_path):
         conn.execute(
             text(
                 "TRUNCATE ensemble_alias_audit, ensemble_aliases, ensemble_versions, idempotency_keys, "
-                "jobs, datasets, api_keys, labs, audit_events CASCADE"
+                "jobs, datasets, api_keys, labs, audit_events, artifact_chunks CASCADE"
             )
         )
     return url

@@ -23,7 +23,7 @@ from app.db.orm import Job
 from app.ingest.nwb_export import nwb_with_table
 from app.services.beliefs import NWB_MODULE, from_nwb, table_parquet
 from app.storage import keys
-from app.storage.store import LocalStore
+from app.storage.store import Store
 from worker.fit import fit_inputs
 from worker.lease import JobLease, renew, write_progress
 
@@ -35,7 +35,7 @@ class BeliefsCancelled(Exception):
     """The beliefs job was asked to stop."""
 
 
-def run_beliefs(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: LocalStore) -> dict[str, Any]:
+def run_beliefs(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: Store) -> dict[str, Any]:
     """The fit's belief table, stored; the job's result says what was stored."""
     from models.inference.beliefs import BELIEF_COLUMNS, BELIEF_DESCRIPTIONS, beliefs_of_fit
 

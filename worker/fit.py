@@ -22,7 +22,7 @@ from app.ingest.canonical import load_canonical, subject_rows
 from app.services import purge, reports
 from app.services.registry import load_ensemble, version_of_fit
 from app.storage import keys
-from app.storage.store import LocalStore
+from app.storage.store import Store
 from models.agent.bundle import Ensemble
 from models.data.trials import Trials, from_columns
 from models.inference.result import json_safe
@@ -53,7 +53,7 @@ def fit_options(options: dict[str, Any]) -> Any:
     ).resolved()
 
 
-def run_fit(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: LocalStore) -> dict[str, Any] | Followed:
+def run_fit(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: Store) -> dict[str, Any] | Followed:
     """The fit; its result, followed by its report unless the options say `"report": false`."""
     ensemble, trials = fit_inputs(job, sessions, store)
     options = fit_options(job.options)
@@ -91,7 +91,7 @@ def build_fit_report(
     out: dict[str, Any],
     options: Any,
     sessions: sessionmaker[Session],
-    store: LocalStore,
+    store: Store,
     owner: str,
     progress: FitProgress,
     lease_seconds: float,
@@ -134,7 +134,7 @@ def build_fit_report(
     return str(result["report"]["state"])
 
 
-def _discard_if_purged(job: Job, sessions: sessionmaker[Session], store: LocalStore) -> None:
+def _discard_if_purged(job: Job, sessions: sessionmaker[Session], store: Store) -> None:
     """The fit's folder removed if its row was purged while this worker still wrote into it."""
     with sessions() as session:
         if purge.discard_if_purged(session, store, job.id):
@@ -261,7 +261,7 @@ class FitProgress:
         return self.last
 
 
-def fit_inputs(job: Job, sessions: sessionmaker[Session], store: LocalStore) -> tuple[Ensemble, Trials]:
+def fit_inputs(job: Job, sessions: sessionmaker[Session], store: Store) -> tuple[Ensemble, Trials]:
     """The fit's ensemble (sha256-checked) and its trials (a per-subject fit: its subject's); the
     beliefs job (worker/beliefs.py) loads a fit's the same way."""
     with sessions() as session:
@@ -310,7 +310,7 @@ def store_report(
     ensemble: Ensemble,
     trials: Trials,
     result: dict[str, Any],
-    store: LocalStore,
+    store: Store,
     options: Any,
     on_section: Callable[[str], None],
 ) -> dict[str, Any]:

@@ -19,7 +19,7 @@ from app.db.orm import Job
 from app.services import jobs as job_rows
 from app.services.registry import spec_of, version_of_fit
 from app.storage import keys
-from app.storage.store import LocalStore
+from app.storage.store import Store
 from models.inference.result import json_safe
 from worker.fit import FitProgress, fit_inputs, fit_options
 from worker.lease import JobLease, renew, write_progress
@@ -35,7 +35,7 @@ def _fit_of(job: Job, sessions: sessionmaker[Session]) -> Job:
     return fit
 
 
-def run_replicate(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: LocalStore) -> dict[str, Any]:
+def run_replicate(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: Store) -> dict[str, Any]:
     """Replicate b: simulated at the fit's θ̂ and motor noise, fitted with the fit's options."""
     from models.inference.bootstrap import recovery_replicate
 
@@ -60,7 +60,7 @@ def run_replicate(job: Job, lease: JobLease, sessions: sessionmaker[Session], st
     return json_safe(row)
 
 
-def run_recovery(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: LocalStore) -> dict[str, Any]:
+def run_recovery(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: Store) -> dict[str, Any]:
     """The join: every replicate's estimates and intervals → the summary and its figure."""
     from models.inference.bootstrap import summarise_recovery
     from models.report.recovery import recovery_figure

@@ -34,13 +34,14 @@ from app.db.orm import Job
 from app.db.session import session_factory
 from app.services import jobs as job_rows
 from app.services import purge, quotas, reports
-from app.storage.store import LocalStore
+from app.services.stores import open_store
+from app.storage.store import Store
 from worker.celery_app import app, settings
 from worker.lease import Followed, JobLease, Lease, LeaseLost, new_owner
 
 log = logging.getLogger("irc.worker")
 
-JobBody = Callable[[Job, JobLease, sessionmaker[Session], LocalStore], "dict[str, Any] | Followed"]
+JobBody = Callable[[Job, JobLease, sessionmaker[Session], Store], "dict[str, Any] | Followed"]
 
 
 class CancelledBeforeStart(Exception):
@@ -51,7 +52,7 @@ def run_job(job_id: str, body: JobBody) -> str:
     """Claim, run `body(job, lease, sessions, store) -> result dict`, finish. Returns the outcome."""
     cfg = get_settings()
     sessions = session_factory(cfg.resolved_database_url)
-    store = LocalStore(cfg.resolved_artifact_dir)
+    store = open_store(cfg)
     owner = new_owner()
     rules = quotas.policy(cfg)
     with sessions() as session:
@@ -74,7 +75,7 @@ def _run_claimed(
     job: Job,
     body: JobBody,
     sessions: sessionmaker[Session],
-    store: LocalStore,
+    store: Store,
     owner: str,
     lease_seconds: float,
     heartbeat_seconds: float,
@@ -123,7 +124,7 @@ def _run_claimed(
     return status
 
 
-def discard_if_purged(sessions: sessionmaker[Session], store: LocalStore, job: Job) -> None:
+def discard_if_purged(sessions: sessionmaker[Session], store: Store, job: Job) -> None:
     """After a write this worker could not record: if the job (or the fit it wrote for, a beliefs
     job's `fit_id`) was purged meanwhile, remove what it wrote under the fit's folder, so that a
     purge stays a purge (app.services.purge). The orphan sweep is the backstop if this fails."""

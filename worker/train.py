@@ -9,8 +9,10 @@ format 2 with the set's checks) and registers the version.
 
 Checkpoints live in the artifact store under keys derived from the version (and the member), so a
 job redelivered after its worker died resumes from the last checkpoint instead of from zero, and a
-member whose bundle is already stored is not trained again. The registration is fenced by the
-training job's lease: a worker that lost its lease registers nothing.
+member whose bundle is already stored is not trained again. The trainer writes them into the
+store's working folder for the key (the folder store's own; the database store's local copy, stored
+back each time the trainer has written a new one: `CheckpointUpload`). The registration is fenced
+by the training job's lease: a worker that lost its lease registers nothing.
 """
 
 from __future__ import annotations
@@ -28,9 +30,10 @@ from app.db.orm import EnsembleVersion, Job
 from app.db.session import session_factory
 from app.services import jobs as job_rows
 from app.services.registry import load_ensemble, load_stored_bundle, version
+from app.services.stores import open_store
 from app.services.trainings import register_trained, settle_trainings, version_of_job
 from app.storage.keys import bundle_key, checkpoint_key, member_bundle_key, member_checkpoint_key, members_prefix
-from app.storage.store import LocalStore
+from app.storage.store import Store
 from models.inference.result import json_safe
 from worker.lease import JobLease, LeaseLost, renew, write_progress
 
@@ -87,6 +90,41 @@ class Progress:
         self.write(force=True, stage=name, eta_s=None)
 
 
+class CheckpointUpload:
+    """Stores the checkpoint folder the trainer writes in (Store.working_tree) back at its key each
+    time it holds a new checkpoint: looked at once per `interval`, and at every stage (the last
+    checkpoint is written when training ends). Nothing to store for the folder store, whose working
+    folder is its own. A worker that lost its lease stores nothing (LeaseLost)."""
+
+    def __init__(self, store: Store, folder: Path, key: str, lease: JobLease, interval: float = PROGRESS_INTERVAL_S):
+        self.store, self.folder, self.key, self.lease, self.interval = store, folder, key, lease, interval
+        self.stored = self._state()  # as fetched: stored already
+        self.looked = time.monotonic()
+
+    def _state(self) -> tuple[tuple[str, int, int], ...]:
+        if not self.folder.is_dir():
+            return ()
+        return tuple(
+            sorted(
+                (p.relative_to(self.folder).as_posix(), p.stat().st_size, p.stat().st_mtime_ns)
+                for p in self.folder.rglob("*")
+                if p.is_file()
+            )
+        )
+
+    def __call__(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self.looked < self.interval:
+            return
+        self.looked = now
+        state = self._state()
+        if state == self.stored:
+            return
+        self.lease.should_stop()  # LeaseLost once another worker owns the job: its checkpoint, not ours
+        self.store.upload_tree(self.folder, self.key)
+        self.stored = state
+
+
 TRAINING_FIELDS = ("wall_s", "updates", "env_steps", "episodes", "resumed_from_updates")
 
 
@@ -132,7 +170,7 @@ def _total(field: str, values: list[Any]) -> Any:
 
 
 def _publish(
-    store: LocalStore, bundle_dir: Path, key: str, sessions: sessionmaker[Session], job: Job, lease: JobLease
+    store: Store, bundle_dir: Path, key: str, sessions: sessionmaker[Session], job: Job, lease: JobLease
 ) -> None:
     """Copy the bundle into the store at the version's key, while this worker still holds the lease
     (a worker that lost it may be finishing a stale run and must not touch the folder)."""
@@ -155,7 +193,7 @@ def _reserved(sessions: sessionmaker[Session], version_job_id: str) -> EnsembleV
 
 
 def _fine_tune(
-    store: LocalStore, sessions: sessionmaker[Session], name: str, options: dict[str, Any], member: int
+    store: Store, sessions: sessionmaker[Session], name: str, options: dict[str, Any], member: int
 ) -> tuple[Any, dict | None]:
     """The network to start from (the parent version's member `member`, modulo its size; its only
     network for one) and the lineage to record, or (None, None)."""
@@ -176,16 +214,18 @@ def _train_one(
     job: Job,
     lease: JobLease,
     sessions: sessionmaker[Session],
-    store: LocalStore,
+    store: Store,
     progress: Progress,
     *,
     member: int,
     key: str,
     checkpoint: str,
+    folder: Path,
 ) -> dict[str, Any]:
-    """Train one network of the job's recipe (resuming from the store's `checkpoint` if there is one)
-    and publish its bundle at `key` under the lease; returns the bundle's manifest. The caller drops
-    the checkpoint once nothing will resume from it."""
+    """Train one network of the job's recipe (resuming from the store's `checkpoint`, fetched into
+    `folder`, if there is one; each new checkpoint stored back) and publish its bundle at `key` under
+    the lease; returns the bundle's manifest. The caller drops the checkpoint once nothing will
+    resume from it."""
     from models.agent.td3 import config_from_dict
     from models.agent.training import TrainingCancelled, run_training
     from models.task.spec import TaskSpec
@@ -195,17 +235,27 @@ def _train_one(
     spec, cfg = TaskSpec.from_dict(options["task"]), config_from_dict(options["config"])
     parent, lineage = _fine_tune(store, sessions, name, options, member)
     progress.stage("starting")
+    saved = CheckpointUpload(store, folder, checkpoint, lease)
+
+    def training(p: Any) -> None:
+        progress.training(p)
+        saved()
+
+    def stage(name_: str, result: Any = None) -> None:
+        saved(force=True)
+        progress.stage(name_, result)
+
     with tempfile.TemporaryDirectory(prefix="irc-train-") as scratch:
         run = run_training(
             spec,
             cfg,
             Path(scratch) / "bundle",
-            store.path(checkpoint),
+            folder,
             name=name,
             quick_quality=options["preset"] == "quick",
-            callback=progress.training,
+            callback=training,
             should_stop=lease.should_stop,
-            on_stage=progress.stage,
+            on_stage=stage,
             parent=parent,
             lineage=lineage,
         )
@@ -216,7 +266,7 @@ def _train_one(
     return run.manifest
 
 
-def run_train(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: LocalStore) -> dict[str, Any]:
+def run_train(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: Store) -> dict[str, Any]:
     """A training job: one network trained here, or (with members) the join of its members."""
     with sessions() as session:
         members = job_rows.children(session, job.id)
@@ -231,9 +281,12 @@ def run_train(job: Job, lease: JobLease, sessions: sessionmaker[Session], store:
     if row.status == "ready":
         return training_result(row)
     checkpoint = checkpoint_key(name, number)
-    progress = Progress(sessions, job, lease, resume_point(store.path(checkpoint)))
     key = bundle_key(name, number)
-    manifest = _train_one(job, lease, sessions, store, progress, member=0, key=key, checkpoint=checkpoint)
+    with store.working_tree(checkpoint) as folder:
+        progress = Progress(sessions, job, lease, resume_point(folder))
+        manifest = _train_one(
+            job, lease, sessions, store, progress, member=0, key=key, checkpoint=checkpoint, folder=folder
+        )
     row = _register(job, lease, sessions, manifest, seed=config_from_dict(options["config"]).seed, location=key)
     store.delete_prefix(checkpoint)  # registered: nothing will resume from it
     progress.stage("registered")
@@ -286,7 +339,7 @@ def member_result(manifest: dict[str, Any], key: str, member: int, reused: bool)
     }
 
 
-def run_member(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: LocalStore) -> dict[str, Any]:
+def run_member(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: Store) -> dict[str, Any]:
     """Member k of an ensemble training: one network of the training's recipe with its own seed,
     into a member bundle in the store (a member whose bundle is there already is done)."""
     from models.agent.td3 import config_from_dict
@@ -304,25 +357,28 @@ def run_member(job: Job, lease: JobLease, sessions: sessionmaker[Session], store
     if row.status == "ready":
         raise RuntimeError(f"{name}:{number} is registered already; member {member} has nothing to do")
     checkpoint = member_checkpoint_key(name, number, member)
-    resumed_from, cfg = resume_point(store.path(checkpoint)), config_from_dict(options["config"])
-    progress = Progress(
-        sessions,
-        job,
-        lease,
-        resumed_from,
-        member=member,
-        seed=cfg.seed,
-        updates=resumed_from or 0,
-        total_updates=cfg.total_updates,
-    )
-    manifest = _train_one(job, lease, sessions, store, progress, member=member, key=key, checkpoint=checkpoint)
+    with store.working_tree(checkpoint) as folder:
+        resumed_from, cfg = resume_point(folder), config_from_dict(options["config"])
+        progress = Progress(
+            sessions,
+            job,
+            lease,
+            resumed_from,
+            member=member,
+            seed=cfg.seed,
+            updates=resumed_from or 0,
+            total_updates=cfg.total_updates,
+        )
+        manifest = _train_one(
+            job, lease, sessions, store, progress, member=member, key=key, checkpoint=checkpoint, folder=folder
+        )
     store.delete_prefix(checkpoint)  # its bundle is stored: nothing resumes from it
     progress.stage("trained")
     return member_result(manifest, key, member, reused=False)
 
 
 def run_join(
-    job: Job, members: list[Job], lease: JobLease, sessions: sessionmaker[Session], store: LocalStore
+    job: Job, members: list[Job], lease: JobLease, sessions: sessionmaker[Session], store: Store
 ) -> dict[str, Any]:
     """The training of K members, once every member has succeeded: their bundles (each sha256-checked,
     and against what its job recorded) assembled into one bundle with the set's checks, stored and
@@ -392,6 +448,6 @@ def after_training(job_id: str) -> None:
         return
     if any(m.status not in job_rows.TERMINAL for m in members):
         return  # a member still stopping: the last one to stop cleans up
-    store = LocalStore(cfg.resolved_artifact_dir)
+    store = open_store(cfg)
     store.delete_prefix(checkpoint_key(training.ensemble_name, training.ensemble_version))
     store.delete_prefix(members_prefix(training.ensemble_name, training.ensemble_version))

@@ -16,7 +16,7 @@ from app.core.settings import Settings
 from app.ingest.offload import IngestPool
 from app.services.idempotency import Answer
 from app.services.keys import authenticate
-from app.storage.store import LocalStore
+from app.storage.store import Store
 
 
 def get_settings(request: Request) -> Settings:
@@ -29,8 +29,8 @@ def get_session(request: Request) -> Iterator[Session]:
         yield session
 
 
-def get_store(request: Request) -> LocalStore:
-    store: LocalStore = request.app.state.store
+def get_store(request: Request) -> Store:
+    store: Store = request.app.state.store
     return store
 
 
@@ -93,7 +93,7 @@ IdempotencyKey = Annotated[
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 SessionDep = Annotated[Session, Depends(get_session)]
-StoreDep = Annotated[LocalStore, Depends(get_store)]
+StoreDep = Annotated[Store, Depends(get_store)]
 CeleryDep = Annotated[Celery, Depends(get_celery)]
 IngestPoolDep = Annotated[IngestPool, Depends(get_ingest_pool)]
 CallerDep = Annotated[Caller, Depends(get_caller)]

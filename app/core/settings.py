@@ -5,8 +5,9 @@ from __future__ import annotations
 import os
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 # The longest grace a rotation may give the old key: beyond a month it is no longer a switch-over.
@@ -21,6 +22,13 @@ class Settings(BaseSettings):
     database_url: str | None = None  # default sqlite:///<home>/irc.db; production: postgresql+psycopg://…
     broker_url: str | None = None  # default kombu's filesystem transport under <home>/broker; production: redis://…
     artifact_dir: Path | None = None  # default <home>/artifacts
+    # Where artifacts live (app/storage/store.py): `local`, the artifact folder (shared between hosts
+    # only as a shared folder); `postgres`, the service's PostgreSQL database, so that the API and
+    # workers on different hosts need only the database and the broker. The postgres store keeps
+    # the files code needs as files (bundles to load, checkpoints) in a cache folder per host.
+    store: Literal["local", "postgres"] = "local"
+    store_cache_dir: Path | None = None  # default <home>/store-cache
+    store_cache_bytes: int = Field(4 * 2**30, ge=0)  # beyond it the least recently used copies go
 
     host: str = "127.0.0.1"
     port: int = 8000
@@ -75,6 +83,15 @@ class Settings(BaseSettings):
     worker_nice: int = Field(10, ge=0, le=19)
     worker_max_memory_mb: int = Field(8192, gt=0)  # a child above this is replaced after its task
 
+    @model_validator(mode="after")
+    def _store_needs_postgresql(self) -> Settings:
+        if self.store == "postgres" and not self.resolved_database_url.startswith("postgresql"):
+            raise ValueError(
+                "IRC_STORE=postgres keeps the artifacts in the database and needs PostgreSQL: set "
+                "IRC_DATABASE_URL=postgresql+psycopg://… (or IRC_STORE=local)"
+            )
+        return self
+
     @property
     def resolved_torch_threads(self) -> int:
         if self.torch_threads is not None:
@@ -96,6 +113,10 @@ class Settings(BaseSettings):
     @property
     def resolved_artifact_dir(self) -> Path:
         return (self.artifact_dir or self.home / "artifacts").resolve()
+
+    @property
+    def resolved_store_cache_dir(self) -> Path:
+        return (self.store_cache_dir or self.home / "store-cache").resolve()
 
     @property
     def embedded(self) -> bool:

@@ -8,11 +8,13 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     DateTime,
     ForeignKey,
     Index,
     Integer,
+    LargeBinary,
     String,
     TypeDecorator,
     UniqueConstraint,
@@ -210,3 +212,19 @@ class AuditEvent(Base):
     lab_id: Mapped[str | None] = mapped_column(String(32), index=True)  # the lab the subject belongs to
     subject: Mapped[str | None] = mapped_column(String(200))  # the key id, dataset id, fit id, ...
     detail: Mapped[dict | None] = mapped_column(JSON, default=None)
+
+
+class StoredChunk(Base):
+    """One chunk of an object of the artifact store's PostgreSQL backend (IRC_STORE=postgres,
+    app/storage/store.py PostgresStore): an object is its chunks 0…n-1, all written in one
+    transaction with one `created_at`. The folder store (the embedded default) leaves it empty.
+    The key sorts bytewise on PostgreSQL (collation "C"), so a folder's keys are one index range."""
+
+    __tablename__ = "artifact_chunks"
+    key: Mapped[str] = mapped_column(
+        String(512).with_variant(String(512, collation="C"), "postgresql"), primary_key=True
+    )
+    chunk: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+    size: Mapped[int] = mapped_column(BigInteger)  # bytes of this chunk
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)

@@ -17,6 +17,11 @@ restore does (`check_artifacts`), and starts again when a row's file is missing 
 A restore verifies every checksum before it changes anything, stages the store (and a SQLite
 database) next to the target, replaces the database (PostgreSQL: `pg_restore --single-transaction`),
 migrates it, swaps the store in, and checks every row's artifacts.
+
+With the store in the database (IRC_STORE=postgres) the artifacts are rows of the dump: one
+snapshot holds the rows and their artifacts together, `artifacts/` stays empty, and a restore
+puts them back with the database. A backup restores only into the store it was taken from (the
+manifest's `store`).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import os
 import shutil
 import sqlite3
 import subprocess
+import tempfile
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -48,8 +54,9 @@ from app.db.session import engine_for, session_factory
 from app.services import jobs as job_rows
 from app.services import registry
 from app.services.reports import report_state
+from app.services.stores import open_store
 from app.storage import keys
-from app.storage.store import LocalStore
+from app.storage.store import CHUNKS, LocalStore, PostgresStore, Store
 from models.agent.bundle import BundleError, code_version
 
 FORMAT = 1  # of the manifest; a restore refuses a newer one
@@ -273,7 +280,7 @@ def _copy_store(root: Path, dest: Path) -> tuple[list[dict[str, Any]], int]:
 # -- rows against artifacts ------------------------------------------------------------------------
 
 
-def check_artifacts(session: Session, store: LocalStore) -> list[Missing]:
+def check_artifacts(session: Session, store: Store) -> list[Missing]:
     """The artifacts rows point at that the store lacks or that do not verify: every dataset's
     canonical file; every succeeded fit's result.json (worker/fit.py writes it before the fit
     succeeds), and its report's files once the report is ready; every ready ensemble version's bundle
@@ -323,7 +330,15 @@ def check_artifacts(session: Session, store: LocalStore) -> list[Missing]:
 
 def _live_missing(settings: Settings) -> set[Missing]:
     with session_factory(settings.resolved_database_url)() as session:
-        return set(check_artifacts(session, LocalStore(settings.resolved_artifact_dir)))
+        return set(check_artifacts(session, open_store(settings)))
+
+
+def _in_database(conn: Connection) -> dict[str, int]:
+    """The objects of the store in the database (IRC_STORE=postgres) as this connection sees them."""
+    keys_, size = conn.execute(
+        select(func.count(CHUNKS.c.key.distinct()), func.coalesce(func.sum(CHUNKS.c.size), 0))
+    ).one()
+    return {"keys": int(keys_), "bytes": int(size)}
 
 
 # -- backup ----------------------------------------------------------------------------------------
@@ -346,11 +361,18 @@ def backup(settings: Settings, out: Path, attempts: int = ATTEMPTS) -> dict[str,
             shutil.rmtree(staging, ignore_errors=True)
             staging.mkdir(parents=True)
             started = dt.datetime.now(dt.timezone.utc)
+            in_database: dict[str, int] | None = None
+            files: list[dict[str, Any]]
             with _snapshot(settings, kind, staging) as conn:
                 rows, revision = _counts(conn)
-                files, linked = _copy_store(settings.resolved_artifact_dir, staging / ARTIFACTS)
-                with Session(bind=conn) as session:
-                    missing = check_artifacts(session, LocalStore(staging / ARTIFACTS))
+                if settings.store == "postgres":  # the artifacts are rows of the dump, of its snapshot
+                    files, linked, in_database = [], 0, _in_database(conn)
+                    with tempfile.TemporaryDirectory(prefix="irc-backup-") as cache, Session(bind=conn) as session:
+                        missing = check_artifacts(session, PostgresStore(conn, Path(cache)))
+                else:
+                    files, linked = _copy_store(settings.resolved_artifact_dir, staging / ARTIFACTS)
+                    with Session(bind=conn) as session:
+                        missing = check_artifacts(session, LocalStore(staging / ARTIFACTS))
             if missing and attempt < attempts and not set(missing) <= _live_missing(settings):
                 continue  # something was deleted between the snapshot and the copy: again
             db = staging / DATABASE_FILE[kind]
@@ -366,10 +388,12 @@ def backup(settings: Settings, out: Path, attempts: int = ATTEMPTS) -> dict[str,
                     "sha256": sha256_file(db),
                 },
                 "rows": rows,
+                "store": settings.store,
                 "artifacts": {
                     "files": len(files),
                     "bytes": sum(f["size"] for f in files),
                     "hard_linked": linked,
+                    **({"in_database": in_database} if in_database is not None else {}),
                 },
                 "missing": [str(m) for m in missing],
                 "attempts": attempt,
@@ -480,25 +504,36 @@ def restore(settings: Settings, source: Path, force: bool = False) -> Restored:
     kind, backed_up = _kind_of(settings), manifest["database"]["kind"]
     if kind != backed_up:
         raise BackupError(f"{source} holds a {backed_up} database; the configured database is {kind}")
+    store = manifest.get("store", "local")
+    if store != settings.store:
+        raise BackupError(
+            f"{source} holds the artifacts of IRC_STORE={store}; this service has IRC_STORE={settings.store}"
+        )
+    in_db = store == "postgres"  # the artifacts come back with the database; the folder is not touched
     root = settings.resolved_artifact_dir
     present = _target_rows(settings, kind)
     if not force:
         if any(present.values()):
             raise BackupError("the configured database is not empty: restore into an empty one, or add --force")
-        if next(_store_files(root), None) is not None:
+        if not in_db and next(_store_files(root), None) is not None:
             raise BackupError(f"the artifact folder {root} is not empty: restore into an empty one, or add --force")
     extra = sorted(set(present) - set(manifest["rows"]) - {VERSION_TABLE})
     if kind == "postgresql" and extra:  # pg_restore --clean drops only what the dump holds
         raise BackupError(f"the configured database has tables the backup lacks ({', '.join(extra)}): use an empty one")
 
-    created = not root.exists()
-    root.mkdir(parents=True, exist_ok=True)
+    created = not in_db and not root.exists()
+    if not in_db:
+        root.mkdir(parents=True, exist_ok=True)
     staged = root / f"{TMP}restore-{uuid.uuid4().hex[:8]}"
     db_file = source / manifest["database"]["file"]
     staged_db: Path | None = None
     try:
-        staged.mkdir()
-        files, size = _stage_store(source, manifest, staged)
+        if in_db:
+            in_database = manifest["artifacts"].get("in_database") or {}
+            files, size = int(in_database.get("keys", 0)), int(in_database.get("bytes", 0))
+        else:
+            staged.mkdir()
+            files, size = _stage_store(source, manifest, staged)
         if kind == "sqlite":
             target = _sqlite_path(url)
             target.parent.mkdir(parents=True, exist_ok=True)
@@ -527,7 +562,8 @@ def restore(settings: Settings, source: Path, force: bool = False) -> Restored:
             )
             _check_counts(_target_rows(settings, kind), manifest, db_file)
         upgrade(url)
-        _swap_store(root, staged)
+        if not in_db:
+            _swap_store(root, staged)
     except BaseException:
         shutil.rmtree(staged, ignore_errors=True)
         if staged_db is not None:
@@ -537,7 +573,7 @@ def restore(settings: Settings, source: Path, force: bool = False) -> Restored:
         raise
     engine_for(url).dispose()
     with session_factory(url)() as session:
-        missing = check_artifacts(session, LocalStore(root))
+        missing = check_artifacts(session, open_store(settings) if in_db else LocalStore(root))
         revision = session.execute(text(f"SELECT version_num FROM {VERSION_TABLE}")).scalar()
     return Restored(kind, manifest.get("alembic_revision"), revision, dict(manifest["rows"]), files, size, missing)
 

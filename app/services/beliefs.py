@@ -33,7 +33,7 @@ from app.services import jobs as job_rows
 from app.services import quotas
 from app.services.idempotency import Answer, IdempotentRequest
 from app.storage import keys
-from app.storage.store import LocalStore
+from app.storage.store import Store
 
 KIND = "beliefs"
 FORMATS = ("csv", "parquet", "nwb")
@@ -73,7 +73,7 @@ class Pending:
 
 def beliefs(
     session: Session,
-    store: LocalStore,
+    store: Store,
     celery: Celery,
     lab_id: str,
     fit_id: str,
@@ -157,7 +157,7 @@ def _check_trials(wanted: list[str], known: set[str]) -> None:
         raise _invalid(f"no trial {shown} among the fit's trials", "trials")
 
 
-def _fit_trial_ids(store: LocalStore, fit: Job, cached: bool) -> set[str]:
+def _fit_trial_ids(store: Store, fit: Job, cached: bool) -> set[str]:
     """The ids of the trials the fit was fitted to (a per-subject fit: its subject's), as text:
     from the cached table where there is one, else from the dataset."""
     if cached:
@@ -172,12 +172,12 @@ def _fit_trial_ids(store: LocalStore, fit: Job, cached: bool) -> set[str]:
     return {str(v) for v in set(columns["trial"].tolist())}
 
 
-def from_nwb(store: LocalStore, dataset_id: str) -> bool:
+def from_nwb(store: Store, dataset_id: str) -> bool:
     """Whether the dataset was uploaded as an NWB file (its upload is HDF5: only NWB is read as that)."""
     key = keys.dataset_upload_key(dataset_id)
     if not store.exists(key):
         return False
-    with open(store.path(key), "rb") as f:
+    with open(store.local_path(key), "rb") as f:
         return f.read(len(HDF5_MAGIC)) == HDF5_MAGIC
 
 
@@ -196,7 +196,7 @@ def table_parquet(table: Mapping[str, np.ndarray]) -> bytes:
     return out.getvalue()
 
 
-def _serve(session: Session, store: LocalStore, fit: Job, fmt: str, wanted: list[str] | None) -> Table:
+def _serve(session: Session, store: Store, fit: Job, fmt: str, wanted: list[str] | None) -> Table:
     name = f"fit-{fit.id}-beliefs.{fmt}"
     if fmt == "nwb":
         key = keys.beliefs_key(fit.id, "nwb")
@@ -252,7 +252,7 @@ def latest_job(session: Session, fit: Job) -> Job | None:
 
 def _job_for(
     session: Session,
-    store: LocalStore,
+    store: Store,
     celery: Celery,
     fit: Job,
     retry: bool,

@@ -10,12 +10,12 @@ from sqlalchemy.orm import Session
 
 from app.db.orm import Dataset, Job
 from app.storage import keys
-from app.storage.store import LocalStore
+from app.storage.store import Store
 
 OWNERS: dict[str, type[Dataset] | type[Job]] = {keys.DATASETS: Dataset, keys.FITS: Job}
 
 
-def sweep_orphans(session: Session, store: LocalStore, older_than_s: float = 3600.0) -> list[str]:
+def sweep_orphans(session: Session, store: Store, older_than_s: float = 3600.0) -> list[str]:
     removed = []
     now = time.time()
     for prefix, table in OWNERS.items():
@@ -25,7 +25,7 @@ def sweep_orphans(session: Session, store: LocalStore, older_than_s: float = 360
         known = set(session.scalars(select(table.id).where(table.id.in_(names))).all())
         for name in names:
             key = f"{prefix}/{name}"
-            if name in known or now - store.path(key).stat().st_mtime < older_than_s:
+            if name in known or now - store.modified(key) < older_than_s:
                 continue
             store.delete_prefix(key)
             removed.append(key)

@@ -24,7 +24,7 @@ from app.services import quotas
 from app.services.idempotency import Answer, IdempotentRequest, remember, replay
 from app.services.registry import default_spec_of_registry
 from app.storage import keys
-from app.storage.store import LocalStore
+from app.storage.store import Store
 from models.data.contract import DataContractError
 
 CREATE_ENDPOINT = "POST /v1/datasets"
@@ -67,7 +67,7 @@ def _label(filename: str | None) -> str | None:
 
 def create(
     session: Session,
-    store: LocalStore,
+    store: Store,
     pool: IngestPool,
     upload: Upload,
     lab_id: str,

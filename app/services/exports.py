@@ -24,7 +24,7 @@ from app.ingest.canonical import load_canonical, subject_rows
 from app.services.beliefs import table_parquet
 from app.services.registry import spec_of, version_of_fit
 from app.storage import keys
-from app.storage.store import LocalStore
+from app.storage.store import Store
 
 INFERENCE_DATA, TRIALS = keys.EXPORTS
 MEDIA_TYPES = {INFERENCE_DATA: "application/x-netcdf", TRIALS: "application/vnd.apache.parquet"}
@@ -38,7 +38,7 @@ class Export:
     cached: bool  # served from the store (else computed by this request)
 
 
-def inference_data(session: Session, store: LocalStore, lab_id: str, fit_id: str) -> Export:
+def inference_data(session: Session, store: Store, lab_id: str, fit_id: str) -> Export:
     """The fit as ArviZ InferenceData (netCDF): its groups are models.inference.inference_data's."""
 
     def build(job: Job) -> bytes:
@@ -52,7 +52,7 @@ def inference_data(session: Session, store: LocalStore, lab_id: str, fit_id: str
     return _export(session, store, lab_id, fit_id, INFERENCE_DATA, build)
 
 
-def trials_table(session: Session, store: LocalStore, lab_id: str, fit_id: str) -> Export:
+def trials_table(session: Session, store: Store, lab_id: str, fit_id: str) -> Export:
     """The fit's per-trial table (Parquet): trial, log_likelihood, steps and, where the fit has a
     goodness of fit, expected_log_likelihood, z and misfit."""
 
@@ -67,7 +67,7 @@ def trials_table(session: Session, store: LocalStore, lab_id: str, fit_id: str) 
 
 
 def _export(
-    session: Session, store: LocalStore, lab_id: str, fit_id: str, name: str, build: Callable[[Job], bytes]
+    session: Session, store: Store, lab_id: str, fit_id: str, name: str, build: Callable[[Job], bytes]
 ) -> Export:
     from models.inference.inference_data import ExportError
 
@@ -100,7 +100,7 @@ def _export(
     return Export(content, MEDIA_TYPES[name], f"fit-{job.id}-{name}", cached)
 
 
-def _trials(store: LocalStore, job: Job) -> tuple[list[Any], list[int]]:
+def _trials(store: Store, job: Job) -> tuple[list[Any], list[int]]:
     """The ids and lengths (recorded rows) of the fit's trials, in the order it fitted them (a
     per-subject fit: its subject's)."""
     from models.data.trials import from_columns

@@ -36,7 +36,7 @@ from app.db.orm import Dataset, IdempotencyRecord, Job, utcnow
 from app.services import audit
 from app.services import jobs as job_rows
 from app.storage import keys
-from app.storage.store import LocalStore
+from app.storage.store import Store
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,7 @@ class Purged:
 
 
 def purge_dataset(
-    session: Session, store: LocalStore, lab_id: str, dataset_id: str, actor: str, retry_after: float
+    session: Session, store: Store, lab_id: str, dataset_id: str, actor: str, retry_after: float
 ) -> Purged:
     """The dataset (live or soft-deleted, of the lab: else 404), every job of it and its files."""
     if not is_id(dataset_id):
@@ -79,7 +79,7 @@ def purge_dataset(
     )
 
 
-def purge_fit(session: Session, store: LocalStore, lab_id: str, fit_id: str, actor: str, retry_after: float) -> Purged:
+def purge_fit(session: Session, store: Store, lab_id: str, fit_id: str, actor: str, retry_after: float) -> Purged:
     """The fit (live or soft-deleted, of the lab: else 404), its child jobs and its files."""
     if not is_id(fit_id):
         raise not_found("fit")
@@ -121,7 +121,7 @@ def _family(session: Session, roots: list[str]) -> list[list[str]]:
 
 def _purge(
     session: Session,
-    store: LocalStore,
+    store: Store,
     lab_id: str,
     actor: str,
     action: str,
@@ -222,7 +222,7 @@ def _busy(job_ids: list[str], retry_after: float) -> Problem:
     )
 
 
-def discard_if_purged(session: Session, store: LocalStore, job_id: str) -> bool:
+def discard_if_purged(session: Session, store: Store, job_id: str) -> bool:
     """A worker's check after a write it could not record (its lease was gone): if the job's row
     no longer exists, it was purged while this worker still ran, and the files it wrote under the
     job's folder are removed. Returns whether it was."""

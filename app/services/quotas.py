@@ -31,7 +31,7 @@ from app.db.orm import Dataset, Job, Lab, utcnow
 from app.schemas.quotas import QuotaOverrides, QuotasOut, QuotaUse
 from app.services import audit
 from app.storage import keys
-from app.storage.store import LocalStore
+from app.storage.store import Store
 
 QUOTAS = ("max_active_jobs", "max_running_jobs", "max_stored_bytes")
 ACTIVE = ("queued", "running")
@@ -132,7 +132,7 @@ def running_count_of(lab_id: str, now: dt.datetime) -> Any:
     )
 
 
-def stored_bytes(session: Session, store: LocalStore, lab_id: str) -> int:
+def stored_bytes(session: Session, store: Store, lab_id: str) -> int:
     """Bytes under the lab's dataset folders and fit folders (live and soft-deleted rows)."""
     datasets = session.scalars(select(Dataset.id).where(Dataset.lab_id == lab_id)).all()
     fits = session.scalars(select(Job.id).where(Job.lab_id == lab_id, Job.dataset_id.is_not(None))).all()
@@ -168,7 +168,7 @@ def check_active(session: Session, lab_id: str, rules: Policy, adding: int) -> N
         )
 
 
-def check_stored(session: Session, store: LocalStore, lab_id: str, rules: Policy, adding: int) -> None:
+def check_stored(session: Session, store: Store, lab_id: str, rules: Policy, adding: int) -> None:
     """507 if storing `adding` more bytes would take the lab past its stored-bytes quota."""
     lab = session.get(Lab, lab_id)
     if lab is None:
@@ -193,7 +193,7 @@ def check_stored(session: Session, store: LocalStore, lab_id: str, rules: Policy
 # -- reading and setting ---------------------------------------------------------------------------
 
 
-def usage(session: Session, store: LocalStore, lab: Lab, rules: Policy) -> QuotasOut:
+def usage(session: Session, store: Store, lab: Lab, rules: Policy) -> QuotasOut:
     limits, overrides = limits_of(lab, rules.defaults), overrides_of(lab)
     used = {
         "max_active_jobs": active_jobs(session, lab.id),
@@ -215,7 +215,7 @@ def usage(session: Session, store: LocalStore, lab: Lab, rules: Policy) -> Quota
     )
 
 
-def of_caller(session: Session, store: LocalStore, lab_id: str, rules: Policy) -> QuotasOut:
+def of_caller(session: Session, store: Store, lab_id: str, rules: Policy) -> QuotasOut:
     lab = session.get(Lab, lab_id)
     if lab is None:
         raise not_found("lab")
@@ -234,12 +234,12 @@ def find_lab(session: Session, ref: str) -> Lab:
     return lab
 
 
-def of_lab(session: Session, store: LocalStore, ref: str, rules: Policy) -> QuotasOut:
+def of_lab(session: Session, store: Store, ref: str, rules: Policy) -> QuotasOut:
     return usage(session, store, find_lab(session, ref), rules)
 
 
 def set_overrides(
-    session: Session, store: LocalStore, ref: str, body: QuotaOverrides, actor: str, rules: Policy
+    session: Session, store: Store, ref: str, body: QuotaOverrides, actor: str, rules: Policy
 ) -> QuotasOut:
     """Replace the lab's overrides with the body's (a quota left out or null takes its setting),
     audited as "lab.quotas" with the overrides before and after."""

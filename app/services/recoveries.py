@@ -27,7 +27,7 @@ from app.services import jobs as job_rows
 from app.services import quotas
 from app.services.idempotency import Answer, IdempotentRequest, replay
 from app.storage import keys
-from app.storage.store import LocalStore
+from app.storage.store import Store
 
 KIND, REPLICATE_KIND = "recovery", "recovery-rep"
 
@@ -123,7 +123,7 @@ def cancel(session: Session, lab_id: str, recovery_id: str) -> RecoveryOut:
     return recovery_out(job)
 
 
-def plot(session: Session, store: LocalStore, lab_id: str, recovery_id: str) -> bytes:
+def plot(session: Session, store: Store, lab_id: str, recovery_id: str) -> bytes:
     """The check's figure (PNG); 409 until the check has succeeded."""
     job = Jobs(session, lab_id, KIND).get(recovery_id)
     key = keys.recovery_plot_key(str(job.options["fit_id"]), job.id)

@@ -19,7 +19,7 @@ from app.core.problems import Problem
 from app.db.orm import AliasAudit, EnsembleAlias, EnsembleVersion, Job, utcnow
 from app.schemas.ensembles import AliasOut, EnsembleOut, EnsembleVersionOut
 from app.storage.keys import bundle_key
-from app.storage.store import LocalStore
+from app.storage.store import Store
 from models.agent.bundle import MANIFEST, BundleError, Ensemble, load_bundle, read_manifest, shipped_path
 from models.task.spec import TaskSpec
 
@@ -38,9 +38,7 @@ def shipped_sources() -> list[Path]:
     return [path for path in (shipped_path(name) for name in SHIPPED_ORDER) if (path / MANIFEST).is_file()]
 
 
-def register_shipped(
-    session: Session, store: LocalStore, sources: Sequence[Path] | None = None
-) -> list[EnsembleVersion]:
+def register_shipped(session: Session, store: Store, sources: Sequence[Path] | None = None) -> list[EnsembleVersion]:
     """Register the package's ensembles (`sources`, default shipped_sources()) as versions of
     firefly, idempotently: a bundle already registered (the same weights_sha256) is left as it is,
     a new one becomes the next version. The alias `default` is created at the first one registered;
@@ -60,7 +58,7 @@ def register_shipped(
     return rows
 
 
-def _register_one(session: Session, store: LocalStore, source: Path) -> EnsembleVersion:
+def _register_one(session: Session, store: Store, source: Path) -> EnsembleVersion:
     manifest = read_manifest(source)
     sha = manifest["weights_sha256"]
     existing = session.scalar(
@@ -140,9 +138,9 @@ def _register_one(session: Session, store: LocalStore, source: Path) -> Ensemble
     return row
 
 
-def _stored_sha(store: LocalStore, key: str) -> str | None:
+def _stored_sha(store: Store, key: str) -> str | None:
     try:
-        return str(read_manifest(store.path(key))["weights_sha256"]) if store.exists(key) else None
+        return str(read_manifest(store.local_tree(key))["weights_sha256"]) if store.exists(key) else None
     except (BundleError, KeyError):
         return None
 
@@ -253,21 +251,21 @@ def get_version(session: Session, name: str, number: int) -> EnsembleVersionOut:
     return version_out(session, row, full=True)
 
 
-def load_ensemble(store: LocalStore, location: str | None, sha256: str | None) -> Ensemble:
+def load_ensemble(store: Store, location: str | None, sha256: str | None) -> Ensemble:
     """Load a registered bundle. load_bundle checks the weights against the manifest's sha256, and the
     manifest's digest must be the registry's: a swapped bundle folder is refused too."""
     if location is None or sha256 is None:
         raise BundleError("the ensemble version has no registered bundle")
-    ens = load_bundle(store.path(location))
+    ens = load_bundle(store.local_tree(location))
     if ens.sha256 != sha256:
         raise BundleError(f"bundle at {location} has weights {ens.sha256[:12]}…, the registry says {sha256[:12]}…")
     return ens
 
 
-def load_stored_bundle(store: LocalStore, key: str) -> Ensemble:
+def load_stored_bundle(store: Store, key: str) -> Ensemble:
     """A bundle in the artifact store that is not (yet) a registered version, such as a trained
     member of an ensemble training: load_bundle checks its weights against its own manifest."""
-    return load_bundle(store.path(key))
+    return load_bundle(store.local_tree(key))
 
 
 def spec_of(row: EnsembleVersion) -> TaskSpec:

@@ -28,7 +28,7 @@ from app.db.repositories import Jobs
 from app.ingest.canonical import load_canonical, subject_rows
 from app.services.registry import load_ensemble, spec_of, version_of_fit
 from app.storage import keys
-from app.storage.store import LocalStore
+from app.storage.store import Store
 
 # The figures of a report (models.report.FIGURES; repeated here so the API starts without matplotlib).
 FIGURES = ("estimates", "model_check", "convergence", "surface", "examples", "ppc", "identifiability")
@@ -159,12 +159,12 @@ def reap_reports(session: Session, now: dt.datetime | None = None) -> int:
     return failed
 
 
-def report_file(session: Session, store: LocalStore, lab_id: str, fit_id: str, name: str) -> bytes:
+def report_file(session: Session, store: Store, lab_id: str, fit_id: str, name: str) -> bytes:
     """A file of the fit's report: report.html, report.json or <figure>.png."""
     return _stored(store, _ready(_fit(session, lab_id, fit_id)), name)
 
 
-def report_figure(session: Session, store: LocalStore, lab_id: str, fit_id: str, name: str) -> bytes:
+def report_figure(session: Session, store: Store, lab_id: str, fit_id: str, name: str) -> bytes:
     job = _fit(session, lab_id, fit_id)
     if name not in FIGURES:
         raise Problem(
@@ -229,7 +229,7 @@ def _unavailable(state: str | None, error: str | None) -> Problem:
     )
 
 
-def _stored(store: LocalStore, job: Job, name: str) -> bytes:
+def _stored(store: Store, job: Job, name: str) -> bytes:
     key = keys.report_key(job.id, name)
     if not store.exists(key):
         raise _unavailable(*report_state(job))
@@ -242,7 +242,7 @@ class Surface:
     cached: bool  # served from the store (else computed by this request)
 
 
-def surface(session: Session, store: LocalStore, lab_id: str, fit_id: str, x: str, y: str, n: int, fmt: str) -> Surface:
+def surface(session: Session, store: Store, lab_id: str, fit_id: str, x: str, y: str, n: int, fmt: str) -> Surface:
     """The surface over x × y on an n × n grid, as PNG or JSON (`fmt`), from the cache or computed."""
     job = _fit(session, lab_id, fit_id)
     _check_surface_request(session, job, x, y, n)
@@ -289,9 +289,7 @@ def _check_surface_request(session: Session, job: Job, x: str, y: str, n: int) -
         )
 
 
-def compute_surface(
-    session: Session, store: LocalStore, job: Job, x: str, y: str, n: int
-) -> tuple[dict[str, Any], bytes]:
+def compute_surface(session: Session, store: Store, job: Job, x: str, y: str, n: int) -> tuple[dict[str, Any], bytes]:
     """Load the fit's dataset and ensemble as the worker does and compute the surface on a
     deterministic subset of trials sized by SURFACE_BUDGET (the JSON says how many were used)."""
     from models.data.trials import from_columns

@@ -31,6 +31,7 @@ def worker_env(settings) -> dict:
         **os.environ,
         "IRC_HOME": str(settings.home),
         "IRC_DATABASE_URL": settings.resolved_database_url,
+        "IRC_STORE": settings.store,
         "IRC_LEASE_SECONDS": str(settings.lease_seconds),
         "IRC_HEARTBEAT_SECONDS": str(settings.heartbeat_seconds),
         "IRC_TORCH_THREADS": "1",
