@@ -78,5 +78,6 @@ nav:
       - Ensemble likelihood: design/ensemble-likelihood.md
       - Between-network spread: design/between-network.md
       - Goodness of fit: design/goodness-of-fit.md
+      - Group fits: design/group-fits.md
   - History:
       - Measurements: history/measurements.md
