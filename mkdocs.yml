@@ -79,5 +79,6 @@ nav:
       - Between-network spread: design/between-network.md
       - Goodness of fit: design/goodness-of-fit.md
       - Group fits: design/group-fits.md
+      - Experiment design: design/experiment-design.md
   - History:
       - Measurements: history/measurements.md
