@@ -13,9 +13,11 @@ from app.api.routes import (
     beliefs,
     comparisons,
     datasets,
+    design,
     ensembles,
     exports,
     fits,
+    group_fits,
     health,
     keys,
     quotas,
@@ -90,8 +92,10 @@ def create_app(
     app.include_router(quotas.router)  # a lab's quotas and use; admins set them per lab
     app.include_router(reports.router)  # fit reports: HTML, JSON, figures, surfaces
     app.include_router(beliefs.router)  # a fit's beliefs per time step, computed by a job and cached
+    app.include_router(design.router)  # a fit's experiment design: which trials next, by a job, cached
     app.include_router(exports.router)  # a fit as ArviZ InferenceData (netCDF) and its per-trial table (Parquet)
     app.include_router(recoveries.router)  # recovery checks of a fit's design: replicates as child jobs
+    app.include_router(group_fits.router)  # hierarchical fits of a dataset's subjects: cells as child jobs
     app.include_router(ui.router)  # the results page at /ui (static files, not in the OpenAPI)
     app.add_middleware(RequestMetrics, metrics=app.state.metrics)
     app.add_middleware(BodySizeLimit, upload_bytes=settings.max_upload_bytes, other_bytes=settings.max_request_bytes)

@@ -14,6 +14,7 @@ import logging
 import time
 from typing import Any, Callable
 
+import numpy as np
 import torch
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -261,9 +262,15 @@ class FitProgress:
         return self.last
 
 
-def fit_inputs(job: Job, sessions: sessionmaker[Session], store: Store) -> tuple[Ensemble, Trials]:
-    """The fit's ensemble (sha256-checked) and its trials (a per-subject fit: its subject's); the
-    beliefs job (worker/beliefs.py) loads a fit's the same way."""
+def fit_inputs(
+    job: Job,
+    sessions: sessionmaker[Session],
+    store: Store,
+    select: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None,
+) -> tuple[Ensemble, Trials]:
+    """The fit's ensemble (sha256-checked) and its trials (a per-subject fit: its subject's; with
+    `select`, the rows it keeps of the dataset's canonical columns); the beliefs job
+    (worker/beliefs.py) and a group fit's cells (worker/group.py) load theirs the same way."""
     with sessions() as session:
         dataset = session.get(Dataset, job.dataset_id)
         ens_row = version_of_fit(session, job)
@@ -271,6 +278,8 @@ def fit_inputs(job: Job, sessions: sessionmaker[Session], store: Store) -> tuple
     assert dataset is not None
     ensemble = load_ensemble(store, ens_row.location, job.ensemble_sha256)
     columns = load_canonical(store.get(keys.dataset_canonical_key(dataset.id)))
+    if select is not None:
+        return ensemble, from_columns(select(columns))
     return ensemble, from_columns(subject_rows(columns, job.options.get("subject")))
 
 

@@ -1,13 +1,13 @@
-"""Tasks `irc.fit`, `irc.train`, `irc.train_member`, `irc.beliefs`, `irc.recovery_replicate` and
-`irc.recovery`: claim the job row, heartbeat its lease, run, write the result (and then, for a
-fit, build its report: see `Followed`).
+"""Tasks `irc.fit`, `irc.train`, `irc.train_member`, `irc.beliefs`, `irc.design`, `irc.recovery_replicate`,
+`irc.recovery`, `irc.group_cell` and `irc.group_fit`: claim the job row, heartbeat its lease, run,
+write the result (and then, for a fit, build its report: see `Followed`).
 
 A duplicate delivery (the row is already claimed or finished) exits at once; a task that lost its
 lease stops writing (every write is fenced by the lease owner); cancellation is checked between
 EM iterations (fits) and between vector steps (trainings). After a child job (an ensemble
-training's member, a recovery check's replicate) its parent is brought up to date (a failure
-fails it) and, once every child has succeeded, its doorbell rung: the parent's own run is the
-join.
+training's member, a recovery check's replicate, a group fit's cell) its parent is brought up to
+date (a failure fails it) and, once every child has succeeded, its doorbell rung: the parent's own
+run is the join.
 """
 
 from __future__ import annotations
@@ -22,7 +22,10 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.broker import (
     BELIEFS_TASK,
+    DESIGN_TASK,
     FIT_TASK,
+    GROUP_CELL_TASK,
+    GROUP_FIT_TASK,
     RECOVERY_REPLICATE_TASK,
     RECOVERY_TASK,
     TRAIN_MEMBER_TASK,
@@ -178,8 +181,9 @@ def _cancellations() -> tuple[type[Exception], ...]:
     from models.agent.training import TrainingCancelled
     from models.inference import FitCancelled
     from worker.beliefs import BeliefsCancelled
+    from worker.design import DesignCancelled
 
-    return CancelledBeforeStart, FitCancelled, TrainingCancelled, BeliefsCancelled
+    return CancelledBeforeStart, FitCancelled, TrainingCancelled, BeliefsCancelled, DesignCancelled
 
 
 def job_task(name: str, soft_limit_s: float) -> Callable[[Callable[[str], str]], Any]:
@@ -209,6 +213,14 @@ def beliefs_task(job_id: str) -> str:
     return run_job(job_id, run_beliefs)
 
 
+@job_task(DESIGN_TASK, settings.fit_soft_time_limit_s)
+def design_task(job_id: str) -> str:
+    """A succeeded fit's experiment design (worker/design.py)."""
+    from worker.design import run_design
+
+    return run_job(job_id, run_design)
+
+
 @job_task(RECOVERY_REPLICATE_TASK, settings.fit_soft_time_limit_s)
 def recovery_replicate_task(job_id: str) -> str:
     """One replicate of a recovery check (a child job; worker/recovery.py)."""
@@ -223,6 +235,22 @@ def recovery_task(job_id: str) -> str:
     from worker.recovery import run_recovery
 
     return run_job(job_id, run_recovery)
+
+
+@job_task(GROUP_CELL_TASK, settings.fit_soft_time_limit_s)
+def group_cell_task(job_id: str) -> str:
+    """One cell of a group fit: a fit of a subject's trials (a child job; worker/group.py)."""
+    from worker.group import run_cell
+
+    return run_job(job_id, run_cell)
+
+
+@job_task(GROUP_FIT_TASK, settings.fit_soft_time_limit_s)
+def group_fit_task(job_id: str) -> str:
+    """A group fit's join, once every cell has been fitted (worker/group.py)."""
+    from worker.group import run_group_fit
+
+    return run_job(job_id, run_group_fit)
 
 
 @job_task(TRAIN_TASK, settings.train_soft_time_limit_s)

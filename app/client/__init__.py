@@ -9,7 +9,7 @@ app/client/commands.py.
 from app.client.client import DEFAULT_URL, Client
 from app.client.errors import ClientError, FitFailed, NotReady, ProblemError, ServerUnreachable, WaitTimeout
 from app.client.progress import FitBar
-from app.client.results import Comparison, Dataset, Fit, FitGroup, FitResult, Recovery, SideBySide
+from app.client.results import Comparison, Dataset, Fit, FitGroup, FitResult, GroupFit, Recovery, SideBySide
 
 __all__ = [
     "DEFAULT_URL",
@@ -22,6 +22,7 @@ __all__ = [
     "FitFailed",
     "FitGroup",
     "FitResult",
+    "GroupFit",
     "NotReady",
     "ProblemError",
     "Recovery",

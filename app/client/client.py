@@ -25,7 +25,7 @@ import httpx
 
 from app.client.errors import ClientError, FitFailed, NotReady, ProblemError, ServerUnreachable, WaitTimeout
 from app.client.progress import FitBar
-from app.client.results import Comparison, Dataset, Fit, FitGroup, FitResult, Recovery, SideBySide
+from app.client.results import Comparison, Dataset, Fit, FitGroup, FitResult, GroupFit, Recovery, SideBySide
 
 if TYPE_CHECKING:
     import pandas  # type: ignore[import-untyped]  # no type information (no py.typed)
@@ -48,6 +48,7 @@ MAX_RETRY_AFTER_S = 30.0
 PARQUET_MAGIC = b"PAR1"
 HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"  # the signature of an HDF5 file (netCDF-4 and NWB are HDF5)
 NETCDF4_MAGIC = HDF5_MAGIC
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # The beliefs' formats and the media types asked for (NWB: for a dataset uploaded as NWB only).
 BELIEF_FORMATS = {"csv": "text/csv", "parquet": "application/vnd.apache.parquet", "nwb": "application/x-nwb"}
 
@@ -577,6 +578,77 @@ class Client:
             raise _newer_route(e, "GET /v1/fits/{id}/beliefs") from None
         return self._follow(response, f"the beliefs of fit {_fit_id(fit)}", timeout, progress)
 
+    # -- experiment design: which trials to run next ----------------------------------------------
+
+    def design(
+        self,
+        fit: FitRef,
+        wait: bool = True,
+        distances: Iterable[float] | None = None,
+        bearings: Iterable[float] | None = None,
+        per_candidate: int | None = None,
+        retry: bool = False,
+        timeout: float | None = None,
+        progress: Callable[[dict[str, Any]], None] | None = None,
+    ) -> dict[str, Any]:
+        """Which trials to run next, at the fit's estimate (GET /v1/fits/{id}/design): per candidate
+        target distance × bearing (`distances` in m, `bearings` in degrees: default the server's 5 × 5
+        grid) how much more trials of it would narrow each interval, and per parameter the best type
+        and the trials of it that would halve the interval (docs/api.md). The server computes it on
+        the first request: with `wait` this polls until it is there (`progress` is called with each
+        answer that is not ready yet); without, the first answer is returned as it is (`status`
+        "queued" or "running" while it is computed). A computation that failed is a ProblemError
+        (500) until a call with `retry=True` starts it again."""
+        response = self._design(fit, "design", distances, bearings, per_candidate, retry)
+        if wait:
+            response = self._follow(response, f"the design of fit {_fit_id(fit)}", timeout, progress)
+        try:
+            body = response.json()
+        except ValueError:
+            body = None
+        if not isinstance(body, dict):
+            raise ClientError(f"the design of fit {_fit_id(fit)}: the server's answer is not a JSON object")
+        return body
+
+    def design_plot(
+        self,
+        fit: FitRef,
+        path: str | os.PathLike[str],
+        distances: Iterable[float] | None = None,
+        bearings: Iterable[float] | None = None,
+        per_candidate: int | None = None,
+        timeout: float | None = None,
+        progress: Callable[[dict[str, Any]], None] | None = None,
+    ) -> Path:
+        """The design's figure (PNG: a heatmap per parameter) written to `path`, once it is computed."""
+        response = self._design(fit, "design.png", distances, bearings, per_candidate, False)
+        response = self._follow(response, f"the design of fit {_fit_id(fit)}", timeout, progress)
+        if response.content[: len(PNG_MAGIC)] != PNG_MAGIC:
+            raise ClientError(f"the design figure of fit {_fit_id(fit)}: the server's answer is not a PNG")
+        return _write_atomically(Path(path), response.content)
+
+    def _design(
+        self,
+        fit: FitRef,
+        route: str,
+        distances: Iterable[float] | None,
+        bearings: Iterable[float] | None,
+        per_candidate: int | None,
+        retry: bool,
+    ) -> httpx.Response:
+        params: dict[str, str] = {}
+        for name, values in (("distances", distances), ("bearings", bearings)):
+            if values is not None:
+                params[name] = ",".join(repr(float(v)) for v in values)
+        if per_candidate is not None:
+            params["per_candidate"] = str(int(per_candidate))
+        if retry:
+            params["retry"] = "true"
+        try:
+            return self.request("GET", f"/v1/fits/{_fit_id(fit)}/{route}", params=params, ok={202} | REDIRECTS)
+        except ProblemError as e:
+            raise _newer_route(e, "GET /v1/fits/{id}/design") from None
+
     # -- exports: the formats a lab's own tools read ----------------------------------------------
 
     def inference_data(self, fit: FitRef, path: str | os.PathLike[str] | None = None) -> Any:
@@ -712,6 +784,64 @@ class Client:
         """The check's figure (PNG) written to `path`."""
         recovery_id = recovery.id if isinstance(recovery, Recovery) else str(recovery)
         response = self.request("GET", f"/v1/recoveries/{recovery_id}/plot")
+        return _write_atomically(Path(path), response.content)
+
+    def group_fit(
+        self,
+        dataset: DatasetRef,
+        model: Mapping[str, Any] | None = None,
+        *,
+        fixed: Mapping[str, float] | None = None,
+        condition_column: bool | None = None,
+        ensemble: str = DEFAULT_ENSEMBLE,
+        options: Mapping[str, Any] | None = None,
+        wait: bool = True,
+        timeout: float | None = None,
+        progress: Callable[[GroupFit], None] | None = None,
+    ) -> GroupFit:
+        """Fit the dataset's subjects as a group (POST /v1/group-fits): each subject (or subject and
+        condition, with `model["effects"]`) fitted as its own job with `options` (a fit's), then the
+        population's median, spread and condition shifts and each subject's shrunk estimate.
+        `model`: {"roles": {name: "random" | "shared" | "fixed"}, "effects": [names], "reference":
+        condition}; `fixed`: the values of the fixed components. With wait=True this polls until
+        the join is done (a group fit that failed or was cancelled raises ClientError with the
+        server's reason; `progress` is called with it each time it is found unfinished); wait=False
+        returns it queued (poll it with get_group_fit)."""
+        body: dict[str, Any] = {"dataset": _dataset_id(dataset), "ensemble": ensemble, "model": dict(model or {})}
+        if fixed:
+            body["fixed"] = dict(fixed)
+        if condition_column is not None:
+            body["condition_column"] = condition_column
+        if options:
+            body["options"] = dict(options)
+        try:
+            response = self.request(
+                "POST", "/v1/group-fits", json=body, ok={202}, headers={"Idempotency-Key": uuid.uuid4().hex}
+            )
+        except ProblemError as e:
+            raise _newer_route(e, "POST /v1/group-fits") from None
+        if wait:
+            seen: Callable[[dict[str, Any]], None] | None = None
+            if progress is not None:
+                report = progress
+
+                def seen(body: dict[str, Any]) -> None:
+                    report(GroupFit.from_json(body))
+
+            response = self._follow(response, f"the group fit of dataset {_dataset_id(dataset)}", timeout, seen)
+        try:
+            return GroupFit.from_json(response.json())
+        except (ValueError, TypeError):
+            raise ClientError("the group fit's answer is not a JSON object") from None
+
+    def get_group_fit(self, group_fit: GroupFit | str) -> GroupFit:
+        group_fit_id = group_fit.id if isinstance(group_fit, GroupFit) else str(group_fit)
+        return GroupFit.from_json(self._json("GET", f"/v1/group-fits/{group_fit_id}"))
+
+    def group_fit_plot(self, group_fit: GroupFit | str, path: str | os.PathLike[str]) -> Path:
+        """The group fit's forest plot (PNG) written to `path`."""
+        group_fit_id = group_fit.id if isinstance(group_fit, GroupFit) else str(group_fit)
+        response = self.request("GET", f"/v1/group-fits/{group_fit_id}/plot")
         return _write_atomically(Path(path), response.content)
 
     def side_by_side(self, fits: Iterable[FitRef] | None = None, group: str | None = None) -> SideBySide:

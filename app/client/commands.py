@@ -13,6 +13,9 @@
                                                       per pair (likelihood-ratio or Vuong test)
   irc recovery FIT [--replicates B] [--plot FILE]     can this design identify θ? a recovery check:
                [--json] [--no-wait]                   bias, spread and coverage per parameter
+  irc design FIT [--json] [--plot FILE]               which trials to run next: per parameter the
+                                                      best target distance × bearing, and how many
+                                                      more trials of it would halve the interval
   irc purge dataset|fit ID --yes                      delete for good (without --yes: says what it
                                                       would remove, and removes nothing)
 
@@ -346,6 +349,78 @@ def cmd_recovery(args: argparse.Namespace) -> int:
     return 0
 
 
+def _design_state(body: dict[str, Any]) -> str:
+    status = str(body.get("status") or "computing")
+    p = body.get("progress") or {}
+    if isinstance(p.get("step"), int) and isinstance(p.get("steps"), int):
+        return f"{status}, {p['step']} of {p['steps']} steps"
+    return status
+
+
+def design_table(plan: dict[str, Any]) -> str:
+    """A row per parameter: the best trial type, its interval ratio, the trials of it (and of the
+    recorded mix) that would halve the interval, the share of the variance between the networks."""
+    grid = plan.get("grid") or {}
+    lines = [
+        f"design of fit {plan.get('fit')} at θ̂: {len(plan.get('candidates') or [])} candidate trial types "
+        f"({len(grid.get('distances') or [])} distances × {len(grid.get('bearings_deg') or [])} bearings, "
+        f"{plan.get('per_candidate')} simulated trials each), {plan.get('recorded_trials')} trials recorded",
+        "interval ratio: the 90 % interval's width after as many more trials of the type as were recorded, "
+        "over its width now (lower is better)",
+        "",
+    ]
+    rows = [("parameter", "best type", "interval ratio", "trials to halve", "recorded mix", "between networks")]
+
+    def needed(n: Any) -> str:
+        return "unreachable" if n is None else str(n)
+
+    for name, per in (plan.get("per_parameter") or {}).items():
+        best = per.get("best") or {}
+        share = per.get("between_network_share")
+        rows.append(
+            (
+                name,
+                f"{_g(best.get('distance'))} m, {_g(best.get('bearing_deg'))}°",
+                _g(best.get("interval_ratio"), 3),
+                needed(per.get("trials_to_halve_interval")),
+                needed(per.get("recorded_mix_trials_to_halve_interval")),
+                "?" if share is None else f"{100 * share:.0f} %",
+            )
+        )
+    widths = [max(len(r[k]) for r in rows) for k in range(len(rows[0]))]
+    lines += ["  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in rows]
+    return "\n".join(lines)
+
+
+def _floats(text: str | None, flag: str) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        return [float(item) for item in text.split(",")]
+    except ValueError:
+        raise UsageError(f"{flag} expects numbers separated by commas, got {text!r}") from None
+
+
+def cmd_design(args: argparse.Namespace) -> int:
+    grid = {
+        "distances": _floats(args.distances, "--distances"),
+        "bearings": _floats(args.bearings, "--bearings"),
+        "per_candidate": args.per_candidate,
+    }
+    with _client(args) as client:
+        progress = None if args.quiet else ProgressLines(f"design of fit {args.fit}", _design_state)
+        try:
+            plan = client.design(args.fit, timeout=args.timeout, progress=progress, **grid)
+        except KeyboardInterrupt:
+            _say(f"irc: stopped waiting; the design of fit {args.fit} is still computed (run this again)")
+            return EXIT_INTERRUPTED
+        plot = client.design_plot(args.fit, args.plot, timeout=args.timeout, **grid) if args.plot else None
+    print(json.dumps(plan) if args.json else design_table(plan))
+    if plot is not None:
+        _say(f"wrote the design figure of fit {args.fit} to {plot}")
+    return 0
+
+
 def _all_fits(client: Client, dataset: str) -> list[Fit]:
     fits: list[Fit] = []
     while True:
@@ -413,7 +488,7 @@ def _guarded(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Na
 
 
 def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Register upload, fit-remote, result, report, beliefs, export, compare, recovery and purge on
+    """Register upload, fit-remote, result, report, beliefs, export, compare, recovery, design and purge on
     `irc`'s subparsers."""
     server = argparse.ArgumentParser(add_help=False)
     group = server.add_argument_group("server")
@@ -551,6 +626,31 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument("--timeout", type=float, default=None, help="give up waiting after this many seconds")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=_guarded(cmd_recovery))
+
+    p = sub.add_parser(
+        "design",
+        parents=[server],
+        help="which trials to run next, at a fit's estimate",
+        description="The server simulates trials of each candidate type (target distance × bearing) with "
+        "the fitted agent and prints, per parameter, the type that would narrow its 90 % interval most "
+        "and how many more trials of it would halve the interval ('unreachable' where the uncertainty "
+        "lies between the ensemble's networks). Computed once per fit and grid; this follows the "
+        "computation with a line on stderr as it goes.",
+    )
+    p.add_argument("fit", help="the fit id")
+    p.add_argument("--distances", metavar="LIST", default=None, help="target distances in m, e.g. 1,2.5,4")
+    p.add_argument(
+        "--bearings",
+        metavar="LIST",
+        default=None,
+        help="target bearings in degrees, e.g. --bearings=-40,0,40 (with '=': the list starts with '-')",
+    )
+    p.add_argument("--per-candidate", type=int, default=None, metavar="M", help="trials simulated per type (4–64)")
+    p.add_argument("--plot", metavar="FILE", default=None, help="write the design's figure (PNG) to FILE")
+    p.add_argument("--json", action="store_true", help="print the design as JSON")
+    p.add_argument("--timeout", type=float, default=None, help="give up waiting after this many seconds")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_guarded(cmd_design))
 
     p = sub.add_parser(
         "purge",

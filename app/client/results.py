@@ -263,6 +263,40 @@ class Recovery(Resource):
         return "\n".join(rows)
 
 
+@dataclass
+class GroupFit(Resource):
+    """A group fit of a dataset's subjects (POST /v1/group-fits): its cells' progress and, once every
+    cell is fitted, the population (`population`: per component its median, 90 % interval and, for
+    a random one, the spread between subjects), the condition shifts (`effects`) and each subject's
+    shrunk estimate beside its own fit (`subjects`)."""
+
+    id: str = ""
+    status: str = "queued"
+    dataset: str | None = None
+    options: dict[str, Any] = field(default_factory=dict)
+    progress: dict[str, Any] | None = None
+    result: dict[str, Any] | None = None
+    error: dict[str, Any] | None = None
+    links: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def population(self) -> dict[str, dict[str, Any]]:
+        return dict((self.result or {}).get("population") or {})
+
+    @property
+    def subjects(self) -> list[dict[str, Any]]:
+        return list((self.result or {}).get("subjects") or [])
+
+    def table(self) -> str:
+        """Per estimated component: the population's median, its 90 % interval and the spread."""
+        rows = [f"{'parameter':<16}{'median':>10}{'90 % interval':>24}{'spread':>10}"]
+        for name, p in self.population.items():
+            low, high = (list(p.get("interval_90") or []) + [None, None])[:2]
+            interval = f"[{_g(low)}, {_g(high)}]"
+            rows.append(f"{name:<16}{_g(p.get('mean')):>10}{interval:>24}{_g(p.get('spread')):>10}")
+        return "\n".join(rows)
+
+
 # -- how results read as text ---------------------------------------------------------------------
 
 

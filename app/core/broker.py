@@ -12,15 +12,21 @@ from app.core.settings import Settings
 
 FIT_TASK, TRAIN_TASK, TRAIN_MEMBER_TASK = "irc.fit", "irc.train", "irc.train_member"
 BELIEFS_TASK = "irc.beliefs"  # a fit's belief table: on the fits' queue, so every fit worker runs it
+DESIGN_TASK = "irc.design"  # a fit's experiment design: on the fits' queue too
 # A recovery check of a fit: its replicates (fits of simulated data) and their join, on the fits' queue.
 RECOVERY_TASK, RECOVERY_REPLICATE_TASK = "irc.recovery", "irc.recovery_replicate"
+# A group fit: its cells (a fit per subject, or per subject and condition) and their join, on the fits' queue.
+GROUP_FIT_TASK, GROUP_CELL_TASK = "irc.group_fit", "irc.group_cell"
 QUEUES = {
     FIT_TASK: "fit",
     TRAIN_TASK: "train",
     TRAIN_MEMBER_TASK: "train",
     BELIEFS_TASK: "fit",
+    DESIGN_TASK: "fit",
     RECOVERY_TASK: "fit",
     RECOVERY_REPLICATE_TASK: "fit",
+    GROUP_FIT_TASK: "fit",
+    GROUP_CELL_TASK: "fit",
 }
 # a job's kind → its task
 TASKS = {
@@ -28,8 +34,11 @@ TASKS = {
     "train": TRAIN_TASK,
     "train-member": TRAIN_MEMBER_TASK,
     "beliefs": BELIEFS_TASK,
+    "design": DESIGN_TASK,
     "recovery": RECOVERY_TASK,
     "recovery-rep": RECOVERY_REPLICATE_TASK,
+    "group-fit": GROUP_FIT_TASK,
+    "group-cell": GROUP_CELL_TASK,
 }
 
 

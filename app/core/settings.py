@@ -73,6 +73,12 @@ class Settings(BaseSettings):
     # The particle filter's particles per trial for a fit's belief table (app/services/beliefs.py):
     # the posterior draws each step's belief and its spread are averaged over.
     beliefs_particles: int = Field(128, ge=2, le=4096)
+    # The same for a fit's experiment design (app/services/design.py): the filters' particles per
+    # simulated trial when the information of each candidate trial type is estimated.
+    design_particles: int = Field(128, ge=2, le=4096)
+    # The most cells (subjects, or subject × condition pairs) one group fit may queue: each is a fit
+    # of its own (app/services/group_fits.py).
+    group_max_cells: int = Field(200, ge=2)
     # Per worker process; None: the machine's cores shared among its worker_concurrency processes. A
     # fit spreads its filters' shards and gradients' chunks over them (models.runtime.parallel): on a 2-core
     # machine a 500-trial fit took 391–741 s on two threads, 10–29 minutes on one beside another fit.

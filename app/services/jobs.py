@@ -454,6 +454,10 @@ ROLLUPS: dict[str, Rollup] = {
     "recovery-rep": Rollup(
         "replicates", "replicate", options=("replicate",), stage="fitting", stage_done="summarising"
     ),
+    # The cells of a group fit (app/services/group_fits.py, worker/group.py).
+    "group-cell": Rollup(
+        "cells", "cell", options=("cell", "subject", "condition"), stage="fitting", stage_done="joining"
+    ),
 }
 _DEFAULT_ROLLUP = Rollup("children", "index")
 

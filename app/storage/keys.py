@@ -5,8 +5,10 @@ input), in one place for the API and the worker alike:
     fits/<id>/result.json, fits/<id>/report/<name>           a fit's result and report (worker/fit.py)
     fits/<id>/surface/<x>.<y>.<n>.{png,json}                 likelihood surfaces, cached
     fits/<id>/beliefs.{parquet,nwb}                          the agent's beliefs per step (worker/beliefs.py)
+    fits/<id>/design/<grid digest>.{json,png}                an experiment design of the fit (worker/design.py)
     fits/<id>/exports/{inference-data.nc,trials.parquet}     a fit's exports, cached (app/services/exports.py)
     fits/<id>/recoveries/<job id>/plot.png                   a recovery check of the fit (worker/recovery.py)
+    fits/<group fit id>/group/{result.json,plot.png}         a group fit's result and forest plot (worker/group.py)
     ensembles/<name>/<version>[.checkpoint]                  a registered bundle, a training's checkpoint
     ensembles/<name>/<version>.members/<k>[.checkpoint]      member k of an ensemble training: its bundle
                                                              and checkpoint, until the version is registered
@@ -61,6 +63,14 @@ def beliefs_key(fit_id: str, ext: str) -> str:
     return f"{FITS}/{fit_id}/beliefs.{ext}"
 
 
+def design_key(fit_id: str, digest: str, ext: str) -> str:
+    """An experiment design of the fit for one grid (`digest`: hex, from the grid, the trials per
+    candidate and the particles): `json` (the design) or `png` (its figure). Under the fit's folder,
+    so a purge of the fit removes it with the rest."""
+    assert ext in ("json", "png") and digest.isalnum() and digest.isascii()
+    return f"{FITS}/{fit_id}/design/{digest}.{ext}"
+
+
 EXPORTS = ("inference-data.nc", "trials.parquet")
 
 
@@ -100,3 +110,13 @@ def recovery_plot_key(fit_id: str, recovery_id: str) -> str:
     """The figure of a recovery check of the fit: under the fit's folder, so a purge of the fit
     removes it with the rest."""
     return f"{FITS}/{fit_id}/recoveries/{recovery_id}/plot.png"
+
+
+GROUP_FIT_FILES = ("result.json", "plot.png")
+
+
+def group_fit_key(group_fit_id: str, name: str) -> str:
+    """A group fit's result (`result.json`) or forest plot (`plot.png`): under the group fit's own
+    folder, a job's like a fit's, so a purge of its dataset removes it (app/services/purge.py)."""
+    assert name in GROUP_FIT_FILES
+    return f"{FITS}/{group_fit_id}/group/{name}"

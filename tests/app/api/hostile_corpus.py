@@ -343,6 +343,15 @@ def beliefs(query: str):
     return send
 
 
+def design(route: str, query: str):
+    """GET /v1/fits/<ctx.fit>/<route><query> (route: design or design.png)."""
+
+    def send(ctx: Ctx):
+        return ctx.client.get(f"/v1/fits/{ctx.fit}/{route}{query}", headers=ctx.headers)
+
+    return send
+
+
 def export(route: str):
     """GET /v1/fits/<ctx.fit>/<route> (an export: inference-data or trials.parquet)."""
 
@@ -363,6 +372,32 @@ def recovery(body: bytes):
         )
 
     return send
+
+
+def group_fit(body: bytes):
+    """POST /v1/group-fits with this raw JSON body; $DATASET in it becomes ctx's dataset id."""
+
+    def send(ctx: Ctx):
+        return ctx.client.post(
+            "/v1/group-fits",
+            content=body.replace(b"$DATASET", (ctx.dataset or "").encode()),
+            headers={**ctx.headers, "Content-Type": "application/json"},
+        )
+
+    return send
+
+
+def _group_dataset(ctx: Ctx):
+    """ctx.dataset: the simulated trials as two subjects in two conditions (uploaded before the snapshot)."""
+    trial = np.asarray(ctx.columns["trial"])
+    columns = {
+        **{k: np.asarray(v) for k, v in ctx.columns.items()},
+        "subject": np.where(trial % 2 == 0, "m2", "m1").astype(object),
+        "condition": np.where((trial // 2) % 2 == 0, "dark", "light").astype(object),
+    }
+    r = ctx.client.post("/v1/datasets", files={"file": ("group.csv", to_csv(columns), "text/csv")}, headers=ctx.headers)
+    assert r.status_code == 201, r.text
+    ctx.dataset = r.json()["id"]
 
 
 def _running_fit(ctx: Ctx):
@@ -1296,6 +1331,53 @@ CORPUS = [
         setup=_queued_fit,
     ),
     Bad("beliefs-fit-id-nul", get("/v1/fits/%00/beliefs"), 404, ("no fit with that id",), "not-found"),
+    # -- a fit's experiment design: the grid, checked against the fit's task before anything starts ----
+    *(
+        Bad(f"{route}-{name}", design(route, query), 422, says, slug, needs_dataset=True, setup=_fit_of_dataset)
+        for route in ("design", "design.png")
+        for name, query, says, slug in (
+            ("distances-empty-item", "?distances=1,,2", ("without empty items",), "invalid-design-request"),
+            ("distances-not-numbers", "?distances=1,two", ("'two' is not a number",), "invalid-design-request"),
+            ("distances-nul", "?distances=1,%00", ("is not a number",), "invalid-design-request"),
+            ("bearings-infinite", "?bearings=-inf", ("not a finite number",), "invalid-design-request"),
+            ("distances-outside", "?distances=0.2", ("0.2 m is outside the task's targets",), "invalid-design-request"),
+            ("bearings-outside", "?bearings=-90,0", ("-90° is outside",), "invalid-design-request"),
+            (
+                "too-many-cells",
+                "?distances=1,2,3&bearings=" + ",".join(map(str, range(-30, 36, 3))),
+                ("66 cells",),
+                "invalid-design-request",
+            ),
+            ("too-many-values", "?bearings=" + ",".join(["0"] * 65), ("at most 64 values",), "invalid-design-request"),
+            ("list-too-long", "?distances=" + "1" * 1001, ("query.distances", "at most 1000"), "invalid-request"),
+            ("per-candidate-low", "?per_candidate=3", ("query.per_candidate",), "invalid-request"),
+            ("per-candidate-text", "?per_candidate=many", ("query.per_candidate",), "invalid-request"),
+            ("retry-not-a-bool", "?retry=maybe", ("query.retry",), "invalid-request"),
+        )
+    ),
+    Bad(
+        "design-fit-not-succeeded",
+        design("design", ""),
+        409,
+        ("the fit is queued",),
+        "fit-not-succeeded",
+        needs_dataset=True,
+        setup=_queued_fit,
+    ),
+    Bad(
+        "design.png-fit-without-intervals",
+        design("design.png", "?distances=1,4"),
+        409,
+        ("the fit has no intervals",),
+        "fit-without-intervals",
+        needs_dataset=True,
+        setup=_fit_of_dataset,
+    ),
+    Bad("design-fit-id-nul", get("/v1/fits/%00/design"), 404, ("no fit with that id",), "not-found"),
+    Bad(
+        "design.png-fit-id-unknown", get(f"/v1/fits/{'0' * 32}/design.png"), 404, ("no fit with that id",), "not-found"
+    ),
+    Bad("design-fit-id-traversal", get("/v1/fits/..%2F..%2Fdatasets/design"), 404, ("no route matches",), "not-found"),
     # -- a fit's exports (inference data, trials table): the id, the fit's state, what its result has --
     *(
         case
@@ -1374,6 +1456,102 @@ CORPUS = [
     Bad("recovery-cancel-unknown", raw("POST", "/v1/recoveries/%00/cancel"), 404, ("no recovery",), "not-found"),
     Bad("recoveries-limit-zero", get("/v1/recoveries?limit=0"), 422, ("query.limit",), "invalid-request"),
     Bad("recoveries-status-unknown", get("/v1/recoveries?status=lost"), 422, ("query.status",), "invalid-request"),
+    # -- a group fit of a dataset's subjects: the model, the fixed values and the data checked ------------
+    *(
+        Bad(f"group-fit-{name}", group_fit(body), 422, says, slug, needs_dataset=True)
+        for name, body, says, slug in (
+            (
+                "one-subject",
+                b'{"dataset": "$DATASET"}',
+                ("at least two subjects", "no subject column"),
+                "invalid-group-fit",
+            ),
+            ("unknown-dataset", b'{"dataset": "' + b"0" * 32 + b'"}', ("no dataset",), "unknown-dataset"),
+            ("no-dataset", b'{"model": {}}', ("dataset: Field required",), "invalid-request"),
+            (
+                "role-unknown",
+                b'{"dataset": "$DATASET", "model": {"roles": {"gain_v": "wobbly"}}}',
+                ("model.roles.gain_v",),
+                "invalid-request",
+            ),
+            (
+                "component-unknown",
+                b'{"dataset": "$DATASET", "model": {"roles": {"__class__": "fixed"}}}',
+                ("model.roles.__class__: unknown component '__class__'",),
+                "invalid-group-fit",
+            ),
+            (
+                "effects-not-a-list",
+                b'{"dataset": "$DATASET", "model": {"effects": "gain_v"}}',
+                ("model.effects",),
+                "invalid-request",
+            ),
+            (
+                "fixed-nan",
+                b'{"dataset": "$DATASET", "model": {"roles": {"gain_w": "fixed"}}, "fixed": {"gain_w": NaN}}',
+                ("fixed.gain_w=nan is outside the ensemble's prior box",),
+                "invalid-group-fit",
+            ),
+            (
+                "fixed-not-fixed",
+                b'{"dataset": "$DATASET", "fixed": {"gain_w": 1.5}}',
+                ("gain_w is random",),
+                "invalid-group-fit",
+            ),
+            (
+                "options-fixed",
+                b'{"dataset": "$DATASET", "options": {"fixed": {"gain_w": 1.5}}}',
+                ("options.fixed",),
+                "invalid-group-fit",
+            ),
+            (
+                "unknown-field",
+                b'{"dataset": "$DATASET", "shrink": true}',
+                ("shrink", "Extra inputs are not permitted"),
+                None,
+            ),
+            ("not-json", b'{"dataset": ', ("JSON",), None),
+            ("a-list", b'["$DATASET"]', ("object",), None),
+        )
+    ),
+    *(
+        Bad(f"group-fit-{name}", group_fit(body), 422, says, "invalid-group-fit", setup=_group_dataset)
+        for name, body, says in (
+            (
+                "effects-twice",
+                b'{"dataset": "$DATASET", "model": {"effects": ["gain_v", "gain_v"]}}',
+                ("effects: a component is named twice",),
+            ),
+            (
+                "effect-fixed",
+                b'{"dataset": "$DATASET", "model": {"roles": {"gain_v": "fixed"}, "effects": ["gain_v"]}}',
+                ("gain_v is fixed",),
+            ),
+            (
+                "reference-unknown",
+                b'{"dataset": "$DATASET", "model": {"effects": ["gain_v"], "reference": "dusk"}}',
+                ("no condition 'dusk'",),
+            ),
+            (
+                "effects-by-subject",
+                b'{"dataset": "$DATASET", "model": {"effects": ["gain_v"]}, "condition_column": false}',
+                ("condition_column is false",),
+            ),
+            (
+                "fixed-outside-box",
+                b'{"dataset": "$DATASET", "model": {"roles": {"goal_radius": "fixed"}}, '
+                b'"fixed": {"goal_radius": 1e308}}',
+                ("fixed.goal_radius=1e+308 is outside",),
+            ),
+            ("no-intervals", b'{"dataset": "$DATASET", "options": {"uncertainty": false}}', ("options.uncertainty",)),
+        )
+    ),
+    Bad("group-fit-id-traversal", get("/v1/group-fits/..%2F..%2Fetc"), 404, (), None),
+    Bad("group-fit-id-very-long", get("/v1/group-fits/" + "g" * 10_000), 404, ("no group fit with",), "not-found"),
+    Bad("group-fit-plot-unknown", get("/v1/group-fits/" + "0" * 32 + "/plot"), 404, ("no group fit",), "not-found"),
+    Bad("group-fit-cancel-nul", raw("POST", "/v1/group-fits/%00/cancel"), 404, ("no group fit",), "not-found"),
+    Bad("group-fits-limit-zero", get("/v1/group-fits?limit=0"), 422, ("query.limit",), "invalid-request"),
+    Bad("group-fits-status-unknown", get("/v1/group-fits?status=lost"), 422, ("query.status",), "invalid-request"),
     # -- admin: keys and the audit trail ---------------------------------------------------------------
     Bad("admin-keys-lab-key", get("/v1/admin/keys"), 403, ("needs an admin key",), "forbidden"),
     Bad(
@@ -1685,6 +1863,7 @@ ON_POSTGRES = {
     "admin-quotas-lab-nul",
     "admin-set-quotas-past-bound",
     "beliefs-trials-nul",
+    "design-distances-nul",
     "inference-data-fit-id-nul",
     "trials.parquet-fit-id-unknown",
     "dataset-id-nul",

@@ -275,6 +275,8 @@ def test_openapi_has_clean_operation_ids(service):
         "list_fits",
         "cancel_fit",
         "list_ensembles",
+        "get_fit_design",
+        "get_fit_design_plot",
         "healthz",
         "readyz",
     } <= ids

@@ -105,11 +105,18 @@ def test_another_labs_ids_answer_404_on_every_route(service, settings, lab_key, 
     fit = service.post("/v1/fits", json={"dataset": ds}, headers={"X-API-Key": lab_key}).json()["id"]
     with session_factory(settings.resolved_database_url)() as session:  # a training of lab A (admin work)
         lab_a = session.get(Job, fit).lab_id
-        training, recovery = new_id(), new_id()
+        training, recovery, group_fit = new_id(), new_id(), new_id()
         session.add(Job(id=training, kind="train", lab_id=lab_a, options={}, ensemble_name="firefly"))
         session.add(Job(id=recovery, kind="recovery", lab_id=lab_a, dataset_id=ds, options={"fit_id": fit}))
+        session.add(Job(id=group_fit, kind="group-fit", lab_id=lab_a, dataset_id=ds, options={}))
         session.commit()
-    owned = {"dataset_id": ds, "fit_id": fit, "training_id": training, "recovery_id": recovery}
+    owned = {
+        "dataset_id": ds,
+        "fit_id": fit,
+        "training_id": training,
+        "recovery_id": recovery,
+        "group_fit_id": group_fit,
+    }
     # The ensemble registry is shared by all labs; keys and labs are the operator's, whichever lab
     # the admin key belongs to (docs/operations/keys.md).
     global_names = {"ref", "name", "version", "alias", "key_id", "lab"}
@@ -140,6 +147,11 @@ def test_another_labs_ids_answer_404_on_every_route(service, settings, lab_key, 
         "POST /v1/fits/{fit_id}/cancel",
         "GET /v1/recoveries/{recovery_id}",
         "POST /v1/fits/{fit_id}/recovery",
+        "GET /v1/fits/{fit_id}/design",
+        "GET /v1/fits/{fit_id}/design.png",
+        "GET /v1/group-fits/{group_fit_id}",
+        "POST /v1/group-fits/{group_fit_id}/cancel",
+        "GET /v1/group-fits/{group_fit_id}/plot",
     } <= set(checked)
     other_h = {"X-API-Key": other}
     assert service.get(f"/v1/fits?dataset={ds}", headers=other_h).json()["total"] == 0
