@@ -38,6 +38,17 @@ class Datasets:
         ).all()
         return list(rows), int(total or 0)
 
+    def unfinished_jobs(self, dataset: Dataset, terminal: tuple[str, ...]) -> list[Job]:
+        """The dataset's jobs of every kind (fits, group fits, checks, beliefs, designs) not yet in
+        one of the `terminal` states; a job's children come with it (cancel reaches them)."""
+        q = select(Job).where(
+            Job.lab_id == self.lab_id,
+            Job.dataset_id == dataset.id,
+            Job.parent_id.is_(None),
+            Job.status.not_in(terminal),
+        )
+        return list(self.session.scalars(q.order_by(Job.created_at, Job.id)))
+
     def soft_delete(self, dataset: Dataset, now: dt.datetime) -> None:
         """The dataset and every job of it soft-deleted, in the session's transaction."""
         self.session.execute(

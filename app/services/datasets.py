@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 
 from app.core.ids import new_id
 from app.db.orm import Dataset, utcnow
-from app.db.repositories import Datasets, Jobs
+from app.db.repositories import Datasets
 from app.ingest.metadata import metadata_from_form
 from app.ingest.offload import IngestPool, IngestUnavailable
 from app.ingest.pipeline import ingest
@@ -150,12 +150,12 @@ def get(session: Session, lab_id: str, dataset_id: str) -> DatasetOut:
 
 
 def delete(session: Session, lab_id: str, dataset_id: str) -> None:
-    """Soft: the dataset and its fits disappear (queued fits are cancelled, running ones asked to stop)."""
+    """Soft: the dataset and its fits disappear; every job of it still to end (fits, group fits,
+    recovery checks, beliefs, designs, with their children) is cancelled, running ones asked to stop."""
     datasets = Datasets(session, lab_id)
     row = datasets.get(dataset_id)
     now = utcnow()
-    for job in Jobs(session, lab_id, "fit").of_dataset(row.id):
-        if job.status not in job_rows.TERMINAL:
-            job_rows.cancel(session, job)
+    for job in datasets.unfinished_jobs(row, job_rows.TERMINAL):
+        job_rows.cancel(session, job)
     datasets.soft_delete(row, now)
     session.commit()

@@ -65,8 +65,8 @@ class Worker:
     def stop(self):
         if self.proc.poll() is None:
             os.killpg(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=15)
+            try:  # a warm shutdown waits for a running task; the tests need the worker gone, not that
+                self.proc.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 self.kill()
         self.log.close()

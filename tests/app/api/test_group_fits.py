@@ -240,6 +240,18 @@ def test_cancel_reaches_the_cells(service, settings, lab_key, simulated):
     assert service.get(group["links"]["self"], headers={"X-API-Key": lab_key}).json()["status"] == "cancelled"
 
 
+def test_deleting_the_dataset_cancels_its_group_fit_and_the_cells(service, settings, lab_key, simulated):
+    from app.db.orm import Job
+    from app.db.session import session_factory
+
+    dataset = _dataset(service, lab_key, simulated, trials=6, subjects=2)
+    group = _post(service, lab_key, _body(dataset)).json()
+    assert service.delete(f"/v1/datasets/{dataset}", headers={"X-API-Key": lab_key}).status_code == 204
+    assert {c[3] for c in _cells(settings, group["id"])} == {"cancelled"}
+    with session_factory(settings.resolved_database_url)() as session:
+        assert session.get(Job, group["id"]).status == "cancelled"
+
+
 def test_a_failed_cell_fails_the_group_fit_naming_it(service, settings, lab_key, simulated):
     dataset = _dataset(service, lab_key, simulated, trials=6, subjects=2)
     group = _post(service, lab_key, _body(dataset)).json()
