@@ -283,7 +283,8 @@ def _copy_store(root: Path, dest: Path) -> tuple[list[dict[str, Any]], int]:
 def check_artifacts(session: Session, store: Store) -> list[Missing]:
     """The artifacts rows point at that the store lacks or that do not verify: every dataset's
     canonical file; every succeeded fit's result.json (worker/fit.py writes it before the fit
-    succeeds), and its report's files once the report is ready; every ready ensemble version's bundle
+    succeeds), and its report's files once the report is ready; every succeeded group fit's result and
+    figure; every ready ensemble version's bundle
     (its weights against the registry's sha256); the member bundles of a training still to be joined."""
     missing: list[Missing] = []
     for dataset_id in session.scalars(select(Dataset.id).order_by(Dataset.id)):
@@ -305,6 +306,11 @@ def check_artifacts(session: Session, store: Store) -> list[Missing]:
             for name in ["report.html", "report.json", *(f"{f}.png" for f in sorted(figures))]:
                 if not store.exists(keys.report_key(fit.id, name)):
                     missing.append(Missing(keys.report_key(fit.id, name), f"report of fit {fit.id}", "missing"))
+    groups = session.scalars(select(Job).where(Job.kind == "group-fit", Job.status == "succeeded").order_by(Job.id))
+    for group in groups:  # worker/group.py writes both before the group fit succeeds
+        for name in ("result.json", "plot.png"):
+            if not store.exists(keys.group_fit_key(group.id, name)):
+                missing.append(Missing(keys.group_fit_key(group.id, name), f"group fit {group.id}", "missing"))
     for row in session.scalars(
         select(EnsembleVersion).where(EnsembleVersion.status == "ready").order_by(EnsembleVersion.id)
     ):

@@ -166,6 +166,18 @@ def test_a_group_fit_of_three_subjects_end_to_end(service, settings, lab_key, si
     assert plot.content.startswith(b"\x89PNG")
     stored = settings.resolved_artifact_dir / "fits" / queued["id"] / "group"
     assert sorted(p.name for p in stored.iterdir()) == ["plot.png", "result.json"]
+    # A backup's artifact check knows the group fit's files: whole, nothing missing; the plot gone, named.
+    from app.db.session import session_factory
+    from app.services.backup import check_artifacts
+    from app.storage.store import LocalStore
+
+    store = LocalStore(settings.resolved_artifact_dir)
+    with session_factory(settings.resolved_database_url)() as session:
+        assert not [m for m in check_artifacts(session, store) if queued["id"] in m.key]
+        (stored / "plot.png").unlink()
+        assert [m.key for m in check_artifacts(session, store) if queued["id"] in m.key] == [
+            f"fits/{queued['id']}/group/plot.png"
+        ]
     # A purge of the dataset takes the group fit, its cells and its files with it.
     assert service.delete(f"/v1/datasets/{dataset}?purge=true", headers=key).status_code == 204
     assert not (settings.resolved_artifact_dir / "fits" / queued["id"]).exists()
