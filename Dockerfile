@@ -3,6 +3,10 @@
 FROM python:3.11-slim
 WORKDIR /srv
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
+# pg_dump and pg_restore for `irc backup` / `irc restore` (Debian's client, of the compose file's
+# PostgreSQL major version or newer: a pg_dump older than its server refuses to run).
+RUN apt-get update && apt-get install -y --no-install-recommends postgresql-client \
+    && rm -rf /var/lib/apt/lists/*
 RUN pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
 COPY pyproject.toml README.md ./
 COPY models models
