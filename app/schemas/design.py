@@ -48,6 +48,11 @@ class DesignParameter(BaseModel):
         description="more trials of the best type that would halve the interval; null: no number of trials does"
     )
     recorded_mix_trials_to_halve_interval: int | None
+    not_reachable_because: Literal["between networks", "too little information"] | None = Field(
+        None,
+        description="where no number of trials halves the interval, why: the between-network part alone is "
+        "over half its width, or the best type's trials carry too little information about the parameter",
+    )
     between_network_share: float | None = Field(
         description="the share of the interval's variance that lies between the ensemble's networks, which more "
         "trials do not shrink"

@@ -6,7 +6,12 @@
 //   #/fits                 every fit with its status
 //   #/fits/<id>            one fit: progress polled every second while queued or running, then
 //                          the estimates, warnings and the report's figures; once succeeded, a
-//                          comparison with another fit of its dataset and recovery checks of its design
+//                          comparison with another fit of its dataset, recovery checks of its design
+//                          and which trials to run next
+//   #/group-fits           every group fit with its status and cells
+//   #/group-fits/<id>      one group fit: its cells' progress polled every second while queued or
+//                          running (with a cancel button), then the population, the condition effects
+//                          and the forest plot
 // Everything shown is built with DOM calls and textContent (nothing from the API becomes markup),
 // and images the API serves behind the key are fetched with it and shown from blob: URLs.
 
@@ -168,7 +173,9 @@ function route() {
   nav.hidden = false;
   const hash = location.hash;
   const fit = hash.match(/^#\/fits\/([0-9a-f]{32})$/);
-  const view = fit ? fitView(fit[1], mine) : hash === "#/fits" ? fitsView(mine) : datasetsView(mine);
+  const group = hash.match(/^#\/group-fits\/([0-9a-f]{32})$/);
+  const view = fit ? fitView(fit[1], mine) : group ? groupFitView(group[1], mine)
+    : hash === "#/fits" ? fitsView(mine) : hash === "#/group-fits" ? groupFitsView(mine) : datasetsView(mine);
   view.catch((e) => {
     if (mine === generation && !(e instanceof ApiError && e.status === 401)) {
       show("Error", h("h1", {}, "Something went wrong"), notice("error", e.message));
@@ -436,7 +443,7 @@ async function fitView(id, mine) {
   const meta = h("dl", { id: "fit-meta", class: "meta" });
   const progress = h("section", { id: "fit-progress", class: "card", "aria-labelledby": "progress-h" });
   const outcome = h("div", { id: "fit-outcome" });
-  const tools = h("div", { id: "fit-tools" });  // comparison and recovery check: kept across the outcome's re-renders
+  const tools = h("div", { id: "fit-tools" });  // comparison, recovery check, design: kept across the outcome's re-renders
   const root = h("article", { id: "fit", dataset: { fit: id } },
     h("p", { class: "crumbs" }, h("a", { href: "#/fits" }, "← All fits")),
     heading, state, summary, meta, progress, outcome, tools);
@@ -470,7 +477,7 @@ async function fitView(id, mine) {
     renderProgress(fit, progress, info);
     progress.hidden = fit.status === "succeeded";  // the estimates below say it all
     if (fit.status === "succeeded" && !tools.hasChildNodes()) {
-      tools.append(compareSection(fit, mine), recoverySection(fit, info, mine));
+      tools.append(compareSection(fit, mine), recoverySection(fit, info, mine), designSection(fit, mine));
     }
     if (!ACTIVE.has(fit.status)) {
       // A succeeded fit's report is built after it: "being built…" until it is ready or failed.
@@ -1044,6 +1051,449 @@ async function renderRecoveryOutcome(check, body, info, current) {
     if (current()) figure.replaceChildren(notice("error", `The figure could not be loaded: ${problemText(e)}`));
   }
 }
+
+// ---------------------------------------------------------------- which trials next
+
+/** A design grid's list as the API takes it: numbers separated by commas, blanks and the minus
+ * sign (−) as typed allowed; "" for the service's default. */
+const gridList = (text) => text.replace(/\u2212/g, "-").replace(/\s+/g, "").replace(/^,+|,+$/g, "");
+
+/** "Which trials next?" (GET /v1/fits/{id}/design): per parameter the candidate trial type
+ * (target distance × bearing) whose further trials narrow its interval most, and how many of them
+ * would halve it. The first request for a grid starts a job (202): its Location is polled, with
+ * the progress shown, until the design (200); then its figure (the .png of the same query). */
+function designSection(fit, mine) {
+  const distances = h("input", { id: "design-distances", name: "distances", type: "text", autocomplete: "off",
+                                 spellcheck: "false", placeholder: "1, 1.75, 2.5, 3.25, 4", inputmode: "decimal" });
+  const bearings = h("input", { id: "design-bearings", name: "bearings", type: "text", autocomplete: "off",
+                                spellcheck: "false", placeholder: "-40, -20, 0, 20, 40", inputmode: "decimal" });
+  const perCandidate = h("input", { id: "design-per-candidate", name: "per_candidate", type: "number", min: "4",
+                                    max: "64", step: "1", value: "16", required: true, inputmode: "numeric" });
+  const submit = h("button", { type: "submit", class: "secondary", id: "design-submit" }, "Which trials next?");
+  const out = h("div", { id: "design", "aria-live": "polite" });
+  let asking = 0;  // the request shown; an older one stops itself
+
+  async function ask(retry) {
+    const n = Number(perCandidate.value);
+    if (!Number.isInteger(n) || n < 4 || n > 64) {
+      out.replaceChildren(notice("error", "Trials per type: a whole number from 4 to 64."));
+      return;
+    }
+    const query = [["distances", gridList(distances.value)], ["bearings", gridList(bearings.value)]]
+      .filter(([, v]) => v).map(([k, v]) => `${k}=${encodeURIComponent(v).replace(/%2C/gi, ",")}`);
+    query.push(`per_candidate=${n}`);
+    if (retry) query.push("retry=true");
+    const me = ++asking;
+    const current = () => mine === generation && me === asking;
+    out.dataset.status = "pending";
+    out.replaceChildren(notice("info", "Asking the service…"));
+    submit.disabled = true;
+    try {
+      const plan = await followDesign(`/v1/fits/${fit.id}/design?${query.join("&")}`, out, current);
+      if (plan === null || !current()) return;
+      await renderDesign(plan, out, current);
+    } catch (e) {
+      if (!current() || (e instanceof ApiError && e.status === 401)) return;
+      out.dataset.status = "failed";
+      const failed = e instanceof ApiError && String(e.problem?.type || "").endsWith("/design-failed");
+      out.replaceChildren(notice("error", `The design could not be computed: ${problemText(e)}`),
+        failed ? h("button", { type: "button", class: "secondary", id: "design-retry", onclick: () => ask(true) },
+          "Compute it again") : null);
+    } finally {
+      if (me === asking) submit.disabled = false;
+    }
+  }
+
+  const form = h("form", { id: "design-form", class: "inline-form", onsubmit: (event) => {
+    event.preventDefault();
+    ask(false);
+  } },
+  h("div", { class: "field" }, h("label", { for: "design-distances" }, "Target distances (m)"), distances),
+  h("div", { class: "field" }, h("label", { for: "design-bearings" }, "Target bearings (°)"), bearings),
+  h("div", { class: "field" }, h("label", { for: "design-per-candidate" }, "Trials per type (4–64)"), perCandidate),
+  h("div", { class: "field actions" }, submit));
+
+  return h("section", { class: "card", id: "design-section", "aria-labelledby": "design-h" },
+    h("h2", { id: "design-h" }, "Which trials next?"),
+    h("p", { class: "help" }, "For each candidate trial type (a target distance × bearing) the service simulates "
+      + "trials of the fitted agent at θ̂ and works out how much more trials of that type would narrow each "
+      + "parameter's 90 % interval. Distances and bearings (+ to the left) are numbers separated by commas; leave "
+      + "a list empty for 5 values over the task's range. The first request for "
+      + "a grid is computed by a worker (minutes, more with more types and trials per type), later ones are "
+      + "answered at once."),
+    form, out);
+}
+
+/** GET the design, polling a 202's Location (this origin only: the key goes with it) after its
+ * Retry-After with the job's progress shown, until the design; null once no longer current. */
+async function followDesign(path, out, current) {
+  let target = path;
+  let failures = 0;
+  for (;;) {
+    let response;
+    try {
+      response = await api(target, { as: "response" });
+      failures = 0;
+    } catch (e) {
+      // The service restarting, or the network blinking, while a job runs: keep trying, slower.
+      if (!current() || (e instanceof ApiError && ![502, 503, 504].includes(e.status)) || failures >= 5) throw e;
+      failures += 1;
+      await sleep(Math.min(10000, POLL_MS * 2 ** failures));
+      if (!current()) return null;
+      continue;
+    }
+    if (!current()) return null;
+    if (response.status !== 202) return response.json();
+    const pending = await response.json();
+    if (!current()) return null;
+    out.replaceChildren(designProgress(pending));
+    const location = response.headers.get("Location");
+    if (location) {
+      const url = new URL(location, window.location.href);
+      if (url.origin !== window.location.origin) throw new Error(`the service pointed elsewhere (${url.origin})`);
+      target = url.pathname + url.search;
+    }
+    const retry = Number(response.headers.get("Retry-After"));
+    await sleep(Number.isFinite(retry) && retry > 0 ? 1000 * Math.min(30, retry) : POLL_MS);
+    if (!current()) return null;
+  }
+}
+
+function designProgress(pending) {
+  const p = pending.progress || {};
+  const hasStep = Number.isInteger(p.step) && Number.isInteger(p.steps);
+  const line = pending.status === "queued" || !hasStep
+    ? "Queued: waiting for a worker to compute the design."
+    : `Computing: step ${p.step} of ${p.steps} (the recorded trials, then each candidate type).`;
+  return h("div", { class: "progress-line" },
+    h("label", { for: "design-bar", id: "design-progress" }, line),
+    h("progress", { id: "design-bar", max: String(hasStep ? p.steps || 1 : 1), value: String(hasStep ? p.step : 0) }));
+}
+
+/** "x % between networks", or "" when the share is unknown. */
+function betweenText(share) {
+  return typeof share === "number" && Number.isFinite(share) ? ` (${Math.round(100 * share)} % between networks)` : "";
+}
+
+async function renderDesign(plan, out, current) {
+  const grid = plan.grid || {};
+  const where = (cell) => `${fmt(cell?.distance, 3)} m × ${fmt(cell?.bearing_deg, 3)}°`;
+  const halve = (n, share, why) => (Number.isInteger(n) ? h("span", {}, String(n))
+    : h("span", { class: "muted" }, why === "too little information"
+      ? "not reachable: these trial types carry too little information about it"
+      : `not reachable by more trials${betweenText(share)}`));
+  const rows = Object.entries(plan.per_parameter || {}).map(([name, p]) => h("tr", { dataset: { parameter: name } },
+    h("th", { scope: "row", class: "mono" }, name),
+    h("td", { class: "num", dataset: { best: name } }, where(p.best)),
+    h("td", { class: "num" }, fmt(p.best?.interval_ratio, 3)),
+    h("td", { class: "num", dataset: { halve: name } }, halve(p.trials_to_halve_interval, p.between_network_share, p.not_reachable_because)),
+    h("td", { class: "num" }, fmt(p.recorded_mix_interval_ratio, 3),
+      h("span", { class: "muted" }, ` (${Number.isInteger(p.recorded_mix_trials_to_halve_interval)
+        ? `${p.recorded_mix_trials_to_halve_interval} to halve it` : "not reachable"})`))));
+  const candidates = (plan.candidates || []).length;
+  const title = "Interval ratio over target distance × bearing, per parameter (lower is better; the best type marked)";
+  const img = h("img", { alt: title });
+  const link = h("a", { class: "figure-link" }, img);
+  const figure = h("figure", { class: "figure wide", id: "design-figure" }, link, h("figcaption", {}, title));
+  out.dataset.status = "ready";
+  out.replaceChildren(
+    h("p", { id: "design-summary" }, `${candidates} candidate trial types (${(grid.distances || []).length} distances × `
+      + `${(grid.bearings_deg || []).length} bearings, ${plan.per_candidate} simulated trials each) at θ̂; `
+      + `${plan.recorded_trials} trials recorded.`),
+    table("Per parameter: the trial type whose further trials narrow its interval most. Interval ratio: the 90 % "
+      + "interval's width after as many more trials of the type as were recorded, over its width now (lower is "
+      + "better). Not reachable: no number of further trials halves it, as wherever much of the uncertainty lies "
+      + "between the ensemble's networks (more trials do not shrink that part).",
+    ["Parameter", "Best trial type", "Interval ratio", "More trials to halve it", "Like the recorded trials"],
+    rows, { id: "design-table", class: "params" }),
+    figure);
+  if (!plan.links?.plot) return;
+  try {
+    const url = blobUrl(await api(plan.links.plot, { as: "blob" }));
+    if (!current()) return;
+    img.src = url;
+    link.href = url;
+    link.target = "_blank";
+    link.rel = "noopener";
+    link.setAttribute("aria-label", `${title} (opens the image)`);
+  } catch (e) {
+    if (current()) figure.replaceChildren(notice("error", `The figure could not be loaded: ${problemText(e)}`));
+  }
+}
+
+// ---------------------------------------------------------------- group fits
+
+/** "2 of 3 cells fitted, 1 running", from a group fit's rolled-up progress. */
+function cellsText(group) {
+  const p = group.progress || {};
+  const total = p.cells_total ?? group.options?.cells ?? 0;
+  const done = p.cells_done ?? 0;
+  if (group.status === "succeeded") return `${total} cell${total === 1 ? "" : "s"} fitted`;
+  const running = p.cells_running ?? 0;
+  return `${done} of ${total} cells fitted${running ? `, ${running} running` : ""}`;
+}
+
+/** The group model in a few words: which components are fixed or shared (the rest random), and the effects. */
+function groupModelText(options) {
+  const model = options?.model || {};
+  const by = { fixed: [], shared: [] };
+  for (const [name, role] of Object.entries(model.roles || {})) if (by[role]) by[role].push(name);
+  const parts = [];
+  if (by.fixed.length) parts.push(`fixed: ${by.fixed.join(", ")}`);
+  if (by.shared.length) parts.push(`shared: ${by.shared.join(", ")}`);
+  parts.push(parts.length ? "the others random" : "every component random");
+  if ((model.effects || []).length) {
+    parts.push(`condition effects on ${model.effects.join(", ")}${model.reference ? ` (against ${model.reference})` : ""}`);
+  }
+  return parts.join("; ");
+}
+
+async function groupFitsView(mine) {
+  const region = h("div", { id: "group-fits" }, h("p", { class: "muted" }, "Loading group fits…"));
+  show("Group fits", h("h1", {}, "Group fits"),
+    h("p", { class: "help" }, "A group fit fits a dataset's subjects together: each subject (or subject and condition) "
+      + "is fitted as its own job, then the population's median, the spread between subjects and the condition "
+      + "effects are estimated from them. Start one with the API (POST /v1/group-fits) or the Python client."),
+    region);
+  await refreshLoop(mine, async () => {
+    const [groups, datasets] = await Promise.all([loadAll("/v1/group-fits"), loadAll("/v1/datasets")]);
+    if (mine !== generation) return false;
+    const names = new Map(datasets.map((d) => [d.id, d.name || d.filename || short(d.id)]));
+    region.replaceChildren(groups.length === 0
+      ? notice("info", "No group fits yet: start one with the API (POST /v1/group-fits) on a dataset with a subject column.")
+      : table(`${groups.length} group fit${groups.length === 1 ? "" : "s"}, newest first`,
+        ["Group fit", "Dataset", "Status", "Cells", "Model", "Created", "Finished"],
+        groups.map((g) => h("tr", { dataset: { groupFit: g.id } },
+          h("th", { scope: "row" }, h("a", { href: `#/group-fits/${g.id}`, class: "mono" }, short(g.id))),
+          h("td", {}, names.get(g.dataset) || short(g.dataset)),
+          h("td", {}, badge(g.status)),
+          h("td", {}, cellsText(g)),
+          h("td", { class: "muted" }, groupModelText(g.options)),
+          h("td", {}, when(g.created_at)),
+          h("td", {}, when(g.finished_at)))),
+        { id: "group-fits-table" }));
+    return groups.some((g) => ACTIVE.has(g.status));
+  });
+}
+
+/** One group fit: polled every second while queued or running (its cells rolled up, a cancel
+ * button), then the population, the condition effects with their test, each subject's shrunk
+ * estimate and the forest plot. */
+async function groupFitView(id, mine) {
+  const state = h("div", { id: "group-state", class: "state-row" });
+  const summary = h("p", { id: "group-summary", class: "summary", "aria-live": "polite" });
+  const meta = h("dl", { id: "group-meta", class: "meta" });
+  const progress = h("section", { id: "group-progress", class: "card", "aria-labelledby": "group-progress-h" });
+  const outcome = h("div", { id: "group-outcome" });
+  const root = h("article", { id: "group-fit", dataset: { groupFit: id } },
+    h("p", { class: "crumbs" }, h("a", { href: "#/group-fits" }, "← All group fits")),
+    h("h1", {}, "Group fit ", h("span", { class: "mono" }, short(id))), state, summary, meta, progress, outcome);
+  show(`Group fit ${short(id)}`, root);
+
+  let datasetName = null;
+  let failures = 0;
+  while (mine === generation) {
+    let group;
+    try {
+      group = await api(`/v1/group-fits/${id}`);
+      failures = 0;
+    } catch (e) {
+      if (mine !== generation || (e instanceof ApiError && e.status < 500)) throw e;
+      failures += 1;  // the service is restarting: keep trying, slower
+      summary.textContent = `Cannot reach the service (${e.message}); retrying…`;
+      await sleep(Math.min(10000, POLL_MS * 2 ** failures));
+      continue;
+    }
+    if (mine !== generation) return;
+    if (datasetName === null && group.dataset) {
+      datasetName = await api(`/v1/datasets/${group.dataset}`).then((d) => d.name || d.filename || short(d.id))
+        .catch(() => short(group.dataset));
+    }
+    const info = await thetaInfo(group.ensemble);
+    if (mine !== generation) return;
+    root.dataset.status = group.status;
+    renderGroupState(group, state, summary, mine);
+    renderGroupMeta(group, meta, datasetName);
+    renderGroupProgress(group, progress);
+    progress.hidden = group.status === "succeeded";
+    if (!ACTIVE.has(group.status)) {
+      await renderGroupOutcome(group, outcome, info, mine);
+      return;
+    }
+    await sleep(POLL_MS);
+  }
+}
+
+function renderGroupState(group, state, summary, mine) {
+  const children = [badge(group.status)];
+  if (ACTIVE.has(group.status)) {
+    const cancel = h("button", { type: "button", class: "secondary", id: "cancel-group-fit",
+                                 disabled: group.cancel_requested, onclick: async () => {
+      cancel.disabled = true;
+      try {
+        await api(group.links?.cancel || `/v1/group-fits/${group.id}/cancel`, { method: "POST" });
+      } catch (e) {
+        if (mine === generation && !(e instanceof ApiError && e.status === 401)) {
+          summary.textContent = `Cancel refused: ${problemText(e)}`;
+        }
+      }
+    } }, group.cancel_requested ? "Cancelling…" : "Cancel group fit");
+    children.push(cancel);
+  }
+  state.replaceChildren(...children);
+  const joining = group.progress?.stage === "joining";
+  const text = {
+    queued: "Queued: waiting for the workers.",
+    running: joining ? "Running: every cell fitted; joining them into the population." : `Running: ${cellsText(group)}.`,
+    succeeded: "Succeeded.", failed: "Failed.", cancelled: "Cancelled.",
+  }[group.status] || group.status;
+  if (summary.textContent !== text) summary.textContent = text;
+}
+
+function renderGroupMeta(group, meta, datasetName) {
+  const o = group.options || {};
+  const fit = o.options || {};
+  const fixed = Object.entries(o.fixed || {});
+  const row = (term, ...value) => [h("dt", {}, term), h("dd", {}, ...value)];
+  meta.replaceChildren(
+    ...row("Dataset", h("a", { href: "#/datasets" }, datasetName || short(group.dataset))),
+    ...row("Ensemble", `${group.ensemble.name} v${group.ensemble.version}`,
+      group.ensemble.ref ? h("span", { class: "muted" }, ` (${group.ensemble.ref})`) : null),
+    ...row("Model", groupModelText(o)),
+    ...row("Cells", `${o.cells ?? "?"} (${o.condition_column ? "a subject in one condition each" : "one per subject"})`),
+    ...(fixed.length ? row("Fixed at", fixed.map(([n, v]) => `${n} = ${fmt(v)}`).join(", ")) : []),
+    ...row("Each cell's fit", `${fit.particles ?? "?"} particles, up to ${fit.max_iterations ?? "?"} EM iterations`
+      + `${fit.optimizer === "scoring" ? " then Fisher scoring" : fit.optimizer ? ` (${fit.optimizer})` : ""}`
+      + `${fit.starts > 1 ? `, ${fit.starts} starts` : ""}`),
+    ...row("Created", when(group.created_at)),
+    ...row("Started", when(group.started_at)),
+    ...row("Finished", when(group.finished_at)));
+}
+
+function renderGroupProgress(group, section) {
+  const p = group.progress || {};
+  const total = p.cells_total ?? group.options?.cells ?? 0;
+  const done = p.cells_done ?? 0;
+  const running = p.cells_running ?? 0;
+  const line = group.status === "queued" && !done && !running
+    ? `Queued: cell ${done} of ${total} fitted; waiting for the workers.`
+    : p.stage === "joining" || (done === total && total > 0)
+      ? `Cell ${done} of ${total} fitted; joining them…`
+      : `Cell ${done} of ${total} fitted${running ? `, ${running} running` : ""}.`;
+  const cells = p.cells || [];
+  section.replaceChildren(
+    h("h2", { id: "group-progress-h" }, ACTIVE.has(group.status) ? "Progress" : "Last progress"),
+    h("div", { class: "progress-line" },
+      h("label", { for: "group-bar", id: "group-progress-line" }, line),
+      h("progress", { id: "group-bar", max: String(total || 1), value: String(Math.min(done, total || 1)) })),
+    cells.length
+      ? table("The cells: each fitted on its own trials", ["Cell", "Subject", "Condition", "Status", "Progress"],
+        cells.map((c) => h("tr", { dataset: { cell: String(c.cell) } },
+          h("th", { scope: "row", class: "mono" }, String(c.cell)),
+          h("td", {}, c.subject ?? "–"),
+          h("td", {}, c.condition ?? "–"),
+          h("td", {}, badge(c.status)),
+          h("td", {}, c.status === "running" ? phaseStep(c) || "starting" : c.status === "failed"
+            ? c.error?.detail || "failed" : ""))),
+        { id: "group-cells" })
+      : null);
+}
+
+async function renderGroupOutcome(group, outcome, info, mine) {
+  if (group.status === "failed") {
+    outcome.replaceChildren(notice("error", "The group fit failed: ",
+      group.error?.detail || group.error?.title || "no reason recorded"));
+    return;
+  }
+  if (group.status === "cancelled") {
+    outcome.replaceChildren(notice("info", "The group fit was cancelled."));
+    return;
+  }
+  const r = group.result || {};
+  const components = r.components || {};
+  const interval = (pair) => (Array.isArray(pair) ? `[${fmt(pair[0])}, ${fmt(pair[1])}]` : "–");
+  const population = Object.entries(r.population || {}).map(([name, p]) => {
+    const role = components[name]?.role || "";
+    const scale = components[name]?.scale;
+    return h("tr", { dataset: { parameter: name } },
+      h("th", { scope: "row", class: "mono" }, name),
+      h("td", { dataset: { role: name } }, role),
+      h("td", { class: "num" }, fmt(p.mean)),
+      h("td", { class: "num" }, interval(p.interval_90)),
+      h("td", { class: "num", dataset: { spread: name } }, role === "random" ? fmt(p.spread, 3) : h("span", { class: "muted" }, "–"),
+        role === "random" && scale ? h("span", { class: "muted" }, ` (${scale})`) : null),
+      h("td", { class: "num" }, role === "random" ? interval(p.spread_interval_90) : ""),
+      h("td", {}, info[name]?.unit || ""));
+  });
+  const effects = Object.entries(r.effects || {}).flatMap(([name, e]) => {
+    const shifts = Object.entries(e.shifts || {});
+    const t = e.test || {};
+    return shifts.map(([condition, s], i) => h("tr", { dataset: { effect: name, condition } },
+      i === 0 ? h("th", { scope: "row", class: "mono", rowSpan: shifts.length }, name) : null,
+      h("td", {}, `${condition}`, h("span", { class: "muted" }, ` against ${e.reference ?? "the reference"}`)),
+      h("td", { class: "num" }, fmt(s.shift, 3)),
+      h("td", { class: "num" }, interval(s.interval_90)),
+      h("td", { class: "num" }, fmt(s.median)),
+      i === 0 ? h("td", { rowSpan: shifts.length, dataset: { test: name } },
+        `p = ${fmt(t.p_value, 3)}`, h("span", { class: "muted" }, ` (χ² ${fmt(t.statistic, 3)}, df ${t.df ?? "–"})`)) : null));
+  });
+  const names = Object.keys(r.population || {});
+  const subjects = (r.subjects || []).map((s) => h("tr", { dataset: { subject: s.subject } },
+    h("th", { scope: "row" }, s.subject),
+    r.conditions?.some((c) => c !== null) ? h("td", {}, s.condition ?? "–") : null,
+    names.map((n) => h("td", { class: "num" }, fmt(s.estimates?.[n]),
+      h("span", { class: "muted" }, ` (${fmt(s.independent?.estimates?.[n])})`)))));
+  const warnings = r.warnings || [];
+  const title = "Forest plot: each subject's own estimate beside its shrunk one, and the population's median";
+  const img = h("img", { alt: title });
+  const link = h("a", { class: "figure-link" }, img);
+  const figure = h("figure", { class: "figure wide", id: "group-figure" }, link, h("figcaption", {}, title));
+  outcome.replaceChildren(
+    h("section", { class: "card", "aria-labelledby": "population-h" },
+      h("h2", { id: "population-h" }, "Population"),
+      table("Per component: the population's median animal (θ scale, the reference condition's) with its 90 % "
+        + "interval, and for a random component the spread between subjects on the population scale (logit of the "
+        + "prior box, or log) with its 90 % profile-likelihood interval",
+      ["Component", "Role", "Median", "90 % interval", "Spread", "Spread's 90 % interval", "Unit"], population,
+      { id: "population", class: "params" }),
+      r.log_likelihood != null
+        ? h("p", { class: "muted small" }, `Restricted log-likelihood at the estimate: ${fmt(r.log_likelihood, 6)}.`) : null),
+    h("section", { class: "card", "aria-labelledby": "effects-h" },
+      h("h2", { id: "effects-h" }, "Condition effects"),
+      effects.length
+        ? table("Per effect: each condition's shift of the median (population scale) with its 90 % interval, the "
+          + "median it implies (θ scale), and the likelihood-ratio test of no shift in any condition",
+        ["Component", "Condition", "Shift", "90 % interval", "Median there", "Test of no shift"], effects,
+        { id: "effects", class: "effects" })
+        : h("p", { class: "muted", id: "effects" }, "None in this model.")),
+    h("section", { class: "card", "aria-labelledby": "group-warnings-h" },
+      h("h2", { id: "group-warnings-h" }, "Warnings"),
+      warnings.length
+        ? h("ul", { class: "warnings", id: "group-warnings" }, warnings.map((w) => h("li", {}, w)))
+        : h("p", { class: "muted", id: "group-warnings" }, "None.")),
+    h("section", { class: "card", "aria-labelledby": "subjects-h" },
+      h("h2", { id: "subjects-h" }, "Subjects"),
+      figure,
+      subjects.length
+        ? h("details", { class: "subjects" }, h("summary", {}, "Each subject's shrunk estimate (its own fit in brackets)"),
+          table(null, ["Subject", ...(r.conditions?.some((c) => c !== null) ? ["Condition"] : []), ...names], subjects,
+            { id: "group-subjects" }))
+        : null));
+  if (!group.links?.plot) return;
+  try {
+    const url = blobUrl(await api(group.links.plot, { as: "blob" }));
+    if (mine !== generation) return;
+    img.src = url;
+    link.href = url;
+    link.target = "_blank";
+    link.rel = "noopener";
+    link.setAttribute("aria-label", `${title} (opens the image)`);
+  } catch (e) {
+    if (mine === generation) figure.replaceChildren(notice("error", `The figure could not be loaded: ${problemText(e)}`));
+  }
+}
+
+// ---------------------------------------------------------------- the full report
 
 /** The report's HTML in a sandboxed srcdoc frame (no scripts run there). The frame inherits this
  * page's policy, which refuses inline <style>: the report's stylesheet is lifted out and adopted

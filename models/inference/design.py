@@ -193,6 +193,7 @@ def design(
         best = min(range(len(grid)), key=lambda i: float(ratios[i][j]))
         worst = max(range(len(grid)), key=lambda i: float(ratios[i][j]))
         total = float(variance_now[j])
+        needed = trials_to_reach(information, candidates[best], between, target)[j]
         per_parameter[c] = {
             "best": {"distance": grid[best][0], "bearing_deg": grid[best][1], "interval_ratio": float(ratios[best][j])},
             "worst": {
@@ -201,7 +202,12 @@ def design(
                 "interval_ratio": float(ratios[worst][j]),
             },
             "recorded_mix_interval_ratio": float(recorded_ratio[j]),
-            "trials_to_halve_interval": trials_to_reach(information, candidates[best], between, target)[j],
+            "trials_to_halve_interval": needed,
+            # Why no number does: the between-network part alone exceeds half the width, or the
+            # best type's trials carry too little information about it (None: some number does).
+            "not_reachable_because": None
+            if needed is not None
+            else ("between networks" if float(between[j] ** 2) > float(target[j]) else "too little information"),
             "recorded_mix_trials_to_halve_interval": recorded_needed[j],
             "between_network_share": float(between[j] ** 2 / total) if total > 0 else None,
         }

@@ -366,7 +366,8 @@ def fit_group(spec: TaskSpec, cells: Sequence[Cell], model: GroupModel = GroupMo
         warnings.append(f"{len(data.subjects)} subjects: the population spreads are poorly determined")
     for cell in cells:
         if not cell.result.get("converged", True):
-            warnings.append(f"subject {cell.subject!r}: its own fit did not converge; its summary may mislead")
+            where = f" in condition {cell.condition!r}" if cell.condition is not None else ""
+            warnings.append(f"subject {cell.subject!r}{where}: its own fit did not converge; its summary may mislead")
 
     components = {
         n: {"role": model.role(n), "scale": "log" if spec.theta[spec.index(n)].log else "logit"}

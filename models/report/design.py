@@ -40,6 +40,8 @@ def panel_title(name: str, per: Mapping[str, Any]) -> str:
             "1 more trial of the best type halves" if int(n) == 1 else f"{int(n)} more trials of the best type halve"
         )
         return f"{name}\n{trials} it"
+    if per.get("not_reachable_because") == "too little information":
+        return f"{name}\nnot reachable: these trial types carry too little information about it"
     share = per.get("between_network_share")
     between = f" ({100 * share:.0f} % between networks)" if share is not None else ""
     return f"{name}\nnot reachable by more trials{between}"

@@ -2,11 +2,14 @@
 Chromium driven by Selenium. A lab enters its key, uploads trials, sees the list, watches a fit's
 progress update live and reads the finished fit's estimates and report figures. A second test,
 against a server without its worker (jobs finished by hand), compares a fit with the others of its
-dataset and follows a recovery check of its design to its table and figure.
+dataset and follows a recovery check of its design to its table and figure. Two more, against the
+same kind of server, ask a fit "Which trials next?" (the design job run here) and follow a group fit
+(its cells fitted here) from its progress to its population, condition effects and forest plot.
 
-Screenshots of the key states (ui-list.png, ui-running.png, ui-report.png, ui-compare-recovery.png)
-are checked to be valid PNGs of the expected size and not blank, and written to a temporary folder;
-with IRC_UPDATE_SCREENSHOTS=1 they replace the reference copies kept in tests/screenshots/.
+Screenshots of the key states (ui-list.png, ui-running.png, ui-report.png, ui-compare-recovery.png,
+ui-design.png, ui-group-fit.png) are checked to be valid PNGs of the expected size and not blank,
+and written to a temporary folder; with IRC_UPDATE_SCREENSHOTS=1 they replace the reference copies
+kept in tests/screenshots/.
 
 Needs Debian's chromium and chromium-driver and the selenium package: without them the browser
 test skips, unless IRC_REQUIRE_SERVICES=1 (as in .ci/run), which makes it a failure.
@@ -135,6 +138,7 @@ def _serve(tmp_path, *args: str):
         "IRC_TORCH_THREADS": "1",
         "OMP_NUM_THREADS": "1",
         "IRC_REAPER_INTERVAL_SECONDS": "0.5",
+        "IRC_DESIGN_PARTICLES": "16",  # a design's particles: the cheapest the design tests use
     }
     env.pop("IRC_DATABASE_URL", None), env.pop("IRC_BROKER_URL", None)
     log = tmp_path / "serve.log"
@@ -649,6 +653,273 @@ def test_a_fit_page_compares_it_and_checks_its_design(browser, served_api_only, 
         assert api.get(f"/v1/recoveries/{second}").json()["status"] == "cancelled"
         listed = wait(lambda: [e.get_attribute("data-recovery") for e in d.find_elements(By.CSS_SELECTOR, checks)])
         assert listed == [second, check]
+
+    violations = [e["message"] for e in d.get_log("browser") if "Content Security Policy" in e["message"]]
+    assert not violations, violations
+
+
+def _number(text: str) -> float:
+    """The first number in a cell's text, as the page writes it (fmt: plain or 1.23e-4)."""
+    found = re.search(r"-?\d+(?:\.\d+)?(?:e[+-]?\d+)?", text)
+    assert found, text
+    return float(found.group())
+
+
+@pytest.mark.browser
+def test_a_fit_page_asks_which_trials_next(browser, served_api_only, tmp_path, simulated_csv):
+    """With no worker, a fit is marked succeeded by hand (test_design's result, whose goal_radius
+    uncertainty lies between the networks) and the design job the page's request starts is run
+    here, on a tiny grid (2 × 2 types, 4 trials each, 16 particles): the page shows the job's
+    progress while it polls, then per parameter the best type, its interval ratio and the trials
+    that would halve the interval (or why none would), and the figure. A bad grid and a failed job
+    are shown as their problems; a failed one can be computed again from the page."""
+    from selenium.webdriver.common.by import By
+    from sqlalchemy import select
+
+    from app.core.settings import Settings
+    from app.db.orm import Job
+    from app.db.session import session_factory
+    from tests.app.api.test_design import THETA, _finish
+    from tests.helpers.api import upload
+    from tests.helpers.jobs import run_here
+    from worker.design import run_design
+
+    base, key, log = served_api_only
+    d = browser
+    wait = waiter(d, log)
+    home = (tmp_path / "var").resolve()  # the server's (see _serve)
+    settings = Settings(home=home, database_url=f"sqlite:///{home / 'irc.db'}", artifact_dir=home / "artifacts")
+    sessions = session_factory(settings.resolved_database_url)
+    grid = "distances=1.5,3.5&bearings=-30,30&per_candidate=4"
+
+    def js(script, *args):
+        return d.execute_script(script, *args)
+
+    def jobs(fit_id: str) -> list[tuple[str, str, dict]]:
+        with sessions() as session:
+            rows = session.scalars(select(Job).where(Job.kind == "design").order_by(Job.created_at)).all()
+            return [(j.id, j.status, j.options) for j in rows if j.options["fit_id"] == fit_id]
+
+    def ask(distances: str, bearings: str, per_candidate: str) -> None:
+        for field, value in (
+            ("design-distances", distances),
+            ("design-bearings", bearings),
+            ("design-per-candidate", per_candidate),
+        ):
+            d.find_element(By.ID, field).clear()
+            d.find_element(By.ID, field).send_keys(value)
+        d.find_element(By.ID, "design-submit").click()
+
+    def progress() -> str:
+        return d.find_element(By.ID, "design-progress").text
+
+    with httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=30) as api:
+        r = upload(api, key, simulated_csv)
+        assert r.status_code == 201, r.text
+        dataset = r.json()["id"]
+
+        def fit(**result) -> str:
+            r = api.post("/v1/fits", json={"dataset": dataset, "options": {"seed": 3}})
+            assert r.status_code == 202, r.text
+            _finish(settings, r.json()["id"], **result)
+            return r.json()["id"]
+
+        good = fit()
+        bad = fit(estimates={**THETA, "not_a_parameter": 1.0})  # a θ̂ the ensemble cannot take: the job fails
+
+        d.get(base + "/ui")
+        wait(lambda: d.find_element(By.ID, "api-key"), what="the key form")
+        js("sessionStorage.setItem('irc.apiKey', arguments[0])", key)
+        d.get(base + f"/ui#/fits/{good}")
+        wait(lambda: d.find_element(By.ID, "fit").get_attribute("data-status") == "succeeded", what="the fit")
+        assert wait(lambda: d.find_element(By.ID, "design-per-candidate")).get_attribute("value") == "16"
+
+        # A grid outside the task's targets: the problem, and no job.
+        ask("9", "", "4")
+        problem = wait(lambda: d.find_element(By.CSS_SELECTOR, "#design .notice.error"), what="the problem").text
+        assert problem.startswith("The design could not be computed: Invalid design request: ")
+        assert "9 m is outside the task's targets" in problem and jobs(good) == []
+
+        # The tiny grid (a bearing typed with a minus sign): one job, its progress shown while it waits.
+        ask("1.5, 3.5", "\u221230, 30", "4")
+        wait(lambda: "waiting for a worker" in progress(), what="the queued design")
+        [(job, status, options)] = jobs(good)
+        assert status == "queued" and (options["distances"], options["bearings_deg"]) == ([1.5, 3.5], [-30.0, 30.0])
+        assert (options["per_candidate"], options["particles"]) == (4, 16)
+        assert run_here(settings, job, run_design) == "succeeded"
+
+        plan = api.get(f"/v1/fits/{good}/design?{grid}").json()
+        rows = wait(lambda: d.find_elements(By.CSS_SELECTOR, "#design-table tbody tr"), 30, "the design table")
+        assert [r.get_attribute("data-parameter") for r in rows] == list(plan["per_parameter"]) == list(THETA)
+        assert d.find_element(By.ID, "design").get_attribute("data-status") == "ready"
+        assert (
+            "4 candidate trial types (2 distances × 2 bearings, 4 simulated trials each)"
+            in d.find_element(By.ID, "design-summary").text
+        )
+        for name, per in plan["per_parameter"].items():
+            row = d.find_element(By.CSS_SELECTOR, f"#design-table tr[data-parameter={name}]")
+            best = row.find_element(By.CSS_SELECTOR, f"td[data-best={name}]").text
+            assert best == f"{per['best']['distance']:g} m × {per['best']['bearing_deg']:g}°", (name, best)
+            cells = row.find_elements(By.TAG_NAME, "td")
+            assert _number(cells[1].text) == pytest.approx(per["best"]["interval_ratio"], rel=1e-2), name
+            halve = row.find_element(By.CSS_SELECTOR, f"td[data-halve={name}]").text
+            if per["trials_to_halve_interval"] is None:
+                share = round(100 * per["between_network_share"])
+                assert halve == f"not reachable by more trials ({share} % between networks)", (name, halve)
+            else:
+                assert halve == str(per["trials_to_halve_interval"]), (name, halve)
+        goal = d.find_element(By.CSS_SELECTOR, "#design-table td[data-halve=goal_radius]").text
+        assert goal.startswith("not reachable by more trials")  # its uncertainty lies between the networks
+        wait(
+            lambda: js(
+                "const i = document.querySelector('#design-figure img');"
+                "return !!i && i.complete && i.naturalWidth > 0 && i.src.startsWith('blob:')"
+            ),
+            what="the design figure",
+        )
+        page_screenshot(d, "ui-design.png")
+
+        # Asked again, the stored design is answered at once: no second job.
+        js("document.getElementById('design-table').dataset.old = '1'")
+        d.find_element(By.ID, "design-submit").click()
+        wait(
+            lambda: (lambda t: t and t[0].get_attribute("data-old") is None)(d.find_elements(By.ID, "design-table")),
+            what="the design again",
+        )
+        assert len(jobs(good)) == 1
+
+        # A failed job is its problem, with a button that computes it again (a new job, polled).
+        d.get(base + f"/ui#/fits/{bad}")
+        wait(lambda: d.find_element(By.ID, "fit").get_attribute("data-fit") == bad, what="the other fit")
+        wait(lambda: d.find_element(By.ID, "design-submit"), what="its design form")
+        ask("1.5,3.5", "-30,30", "4")
+        wait(lambda: "waiting for a worker" in progress(), what="its queued design")
+        [(failing, _, _)] = jobs(bad)
+        assert run_here(settings, failing, run_design) == "failed"
+        problem = wait(lambda: d.find_element(By.CSS_SELECTOR, "#design .notice.error"), what="the failure").text
+        assert problem.startswith("The design could not be computed: ") and "not_a_parameter" in problem
+        assert d.find_element(By.ID, "design").get_attribute("data-status") == "failed"
+        d.find_element(By.ID, "design-retry").click()
+        wait(lambda: "waiting for a worker" in progress(), what="the design computed again")
+        assert [(j[0] == failing, j[1]) for j in jobs(bad)] == [(True, "failed"), (False, "queued")]
+
+    violations = [e["message"] for e in d.get_log("browser") if "Content Security Policy" in e["message"]]
+    assert not violations, violations
+
+
+@pytest.mark.browser
+def test_a_group_fit_page_follows_its_cells_to_the_population(browser, served_api_only, tmp_path, simulated):
+    """With no worker, a group fit of two subjects in two conditions (an effect on goal_radius) has
+    its four cells fitted here with the cheap options of test_group_fits, then its join: the list
+    and the page follow its cells (with a cancel button), then show the population table, the
+    condition effect with its test and the forest plot. A second group fit is cancelled from its page."""
+    from selenium.webdriver.common.by import By
+    from sqlalchemy import select
+
+    from app.core.settings import Settings
+    from app.db.orm import Job
+    from app.db.session import session_factory
+    from tests.app.api.test_group_fits import FREE, _body, _dataset
+    from tests.helpers.jobs import run_here
+    from worker.group import run_cell, run_group_fit
+
+    base, key, log = served_api_only
+    d = browser
+    wait = waiter(d, log)
+    home = (tmp_path / "var").resolve()  # the server's (see _serve)
+    settings = Settings(home=home, database_url=f"sqlite:///{home / 'irc.db'}", artifact_dir=home / "artifacts")
+    sessions = session_factory(settings.resolved_database_url)
+
+    def js(script, *args):
+        return d.execute_script(script, *args)
+
+    def cells(group_id: str) -> list[str]:
+        with sessions() as session:
+            rows = session.scalars(select(Job).where(Job.parent_id == group_id)).all()
+            return [j.id for j in sorted(rows, key=lambda j: j.options["cell"])]
+
+    def line() -> str:
+        return d.find_element(By.ID, "group-progress-line").text.lower()
+
+    with httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=30) as api:
+        dataset = _dataset(api, key, simulated, trials=24, subjects=2, conditions=("dark", "light"))
+        r = api.post("/v1/group-fits", json=_body(dataset, effects=["goal_radius"], reference="light"))
+        assert r.status_code == 202, r.text
+        group = r.json()["id"]
+
+        d.get(base + "/ui")
+        wait(lambda: d.find_element(By.ID, "api-key"), what="the key form")
+        js("sessionStorage.setItem('irc.apiKey', arguments[0])", key)
+        d.get(base + "/ui#/group-fits")
+        row = wait(lambda: d.find_element(By.CSS_SELECTOR, f"#group-fits-table tr[data-group-fit='{group}']"))
+        assert "queued" in row.text and "0 of 4 cells fitted" in row.text and "goal_radius" in row.text
+        assert d.find_element(By.CSS_SELECTOR, "nav a[data-nav=group-fits]").get_attribute("aria-current") == "page"
+        row.find_element(By.CSS_SELECTOR, f"a[href='#/group-fits/{group}']").click()
+        wait(lambda: d.find_element(By.ID, "group-fit").get_attribute("data-group-fit") == group, what="its page")
+
+        # Its cells, rolled up, while they wait for the workers and as they are fitted.
+        wait(lambda: "cell 0 of 4 fitted; waiting for the workers" in line(), what="the queued cells")
+        assert d.find_elements(By.ID, "cancel-group-fit")
+        listed = wait(
+            lambda: [
+                [c.text for c in r.find_elements(By.TAG_NAME, "td")][:2]
+                for r in d.find_elements(By.CSS_SELECTOR, "#group-cells tbody tr")
+            ],
+            what="the cells",
+        )
+        assert listed == [["m0", "dark"], ["m0", "light"], ["m1", "dark"], ["m1", "light"]]
+        assert "the others random" in d.find_element(By.ID, "group-meta").text
+        jobs = cells(group)
+        assert run_here(settings, jobs[0], run_cell) == "succeeded"
+        wait(lambda: "cell 1 of 4 fitted" in line(), what="1 of 4")
+        assert d.find_element(By.ID, "group-fit").get_attribute("data-status") == "running"
+        for job in jobs[1:]:
+            assert run_here(settings, job, run_cell) == "succeeded"
+        wait(lambda: "joining" in line(), what="the join")
+        assert run_here(settings, group, run_group_fit) == "succeeded"
+
+        wait(lambda: d.find_element(By.ID, "group-fit").get_attribute("data-status") == "succeeded", what="the result")
+        result = api.get(f"/v1/group-fits/{group}").json()["result"]
+        rows = wait(lambda: d.find_elements(By.CSS_SELECTOR, "#population tbody tr"), what="the population")
+        assert [r.get_attribute("data-parameter") for r in rows] == list(result["population"])
+        assert sorted(result["population"]) == sorted(FREE)
+        for name, p in result["population"].items():
+            row = d.find_element(By.CSS_SELECTOR, f"#population tr[data-parameter={name}]")
+            cells_text = [c.text for c in row.find_elements(By.TAG_NAME, "td")]
+            assert cells_text[0] == result["components"][name]["role"] == "random"
+            assert _number(cells_text[1]) == pytest.approx(p["mean"], rel=1e-3)
+            assert cells_text[2].startswith("[") and _number(cells_text[2]) == pytest.approx(
+                p["interval_90"][0], rel=1e-3
+            )
+            assert _number(cells_text[3]) == pytest.approx(p["spread"], rel=1e-2)
+        assert d.find_element(By.CSS_SELECTOR, "#population tr[data-parameter=gain_v]").text.endswith("m/s")
+        effect = result["effects"]["goal_radius"]
+        shown = d.find_element(By.CSS_SELECTOR, "#effects tr[data-effect=goal_radius][data-condition=dark]").text
+        assert "dark against light" in shown
+        test = d.find_element(By.CSS_SELECTOR, "#effects td[data-test=goal_radius]").text
+        assert test.startswith("p = ") and f"df {effect['test']['df']}" in test
+        assert _number(test[4:]) == pytest.approx(effect["test"]["p_value"], rel=1e-2)
+        wait(
+            lambda: js(
+                "const i = document.querySelector('#group-figure img');"
+                "return !!i && i.complete && i.naturalWidth > 0 && i.src.startsWith('blob:')"
+            ),
+            what="the forest plot",
+        )
+        subjects = d.find_elements(By.CSS_SELECTOR, "#group-subjects tbody tr")
+        assert [s.get_attribute("data-subject") for s in subjects] == [s["subject"] for s in result["subjects"]]
+        assert not d.find_elements(By.ID, "cancel-group-fit")
+        page_screenshot(d, "ui-group-fit.png")
+
+        # A second group fit, cancelled from its page while its cells wait.
+        second = api.post("/v1/group-fits", json=_body(dataset)).json()["id"]
+        d.get(base + f"/ui#/group-fits/{second}")
+        wait(lambda: d.find_element(By.ID, "cancel-group-fit"), what="its cancel button").click()
+        wait(lambda: d.find_element(By.ID, "group-fit").get_attribute("data-status") == "cancelled", what="the cancel")
+        assert "cancelled" in d.find_element(By.ID, "group-outcome").text
+        assert api.get(f"/v1/group-fits/{second}").json()["status"] == "cancelled"
+        d.get(base + "/ui#/group-fits")
+        wait(lambda: len(d.find_elements(By.CSS_SELECTOR, "#group-fits-table tbody tr")) == 2, what="both listed")
 
     violations = [e["message"] for e in d.get_log("browser") if "Content Security Policy" in e["message"]]
     assert not violations, violations

@@ -86,9 +86,14 @@ def test_a_tiny_design_ranks_its_cells_and_never_widens_an_interval():
         assert math.isfinite(plan["data_std_errors"][name]) and plan["data_std_errors"][name] > 0
         if name != "goal_radius":  # no between-network part: all of the variance is the data's
             assert per["between_network_share"] == 0.0
+            # so where no number of trials halves it, the reason is the trials' information
+            assert per["not_reachable_because"] == (
+                None if per["trials_to_halve_interval"] else "too little information"
+            )
     # goal_radius: a between-network sd far past the data's, so (nearly) all of its variance lies
     # between the networks; more trials cannot halve the interval and barely narrow it.
     goal = plan["per_parameter"]["goal_radius"]
     assert goal["between_network_share"] == pytest.approx(1.0, abs=0.01)
     assert goal["trials_to_halve_interval"] is None and goal["recorded_mix_trials_to_halve_interval"] is None
+    assert goal["not_reachable_because"] == "between networks"
     assert goal["best"]["interval_ratio"] > 0.99
