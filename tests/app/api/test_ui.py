@@ -763,7 +763,9 @@ def test_a_fit_page_asks_which_trials_next(browser, served_api_only, tmp_path, s
             cells = row.find_elements(By.TAG_NAME, "td")
             assert _number(cells[1].text) == pytest.approx(per["best"]["interval_ratio"], rel=1e-2), name
             halve = row.find_element(By.CSS_SELECTOR, f"td[data-halve={name}]").text
-            if per["trials_to_halve_interval"] is None:
+            if per["not_reachable_because"] == "too little information":
+                assert halve == "not reachable: these trial types carry too little information about it", name
+            elif per["trials_to_halve_interval"] is None:
                 share = round(100 * per["between_network_share"])
                 assert halve == f"not reachable by more trials ({share} % between networks)", (name, halve)
             else:
