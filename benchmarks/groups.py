@@ -102,7 +102,7 @@ def summarise(spec: TaskSpec, records: list[dict], populations: dict[int, dict],
             rejections += result["effects"][EFFECT_COMPONENT]["test"]["p_value"] < 0.10
 
     def median(x: list[float]) -> float | None:
-        return float(torch.tensor(x).median()) if x else None
+        return float(torch.tensor(x, dtype=torch.float64).quantile(0.5)) if x else None  # even: the middle two's mean
 
     out = {
         "groups": groups_fitted,

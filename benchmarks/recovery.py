@@ -228,7 +228,9 @@ def _standard_errors(component, fits: list[dict]) -> tuple[list[float], list[flo
 
 
 def _median(x: list[float]) -> float | None:
-    return float(torch.tensor(x).median()) if x else None
+    # The middle two's mean for an even count (torch's median takes the lower one, which with two
+    # agents reports the better of them).
+    return float(torch.tensor(x, dtype=torch.float64).quantile(0.5)) if x else None
 
 
 def summarise(spec, fits: list[dict]) -> dict:
@@ -252,8 +254,8 @@ def summarise(spec, fits: list[dict]) -> dict:
     for i, name in enumerate(spec.theta_names):
         z, rel_se = _standard_errors(spec.theta[i], fits)
         per[name] = {
-            "median_relative_error": float(rel[:, i].median()),
-            "median_error_over_prior_width": float(width[:, i].median()),
+            "median_relative_error": float(rel[:, i].double().quantile(0.5)),
+            "median_error_over_prior_width": float(width[:, i].double().quantile(0.5)),
             "pearson_r": _pearson(true[:, i], est[:, i]),
             "coverage_90": float(cov[:, i].mean()),
             # the same over the fits that converged (a capped fit can be far from its maximum)
