@@ -14,7 +14,6 @@ format is served from the Parquet table, filtered to the trials asked for.
 
 from __future__ import annotations
 
-import hashlib
 import io
 from dataclasses import dataclass
 from typing import Any, Mapping
@@ -22,7 +21,6 @@ from typing import Any, Mapping
 import numpy as np
 from celery import Celery
 from sqlalchemy import func, select
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.core.problems import Problem
@@ -31,7 +29,6 @@ from app.db.repositories import Jobs
 from app.ingest.canonical import load_canonical, subject_rows
 from app.services import jobs as job_rows
 from app.services import quotas
-from app.services.idempotency import Answer, IdempotentRequest
 from app.storage import keys
 from app.storage.store import Store
 
@@ -115,14 +112,8 @@ def beliefs(
     if job.status == "succeeded":  # it finished since the look at the store above
         return _serve(session, store, fit, fmt, wanted)
     if job.status == "failed":
-        error = job.error or {}
-        raise Problem(
-            500,
-            str(error.get("title") or "Beliefs failed"),
-            str(error.get("detail") or "the job computing the beliefs failed"),
-            slug="beliefs-failed",
-            job=job.id,
-            retry="send the request again with retry=true to compute them again",
+        raise job_rows.failed_job_problem(
+            job, "Beliefs", "beliefs-failed", "send the request again with retry=true to compute them again"
         )
     return Pending(job.id, job.status, job.progress)
 
@@ -260,37 +251,20 @@ def _job_for(
     max_attempts: int,
     rules: quotas.Policy | None,
 ) -> Job:
-    """The fit's beliefs job: the latest one where it is queued, running, failed (unless `retry`)
-    or succeeded with its table stored, else a new one, queued and rung after its row committed.
-    The new job's id follows from the fit and how many beliefs jobs it had, so two requests racing
-    to start one insert the same row and one of them gets the other's."""
-    latest = latest_job(session, fit)
-    if latest is not None and (
-        latest.status in ("queued", "running")
-        or (latest.status == "failed" and not retry)
-        or (latest.status == "succeeded" and store.exists(keys.beliefs_key(fit.id, "parquet")))
-    ):
-        return latest
-    n = session.scalar(select(func.count()).select_from(_of_fit(fit).subquery())) or 0
-    job = Job(
-        id=hashlib.sha256(f"{KIND}:{fit.id}:{n}".encode()).hexdigest()[:32],
+    """The fit's beliefs job (app.services.jobs.job_of_fit), the table stored where it succeeded."""
+    earlier = session.scalar(select(func.count()).select_from(_of_fit(fit).subquery())) or 0
+    return job_rows.job_of_fit(
+        session,
+        celery,
+        fit,
         kind=KIND,
-        lab_id=fit.lab_id,
-        dataset_id=fit.dataset_id,
-        ensemble_ref=fit.ensemble_ref,
-        ensemble_name=fit.ensemble_name,
-        ensemble_version=fit.ensemble_version,
-        ensemble_sha256=fit.ensemble_sha256,
+        endpoint=ENDPOINT,
+        identity="",
         options={"fit_id": fit.id, "particles": particles},
+        latest=latest_job(session, fit),
+        stored=lambda: store.exists(keys.beliefs_key(fit.id, "parquet")),
+        earlier=earlier,
+        retry=retry,
         max_attempts=max_attempts,
+        rules=rules,
     )
-    request = IdempotentRequest(fit.lab_id, ENDPOINT, None, "")  # a GET: nothing to replay
-    try:
-        job_rows.submit(session, celery, [job], request, lambda: Answer(202, {}), rules=rules)
-    except IntegrityError:  # another request started it first: its row is the one
-        session.rollback()
-        found = session.get(Job, job.id, populate_existing=True)
-        if found is None:
-            raise
-        return found
-    return job

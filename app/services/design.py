@@ -26,7 +26,6 @@ from typing import Any
 
 from celery import Celery
 from sqlalchemy import func, select
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.core.problems import Problem
@@ -35,7 +34,6 @@ from app.db.repositories import Jobs
 from app.schemas.design import DesignOut
 from app.services import jobs as job_rows
 from app.services import quotas
-from app.services.idempotency import Answer, IdempotentRequest
 from app.services.registry import spec_of, version_of_fit
 from app.storage import keys
 from app.storage.store import Store
@@ -157,14 +155,8 @@ def design(
     if job.status == "succeeded":  # it finished since the look at the store above
         return _serve(store, fit, grid, figure)
     if job.status == "failed":
-        error = job.error or {}
-        raise Problem(
-            500,
-            str(error.get("title") or "Design failed"),
-            str(error.get("detail") or "the job computing the design failed"),
-            slug="design-failed",
-            job=job.id,
-            retry="send the request again with retry=true to compute it again",
+        raise job_rows.failed_job_problem(
+            job, "Design", "design-failed", "send the request again with retry=true to compute it again"
         )
     return Pending(job.id, job.status, job.progress)
 
@@ -290,38 +282,22 @@ def _job_for(
     max_attempts: int,
     rules: quotas.Policy | None,
 ) -> Job:
-    """The fit's design job for the grid: the latest one where it is queued, running, failed (unless
-    `retry`) or succeeded with its design stored, else a new one, queued and rung after its row
-    committed. The new job's id follows from the fit, the grid and how many such jobs it had, so two
-    requests racing to start one insert the same row and one of them gets the other's."""
+    """The fit's design job for the grid (app.services.jobs.job_of_fit), the design stored where it
+    succeeded."""
     digest = grid.digest
-    latest = latest_job(session, fit, digest)
-    if latest is not None and (
-        latest.status in ("queued", "running")
-        or (latest.status == "failed" and not retry)
-        or (latest.status == "succeeded" and store.exists(keys.design_key(fit.id, digest, "json")))
-    ):
-        return latest
-    n = session.scalar(select(func.count()).select_from(_of_fit(fit, digest).subquery())) or 0
-    job = Job(
-        id=hashlib.sha256(f"{KIND}:{fit.id}:{digest}:{n}".encode()).hexdigest()[:32],
+    earlier = session.scalar(select(func.count()).select_from(_of_fit(fit, digest).subquery())) or 0
+    return job_rows.job_of_fit(
+        session,
+        celery,
+        fit,
         kind=KIND,
-        lab_id=fit.lab_id,
-        dataset_id=fit.dataset_id,
-        ensemble_ref=fit.ensemble_ref,
-        ensemble_name=fit.ensemble_name,
-        ensemble_version=fit.ensemble_version,
-        ensemble_sha256=fit.ensemble_sha256,
+        endpoint=ENDPOINT,
+        identity=f"{digest}:",
         options=grid.options(fit.id),
+        latest=latest_job(session, fit, digest),
+        stored=lambda: store.exists(keys.design_key(fit.id, digest, "json")),
+        earlier=earlier,
+        retry=retry,
         max_attempts=max_attempts,
+        rules=rules,
     )
-    request = IdempotentRequest(fit.lab_id, ENDPOINT, None, "")  # a GET: nothing to replay
-    try:
-        job_rows.submit(session, celery, [job], request, lambda: Answer(202, {}), rules=rules)
-    except IntegrityError:  # another request started it first: its row is the one
-        session.rollback()
-        found = session.get(Job, job.id, populate_existing=True)
-        if found is None:
-            raise
-        return found
-    return job

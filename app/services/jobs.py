@@ -22,6 +22,7 @@ ring was lost.
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
 import logging
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
@@ -29,9 +30,11 @@ from typing import Any, Callable, Iterable, Iterator
 from celery import Celery
 from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily, Metric
 from sqlalchemy import ColumnElement, CursorResult, Executable, and_, func, or_, select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, aliased, sessionmaker
 
 from app.core.broker import enqueue
+from app.core.problems import Problem
 from app.db.orm import Job, utcnow
 from app.services import quotas
 from app.services.idempotency import Answer, IdempotentRequest, remember
@@ -207,6 +210,71 @@ def submit(
         if job.id not in parents:
             _ring(session, celery, job)
     return answer
+
+
+def job_of_fit(
+    session: Session,
+    celery: Celery,
+    fit: Job,
+    *,
+    kind: str,
+    endpoint: str,
+    identity: str,
+    options: dict[str, Any],
+    latest: Job | None,
+    stored: Callable[[], bool],
+    earlier: int,
+    retry: bool,
+    max_attempts: int,
+    rules: quotas.Policy | None,
+) -> Job:
+    """A fit's cached-artifact job (beliefs, a design): `latest` where it is queued, running, failed
+    (unless `retry`) or succeeded with its artifact stored (`stored()`, asked only then), else a
+    new one, queued and rung after its row committed. The new job's id follows from the kind, the
+    fit, `identity` (what else tells such jobs apart) and the `earlier` jobs of that identity, so two
+    requests racing to start one insert the same row and one of them gets the other's."""
+    if latest is not None and (
+        latest.status in ("queued", "running")
+        or (latest.status == "failed" and not retry)
+        or (latest.status == "succeeded" and stored())
+    ):
+        return latest
+    job = Job(
+        id=hashlib.sha256(f"{kind}:{fit.id}:{identity}{earlier}".encode()).hexdigest()[:32],
+        kind=kind,
+        lab_id=fit.lab_id,
+        dataset_id=fit.dataset_id,
+        ensemble_ref=fit.ensemble_ref,
+        ensemble_name=fit.ensemble_name,
+        ensemble_version=fit.ensemble_version,
+        ensemble_sha256=fit.ensemble_sha256,
+        options=options,
+        max_attempts=max_attempts,
+    )
+    request = IdempotentRequest(fit.lab_id, endpoint, None, "")  # a GET: nothing to replay
+    try:
+        submit(session, celery, [job], request, lambda: Answer(202, {}), rules=rules)
+    except IntegrityError:  # another request started it first: its row is the one
+        session.rollback()
+        found = session.get(Job, job.id, populate_existing=True)
+        if found is None:
+            raise
+        return found
+    return job
+
+
+def failed_job_problem(job: Job, what: str, slug: str, retry: str) -> Problem:
+    """The 500 a request for a cached artifact gets while its job has failed: the job's error, and
+    how to start another (`retry`)."""
+    error = job.error or {}
+    return Problem(
+        500,
+        str(error.get("title") or f"{what} failed"),
+        str(error.get("detail") or f"the job computing the {what.lower()} failed"),
+        slug=slug,
+        job=job.id,
+        retry=retry,
+    )
 
 
 def _ring(session: Session, celery: Celery, job: Job) -> None:
