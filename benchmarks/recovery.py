@@ -200,9 +200,12 @@ def reproducibility(spec, first: list[dict], second: list[dict]) -> dict:
     """Per parameter, over the agents both fitted: the median |θ̂₁ − θ̂₂| / √(se₁² + se₂²) in the fit
     scale (log for log-uniform components), and how many agents stay within 1."""
     out = {}
+    # Paired by agent: slices of a run (--only) summarised together need not list agents in step.
+    by_agent = {f["agent"]: f for f in second}
+    pairs = [(a, by_agent[a["agent"]]) for a in first if a["agent"] in by_agent]
     for c in spec.theta:
         z = []
-        for a, b in zip(first, second):
+        for a, b in pairs:
             s1, s2 = a["std_errors"].get(c.name), b["std_errors"].get(c.name)
             if not s1 or not s2:
                 continue

@@ -113,6 +113,26 @@ def test_recovery_summary_of_a_stopped_run(tmp_path, capsys):
     assert noise["median_relative_std_error"] == pytest.approx(0.01)
 
 
+def test_reproducibility_pairs_the_two_fitters_by_agent():
+    """Two slices' logs summarised together list the agents out of step (agent 3's first fit done,
+    its second not): each agent is compared with itself, and an agent fitted once is left out."""
+    from benchmarks import recovery
+    from models.task.spec import default_spec
+
+    spec = default_spec()
+    truth = spec.theta_dict(spec.sample_theta((), torch.Generator().manual_seed(0)))
+
+    def fit_of(agent: int, gain_v: float) -> dict:
+        return {"agent": agent, "estimate": {**truth, "gain_v": gain_v}, "std_errors": {n: 0.1 for n in truth}}
+
+    first = [fit_of(1, 1.0), fit_of(3, 5.0), fit_of(2, 1.0)]
+    second = [fit_of(2, 1.1), fit_of(1, 1.2)]
+    out = recovery.reproducibility(spec, first, second)["gain_v"]
+    # agent 1: 0.2 / √0.02 ≈ 1.41, agent 2: 0.1 / √0.02 ≈ 0.71; agent 3 (5.0, once) is not a pair
+    assert out["agents"] == 2 and out["within_1"] == 1
+    assert out["median_combined_se"] == pytest.approx((0.2 + 0.1) / 2 / math.sqrt(0.02))
+
+
 def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
     """--only A-B fits agents A..B of the K, each on the same θ and data as the whole run does."""
     from types import SimpleNamespace
