@@ -15,7 +15,6 @@ import itertools
 import json
 import os
 import shutil
-import signal
 import subprocess
 import uuid
 
@@ -29,7 +28,7 @@ from app.services.backup import MANIFEST, backup, restore
 from tests.conftest import POSTGRES_ADMIN_URL
 from tests.helpers.api import free_port, new_key, upload
 from tests.helpers.jobs import run_here
-from tests.helpers.processes import IRC, until
+from tests.helpers.processes import IRC, stop_server, until
 
 # The service's machinery, not the science: few particles, one EM iteration, no refinement.
 CHEAP = {"particles": 8, "max_iterations": 1, "seed": 5, "refine_iterations": 0, "optimizer": "adam", "starts": 1}
@@ -320,12 +319,7 @@ def test_a_backup_of_a_running_service_restores_every_row_with_its_files(tmp_pat
                 # The next backup at the fit's next step (an EM iteration, a report section, the end).
                 last = until(lambda: (m := moment()) != last and m, 300, "the fit's next step", log)
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+        stop_server(proc, log)
     assert seen[-1] == ("succeeded", "ready"), seen
     # At least one backup caught the fit unfinished: running, or succeeded with its report pending.
     assert any(s != ("succeeded", "ready") for s in seen), seen

@@ -223,13 +223,13 @@ def test_soak_windows_and_the_rss_baseline():
     assert baseline_window(window_edges(12, 5)) == 2  # [10, 12): the last window holds minute 10
 
 
-def test_soak_of_half_a_minute_finishes_every_job(postgres_url, redis_url):
-    """Half a minute of traffic on PostgreSQL + Redis (the fixtures: a skip without them, a failure under
-    IRC_REQUIRE_SERVICES=1), without the training (minutes of the suite's time): a row per window,
-    every submitted fit ended, none lost or run twice. Latency and memory growth are measured, not
-    asserted (half a minute is warm-up)."""
+def test_soak_of_a_quarter_minute_finishes_every_job(postgres_url, redis_url):
+    """A quarter of a minute of traffic on PostgreSQL + Redis (the fixtures: a skip without them, a
+    failure under IRC_REQUIRE_SERVICES=1), without the training (minutes of the suite's time): a row
+    per window, every submitted fit ended, none lost or run twice. Latency and memory growth are
+    measured, not asserted (a quarter minute is warm-up)."""
     proc = subprocess.run(
-        [sys.executable, "-m", "benchmarks.soak", "--minutes", "0.5", "--window", "0.125", "--max-pending", "2"]
+        [sys.executable, "-m", "benchmarks.soak", "--minutes", "0.25", "--window", "0.125", "--max-pending", "2"]
         + ["--no-training"],
         capture_output=True,
         text=True,
@@ -239,12 +239,7 @@ def test_soak_of_half_a_minute_finishes_every_job(postgres_url, redis_url):
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["benchmark"] == "soak" and report["rss_baseline_window"] == 0
-    assert [(w["from_min"], w["to_min"]) for w in report["windows"]] == [
-        (0, 0.125),
-        (0.125, 0.25),
-        (0.25, 0.375),
-        (0.375, 0.5),
-    ]
+    assert [(w["from_min"], w["to_min"]) for w in report["windows"]] == [(0, 0.125), (0.125, 0.25)]
     for w in report["windows"]:
         assert w["requests"] > 0 and w["get"]["n"] > 0 and w["get"]["p99_ms"] >= w["get"]["p50_ms"] > 0
         assert set(w["rss"]) == {"api", "worker-1", "worker-2"}

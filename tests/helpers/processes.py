@@ -4,6 +4,7 @@ fit until it reaches a state, the `irc` command, process liveness."""
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -63,13 +64,27 @@ class Worker:
         self.proc.wait(timeout=10)
 
     def stop(self):
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            try:  # a warm shutdown waits for a running task; the tests need the worker gone, not that
-                self.proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                self.kill()
+        # Killed, not shut down warm: a warm shutdown of even an idle worker takes 5–8 s (the
+        # suite has dozens), and the tests need the worker gone, not its goodbye. The warm shutdown
+        # itself is tested through `irc serve` (tests/app/test_cli.py).
+        self.kill()
         self.log.close()
+
+
+def stop_server(server: subprocess.Popen, log: Path) -> None:
+    """Stop an `irc serve` of a test: SIGTERM, and its embedded workers (their pids from its log)
+    killed rather than left to their warm shutdown (see Worker.stop)."""
+    server.send_signal(signal.SIGTERM)
+    for pid in re.findall(r"irc serve: worker started \(pid (\d+)\)", log.read_text(errors="replace")):
+        try:
+            os.killpg(int(pid), signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    try:
+        server.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        server.kill()
+        server.wait(timeout=10)
 
 
 def wait_for(client, key, fit_id, predicate, timeout=180, log=None):

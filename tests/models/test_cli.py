@@ -1,6 +1,7 @@
 """The `irc` command line of the science core (models/cli.py), as a process: simulate, train (one
 network, or K members), demo and fit (a world within the ensemble's world support; the ensemble's
-fields in its text output); errors are one line. That `irc fit` refuses what an upload refuses:
+fields in its text output); errors are one line (the refusals of train and fit, checks before any
+work, through `main` in this process). That `irc fit` refuses what an upload refuses:
 tests/models/test_cli_refusals.py."""
 
 import csv
@@ -23,6 +24,17 @@ def _irc(*args, cwd=None):
     return subprocess.run(
         [sys.executable, "-m", "models.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=600
     )
+
+
+def _refusal(capsys, *args) -> tuple[int, str]:
+    """(exit status, stderr) of models.cli.main in this process: the refusals below are each a
+    check before any work, and a process per case would cost seconds of imports for nothing
+    (test_cli_errors_are_one_line runs the real process)."""
+    from models.cli import main
+
+    capsys.readouterr()
+    code = main(list(args))
+    return code, capsys.readouterr().err
 
 
 def test_cli_simulate_writes_a_csv(tmp_path):
@@ -99,9 +111,10 @@ def test_cli_train_members_writes_one_ensemble_bundle_with_the_sets_checks(tmp_p
         (["--members", "2", "--workers", "0"], "--workers must be at least 1"),
     ],
 )
-def test_cli_train_refuses_bad_members(tmp_path, args, message):
-    proc = _irc("train", "--config", "quick", "--out", str(tmp_path / "x"), *args)
-    assert proc.returncode == 2 and message in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+def test_cli_train_refuses_bad_members(tmp_path, capsys, args, message):
+    code, err = _refusal(capsys, "train", "--config", "quick", "--out", str(tmp_path / "x"), *args)
+    assert code == 2 and message in err and err.count("\n") == 1, err
+    assert not (tmp_path / "x").exists()
 
 
 def test_cli_train_quick_writes_a_loadable_bundle_with_metrics(tmp_path):
@@ -172,9 +185,9 @@ def test_cli_fit_prints_named_estimates_as_json(small_csv):
         (["--ensemble", "single", "--world", '{"gain_v": 1.6}'], "trained for world gain_v=2"),
     ],
 )
-def test_cli_fit_refuses_bad_options(small_csv, extra, message):
-    proc = _irc("fit", str(small_csv), "--max-iterations", "1", *extra)
-    assert proc.returncode == 2 and message in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+def test_cli_fit_refuses_bad_options(small_csv, capsys, extra, message):
+    code, err = _refusal(capsys, "fit", str(small_csv), "--max-iterations", "1", *extra)
+    assert code == 2 and message in err and err.count("\n") == 1, err
 
 
 def test_cli_fit_takes_a_rig_within_the_world_support_and_prints_the_ensembles_fields(tmp_path):

@@ -9,7 +9,6 @@ import io
 import json
 import os
 import runpy
-import signal
 import subprocess
 from pathlib import Path
 
@@ -17,7 +16,7 @@ import pytest
 
 from app.client import Client, FitBar, ProblemError
 from tests.helpers.api import free_port
-from tests.helpers.processes import IRC, until
+from tests.helpers.processes import IRC, stop_server, until
 
 pytestmark = pytest.mark.integration  # a real server process with its worker
 
@@ -74,12 +73,7 @@ def server(tmp_path_factory):
         url, key = f"http://127.0.0.1:{port}", keys.stdout.strip().splitlines()[-1]
         yield url, key, {**env, "IRC_URL": url, "IRC_API_KEY": key}, log
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+        stop_server(proc, log)
 
 
 @pytest.fixture(scope="module")

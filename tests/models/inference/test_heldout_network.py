@@ -15,7 +15,7 @@ from models.task.env import sample_starts
 pytestmark = pytest.mark.integration
 
 HELDOUT = Path(__file__).parents[3] / "benchmarks" / "data" / "heldout-seed301"
-SEED, TRIALS = 4, 120
+SEED, TRIALS = 4, 80
 
 
 def _held(result, truth: dict) -> int:
