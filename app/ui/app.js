@@ -3,12 +3,14 @@
 // The lab's API key lives in sessionStorage (this tab only, never in the URL) and goes out in the
 // X-API-Key header of every fetch() to the JSON API. Views are picked by the URL fragment:
 //   #/datasets (default)   datasets with their fits, upload, start a fit with default options
+//                          (or, for a dataset of several subjects, go to the group fit form)
 //   #/fits                 every fit with its status
 //   #/fits/<id>            one fit: progress polled every second while queued or running, then
 //                          the estimates, warnings and the report's figures; once succeeded, a
 //                          comparison with another fit of its dataset, recovery checks of its design
 //                          and which trials to run next
-//   #/group-fits           every group fit with its status and cells
+//   #/group-fits           every group fit with its status and cells, and a form to start one
+//                          (#/group-fits?dataset=<id>: the form opened on that dataset)
 //   #/group-fits/<id>      one group fit: its cells' progress polled every second while queued or
 //                          running (with a cancel button), then the population, the condition effects
 //                          and the forest plot
@@ -174,8 +176,9 @@ function route() {
   const hash = location.hash;
   const fit = hash.match(/^#\/fits\/([0-9a-f]{32})$/);
   const group = hash.match(/^#\/group-fits\/([0-9a-f]{32})$/);
+  const groups = hash.match(/^#\/group-fits(?:\?dataset=([0-9a-f]{32}))?$/);  // ?dataset=: the form opened on it
   const view = fit ? fitView(fit[1], mine) : group ? groupFitView(group[1], mine)
-    : hash === "#/fits" ? fitsView(mine) : hash === "#/group-fits" ? groupFitsView(mine) : datasetsView(mine);
+    : hash === "#/fits" ? fitsView(mine) : groups ? groupFitsView(mine, groups[1]) : datasetsView(mine);
   view.catch((e) => {
     if (mine === generation && !(e instanceof ApiError && e.status === 401)) {
       show("Error", h("h1", {}, "Something went wrong"), notice("error", e.message));
@@ -291,7 +294,10 @@ async function datasetsView(mine) {
           h("td", {}, (byDataset.get(d.id) || []).length
             ? h("ul", { class: "fit-list" }, byDataset.get(d.id).map((f) => h("li", {}, fitLink(f))))
             : h("span", { class: "muted" }, "none")),
-          h("td", {}, startFitButton(d, status)))),
+          h("td", {}, startFitButton(d, status), subjectsOf(d).length >= 2
+            ? h("a", { href: `#/group-fits?dataset=${d.id}`, class: "group-fit-link",
+                       "aria-label": `Set up a group fit of ${d.name || short(d.id)}` }, "Group fit…")
+            : null))),
         { id: "datasets-table" }));
     }
     return active;
@@ -1248,19 +1254,31 @@ function groupModelText(options) {
   return parts.join("; ");
 }
 
-async function groupFitsView(mine) {
+async function groupFitsView(mine, chosen) {
   const region = h("div", { id: "group-fits" }, h("p", { class: "muted" }, "Loading group fits…"));
+  const form = h("details", { class: "card", id: "group-fit-start" }, h("summary", {}, "Start a group fit"),
+    h("p", { class: "muted" }, "Loading datasets…"));
+  if (chosen) form.open = true;
   show("Group fits", h("h1", {}, "Group fits"),
     h("p", { class: "help" }, "A group fit fits a dataset's subjects together: each subject (or subject and condition) "
       + "is fitted as its own job, then the population's median, the spread between subjects and the condition "
-      + "effects are estimated from them. Start one with the API (POST /v1/group-fits) or the Python client."),
+      + "effects are estimated from them. Start one below, with the API (POST /v1/group-fits) or the Python client."),
+    form,
     region);
+  let formBuilt = false;
   await refreshLoop(mine, async () => {
     const [groups, datasets] = await Promise.all([loadAll("/v1/group-fits"), loadAll("/v1/datasets")]);
     if (mine !== generation) return false;
+    if (!formBuilt) {  // once: a refresh must not reset what the lab is choosing
+      formBuilt = true;
+      const theta = await thetaInfo(await api("/v1/ensembles/firefly@default"));
+      if (mine !== generation) return false;
+      groupFitForm(form, datasets, Object.values(theta), chosen);
+    }
     const names = new Map(datasets.map((d) => [d.id, d.name || d.filename || short(d.id)]));
     region.replaceChildren(groups.length === 0
-      ? notice("info", "No group fits yet: start one with the API (POST /v1/group-fits) on a dataset with a subject column.")
+      ? notice("info", "No group fits yet: start one above, or with the API (POST /v1/group-fits), on a dataset "
+        + "with a subject column.")
       : table(`${groups.length} group fit${groups.length === 1 ? "" : "s"}, newest first`,
         ["Group fit", "Dataset", "Status", "Cells", "Model", "Created", "Finished"],
         groups.map((g) => h("tr", { dataset: { groupFit: g.id } },
@@ -1274,6 +1292,94 @@ async function groupFitsView(mine) {
         { id: "group-fits-table" }));
     return groups.some((g) => ACTIVE.has(g.status));
   });
+}
+
+const subjectsOf = (dataset) => dataset.summary?.subjects || [];
+
+/** The form that starts a group fit (POST /v1/group-fits) on one of the lab's datasets of two or
+ * more subjects: each θ component random (the default), shared or fixed (at a value, else its
+ * prior box's centre), and, for a dataset with a condition column, the components whose
+ * population median shifts with the condition. The cells get the fit's default options. */
+function groupFitForm(container, datasets, theta, chosen) {
+  const eligible = datasets.filter((d) => subjectsOf(d).length >= 2);
+  const summary = container.querySelector("summary");
+  if (eligible.length === 0) {
+    container.replaceChildren(summary, notice("info", "No dataset has two or more subjects: upload one with a "
+      + "`subject` column (and a `condition` column for condition effects)."));
+    return;
+  }
+  const status = h("div", { "aria-live": "polite" });
+  const datasetSelect = h("select", { id: "group-dataset", name: "dataset" }, eligible.map((d) =>
+    h("option", { value: d.id, selected: d.id === chosen },
+      `${d.name || d.filename || short(d.id)} · ${subjectsOf(d).length} subjects · ${d.n_trials} trials`)));
+  const rows = theta.map((c) => {
+    const role = h("select", { id: `role-${c.name}`, name: `role-${c.name}`, "aria-label": `${c.name}: role` },
+      ["random", "shared", "fixed"].map((r) => h("option", { value: r }, r)));
+    const value = h("input", { id: `fixed-${c.name}`, name: `fixed-${c.name}`, type: "number", step: "any",
+                               min: String(c.low), max: String(c.high), disabled: true,
+                               placeholder: "box centre",
+                               "aria-label": `${c.name}: fixed value` });
+    const effect = h("input", { id: `effect-${c.name}`, name: `effect-${c.name}`, type: "checkbox",
+                                "aria-label": `${c.name}: shifts with the condition` });
+    role.addEventListener("change", () => {
+      value.disabled = role.value !== "fixed";
+      effect.disabled = role.value === "fixed" || !hasConditions();
+      if (effect.disabled) effect.checked = false;
+    });
+    return { c, role, value, effect };
+  });
+  const hasConditions = () => (eligible.find((d) => d.id === datasetSelect.value)?.summary?.columns || [])
+    .includes("condition");
+  const effectsHead = h("span", {}, "Shifts with the condition");  // table() puts it in its <th>
+  function conditionsChanged() {
+    const on = hasConditions();
+    effectsHead.closest("th").hidden = !on;
+    for (const r of rows) {
+      r.effect.closest("td").hidden = !on;
+      r.effect.disabled = !on || r.role.value === "fixed";
+      if (r.effect.disabled) r.effect.checked = false;
+    }
+  }
+  datasetSelect.addEventListener("change", conditionsChanged);
+  const submit = h("button", { type: "submit", class: "primary", id: "group-fit-submit" }, "Start group fit");
+  const form = h("form", { id: "group-fit-form", onsubmit: async (event) => {
+    event.preventDefault();
+    const roles = {};
+    const fixed = {};
+    const effects = [];
+    for (const { c, role, value, effect } of rows) {
+      if (role.value !== "random") roles[c.name] = role.value;
+      if (role.value === "fixed" && value.value !== "") fixed[c.name] = Number(value.value);
+      if (effect.checked) effects.push(c.name);
+    }
+    submit.disabled = true;
+    status.replaceChildren(notice("info", "Starting the group fit…"));
+    try {
+      const group = await api("/v1/group-fits", {
+        method: "POST", headers: { "Content-Type": "application/json", "Idempotency-Key": idempotencyKey() },
+        body: JSON.stringify({ dataset: datasetSelect.value, model: { roles, effects }, fixed }),
+      });
+      location.hash = `#/group-fits/${group.id}`;
+    } catch (e) {
+      if (!(e instanceof ApiError && e.status === 401)) status.replaceChildren(notice("error", `Group fit refused: ${problemText(e)}`));
+      submit.disabled = false;
+    }
+  } },
+  h("div", { class: "field" }, h("label", { for: "group-dataset" }, "Dataset"), datasetSelect),
+  table("Each component's role in the group model", ["Component", "Role", "Fixed value", effectsHead],
+    rows.map(({ c, role, value, effect }) => h("tr", { dataset: { parameter: c.name } },
+      h("th", { scope: "row" }, c.name, h("div", { class: "muted small" },
+        `${c.description || ""}${c.unit ? ` (${c.unit})` : ""} · box [${fmt(c.low, 3)}, ${fmt(c.high, 3)}]`)),
+      h("td", {}, role), h("td", {}, value), h("td", {}, effect))),
+    { id: "group-roles" }),
+  h("p", { class: "help" }, "Random: each subject its own value, drawn from the population. Shared: one value for "
+    + "every subject. Fixed: held at the value given (else its prior box's centre) in every cell's fit. A shift "
+    + "with the condition is measured against the first condition in sorted order; each cell is fitted with the "
+    + "fit's default options."),
+  h("div", { class: "field actions" }, submit),
+  status);
+  container.replaceChildren(summary, form);
+  conditionsChanged();
 }
 
 /** One group fit: polled every second while queued or running (its cells rolled up, a cancel

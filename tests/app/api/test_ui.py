@@ -4,11 +4,12 @@ progress update live and reads the finished fit's estimates and report figures. 
 against a server without its worker (jobs finished by hand), compares a fit with the others of its
 dataset and follows a recovery check of its design to its table and figure. Two more, against the
 same kind of server, ask a fit "Which trials next?" (the design job run here) and follow a group fit
-(its cells fitted here) from its progress to its population, condition effects and forest plot.
+(its cells fitted here) from its progress to its population, condition effects and forest plot,
+and start one from the page's form.
 
 Screenshots of the key states (ui-list.png, ui-running.png, ui-report.png, ui-compare-recovery.png,
-ui-design.png, ui-group-fit.png) are checked to be valid PNGs of the expected size and not blank,
-and written to a temporary folder; with IRC_UPDATE_SCREENSHOTS=1 they replace the reference copies
+ui-design.png, ui-group-fit.png, ui-group-fit-form.png) are checked to be valid PNGs of the expected
+size and not blank, and written to a temporary folder; with IRC_UPDATE_SCREENSHOTS=1 they replace the reference copies
 kept in tests/screenshots/.
 
 Needs Debian's chromium and chromium-driver and the selenium package: without them the browser
@@ -21,7 +22,6 @@ import io
 import os
 import re
 import shutil
-import signal
 import subprocess
 import tempfile
 import time
@@ -32,8 +32,8 @@ import pytest
 
 from tests.app.shipped import DEFAULT, DEFAULT_ALIAS
 from tests.conftest import REQUIRE_SERVICES
-from tests.helpers.api import free_port
-from tests.helpers.processes import IRC
+from tests.helpers.api import free_port, new_key
+from tests.helpers.processes import IRC, stop_server
 
 SHOTS = (
     Path(__file__).parents[2] / "screenshots"
@@ -149,22 +149,14 @@ def _serve(tmp_path, *args: str):
         while "Uvicorn running" not in log.read_text():
             assert server.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
             time.sleep(0.2)
-        keys = subprocess.run(
-            [IRC, "keys", "create", "--lab", "ui-lab"],
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=60,
-            cwd=tmp_path,
-        )
-        assert keys.returncode == 0, keys.stderr
-        yield f"http://127.0.0.1:{port}", keys.stdout.strip().splitlines()[-1], log
+        # The key written to the server's database from here (`irc keys create` has its own tests).
+        from app.core.settings import Settings
+
+        home = (tmp_path / "var").resolve()
+        database = Settings(home=home, database_url=f"sqlite:///{home / 'irc.db'}")
+        yield f"http://127.0.0.1:{port}", new_key(database, "ui-lab"), log
     finally:
-        server.send_signal(signal.SIGTERM)
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        stop_server(server, log)
 
 
 @pytest.fixture
@@ -816,12 +808,14 @@ def test_a_group_fit_page_follows_its_cells_to_the_population(browser, served_ap
     and the page follow its cells (with a cancel button), then show the population table, the
     condition effect with its test and the forest plot. A second group fit is cancelled from its page."""
     from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import Select
     from sqlalchemy import select
 
     from app.core.settings import Settings
     from app.db.orm import Job
     from app.db.session import session_factory
-    from tests.app.api.test_group_fits import FREE, _body, _dataset
+    from tests.app.api.test_group_fits import FREE, ROLES, THETA_NAMES, _body, _dataset
+    from tests.helpers.api import to_csv, upload
     from tests.helpers.jobs import run_here
     from worker.group import run_cell, run_group_fit
 
@@ -922,6 +916,50 @@ def test_a_group_fit_page_follows_its_cells_to_the_population(browser, served_ap
         assert api.get(f"/v1/group-fits/{second}").json()["status"] == "cancelled"
         d.get(base + "/ui#/group-fits")
         wait(lambda: len(d.find_elements(By.CSS_SELECTOR, "#group-fits-table tbody tr")) == 2, what="both listed")
+
+        # A third, started from the page: the dataset's "Group fit…" link opens the form on it (a
+        # dataset of one subject has no link); every component fixed is refused with the problem's
+        # words, then the roles, a fixed value and an effect go out as the group model.
+        single = upload(api, key, to_csv(simulated)).json()["id"]
+        plain = _dataset(api, key, simulated, trials=8, subjects=2)  # two subjects, no condition column
+        d.get(base + "/ui#/datasets")
+        wait(lambda: d.find_element(By.CSS_SELECTOR, f"#datasets-table tr[data-dataset='{single}']"), what="the list")
+        assert not d.find_elements(By.CSS_SELECTOR, f"tr[data-dataset='{single}'] a.group-fit-link")
+        d.find_element(By.CSS_SELECTOR, f"tr[data-dataset='{dataset}'] a.group-fit-link").click()
+        wait(lambda: d.find_element(By.ID, "group-fit-form"), what="the form")
+        assert d.find_element(By.ID, "group-fit-start").get_attribute("open") is not None
+        assert d.find_element(By.ID, "group-dataset").get_attribute("value") == dataset
+        listed = [r.get_attribute("data-parameter") for r in d.find_elements(By.CSS_SELECTOR, "#group-roles tbody tr")]
+        assert listed == list(THETA_NAMES)
+
+        def role(name: str, value: str) -> None:
+            Select(d.find_element(By.ID, f"role-{name}")).select_by_value(value)
+
+        for name in THETA_NAMES:
+            role(name, "fixed")
+        assert not d.find_element(By.ID, "effect-goal_radius").is_enabled()
+        d.find_element(By.ID, "group-fit-submit").click()
+        refusal = wait(lambda: d.find_element(By.CSS_SELECTOR, "#group-fit-form .notice.error"), what="the refusal")
+        assert refusal.text.startswith("Group fit refused: ") and "every component is fixed" in refusal.text
+        for name in FREE:
+            role(name, "random")
+        role("gain_w", "shared")
+        d.find_element(By.ID, "fixed-action_cost_v").send_keys("0.1")
+        d.find_element(By.ID, "effect-goal_radius").click()
+        Select(d.find_element(By.ID, "group-dataset")).select_by_value(plain)  # no condition column: no effects
+        assert not d.find_element(By.ID, "effect-goal_radius").is_displayed()
+        Select(d.find_element(By.ID, "group-dataset")).select_by_value(dataset)
+        d.find_element(By.ID, "effect-goal_radius").click()
+        page_screenshot(d, "ui-group-fit-form.png")
+        d.find_element(By.ID, "group-fit-submit").click()
+        wait(lambda: re.fullmatch(r"#/group-fits/[0-9a-f]{32}", js("return location.hash")), what="its page")
+        third = js("return location.hash").rsplit("/", 1)[1]
+        wait(lambda: d.find_element(By.ID, "group-fit").get_attribute("data-group-fit") == third, what="its page")
+        options = api.get(f"/v1/group-fits/{third}").json()["options"]
+        assert options["model"]["effects"] == ["goal_radius"]
+        assert options["model"]["roles"] == {**ROLES, "gain_w": "shared"}
+        assert options["fixed"]["action_cost_v"] == pytest.approx(0.1)
+        assert api.post(f"/v1/group-fits/{third}/cancel").status_code == 200
 
     violations = [e["message"] for e in d.get_log("browser") if "Content Security Policy" in e["message"]]
     assert not violations, violations
