@@ -139,7 +139,12 @@ def test_worker_killed_mid_fit_the_job_completes_exactly_once(tmp_path, settings
     from app.cli import setup_database
     from app.main import create_app
 
-    short = settings.model_copy(update={"lease_seconds": 4.0, "heartbeat_seconds": 1.0, "reaper_interval_seconds": 0.5})
+    # On PostgreSQL the artifacts are kept there too (IRC_STORE=postgres): the killed worker's
+    # successor reads the dataset and writes the result through the database's store.
+    store = "postgres" if settings.resolved_database_url.startswith("postgresql") else "local"
+    short = settings.model_copy(
+        update={"lease_seconds": 4.0, "heartbeat_seconds": 1.0, "reaper_interval_seconds": 0.5, "store": store}
+    )
     setup_database(short)
     key = new_key(short, "lab-k")
     with TestClient(create_app(short, run_reaper=True)) as client:  # the API's reaper requeues
@@ -175,6 +180,11 @@ def test_worker_killed_mid_fit_the_job_completes_exactly_once(tmp_path, settings
 
     with session_factory(short.resolved_database_url)() as session:
         assert session.scalar(select(func.count()).select_from(Job)) == 1
+    if store == "postgres":  # the result is in the database's store; no host wrote a fit's folder
+        from app.services.stores import open_store
+
+        assert open_store(short).exists(f"fits/{fit['id']}/result.json")
+        assert not (short.resolved_artifact_dir / "fits").exists()
 
 
 def test_worker_threads_default_to_the_cores_shared_among_its_processes(monkeypatch):
