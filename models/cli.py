@@ -16,16 +16,16 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-import torch
+if TYPE_CHECKING:
+    from models.agent.td3 import TrainProgress
+    from models.data.trials import Trials
+    from models.task.spec import TaskSpec
 
-from models.agent.bundle import BundleError, load_bundle
-from models.agent.td3 import PRESETS, TrainProgress, preset
-from models.agent.training import run_training, train_ensemble
-from models.data.simulate import parse_world, simulate_dataset
-from models.data.trials import Trials
-from models.task.spec import TaskSpec, default_spec
+# torch and the science modules are imported by the commands that use them: the service's own
+# commands (`irc keys`, `irc migrate`, the lab's client commands) extend this parser and should
+# start in a fraction of a second, not after torch's 2–4 s import.
 
 
 class CliError(Exception):
@@ -79,6 +79,10 @@ MAX_MEMBERS = 16
 
 
 def cmd_train(args) -> int:
+    from models.agent.td3 import preset
+    from models.agent.training import run_training
+    from models.task.spec import default_spec
+
     if not 1 <= args.members <= MAX_MEMBERS:
         raise CliError(f"--members must be 1 to {MAX_MEMBERS}")
     if args.workers < 1:
@@ -134,6 +138,8 @@ def cmd_train(args) -> int:
 def _train_members(args, spec: TaskSpec, cfg, out: Path) -> int:
     """K members of one recipe with seeds --seed, --seed + 1, …, --workers at a time (one torch
     thread each), each resuming from its checkpoint beside OUT, then assembled into one bundle."""
+    from models.agent.training import train_ensemble
+
     seeds = [args.seed + k for k in range(args.members)]
     workers = min(args.workers, args.members)
     t0 = time.monotonic()
@@ -219,6 +225,11 @@ def _quality_summary(metrics: dict) -> str:
 
 
 def cmd_simulate(args) -> int:
+    import numpy as np
+
+    from models.agent.bundle import load_bundle
+    from models.data.simulate import simulate_dataset
+
     ensemble = load_bundle(args.ensemble)
     theta = _json_arg(args.theta, "theta")
     world = _json_arg(args.world, "world")
@@ -234,6 +245,9 @@ def cmd_simulate(args) -> int:
 
 def cmd_demo(args) -> int:
     """Load the shipped ensemble, simulate agents, print a behaviour summary."""
+    from models.agent.bundle import load_bundle
+    from models.data.simulate import simulate_dataset
+
     ensemble = load_bundle(args.ensemble)
     spec = ensemble.spec
     m = ensemble.manifest
@@ -327,6 +341,10 @@ def _check_world_support(ensemble, world) -> None:
 
 
 def cmd_fit(args) -> int:
+    import torch
+
+    from models.agent.bundle import load_bundle
+    from models.data.simulate import parse_world
     from models.inference import FitOptions, fit, parametric_bootstrap
 
     path = Path(args.file)
@@ -456,7 +474,7 @@ def _worst(gof: dict) -> str:
 
 def build_parser(extend=None) -> argparse.ArgumentParser:
     """`extend(subparsers)` lets the service add its commands (serve, keys, …) without models/ knowing them."""
-    from models.inference import EM_ITERATIONS, PARTICLES_HELP, FitOptions
+    from models.inference.options import EM_ITERATIONS, PARTICLES_HELP, FitOptions
 
     parser = argparse.ArgumentParser(
         prog="irc", description="IRC Lab Service: inverse rational control for the catching-fireflies task."
@@ -464,7 +482,7 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("train", help="train a θ-conditioned ensemble and write a bundle")
-    p.add_argument("--config", choices=sorted(PRESETS), default="default")
+    p.add_argument("--config", default="default", help="the recipe: default, or quick (minutes; for trying things out)")
     p.add_argument("--out", required=True, help="bundle folder to write (checkpoints go to OUT.checkpoint)")
     p.add_argument("--name", default="firefly")
     p.add_argument("--seed", type=int, default=0)
@@ -565,7 +583,7 @@ def main(argv: list[str] | None = None, extend=None) -> int:
     args = build_parser(extend).parse_args(argv)
     try:
         return args.func(args)
-    except (CliError, BundleError, ValueError, KeyError, OSError) as e:
+    except (CliError, ValueError, KeyError, OSError) as e:  # a BundleError is a ValueError
         message = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
         print(f"irc: error: {message}", file=sys.stderr)
         return 2

@@ -8,10 +8,35 @@ check, Fisher scoring to the maximum, refinement and Laplace intervals on the in
 filters, the warnings. Each mechanism has a design note under docs/design/.
 """
 
-from models.inference.bootstrap import parametric_bootstrap, simulate_like
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
 from models.inference.options import EM_ITERATIONS, PARTICLES, PARTICLES_HELP, FitCancelled, FitOptions, Tuning
-from models.inference.pipeline import fit
-from models.inference.result import FitResult
+
+if TYPE_CHECKING:
+    from models.inference.bootstrap import parametric_bootstrap, simulate_like
+    from models.inference.pipeline import fit
+    from models.inference.result import FitResult
+
+# The machinery is imported when first used: the options (plain Python) are what the command line
+# needs to build its help, and `irc keys create` should not pay for torch.
+_LAZY = {
+    "fit": "models.inference.pipeline",
+    "FitResult": "models.inference.result",
+    "parametric_bootstrap": "models.inference.bootstrap",
+    "simulate_like": "models.inference.bootstrap",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(_LAZY[name]), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "EM_ITERATIONS",

@@ -77,6 +77,19 @@ def test_cli_errors_are_one_line(tmp_path, args, message):
     assert not (tmp_path / "x.csv").exists()
 
 
+def test_the_command_line_starts_without_torch():
+    """`irc --help`, the service's and the lab's client commands parse their arguments without
+    importing torch (2–4 s): the science commands import it when they run."""
+    probe = (
+        "import sys; from app.cli import main\n"
+        "try:\n    main(['result', '--help'])\nexcept SystemExit:\n    pass\n"
+        "assert 'torch' not in sys.modules and 'numpy' not in sys.modules, sorted(sys.modules)"
+    )
+    proc = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "usage: irc result" in proc.stdout
+
+
 def test_cli_train_members_writes_one_ensemble_bundle_with_the_sets_checks(tmp_path):
     out = tmp_path / "ens"
     proc = _irc(
@@ -109,6 +122,7 @@ def test_cli_train_members_writes_one_ensemble_bundle_with_the_sets_checks(tmp_p
     [
         (["--members", "0"], "--members must be 1 to 16"),
         (["--members", "2", "--workers", "0"], "--workers must be at least 1"),
+        (["--config", "nope"], "unknown training preset 'nope'; known: default, quick"),
     ],
 )
 def test_cli_train_refuses_bad_members(tmp_path, capsys, args, message):
