@@ -24,7 +24,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import torch
 
@@ -44,30 +46,17 @@ def _dataset_csv(n: int, seed: int) -> tuple[bytes, dict[str, float]]:
     return _csv(data.columns), theta
 
 
-def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.recovery_check")
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--replicates", type=int, default=None)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--trials", type=int, default=None)
-    parser.add_argument("--seed", type=int, default=7)
-    parser.add_argument("--options", default=None, help="the fit's options as JSON (default: the service's)")
-    args = parser.parse_args(argv)
-    from app.client import Client
-
-    replicates = args.replicates or (2 if args.quick else 20)
-    n = args.trials or (24 if args.quick else 100)
-    options = json.loads(args.options) if args.options else {}
-    if args.quick and not args.options:
-        options = {"particles": 8, "max_iterations": 1, "refine_iterations": 0, "optimizer": "adam", "starts": 1}
-    content, truth = _dataset_csv(n, args.seed)
-    home = Path(tempfile.mkdtemp(prefix="irc-recovery-check-"))
+@contextmanager
+def embedded_service(workers: int, prefix: str) -> Iterator[tuple[str, str, Path]]:
+    """(URL, a lab key, its scratch folder) of a real `irc serve` on a fresh home (SQLite, the
+    filesystem broker, its worker with `workers` processes of one torch thread each), stopped after."""
+    home = Path(tempfile.mkdtemp(prefix=prefix))
     port = _free_port()
     env = {
         **os.environ,
         "IRC_HOME": str(home / "var"),
         "IRC_PORT": str(port),
-        "IRC_WORKER_CONCURRENCY": str(args.workers),
+        "IRC_WORKER_CONCURRENCY": str(workers),
         "IRC_TORCH_THREADS": "1",
         "OMP_NUM_THREADS": "1",
     }
@@ -85,10 +74,36 @@ def main(argv=None) -> dict:
         made = subprocess.run(
             [IRC, "keys", "create", "--lab", "bench"], env=env, capture_output=True, text=True, cwd=home, check=True
         )
-        key = made.stdout.strip().splitlines()[-1]
+        yield f"http://127.0.0.1:{port}", made.stdout.strip().splitlines()[-1], home
+    finally:
+        server.send_signal(signal.SIGTERM)
+        try:
+            server.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            server.kill()
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.recovery_check")
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--replicates", type=int, default=None)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--trials", type=int, default=None)
+    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--options", default=None, help="the fit's options as JSON (default: the service's)")
+    args = parser.parse_args(argv)
+    from app.client import Client
+
+    replicates = args.replicates or (2 if args.quick else 20)
+    n = args.trials or (24 if args.quick else 100)
+    options = json.loads(args.options) if args.options else {}
+    if args.quick and not args.options:
+        options = {"particles": 8, "max_iterations": 1, "refine_iterations": 0, "optimizer": "adam", "starts": 1}
+    content, truth = _dataset_csv(n, args.seed)
+    with embedded_service(args.workers, "irc-recovery-check-") as (url, key, home):
         path = home / "trials.csv"
         path.write_bytes(content)
-        with Client(f"http://127.0.0.1:{port}", key, max_poll_interval=2.0) as client:
+        with Client(url, key, max_poll_interval=2.0) as client:
             dataset = client.upload(path)
             t0 = time.monotonic()
             fit = client.wait(client.fit(dataset, **options), report=False)
@@ -96,32 +111,26 @@ def main(argv=None) -> dict:
             t0 = time.monotonic()
             check = client.recovery(fit, replicates=replicates)
             check_s = time.monotonic() - t0
-        times = [float(f["wall_s"]) for f in (check.result or {}).get("fits", []) if f.get("wall_s") is not None]
-        per = check.per_parameter
-        report = {
-            "benchmark": "recovery_check",
-            "trials": n,
-            "replicates": replicates,
-            "workers": args.workers,
-            "options": options,
-            "fit_s": round(fit_s, 1),
-            "check_s": round(check_s, 1),
-            "check_over_fit": round(check_s / fit_s, 2),
-            "replicate_mean_s": round(sum(times) / len(times), 1) if times else None,
-            "speedup_vs_serial": round(sum(times) / check_s, 2) if times else None,
-            "converged": (check.result or {}).get("converged"),
-            "coverage_90": {k: p["coverage_90"] for k, p in per.items()},
-            "relative_spread": {k: p["relative_spread"] for k, p in per.items()},
-            "truth": truth,
-            "cpu": platform.processor() or platform.machine(),
-            "cores": os.cpu_count(),
-        }
-    finally:
-        server.send_signal(signal.SIGTERM)
-        try:
-            server.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            server.kill()
+    times = [float(f["wall_s"]) for f in (check.result or {}).get("fits", []) if f.get("wall_s") is not None]
+    per = check.per_parameter
+    report = {
+        "benchmark": "recovery_check",
+        "trials": n,
+        "replicates": replicates,
+        "workers": args.workers,
+        "options": options,
+        "fit_s": round(fit_s, 1),
+        "check_s": round(check_s, 1),
+        "check_over_fit": round(check_s / fit_s, 2),
+        "replicate_mean_s": round(sum(times) / len(times), 1) if times else None,
+        "speedup_vs_serial": round(sum(times) / check_s, 2) if times else None,
+        "converged": (check.result or {}).get("converged"),
+        "coverage_90": {k: p["coverage_90"] for k, p in per.items()},
+        "relative_spread": {k: p["relative_spread"] for k, p in per.items()},
+        "truth": truth,
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+    }
     print(json.dumps(report))
     return report
 

@@ -259,3 +259,28 @@ def test_soak_of_a_quarter_minute_finishes_every_job(postgres_url, redis_url):
         "rss_growth_le_10pct",
     }
     assert set(report["rss_growth"]) == {"api", "worker-1", "worker-2"}
+
+
+def test_group_fanout_uploads_each_subject_with_its_own_trials_and_seed():
+    import csv
+    import io
+
+    from benchmarks.group_fanout import group_csv
+
+    rows = list(csv.DictReader(io.StringIO(group_csv(subjects=3, trials=2, seed=5).decode())))
+    trials = {}
+    for r in rows:
+        trials.setdefault(r["trial"], set()).add(r["subject"])
+    assert len(trials) == 6 and all(len(s) == 1 for s in trials.values())  # trial ids unique across subjects
+    by_subject = {s: {t for t, ss in trials.items() if s in ss} for s in ("s0", "s1", "s2")}
+    assert all(len(t) == 2 for t in by_subject.values())
+    first = {s: next(r for r in rows if r["subject"] == s) for s in by_subject}
+    assert len({(r["target_x"], r["target_y"]) for r in first.values()}) == 3  # each its own seed
+
+
+def test_group_fanout_refuses_a_bad_worker_list(capsys):
+    from benchmarks.group_fanout import main
+
+    with pytest.raises(SystemExit) as out:
+        main(["--quick", "--workers", "1,two"])
+    assert out.value.code == 2 and "comma-separated whole numbers" in capsys.readouterr().err
