@@ -3,7 +3,7 @@ C concurrent clients poll fits and list datasets and fits while two long fits ru
 arrive; a 500-trial upload is timed; small fits submitted during the load must all complete.
 
     python -m benchmarks.service [--quick] [--clients C] [--seconds S] [--interval I] [--lockstep]
-                                 [--upload-trials N]
+                                 [--upload-trials N] [--store local|postgres]
 
 Each client polls like a lab's script or the results page does: a request, then a think time
 drawn uniformly from [0.5, 1.5] × `--interval` (mean 0.5 s by default, so 50 clients offer up to
@@ -97,7 +97,7 @@ def _quantiles(xs: list[float]) -> dict:
 class Stack:
     """API + two workers on a fresh PostgreSQL database and a Redis database."""
 
-    def __init__(self, home: Path, api_processes: int):
+    def __init__(self, home: Path, api_processes: int, store: str = "local"):
         self.db = f"irc_bench_{uuid.uuid4().hex[:8]}"
         self.admin = create_engine(POSTGRES, isolation_level="AUTOCOMMIT")
         with self.admin.connect() as c:
@@ -111,6 +111,7 @@ class Stack:
             "IRC_HOME": str(home),
             "IRC_DATABASE_URL": POSTGRES.rsplit("/", 1)[0] + "/" + self.db,
             "IRC_BROKER_URL": REDIS,
+            "IRC_STORE": store,  # local: the folder under IRC_HOME; postgres: the artifacts in the database
             "IRC_PORT": str(self.port),
             "OMP_NUM_THREADS": "1",
             "IRC_RATE_LIMIT_PER_MINUTE": "1000000",
@@ -147,6 +148,7 @@ class Stack:
             except httpx.HTTPError:
                 pass
             time.sleep(0.3)
+        self.close()  # its processes stopped, not left to take the next run's messages
         raise RuntimeError("the API did not become ready")
 
     def new_key(self, admin: bool = False) -> str:
@@ -261,13 +263,14 @@ def main(argv=None) -> int:
     parser.add_argument("--upload-trials", type=int, default=20, help="trials of each upload during the load")
     parser.add_argument("--api-processes", type=int, default=2, help="uvicorn worker processes of the API")
     parser.add_argument("--long-fits", type=int, default=2, help="fits kept running during the load (0: a control)")
+    parser.add_argument(
+        "--store", choices=("local", "postgres"), default="local", help="the artifact store (IRC_STORE) of the stack"
+    )
     args = parser.parse_args(argv)
     load_before = os.getloadavg()  # the machine is shared: a busy one says why numbers moved
     clients = args.clients or (10 if args.quick else 50)
     seconds = args.seconds or (8.0 if args.quick else 30.0)
     small, big = _datasets(3 if args.quick else 6, args.upload_trials)
-    home = Path(tempfile.mkdtemp(prefix="irc-bench-"))
-    stack = Stack(home, args.api_processes)
     report: dict = {
         "benchmark": "service",
         "quick": args.quick,
@@ -281,10 +284,14 @@ def main(argv=None) -> int:
         "workers": 2,
         "database": "postgresql",
         "broker": "redis",
+        "store": args.store,
         # IRC_INGEST_PROCESSES=0 in the environment measures uploads checked inline
         "ingest_processes": Settings().ingest_processes,
         "load_average_before": load_before,
     }
+    # Started last before the try: nothing that can raise may come between (an unclosed stack's
+    # workers would go on taking the next run's messages from the shared Redis database).
+    stack = Stack(Path(tempfile.mkdtemp(prefix="irc-bench-")), args.api_processes, args.store)
     try:
         headers = {"X-API-Key": stack.key}
         with httpx.Client(base_url=stack.base, headers=headers, timeout=60) as client:
