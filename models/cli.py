@@ -23,9 +23,9 @@ if TYPE_CHECKING:
     from models.data.trials import Trials
     from models.task.spec import TaskSpec
 
-# torch and the science modules are imported by the commands that use them: the service's own
-# commands (`irc keys`, `irc migrate`, the lab's client commands) extend this parser and should
-# start in a fraction of a second, not after torch's 2–4 s import.
+# torch and the science modules are imported by the commands that use them: the service's
+# commands extend this parser, and the lab's client commands (upload, result, …) should start in a
+# fraction of a second, not after torch's 2–4 s import.
 
 
 class CliError(Exception):

@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     from models.inference.result import FitResult
 
 # The machinery is imported when first used: the options (plain Python) are what the command line
-# needs to build its help, and `irc keys create` should not pay for torch.
+# needs to build its help, and the lab's client commands should not pay for torch.
 _LAZY = {
     "fit": "models.inference.pipeline",
     "FitResult": "models.inference.result",

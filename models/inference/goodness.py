@@ -137,8 +137,9 @@ def goodness_warnings(report: dict | None, edges: list[dict]) -> list[str]:
     """What a lab should be told: a misfit beyond MISFIT_Z, and each estimate on an edge of the box.
     `report` may hold only the box edges (no simulated replicates: goodness_replicates = 0)."""
     out = []
-    z = (report or {}).get("z")
-    if report is not None and z is not None and z < -MISFIT_Z:
+    report = report or {}
+    z = report.get("z")
+    if z is not None and z < -MISFIT_Z:
         named = ", ".join(str(t["trial"]) for t in report["worst_trials"])
         out.append(
             f"the model explains these data worse than its own simulated behaviour: ln p̂ is "
