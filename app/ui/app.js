@@ -442,6 +442,37 @@ async function fitsView(mine) {
 
 // ---------------------------------------------------------------- one fit
 
+/** Poll a job (a fit, a group fit) at `path` every POLL_MS while this view is current; each answer
+ * goes to `render(job, datasetName, info)` with its dataset's name and its ensemble's θ components,
+ * which returns true once the job will not change any more. A 5xx or an unreachable service is
+ * retried, slower each time, and said in `summary`; a 4xx is thrown to the view. */
+async function followJob(path, mine, summary, render) {
+  let datasetName = null;
+  let failures = 0;
+  while (mine === generation) {
+    let job;
+    try {
+      job = await api(path);
+      failures = 0;
+    } catch (e) {
+      if (mine !== generation || (e instanceof ApiError && e.status < 500)) throw e;
+      failures += 1;  // the service is restarting, or the network blinked: keep trying, slower
+      summary.textContent = `Cannot reach the service (${e.message}); retrying…`;
+      await sleep(Math.min(10000, POLL_MS * 2 ** failures));
+      continue;
+    }
+    if (mine !== generation) return;
+    if (datasetName === null && job.dataset) {
+      datasetName = await api(`/v1/datasets/${job.dataset}`).then((d) => d.name || d.filename || short(d.id))
+        .catch(() => short(job.dataset));
+    }
+    const info = await thetaInfo(job.ensemble);
+    if (mine !== generation) return;
+    if (await render(job, datasetName, info)) return;
+    await sleep(POLL_MS);
+  }
+}
+
 async function fitView(id, mine) {
   const heading = h("h1", {}, "Fit ", h("span", { class: "mono" }, short(id)));
   const state = h("div", { id: "fit-state", class: "state-row" });
@@ -455,28 +486,8 @@ async function fitView(id, mine) {
     heading, state, summary, meta, progress, outcome, tools);
   show(`Fit ${short(id)}`, root);
 
-  let datasetName = null;
   let shownFinal = null;  // the report state the outcome was rendered with
-  let failures = 0;
-  while (mine === generation) {
-    let fit;
-    try {
-      fit = await api(`/v1/fits/${id}`);
-      failures = 0;
-    } catch (e) {
-      if (mine !== generation || (e instanceof ApiError && e.status < 500)) throw e;
-      failures += 1;  // the service is restarting, or the network blinked: keep trying, slower
-      summary.textContent = `Cannot reach the service (${e.message}); retrying…`;
-      await sleep(Math.min(10000, POLL_MS * 2 ** failures));
-      continue;
-    }
-    if (mine !== generation) return;
-    if (datasetName === null && fit.dataset) {
-      datasetName = await api(`/v1/datasets/${fit.dataset}`).then((d) => d.name || d.filename || short(d.id))
-        .catch(() => short(fit.dataset));
-    }
-    const info = await thetaInfo(fit.ensemble);
-    if (mine !== generation) return;
+  await followJob(`/v1/fits/${id}`, mine, summary, async (fit, datasetName, info) => {
     root.dataset.status = fit.status;
     renderState(fit, state, summary, mine);
     renderMeta(fit, meta, datasetName);
@@ -485,19 +496,17 @@ async function fitView(id, mine) {
     if (fit.status === "succeeded" && !tools.hasChildNodes()) {
       tools.append(compareSection(fit, mine), recoverySection(fit, info, mine), designSection(fit, mine));
     }
-    if (!ACTIVE.has(fit.status)) {
-      // A succeeded fit's report is built after it: "being built…" until it is ready or failed.
-      const report = fit.report || "none";
-      if (shownFinal !== report) {
-        shownFinal = report;
-        await renderOutcome(fit, outcome, info, mine);
-      } else if (report === "pending") {
-        renderReportPending(fit);
-      }
-      if (report !== "pending") return;
+    if (ACTIVE.has(fit.status)) return false;
+    // A succeeded fit's report is built after it: "being built…" until it is ready or failed.
+    const report = fit.report || "none";
+    if (shownFinal !== report) {
+      shownFinal = report;
+      await renderOutcome(fit, outcome, info, mine);
+    } else if (report === "pending") {
+      renderReportPending(fit);
     }
-    await sleep(POLL_MS);
-  }
+    return report !== "pending";
+  });
 }
 
 function renderState(fit, state, summary, mine) {
@@ -1396,38 +1405,16 @@ async function groupFitView(id, mine) {
     h("h1", {}, "Group fit ", h("span", { class: "mono" }, short(id))), state, summary, meta, progress, outcome);
   show(`Group fit ${short(id)}`, root);
 
-  let datasetName = null;
-  let failures = 0;
-  while (mine === generation) {
-    let group;
-    try {
-      group = await api(`/v1/group-fits/${id}`);
-      failures = 0;
-    } catch (e) {
-      if (mine !== generation || (e instanceof ApiError && e.status < 500)) throw e;
-      failures += 1;  // the service is restarting: keep trying, slower
-      summary.textContent = `Cannot reach the service (${e.message}); retrying…`;
-      await sleep(Math.min(10000, POLL_MS * 2 ** failures));
-      continue;
-    }
-    if (mine !== generation) return;
-    if (datasetName === null && group.dataset) {
-      datasetName = await api(`/v1/datasets/${group.dataset}`).then((d) => d.name || d.filename || short(d.id))
-        .catch(() => short(group.dataset));
-    }
-    const info = await thetaInfo(group.ensemble);
-    if (mine !== generation) return;
+  await followJob(`/v1/group-fits/${id}`, mine, summary, async (group, datasetName, info) => {
     root.dataset.status = group.status;
     renderGroupState(group, state, summary, mine);
     renderGroupMeta(group, meta, datasetName);
     renderGroupProgress(group, progress);
     progress.hidden = group.status === "succeeded";
-    if (!ACTIVE.has(group.status)) {
-      await renderGroupOutcome(group, outcome, info, mine);
-      return;
-    }
-    await sleep(POLL_MS);
-  }
+    if (ACTIVE.has(group.status)) return false;
+    await renderGroupOutcome(group, outcome, info, mine);
+    return true;
+  });
 }
 
 function renderGroupState(group, state, summary, mine) {
