@@ -128,6 +128,15 @@ def served_api_only(tmp_path):
     yield from _serve(tmp_path, "--no-worker")
 
 
+def served_settings(tmp_path):
+    """The settings of the server `_serve` starts under tmp_path: its home, database and artifacts,
+    for a test that finishes the server's jobs by hand."""
+    from app.core.settings import Settings
+
+    home = (tmp_path / "var").resolve()
+    return Settings(home=home, database_url=f"sqlite:///{home / 'irc.db'}", artifact_dir=home / "artifacts")
+
+
 def _serve(tmp_path, *args: str):
     """(base URL, lab key, log) of a real `irc serve` with its home under tmp_path/var."""
     port = free_port()
@@ -150,11 +159,7 @@ def _serve(tmp_path, *args: str):
             assert server.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
             time.sleep(0.2)
         # The key written to the server's database from here (`irc keys create` has its own tests).
-        from app.core.settings import Settings
-
-        home = (tmp_path / "var").resolve()
-        database = Settings(home=home, database_url=f"sqlite:///{home / 'irc.db'}")
-        yield f"http://127.0.0.1:{port}", new_key(database, "ui-lab"), log
+        yield f"http://127.0.0.1:{port}", new_key(served_settings(tmp_path), "ui-lab"), log
     finally:
         stop_server(server, log)
 
@@ -467,7 +472,6 @@ def test_a_fit_page_compares_it_and_checks_its_design(browser, served_api_only, 
     from selenium.webdriver.support.ui import Select
     from sqlalchemy import select
 
-    from app.core.settings import Settings
     from app.db.orm import Job
     from app.db.session import session_factory
     from app.services.jobs import settle_family
@@ -479,8 +483,7 @@ def test_a_fit_page_compares_it_and_checks_its_design(browser, served_api_only, 
     base, key, log = served_api_only
     d = browser
     wait = waiter(d, log)
-    home = (tmp_path / "var").resolve()  # the server's (see _serve)
-    settings = Settings(home=home, database_url=f"sqlite:///{home / 'irc.db'}", artifact_dir=home / "artifacts")
+    settings = served_settings(tmp_path)
     sessions = session_factory(settings.resolved_database_url)
 
     def js(script, *args):
@@ -668,7 +671,6 @@ def test_a_fit_page_asks_which_trials_next(browser, served_api_only, tmp_path, s
     from selenium.webdriver.common.by import By
     from sqlalchemy import select
 
-    from app.core.settings import Settings
     from app.db.orm import Job
     from app.db.session import session_factory
     from tests.app.api.test_design import THETA, _finish
@@ -679,8 +681,7 @@ def test_a_fit_page_asks_which_trials_next(browser, served_api_only, tmp_path, s
     base, key, log = served_api_only
     d = browser
     wait = waiter(d, log)
-    home = (tmp_path / "var").resolve()  # the server's (see _serve)
-    settings = Settings(home=home, database_url=f"sqlite:///{home / 'irc.db'}", artifact_dir=home / "artifacts")
+    settings = served_settings(tmp_path)
     sessions = session_factory(settings.resolved_database_url)
     grid = "distances=1.5,3.5&bearings=-30,30&per_candidate=4"
 
@@ -811,7 +812,6 @@ def test_a_group_fit_page_follows_its_cells_to_the_population(browser, served_ap
     from selenium.webdriver.support.ui import Select
     from sqlalchemy import select
 
-    from app.core.settings import Settings
     from app.db.orm import Job
     from app.db.session import session_factory
     from tests.app.api.test_group_fits import FREE, ROLES, THETA_NAMES, _body, _dataset
@@ -822,8 +822,7 @@ def test_a_group_fit_page_follows_its_cells_to_the_population(browser, served_ap
     base, key, log = served_api_only
     d = browser
     wait = waiter(d, log)
-    home = (tmp_path / "var").resolve()  # the server's (see _serve)
-    settings = Settings(home=home, database_url=f"sqlite:///{home / 'irc.db'}", artifact_dir=home / "artifacts")
+    settings = served_settings(tmp_path)
     sessions = session_factory(settings.resolved_database_url)
 
     def js(script, *args):
