@@ -18,7 +18,9 @@ DOCS = ROOT / "docs"
 CODE_FOLDERS = ("models", "app", "worker", "benchmarks")
 # `docs/<path>.md` as code comments and docstrings cite a page (not part of a longer path or URL).
 DOC_REFERENCE = re.compile(r"(?<![\w./-])docs/((?:[\w-]+/)*[\w.-]+\.md)\b")
-OUTSIDE_CITATIONS = ("DESIGN §", "../shared")
+# Spelled in two parts so that this guard does not itself read as such a citation.
+DESIGN_CITATION = "DESIGN" + " §"
+OUTSIDE_CITATIONS = (DESIGN_CITATION, "../" + "shared")
 
 
 def _code_files() -> list[Path]:
@@ -76,7 +78,7 @@ def test_reference_pattern():
 
 def test_no_citations_outside_the_repository():
     offending = []
-    for paths, needles in ((_code_files(), ("DESIGN §",)), (_doc_pages(), OUTSIDE_CITATIONS)):
+    for paths, needles in ((_code_files(), (DESIGN_CITATION,)), (_doc_pages(), OUTSIDE_CITATIONS)):
         for path in paths:
             for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
                 offending.extend(

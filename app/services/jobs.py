@@ -212,6 +212,29 @@ def submit(
     return answer
 
 
+def job_on_fit(
+    fit: Job, *, id: str, kind: str, options: dict[str, Any], max_attempts: int, parent_id: str | None = None
+) -> Job:
+    """A new queued job about a fit (a recovery check and its replicates, a fit's beliefs or
+    design): the fit's lab, dataset and exact ensemble version, so it runs on what the fit ran on."""
+    return Job(
+        id=id,
+        kind=kind,
+        parent_id=parent_id,
+        lab_id=fit.lab_id,
+        dataset_id=fit.dataset_id,
+        ensemble_ref=fit.ensemble_ref,
+        ensemble_name=fit.ensemble_name,
+        ensemble_version=fit.ensemble_version,
+        ensemble_sha256=fit.ensemble_sha256,
+        options=options,
+        max_attempts=max_attempts,
+        status="queued",
+        attempts=0,
+        cancel_requested=False,
+    )
+
+
 def job_of_fit(
     session: Session,
     celery: Celery,
@@ -239,15 +262,10 @@ def job_of_fit(
         or (latest.status == "succeeded" and stored())
     ):
         return latest
-    job = Job(
+    job = job_on_fit(
+        fit,
         id=hashlib.sha256(f"{kind}:{fit.id}:{identity}{earlier}".encode()).hexdigest()[:32],
         kind=kind,
-        lab_id=fit.lab_id,
-        dataset_id=fit.dataset_id,
-        ensemble_ref=fit.ensemble_ref,
-        ensemble_name=fit.ensemble_name,
-        ensemble_version=fit.ensemble_version,
-        ensemble_sha256=fit.ensemble_sha256,
         options=options,
         max_attempts=max_attempts,
     )

@@ -76,21 +76,8 @@ def create(
         )
 
     def job(kind: str, parent_id: str | None, options: dict) -> Job:
-        return Job(
-            id=new_id(),
-            kind=kind,
-            parent_id=parent_id,
-            lab_id=lab_id,
-            dataset_id=fit.dataset_id,
-            ensemble_ref=fit.ensemble_ref,
-            ensemble_name=fit.ensemble_name,
-            ensemble_version=fit.ensemble_version,
-            ensemble_sha256=fit.ensemble_sha256,
-            options=options,
-            max_attempts=max_attempts,
-            status="queued",
-            attempts=0,
-            cancel_requested=False,
+        return job_rows.job_on_fit(
+            fit, id=new_id(), kind=kind, parent_id=parent_id, options=options, max_attempts=max_attempts
         )
 
     parent = job(KIND, None, {"fit_id": fit.id, "replicates": body.replicates})
