@@ -3,6 +3,8 @@
 
     python -m benchmarks.recovery [--quick] [--agents K] [--trials N] [--conditions self,heldout-network]
         [--fitter DIR] [--heldout DIR,DIR] [--second-fitter DIR] [--only A-B] [--set NAME=VALUE ...]
+        [--log FILE]
+    python -m benchmarks.recovery --summarise FILE [FILE ...]
 
 Conditions (the data of agent k):
 - `self`: simulated by the fitting ensemble's own networks (member k mod K): the paper's test;
@@ -18,6 +20,11 @@ Conditions (the data of agent k):
 Per parameter: median relative error |θ̂ − θ| / θ, median error relative to the prior width,
 Pearson r (true vs estimate), coverage of the 90 % Laplace intervals; wall time per fit; and an
 error-vs-N curve. The last line of output is one JSON object.
+
+A 20-agent condition is 20–40 fits of minutes each: `--log FILE` keeps every finished fit (with
+the commit and CPU it ran on) and a rerun with the same FILE fits only what is missing, so a run
+can be stopped, sliced over processes (`--only`) and continued another day;
+benchmarks/results/ holds the logs behind the figures in docs/history/measurements.md.
 """
 
 from __future__ import annotations
@@ -26,6 +33,9 @@ import argparse
 import dataclasses
 import json
 import math
+import os
+import platform
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -41,6 +51,59 @@ DATA = Path(__file__).parent / "data"
 OTHER = DATA / "firefly-seed1"
 HELDOUT = sorted(str(p) for p in DATA.glob("heldout-*") if (p / "manifest.json").exists())
 SECOND = DATA / "firefly-disjoint"
+
+
+_LOG_KEY = ("condition", "seed", "trials", "agent", "fitter", "fitter_sha256")
+
+
+def _machine() -> dict:
+    """The commit and CPU a fit ran on: fits from several machines and sessions can share one log."""
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent
+        ).stdout.strip()
+    except OSError:
+        commit = ""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.partition(":")[2].strip()
+                break
+    except OSError:
+        pass
+    return {"commit": commit or None, "cpu": cpu, "cores": os.cpu_count(), "threads": torch.get_num_threads()}
+
+
+class FitLog:
+    """A JSON-lines file of finished fits that a run appends to and a later run continues from:
+    a 20-agent condition of 40 fits need not finish in one sitting. Each line carries its key
+    (condition, agent seed, trials, agent, fitter index and the fitter's sha256) and the commit and
+    CPU it ran on."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.machine = _machine()
+        self.fits: dict[tuple, dict] = {}
+        if self.path.exists():
+            for line in self.path.read_text().splitlines():
+                if line.startswith("{"):
+                    fit_line = json.loads(line)
+                    self.fits[tuple(fit_line.get(k) for k in _LOG_KEY)] = fit_line
+
+    def get(self, key: dict) -> dict | None:
+        return self.fits.get(tuple(key[k] for k in _LOG_KEY))
+
+    def append(self, fit_line: dict) -> None:
+        fit_line.update({k: v for k, v in self.machine.items() if k not in fit_line})
+        self.fits[tuple(fit_line[k] for k in _LOG_KEY)] = fit_line
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        # One write to a file opened for appending: slices of a run (--only) can share one log.
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, (json.dumps(fit_line) + "\n").encode())
+        finally:
+            os.close(fd)
 
 
 def agent_trials(ensemble, theta: torch.Tensor, n: int, seed: int, action_noise: float) -> Trials:
@@ -160,10 +223,14 @@ def run_condition(
     action_noise: float,
     only: range | None = None,
     names: list[str] | None = None,
+    condition: str = "",
+    log: FitLog | None = None,
 ) -> dict:
     """Agent k's data from simulators[k mod len] (one-network bundles), fitted by each of fitters
     (one, or two for reproducibility). only: fit just these agents (numbered from 1) of the K; the
-    others' θ are still drawn, so agent k is the same agent in every slice of the run."""
+    others' θ are still drawn, so agent k is the same agent in every slice of the run. log: fits it
+    already holds for this condition, seed, trial count and fitter are taken from it, not refitted;
+    new ones are appended."""
     fitters = fitters if isinstance(fitters, list) else [fitters]
     gen = torch.Generator().manual_seed(seed)
     runs: list[list[dict]] = [[] for _ in fitters]
@@ -173,8 +240,19 @@ def run_condition(
             continue
         simulator = simulators[k % len(simulators)]
         label = names[k % len(names)] if names else str(k % len(simulators))
+        keys = [
+            dict(condition=condition, seed=seed, trials=trials, agent=k + 1, fitter=j, fitter_sha256=f.sha256[:12])
+            for j, f in enumerate(fitters)
+        ]
+        if log is not None and all(log.get(key) for key in keys):
+            for j, key in enumerate(keys):
+                runs[j].append(log.get(key))
+            continue
         data = agent_trials(simulator, theta, trials, seed * 1000 + k, action_noise)
         for j, fitter in enumerate(fitters):
+            if log is not None and log.get(keys[j]):
+                runs[j].append(log.get(keys[j]))
+                continue
             t0 = time.monotonic()
             res = fit(fitter, data, options.replaced(seed=seed * 1000 + k))
             runs[j].append(_record(k, trials, spec, theta, res, time.monotonic() - t0, label))
@@ -182,10 +260,12 @@ def run_condition(
                 runs[j][-1]["policy_disagreement"] = policy_disagreement(
                     fitter, simulator, theta, min(trials, 200), seed * 1000 + k, action_noise
                 )
-            runs[j][-1]["fitter"] = j
-            # One JSON line per fit on stderr: a long run that is stopped early can still be summarised
-            # (--summarise FILE).
+            runs[j][-1].update(keys[j])
+            # One JSON line per fit on stderr, and in the log when there is one: a long run that is
+            # stopped early can still be summarised (--summarise FILE) or continued (--log FILE).
             print(json.dumps(runs[j][-1]), file=sys.stderr, flush=True)
+            if log is not None:
+                log.append(runs[j][-1])
     out = {"agents": agents, "trials": trials, **summarise(spec, runs[0])}
     disagreement = [f["policy_disagreement"]["steps_over_2_sigma_a"] for f in runs[0] if "policy_disagreement" in f]
     if disagreement:
@@ -282,6 +362,35 @@ def summarise(spec, fits: list[dict]) -> dict:
 _OPTION_TYPES = {"int": (int,), "float": (int, float), "str": (str,), "bool": (bool,), "None": (type(None),)}
 
 
+def summarise_logs(spec, paths: list[Path]) -> dict:
+    """The summary of per-fit JSON lines read from paths (stderr of runs, or --log files): per
+    condition when the lines name theirs, with the reproducibility pairs where a second fitter's
+    fits are among them. A fit in several files counts once."""
+    by_key: dict[tuple, dict] = {}
+    for path in paths:
+        for line in path.read_text().splitlines():
+            if line.startswith("{"):
+                fit_line = json.loads(line)
+                by_key[tuple(fit_line.get(k) for k in _LOG_KEY)] = fit_line
+    groups: dict[str, list[dict]] = {}
+    for fit_line in by_key.values():
+        groups.setdefault(fit_line.get("condition") or "", []).append(fit_line)
+
+    def one(lines: list[dict]) -> dict:
+        first = sorted((x for x in lines if x.get("fitter", 0) == 0), key=lambda x: x.get("agent", 0))
+        out = summarise(spec, first)
+        second = [x for x in lines if x.get("fitter") == 1]
+        if second:
+            out["reproducibility"] = reproducibility(spec, first, second)
+        out["machines"] = sorted({f"{x.get('commit')} on {x.get('cpu')}" for x in lines if x.get("cpu")})
+        return out
+
+    report = {"benchmark": "recovery", "summary_of": [str(p) for p in paths]}
+    if set(groups) == {""}:
+        return {**report, **one(groups[""])}
+    return {**report, **{name or "unnamed": one(lines) for name, lines in sorted(groups.items())}}
+
+
 def fit_option(text: str) -> tuple[str, object]:
     """NAME=VALUE for --set: a FitOptions field (not fixed or start) and a JSON value of its type
     (64, 0.5, true, null, or a bare word for a string field). ValueError names what is wrong."""
@@ -361,23 +470,23 @@ def main(argv=None) -> dict:
         "measure what a setting buys in time and calibration",
     )
     parser.add_argument(
-        "--summarise",
+        "--log",
         metavar="FILE",
         default=None,
-        help="summarise the per-fit JSON lines a run wrote on stderr, instead of running",
+        help="append each finished fit to FILE (JSON lines with the commit and CPU) and take the "
+        "fits FILE already holds instead of refitting them: a long run continues where it stopped",
+    )
+    parser.add_argument(
+        "--summarise",
+        metavar="FILE",
+        nargs="+",
+        default=None,
+        help="summarise the per-fit JSON lines of runs (their stderr or --log files), instead of "
+        "running; lines of several conditions are summarised per condition",
     )
     args = parser.parse_args(argv)
     if args.summarise:
-        lines = [json.loads(x) for x in Path(args.summarise).read_text().splitlines() if x.startswith("{")]
-        first = [x for x in lines if x.get("fitter", 0) == 0]
-        report = {
-            "benchmark": "recovery",
-            "summary_of": args.summarise,
-            **summarise(load_bundle(args.fitter).spec, first),
-        }
-        second = [x for x in lines if x.get("fitter") == 1]
-        if second:
-            report["reproducibility"] = reproducibility(load_bundle(args.fitter).spec, first, second)
+        report = summarise_logs(load_bundle(args.fitter).spec, [Path(f) for f in args.summarise])
         print(json.dumps(report))
         return report
     if args.threads:
@@ -417,6 +526,7 @@ def main(argv=None) -> dict:
     else:
         options = FitOptions(optimizer=args.optimizer, particles=args.particles)
     options = options.replaced(**overrides).resolved()
+    log = FitLog(Path(args.log)) if args.log else None
     ens = load_bundle(args.fitter)
     spec = ens.spec
     members = [ens.member(k) for k in range(ens.size)]
@@ -440,6 +550,8 @@ def main(argv=None) -> dict:
             args.action_noise,
             only,
             names=[f"member seed {s}" for s in _seeds(ens)],
+            condition="self",
+            log=log,
         )
     heldout_paths = [p for p in args.heldout.split(",") if p]
     if conditions & {"heldout-network", "reproducibility"}:
@@ -455,7 +567,18 @@ def main(argv=None) -> dict:
         names = [f"held-out seed {h.manifest['seed']}" for h in heldout]
         if "heldout-network" in conditions:
             report["heldout-network"] = run_condition(
-                ens, heldout, spec, agents, trials, options, args.seed + 1, args.action_noise, only, names
+                ens,
+                heldout,
+                spec,
+                agents,
+                trials,
+                options,
+                args.seed + 1,
+                args.action_noise,
+                only,
+                names,
+                condition="heldout-network",
+                log=log,
             )
         if "reproducibility" in conditions:
             if not (Path(args.second_fitter) / "manifest.json").exists():
@@ -469,7 +592,18 @@ def main(argv=None) -> dict:
                 parser.error("the second fitter shares seeds with the fitter")
             report["second_fitter"] = {"ref": args.second_fitter, "sha256": second.sha256[:12], "seeds": _seeds(second)}
             report["reproducibility"] = run_condition(
-                [ens, second], heldout, spec, agents, trials, options, args.seed + 1, args.action_noise, only, names
+                [ens, second],
+                heldout,
+                spec,
+                agents,
+                trials,
+                options,
+                args.seed + 1,
+                args.action_noise,
+                only,
+                names,
+                condition="reproducibility",
+                log=log,
             )
     other_path = Path(args.other_ensemble)
     if "other" not in conditions:
@@ -482,7 +616,17 @@ def main(argv=None) -> dict:
             "seed": other.manifest["seed"],
         }
         report["other"] = run_condition(
-            ens, [other], spec, agents, trials, options, args.seed + 1, args.action_noise, only
+            ens,
+            [other],
+            spec,
+            agents,
+            trials,
+            options,
+            args.seed + 1,
+            args.action_noise,
+            only,
+            condition="other",
+            log=log,
         )
     else:
         report["other_ensemble"] = None

@@ -133,17 +133,11 @@ def test_reproducibility_pairs_the_two_fitters_by_agent():
     assert out["median_combined_se"] == pytest.approx((0.2 + 0.1) / 2 / math.sqrt(0.02))
 
 
-def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
-    """--only A-B fits agents A..B of the K, each on the same θ and data as the whole run does."""
+def _recording_fit(ens, fitted: list):
+    """A stand-in for models.inference.fit that records (seed, actions) and returns the prior's centre."""
     from types import SimpleNamespace
 
-    from benchmarks import recovery
-    from models.agent.bundle import load_bundle
-    from models.inference import FitOptions
-
-    ens = load_bundle("default")
     centre = ens.spec.theta_dict(ens.spec.theta_centre())
-    fitted = []
 
     def fake_fit(ensemble, data, options):
         fitted.append((options.seed, data.actions.clone()))
@@ -168,6 +162,18 @@ def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
             refinement=None,
         )
 
+    return fake_fit
+
+
+def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
+    """--only A-B fits agents A..B of the K, each on the same θ and data as the whole run does."""
+    from benchmarks import recovery
+    from models.agent.bundle import load_bundle
+    from models.inference import FitOptions
+
+    ens = load_bundle("default")
+    fitted: list = []
+    fake_fit = _recording_fit(ens, fitted)
     monkeypatch.setattr(recovery, "fit", fake_fit)
     members = [ens.member(k) for k in range(ens.size)]
     whole = recovery.run_condition(ens, members, ens.spec, 3, 4, FitOptions(), 7, 0.05)
@@ -180,6 +186,42 @@ def test_recovery_slices_fit_the_same_agents_as_the_whole_run(monkeypatch):
     assert [s for s, _ in fitted] == [7001, 7002]
     assert all(torch.equal(a, b) for (_, a), (_, b) in zip(fitted, everyone[1:]))
     assert not torch.equal(everyone[0][1], everyone[1][1])
+
+
+def test_a_logged_run_continues_where_it_stopped(monkeypatch, tmp_path):
+    """--log FILE: each finished fit is appended with its key, commit and CPU; a rerun with the same
+    file fits only the agents it lacks, and --summarise reads the file per condition."""
+    from benchmarks import recovery
+    from models.agent.bundle import load_bundle
+    from models.inference import FitOptions
+
+    ens = load_bundle("default")
+    fitted: list = []
+    monkeypatch.setattr(recovery, "fit", _recording_fit(ens, fitted))
+    members = [ens.member(k) for k in range(ens.size)]
+    path = tmp_path / "fits.jsonl"
+
+    def run(only):
+        log = recovery.FitLog(path)
+        return recovery.run_condition(
+            ens, members, ens.spec, 3, 4, FitOptions(), 7, 0.05, only=only, condition="self", log=log
+        )
+
+    first = run(range(1, 3))  # agents 1 and 2, then "stopped"
+    assert [s for s, _ in fitted] == [7000, 7001]
+    lines = [json.loads(x) for x in path.read_text().splitlines()]
+    assert [(x["condition"], x["agent"], x["fitter"], x["seed"], x["trials"]) for x in lines] == [
+        ("self", 1, 0, 7, 4),
+        ("self", 2, 0, 7, 4),
+    ]
+    assert all(x["fitter_sha256"] == ens.sha256[:12] and x["cpu"] and x["cores"] for x in lines)
+    fitted.clear()
+    whole = run(None)
+    assert [s for s, _ in fitted] == [7002]  # only the agent the log lacks
+    assert [f["agent"] for f in whole["fits"]] == [1, 2, 3]
+    assert whole["fits"][:2] == first["fits"]
+    report = recovery.summarise_logs(ens.spec, [path, path])  # a fit read twice counts once
+    assert report["self"]["fits_done"] == 3 and report["self"]["machines"]
 
 
 def test_recovery_set_overrides_fit_options_and_refuses_what_is_not_one(capsys):
