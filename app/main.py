@@ -12,6 +12,7 @@ from app.api.routes import (
     admin,
     beliefs,
     comparisons,
+    cross_validations,
     datasets,
     design,
     ensembles,
@@ -95,6 +96,7 @@ def create_app(
     app.include_router(design.router)  # a fit's experiment design: which trials next, by a job, cached
     app.include_router(exports.router)  # a fit as ArviZ InferenceData (netCDF) and its per-trial table (Parquet)
     app.include_router(recoveries.router)  # recovery checks of a fit's design: replicates as child jobs
+    app.include_router(cross_validations.router)  # cross-validations of a fit's model: folds as child jobs
     app.include_router(group_fits.router)  # hierarchical fits of a dataset's subjects: cells as child jobs
     app.include_router(ui.router)  # the results page at /ui (static files, not in the OpenAPI)
     app.add_middleware(RequestMetrics, metrics=app.state.metrics)

@@ -262,6 +262,17 @@ class FitProgress:
         return self.last
 
 
+def fit_of_job(job: Job, sessions: sessionmaker[Session], what: str) -> Job:
+    """The fit a job about a fit is of (`options["fit_id"]`: a recovery check, a cross-validation,
+    their children): it succeeded when the job was asked for, and a purge of the fit takes the
+    job with it; `what` names the job in the error if the fit is gone all the same."""
+    with sessions() as session:
+        fit = session.get(Job, str(job.options["fit_id"]))
+    if fit is None or fit.result is None:
+        raise RuntimeError(f"the fit {job.options['fit_id']} of this {what} is gone")
+    return fit
+
+
 def fit_inputs(
     job: Job,
     sessions: sessionmaker[Session],

@@ -21,25 +21,15 @@ from app.services.registry import spec_of, version_of_fit
 from app.storage import keys
 from app.storage.store import Store
 from models.inference.result import json_safe
-from worker.fit import FitProgress, fit_inputs, fit_options
+from worker.fit import FitProgress, fit_inputs, fit_of_job, fit_options
 from worker.lease import JobLease, renew, write_progress
-
-
-def _fit_of(job: Job, sessions: sessionmaker[Session]) -> Job:
-    """The fit the check is of (it succeeded when the check was asked for; a purge takes its
-    checks with it)."""
-    with sessions() as session:
-        fit = session.get(Job, str(job.options["fit_id"]))
-    if fit is None or fit.result is None:
-        raise RuntimeError(f"the fit {job.options['fit_id']} of this recovery check is gone")
-    return fit
 
 
 def run_replicate(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: Store) -> dict[str, Any]:
     """Replicate b: simulated at the fit's θ̂ and motor noise, fitted with the fit's options."""
     from models.inference.bootstrap import recovery_replicate
 
-    fit = _fit_of(job, sessions)
+    fit = fit_of_job(job, sessions, "recovery check")
     assert fit.result is not None
     ensemble, trials = fit_inputs(fit, sessions, store)
     options = fit_options(fit.options).replaced(uncertainty=True)  # coverage needs the intervals
@@ -65,7 +55,7 @@ def run_recovery(job: Job, lease: JobLease, sessions: sessionmaker[Session], sto
     from models.inference.bootstrap import summarise_recovery
     from models.report.recovery import recovery_figure
 
-    fit = _fit_of(job, sessions)
+    fit = fit_of_job(job, sessions, "recovery check")
     assert fit.result is not None
     with sessions() as session:
         rows = job_rows.children(session, job.id)

@@ -1,13 +1,14 @@
-"""Tasks `irc.fit`, `irc.train`, `irc.train_member`, `irc.beliefs`, `irc.design`, `irc.recovery_replicate`,
-`irc.recovery`, `irc.group_cell` and `irc.group_fit`: claim the job row, heartbeat its lease, run,
-write the result (and then, for a fit, build its report: see `Followed`).
+"""Tasks `irc.fit`, `irc.train`, `irc.train_member`, `irc.beliefs`, `irc.design`,
+`irc.recovery_replicate`, `irc.recovery`, `irc.crossval_fold`, `irc.crossval`, `irc.group_cell` and
+`irc.group_fit`: claim the job row, heartbeat its lease, run, write the result (and then, for a fit,
+build its report: see `Followed`).
 
 A duplicate delivery (the row is already claimed or finished) exits at once; a task that lost its
 lease stops writing (every write is fenced by the lease owner); cancellation is checked between
 EM iterations (fits) and between vector steps (trainings). After a child job (an ensemble
-training's member, a recovery check's replicate, a group fit's cell) its parent is brought up to
-date (a failure fails it) and, once every child has succeeded, its doorbell rung: the parent's own
-run is the join.
+training's member, a recovery check's replicate, a cross-validation's fold, a group fit's cell)
+its parent is brought up to date (a failure fails it) and, once every child has succeeded, its
+doorbell rung: the parent's own run is the join.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.broker import (
     BELIEFS_TASK,
+    CROSSVAL_FOLD_TASK,
+    CROSSVAL_TASK,
     DESIGN_TASK,
     FIT_TASK,
     GROUP_CELL_TASK,
@@ -235,6 +238,22 @@ def recovery_task(job_id: str) -> str:
     from worker.recovery import run_recovery
 
     return run_job(job_id, run_recovery)
+
+
+@job_task(CROSSVAL_FOLD_TASK, settings.fit_soft_time_limit_s)
+def crossval_fold_task(job_id: str) -> str:
+    """One fold of a cross-validation (a child job; worker/cross_validation.py)."""
+    from worker.cross_validation import run_fold
+
+    return run_job(job_id, run_fold)
+
+
+@job_task(CROSSVAL_TASK, settings.fit_soft_time_limit_s)
+def crossval_task(job_id: str) -> str:
+    """A cross-validation's join, once every fold has been fitted (worker/cross_validation.py)."""
+    from worker.cross_validation import run_cross_validation
+
+    return run_job(job_id, run_cross_validation)
 
 
 @job_task(GROUP_CELL_TASK, settings.fit_soft_time_limit_s)

@@ -9,13 +9,24 @@ app/client/commands.py.
 from app.client.client import DEFAULT_URL, Client
 from app.client.errors import ClientError, FitFailed, NotReady, ProblemError, ServerUnreachable, WaitTimeout
 from app.client.progress import FitBar
-from app.client.results import Comparison, Dataset, Fit, FitGroup, FitResult, GroupFit, Recovery, SideBySide
+from app.client.results import (
+    Comparison,
+    CrossValidation,
+    Dataset,
+    Fit,
+    FitGroup,
+    FitResult,
+    GroupFit,
+    Recovery,
+    SideBySide,
+)
 
 __all__ = [
     "DEFAULT_URL",
     "Client",
     "ClientError",
     "Comparison",
+    "CrossValidation",
     "Dataset",
     "Fit",
     "FitBar",

@@ -19,13 +19,23 @@ import os
 import time
 import uuid
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping, TypeVar
 
 import httpx
 
 from app.client.errors import ClientError, FitFailed, NotReady, ProblemError, ServerUnreachable, WaitTimeout
 from app.client.progress import FitBar
-from app.client.results import Comparison, Dataset, Fit, FitGroup, FitResult, GroupFit, Recovery, SideBySide
+from app.client.results import (
+    Comparison,
+    CrossValidation,
+    Dataset,
+    Fit,
+    FitGroup,
+    FitResult,
+    GroupFit,
+    Recovery,
+    SideBySide,
+)
 
 if TYPE_CHECKING:
     import pandas  # type: ignore[import-untyped]  # no type information (no py.typed)
@@ -53,6 +63,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 BELIEF_FORMATS = {"csv": "text/csv", "parquet": "application/vnd.apache.parquet", "nwb": "application/x-nwb"}
 
 FitRef = Fit | str
+R = TypeVar("R", Recovery, CrossValidation)
 DatasetRef = Dataset | str
 
 
@@ -752,29 +763,70 @@ class Client:
         wait=False returns the queued check (poll it with get_recovery). While waiting, `progress`
         is called with the check each time it is found unfinished (its own `progress` counts
         `replicates_done` of `replicates_total`)."""
+        return self._job_on_fit(
+            fit, "recovery", {"replicates": replicates}, Recovery, "the recovery check", wait, timeout, progress
+        )
+
+    def cross_validate(
+        self,
+        fit: FitRef,
+        folds: int = 5,
+        seed: int = 0,
+        wait: bool = True,
+        timeout: float | None = None,
+        progress: Callable[[CrossValidation], None] | None = None,
+    ) -> CrossValidation:
+        """How well does the fit's model predict trials it was not fitted to? The server splits the
+        trials into `folds` folds by `seed`, fits the model (the fit's ensemble and options) on all
+        but one fold and scores the held-out one, each fold as its own job (POST
+        /v1/fits/{id}/cross-validation). Cross-validate two fits with the same folds and seed and
+        `compare` adds their held-out comparison (`Comparison.cross_validated`). wait, timeout and
+        progress as for `recovery` (the progress counts `folds_done` of `folds_total`)."""
+        body = {"folds": folds, "seed": seed}
+        return self._job_on_fit(
+            fit, "cross-validation", body, CrossValidation, "the cross-validation", wait, timeout, progress
+        )
+
+    def get_cross_validation(self, cross_validation: CrossValidation | str) -> CrossValidation:
+        cv_id = cross_validation.id if isinstance(cross_validation, CrossValidation) else str(cross_validation)
+        return CrossValidation.from_json(self._json("GET", f"/v1/cross-validations/{cv_id}"))
+
+    def _job_on_fit(
+        self,
+        fit: FitRef,
+        route: str,
+        body: dict[str, Any],
+        resource: type[R],
+        what: str,
+        wait: bool,
+        timeout: float | None,
+        progress: Callable[[R], None] | None,
+    ) -> R:
+        """POST /v1/fits/{id}/<route> (a job of child jobs about the fit), then, with `wait`, poll it
+        until it has finished, calling `progress` with it each time it is found unfinished."""
         try:
             response = self.request(
                 "POST",
-                f"/v1/fits/{_fit_id(fit)}/recovery",
-                json={"replicates": replicates},
+                f"/v1/fits/{_fit_id(fit)}/{route}",
+                json=body,
                 ok={202},
                 headers={"Idempotency-Key": uuid.uuid4().hex},
             )
         except ProblemError as e:
-            raise _newer_route(e, "POST /v1/fits/{id}/recovery") from None
+            raise _newer_route(e, f"POST /v1/fits/{{id}}/{route}") from None
         if wait:
             seen: Callable[[dict[str, Any]], None] | None = None
             if progress is not None:
                 report = progress
 
                 def seen(body: dict[str, Any]) -> None:
-                    report(Recovery.from_json(body))
+                    report(resource.from_json(body))
 
-            response = self._follow(response, f"the recovery check of fit {_fit_id(fit)}", timeout, seen)
+            response = self._follow(response, f"{what} of fit {_fit_id(fit)}", timeout, seen)
         try:
-            return Recovery.from_json(response.json())
+            return resource.from_json(response.json())
         except (ValueError, TypeError):
-            raise ClientError("the recovery check's answer is not a JSON object") from None
+            raise ClientError(f"{what}'s answer is not a JSON object") from None
 
     def get_recovery(self, recovery: Recovery | str) -> Recovery:
         recovery_id = recovery.id if isinstance(recovery, Recovery) else str(recovery)

@@ -13,6 +13,8 @@
                                                       per pair (likelihood-ratio or Vuong test)
   irc recovery FIT [--replicates B] [--plot FILE]     can this design identify θ? a recovery check:
                [--json] [--no-wait]                   bias, spread and coverage per parameter
+  irc cross-validate FIT [--folds K] [--seed S]      how well the fit's model predicts trials it
+                     [--json] [--no-wait]             was not fitted to: held-out log-likelihood
   irc design FIT [--json] [--plot FILE]               which trials to run next: per parameter the
                                                       best target distance × bearing, and how many
                                                       more trials of it would halve the interval
@@ -36,7 +38,7 @@ from typing import Any, Callable
 
 from app.client.client import BELIEF_FORMATS, DEFAULT_ENSEMBLE, DEFAULT_URL, Client
 from app.client.errors import ClientError, FitFailed, ProblemError
-from app.client.results import Comparison, Fit, Recovery, _g
+from app.client.results import Comparison, CrossValidation, Fit, Recovery, _g
 
 EXIT_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -273,6 +275,25 @@ def comparison_table(fits: list[str], comparisons: list[tuple[int, int, Comparis
                 _verdict(c, a, b),
             )
         )
+        cv = c.cross_validated
+        if cv:
+            name = {"a": a, "b": b}
+            better = cv.get("better")
+            verdict = f"{name[better]} predicts held-out trials better" if better in name else "neither predicts better"
+            if cv.get("decided_by_monte_carlo_error"):
+                verdict += "; the Monte Carlo error decides"
+            rows.append(
+                (
+                    "",
+                    f"cross-validated ({cv.get('folds')} folds)",
+                    _g(cv.get("statistic")),
+                    _g(cv.get("p_value"), 3),
+                    f"{_g(cv.get('log_likelihood_difference'))} ± {_g(cv.get('monte_carlo_se_of_difference'), 2)}",
+                    "",
+                    "",
+                    verdict,
+                )
+            )
     widths = [max(len(r[k]) for r in rows) for k in range(len(rows[0]))]
     lines.append("")
     lines += ["  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in rows]
@@ -309,35 +330,59 @@ def _recovery_state(check: Recovery) -> str:
     return f"{check.status}" + (f" ({stage})" if stage and check.status == "running" else "") + counted
 
 
+def _follow_job_on_fit(
+    args: argparse.Namespace,
+    start: Callable[..., Any],
+    what: str,
+    collection: str,
+    state: Callable[[Any], str],
+    size: str,
+) -> Any:
+    """Start a job of child jobs about args.fit (`start(wait=..., timeout=..., progress=...)`, a
+    Client method) and follow it with progress lines; with --no-wait print its id (or JSON) and
+    return None. Ctrl-C stops waiting, not the job: returns EXIT_INTERRUPTED. `what` names it
+    ("recovery check"), `collection` is its URL's ("/v1/recoveries"), `size` says how big it is."""
+    if args.no_wait:
+        job = start(wait=False)
+        _say(
+            f"{what} {job.id} of fit {job.fit or args.fit} {job.status} ({size}); "
+            f"follow it at GET {collection}/{job.id}"
+        )
+        print(json.dumps(job.raw) if args.json else job.id)
+        return None
+    seen: list[Any] = []
+    shown = ProgressLines(f"{what} of fit {args.fit}", state)
+
+    def progress(job: Any) -> None:
+        seen.append(job)
+        if not args.quiet:
+            shown(job)
+
+    try:
+        return start(timeout=args.timeout, progress=progress)
+    except KeyboardInterrupt:
+        if seen and seen[-1].id:
+            url = f"{collection}/{seen[-1].id}"
+            _say(f"irc: stopped waiting; {what} {seen[-1].id} goes on (GET {url}; POST {url}/cancel stops it)")
+        else:
+            _say(f"irc: stopped waiting; the {what} goes on (GET {collection} lists them)")
+        return EXIT_INTERRUPTED
+
+
 def cmd_recovery(args: argparse.Namespace) -> int:
     if args.no_wait and args.plot:
         raise UsageError("--plot needs the finished check: leave out --no-wait")
     with _client(args) as client:
-        if args.no_wait:
-            check = client.recovery(args.fit, replicates=args.replicates, wait=False)
-            _say(
-                f"recovery check {check.id} of fit {check.fit or args.fit} {check.status} "
-                f"({args.replicates} replicates); follow it at GET /v1/recoveries/{check.id}"
-            )
-            print(json.dumps(check.raw) if args.json else check.id)
-            return 0
-        seen: list[Recovery] = []
-        shown = ProgressLines(f"recovery check of fit {args.fit}", _recovery_state)
-
-        def progress(check: Recovery) -> None:
-            seen.append(check)
-            if not args.quiet:
-                shown(check)
-
-        try:
-            check = client.recovery(args.fit, replicates=args.replicates, timeout=args.timeout, progress=progress)
-        except KeyboardInterrupt:
-            if seen and seen[-1].id:
-                url = f"/v1/recoveries/{seen[-1].id}"
-                _say(f"irc: stopped waiting; check {seen[-1].id} goes on (GET {url}; POST {url}/cancel stops it)")
-            else:
-                _say("irc: stopped waiting; the check goes on (GET /v1/recoveries lists your checks)")
-            return EXIT_INTERRUPTED
+        check = _follow_job_on_fit(
+            args,
+            lambda **kw: client.recovery(args.fit, replicates=args.replicates, **kw),
+            "recovery check",
+            "/v1/recoveries",
+            _recovery_state,
+            f"{args.replicates} replicates",
+        )
+        if not isinstance(check, Recovery):
+            return 0 if check is None else int(check)
         plot = client.recovery_plot(check, args.plot) if args.plot else None
     result = check.result or {}
     _say(
@@ -346,6 +391,33 @@ def cmd_recovery(args: argparse.Namespace) -> int:
         + (f"; the figure is {plot}" if plot is not None else "")
     )
     print(json.dumps(check.raw) if args.json else check.table())
+    return 0
+
+
+def _cross_validation_state(cv: CrossValidation) -> str:
+    p = cv.progress or {}
+    done, total = p.get("folds_done"), p.get("folds_total")
+    counted = f", {done} of {total} folds fitted" if isinstance(done, int) and isinstance(total, int) else ""
+    return cv.status + counted
+
+
+def cmd_cross_validate(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        cv = _follow_job_on_fit(
+            args,
+            lambda **kw: client.cross_validate(args.fit, folds=args.folds, seed=args.seed, **kw),
+            "cross-validation",
+            "/v1/cross-validations",
+            _cross_validation_state,
+            f"{args.folds} folds, seed {args.seed}",
+        )
+    if not isinstance(cv, CrossValidation):
+        return 0 if cv is None else int(cv)
+    _say(
+        f"cross-validation {cv.id} of fit {cv.fit}: {cv.status}, held-out log-likelihood "
+        f"{_g(cv.log_likelihood)} ± {_g(cv.monte_carlo_se, 2)} over {args.folds} folds"
+    )
+    print(json.dumps(cv.raw) if args.json else cv.table())
     return 0
 
 
@@ -488,8 +560,8 @@ def _guarded(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Na
 
 
 def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Register upload, fit-remote, result, report, beliefs, export, compare, recovery, design and purge on
-    `irc`'s subparsers."""
+    """Register upload, fit-remote, result, report, beliefs, export, compare, recovery, cross-validate,
+    design and purge on `irc`'s subparsers."""
     server = argparse.ArgumentParser(add_help=False)
     group = server.add_argument_group("server")
     group.add_argument("--url", default=None, help=f"the service (default: $IRC_URL, else {DEFAULT_URL})")
@@ -626,6 +698,24 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument("--timeout", type=float, default=None, help="give up waiting after this many seconds")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=_guarded(cmd_recovery))
+
+    p = sub.add_parser(
+        "cross-validate",
+        parents=[server],
+        help="how well a fit's model predicts trials it was not fitted to (k-fold)",
+        description="The server splits the fit's trials into K folds (by --seed), fits the fit's model on "
+        "all but one fold and scores the held-out fold, each fold as its own job; then prints the held-out "
+        "log-likelihood per fold and in all. Cross-validate two fits with the same --folds and --seed and "
+        "`irc compare` adds their comparison on held-out trials. Ctrl-C stops waiting, not the job.",
+    )
+    p.add_argument("fit", help="the fit id")
+    p.add_argument("--folds", type=int, default=5, metavar="K", help="folds (default 5)")
+    p.add_argument("--seed", type=int, default=0, help="the seed of the split into folds (default 0)")
+    p.add_argument("--json", action="store_true", help="print the cross-validation as JSON")
+    p.add_argument("--no-wait", action="store_true", help="start it and print its id")
+    p.add_argument("--timeout", type=float, default=None, help="give up waiting after this many seconds")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_guarded(cmd_cross_validate))
 
     p = sub.add_parser(
         "design",

@@ -228,6 +228,8 @@ class Comparison(Resource):
     monte_carlo_se: Number = None
     aic_difference: Number = None
     bic_difference: Number = None
+    # the models compared on held-out trials, where both fits were cross-validated on the same folds
+    cross_validated: dict[str, Any] | None = None
     links: dict[str, str] = field(default_factory=dict)
 
     @property
@@ -260,6 +262,39 @@ class Recovery(Resource):
         for name, p in self.per_parameter.items():
             held = f"{p.get('held')}/{p.get('intervals')}"
             rows.append(f"{name:<16}{_g(p.get('truth')):>10}{_g(p.get('bias')):>11}{_g(p.get('spread')):>10}  {held}")
+        return "\n".join(rows)
+
+
+@dataclass
+class CrossValidation(Resource):
+    """A k-fold cross-validation of a fit's model (POST /v1/fits/{id}/cross-validation): its folds'
+    progress and, once every fold is fitted, the held-out log-likelihood of each trial and its sum
+    (`log_likelihood`, with `monte_carlo_se`). Two fits cross-validated with the same folds and seed
+    are compared on held-out trials by `Client.compare` (`Comparison.cross_validated`)."""
+
+    id: str = ""
+    status: str = "queued"
+    fit: str = ""
+    progress: dict[str, Any] | None = None
+    result: dict[str, Any] | None = None
+    error: dict[str, Any] | None = None
+    links: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def log_likelihood(self) -> Number:
+        return (self.result or {}).get("log_likelihood")
+
+    @property
+    def monte_carlo_se(self) -> Number:
+        return (self.result or {}).get("monte_carlo_se")
+
+    def table(self) -> str:
+        """Per fold: its held-out trials, their log-likelihood and whether its fit converged."""
+        rows = [f"{'fold':<6}{'trials':>6}  {'held-out ℓ (± MC se)':>22}  converged"]
+        for f in (self.result or {}).get("per_fold") or []:
+            ll = f"{_g(f.get('log_likelihood'))} ± {_g(f.get('monte_carlo_se'), 2)}"
+            converged = "yes" if f.get("converged") else "no"
+            rows.append(f"{f.get('fold')!s:<6}{f.get('trials')!s:>6}  {ll:>22}  {converged}")
         return "\n".join(rows)
 
 

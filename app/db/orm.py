@@ -109,7 +109,7 @@ class Job(Base):
 
     __tablename__ = "jobs"
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
-    kind: Mapped[str] = mapped_column(String(16))  # fit, train, train-member, beliefs, recovery, recovery-rep
+    kind: Mapped[str] = mapped_column(String(16))  # fit, train, recovery, crossval, their children, …
     parent_id: Mapped[str | None] = mapped_column(
         ForeignKey("jobs.id", name="fk_jobs_parent_id_jobs"), index=True, default=None
     )

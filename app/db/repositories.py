@@ -57,12 +57,17 @@ class Datasets:
         self.session.execute(update(Dataset).where(Dataset.id == dataset.id).values(deleted_at=now))
 
 
+# What a 404 calls a job of a kind whose name is not a word.
+NOUNS = {"crossval": "cross-validation", "group-fit": "group fit"}
+
+
 class Jobs:
-    """Jobs of one kind ("fit" or "train") of the lab: the resources, never a job's children (their
+    """Jobs of one kind ("fit", "train", …) of the lab: the resources, never a job's children (their
     parent shows them in its progress)."""
 
     def __init__(self, session: Session, lab_id: str, kind: str):
         self.session, self.lab_id, self.kind = session, lab_id, kind
+        self.noun = NOUNS.get(kind, kind)
 
     def _live(self) -> Select[Job]:
         return select(Job).where(
@@ -71,10 +76,10 @@ class Jobs:
 
     def get(self, job_id: str) -> Job:
         if not is_id(job_id):
-            raise not_found(self.kind)
+            raise not_found(self.noun)
         row = self.session.scalar(self._live().where(Job.id == job_id))
         if row is None:
-            raise not_found(self.kind)
+            raise not_found(self.noun)
         return row
 
     def page(

@@ -24,12 +24,12 @@ class EnsembleRef(BaseModel):
 
 
 class JobFields(BaseModel):
-    """What every job (a fit, a training, a recovery check or a group fit) shows. FitOut and TrainingOut
-    narrow `kind` and type `result` (a field redeclared in a subclass keeps its place, so the JSON keeps
-    this order)."""
+    """What every job (a fit, a training, a recovery check, a cross-validation or a group fit)
+    shows. FitOut and TrainingOut narrow `kind` and type `result` (a field redeclared in a subclass
+    keeps its place, so the JSON keeps this order)."""
 
     id: str
-    kind: Literal["fit", "train", "recovery", "group-fit"]
+    kind: Literal["fit", "train", "recovery", "crossval", "group-fit"]
     status: JobStatus
     dataset: str | None
     ensemble: EnsembleRef

@@ -1,5 +1,7 @@
 """Comparisons: which of two fits of one dataset explains it better (POST /v1/comparisons), by the
-likelihood-ratio test for nested fits and Vuong's test otherwise (models/inference/compare.py).
+likelihood-ratio test for nested fits and Vuong's test otherwise (models/inference/compare.py),
+and, where both fits were cross-validated on the same folds, which predicts held-out trials better
+(models/inference/crossval.py).
 
 The answer is compare_fits' dict with the two fit ids, their dataset and links: `a` is the first
 fit named, `b` the second, and `better`/`smaller` say which. Numbers JSON cannot hold (NaN,
@@ -69,6 +71,27 @@ class VuongTest(BaseModel):
     decided_by_monte_carlo_error: bool = Field(description="the verdict changes within 2 Monte Carlo se")
 
 
+class CrossValidatedTest(BaseModel):
+    """The two fits' models scored on held-out trials (their cross-validations with the same folds
+    and seed): the normal test on the per-trial differences, positive favouring `a`. No parameter
+    correction: a model is charged for what it overfits by the trials it did not see."""
+
+    test: Literal["cross-validated"]
+    folds: int
+    split_seed: int
+    cross_validations: tuple[str, str] = Field(description="the cross-validations of `a` and `b` compared")
+    log_likelihood: dict[Which, Number] = Field(description="each model's held-out log-likelihood over every trial")
+    log_likelihood_difference: Number = Field(description="ℓ_a − ℓ_b on held-out trials")
+    monte_carlo_se_of_difference: Number
+    statistic: Number
+    p_value: Number = Field(description="two-sided")
+    monte_carlo_se: Number = Field(description="of the statistic")
+    level: float
+    trials: int
+    better: Literal["a", "b", "neither"]
+    decided_by_monte_carlo_error: bool = Field(description="the verdict changes within 2 Monte Carlo se")
+
+
 class ComparisonOut(BaseModel):
     model_config = ConfigDict(
         json_schema_extra={
@@ -119,4 +142,9 @@ class ComparisonOut(BaseModel):
         "smaller, else the smaller; Vuong: neither within the level"
     )
     test: LikelihoodRatioTest | VuongTest = Field(discriminator="test")
+    cross_validated: CrossValidatedTest | None = Field(
+        None,
+        description="when both fits have a succeeded cross-validation with the same folds and seed "
+        "(POST /v1/fits/{id}/cross-validation; the newest such pair): the models compared on held-out trials",
+    )
     links: dict[str, str]

@@ -88,15 +88,7 @@ def beliefs(
     wanted = parse_trials(trials)
     if fmt not in FORMATS:  # the route's type says so already; the service stands on its own
         raise _invalid(f"format must be one of {', '.join(FORMATS)}", "format")
-    if fit.status != "succeeded" or not fit.result:
-        raise Problem(
-            409,
-            "Fit not succeeded",
-            f"the fit is {fit.status}; its beliefs are computed once it has succeeded",
-            slug="fit-not-succeeded",
-            fit=fit.id,
-            fit_status=fit.status,
-        )
+    job_rows.require_succeeded(fit, "its beliefs are computed once it has succeeded")
     assert fit.dataset_id is not None  # a fit is always of a dataset
     if fmt == "nwb":
         if not from_nwb(store, fit.dataset_id):

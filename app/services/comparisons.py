@@ -13,6 +13,8 @@ from app.core.problems import Problem
 from app.db.orm import Job
 from app.db.repositories import Jobs
 from app.schemas.comparisons import ComparisonCreate, ComparisonOut
+from app.services import cross_validations
+from app.services import jobs as job_rows
 from models.inference.compare import NotComparable, compare_fits
 
 # What compare_fits reads from each result; a result without one (or with null, a NaN stored) cannot
@@ -23,17 +25,9 @@ NEEDED = ("log_likelihood", "aic", "bic", "n_parameters", "free", "per_trial_log
 def create(session: Session, lab_id: str, body: ComparisonCreate) -> ComparisonOut:
     """The comparison of body.fits (a, b) at body.level."""
     repo = Jobs(session, lab_id, "fit")
-    jobs = [repo.get(fit_id) for fit_id in body.fits]  # another lab's id, or a made-up one: 404
+    jobs = [repo.get(fit_id) for fit_id in body.fits]  # another lab's id, or a made-up one: 404 (before any 409)
     for job in jobs:
-        if job.status != "succeeded" or not job.result:
-            raise Problem(
-                409,
-                "Fit not succeeded",
-                f"fit {job.id} is {job.status}; only succeeded fits can be compared",
-                slug="fit-not-succeeded",
-                fit=job.id,
-                fit_status=job.status,
-            )
+        job_rows.require_succeeded(job, "only succeeded fits can be compared", name_it=True)
     a, b = jobs
     if a.dataset_id != b.dataset_id:
         raise _not_comparable(
@@ -55,9 +49,34 @@ def create(session: Session, lab_id: str, body: ComparisonCreate) -> ComparisonO
         raise _not_comparable(str(e), e.field) from None
     assert a.dataset_id is not None  # a fit is always of a dataset
     links = {"a": f"/v1/fits/{a.id}", "b": f"/v1/fits/{b.id}", "dataset": f"/v1/datasets/{a.dataset_id}"}
+    out["cross_validated"] = _cross_validated(session, a, b, body.level)
+    if out["cross_validated"] is not None:
+        ids = out["cross_validated"]["cross_validations"]
+        links.update(
+            {
+                "a_cross_validation": f"/v1/cross-validations/{ids[0]}",
+                "b_cross_validation": f"/v1/cross-validations/{ids[1]}",
+            }
+        )
     return ComparisonOut.model_validate(
         {**_finite(out), "fits": (a.id, b.id), "dataset": a.dataset_id, "level": body.level, "links": links}
     )
+
+
+def _cross_validated(session: Session, a: Job, b: Job, level: float) -> dict[str, Any] | None:
+    """The held-out comparison of the fits' newest cross-validations on the same folds, if any."""
+    from models.inference.crossval import compare_cross_validated
+
+    pair = cross_validations.latest_pair(session, a, b)
+    if pair is None:
+        return None
+    x, y = pair
+    assert x.result is not None and y.result is not None
+    try:
+        out = compare_cross_validated(x.result, y.result, level)
+    except NotComparable:  # the trials differ (a fit of one subject against the dataset's): no answer
+        return None
+    return {**out, "cross_validations": (x.id, y.id)}
 
 
 def _not_comparable(detail: str, field: str) -> Problem:

@@ -131,15 +131,8 @@ def design(
         per_candidate,
         particles,
     )
-    if fit.status != "succeeded" or not fit.result:
-        raise Problem(
-            409,
-            "Fit not succeeded",
-            f"the fit is {fit.status}; its design is computed once it has succeeded",
-            slug="fit-not-succeeded",
-            fit=fit.id,
-            fit_status=fit.status,
-        )
+    job_rows.require_succeeded(fit, "its design is computed once it has succeeded")
+    assert fit.result is not None
     if not any(v is not None for v in (fit.result.get("intervals_90") or {}).values()):
         raise Problem(
             409,

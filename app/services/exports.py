@@ -19,8 +19,8 @@ from sqlalchemy.orm import Session
 
 from app.core.problems import Problem, not_found
 from app.db.orm import Job
-from app.db.repositories import Jobs
 from app.ingest.canonical import load_canonical, subject_rows
+from app.services import jobs as job_rows
 from app.services.beliefs import table_parquet
 from app.services.registry import spec_of, version_of_fit
 from app.storage import keys
@@ -71,16 +71,7 @@ def _export(
 ) -> Export:
     from models.inference.inference_data import ExportError
 
-    job = Jobs(session, lab_id, "fit").get(fit_id)  # another lab's id, or a made-up one: 404
-    if job.status != "succeeded" or not job.result:
-        raise Problem(
-            409,
-            "Fit not succeeded",
-            f"the fit is {job.status}; its exports are computed once it has succeeded",
-            slug="fit-not-succeeded",
-            fit=job.id,
-            fit_status=job.status,
-        )
+    job = job_rows.succeeded_fit(session, lab_id, fit_id, "its exports are computed once it has succeeded")
     key = keys.export_key(job.id, name)
     cached = store.exists(key)
     if cached:

@@ -15,7 +15,6 @@ The model's design and its evidence: docs/design/group-fits.md.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from typing import Any
@@ -220,8 +219,7 @@ def create(
     """Queue a group fit of a dataset of the lab: its cells, then their join (which waits for them).
     422 naming the field for a request the data or the model cannot serve, 429 past the lab's
     active-jobs quota (the group fit counts as one job)."""
-    digest = hashlib.sha256(body.model_dump_json().encode()).hexdigest()
-    request = IdempotentRequest(lab_id, CREATE_ENDPOINT, idempotency_key, digest)
+    request = IdempotentRequest.of_body(lab_id, CREATE_ENDPOINT, idempotency_key, body)
     replayed = replay(session, request)
     if replayed is not None:
         return replayed
@@ -291,9 +289,7 @@ def create(
 
 
 def get(session: Session, lab_id: str, group_fit_id: str) -> GroupFitOut:
-    job = _get(session, lab_id, group_fit_id)
-    job_rows.settle_family(session, job.id)  # its cells' latest progress (and a failure)
-    return group_fit_out(session.get(Job, job.id, populate_existing=True) or job)
+    return group_fit_out(job_rows.settled(session, _get(session, lab_id, group_fit_id)))
 
 
 def page(

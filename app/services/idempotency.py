@@ -5,9 +5,11 @@ transaction as the resource it answers for, and `replay` finds it for a retry.""
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Any
 
+from pydantic import BaseModel
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -34,6 +36,11 @@ class IdempotentRequest:
     endpoint: str
     key: str | None
     request_sha256: str
+
+    @classmethod
+    def of_body(cls, lab_id: str, endpoint: str, key: str | None, body: BaseModel) -> IdempotentRequest:
+        """A request whose identity is its JSON body (as validated)."""
+        return cls(lab_id, endpoint, key, hashlib.sha256(body.model_dump_json().encode()).hexdigest())
 
 
 def replay(session: Session, request: IdempotentRequest) -> Answer | None:

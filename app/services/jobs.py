@@ -34,8 +34,10 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, aliased, sessionmaker
 
 from app.core.broker import enqueue
+from app.core.ids import new_id
 from app.core.problems import Problem
 from app.db.orm import Job, utcnow
+from app.db.repositories import Jobs
 from app.services import quotas
 from app.services.idempotency import Answer, IdempotentRequest, remember
 
@@ -212,6 +214,26 @@ def submit(
     return answer
 
 
+def succeeded_fit(session: Session, lab_id: str, fit_id: str, why: str) -> Job:
+    """The lab's fit (404 for another lab's or an unknown id), succeeded (see require_succeeded)."""
+    return require_succeeded(Jobs(session, lab_id, "fit").get(fit_id), why)
+
+
+def require_succeeded(fit: Job, why: str, name_it: bool = False) -> Job:
+    """The fit, or 409 naming its status unless it has succeeded with a result; `why` ends the
+    detail: what needs the succeeded fit; `name_it`: the detail names the fit (one of several)."""
+    if fit.status != "succeeded" or not fit.result:
+        raise Problem(
+            409,
+            "Fit not succeeded",
+            f"{f'fit {fit.id}' if name_it else 'the fit'} is {fit.status}; {why}",
+            slug="fit-not-succeeded",
+            fit=fit.id,
+            fit_status=fit.status,
+        )
+    return fit
+
+
 def job_on_fit(
     fit: Job, *, id: str, kind: str, options: dict[str, Any], max_attempts: int, parent_id: str | None = None
 ) -> Job:
@@ -233,6 +255,27 @@ def job_on_fit(
         attempts=0,
         cancel_requested=False,
     )
+
+
+def settled(session: Session, job: Job) -> Job:
+    """A parent job as its children now have it (their latest progress, and a failure), re-read."""
+    settle_family(session, job.id)
+    return session.get(Job, job.id, populate_existing=True) or job
+
+
+def family_on_fit(
+    fit: Job, kind: str, options: dict[str, Any], child_kind: str, children: list[dict[str, Any]], max_attempts: int
+) -> list[Job]:
+    """A parent job about a fit and its children (a recovery check's replicates, a
+    cross-validation's folds), all on the fit's lab, dataset and ensemble, the parent's progress
+    rolled up from the children: [parent, *children], ready for `submit`."""
+    parent = job_on_fit(fit, id=new_id(), kind=kind, options=options, max_attempts=max_attempts)
+    rows = [
+        job_on_fit(fit, id=new_id(), kind=child_kind, parent_id=parent.id, options=o, max_attempts=max_attempts)
+        for o in children
+    ]
+    parent.progress = roll_up(rows)
+    return [parent, *rows]
 
 
 def job_of_fit(
@@ -309,10 +352,7 @@ def cancel(session: Session, job: Job) -> Job:
     job its children: a parent running on its children's behalf is cancelled once they stopped."""
     _cancel_where(session, or_(Job.id == job.id, Job.parent_id == job.id))
     session.commit()
-    settle_family(session, job.id)
-    refreshed = session.get(Job, job.id, populate_existing=True)
-    assert refreshed is not None  # rows are never removed, only marked deleted
-    return refreshed
+    return settled(session, job)
 
 
 def cancel_where(session: Session, which: ColumnElement[bool]) -> None:
@@ -540,6 +580,8 @@ ROLLUPS: dict[str, Rollup] = {
     "recovery-rep": Rollup(
         "replicates", "replicate", options=("replicate",), stage="fitting", stage_done="summarising"
     ),
+    # The folds of a cross-validation (app/services/cross_validations.py, worker/cross_validation.py).
+    "crossval-fold": Rollup("folds", "fold", options=("fold",), stage="fitting", stage_done="joining"),
     # The cells of a group fit (app/services/group_fits.py, worker/group.py).
     "group-cell": Rollup(
         "cells", "cell", options=("cell", "subject", "condition"), stage="fitting", stage_done="joining"

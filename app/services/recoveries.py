@@ -12,13 +12,11 @@ store, so a purge of the fit removes it.
 
 from __future__ import annotations
 
-import hashlib
 import json
 
 from celery import Celery
 from sqlalchemy.orm import Session
 
-from app.core.ids import new_id
 from app.core.problems import Problem
 from app.db.orm import Job
 from app.db.repositories import Jobs
@@ -59,42 +57,31 @@ def create(
     waits for them). 404 for another lab's fit, 409 for a fit that has not succeeded, 429 past the
     lab's active-jobs quota (the check counts as one job)."""
     endpoint = f"POST /v1/fits/{fit_id}/recovery"
-    digest = hashlib.sha256(body.model_dump_json().encode()).hexdigest()
-    request = IdempotentRequest(lab_id, endpoint, idempotency_key, digest)
+    request = IdempotentRequest.of_body(lab_id, endpoint, idempotency_key, body)
     replayed = replay(session, request)
     if replayed is not None:
         return replayed
-    fit = Jobs(session, lab_id, "fit").get(fit_id)
-    if fit.status != "succeeded" or not fit.result:
-        raise Problem(
-            409,
-            "Fit not succeeded",
-            f"the fit is {fit.status}; a recovery check simulates at its estimates, so it needs a succeeded fit",
-            slug="fit-not-succeeded",
-            fit=fit.id,
-            fit_status=fit.status,
-        )
-
-    def job(kind: str, parent_id: str | None, options: dict) -> Job:
-        return job_rows.job_on_fit(
-            fit, id=new_id(), kind=kind, parent_id=parent_id, options=options, max_attempts=max_attempts
-        )
-
-    parent = job(KIND, None, {"fit_id": fit.id, "replicates": body.replicates})
-    replicates = [job(REPLICATE_KIND, parent.id, {"fit_id": fit.id, "replicate": b}) for b in range(body.replicates)]
-    parent.progress = job_rows.roll_up(replicates)
+    fit = job_rows.succeeded_fit(
+        session, lab_id, fit_id, "a recovery check simulates at its estimates, so it needs a succeeded fit"
+    )
+    family = job_rows.family_on_fit(
+        fit,
+        KIND,
+        {"fit_id": fit.id, "replicates": body.replicates},
+        REPLICATE_KIND,
+        [{"fit_id": fit.id, "replicate": b} for b in range(body.replicates)],
+        max_attempts,
+    )
 
     def answer() -> Answer:
-        out = recovery_out(parent)
+        out = recovery_out(family[0])
         return Answer(202, json.loads(out.model_dump_json()), out.links["self"])
 
-    return job_rows.submit(session, celery, [parent, *replicates], request, answer, rules)
+    return job_rows.submit(session, celery, family, request, answer, rules)
 
 
 def get(session: Session, lab_id: str, recovery_id: str) -> RecoveryOut:
-    job = Jobs(session, lab_id, KIND).get(recovery_id)
-    job_rows.settle_family(session, job.id)  # its replicates' latest progress (and a failure)
-    return recovery_out(session.get(Job, job.id, populate_existing=True) or job)
+    return recovery_out(job_rows.settled(session, Jobs(session, lab_id, KIND).get(recovery_id)))
 
 
 def page(

@@ -861,7 +861,27 @@ function comparisonView(c, thisId, otherId) {
       ...(lr ? stat("df", String(t.df)) : stat("Trials", String(t.trials))),
       ...stat(lr ? "p value" : "p value (two-sided)", `${fmt(t.p_value, 3)}${range}`),
       ...stat("Δ log-likelihood (this − other)", `${fmt(c.log_likelihood_difference, 4)} ± ${fmt(c.monte_carlo_se, 2)}`),
-      ...stat("ΔAIC / ΔBIC (this − other)", `${fmt(c.aic_difference, 4)} / ${fmt(c.bic_difference, 4)}`)));
+      ...stat("ΔAIC / ΔBIC (this − other)", `${fmt(c.aic_difference, 4)} / ${fmt(c.bic_difference, 4)}`)),
+    crossValidatedView(c.cross_validated, name));
+}
+
+/** The two models on held-out trials, when both fits were cross-validated on the same folds
+ * (POST /v1/fits/{id}/cross-validation with the same folds and seed); else how to get it. */
+function crossValidatedView(cv, name) {
+  if (!cv) {
+    return h("p", { class: "hint", id: "comparison-cv" }, "Cross-validate both fits with the same folds and seed "
+      + "(irc cross-validate FIT --folds 5, or POST /v1/fits/{id}/cross-validation) to compare them on held-out trials too.");
+  }
+  const verdict = cv.better === "neither"
+    ? `On held-out trials neither predicts significantly better (${cv.folds} folds).`
+    : `On held-out trials ${name[cv.better]} predicts better (${cv.folds} folds).`;
+  return h("div", { id: "comparison-cv", dataset: { better: cv.better } },
+    h("p", { class: "verdict" }, h("strong", {}, verdict), ` Held-out Δℓ (this − other) `
+      + `${fmt(cv.log_likelihood_difference, 4)} ± ${fmt(cv.monte_carlo_se_of_difference, 2)} (Monte Carlo se); `
+      + `z ${fmt(cv.statistic, 3)}, p ${fmt(cv.p_value, 3)} over ${cv.trials} trials.`),
+    cv.decided_by_monte_carlo_error
+      ? h("p", { class: "notice warning", role: "status" }, "The Monte Carlo error decides the held-out verdict.")
+      : null);
 }
 
 const capital = (text) => text.charAt(0).toUpperCase() + text.slice(1);

@@ -86,21 +86,28 @@ def vuong(a: Mapping, b: Mapping, level: float = 0.05) -> dict:
     truth), with the Schwarz correction (k_a − k_b) ln(N) / 2 on the summed difference."""
     la = torch.tensor(a["per_trial_log_likelihood"], dtype=torch.float64)
     lb = torch.tensor(b["per_trial_log_likelihood"], dtype=torch.float64)
-    n = len(la)
-    d = la - lb
-    correction = 0.5 * (a["n_parameters"] - b["n_parameters"]) * math.log(n)
+    correction = 0.5 * (a["n_parameters"] - b["n_parameters"]) * math.log(len(la))
+    mc = math.hypot(a.get("log_likelihood_se") or 0.0, b.get("log_likelihood_se") or 0.0)
+    return {"test": "vuong", **paired_test(la - lb, correction, mc, level)}
+
+
+def paired_test(d: torch.Tensor, correction: float, monte_carlo_se: float, level: float) -> dict:
+    """The normal test on per-trial differences d = ℓ_a − ℓ_b (N,): z = (Σ d − correction) / (√N sd),
+    two-sided at `level`; `monte_carlo_se` is that of Σ d, and the verdict is said to be decided by
+    it when it changes within two of its standard errors. Vuong's test and the cross-validated
+    comparison (models/inference/crossval.py) share it."""
+    n = len(d)
     sd = float(d.std(correction=1)) if n > 1 else 0.0
     if sd == 0.0:
         raise NotComparable("the two fits give every trial the same log-likelihood", "fits")
     scale = math.sqrt(n) * sd
     z = (float(d.sum()) - correction) / scale
-    mc = math.hypot(a.get("log_likelihood_se") or 0.0, b.get("log_likelihood_se") or 0.0) / scale
+    mc = monte_carlo_se / scale
     p = 2.0 * normal_sf(abs(z))
     z_low, z_high = z - 2 * mc, z + 2 * mc
     crit = -_normal_quantile(level / 2)
     verdict = lambda x: "a" if x > crit else "b" if x < -crit else "neither"
     return {
-        "test": "vuong",
         "statistic": z,
         "p_value": p,
         "monte_carlo_se": mc,

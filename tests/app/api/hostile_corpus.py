@@ -361,17 +361,25 @@ def export(route: str):
     return send
 
 
-def recovery(body: bytes):
-    """POST /v1/fits/<ctx.fit>/recovery with this raw JSON body."""
+def on_fit(route: str, body: bytes):
+    """POST /v1/fits/<ctx.fit>/<route> (recovery, cross-validation) with this raw JSON body."""
 
     def send(ctx: Ctx):
         return ctx.client.post(
-            f"/v1/fits/{ctx.fit}/recovery",
+            f"/v1/fits/{ctx.fit}/{route}",
             content=body,
             headers={**ctx.headers, "Content-Type": "application/json"},
         )
 
     return send
+
+
+def recovery(body: bytes):
+    return on_fit("recovery", body)
+
+
+def cross_validation(body: bytes):
+    return on_fit("cross-validation", body)
 
 
 def group_fit(body: bytes):
@@ -1456,6 +1464,47 @@ CORPUS = [
     Bad("recovery-cancel-unknown", raw("POST", "/v1/recoveries/%00/cancel"), 404, ("no recovery",), "not-found"),
     Bad("recoveries-limit-zero", get("/v1/recoveries?limit=0"), 422, ("query.limit",), "invalid-request"),
     Bad("recoveries-status-unknown", get("/v1/recoveries?status=lost"), 422, ("query.status",), "invalid-request"),
+    # -- a cross-validation of a fit: the folds bounded (by the fit's trials too), the fit succeeded -----
+    *(
+        Bad(f"crossval-{name}", cross_validation(body), 422, says, slug, needs_dataset=True, setup=_fit_of_dataset)
+        for name, body, says, slug in (
+            ("one-fold", b'{"folds": 1}', ("folds", "greater than or equal to 2"), "invalid-request"),
+            ("too-many", b'{"folds": 21}', ("folds", "less than or equal to 20"), "invalid-request"),
+            ("folds-huge", b'{"folds": 1e308}', ("folds",), "invalid-request"),
+            ("folds-text", b'{"folds": "many"}', ("folds",), "invalid-request"),
+            ("seed-negative", b'{"folds": 2, "seed": -1}', ("seed",), "invalid-request"),
+            ("unknown-field", b'{"folds": 2, "replicates": 1}', ("replicates", "Extra inputs are not permitted"), None),
+            ("not-json", b'{"folds": ', ("JSON",), None),
+            ("a-list", b"[5]", ("object",), None),
+        )
+    ),
+    Bad(
+        "crossval-fit-not-succeeded",
+        cross_validation(b'{"folds": 2}'),
+        409,
+        ("the fit is queued",),
+        "fit-not-succeeded",
+        needs_dataset=True,
+        setup=_queued_fit,
+    ),
+    Bad(
+        "crossval-fit-id-nul", raw("POST", "/v1/fits/%00/cross-validation"), 404, ("no fit with that id",), "not-found"
+    ),
+    Bad(
+        "crossval-id-very-long",
+        get("/v1/cross-validations/" + "c" * 10_000),
+        404,
+        ("no cross-validation with",),
+        "not-found",
+    ),
+    Bad(
+        "crossval-cancel-unknown",
+        raw("POST", "/v1/cross-validations/%00/cancel"),
+        404,
+        ("no cross-validation",),
+        "not-found",
+    ),
+    Bad("crossvals-limit-zero", get("/v1/cross-validations?limit=0"), 422, ("query.limit",), "invalid-request"),
     # -- a group fit of a dataset's subjects: the model, the fixed values and the data checked ------------
     *(
         Bad(f"group-fit-{name}", group_fit(body), 422, says, slug, needs_dataset=True)

@@ -105,9 +105,10 @@ def test_another_labs_ids_answer_404_on_every_route(service, settings, lab_key, 
     fit = service.post("/v1/fits", json={"dataset": ds}, headers={"X-API-Key": lab_key}).json()["id"]
     with session_factory(settings.resolved_database_url)() as session:  # a training of lab A (admin work)
         lab_a = session.get(Job, fit).lab_id
-        training, recovery, group_fit = new_id(), new_id(), new_id()
+        training, recovery, cross_validation, group_fit = new_id(), new_id(), new_id(), new_id()
         session.add(Job(id=training, kind="train", lab_id=lab_a, options={}, ensemble_name="firefly"))
         session.add(Job(id=recovery, kind="recovery", lab_id=lab_a, dataset_id=ds, options={"fit_id": fit}))
+        session.add(Job(id=cross_validation, kind="crossval", lab_id=lab_a, dataset_id=ds, options={"fit_id": fit}))
         session.add(Job(id=group_fit, kind="group-fit", lab_id=lab_a, dataset_id=ds, options={}))
         session.commit()
     owned = {
@@ -115,6 +116,7 @@ def test_another_labs_ids_answer_404_on_every_route(service, settings, lab_key, 
         "fit_id": fit,
         "training_id": training,
         "recovery_id": recovery,
+        "cross_validation_id": cross_validation,
         "group_fit_id": group_fit,
     }
     # The ensemble registry is shared by all labs; keys and labs are the operator's, whichever lab
@@ -147,6 +149,8 @@ def test_another_labs_ids_answer_404_on_every_route(service, settings, lab_key, 
         "POST /v1/fits/{fit_id}/cancel",
         "GET /v1/recoveries/{recovery_id}",
         "POST /v1/fits/{fit_id}/recovery",
+        "GET /v1/cross-validations/{cross_validation_id}",
+        "POST /v1/fits/{fit_id}/cross-validation",
         "GET /v1/fits/{fit_id}/design",
         "GET /v1/fits/{fit_id}/design.png",
         "GET /v1/group-fits/{group_fit_id}",

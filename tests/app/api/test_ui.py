@@ -476,6 +476,7 @@ def test_a_fit_page_compares_it_and_checks_its_design(browser, served_api_only, 
     from app.db.session import session_factory
     from app.services.jobs import settle_family
     from tests.app.api.test_comparisons import _finish, _per_trial, _result
+    from tests.app.api.test_cross_validations import _cross_validated
     from tests.helpers.api import upload
     from tests.helpers.jobs import run_here
     from worker.recovery import run_recovery
@@ -512,6 +513,9 @@ def test_a_fit_page_compares_it_and_checks_its_design(browser, served_api_only, 
         )
         old = fit({k: v for k, v in _result({}, _per_trial(5)).items() if k != "per_trial_log_likelihood"})
         queued = fit(None)  # not succeeded: not offered
+        # a and b cross-validated on the same folds: a predicts every held-out trial better.
+        for fit_id, per_trial in ((a, big), (b, small)):
+            assert _cross_validated(api, settings, key, fit_id, per_trial)["status"] == "succeeded"
         other_check = api.post(f"/v1/fits/{b}/recovery", json={"replicates": 2})  # b's: not listed on a's page
         assert other_check.status_code == 202, other_check.text
         expected = api.post("/v1/comparisons", json={"fits": [a, b]}).json()
@@ -572,9 +576,13 @@ def test_a_fit_page_compares_it_and_checks_its_design(browser, served_api_only, 
         assert "likelihood-ratio (nested" in test and f"{expected['test']['statistic']:.4g} ± " in test
         assert re.search(r"df\s+1\b", test) and "p value" in test
         assert not d.find_elements(By.ID, "comparison-mc")  # the data decide this one
+        held_out = d.find_element(By.ID, "comparison-cv")
+        assert held_out.get_attribute("data-better") == expected["cross_validated"]["better"] == "a"
+        assert held_out.text.startswith(f"On held-out trials this fit ({a[:8]}) predicts better (3 folds).")
 
         compare(close, "the comparison with close")
         wait(lambda: "Monte Carlo error decides" in d.find_element(By.ID, "comparison-mc").text, what="the note")
+        assert d.find_element(By.ID, "comparison-cv").text.startswith("Cross-validate both fits")  # close has none
         assert d.find_element(By.CSS_SELECTOR, "#comparison .comparison").get_attribute("data-better") == "a"
 
         Select(d.find_element(By.ID, "compare-with")).select_by_value(old)

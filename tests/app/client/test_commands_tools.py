@@ -1,10 +1,11 @@
-"""`irc beliefs`, `irc export`, `irc compare`, `irc recovery` and `irc purge` (app/client/commands.py)
+"""`irc beliefs`, `irc export`, `irc compare`, `irc recovery`, `irc cross-validate` and `irc purge`
+(app/client/commands.py)
 against the real service in the test process: the app on a migrated database (the `service`
 fixture), which the commands' Client reaches through a transport that hands it each request, and
 the worker's job bodies, run here as the worker runs them (tests/helpers/jobs.py) whenever the
 client pauses between polls. So the commands upload, fit, compute beliefs and fit a recovery
-check's replicates for real, without a worker process and without waiting on a clock. Fits use
-the cheap options of the other client tests."""
+check's replicates and a cross-validation's folds for real, without a worker process and without
+waiting on a clock. Fits use the cheap options of the other client tests."""
 
 from __future__ import annotations
 
@@ -40,11 +41,19 @@ class InProcess:
 
     def __init__(self, service, settings):
         from worker.beliefs import run_beliefs
+        from worker.cross_validation import run_cross_validation, run_fold
         from worker.fit import run_fit
         from worker.recovery import run_recovery, run_replicate
 
         self.service, self.settings = service, settings
-        self.bodies = {"fit": run_fit, "beliefs": run_beliefs, "recovery-rep": run_replicate, "recovery": run_recovery}
+        self.bodies = {
+            "fit": run_fit,
+            "beliefs": run_beliefs,
+            "recovery-rep": run_replicate,
+            "recovery": run_recovery,
+            "crossval-fold": run_fold,
+            "crossval": run_cross_validation,
+        }
         self.held: list[str] = []
         self.pauses = 0
 
@@ -195,7 +204,7 @@ def test_beliefs_and_exports_of_a_fit(irc, here, lab_key, dataset, simulated, tm
 
 
 @SQLITE
-def test_compare_gives_a_verdict_per_pair(irc, lab_key, here, dataset):
+def test_compare_gives_a_verdict_per_pair_and_on_held_out_trials(irc, lab_key, here, dataset):
     free = _fit(irc, dataset)
     nested = _fit(irc, dataset, "--fix", "action_cost_w=0.05")
     other = _fit(irc, dataset, "--fix", "gain_w=1.5")
@@ -223,6 +232,38 @@ def test_compare_gives_a_verdict_per_pair(irc, lab_key, here, dataset):
     assert _error(*irc("compare", free, UNKNOWN)).startswith("irc: error: Not found: ")
     line = _error(*irc("compare", free, nested, UNKNOWN))
     assert line.startswith(f"irc: error: comparing {free} with {UNKNOWN}: Not found: ")
+
+    # Cross-validated on the same folds, the two are compared on held-out trials too.
+    assert comparison["cross_validated"] is None  # none yet
+    status, out, err = irc("cross-validate", free, "--folds", "2", "--seed", "4")
+    assert status == 0, err
+    table = out.splitlines()
+    assert table[0].split()[:2] == ["fold", "trials"] and [line.split()[:2] for line in table[1:]] == [
+        ["0", "12"],
+        ["1", "12"],
+    ]
+    lines = err.strip().splitlines()
+    assert lines[0] == f"cross-validation of fit {free}: queued, 0 of 2 folds fitted"
+    cv_id = lines[-1].split()[1]
+    assert lines[-1].startswith(f"cross-validation {cv_id} of fit {free}: succeeded, held-out log-likelihood ")
+    stored = here.get(f"/v1/cross-validations/{cv_id}", lab_key).json()["result"]
+    assert len(stored["per_trial_log_likelihood"]) == 24 and stored["split_seed"] == 4
+    assert stored["log_likelihood"] == pytest.approx(sum(stored["per_trial_log_likelihood"]))
+
+    status, out, err = irc("cross-validate", nested, "--folds", "2", "--seed", "4", "--json", "--quiet")
+    assert status == 0 and err.count("\n") == 1, err  # no progress lines, the closing one only
+    assert json.loads(out)["status"] == "succeeded"
+    status, out, err = irc("compare", free, nested)
+    assert status == 0, err
+    pair, row = out.splitlines()[-2:]
+    assert pair.startswith("1 vs 2") and row.split("  ")[0].strip() == "" and "cross-validated (2 folds)" in row, out
+    assert "predicts held-out trials better" in row or "neither predicts better" in row
+
+    status, out, err = irc("cross-validate", free, "--folds", "3", "--no-wait")
+    assert status == 0 and len(out.split()) == 1 and f"GET /v1/cross-validations/{out.strip()}" in err
+    line = _error(*irc("cross-validate", free, "--folds", "25"))
+    assert "folds" in line  # the server's 422 names the field
+    assert _error(*irc("cross-validate", UNKNOWN)).startswith("irc: error: Not found: ")
 
 
 @SQLITE
