@@ -18,8 +18,10 @@ import numpy as np
 import torch
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.core.ids import new_id
 from app.db.orm import Dataset, Job
 from app.ingest.canonical import load_canonical, subject_rows
+from app.services import jobs as job_rows
 from app.services import purge, reports
 from app.services.registry import load_ensemble, version_of_fit
 from app.storage import keys
@@ -27,12 +29,13 @@ from app.storage.store import Store
 from models.agent.bundle import Ensemble
 from models.data.trials import Trials, from_columns
 from models.inference.result import json_safe
-from worker.lease import Followed, JobLease, LeaseLost, ReportLease, write_progress
+from worker.lease import Followed, HandOff, JobLease, LeaseLost, ReportLease, write_progress
 
 log = logging.getLogger("irc.worker")
 # The report's likelihood surface: the two gains on an 11 × 11 grid (few particles, ≤ 200 trials).
 REPORT_SURFACE = ("gain_v", "gain_w")
 REPORT_SURFACE_N = 11
+BOOTSTRAP_KIND = "bootstrap-rep"  # a fit's bootstrap replicate (a child job of the fit)
 
 
 def fit_options(options: dict[str, Any]) -> Any:
@@ -54,12 +57,37 @@ def fit_options(options: dict[str, Any]) -> Any:
     ).resolved()
 
 
-def run_fit(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: Store) -> dict[str, Any] | Followed:
-    """The fit; its result, followed by its report unless the options say `"report": false`."""
+def run_fit(
+    job: Job, lease: JobLease, sessions: sessionmaker[Session], store: Store
+) -> dict[str, Any] | Followed | HandOff:
+    """The fit; its result, followed by its report unless the options say `"report": false`.
+
+    With `bootstrap` B, the fit hands off to B replicate jobs (kind `bootstrap-rep`, on any fit
+    worker) once its estimates exist, and runs again as their join: the bootstrap's intervals from
+    the replicates' refits, then the report. Every replicate has its own seed, so the answer does
+    not depend on which worker ran which."""
     ensemble, trials = fit_inputs(job, sessions, store)
     options = fit_options(job.options)
     progress = FitProgress(options, lambda p: write_progress(sessions, lease, job.id, json_safe(p)))
-    out = _fit(job, ensemble, trials, options, lease, progress)
+    replicates = int(job.options.get("bootstrap", 0))
+    with sessions() as session:
+        rows = job_rows.children(session, job.id)
+    if rows:  # the join of the bootstrap's replicates
+        out = _joined_bootstrap(job, rows)
+    else:
+        out = _fit(job, ensemble, trials, options, lease, progress)
+        if replicates:
+            children = [
+                job_rows.job_on_fit(
+                    job,
+                    id=new_id(),
+                    kind=BOOTSTRAP_KIND,
+                    options={"fit_id": job.id, "replicate": b},
+                    max_attempts=job.max_attempts,
+                )
+                for b in range(replicates)
+            ]
+            return HandOff(out, children)
     if not job.options.get("report", True):
         out["report"] = None  # not asked for; the surface endpoint still computes on demand
         store.put(keys.fit_result_key(job.id), json.dumps(out, indent=1).encode())
@@ -83,6 +111,45 @@ def run_fit(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: S
         )
 
     return Followed(out, after)
+
+
+def _joined_bootstrap(job: Job, rows: list[Job]) -> dict[str, Any]:
+    """The fit's result (kept on its row when it handed off) with its bootstrap from the replicates."""
+    from models.inference.bootstrap import summarise_bootstrap
+
+    if job.result is None or any(r.result is None for r in rows):
+        raise RuntimeError("the fit's bootstrap replicates are not all fitted")
+    out = dict(job.result)
+    refits = [r.result for r in rows if r.result is not None]
+    wall = sum(float(r.get("wall_s") or 0.0) for r in refits)
+    summary = summarise_bootstrap(out["estimates"], list(out["free"]), refits, wall, len({r.lease_owner for r in rows}))
+    out["bootstrap"] = json_safe(summary)
+    return out
+
+
+def run_bootstrap_replicate(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: Store) -> dict[str, Any]:
+    """Replicate b of a fit's bootstrap: simulated at its θ̂ and motor noise with its trials' starts,
+    refitted from θ̂ (models.inference.bootstrap.bootstrap_replicate)."""
+    from models.inference.bootstrap import bootstrap_replicate
+
+    fit = fit_of_job(job, sessions, "bootstrap replicate")
+    assert fit.result is not None
+    ensemble, trials = fit_inputs(fit, sessions, store)
+    options = fit_options(fit.options)
+    t0 = time.monotonic()
+    progress = FitProgress(  # rolled up into the fit's row as it goes
+        options, lambda p: write_progress(sessions, lease, job.id, json_safe(p), parent_id=job.parent_id)
+    )
+    refit = bootstrap_replicate(
+        ensemble,
+        trials,
+        fit.result,
+        int(job.options["replicate"]),
+        options,
+        progress=progress.iteration,
+        should_cancel=lease.should_stop,
+    )
+    return json_safe({**refit, "replicate": int(job.options["replicate"]), "wall_s": round(time.monotonic() - t0, 2)})
 
 
 def build_fit_report(
@@ -144,8 +211,9 @@ def _discard_if_purged(job: Job, sessions: sessionmaker[Session], store: Store) 
 
 class FitProgress:
     """The fit's progress as its row shows it: the phase (`em`, `sensory check`, `scoring`,
-    `intervals`, `goodness of fit`, `bootstrap`, `report`), its `step` and its cap `steps`, so that
-    step ≤ steps always holds, with the phase's numbers (log-likelihood, θ, σ_a, …). An EM run's
+    `intervals`, `goodness of fit`, `report`; a bootstrap's replicates are child jobs, rolled up
+    as `bootstrap`), its `step` and its cap `steps`, so that step ≤ steps always holds, with the
+    phase's numbers (log-likelihood, θ, σ_a, …). An EM run's
     steps are its iterations (the multi-start's short runs: `start_iterations` each; the main run
     and a sensory hypothesis's continued run: `max_iterations`; the sensory check's short runs:
     `sensory_check_iterations`); scoring's steps count on over its approach, up to
@@ -230,20 +298,6 @@ class FitProgress:
             }
         )
 
-    def bootstrap(self, replicate: int, of: int, result: Any) -> None:
-        self.write(
-            {
-                "stage": "bootstrap",
-                "phase": "bootstrap",
-                "step": replicate,
-                "steps": of,
-                "replicate": replicate,
-                "of": of,
-                "theta": result.theta,
-                "log_likelihood": result.log_likelihood,
-            }
-        )
-
     def report(self, section: str) -> dict[str, Any]:
         """The report's progress as it reaches `section` (written by the caller: the row is finished)."""
         self._sections += 1
@@ -297,25 +351,15 @@ def fit_inputs(
 def _fit(
     job: Job, ensemble: Ensemble, trials: Trials, options: Any, lease: JobLease, progress: FitProgress
 ) -> dict[str, Any]:
-    """The fit (and its bootstrap), reporting progress by phase; its result as the API serves it."""
-    from models.inference import fit, parametric_bootstrap
+    """The fit, reporting progress by phase; its result as the API serves it (its bootstrap, when
+    asked for, runs as child jobs: run_fit)."""
+    from models.inference import fit
 
     progress.write({"stage": "starting", "n_trials": trials.n})
     torch.manual_seed(options.seed)
     result = fit(
         ensemble, trials, options, progress=progress.iteration, should_cancel=lease.should_stop, on_phase=progress.begin
     )
-    replicates = job.options.get("bootstrap", 0)
-    if replicates:
-        result.bootstrap = parametric_bootstrap(
-            ensemble,
-            trials,
-            result,
-            replicates,
-            options,
-            should_cancel=lease.should_stop,
-            progress=lambda e: progress.bootstrap(e["bootstrap_replicate"], e["of"], result),
-        )
     out: dict[str, Any] = result.to_json(
         n_trials=trials.n,
         units={c.name: c.unit for c in ensemble.spec.theta},

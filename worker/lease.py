@@ -49,6 +49,17 @@ class Followed:
     after: Callable[[float, float], None]
 
 
+@dataclass(frozen=True)
+class HandOff:
+    """A body's first phase is done and the rest runs as child jobs: the row keeps `result` so far
+    and waits, leaseless, for `children` (new Job rows, queued by app.services.jobs.hand_off); once
+    every child has succeeded the job is rung and claimed again, and its body runs as the join
+    (it finds its children succeeded). A fit's bootstrap replicates run this way."""
+
+    result: dict[str, Any]
+    children: list[Any]
+
+
 def new_owner() -> str:
     """This process's name on the rows it leases: host, pid and a random part."""
     return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"

@@ -1,14 +1,16 @@
 """Tasks `irc.fit`, `irc.train`, `irc.train_member`, `irc.beliefs`, `irc.design`,
-`irc.recovery_replicate`, `irc.recovery`, `irc.crossval_fold`, `irc.crossval`, `irc.group_cell` and
-`irc.group_fit`: claim the job row, heartbeat its lease, run, write the result (and then, for a fit,
-build its report: see `Followed`).
+`irc.recovery_replicate`, `irc.recovery`, `irc.crossval_fold`, `irc.crossval`,
+`irc.bootstrap_replicate`, `irc.group_cell` and `irc.group_fit`: claim the job row, heartbeat its
+lease, run, write the result (and then, for a fit, build its report: see `Followed`).
 
 A duplicate delivery (the row is already claimed or finished) exits at once; a task that lost its
 lease stops writing (every write is fenced by the lease owner); cancellation is checked between
 EM iterations (fits) and between vector steps (trainings). After a child job (an ensemble
-training's member, a recovery check's replicate, a cross-validation's fold, a group fit's cell)
-its parent is brought up to date (a failure fails it) and, once every child has succeeded, its
-doorbell rung: the parent's own run is the join.
+training's member, a fit's bootstrap replicate, a recovery check's replicate, a cross-validation's
+fold, a group fit's cell) its parent is brought up to date (a failure fails it) and, once every
+child has succeeded, its doorbell rung: the parent's own run is the join. A body may hand its job
+off to children it makes (`HandOff`: a fit with a bootstrap): the row then waits for them like any
+parent, and the same body runs again as the join.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.broker import (
     BELIEFS_TASK,
+    BOOTSTRAP_REPLICATE_TASK,
     CROSSVAL_FOLD_TASK,
     CROSSVAL_TASK,
     DESIGN_TASK,
@@ -43,11 +46,11 @@ from app.services import purge, quotas, reports
 from app.services.stores import open_store
 from app.storage.store import Store
 from worker.celery_app import app, settings
-from worker.lease import Followed, JobLease, Lease, LeaseLost, new_owner
+from worker.lease import Followed, HandOff, JobLease, Lease, LeaseLost, new_owner
 
 log = logging.getLogger("irc.worker")
 
-JobBody = Callable[[Job, JobLease, sessionmaker[Session], Store], "dict[str, Any] | Followed"]
+JobBody = Callable[[Job, JobLease, sessionmaker[Session], Store], "dict[str, Any] | Followed | HandOff"]
 
 
 class CancelledBeforeStart(Exception):
@@ -90,12 +93,15 @@ def _run_claimed(
     log.info("job %s: claimed by %s (attempt %d)", job_id, owner, job.attempts)
     status, result, error = "failed", None, None
     followed: Followed | None = None
+    handed: HandOff | None = None
     try:
         with Lease(sessions, job_id, owner, heartbeat_seconds, lease_seconds) as lease:
             if job.cancel_requested:
                 raise CancelledBeforeStart(job_id)
             out = body(job, lease, sessions, store)
-            if isinstance(out, Followed):
+            if isinstance(out, HandOff):
+                handed = out
+            elif isinstance(out, Followed):
                 followed, result = out, out.result
             else:
                 result = out
@@ -112,6 +118,14 @@ def _run_claimed(
         else:
             log.error("job %s failed:\n%s", job_id, traceback.format_exc())
             error = {"title": type(e).__name__, "detail": str(e) or type(e).__name__}
+    if handed is not None and status == "succeeded":
+        with sessions() as session:
+            if job_rows.hand_off(session, job_id, owner, handed.result, handed.children, app):
+                log.info("job %s: waits for its %d child jobs", job_id, len(handed.children))
+                return "handed-off"
+        log.warning("job %s: its lease had moved on; its child jobs were not queued", job_id)
+        discard_if_purged(sessions, store, job)
+        return "lease-lost"
     with sessions() as session:
         if followed is not None and status == "succeeded":
             assert result is not None
@@ -238,6 +252,14 @@ def recovery_task(job_id: str) -> str:
     from worker.recovery import run_recovery
 
     return run_job(job_id, run_recovery)
+
+
+@job_task(BOOTSTRAP_REPLICATE_TASK, settings.fit_soft_time_limit_s)
+def bootstrap_replicate_task(job_id: str) -> str:
+    """One parametric-bootstrap replicate of a fit (a child job; the fit's task joins them: worker/fit.py)."""
+    from worker.fit import run_bootstrap_replicate
+
+    return run_job(job_id, run_bootstrap_replicate)
 
 
 @job_task(CROSSVAL_FOLD_TASK, settings.fit_soft_time_limit_s)

@@ -15,6 +15,8 @@ BELIEFS_TASK = "irc.beliefs"  # a fit's belief table: on the fits' queue, so eve
 DESIGN_TASK = "irc.design"  # a fit's experiment design: on the fits' queue too
 # A recovery check of a fit: its replicates (fits of simulated data) and their join, on the fits' queue.
 RECOVERY_TASK, RECOVERY_REPLICATE_TASK = "irc.recovery", "irc.recovery_replicate"
+# A fit's parametric-bootstrap replicates: child jobs of the fit, whose own task joins them.
+BOOTSTRAP_REPLICATE_TASK = "irc.bootstrap_replicate"
 # A cross-validation of a fit's model: its folds (fits of the other folds' trials) and their join.
 CROSSVAL_TASK, CROSSVAL_FOLD_TASK = "irc.crossval", "irc.crossval_fold"
 # A group fit: its cells (a fit per subject, or per subject and condition) and their join, on the fits' queue.
@@ -28,6 +30,7 @@ QUEUES = {
     RECOVERY_TASK: "fit",
     RECOVERY_REPLICATE_TASK: "fit",
     CROSSVAL_TASK: "fit",
+    BOOTSTRAP_REPLICATE_TASK: "fit",
     CROSSVAL_FOLD_TASK: "fit",
     GROUP_FIT_TASK: "fit",
     GROUP_CELL_TASK: "fit",
@@ -42,6 +45,7 @@ TASKS = {
     "recovery": RECOVERY_TASK,
     "recovery-rep": RECOVERY_REPLICATE_TASK,
     "crossval": CROSSVAL_TASK,
+    "bootstrap-rep": BOOTSTRAP_REPLICATE_TASK,
     "crossval-fold": CROSSVAL_FOLD_TASK,
     "group-fit": GROUP_FIT_TASK,
     "group-cell": GROUP_CELL_TASK,

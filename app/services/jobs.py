@@ -178,6 +178,41 @@ def finish(
     return rc == 1
 
 
+def hand_off(
+    session: Session, job_id: str, owner: str, result: dict[str, Any], children: list[Job], celery: Celery | None
+) -> bool:
+    """The running job held by `owner` waits for children it made (a fit's bootstrap replicates):
+    in one transaction the row keeps `result` so far and stays running with no lease — a parent
+    running on its children's behalf, claimable again (its join) once every child has succeeded —
+    its attempts start again for the join, and the children are queued; then their doorbells ring
+    (with `celery`; None: the caller runs them). False, and nothing written, when the lease had
+    moved on."""
+    now = utcnow()
+    for child in children:
+        child.parent_id, child.enqueued_at = job_id, now
+    rc = _changed(
+        session,
+        update(Job)
+        .where(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
+        .values(
+            result=result,
+            lease_owner=None,
+            lease_expires_at=None,
+            attempts=0,
+            updated_at=now,
+            progress={**roll_up(children), "updated_at": now.isoformat()},
+        ),
+    )
+    if rc != 1:
+        session.rollback()
+        return False
+    session.add_all(children)
+    session.commit()
+    for child in children if celery is not None else ():
+        _ring(session, celery, child)
+    return True
+
+
 # -- the API's side: submit, cancel, what a job shows ----------------------------------------------
 
 
@@ -564,6 +599,7 @@ class Rollup:
     maxima: tuple[str, ...] = ("eta_s",)
     stage: str = "running"
     stage_done: str = "joining"
+    phase: str | None = None  # with one, also `phase`, `step` (children done) of `steps`, and `replicate` of `of`
 
 
 ROLLUPS: dict[str, Rollup] = {
@@ -579,6 +615,16 @@ ROLLUPS: dict[str, Rollup] = {
     # The replicates of a fit's recovery check (app/services/recoveries.py, worker/recovery.py).
     "recovery-rep": Rollup(
         "replicates", "replicate", options=("replicate",), stage="fitting", stage_done="summarising"
+    ),
+    # A fit's bootstrap replicates (worker/fit.py): the fit's own progress shape for its bootstrap
+    # phase (phase, step of steps; replicate of `of` for older clients).
+    "bootstrap-rep": Rollup(
+        "replicates",
+        "replicate",
+        options=("replicate",),
+        stage="bootstrap",
+        stage_done="summarising",
+        phase="bootstrap",
     ),
     # The folds of a cross-validation (app/services/cross_validations.py, worker/cross_validation.py).
     "crossval-fold": Rollup("folds", "fold", options=("fold",), stage="fitting", stage_done="joining"),
@@ -627,6 +673,8 @@ def roll_up(rows: list[Job]) -> dict[str, Any]:
         f"{rollup.label}_done": done,
         f"{rollup.label}_running": statuses.count("running"),
     }
+    if rollup.phase is not None:
+        out.update(phase=rollup.phase, step=done, steps=len(rows), replicate=done, of=len(rows))
     for key in rollup.sums:
         values = [i[key] for i in items if _number(i.get(key))]
         out[key] = sum(values) if values else None

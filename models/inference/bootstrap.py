@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import torch
 
@@ -63,12 +63,10 @@ def parametric_bootstrap(
     `draws`: `theta` (free component → B estimates) and `motor_noise` (channel → B estimates), in
     replicate order (what models.inference.inference_data exports as draws).
     """
-    spec = ensemble.spec
     if replicates < 2:
         raise ValueError("bootstrap needs at least 2 replicates")
     if workers < 1:
         raise ValueError("workers must be at least 1")
-    theta_hat = spec.theta_vector(result.theta)
     estimates: dict[int, dict] = {}
     t0 = time.monotonic()
 
@@ -84,23 +82,30 @@ def parametric_bootstrap(
             done(b, bootstrap_replicate(ensemble, trials, result, b, options))
     else:
         _bootstrap_in_processes(ensemble, trials, result, replicates, options, workers, done, should_cancel)
-    est = torch.tensor(
-        [[estimates[b]["theta"][name] for name in result.free] for b in range(replicates)], dtype=torch.float64
-    )
+    refits = [estimates[b] for b in range(replicates)]
+    return summarise_bootstrap(result.theta, list(result.free), refits, time.monotonic() - t0, workers)
+
+
+def summarise_bootstrap(
+    theta: Mapping[str, float], free: list[str], refits: list[dict], wall_s: float, workers: int
+) -> dict:
+    """The bootstrap's 90 % percentile intervals, std and bias of the free components, and the refits
+    as `draws`, from the refits in replicate order (bootstrap_replicate's outputs, computed here or
+    as separate jobs). theta: θ̂, the point the replicates were simulated at."""
+    est = torch.tensor([[r["theta"][name] for name in free] for r in refits], dtype=torch.float64)
     lo = torch.quantile(est, 0.05, dim=0)
     hi = torch.quantile(est, 0.95, dim=0)
+    channels = list(refits[0]["motor_noise"]) if refits else []
     return {
-        "replicates": replicates,
-        "intervals": {n: (float(lo[j]), float(hi[j])) for j, n in enumerate(result.free)},
-        "std": {n: float(est[:, j].std()) for j, n in enumerate(result.free)},
-        "bias": {n: float(est[:, j].mean() - theta_hat[spec.index(n)]) for j, n in enumerate(result.free)},
-        "wall_s": time.monotonic() - t0,
+        "replicates": len(refits),
+        "intervals": {n: (float(lo[j]), float(hi[j])) for j, n in enumerate(free)},
+        "std": {n: float(est[:, j].std()) for j, n in enumerate(free)},
+        "bias": {n: float(est[:, j].mean() - float(theta[n])) for j, n in enumerate(free)},
+        "wall_s": wall_s,
         "workers": workers,
         "draws": {
-            "theta": {n: est[:, j].tolist() for j, n in enumerate(result.free)},
-            "motor_noise": {
-                c: [float(estimates[b]["motor_noise"][c]) for b in range(replicates)] for c in result.motor_noise
-            },
+            "theta": {n: est[:, j].tolist() for j, n in enumerate(free)},
+            "motor_noise": {c: [float(r["motor_noise"][c]) for r in refits] for c in channels},
         },
     }
 
@@ -138,24 +143,41 @@ def _bootstrap_in_processes(
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def bootstrap_replicate(ensemble: Ensemble, trials: Trials, result: FitResult, b: int, options: FitOptions) -> dict:
-    """One replicate: simulate from θ̂, refit from θ̂. Returns the refit's θ and motor noise, named:
+def bootstrap_replicate(
+    ensemble: Ensemble,
+    trials: Trials,
+    result: FitResult | Mapping,
+    b: int,
+    options: FitOptions,
+    progress: Callable[[dict], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+) -> dict:
+    """One replicate: simulate from θ̂, refit from θ̂. result: the fit (a FitResult, or its result as
+    the API serves it: `estimates`, `motor_noise`, `fixed`); progress and should_cancel go to the
+    refit. Returns the refit's θ and motor noise, named:
     {"theta": {component: value}, "motor_noise": {channel: std}}."""
     spec = ensemble.spec
+    if isinstance(result, FitResult):
+        theta, noise, fixed = result.theta, result.motor_noise, result.fixed
+    else:
+        theta, noise, fixed = result["estimates"], result["motor_noise"], result.get("fixed") or {}
+    theta = {k: float(v) for k, v in theta.items()}
     gen = torch.Generator().manual_seed(options.seed * 100_003 + b + 1)
-    motor = (result.motor_noise["action_v"], result.motor_noise["action_w"])
-    sim = simulate_like(ensemble, trials, spec.theta_vector(result.theta), motor, gen)
+    motor = (float(noise["action_v"]), float(noise["action_w"]))
+    sim = simulate_like(ensemble, trials, spec.theta_vector(theta), motor, gen)
     refit = fit(
         ensemble,
         sim,
         options.replaced(
-            start=result.theta,
+            start=theta,
             starts=1,
-            fixed=result.fixed,
+            fixed={k: float(v) for k, v in fixed.items()},
             uncertainty=False,
             seed=options.seed * 100_003 + b + 1,
             sigma_a_start=motor,
         ),
+        progress=progress,
+        should_cancel=should_cancel,
     )
     return {"theta": refit.theta, "motor_noise": refit.motor_noise}
 

@@ -20,10 +20,13 @@ class HeldLease:
 
 def run_here(settings: Any, job_id: str, body: Callable[..., Any]) -> str:
     """Claim the job, run `body(job, lease, sessions, store)`, finish it as succeeded with the body's
-    result or as failed with its error, and settle its parent if it has one; returns the status."""
+    result or as failed with its error, and settle its parent if it has one; returns the status. A
+    body that hands off to children (worker.lease.HandOff) leaves them queued, unrung, and the job
+    waiting for them: "handed-off"."""
     from app.db.session import session_factory
-    from app.services.jobs import claim, finish, settle_family
+    from app.services.jobs import claim, finish, hand_off, settle_family
     from app.storage.store import LocalStore
+    from worker.lease import HandOff
 
     sessions = session_factory(settings.resolved_database_url)
     with sessions() as session:
@@ -35,6 +38,10 @@ def run_here(settings: Any, job_id: str, body: Callable[..., Any]) -> str:
         result = body(job, HeldLease, sessions, LocalStore(settings.resolved_artifact_dir))
     except Exception as e:
         status, error = "failed", {"title": type(e).__name__, "detail": str(e)}
+    if isinstance(result, HandOff):
+        with sessions() as session:
+            assert hand_off(session, job_id, OWNER, result.result, result.children, None)
+        return "handed-off"
     with sessions() as session:
         assert finish(session, job_id, OWNER, status, result=result, error=error)
         if job.parent_id is not None:

@@ -84,8 +84,10 @@ class _Lease:
         return False
 
 
-def _claimed_fit(service, settings, simulated_csv, lab, options=None):
-    """A queued fit of the simulated dataset, claimed in-process: (key, job, sessions, store)."""
+def _claimed_fit(service, settings, simulated_csv, lab, options=None, claimed=True):
+    """A queued fit of the simulated dataset, claimed in-process (unless `claimed` is false):
+    (key, job, sessions, store)."""
+    from app.db.orm import Job
     from app.db.session import session_factory
     from app.services import jobs as job_rows
     from app.storage.store import LocalStore
@@ -97,7 +99,7 @@ def _claimed_fit(service, settings, simulated_csv, lab, options=None):
     ).json()
     sessions = session_factory(settings.resolved_database_url)
     with sessions() as session:
-        job = job_rows.claim(session, fit["id"], "test-owner", 60)
+        job = job_rows.claim(session, fit["id"], "test-owner", 60) if claimed else session.get(Job, fit["id"])
         session.expunge(job)
     return key, job, sessions, LocalStore(settings.resolved_artifact_dir)
 
@@ -258,11 +260,10 @@ def test_each_phase_reports_its_own_step_of_its_own_cap():
     for j in (1, 2):
         p.iteration({**base, "phase": "refine", "start": None, "step": j, "iteration": n + j})
     p.begin({"phase": "goodness of fit", "step": 0, "steps": 1})
-    p.bootstrap(2, 4, type("R", (), {"theta": {}, "log_likelihood": -1.0})())
     reported = [*written, *(p.report(name) for name in ("estimates", "convergence", "surface"))]
     assert all(0 <= w["step"] <= w["steps"] for w in reported), [(w["phase"], w["step"], w["steps"]) for w in reported]
     phases = [w["phase"] for w in reported]
-    assert set(phases) == {"em", "sensory check", "scoring", "intervals", "goodness of fit", "bootstrap", "report"}
+    assert set(phases) == {"em", "sensory check", "scoring", "intervals", "goodness of fit", "report"}
     em = [(w["step"], w["steps"]) for w in reported if w["phase"] == "em" and w["start"] is None]
     assert em == [(1, 3), (2, 3), (3, 3)]
     starts = [(w["start"], w["step"], w["steps"]) for w in reported if w["phase"] == "em" and w["start"] is not None]
@@ -277,3 +278,56 @@ def test_each_phase_reports_its_own_step_of_its_own_cap():
     last_em = next(w for w in reversed(reported) if w["phase"] == "scoring")
     assert last_em["iteration"] > last_em["max_iterations"] == 3 and last_em["stage"] == "em"
     assert reported[-1]["stage"] == "report" and reported[-1]["section"] == "surface"
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+@pytest.mark.integration  # a whole (tiny) fit and its replicates
+def test_a_bootstrap_runs_as_replicate_jobs_joined_by_the_fit(service, settings, simulated_csv):
+    """A fit with `bootstrap` B hands off to B replicate jobs once its estimates exist (its row
+    running without a lease, its result so far kept, its progress the replicates'); each replicate
+    is claimed like any job; once all have succeeded the fit runs again as their join, and its
+    intervals are the replicates' refits' percentiles, the same refits as in one process (every
+    replicate has its own seed)."""
+    import torch
+
+    from app.db.orm import Job
+    from app.services import jobs as job_rows
+    from models.inference.bootstrap import bootstrap_replicate
+    from tests.helpers.jobs import run_here
+    from worker.fit import fit_inputs, fit_options, run_bootstrap_replicate, run_fit
+
+    options = {**TINY, "bootstrap": 3, "report": False, "seed": 4}
+    key, job, sessions, store = _claimed_fit(service, settings, simulated_csv, "lab-b", options, claimed=False)
+    h = {"X-API-Key": key}
+    assert run_here(settings, job.id, run_fit) == "handed-off"
+    waiting = service.get(f"/v1/fits/{job.id}", headers=h).json()
+    assert waiting["status"] == "running" and waiting["result"]["estimates"] and waiting["result"]["bootstrap"] is None
+    p = waiting["progress"]
+    assert (p["stage"], p["phase"], p["step"], p["steps"], p["replicates_total"]) == ("bootstrap", "bootstrap", 0, 3, 3)
+    with sessions() as session:
+        row = session.get(Job, job.id)
+        assert row.lease_owner is None and row.attempts == 0  # the join has attempts of its own
+        replicates = job_rows.children(session, job.id)
+    assert [(r.kind, r.options["replicate"], r.status) for r in replicates] == [
+        ("bootstrap-rep", b, "queued") for b in range(3)
+    ]
+    assert [i["id"] for i in service.get("/v1/fits", headers=h).json()["items"]] == [job.id]  # no fits of their own
+    for r in replicates:
+        assert run_here(settings, r.id, run_bootstrap_replicate) == "succeeded"
+    assert service.get(f"/v1/fits/{job.id}", headers=h).json()["progress"]["stage"] == "summarising"
+    assert run_here(settings, job.id, run_fit) == "succeeded"
+    done = service.get(f"/v1/fits/{job.id}", headers=h).json()
+    result = done["result"]
+    assert done["status"] == "succeeded" and result["estimates"] == waiting["result"]["estimates"]
+    boot = result["bootstrap"]
+    assert boot["replicates"] == 3 and sorted(boot["intervals"]) == sorted(result["free"])
+
+    with sessions() as session:
+        fit_row = session.get(Job, job.id)
+    ensemble, trials = fit_inputs(fit_row, sessions, store)
+    refits = [bootstrap_replicate(ensemble, trials, result, b, fit_options(fit_row.options)) for b in range(3)]
+    for name in result["free"]:
+        estimates = torch.tensor([r["theta"][name] for r in refits], dtype=torch.float64)
+        assert boot["intervals"][name] == pytest.approx(
+            [float(estimates.quantile(0.05)), float(estimates.quantile(0.95))]
+        )

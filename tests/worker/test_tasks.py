@@ -1,5 +1,6 @@
 """Fits through a real Celery worker process: embedded (SQLite + filesystem broker) and production
-(PostgreSQL + Redis); cancellation; a worker killed mid-fit (the job finishes exactly once)."""
+(PostgreSQL + Redis, with a bootstrap run as replicate jobs); cancellation; a worker killed mid-fit
+(the job finishes exactly once)."""
 
 from __future__ import annotations
 
@@ -80,13 +81,22 @@ def test_fit_runs_in_a_real_worker_with_postgres_and_redis(redis_settings, worke
     with TestClient(create_app(redis_settings, run_reaper=False)) as client:
         assert client.get("/readyz").json()["checks"] == {"database": "ok", "broker": "ok"}
         first = _fit_once(client, redis_settings, worker, tmp_path, simulated_csv)
-        # Same dataset, ensemble version, options and seed: the same numbers, bit for bit.
+        # Same dataset, ensemble version, options and seed: the same numbers, bit for bit; with a
+        # bootstrap, whose replicates the fit hands off to jobs of their own and then joins.
         key = new_key(redis_settings, "lab-w")
-        again = client.post("/v1/fits", json={"dataset": first["dataset"], "options": FAST}, headers={"X-API-Key": key})
+        again = client.post(
+            "/v1/fits",
+            json={"dataset": first["dataset"], "options": {**FAST, "bootstrap": 2}},
+            headers={"X-API-Key": key},
+        )
         assert again.status_code == 202
-        second = wait_for(client, key, again.json()["id"], lambda j: j["status"] == "succeeded")
+        second = wait_for(client, key, again.json()["id"], lambda j: j["status"] in ("succeeded", "failed"))
+        assert second["status"] == "succeeded", second["error"]
         assert second["result"]["estimates"] == first["result"]["estimates"]
         assert second["result"]["log_likelihood"] == first["result"]["log_likelihood"]
+        boot = second["result"]["bootstrap"]
+        assert boot["replicates"] == 2 and sorted(boot["intervals"]) == sorted(second["result"]["free"])
+        assert second["progress"]["replicates_done"] == 2 and second["attempts"] == 1  # the join's own attempt
 
 
 @pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
