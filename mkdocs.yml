@@ -48,6 +48,7 @@ nav:
       - The ensemble: science/ensemble.md
       - The inverse: science/inverse.md
       - Intervals and warnings: science/intervals.md
+      - Comparing models: science/comparing.md
       - Exports (ArviZ, Parquet): science/exports.md
   - Operations:
       - Deployment: operations/deployment.md

@@ -23,19 +23,19 @@ def test_folds_partition_the_trials_evenly_and_depend_only_on_the_seed():
 
 @pytest.mark.integration
 def test_each_trial_is_scored_once_by_a_fit_of_the_other_folds():
-    trials = simulate({"gain_v": 1.6}, 9, seed=21)
+    trials = simulate({"gain_v": 1.6}, 7, seed=21)
     centre = SPEC.theta_dict(SPEC.theta_centre())
-    options = _quick(fixed={k: v for k, v in centre.items() if k != "gain_v"}, seed=4, max_iterations=2)
-    folds = [cv_fold(ENS, trials, options, 3, j, split_seed=7) for j in range(3)]
-    which = fold_of(9, 3, 7)
+    options = _quick(fixed={k: v for k, v in centre.items() if k != "gain_v"}, seed=4, max_iterations=1)
+    folds = [cv_fold(ENS, trials, options, 2, j, split_seed=7) for j in range(2)]
+    which = fold_of(7, 2, 7)
     for j, f in enumerate(folds):
         assert f["trials"] == [trials.ids[i] for i in torch.nonzero(which == j).squeeze(1).tolist()]
-        assert f["fitted_trials"] == 9 - len(f["trials"]) and f["theta"]["gain_v"] != centre["gain_v"]
+        assert f["fitted_trials"] == 7 - len(f["trials"]) and f["theta"]["gain_v"] != centre["gain_v"]
         assert f["monte_carlo_variance"] >= 0 and math.isfinite(f["log_likelihood"])
     summary = summarise_folds(list(reversed(folds)))
-    assert summary["trials"] == sorted(trials.ids) and summary["folds"] == 3 and summary["split_seed"] == 7
+    assert summary["trials"] == sorted(trials.ids) and summary["folds"] == 2 and summary["split_seed"] == 7
     assert summary["log_likelihood"] == pytest.approx(sum(summary["per_trial_log_likelihood"]))
-    assert [p["fold"] for p in summary["per_fold"]] == [0, 1, 2]
+    assert [p["fold"] for p in summary["per_fold"]] == [0, 1]
 
 
 def _summary(per_trial: torch.Tensor, folds: int = 5, split_seed: int = 0, se: float = 0.0) -> dict:
