@@ -1,8 +1,9 @@
 """Recovery-check benchmark: the wall time of POST /v1/fits/{id}/recovery through the service, its
-replicates spread over W worker processes, against the lab's own fit.
+replicates spread over W worker processes, against the lab's own fit; with --bootstrap B, also a
+fit with a B-replicate bootstrap, whose replicates are jobs on the same workers.
 
     python -m benchmarks.recovery_check [--quick] [--replicates R] [--workers W] [--trials N]
-                                        [--seed S] [--options JSON]
+                                        [--seed S] [--options JSON] [--bootstrap B]
 
 A real `irc serve` (embedded: SQLite, the filesystem broker, its worker with W processes of one
 torch thread each) on a fresh home; N trials (100; --quick 24) of the shipped default ensemble's
@@ -10,7 +11,9 @@ own agent at a θ drawn from the prior are uploaded and fitted with the service'
 (or --options), then checked with R replicates (20; --quick 2). Reports the fit's wall time, the
 check's, the replicates' mean fit time (their `wall_s`) and the check's wall time against R fits
 run one after another (`speedup_vs_serial`, the replicates' summed time over the check's wall
-time; W at best). The last line of output is one JSON object.
+time; W at best). With --bootstrap: the bootstrapped fit's wall time, its bootstrap's part
+(`bootstrap_s`: that time less the plain fit's) and the replicates' summed refit time over it
+(`bootstrap_speedup_vs_serial`). The last line of output is one JSON object.
 """
 
 from __future__ import annotations
@@ -91,7 +94,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--trials", type=int, default=None)
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--options", default=None, help="the fit's options as JSON (default: the service's)")
+    parser.add_argument(
+        "--bootstrap", type=int, default=0, metavar="B", help="also time a fit with a B-replicate bootstrap"
+    )
     args = parser.parse_args(argv)
+    if args.bootstrap == 1 or args.bootstrap < 0:
+        parser.error("--bootstrap takes 0 or at least 2 replicates")
     from app.client import Client
 
     replicates = args.replicates or (2 if args.quick else 20)
@@ -111,6 +119,19 @@ def main(argv=None) -> dict:
             t0 = time.monotonic()
             check = client.recovery(fit, replicates=replicates)
             check_s = time.monotonic() - t0
+            boot: dict = {}
+            if args.bootstrap:
+                t0 = time.monotonic()
+                bootstrapped = client.wait(client.fit(dataset, **options, bootstrap=args.bootstrap), report=False)
+                boot_fit_s = time.monotonic() - t0
+                summed = float((client.result(bootstrapped).bootstrap or {}).get("wall_s") or 0.0)
+                boot_s = max(boot_fit_s - fit_s, 1e-9)
+                boot = {
+                    "bootstrap": args.bootstrap,
+                    "bootstrapped_fit_s": round(boot_fit_s, 1),
+                    "bootstrap_s": round(boot_s, 1),
+                    "bootstrap_speedup_vs_serial": round(summed / boot_s, 2),
+                }
     times = [float(f["wall_s"]) for f in (check.result or {}).get("fits", []) if f.get("wall_s") is not None]
     per = check.per_parameter
     report = {
@@ -127,6 +148,7 @@ def main(argv=None) -> dict:
         "converged": (check.result or {}).get("converged"),
         "coverage_90": {k: p["coverage_90"] for k, p in per.items()},
         "relative_spread": {k: p["relative_spread"] for k, p in per.items()},
+        **boot,
         "truth": truth,
         "cpu": platform.processor() or platform.machine(),
         "cores": os.cpu_count(),
