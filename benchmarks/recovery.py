@@ -223,15 +223,17 @@ def run_condition(
     action_noise: float,
     only: range | None = None,
     names: list[str] | None = None,
-    condition: str = "",
+    condition: str | list[str] = "",
     log: FitLog | None = None,
 ) -> dict:
     """Agent k's data from simulators[k mod len] (one-network bundles), fitted by each of fitters
     (one, or two for reproducibility). only: fit just these agents (numbered from 1) of the K; the
     others' θ are still drawn, so agent k is the same agent in every slice of the run. log: fits it
     already holds for this condition, seed, trial count and fitter are taken from it, not refitted;
-    new ones are appended."""
+    new ones are appended. condition: its name in the log, or one per fitter (reproducibility's
+    first fitter is the heldout-network condition's fit of the same data, logged once for both)."""
     fitters = fitters if isinstance(fitters, list) else [fitters]
+    labels = condition if isinstance(condition, list) else [condition] * len(fitters)
     gen = torch.Generator().manual_seed(seed)
     runs: list[list[dict]] = [[] for _ in fitters]
     for k in range(agents):
@@ -241,7 +243,7 @@ def run_condition(
         simulator = simulators[k % len(simulators)]
         label = names[k % len(names)] if names else str(k % len(simulators))
         keys = [
-            dict(condition=condition, seed=seed, trials=trials, agent=k + 1, fitter=j, fitter_sha256=f.sha256[:12])
+            dict(condition=labels[j], seed=seed, trials=trials, agent=k + 1, fitter=j, fitter_sha256=f.sha256[:12])
             for j, f in enumerate(fitters)
         ]
         if log is not None and all(log.get(key) for key in keys):
@@ -376,19 +378,30 @@ def summarise_logs(spec, paths: list[Path]) -> dict:
     for fit_line in by_key.values():
         groups.setdefault(fit_line.get("condition") or "", []).append(fit_line)
 
-    def one(lines: list[dict]) -> dict:
-        first = sorted((x for x in lines if x.get("fitter", 0) == 0), key=lambda x: x.get("agent", 0))
-        out = summarise(spec, first)
-        second = [x for x in lines if x.get("fitter") == 1]
+    def one(lines: list[dict], firsts: list[dict]) -> dict:
+        first = sorted((x for x in firsts if x.get("fitter", 0) == 0), key=lambda x: x.get("agent", 0))
+        second = sorted((x for x in lines if x.get("fitter") == 1), key=lambda x: x.get("agent", 0))
+        out = summarise(spec, first) if first else {"fits_done": 0}
         if second:
+            out["second_fitter"] = summarise(spec, second)
             out["reproducibility"] = reproducibility(spec, first, second)
-        out["machines"] = sorted({f"{x.get('commit')} on {x.get('cpu')}" for x in lines if x.get("cpu")})
+        out["machines"] = sorted({f"{x.get('commit')} on {x.get('cpu')}" for x in lines + first if x.get("cpu")})
         return out
+
+    def firsts_of(name: str, lines: list[dict]) -> list[dict]:
+        # Reproducibility's first fitter is logged as the heldout-network condition's fit of the same data.
+        if name == "reproducibility":
+            seeds = {(x.get("seed"), x.get("trials")) for x in lines}
+            return lines + [x for x in groups.get("heldout-network", []) if (x.get("seed"), x.get("trials")) in seeds]
+        return lines
 
     report = {"benchmark": "recovery", "summary_of": [str(p) for p in paths]}
     if set(groups) == {""}:
-        return {**report, **one(groups[""])}
-    return {**report, **{name or "unnamed": one(lines) for name, lines in sorted(groups.items())}}
+        return {**report, **one(groups[""], groups[""])}
+    return {
+        **report,
+        **{name or "unnamed": one(lines, firsts_of(name, lines)) for name, lines in sorted(groups.items())},
+    }
 
 
 def fit_option(text: str) -> tuple[str, object]:
@@ -602,7 +615,7 @@ def main(argv=None) -> dict:
                 args.action_noise,
                 only,
                 names,
-                condition="reproducibility",
+                condition=["heldout-network", "reproducibility"],
                 log=log,
             )
     other_path = Path(args.other_ensemble)

@@ -223,6 +223,31 @@ def test_a_logged_run_continues_where_it_stopped(monkeypatch, tmp_path):
     report = recovery.summarise_logs(ens.spec, [path, path])  # a fit read twice counts once
     assert report["self"]["fits_done"] == 3 and report["self"]["machines"]
 
+    # Reproducibility's first fitter is the heldout-network condition's fit of the same data: logged
+    # once, taken by both; only the second fitter's fits are new.
+    second = load_bundle(recovery.SECOND)
+    shared = tmp_path / "shared.jsonl"
+    recovery.run_condition(
+        ens, members, ens.spec, 2, 4, FitOptions(), 8, 0.05, condition="heldout-network", log=recovery.FitLog(shared)
+    )
+    fitted.clear()
+    both = recovery.run_condition(
+        [ens, second],
+        members,
+        ens.spec,
+        2,
+        4,
+        FitOptions(),
+        8,
+        0.05,
+        condition=["heldout-network", "reproducibility"],
+        log=recovery.FitLog(shared),
+    )
+    assert [s for s, _ in fitted] == [8000, 8001] and both["second_fitter"]["fits_done"] == 2
+    summary = recovery.summarise_logs(ens.spec, [shared])
+    assert summary["heldout-network"]["fits_done"] == 2
+    assert summary["reproducibility"]["fits_done"] == summary["reproducibility"]["second_fitter"]["fits_done"] == 2
+
 
 def test_recovery_set_overrides_fit_options_and_refuses_what_is_not_one(capsys):
     """--set NAME=VALUE reaches the fit's options by their own types; anything else is a one-line error."""
