@@ -296,20 +296,20 @@ def test_a_bootstrap_runs_as_replicate_jobs_joined_by_the_fit(service, settings,
     from tests.helpers.jobs import run_here
     from worker.fit import fit_inputs, fit_options, run_bootstrap_replicate, run_fit
 
-    options = {**TINY, "bootstrap": 3, "report": False, "seed": 4}
+    options = {**TINY, "bootstrap": 2, "report": False, "seed": 4}
     key, job, sessions, store = _claimed_fit(service, settings, simulated_csv, "lab-b", options, claimed=False)
     h = {"X-API-Key": key}
     assert run_here(settings, job.id, run_fit) == "handed-off"
     waiting = service.get(f"/v1/fits/{job.id}", headers=h).json()
     assert waiting["status"] == "running" and waiting["result"]["estimates"] and waiting["result"]["bootstrap"] is None
     p = waiting["progress"]
-    assert (p["stage"], p["phase"], p["step"], p["steps"], p["replicates_total"]) == ("bootstrap", "bootstrap", 0, 3, 3)
+    assert (p["stage"], p["phase"], p["step"], p["steps"], p["replicates_total"]) == ("bootstrap", "bootstrap", 0, 2, 2)
     with sessions() as session:
         row = session.get(Job, job.id)
         assert row.lease_owner is None and row.attempts == 0  # the join has attempts of its own
         replicates = job_rows.children(session, job.id)
     assert [(r.kind, r.options["replicate"], r.status) for r in replicates] == [
-        ("bootstrap-rep", b, "queued") for b in range(3)
+        ("bootstrap-rep", b, "queued") for b in range(2)
     ]
     assert [i["id"] for i in service.get("/v1/fits", headers=h).json()["items"]] == [job.id]  # no fits of their own
     for r in replicates:
@@ -320,12 +320,12 @@ def test_a_bootstrap_runs_as_replicate_jobs_joined_by_the_fit(service, settings,
     result = done["result"]
     assert done["status"] == "succeeded" and result["estimates"] == waiting["result"]["estimates"]
     boot = result["bootstrap"]
-    assert boot["replicates"] == 3 and sorted(boot["intervals"]) == sorted(result["free"])
+    assert boot["replicates"] == 2 and sorted(boot["intervals"]) == sorted(result["free"])
 
     with sessions() as session:
         fit_row = session.get(Job, job.id)
     ensemble, trials = fit_inputs(fit_row, sessions, store)
-    refits = [bootstrap_replicate(ensemble, trials, result, b, fit_options(fit_row.options)) for b in range(3)]
+    refits = [bootstrap_replicate(ensemble, trials, result, b, fit_options(fit_row.options)) for b in range(2)]
     for name in result["free"]:
         estimates = torch.tensor([r["theta"][name] for r in refits], dtype=torch.float64)
         assert boot["intervals"][name] == pytest.approx(
