@@ -1,12 +1,15 @@
 """The likelihood-ratio test's false-positive rate on data simulated from the smaller model.
 
     python -m benchmarks.comparison [--quick] [--replicates R] [--trials N] [--free a,b] [--extra c]
+                                    [--log FILE]
 
 Each replicate draws θ from the prior, simulates N trials with the shipped ensemble's own model at
 that θ, and fits them twice: with `--free` components free and the `--extra` one fixed at its true
 value (the smaller model, which is true), and with the extra one free too (the bigger). The test
 should reject the smaller model at its level (5 %) about 5 % of the time; the p-values should be
-uniform (a Kolmogorov–Smirnov distance to the uniform is reported). The last line is one JSON object.
+uniform (a Kolmogorov–Smirnov distance to the uniform is reported). Each replicate is two fits of
+minutes: `--log FILE` keeps each finished replicate and a rerun with the same file fits only the
+missing ones (benchmarks/runlog.py). The last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -14,9 +17,11 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import torch
 
+from benchmarks.runlog import RunLog
 from models.agent.bundle import load_bundle
 from models.data.trials import Trials
 from models.inference import FitOptions, fit, simulate_like
@@ -59,6 +64,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--free", default="gain_v,goal_radius")
     parser.add_argument("--extra", default="action_cost_v")
     parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--log", metavar="FILE", default=None, help="keep finished replicates; continue from them")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -75,10 +81,17 @@ def main(argv=None) -> dict:
     )
     ens = load_bundle("default")
     t0 = time.monotonic()
+    log = RunLog(Path(args.log), ("quick", "replicate", "trials", "free", "extra")) if args.log else None
     rows = []
     for r in range(replicates):
-        rows.append(replicate(ens, r, trials, free, args.extra, options))
-        print(json.dumps(rows[-1]), flush=True)
+        key = {"quick": args.quick, "replicate": r, "trials": trials, "free": free, "extra": args.extra}
+        row = log.get(key) if log is not None else None
+        if row is None:
+            row = {**replicate(ens, r, trials, free, args.extra, options), **key}
+            if log is not None:
+                log.append(row)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
     p = torch.tensor(sorted(x["p_value"] for x in rows), dtype=torch.float64)
     n = len(p)
     ks = float(torch.max(torch.maximum(torch.arange(1, n + 1) / n - p, p - torch.arange(n) / n)))

@@ -2,13 +2,17 @@
 intervals more than the trials it ranks low?
 
     python -m benchmarks.design [--quick] [--trials N] [--extra E] [--agents K] [--seed S] [--threads T]
+                                [--log FILE]
 
 Per agent: θ drawn from the prior, N trials (100) simulated by a network in no fitting ensemble
 (benchmarks/data/heldout-*), fitted with the defaults a lab gets; the design at the fit; then,
 for the parameter whose interval the design says more trials can shrink most, E more trials (100)
 of its best type and, separately, E of its worst type are simulated from the same agent and the
 data refitted with each. Reports per agent the predicted interval ratios (best, worst) and the
-observed ones (the refit's interval width over the first fit's). The last line is one JSON object.
+observed ones (the refit's interval width over the first fit's). Each agent is three fits:
+`--log FILE` keeps each finished agent and a rerun with the same file fits only the missing ones
+(benchmarks/runlog.py; every agent has its own seeds, so agent k is the same in every run). The
+last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -18,10 +22,12 @@ import json
 import math
 import sys
 import time
+from pathlib import Path
 
 import torch
 
 from benchmarks.recovery import HELDOUT, agent_trials
+from benchmarks.runlog import RunLog
 from models.agent.bundle import load_bundle
 from models.data.trials import Trials
 from models.inference import FitOptions, fit, simulate_like
@@ -57,6 +63,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--action-noise", type=float, default=0.05)
+    parser.add_argument("--log", metavar="FILE", default=None, help="keep finished agents; continue from them")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -74,9 +81,17 @@ def main(argv: list[str] | None = None) -> dict:
     ensemble, simulator = load_bundle("default"), load_bundle(HELDOUT[0])
     spec = ensemble.spec
     gen = torch.Generator().manual_seed(args.seed)
+    thetas = [spec.sample_theta((), gen) for _ in range(args.agents)]
+    log = RunLog(Path(args.log), ("quick", "seed", "trials", "extra", "agent")) if args.log else None
     rows = []
-    for k in range(args.agents):
-        theta = spec.sample_theta((), gen)
+    for k, theta in enumerate(thetas):
+        key = {"quick": quick, "seed": args.seed, "trials": trials, "extra": extra, "agent": k + 1}
+        logged = log.get(key) if log is not None else None
+        if logged is not None:
+            rows.append(logged)
+            print(json.dumps(logged), file=sys.stderr, flush=True)
+            continue
+        more_gen = torch.Generator().manual_seed(args.seed * 1000 + k + 500)  # the added trials', per agent
         data = agent_trials(simulator, theta, trials, args.seed * 1000 + k, args.action_noise)
         t0 = time.monotonic()
         first = fit(ensemble, data, options.replaced(seed=args.seed * 1000 + k))
@@ -90,7 +105,7 @@ def main(argv: list[str] | None = None) -> dict:
             starts = candidate_starts(
                 torch.full((extra,), float(cell["distance"])), torch.full((extra,), math.radians(cell["bearing_deg"]))
             )
-            more = simulate_like(simulator, start_shell(starts), theta, args.action_noise, gen).trimmed()
+            more = simulate_like(simulator, start_shell(starts), theta, args.action_noise, more_gen).trimmed()
             refit = fit(ensemble, _concat(data, more), options.replaced(seed=args.seed * 1000 + k))
             row[which] = {
                 "distance": cell["distance"],
@@ -100,6 +115,9 @@ def main(argv: list[str] | None = None) -> dict:
                 "observed_interval_ratio": _width(refit, name) / _width(first, name),
             }
         row["best_shrank_more"] = row["best"]["observed_interval_ratio"] < row["worst"]["observed_interval_ratio"]
+        row.update(key)
+        if log is not None:
+            log.append(row)
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     report = {

@@ -3,7 +3,7 @@ subject (and condition) fitted on its own, then the hierarchical model (models.i
 
     python -m benchmarks.groups [--quick] [--groups G] [--subjects S] [--trials N] [--spread SD]
         [--effect SIZE] [--simulator DIR] [--fitter REF] [--seed S] [--threads T]
-        [--summarise FILE]
+        [--summarise FILE] [--log FILE]
 
 Per group: a population median θ drawn from the middle half of the prior box (on the population
 scale: logit of the box, ln θ for log-uniform components), a spread SD (0.3) on that scale for
@@ -17,7 +17,9 @@ Reports, over the groups: the population medians' relative errors, the spreads' 
 the 90 % intervals' coverage of the true medians, the per-subject error (population scale) of the
 shrunk estimates against the independent fits', and with --effect the test's rejections at 10 %.
 Each cell fit is one JSON line on stderr; --summarise FILE reruns the population stage on them.
-The last line of output is one JSON object.
+Repeated groups are hours of fits: `--log FILE` keeps each finished cell (with the run's seed,
+sizes, spread, effect and fitter) and a rerun with the same file fits only the missing cells
+(benchmarks/runlog.py). The last line of output is one JSON object.
 """
 
 from __future__ import annotations
@@ -32,12 +34,27 @@ from pathlib import Path
 import torch
 
 from benchmarks.recovery import HELDOUT, agent_trials
+from benchmarks.runlog import RunLog
 from models.agent.bundle import load_bundle
 from models.inference import FitOptions, fit
 from models.inference.group import Cell, GroupModel, fit_group, from_population_scale, to_population_scale
 from models.task.spec import TaskSpec
 
 EFFECT_COMPONENT = "goal_radius"
+# What a logged cell is keyed by: the run's arguments and the cell.
+LOG_KEY = (
+    "quick",
+    "seed",
+    "subjects",
+    "trials",
+    "spread",
+    "effect",
+    "fitter_sha256",
+    "simulator_seed",
+    "group",
+    "subject",
+    "condition",
+)
 CONDITIONS = ("baseline", "treated")
 
 
@@ -132,6 +149,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--summarise", metavar="FILE", default=None, help="the population stage on a run's stderr")
+    parser.add_argument("--log", metavar="FILE", default=None, help="keep finished cells; continue from them")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -169,11 +187,30 @@ def main(argv: list[str] | None = None) -> dict:
     if args.summarise:
         records = [json.loads(x) for x in Path(args.summarise).read_text().splitlines() if x.startswith("{")]
     else:
+        log = RunLog(Path(args.log), LOG_KEY) if args.log else None
+        run = {
+            "quick": quick,
+            "seed": args.seed,
+            "subjects": subjects,
+            "trials": trials,
+            "spread": args.spread,
+            "effect": args.effect,
+            "fitter_sha256": fitter.sha256[:12],
+            "simulator_seed": simulator.manifest["seed"],
+        }
         for k, (g, s, condition, y) in enumerate(plan):
-            data = agent_trials(simulator, subject_theta(spec, y), trials, args.seed * 100_000 + k, args.action_noise)
-            t0 = time.monotonic()
-            result = fit(fitter, data, options.replaced(seed=args.seed * 100_000 + k))
-            records.append(_cell_record(g, s, condition, y, spec, result, time.monotonic() - t0))
+            key = {**run, "group": g, "subject": f"s{s:02d}", "condition": condition}
+            record = log.get(key) if log is not None else None
+            if record is None:
+                data = agent_trials(
+                    simulator, subject_theta(spec, y), trials, args.seed * 100_000 + k, args.action_noise
+                )
+                t0 = time.monotonic()
+                result = fit(fitter, data, options.replaced(seed=args.seed * 100_000 + k))
+                record = {**_cell_record(g, s, condition, y, spec, result, time.monotonic() - t0), **key}
+                if log is not None:
+                    log.append(record)
+            records.append(record)
             print(json.dumps(records[-1]), file=sys.stderr, flush=True)
     # A cell's true value is its own (shifted) one; the truths in the records are checked against
     # the plan so a summarised file belongs to these arguments.

@@ -33,15 +33,13 @@ import argparse
 import dataclasses
 import json
 import math
-import os
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import torch
 
+from benchmarks.runlog import RunLog, read_lines
 from models.agent.bundle import load_bundle
 from models.data.trials import Trials
 from models.inference import FitOptions, Tuning, fit, simulate_like
@@ -56,54 +54,10 @@ SECOND = DATA / "firefly-disjoint"
 _LOG_KEY = ("condition", "seed", "trials", "agent", "fitter", "fitter_sha256")
 
 
-def _machine() -> dict:
-    """The commit and CPU a fit ran on: fits from several machines and sessions can share one log."""
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent
-        ).stdout.strip()
-    except OSError:
-        commit = ""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.partition(":")[2].strip()
-                break
-    except OSError:
-        pass
-    return {"commit": commit or None, "cpu": cpu, "cores": os.cpu_count(), "threads": torch.get_num_threads()}
-
-
-class FitLog:
-    """A JSON-lines file of finished fits that a run appends to and a later run continues from:
-    a 20-agent condition of 40 fits need not finish in one sitting. Each line carries its key
-    (condition, agent seed, trials, agent, fitter index and the fitter's sha256) and the commit and
-    CPU it ran on."""
-
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        self.machine = _machine()
-        self.fits: dict[tuple, dict] = {}
-        if self.path.exists():
-            for line in self.path.read_text().splitlines():
-                if line.startswith("{"):
-                    fit_line = json.loads(line)
-                    self.fits[tuple(fit_line.get(k) for k in _LOG_KEY)] = fit_line
-
-    def get(self, key: dict) -> dict | None:
-        return self.fits.get(tuple(key[k] for k in _LOG_KEY))
-
-    def append(self, fit_line: dict) -> None:
-        fit_line.update({k: v for k, v in self.machine.items() if k not in fit_line})
-        self.fits[tuple(fit_line[k] for k in _LOG_KEY)] = fit_line
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        # One write to a file opened for appending: slices of a run (--only) can share one log.
-        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-        try:
-            os.write(fd, (json.dumps(fit_line) + "\n").encode())
-        finally:
-            os.close(fd)
+def fit_log(path: Path) -> RunLog:
+    """The recovery benchmark's log: fits keyed by condition, agent seed, trials, agent, fitter
+    index and the fitter's sha256 (benchmarks/runlog.py)."""
+    return RunLog(path, _LOG_KEY)
 
 
 def agent_trials(ensemble, theta: torch.Tensor, n: int, seed: int, action_noise: float) -> Trials:
@@ -224,7 +178,7 @@ def run_condition(
     only: range | None = None,
     names: list[str] | None = None,
     condition: str | list[str] = "",
-    log: FitLog | None = None,
+    log: RunLog | None = None,
 ) -> dict:
     """Agent k's data from simulators[k mod len] (one-network bundles), fitted by each of fitters
     (one, or two for reproducibility). only: fit just these agents (numbered from 1) of the K; the
@@ -368,12 +322,7 @@ def summarise_logs(spec, paths: list[Path]) -> dict:
     """The summary of per-fit JSON lines read from paths (stderr of runs, or --log files): per
     condition when the lines name theirs, with the reproducibility pairs where a second fitter's
     fits are among them. A fit in several files counts once."""
-    by_key: dict[tuple, dict] = {}
-    for path in paths:
-        for line in path.read_text().splitlines():
-            if line.startswith("{"):
-                fit_line = json.loads(line)
-                by_key[tuple(fit_line.get(k) for k in _LOG_KEY)] = fit_line
+    by_key = {tuple(line.get(k) for k in _LOG_KEY): line for line in read_lines(paths)}
     groups: dict[str, list[dict]] = {}
     for fit_line in by_key.values():
         groups.setdefault(fit_line.get("condition") or "", []).append(fit_line)
@@ -539,7 +488,7 @@ def main(argv=None) -> dict:
     else:
         options = FitOptions(optimizer=args.optimizer, particles=args.particles)
     options = options.replaced(**overrides).resolved()
-    log = FitLog(Path(args.log)) if args.log else None
+    log = fit_log(Path(args.log)) if args.log else None
     ens = load_bundle(args.fitter)
     spec = ens.spec
     members = [ens.member(k) for k in range(ens.size)]

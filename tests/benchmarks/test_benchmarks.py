@@ -202,7 +202,7 @@ def test_a_logged_run_continues_where_it_stopped(monkeypatch, tmp_path):
     path = tmp_path / "fits.jsonl"
 
     def run(only):
-        log = recovery.FitLog(path)
+        log = recovery.fit_log(path)
         return recovery.run_condition(
             ens, members, ens.spec, 3, 4, FitOptions(), 7, 0.05, only=only, condition="self", log=log
         )
@@ -228,7 +228,7 @@ def test_a_logged_run_continues_where_it_stopped(monkeypatch, tmp_path):
     second = load_bundle(recovery.SECOND)
     shared = tmp_path / "shared.jsonl"
     recovery.run_condition(
-        ens, members, ens.spec, 2, 4, FitOptions(), 8, 0.05, condition="heldout-network", log=recovery.FitLog(shared)
+        ens, members, ens.spec, 2, 4, FitOptions(), 8, 0.05, condition="heldout-network", log=recovery.fit_log(shared)
     )
     fitted.clear()
     both = recovery.run_condition(
@@ -241,7 +241,7 @@ def test_a_logged_run_continues_where_it_stopped(monkeypatch, tmp_path):
         8,
         0.05,
         condition=["heldout-network", "reproducibility"],
-        log=recovery.FitLog(shared),
+        log=recovery.fit_log(shared),
     )
     assert [s for s, _ in fitted] == [8000, 8001] and both["second_fitter"]["fits_done"] == 2
     summary = recovery.summarise_logs(ens.spec, [shared])
@@ -351,3 +351,36 @@ def test_group_fanout_refuses_a_bad_worker_list(capsys):
     with pytest.raises(SystemExit) as out:
         main(["--quick", "--workers", "1,two"])
     assert out.value.code == 2 and "comma-separated whole numbers" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "module, argv",
+    [
+        ("groups", ["--quick", "--subjects", "2", "--trials", "8", "--threads", "1"]),
+        ("comparison", ["--quick", "--replicates", "1", "--trials", "8", "--threads", "1"]),
+        ("design", ["--quick", "--agents", "1", "--trials", "8", "--extra", "4", "--threads", "1"]),
+    ],
+)
+def test_a_logged_benchmark_reruns_without_fitting_again(module, argv, tmp_path, monkeypatch, capsys):
+    """benchmarks.groups, benchmarks.comparison and benchmarks.design --log FILE: a rerun with the same file takes every
+    finished unit from it (no fit at all) and reports the same figures; other arguments fit anew."""
+    import importlib
+
+    bench = importlib.import_module(f"benchmarks.{module}")
+    log = tmp_path / "log.jsonl"
+    first = bench.main([*argv, "--log", str(log)])
+    lines = [json.loads(x) for x in log.read_text().splitlines()]
+    assert len(lines) == {"groups": 2, "comparison": 1, "design": 1}[module] and all(
+        x["cpu"] and "commit" in x for x in lines
+    )
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("fitted again")
+
+    monkeypatch.setattr(bench, "fit", no_fit)
+    again = bench.main([*argv, "--log", str(log)])
+    drop = ("wall_s", "fit_wall_s_mean")
+    assert {k: v for k, v in again.items() if k not in drop} == {k: v for k, v in first.items() if k not in drop}
+    other = {"groups": ["--seed", "1"], "comparison": ["--extra", "gain_w"], "design": ["--seed", "1"]}[module]
+    with pytest.raises(AssertionError, match="fitted again"):  # a different run is not in the log
+        bench.main([*argv, *other, "--log", str(log)])
