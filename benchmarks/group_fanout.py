@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 
@@ -27,6 +26,7 @@ import numpy as np
 import torch
 
 from benchmarks.recovery_check import MOTOR_NOISE, embedded_service
+from benchmarks.runlog import machine
 from benchmarks.service import _csv
 from models.agent.bundle import load_bundle
 from models.data.simulate import simulate_dataset
@@ -106,7 +106,7 @@ def main(argv=None) -> dict:
         "options": options,
         "runs": runs,
         "populations_agree": all(r["population"] == runs[0]["population"] for r in runs),
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": machine()["cpu"],
         "cores": os.cpu_count(),
     }
     print(json.dumps(report))

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import signal
 import subprocess
 import sys
@@ -33,6 +32,7 @@ from typing import Iterator
 
 import torch
 
+from benchmarks.runlog import machine
 from benchmarks.service import _csv, _free_port
 from models.agent.bundle import load_bundle
 from models.data.simulate import simulate_dataset
@@ -150,7 +150,7 @@ def main(argv=None) -> dict:
         "relative_spread": {k: p["relative_spread"] for k, p in per.items()},
         **boot,
         "truth": truth,
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": machine()["cpu"],
         "cores": os.cpu_count(),
     }
     print(json.dumps(report))
