@@ -139,8 +139,9 @@ class FitResult(Resource):
         return dict(figures) if isinstance(figures, dict) else {}
 
     def table(self) -> str:
-        """θ̂ as a readable table: estimate, 90 % interval, the between-network share where the server
-        computed one, then σ_a, the log-likelihood and the warnings."""
+        """θ̂ as a readable table: estimate, 90 % interval, the bootstrap's 90 % interval and the
+        between-network share where the server computed them, then σ_a, the log-likelihood and the
+        warnings."""
         return format_result(self)
 
 
@@ -345,16 +346,18 @@ def format_result(result: FitResult) -> str:
     fixed = result.fixed or {}
     units = result.units or {}
     share = result.between_network_share
-    rows = [("parameter", "estimate", "90 % interval", "unit") + (("between networks",) if share else ())]
+    boot = (result.bootstrap or {}).get("intervals") or {}
+    rows = [
+        ("parameter", "estimate", "90 % interval", "unit")
+        + (("bootstrap 90 %",) if boot else ())
+        + (("between networks",) if share else ())
+    ]
+    span = lambda ci: f"[{_g(ci[0])}, {_g(ci[1])}]" if isinstance(ci, (list, tuple)) and len(ci) == 2 else ""
     for name, value in estimates.items():
-        ci = intervals.get(name)
-        if ci is not None:
-            interval = f"[{_g(ci[0])}, {_g(ci[1])}]"
-        elif name in fixed:
-            interval = "(fixed)"
-        else:
-            interval = ""
+        interval = span(intervals.get(name)) or ("(fixed)" if name in fixed else "")
         row: tuple[str, ...] = (name, _g(value), interval, units.get(name, ""))
+        if boot:
+            row += (span(boot.get(name)),)
         if share:
             row += (f"{share[name]:.0%}" if name in share else "",)
         rows.append(row)

@@ -207,6 +207,11 @@ def test_the_result_table_has_estimates_intervals_and_the_between_network_share(
     assert lines[6] == "warning: a warning"
     plain = {k: v for k, v in RESULT.items() if k != "between_network"}
     assert "between networks" not in FitResult.from_json(plain).table()
+    boot = {**plain, "bootstrap": {"replicates": 20, "intervals": {"gain_v": [1.45, 1.77]}}}
+    lines = FitResult.from_json(boot).table().splitlines()
+    assert lines[0].split()[-3:] == ["bootstrap", "90", "%"]
+    assert lines[1].split() == ["gain_v", "1.61", "[1.4,", "1.8]", "m/s", "[1.45,", "1.77]"]
+    assert lines[3].split() == ["action_cost_w", "0.05", "(fixed)", "1/step"]
 
 
 def test_result_of_a_fit_that_is_not_done():
