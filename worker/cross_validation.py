@@ -16,8 +16,8 @@ from app.db.orm import Job
 from app.services import jobs as job_rows
 from app.storage.store import Store
 from models.inference.result import json_safe
-from worker.fit import FitProgress, fit_inputs, fit_of_job, fit_options
-from worker.lease import JobLease, write_progress
+from worker.fit import child_progress, children_results, fit_inputs, fit_of_job, fit_options
+from worker.lease import JobLease
 
 
 def run_fold(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: Store) -> dict[str, Any]:
@@ -27,9 +27,7 @@ def run_fold(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: 
     fit = fit_of_job(job, sessions, "cross-validation")
     ensemble, trials = fit_inputs(fit, sessions, store)
     options = fit_options(fit.options)
-    progress = FitProgress(  # rolled up into the cross-validation's row as it goes
-        options, lambda p: write_progress(sessions, lease, job.id, json_safe(p), parent_id=job.parent_id)
-    )
+    progress = child_progress(job, options, sessions, lease)  # rolled up into the cross-validation's row
     progress.write({"stage": "starting", "n_trials": trials.n})
     fold = cv_fold(
         ensemble,
@@ -52,6 +50,5 @@ def run_cross_validation(job: Job, lease: JobLease, sessions: sessionmaker[Sessi
     fit = fit_of_job(job, sessions, "cross-validation")
     with sessions() as session:
         rows = job_rows.children(session, job.id)
-    if not rows or any(r.result is None for r in rows):
-        raise RuntimeError("the cross-validation's folds are not all fitted")
-    return json_safe({"fit": fit.id, **summarise_folds([r.result for r in rows if r.result is not None])})
+    folds = children_results(rows, "the cross-validation's folds")
+    return json_safe({"fit": fit.id, **summarise_folds(folds)})

@@ -117,10 +117,10 @@ def _joined_bootstrap(job: Job, rows: list[Job]) -> dict[str, Any]:
     """The fit's result (kept on its row when it handed off) with its bootstrap from the replicates."""
     from models.inference.bootstrap import summarise_bootstrap
 
-    if job.result is None or any(r.result is None for r in rows):
-        raise RuntimeError("the fit's bootstrap replicates are not all fitted")
+    refits = children_results(rows, "the fit's bootstrap replicates")
+    if job.result is None:
+        raise RuntimeError("the fit's estimates are not on its row")
     out = dict(job.result)
-    refits = [r.result for r in rows if r.result is not None]
     wall = sum(float(r.get("wall_s") or 0.0) for r in refits)
     summary = summarise_bootstrap(out["estimates"], list(out["free"]), refits, wall, len({r.lease_owner for r in rows}))
     out["bootstrap"] = json_safe(summary)
@@ -137,9 +137,7 @@ def run_bootstrap_replicate(job: Job, lease: JobLease, sessions: sessionmaker[Se
     ensemble, trials = fit_inputs(fit, sessions, store)
     options = fit_options(fit.options)
     t0 = time.monotonic()
-    progress = FitProgress(  # rolled up into the fit's row as it goes
-        options, lambda p: write_progress(sessions, lease, job.id, json_safe(p), parent_id=job.parent_id)
-    )
+    progress = child_progress(job, options, sessions, lease)  # rolled up into the fit's row
     refit = bootstrap_replicate(
         ensemble,
         trials,
@@ -325,6 +323,22 @@ def fit_of_job(job: Job, sessions: sessionmaker[Session], what: str) -> Job:
     if fit is None or fit.result is None:
         raise RuntimeError(f"the fit {job.options['fit_id']} of this {what} is gone")
     return fit
+
+
+def child_progress(job: Job, options: Any, sessions: sessionmaker[Session], lease: JobLease) -> FitProgress:
+    """A child job's fit progress (a replicate's, a fold's, a cell's), written on its row with its
+    parent's brought up to date (rolled up) as it goes."""
+    return FitProgress(
+        options, lambda p: write_progress(sessions, lease, job.id, json_safe(p), parent_id=job.parent_id)
+    )
+
+
+def children_results(rows: list[Job], what: str) -> list[dict[str, Any]]:
+    """The children's results in their order, for a join; RuntimeError naming `what` ("the
+    recovery check's replicates") unless there are children and every one has its result."""
+    if not rows or any(r.result is None for r in rows):
+        raise RuntimeError(f"{what} are not all fitted")
+    return [r.result for r in rows if r.result is not None]
 
 
 def fit_inputs(

@@ -23,7 +23,7 @@ from app.services.registry import spec_of, version_of_fit
 from app.storage import keys
 from app.storage.store import Store
 from models.inference.result import json_safe
-from worker.fit import FitProgress, _fit, fit_inputs, fit_options
+from worker.fit import _fit, child_progress, children_results, fit_inputs, fit_options
 from worker.lease import JobLease, renew, write_progress
 
 # What a cell's row keeps of its fit (the join reads `free`, `std_errors` and `correlation`): not
@@ -54,9 +54,7 @@ def run_cell(job: Job, lease: JobLease, sessions: sessionmaker[Session], store: 
     subject, condition = str(job.options["subject"]), job.options.get("condition")
     ensemble, trials = fit_inputs(job, sessions, store, lambda columns: cell_rows(columns, subject, condition))
     options = fit_options(job.options)
-    progress = FitProgress(  # rolled up into the group fit's row as it goes
-        options, lambda p: write_progress(sessions, lease, job.id, json_safe(p), parent_id=job.parent_id)
-    )
+    progress = child_progress(job, options, sessions, lease)  # rolled up into the group fit's row
     out = _fit(job, ensemble, trials, options, lease, progress)
     kept = {k: out[k] for k in CELL_KEEPS if k in out}
     return json_safe({**kept, "condition": job.options.get("condition")})
@@ -71,8 +69,7 @@ def run_group_fit(job: Job, lease: JobLease, sessions: sessionmaker[Session], st
     with sessions() as session:
         rows = job_rows.children(session, job.id)
         spec = spec_of(version_of_fit(session, job))
-    if not rows or any(r.result is None for r in rows):
-        raise RuntimeError("the group fit's cells are not all fitted")
+    children_results(rows, "the group fit's cells")
     joining = {**job_rows.roll_up(rows), "stage": "joining", "phase": "population", "step": 0, "steps": 1}
     write_progress(sessions, lease, job.id, json_safe(joining))  # the cells' figures kept
     given = job.options["model"]

@@ -21,7 +21,7 @@ from app.services.registry import spec_of, version_of_fit
 from app.storage import keys
 from app.storage.store import Store
 from models.inference.result import json_safe
-from worker.fit import FitProgress, fit_inputs, fit_of_job, fit_options
+from worker.fit import child_progress, children_results, fit_inputs, fit_of_job, fit_options
 from worker.lease import JobLease, renew, write_progress
 
 
@@ -33,9 +33,7 @@ def run_replicate(job: Job, lease: JobLease, sessions: sessionmaker[Session], st
     assert fit.result is not None
     ensemble, trials = fit_inputs(fit, sessions, store)
     options = fit_options(fit.options).replaced(uncertainty=True)  # coverage needs the intervals
-    progress = FitProgress(  # rolled up into the check's row as it goes
-        options, lambda p: write_progress(sessions, lease, job.id, json_safe(p), parent_id=job.parent_id)
-    )
+    progress = child_progress(job, options, sessions, lease)  # rolled up into the check's row
     progress.write({"stage": "starting", "n_trials": trials.n})
     row = recovery_replicate(
         ensemble,
@@ -60,9 +58,7 @@ def run_recovery(job: Job, lease: JobLease, sessions: sessionmaker[Session], sto
     with sessions() as session:
         rows = job_rows.children(session, job.id)
         spec = spec_of(version_of_fit(session, fit))
-    if not rows or any(r.result is None for r in rows):
-        raise RuntimeError("the recovery check's replicates are not all fitted")
-    replicates = [r.result for r in rows if r.result is not None]
+    replicates = children_results(rows, "the recovery check's replicates")
     summarising = {**job_rows.roll_up(rows), "stage": "summarising", "phase": "summary", "step": 0, "steps": 1}
     write_progress(sessions, lease, job.id, json_safe(summarising))  # the replicates' figures kept
     truth = {k: float(v) for k, v in fit.result["estimates"].items()}
