@@ -563,8 +563,12 @@ function renderProgress(fit, section, info) {
     h("div", { class: "progress-line" },
       h("label", { for: "em-progress" }, `${PHASES[p.phase] || p.phase || "EM"}${start}: step `,
         h("strong", { id: "fit-step" }, String(step)), ` of ${max}`,
-        h("span", { class: "muted" }, " · iteration ", h("span", { id: "fit-iteration" }, String(iteration)),
-          " of the fit")),
+        // A phase of the fit's own counts its iterations; the bootstrap's replicates (jobs of their
+        // own, rolled up) have none to show.
+        Number.isInteger(p.iteration)
+          ? h("span", { class: "muted" }, " · iteration ", h("span", { id: "fit-iteration" }, String(iteration)),
+            " of the fit")
+          : null),
       h("progress", { id: "em-progress", max: String(max || 1), value: String(Math.min(step, max || 1)) })),
     h("dl", { class: "meta compact" },
       h("dt", {}, "Stage"), h("dd", { id: "fit-stage" }, progressText(fit) || p.stage || "–"),

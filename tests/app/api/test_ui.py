@@ -474,7 +474,7 @@ def test_a_fit_page_compares_it_and_checks_its_design(browser, served_api_only, 
 
     from app.db.orm import Job
     from app.db.session import session_factory
-    from app.services.jobs import settle_family
+    from app.services.jobs import roll_up, settle_family
     from tests.app.api.test_comparisons import _finish, _per_trial, _result
     from tests.app.api.test_cross_validations import _cross_validated
     from tests.helpers.api import upload
@@ -656,6 +656,21 @@ def test_a_fit_page_compares_it_and_checks_its_design(browser, served_api_only, 
         assert api.get(f"/v1/recoveries/{second}").json()["status"] == "cancelled"
         listed = wait(lambda: [e.get_attribute("data-recovery") for e in d.find_elements(By.CSS_SELECTOR, checks)])
         assert listed == [second, check]
+
+        # A fit in its bootstrap phase: its progress is its replicates' (jobs of their own) rolled up,
+        # a step of the phase's own cap, with no iteration of the fit to show.
+        replicate_rows = [
+            Job(kind="bootstrap-rep", status=status, options={"replicate": i})
+            for i, status in enumerate(("succeeded", "running"))
+        ]
+        with sessions() as session:
+            row = session.get(Job, queued)
+            row.status, row.progress = "running", roll_up(replicate_rows)
+            session.commit()
+        d.get(base + f"/ui#/fits/{queued}")
+        line = wait(lambda: d.find_element(By.CSS_SELECTOR, "#fit-progress .progress-line").text, what="the bootstrap")
+        assert line.startswith("Bootstrap: step 1 of 2") and "iteration" not in line, line
+        assert not d.find_elements(By.ID, "fit-iteration")
 
     violations = [e["message"] for e in d.get_log("browser") if "Content Security Policy" in e["message"]]
     assert not violations, violations
