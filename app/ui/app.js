@@ -782,16 +782,14 @@ function compareSection(fit, mine) {
   const submit = h("button", { type: "submit", class: "secondary", id: "compare-submit", disabled: true }, "Compare");
   const out = h("div", { id: "comparison", "aria-live": "polite" });
   const controls = h("div", { class: "inline-form" }, h("p", { class: "muted" }, "Loading the other fits…"));
-  const form = h("form", { id: "compare-form", onsubmit: async (event) => {
-    event.preventDefault();
-    if (!select.value) return;
-    const other = select.value;
+  const compare = async (other) => {
     submit.disabled = true;
     out.replaceChildren(notice("info", "Comparing…"));
     try {
       const c = await postAndFollow("/v1/comparisons", { fits: [fit.id, other] }, "the comparison", mine);
       if (c === null || mine !== generation) return;
-      out.replaceChildren(comparisonView(c, fit.id, other));
+      const pair = { thisId: fit.id, otherId: other, dataset: fit.dataset, mine, recompare: () => compare(other) };
+      out.replaceChildren(comparisonView(c, pair));
     } catch (e) {
       if (mine === generation && !(e instanceof ApiError && e.status === 401)) {
         out.replaceChildren(notice("error", problemText(e)));
@@ -799,6 +797,10 @@ function compareSection(fit, mine) {
     } finally {
       submit.disabled = false;
     }
+  };
+  const form = h("form", { id: "compare-form", onsubmit: (event) => {
+    event.preventDefault();
+    if (select.value) compare(select.value);
   } }, controls);
   loadAll(`/v1/fits?dataset=${encodeURIComponent(fit.dataset)}&status=succeeded`).then((fits) => {
     if (mine !== generation) return;
@@ -825,8 +827,10 @@ function compareSection(fit, mine) {
     form, out);
 }
 
-/** The verdict, by how much, and the test. The API's differences are a − b (this fit − the other). */
-function comparisonView(c, thisId, otherId) {
+/** The verdict, by how much, and the test. The API's differences are a − b (this fit − the other).
+ * `pair`: {thisId, otherId, dataset, mine, recompare} (recompare: compare the two again). */
+function comparisonView(c, pair) {
+  const { thisId, otherId } = pair;
   const t = c.test || {};
   const name = { a: `this fit (${short(thisId)})`, b: `fit ${short(otherId)}` };
   const percent = `${fmt(100 * c.level, 3)} %`;
@@ -866,15 +870,20 @@ function comparisonView(c, thisId, otherId) {
       ...stat(lr ? "p value" : "p value (two-sided)", `${fmt(t.p_value, 3)}${range}`),
       ...stat("Δ log-likelihood (this − other)", `${fmt(c.log_likelihood_difference, 4)} ± ${fmt(c.monte_carlo_se, 2)}`),
       ...stat("ΔAIC / ΔBIC (this − other)", `${fmt(c.aic_difference, 4)} / ${fmt(c.bic_difference, 4)}`)),
-    crossValidatedView(c.cross_validated, name));
+    crossValidatedView(c.cross_validated, name, pair));
 }
 
 /** The two models on held-out trials, when both fits were cross-validated on the same folds
- * (POST /v1/fits/{id}/cross-validation with the same folds and seed); else how to get it. */
-function crossValidatedView(cv, name) {
+ * (POST /v1/fits/{id}/cross-validation with the same folds and seed); else a button that does it. */
+function crossValidatedView(cv, name, pair) {
   if (!cv) {
-    return h("p", { class: "hint", id: "comparison-cv" }, "Cross-validate both fits with the same folds and seed "
-      + "(irc cross-validate FIT --folds 5, or POST /v1/fits/{id}/cross-validation) to compare them on held-out trials too.");
+    const root = h("div", { id: "comparison-cv" });
+    const start = h("button", { type: "button", class: "secondary", id: "cross-validate-both",
+                                onclick: () => crossValidateBoth(pair, name, root, start) }, "Cross-validate both");
+    root.append(h("p", { class: "hint" }, "Cross-validate both fits on the same folds to compare them on held-out "
+      + "trials too: each fold is fitted again as a job of its own on the workers (as long as the fit itself, "
+      + "per fold), then the two are compared again. ", start));
+    return root;
   }
   const verdict = cv.better === "neither"
     ? `On held-out trials neither predicts significantly better (${cv.folds} folds).`
@@ -889,6 +898,60 @@ function crossValidatedView(cv, name) {
 }
 
 const capital = (text) => text.charAt(0).toUpperCase() + text.slice(1);
+
+const CV_DEFAULT_SPLIT = { folds: 5, seed: 0 };  // the API's defaults (app/schemas/cross_validations.py)
+
+/** Cross-validate the two fits of a comparison on one split, follow both, then compare again. The
+ * split is that of the newest cross-validation of either fit (so a fit cross-validated on it is not
+ * fitted again), else 5 folds, seed 0. */
+async function crossValidateBoth(pair, name, root, start) {
+  const { thisId, otherId, dataset, mine, recompare } = pair;
+  start.disabled = true;
+  const status = h("div", { id: "cross-validation-progress", "aria-live": "polite" }, notice("info", "Starting…"));
+  root.append(status);
+  try {
+    const live = new Set(["queued", "running", "succeeded"]);
+    const existing = (await loadAll(`/v1/cross-validations?dataset=${encodeURIComponent(dataset)}`))
+      .filter((x) => [thisId, otherId].includes(x.fit) && live.has(x.status));  // newest first
+    const split = existing.length
+      ? { folds: existing[0].options.folds, seed: existing[0].options.seed } : CV_DEFAULT_SPLIT;
+    const jobs = [];
+    for (const fitId of [thisId, otherId]) {
+      const same = existing.find((x) => x.fit === fitId && x.options.folds === split.folds
+                                        && x.options.seed === split.seed);
+      jobs.push(same || await api(`/v1/fits/${fitId}/cross-validation`, {
+        method: "POST", body: JSON.stringify(split),
+        headers: { "Content-Type": "application/json", "Idempotency-Key": idempotencyKey() },
+      }));
+    }
+    const who = (job) => (job.fit === thisId ? name.a : name.b);
+    for (;;) {
+      if (mine !== generation) return;
+      status.replaceChildren(...jobs.map((job) => {
+        const p = job.progress || {};
+        return h("p", { class: "progress-line", dataset: { fit: job.fit, status: job.status } },
+          `${capital(who(job))}: ${job.status}, fold ${p.folds_done ?? 0} of ${p.folds_total ?? split.folds} fitted.`);
+      }));
+      const stopped = jobs.find((job) => job.status === "failed" || job.status === "cancelled");
+      if (stopped) {
+        throw new ApiError(500, { title: `The cross-validation of ${who(stopped)} ${stopped.status}`,
+                                  detail: stopped.error?.detail || "" });
+      }
+      if (jobs.every((job) => job.status === "succeeded")) break;
+      await sleep(POLL_MS);
+      if (mine !== generation) return;
+      for (const [i, job] of jobs.entries()) {
+        if (ACTIVE.has(job.status)) jobs[i] = await api(`/v1/cross-validations/${job.id}`);
+      }
+    }
+    await recompare();
+  } catch (e) {
+    if (mine === generation && !(e instanceof ApiError && e.status === 401)) {
+      status.replaceChildren(notice("error", problemText(e)));
+      start.disabled = false;
+    }
+  }
+}
 
 /** "Check this design": simulate at θ̂ with the dataset's own trials and fit each replicate
  * (POST /v1/fits/{id}/recovery); its progress, then bias, spread and interval coverage per

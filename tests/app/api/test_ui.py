@@ -476,9 +476,10 @@ def test_a_fit_page_compares_it_and_checks_its_design(browser, served_api_only, 
     from app.db.session import session_factory
     from app.services.jobs import roll_up, settle_family
     from tests.app.api.test_comparisons import _finish, _per_trial, _result
-    from tests.app.api.test_cross_validations import _cross_validated
+    from tests.app.api.test_cross_validations import _cross_validated, _finish_folds
     from tests.helpers.api import upload
     from tests.helpers.jobs import run_here
+    from worker.cross_validation import run_cross_validation
     from worker.recovery import run_recovery
 
     base, key, log = served_api_only
@@ -584,6 +585,33 @@ def test_a_fit_page_compares_it_and_checks_its_design(browser, served_api_only, 
         wait(lambda: "Monte Carlo error decides" in d.find_element(By.ID, "comparison-mc").text, what="the note")
         assert d.find_element(By.ID, "comparison-cv").text.startswith("Cross-validate both fits")  # close has none
         assert d.find_element(By.CSS_SELECTOR, "#comparison .comparison").get_attribute("data-better") == "a"
+
+        # Cross-validate both from the page: a's split (3 folds, seed 0) is reused, only close is fitted
+        # again; the page follows both, then compares again.
+        d.find_element(By.ID, "cross-validate-both").click()
+
+        def cross_validations(fit_id: str) -> list[dict]:
+            return [x for x in api.get("/v1/cross-validations").json()["items"] if x["fit"] == fit_id]
+
+        (started,) = wait(lambda: cross_validations(close), what="close's cross-validation")
+        assert started["options"] == {"fit_id": close, "folds": 3, "seed": 0}
+        assert len(cross_validations(a)) == 1
+
+        def progress() -> list[tuple[str, str, str]]:
+            lines = d.find_elements(By.CSS_SELECTOR, "#cross-validation-progress .progress-line")
+            return [(e.get_attribute("data-fit"), e.get_attribute("data-status"), e.text) for e in lines]
+
+        lines = wait(progress, what="the cross-validations' progress")
+        assert [line[:2] for line in lines] == [(a, "succeeded"), (close, "queued")], lines
+        assert lines[1][2] == f"Fit {close[:8]}: queued, fold 0 of 3 fitted.", lines
+        _finish_folds(settings, started["id"], small, 3, 0)
+        assert run_here(settings, started["id"], run_cross_validation) == "succeeded"
+        held_out = wait(
+            lambda: (lambda e: e if e.get_attribute("data-better") else None)(d.find_element(By.ID, "comparison-cv")),
+            what="the held-out comparison with close",
+        )
+        assert held_out.get_attribute("data-better") == "a"
+        assert held_out.text.startswith(f"On held-out trials this fit ({a[:8]}) predicts better (3 folds).")
 
         Select(d.find_element(By.ID, "compare-with")).select_by_value(old)
         d.find_element(By.ID, "compare-submit").click()
