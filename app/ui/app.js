@@ -480,7 +480,8 @@ async function fitView(id, mine) {
   const meta = h("dl", { id: "fit-meta", class: "meta" });
   const progress = h("section", { id: "fit-progress", class: "card", "aria-labelledby": "progress-h" });
   const outcome = h("div", { id: "fit-outcome" });
-  const tools = h("div", { id: "fit-tools" });  // comparison, recovery check, design: kept across the outcome's re-renders
+  // Downloads, comparison, recovery check, design: kept across the outcome's re-renders.
+  const tools = h("div", { id: "fit-tools" });
   const root = h("article", { id: "fit", dataset: { fit: id } },
     h("p", { class: "crumbs" }, h("a", { href: "#/fits" }, "← All fits")),
     heading, state, summary, meta, progress, outcome, tools);
@@ -494,7 +495,8 @@ async function fitView(id, mine) {
     renderProgress(fit, progress, info);
     progress.hidden = fit.status === "succeeded";  // the estimates below say it all
     if (fit.status === "succeeded" && !tools.hasChildNodes()) {
-      tools.append(compareSection(fit, mine), recoverySection(fit, info, mine), designSection(fit, mine));
+      tools.append(downloadsSection(fit, mine), compareSection(fit, mine), recoverySection(fit, info, mine),
+        designSection(fit, mine));
     }
     if (ACTIVE.has(fit.status)) return false;
     // A succeeded fit's report is built after it: "being built…" until it is ready or failed.
@@ -681,6 +683,73 @@ async function renderOutcome(fit, outcome, info, mine) {
   }));
 }
 
+/** What a succeeded fit offers as files: the beliefs per time step (a job computes them on the
+ * first request: followed here until ready), the fit as ArviZ InferenceData and its per-trial table.
+ * Fetched with the key (so not plain links), then offered as a link to save. */
+const DOWNLOADS = [
+  { id: "beliefs-csv", label: "Beliefs per time step (CSV)", what: "the beliefs", path: (f) => `/v1/fits/${f}/beliefs?format=csv` },
+  { id: "beliefs-parquet", label: "Beliefs (Parquet)", what: "the beliefs", path: (f) => `/v1/fits/${f}/beliefs?format=parquet` },
+  { id: "inference-data", label: "InferenceData (netCDF)", what: "the InferenceData", path: (f) => `/v1/fits/${f}/inference-data` },
+  { id: "trials-table", label: "Per-trial table (Parquet)", what: "the per-trial table", path: (f) => `/v1/fits/${f}/trials.parquet` },
+];
+
+function downloadsSection(fit, mine) {
+  const out = h("div", { id: "downloads-status", "aria-live": "polite" });
+  const failed = new Set();  // downloads whose computation failed: the next click asks for it again
+  const fetchFile = async (d, button) => {
+    button.disabled = true;
+    out.replaceChildren(notice("info", `Preparing ${d.what}…`));
+    try {
+      let path = d.path(fit.id) + (failed.has(d.id) ? "&retry=true" : "");
+      let response = await api(path, { as: "response" });
+      while (response.status === 202) {  // being computed by a job: poll its Location
+        const pending = await response.json();
+        const p = pending.progress || {};
+        const count = Number.isInteger(p.trials_done) && Number.isInteger(p.trials) ? `, ${p.trials_done} of ${p.trials} trials` : "";
+        out.replaceChildren(notice("info", `Computing ${d.what} (${pending.status}${count})…`));
+        const retry = Number(response.headers.get("Retry-After"));
+        await sleep(Number.isFinite(retry) && retry > 0 ? 1000 * Math.min(30, retry) : POLL_MS);
+        if (mine !== generation) return;
+        path = sameOrigin(response.headers.get("Location")) || path.replace("&retry=true", "");
+        response = await api(path, { as: "response" });
+      }
+      failed.delete(d.id);
+      const name = (/filename="([^"]+)"/.exec(response.headers.get("Content-Disposition") || "") || [])[1] || d.id;
+      const blob = await response.blob();
+      if (mine !== generation) return;
+      out.replaceChildren(h("p", { class: "notice info", role: "status" }, `${capital(d.what)}: `,
+        h("a", { href: blobUrl(blob), download: name, id: `saved-${d.id}` }, `save ${name}`),
+        ` (${fmt(blob.size / 1024, 3)} kB)`));
+    } catch (e) {
+      if (e instanceof ApiError && e.status >= 500) failed.add(d.id);
+      if (mine === generation && !(e instanceof ApiError && e.status === 401)) {
+        out.replaceChildren(notice("error", `${capital(d.what)}: ${problemText(e)}`));
+      }
+    } finally {
+      button.disabled = false;
+    }
+  };
+  const buttons = DOWNLOADS.map((d) => {
+    const button = h("button", { type: "button", class: "secondary", id: `download-${d.id}` }, d.label);
+    button.addEventListener("click", () => fetchFile(d, button));
+    return button;
+  });
+  return h("section", { class: "card", id: "downloads", "aria-labelledby": "downloads-h" },
+    h("h2", { id: "downloads-h" }, "Downloads"),
+    h("p", { class: "help" }, "The agent's belief at every time step under θ̂, for regressions against neural data "
+      + "(computed once on the workers, then kept; columns in the docs' belief page), the fit for ArviZ "
+      + "(arviz.from_netcdf: loo, compare) and one row per trial."),
+    h("div", { class: "button-row" }, ...buttons), out);
+}
+
+/** The path and query of a Location on this origin (the key goes with the request), else null. */
+function sameOrigin(location) {
+  if (!location) return null;
+  const url = new URL(location, window.location.href);
+  if (url.origin !== window.location.origin) throw new Error(`the service pointed elsewhere (${url.origin})`);
+  return url.pathname + url.search;
+}
+
 /** "Report being built…", with its section while the worker writes it. */
 function reportPendingText(fit) {
   const p = fit.progress || {};
@@ -752,12 +821,7 @@ async function postAndFollow(path, body, what, mine) {
         return answer;
       }
     }
-    const location = response.headers.get("Location");
-    if (location) {
-      const url = new URL(location, window.location.href);
-      if (url.origin !== window.location.origin) throw new Error(`the service pointed elsewhere (${url.origin})`);
-      target = url.pathname + url.search;
-    }
+    target = sameOrigin(response.headers.get("Location")) || target;
     if (!target) throw new Error("the service answered 202 without a Location to poll");
     const retry = Number(response.headers.get("Retry-After"));
     await sleep(Number.isFinite(retry) && retry > 0 ? 1000 * Math.min(30, retry) : interval);
@@ -1249,12 +1313,7 @@ async function followDesign(path, out, current) {
     const pending = await response.json();
     if (!current()) return null;
     out.replaceChildren(designProgress(pending));
-    const location = response.headers.get("Location");
-    if (location) {
-      const url = new URL(location, window.location.href);
-      if (url.origin !== window.location.origin) throw new Error(`the service pointed elsewhere (${url.origin})`);
-      target = url.pathname + url.search;
-    }
+    target = sameOrigin(response.headers.get("Location")) || target;
     const retry = Number(response.headers.get("Retry-After"));
     await sleep(Number.isFinite(retry) && retry > 0 ? 1000 * Math.min(30, retry) : POLL_MS);
     if (!current()) return null;

@@ -18,6 +18,7 @@ test skips, unless IRC_REQUIRE_SERVICES=1 (as in .ci/run), which makes it a fail
 
 from __future__ import annotations
 
+import csv
 import io
 import os
 import re
@@ -287,11 +288,11 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
     assert js("return localStorage.length") == 0 and key not in js("return document.cookie")
 
     # Upload through the form.
-    csv = tmp_path / "mouse7.csv"
-    csv.write_bytes(simulated_csv)
+    upload_file = tmp_path / "mouse7.csv"
+    upload_file.write_bytes(simulated_csv)
     form = d.find_element(By.CSS_SELECTOR, "#upload-form")
     form.find_element(By.XPATH, "..").find_element(By.TAG_NAME, "summary").click()
-    d.find_element(By.ID, "upload-file").send_keys(str(csv))
+    d.find_element(By.ID, "upload-file").send_keys(str(upload_file))
     d.find_element(By.ID, "upload-name").send_keys("mouse 7")
     d.find_element(By.CSS_SELECTOR, "#upload-form button[type=submit]").click()
     wait(lambda: d.find_elements(By.CSS_SELECTOR, "#datasets-table tbody tr"), what="the uploaded dataset")
@@ -422,6 +423,27 @@ def test_results_page_end_to_end(browser, served, tmp_path, simulated_csv):
             ),
             what="the styled report",
         )
+
+        # Downloads: the beliefs per time step (a job on the worker, followed by the page until
+        # ready), then the InferenceData, each offered as a link that saves the file.
+        downloads = tmp_path / "downloads"
+        downloads.mkdir()
+        d.execute_cdp_cmd("Browser.setDownloadBehavior", {"behavior": "allow", "downloadPath": str(downloads)})
+
+        def save(what: str, timeout: float) -> bytes:
+            d.find_element(By.ID, f"download-{what}").click()
+            link = wait(lambda: d.find_element(By.ID, f"saved-{what}"), timeout, what)
+            name = link.get_attribute("download")
+            link.click()
+            path = downloads / name
+            wait(lambda: path.exists() and path.stat().st_size > 0, 30, f"{name} saved")
+            return path.read_bytes()
+
+        beliefs = save("beliefs-csv", 120)
+        assert (downloads / f"fit-{fit_id}-beliefs.csv").exists()
+        header = next(csv.reader(io.StringIO(beliefs.decode())))
+        assert header[:4] == ["trial", "step", "believed_px", "believed_py"], header
+        assert save("inference-data", 60)[:4] == b"\x89HDF"
 
         # Start a fit with default options from the list, then cancel it from its page.
         d.get(base + "/ui#/datasets")
