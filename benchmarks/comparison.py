@@ -7,7 +7,9 @@ Each replicate draws θ from the prior, simulates N trials with the shipped ense
 that θ, and fits them twice: with `--free` components free and the `--extra` one fixed at its true
 value (the smaller model, which is true), and with the extra one free too (the bigger). The test
 should reject the smaller model at its level (5 %) about 5 % of the time; the p-values should be
-uniform (a Kolmogorov–Smirnov distance to the uniform is reported). Each replicate is two fits of
+uniform (a Kolmogorov–Smirnov distance to the uniform is reported). Rejections are counted twice:
+all of them, and those whose verdict the Monte Carlo error of the log-likelihoods does not decide
+(the comparison says when it does). Each replicate is two fits of
 minutes: `--log FILE` keeps each finished replicate and a rerun with the same file fits only the
 missing ones (benchmarks/runlog.py). The last line is one JSON object.
 """
@@ -92,23 +94,33 @@ def main(argv=None) -> dict:
                 log.append(row)
         rows.append(row)
         print(json.dumps(row), flush=True)
-    p = torch.tensor(sorted(x["p_value"] for x in rows), dtype=torch.float64)
-    n = len(p)
-    ks = float(torch.max(torch.maximum(torch.arange(1, n + 1) / n - p, p - torch.arange(n) / n)))
     report = {
         "benchmark": "comparison",
-        "replicates": n,
         "trials": trials,
         "free": free,
         "extra": args.extra,
-        "false_positive_rate": sum(x["rejects"] for x in rows) / n,
-        "level": 0.05,
-        "ks_distance_to_uniform": ks,
-        "decided_by_monte_carlo_error": sum(x["decided_by_noise"] for x in rows),
+        **summarise(rows),
         "wall_s": time.monotonic() - t0,
     }
     print(json.dumps(report))
     return report
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Over the replicates: how often the test rejected the (true) smaller model, and how often it
+    did so with a verdict that the Monte Carlo error does not decide (the rejections the service
+    stands behind); the p-values' Kolmogorov–Smirnov distance to the uniform."""
+    p = torch.tensor(sorted(x["p_value"] for x in rows), dtype=torch.float64)
+    n = len(p)
+    ks = float(torch.max(torch.maximum(torch.arange(1, n + 1) / n - p, p - torch.arange(n) / n)))
+    return {
+        "replicates": n,
+        "false_positive_rate": sum(x["rejects"] for x in rows) / n,
+        "false_positive_rate_not_decided_by_noise": sum(x["rejects"] and not x["decided_by_noise"] for x in rows) / n,
+        "level": 0.05,
+        "ks_distance_to_uniform": ks,
+        "decided_by_monte_carlo_error": sum(x["decided_by_noise"] for x in rows),
+    }
 
 
 if __name__ == "__main__":

@@ -384,3 +384,18 @@ def test_a_logged_benchmark_reruns_without_fitting_again(module, argv, tmp_path,
     other = {"groups": ["--seed", "1"], "comparison": ["--extra", "gain_w"], "design": ["--seed", "1"]}[module]
     with pytest.raises(AssertionError, match="fitted again"):  # a different run is not in the log
         bench.main([*argv, *other, "--log", str(log)])
+
+
+def test_the_comparison_benchmark_counts_the_rejections_the_monte_carlo_error_decides_apart():
+    from benchmarks.comparison import summarise
+
+    rows = [
+        {"p_value": 0.01, "rejects": True, "decided_by_noise": True},
+        {"p_value": 0.02, "rejects": True, "decided_by_noise": False},
+        {"p_value": 0.5, "rejects": False, "decided_by_noise": True},
+        {"p_value": 0.9, "rejects": False, "decided_by_noise": False},
+    ]
+    out = summarise(rows)
+    assert out["replicates"] == 4 and out["decided_by_monte_carlo_error"] == 2
+    assert out["false_positive_rate"] == 0.5 and out["false_positive_rate_not_decided_by_noise"] == 0.25
+    assert out["ks_distance_to_uniform"] == pytest.approx(0.48)  # the empirical CDF 0.5 against 0.02
