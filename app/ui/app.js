@@ -687,10 +687,14 @@ async function renderOutcome(fit, outcome, info, mine) {
  * first request: followed here until ready), the fit as ArviZ InferenceData and its per-trial table.
  * Fetched with the key (so not plain links), then offered as a link to save. */
 const DOWNLOADS = [
-  { id: "beliefs-csv", label: "Beliefs per time step (CSV)", what: "the beliefs", path: (f) => `/v1/fits/${f}/beliefs?format=csv` },
-  { id: "beliefs-parquet", label: "Beliefs (Parquet)", what: "the beliefs", path: (f) => `/v1/fits/${f}/beliefs?format=parquet` },
-  { id: "inference-data", label: "InferenceData (netCDF)", what: "the InferenceData", path: (f) => `/v1/fits/${f}/inference-data` },
-  { id: "trials-table", label: "Per-trial table (Parquet)", what: "the per-trial table", path: (f) => `/v1/fits/${f}/trials.parquet` },
+  { id: "beliefs-csv", label: "Beliefs per time step (CSV)", what: "the beliefs",
+    path: (fit) => `/v1/fits/${fit}/beliefs?format=csv` },
+  { id: "beliefs-parquet", label: "Beliefs (Parquet)", what: "the beliefs",
+    path: (fit) => `/v1/fits/${fit}/beliefs?format=parquet` },
+  { id: "inference-data", label: "InferenceData (netCDF)", what: "the InferenceData",
+    path: (fit) => `/v1/fits/${fit}/inference-data` },
+  { id: "trials-table", label: "Per-trial table (Parquet)", what: "the per-trial table",
+    path: (fit) => `/v1/fits/${fit}/trials.parquet` },
 ];
 
 function downloadsSection(fit, mine) {
@@ -705,7 +709,8 @@ function downloadsSection(fit, mine) {
       while (response.status === 202) {  // being computed by a job: poll its Location
         const pending = await response.json();
         const p = pending.progress || {};
-        const count = Number.isInteger(p.trials_done) && Number.isInteger(p.trials) ? `, ${p.trials_done} of ${p.trials} trials` : "";
+        const count = Number.isInteger(p.trials_done) && Number.isInteger(p.trials)
+          ? `, ${p.trials_done} of ${p.trials} trials` : "";
         out.replaceChildren(notice("info", `Computing ${d.what} (${pending.status}${count})…`));
         const retry = Number(response.headers.get("Retry-After"));
         await sleep(Number.isFinite(retry) && retry > 0 ? 1000 * Math.min(30, retry) : POLL_MS);
