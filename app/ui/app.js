@@ -108,7 +108,7 @@ async function api(path, { method = "GET", body, as = "json", headers = {} } = {
       headers: { "X-API-Key": getKey() || "", ...headers },
     });
     if (response.status === 429 && attempt < 3) {  // over the rate limit: wait as told, then retry
-      await sleep(1000 * Math.min(30, Number(response.headers.get("Retry-After")) || 1));
+      await sleep(retryAfterMs(response, 1000));
       continue;
     }
     if (response.status === 401) {
@@ -704,20 +704,14 @@ function downloadsSection(fit, mine) {
     button.disabled = true;
     out.replaceChildren(notice("info", `Preparing ${d.what}…`));
     try {
-      let path = d.path(fit.id) + (failed.has(d.id) ? "&retry=true" : "");
-      let response = await api(path, { as: "response" });
-      while (response.status === 202) {  // being computed by a job: poll its Location
-        const pending = await response.json();
+      const path = d.path(fit.id) + (failed.has(d.id) ? "&retry=true" : "");
+      const response = await followGet(path, (pending) => {  // being computed by a job
         const p = pending.progress || {};
         const count = Number.isInteger(p.trials_done) && Number.isInteger(p.trials)
           ? `, ${p.trials_done} of ${p.trials} trials` : "";
         out.replaceChildren(notice("info", `Computing ${d.what} (${pending.status}${count})…`));
-        const retry = Number(response.headers.get("Retry-After"));
-        await sleep(Number.isFinite(retry) && retry > 0 ? 1000 * Math.min(30, retry) : POLL_MS);
-        if (mine !== generation) return;
-        path = sameOrigin(response.headers.get("Location")) || path.replace("&retry=true", "");
-        response = await api(path, { as: "response" });
-      }
+      }, () => mine === generation);
+      if (response === null) return;
       failed.delete(d.id);
       const name = (/filename="([^"]+)"/.exec(response.headers.get("Content-Disposition") || "") || [])[1] || d.id;
       const blob = await response.blob();
@@ -828,12 +822,47 @@ async function postAndFollow(path, body, what, mine) {
     }
     target = sameOrigin(response.headers.get("Location")) || target;
     if (!target) throw new Error("the service answered 202 without a Location to poll");
-    const retry = Number(response.headers.get("Retry-After"));
-    await sleep(Number.isFinite(retry) && retry > 0 ? 1000 * Math.min(30, retry) : interval);
+    await sleep(retryAfterMs(response, interval));
     if (mine !== generation) return null;
     interval = Math.min(interval * 1.5, FOLLOW_MAX_MS);
     response = await api(target, { as: "response" });
   }
+}
+
+/** GET `path`; while it answers 202 (a job computing it), show each pending body with `onPending`
+ * and poll its Location (this origin only: the key goes with it) after its Retry-After. The final
+ * response, or null once no longer current. A 502–504 (the service restarting, the network
+ * blinking while a job runs) is retried, slower, up to five times in a row. */
+async function followGet(path, onPending, current) {
+  let target = path;
+  let failures = 0;
+  for (;;) {
+    let response;
+    try {
+      response = await api(target, { as: "response" });
+      failures = 0;
+    } catch (e) {
+      if (!current() || (e instanceof ApiError && ![502, 503, 504].includes(e.status)) || failures >= 5) throw e;
+      failures += 1;
+      await sleep(Math.min(10000, POLL_MS * 2 ** failures));
+      if (!current()) return null;
+      continue;
+    }
+    if (!current()) return null;
+    if (response.status !== 202) return response;
+    const pending = await response.json();
+    if (!current()) return null;
+    onPending(pending);
+    target = sameOrigin(response.headers.get("Location")) || target;
+    await sleep(retryAfterMs(response, POLL_MS));
+    if (!current()) return null;
+  }
+}
+
+/** A 202's Retry-After in milliseconds (at most 30 s), else `fallback`. */
+function retryAfterMs(response, fallback) {
+  const retry = Number(response.headers.get("Retry-After"));
+  return Number.isFinite(retry) && retry > 0 ? 1000 * Math.min(30, retry) : fallback;
 }
 
 /** What a fit fixes, in a few words, to tell the fits of one dataset apart in the list. */
@@ -1295,34 +1324,11 @@ function designSection(fit, mine) {
     form, out);
 }
 
-/** GET the design, polling a 202's Location (this origin only: the key goes with it) after its
- * Retry-After with the job's progress shown, until the design; null once no longer current. */
+/** GET the design, polling a 202's Location with the job's progress shown (see followGet), until
+ * the design; null once no longer current. */
 async function followDesign(path, out, current) {
-  let target = path;
-  let failures = 0;
-  for (;;) {
-    let response;
-    try {
-      response = await api(target, { as: "response" });
-      failures = 0;
-    } catch (e) {
-      // The service restarting, or the network blinking, while a job runs: keep trying, slower.
-      if (!current() || (e instanceof ApiError && ![502, 503, 504].includes(e.status)) || failures >= 5) throw e;
-      failures += 1;
-      await sleep(Math.min(10000, POLL_MS * 2 ** failures));
-      if (!current()) return null;
-      continue;
-    }
-    if (!current()) return null;
-    if (response.status !== 202) return response.json();
-    const pending = await response.json();
-    if (!current()) return null;
-    out.replaceChildren(designProgress(pending));
-    target = sameOrigin(response.headers.get("Location")) || target;
-    const retry = Number(response.headers.get("Retry-After"));
-    await sleep(Number.isFinite(retry) && retry > 0 ? 1000 * Math.min(30, retry) : POLL_MS);
-    if (!current()) return null;
-  }
+  const response = await followGet(path, (pending) => out.replaceChildren(designProgress(pending)), current);
+  return response === null ? null : response.json();
 }
 
 function designProgress(pending) {
