@@ -1,7 +1,7 @@
 """Parameter-recovery benchmark: simulated agents with θ drawn from the prior (world φ fixed, so
 θ ≠ φ), N trials each, fitted from random starts with an ensemble (default: the shipped one).
 
-    python -m benchmarks.recovery [--quick] [--agents K] [--trials N] [--conditions self,heldout-network]
+    python -m benchmarks.recovery [--quick] [--agents K] [--trials N] [--conditions self,heldout-network,...]
         [--fitter DIR] [--heldout DIR,DIR] [--second-fitter DIR] [--only A-B] [--set NAME=VALUE ...]
         [--log FILE]
     python -m benchmarks.recovery --summarise FILE [FILE ...]
@@ -15,6 +15,10 @@ Conditions (the data of agent k):
 - `reproducibility`: the held-out networks' data fitted once by the fitter and once by a second
   ensemble trained from disjoint seeds (`--second-fitter`): per parameter the median
   |θ̂₁ − θ̂₂| in combined standard errors;
+- `member-fits`: the held-out networks' data fitted by each of the fitter's K networks alone,
+  each started at the ensemble's estimate (the heldout-network fit, run first where the log lacks
+  it): how far apart the members' own maxima lie against the one-Newton-step spread the intervals
+  use, and how Rubin's rules over the member fits would cover (pooled_member_fits);
 - `other`: simulated by one other network given by `--other-ensemble` (the older, single-network
   comparison).
 Per parameter: median relative error |θ̂ − θ| / θ, median error relative to the prior width,
@@ -41,8 +45,10 @@ import torch
 
 from benchmarks.runlog import RunLog, read_lines
 from models.agent.bundle import load_bundle
+from models.agent.training import recipe_differences
 from models.data.trials import Trials
 from models.inference import FitOptions, Tuning, fit, simulate_like
+from models.inference.intervals import rubin_degrees_of_freedom, student_t_quantile
 from models.task.env import rollout, sample_starts
 
 DATA = Path(__file__).parent / "data"
@@ -179,20 +185,23 @@ def run_condition(
     names: list[str] | None = None,
     condition: str | list[str] = "",
     log: RunLog | None = None,
+    starts: dict[int, dict] | None = None,
 ) -> dict:
     """Agent k's data from simulators[k mod len] (one-network bundles), fitted by each of fitters
     (one, or two for reproducibility). only: fit just these agents (numbered from 1) of the K; the
     others' θ are still drawn, so agent k is the same agent in every slice of the run. log: fits it
     already holds for this condition, seed, trial count and fitter are taken from it, not refitted;
     new ones are appended. condition: its name in the log, or one per fitter (reproducibility's
-    first fitter is the heldout-network condition's fit of the same data, logged once for both)."""
+    first fitter is the heldout-network condition's fit of the same data, logged once for both).
+    starts: agent number → θ to start every fitter's fit from (one start; member-fits starts each
+    member at the ensemble's estimate); agents without one are skipped."""
     fitters = fitters if isinstance(fitters, list) else [fitters]
     labels = condition if isinstance(condition, list) else [condition] * len(fitters)
     gen = torch.Generator().manual_seed(seed)
     runs: list[list[dict]] = [[] for _ in fitters]
     for k in range(agents):
         theta = spec.sample_theta((), gen)
-        if only is not None and k + 1 not in only:
+        if (only is not None and k + 1 not in only) or (starts is not None and k + 1 not in starts):
             continue
         simulator = simulators[k % len(simulators)]
         label = names[k % len(names)] if names else str(k % len(simulators))
@@ -210,7 +219,10 @@ def run_condition(
                 runs[j].append(log.get(keys[j]))
                 continue
             t0 = time.monotonic()
-            res = fit(fitter, data, options.replaced(seed=seed * 1000 + k))
+            agent_options = options.replaced(seed=seed * 1000 + k)
+            if starts is not None:
+                agent_options = agent_options.replaced(start=starts[k + 1], starts=1)
+            res = fit(fitter, data, agent_options)
             runs[j].append(_record(k, trials, spec, theta, res, time.monotonic() - t0, label))
             if simulator.actor is not fitter.actor:
                 runs[j][-1]["policy_disagreement"] = policy_disagreement(
@@ -229,6 +241,8 @@ def run_condition(
     if len(fitters) == 2:
         out["second_fitter"] = summarise(spec, runs[1])
         out["reproducibility"] = reproducibility(spec, runs[0], runs[1])
+    elif len(fitters) > 2:
+        out["later_fitters_fits"] = runs[1:]
     return out
 
 
@@ -250,6 +264,76 @@ def reproducibility(spec, first: list[dict], second: list[dict]) -> dict:
             z.append(abs(d) / math.sqrt(s1 * s1 + s2 * s2))
         out[c.name] = {"median_combined_se": _median(z), "within_1": sum(v <= 1 for v in z), "agents": len(z)}
     return out
+
+
+def pooled_member_fits(spec, ensemble_fits: list[dict], member_fits: list[dict]) -> dict:
+    """The member-fits condition's summary, per parameter over the agents whose K members all have
+    a fit (each member alone, started at the ensemble's θ̂) beside the ensemble's own fit, in the
+    fit scale (log for log-uniform components):
+    - `between_variance_ratio`: the members' refitted spread, (1 + 1/K) var_k(θ̂_k), over the
+      ensemble fit's one-Newton-step between-network variance (its `between_network.errors`²),
+      median over agents: about 1 where the one-step response measures the member fits' spread;
+    - `coverage_90_pooled`: Rubin's rules over the member fits (the estimate their mean, the
+      variance the mean of their own plus (1 + 1/K) their spread, Student's t on Rubin's
+      degrees of freedom): how often the 90 % interval holds the truth;
+    - `coverage_90_ensemble_with_refit_spread`: the ensemble's estimate with its within-data
+      variance and the refitted spread in place of the one-step one;
+    - `median_abs_z_pooled`: |pooled estimate − truth| / its se (about 0.67 when calibrated)."""
+    ensemble = {f["agent"]: f for f in ensemble_fits}
+    by_agent: dict[int, dict[int, dict]] = {}
+    for f in member_fits:
+        by_agent.setdefault(f["agent"], {})[f["fitter"]] = f
+    size = max((len(fits) for fits in by_agent.values()), default=0)
+    complete = sorted(a for a, fits in by_agent.items() if len(fits) == size >= 2 and a in ensemble)
+
+    def interval_error(estimate: float, truth: float, within: float, between: float) -> tuple[bool, float]:
+        """Whether the t interval (Rubin's degrees of freedom) holds the truth, and |error| / se."""
+        se = math.sqrt(within + between)
+        df = rubin_degrees_of_freedom(torch.tensor([within]), torch.tensor([between]), size).item()
+        return abs(estimate - truth) <= student_t_quantile(0.95, df) * se, abs(estimate - truth) / se
+
+    per: dict[str, dict] = {}
+    for c in spec.theta:
+
+        def scale(x: float) -> float:
+            return math.log(x) if c.log else x
+
+        ratios, pooled_held, ensemble_held, z = [], [], [], []
+        for a in complete:
+            members = [by_agent[a][k] for k in range(size)]
+            fitted = ensemble[a]
+            ses = [m["std_errors"].get(c.name) for m in members]
+            onestep = ((fitted.get("between_network") or {}).get("errors") or {}).get(c.name)
+            if not all(ses) or not fitted["std_errors"].get(c.name) or onestep is None:
+                continue  # a fixed component, or a fit without intervals
+            estimates = torch.tensor([scale(m["estimate"][c.name]) for m in members], dtype=torch.float64)
+            truth = scale(fitted["truth"][c.name])
+            between = (1 + 1 / size) * float(estimates.var(correction=1))
+            ratios.append(between / max(onestep * onestep, 1e-300))
+            held, error = interval_error(float(estimates.mean()), truth, sum(se * se for se in ses) / size, between)
+            pooled_held.append(held)
+            z.append(error)
+            own = max(fitted["std_errors"][c.name] ** 2 - onestep * onestep, 0.0)
+            ensemble_held.append(interval_error(scale(fitted["estimate"][c.name]), truth, own, between)[0])
+        per[c.name] = {
+            "agents": len(ratios),
+            "between_variance_ratio": _median(ratios),
+            "coverage_90_pooled": sum(pooled_held) / len(ratios) if ratios else None,
+            "coverage_90_ensemble_with_refit_spread": sum(ensemble_held) / len(ratios) if ratios else None,
+            "median_abs_z_pooled": _median(z),
+        }
+    held = [v for v in per.values() if v["agents"]]
+    return {
+        "agents_complete": complete,
+        "members": size,
+        "intervals": sum(v["agents"] for v in held),
+        "held_pooled": round(sum(v["coverage_90_pooled"] * v["agents"] for v in held)),
+        "held_ensemble_with_refit_spread": round(
+            sum(v["coverage_90_ensemble_with_refit_spread"] * v["agents"] for v in held)
+        ),
+        "per_parameter": per,
+        "wall_s_per_member_fit": sum(f["wall_s"] for f in member_fits) / len(member_fits) if member_fits else None,
+    }
 
 
 def _standard_errors(component, fits: list[dict]) -> tuple[list[float], list[float]]:
@@ -345,6 +429,11 @@ def summarise_logs(spec, paths: list[Path]) -> dict:
         return lines
 
     report = {"benchmark": "recovery", "summary_of": [str(p) for p in paths]}
+    if "member-fits" in groups:
+        lines = groups.pop("member-fits")
+        seeds = {(x.get("seed"), x.get("trials")) for x in lines}
+        firsts = [x for x in groups.get("heldout-network", []) if (x.get("seed"), x.get("trials")) in seeds]
+        report["member-fits"] = pooled_member_fits(spec, firsts, lines)
     if set(groups) == {""}:
         return {**report, **one(groups[""], groups[""])}
     return {
@@ -467,8 +556,11 @@ def main(argv=None) -> dict:
         if not (first.isdigit() and last.isdigit() and 1 <= int(first) <= int(last) <= agents):
             parser.error(f"--only takes A-B with 1 ≤ A ≤ B ≤ {agents} (the number of agents)")
         only = range(int(first), int(last) + 1)
-    if not conditions <= {"self", "heldout-network", "reproducibility", "other"}:
-        parser.error("--conditions takes self, heldout-network, reproducibility, other (comma-separated) or none")
+    known = ("self", "heldout-network", "reproducibility", "member-fits", "other")
+    if not conditions <= set(known):
+        parser.error(f"--conditions takes {', '.join(known)} (comma-separated) or none")
+    if "member-fits" in conditions:
+        conditions.add("heldout-network")  # each member starts at the ensemble's held-out fit
     try:
         overrides = dict(fit_option(x) for x in args.overrides)
     except ValueError as e:
@@ -526,6 +618,9 @@ def main(argv=None) -> dict:
         overlap = set(_seeds(ens)) & {h.manifest["seed"] for h in heldout}
         if overlap:
             parser.error(f"held-out networks share seeds {sorted(overlap)} with the fitter")
+        for path, h in zip(heldout_paths, heldout):
+            if differ := recipe_differences(ens.manifest, h.manifest):
+                parser.error(f"held-out network {path} is not of the fitter's recipe: {', '.join(differ)} differ")
         names = [f"held-out seed {h.manifest['seed']}" for h in heldout]
         if "heldout-network" in conditions:
             report["heldout-network"] = run_condition(
@@ -542,6 +637,25 @@ def main(argv=None) -> dict:
                 condition="heldout-network",
                 log=log,
             )
+        if "member-fits" in conditions:
+            ensemble_fits = report["heldout-network"]["fits"]
+            member_runs = run_condition(
+                members,
+                heldout,
+                spec,
+                agents,
+                trials,
+                options,
+                args.seed + 1,
+                args.action_noise,
+                only,
+                names,
+                condition="member-fits",
+                log=log,
+                starts={f["agent"]: f["estimate"] for f in ensemble_fits},
+            )
+            member_lines = member_runs["fits"] + [f for fits in member_runs.get("later_fitters_fits", []) for f in fits]
+            report["member-fits"] = pooled_member_fits(spec, ensemble_fits, member_lines)
         if "reproducibility" in conditions:
             if not (Path(args.second_fitter) / "manifest.json").exists():
                 parser.error(
@@ -552,6 +666,14 @@ def main(argv=None) -> dict:
             second = load_bundle(args.second_fitter)
             if set(_seeds(second)) & set(_seeds(ens)):
                 parser.error("the second fitter shares seeds with the fitter")
+            if differ := recipe_differences(ens.manifest, second.manifest):
+                # Another recipe's networks disagree for more reasons than their seeds: the pairs
+                # would not measure what one recipe's answer depends on.
+                parser.error(
+                    f"the second fitter {args.second_fitter} is not of the fitter's recipe ({', '.join(differ)} "
+                    f"differ): train one with `irc train --config default --members 4 --seed 201 --workers 2 "
+                    f"--out DIR` and pass --second-fitter DIR"
+                )
             report["second_fitter"] = {"ref": args.second_fitter, "sha256": second.sha256[:12], "seeds": _seeds(second)}
             report["reproducibility"] = run_condition(
                 [ens, second],

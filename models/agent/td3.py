@@ -54,8 +54,9 @@ class TrainConfig:
     policy_delay: int = 2
     replay_size: int = 1_000_000
     # The actor's width sets the cost of the inverse's likelihood (it runs on trials × particles ×
-    # steps); the critic is used in training only.
-    actor_hidden: tuple[int, ...] = (256, 256)
+    # steps); the critic is used in training only. 128 × 128: the shipped default's members and the
+    # held-out networks, so that `--config default` trains more networks of the same recipe.
+    actor_hidden: tuple[int, ...] = (128, 128)
     critic_hidden: tuple[int, ...] = (256, 256)
     explore_noise: float = 0.1  # Gaussian std added to the actor's action
     target_noise: float = 0.05  # target-policy smoothing (small: the stop disc has radius 0.1)

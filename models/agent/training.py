@@ -187,12 +187,29 @@ def run_training(
 RUN_FIELDS = ("seed", "device", "threads", "max_minutes")
 
 
+def config_differences(a: Mapping, b: Mapping) -> list[str]:
+    """The training settings two configs differ in, sorted: RUN_FIELDS and an ensemble's `seeds` aside."""
+    ignored = (*RUN_FIELDS, "seeds")
+
+    def plain(v: object) -> object:  # a config's tuples are a manifest's lists
+        return list(v) if isinstance(v, tuple) else v
+
+    return sorted(k for k in (set(a) | set(b)) - set(ignored) if plain(a.get(k)) != plain(b.get(k)))
+
+
+def recipe_differences(a: Mapping, b: Mapping) -> list[str]:
+    """What makes two bundles' networks (manifests a and b, one network or an ensemble each)
+    networks of different recipes: the actor's architecture, the task or features, or a training
+    setting. Empty when they are draws of one recipe, which a held-out network and a second
+    ensemble for reproducibility must be."""
+    differ = [key for key in ("architecture", "task", "features") if a.get(key) != b.get(key)]
+    return differ + [f"training.{k}" for k in config_differences(a.get("training") or {}, b.get("training") or {})]
+
+
 def same_recipe(configs: Sequence[Mapping]) -> None:
     """Refuse member configs that differ in anything but RUN_FIELDS, or repeat a seed."""
-    first = {k: v for k, v in configs[0].items() if k not in RUN_FIELDS}
     for c in configs[1:]:
-        other = {k: v for k, v in c.items() if k not in RUN_FIELDS}
-        diff = sorted(k for k in set(first) | set(other) if first.get(k) != other.get(k))
+        diff = config_differences(configs[0], c)
         if diff:
             raise ValueError(f"the members were not trained with one recipe: they differ in {', '.join(diff)}")
     seeds = [c.get("seed") for c in configs]

@@ -133,6 +133,87 @@ def test_reproducibility_pairs_the_two_fitters_by_agent():
     assert out["median_combined_se"] == pytest.approx((0.2 + 0.1) / 2 / math.sqrt(0.02))
 
 
+def test_member_fits_pool_by_rubins_rules_and_compare_with_the_one_step_spread():
+    """pooled_member_fits, by hand on one parameter of two agents: the members' refitted spread
+    against the ensemble's one-step variance, and the pooled and swapped-spread intervals."""
+    from benchmarks import recovery
+    from models.task.spec import default_spec
+
+    spec = default_spec()
+    truth = spec.theta_dict(spec.theta_centre())
+
+    def fit_of(agent, fitter, gain_v, se, onestep=None):
+        fit = {"agent": agent, "fitter": fitter, "truth": truth, "wall_s": 10.0}
+        fit["estimate"] = {**truth, "gain_v": gain_v}
+        fit["std_errors"] = {"gain_v": se}
+        if onestep is not None:
+            fit["between_network"] = {"errors": {"gain_v": onestep}}
+        return fit
+
+    g = truth["gain_v"]
+    # Agent 1: members at g ± 0.1, ± 0.3 (var 0.2/3 · … ), the ensemble's one-step spread tiny: the
+    # ensemble's own interval (se 0.05) misses its estimate g + 0.2, the refitted spread covers it.
+    members1 = [fit_of(1, k, g + d, 0.01) for k, d in enumerate((-0.3, -0.1, 0.1, 0.3))]
+    # Agent 2: members far off the truth on one side, spread small: the pooled interval misses.
+    members2 = [fit_of(2, k, g + 1.0 + d, 0.01) for k, d in enumerate((-0.01, 0.0, 0.0, 0.01))]
+    ensemble = [fit_of(1, 0, g + 0.2, 0.05, onestep=0.04), fit_of(2, 0, g + 1.0, 0.05, onestep=0.04)]
+    out = recovery.pooled_member_fits(spec, ensemble, members1 + members2[:3])  # agent 2 incomplete
+    assert out["agents_complete"] == [1] and out["members"] == 4
+    gain = out["per_parameter"]["gain_v"]
+    between = 1.25 * torch.tensor([-0.3, -0.1, 0.1, 0.3], dtype=torch.float64).var().item()
+    assert gain["between_variance_ratio"] == pytest.approx(between / 0.04**2)
+    assert gain["coverage_90_pooled"] == 1.0 and gain["coverage_90_ensemble_with_refit_spread"] == 1.0
+    assert gain["median_abs_z_pooled"] == pytest.approx(0.0, abs=1e-9)
+    assert out["per_parameter"]["goal_radius"]["agents"] == 0  # no standard error: left out
+
+    out = recovery.pooled_member_fits(spec, ensemble, members1 + members2)
+    gain = out["per_parameter"]["gain_v"]
+    assert out["agents_complete"] == [1, 2] and gain["coverage_90_pooled"] == 0.5
+    assert gain["coverage_90_ensemble_with_refit_spread"] == 0.5
+    assert (out["intervals"], out["held_pooled"]) == (2, 1)
+
+
+def test_member_fits_start_each_member_at_the_ensembles_estimate(monkeypatch):
+    """run_condition with starts: every fitter's fit of agent k starts at starts[k] with one start;
+    an agent without a start is not fitted."""
+    from benchmarks import recovery
+    from models.agent.bundle import load_bundle
+    from models.inference import FitOptions
+
+    ens = load_bundle("default")
+    members = [ens.member(k) for k in range(ens.size)]
+    seen = []
+    fake = _recording_fit(ens, [])
+
+    def fit(ensemble, data, options):
+        which = next(k for k, m in enumerate(members) if m is ensemble)
+        seen.append((which, options.seed, options.start, options.starts))
+        return fake(ensemble, data, options)
+
+    monkeypatch.setattr(recovery, "fit", fit)
+    start = {"gain_v": 2.5}
+    out = recovery.run_condition(members, [ens], ens.spec, 2, 4, FitOptions(), 7, 0.05, starts={2: start})
+    assert seen == [(k, 7001, start, 1) for k in range(4)]
+    assert [f["agent"] for f in out["fits"]] == [2] and len(out["later_fitters_fits"]) == 3
+
+
+def test_recovery_refuses_networks_of_another_recipe(capsys):
+    """The held-out networks are draws of the default's recipe; the shipped disjoint ensemble has a
+    wider actor, so reproducibility refuses it (its pairs would measure two recipes' difference)."""
+    from benchmarks import recovery
+    from models.agent.bundle import load_bundle
+    from models.agent.training import recipe_differences
+
+    default = load_bundle("default").manifest
+    assert all(recipe_differences(default, load_bundle(p).manifest) == [] for p in recovery.HELDOUT)
+    with pytest.raises(SystemExit):
+        recovery.main(["--conditions", "reproducibility", "--agents", "1", "--curve", "none"])
+    assert "not of the fitter's recipe (architecture, training.actor_hidden differ)" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        recovery.main(["--conditions", "heldout-network", "--heldout", recovery.SECOND.as_posix(), "--agents", "1"])
+    assert "firefly-disjoint is not of the fitter's recipe" in capsys.readouterr().err
+
+
 def _recording_fit(ens, fitted: list):
     """A stand-in for models.inference.fit that records (seed, actions) and returns the prior's centre."""
     from types import SimpleNamespace

@@ -10,8 +10,8 @@ import torch
 from models.agent.bundle import BundleError, Member, load_bundle, save_members_bundle
 from models.agent.ensemble import ActorEnsemble, action_moments, model_policy, spread_factor
 from models.agent.networks import Actor
-from models.agent.td3 import executed_action, preset
-from models.agent.training import assemble_ensemble, same_recipe
+from models.agent.td3 import config_to_dict, executed_action, preset
+from models.agent.training import assemble_ensemble, config_differences, recipe_differences, same_recipe
 from models.task.env import THETA_WORLD, FireflyEnv
 from models.task.features import feature_dim
 from models.task.spec import default_spec
@@ -149,6 +149,20 @@ def test_members_must_share_one_recipe_and_not_a_seed():
         same_recipe([base, {**base, "seed": 2, "total_updates": 11}])
     with pytest.raises(ValueError, match="seed"):
         same_recipe([base, dict(base)])
+
+
+def test_a_bundle_of_another_recipe_is_told_apart_from_one_of_the_same():
+    """recipe_differences: seeds and run settings aside, any training setting, the architecture or
+    the task makes another recipe."""
+    default = load_bundle("default").manifest
+    training = default["training"]
+    assert recipe_differences(default, {**default, "training": {**training, "seeds": [9], "threads": 2}}) == []
+    wider = {**training, "actor_hidden": [256, 256]}
+    assert recipe_differences(default, {**default, "training": wider}) == ["training.actor_hidden"]
+    assert "training.world" in recipe_differences(default, load_bundle("single").manifest)
+    assert recipe_differences(default, {**default, "architecture": {}})[0] == "architecture"
+    # `irc train --config default` trains more networks of the shipped default's recipe
+    assert config_differences(training, config_to_dict(preset("default", seed=201))) == []
 
 
 @pytest.mark.integration  # the set's quality checks roll out every reference controller: about a minute
