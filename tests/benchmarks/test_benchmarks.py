@@ -214,6 +214,38 @@ def test_recovery_refuses_networks_of_another_recipe(capsys):
     assert "firefly-disjoint is not of the fitter's recipe" in capsys.readouterr().err
 
 
+def test_truth_likelihood_tells_a_missed_basin_from_a_moved_maximum():
+    """benchmarks.truth_likelihood remakes a recovery fit's data and scores it at the truth and the
+    estimate: an estimate far from the truth scores much lower (the search missed), the truth
+    against itself differs by its Monte Carlo error only; summarise splits the intervals so."""
+    from benchmarks import recovery, truth_likelihood
+    from models.agent.bundle import load_bundle
+
+    ens = load_bundle("default")
+    heldout = [load_bundle(p) for p in recovery.HELDOUT]
+    gen = torch.Generator().manual_seed(13)
+    truths = [ens.spec.theta_dict(ens.spec.sample_theta((), gen)) for _ in range(2)]
+
+    def line(agent, estimate):
+        return {
+            "condition": "heldout-network", "seed": 13, "trials": 6, "agent": agent, "fitter": 0,
+            "fitter_sha256": ens.sha256[:12], "truth": truths[agent - 1], "estimate": estimate,
+            "motor_noise": {"action_v": 0.05, "action_w": 0.05}, "log_likelihood": 0.0,
+            "intervals": {"gain_v": [0.0, 9.0], "goal_radius": [0.0, 0.1]},
+        }  # fmt: skip
+
+    far = line(2, {**truths[1], "gain_v": 1.0 if truths[1]["gain_v"] > 2 else 3.0})
+    missed = truth_likelihood.at_truth_and_estimate(ens, heldout, far, particles=16)
+    assert missed["truth_minus_estimate"] > 3 * missed["monte_carlo_se"] > 0
+    same = truth_likelihood.at_truth_and_estimate(ens, heldout, line(1, truths[0]), particles=16)
+    assert abs(same["truth_minus_estimate"]) <= 4 * same["monte_carlo_se"]
+    out = truth_likelihood.summarise([{"agent": 1, **same}, {"agent": 2, **missed}], {1: line(1, {}), 2: far})
+    assert out["search_missed"] == [2] and out["intervals_held_where_search_missed"] == [1, 2]
+    assert out["intervals_held_elsewhere"] == [1, 2]
+    with pytest.raises(ValueError, match="not the log's truth"):
+        truth_likelihood.at_truth_and_estimate(ens, heldout, {**far, "seed": 14}, particles=16)
+
+
 def _recording_fit(ens, fitted: list):
     """A stand-in for models.inference.fit that records (seed, actions) and returns the prior's centre."""
     from types import SimpleNamespace
