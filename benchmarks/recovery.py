@@ -622,38 +622,20 @@ def main(argv=None) -> dict:
             if differ := recipe_differences(ens.manifest, h.manifest):
                 parser.error(f"held-out network {path} is not of the fitter's recipe: {', '.join(differ)} differ")
         names = [f"held-out seed {h.manifest['seed']}" for h in heldout]
+
+        def on_heldout_data(fitters, condition, **more) -> dict:
+            """run_condition on the held-out networks' data (the same agents whatever the fitters)."""
+            return run_condition(
+                fitters, heldout, spec, agents, trials, options, args.seed + 1, args.action_noise, only, names,
+                condition=condition, log=log, **more,
+            )  # fmt: skip
+
         if "heldout-network" in conditions:
-            report["heldout-network"] = run_condition(
-                ens,
-                heldout,
-                spec,
-                agents,
-                trials,
-                options,
-                args.seed + 1,
-                args.action_noise,
-                only,
-                names,
-                condition="heldout-network",
-                log=log,
-            )
+            report["heldout-network"] = on_heldout_data(ens, "heldout-network")
         if "member-fits" in conditions:
             ensemble_fits = report["heldout-network"]["fits"]
-            member_runs = run_condition(
-                members,
-                heldout,
-                spec,
-                agents,
-                trials,
-                options,
-                args.seed + 1,
-                args.action_noise,
-                only,
-                names,
-                condition="member-fits",
-                log=log,
-                starts={f["agent"]: f["estimate"] for f in ensemble_fits},
-            )
+            starts = {f["agent"]: f["estimate"] for f in ensemble_fits}
+            member_runs = on_heldout_data(members, "member-fits", starts=starts)
             member_lines = member_runs["fits"] + [f for fits in member_runs.get("later_fitters_fits", []) for f in fits]
             report["member-fits"] = pooled_member_fits(spec, ensemble_fits, member_lines)
         if "reproducibility" in conditions:
@@ -675,20 +657,7 @@ def main(argv=None) -> dict:
                     f"--out DIR` and pass --second-fitter DIR"
                 )
             report["second_fitter"] = {"ref": args.second_fitter, "sha256": second.sha256[:12], "seeds": _seeds(second)}
-            report["reproducibility"] = run_condition(
-                [ens, second],
-                heldout,
-                spec,
-                agents,
-                trials,
-                options,
-                args.seed + 1,
-                args.action_noise,
-                only,
-                names,
-                condition=["heldout-network", "reproducibility"],
-                log=log,
-            )
+            report["reproducibility"] = on_heldout_data([ens, second], ["heldout-network", "reproducibility"])
     other_path = Path(args.other_ensemble)
     if "other" not in conditions:
         pass

@@ -186,7 +186,7 @@ def test_member_fits_start_each_member_at_the_ensembles_estimate(monkeypatch):
     fake = _recording_fit(ens, [])
 
     def fit(ensemble, data, options):
-        which = next(k for k, m in enumerate(members) if m is ensemble)
+        which = next((k for k, m in enumerate(members) if m.actor is ensemble.actor), None)
         seen.append((which, options.seed, options.start, options.starts))
         return fake(ensemble, data, options)
 
@@ -195,6 +195,15 @@ def test_member_fits_start_each_member_at_the_ensembles_estimate(monkeypatch):
     out = recovery.run_condition(members, [ens], ens.spec, 2, 4, FitOptions(), 7, 0.05, starts={2: start})
     assert seen == [(k, 7001, start, 1) for k in range(4)]
     assert [f["agent"] for f in out["fits"]] == [2] and len(out["later_fitters_fits"]) == 3
+
+    # The command: the ensemble's held-out fit first, then each member from its estimate.
+    seen.clear()
+    monkeypatch.setattr(recovery, "load_bundle", lambda ref: ens if ref == "default" else load_bundle(ref))
+    report = recovery.main(["--conditions", "member-fits", "--agents", "1", "--trials", "4", "--curve", "none"])
+    centre = ens.spec.theta_dict(ens.spec.theta_centre())
+    assert seen[0][:2] == (None, 1000) and seen[0][3] == FitOptions().starts  # the ensemble's own fit
+    assert seen[1:] == [(k, 1000, centre, 1) for k in range(4)]
+    assert report["member-fits"]["agents_complete"] == [1] and report["member-fits"]["members"] == 4
 
 
 def test_recovery_refuses_networks_of_another_recipe(capsys):
