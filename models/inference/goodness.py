@@ -146,8 +146,10 @@ def goodness_warnings(report: dict | None, edges: list[dict]) -> list[str]:
             f"{-report['difference']:.0f} below what data simulated at θ̂ with the same starts would give "
             f"({report['z']:.1f} sd); {report['trials_below']} trials lie below −{MISFIT_Z:g} sd"
             + (f" (worst: {named})" if named else "")
-            + "; the intervals assume the model is right: check those trials, the data's units and world, "
-            "or whether this task family describes the animal"
+            + "; the intervals assume the model is right. On data from networks of the recipe this marked fits "
+            "whose search had stopped in a worse basin than the truth's: refit from more starts (options.starts) "
+            "or from another start; if it stays, check those trials, the data's units and world, or whether this "
+            "task family describes the animal"
         )
     for e in edges:
         out.append(

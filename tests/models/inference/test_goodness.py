@@ -16,4 +16,5 @@ def test_a_misfit_is_told_with_its_worst_trials_and_a_fit_within_reach_is_not():
     report = {"z": -MISFIT_Z - 1, "difference": -120.0, "trials_below": 2, "worst_trials": [{"trial": 7}, {"trial": 9}]}
     (misfit,) = goodness_warnings(report, [])
     assert "explains these data worse" in misfit and "(worst: 7, 9)" in misfit and "ln p̂ is 120 below" in misfit
+    assert "refit from more starts (options.starts)" in misfit
     assert goodness_warnings({**report, "z": -MISFIT_Z + 0.5}, []) == []
