@@ -283,7 +283,8 @@ def pooled_member_fits(spec, ensemble_fits: list[dict], member_fits: list[dict])
     by_agent: dict[int, dict[int, dict]] = {}
     for f in member_fits:
         by_agent.setdefault(f["agent"], {})[f["fitter"]] = f
-    size = max((len(fits) for fits in by_agent.values()), default=0)
+    # K from the ensemble's fits (an agent whose members are not all fitted yet is left out)
+    size = next((f["between_network"]["members"] for f in ensemble_fits if f.get("between_network")), 0)
     complete = sorted(a for a, fits in by_agent.items() if len(fits) == size >= 2 and a in ensemble)
 
     def interval_error(estimate: float, truth: float, within: float, between: float) -> tuple[bool, float]:

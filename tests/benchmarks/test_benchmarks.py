@@ -147,7 +147,7 @@ def test_member_fits_pool_by_rubins_rules_and_compare_with_the_one_step_spread()
         fit["estimate"] = {**truth, "gain_v": gain_v}
         fit["std_errors"] = {"gain_v": se}
         if onestep is not None:
-            fit["between_network"] = {"errors": {"gain_v": onestep}}
+            fit["between_network"] = {"members": 4, "errors": {"gain_v": onestep}}
         return fit
 
     g = truth["gain_v"]
@@ -157,6 +157,7 @@ def test_member_fits_pool_by_rubins_rules_and_compare_with_the_one_step_spread()
     # Agent 2: members far off the truth on one side, spread small: the pooled interval misses.
     members2 = [fit_of(2, k, g + 1.0 + d, 0.01) for k, d in enumerate((-0.01, 0.0, 0.0, 0.01))]
     ensemble = [fit_of(1, 0, g + 0.2, 0.05, onestep=0.04), fit_of(2, 0, g + 1.0, 0.05, onestep=0.04)]
+    assert recovery.pooled_member_fits(spec, ensemble, members1[:3])["agents_complete"] == []  # 3 of 4 members
     out = recovery.pooled_member_fits(spec, ensemble, members1 + members2[:3])  # agent 2 incomplete
     assert out["agents_complete"] == [1] and out["members"] == 4
     gain = out["per_parameter"]["gain_v"]
@@ -188,7 +189,10 @@ def test_member_fits_start_each_member_at_the_ensembles_estimate(monkeypatch):
     def fit(ensemble, data, options):
         which = next((k for k, m in enumerate(members) if m.actor is ensemble.actor), None)
         seen.append((which, options.seed, options.start, options.starts))
-        return fake(ensemble, data, options)
+        result = fake(ensemble, data, options)
+        if ensemble.size > 1:  # an ensemble's fit reports its K networks
+            result.between_network = {"members": ensemble.size, "errors": {}, "share": {}}
+        return result
 
     monkeypatch.setattr(recovery, "fit", fit)
     start = {"gain_v": 2.5}
