@@ -19,6 +19,10 @@ Conditions (the data of agent k):
   each started at the ensemble's estimate (the heldout-network fit, run first where the log lacks
   it): how far apart the members' own maxima lie against the one-Newton-step spread the intervals
   use, and how Rubin's rules over the member fits would cover (pooled_member_fits);
+- `member-refits`: the same, but each member's likelihood is the one behind its score in the
+  between-network spread (member k's action with the ensemble's spread), maximised from the
+  ensemble's estimate and motor noise by scoring alone (no intervals): whether the one Newton step
+  or the missing spread is what understates the members' distance;
 - `other`: simulated by one other network given by `--other-ensemble` (the older, single-network
   comparison).
 Per parameter: median relative error |θ̂ − θ| / θ, median error relative to the prior width,
@@ -186,6 +190,7 @@ def run_condition(
     condition: str | list[str] = "",
     log: RunLog | None = None,
     starts: dict[int, dict] | None = None,
+    members: list[int] | None = None,
 ) -> dict:
     """Agent k's data from simulators[k mod len] (one-network bundles), fitted by each of fitters
     (one, or two for reproducibility). only: fit just these agents (numbered from 1) of the K; the
@@ -193,8 +198,10 @@ def run_condition(
     already holds for this condition, seed, trial count and fitter are taken from it, not refitted;
     new ones are appended. condition: its name in the log, or one per fitter (reproducibility's
     first fitter is the heldout-network condition's fit of the same data, logged once for both).
-    starts: agent number → θ to start every fitter's fit from (one start; member-fits starts each
-    member at the ensemble's estimate); agents without one are skipped."""
+    starts: agent number → the fit options every fitter's fit of that agent starts from (`start`,
+    the θ; one start; member-fits and member-refits start each member at the ensemble's estimate);
+    agents without one are skipped. members: fitter j's fits are under its member members[j] with
+    the ensemble's spread (fit's `member`; member-refits)."""
     fitters = fitters if isinstance(fitters, list) else [fitters]
     labels = condition if isinstance(condition, list) else [condition] * len(fitters)
     gen = torch.Generator().manual_seed(seed)
@@ -221,14 +228,14 @@ def run_condition(
             t0 = time.monotonic()
             agent_options = options.replaced(seed=seed * 1000 + k)
             if starts is not None:
-                agent_options = agent_options.replaced(start=starts[k + 1], starts=1)
-            res = fit(fitter, data, agent_options)
+                agent_options = agent_options.replaced(**starts[k + 1], starts=1)
+            res = fit(fitter, data, agent_options, **({} if members is None else {"member": members[j]}))
             runs[j].append(_record(k, trials, spec, theta, res, time.monotonic() - t0, label))
             if simulator.actor is not fitter.actor:
                 runs[j][-1]["policy_disagreement"] = policy_disagreement(
                     fitter, simulator, theta, min(trials, 200), seed * 1000 + k, action_noise
                 )
-            runs[j][-1].update(keys[j])
+            runs[j][-1].update(keys[j], action_noise=action_noise)
             # One JSON line per fit on stderr, and in the log when there is one: a long run that is
             # stopped early can still be summarised (--summarise FILE) or continued (--log FILE).
             print(json.dumps(runs[j][-1]), file=sys.stderr, flush=True)
@@ -241,9 +248,14 @@ def run_condition(
     if len(fitters) == 2:
         out["second_fitter"] = summarise(spec, runs[1])
         out["reproducibility"] = reproducibility(spec, runs[0], runs[1])
-    elif len(fitters) > 2:
+    if len(fitters) > 1:
         out["later_fitters_fits"] = runs[1:]
     return out
+
+
+def every_fitters_fits(run: dict) -> list[dict]:
+    """A run_condition report's fits of all its fitters (the first's and later_fitters_fits)."""
+    return run["fits"] + [f for fits in run.get("later_fitters_fits", []) for f in fits]
 
 
 def reproducibility(spec, first: list[dict], second: list[dict]) -> dict:
@@ -267,15 +279,16 @@ def reproducibility(spec, first: list[dict], second: list[dict]) -> dict:
 
 
 def pooled_member_fits(spec, ensemble_fits: list[dict], member_fits: list[dict]) -> dict:
-    """The member-fits condition's summary, per parameter over the agents whose K members all have
-    a fit (each member alone, started at the ensemble's θ̂) beside the ensemble's own fit, in the
-    fit scale (log for log-uniform components):
+    """The member-fits and member-refits conditions' summary, per parameter over the agents whose K
+    members all have a fit (each member alone, or with the ensemble's spread, started at the
+    ensemble's θ̂) beside the ensemble's own fit, in the fit scale (log for log-uniform components):
     - `between_variance_ratio`: the members' refitted spread, (1 + 1/K) var_k(θ̂_k), over the
       ensemble fit's one-Newton-step between-network variance (its `between_network.errors`²),
       median over agents: about 1 where the one-step response measures the member fits' spread;
     - `coverage_90_pooled`: Rubin's rules over the member fits (the estimate their mean, the
       variance the mean of their own plus (1 + 1/K) their spread, Student's t on Rubin's
-      degrees of freedom): how often the 90 % interval holds the truth;
+      degrees of freedom): how often the 90 % interval holds the truth (None where the member
+      fits have no intervals of their own, as member-refits' have not);
     - `coverage_90_ensemble_with_refit_spread`: the ensemble's estimate with its within-data
       variance and the refitted spread in place of the one-step one;
     - `median_abs_z_pooled`: |pooled estimate − truth| / its se (about 0.67 when calibrated)."""
@@ -303,23 +316,24 @@ def pooled_member_fits(spec, ensemble_fits: list[dict], member_fits: list[dict])
         for a in complete:
             members = [by_agent[a][k] for k in range(size)]
             fitted = ensemble[a]
-            ses = [m["std_errors"].get(c.name) for m in members]
+            ses = [(m.get("std_errors") or {}).get(c.name) for m in members]
             onestep = ((fitted.get("between_network") or {}).get("errors") or {}).get(c.name)
-            if not all(ses) or not fitted["std_errors"].get(c.name) or onestep is None:
-                continue  # a fixed component, or a fit without intervals
+            if not fitted["std_errors"].get(c.name) or onestep is None:
+                continue  # a fixed component, or an ensemble fit without intervals
             estimates = torch.tensor([scale(m["estimate"][c.name]) for m in members], dtype=torch.float64)
             truth = scale(fitted["truth"][c.name])
             between = (1 + 1 / size) * float(estimates.var(correction=1))
             ratios.append(between / max(onestep * onestep, 1e-300))
-            held, error = interval_error(float(estimates.mean()), truth, sum(se * se for se in ses) / size, between)
-            pooled_held.append(held)
-            z.append(error)
+            if all(ses):  # member fits with intervals of their own (member-refits have none)
+                held, error = interval_error(float(estimates.mean()), truth, sum(se * se for se in ses) / size, between)
+                pooled_held.append(held)
+                z.append(error)
             own = max(fitted["std_errors"][c.name] ** 2 - onestep * onestep, 0.0)
             ensemble_held.append(interval_error(scale(fitted["estimate"][c.name]), truth, own, between)[0])
         per[c.name] = {
             "agents": len(ratios),
             "between_variance_ratio": _median(ratios),
-            "coverage_90_pooled": sum(pooled_held) / len(ratios) if ratios else None,
+            "coverage_90_pooled": sum(pooled_held) / len(pooled_held) if pooled_held else None,
             "coverage_90_ensemble_with_refit_spread": sum(ensemble_held) / len(ratios) if ratios else None,
             "median_abs_z_pooled": _median(z),
         }
@@ -328,7 +342,9 @@ def pooled_member_fits(spec, ensemble_fits: list[dict], member_fits: list[dict])
         "agents_complete": complete,
         "members": size,
         "intervals": sum(v["agents"] for v in held),
-        "held_pooled": round(sum(v["coverage_90_pooled"] * v["agents"] for v in held)),
+        "held_pooled": round(sum(v["coverage_90_pooled"] * v["agents"] for v in held))
+        if all(v["coverage_90_pooled"] is not None for v in held)
+        else None,
         "held_ensemble_with_refit_spread": round(
             sum(v["coverage_90_ensemble_with_refit_spread"] * v["agents"] for v in held)
         ),
@@ -430,11 +446,12 @@ def summarise_logs(spec, paths: list[Path]) -> dict:
         return lines
 
     report = {"benchmark": "recovery", "summary_of": [str(p) for p in paths]}
-    if "member-fits" in groups:
-        lines = groups.pop("member-fits")
-        seeds = {(x.get("seed"), x.get("trials")) for x in lines}
-        firsts = [x for x in groups.get("heldout-network", []) if (x.get("seed"), x.get("trials")) in seeds]
-        report["member-fits"] = pooled_member_fits(spec, firsts, lines)
+    for name in ("member-fits", "member-refits"):
+        if name in groups:
+            lines = groups.pop(name)
+            seeds = {(x.get("seed"), x.get("trials")) for x in lines}
+            firsts = [x for x in groups.get("heldout-network", []) if (x.get("seed"), x.get("trials")) in seeds]
+            report[name] = pooled_member_fits(spec, firsts, lines)
     if set(groups) == {""}:
         return {**report, **one(groups[""], groups[""])}
     return {
@@ -557,10 +574,10 @@ def main(argv=None) -> dict:
         if not (first.isdigit() and last.isdigit() and 1 <= int(first) <= int(last) <= agents):
             parser.error(f"--only takes A-B with 1 ≤ A ≤ B ≤ {agents} (the number of agents)")
         only = range(int(first), int(last) + 1)
-    known = ("self", "heldout-network", "reproducibility", "member-fits", "other")
+    known = ("self", "heldout-network", "reproducibility", "member-fits", "member-refits", "other")
     if not conditions <= set(known):
         parser.error(f"--conditions takes {', '.join(known)} (comma-separated) or none")
-    if "member-fits" in conditions:
+    if conditions & {"member-fits", "member-refits"}:
         conditions.add("heldout-network")  # each member starts at the ensemble's held-out fit
     try:
         overrides = dict(fit_option(x) for x in args.overrides)
@@ -633,12 +650,23 @@ def main(argv=None) -> dict:
 
         if "heldout-network" in conditions:
             report["heldout-network"] = on_heldout_data(ens, "heldout-network")
-        if "member-fits" in conditions:
-            ensemble_fits = report["heldout-network"]["fits"]
-            starts = {f["agent"]: f["estimate"] for f in ensemble_fits}
+        ensemble_fits = report.get("heldout-network", {}).get("fits", [])
+        if "member-fits" in conditions:  # each member alone
+            starts = {f["agent"]: {"start": f["estimate"]} for f in ensemble_fits}
             member_runs = on_heldout_data(members, "member-fits", starts=starts)
-            member_lines = member_runs["fits"] + [f for fits in member_runs.get("later_fitters_fits", []) for f in fits]
-            report["member-fits"] = pooled_member_fits(spec, ensemble_fits, member_lines)
+            report["member-fits"] = pooled_member_fits(spec, ensemble_fits, every_fitters_fits(member_runs))
+        if "member-refits" in conditions:  # each member with the ensemble's spread
+            starts = {
+                f["agent"]: {
+                    "start": f["estimate"],
+                    "sigma_a_start": (f["motor_noise"]["action_v"], f["motor_noise"]["action_w"]),
+                    "uncertainty": False,  # θ̂_k is all the spread needs
+                    "goodness_replicates": 0,
+                }
+                for f in ensemble_fits
+            }
+            refits = on_heldout_data([ens] * ens.size, "member-refits", starts=starts, members=list(range(ens.size)))
+            report["member-refits"] = pooled_member_fits(spec, ensemble_fits, every_fitters_fits(refits))
         if "reproducibility" in conditions:
             if not (Path(args.second_fitter) / "manifest.json").exists():
                 parser.error(

@@ -40,7 +40,9 @@ def at_truth_and_estimate(fitter, simulators, fit_line: dict, particles: int) ->
     gen = torch.Generator().manual_seed(seed)
     for _ in range(k + 1):  # agent k's θ is the (k + 1)-th draw of the run's generator
         theta = spec.sample_theta((), gen)
-    data = agent_trials(simulators[k % len(simulators)], theta, trials, seed * 1000 + k, 0.05)
+    # Logs older than the `action_noise` field were all made at recovery's default motor noise.
+    action_noise = fit_line.get("action_noise", 0.05)
+    data = agent_trials(simulators[k % len(simulators)], theta, trials, seed * 1000 + k, action_noise)
     dtype = data.states.dtype
     truth = spec.theta_vector(fit_line["truth"], dtype)
     if not torch.allclose(truth, theta.to(dtype), rtol=1e-5):

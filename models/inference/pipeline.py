@@ -60,6 +60,7 @@ def fit(
     should_cancel: Callable[[], bool] | None = None,
     dt: float | None = None,
     on_phase: Callable[[dict], None] | None = None,
+    member: int | None = None,
 ) -> FitResult:
     """Maximum-likelihood θ (and σ_a) for the recorded trials, by MCEM from one or several starts.
 
@@ -68,9 +69,17 @@ def fit(
     (each trace entry, as it is made) and should_cancel are called from the calling thread only, and so
     is on_phase: `{"phase": "intervals" | "goodness of fit", "step": 0, "steps": m}` as those phases
     begin, which make no trace entries of their own before they end (the intervals' refinement steps
-    come through progress as phase "refine", up to refine_iterations)."""
+    come through progress as phase "refine", up to refine_iterations).
+
+    member: fit under member k's action with the ensemble's spread (the likelihood behind one
+    member's score in the between-network spread, maximised instead of stepped once; for
+    benchmarks.recovery's member-refits). Its result has no between-network part."""
+    if member is not None and ensemble.size < 2:
+        raise ValueError("a fit under one member with the ensemble's spread needs an ensemble of several networks")
+    if member is not None and not 0 <= member < ensemble.size:
+        raise ValueError(f"member {member} is not one of the ensemble's {ensemble.size} networks")
     with parallel.threads(torch.get_num_threads()):
-        return _fit(ensemble, trials, options, progress, should_cancel, dt, on_phase)
+        return _fit(ensemble, trials, options, progress, should_cancel, dt, on_phase, member)
 
 
 @dataclass(frozen=True)
@@ -162,12 +171,13 @@ def _fit(
     should_cancel: Callable[[], bool] | None,
     dt: float | None,
     on_phase: Callable[[dict], None] | None = None,
+    member: int | None = None,
 ) -> FitResult:
     """The phases in order: starts → EM → sensory check → scoring → uncertainty → result."""
     options = validated(options, ensemble, trials)
     retain_freed_memory()  # the filter and the likelihood reallocate the same buffers all fit long
     spec = ensemble.spec
-    model = PolicyModel(spec, ensemble.actor, spec.world.dt if dt is None else dt)
+    model = PolicyModel(spec, ensemble.actor, spec.world.dt if dt is None else dt, member)
     trials = trials.to(dtype=trials.states.dtype)
     gen = torch.Generator().manual_seed(options.seed)
     t0 = time.monotonic()
@@ -417,7 +427,7 @@ def assemble_result(
             uncertainty.at_estimate.scores,
             result,
             landing,
-            members=member_scores(ctx.model, params, uncertainty.at_estimate),
+            members=None if ctx.model.member is not None else member_scores(ctx.model, params, uncertainty.at_estimate),
         )
         assert result.score_at_estimate is not None  # set by laplace
         result.score_at_estimate["particles"] = uncertainty.particles

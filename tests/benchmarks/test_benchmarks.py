@@ -173,6 +173,15 @@ def test_member_fits_pool_by_rubins_rules_and_compare_with_the_one_step_spread()
     assert gain["coverage_90_ensemble_with_refit_spread"] == 0.5
     assert (out["intervals"], out["held_pooled"]) == (2, 1)
 
+    # Member refits have no intervals of their own: the spread and the ensemble's interval with it
+    # are measured, the pooled interval is not.
+    refits = [{k: v for k, v in m.items() if k != "std_errors"} for m in members1]
+    out = recovery.pooled_member_fits(spec, ensemble, refits)
+    gain = out["per_parameter"]["gain_v"]
+    assert gain["between_variance_ratio"] == pytest.approx(between / 0.04**2)
+    assert gain["coverage_90_pooled"] is None and out["held_pooled"] is None
+    assert gain["coverage_90_ensemble_with_refit_spread"] == 1.0
+
 
 def test_member_fits_start_each_member_at_the_ensembles_estimate(monkeypatch):
     """run_condition with starts: every fitter's fit of agent k starts at starts[k] with one start;
@@ -196,7 +205,7 @@ def test_member_fits_start_each_member_at_the_ensembles_estimate(monkeypatch):
 
     monkeypatch.setattr(recovery, "fit", fit)
     start = {"gain_v": 2.5}
-    out = recovery.run_condition(members, [ens], ens.spec, 2, 4, FitOptions(), 7, 0.05, starts={2: start})
+    out = recovery.run_condition(members, [ens], ens.spec, 2, 4, FitOptions(), 7, 0.05, starts={2: {"start": start}})
     assert seen == [(k, 7001, start, 1) for k in range(4)]
     assert [f["agent"] for f in out["fits"]] == [2] and len(out["later_fitters_fits"]) == 3
 
@@ -208,6 +217,20 @@ def test_member_fits_start_each_member_at_the_ensembles_estimate(monkeypatch):
     assert seen[0][:2] == (None, 1000) and seen[0][3] == FitOptions().starts  # the ensemble's own fit
     assert seen[1:] == [(k, 1000, centre, 1) for k in range(4)]
     assert report["member-fits"]["agents_complete"] == [1] and report["member-fits"]["members"] == 4
+
+    # member-refits: the ensemble K times, fit j under member j with the ensemble's spread, from the
+    # ensemble's estimate and motor noise, without intervals.
+    refits = []
+
+    def fit_under(ensemble, data, options, member=None):
+        refits.append((member, options.start, options.starts, options.tuning.sigma_a_start, options.uncertainty))
+        return fit(ensemble, data, options)
+
+    monkeypatch.setattr(recovery, "fit", fit_under)
+    report = recovery.main(["--conditions", "member-refits", "--agents", "1", "--trials", "4", "--curve", "none"])
+    assert refits[0][0] is None and refits[0][4] is True  # the ensemble's own fit
+    assert refits[1:] == [(k, centre, 1, (0.05, 0.05), False) for k in range(4)]
+    assert report["member-refits"]["agents_complete"] == [1]
 
 
 def test_recovery_refuses_networks_of_another_recipe(capsys):
@@ -252,6 +275,9 @@ def test_truth_likelihood_tells_a_missed_basin_from_a_moved_maximum():
     assert missed["truth_minus_estimate"] > 3 * missed["monte_carlo_se"] > 0
     same = truth_likelihood.at_truth_and_estimate(ens, heldout, line(1, truths[0]), particles=16)
     assert abs(same["truth_minus_estimate"]) <= 4 * same["monte_carlo_se"]
+    # the data are remade with the motor noise the log says they were made with (0.05 if it says none)
+    noisier = truth_likelihood.at_truth_and_estimate(ens, heldout, {**line(1, truths[0]), "action_noise": 0.3}, 16)
+    assert noisier["log_likelihood_at_truth"] < same["log_likelihood_at_truth"] - 10
     out = truth_likelihood.summarise([{"agent": 1, **same}, {"agent": 2, **missed}], {1: line(1, {}), 2: far})
     assert out["search_missed"] == [2] and out["intervals_held_where_search_missed"] == [1, 2]
     assert out["intervals_held_elsewhere"] == [1, 2]
@@ -341,6 +367,7 @@ def test_a_logged_run_continues_where_it_stopped(monkeypatch, tmp_path):
         ("self", 2, 0, 7, 4),
     ]
     assert all(x["fitter_sha256"] == ens.sha256[:12] and x["cpu"] and x["cores"] for x in lines)
+    assert all(x["action_noise"] == 0.05 for x in lines)  # what benchmarks.truth_likelihood remakes the data with
     fitted.clear()
     whole = run(None)
     assert [s for s, _ in fitted] == [7002]  # only the agent the log lacks
