@@ -193,15 +193,15 @@ def run_condition(
     members: list[int] | None = None,
 ) -> dict:
     """Agent k's data from simulators[k mod len] (one-network bundles), fitted by each of fitters
-    (one, or two for reproducibility). only: fit just these agents (numbered from 1) of the K; the
-    others' θ are still drawn, so agent k is the same agent in every slice of the run. log: fits it
-    already holds for this condition, seed, trial count and fitter are taken from it, not refitted;
-    new ones are appended. condition: its name in the log, or one per fitter (reproducibility's
-    first fitter is the heldout-network condition's fit of the same data, logged once for both).
-    starts: agent number → the fit options every fitter's fit of that agent starts from (`start`,
-    the θ; one start; member-fits and member-refits start each member at the ensemble's estimate);
-    agents without one are skipped. members: fitter j's fits are under its member members[j] with
-    the ensemble's spread (fit's `member`; member-refits)."""
+    (one, two for reproducibility, K for the member conditions). only: fit just these agents
+    (numbered from 1) of the K; the others' θ are still drawn, so agent k is the same agent in
+    every slice of the run. log: fits it already holds for this condition, seed, trial count and
+    fitter are taken from it, not refitted; new ones are appended. condition: its name in the log,
+    or one per fitter (reproducibility's first fitter is the heldout-network condition's fit of the
+    same data, logged once for both). starts: agent number → the fit options every fitter's fit of
+    that agent starts from (`start`, the θ; one start; member-fits and member-refits start each
+    member at the ensemble's estimate); agents without one are skipped. members: fitter j's fits
+    are under its member members[j] with the ensemble's spread (fit's `member`; member-refits)."""
     fitters = fitters if isinstance(fitters, list) else [fitters]
     labels = condition if isinstance(condition, list) else [condition] * len(fitters)
     gen = torch.Generator().manual_seed(seed)
@@ -498,7 +498,8 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--conditions",
         default="self,heldout-network",
-        help="which to run, comma-separated: self, heldout-network, reproducibility, other; or none "
+        help="which to run, comma-separated: self, heldout-network, reproducibility, member-fits, "
+        "member-refits, other; or none "
         "(the error-vs-N curve only); run them as separate processes to use two cores",
     )
     parser.add_argument("--fitter", default="default", help="the fitting ensemble: a shipped name or a bundle folder")
