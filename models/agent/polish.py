@@ -144,7 +144,7 @@ def polish(
             history.append(
                 {
                     "iteration": it,
-                    "relaxed_return": float(value),
+                    "relaxed_return": float(value.detach()),
                     "eval_return": score,
                     "elapsed_s": time.monotonic() - t0,
                 }

@@ -552,3 +552,46 @@ def test_the_comparison_benchmark_counts_the_rejections_the_monte_carlo_error_de
     assert out["replicates"] == 4 and out["decided_by_monte_carlo_error"] == 2
     assert out["false_positive_rate"] == 0.5 and out["false_positive_rate_not_decided_by_noise"] == 0.25
     assert out["ks_distance_to_uniform"] == pytest.approx(0.48)  # the empirical CDF 0.5 against 0.02
+
+
+def test_polish_agreement_pairs_the_members_fits_in_combined_standard_errors(tmp_path, capsys):
+    """benchmarks.polish_agreement: per parameter the median over agents and member pairs of
+    |θ̂_i − θ̂_j| / √(se_i² + se_j²) (log scale for log-uniform components), the polished fits'
+    beside the recovery log's member-fits; an agent the log lacks or a member the ensemble lacks
+    is refused."""
+    from benchmarks import polish_agreement
+    from models.agent.bundle import load_bundle
+    from models.task.spec import default_spec
+
+    spec = default_spec()
+    truth = spec.theta_dict(spec.theta_centre())
+
+    def line(agent, member, gain_v, se, noise=None):
+        estimate = {**truth, "gain_v": gain_v, **({"obs_noise_v": noise} if noise else {})}
+        errors = {"gain_v": se, **({"obs_noise_v": 0.1} if noise else {})}
+        return {"agent": agent, "member": member, "estimate": estimate, "std_errors": errors}
+
+    lines = [line(1, 0, 2.0, 0.3), line(1, 1, 2.4, 0.4), line(2, 0, 2.0, 0.3, 0.2), line(2, 2, 2.0, 0.4, 0.4)]
+    out = polish_agreement.agreement(spec, lines)
+    assert out["gain_v"] == pytest.approx(0.4 / 0.5 / 2)  # the median of 0.8 and 0
+    assert out["obs_noise_v"] == pytest.approx(math.log(2) / math.hypot(0.1, 0.1))  # one pair, log scale
+    assert out["goal_radius"] is None
+
+    ens = load_bundle("default")
+    fitted = {"condition": "heldout-network", "agent": 3, "fitter_sha256": ens.sha256[:12], "truth": truth}
+    members = [{**line(3, k, 2.0 + 0.1 * k, 0.1), "condition": "member-fits", "fitter": k} for k in range(2)]
+    members = [{**m, "fitter_sha256": ens.sha256[:12]} for m in members]
+    log = tmp_path / "recovery.jsonl"
+    log.write_text("".join(json.dumps(x) + "\n" for x in [fitted, *members]))
+    polished = tmp_path / "polished.jsonl"
+    polished.write_text("".join(json.dumps(line(3, k, 2.0, 0.1)) + "\n" for k in range(2)))
+    report = polish_agreement.main([str(log), "--agents", "3", "--summarise", str(polished)])
+    assert report["median_pair_distance_trained"]["gain_v"] == pytest.approx(0.1 / math.hypot(0.1, 0.1))
+    assert report["median_pair_distance_polished"]["gain_v"] == 0.0 and report["polished_fits"] == 2
+    for argv, message in (
+        ([str(log), "--agents", "4", "--member", "0"], "has no heldout-network fit of agents [4]"),
+        ([str(log), "--agents", "3", "--member", "4"], "--member takes one of the ensemble's members, 0 to 3"),
+    ):
+        with pytest.raises(SystemExit):
+            polish_agreement.main(argv)
+        assert message in capsys.readouterr().err
