@@ -291,7 +291,11 @@ def pooled_member_fits(spec, ensemble_fits: list[dict], member_fits: list[dict])
       fits have no intervals of their own, as member-refits' have not);
     - `coverage_90_ensemble_with_refit_spread`: the ensemble's estimate with its within-data
       variance and the refitted spread in place of the one-step one;
-    - `median_abs_z_pooled`: |pooled estimate − truth| / its se (about 0.67 when calibrated)."""
+    - `median_abs_z_pooled`: |pooled estimate − truth| / its se (about 0.67 when calibrated);
+    - `median_width_of_box_ensemble[_with_refit_spread]`: the ensemble's 90 % interval as a share of
+      the prior box (fit scale, at most 1), as it reported it and with the refitted spread: what
+      the coverage costs.
+    Over all parameters, `median_width_of_box_*` again (the median over every agent and parameter)."""
     ensemble = {f["agent"]: f for f in ensemble_fits}
     by_agent: dict[int, dict[int, dict]] = {}
     for f in member_fits:
@@ -300,19 +304,23 @@ def pooled_member_fits(spec, ensemble_fits: list[dict], member_fits: list[dict])
     size = next((f["between_network"]["members"] for f in ensemble_fits if f.get("between_network")), 0)
     complete = sorted(a for a, fits in by_agent.items() if len(fits) == size >= 2 and a in ensemble)
 
-    def interval_error(estimate: float, truth: float, within: float, between: float) -> tuple[bool, float]:
-        """Whether the t interval (Rubin's degrees of freedom) holds the truth, and |error| / se."""
+    def interval_error(estimate: float, truth: float, within: float, between: float) -> tuple[bool, float, float]:
+        """Whether the t interval (Rubin's degrees of freedom) holds the truth, |error| / se, and
+        the interval's half-width."""
         se = math.sqrt(within + between)
         df = rubin_degrees_of_freedom(torch.tensor([within]), torch.tensor([between]), size).item()
-        return abs(estimate - truth) <= student_t_quantile(0.95, df) * se, abs(estimate - truth) / se
+        half = student_t_quantile(0.95, df) * se
+        return abs(estimate - truth) <= half, abs(estimate - truth) / se, half
 
     per: dict[str, dict] = {}
+    all_widths: list[float] = []
+    all_own_widths: list[float] = []
     for c in spec.theta:
 
         def scale(x: float) -> float:
             return math.log(x) if c.log else x
 
-        ratios, pooled_held, ensemble_held, z = [], [], [], []
+        ratios, pooled_held, ensemble_held, z, widths, own_widths = [], [], [], [], [], []
         for a in complete:
             members = [by_agent[a][k] for k in range(size)]
             fitted = ensemble[a]
@@ -325,17 +333,28 @@ def pooled_member_fits(spec, ensemble_fits: list[dict], member_fits: list[dict])
             between = (1 + 1 / size) * float(estimates.var(correction=1))
             ratios.append(between / max(onestep * onestep, 1e-300))
             if all(ses):  # member fits with intervals of their own (member-refits have none)
-                held, error = interval_error(float(estimates.mean()), truth, sum(se * se for se in ses) / size, between)
+                held, error, _ = interval_error(
+                    float(estimates.mean()), truth, sum(se * se for se in ses) / size, between
+                )
                 pooled_held.append(held)
                 z.append(error)
             own = max(fitted["std_errors"][c.name] ** 2 - onestep * onestep, 0.0)
-            ensemble_held.append(interval_error(scale(fitted["estimate"][c.name]), truth, own, between)[0])
+            held, _, half = interval_error(scale(fitted["estimate"][c.name]), truth, own, between)
+            ensemble_held.append(held)
+            box = scale(c.high) - scale(c.low)
+            widths.append(min(2 * half / box, 1.0))
+            lo, hi = fitted["intervals"][c.name]
+            own_widths.append((scale(hi) - scale(lo)) / box)
+        all_widths += widths
+        all_own_widths += own_widths
         per[c.name] = {
             "agents": len(ratios),
             "between_variance_ratio": _median(ratios),
             "coverage_90_pooled": sum(pooled_held) / len(pooled_held) if pooled_held else None,
             "coverage_90_ensemble_with_refit_spread": sum(ensemble_held) / len(ratios) if ratios else None,
             "median_abs_z_pooled": _median(z),
+            "median_width_of_box_ensemble": _median(own_widths),
+            "median_width_of_box_ensemble_with_refit_spread": _median(widths),
         }
     held = [v for v in per.values() if v["agents"]]
     return {
@@ -349,6 +368,8 @@ def pooled_member_fits(spec, ensemble_fits: list[dict], member_fits: list[dict])
             sum(v["coverage_90_ensemble_with_refit_spread"] * v["agents"] for v in held)
         ),
         "per_parameter": per,
+        "median_width_of_box_ensemble": _median(all_own_widths),
+        "median_width_of_box_ensemble_with_refit_spread": _median(all_widths),
         "wall_s_per_member_fit": sum(f["wall_s"] for f in member_fits) / len(member_fits) if member_fits else None,
     }
 

@@ -146,6 +146,7 @@ def test_member_fits_pool_by_rubins_rules_and_compare_with_the_one_step_spread()
         fit = {"agent": agent, "fitter": fitter, "truth": truth, "wall_s": 10.0}
         fit["estimate"] = {**truth, "gain_v": gain_v}
         fit["std_errors"] = {"gain_v": se}
+        fit["intervals"] = {"gain_v": [gain_v - 1.645 * se, gain_v + 1.645 * se]}
         if onestep is not None:
             fit["between_network"] = {"members": 4, "errors": {"gain_v": onestep}}
         return fit
@@ -172,6 +173,15 @@ def test_member_fits_pool_by_rubins_rules_and_compare_with_the_one_step_spread()
     assert out["agents_complete"] == [1, 2] and gain["coverage_90_pooled"] == 0.5
     assert gain["coverage_90_ensemble_with_refit_spread"] == 0.5
     assert (out["intervals"], out["held_pooled"]) == (2, 1)
+    # What the coverage costs: the ensemble's own interval and the one with the refitted spread as
+    # shares of the prior box (gain_v is uniform on it).
+    component = spec.theta[spec.index("gain_v")]
+    assert not component.log
+    box = component.high - component.low
+    assert gain["median_width_of_box_ensemble"] == pytest.approx(2 * 1.645 * 0.05 / box)
+    assert out["median_width_of_box_ensemble"] == gain["median_width_of_box_ensemble"]
+    widest = gain["median_width_of_box_ensemble_with_refit_spread"]
+    assert gain["median_width_of_box_ensemble"] < widest <= 1.0
 
     # Member refits have no intervals of their own: the spread and the ensemble's interval with it
     # are measured, the pooled interval is not.
