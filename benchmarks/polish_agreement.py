@@ -10,7 +10,7 @@ the ensemble's estimate with one start: the log's `member-fits` condition, with 
 network in place of the trained one. Run it once per member (two processes use two cores). The
 summary pairs the members: per parameter, the median over agents and member pairs of
 |θ̂_i − θ̂_j| / √(se_i² + se_j²) (fit scale), for the polished networks and, from the recovery
-log's member-fits, for the same networks unpolished. The polish makes the networks agree where
+log's member-fits, for the same networks (and agents) unpolished. The polish makes the networks agree where
 the data speak if the polished figure is the smaller. The last line is one JSON object.
 """
 
@@ -91,7 +91,9 @@ def main(argv=None) -> dict:
         parser.error(f"the recovery log has no heldout-network fit of agents {missing}")
     if args.summarise:
         polished = read_lines([args.summarise])
-        trained = [x for x in recovery if x["condition"] == "member-fits" and x["agent"] in agents]
+        # The same members' pairs, trained: only those the polished fits have.
+        pairs = {(x["agent"], x["member"]) for x in polished}
+        trained = [x for x in recovery if x["condition"] == "member-fits" and (x["agent"], x["fitter"]) in pairs]
         report = {
             "benchmark": "polish_agreement",
             "agents": agents,

@@ -589,7 +589,8 @@ def test_polish_agreement_pairs_the_members_fits_in_combined_standard_errors(tmp
 
     ens = load_bundle("default")
     fitted = {"condition": "heldout-network", "agent": 3, "fitter_sha256": ens.sha256[:12], "truth": truth}
-    members = [{**line(3, k, 2.0 + 0.1 * k, 0.1), "condition": "member-fits", "fitter": k} for k in range(2)]
+    # three trained members fitted; only the two that were polished are paired
+    members = [{**line(3, k, 2.0 + 0.1 * k, 0.1), "condition": "member-fits", "fitter": k} for k in (0, 1, 3)]
     members = [{**m, "fitter_sha256": ens.sha256[:12]} for m in members]
     log = tmp_path / "recovery.jsonl"
     log.write_text("".join(json.dumps(x) + "\n" for x in [fitted, *members]))
