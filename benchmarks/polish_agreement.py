@@ -2,7 +2,7 @@
 
     python -m benchmarks.polish_agreement RECOVERY_LOG --member K [--agents 5,16] [--iterations 300]
         [--max-minutes M] [--threads T] [--log FILE]
-    python -m benchmarks.polish_agreement RECOVERY_LOG --summarise FILE
+    python -m benchmarks.polish_agreement RECOVERY_LOG --summarise FILE [--agents 5,16] [--iterations 300]
 
 `--member K` polishes the fitting ensemble's member K (models.agent.polish, seed K) and fits it
 alone to each listed agent's held-out data, remade exactly as benchmarks.recovery made them, from
@@ -90,13 +90,14 @@ def main(argv=None) -> dict:
     if missing := sorted(set(agents) - set(ensemble_fits)):
         parser.error(f"the recovery log has no heldout-network fit of agents {missing}")
     if args.summarise:
-        polished = read_lines([args.summarise])
+        polished = [x for x in read_lines([args.summarise]) if x["iterations"] == args.iterations]
         # The same members' pairs, trained: only those the polished fits have.
         pairs = {(x["agent"], x["member"]) for x in polished}
         trained = [x for x in recovery if x["condition"] == "member-fits" and (x["agent"], x["fitter"]) in pairs]
         report = {
             "benchmark": "polish_agreement",
             "agents": agents,
+            "iterations": args.iterations,
             "polished_fits": len(polished),
             "median_pair_distance_polished": agreement(spec, polished),
             "median_pair_distance_trained": agreement(spec, trained),

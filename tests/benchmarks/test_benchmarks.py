@@ -595,8 +595,11 @@ def test_polish_agreement_pairs_the_members_fits_in_combined_standard_errors(tmp
     log = tmp_path / "recovery.jsonl"
     log.write_text("".join(json.dumps(x) + "\n" for x in [fitted, *members]))
     polished = tmp_path / "polished.jsonl"
-    polished.write_text("".join(json.dumps(line(3, k, 2.0, 0.1)) + "\n" for k in range(2)))
-    report = polish_agreement.main([str(log), "--agents", "3", "--summarise", str(polished)])
+    # two members polished 50 iterations, one of them 10 too: the summary takes one polish length
+    runs = [{**line(3, k, 2.0, 0.1), "iterations": 50} for k in range(2)]
+    runs.append({**line(3, 0, 9.0, 0.1), "iterations": 10})
+    polished.write_text("".join(json.dumps(x) + "\n" for x in runs))
+    report = polish_agreement.main([str(log), "--agents", "3", "--iterations", "50", "--summarise", str(polished)])
     assert report["median_pair_distance_trained"]["gain_v"] == pytest.approx(0.1 / math.hypot(0.1, 0.1))
     assert report["median_pair_distance_polished"]["gain_v"] == 0.0 and report["polished_fits"] == 2
     for argv, message in (
