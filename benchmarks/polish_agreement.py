@@ -26,27 +26,13 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.recovery import HELDOUT, agent_trials
+from benchmarks.recovery import HELDOUT, remade_trials
 from benchmarks.runlog import RunLog, read_lines
 from models.agent.bundle import load_bundle
 from models.agent.polish import PolishConfig, polish
 from models.inference import FitOptions, fit
 
 _KEY = ("agent", "member", "iterations", "fitter_sha256")
-
-
-def remade_data(fitter, fit_line: dict):
-    """The held-out data of a recovery log's fit line (its seed, agent, trials and motor noise)."""
-    spec = fitter.spec
-    seed, k = fit_line["seed"], fit_line["agent"] - 1
-    gen = torch.Generator().manual_seed(seed)
-    for _ in range(k + 1):  # agent k's θ is the (k + 1)-th draw of the run's generator
-        theta = spec.sample_theta((), gen)
-    if not torch.allclose(spec.theta_vector(fit_line["truth"]), theta, rtol=1e-5):
-        raise ValueError(f"agent {k + 1}: the remade θ is not the log's truth (another seed or spec?)")
-    simulators = [load_bundle(p) for p in HELDOUT]
-    noise = fit_line.get("action_noise", 0.05)
-    return agent_trials(simulators[k % len(simulators)], theta, fit_line["trials"], seed * 1000 + k, noise)
 
 
 def agreement(spec, lines: list[dict]) -> dict:
@@ -107,6 +93,7 @@ def main(argv=None) -> dict:
     if args.member is None or not 0 <= args.member < ens.size:
         parser.error(f"--member takes one of the ensemble's members, 0 to {ens.size - 1}")
     log = RunLog(args.log, _KEY) if args.log else None
+    heldout = [load_bundle(p) for p in HELDOUT]
     t0 = time.monotonic()
     cfg = PolishConfig(iterations=args.iterations, max_minutes=args.max_minutes)
     actor, history = polish(spec, ens.member(args.member).actor, cfg, seed=args.member)
@@ -121,7 +108,7 @@ def main(argv=None) -> dict:
         line = ensemble_fits[agent]
         t1 = time.monotonic()
         options = FitOptions().replaced(seed=line["seed"] * 1000 + agent - 1, start=line["estimate"], starts=1)
-        res = fit(network, remade_data(ens, line), options)
+        res = fit(network, remade_trials(heldout, line)[0], options)
         lines.append(
             {
                 **key,

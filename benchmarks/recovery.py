@@ -79,6 +79,22 @@ def agent_trials(ensemble, theta: torch.Tensor, n: int, seed: int, action_noise:
     return simulate_like(ensemble, shell, theta, action_noise, gen)
 
 
+def remade_trials(simulators, fit_line: dict) -> tuple[Trials, torch.Tensor]:
+    """A logged fit's data made again exactly as run_condition made them (its seed, agent, trials,
+    motor noise; network k mod len of `simulators`), and the agent's θ. ValueError where the remade
+    θ is not the log's truth (another seed or spec)."""
+    spec = simulators[0].spec
+    seed, k = fit_line["seed"], fit_line["agent"] - 1
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(k + 1):  # agent k's θ is the (k + 1)-th draw of the run's generator
+        theta = spec.sample_theta((), gen)
+    if not torch.allclose(spec.theta_vector(fit_line["truth"], torch.float64), theta.double(), rtol=1e-5):
+        raise ValueError(f"agent {k + 1}: the remade θ is not the log's truth (another seed or spec?)")
+    # Logs older than the `action_noise` field were all made at the default motor noise.
+    noise = fit_line.get("action_noise", 0.05)
+    return agent_trials(simulators[k % len(simulators)], theta, fit_line["trials"], seed * 1000 + k, noise), theta
+
+
 def policy_disagreement(fitter, simulator, theta: torch.Tensor, n: int, seed: int, action_noise: float) -> dict:
     """How differently two ensembles act at the same θ and the same belief: both actors on the
     beliefs of n episodes run by the simulating one (without motor noise). Where they differ by a few

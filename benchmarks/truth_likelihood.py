@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.recovery import HELDOUT, agent_trials
+from benchmarks.recovery import HELDOUT, remade_trials
 from benchmarks.runlog import RunLog, read_lines
 from models.agent.bundle import load_bundle
 from models.inference import FitOptions
@@ -36,17 +36,9 @@ def at_truth_and_estimate(fitter, simulators, fit_line: dict, particles: int) ->
     """ℓ of fit_line's data (remade) under `fitter` at its truth and at its estimate, with its motor
     noise, on one generator for both (two filters each: the Monte Carlo error of the difference)."""
     spec = fitter.spec
-    seed, k, trials = fit_line["seed"], fit_line["agent"] - 1, fit_line["trials"]
-    gen = torch.Generator().manual_seed(seed)
-    for _ in range(k + 1):  # agent k's θ is the (k + 1)-th draw of the run's generator
-        theta = spec.sample_theta((), gen)
-    # Logs older than the `action_noise` field were all made at recovery's default motor noise.
-    action_noise = fit_line.get("action_noise", 0.05)
-    data = agent_trials(simulators[k % len(simulators)], theta, trials, seed * 1000 + k, action_noise)
+    data, _ = remade_trials(simulators, fit_line)
     dtype = data.states.dtype
-    truth = spec.theta_vector(fit_line["truth"], dtype)
-    if not torch.allclose(truth, theta.to(dtype), rtol=1e-5):
-        raise ValueError(f"agent {k + 1}: the remade θ is not the log's truth (another seed or spec?)")
+    truth = spec.theta_vector(fit_line["truth"], dtype)  # the remade θ, as logged
     motor = fit_line["motor_noise"]
     sigma = torch.tensor([motor["action_v"], motor["action_w"]], dtype=dtype)
     estimate = spec.theta_vector(fit_line["estimate"], dtype)
