@@ -93,6 +93,15 @@ def main(argv=None) -> dict:
     if args.member is None or not 0 <= args.member < ens.size:
         parser.error(f"--member takes one of the ensemble's members, 0 to {ens.size - 1}")
     log = RunLog(args.log, _KEY) if args.log else None
+    keys = [
+        {"agent": a, "member": args.member, "iterations": args.iterations, "fitter_sha256": ens.sha256[:12]}
+        for a in agents
+    ]
+    logged = [log.get(key) if log is not None else None for key in keys]
+    if all(logged):  # a rerun with everything logged neither polishes nor fits
+        report = {"benchmark": "polish_agreement", "member": args.member, "fits": len(logged), "polish_s": None}
+        print(json.dumps(report))
+        return report
     heldout = [load_bundle(p) for p in HELDOUT]
     t0 = time.monotonic()
     cfg = PolishConfig(iterations=args.iterations, max_minutes=args.max_minutes)
@@ -100,10 +109,9 @@ def main(argv=None) -> dict:
     polish_s = time.monotonic() - t0
     network = replace(ens.member(args.member), actor=actor)
     lines = []
-    for agent in agents:
-        key = {"agent": agent, "member": args.member, "iterations": args.iterations, "fitter_sha256": ens.sha256[:12]}
-        if log is not None and log.get(key):
-            lines.append(log.get(key))
+    for agent, key, done in zip(agents, keys, logged):
+        if done:
+            lines.append(done)
             continue
         line = ensemble_fits[agent]
         t1 = time.monotonic()

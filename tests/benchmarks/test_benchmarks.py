@@ -564,7 +564,7 @@ def test_the_comparison_benchmark_counts_the_rejections_the_monte_carlo_error_de
     assert out["ks_distance_to_uniform"] == pytest.approx(0.48)  # the empirical CDF 0.5 against 0.02
 
 
-def test_polish_agreement_pairs_the_members_fits_in_combined_standard_errors(tmp_path, capsys):
+def test_polish_agreement_pairs_the_members_fits_in_combined_standard_errors(tmp_path, capsys, monkeypatch):
     """benchmarks.polish_agreement: per parameter the median over agents and member pairs of
     |θ̂_i − θ̂_j| / √(se_i² + se_j²) (log scale for log-uniform components), the polished fits'
     beside the recovery log's member-fits; an agent the log lacks or a member the ensemble lacks
@@ -602,6 +602,15 @@ def test_polish_agreement_pairs_the_members_fits_in_combined_standard_errors(tmp
     report = polish_agreement.main([str(log), "--agents", "3", "--iterations", "50", "--summarise", str(polished)])
     assert report["median_pair_distance_trained"]["gain_v"] == pytest.approx(0.1 / math.hypot(0.1, 0.1))
     assert report["median_pair_distance_polished"]["gain_v"] == 0.0 and report["polished_fits"] == 2
+
+    def no_polish(*args, **kwargs):
+        raise AssertionError("a member whose fits are all logged must not be polished again")
+
+    monkeypatch.setattr(polish_agreement, "polish", no_polish)
+    done = tmp_path / "done.jsonl"
+    done.write_text("".join(json.dumps({**x, "fitter_sha256": ens.sha256[:12]}) + "\n" for x in runs))
+    rerun = [str(log), "--agents", "3", "--member", "1", "--iterations", "50", "--log", str(done)]
+    assert polish_agreement.main(rerun) == {"benchmark": "polish_agreement", "member": 1, "fits": 1, "polish_s": None}
     for argv, message in (
         ([str(log), "--agents", "4", "--member", "0"], "has no heldout-network fit of agents [4]"),
         ([str(log), "--agents", "3", "--member", "4"], "--member takes one of the ensemble's members, 0 to 3"),
