@@ -19,14 +19,13 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import math
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import torch
 
-from benchmarks.recovery import HELDOUT, remade_trials
+from benchmarks.recovery import HELDOUT, combined_se_distance, remade_trials
 from benchmarks.runlog import RunLog, read_lines
 from models.agent.bundle import load_bundle
 from models.agent.polish import PolishConfig, polish
@@ -42,15 +41,12 @@ def agreement(spec, lines: list[dict]) -> dict:
         by_agent.setdefault(x["agent"], {})[x["member"] if "member" in x else x["fitter"]] = x
     out = {}
     for c in spec.theta:
-        z = []
-        for fits in by_agent.values():
-            for a, b in itertools.combinations(sorted(fits), 2):
-                sa, sb = fits[a]["std_errors"].get(c.name), fits[b]["std_errors"].get(c.name)
-                if not sa or not sb:
-                    continue
-                x, y = fits[a]["estimate"][c.name], fits[b]["estimate"][c.name]
-                d = math.log(x / y) if c.log else x - y
-                z.append(abs(d) / math.hypot(sa, sb))
+        z = [
+            d
+            for fits in by_agent.values()
+            for a, b in itertools.combinations(sorted(fits), 2)
+            if (d := combined_se_distance(c, fits[a], fits[b])) is not None
+        ]
         out[c.name] = float(torch.tensor(z, dtype=torch.float64).quantile(0.5)) if z else None
     return out
 

@@ -274,6 +274,17 @@ def every_fitters_fits(run: dict) -> list[dict]:
     return run["fits"] + [f for fits in run.get("later_fitters_fits", []) for f in fits]
 
 
+def combined_se_distance(component, a: dict, b: dict) -> float | None:
+    """|θ̂_a − θ̂_b| / √(se_a² + se_b²) of one component in its fit scale (log for log-uniform
+    components) for two fits of the same data; None where either has no standard error."""
+    sa, sb = a["std_errors"].get(component.name), b["std_errors"].get(component.name)
+    if not sa or not sb:
+        return None
+    x, y = a["estimate"][component.name], b["estimate"][component.name]
+    d = math.log(x / y) if component.log else x - y
+    return abs(d) / math.hypot(sa, sb)
+
+
 def reproducibility(spec, first: list[dict], second: list[dict]) -> dict:
     """Per parameter, over the agents both fitted: the median |θ̂₁ − θ̂₂| / √(se₁² + se₂²) in the fit
     scale (log for log-uniform components), and how many agents stay within 1."""
@@ -282,14 +293,7 @@ def reproducibility(spec, first: list[dict], second: list[dict]) -> dict:
     by_agent = {f["agent"]: f for f in second}
     pairs = [(a, by_agent[a["agent"]]) for a in first if a["agent"] in by_agent]
     for c in spec.theta:
-        z = []
-        for a, b in pairs:
-            s1, s2 = a["std_errors"].get(c.name), b["std_errors"].get(c.name)
-            if not s1 or not s2:
-                continue
-            x, y = a["estimate"][c.name], b["estimate"][c.name]
-            d = math.log(x / y) if c.log else x - y
-            z.append(abs(d) / math.sqrt(s1 * s1 + s2 * s2))
+        z = [d for a, b in pairs if (d := combined_se_distance(c, a, b)) is not None]
         out[c.name] = {"median_combined_se": _median(z), "within_1": sum(v <= 1 for v in z), "agents": len(z)}
     return out
 

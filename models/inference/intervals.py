@@ -117,8 +117,9 @@ def rubin_degrees_of_freedom(within: torch.Tensor, between: torch.Tensor, member
 def member_scores(model: PolicyModel, params: Parameters, at: Filtered) -> torch.Tensor | None:
     """(K, F+1) float64: each member's marginal score at θ̂, summed over the trials, on the first
     filter's draws: the score of the data under member k's action with the ensemble's spread (see
-    docs/design/between-network.md). None for a one-network model."""
-    if not isinstance(model.actor, ActorEnsemble):
+    docs/design/between-network.md). None for a one-network model, and for a model already under
+    one member (a fit's `member`: it answers for that network, no spread is left to measure)."""
+    if not isinstance(model.actor, ActorEnsemble) or model.member is not None:
         return None
 
     def one(k: int) -> torch.Tensor:

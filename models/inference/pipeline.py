@@ -427,7 +427,7 @@ def assemble_result(
             uncertainty.at_estimate.scores,
             result,
             landing,
-            members=None if ctx.model.member is not None else member_scores(ctx.model, params, uncertainty.at_estimate),
+            members=member_scores(ctx.model, params, uncertainty.at_estimate),
         )
         assert result.score_at_estimate is not None  # set by laplace
         result.score_at_estimate["particles"] = uncertainty.particles
